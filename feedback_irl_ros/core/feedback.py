@@ -1,0 +1,365 @@
+"""Feedback items and the append-only feedback set that turns them into constraints.
+
+Four kinds of feedback (paper section II-B), each about one or two *segments*
+whose feature counts ``phi(segment) = sum_t phi(s_t, a_t)`` are all the learner
+needs:
+
+demonstration
+    A full-horizon expert trajectory; ``phi_hat`` is the demonstrations' mean count.
+preference
+    ``theta . phi(preferred) >= theta . phi(rejected)``.
+star_rating
+    An integer rating; between each pair of consecutive *non-empty* levels a
+    reward level ``eta`` separates them (levels with no items are skipped).
+oracle
+    ``theta . phi(segment) == reward``.
+
+A :class:`FeedbackSet` grows by appending.  Rows live in amortised-doubling
+buffers (:class:`GrowableRows`) and are exposed as zero-copy CSR views, so one
+append costs O(nnz of the item), never a rebuild.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Literal, Optional, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from .mdp import MDP
+
+__all__ = ["KINDS", "SparseCounts", "FeedbackItem", "FeedbackSet", "GrowableRows", "segment_feature_counts",
+           "FeedbackError"]
+
+Kind = Literal["demonstration", "preference", "star_rating", "oracle"]
+#: The feedback kinds, in a fixed order used for reporting.
+KINDS: tuple[str, ...] = ("demonstration", "preference", "star_rating", "oracle")
+
+
+class FeedbackError(ValueError):
+    """A feedback item is inconsistent with the MDP; ``field`` names the culprit."""
+
+    def __init__(self, field_name: str, reason: str) -> None:
+        super().__init__(f"{field_name}: {reason}")
+        self.field = field_name
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class SparseCounts:
+    """A sparse feature-count vector: sorted unique ``indices`` with their ``values``."""
+
+    indices: np.ndarray  # int32, sorted, unique
+    values: np.ndarray   # float64
+
+    @classmethod
+    def from_dense(cls, vector: Sequence[float] | np.ndarray) -> "SparseCounts":
+        """Keep the non-zero entries of a dense ``(K,)`` vector."""
+        vec = np.asarray(vector, dtype=np.float64).ravel()
+        idx = np.flatnonzero(vec)
+        return cls(idx.astype(np.int32), vec[idx])
+
+    @classmethod
+    def from_pairs(cls, indices: Sequence[int], values: Sequence[float]) -> "SparseCounts":
+        """Sum duplicate indices and sort (``{"indices": [...], "values": [...]}`` form)."""
+        idx = np.asarray(indices, dtype=np.int64).ravel()
+        val = np.asarray(values, dtype=np.float64).ravel()
+        if idx.shape != val.shape:
+            raise FeedbackError("feature_counts", f"{idx.size} indices but {val.size} values")
+        uniq, inv = np.unique(idx, return_inverse=True)
+        summed = np.zeros(uniq.size)
+        np.add.at(summed, inv, val)
+        keep = summed != 0
+        return cls(uniq[keep].astype(np.int32), summed[keep])
+
+    def to_dense(self, n_features: int) -> np.ndarray:
+        """Dense ``(K,)`` copy."""
+        out = np.zeros(n_features)
+        out[self.indices] = self.values
+        return out
+
+    def dot(self, theta: np.ndarray) -> float:
+        """``theta . phi``."""
+        return float(self.values @ theta[self.indices])
+
+
+def segment_feature_counts(mdp: MDP, states: Sequence[int], actions: Sequence[int] | None = None) -> SparseCounts:
+    """Feature count ``sum_t phi(s_t, a_t)`` of a state-action segment.
+
+    Parameters
+    ----------
+    mdp : MDP
+    states : sequence of int
+        ``s_1 .. s_L``.
+    actions : sequence of int, optional
+        ``a_1 .. a_L``; for state-only features ``a_L`` (or all actions) may be omitted.
+
+    Raises
+    ------
+    FeedbackError
+        Out-of-range indices or a length mismatch, naming ``states`` or ``actions``.
+    """
+    s = np.asarray(states, dtype=np.int64).ravel()
+    if s.size == 0:
+        raise FeedbackError("states", "must not be empty")
+    if s.min() < 0 or s.max() >= mdp.n_states:
+        bad = int(s[(s < 0) | (s >= mdp.n_states)][0])
+        raise FeedbackError("states", f"state index {bad} out of range [0, {mdp.n_states})")
+    if mdp.state_only_features:
+        if actions is not None:
+            a = np.asarray(actions, dtype=np.int64).ravel()
+            if a.size not in (s.size, s.size - 1):
+                raise FeedbackError("actions", f"expected {s.size} or {s.size - 1} actions for {s.size} states, "
+                                               f"got {a.size}")
+            if a.size and (a.min() < 0 or a.max() >= mdp.n_actions):
+                raise FeedbackError("actions", f"action index out of range [0, {mdp.n_actions})")
+        if _is_one_hot(mdp):
+            uniq, cnt = np.unique(s, return_counts=True)
+            return SparseCounts(uniq.astype(np.int32), cnt.astype(np.float64))
+        return SparseCounts.from_dense(mdp.features[s].sum(axis=0))
+    if actions is None:
+        raise FeedbackError("actions", "required: this MDP has state-action features")
+    a = np.asarray(actions, dtype=np.int64).ravel()
+    if a.size != s.size:
+        raise FeedbackError("actions", f"expected {s.size} actions for {s.size} states, got {a.size}")
+    if a.min() < 0 or a.max() >= mdp.n_actions:
+        raise FeedbackError("actions", f"action index out of range [0, {mdp.n_actions})")
+    return SparseCounts.from_dense(mdp.features[s, a].sum(axis=0))
+
+
+_ONE_HOT_CACHE: dict[int, tuple[MDP, bool]] = {}
+
+
+def _is_one_hot(mdp: MDP) -> bool:
+    hit = _ONE_HOT_CACHE.get(id(mdp))
+    if hit is None or hit[0] is not mdp:
+        f = mdp.features
+        one_hot = bool(f.ndim == 2 and f.shape[0] == f.shape[1] and np.array_equal(f, np.eye(f.shape[0])))
+        hit = (mdp, one_hot)
+        _ONE_HOT_CACHE[id(mdp)] = hit
+    return hit[1]
+
+
+@dataclass(frozen=True)
+class FeedbackItem:
+    """One validated piece of feedback, reduced to feature counts.
+
+    Attributes
+    ----------
+    kind : {"demonstration", "preference", "star_rating", "oracle"}
+    counts : tuple of SparseCounts
+        One segment, or ``(preferred, rejected)`` for a preference.
+    value : float or None
+        Stars (int) for a rating, reward for an oracle value, else None.
+    item_id : str or None
+        The message's ``id``; used to report conflicts.
+    """
+
+    kind: str
+    counts: tuple[SparseCounts, ...]
+    value: Optional[float] = None
+    item_id: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise FeedbackError("kind", f"unknown feedback kind {self.kind!r}")
+        expected = 2 if self.kind == "preference" else 1
+        if len(self.counts) != expected:
+            raise FeedbackError("counts", f"{self.kind} needs {expected} segment(s), got {len(self.counts)}")
+
+
+class GrowableRows:
+    """Append-only sparse rows with amortised O(1) growth and zero-copy CSR views.
+
+    Each row also carries a float ``value`` and a float ``norm`` (its Euclidean norm,
+    1 for an all-zero row) used to scale constraints.
+    """
+
+    def __init__(self, n_cols: int, capacity_rows: int = 64, capacity_nnz: int = 1024) -> None:
+        self.n_cols = n_cols
+        self.n_rows = 0
+        self.nnz = 0
+        self._indptr = np.zeros(capacity_rows + 1, dtype=np.int64)
+        self._indices = np.empty(capacity_nnz, dtype=np.int32)
+        self._data = np.empty(capacity_nnz, dtype=np.float64)
+        self._values = np.empty(capacity_rows, dtype=np.float64)
+        self._norms = np.empty(capacity_rows, dtype=np.float64)
+        self._view: Optional[sp.csr_matrix] = None
+
+    def _reserve(self, rows: int, nnz: int) -> None:
+        if self.n_rows + rows + 1 > self._indptr.size:
+            cap = max(2 * self._indptr.size, self.n_rows + rows + 1)
+            self._indptr = np.resize(self._indptr, cap)
+            self._values = np.resize(self._values, cap)
+            self._norms = np.resize(self._norms, cap)
+        if self.nnz + nnz > self._indices.size:
+            cap = max(2 * self._indices.size, self.nnz + nnz)
+            self._indices = np.resize(self._indices, cap)
+            self._data = np.resize(self._data, cap)
+
+    def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
+        """Append one row (``indices`` sorted, unique); returns its row number."""
+        k = int(indices.size)
+        self._reserve(1, k)
+        self._indices[self.nnz:self.nnz + k] = indices
+        self._data[self.nnz:self.nnz + k] = data
+        self.nnz += k
+        self._values[self.n_rows] = value
+        norm = float(np.sqrt(data @ data)) if k else 0.0
+        self._norms[self.n_rows] = norm if norm > 0 else 1.0
+        self.n_rows += 1
+        self._indptr[self.n_rows] = self.nnz
+        self._view = None
+        return self.n_rows - 1
+
+    def matrix(self) -> sp.csr_matrix:
+        """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""
+        if self._view is None:
+            m = sp.csr_matrix((self.n_rows, self.n_cols))
+            m.data = self._data[:self.nnz]
+            m.indices = self._indices[:self.nnz]
+            m.indptr = self._indptr[:self.n_rows + 1]
+            self._view = m
+        return self._view
+
+    @property
+    def values(self) -> np.ndarray:
+        """Per-row value (stars, oracle reward, ...), shape ``(n_rows,)``."""
+        return self._values[:self.n_rows]
+
+    @property
+    def norms(self) -> np.ndarray:
+        """Per-row Euclidean norm (1 for empty rows), shape ``(n_rows,)``."""
+        return self._norms[:self.n_rows]
+
+    def row(self, i: int) -> SparseCounts:
+        """Row ``i`` as :class:`SparseCounts` (a copy)."""
+        a, b = self._indptr[i], self._indptr[i + 1]
+        return SparseCounts(self._indices[a:b].copy(), self._data[a:b].copy())
+
+    def nbytes(self) -> int:
+        """Bytes held by the buffers (including spare capacity)."""
+        return sum(a.nbytes for a in (self._indptr, self._indices, self._data, self._values, self._norms))
+
+
+def _difference(a: SparseCounts, b: SparseCounts) -> tuple[np.ndarray, np.ndarray]:
+    idx = np.concatenate([a.indices, b.indices])
+    val = np.concatenate([a.values, -b.values])
+    uniq, inv = np.unique(idx, return_inverse=True)
+    out = np.zeros(uniq.size)
+    np.add.at(out, inv, val)
+    keep = out != 0
+    return uniq[keep].astype(np.int32), out[keep]
+
+
+@dataclass
+class FeedbackSet:
+    """All accepted feedback for one MDP, stored as sparse constraint rows.
+
+    Parameters
+    ----------
+    n_features : int
+        ``K``; every count vector must have indices in ``[0, K)``.
+
+    Notes
+    -----
+    * ``preferences`` rows are ``phi(preferred) - phi(rejected)`` (the paper's ``Phi_P``).
+    * ``star_ratings`` rows are item counts with ``values`` = stars.
+    * ``oracle`` rows are counts with ``values`` = reward.
+    * Demonstrations only need their running sum and number.
+    """
+
+    n_features: int
+    demo_sum: np.ndarray = field(init=False)
+    n_demonstrations: int = field(init=False, default=0)
+    preferences: GrowableRows = field(init=False)
+    star_ratings: GrowableRows = field(init=False)
+    oracle: GrowableRows = field(init=False)
+    ids: dict[str, list[Optional[str]]] = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.demo_sum = np.zeros(self.n_features)
+        self.preferences = GrowableRows(self.n_features)
+        self.star_ratings = GrowableRows(self.n_features)
+        self.oracle = GrowableRows(self.n_features)
+        self.ids = {k: [] for k in KINDS}
+
+    # ---------------------------------------------------------------- append
+    def _check(self, counts: SparseCounts, field_name: str) -> None:
+        if counts.indices.size and (counts.indices.min() < 0 or counts.indices.max() >= self.n_features):
+            raise FeedbackError(field_name, f"feature index out of range [0, {self.n_features})")
+        if not np.all(np.isfinite(counts.values)):
+            raise FeedbackError(field_name, "feature counts must be finite")
+
+    def add_demonstration(self, counts: SparseCounts, *, item_id: Optional[str] = None) -> None:
+        """Add one demonstration's feature count (a full-horizon trajectory)."""
+        self._check(counts, "trajectory")
+        np.add.at(self.demo_sum, counts.indices, counts.values)
+        self.n_demonstrations += 1
+        self.ids["demonstration"].append(item_id)
+
+    def add_preference(self, preferred: SparseCounts, rejected: SparseCounts, *,
+                       item_id: Optional[str] = None) -> None:
+        """Add ``preferred >= rejected``."""
+        self._check(preferred, "preferred")
+        self._check(rejected, "rejected")
+        idx, val = _difference(preferred, rejected)
+        self.preferences.append(idx, val)
+        self.ids["preference"].append(item_id)
+
+    def add_star_rating(self, counts: SparseCounts, stars: int, *, item_id: Optional[str] = None) -> None:
+        """Add a segment rated ``stars`` (an integer)."""
+        self._check(counts, "segment")
+        if int(stars) != stars:
+            raise FeedbackError("stars", f"must be an integer, got {stars!r}")
+        self.star_ratings.append(counts.indices, counts.values, float(stars))
+        self.ids["star_rating"].append(item_id)
+
+    def add_oracle(self, counts: SparseCounts, reward: float, *, item_id: Optional[str] = None) -> None:
+        """Add ``theta . phi(segment) == reward``."""
+        self._check(counts, "segment")
+        if not np.isfinite(reward):
+            raise FeedbackError("reward", "must be finite")
+        self.oracle.append(counts.indices, counts.values, float(reward))
+        self.ids["oracle"].append(item_id)
+
+    def add(self, item: FeedbackItem) -> None:
+        """Append a :class:`FeedbackItem` of any kind."""
+        if item.kind == "demonstration":
+            self.add_demonstration(item.counts[0], item_id=item.item_id)
+        elif item.kind == "preference":
+            self.add_preference(item.counts[0], item.counts[1], item_id=item.item_id)
+        elif item.kind == "star_rating":
+            self.add_star_rating(item.counts[0], int(item.value), item_id=item.item_id)
+        else:
+            self.add_oracle(item.counts[0], float(item.value), item_id=item.item_id)
+
+    def extend(self, items: Iterable[FeedbackItem]) -> None:
+        """Append many items."""
+        for item in items:
+            self.add(item)
+
+    # ----------------------------------------------------------------- views
+    @property
+    def phi_hat(self) -> np.ndarray:
+        """Mean demonstration feature count (zeros when there are none)."""
+        if self.n_demonstrations == 0:
+            return np.zeros(self.n_features)
+        return self.demo_sum / self.n_demonstrations
+
+    def counts_by_kind(self) -> dict[str, int]:
+        """Number of items of each kind."""
+        return {"demonstration": self.n_demonstrations, "preference": self.preferences.n_rows,
+                "star_rating": self.star_ratings.n_rows, "oracle": self.oracle.n_rows}
+
+    def __len__(self) -> int:
+        return sum(self.counts_by_kind().values())
+
+    @property
+    def n_constraint_rows(self) -> int:
+        """Rows the solver carries multipliers for (preferences + 2 x ratings + oracle)."""
+        return self.preferences.n_rows + 2 * self.star_ratings.n_rows + self.oracle.n_rows
+
+    def nbytes(self) -> int:
+        """Approximate memory held by the numeric buffers (excludes the id lists)."""
+        return self.demo_sum.nbytes + self.preferences.nbytes() + self.star_ratings.nbytes() + self.oracle.nbytes()

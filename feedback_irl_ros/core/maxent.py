@@ -1,0 +1,189 @@
+"""Maximum-entropy IRL on a finite-horizon tabular MDP.
+
+Soft value iteration (backward, in log space), the time-dependent max-ent policy
+``pi_t(a|s) = exp(Q_t(s, a) - V_t(s))`` (paper eq. 3), forward state-action
+visitation, and the MaxEnt dual (paper eq. 4)::
+
+    G(theta) = E_{p_1}[V_1(s)] - theta . phi_hat
+    dG/dtheta = phi_tilde(theta) - phi_hat
+
+where ``phi_hat`` is the demonstrations' mean feature count over the ``T``
+decision steps and ``phi_tilde`` the policy's expected feature count.  Both sum
+over ``t = 1..T`` because ``theta`` is stationary.
+
+Time is 0-based in arrays: ``policy[t]`` is the paper's ``pi_{t+1}``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mdp import MDP
+
+__all__ = ["SoftValues", "soft_value_iteration", "state_action_visitation", "expected_feature_counts",
+           "maxent_dual", "policy_for_reward"]
+
+
+@dataclass(frozen=True)
+class SoftValues:
+    """Result of soft value iteration.
+
+    Attributes
+    ----------
+    q : (T, S, A) ndarray
+        Soft state-action values ``Q_t``.
+    v : (T, S) ndarray
+        Soft state values ``V_t = log sum_a exp Q_t``.
+    policy : (T, S, A) ndarray
+        ``pi_t(a|s) = exp(Q_t - V_t)``; each ``policy[t, s]`` sums to 1.
+    """
+
+    q: np.ndarray
+    v: np.ndarray
+    policy: np.ndarray
+
+
+def _logsumexp_rows(q: np.ndarray) -> np.ndarray:
+    m = q.max(axis=1)
+    m = np.where(np.isfinite(m), m, 0.0)
+    return m + np.log(np.exp(q - m[:, None]).sum(axis=1))
+
+
+def soft_value_iteration(mdp: MDP, reward: np.ndarray) -> SoftValues:
+    """Backward soft Bellman recursion ``Q_t = r + P V_{t+1}``, ``V_{T+1} = 0``.
+
+    Parameters
+    ----------
+    mdp : MDP
+    reward : (S, A) ndarray
+        Reward table, e.g. ``mdp.reward(theta)``.
+
+    Returns
+    -------
+    SoftValues
+        Computed with max-shifted log-sum-exp, stable for rewards of any size.
+    """
+    n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
+    reward = np.asarray(reward, dtype=np.float64)
+    q = np.empty((horizon, n_s, n_a))
+    v = np.empty((horizon, n_s))
+    policy = np.empty((horizon, n_s, n_a))
+    p = mdp.transitions
+    v_next = np.zeros(n_s)
+    for t in range(horizon - 1, -1, -1):
+        qt = reward + (p @ v_next).reshape(n_s, n_a) if t < horizon - 1 else reward.copy()
+        vt = _logsumexp_rows(qt)
+        q[t], v[t] = qt, vt
+        policy[t] = np.exp(qt - vt[:, None])
+        v_next = vt
+    return SoftValues(q=q, v=v, policy=policy)
+
+
+def state_action_visitation(mdp: MDP, policy: np.ndarray) -> np.ndarray:
+    """Forward pass: ``D[t, s, a]``, the probability of ``(s_t, a_t) = (s, a)``.
+
+    Parameters
+    ----------
+    mdp : MDP
+    policy : (T, S, A) ndarray
+
+    Returns
+    -------
+    (T, S, A) ndarray
+        Each ``D[t]`` sums to 1.
+    """
+    n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
+    d = np.empty((horizon, n_s, n_a))
+    ds = np.asarray(mdp.initial, dtype=np.float64)
+    pt = mdp.transitions.T.tocsr()
+    for t in range(horizon):
+        d[t] = ds[:, None] * policy[t]
+        if t + 1 < horizon:
+            ds = pt @ d[t].ravel()
+    return d
+
+
+def expected_feature_counts(mdp: MDP, visitation: np.ndarray) -> np.ndarray:
+    """``phi_tilde = sum_t sum_{s,a} D[t, s, a] phi(s, a)`` of shape ``(K,)``."""
+    total = visitation.sum(axis=0)
+    if mdp.state_only_features:
+        return mdp.features.T @ total.sum(axis=1)
+    return mdp.feature_matrix.T @ total.ravel()
+
+
+class _Pass:
+    """Precomputed operators reused across many dual evaluations of one MDP."""
+
+    __slots__ = ("p", "pt", "feats", "feats_t", "state_only")
+
+    def __init__(self, mdp: MDP) -> None:
+        self.p = mdp.transitions
+        self.pt = mdp.transitions.T.tocsr()
+        self.feats = mdp.feature_matrix
+        self.feats_t = np.ascontiguousarray(self.feats.T)
+        self.state_only = mdp.state_only_features
+
+
+_PASS_CACHE: dict[int, tuple[MDP, _Pass]] = {}
+
+
+def _pass_for(mdp: MDP) -> _Pass:
+    hit = _PASS_CACHE.get(id(mdp))
+    if hit is None or hit[0] is not mdp:
+        if len(_PASS_CACHE) > 8:
+            _PASS_CACHE.clear()
+        hit = (mdp, _Pass(mdp))
+        _PASS_CACHE[id(mdp)] = hit
+    return hit[1]
+
+
+def maxent_dual(mdp: MDP, theta: np.ndarray, phi_hat: np.ndarray) -> tuple[float, np.ndarray]:
+    """MaxEnt dual ``G(theta)`` and its gradient, without storing ``Q``.
+
+    Parameters
+    ----------
+    mdp : MDP
+    theta : (K,) ndarray
+    phi_hat : (K,) ndarray
+        Empirical (demonstration) feature count, summed over the horizon.
+
+    Returns
+    -------
+    value : float
+        ``E_{p_1}[V_1] - theta . phi_hat``.
+    grad : (K,) ndarray
+        ``phi_tilde(theta) - phi_hat``.
+    """
+    ops = _pass_for(mdp)
+    n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
+    theta = np.asarray(theta, dtype=np.float64)
+    r = ops.feats @ theta
+    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
+    policies = np.empty((horizon, n_s, n_a))
+    v_next = None
+    for t in range(horizon - 1, -1, -1):
+        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
+        m = qt.max(axis=1)
+        e = np.exp(qt - m[:, None])
+        z = e.sum(axis=1)
+        v_next = m + np.log(z)
+        policies[t] = e / z[:, None]
+    value = float(mdp.initial @ v_next - theta @ phi_hat)
+    ds = np.asarray(mdp.initial, dtype=np.float64)
+    occupancy = np.zeros((n_s, n_a)) if not ops.state_only else np.zeros(n_s)
+    for t in range(horizon):
+        dsa = ds[:, None] * policies[t]
+        if ops.state_only:
+            occupancy += ds
+        else:
+            occupancy += dsa
+        if t + 1 < horizon:
+            ds = ops.pt @ dsa.ravel()
+    grad = ops.feats_t @ occupancy.ravel() - phi_hat
+    return value, grad
+
+
+def policy_for_reward(mdp: MDP, theta: np.ndarray) -> np.ndarray:
+    """Max-ent policy ``pi[t, s, a]`` (shape ``(T, S, A)``) for weights ``theta``."""
+    return soft_value_iteration(mdp, mdp.reward(theta)).policy
