@@ -237,6 +237,18 @@ class GrowableRows:
         a, b = self._indptr[i], self._indptr[i + 1]
         return SparseCounts(self._indices[a:b].copy(), self._data[a:b].copy())
 
+    def snapshot(self) -> "GrowableRows":
+        """An O(1) frozen view of the rows present now.
+
+        Safe against later appends: appends write only past the current end, and
+        growth reallocates (the snapshot keeps the old buffers alive).
+        """
+        snap = GrowableRows.__new__(GrowableRows)
+        snap.n_cols, snap.n_rows, snap.nnz = self.n_cols, self.n_rows, self.nnz
+        snap._indptr, snap._indices, snap._data = self._indptr, self._indices, self._data
+        snap._values, snap._norms, snap._view = self._values, self._norms, None
+        return snap
+
     def nbytes(self) -> int:
         """Bytes held by the buffers (including spare capacity)."""
         return sum(a.nbytes for a in (self._indptr, self._indices, self._data, self._values, self._norms))
@@ -359,6 +371,22 @@ class FeedbackSet:
     def n_constraint_rows(self) -> int:
         """Rows the solver carries multipliers for (preferences + 2 x ratings + oracle)."""
         return self.preferences.n_rows + 2 * self.star_ratings.n_rows + self.oracle.n_rows
+
+    def snapshot(self) -> "FeedbackSet":
+        """A frozen copy-on-nothing view for a solver thread while appends continue.
+
+        The caller must not append concurrently *during* this call (hold the same
+        lock that guards appends); afterwards both objects are independent.
+        """
+        snap = FeedbackSet.__new__(FeedbackSet)
+        snap.n_features = self.n_features
+        snap.demo_sum = self.demo_sum.copy()
+        snap.n_demonstrations = self.n_demonstrations
+        snap.preferences = self.preferences.snapshot()
+        snap.star_ratings = self.star_ratings.snapshot()
+        snap.oracle = self.oracle.snapshot()
+        snap.ids = {k: v[:] for k, v in self.ids.items()}
+        return snap
 
     def nbytes(self) -> int:
         """Approximate memory held by the numeric buffers (excludes the id lists)."""

@@ -1,0 +1,574 @@
+"""ADMM for MaxEnt IRL with preference, star-rating and oracle constraints (paper section III-B).
+
+Problem (with the scaled rows of :mod:`.constraints`)::
+
+    minimize_{theta, eta}  G(theta) + l2/2 |theta|^2
+    subject to             h_i(theta, eta) <= 0   (preferences, star ratings)
+                           h_i(theta)      == 0   (oracle values)
+
+Each iteration
+
+1. **theta-step**: L-BFGS (scipy) on the augmented Lagrangian
+   ``A(theta) = G + l2/2 |theta|^2 + sum_i psi(h_i; lam_i)``, warm-started from the
+   previous theta;
+2. **eta-step**: exact 1-D minimisation per reward level
+   (:func:`.reward_levels.minimize_reward_level`);
+3. **multiplier update** ``lam <- clip(lam + rho h, lo, C)``: the paper's
+   ``lam + rho g+`` with the clipped violations ``g+ = max(h, -lam/rho)``.
+
+``psi(h; lam) = max_{mu in [lo, C]} mu h - (mu - lam)^2 / (2 rho)`` is the
+Powell-Hestenes-Rockafellar term for ``C = inf``.  A finite multiplier cap ``C``
+makes it grow linearly beyond the cap: the iteration then solves the *exact L1
+penalty* problem ``G + l2/2|theta|^2 + C sum_i max(h_i, 0)`` (``C |h_i|`` for oracle
+rows), whose multipliers are bounded by ``C``.  Items whose multipliers sit at the
+cap are the conflicts an operator should look at.
+
+Stopping uses KKT residuals with absolute and relative tolerances (infinity norms):
+
+* primal ``r = |(lam_new - lam)/rho|`` (zero iff feasible and complementary);
+* dual   ``d = |grad G + l2 theta + A^T lam_new|`` (stationarity of the Lagrangian);
+
+and ``rho`` adapts by residual balancing.  A call can be bounded by iterations or
+wall-clock seconds; the returned :class:`SolverState` resumes it, also after
+more feedback was appended (new constraints start at ``lam = 0``).
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+from typing import Callable, Optional
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .constraints import BLOCKS, ConstraintSystem, build_constraints
+from .feedback import FeedbackSet
+from .maxent import maxent_dual
+from .mdp import MDP
+from .reward_levels import minimize_reward_level
+
+__all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
+           "solve_isolated", "augmented_objective"]
+
+_BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
+               "star_over": "star_rating"}
+
+
+class SolveStatus(IntEnum):
+    """Why a solve call returned."""
+
+    CONVERGED = 0
+    ITERATION_LIMIT = 1
+    TIME_LIMIT = 2
+    INFEASIBLE = 3
+    NUMERICAL_ERROR = 4
+
+
+_MESSAGES = {
+    SolveStatus.CONVERGED: "converged: primal and dual residuals within tolerance",
+    SolveStatus.ITERATION_LIMIT: "iteration limit reached; resume with the returned state",
+    SolveStatus.TIME_LIMIT: "time budget used up; resume with the returned state",
+    SolveStatus.INFEASIBLE: "constraints appear infeasible: primal residual stalled at the maximum penalty "
+                            "(contradictory hard constraints; set a multiplier cap to get an L1 fit)",
+    SolveStatus.NUMERICAL_ERROR: "non-finite values in the solver; the last good state was kept",
+}
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Solver options.
+
+    Attributes
+    ----------
+    l2 : float
+        Weight of ``l2/2 |theta|^2``.  Needed: with a few sampled demonstrations
+        the plain dual has no minimiser (unvisited states drive theta to -inf).
+    rho : float
+        Initial penalty.
+    multiplier_cap : float or None
+        ``C``; None means hard constraints.
+    eps_abs, eps_rel : float
+        Absolute and relative tolerances on the KKT residuals.
+    max_iterations : int
+        Default ADMM iteration bound of one call.
+    inner_iterations : int
+        L-BFGS iteration bound of one theta-step.
+    adaptive_rho : bool
+        Residual balancing.
+    rho_min, rho_max : float
+        Bounds for the adaptive penalty.
+    balance_ratio : float
+        Rescale rho when normalized residuals differ by more than this factor.
+    stall_iterations : int
+        Window for infeasibility detection at ``rho_max``.
+    """
+
+    l2: float = 0.01
+    rho: float = 1.0
+    multiplier_cap: Optional[float] = None
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    max_iterations: int = 2000
+    inner_iterations: int = 50
+    adaptive_rho: bool = True
+    rho_min: float = 1e-6
+    rho_max: float = 1e6
+    balance_ratio: float = 5.0
+    stall_iterations: int = 30
+
+    def __post_init__(self) -> None:
+        def positive(name: str, value: float, allow_zero: bool = False) -> None:
+            ok = np.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+            if not ok:
+                raise ValueError(f"{name}: must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+        positive("l2", self.l2, allow_zero=True)
+        positive("rho", self.rho)
+        positive("eps_abs", self.eps_abs, allow_zero=True)
+        positive("eps_rel", self.eps_rel, allow_zero=True)
+        positive("rho_min", self.rho_min)
+        positive("rho_max", self.rho_max)
+        if self.multiplier_cap is not None:
+            positive("multiplier_cap", self.multiplier_cap)
+        if self.eps_abs == 0 and self.eps_rel == 0:
+            raise ValueError("eps_abs, eps_rel: at least one tolerance must be > 0")
+        if self.max_iterations < 1 or self.inner_iterations < 1:
+            raise ValueError("max_iterations, inner_iterations: must be >= 1")
+        if self.rho_min > self.rho_max:
+            raise ValueError("rho_min: must not exceed rho_max")
+
+    @property
+    def cap(self) -> float:
+        """The cap as a float (``inf`` for hard constraints)."""
+        return np.inf if self.multiplier_cap is None else float(self.multiplier_cap)
+
+
+@dataclass
+class SolverState:
+    """Everything needed to resume: ``theta``, ``eta``, multipliers per block, ``rho``.
+
+    Multipliers are kept per block (see :data:`.constraints.BLOCKS`) so that rows
+    appended later line up: a longer feedback set pads each block with zeros.
+    """
+
+    theta: np.ndarray
+    eta: np.ndarray
+    levels: np.ndarray
+    multipliers: dict[str, np.ndarray]
+    rho: float
+    total_iterations: int = 0
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat dict of arrays (for ``np.savez`` checkpoints)."""
+        out = {"theta": self.theta, "eta": self.eta, "levels": self.levels,
+               "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations)}
+        out.update({f"lam_{b}": self.multipliers[b] for b in BLOCKS})
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "SolverState":
+        """Inverse of :meth:`to_arrays`."""
+        return cls(theta=np.asarray(arrays["theta"], float), eta=np.asarray(arrays["eta"], float),
+                   levels=np.asarray(arrays["levels"], float),
+                   multipliers={b: np.asarray(arrays[f"lam_{b}"], float) for b in BLOCKS},
+                   rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]))
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """A feedback item whose multiplier sits at the cap (it fights the rest)."""
+
+    kind: str
+    index: int
+    item_id: Optional[str]
+    multiplier: float
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Outcome of one :func:`solve` call, in the style of ``scipy.optimize.OptimizeResult``.
+
+    Attributes
+    ----------
+    theta : (K,) ndarray
+        Reward weights.
+    eta : (L-1,) ndarray
+        Reward levels between consecutive non-empty star levels ``levels``.
+    levels : (L,) ndarray
+    multipliers : dict of str to ndarray
+        Per constraint block.
+    rho : float
+        Penalty at exit.
+    status : SolveStatus
+    message : str
+    iterations : int
+        ADMM iterations of this call.
+    primal_residual, dual_residual : float
+        KKT residuals at exit (infinity norms, scaled units).
+    objective : float
+        ``G + l2/2 |theta|^2``.
+    penalty : float
+        L1 penalty of remaining violations (0 for hard constraints).
+    max_violation : dict of str to float
+        Largest violation per kind in reward units.
+    conflicts : tuple of Conflict
+        Items at the multiplier cap.
+    seconds : float
+    warm_start : bool
+    state : SolverState
+        Pass back as ``state=`` to resume.
+    """
+
+    theta: np.ndarray
+    eta: np.ndarray
+    levels: np.ndarray
+    multipliers: dict
+    rho: float
+    status: SolveStatus
+    message: str
+    iterations: int
+    primal_residual: float
+    dual_residual: float
+    objective: float
+    penalty: float
+    max_violation: dict
+    conflicts: tuple
+    seconds: float
+    warm_start: bool
+    state: SolverState
+    n_evaluations: int = 0
+
+    @property
+    def success(self) -> bool:
+        """True when converged."""
+        return self.status == SolveStatus.CONVERGED
+
+    @property
+    def resumable(self) -> bool:
+        """True when more iterations would continue the progress."""
+        return self.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+
+
+def _psi(h: np.ndarray, lam: np.ndarray, rho: float, lo: np.ndarray, hi: float) -> tuple[np.ndarray, np.ndarray]:
+    """Penalty values and their derivatives ``mu`` (the would-be multipliers)."""
+    mu = np.clip(lam + rho * h, lo, hi)
+    return mu * h - (mu - lam) ** 2 / (2.0 * rho), mu
+
+
+class _Workspace:
+    """Per-call constants: the constraint system and bounds of the multipliers."""
+
+    def __init__(self, mdp: MDP, feedback: FeedbackSet, settings: SolverSettings) -> None:
+        self.mdp = mdp
+        self.sys: ConstraintSystem = build_constraints(feedback)
+        self.phi_hat = feedback.phi_hat
+        self.l2 = settings.l2
+        self.cap = settings.cap
+        self.lo = np.where(self.sys.equality, -self.cap, 0.0)
+        self.active = self.sys.active
+        self.at = self.sys.a.T.tocsr()
+        self.n_eval = 0
+        # rows per threshold for the eta-step: (under rows of level j, over rows of level j+1)
+        s = self.sys
+        self.eta_groups: list[tuple[np.ndarray, np.ndarray]] = []
+        if s.n_thresholds:
+            under0 = s.block_slice("star_under").start
+            over0 = s.block_slice("star_over").start
+            order = np.argsort(s.star_level_index, kind="stable")
+            bounds = np.searchsorted(s.star_level_index[order], np.arange(s.levels.size + 1))
+            for j in range(s.n_thresholds):
+                lower_items = order[bounds[j]:bounds[j + 1]]
+                upper_items = order[bounds[j + 1]:bounds[j + 2]]
+                self.eta_groups.append((under0 + lower_items, over0 + upper_items))
+        self.star_matrix_rows = s.block_slice("star_under")
+
+    def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        return self.sys.residual(theta, eta)
+
+    def lagrangian_value_grad(self, theta: np.ndarray, eta: np.ndarray, lam: np.ndarray,
+                              rho: float) -> tuple[float, np.ndarray, np.ndarray]:
+        """Augmented Lagrangian in theta, its gradient, and ``mu`` at theta."""
+        self.n_eval += 1
+        g, grad = maxent_dual(self.mdp, theta, self.phi_hat)
+        val = g + 0.5 * self.l2 * float(theta @ theta)
+        grad = grad + self.l2 * theta
+        if self.sys.n_rows:
+            h = self.h(theta, eta)
+            h_act = np.where(self.active, h, 0.0)
+            pen, mu = _psi(h_act, lam, rho, self.lo, self.cap)
+            mu = np.where(self.active, mu, 0.0)
+            val += float(pen[self.active].sum())
+            grad = grad + self.at @ mu
+        else:
+            mu = np.zeros(0)
+        return val, grad, mu
+
+    def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
+        s = self.sys
+        if not s.n_thresholds:
+            return np.zeros(0)
+        # star reward x = phi . theta; rows are scaled by 1/s, so x = (a_under row . theta) * s
+        x_scaled = s.a[self.star_matrix_rows] @ theta
+        under0 = self.star_matrix_rows.start
+        eta = np.empty(s.n_thresholds)
+        for j, (rows_lo, rows_up) in enumerate(self.eta_groups):
+            items_lo = rows_lo - under0
+            items_up = rows_up - (under0 + s.block_sizes["star_under"])
+            sc_lo, sc_up = s.scale[rows_lo], s.scale[rows_up]
+            eta[j] = minimize_reward_level(x_scaled[items_lo] * sc_lo, lam[rows_lo], sc_lo,
+                                           x_scaled[items_up] * sc_up, lam[rows_up], sc_up, rho, self.cap)
+        return eta
+
+
+def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> SolverState:
+    k = ws.mdp.n_features
+    sizes = ws.sys.block_sizes
+    if state is None:
+        return SolverState(theta=np.zeros(k), eta=np.zeros(ws.sys.n_thresholds), levels=ws.sys.levels.copy(),
+                           multipliers={b: np.zeros(sizes[b]) for b in BLOCKS}, rho=settings.rho)
+    if state.theta.shape != (k,):
+        raise ValueError(f"state.theta: expected shape ({k},), got {state.theta.shape}")
+    lam = {}
+    for b in BLOCKS:
+        old = np.asarray(state.multipliers.get(b, np.zeros(0)), float)
+        if old.size > sizes[b]:
+            raise ValueError(f"state.multipliers[{b!r}]: has {old.size} rows but the feedback has {sizes[b]}; "
+                             "a state can only be resumed on the same or a grown feedback set")
+        lam[b] = np.concatenate([old, np.zeros(sizes[b] - old.size)])
+    rho = float(np.clip(state.rho, settings.rho_min, settings.rho_max))
+    return SolverState(theta=state.theta.astype(float).copy(), eta=state.eta.copy(), levels=state.levels.copy(),
+                       multipliers=lam, rho=rho, total_iterations=state.total_iterations)
+
+
+def _flatten(lam: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([lam[b] for b in BLOCKS]) if lam else np.zeros(0)
+
+
+def _split(vec: np.ndarray, sizes: dict) -> dict[str, np.ndarray]:
+    out, start = {}, 0
+    for b in BLOCKS:
+        out[b] = vec[start:start + sizes[b]].copy()
+        start += sizes[b]
+    return out
+
+
+class _Deadline(Exception):
+    pass
+
+
+def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = None, *,
+          state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
+          max_seconds: Optional[float] = None,
+          callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    """Learn reward weights consistent with all feedback.
+
+    Parameters
+    ----------
+    mdp : MDP
+    feedback : FeedbackSet
+    settings : SolverSettings, optional
+    state : SolverState, optional
+        Warm start (e.g. ``previous_result.state``), also after appending feedback.
+    max_iterations : int, optional
+        ADMM iterations for this call (default ``settings.max_iterations``).
+    max_seconds : float, optional
+        Wall-clock budget; checked inside the theta-step too.
+    callback : callable, optional
+        ``callback(iteration, primal_residual, dual_residual) -> stop``; return True to stop.
+
+    Returns
+    -------
+    SolveResult
+        Never contains NaN: on a numerical failure the last good iterate is returned.
+    """
+    settings = settings or SolverSettings()
+    t_start = time.perf_counter()
+    deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
+    limit = settings.max_iterations if max_iterations is None else int(max_iterations)
+    ws = _Workspace(mdp, feedback, settings)
+    st = _initial_state(ws, settings, state)
+    sizes = ws.sys.block_sizes
+    cap = ws.cap
+    theta, rho = st.theta, st.rho
+    lam = np.clip(_flatten(st.multipliers), ws.lo, cap)
+    lam[~ws.active] = 0.0
+    eta = ws.eta_step(theta, lam, rho)
+
+    status = SolveStatus.ITERATION_LIMIT
+    r_prim = r_dual = np.inf
+    dual_tol = settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
+    history: list[float] = []
+    rho_max_since: Optional[int] = None
+    iterations = 0
+    last_good = (theta.copy(), eta.copy(), lam.copy())
+
+    while iterations < limit:
+        if deadline is not None and time.perf_counter() >= deadline:
+            status = SolveStatus.TIME_LIMIT
+            break
+        cache: dict = {}
+
+        def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+            v, g, mu = ws.lagrangian_value_grad(x, eta, lam, rho)
+            cache["x"], cache["g"], cache["mu"] = x.copy(), g, mu
+            return v, g
+
+        def stop_on_deadline(_res: object) -> None:
+            if deadline is not None and time.perf_counter() >= deadline:
+                raise StopIteration
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = minimize(fun, theta, jac=True, method="L-BFGS-B", callback=stop_on_deadline,
+                           options={"maxiter": settings.inner_iterations, "gtol": 0.2 * dual_tol,
+                                    "ftol": 1e-15, "maxcor": 20})
+        new_theta = np.asarray(res.x, float)
+        if not np.all(np.isfinite(new_theta)) or not np.isfinite(res.fun):
+            theta, eta, lam = last_good
+            status = SolveStatus.NUMERICAL_ERROR
+            break
+        if not np.array_equal(cache.get("x"), new_theta):
+            fun(new_theta)
+        theta = new_theta
+        if deadline is not None and time.perf_counter() >= deadline and res.nit < settings.inner_iterations \
+                and res.status != 0:
+            # cut short: keep theta, do not update multipliers; the next call resumes this subproblem
+            status = SolveStatus.TIME_LIMIT
+            break
+        grad_al, mu_old = cache["g"], cache["mu"]
+        new_eta = ws.eta_step(theta, lam, rho)
+        if ws.sys.n_rows:
+            h = ws.h(theta, new_eta)
+            lam_new = np.where(ws.active, np.clip(lam + rho * np.where(ws.active, h, 0.0), ws.lo, cap), 0.0)
+            r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho
+            stationarity = grad_al + ws.at @ (lam_new - mu_old)
+            ah = ws.sys.a @ theta
+            prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
+                             float(np.abs(ws.sys.c).max(initial=0.0)),
+                             float(np.abs(new_eta).max(initial=0.0)) / max(ws.sys.scale.min(initial=1.0), 1e-12))
+            atl = ws.at @ lam_new
+        else:
+            lam_new = lam
+            r_prim = 0.0
+            stationarity = grad_al
+            prim_scale = 0.0
+            atl = np.zeros_like(theta)
+        r_dual = float(np.abs(stationarity).max(initial=0.0))
+        dual_scale = max(float(np.abs(grad_al - (ws.at @ mu_old if ws.sys.n_rows else 0.0)).max(initial=0.0)),
+                         float(np.abs(atl).max(initial=0.0)))
+        if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
+                and np.all(np.isfinite(new_eta))):
+            theta, eta, lam = last_good
+            status = SolveStatus.NUMERICAL_ERROR
+            break
+        eta, lam = new_eta, lam_new
+        iterations += 1
+        last_good = (theta.copy(), eta.copy(), lam.copy())
+        prim_tol = settings.eps_abs + settings.eps_rel * prim_scale
+        dual_tol = settings.eps_abs + settings.eps_rel * dual_scale
+        if r_prim <= prim_tol and r_dual <= dual_tol:
+            status = SolveStatus.CONVERGED
+            break
+        if callback is not None and callback(st.total_iterations + iterations, r_prim, r_dual):
+            status = SolveStatus.ITERATION_LIMIT
+            break
+        # infeasibility: hard constraints whose residual stalls although rho is at its maximum
+        history.append(r_prim)
+        if settings.multiplier_cap is None and ws.sys.n_rows:
+            if rho >= settings.rho_max * (1 - 1e-12):
+                rho_max_since = iterations if rho_max_since is None else rho_max_since
+                w = settings.stall_iterations
+                if iterations - rho_max_since >= w and len(history) > w and history[-1] >= 0.99 * history[-1 - w]:
+                    status = SolveStatus.INFEASIBLE
+                    break
+            if float(np.abs(lam).max(initial=0.0)) > 1e12:
+                status = SolveStatus.INFEASIBLE
+                break
+        if settings.adaptive_rho and ws.sys.n_rows:
+            p_norm = r_prim / max(prim_tol, 1e-300)
+            d_norm = r_dual / max(dual_tol, 1e-300)
+            ratio = p_norm / max(d_norm, 1e-12)
+            if ratio > settings.balance_ratio or ratio < 1.0 / settings.balance_ratio:
+                factor = float(np.clip(np.sqrt(ratio), 0.1, 10.0))
+                rho = float(np.clip(rho * factor, settings.rho_min, settings.rho_max))
+
+    # ------------------------------------------------------------- report
+    seconds = time.perf_counter() - t_start
+    return _result(ws, settings, theta, eta, lam, rho, status, iterations, r_prim, r_dual, seconds,
+                   state is not None, st.total_iterations + iterations, sizes, feedback)
+
+
+def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, status, iterations, r_prim, r_dual,
+            seconds, warm, total_iterations, sizes, feedback: FeedbackSet) -> SolveResult:
+    g, _ = maxent_dual(ws.mdp, theta, ws.phi_hat)
+    objective = g + 0.5 * settings.l2 * float(theta @ theta)
+    max_violation = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
+    penalty = 0.0
+    conflicts: list[Conflict] = []
+    if ws.sys.n_rows:
+        h = ws.h(theta, eta)
+        viol = np.where(ws.sys.equality, np.abs(h), np.maximum(h, 0.0))
+        viol[~ws.active] = 0.0
+        if settings.multiplier_cap is not None:
+            penalty = float(settings.multiplier_cap * viol.sum())
+        natural = viol * ws.sys.scale
+        start = 0
+        for b in BLOCKS:
+            n = sizes[b]
+            if n:
+                kind = _BLOCK_KIND[b]
+                max_violation[kind] = max(max_violation[kind], float(natural[start:start + n].max()))
+                if settings.multiplier_cap is not None:
+                    at_cap = np.flatnonzero(np.abs(lam[start:start + n]) >= ws.cap * (1 - 1e-9))
+                    ids = feedback.ids[kind]
+                    conflicts += [Conflict(kind, int(i), ids[i] if i < len(ids) else None,
+                                           float(lam[start + i])) for i in at_cap]
+            start += n
+    # one conflict per item (a star item may hit the cap on both sides)
+    seen: set = set()
+    unique = []
+    for c in conflicts:
+        if (c.kind, c.index) not in seen:
+            seen.add((c.kind, c.index))
+            unique.append(c)
+    message = _MESSAGES[status]
+    multipliers = _split(lam, sizes)
+    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
+                            multipliers=multipliers, rho=rho, total_iterations=total_iterations)
+    return SolveResult(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
+                       multipliers=multipliers, rho=rho, status=status, message=message, iterations=iterations,
+                       primal_residual=float(r_prim), dual_residual=float(r_dual), objective=float(objective),
+                       penalty=penalty, max_violation=max_violation, conflicts=tuple(unique), seconds=seconds,
+                       warm_start=warm, state=new_state, n_evaluations=ws.n_eval)
+
+
+def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: Optional[np.ndarray] = None,
+                   gtol: float = 1e-6, max_iterations: int = 5000) -> tuple[np.ndarray, int, float]:
+    """Plain regularised MaxEnt IRL: ``argmin G(theta) + l2/2 |theta|^2`` by L-BFGS.
+
+    Returns
+    -------
+    theta : (K,) ndarray
+    n_iterations : int
+    seconds : float
+    """
+    t0 = time.perf_counter()
+    x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, float)
+
+    def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
+        v, g = maxent_dual(mdp, x, phi_hat)
+        return v + 0.5 * l2 * float(x @ x), g + l2 * x
+
+    res = minimize(fun, x0, jac=True, method="L-BFGS-B",
+                   options={"maxiter": max_iterations, "gtol": gtol, "ftol": 1e-15, "maxcor": 20})
+    return np.asarray(res.x), int(res.nit), time.perf_counter() - t0
+
+
+def augmented_objective(mdp: MDP, feedback: FeedbackSet, theta: np.ndarray, settings: SolverSettings) -> float:
+    """``G + l2/2|theta|^2`` plus, with a cap, the exact L1 penalty at the best reward levels.
+
+    Useful to compare solutions from different solvers.
+    """
+    g, _ = maxent_dual(mdp, theta, feedback.phi_hat)
+    return g + 0.5 * settings.l2 * float(theta @ theta)

@@ -1,0 +1,43 @@
+"""Misprediction error (paper section IV), defined precisely.
+
+For every decision step ``t = 1..T-1`` (array index ``0..T-2``) and every state
+``s``, let ``a*`` be the true policy's most likely action (the first one on
+ties) and ``E(s)`` the set of actions indistinguishable from it in ``s``
+(identical transition row and features; e.g. "stay" and "up" against the top
+wall).  The misprediction probability of a policy ``pi`` is
+
+    m(pi) = mean_{t < T, s}  (1 - sum_{a in E(s)} pi_t(a | s)),
+
+the probability of choosing an action other than the true best one, averaged
+uniformly over steps and states.  The final step is excluded: with state-only
+features its policy is uniform whatever the reward.  The misprediction *error*
+is ``m(pi_learned) - m(pi_true)``, which removes the stochasticity the max-ent
+true policy has itself; 0 means as good as the true reward.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .maxent import policy_for_reward
+from .mdp import MDP
+
+__all__ = ["misprediction_probability", "misprediction_error"]
+
+
+def misprediction_probability(mdp: MDP, policy: np.ndarray, true_policy: np.ndarray) -> float:
+    """``m(policy)`` with respect to the best actions of ``true_policy`` (both ``(T, S, A)``)."""
+    groups = mdp.duplicate_action_groups()
+    horizon = max(mdp.horizon - 1, 1)
+    best = true_policy[:horizon].argmax(axis=2)                       # (T-1, S)
+    same = groups[None, :, :] == np.take_along_axis(
+        np.broadcast_to(groups, (horizon,) + groups.shape), best[:, :, None], axis=2)  # (T-1, S, A)
+    correct = (policy[:horizon] * same).sum(axis=2)
+    return float(1.0 - correct.mean())
+
+
+def misprediction_error(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndarray) -> float:
+    """``m(pi_learned) - m(pi_true)`` for max-ent policies of two weight vectors."""
+    true_policy = policy_for_reward(mdp, true_theta)
+    learned = policy_for_reward(mdp, learned_theta)
+    return misprediction_probability(mdp, learned, true_policy) - misprediction_probability(mdp, true_policy,
+                                                                                           true_policy)

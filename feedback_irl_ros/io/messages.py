@@ -1,0 +1,778 @@
+"""Parse and validate operator-feedback messages (JSON in ``std_msgs/String``).
+
+Each feedback kind has its own topic (:data:`TOPIC_FOR_KIND`) and JSON Schema
+(``msg_schemas/<kind>.schema.json``).  A message is one JSON object:
+
+=================  ==========================================  =====================
+kind               body                                        extra checks
+=================  ==========================================  =====================
+``demonstration``  ``{"trajectory": SEG}``                     ``T`` states if given
+                                                               as states/actions
+``preference``     ``{"preferred": SEG, "rejected": SEG}``
+``star_rating``    ``{"segment": SEG, "stars": k}``            JSON integer,
+                                                               ``1 <= k <= max_stars``
+``oracle``         ``{"segment": SEG, "reward": r}``           ``r`` finite
+=================  ==========================================  =====================
+
+plus the optional metadata ``"id"`` (1..128 characters), ``"source"`` (up to
+128 characters) and ``"stamp"`` (seconds since the Unix epoch, a number
+``>= 0``).  No other property is allowed, so typos are reported instead of
+ignored.  ``SEG`` is ``{"states": [...], "actions": [...]}`` or
+``{"feature_counts": [K numbers]}`` or
+``{"feature_counts": {"indices": [...], "values": [...]}}``.
+
+:func:`parse_message` runs, in order, and stops at the first failure:
+
+1. the byte-size limit (:class:`MessageLimits`);
+2. strict JSON decoding (``NaN``/``Infinity`` tokens and duplicate keys refused);
+3. the per-list size limits (cheap ``len`` checks, before schema validation so
+   that an oversized list never costs a full validation pass);
+4. JSON Schema validation with a compiled, cached validator
+   (:mod:`feedback_irl_ros.io.schemas`);
+5. semantic validation against the MDP (index ranges, lengths, finiteness,
+   star range, full-horizon demonstrations);
+6. reduction to a :class:`~feedback_irl_ros.core.feedback.FeedbackItem`.
+
+Every rejection is a :class:`MessageError` whose ``field`` is a path into the
+message (``"preferred.states[3]"``, ``"segment.feature_counts.indices[2]"``,
+``"stars"``, or ``"(root)"`` for the message as a whole) and whose ``reason``
+is meant for the operator.
+
+Offline, the ``learn`` command reads JSON Lines files with one
+``{"kind": ..., "message": {...}}`` object per line (:func:`read_feedback_jsonl`).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field as dc_field
+from typing import Any, Iterator, Mapping, Optional, Sequence, Union
+
+import numpy as np
+from jsonschema.exceptions import ValidationError, best_match
+
+from ..core.feedback import KINDS, FeedbackError, FeedbackItem, SparseCounts, segment_feature_counts
+from ..core.mdp import MDP
+from .schemas import get_validator
+
+__all__ = ["TOPIC_FOR_KIND", "KIND_FOR_TOPIC", "MessageError", "MessageLimits", "ParsedMessage", "parse_message",
+           "validate_against_schema", "encode_message", "encode_feedback_line", "parse_feedback_line",
+           "FeedbackFileError", "FeedbackFileReader", "read_feedback_jsonl", "DEFAULT_LIMITS"]
+
+#: Topic (relative name) each feedback kind is published on.
+TOPIC_FOR_KIND: dict[str, str] = {
+    "demonstration": "feedback/demonstration",
+    "preference": "feedback/preference",
+    "star_rating": "feedback/star_rating",
+    "oracle": "feedback/oracle",
+}
+#: Inverse of :data:`TOPIC_FOR_KIND`.
+KIND_FOR_TOPIC: dict[str, str] = {topic: kind for kind, topic in TOPIC_FOR_KIND.items()}
+
+#: The segment-valued properties of each kind, in FeedbackItem.counts order.
+_SEGMENT_FIELDS: dict[str, tuple[str, ...]] = {
+    "demonstration": ("trajectory",),
+    "preference": ("preferred", "rejected"),
+    "star_rating": ("segment",),
+    "oracle": ("segment",),
+}
+assert tuple(TOPIC_FOR_KIND) == KINDS
+
+ROOT = "(root)"
+
+
+# ----------------------------------------------------------------------------- errors
+class MessageError(ValueError):
+    """A feedback message was rejected.
+
+    Parameters
+    ----------
+    field : str
+        Where the problem is: a dotted/indexed path such as
+        ``"preferred.states[3]"``, a top-level name such as ``"stars"``, or
+        ``"(root)"`` for the message as a whole (size, JSON syntax).
+    reason : str
+        Human-readable explanation.
+
+    Notes
+    -----
+    ``str(exc) == f"{field}: {reason}"``.
+    """
+
+    def __init__(self, field: str, reason: str) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+
+    def __reduce__(self) -> tuple:  # keep picklable despite the two-argument constructor
+        return (type(self), (self.field, self.reason))
+
+    def prefixed(self, prefix: str) -> "MessageError":
+        """The same error with its ``field`` nested under ``prefix`` (e.g. ``"message"``)."""
+        return MessageError(_join(prefix, self.field), self.reason)
+
+
+def _join(prefix: str, name: str) -> str:
+    """``_join("preferred", "states[3]") == "preferred.states[3]"``; ``(root)`` is the identity."""
+    if not prefix or prefix == ROOT:
+        return name or ROOT
+    if not name or name == ROOT:
+        return prefix
+    return prefix + name if name.startswith("[") else f"{prefix}.{name}"
+
+
+def _format_path(parts: Sequence[Any]) -> str:
+    """jsonschema path parts ``["preferred", "states", 3]`` -> ``"preferred.states[3]"``."""
+    out = ""
+    for part in parts:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out = f"{out}.{part}" if out else str(part)
+    return out or ROOT
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    """A compact JSON-ish rendering of ``value`` for error messages, truncated."""
+    try:
+        text = json.dumps(value, separators=(",", ":"), allow_nan=True, default=repr)
+    except (TypeError, ValueError, RecursionError):
+        text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _json_type(value: Any) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "boolean"
+    if isinstance(value, int):
+        return "integer"
+    if isinstance(value, float):
+        return "number"
+    if isinstance(value, str):
+        return "string"
+    if isinstance(value, (list, tuple)):
+        return "array"
+    if isinstance(value, Mapping):
+        return "object"
+    return type(value).__name__
+
+
+def _describe(value: Any) -> str:
+    """``'number 2.5'``, ``'string "abc"'``, ``'an empty object'`` ..."""
+    kind = _json_type(value)
+    if kind == "object" and not value:
+        return "an empty object"
+    if kind == "array" and not value:
+        return "an empty array"
+    return f"{kind} {_short(value)}"
+
+
+_ARTICLE = {"integer": "an integer", "number": "a number", "string": "a string", "array": "an array",
+            "object": "an object", "boolean": "a boolean", "null": "null"}
+
+
+# ----------------------------------------------------------------------------- limits / result
+@dataclass(frozen=True)
+class MessageLimits:
+    """Size limits that bound the work one message can cause (node parameters).
+
+    Attributes
+    ----------
+    max_message_bytes : int
+        Largest accepted encoded message (UTF-8 bytes); for JSONL input, the
+        whole line.  Checked before decoding.
+    max_segment_length : int
+        Most states (and actions) in one ``{states, actions}`` segment.
+    max_sparse_entries : int
+        Most ``indices``/``values`` entries of one sparse ``feature_counts``
+        (duplicates count, they are summed later).
+    """
+
+    max_message_bytes: int = 1_000_000
+    max_segment_length: int = 10_000
+    max_sparse_entries: int = 100_000
+
+    def __post_init__(self) -> None:
+        for name in ("max_message_bytes", "max_segment_length", "max_sparse_entries"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"MessageLimits.{name} must be an integer >= 1, got {value!r}")
+
+
+#: The default limits.
+DEFAULT_LIMITS = MessageLimits()
+
+
+@dataclass(frozen=True)
+class ParsedMessage:
+    """A validated feedback message.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`~feedback_irl_ros.core.feedback.KINDS`.
+    item : FeedbackItem
+        The feedback reduced to feature counts, ``item.item_id == item_id``.
+    item_id : str or None
+        The message's ``"id"``.
+    source : str or None
+        The message's ``"source"``.
+    stamp : float or None
+        The message's ``"stamp"`` (seconds since the Unix epoch).
+    message : dict
+        The decoded JSON object as received (not copied; do not mutate).
+    """
+
+    kind: str
+    item: FeedbackItem
+    item_id: Optional[str]
+    source: Optional[str]
+    stamp: Optional[float]
+    message: dict = dc_field(repr=False, compare=False)
+
+
+# ----------------------------------------------------------------------------- decoding
+def _reject_constant(token: str) -> Any:
+    raise MessageError(ROOT, f"non-finite number {token} is not allowed")
+
+
+def _object_without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise MessageError(ROOT, f"duplicate key {key!r} in a JSON object")
+            seen.add(key)
+    return obj
+
+
+_DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_object_without_duplicates)
+
+Payload = Union[str, bytes, bytearray, Mapping[str, Any]]
+
+
+def _check_size(payload: Union[str, bytes, bytearray], limit: int) -> None:
+    n = len(payload)
+    if isinstance(payload, str) and limit < 4 * n <= 4 * limit:
+        n = len(payload.encode("utf-8", "surrogatepass"))  # only when the char count is not conclusive
+    if n > limit:
+        raise MessageError(ROOT, f"message of {n} bytes exceeds max_message_bytes = {limit}")
+
+
+def _decode(payload: Union[str, bytes, bytearray], limits: MessageLimits) -> Any:
+    """Size check then strict JSON decoding; every failure is a ``(root)`` :class:`MessageError`."""
+    _check_size(payload, limits.max_message_bytes)
+    if isinstance(payload, (bytes, bytearray)):
+        try:
+            payload = bytes(payload).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise MessageError(ROOT, f"not valid UTF-8 (byte {exc.start})") from None
+    try:
+        return _DECODER.decode(payload)
+    except json.JSONDecodeError as exc:
+        raise MessageError(ROOT, f"invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
+    except RecursionError:
+        raise MessageError(ROOT, "invalid JSON: nested too deeply") from None
+
+
+# ----------------------------------------------------------------------------- schema stage
+def _check_list_limits(kind: str, obj: Any, mdp: MDP, limits: MessageLimits) -> None:
+    """O(1)-per-list size checks, run before schema validation (which is O(length))."""
+    if not isinstance(obj, dict):
+        return
+    for key in _SEGMENT_FIELDS[kind]:
+        seg = obj.get(key)
+        if not isinstance(seg, dict):
+            continue
+        for name in ("states", "actions"):
+            values = seg.get(name)
+            if isinstance(values, list) and len(values) > limits.max_segment_length:
+                raise MessageError(f"{key}.{name}", f"{len(values)} entries exceed max_segment_length = "
+                                                    f"{limits.max_segment_length}")
+        counts = seg.get("feature_counts")
+        if isinstance(counts, list) and len(counts) > mdp.n_features:
+            raise MessageError(f"{key}.feature_counts", f"expected {mdp.n_features} values (one per feature), "
+                                                        f"got {len(counts)}")
+        if isinstance(counts, dict):
+            for name in ("indices", "values"):
+                values = counts.get(name)
+                if isinstance(values, list) and len(values) > limits.max_sparse_entries:
+                    raise MessageError(f"{key}.feature_counts.{name}",
+                                       f"{len(values)} entries exceed max_sparse_entries = "
+                                       f"{limits.max_sparse_entries}")
+
+
+def _matches_type(instance: Any, schema_type: Any) -> bool:
+    types = schema_type if isinstance(schema_type, list) else [schema_type]
+    return any(_json_type(instance) == t or (t == "number" and _json_type(instance) == "integer") for t in types)
+
+
+def _pick_branch(error: ValidationError) -> Optional[int]:
+    """The ``oneOf`` alternative the sender evidently meant, or None when ambiguous.
+
+    An alternative is a candidate when the instance has its JSON type and, for
+    objects, at least one of its required properties.  ``{"states": ...}``
+    therefore selects ``{states, actions}`` and its precise errors are reported,
+    while ``{}`` or a mix of both forms gets the generic "must be A or B".
+    """
+    instance = error.instance
+    candidates = []
+    for index, branch in enumerate(error.validator_value):
+        if not isinstance(branch, dict):
+            continue
+        if "type" in branch and not _matches_type(instance, branch["type"]):
+            continue
+        required = branch.get("required", [])
+        if isinstance(instance, dict) and required and not any(name in instance for name in required):
+            continue
+        candidates.append(index)
+    return candidates[0] if len(candidates) == 1 else None
+
+
+def _one_of_reason(error: ValidationError) -> str:
+    titles = [b.get("title", "?") for b in error.validator_value if isinstance(b, dict)]
+    instance = error.instance
+    if isinstance(instance, dict) and instance:
+        got = "got keys " + ", ".join(sorted(map(str, instance)))
+    else:
+        got = "got " + _describe(instance)
+    return f"must be {' or '.join(titles)} ({got})"
+
+
+def _select_error(errors: list[ValidationError], parent: Optional[ValidationError] = None
+                  ) -> tuple[ValidationError, bool]:
+    """Most relevant error; ``(error, True)`` when it is an ambiguous ``oneOf`` to report as a whole.
+
+    :func:`jsonschema.exceptions.best_match` ranks the errors; when its pick lies
+    inside a ``oneOf``, we instead descend into the alternative chosen by
+    :func:`_pick_branch` (best_match's depth heuristic can otherwise blame the
+    wrong form of a segment).
+    """
+    best = best_match(errors)
+    chain = []
+    node: Optional[ValidationError] = best
+    while node is not None and node is not parent:
+        chain.append(node)
+        node = node.parent
+    for ancestor in reversed(chain):  # outermost first
+        if ancestor.validator != "oneOf":
+            continue
+        branch = _pick_branch(ancestor)
+        sub = [e for e in ancestor.context if e.relative_schema_path and e.relative_schema_path[0] == branch]
+        if branch is None or not sub:
+            return ancestor, True
+        return _select_error(sub, ancestor)
+    return best, False
+
+
+def _schema_error(error: ValidationError, ambiguous_one_of: bool) -> MessageError:
+    path = _format_path(error.absolute_path)
+    keyword, value, instance = error.validator, error.validator_value, error.instance
+    if ambiguous_one_of or keyword == "oneOf":
+        return MessageError(path, _one_of_reason(error))
+    if keyword == "required" and isinstance(instance, dict):
+        missing = [name for name in value if name not in instance]
+        if missing:
+            return MessageError(_join(path, missing[0]), "required property is missing")
+    if keyword == "additionalProperties" and isinstance(instance, dict):
+        allowed = list(error.schema.get("properties", {}))
+        extra = [str(k) for k in instance if k not in allowed]
+        if extra:
+            also = f"; also unexpected: {', '.join(extra[1:])}" if len(extra) > 1 else ""
+            return MessageError(_join(path, extra[0]),
+                                f"unexpected property (allowed: {', '.join(allowed)}){also}")
+    if keyword == "type":
+        types = value if isinstance(value, list) else [value]
+        want = " or ".join(_ARTICLE.get(t, t) for t in types)
+        return MessageError(path, f"must be {want}, got {_describe(instance)}")
+    if keyword == "minimum":
+        return MessageError(path, f"must be >= {value}, got {_short(instance)}")
+    if keyword == "maximum":
+        return MessageError(path, f"must be <= {value}, got {_short(instance)}")
+    if keyword == "minItems":
+        return MessageError(path, "must not be empty" if value == 1 else f"must have at least {value} items")
+    if keyword == "maxItems":
+        return MessageError(path, f"must have at most {value} items, got {len(instance)}")
+    if keyword == "minLength":
+        return MessageError(path, "must not be empty" if value == 1 else f"must have at least {value} characters")
+    if keyword == "maxLength":
+        return MessageError(path, f"must have at most {value} characters, got {len(instance)}")
+    message = error.message
+    return MessageError(path, message if len(message) <= 200 else message[:197] + "...")
+
+
+def validate_against_schema(kind: str, obj: Any) -> None:
+    """Validate a decoded message against its kind's JSON Schema.
+
+    Parameters
+    ----------
+    kind : str
+        Feedback kind (a key of :data:`TOPIC_FOR_KIND`).
+    obj : object
+        The decoded JSON value.
+
+    Raises
+    ------
+    MessageError
+        The most relevant violation, with ``field`` built from the error's path
+        (``"preferred.states[3]"``); a missing or unexpected property is named
+        in ``field`` itself (``"rejected"``, ``"trajectory.foo"``).
+    """
+    validator = _validator(kind)
+    try:
+        errors = list(validator.iter_errors(obj))
+    except RecursionError:
+        raise MessageError(ROOT, "nested too deeply") from None
+    if errors:
+        raise _schema_error(*_select_error(errors))
+
+
+def _validator(kind: str) -> Any:
+    if kind not in TOPIC_FOR_KIND:
+        raise MessageError("kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}")
+    return get_validator(kind)
+
+
+# ----------------------------------------------------------------------------- semantic stage
+def _check_index_range(values: list, upper: int, field: str, what: str) -> None:
+    """Values are schema-checked non-negative ints; name the first one ``>= upper``."""
+    if values and max(values) >= upper:
+        i = next(i for i, v in enumerate(values) if v >= upper)
+        raise MessageError(f"{field}[{i}]", f"{what} index {values[i]} out of range [0, {upper})")
+
+
+def _finite_array(values: list, field: str) -> np.ndarray:
+    """``values`` as float64, naming the first non-finite entry (``1e400`` decodes to inf)."""
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except OverflowError:  # an integer too large for a float
+        arr = None
+    if arr is None or not np.isfinite(arr).all():
+        for i, v in enumerate(values):
+            try:
+                finite = math.isfinite(float(v))
+            except OverflowError:
+                finite = False
+            if not finite:
+                raise MessageError(f"{field}[{i}]", f"must be a finite number, got {_short(v)}")
+    return arr
+
+
+def _check_finite(value: Any, field: str) -> float:
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise MessageError(field, f"must be a finite number, got {_short(value)}")
+    return number
+
+
+def _segment_counts(seg: dict, path: str, mdp: MDP, full_horizon: bool) -> SparseCounts:
+    """Validate one schema-valid SEG against the MDP and reduce it to its feature count."""
+    n_features = mdp.n_features
+    if "feature_counts" in seg:
+        counts = seg["feature_counts"]
+        where = f"{path}.feature_counts"
+        if isinstance(counts, list):
+            if len(counts) != n_features:
+                raise MessageError(where, f"expected {n_features} values (one per feature), got {len(counts)}")
+            return SparseCounts.from_dense(_finite_array(counts, where))
+        indices, values = counts["indices"], counts["values"]
+        if len(indices) != len(values):
+            raise MessageError(where, f"{len(indices)} indices but {len(values)} values")
+        _check_index_range(indices, n_features, f"{where}.indices", "feature")
+        _finite_array(values, f"{where}.values")
+        return SparseCounts.from_pairs(indices, values)
+
+    states, actions = seg["states"], seg["actions"]
+    n = len(states)
+    if full_horizon and n != mdp.horizon:
+        raise MessageError(f"{path}.states", f"a demonstration must cover the full horizon: expected "
+                                             f"{mdp.horizon} states, got {n}")
+    _check_index_range(states, mdp.n_states, f"{path}.states", "state")
+    if mdp.state_only_features:
+        if len(actions) not in (n, n - 1):
+            raise MessageError(f"{path}.actions", f"expected {n} or {n - 1} actions for {n} states "
+                                                  f"(state-only features), got {len(actions)}")
+    elif len(actions) != n:
+        raise MessageError(f"{path}.actions", f"expected {n} actions for {n} states (state-action features), "
+                                              f"got {len(actions)}")
+    _check_index_range(actions, mdp.n_actions, f"{path}.actions", "action")
+    return segment_feature_counts(mdp, states, actions)
+
+
+def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
+    """Semantic validation of a schema-valid message and conversion to a FeedbackItem."""
+    counts = []
+    for key in _SEGMENT_FIELDS[kind]:
+        try:
+            counts.append(_segment_counts(obj[key], key, mdp, full_horizon=(kind == "demonstration")))
+        except FeedbackError as exc:
+            raise MessageError(_join(key, exc.field), exc.reason) from None
+    value: Optional[float] = None
+    if kind == "star_rating":
+        stars = obj["stars"]
+        if stars > max_stars:
+            raise MessageError("stars", f"must be <= max_stars = {max_stars}, got {stars}")
+        value = stars
+    elif kind == "oracle":
+        value = _check_finite(obj["reward"], "reward")
+    stamp = obj.get("stamp")
+    if stamp is not None:
+        stamp = _check_finite(stamp, "stamp")
+    item_id = obj.get("id")
+    try:
+        item = FeedbackItem(kind, tuple(counts), value, item_id)
+    except FeedbackError as exc:
+        raise MessageError(exc.field, exc.reason) from None
+    return ParsedMessage(kind=kind, item=item, item_id=item_id, source=obj.get("source"), stamp=stamp, message=obj)
+
+
+def _check_max_stars(max_stars: int) -> None:
+    if not isinstance(max_stars, (int, np.integer)) or isinstance(max_stars, bool) or max_stars < 1:
+        raise ValueError(f"max_stars must be an integer >= 1, got {max_stars!r}")
+
+
+def _parse_decoded(kind: str, obj: Any, mdp: MDP, max_stars: int, limits: MessageLimits) -> ParsedMessage:
+    _validator(kind)
+    _check_list_limits(kind, obj, mdp, limits)
+    validate_against_schema(kind, obj)
+    return _build(kind, obj, mdp, max_stars)
+
+
+# ----------------------------------------------------------------------------- public API
+def parse_message(kind: str, payload: Payload, mdp: MDP, *, max_stars: int = 10,
+                  limits: MessageLimits = DEFAULT_LIMITS) -> ParsedMessage:
+    """Parse, validate and reduce one feedback message.
+
+    Parameters
+    ----------
+    kind : str
+        ``"demonstration"``, ``"preference"``, ``"star_rating"`` or ``"oracle"``
+        (known from the topic the message arrived on).
+    payload : str, bytes or dict
+        The JSON text (``std_msgs/String.data``) or an already decoded object.
+        A dict skips the byte-size limit and JSON decoding (it must hold plain
+        JSON types: lists, not tuples or arrays); everything else still applies.
+    mdp : MDP
+        The world model indices and lengths are checked against.
+    max_stars : int
+        Highest allowed star rating (lowest is 1).
+    limits : MessageLimits
+        Size limits.
+
+    Returns
+    -------
+    ParsedMessage
+
+    Raises
+    ------
+    MessageError
+        Naming the offending field; see the module docstring for the order of checks.
+    ValueError
+        ``max_stars`` is not an integer >= 1 (a configuration error, not a bad message).
+    """
+    _check_max_stars(max_stars)
+    _validator(kind)
+    if isinstance(payload, (str, bytes, bytearray)):
+        obj = _decode(payload, limits)
+    else:
+        obj = payload
+    return _parse_decoded(kind, obj, mdp, max_stars, limits)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def encode_message(kind: str, body: Mapping[str, Any]) -> str:
+    """Compact JSON text of a message body, for publishers and tests.
+
+    The body is not validated (tests encode malformed messages on purpose);
+    NumPy scalars and arrays are converted to JSON numbers and lists.
+
+    Raises
+    ------
+    MessageError
+        Unknown ``kind`` (field ``"kind"``).
+    ValueError
+        ``body`` contains NaN or an infinity, which JSON cannot carry.
+    """
+    _validator(kind)
+    return json.dumps(body, separators=(",", ":"), allow_nan=False, default=_json_default)
+
+
+def encode_feedback_line(kind: str, body: Mapping[str, Any]) -> str:
+    """One JSON Lines record ``{"kind": ..., "message": ...}`` (no trailing newline); see :func:`encode_message`."""
+    _validator(kind)
+    return json.dumps({"kind": kind, "message": body}, separators=(",", ":"), allow_nan=False,
+                      default=_json_default)
+
+
+_LINE_KEYS = ("kind", "message")
+
+
+def parse_feedback_line(line: Union[str, bytes], mdp: MDP, *, max_stars: int = 10,
+                        limits: MessageLimits = DEFAULT_LIMITS) -> ParsedMessage:
+    """Parse one JSON Lines record ``{"kind": "<kind>", "message": {...}}``.
+
+    Parameters
+    ----------
+    line : str or bytes
+        One line (surrounding whitespace is ignored).  ``limits.max_message_bytes``
+        applies to the whole line.
+    mdp, max_stars, limits
+        As for :func:`parse_message`.
+
+    Raises
+    ------
+    MessageError
+        ``field`` is ``"(root)"`` (JSON, size, not an object), ``"kind"``,
+        ``"message"`` or a path inside it, such as ``"message.preferred.states[3]"``.
+    """
+    _check_max_stars(max_stars)
+    record = _decode(line, limits)
+    if not isinstance(record, dict):
+        raise MessageError(ROOT, f"must be an object {{kind, message}}, got {_describe(record)}")
+    for key in record:
+        if key not in _LINE_KEYS:
+            raise MessageError(str(key), "unexpected property (allowed: kind, message)")
+    for key in _LINE_KEYS:
+        if key not in record:
+            raise MessageError(key, "required property is missing")
+    kind, message = record["kind"], record["message"]
+    if not isinstance(kind, str) or kind not in TOPIC_FOR_KIND:
+        raise MessageError("kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}")
+    if not isinstance(message, dict):
+        raise MessageError("message", f"must be an object, got {_describe(message)}")
+    try:
+        return _parse_decoded(kind, message, mdp, max_stars, limits)
+    except MessageError as exc:
+        raise exc.prefixed("message") from None
+
+
+class FeedbackFileError(ValueError):
+    """An invalid line in a feedback JSON Lines file.
+
+    Attributes
+    ----------
+    path : str
+    line : int
+        1-based physical line number.
+    field, reason : str
+        As in :class:`MessageError` (``field`` relative to the line's record,
+        e.g. ``"message.stars"``).
+
+    Notes
+    -----
+    ``str(exc) == f"{path}:{line}: {field}: {reason}"``.
+    """
+
+    def __init__(self, path: Union[str, os.PathLike], line: int, field: str, reason: str) -> None:
+        self.path = os.fspath(path)
+        self.line = line
+        self.field = field
+        self.reason = reason
+        super().__init__(f"{self.path}:{line}: {field}: {reason}")
+
+    def __reduce__(self) -> tuple:
+        return (type(self), (self.path, self.line, self.field, self.reason))
+
+
+class FeedbackFileReader(Iterator[ParsedMessage]):
+    """Iterate over the valid feedback of a JSON Lines file, one :class:`ParsedMessage` per record.
+
+    Blank lines and lines whose first non-blank character is ``#`` are skipped.
+    The file is read lazily (opened on the first ``next``) as UTF-8 (a BOM on
+    the first line is tolerated), one line at a time.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    mdp : MDP
+    max_stars : int
+    limits : MessageLimits
+        ``max_message_bytes`` applies to each line.
+    skip_invalid : bool
+        False (default): the first invalid line raises :class:`FeedbackFileError`.
+        True: invalid lines are skipped and recorded in :attr:`errors`.
+
+    Attributes
+    ----------
+    errors : list of FeedbackFileError
+        The skipped lines so far (only with ``skip_invalid``).
+    n_records : int
+        Non-blank, non-comment lines seen so far (valid or not).
+
+    Raises
+    ------
+    OSError
+        The file cannot be opened or read (from the first ``next``).
+    """
+
+    def __init__(self, path: Union[str, os.PathLike], mdp: MDP, *, max_stars: int = 10,
+                 limits: MessageLimits = DEFAULT_LIMITS, skip_invalid: bool = False) -> None:
+        _check_max_stars(max_stars)
+        self.path = os.fspath(path)
+        self.mdp = mdp
+        self.max_stars = max_stars
+        self.limits = limits
+        self.skip_invalid = skip_invalid
+        self.errors: list[FeedbackFileError] = []
+        self.n_records = 0
+        self._lines = self._generate()
+
+    def __iter__(self) -> "FeedbackFileReader":
+        return self
+
+    def __next__(self) -> ParsedMessage:
+        return next(self._lines)
+
+    def close(self) -> None:
+        """Close the file early (it closes by itself when exhausted)."""
+        self._lines.close()
+
+    def _generate(self) -> Iterator[ParsedMessage]:
+        with open(self.path, "rb") as fh:
+            for lineno, raw in enumerate(fh, start=1):
+                if lineno == 1 and raw.startswith(b"\xef\xbb\xbf"):
+                    raw = raw[3:]
+                text = raw.strip()
+                if not text or text.startswith(b"#"):
+                    continue
+                self.n_records += 1
+                try:
+                    parsed = parse_feedback_line(text, self.mdp, max_stars=self.max_stars, limits=self.limits)
+                except MessageError as exc:
+                    err = FeedbackFileError(self.path, lineno, exc.field, exc.reason)
+                    if not self.skip_invalid:
+                        raise err from None
+                    self.errors.append(err)
+                    continue
+                yield parsed
+
+
+def read_feedback_jsonl(path: Union[str, os.PathLike], mdp: MDP, *, max_stars: int = 10,
+                        limits: MessageLimits = DEFAULT_LIMITS, skip_invalid: bool = False) -> FeedbackFileReader:
+    """Read a feedback JSON Lines file (the offline ``learn`` command's input).
+
+    Returns a :class:`FeedbackFileReader`: iterate it for the
+    :class:`ParsedMessage` of every valid record; with ``skip_invalid=True``
+    inspect its ``errors`` afterwards.
+
+    Examples
+    --------
+    >>> reader = read_feedback_jsonl("feedback.jsonl", mdp, skip_invalid=True)  # doctest: +SKIP
+    >>> items = [m.item for m in reader]                                         # doctest: +SKIP
+    >>> for err in reader.errors: print(err)                                     # doctest: +SKIP
+    """
+    return FeedbackFileReader(path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid)

@@ -1,0 +1,591 @@
+"""Durable, append-only feedback store in SQLite (WAL mode).
+
+A robot learns for months.  Every accepted feedback item is committed here
+*before* it counts for learning, so a crash, ``kill -9`` or power cut never
+loses an acknowledged item: after a restart the learner replays the store
+(optionally starting from the latest solver checkpoint) and continues.
+
+Layout
+------
+``meta``
+    Key/value text: schema version and the :class:`MDPSignature` the store
+    was created for.  Opening a store with another MDP is refused, because
+    stored feature indices / states would silently mean something else.
+``items``
+    One row per accepted item: ``seq`` (the rowid: 1, 2, ...; rows are never
+    deleted, so a seq is never reused and has no gaps), ``kind``,
+    ``item_id`` (unique when not NULL; many NULLs allowed), ``received_ns``
+    and ``payload`` (the raw JSON message text exactly as accepted).
+``checkpoint``
+    At most one row: the latest solver state as one ``np.savez`` blob plus
+    JSON meta, its SHA-256 and ``upto_seq`` (the last item folded into it).
+
+Durability
+----------
+The database runs in WAL mode with one connection.  Every :meth:`append` is
+its own transaction and is committed when the call returns:
+
+* against a *process* crash (``kill -9``, segfault, OOM kill) a committed
+  transaction is safe with any ``synchronous`` setting, because the WAL
+  frames are already in the operating system's page cache;
+* against *power loss / kernel panic*, ``synchronous="FULL"`` (the default)
+  fsyncs the WAL on every commit, so a committed item is on stable storage
+  when :meth:`append` returns.  ``synchronous="NORMAL"`` only fsyncs at WAL
+  checkpoints: the database stays consistent, but the most recent commits
+  (up to the last checkpoint, i.e. up to ~1000 pages of recent appends) may
+  be rolled back after a power cut.  NORMAL is therefore only acceptable
+  when the feedback source can re-send (idempotent ``item_id``).
+
+One process should write a store at a time (the node); other processes may
+read it.  The in-memory per-kind counters assume this single writer.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import sqlite3
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence
+
+import numpy as np
+
+__all__ = [
+    "StoreError", "StoreMismatchError", "StoreCorruptError", "StoreWarning",
+    "MDPSignature", "StoredItem", "FeedbackStore", "default_store_path", "SCHEMA_VERSION",
+]
+
+#: Version of the on-disk layout written by this module.
+SCHEMA_VERSION = 1
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
+_SIGNATURE_FIELDS = ("n_states", "n_actions", "n_features", "horizon", "digest")
+_REQUIRED_TABLES = ("meta", "items", "checkpoint")
+
+_SCHEMA_SQL = """
+CREATE TABLE meta (
+    key   TEXT PRIMARY KEY,
+    value TEXT NOT NULL
+);
+CREATE TABLE items (
+    seq         INTEGER PRIMARY KEY,
+    kind        TEXT    NOT NULL,
+    item_id     TEXT,
+    received_ns INTEGER NOT NULL,
+    payload     TEXT    NOT NULL
+);
+CREATE UNIQUE INDEX items_item_id ON items(item_id);
+CREATE TABLE checkpoint (
+    id       INTEGER PRIMARY KEY CHECK (id = 1),
+    upto_seq INTEGER NOT NULL,
+    saved_ns INTEGER NOT NULL,
+    meta     TEXT    NOT NULL,
+    blob     BLOB    NOT NULL,
+    sha256   TEXT    NOT NULL
+);
+"""
+
+
+class StoreError(RuntimeError):
+    """Any failure of the feedback store; the message names the store path."""
+
+
+class StoreMismatchError(StoreError):
+    """The store was written for another MDP (different S, A, K, T or content digest)."""
+
+
+class StoreCorruptError(StoreError):
+    """The file is not a (complete, consistent) feedback store."""
+
+
+class StoreWarning(UserWarning):
+    """A recoverable store problem, e.g. a corrupt checkpoint that is ignored."""
+
+
+@dataclass(frozen=True)
+class MDPSignature:
+    """What a store is bound to: the MDP dimensions and its content hash.
+
+    Attributes
+    ----------
+    n_states, n_actions, n_features, horizon : int
+        ``S``, ``A``, ``K`` and ``T`` of the MDP.
+    digest : str
+        ``MDP.signature()``, a hash of dynamics, features and initial distribution.
+    """
+
+    n_states: int
+    n_actions: int
+    n_features: int
+    horizon: int
+    digest: str
+
+    @classmethod
+    def from_mdp(cls, mdp: Any) -> "MDPSignature":
+        """Build the signature of a :class:`feedback_irl_ros.core.mdp.MDP`."""
+        return cls(int(mdp.n_states), int(mdp.n_actions), int(mdp.n_features), int(mdp.horizon),
+                   str(mdp.signature()))
+
+    def as_meta(self) -> dict[str, str]:
+        """The ``meta`` table rows describing this signature."""
+        return {name: str(getattr(self, name)) for name in _SIGNATURE_FIELDS}
+
+
+@dataclass(frozen=True, slots=True)
+class StoredItem:
+    """One stored feedback item, as read back.
+
+    Attributes
+    ----------
+    seq : int
+        Position in the store (1, 2, ...); strictly increasing, never reused.
+    kind : str
+        Feedback kind (``"preference"``, ...).
+    item_id : str or None
+        The sender's id, unique in the store when given.
+    received_ns : int
+        Wall-clock receive time in ns since the epoch.
+    payload : str
+        The raw JSON message text as accepted.
+    """
+
+    seq: int
+    kind: str
+    item_id: Optional[str]
+    received_ns: int
+    payload: str
+
+
+def default_store_path() -> Path:
+    """``$XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3`` (default ``~/.local/share``).
+
+    Per the XDG base-directory spec a relative or empty ``XDG_DATA_HOME`` is ignored.
+    """
+    base = os.environ.get("XDG_DATA_HOME", "")
+    root = Path(base) if base and os.path.isabs(base) else Path.home() / ".local" / "share"
+    return root / "feedback_irl_ros" / "feedback.sqlite3"
+
+
+def _check_sqlite_header(path: Path) -> None:
+    """Cheap structural checks on the main database file before SQLite touches it.
+
+    Catches files that are not SQLite at all (random bytes, overwritten header)
+    and, when there is no pending WAL, files truncated below the size their
+    header declares.
+    """
+    size = path.stat().st_size
+    if size == 0:
+        return  # a brand-new (or crashed-at-creation, hence empty) database
+    with open(path, "rb") as fh:
+        header = fh.read(100)
+    if len(header) < 100 or not header.startswith(_SQLITE_MAGIC):
+        raise StoreCorruptError(f"{path}: not an SQLite database (bad or missing file header); "
+                                "refusing to open it as a feedback store")
+    page_size = int.from_bytes(header[16:18], "big")
+    page_size = 65536 if page_size == 1 else page_size
+    if page_size < 512 or page_size & (page_size - 1):
+        raise StoreCorruptError(f"{path}: corrupt SQLite header (page size {page_size})")
+    change_counter = int.from_bytes(header[24:28], "big")
+    n_pages = int.from_bytes(header[28:32], "big")
+    valid_for = int.from_bytes(header[92:96], "big")
+    wal = Path(f"{path}-wal")
+    if wal.exists() and wal.stat().st_size > 0:
+        # A crash during a WAL checkpoint can leave page 1 (with the new size) written before the
+        # file is extended; SQLite completes the checkpoint from the WAL, so only quick_check decides.
+        return
+    if n_pages and change_counter == valid_for and size < n_pages * page_size:
+        raise StoreCorruptError(f"{path}: database file is truncated ({size} bytes, header declares "
+                                f"{n_pages} pages of {page_size} bytes = {n_pages * page_size} bytes)")
+
+
+class FeedbackStore:
+    """Append-only durable store of accepted feedback items.
+
+    Parameters
+    ----------
+    path : str or Path
+        SQLite file; created (with its parent directory) if missing.
+    signature : MDPSignature
+        The MDP this store belongs to.  A new store records it; an existing
+        store must match it exactly.
+    synchronous : {"FULL", "NORMAL", "EXTRA", "OFF"}
+        SQLite ``PRAGMA synchronous``.  ``FULL`` (default) is durable against
+        power loss; see the module docstring for what ``NORMAL`` risks.
+    verify : bool
+        Run ``PRAGMA quick_check`` on open (default).  It reads the whole file,
+        which costs about a second per few hundred MB.
+
+    Raises
+    ------
+    StoreMismatchError
+        The store was created for another MDP; the message names each
+        differing field with the stored and the given value.
+    StoreCorruptError
+        Not a database, truncated, failing ``quick_check`` or missing tables.
+    StoreError
+        Other failures (unsupported schema version, WAL unavailable, I/O).
+
+    Notes
+    -----
+    All methods are thread-safe: one ``sqlite3`` connection
+    (``check_same_thread=False``) is shared and guarded by a lock, so ROS
+    subscription callbacks on different executor threads may append at once.
+    """
+
+    def __init__(self, path: str | Path, signature: MDPSignature, *, synchronous: str = "FULL",
+                 verify: bool = True) -> None:
+        self.path = Path(path).expanduser()
+        self.signature = signature
+        sync = str(synchronous).upper()
+        if sync not in _SYNCHRONOUS_MODES:
+            raise ValueError(f"synchronous must be one of {_SYNCHRONOUS_MODES}, got {synchronous!r}")
+        self.synchronous = sync
+        self._lock = threading.Lock()
+        self._conn: Optional[sqlite3.Connection] = None
+        self._counts: dict[str, int] = {}
+        self._max_seq = 0
+
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"{self.path}: cannot create the store directory: {exc}") from exc
+        if self.path.exists():
+            if not self.path.is_file():
+                raise StoreError(f"{self.path}: exists and is not a regular file")
+            _check_sqlite_header(self.path)
+        try:
+            self._conn = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
+                                         timeout=10.0)
+            self._open(verify)
+        except StoreError:
+            self._close_quietly()
+            raise
+        except sqlite3.DatabaseError as exc:
+            self._close_quietly()
+            raise StoreCorruptError(f"{self.path}: not a usable feedback store ({exc})") from exc
+        except (sqlite3.Error, OSError) as exc:
+            self._close_quietly()
+            raise StoreError(f"{self.path}: cannot open the feedback store: {exc}") from exc
+
+    # ------------------------------------------------------------------ opening
+    def _open(self, verify: bool) -> None:
+        conn = self._conn
+        assert conn is not None
+        conn.execute("PRAGMA busy_timeout = 10000")
+        mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if str(mode).lower() != "wal":
+            raise StoreError(f"{self.path}: cannot enable WAL journal mode (got {mode!r}); "
+                             "is the file system read-only or without shared-memory support?")
+        conn.execute(f"PRAGMA synchronous = {self.synchronous}")
+        if verify:
+            rows = [r[0] for r in conn.execute("PRAGMA quick_check(5)")]
+            if rows != ["ok"]:
+                raise StoreCorruptError(f"{self.path}: database failed PRAGMA quick_check: {'; '.join(rows)}")
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        user_tables = {t for t in tables if not t.startswith("sqlite_")}
+        if not user_tables:
+            self._create()
+        else:
+            missing = [t for t in _REQUIRED_TABLES if t not in tables]
+            if missing:
+                raise StoreCorruptError(f"{self.path}: not a feedback store: missing table(s) {', '.join(missing)} "
+                                        f"(found {', '.join(sorted(user_tables))})")
+            self._check_meta()
+        self._counts = {k: int(n) for k, n in conn.execute("SELECT kind, COUNT(*) FROM items GROUP BY kind")}
+        self._max_seq = int(conn.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0])
+
+    def _create(self) -> None:
+        conn = self._conn
+        assert conn is not None
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for stmt in _SCHEMA_SQL.strip().split(";"):
+                if stmt.strip():
+                    conn.execute(stmt)
+            meta = {"schema_version": str(SCHEMA_VERSION), "created_ns": str(time.time_ns()),
+                    **self.signature.as_meta()}
+            conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", meta.items())
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+
+    def _check_meta(self) -> None:
+        conn = self._conn
+        assert conn is not None
+        meta = dict(conn.execute("SELECT key, value FROM meta"))
+        missing = [k for k in ("schema_version", *_SIGNATURE_FIELDS) if k not in meta]
+        if missing:
+            raise StoreCorruptError(f"{self.path}: feedback store meta table lacks {', '.join(missing)}")
+        try:
+            version = int(meta["schema_version"])
+        except ValueError:
+            raise StoreCorruptError(f"{self.path}: bad schema_version {meta['schema_version']!r}") from None
+        if version > SCHEMA_VERSION:
+            raise StoreError(f"{self.path}: store schema version {version} is newer than this software "
+                             f"supports ({SCHEMA_VERSION}); upgrade feedback_irl_ros")
+        expected = self.signature.as_meta()
+        diffs = [f"{name}: stored {meta[name]}, current {expected[name]}"
+                 for name in _SIGNATURE_FIELDS if meta[name] != expected[name]]
+        if diffs:
+            raise StoreMismatchError(
+                f"{self.path}: feedback store was written for a different MDP ({'; '.join(diffs)}). "
+                "Use another store path for this MDP, or move the old store away to start over.")
+
+    def _close_quietly(self) -> None:
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except sqlite3.Error:
+                pass
+            self._conn = None
+
+    def _connection(self) -> sqlite3.Connection:
+        if self._conn is None:
+            raise StoreError(f"{self.path}: feedback store is closed")
+        return self._conn
+
+    # ------------------------------------------------------------------ writing
+    @staticmethod
+    def _row(kind: str, payload: str, item_id: Optional[str] = None, received_ns: Optional[int] = None) -> tuple:
+        if not isinstance(kind, str) or not kind:
+            raise ValueError(f"kind must be a non-empty string, got {kind!r}")
+        if not isinstance(payload, str):
+            raise TypeError(f"payload must be the JSON text (str), got {type(payload).__name__}")
+        if item_id is not None and (not isinstance(item_id, str) or not item_id):
+            raise ValueError(f"item_id must be a non-empty string or None, got {item_id!r}")
+        if received_ns is None:
+            received_ns = time.time_ns()
+        elif isinstance(received_ns, bool) or not isinstance(received_ns, (int, np.integer)):
+            raise TypeError(f"received_ns must be an int (ns since the epoch), got {received_ns!r}")
+        return kind, item_id, int(received_ns), payload
+
+    def _insert(self, conn: sqlite3.Connection, row: tuple) -> Optional[int]:
+        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload) VALUES (?, ?, ?, ?) "
+                           "ON CONFLICT(item_id) DO NOTHING", row)
+        if cur.rowcount == 0:
+            return None
+        return int(cur.lastrowid)
+
+    def append(self, kind: str, payload: str, item_id: Optional[str] = None,
+               received_ns: Optional[int] = None) -> Optional[int]:
+        """Store one accepted item; committed (and, with FULL, fsynced) on return.
+
+        Parameters
+        ----------
+        kind : str
+            Feedback kind.
+        payload : str
+            Raw JSON text of the message as accepted.
+        item_id : str, optional
+            Sender's id.  Storing an id that is already present is a no-op.
+        received_ns : int, optional
+            Receive time in ns since the epoch (default: now).
+
+        Returns
+        -------
+        int or None
+            The new ``seq``, or ``None`` if ``item_id`` was already stored
+            (the first stored payload wins).
+        """
+        row = self._row(kind, payload, item_id, received_ns)
+        with self._lock:
+            conn = self._connection()
+            try:
+                seq = self._insert(conn, row)  # autocommit: one durable transaction
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: append failed: {exc}") from exc
+            if seq is not None:
+                self._counts[row[0]] = self._counts.get(row[0], 0) + 1
+                self._max_seq = seq
+            return seq
+
+    def append_many(self, rows: Iterable[Sequence[Any]]) -> list[Optional[int]]:
+        """Store a burst of items in one transaction (all or nothing).
+
+        Parameters
+        ----------
+        rows : iterable of tuple
+            ``(kind, payload, item_id, received_ns)``; trailing ``item_id`` /
+            ``received_ns`` may be omitted.
+
+        Returns
+        -------
+        list of int or None
+            One entry per row, as :meth:`append` would return.  A duplicate id
+            inside the same burst is also reported as ``None``.
+        """
+        prepared = [self._row(*r) for r in rows]
+        if not prepared:
+            return []
+        out: list[Optional[int]] = []
+        with self._lock:
+            conn = self._connection()
+            added: dict[str, int] = {}
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    for row in prepared:
+                        seq = self._insert(conn, row)
+                        out.append(seq)
+                        if seq is not None:
+                            added[row[0]] = added.get(row[0], 0) + 1
+                    conn.execute("COMMIT")
+                except BaseException:
+                    conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: append_many failed (nothing stored): {exc}") from exc
+            for kind, n in added.items():
+                self._counts[kind] = self._counts.get(kind, 0) + n
+            stored = [s for s in out if s is not None]
+            if stored:
+                self._max_seq = max(self._max_seq, max(stored))
+        return out
+
+    # ------------------------------------------------------------------ reading
+    def contains_id(self, item_id: str) -> bool:
+        """Whether an item with this id is stored."""
+        with self._lock:
+            conn = self._connection()
+            return conn.execute("SELECT 1 FROM items WHERE item_id = ?", (item_id,)).fetchone() is not None
+
+    def count(self) -> int:
+        """Number of stored items."""
+        with self._lock:
+            self._connection()
+            return sum(self._counts.values())
+
+    def counts_by_kind(self) -> dict[str, int]:
+        """Number of stored items per kind (kept in memory, O(1))."""
+        with self._lock:
+            self._connection()
+            return dict(self._counts)
+
+    @property
+    def last_seq(self) -> int:
+        """Largest stored ``seq`` (0 for an empty store)."""
+        with self._lock:
+            return self._max_seq
+
+    def iter_items(self, after_seq: int = 0, batch: int = 10_000) -> Iterator[StoredItem]:
+        """Stream stored items with ``seq > after_seq`` in ``seq`` order.
+
+        Rows are fetched in batches of ``batch`` by keyset pagination; the lock
+        is only held while fetching a batch, so appends may continue (and
+        items appended meanwhile are picked up by later batches).
+        """
+        if batch < 1:
+            raise ValueError("batch must be >= 1")
+        last = int(after_seq)
+        while True:
+            with self._lock:
+                conn = self._connection()
+                rows = conn.execute("SELECT seq, kind, item_id, received_ns, payload FROM items "
+                                    "WHERE seq > ? ORDER BY seq LIMIT ?", (last, batch)).fetchall()
+            if not rows:
+                return
+            for row in rows:
+                yield StoredItem(*row)
+            last = rows[-1][0]
+            if len(rows) < batch:
+                return
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], upto_seq: int) -> None:
+        """Atomically replace the checkpoint with the given solver state.
+
+        Parameters
+        ----------
+        arrays : mapping of str to ndarray
+            Solver state (``theta``, ``eta``, multipliers, ``rho`` ...).  Object
+            arrays are refused: checkpoints are loaded with ``allow_pickle=False``.
+        meta : mapping
+            JSON-serialisable description (iteration count, settings ...).
+        upto_seq : int
+            Last item ``seq`` folded into this state; must not exceed the store.
+        """
+        upto = int(upto_seq)
+        buf = io.BytesIO()
+        clean: dict[str, np.ndarray] = {}
+        for name, arr in arrays.items():
+            a = np.asarray(arr)
+            if a.dtype.hasobject:
+                raise TypeError(f"checkpoint array {name!r} has object dtype; only numeric arrays are stored")
+            clean[str(name)] = a
+        np.savez(buf, **clean)
+        blob = buf.getvalue()
+        meta_text = json.dumps(dict(meta), sort_keys=True)
+        digest = hashlib.sha256(blob).hexdigest()
+        with self._lock:
+            conn = self._connection()
+            if upto < 0 or upto > self._max_seq:
+                raise ValueError(f"upto_seq {upto} outside the stored items [0, {self._max_seq}]")
+            try:
+                conn.execute("INSERT OR REPLACE INTO checkpoint(id, upto_seq, saved_ns, meta, blob, sha256) "
+                             "VALUES (1, ?, ?, ?, ?, ?)", (upto, time.time_ns(), meta_text, blob, digest))
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: saving the checkpoint failed: {exc}") from exc
+
+    def load_checkpoint(self) -> Optional[tuple[dict[str, np.ndarray], dict[str, Any], int]]:
+        """The latest checkpoint as ``(arrays, meta, upto_seq)``, or ``None``.
+
+        A checkpoint that fails validation (hash, ``np.load``, JSON, or an
+        ``upto_seq`` beyond the stored items) is ignored with a
+        :class:`StoreWarning`: the items are the source of truth and the
+        learner can always rebuild from them.
+        """
+        with self._lock:
+            conn = self._connection()
+            row = conn.execute("SELECT upto_seq, meta, blob, sha256 FROM checkpoint WHERE id = 1").fetchone()
+            max_seq = self._max_seq
+        if row is None:
+            return None
+        upto, meta_text, blob, digest = row
+        try:
+            if not isinstance(blob, bytes) or hashlib.sha256(blob).hexdigest() != digest:
+                raise ValueError("SHA-256 of the blob does not match")
+            with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+                arrays = {name: npz[name] for name in npz.files}
+            meta = json.loads(meta_text)
+            if not isinstance(meta, dict):
+                raise ValueError("meta is not a JSON object")
+            upto = int(upto)
+            if upto < 0 or upto > max_seq:
+                raise ValueError(f"upto_seq {upto} beyond the stored items (last seq {max_seq})")
+        except Exception as exc:  # noqa: BLE001 - any defect means "no usable checkpoint"
+            warnings.warn(f"{self.path}: ignoring corrupt checkpoint ({exc}); learning will be rebuilt "
+                          "from the stored items", StoreWarning, stacklevel=2)
+            return None
+        return arrays, meta, upto
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        """Close the connection (idempotent).  Committed data is already durable."""
+        with self._lock:
+            if self._conn is not None:
+                try:
+                    self._conn.close()
+                finally:
+                    self._conn = None
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._conn is None
+
+    def __enter__(self) -> "FeedbackStore":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._conn is None else f"{sum(self._counts.values())} items"
+        return f"FeedbackStore({str(self.path)!r}, {state})"
