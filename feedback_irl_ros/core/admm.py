@@ -41,12 +41,14 @@ from enum import IntEnum
 from typing import Callable, Optional
 
 import numpy as np
+from scipy.linalg import cho_solve
 from scipy.optimize import minimize
 
 from .constraints import BLOCKS, ConstraintSystem, build_constraints
 from .feedback import FeedbackSet
 from .maxent import maxent_dual
 from .mdp import MDP
+from .lbfgs import LBFGSMemory, minimize_lbfgs
 from .reward_levels import minimize_reward_level
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
@@ -106,7 +108,7 @@ class SolverSettings:
     """
 
     l2: float = 0.01
-    rho: float = 1.0
+    rho: float = 30.0
     multiplier_cap: Optional[float] = None
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
@@ -117,6 +119,9 @@ class SolverSettings:
     rho_max: float = 1e6
     balance_ratio: float = 5.0
     stall_iterations: int = 30
+    rho_growth: float = 2.0
+    precondition: bool = True
+    lbfgs_memory: int = 20
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
@@ -158,6 +163,7 @@ class SolverState:
     multipliers: dict[str, np.ndarray]
     rho: float
     total_iterations: int = 0
+    memory: Optional[LBFGSMemory] = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints)."""
@@ -286,13 +292,19 @@ class _Workspace:
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
         return self.sys.residual(theta, eta)
 
-    def lagrangian_value_grad(self, theta: np.ndarray, eta: np.ndarray, lam: np.ndarray,
-                              rho: float) -> tuple[float, np.ndarray, np.ndarray]:
-        """Augmented Lagrangian in theta, its gradient, and ``mu`` at theta."""
+    def lagrangian_value_grad(self, theta: np.ndarray, lam: np.ndarray,
+                              rho: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """Augmented Lagrangian minimised over eta, its theta-gradient, ``mu`` and the optimal eta.
+
+        By the envelope theorem the gradient of ``min_eta A(theta, eta)`` is the
+        partial gradient of ``A`` at the exact eta-step, so L-BFGS sees a smooth
+        convex function of theta alone.
+        """
         self.n_eval += 1
         g, grad = maxent_dual(self.mdp, theta, self.phi_hat)
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
+        eta = self.eta_step(theta, lam, rho)
         if self.sys.n_rows:
             h = self.h(theta, eta)
             h_act = np.where(self.active, h, 0.0)
@@ -302,7 +314,47 @@ class _Workspace:
             grad = grad + self.at @ mu
         else:
             mu = np.zeros(0)
-        return val, grad, mu
+        return val, grad, mu, eta
+
+    def penalty_preconditioner(self, theta: np.ndarray, lam: np.ndarray, rho: float,
+                               memory: LBFGSMemory) -> Optional[Callable[[np.ndarray], np.ndarray]]:
+        """Initial inverse Hessian ``(I/gamma + rho B^T B)^-1`` for L-BFGS, applied by Woodbury.
+
+        ``B`` holds the constraint rows in the quadratic region of their penalty
+        (``0 < lam + rho h < C``, or any oracle row below the cap): their curvature
+        ``rho b b^T`` is known exactly, is large, and spans more directions than
+        the L-BFGS memory can learn.  ``gamma`` models the MaxEnt dual's curvature
+        from the newest curvature pair after removing the known penalty part.
+        Returns None (plain L-BFGS scaling) when no row is in that region.
+        """
+        if not self.sys.n_rows:
+            return None
+        eta = self.eta_step(theta, lam, rho)
+        inner = lam + rho * np.where(self.active, self.h(theta, eta), -np.inf)
+        quad = self.active & (inner < self.cap) & ((inner > 0) | (self.sys.equality & (inner > self.lo)))
+        rows = np.flatnonzero(quad)
+        if rows.size == 0 or rows.size > 4 * self.mdp.n_features:
+            return None
+        b = self.sys.a[rows]
+        if memory.pairs:
+            s, y, _ = memory.pairs[-1]
+            y_g = y - rho * (b.T @ (b @ s))
+            sy = float(s @ y_g)
+            gamma = sy / float(y_g @ y_g) if sy > 0 else memory.gamma()
+        else:
+            gamma = 1.0 / max(self.l2, 1e-3)
+        small = (b @ b.T).toarray() * gamma
+        small[np.diag_indices_from(small)] += 1.0 / rho
+        try:
+            chol = np.linalg.cholesky(small)
+        except np.linalg.LinAlgError:
+            return None
+        bt = b.T.tocsr()
+
+        def apply(v: np.ndarray) -> np.ndarray:
+            w = cho_solve((chol, True), b @ v)
+            return gamma * v - gamma * gamma * (bt @ w)
+        return apply
 
     def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
         s = self.sys
@@ -338,7 +390,7 @@ def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[Sol
         lam[b] = np.concatenate([old, np.zeros(sizes[b] - old.size)])
     rho = float(np.clip(state.rho, settings.rho_min, settings.rho_max))
     return SolverState(theta=state.theta.astype(float).copy(), eta=state.eta.copy(), levels=state.levels.copy(),
-                       multipliers=lam, rho=rho, total_iterations=state.total_iterations)
+                       multipliers=lam, rho=rho, total_iterations=state.total_iterations, memory=state.memory)
 
 
 def _flatten(lam: dict[str, np.ndarray]) -> np.ndarray:
@@ -396,6 +448,7 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     eta = ws.eta_step(theta, lam, rho)
 
     status = SolveStatus.ITERATION_LIMIT
+    r_prim_norm = np.inf
     r_prim = r_dual = np.inf
     dual_tol = settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
     history: list[float] = []
@@ -403,70 +456,57 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     iterations = 0
     last_good = (theta.copy(), eta.copy(), lam.copy())
 
+    memory = st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory)
+    current = ws.lagrangian_value_grad(theta, lam, rho)
+    n_rows = ws.sys.n_rows
+
+    def deadline_passed() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
     while iterations < limit:
-        if deadline is not None and time.perf_counter() >= deadline:
+        if deadline_passed():
             status = SolveStatus.TIME_LIMIT
             break
-        cache: dict = {}
-
-        def fun(x: np.ndarray) -> tuple[float, np.ndarray]:
-            v, g, mu = ws.lagrangian_value_grad(x, eta, lam, rho)
-            cache["x"], cache["g"], cache["mu"] = x.copy(), g, mu
-            return v, g
-
-        def stop_on_deadline(_res: object) -> None:
-            if deadline is not None and time.perf_counter() >= deadline:
-                raise StopIteration
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            res = minimize(fun, theta, jac=True, method="L-BFGS-B", callback=stop_on_deadline,
-                           options={"maxiter": settings.inner_iterations, "gtol": 0.2 * dual_tol,
-                                    "ftol": 1e-15, "maxcor": 20})
-        new_theta = np.asarray(res.x, float)
-        if not np.all(np.isfinite(new_theta)) or not np.isfinite(res.fun):
+        # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
+        gtol = dual_tol * float(np.clip(0.3 * r_prim_norm, 0.5, 1e3))
+        precondition = ws.penalty_preconditioner(theta, lam, rho, memory) if settings.precondition else None
+        out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory, gtol=gtol,
+                             max_iterations=settings.inner_iterations, f0=current[:2],
+                             should_stop=deadline_passed, initial=precondition)
+        if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             theta, eta, lam = last_good
             status = SolveStatus.NUMERICAL_ERROR
             break
-        if not np.array_equal(cache.get("x"), new_theta):
-            fun(new_theta)
-        theta = new_theta
-        if deadline is not None and time.perf_counter() >= deadline and res.nit < settings.inner_iterations \
-                and res.status != 0:
-            # cut short: keep theta, do not update multipliers; the next call resumes this subproblem
+        theta = out.x
+        _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
+        if out.interrupted and not out.converged:
+            # cut short by the deadline: keep theta, leave the multipliers; the next call resumes here
             status = SolveStatus.TIME_LIMIT
+            current = ws.lagrangian_value_grad(theta, lam, rho)
             break
-        grad_al, mu_old = cache["g"], cache["mu"]
-        new_eta = ws.eta_step(theta, lam, rho)
-        if ws.sys.n_rows:
-            h = ws.h(theta, new_eta)
-            lam_new = np.where(ws.active, np.clip(lam + rho * np.where(ws.active, h, 0.0), ws.lo, cap), 0.0)
-            r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho
-            stationarity = grad_al + ws.at @ (lam_new - mu_old)
+        # multiplier update: lam + rho g+  ==  clip(lam + rho h, lo, C)  ==  mu at the new point
+        lam_new = mu
+        r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho if n_rows else 0.0
+        r_dual = float(np.abs(grad_al).max(initial=0.0))
+        if n_rows:
             ah = ws.sys.a @ theta
             prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
-                             float(np.abs(ws.sys.c).max(initial=0.0)),
-                             float(np.abs(new_eta).max(initial=0.0)) / max(ws.sys.scale.min(initial=1.0), 1e-12))
+                             float(np.abs(ws.sys.c).max(initial=0.0)), 1.0)
             atl = ws.at @ lam_new
+            dual_scale = max(float(np.abs(grad_al - atl).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
         else:
-            lam_new = lam
-            r_prim = 0.0
-            stationarity = grad_al
-            prim_scale = 0.0
-            atl = np.zeros_like(theta)
-        r_dual = float(np.abs(stationarity).max(initial=0.0))
-        dual_scale = max(float(np.abs(grad_al - (ws.at @ mu_old if ws.sys.n_rows else 0.0)).max(initial=0.0)),
-                         float(np.abs(atl).max(initial=0.0)))
+            prim_scale, dual_scale = 1.0, float(np.abs(grad_al).max(initial=0.0))
         if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
-                and np.all(np.isfinite(new_eta))):
+                and np.all(np.isfinite(eta))):
             theta, eta, lam = last_good
             status = SolveStatus.NUMERICAL_ERROR
             break
-        eta, lam = new_eta, lam_new
+        lam = lam_new
         iterations += 1
         last_good = (theta.copy(), eta.copy(), lam.copy())
         prim_tol = settings.eps_abs + settings.eps_rel * prim_scale
         dual_tol = settings.eps_abs + settings.eps_rel * dual_scale
+        r_prim_norm = r_prim / prim_tol
         if r_prim <= prim_tol and r_dual <= dual_tol:
             status = SolveStatus.CONVERGED
             break
@@ -475,7 +515,7 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
             break
         # infeasibility: hard constraints whose residual stalls although rho is at its maximum
         history.append(r_prim)
-        if settings.multiplier_cap is None and ws.sys.n_rows:
+        if settings.multiplier_cap is None and n_rows:
             if rho >= settings.rho_max * (1 - 1e-12):
                 rho_max_since = iterations if rho_max_since is None else rho_max_since
                 w = settings.stall_iterations
@@ -485,22 +525,21 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
             if float(np.abs(lam).max(initial=0.0)) > 1e12:
                 status = SolveStatus.INFEASIBLE
                 break
-        if settings.adaptive_rho and ws.sys.n_rows:
-            p_norm = r_prim / max(prim_tol, 1e-300)
-            d_norm = r_dual / max(dual_tol, 1e-300)
-            ratio = p_norm / max(d_norm, 1e-12)
-            if ratio > settings.balance_ratio or ratio < 1.0 / settings.balance_ratio:
-                factor = float(np.clip(np.sqrt(ratio), 0.1, 10.0))
-                rho = float(np.clip(rho * factor, settings.rho_min, settings.rho_max))
+        if settings.adaptive_rho and n_rows:
+            # residual balancing on normalized residuals; the inner solve makes the dual residual small
+            # by construction, so rho only grows while the primal residual lags
+            if r_prim_norm > settings.balance_ratio * max(r_dual / dual_tol, 1.0):
+                rho = float(min(rho * settings.rho_growth, settings.rho_max))
+        current = ws.lagrangian_value_grad(theta, lam, rho)
 
     # ------------------------------------------------------------- report
     seconds = time.perf_counter() - t_start
     return _result(ws, settings, theta, eta, lam, rho, status, iterations, r_prim, r_dual, seconds,
-                   state is not None, st.total_iterations + iterations, sizes, feedback)
+                   state is not None, st.total_iterations + iterations, sizes, feedback, memory)
 
 
 def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, status, iterations, r_prim, r_dual,
-            seconds, warm, total_iterations, sizes, feedback: FeedbackSet) -> SolveResult:
+            seconds, warm, total_iterations, sizes, feedback: FeedbackSet, memory=None) -> SolveResult:
     g, _ = maxent_dual(ws.mdp, theta, ws.phi_hat)
     objective = g + 0.5 * settings.l2 * float(theta @ theta)
     max_violation = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
@@ -535,7 +574,7 @@ def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, stat
     message = _MESSAGES[status]
     multipliers = _split(lam, sizes)
     new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
-                            multipliers=multipliers, rho=rho, total_iterations=total_iterations)
+                            multipliers=multipliers, rho=rho, total_iterations=total_iterations, memory=memory)
     return SolveResult(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
                        multipliers=multipliers, rho=rho, status=status, message=message, iterations=iterations,
                        primal_residual=float(r_prim), dual_residual=float(r_dual), objective=float(objective),
