@@ -448,7 +448,8 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     eta = ws.eta_step(theta, lam, rho)
 
     status = SolveStatus.ITERATION_LIMIT
-    r_prim_norm = np.inf
+    # cold: loose first theta-steps (the multipliers are far off anyway); warm: accurate from the start
+    r_prim_norm = np.inf if state is None else 1.0
     r_prim = r_dual = np.inf
     dual_tol = settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
     history: list[float] = []
@@ -526,10 +527,15 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
                 status = SolveStatus.INFEASIBLE
                 break
         if settings.adaptive_rho and n_rows:
-            # residual balancing on normalized residuals; the inner solve makes the dual residual small
-            # by construction, so rho only grows while the primal residual lags
-            if r_prim_norm > settings.balance_ratio * max(r_dual / dual_tol, 1.0):
+            # residual balancing on normalized residuals, plus the classic augmented-Lagrangian rule:
+            # grow rho while the primal residual fails to halve (the preconditioned theta-step keeps
+            # the larger rho cheap); shrink it when the dual residual lags far behind
+            d_norm = r_dual / dual_tol
+            stalled = len(history) > 1 and r_prim > 0.5 * history[-2] and r_prim_norm > 1.0
+            if r_prim_norm > settings.balance_ratio * max(d_norm, 1.0) or stalled:
                 rho = float(min(rho * settings.rho_growth, settings.rho_max))
+            elif d_norm > settings.balance_ratio * max(r_prim_norm, 1.0):
+                rho = float(max(rho / settings.rho_growth, settings.rho_min))
         current = ws.lagrangian_value_grad(theta, lam, rho)
 
     # ------------------------------------------------------------- report
