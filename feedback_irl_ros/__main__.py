@@ -1,0 +1,230 @@
+"""One command line: ``python -m feedback_irl_ros COMMAND ...``.
+
+Commands
+--------
+learn MDP FEEDBACK --out RESULT.npz
+    Offline learning (no ROS) from a JSONL feedback file or a rosbag2 bag.
+example [--out DIR]
+    Offline example on the built-in 8x8 gridworld: writes an MDP, a JSONL file of
+    synthetic feedback of all four kinds, learns from it and reports the error.
+gridworld N --out MDP.npz
+    Write the paper's N x N gridworld as an MDP file.
+learner [--ros-args ...]
+    The ROS 2 learner node.
+operator-sim [--ros-args ...]
+    The simulated operator station node.
+demo [--duration S]
+    Learner + operator sim on the default gridworld, with progress and plots.
+replay BAG [--rate R] [--loop] [--topics ...]
+    Play a bag's feedback topics into a running learner.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+_ROS_COMMANDS = {"learner": "feedback_irl_ros.learner_node", "operator-sim": "feedback_irl_ros.operator_sim",
+                 "demo": "feedback_irl_ros.demo", "replay": "feedback_irl_ros.replay"}
+
+
+def _solver_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--l2", type=float, default=0.01, help="weight of l2/2 |theta|^2 (default 0.01)")
+    parser.add_argument("--rho", type=float, default=None, help="initial ADMM penalty")
+    parser.add_argument("--multiplier-cap", type=float, default=None,
+                        help="cap C on the multipliers: each constraint becomes an exact L1 penalty; "
+                             "omit for hard constraints")
+    parser.add_argument("--eps-abs", type=float, default=None, help="absolute KKT tolerance")
+    parser.add_argument("--eps-rel", type=float, default=None, help="relative KKT tolerance")
+    parser.add_argument("--max-iterations", type=int, default=None, help="ADMM iteration bound")
+    parser.add_argument("--max-stars", type=int, default=10, help="star ratings are 1..max_stars (default 10)")
+
+
+def _settings(args: argparse.Namespace):
+    from .core.admm import SolverSettings
+
+    kw = {"l2": args.l2, "multiplier_cap": args.multiplier_cap}
+    for name in ("rho", "eps_abs", "eps_rel", "max_iterations"):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
+    return SolverSettings(**kw)
+
+
+def _cmd_learn(args: argparse.Namespace) -> int:
+    from .core.mdp import MDPValidationError
+    from .io.messages import FeedbackFileError
+    from .offline import learn, load_feedback, load_mdp_spec, summary, write_result
+
+    try:
+        mdp = load_mdp_spec(args.mdp)
+    except (MDPValidationError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        settings = _settings(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        loaded = load_feedback(args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid)
+    except FeedbackFileError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {args.feedback}: {exc}", file=sys.stderr)
+        return 2
+    for where, reason in loaded.rejected:
+        print(f"rejected: {where}: {reason}", file=sys.stderr)
+    counts: dict[str, int] = {}
+    for msg in loaded.items:
+        counts[msg.kind] = counts.get(msg.kind, 0) + 1
+    result = learn(mdp, loaded.items, settings)
+    write_result(args.out, mdp, result, counts)
+    print(summary(result, counts))
+    if loaded.duplicates:
+        print(f"ignored {loaded.duplicates} repeated ids")
+    print(f"wrote {args.out}")
+    return 0 if result.success else 1
+
+
+def _segment(traj) -> dict:
+    return {"states": [int(s) for s in traj.states], "actions": [int(a) for a in traj.actions]}
+
+
+def _cmd_example(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .core.gridworld import gridworld
+    from .core.maxent import policy_for_reward
+    from .core.mdp import save_mdp
+    from .core.metrics import misprediction_error
+    from .core.sampling import sample_trajectories, uniform_policy
+    from .io.messages import encode_feedback_line
+    from .offline import learn, load_feedback, summary, write_result
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(args.seed)
+    mdp = gridworld(args.size)
+    true_theta = rng.uniform(0, 100, mdp.n_features)
+    save_mdp(mdp, out / "mdp.npz")
+    expert = policy_for_reward(mdp, true_theta)
+    uniform = uniform_policy(mdp)
+    lines = []
+    for i, t in enumerate(sample_trajectories(mdp, expert, 2, rng)):
+        lines.append(encode_feedback_line("demonstration", {"trajectory": _segment(t), "id": f"demo-{i}"}))
+    value = lambda t: float(true_theta[t.states].sum())  # noqa: E731  (one-hot state features)
+    pairs = sample_trajectories(mdp, uniform, 2 * args.preferences, rng)
+    for i in range(args.preferences):
+        a, b = pairs[2 * i], pairs[2 * i + 1]
+        if value(a) < value(b):
+            a, b = b, a
+        lines.append(encode_feedback_line("preference", {"preferred": _segment(a), "rejected": _segment(b),
+                                                         "id": f"pref-{i}", "source": "example"}))
+    rated = sample_trajectories(mdp, uniform, args.ratings, rng)
+    values = np.array([value(t) for t in rated])
+    edges = np.quantile(values, np.linspace(0, 1, 11)[1:-1])
+    for i, t in enumerate(rated):
+        stars = int(1 + np.searchsorted(edges, values[i], side="right"))
+        lines.append(encode_feedback_line("star_rating", {"segment": _segment(t), "stars": stars, "id": f"star-{i}"}))
+    for i, t in enumerate(sample_trajectories(mdp, uniform, args.oracle, rng)):
+        lines.append(encode_feedback_line("oracle", {"segment": _segment(t), "reward": value(t), "id": f"oracle-{i}"}))
+    (out / "feedback.jsonl").write_text("\n".join(lines) + "\n")
+    print(f"wrote {out / 'mdp.npz'} and {out / 'feedback.jsonl'} ({len(lines)} lines)")
+
+    loaded = load_feedback(out / "feedback.jsonl", mdp)
+    demos_only = [m for m in loaded.items if m.kind == "demonstration"]
+    settings = _settings(args)
+    base = learn(mdp, demos_only, settings)
+    result = learn(mdp, loaded.items, settings)
+    counts: dict[str, int] = {}
+    for msg in loaded.items:
+        counts[msg.kind] = counts.get(msg.kind, 0) + 1
+    write_result(out / "result.npz", mdp, result, counts)
+    print(summary(result, counts))
+    err_base = misprediction_error(mdp, base.theta, true_theta)
+    err = misprediction_error(mdp, result.theta, true_theta)
+    print(f"misprediction error: demonstrations only {err_base:.3f} -> all feedback {err:.3f}")
+    print(json.dumps({"misprediction_error_demos_only": round(err_base, 4), "misprediction_error_all": round(err, 4)}))
+    try:
+        _plot_example(out / "reward_map.png", args.size, true_theta, base.theta, result.theta)
+        print(f"wrote {out / 'reward_map.png'}")
+    except ImportError:
+        print("matplotlib not installed: no plot")
+    return 0
+
+
+def _plot_example(path: Path, n: int, true_theta, base_theta, theta) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
+    for ax, (title, th) in zip(axes, [("true reward", true_theta), ("learned: demonstrations only", base_theta),
+                                      ("learned: all feedback", theta)]):
+        im = ax.imshow(th.reshape(n, n), cmap="viridis")
+        ax.set_title(title)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def _cmd_gridworld(args: argparse.Namespace) -> int:
+    from .core.gridworld import gridworld
+    from .core.mdp import save_mdp
+
+    save_mdp(gridworld(args.n, horizon=args.horizon), args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the offline commands (ROS commands parse their own)."""
+    parser = argparse.ArgumentParser(prog="python -m feedback_irl_ros", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("learn", help="learn offline from a JSONL file or a bag")
+    p.add_argument("mdp", help="MDP .npz file, or gridworld:N")
+    p.add_argument("feedback", help="JSONL file ({kind, message} per line) or rosbag2 bag directory / .mcap")
+    p.add_argument("--out", required=True, help="result .npz")
+    p.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")
+    _solver_arguments(p)
+    p.set_defaults(func=_cmd_learn)
+    e = sub.add_parser("example", help="offline example on the built-in gridworld")
+    e.add_argument("--out", default="out/example")
+    e.add_argument("--size", type=int, default=8)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--preferences", type=int, default=300)
+    e.add_argument("--ratings", type=int, default=100)
+    e.add_argument("--oracle", type=int, default=10)
+    _solver_arguments(e)
+    e.set_defaults(func=_cmd_example)
+    g = sub.add_parser("gridworld", help="write the paper's gridworld as an MDP .npz")
+    g.add_argument("n", type=int)
+    g.add_argument("--horizon", type=int, default=20)
+    g.add_argument("--out", required=True)
+    g.set_defaults(func=_cmd_gridworld)
+    for name in _ROS_COMMANDS:
+        sub.add_parser(name, help=f"ROS 2: {name} (see --help of the command)", add_help=False)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _ROS_COMMANDS:
+        module = importlib.import_module(_ROS_COMMANDS[argv[0]])
+        return int(module.main(argv[1:]) or 0)
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

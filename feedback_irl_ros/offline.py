@@ -1,0 +1,155 @@
+"""Offline learning: feedback files (JSONL or rosbag2 bags) in, a result ``.npz`` out, no ROS.
+
+The JSONL lines are ``{"kind": ..., "message": {...}}`` where the message is
+exactly what the topic ``feedback/<kind>`` carries; a bag is read for its
+``.../feedback/<kind>`` topics.  Both paths go through the same parser and
+validation as the live node, so offline and live learning see the same items.
+"""
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Optional, Union
+
+import numpy as np
+
+from .core.admm import SolverSettings, SolveResult, solve
+from .core.feedback import KINDS, FeedbackSet
+from .core.gridworld import gridworld, parse_gridworld_spec
+from .core.maxent import policy_for_reward
+from .core.mdp import MDP, load_mdp
+from .io.messages import MessageError, MessageLimits, ParsedMessage, parse_message, read_feedback_jsonl
+
+__all__ = ["load_mdp_spec", "FeedbackLoad", "load_feedback", "learn", "write_result"]
+
+
+def load_mdp_spec(spec: Union[str, Path]) -> MDP:
+    """``gridworld:N`` (or ``gridworld`` = 8x8) or a path to an MDP ``.npz``."""
+    n = parse_gridworld_spec(str(spec))
+    return gridworld(n) if n is not None else load_mdp(spec)
+
+
+@dataclass
+class FeedbackLoad:
+    """What reading a feedback source produced."""
+
+    items: list[ParsedMessage] = field(default_factory=list)
+    rejected: list[tuple[str, str]] = field(default_factory=list)  # (where, "field: reason")
+    duplicates: int = 0
+
+
+def _is_bag(path: Path) -> bool:
+    return path.is_dir() or path.suffix == ".mcap"
+
+
+def _bag_messages(path: Path, mdp: MDP, max_stars: int, limits: MessageLimits) -> Iterator[tuple[str, object]]:
+    from .io.bags import BagReader, deserialize_string  # local: only needed for bags
+
+    reader = BagReader(path)
+    topics = {name: name.rsplit("/", 1)[-1] for name in reader.topics
+              if name.rsplit("/", 2)[-2:-1] == ["feedback"] and name.rsplit("/", 1)[-1] in KINDS}
+    for topic, stamp, cdr in reader.messages(topics):
+        kind = topics[topic]
+        where = f"{path}:{topic}@{stamp}"
+        try:
+            yield where, parse_message(kind, deserialize_string(cdr), mdp, max_stars=max_stars, limits=limits)
+        except MessageError as exc:
+            yield where, exc
+
+
+def load_feedback(path: Union[str, Path], mdp: MDP, *, max_stars: int = 10,
+                  limits: MessageLimits = MessageLimits(), skip_invalid: bool = False) -> FeedbackLoad:
+    """Read every feedback item of a JSONL file or a bag, dropping repeated ids.
+
+    Parameters
+    ----------
+    skip_invalid : bool
+        Keep going past invalid entries (recorded in ``rejected``) instead of raising.
+        Bags are always read with ``skip_invalid`` semantics: they record rejected
+        messages on purpose.
+    """
+    path = Path(path)
+    out = FeedbackLoad()
+    seen: set[str] = set()
+
+    def keep(msg: ParsedMessage) -> None:
+        if msg.item_id is not None:
+            if msg.item_id in seen:
+                out.duplicates += 1
+                return
+            seen.add(msg.item_id)
+        out.items.append(msg)
+
+    if _is_bag(path):
+        for where, got in _bag_messages(path, mdp, max_stars, limits):
+            if isinstance(got, MessageError):
+                out.rejected.append((where, str(got)))
+            else:
+                keep(got)
+        return out
+    reader = read_feedback_jsonl(path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid)
+    for msg in reader:
+        keep(msg)
+    out.rejected.extend((f"{e.path}:{e.line}", f"{e.field}: {e.reason}") for e in getattr(reader, "errors", []))
+    return out
+
+
+def learn(mdp: MDP, messages: list[ParsedMessage], settings: SolverSettings) -> SolveResult:
+    """Solve for the reward weights from parsed feedback."""
+    fb = FeedbackSet(mdp.n_features)
+    for msg in messages:
+        fb.add(msg.item)
+    return solve(mdp, fb, settings)
+
+
+def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: dict[str, int]) -> None:
+    """Write the result ``.npz``.
+
+    Keys: ``theta`` (K,), ``policy`` (T, S, A), ``eta`` and ``levels`` (star reward levels
+    and the levels they separate), ``status`` (int), ``message``, ``iterations``,
+    ``solve_seconds``, ``max_violation`` (one per kind in ``violation_kinds``),
+    ``objective``, ``conflict_ids`` (ids of items at the multiplier cap; '' for none),
+    ``conflict_kinds``, ``counts`` (items per kind in ``kinds``) and ``lam_<block>``.
+    """
+    kinds = ["preference", "star_rating", "oracle"]
+    arrays = {
+        "theta": result.theta,
+        "policy": policy_for_reward(mdp, result.theta),
+        "eta": result.eta,
+        "levels": result.levels,
+        "status": np.asarray(int(result.status)),
+        "message": np.asarray(result.message),
+        "iterations": np.asarray(result.iterations),
+        "solve_seconds": np.asarray(result.seconds),
+        "objective": np.asarray(result.objective),
+        "max_violation": np.array([result.max_violation[k] for k in kinds]),
+        "violation_kinds": np.array(kinds),
+        "conflict_ids": np.array([c.item_id or "" for c in result.conflicts], dtype=str),
+        "conflict_kinds": np.array([c.kind for c in result.conflicts], dtype=str),
+        "counts": np.array([counts.get(k, 0) for k in KINDS]),
+        "kinds": np.array(KINDS),
+    }
+    arrays.update({f"lam_{b}": v for b, v in result.multipliers.items()})
+    if not all(np.all(np.isfinite(arrays[k])) for k in ("theta", "policy")):
+        raise ValueError("refusing to write a non-finite result")
+    np.savez_compressed(path, **arrays)
+
+
+def summary(result: SolveResult, counts: dict[str, int]) -> str:
+    """A short human-readable report."""
+    lines = [f"feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
+             f"status: {result.status.name} ({result.message})",
+             f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
+             f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
+             "max violation: " + ", ".join(f"{k}={v:.2e}" for k, v in result.max_violation.items()),
+             f"conflicts: {len(result.conflicts)}"]
+    return "\n".join(lines)
+
+
+def result_json(result: SolveResult) -> str:
+    """Compact JSON of the scalar fields (for logs)."""
+    return json.dumps({"status": result.status.name, "iterations": result.iterations,
+                       "seconds": round(result.seconds, 4), "max_violation": result.max_violation,
+                       "conflicts": [c.item_id for c in result.conflicts][:20]})
