@@ -22,6 +22,7 @@
   <exec_depend>python3-jsonschema</exec_depend>
   <exec_depend>python3-referencing</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <!-- The Python `mcap` library has no rosdep key: `pip install -r requirements.txt` installs it. -->
 

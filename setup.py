@@ -19,7 +19,7 @@ setup(
     python_requires=">=3.10",
     # ROS 2 Jazzy itself (rclpy, std_msgs, ...) is not listed: it comes from apt in a ROS
     # workspace, or from requirements-ros.txt (PyPI wheels) in a plain virtual environment.
-    install_requires=["numpy>=1.24", "scipy>=1.11", "jsonschema>=4.18", "referencing", "pyyaml", "mcap>=1.1"],
+    install_requires=["numpy>=1.24", "scipy>=1.11", "jsonschema>=4.18", "referencing", "pyyaml", "mcap>=1.1", "threadpoolctl>=3"],
     extras_require={
         "plots": ["matplotlib>=3.7"],
         "test": ["pytest>=7", "pytest-timeout", "rosbags>=0.10", "mcap-ros2-support>=0.5", "matplotlib>=3.7"],

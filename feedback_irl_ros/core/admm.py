@@ -42,6 +42,7 @@ from typing import Callable, Optional
 
 import numpy as np
 from scipy.linalg import cho_solve
+from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
 
 from .constraints import BLOCKS, ConstraintSystem, build_constraints
@@ -49,7 +50,7 @@ from .feedback import FeedbackSet
 from .maxent import maxent_dual
 from .mdp import MDP
 from .lbfgs import LBFGSMemory, minimize_lbfgs
-from .reward_levels import minimize_reward_level
+from .reward_levels import minimize_reward_levels
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
            "solve_isolated", "augmented_objective"]
@@ -275,18 +276,15 @@ class _Workspace:
         self.active = self.sys.active
         self.at = self.sys.a.T.tocsr()
         self.n_eval = 0
-        # rows per threshold for the eta-step: (under rows of level j, over rows of level j+1)
+        # eta-step terms: every active star row couples to one threshold
         s = self.sys
-        self.eta_groups: list[tuple[np.ndarray, np.ndarray]] = []
-        if s.n_thresholds:
-            under0 = s.block_slice("star_under").start
-            over0 = s.block_slice("star_over").start
-            order = np.argsort(s.star_level_index, kind="stable")
-            bounds = np.searchsorted(s.star_level_index[order], np.arange(s.levels.size + 1))
-            for j in range(s.n_thresholds):
-                lower_items = order[bounds[j]:bounds[j + 1]]
-                upper_items = order[bounds[j + 1]:bounds[j + 2]]
-                self.eta_groups.append((under0 + lower_items, over0 + upper_items))
+        self.eta_rows = np.flatnonzero(s.eta_index >= 0)
+        self.eta_group = s.eta_index[self.eta_rows]
+        self.eta_upper = s.eta_coef[self.eta_rows] > 0
+        under0 = s.block_slice("star_under").start if s.n_thresholds else 0
+        n_star = s.block_sizes["star_under"]
+        self.eta_item = np.where(self.eta_upper, self.eta_rows - under0 - n_star, self.eta_rows - under0)
+        self.eta_scale = s.scale[self.eta_rows]
         self.star_matrix_rows = s.block_slice("star_under")
 
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
@@ -333,7 +331,7 @@ class _Workspace:
         inner = lam + rho * np.where(self.active, self.h(theta, eta), -np.inf)
         quad = self.active & (inner < self.cap) & ((inner > 0) | (self.sys.equality & (inner > self.lo)))
         rows = np.flatnonzero(quad)
-        if rows.size == 0 or rows.size > 4 * self.mdp.n_features:
+        if rows.size == 0:
             return None
         b = self.sys.a[rows]
         if memory.pairs:
@@ -343,34 +341,38 @@ class _Workspace:
             gamma = sy / float(y_g @ y_g) if sy > 0 else memory.gamma()
         else:
             gamma = 1.0 / max(self.l2, 1e-3)
-        small = (b @ b.T).toarray() * gamma
-        small[np.diag_indices_from(small)] += 1.0 / rho
+        k = self.mdp.n_features
         try:
-            chol = np.linalg.cholesky(small)
+            if rows.size <= k:
+                # Woodbury: gamma I - gamma^2 B^T (I/rho + gamma B B^T)^-1 B
+                small = (b @ b.T).toarray() * gamma
+                small[np.diag_indices_from(small)] += 1.0 / rho
+                chol = np.linalg.cholesky(small)
+                bt = b.T.tocsr()
+
+                def apply(v: np.ndarray) -> np.ndarray:
+                    return gamma * v - gamma * gamma * (bt @ cho_solve((chol, True), b @ v))
+            else:
+                # direct: (I/gamma + rho B^T B)^-1, a K x K factorization
+                big = (b.T @ b).toarray() * rho
+                big[np.diag_indices_from(big)] += 1.0 / gamma
+                chol = np.linalg.cholesky(big)
+
+                def apply(v: np.ndarray) -> np.ndarray:
+                    return cho_solve((chol, True), v)
         except np.linalg.LinAlgError:
             return None
-        bt = b.T.tocsr()
-
-        def apply(v: np.ndarray) -> np.ndarray:
-            w = cho_solve((chol, True), b @ v)
-            return gamma * v - gamma * gamma * (bt @ w)
         return apply
 
     def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
+        """Exact minimiser over all reward levels (:func:`.reward_levels.minimize_reward_levels`)."""
         s = self.sys
         if not s.n_thresholds:
             return np.zeros(0)
-        # star reward x = phi . theta; rows are scaled by 1/s, so x = (a_under row . theta) * s
-        x_scaled = s.a[self.star_matrix_rows] @ theta
-        under0 = self.star_matrix_rows.start
-        eta = np.empty(s.n_thresholds)
-        for j, (rows_lo, rows_up) in enumerate(self.eta_groups):
-            items_lo = rows_lo - under0
-            items_up = rows_up - (under0 + s.block_sizes["star_under"])
-            sc_lo, sc_up = s.scale[rows_lo], s.scale[rows_up]
-            eta[j] = minimize_reward_level(x_scaled[items_lo] * sc_lo, lam[rows_lo], sc_lo,
-                                           x_scaled[items_up] * sc_up, lam[rows_up], sc_up, rho, self.cap)
-        return eta
+        # star reward x = phi . theta; the under rows hold phi / s
+        x = (s.a[self.star_matrix_rows] @ theta)[self.eta_item] * self.eta_scale
+        return minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
+                                      s.n_thresholds, rho, self.cap)
 
 
 def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> SolverState:
@@ -433,7 +435,23 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     -------
     SolveResult
         Never contains NaN: on a numerical failure the last good iterate is returned.
+
+    Notes
+    -----
+    BLAS runs single-threaded inside the call: the factorizations are small, and
+    numpy's and scipy's separate OpenBLAS thread pools otherwise spin against each
+    other (measured: a 144x144 Cholesky took 212 ms instead of 0.3 ms on 2 cores).
     """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _solve(mdp, feedback, settings, state=state, max_iterations=max_iterations, max_seconds=max_seconds,
+                      callback=callback)
+
+
+def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = None, *,
+           state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
+           max_seconds: Optional[float] = None,
+           callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    """Body of :func:`solve` (BLAS limits already applied)."""
     settings = settings or SolverSettings()
     t_start = time.perf_counter()
     deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))

@@ -22,13 +22,14 @@ which is monotone, piecewise linear, with breakpoints where each ``mu`` leaves
 0 or reaches ``C``.  We sort the breakpoints, accumulate the slope, locate the
 zero crossing and return it; where ``f'`` is zero on a whole interval (every
 constraint slack with zero multiplier), the midpoint of that interval -- the
-maximum-margin level -- is returned, so the result is deterministic.
+maximum-margin level -- is returned, so the result is deterministic.  All
+thresholds are solved in one vectorised pass (one sort of all breakpoints).
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["reward_level_objective", "reward_level_derivative", "minimize_reward_level"]
+__all__ = ["reward_level_objective", "reward_level_derivative", "minimize_reward_level", "minimize_reward_levels"]
 
 
 def _terms(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -54,10 +55,113 @@ def reward_level_derivative(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, 
     return float(np.sum(mu_up / s_up) - np.sum(mu_lo / s_lo))
 
 
+def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group: np.ndarray, upper: np.ndarray,
+                           n_groups: int, rho: float, cap: float = np.inf) -> np.ndarray:
+    """Exact ``argmin f_j(eta_j)`` for many independent thresholds at once (vectorised).
+
+    Parameters
+    ----------
+    x, lam, s : (n,) ndarray
+        Reward ``phi . theta``, multiplier and row scale of every term.
+    group : (n,) int ndarray
+        Threshold ``j`` of every term; every threshold needs terms on both sides.
+    upper : (n,) bool ndarray
+        True for an upper-level item (constraint ``x >= eta``), False for a lower one (``x <= eta``).
+    n_groups : int
+    rho, cap : float
+
+    Returns
+    -------
+    (n_groups,) ndarray
+        Minimisers; where the minimiser is not unique because every constraint is
+        slack with a zero multiplier, the midpoint of that interval.
+    """
+    finite_cap = bool(np.isfinite(cap))
+    w = rho / s ** 2
+    lower = ~upper
+    # point where mu leaves 0 (upper) / reaches 0 (lower)
+    zero_pt = np.where(upper, x - s * lam / rho, x + s * lam / rho)
+    # closed form: all lower terms reach 0 before all upper terms leave it -> flat zero interval
+    a = np.full(n_groups, -np.inf)
+    b = np.full(n_groups, np.inf)
+    np.maximum.at(a, group[lower], zero_pt[lower])
+    np.minimum.at(b, group[upper], zero_pt[upper])
+    eta = 0.5 * (a + b)
+    todo = a > b
+    if not todo.any():
+        return eta
+    sel = todo[group]
+    g, xs, ls, ss, ws, up = group[sel], x[sel], lam[sel], s[sel], w[sel], upper[sel]
+    zp = zero_pt[sel]
+    # events: (group, point, slope change); slope of f' is +w on each term's active interval
+    pts = [zp]
+    dls = [np.where(up, ws, -ws)]
+    grp = [g]
+    if finite_cap:
+        cap_pt = np.where(up, xs + ss * (cap - ls) / rho, xs + ss * (ls - cap) / rho)
+        pts.append(cap_pt)
+        dls.append(np.where(up, -ws, ws))
+        grp.append(g)
+    pts_a, dl_a, grp_a = np.concatenate(pts), np.concatenate(dls), np.concatenate(grp)
+    order = np.lexsort((pts_a, grp_a))
+    pts_a, dl_a, grp_a = pts_a[order], dl_a[order], grp_a[order]
+    starts = np.flatnonzero(np.r_[True, grp_a[1:] != grp_a[:-1]])
+    ends = np.r_[starts[1:], pts_a.size]
+    gid = grp_a[starts]
+    # f' at the first event of each group, evaluated directly
+    first = np.full(n_groups, np.nan)
+    first[gid] = pts_a[starts]
+    at = first[g]
+    mu = np.clip(ls + rho * np.where(up, at - xs, xs - at) / ss, 0.0, cap)
+    d_first = np.bincount(g, weights=np.where(up, mu, -mu) / ss, minlength=n_groups)[gid]
+    # slope just left of the first event: lower terms active towards -inf (hard constraints only)
+    slope0_all = np.bincount(g, weights=np.where(~up, ws, 0.0), minlength=n_groups) if not finite_cap \
+        else np.zeros(n_groups)
+    slope0 = slope0_all[gid]
+    # slope right of each event, and f' at each event, by segmented cumulative sums
+    seg = np.repeat(np.arange(starts.size), ends - starts)
+    cum = np.cumsum(dl_a)
+    base = np.r_[0.0, cum][starts]
+    slope_right = slope0[seg] + cum - base[seg]
+    gaps = np.diff(pts_a, append=pts_a[-1])
+    gaps[ends - 1] = 0.0
+    inc = slope_right * gaps
+    cinc = np.cumsum(inc)
+    cbase = np.r_[0.0, cinc][starts]
+    # f' at each event: f' at the group's first event plus slope x gap of the earlier intervals
+    dvals = d_first[seg] + (np.r_[0.0, cinc[:-1]] - cbase[seg])
+    nonneg = dvals >= 0
+    out = np.empty(starts.size)
+    # first index in each group with f' >= 0 (ends-1 sentinel if none)
+    idx = np.full(starts.size, -1)
+    hit = np.flatnonzero(nonneg)
+    if hit.size:
+        seg_hit = seg[hit]
+        firsts = np.r_[True, seg_hit[1:] != seg_hit[:-1]]
+        idx[seg_hit[firsts]] = hit[firsts]
+    none = idx < 0
+    # root beyond the last event
+    last = ends - 1
+    sl = slope_right[last]
+    out[none] = np.where(sl[none] > 0, pts_a[last][none] - dvals[last][none] / np.where(sl[none] > 0, sl[none], 1.0),
+                         pts_a[last][none])
+    left = (~none) & (idx == starts)
+    out[left] = np.where(slope0[left] > 0, pts_a[idx[left]] - dvals[idx[left]] / np.where(slope0[left] > 0,
+                                                                                           slope0[left], 1.0),
+                         pts_a[idx[left]])
+    mid = (~none) & (idx > starts)
+    k = idx[mid]
+    sk = slope_right[k - 1]
+    root = np.where(sk > 0, pts_a[k - 1] - dvals[k - 1] / np.where(sk > 0, sk, 1.0), pts_a[k])
+    out[mid] = np.clip(root, pts_a[k - 1], pts_a[k])
+    eta[gid] = out
+    return eta
+
+
 def minimize_reward_level(x_lo: np.ndarray, lam_lo: np.ndarray, s_lo: np.ndarray,
                           x_up: np.ndarray, lam_up: np.ndarray, s_up: np.ndarray,
                           rho: float, cap: float = np.inf) -> float:
-    """Exact ``argmin_eta f(eta)`` for one threshold.
+    """Exact ``argmin_eta f(eta)`` for one threshold (see :func:`minimize_reward_levels`).
 
     Parameters
     ----------
@@ -69,74 +173,10 @@ def minimize_reward_level(x_lo: np.ndarray, lam_lo: np.ndarray, s_lo: np.ndarray
         Penalty parameter (> 0).
     cap : float
         Multiplier cap ``C`` (``inf`` for hard constraints).
-
-    Returns
-    -------
-    float
-        A minimiser; the midpoint of the minimising interval when it is not unique.
     """
     if x_lo.size == 0 or x_up.size == 0:
         raise ValueError("a reward level needs items on both sides")
-    finite_cap = np.isfinite(cap)
-    # Each term mu/s * (+-1) is linear with slope rho/s^2 on its active interval.
-    w_lo = rho / s_lo ** 2
-    w_up = rho / s_up ** 2
-    # lower item: inner = lam + rho (x - eta)/s, active for eta in [x + s (lam - C)/rho, x + s lam/rho]
-    lo_end = x_lo + s_lo * lam_lo / rho          # mu reaches 0 here (and stays 0 to the right)
-    up_start = x_up - s_up * lam_up / rho        # mu leaves 0 here
-    # Closed form when the lower items all reach 0 before the upper items leave 0: a flat zero interval.
-    a, b = float(lo_end.max()), float(up_start.min())
-    if a <= b:
-        return 0.5 * (a + b)
-    points = [lo_end, up_start]
-    deltas = [-w_lo, w_up]
-    slope0 = 0.0 if finite_cap else float(w_lo.sum())
-    if finite_cap:
-        lo_start = x_lo + s_lo * (lam_lo - cap) / rho
-        up_end = x_up + s_up * (cap - lam_up) / rho
-        points += [lo_start, up_end]
-        deltas += [w_lo, -w_up]
-    pts = np.concatenate(points)
-    dl = np.concatenate(deltas)
-    order = np.argsort(pts, kind="stable")
-    pts, dl = pts[order], dl[order]
-    d0 = reward_level_derivative(float(pts[0]), x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
-    # slope on the interval just right of each breakpoint
-    slopes = slope0 + np.cumsum(dl)
-    # derivative at each breakpoint via accumulated slope * gap
-    gaps = np.diff(pts)
-    dvals = np.empty(pts.size)
-    dvals[0] = d0
-    if pts.size > 1:
-        dvals[1:] = d0 + np.cumsum(slopes[:-1] * gaps)
-    idx = int(np.searchsorted(dvals, 0.0, side="left"))  # first breakpoint with f' >= 0
-    if idx == 0:
-        if slope0 <= 0:
-            return float(pts[0])
-        eta = float(pts[0]) - d0 / slope0
-    elif idx >= pts.size:
-        slope_end = float(slopes[-1])
-        if slope_end <= 0:
-            return float(pts[-1])
-        eta = float(pts[-1]) - dvals[-1] / slope_end
-    else:
-        # root in [pts[idx-1], pts[idx]]; check for a flat zero interval to the right
-        s = float(slopes[idx - 1])
-        eta = float(pts[idx]) if s <= 0 else float(pts[idx - 1]) - dvals[idx - 1] / s
-        eta = min(max(eta, float(pts[idx - 1])), float(pts[idx]))
-        jdx = int(np.searchsorted(dvals, 0.0, side="right"))  # first breakpoint with f' > 0
-        if jdx > idx and dvals[idx] == 0.0:
-            right = float(pts[jdx - 1])
-            if jdx < pts.size and slopes[jdx - 1] > 0:
-                right = float(pts[jdx - 1])
-            eta = 0.5 * (eta + right)
-            return eta
-    # polish: one exact Newton step on the linear piece containing eta
-    d = reward_level_derivative(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
-    mu_lo, mu_up = _terms(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
-    active = float(np.sum(w_lo[(mu_lo > 0) & (mu_lo < cap)]) + np.sum(w_up[(mu_up > 0) & (mu_up < cap)]))
-    if active > 0 and d != 0.0:
-        cand = eta - d / active
-        if abs(reward_level_derivative(cand, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)) < abs(d):
-            eta = cand
-    return eta
+    n_lo, n_up = x_lo.size, x_up.size
+    return float(minimize_reward_levels(
+        np.concatenate([x_lo, x_up]), np.concatenate([lam_lo, lam_up]), np.concatenate([s_lo, s_up]),
+        np.zeros(n_lo + n_up, dtype=np.int64), np.r_[np.zeros(n_lo, bool), np.ones(n_up, bool)], 1, rho, cap)[0])

@@ -1,0 +1,192 @@
+"""Shared helpers of the paper benchmarks (``paper_fig1``, ``paper_fig2``, ``noisy_operator``).
+
+* :func:`make_world` builds one seed's experiment: the paper's gridworld, a true
+  reward uniform in ``[0, 100]`` per state, and two expert demonstrations sampled
+  from the true max-ent policy.  Every feedback stream of a seed gets its own
+  random generator (:func:`stream_rng`), so runs of different feedback kinds
+  share the world and the demonstrations but not their samples.
+* :func:`star_edges` fixes a star scale (9 bin edges for 1..10 stars) once per
+  seed from a large sample of uniform-policy returns, so that ratings stay
+  consistent across iterations and the counts per rating are about equal.
+* :func:`band` summarises seeds as mean and 2-sigma band.
+* :class:`ResultFile` writes results as JSON after every finished unit of work
+  (atomic replace), so long runs can be resumed with ``--resume``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward  # noqa: E402
+from feedback_irl_ros.core.mdp import MDP  # noqa: E402
+from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy  # noqa: E402
+
+FIGURES = REPO / "benchmarks" / "figures"
+RESULTS = REPO / "benchmarks" / "results"
+
+#: Stream tags for :func:`stream_rng` (one independent generator per purpose).
+STREAMS = {"world": 0, "oracle": 1, "preference": 2, "star_rating": 3, "edges": 4, "noise": 5, "mixed": 6}
+
+
+def stream_rng(seed: int, stream: str) -> np.random.Generator:
+    """An independent generator for one purpose of one seed."""
+    return np.random.default_rng([int(seed), STREAMS[stream]])
+
+
+@dataclass
+class World:
+    """One seed's experiment: MDP, hidden reward, demonstrations."""
+
+    seed: int
+    n: int
+    mdp: MDP
+    true_theta: np.ndarray
+    demonstrations: list
+
+    def operator(self, stream: str) -> SyntheticOperator:
+        """A synthetic operator with its own random stream."""
+        return SyntheticOperator(self.mdp, self.true_theta, stream_rng(self.seed, stream))
+
+    def feedback(self) -> FeedbackSet:
+        """A fresh feedback set holding only the demonstrations."""
+        fb = FeedbackSet(self.mdp.n_features)
+        fb.extend(self.demonstrations)
+        return fb
+
+
+def make_world(n: int, seed: int, n_demonstrations: int = 2) -> World:
+    """The paper's setup (section IV) for one seed."""
+    mdp = gridworld(n)
+    rng = stream_rng(seed, "world")
+    true_theta = rng.uniform(0.0, 100.0, size=mdp.n_states)
+    op = SyntheticOperator(mdp, true_theta, rng)
+    demos = op.demonstrations(n_demonstrations, policy_for_reward(mdp, true_theta))
+    return World(seed=seed, n=n, mdp=mdp, true_theta=true_theta, demonstrations=demos)
+
+
+def star_edges(world: World, n_samples: int = 20000, max_stars: int = 10) -> np.ndarray:
+    """Fixed star-rating bin edges: quantiles of ``n_samples`` uniform-policy returns."""
+    rng = stream_rng(world.seed, "edges")
+    trajs = sample_trajectories(world.mdp, uniform_policy(world.mdp), n_samples, rng)
+    op = SyntheticOperator(world.mdp, world.true_theta, rng)
+    values = np.array([op.value(t) for t in trajs])
+    return np.quantile(values, np.linspace(0.0, 1.0, max_stars + 1)[1:-1])
+
+
+def count_nonzero(multipliers: dict, tol: float = 1e-10) -> dict:
+    """Non-zero multipliers per block, and the total."""
+    out = {b: int((np.abs(np.asarray(v)) > tol).sum()) for b, v in multipliers.items()}
+    out["total"] = int(sum(out.values()))
+    return out
+
+
+def band(values: np.ndarray, axis: int = 0) -> dict:
+    """Mean, standard deviation (ddof=1) and the 2-sigma band over ``axis``."""
+    v = np.asarray(values, dtype=float)
+    mean = v.mean(axis=axis)
+    std = v.std(axis=axis, ddof=1) if v.shape[axis] > 1 else np.zeros_like(mean)
+    return {"mean": mean.tolist(), "std": std.tolist(), "lo": (mean - 2 * std).tolist(),
+            "hi": (mean + 2 * std).tolist()}
+
+
+def environment() -> dict:
+    """Where and when the numbers were measured."""
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = (float("nan"),) * 3
+    return {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
+            "cpus": os.cpu_count(), "loadavg_at_start": [round(x, 2) for x in load],
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Numpy scalars/arrays to plain Python, recursively."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None if np.isnan(obj) else (1e308 if obj > 0 else -1e308)
+    return obj
+
+
+class ResultFile:
+    """Incrementally written JSON results (atomic replace after every unit).
+
+    ``config`` identifies the run; with ``resume=True`` an existing file with the
+    same config is reloaded and its finished ``units`` are reused.
+    """
+
+    def __init__(self, path: Optional[Path], config: dict, resume: bool = False) -> None:
+        self.path = path
+        self.config = to_jsonable(config)
+        self.units: dict[str, Any] = {}
+        if path is not None and resume and path.exists():
+            try:
+                old = json.loads(path.read_text())
+            except (OSError, ValueError):
+                old = None
+            if old and old.get("config") == self.config:
+                self.units = old.get("units", {})
+
+    def has(self, key: str) -> bool:
+        return key in self.units
+
+    def get(self, key: str) -> Any:
+        return self.units[key]
+
+    def put(self, key: str, value: Any, summary: Optional[dict] = None) -> None:
+        self.units[key] = to_jsonable(value)
+        self.write(summary)
+
+    def write(self, summary: Optional[dict] = None) -> None:
+        if self.path is None:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        doc = {"config": self.config, "environment": environment(), "units": self.units}
+        if summary is not None:
+            doc["summary"] = to_jsonable(summary)
+        tmp = self.path.with_suffix(self.path.suffix + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=1))
+        os.replace(tmp, self.path)
+
+
+def matplotlib_pyplot():
+    """``matplotlib.pyplot`` on the Agg backend."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def print_table(headers: list[str], rows: list[list[Any]]) -> str:
+    """Print (and return) a GitHub-markdown table."""
+    def fmt(x: Any) -> str:
+        if isinstance(x, float):
+            return f"{x:.4g}"
+        return str(x)
+    cells = [[fmt(c) for c in r] for r in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
+    lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(headers, widths)) + " |",
+             "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    lines += ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |" for r in cells]
+    text = "\n".join(lines)
+    print(text)
+    return text

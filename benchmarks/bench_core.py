@@ -1,0 +1,137 @@
+"""Speed and memory of the numerical core at the paper's scale; prints a table.
+
+Figures (all ratios are measured in the same process, against a baseline run there):
+
+* one evaluation of the MaxEnt dual and its gradient (32x32 grid, T = 20);
+* isolated MaxEnt IRL from 50 demonstrations (the baseline);
+* the constrained solve with 10,000 preferences + 10,000 star ratings, as a ratio to the baseline;
+* a warm re-solve after appending 1% more feedback, as a ratio to the cold constrained solve
+  of the same data (and the relative objective gap between the two);
+* memory of 1,000,000 stored 20-step feedback items (numeric buffers, and the process RSS growth).
+
+Usage::
+
+    python benchmarks/bench_core.py            # paper scale
+    python benchmarks/bench_core.py --quick    # 12x12 grid, 1,000 + 1,000 items, 100k memory items
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from feedback_irl_ros.core.admm import SolverSettings, solve  # noqa: E402
+from feedback_irl_ros.core.feedback import FeedbackSet  # noqa: E402
+from feedback_irl_ros.core.gridworld import gridworld  # noqa: E402
+from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward  # noqa: E402
+from feedback_irl_ros.core.sampling import SyntheticOperator  # noqa: E402
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def bench_gradient(mdp, theta, phi_hat, repeats: int = 50) -> float:
+    maxent_dual(mdp, theta, phi_hat)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        maxent_dual(mdp, theta, phi_hat)
+    return (time.perf_counter() - t0) / repeats
+
+
+def bench_memory(n_items: int, n: int = 32, seed: int = 0) -> dict:
+    """Append ``n_items`` 20-step items (40% preferences, 40% ratings, 20% oracle)."""
+    mdp = gridworld(n)
+    rng = np.random.default_rng(seed)
+    fb = FeedbackSet(mdp.n_features)
+    rss0 = _rss_mb()
+    t0 = time.perf_counter()
+    from feedback_irl_ros.core.feedback import SparseCounts
+
+    def seg() -> SparseCounts:
+        states = rng.integers(0, mdp.n_states, 20)
+        uniq, cnt = np.unique(states, return_counts=True)
+        return SparseCounts(uniq.astype(np.int32), cnt.astype(float))
+    for i in range(n_items):
+        r = i % 5
+        if r < 2:
+            fb.add_preference(seg(), seg(), item_id=f"p{i}")
+        elif r < 4:
+            fb.add_star_rating(seg(), 1 + i % 10, item_id=f"s{i}")
+        else:
+            fb.add_oracle(seg(), float(i % 97), item_id=f"o{i}")
+    seconds = time.perf_counter() - t0
+    return {"items": n_items, "buffer_mb": fb.nbytes() / 2**20, "rss_growth_mb": _rss_mb() - rss0,
+            "append_us": seconds / n_items * 1e6}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    args = ap.parse_args(argv)
+    n, n_items, n_mem = (12, 1000, 100_000) if args.quick else (32, 10_000, 1_000_000)
+    rng = np.random.default_rng(args.seed)
+    mdp = gridworld(n)
+    true_theta = rng.uniform(0, 100, mdp.n_features)
+    op = SyntheticOperator(mdp, true_theta, rng)
+    expert = policy_for_reward(mdp, true_theta)
+    demos = op.demonstrations(50, expert)
+    prefs = op.preferences(n_items)
+    stars, edges = op.star_ratings(n_items)
+    more_prefs = op.preferences(n_items // 100)
+    more_stars, _ = op.star_ratings(n_items // 100, bin_edges=edges)
+    settings = SolverSettings()
+
+    fb = FeedbackSet(mdp.n_features)
+    fb.extend(demos)
+    grad_s = bench_gradient(mdp, np.zeros(mdp.n_features), fb.phi_hat)
+    iso = solve(mdp, fb, settings)
+    fb.extend(prefs)
+    fb.extend(stars)
+    cold = solve(mdp, fb, settings)
+    fb.extend(more_prefs)
+    fb.extend(more_stars)
+    warm = solve(mdp, fb, settings, state=cold.state)
+    cold2 = solve(mdp, fb, settings)
+    gap = abs(warm.objective - cold2.objective) / abs(cold2.objective)
+    nonzero = int(sum((np.abs(v) > 0).sum() for v in cold.multipliers.values()))
+    mem = bench_memory(n_mem, n=32, seed=args.seed)
+    rows = [
+        ("grid", f"{n}x{n}, T={mdp.horizon}, K={mdp.n_features}"),
+        ("gradient evaluation", f"{grad_s * 1e3:.2f} ms"),
+        ("isolated IRL, 50 demos", f"{iso.seconds:.3f} s ({iso.n_evaluations} evaluations, {iso.status.name})"),
+        (f"constrained, {n_items} prefs + {n_items} ratings",
+         f"{cold.seconds:.3f} s = {cold.seconds / iso.seconds:.1f}x isolated "
+         f"({cold.iterations} iterations, {cold.n_evaluations} evaluations, {cold.status.name})"),
+        ("non-zero multipliers", f"{nonzero} of {cold.state.multipliers['preference'].size + 2 * n_items} rows"),
+        ("warm re-solve after +1%",
+         f"{warm.seconds:.3f} s = {warm.seconds / cold2.seconds:.2f}x the cold solve of the same data "
+         f"({cold2.seconds:.3f} s); objective gap {gap:.1e} ({warm.iterations} vs {cold2.iterations} iterations)"),
+        (f"memory, {mem['items']:,} items", f"{mem['buffer_mb']:.0f} MB buffers, {mem['rss_growth_mb']:.0f} MB RSS "
+                                            f"growth, {mem['append_us']:.1f} us per append"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    print("| figure".ljust(width + 2) + " | value |")
+    print("|" + "-" * (width + 2) + "|-------|")
+    for name, value in rows:
+        print(f"| {name.ljust(width)} | {value} |")
+    if args.json:
+        args.json.write_text(json.dumps({
+            "grid": n, "gradient_ms": grad_s * 1e3, "isolated_s": iso.seconds, "constrained_s": cold.seconds,
+            "constrained_ratio": cold.seconds / iso.seconds, "warm_s": warm.seconds, "cold_same_data_s": cold2.seconds,
+            "warm_ratio": warm.seconds / cold2.seconds, "objective_gap": gap, "nonzero_multipliers": nonzero,
+            "memory": mem}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

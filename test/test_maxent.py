@@ -1,0 +1,226 @@
+"""Tests of soft value iteration, visitation, the MaxEnt dual and isolated MaxEnt IRL."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from feedback_irl_ros.core.admm import SolverSettings, SolveStatus, solve, solve_isolated
+from feedback_irl_ros.core.feedback import FeedbackSet, SparseCounts
+from feedback_irl_ros.core.gridworld import gridworld
+from feedback_irl_ros.core.maxent import (expected_feature_counts, maxent_dual, policy_for_reward,
+                                          soft_value_iteration, state_action_visitation)
+from feedback_irl_ros.core.mdp import MDP
+
+
+def random_sa_mdp(seed: int, n_states=7, n_actions=3, n_features=5, horizon=6) -> MDP:
+    rng = np.random.default_rng(seed)
+    p = rng.random((n_states, n_actions, n_states)) ** 4
+    p[rng.random(p.shape) < 0.4] = 0.0
+    p[:, :, 0] += 1e-3
+    p /= p.sum(axis=2, keepdims=True)
+    feats = rng.normal(size=(n_states, n_actions, n_features))
+    init = rng.random(n_states)
+    return MDP.from_arrays(p, feats, init / init.sum(), horizon)
+
+
+def brute_force_dual(mdp: MDP, theta: np.ndarray, phi_hat: np.ndarray) -> float:
+    """``G = log Z - theta . phi_hat`` by explicit dense loops, independent of maxent.py."""
+    p = mdp.transition_matrix()
+    r = mdp.reward(theta)
+    v = np.zeros(mdp.n_states)
+    for _ in range(mdp.horizon):
+        q = r + p @ v
+        v = np.log(np.exp(q).sum(axis=1))
+    return float(mdp.initial @ v - theta @ phi_hat)
+
+
+def central_difference(f, x: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    g = np.empty_like(x)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = h
+        g[i] = (f(x + e) - f(x - e)) / (2 * h)
+    return g
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-12))
+
+
+# -------------------------------------------------------------- gradient
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dual_gradient_gridworld_finite_difference(seed):
+    mdp = gridworld(3, horizon=5)
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=mdp.n_features)
+    phi_hat = rng.random(mdp.n_features)
+    phi_hat *= mdp.horizon / phi_hat.sum()
+    value, grad = maxent_dual(mdp, theta, phi_hat)
+    fd = central_difference(lambda x: maxent_dual(mdp, x, phi_hat)[0], theta)
+    assert rel_err(grad, fd) < 1e-6
+    assert value == pytest.approx(brute_force_dual(mdp, theta, phi_hat), rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_dual_gradient_state_action_features_finite_difference(seed):
+    mdp = random_sa_mdp(seed)
+    assert not mdp.state_only_features
+    rng = np.random.default_rng(100 + seed)
+    theta = rng.normal(size=mdp.n_features)
+    phi_hat = rng.normal(size=mdp.n_features)
+    value, grad = maxent_dual(mdp, theta, phi_hat)
+    fd = central_difference(lambda x: maxent_dual(mdp, x, phi_hat)[0], theta)
+    assert rel_err(grad, fd) < 1e-6
+    assert value == pytest.approx(brute_force_dual(mdp, theta, phi_hat), rel=1e-12, abs=1e-12)
+
+
+def test_dual_gradient_random_state_only_features():
+    rng = np.random.default_rng(7)
+    base = random_sa_mdp(7)
+    mdp = MDP.from_arrays(base.transition_matrix(), rng.normal(size=(base.n_states, 3)), base.initial, 4)
+    theta = rng.normal(size=3)
+    phi_hat = rng.normal(size=3)
+    _, grad = maxent_dual(mdp, theta, phi_hat)
+    fd = central_difference(lambda x: maxent_dual(mdp, x, phi_hat)[0], theta)
+    assert rel_err(grad, fd) < 1e-6
+
+
+def test_dual_consistent_with_soft_value_iteration_and_visitation():
+    mdp = random_sa_mdp(11)
+    rng = np.random.default_rng(11)
+    theta = rng.normal(size=mdp.n_features)
+    phi_hat = rng.normal(size=mdp.n_features)
+    sv = soft_value_iteration(mdp, mdp.reward(theta))
+    d = state_action_visitation(mdp, sv.policy)
+    value, grad = maxent_dual(mdp, theta, phi_hat)
+    assert value == pytest.approx(float(mdp.initial @ sv.v[0] - theta @ phi_hat), rel=1e-12)
+    np.testing.assert_allclose(grad, expected_feature_counts(mdp, d) - phi_hat, rtol=1e-10, atol=1e-12)
+    # the gradient is zero when phi_hat is the policy's own expectation
+    _, g0 = maxent_dual(mdp, theta, expected_feature_counts(mdp, d))
+    assert np.abs(g0).max() < 1e-12
+
+
+# ------------------------------------------------- policies and visitation
+@pytest.mark.parametrize("make", [lambda: gridworld(3, horizon=5), lambda: random_sa_mdp(3)])
+def test_policies_and_visitation_normalised(make):
+    mdp = make()
+    rng = np.random.default_rng(5)
+    theta = rng.normal(size=mdp.n_features) * 3
+    sv = soft_value_iteration(mdp, mdp.reward(theta))
+    assert sv.q.shape == sv.policy.shape == (mdp.horizon, mdp.n_states, mdp.n_actions)
+    assert sv.v.shape == (mdp.horizon, mdp.n_states)
+    assert np.all(sv.policy >= 0)
+    np.testing.assert_allclose(sv.policy.sum(axis=2), 1.0, atol=1e-12)
+    np.testing.assert_allclose(np.log(np.exp(sv.q).sum(axis=2)), sv.v, atol=1e-10)
+    d = state_action_visitation(mdp, sv.policy)
+    np.testing.assert_allclose(d.sum(axis=(1, 2)), 1.0, atol=1e-12)
+    assert np.all(d >= 0)
+    np.testing.assert_allclose(d[0].sum(axis=1), mdp.initial, atol=1e-14)
+    # the state distribution propagates through the dynamics
+    p = mdp.transition_matrix()
+    for t in range(mdp.horizon - 1):
+        np.testing.assert_allclose(d[t + 1].sum(axis=1), np.einsum("sa,sap->p", d[t], p), atol=1e-12)
+    # counts sum to the horizon for one-hot features
+    if mdp.state_only_features:
+        assert expected_feature_counts(mdp, d).sum() == pytest.approx(mdp.horizon)
+
+
+def test_policy_prefers_high_reward_state():
+    mdp = gridworld(3, horizon=4)
+    theta = np.zeros(9)
+    theta[8] = 5.0
+    pi = policy_for_reward(mdp, theta)
+    # from state 5 (right column, middle row), "down" leads to the rewarding corner
+    assert pi[0, 5].argmax() == 1
+    # from state 7 (bottom row, middle), "right"
+    assert pi[0, 7].argmax() == 3
+    # final step: state-only features give a uniform policy
+    np.testing.assert_allclose(pi[-1], 0.2, atol=1e-14)
+
+
+# ---------------------------------------------------------- log-space stability
+@pytest.mark.parametrize("scale", [1e3, 1e5])
+@pytest.mark.parametrize("make", [lambda: gridworld(4, horizon=8), lambda: random_sa_mdp(9)])
+def test_large_rewards_stay_finite(scale, make):
+    mdp = make()
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(-1, 1, mdp.n_features) * scale
+    phi_hat = np.abs(rng.normal(size=mdp.n_features))
+    value, grad = maxent_dual(mdp, theta, phi_hat)
+    assert np.isfinite(value)
+    assert np.all(np.isfinite(grad))
+    sv = soft_value_iteration(mdp, mdp.reward(theta))
+    assert np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.policy))
+    np.testing.assert_allclose(sv.policy.sum(axis=2), 1.0, atol=1e-12)
+    d = state_action_visitation(mdp, sv.policy)
+    assert np.all(np.isfinite(d))
+    np.testing.assert_allclose(d.sum(axis=(1, 2)), 1.0, atol=1e-10)
+    # soft values exceed the hard (max) values by at most log(A) per step
+    q_hard = np.empty_like(sv.q)
+    p = mdp.transition_matrix()
+    r = mdp.reward(theta)
+    v = np.zeros(mdp.n_states)
+    for t in range(mdp.horizon - 1, -1, -1):
+        q_hard[t] = r + p @ v
+        v = q_hard[t].max(axis=1)
+    hard_v0 = q_hard[0].max(axis=1)
+    assert np.all(sv.v[0] >= hard_v0 - 1e-9 * scale)
+    assert np.all(sv.v[0] <= hard_v0 + mdp.horizon * np.log(mdp.n_actions) + 1e-9 * scale)
+
+
+def test_large_rewards_policy_is_greedy():
+    mdp = gridworld(3, horizon=3)
+    theta = np.zeros(9)
+    theta[2] = 1e5  # top-right corner
+    pi = policy_for_reward(mdp, theta)
+    assert np.all(np.isfinite(pi))
+    assert pi[0, 1, 3] == pytest.approx(1.0)  # state 1: go right
+    assert pi[0, 5, 0] == pytest.approx(1.0)  # state 5: go up
+
+
+# ------------------------------------------------------------ isolated IRL
+@pytest.fixture(scope="module")
+def isolated_problem():
+    mdp = gridworld(4, horizon=6)
+    rng = np.random.default_rng(42)
+    true_theta = rng.uniform(0.0, 2.0, mdp.n_features)
+    true_policy = policy_for_reward(mdp, true_theta)
+    phi_hat = expected_feature_counts(mdp, state_action_visitation(mdp, true_policy))
+    return mdp, true_theta, true_policy, phi_hat
+
+
+def test_isolated_irl_from_exact_counts_recovers_policy_lbfgs(isolated_problem):
+    mdp, true_theta, true_policy, phi_hat = isolated_problem
+    theta, _, _ = solve_isolated(mdp, phi_hat, l2=1e-6, gtol=1e-10)
+    pi = policy_for_reward(mdp, theta)
+    assert np.abs(pi - true_policy).max() < 1e-3
+    # the learned expected counts match the demonstrated ones
+    _, grad = maxent_dual(mdp, theta, phi_hat)
+    assert np.abs(grad).max() < 1e-4
+
+
+def test_isolated_irl_from_exact_counts_recovers_policy_admm(isolated_problem):
+    mdp, true_theta, true_policy, phi_hat = isolated_problem
+    fs = FeedbackSet(mdp.n_features)
+    fs.add_demonstration(SparseCounts.from_dense(phi_hat))
+    np.testing.assert_allclose(fs.phi_hat, phi_hat)
+    res = solve(mdp, fs, SolverSettings(l2=1e-6, eps_abs=1e-9, eps_rel=1e-9))
+    assert res.status == SolveStatus.CONVERGED
+    assert np.all(np.isfinite(res.theta))
+    pi = policy_for_reward(mdp, res.theta)
+    assert np.abs(pi - true_policy).max() < 1e-3
+    # no constraints: nothing violated, no eta, no multipliers
+    assert res.eta.size == 0
+    assert all(v == 0.0 for v in res.max_violation.values())
+    assert res.primal_residual == 0.0
+
+
+def test_isolated_objective_not_worse_than_truth(isolated_problem):
+    mdp, true_theta, _, phi_hat = isolated_problem
+    l2 = 1e-3
+    theta, _, _ = solve_isolated(mdp, phi_hat, l2=l2, gtol=1e-10)
+    obj = lambda x: maxent_dual(mdp, x, phi_hat)[0] + 0.5 * l2 * x @ x
+    assert obj(theta) <= obj(true_theta) + 1e-10
+    # shifting the one-hot reward by a constant leaves G unchanged, so l2 picks the minimum-norm shift
+    g_shift = maxent_dual(mdp, true_theta + 3.0, phi_hat)[0]
+    assert g_shift == pytest.approx(maxent_dual(mdp, true_theta, phi_hat)[0], abs=1e-9)
