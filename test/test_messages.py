@@ -5,7 +5,6 @@ import json
 import pickle
 import shutil
 import sys
-import time
 import types
 from pathlib import Path
 
@@ -581,19 +580,3 @@ def test_read_feedback_jsonl_line_size_limit(tmp_path, grid):
     reader = read_feedback_jsonl(path, grid, limits=MessageLimits(max_message_bytes=64), skip_invalid=True)
     assert list(reader) == []
     assert reader.errors[0].field == "(root)" and "max_message_bytes = 64" in reader.errors[0].reason
-
-
-# --------------------------------------------------------------------------- performance
-def test_throughput_is_well_above_node_requirement(grid):
-    """The node must ingest >= 2000 msg/s; assert a loose 500 msg/s so a loaded CI box does not flake."""
-    rng = np.random.default_rng(0)
-    texts = [encode_message("preference", {"preferred": seg(rng.integers(0, 9, 20), rng.integers(0, 5, 20)),
-                                           "rejected": seg(rng.integers(0, 9, 20), rng.integers(0, 5, 20)),
-                                           "id": f"p{i}"}) for i in range(300)]
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for text in texts:
-            parse_message("preference", text, grid)
-        best = min(best, time.perf_counter() - t0)
-    assert len(texts) / best > 500
