@@ -90,20 +90,15 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
-def _segment(traj) -> dict:
-    return {"states": [int(s) for s in traj.states], "actions": [int(a) for a in traj.actions]}
-
-
 def _cmd_example(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .core.gridworld import gridworld
-    from .core.maxent import policy_for_reward
     from .core.mdp import save_mdp
     from .core.metrics import misprediction_error
-    from .core.sampling import sample_trajectories, uniform_policy
     from .io.messages import encode_feedback_line
     from .offline import learn, load_feedback, summary, write_result
+    from .synthetic_messages import SyntheticStation
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -111,27 +106,12 @@ def _cmd_example(args: argparse.Namespace) -> int:
     mdp = gridworld(args.size)
     true_theta = rng.uniform(0, 100, mdp.n_features)
     save_mdp(mdp, out / "mdp.npz")
-    expert = policy_for_reward(mdp, true_theta)
-    uniform = uniform_policy(mdp)
-    lines = []
-    for i, t in enumerate(sample_trajectories(mdp, expert, 2, rng)):
-        lines.append(encode_feedback_line("demonstration", {"trajectory": _segment(t), "id": f"demo-{i}"}))
-    value = lambda t: float(true_theta[t.states].sum())  # noqa: E731  (one-hot state features)
-    pairs = sample_trajectories(mdp, uniform, 2 * args.preferences, rng)
-    for i in range(args.preferences):
-        a, b = pairs[2 * i], pairs[2 * i + 1]
-        if value(a) < value(b):
-            a, b = b, a
-        lines.append(encode_feedback_line("preference", {"preferred": _segment(a), "rejected": _segment(b),
-                                                         "id": f"pref-{i}", "source": "example"}))
-    rated = sample_trajectories(mdp, uniform, args.ratings, rng)
-    values = np.array([value(t) for t in rated])
-    edges = np.quantile(values, np.linspace(0, 1, 11)[1:-1])
-    for i, t in enumerate(rated):
-        stars = int(1 + np.searchsorted(edges, values[i], side="right"))
-        lines.append(encode_feedback_line("star_rating", {"segment": _segment(t), "stars": stars, "id": f"star-{i}"}))
-    for i, t in enumerate(sample_trajectories(mdp, uniform, args.oracle, rng)):
-        lines.append(encode_feedback_line("oracle", {"segment": _segment(t), "reward": value(t), "id": f"oracle-{i}"}))
+    station = SyntheticStation(mdp, true_theta, rng, source="example")
+    messages = ([station.demonstration() for _ in range(2)]
+                + [station.preference() for _ in range(args.preferences)]
+                + [station.star_rating() for _ in range(args.ratings)]
+                + [station.oracle() for _ in range(args.oracle)])
+    lines = [encode_feedback_line(kind, body) for kind, body in messages]
     (out / "feedback.jsonl").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'mdp.npz'} and {out / 'feedback.jsonl'} ({len(lines)} lines)")
 

@@ -1,0 +1,119 @@
+"""Play a bag's feedback topics into a running learner, like ``ros2 bag play``.
+
+``python -m feedback_irl_ros replay BAG [--rate R] [--loop] [--topics T ...]``
+
+Messages are published in log-time order with their recorded spacing divided
+by ``--rate`` (``--rate 0`` publishes as fast as possible).  Publishers use the
+learner's input QoS (reliable, volatile, deep queue) and, by default, wait until
+a subscriber is matched so that nothing is sent into the void before discovery.
+Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwise.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+from .core.feedback import KINDS
+
+__all__ = ["feedback_topics", "main"]
+
+
+def feedback_topics(topic_names: Sequence[str]) -> list[str]:
+    """The bag topics that carry feedback (``.../feedback/<kind>``)."""
+    out = []
+    for name in topic_names:
+        parts = name.rstrip("/").split("/")
+        if len(parts) >= 2 and parts[-2] == "feedback" and parts[-1] in KINDS:
+            out.append(name)
+    return sorted(out)
+
+
+def _parse(argv: Sequence[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m feedback_irl_ros replay", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bag", type=Path, help="rosbag2 directory or .mcap file")
+    ap.add_argument("--rate", type=float, default=1.0, help="playback rate factor; 0 = as fast as possible")
+    ap.add_argument("--loop", action="store_true", help="play again and again (until Ctrl-C)")
+    ap.add_argument("--topics", nargs="+", default=None, help="topics to play (default: the feedback topics)")
+    ap.add_argument("--wait-for-subscribers", type=float, default=10.0, metavar="SECONDS",
+                    help="wait up to this long for a subscriber on every topic before playing (0: don't)")
+    ap.add_argument("--qos-depth", type=int, default=10000, help="publisher queue depth")
+    args = ap.parse_args(list(argv))
+    if args.rate < 0:
+        ap.error("--rate: must be >= 0")
+    return args
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point; ROS arguments after ``--ros-args`` go to rclpy."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.utilities import remove_ros_args
+    from std_msgs.msg import String
+
+    from .io.bags import BagReader, deserialize_string
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parse(remove_ros_args(["replay"] + argv)[1:])
+    reader = BagReader(args.bag)
+    topics = args.topics if args.topics else feedback_topics(list(reader.topics))
+    missing = [t for t in topics if t not in reader.topics]
+    if missing:
+        print(f"error: {args.bag}: no topic(s) {missing}; it has {sorted(reader.topics)}", file=sys.stderr)
+        return 2
+    wrong = [t for t in topics if reader.topics[t].msgtype != "std_msgs/msg/String"]
+    if wrong:
+        print(f"error: only std_msgs/msg/String topics can be replayed, not {wrong}", file=sys.stderr)
+        return 2
+    if not topics:
+        print(f"error: {args.bag}: no feedback topics", file=sys.stderr)
+        return 2
+
+    rclpy.init(args=["replay"] + argv)
+    node = rclpy.create_node("feedback_replay")
+    qos = QoSProfile(depth=args.qos_depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.VOLATILE)
+    publishers = {t: node.create_publisher(String, t, qos) for t in topics}
+    sent = 0
+    try:
+        deadline = time.monotonic() + args.wait_for_subscribers
+        while args.wait_for_subscribers > 0 and time.monotonic() < deadline:
+            if all(p.get_subscription_count() > 0 for p in publishers.values()):
+                break
+            rclpy.spin_once(node, timeout_sec=0.05)
+        else:
+            if args.wait_for_subscribers > 0:
+                node.get_logger().warning("no subscriber matched on every topic; playing anyway")
+        while True:
+            t_bag0 = t_wall0 = None
+            for topic, stamp, cdr in reader.messages(topics):
+                if args.rate > 0:
+                    if t_bag0 is None:
+                        t_bag0, t_wall0 = stamp, time.monotonic()
+                    wait = (stamp - t_bag0) / 1e9 / args.rate - (time.monotonic() - t_wall0)
+                    if wait > 0:
+                        time.sleep(wait)
+                publishers[topic].publish(String(data=deserialize_string(cdr)))
+                sent += 1
+            if not args.loop:
+                break
+        # give reliable delivery a moment before the publishers disappear
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        node.get_logger().info(f"replayed {sent} messages from {args.bag} on {len(topics)} topic(s)")
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    print(f"replayed {sent} messages")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""The committed bags in bags/ hold what bags/README.md says, and learning from them gives what it says."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from feedback_irl_ros.core import SolverSettings, gridworld
+from feedback_irl_ros.core.metrics import misprediction_error
+from feedback_irl_ros.io.bags import BagReader
+from feedback_irl_ros.offline import learn, load_feedback
+
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+MDP = gridworld(8)
+
+# bag -> (counts per kind, misprediction error from bags/README.md)
+EXPECTED = {
+    "demonstrations": ({"demonstration": 20}, 0.314),
+    "preferences": ({"demonstration": 2, "preference": 400}, 0.281),
+    "star_ratings": ({"demonstration": 2, "star_rating": 150}, 0.270),
+    "oracle": ({"demonstration": 2, "oracle": 15}, 0.545),
+    "mixed": ({"demonstration": 3, "preference": 187, "star_rating": 83, "oracle": 30}, 0.190),
+}
+
+
+def _true_theta(bag: Path) -> np.ndarray:
+    meta = BagReader(bag).metadata
+    info = meta.get("rosbag2_bagfile_information", meta)
+    return np.array(json.loads(info["custom_data"]["true_theta"]))
+
+
+def _counts(items) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for m in items:
+        out[m.kind] = out.get(m.kind, 0) + 1
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_clean_bag_learns_as_documented(name: str) -> None:
+    bag = BAGS / name
+    loaded = load_feedback(bag, MDP)
+    counts, error = EXPECTED[name]
+    assert _counts(loaded.items) == counts
+    assert loaded.rejected == [] and loaded.duplicates == 0
+    result = learn(MDP, loaded.items, SolverSettings())
+    assert result.success, result.message
+    theta = _true_theta(bag)
+    assert misprediction_error(MDP, result.theta, theta) == pytest.approx(error, abs=0.02)
+    demos = [m for m in loaded.items if m.kind == "demonstration"][:2]
+    if name != "demonstrations":
+        assert misprediction_error(MDP, result.theta, theta) < \
+            misprediction_error(MDP, learn(MDP, demos, SolverSettings()).theta, theta)
+
+
+def test_malformed_bag_rejects_with_documented_fields_and_caps_conflicts() -> None:
+    bag = BAGS / "malformed_contradictory"
+    loaded = load_feedback(bag, MDP)
+    fields = [reason.split(":")[0] for _, reason in loaded.rejected]
+    assert fields == ["(root)", "rejected", "preferred.states[1]", "stars", "stars", "(root)",
+                      "segment.feature_counts", "trajectory.states", "colour"]
+    assert loaded.duplicates == 1
+    assert _counts(loaded.items) == {"demonstration": 2, "preference": 200, "star_rating": 50}
+    theta = _true_theta(bag)
+    hard = learn(MDP, loaded.items, SolverSettings())
+    capped = learn(MDP, loaded.items, SolverSettings(multiplier_cap=1.0))
+    assert hard.success and capped.success
+    assert len(hard.conflicts) == 0 and len(capped.conflicts) > 20
+    assert misprediction_error(MDP, capped.theta, theta) < misprediction_error(MDP, hard.theta, theta) - 0.05
