@@ -285,7 +285,8 @@ class _Workspace:
         n_star = s.block_sizes["star_under"]
         self.eta_item = np.where(self.eta_upper, self.eta_rows - under0 - n_star, self.eta_rows - under0)
         self.eta_scale = s.scale[self.eta_rows]
-        self.star_matrix_rows = s.block_slice("star_under")
+        self.star_rows = s.block_slice("star_under")
+        self.star_matrix = s.a[self.star_rows]
 
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
         return self.sys.residual(theta, eta)
@@ -302,15 +303,17 @@ class _Workspace:
         g, grad = maxent_dual(self.mdp, theta, self.phi_hat)
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
-        eta = self.eta_step(theta, lam, rho)
         if self.sys.n_rows:
-            h = self.h(theta, eta)
+            a_theta = self.sys.a @ theta
+            eta = self.eta_step(theta, lam, rho, a_theta)
+            h = self.sys.residual(theta, eta, a_theta)
             h_act = np.where(self.active, h, 0.0)
             pen, mu = _psi(h_act, lam, rho, self.lo, self.cap)
             mu = np.where(self.active, mu, 0.0)
             val += float(pen[self.active].sum())
             grad = grad + self.at @ mu
         else:
+            eta = np.zeros(0)
             mu = np.zeros(0)
         return val, grad, mu, eta
 
@@ -351,7 +354,7 @@ class _Workspace:
                 bt = b.T.tocsr()
 
                 def apply(v: np.ndarray) -> np.ndarray:
-                    return gamma * v - gamma * gamma * (bt @ cho_solve((chol, True), b @ v))
+                    return gamma * v - gamma * gamma * (bt @ cho_solve((chol, True), b @ v, check_finite=False))
             else:
                 # direct: (I/gamma + rho B^T B)^-1, a K x K factorization
                 big = (b.T @ b).toarray() * rho
@@ -359,18 +362,23 @@ class _Workspace:
                 chol = np.linalg.cholesky(big)
 
                 def apply(v: np.ndarray) -> np.ndarray:
-                    return cho_solve((chol, True), v)
+                    return cho_solve((chol, True), v, check_finite=False)
         except np.linalg.LinAlgError:
             return None
         return apply
 
-    def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
-        """Exact minimiser over all reward levels (:func:`.reward_levels.minimize_reward_levels`)."""
+    def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float,
+                 a_theta: Optional[np.ndarray] = None) -> np.ndarray:
+        """Exact minimiser over all reward levels (:func:`.reward_levels.minimize_reward_levels`).
+
+        ``a_theta`` (``A @ theta``), when the caller has it, saves a mat-vec.
+        """
         s = self.sys
         if not s.n_thresholds:
             return np.zeros(0)
         # star reward x = phi . theta; the under rows hold phi / s
-        x = (s.a[self.star_matrix_rows] @ theta)[self.eta_item] * self.eta_scale
+        scaled = a_theta[self.star_rows] if a_theta is not None else self.star_matrix @ theta
+        x = scaled[self.eta_item] * self.eta_scale
         return minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
                                       s.n_thresholds, rho, self.cap)
 

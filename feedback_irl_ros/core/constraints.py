@@ -91,9 +91,9 @@ class ConstraintSystem:
             start += self.block_sizes[b]
         raise KeyError(name)
 
-    def residual(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
-        """``h(theta, eta)`` (scaled); inactive rows get ``-inf``."""
-        h = self.a @ theta - self.c
+    def residual(self, theta: np.ndarray, eta: np.ndarray, a_theta: np.ndarray | None = None) -> np.ndarray:
+        """``h(theta, eta)`` (scaled); inactive rows get ``-inf``.  ``a_theta`` = ``a @ theta`` if known."""
+        h = (self.a @ theta if a_theta is None else a_theta) - self.c
         has = self.eta_index >= 0
         if has.any():
             h[has] += self.eta_coef[has] * eta[self.eta_index[has]]

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from .mdp import MDP
 
@@ -120,8 +121,14 @@ class _Pass:
     def __init__(self, mdp: MDP) -> None:
         self.p = mdp.transitions
         self.pt = mdp.transitions.T.tocsr()
-        self.feats = mdp.feature_matrix
-        self.feats_t = np.ascontiguousarray(self.feats.T)
+        feats = mdp.feature_matrix
+        if np.count_nonzero(feats) < 0.1 * feats.size:
+            # sparse features (e.g. one-hot): products cost O(nnz) instead of O(S K)
+            self.feats = sp.csr_matrix(feats)
+            self.feats_t = self.feats.T.tocsr()
+        else:
+            self.feats = feats
+            self.feats_t = np.ascontiguousarray(feats.T)
         self.state_only = mdp.state_only_features
 
 
