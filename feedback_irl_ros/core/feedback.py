@@ -185,6 +185,7 @@ class GrowableRows:
         self._values = np.empty(capacity_rows, dtype=np.float64)
         self._norms = np.empty(capacity_rows, dtype=np.float64)
         self._view: Optional[sp.csr_matrix] = None
+        self._shared = False  # True for a snapshot: copy the buffers before the first append
 
     def _reserve(self, rows: int, nnz: int) -> None:
         if self.n_rows + rows + 1 > self._indptr.size:
@@ -199,6 +200,11 @@ class GrowableRows:
 
     def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
         """Append one row (``indices`` sorted, unique); returns its row number."""
+        if self._shared:
+            # copy-on-write: a snapshot shares its buffers with the set it came from
+            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._values, self._norms = self._values.copy(), self._norms.copy()
+            self._shared = False
         k = int(indices.size)
         self._reserve(1, k)
         self._indices[self.nnz:self.nnz + k] = indices
@@ -240,13 +246,15 @@ class GrowableRows:
     def snapshot(self) -> "GrowableRows":
         """An O(1) frozen view of the rows present now.
 
-        Safe against later appends: appends write only past the current end, and
-        growth reallocates (the snapshot keeps the old buffers alive).
+        Safe against later appends to either side: the original writes only past
+        the snapshot's end (growth reallocates, the snapshot keeps the old buffers),
+        and the snapshot copies its buffers before its own first append.
         """
         snap = GrowableRows.__new__(GrowableRows)
         snap.n_cols, snap.n_rows, snap.nnz = self.n_cols, self.n_rows, self.nnz
         snap._indptr, snap._indices, snap._data = self._indptr, self._indices, self._data
         snap._values, snap._norms, snap._view = self._values, self._norms, None
+        snap._shared = True
         return snap
 
     def nbytes(self) -> int:
