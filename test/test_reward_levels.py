@@ -5,16 +5,22 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from feedback_irl_ros.core.reward_levels import (minimize_reward_level, reward_level_derivative,
-                                                 reward_level_objective)
+from feedback_irl_ros.core.reward_levels import (minimize_reward_level, minimize_reward_levels,
+                                                 reward_level_derivative, reward_level_objective)
 
 
 def independent_objective(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
-    """``f(eta)`` written from the definition psi(h) = max_{mu in [0, C]} mu h - (mu - lam)^2 / (2 rho)."""
+    """``f(eta)`` written from the definition psi(h) = max_{mu in [0, C]} mu h - (mu - lam)^2 / (2 rho).
+
+    ``eta`` may be a scalar or a 1-D array (vectorised over the grid).
+    """
+    e = np.asarray(eta, dtype=float)[..., None]
+
     def psi(h, lam):
         mu = np.clip(lam + rho * h, 0.0, cap)  # the maximiser of a concave quadratic on [0, C]
         return mu * h - (mu - lam) ** 2 / (2 * rho)
-    return float(np.sum(psi((x_lo - eta) / s_lo, lam_lo)) + np.sum(psi((eta - x_up) / s_up, lam_up)))
+    out = psi((x_lo - e) / s_lo, lam_lo).sum(axis=-1) + psi((e - x_up) / s_up, lam_up).sum(axis=-1)
+    return float(out) if out.ndim == 0 else out
 
 
 def breakpoints(x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -29,8 +35,8 @@ def brute_force_min(args) -> tuple[float, float]:
     pts = breakpoints(*args)
     lo, hi = float(pts.min()), float(pts.max())
     width = max(hi - lo, 1e-6)
-    grid = np.linspace(lo - 0.05 * width, hi + 0.05 * width, 4001)
-    vals = np.array([independent_objective(e, *args) for e in grid])
+    grid = np.linspace(lo - 0.05 * width, hi + 0.05 * width, 20001)
+    vals = independent_objective(grid, *args)
     i = int(np.argmin(vals))
     a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
     res = minimize_scalar(lambda e: independent_objective(e, *args), bounds=(a, b), method="bounded",
@@ -61,23 +67,42 @@ def random_instance(rng: np.random.Generator, cap: float, kind: str):
     return x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap
 
 
-CASES = [(seed, cap, kind)
-         for seed in range(30)
-         for cap in (np.inf, 1.0, 0.2, 25.0)
-         for kind in ("overlap", "separated", "reversed")]
+CAPS = (np.inf, 1.0, 0.2, 25.0)
+KINDS = ("overlap", "separated", "reversed")
+CASES = [(seed, cap, kind) for seed in range(30) for cap in CAPS for kind in KINDS]
 
 
 @pytest.mark.parametrize("seed, cap, kind", CASES)
 def test_matches_brute_force(seed, cap, kind):
-    rng = np.random.default_rng(seed * 1000 + hash((cap, kind)) % 997)
+    rng = np.random.default_rng([seed, CAPS.index(cap), KINDS.index(kind)])
     args = random_instance(rng, cap, kind)
     eta = minimize_reward_level(*args)
     assert np.isfinite(eta)
+    check_minimiser(eta, args)
+
+
+def curvature_at(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap) -> float:
+    """f'' at eta (sum of rho/s^2 over rows strictly inside their quadratic region)."""
+    in_lo = lam_lo + rho * (x_lo - eta) / s_lo
+    in_up = lam_up + rho * (eta - x_up) / s_up
+    return float(np.sum((rho / s_lo ** 2)[(in_lo > 0) & (in_lo < cap)])
+                 + np.sum((rho / s_up ** 2)[(in_up > 0) & (in_up < cap)]))
+
+
+def check_minimiser(eta, args) -> None:
+    x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap = args
     f_exact = independent_objective(eta, *args)
-    _, f_brute = brute_force_min(args)
+    eta_brute, f_brute = brute_force_min(args)
     tol = 1e-9 * max(1.0, abs(f_brute))
     assert f_exact <= f_brute + tol, (eta, f_exact, f_brute)
     assert abs(f_exact - f_brute) <= tol
+    a = float(np.max(x_lo + s_lo * lam_lo / rho))
+    b = float(np.min(x_up - s_up * lam_up / rho))
+    if a <= b:  # flat minimum, every constraint slack with a zero multiplier: the midpoint
+        assert eta == pytest.approx(0.5 * (a + b), rel=1e-12, abs=1e-12)
+    elif curvature_at(eta_brute, *args) > 0:  # strictly convex at the minimum: unique minimiser
+        scale = max(1.0, abs(eta_brute))
+        assert abs(eta - eta_brute) <= 1e-6 * scale, (eta, eta_brute)
     # the module's own objective agrees with the definition
     assert reward_level_objective(eta, *args) == pytest.approx(f_exact, rel=1e-12, abs=1e-12)
     # first-order optimality: f' changes sign around eta
@@ -89,6 +114,33 @@ def test_matches_brute_force(seed, cap, kind):
 
 def test_at_least_200_instances():
     assert len(CASES) >= 200
+
+
+@pytest.mark.parametrize("seed", range(15))
+@pytest.mark.parametrize("cap", [np.inf, 0.5, 5.0])
+def test_vectorised_many_thresholds_match_brute_force(seed, cap):
+    """minimize_reward_levels (used by the solver) solves every threshold exactly and independently."""
+    rng = np.random.default_rng([seed, 7])
+    n_groups = int(rng.integers(1, 6))
+    parts, groups, uppers = [], [], []
+    instances = []
+    for j in range(n_groups):
+        args = random_instance(rng, cap, KINDS[int(rng.integers(0, 3))])
+        instances.append(args)
+    rho = instances[0][6]
+    instances = [a[:6] + (rho, cap) for a in instances]  # one rho for all thresholds
+    for j, (x_lo, lam_lo, s_lo, x_up, lam_up, s_up, _, _) in enumerate(instances):
+        parts.append((np.r_[x_lo, x_up], np.r_[lam_lo, lam_up], np.r_[s_lo, s_up]))
+        groups.append(np.full(x_lo.size + x_up.size, j))
+        uppers.append(np.r_[np.zeros(x_lo.size, bool), np.ones(x_up.size, bool)])
+    perm = rng.permutation(sum(g.size for g in groups))  # term order must not matter
+    x, lam, s = (np.concatenate([p[i] for p in parts])[perm] for i in range(3))
+    group, upper = np.concatenate(groups)[perm], np.concatenate(uppers)[perm]
+    etas = minimize_reward_levels(x, lam, s, group, upper, n_groups, rho, cap)
+    assert etas.shape == (n_groups,)
+    for j, args in enumerate(instances):
+        check_minimiser(float(etas[j]), args)
+        assert etas[j] == pytest.approx(minimize_reward_level(*args), rel=1e-12, abs=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(40))

@@ -106,6 +106,13 @@ class SolverSettings:
         Rescale rho when normalized residuals differ by more than this factor.
     stall_iterations : int
         Window for infeasibility detection at ``rho_max``.
+    rho_growth : float
+        Factor by which rho grows (or shrinks) when it adapts.
+    precondition : bool
+        Precondition the theta-step with the exact curvature of the constraint rows
+        in the quadratic region of their penalty.
+    lbfgs_memory : int
+        Curvature pairs kept by the theta-step's L-BFGS (across calls, too).
     """
 
     l2: float = 0.01
@@ -143,6 +150,13 @@ class SolverSettings:
             raise ValueError("max_iterations, inner_iterations: must be >= 1")
         if self.rho_min > self.rho_max:
             raise ValueError("rho_min: must not exceed rho_max")
+        for name in ("rho_growth", "balance_ratio"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 1):
+                raise ValueError(f"{name}: must be a finite number > 1, got {value!r}")
+        for name in ("stall_iterations", "lbfgs_memory"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
 
     @property
     def cap(self) -> float:
@@ -515,14 +529,18 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
         lam_new = mu
         r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho if n_rows else 0.0
         r_dual = float(np.abs(grad_al).max(initial=0.0))
+        # relative tolerances scale with the magnitudes of the terms that must balance
+        # (as OSQP does), not with the residuals themselves, which vanish at the optimum
+        atl = ws.at @ lam_new if n_rows else np.zeros_like(theta)
+        phi_tilde = grad_al - atl - ws.l2 * theta + ws.phi_hat
+        dual_scale = max(float(np.abs(phi_tilde).max(initial=0.0)), float(np.abs(ws.phi_hat).max(initial=0.0)),
+                         float(np.abs(ws.l2 * theta).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
         if n_rows:
             ah = ws.sys.a @ theta
             prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
                              float(np.abs(ws.sys.c).max(initial=0.0)), 1.0)
-            atl = ws.at @ lam_new
-            dual_scale = max(float(np.abs(grad_al - atl).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
         else:
-            prim_scale, dual_scale = 1.0, float(np.abs(grad_al).max(initial=0.0))
+            prim_scale = 1.0
         if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
                 and np.all(np.isfinite(eta))):
             theta, eta, lam = last_good

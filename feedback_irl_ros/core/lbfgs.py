@@ -115,14 +115,21 @@ def minimize_lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np
             slope = float(gx @ d)
         step = 1.0 if (memory.pairs or initial is not None) else min(1.0, 1.0 / max(float(np.abs(gx).max()), 1e-300))
         accepted = False
-        for _ in range(40):
+        tiny = 1e-10 * max(abs(fx), 1.0)
+        for _ in range(30):
             xn = x + step * d
             fn, gn = fun(xn)
             n_eval += 1
-            if np.isfinite(fn) and fn <= fx + 1e-4 * step * slope:
-                accepted = True
-                break
             if np.isfinite(fn):
+                if fn <= fx + 1e-4 * step * slope:
+                    accepted = True
+                    break
+                # approximate Wolfe (Hager-Zhang): near the optimum function values stop
+                # resolving the decrease, the directional derivative still does
+                slope_n = float(gn @ d)
+                if fn <= fx + tiny and 0.9 * slope <= slope_n <= -0.8 * slope:
+                    accepted = True
+                    break
                 # safeguarded quadratic interpolation of the step
                 denom = 2.0 * (fn - fx - step * slope)
                 new = -slope * step * step / denom if denom > 0 else 0.5 * step
