@@ -143,11 +143,6 @@ REFERENCE_CASES = [
 ]
 
 
-@pytest.fixture(scope="module")
-def reference_results():
-    return {}
-
-
 # ------------------------------------------- agreement with an independent solver
 @pytest.mark.parametrize("n, horizon, mix, seed", REFERENCE_CASES)
 def test_matches_independent_constrained_solver(n, horizon, mix, seed):
@@ -351,10 +346,12 @@ def run_in_time_slices(mdp, fs, settings, seconds, max_calls):
 
 
 def test_time_slices_reach_the_same_optimum(slice_problem):
-    """Tight tolerance, slices of 0.02 s (one unbounded call takes a few times that)."""
+    """Tight tolerance, wall-clock slices of a fifth of what one unbounded call takes."""
     mdp, fs, settings, one = slice_problem
-    res, calls = run_in_time_slices(mdp, fs, settings, 0.02, 150)
+    seconds = max(one.seconds / 5, 0.003)
+    res, calls = run_in_time_slices(mdp, fs, settings, seconds, 150)
     assert res.status == SolveStatus.CONVERGED, (calls, res.state.total_iterations, one.iterations)
+    assert calls > 1
     assert rel(res.objective, one.objective) < 1e-6
     assert np.abs(res.theta - one.theta).max() < 1e-3
 
@@ -364,8 +361,9 @@ def test_time_slices_reach_the_same_optimum_moderate_tolerance(medium_problem):
     settings = SolverSettings(l2=L2, eps_abs=1e-6, eps_rel=1e-6)
     one = solve(mdp, fs, settings)
     assert one.status == SolveStatus.CONVERGED
-    res, calls = run_in_time_slices(mdp, fs, settings, 0.05, 200)
-    assert res.status == SolveStatus.CONVERGED
+    res, calls = run_in_time_slices(mdp, fs, settings, max(one.seconds / 5, 0.003), 200)
+    assert res.status == SolveStatus.CONVERGED, (calls, res.state.total_iterations, one.iterations)
+    assert calls > 1
     assert rel(res.objective, one.objective) < 1e-5
     assert np.abs(res.theta - one.theta).max() < 1e-2
 
@@ -394,21 +392,30 @@ def medium_problem():
     return make_problem(6, 10, 0, 100, 60, 10)
 
 
-def test_time_limit_returns_resumable_state(medium_problem):
-    mdp, fs, _, _, _ = medium_problem
-    settings = SolverSettings(l2=L2, eps_abs=1e-6, eps_rel=1e-6)
+@pytest.fixture(scope="module")
+def large_problem():
+    """A 16x16 grid, T = 20, 720 constraints: one solve takes far longer than 0.05 s."""
+    return make_problem(16, 20, 0, 500, 200, 20, oracle_length=5, n_demo=5)
+
+
+def test_time_limit_returns_resumable_state(large_problem):
+    mdp, fs, _, _, _ = large_problem
+    settings = SolverSettings(l2=L2, eps_abs=1e-7, eps_rel=1e-7)
     res = solve(mdp, fs, settings, max_seconds=0.05)
     assert res.status == SolveStatus.TIME_LIMIT
     assert res.resumable and not res.success
     assert "time" in res.message
     assert_finite_result(res)
     assert res.state.theta.shape == (mdp.n_features,)
-    # resuming continues to the optimum a single unbounded call finds
-    resumed = solve(mdp, fs, settings, state=res.state)
-    cold = solve(mdp, fs, settings)
-    assert resumed.status == cold.status == SolveStatus.CONVERGED
-    assert rel(resumed.objective, cold.objective) < 1e-5
-    assert np.abs(resumed.theta - cold.theta).max() < 1e-2
+    for block, size in build_constraints(fs).block_sizes.items():
+        assert res.state.multipliers[block].shape == (size,)
+    # the state resumes: further iterations continue from it
+    more = solve(mdp, fs, settings, state=res.state, max_iterations=2)
+    assert more.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.CONVERGED)
+    assert more.iterations >= 1
+    assert more.state.total_iterations == res.state.total_iterations + more.iterations
+    assert_finite_result(more)
+    assert more.objective != res.objective
 
 
 def test_zero_time_budget(medium_problem):
