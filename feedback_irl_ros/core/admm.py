@@ -41,7 +41,8 @@ from enum import IntEnum
 from typing import Callable, Optional
 
 import numpy as np
-from scipy.linalg import cho_solve
+import scipy.sparse as sp
+from scipy.linalg import cho_solve, lu_factor, lu_solve
 from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
 
@@ -333,14 +334,17 @@ class _Workspace:
 
     def penalty_preconditioner(self, theta: np.ndarray, lam: np.ndarray, rho: float,
                                memory: LBFGSMemory) -> Optional[Callable[[np.ndarray], np.ndarray]]:
-        """Initial inverse Hessian ``(I/gamma + rho B^T B)^-1`` for L-BFGS, applied by Woodbury.
+        """Initial inverse Hessian for L-BFGS: ``(I/gamma + rho (B^T B - V^T V))^-1``, by Woodbury.
 
         ``B`` holds the constraint rows in the quadratic region of their penalty
-        (``0 < lam + rho h < C``, or any oracle row below the cap): their curvature
-        ``rho b b^T`` is known exactly, is large, and spans more directions than
-        the L-BFGS memory can learn.  ``gamma`` models the MaxEnt dual's curvature
-        from the newest curvature pair after removing the known penalty part.
-        Returns None (plain L-BFGS scaling) when no row is in that region.
+        (``0 < lam + rho h < C``, or any oracle row below the cap): their curvature is
+        known exactly, is large, and spans more directions than the L-BFGS memory can
+        learn.  Because the eta-step is nested in the theta-step, each reward level
+        removes the curvature along its rows' common direction: one row
+        ``v_j = sum_i c_i b_i / |c|`` per level (``c`` the rows' eta coefficients).
+        ``gamma`` models the MaxEnt dual's curvature from the newest curvature pair
+        after removing the known penalty part.  Returns None (plain L-BFGS scaling)
+        when no row is in that region.
         """
         if not self.sys.n_rows:
             return None
@@ -351,33 +355,49 @@ class _Workspace:
         if rows.size == 0:
             return None
         b = self.sys.a[rows]
+        # one downdate row per reward level with rows in the quadratic region
+        coef = np.where(self.sys.eta_index[rows] >= 0, self.sys.eta_coef[rows], 0.0)
+        groups = self.sys.eta_index[rows]
+        v = None
+        if np.any(coef != 0):
+            sel = np.flatnonzero(coef != 0)
+            g_ids, g_inv = np.unique(groups[sel], return_inverse=True)
+            weights = sp.csr_matrix((coef[sel], (g_inv, sel)), shape=(g_ids.size, rows.size))
+            norms = np.sqrt(np.asarray(weights.multiply(weights).sum(axis=1)).ravel())
+            v = sp.diags(1.0 / norms) @ (weights @ b)
         if memory.pairs:
-            s, y, _ = memory.pairs[-1]
-            y_g = y - rho * (b.T @ (b @ s))
-            sy = float(s @ y_g)
+            s_, y, _ = memory.pairs[-1]
+            curv = b.T @ (b @ s_) - (v.T @ (v @ s_) if v is not None else 0.0)
+            y_g = y - rho * curv
+            sy = float(s_ @ y_g)
             gamma = sy / float(y_g @ y_g) if sy > 0 else memory.gamma()
         else:
             gamma = 1.0 / max(self.l2, 1e-3)
+        u = sp.vstack([b, v], format="csr") if v is not None else b
+        signs = np.r_[np.ones(b.shape[0]), -np.ones(0 if v is None else v.shape[0])]
         k = self.mdp.n_features
         try:
-            if rows.size <= k:
-                # Woodbury: gamma I - gamma^2 B^T (I/rho + gamma B B^T)^-1 B
-                small = (b @ b.T).toarray() * gamma
-                small[np.diag_indices_from(small)] += 1.0 / rho
-                chol = np.linalg.cholesky(small)
-                bt = b.T.tocsr()
+            if u.shape[0] <= k:
+                # Woodbury: gamma I - gamma^2 U^T (D^-1 + gamma U U^T)^-1 U with D = rho diag(signs)
+                small = (u @ u.T).toarray() * gamma
+                small[np.diag_indices_from(small)] += signs / rho
+                factor = lu_factor(small, check_finite=False)
+                ut = u.T.tocsr()
 
-                def apply(v: np.ndarray) -> np.ndarray:
-                    return gamma * v - gamma * gamma * (bt @ cho_solve((chol, True), b @ v, check_finite=False))
+                def apply(x: np.ndarray) -> np.ndarray:
+                    return gamma * x - gamma * gamma * (ut @ lu_solve(factor, u @ x, check_finite=False))
             else:
-                # direct: (I/gamma + rho B^T B)^-1, a K x K factorization
-                big = (b.T @ b).toarray() * rho
+                # direct: a K x K factorization of I/gamma + rho (B^T B - V^T V)
+                big = (b.T @ b).toarray()
+                if v is not None:
+                    big -= (v.T @ v).toarray()
+                big *= rho
                 big[np.diag_indices_from(big)] += 1.0 / gamma
                 chol = np.linalg.cholesky(big)
 
-                def apply(v: np.ndarray) -> np.ndarray:
-                    return cho_solve((chol, True), v, check_finite=False)
-        except np.linalg.LinAlgError:
+                def apply(x: np.ndarray) -> np.ndarray:
+                    return cho_solve((chol, True), x, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
             return None
         return apply
 
