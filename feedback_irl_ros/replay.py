@@ -6,7 +6,9 @@ Messages are published in log-time order with their recorded spacing divided
 by ``--rate`` (``--rate 0`` publishes as fast as possible).  Publishers use the
 learner's input QoS (reliable, volatile, deep queue) and, by default, wait until
 a subscriber is matched so that nothing is sent into the void before discovery.
-Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwise.
+Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwise;
+``--namespace NS`` plays ``/feedback/x`` on ``NS/feedback/x`` (ROS remapping
+arguments after ``--ros-args`` work too).
 """
 from __future__ import annotations
 
@@ -41,6 +43,7 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--wait-for-subscribers", type=float, default=10.0, metavar="SECONDS",
                     help="wait up to this long for a subscriber on every topic before playing (0: don't)")
     ap.add_argument("--qos-depth", type=int, default=10000, help="publisher queue depth")
+    ap.add_argument("--namespace", default="", help="prefix for the recorded topic names (e.g. /robot1)")
     args = ap.parse_args(list(argv))
     if args.rate < 0:
         ap.error("--rate: must be >= 0")
@@ -76,7 +79,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     node = rclpy.create_node("feedback_replay")
     qos = QoSProfile(depth=args.qos_depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.VOLATILE)
-    publishers = {t: node.create_publisher(String, t, qos) for t in topics}
+    prefix = "/" + args.namespace.strip("/") if args.namespace.strip("/") else ""
+    publishers = {t: node.create_publisher(String, prefix + "/" + t.lstrip("/"), qos) for t in topics}
     sent = 0
     try:
         deadline = time.monotonic() + args.wait_for_subscribers
