@@ -122,7 +122,7 @@ class SolverSettings:
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
     max_iterations: int = 2000
-    inner_iterations: int = 10
+    inner_iterations: int = 20
     adaptive_rho: bool = True
     rho_min: float = 1e-6
     rho_max: float = 1e6
