@@ -1,0 +1,292 @@
+"""Integration tests of the learner node over real DDS, in separate processes.
+
+Every learner runs as its own process in this session's private ROS domain
+(localhost discovery, see ``conftest.py``) under a namespace of its own;
+feedback comes from sender processes (other "operator stations") or from the
+test's own participant.  Assertions are on counts and ordering reported by the
+node, never on wall-clock speed; every wait has a deadline.
+"""
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from conftest import NodeProcess, RosClient, ros_env, start_sender
+from feedback_irl_ros.core import gridworld
+from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, multiarray_to_array
+
+pytestmark = pytest.mark.timeout(120)
+
+KINDS = ("demonstration", "preference", "star_rating", "oracle")
+TOPIC = {k: f"feedback/{k}" for k in KINDS}
+#: Tolerances no solver reaches: every slice runs for its whole time budget.
+NEVER_CONVERGES = {"eps_abs": 0.0, "eps_rel": 1e-300}
+
+
+def messages(spec: str, per_kind: int, seed: int = 0, source: str = "station") -> list[tuple[str, str]]:
+    """Valid messages of all four kinds, interleaved, as (relative topic, JSON)."""
+    n = int(spec.split(":")[1])
+    mdp = gridworld(n)
+    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source)
+    per = {k: gen.make(k, per_kind) for k in KINDS}
+    return [(TOPIC[k], per[k][i]) for i in range(per_kind) for k in KINDS]
+
+
+def dims(msg) -> list[tuple[str, int, int]]:
+    return [(d.label, d.size, d.stride) for d in msg.layout.dim]
+
+
+def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path):
+    learner = start_learner(solve_period=0.3)
+    items = messages("gridworld:8", 10)
+    sender = start_sender(tmp_path, "station_a", learner.ns, items)
+    st = learner.wait_status(lambda s: s["accepted"] == 40 and s["published"]["feedback_items"] == 40, 60,
+                             "40 accepted items folded into published outputs")
+    assert st["counts"] == {k: 10 for k in KINDS} and st["rejected"] == 0 and st["duplicates"] == 0
+    assert st["mdp"]["n_states"] == 64 and st["mdp"]["horizon"] == 20
+    weights = learner.weights.wait_for(lambda m: m, 10, "reward_weights")[-1]
+    policy = learner.policy.wait_for(lambda m: m, 10, "policy")[-1]
+    assert dims(weights) == [("feature", 64, 64)] and len(weights.data) == 64
+    assert dims(policy) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)] and policy.layout.data_offset == 0
+    pi, _ = multiarray_to_array(policy)
+    np.testing.assert_allclose(pi.sum(axis=2), 1.0, atol=1e-9)
+    assert np.all(np.isfinite(multiarray_to_array(weights)[0]))
+    assert sender.wait(60) == 0, sender.output()
+
+
+def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_client: RosClient):
+    from std_msgs.msg import Float64MultiArray, String
+    from feedback_irl_ros.ros_conversions import LATCHED_QOS
+    learner = start_learner(solve_period=0.2)
+    start_sender(tmp_path, "station_b", learner.ns, messages("gridworld:8", 3))
+    learner.wait_status(lambda s: s["published"]["feedback_items"] == 12, 60, "published outputs")
+    time.sleep(1.0)  # nothing new is published from here on (no new feedback)
+    t0 = time.monotonic()
+    late_w = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/reward_weights", LATCHED_QOS)
+    late_p = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/policy", LATCHED_QOS)
+    late_s = ros_client.subscribe(String, f"{learner.ns}/learner_status", LATCHED_QOS)
+    late_w.wait_for(lambda m: m, 10, "latched reward_weights")
+    late_p.wait_for(lambda m: m, 10, "latched policy")
+    late_s.wait_for(lambda m: m, 10, "latched learner_status")
+    assert time.monotonic() - t0 < 10
+    assert dims(late_p.latest()) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)]
+    assert json.loads(late_s.latest().data)["accepted"] == 12
+
+
+INVALID = [
+    ("preference", "{not json", "(root)", "invalid JSON"),
+    ("preference", json.dumps({"id": "bad-pref", "preferred": {"states": [0]}, "rejected": {"states": [1]}}),
+     "rejected.actions", "missing"),
+    ("preference", json.dumps({"preferred": {"states": [64], "actions": [0]},
+                               "rejected": {"states": [0], "actions": [0]}}), "preferred.states[0]", "out of range"),
+    ("demonstration", json.dumps({"trajectory": {"states": [0, 1, 2], "actions": [0, 0, 0]}}), "trajectory.states",
+     "full horizon"),
+    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 0}), "stars", ">= 1"),
+    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 42}), "stars", "max_stars"),
+    ("oracle", '{"segment": {"states": [0], "actions": [0]}, "reward": Infinity}', "(root)", "non-finite"),
+    ("oracle", json.dumps({"segment": {"states": [0], "actions": [0]}, "reward": "high"}), "reward", "number"),
+    ("oracle", json.dumps({"segment": {"states": [0], "actions": [9]}, "reward": 1.0}), "segment.actions[0]",
+     "out of range"),
+    ("demonstration", json.dumps({"trajectory": {"feature_counts": [1.0] * 63}}), "trajectory.feature_counts",
+     "expected 64"),
+    ("demonstration", json.dumps({"trajectory": {"states": [0] * 20, "actions": [0] * 20}, "colour": "red"}),
+     "colour", "unexpected"),
+    ("preference", "x" * 1_000_001, "(root)", "max_message_bytes"),
+]
+
+
+def test_invalid_messages_are_rejected_while_valid_ones_flow(start_learner, tmp_path):
+    learner = start_learner(solve_period=0.3)
+    valid = messages("gridworld:8", 6, seed=1)
+    items: list[tuple[str, str]] = []
+    for i, (kind, text, _, _) in enumerate(INVALID):
+        items += valid[2 * i:2 * i + 2]
+        items.append((TOPIC[kind], text))
+    items += valid[2 * len(INVALID):]
+    start_sender(tmp_path, "station_c", learner.ns, items)
+    st = learner.wait_status(lambda s: s["accepted"] == len(valid) and s["rejected"] == len(INVALID), 60,
+                             "every valid message accepted and every invalid one rejected")
+    assert st["published"]["feedback_items"] <= len(valid)
+    learner.rejected.wait_for(lambda m: len(m) >= len(INVALID), 20, "feedback/rejected reports")
+    reports = learner.rejections()
+    assert len(reports) == len(INVALID)
+    for kind in KINDS:  # DDS keeps the order per topic (not across topics)
+        expected = [case for case in INVALID if case[0] == kind]
+        got = [r for r in reports if r["topic"] == f"{learner.ns}/{TOPIC[kind]}"]
+        assert len(got) == len(expected), (kind, got)
+        for case, report in zip(expected, got):
+            _check_rejection(case, report)
+    assert [r for r in reports if r["field"] == "rejected.actions"][0]["id"] == "bad-pref"
+    learner.wait_status(lambda s: s["published"]["feedback_items"] == len(valid), 30, "solve after the rejections")
+    assert learner.proc.returncode is None  # still running
+
+
+def _check_rejection(case: tuple, report: dict) -> None:
+    kind, text, field, reason = case
+    assert report["kind"] == kind
+    assert report["field"] == field, report
+    assert reason.lower() in report["reason"].lower(), report
+    assert len(report["input"]) <= 256 and report["input_chars"] == len(text)
+
+
+def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path):
+    learner = start_learner(solve_period=0.5, solve_time_budget=0.5)
+    a = messages("gridworld:8", 625, seed=2, source="station_a")
+    b = messages("gridworld:8", 625, seed=3, source="station_b")
+    assert len(a) == len(b) == 2500
+    replay = a[:100]  # station b re-sends 100 of station a's messages: idempotent by id
+    s1 = start_sender(tmp_path, "burst_a", learner.ns, a)
+    s2 = start_sender(tmp_path, "burst_b", learner.ns, b + replay)
+    assert s1.wait(90) == 0, s1.output()
+    assert s2.wait(90) == 0, s2.output()
+    st = learner.wait_status(lambda s: s["accepted"] + s["duplicates"] == 5100, 60, "5100 messages processed")
+    assert st["accepted"] == 5000 and st["duplicates"] == 100 and st["rejected"] == 0
+    assert st["counts"] == {k: 1250 for k in KINDS}
+    assert st["ingest"]["largest_batch"] > 1  # bursts are drained in batches
+
+
+def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: RosClient):
+    from std_msgs.msg import String
+    # a big world and unreachable tolerances: every slice runs for its whole budget
+    learner = start_learner(mdp="gridworld:14", solve_period=0.05, solve_time_budget=8.0, **NEVER_CONVERGES)
+    items = messages("gridworld:14", 250, seed=4)
+    pubs = {k: ros_client.publisher(String, f"{learner.ns}/{TOPIC[k]}", FEEDBACK_QOS) for k in KINDS}
+    for pub in pubs.values():
+        ros_client.wait_for_subscribers(pub)
+    by_topic = {t: pubs[t.split("/")[1]] for t in TOPIC.values()}
+    for topic, text in items[:200]:
+        by_topic[topic].publish(String(data=text))
+    running = learner.wait_status(lambda s: s["accepted"] == 200 and s["solver"]["running"], 60,
+                                  "a solve running on the first 200 items")
+    solves_before = running["solver"]["solves"]
+    for topic, text in items[200:]:
+        by_topic[topic].publish(String(data=text))
+    st = learner.wait_status(lambda s: s["accepted"] == 1000, 60, "all 1000 items accepted")
+    # the slice that was running when the burst started is still the same one
+    assert st["solver"]["running"] is True, st["solver"]
+    assert st["solver"]["solves"] == solves_before, st["solver"]
+    assert st["last_solve"] is None or st["last_solve"]["feedback_items"] <= 200
+
+
+def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
+    from rclpy.parameter import Parameter
+    learner = start_learner(solve_period=0.5)
+    results = ros_client.set_parameters(learner.name, [Parameter("l2", value=-1.0)])
+    assert not results[0].successful and "l2" in results[0].reason
+    results = ros_client.set_parameters(learner.name, [Parameter("rho", value=0.0)])
+    assert not results[0].successful and "rho" in results[0].reason
+    results = ros_client.set_parameters(learner.name, [Parameter("mdp", value="gridworld:3")])
+    assert not results[0].successful and "read-only" in results[0].reason
+    results = ros_client.set_parameters(learner.name, [Parameter("solve_period", value="fast")])
+    assert not results[0].successful
+    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [0.01, 1.0, 0.5]
+    results = ros_client.set_parameters(learner.name, [Parameter("l2", value=0.5),
+                                                       Parameter("multiplier_cap", value=0.0)])
+    assert all(r.successful for r in results)
+    st = learner.wait_status(lambda s: s["solver"]["settings"]["l2"] == 0.5, 20, "the new l2 in the status")
+    assert st["solver"]["settings"]["multiplier_cap"] is None  # 0 = hard constraints
+
+
+def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClient):
+    from std_srvs.srv import Trigger
+    learner = start_learner(solve_period=3600.0)  # the timer never fires: only solve_now solves
+    reply = ros_client.call(Trigger, f"{learner.name}/solve_now", Trigger.Request(), 30)
+    assert not reply.success and "no feedback" in reply.message
+    start_sender(tmp_path, "station_d", learner.ns, messages("gridworld:8", 2))
+    learner.wait_status(lambda s: s["accepted"] == 8, 60, "8 accepted")
+    assert learner.latest_status()["solver"]["solves"] == 0
+    reply = ros_client.call(Trigger, f"{learner.name}/solve_now", Trigger.Request(), 60)
+    assert reply.success and "8 items" in reply.message, reply.message
+    learner.weights.wait_for(lambda m: m, 10, "weights after solve_now")
+    diag = learner.diagnostics.wait_for(
+        lambda msgs: [s for m in msgs for s in m.status if s.hardware_id == learner.name and
+                      any(kv.key == "accepted" and kv.value == "8" for kv in s.values)], 20, "diagnostics")
+    status = diag[-1]
+    assert status.level in (b"\x00", b"\x01") and status.name.startswith("feedback_irl")
+    keys = {kv.key for kv in status.values}
+    assert {"accepted", "rejected", "solves", "last_status", "primal_residual", "dual_residual",
+            "conflicts", "solve_seconds", "warm"} <= keys
+
+
+def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_client, tmp_path):
+    from conftest import Learner
+    ns = f"/t_default_{int(time.time()) % 10000}"
+    proc = NodeProcess(["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
+                       tmp_path / "default.log", env=ros_env(XDG_DATA_HOME=str(tmp_path / "xdg")))
+    learner = Learner(ros_client, ns, proc)
+    try:
+        st = learner.wait_status(lambda s: True, 40, "the first status")
+        assert st["mdp"]["spec"] == "gridworld:8" and st["mdp"]["n_states"] == 64
+        assert st["store"]["path"] == str(tmp_path / "xdg" / "feedback_irl_ros" / "feedback.sqlite3")
+        t0 = time.monotonic()
+        proc.proc.send_signal(signal.SIGTERM)
+        assert proc.wait(10) == 0, proc.output()
+        assert time.monotonic() - t0 < 10
+    finally:
+        proc.stop()
+
+
+def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
+    learner = start_learner(mdp="gridworld:14", solve_period=0.05, solve_time_budget=20.0, **NEVER_CONVERGES)
+    start_sender(tmp_path, "station_e", learner.ns, messages("gridworld:14", 25))
+    learner.wait_status(lambda s: s["accepted"] == 100 and s["solver"]["running"], 60, "a long solve")
+    t0 = time.monotonic()
+    code, how = learner.proc.stop(sigint_timeout=10)
+    assert (code, how) == (0, "sigint"), learner.proc.output()
+    assert time.monotonic() - t0 < 10
+    assert "Traceback" not in learner.proc.output()
+
+
+def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(start_learner, ros_client: RosClient, tmp_path):
+    from std_msgs.msg import String
+    from feedback_irl_ros.ros_conversions import EVENT_QOS
+    learner = start_learner(mdp="gridworld:5", solve_period=0.2)
+    evaluation = ros_client.subscribe(String, f"{learner.ns}/operator_sim/evaluation", EVENT_QOS)
+    sim = NodeProcess(["-m", "feedback_irl_ros.operator_sim", "--ros-args", "-r", f"__ns:={learner.ns}",
+                       "-p", "mdp:=gridworld:5", "-p", "seed:=3", "-p", "demonstration_rate:=20.0",
+                       "-p", "preference_rate:=100.0", "-p", "star_rating_rate:=40.0", "-p", "oracle_rate:=20",
+                       "-p", "contradiction_fraction:=0.05", "-p", "max_messages:=360", "-p", "source:=sim_station"],
+                      tmp_path / "operator_sim.log")
+    try:
+        st = learner.wait_status(lambda s: s["accepted"] == 360 and s["published"]["feedback_items"] == 360, 90,
+                                 "the operator's 360 messages learned from")
+        assert st["rejected"] == 0 and st["duplicates"] == 0 and all(n > 0 for n in st["counts"].values())
+        reports = evaluation.wait_for(lambda msgs: [json.loads(m.data) for m in msgs
+                                                    if json.loads(m.data)["sent_total"] == 360], 30,
+                                      "an evaluation of the final policy")
+        final = reports[-1]
+        assert 0.0 <= final["misprediction"] <= 1.0 and np.isfinite(final["error"])
+        assert final["error"] < 0.3, final
+        assert sum(final["sent"].values()) == 360 and final["policies_received"] >= 1
+    finally:
+        code, how = sim.stop()
+        assert (code, how) == (0, "sigint"), sim.output()
+
+
+def test_demo_runs_both_processes_and_writes_plots(tmp_path):
+    import os
+    session = int(os.environ["ROS_DOMAIN_ID"])
+    other = 100 + (session - 100 + 50) % 101  # a domain of its own, like a user's run
+    out = tmp_path / "demo"
+    proc = NodeProcess(["-m", "feedback_irl_ros.demo", "--duration", "12", "--out", str(out), "--domain-id",
+                        str(other), "--progress-every", "3", "--rate-scale", "3", "--mdp", "gridworld:5"],
+                       tmp_path / "demo.log")
+    code = proc.wait(100)
+    output = proc.output()
+    proc.stop()
+    assert code == 0, output
+    lines = [line for line in output.splitlines() if line.startswith("[")]
+    assert len(lines) >= 3 and "misprediction error" in lines[-1]
+    assert "learner exit 0 (stopped by SIGINT)" in output
+    for name in ("learning_curve.png", "reward_maps.png", "summary.json", "learner.log", "operator_sim.log"):
+        assert (out / name).is_file(), name
+    assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["final_status"]["accepted"] > 20
+    assert summary["bag"]["messages"] > summary["final_status"]["accepted"]
+    assert summary["bag"]["complete"] is True
