@@ -10,7 +10,7 @@
     solve_time_budget: 0.5
     # Solver settings (changeable at run time with `ros2 param set`).
     l2: 0.01
-    rho: 1.0
+    rho: 30.0
     # Cap on the constraint multipliers: finite = contradictory feedback is fitted with an exact L1
     # penalty and reported as conflicts; 0 or negative = hard constraints (contradictions -> INFEASIBLE).
     multiplier_cap: 10.0

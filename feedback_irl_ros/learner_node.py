@@ -57,9 +57,9 @@ import numpy as np
 
 from .core.admm import SolverSettings, SolverState, SolveResult, SolveStatus, solve
 from .core.feedback import KINDS, FeedbackError, FeedbackSet
-from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
-from .core.mdp import MDP, MDPValidationError, load_mdp
+from .core.mdp import MDP
+from .offline import load_mdp_spec
 from .io.messages import TOPIC_FOR_KIND, MessageError, MessageLimits, ParsedMessage, parse_message
 from .io.schemas import get_validator
 from .io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError, StoreMismatchError,
@@ -106,21 +106,10 @@ def mdp_from_spec(spec: str) -> MDP:
     StartupError
         Malformed spec, missing or invalid file.
     """
-    spec = str(spec).strip()
     try:
-        n = parse_gridworld_spec(spec)
+        return load_mdp_spec(spec)
     except ValueError as exc:
         raise StartupError(str(exc)) from None
-    if n is not None:
-        return gridworld(n)
-    path = Path(spec).expanduser()
-    if not path.is_file():
-        raise StartupError(f"mdp {spec!r}: expected 'gridworld:N' or the path of an MDP .npz file "
-                           f"(no such file)")
-    try:
-        return load_mdp(path)
-    except MDPValidationError as exc:
-        raise StartupError(f"mdp {spec!r}: {exc}") from None
 
 
 def resolve_store_path(value: str) -> Optional[Path]:
@@ -1119,7 +1108,8 @@ def _make_node_class() -> type:
         "solve_time_budget": (0.5, _double("Seconds one solver slice may take; an unfinished solve resumes "
                                            "warm on the next tick", 0.001, 600.0), "double"),
         "l2": (0.01, _double("Weight of the l2/2 |theta|^2 regulariser", 0.0, 1e6), "double"),
-        "rho": (1.0, _double("Initial ADMM penalty", 1e-6, 1e6), "double"),
+        "rho": (SolverSettings().rho, _double("Initial ADMM penalty (adapted during the solve)", 1e-6, 1e6),
+                "double"),
         "multiplier_cap": (10.0, _double(
             "Cap C on the constraint multipliers: a finite C fits contradictory feedback with an exact L1 "
             "penalty and reports items at the cap as conflicts; 0 or negative = no cap (hard constraints)",

@@ -8,10 +8,9 @@ validation as the live node, so offline and live learning see the same items.
 from __future__ import annotations
 
 import json
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Optional, Union
+from typing import Iterator, Union
 
 import numpy as np
 
@@ -19,16 +18,32 @@ from .core.admm import SolverSettings, SolveResult, solve
 from .core.feedback import KINDS, FeedbackSet
 from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
-from .core.mdp import MDP, load_mdp
+from .core.mdp import MDP, MDPValidationError, load_mdp
 from .io.messages import MessageError, MessageLimits, ParsedMessage, parse_message, read_feedback_jsonl
 
 __all__ = ["load_mdp_spec", "FeedbackLoad", "load_feedback", "learn", "write_result"]
 
 
 def load_mdp_spec(spec: Union[str, Path]) -> MDP:
-    """``gridworld:N`` (or ``gridworld`` = 8x8) or a path to an MDP ``.npz``."""
-    n = parse_gridworld_spec(str(spec))
-    return gridworld(n) if n is not None else load_mdp(spec)
+    """Load the world model named by a spec: ``gridworld`` / ``gridworld:N`` or an MDP ``.npz`` path.
+
+    Raises
+    ------
+    ValueError
+        Malformed spec, missing file, or an invalid MDP (:class:`~.core.mdp.MDPValidationError`),
+        with a message that names the spec.
+    """
+    spec = str(spec).strip()
+    n = parse_gridworld_spec(spec)
+    if n is not None:
+        return gridworld(n)
+    path = Path(spec).expanduser()
+    if not path.is_file():
+        raise ValueError(f"mdp {spec!r}: expected 'gridworld:N' or the path of an MDP .npz file (no such file)")
+    try:
+        return load_mdp(path)
+    except MDPValidationError as exc:
+        raise ValueError(f"mdp {spec!r}: {exc}") from None
 
 
 @dataclass
@@ -139,7 +154,7 @@ def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: 
 
 def summary(result: SolveResult, counts: dict[str, int]) -> str:
     """A short human-readable report."""
-    lines = [f"feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
+    lines = ["feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
              f"status: {result.status.name} ({result.message})",
              f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
              f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",

@@ -35,8 +35,7 @@ more feedback was appended (new constraints start at ``lam = 0``).
 from __future__ import annotations
 
 import time
-import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Callable, Optional
 
