@@ -108,8 +108,21 @@ def environment() -> dict:
     except OSError:
         load = (float("nan"),) * 3
     return {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
-            "cpus": os.cpu_count(), "loadavg_at_start": [round(x, 2) for x in load],
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+            "cpus": os.cpu_count(), "loadavg": [round(x, 2) for x in load],
+            "date": time.strftime("%Y-%m-%d %H:%M:%S"), **git_revision()}
+
+
+def git_revision() -> dict:
+    """The commit measured and whether the numerical core differs from it (read-only git calls)."""
+    import subprocess
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "feedback_irl_ros/core"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "core_modified": None}
+    return {"commit": head or None, "core_modified": bool(dirty)}
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -131,19 +144,24 @@ class ResultFile:
     """Incrementally written JSON results (atomic replace after every unit).
 
     ``config`` identifies the run; with ``resume=True`` an existing file with the
-    same config is reloaded and its finished ``units`` are reused.
+    same config, measured at the same commit with an unmodified numerical core,
+    is reloaded and its finished ``units`` are reused (never mixing solver versions).
     """
 
     def __init__(self, path: Optional[Path], config: dict, resume: bool = False) -> None:
         self.path = path
         self.config = to_jsonable(config)
         self.units: dict[str, Any] = {}
+        self.env: dict = environment()  # at start: the code that runs is the code imported now
         if path is not None and resume and path.exists():
             try:
                 old = json.loads(path.read_text())
             except (OSError, ValueError):
                 old = None
-            if old and old.get("config") == self.config:
+            env = (old or {}).get("environment", {})
+            same_code = (env.get("commit") == self.env.get("commit") and self.env.get("commit") is not None
+                         and not env.get("core_modified") and not self.env.get("core_modified"))
+            if old and old.get("config") == self.config and same_code:
                 self.units = old.get("units", {})
 
     def has(self, key: str) -> bool:
@@ -160,7 +178,7 @@ class ResultFile:
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        doc = {"config": self.config, "environment": environment(), "units": self.units}
+        doc = {"config": self.config, "environment": self.env, "units": self.units}
         if summary is not None:
             doc["summary"] = to_jsonable(summary)
         tmp = self.path.with_suffix(self.path.suffix + ".tmp")

@@ -14,9 +14,13 @@ every further iteration adds, in separate runs per kind,
 all trajectories sampled from a uniform policy.  At each iteration the problem is
 solved twice: **cold** (from scratch, as in the paper) and **warm** (from the
 previous iteration's warm :class:`SolverState`, as the ROS node does).  Reported:
-misprediction error (mean and 2-sigma band over seeds) for both, their largest
-difference, solve times, and the number of non-zero multipliers at the end (the
-paper saw about 60 of 10,000 preference multipliers non-zero).
+misprediction error (mean and 2-sigma band over seeds, sigma = standard deviation
+over seeds) for both, their largest difference, solve times, MaxEnt dual
+evaluations, and the number of non-zero multipliers at the end (the paper saw
+about 60 of 10,000 preference multipliers non-zero).  Diagnostics: the
+correlation of learned and true reward, and the error after rescaling the
+learned reward to the true reward's spread (preferences and ratings carry no
+scale, and the scale is the max-ent policy's temperature).
 
 Usage::
 
@@ -48,8 +52,10 @@ PER_ITERATION = {"oracle": 5, "preference": 100, "star_rating": 20}
 FULL_ITERATIONS = {"oracle": 20, "preference": 100, "star_rating": 50}
 FULL_SEEDS = 10
 #: Quick mode: oracle needs ~13 iterations (65 > 64 states) to pin the reward down.
-QUICK_ITERATIONS = {"oracle": 14, "preference": 4, "star_rating": 4}
+QUICK_ITERATIONS = {"oracle": 13, "preference": 4, "star_rating": 4}
 QUICK_SEEDS = 3
+#: Uniform-policy returns sampled to fix the star scale (quick / full).
+EDGE_SAMPLES = {True: 5000, False: 20000}
 GRID = 8
 LABEL = {"oracle": "oracle evaluations", "preference": "preferences", "star_rating": "star ratings"}
 
@@ -68,11 +74,31 @@ def _add(world, kind: str, op, edges, n: int, fb) -> None:
         fb.extend(items)
 
 
-def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[str], None]] = None) -> dict:
+def _corr(theta: np.ndarray, true_theta: np.ndarray) -> float:
+    """Pearson correlation of learned and true per-state reward (0 for a constant theta)."""
+    if np.std(theta) == 0:
+        return 0.0
+    return float(np.corrcoef(theta, true_theta)[0, 1])
+
+
+def _rescaled_error(world, theta: np.ndarray) -> float:
+    """Misprediction error after scaling ``theta`` to the true reward's standard deviation.
+
+    Preferences and star ratings are invariant to the reward's scale, which for a
+    max-ent policy is its temperature; this diagnostic shows how much of the error
+    is scale (it uses the true reward's spread, so it is not a learnable quantity).
+    """
+    sd = float(np.std(theta))
+    scaled = theta * (float(np.std(world.true_theta)) / sd) if sd > 0 else theta
+    return misprediction_error(world.mdp, scaled, world.true_theta)
+
+
+def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[str], None]] = None,
+            edge_samples: int = 20000) -> dict:
     """One seed of one feedback kind: per-iteration errors, times and multiplier counts."""
     world = make_world(GRID, seed)
     op = world.operator(kind)
-    edges = star_edges(world) if kind == "star_rating" else None
+    edges = star_edges(world, edge_samples) if kind == "star_rating" else None
     fb = world.feedback()
     cfg = settings()
     base = solve(world.mdp, fb, cfg)
@@ -81,7 +107,9 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
            "seconds_warm": [base.seconds], "iterations_cold": [base.iterations], "iterations_warm": [base.iterations],
            "evaluations_cold": [base.n_evaluations], "evaluations_warm": [base.n_evaluations],
            "status_cold": [base.status.name], "status_warm": [base.status.name], "theta_diff": [0.0],
-           "nonzero_cold": [0], "nonzero_warm": [0]}
+           "nonzero_cold": [0], "nonzero_warm": [0],
+           "corr_cold": [_corr(base.theta, world.true_theta)],
+           "error_rescaled_cold": [_rescaled_error(world, base.theta)]}
     if edges is not None:
         rec["star_edges"] = edges.tolist()
     prev = base
@@ -109,6 +137,8 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
             rec[f"status_{tag}"].append(r.status.name)
             rec[f"nonzero_{tag}"].append(count_nonzero(r.multipliers)["total"])
         rec["theta_diff"].append(float(np.abs(rc.theta - rw.theta).max()))
+        rec["corr_cold"].append(_corr(rc.theta, world.true_theta))
+        rec["error_rescaled_cold"].append(_rescaled_error(world, rc.theta))
         prev = rw
     rec["final_nonzero_cold"] = count_nonzero(rc.multipliers) if iterations else {}
     rec["final_nonzero_warm"] = count_nonzero(rw.multipliers) if iterations else {}
@@ -134,6 +164,8 @@ def summarize(runs: dict) -> dict:
         sw = np.array([r["seconds_warm"] for r in recs])
         evc = np.array([r["evaluations_cold"] for r in recs])
         evw = np.array([r["evaluations_warm"] for r in recs])
+        corr = np.array([r["corr_cold"] for r in recs])
+        resc = np.array([r["error_rescaled_cold"] for r in recs])
         nz = np.array([r["nonzero_cold"][-1] for r in recs])
         statuses = [s for r in recs for s in r["status_cold"][1:] + r["status_warm"][1:]]
         out[kind] = {
@@ -143,6 +175,8 @@ def summarize(runs: dict) -> dict:
             "error_cold": band(ec), "error_warm": band(ew),
             "seconds_cold": band(sc), "seconds_warm": band(sw),
             "evaluations_cold": band(evc), "evaluations_warm": band(evw),
+            "corr_cold": band(corr), "error_rescaled_cold": band(resc),
+            "last_corr_mean": float(corr[:, -1].mean()), "last_error_rescaled_mean": float(resc[:, -1].mean()),
             "total_seconds_cold": float(sc[:, 1:].sum()), "total_seconds_warm": float(sw[:, 1:].sum()),
             "total_evaluations_cold": int(evc[:, 1:].sum()), "total_evaluations_warm": int(evw[:, 1:].sum()),
             "max_error_diff_cold_warm": float(np.abs(ec - ew).max()),
@@ -183,7 +217,7 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[d
               "iterations": {k: iters[k] for k in kinds}, "per_iteration": PER_ITERATION,
               "solver": {"l2": 0.01, "multiplier_cap": None, "eps_abs": settings().eps_abs,
                          "eps_rel": settings().eps_rel},
-              "star_edges_samples": 20000}
+              "star_edges_samples": EDGE_SAMPLES[quick]}
     store = ResultFile(out, config, resume=resume)
     runs: dict = {k: {} for k in kinds}
     for kind in kinds:
@@ -192,7 +226,7 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[d
             if store.has(key):
                 runs[kind][str(seed)] = store.get(key)
                 continue
-            runs[kind][str(seed)] = run_one(kind, seed, iters[kind], progress)
+            runs[kind][str(seed)] = run_one(kind, seed, iters[kind], progress, EDGE_SAMPLES[quick])
             store.put(key, runs[kind][str(seed)], summarize(runs))
     summary = summarize(runs)
     store.write(summary)
@@ -204,13 +238,15 @@ def table(result: dict) -> str:
     rows = []
     for kind, s in result["summary"].items():
         rows.append([kind, s["n_items"][-1], len(s["seeds"]), s["baseline_error_mean"], s["first_error_mean"],
-                     s["last_error_mean"], s["error_cold"]["std"][-1], s["max_error_diff_cold_warm"],
+                     s["last_error_mean"], s["error_cold"]["std"][-1], s["last_corr_mean"],
+                     s["last_error_rescaled_mean"], s["max_error_diff_cold_warm"],
                      s["total_seconds_cold"], s["total_seconds_warm"],
                      f"{s['total_evaluations_cold']}/{s['total_evaluations_warm']}",
                      f"{s['final_nonzero']['mean']:.1f} ({s['final_nonzero']['min']}-{s['final_nonzero']['max']})"
                      f" of {s['final_nonzero']['of_rows']}",
                      f"{s['not_converged']}/{s['solves']}"])
     return print_table(["kind", "items", "seeds", "err demo-only", "err it 1", "err last", "sd last",
+                        "corr(θ, θ*) last", "err last, θ rescaled",
                         "max |cold-warm| err", "cold s", "warm s", "evals cold/warm", "non-zero mult. (end)",
                         "not converged"], rows)
 
@@ -228,6 +264,8 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         ax.fill_between(x, e["lo"], e["hi"], color=colors[kind], alpha=0.25, label="cold ±2σ")
         ax.plot(x, e["mean"], color=colors[kind], lw=2, label="cold (from scratch)")
         ax.plot(x, s["error_warm"]["mean"], "k--", lw=1, label="warm-started")
+        ax.plot(x, s["error_rescaled_cold"]["mean"], ":", color="grey", lw=1.5,
+                label="cold, θ rescaled to true spread")
         ax.axhline(0.0, color="grey", lw=0.5)
         ax.set_xlabel(f"number of {LABEL[kind]}")
         ax.set_ylabel("misprediction error")

@@ -692,3 +692,31 @@ def test_augmented_objective_matches_reported_objective():
     settings = SolverSettings(l2=L2)
     res = solve(mdp, fs, settings)
     assert augmented_objective(mdp, fs, res.theta, settings) == pytest.approx(res.objective, rel=1e-12)
+
+
+def test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations():
+    """The node's regime: re-solve after ~1% more feedback, warm from the last state.
+
+    Counts evaluations (deterministic), not seconds.  Measured: warm/cold = 0.23 summed over
+    these seeds; the paper-scale figures are in benchmarks/README.md.
+    """
+    warm_total = cold_total = 0
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        mdp = gridworld(8)
+        theta = rng.uniform(0, 100, mdp.n_features)
+        op = SyntheticOperator(mdp, theta, rng)
+        fs = FeedbackSet(mdp.n_features)
+        fs.extend(op.demonstrations(10, policy_for_reward(mdp, theta)))
+        fs.extend(op.preferences(400))
+        stars, edges = op.star_ratings(400)
+        fs.extend(stars)
+        first = solve(mdp, fs)
+        fs.extend(op.preferences(4))
+        fs.extend(op.star_ratings(4, bin_edges=edges)[0])
+        warm, cold = solve(mdp, fs, state=first.state), solve(mdp, fs)
+        assert warm.success and cold.success
+        assert abs(warm.objective - cold.objective) <= 1e-4 * abs(cold.objective)
+        warm_total += warm.n_evaluations
+        cold_total += cold.n_evaluations
+    assert warm_total < 0.5 * cold_total, (warm_total, cold_total)

@@ -1,0 +1,113 @@
+"""The paper's trends (section IV) hold in the benchmarks' quick modes.
+
+Runs ``benchmarks/paper_fig1.py``, ``paper_fig2.py`` and ``noisy_operator.py`` in
+``--quick`` mode (each once, module-scoped) and checks:
+
+* Fig. 1: the misprediction error falls with every feedback kind (last
+  iteration's mean error below the first feedback iteration's, and below
+  demonstrations only); cold and warm solves reach the same error; all solves converge.
+* Fig. 2: warm-started solves reach the same optimum and cost no more than 1.3x the
+  cold evaluations when the feedback doubles per iteration (they are not faster
+  there: a measured limitation, reported in benchmarks/README.md).
+* Noisy operator: with a multiplier cap theta stays finite under noise, and the
+  conflict list's precision beats the injected base rate.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+
+import noisy_operator  # noqa: E402
+import paper_fig1  # noqa: E402
+import paper_fig2  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def fig1():
+    return paper_fig1.run(quick=True)
+
+
+@pytest.fixture(scope="module")
+def fig2():
+    return paper_fig2.run(quick=True)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    return noisy_operator.run(quick=True)
+
+
+@pytest.mark.parametrize("kind", paper_fig1.KINDS)
+def test_fig1_error_falls_with_feedback(fig1, kind):
+    s = fig1["summary"][kind]
+    assert len(s["n_items"]) >= 3
+    assert s["last_error_mean"] < s["first_error_mean"], s
+    assert s["last_error_mean"] < s["baseline_error_mean"], s
+    assert all(math.isfinite(e) for e in s["error_cold"]["mean"] + s["error_warm"]["mean"])
+
+
+@pytest.mark.parametrize("kind", paper_fig1.KINDS)
+def test_fig1_cold_and_warm_agree_and_converge(fig1, kind):
+    s = fig1["summary"][kind]
+    assert s["not_converged"] == 0, f"{s['not_converged']} of {s['solves']} {kind} solves did not converge"
+    assert s["max_error_diff_cold_warm"] < 0.02, s["max_error_diff_cold_warm"]
+
+
+def test_fig1_multipliers_sparse_for_preferences(fig1):
+    # the paper: ~60 of 10,000 preference multipliers non-zero; sparse already at 400
+    nz = fig1["summary"]["preference"]["final_nonzero"]
+    assert 0 < nz["max"] < nz["of_rows"] / 2, nz
+
+
+def test_fig2_converges_and_agrees(fig2):
+    s = fig2["summary"]
+    assert s["iterations"] >= 2
+    assert s["all_converged"], [(e["cold_status"], e["warm_status"]) for e in s["per_iteration"]]
+    for e in s["per_iteration"]:
+        assert abs(e["cold_error"] - e["warm_error"]) < 0.02, e
+
+
+def test_fig2_warm_costs_no_more_than_cold(fig2):
+    """Known limitation, measured: when each iteration *doubles* the feedback (1,000 + 1,000 more),
+    a warm start needs about as many evaluations as a cold one (warm/cold 0.92-1.07 measured).
+    Guard against regressions with evaluation counts (deterministic), not seconds.  The node's
+    regime -- small appends -- is where warm starts pay: see test_admm.py
+    (test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations)."""
+    s = fig2["summary"]
+    assert s["warm_evaluations_after_first"] <= 1.3 * s["cold_evaluations_after_first"], (
+        f"warm {s['warm_evaluations_after_first']:.0f} evaluations vs cold {s['cold_evaluations_after_first']:.0f}")
+
+
+def _cell(result, noise, setting):
+    return next(c for c in result["summary"]["cells"] if c["noise"] == noise and c["setting"] == setting)
+
+
+def test_noisy_cap_keeps_theta_finite(noisy):
+    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
+    for f in noisy["config"]["noise"]:
+        c = _cell(noisy, f, cap)
+        assert c["theta_finite"] == c["n"], c
+        assert c["error"] is not None
+
+
+def test_noisy_cap_conflicts_beat_base_rate(noisy):
+    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
+    noisy_levels = [f for f in noisy["config"]["noise"] if f > 0]
+    assert noisy_levels
+    for f in noisy_levels:
+        c = _cell(noisy, f, cap)["all"]
+        assert c["found"] > 0, c
+        assert c["precision"] > c["base_rate"], (f, c)
+
+
+def test_noisy_cap_beats_hard_constraints_under_noise(noisy):
+    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
+    f = 0.2
+    hard, capped = _cell(noisy, f, "hard"), _cell(noisy, f, cap)
+    assert capped["error"]["mean"] < hard["error"]["mean"], (capped["error"], hard["error"])
