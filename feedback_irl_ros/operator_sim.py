@@ -408,7 +408,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 2
     if any(a in ("-h", "--help") for a in extra):
         print("usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
-              "Simulated operator station publishing feedback from a hidden true reward; see docs/interface.md.")
+              "Simulated operator station publishing feedback from a hidden true reward; see README.md.")
         return 0
     if extra:
         print(f"operator_sim: unexpected arguments {extra}; parameters go after --ros-args", file=sys.stderr)

@@ -703,10 +703,10 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
         process.close()
 
 
-# ----------------------------------------------------------------------------- docs/interface.md
+# ----------------------------------------------------------------------------- README.md (node interface)
 def _doc_commands(prefix: str) -> list[list[str]]:
     import shlex
-    text = (REPO / "docs" / "interface.md").read_text(encoding="utf-8").replace("\\\n", " ")
+    text = (REPO / "README.md").read_text(encoding="utf-8").replace("\\\n", " ")
     return [shlex.split(line.strip()) for line in text.splitlines() if line.strip().startswith(prefix)]
 
 
@@ -736,7 +736,7 @@ def test_documented_topic_pub_examples_are_valid_feedback():
 
 def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
-    text = (REPO / "docs" / "interface.md").read_text(encoding="utf-8")
+    text = (REPO / "README.md").read_text(encoding="utf-8")
     node = _node(rcl_context, tmp_path)
     try:
         (result,) = node.set_parameters([Parameter("l2", value=-1.0)])
