@@ -184,7 +184,9 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert not results[0].successful and "read-only" in results[0].reason
     results = ros_client.set_parameters(learner.name, [Parameter("solve_period", value="fast")])
     assert not results[0].successful
-    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [0.01, 1.0, 0.5]
+    # nothing refused was applied: the defaults are still in place
+    from feedback_irl_ros.core.admm import SolverSettings
+    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [0.01, SolverSettings().rho, 0.5]
     results = ros_client.set_parameters(learner.name, [Parameter("l2", value=0.5),
                                                        Parameter("multiplier_cap", value=0.0)])
     assert all(r.successful for r in results)
