@@ -60,7 +60,8 @@ from .core.feedback import KINDS, FeedbackError, FeedbackSet
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
 from .offline import load_mdp_spec
-from .io.messages import TOPIC_FOR_KIND, MessageError, MessageLimits, ParsedMessage, parse_message
+from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
+                          parse_stored_message)
 from .io.schemas import get_validator
 from .io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError, StoreMismatchError,
                        default_store_path)
@@ -82,8 +83,6 @@ WORKER_NICENESS = 10
 #: Stored items were validated when accepted; on reload only structural checks matter,
 #: so ratings are not re-checked against a (possibly lowered) ``max_stars``.
 _RELOAD_MAX_STARS = 2**31 - 1
-_RELOAD_LIMITS = MessageLimits(max_message_bytes=2**31 - 1, max_segment_length=2**31 - 1,
-                               max_sparse_entries=2**31 - 1)
 _NO_STORE = ("", "none", "None", "NONE", "off")
 
 
@@ -665,8 +664,8 @@ class LearnerCore:
                     self._seen_ids.add(stored.item_id)
                 self._last_seq = stored.seq
                 try:
-                    parsed = parse_message(stored.kind, stored.payload, self.mdp, max_stars=_RELOAD_MAX_STARS,
-                                           limits=_RELOAD_LIMITS)
+                    parsed = parse_stored_message(stored.kind, stored.payload, self.mdp,
+                                                  max_stars=_RELOAD_MAX_STARS)
                     self._feedback.add(parsed.item)
                     items += 1
                 except (MessageError, FeedbackError):

@@ -580,3 +580,22 @@ def test_read_feedback_jsonl_line_size_limit(tmp_path, grid):
     reader = read_feedback_jsonl(path, grid, limits=MessageLimits(max_message_bytes=64), skip_invalid=True)
     assert list(reader) == []
     assert reader.errors[0].field == "(root)" and "max_message_bytes = 64" in reader.errors[0].reason
+
+
+# --------------------------------------------------------------------------- stored payloads
+def test_parse_stored_message_rebuilds_the_same_item_and_refuses_garbage(grid):
+    from feedback_irl_ros.io.messages import parse_stored_message
+    text = encode_message("preference", {"preferred": {"states": [0, 1, 1], "actions": [3, 4, 4]},
+                                         "rejected": {"feature_counts": {"indices": [8, 2], "values": [1.0, 2.0]}},
+                                         "id": "p-1"})
+    live, stored = parse_message("preference", text, grid), parse_stored_message("preference", text, grid)
+    assert stored.item_id == live.item_id == "p-1"
+    for a, b in zip(live.item.counts, stored.item.counts):
+        np.testing.assert_array_equal(a.indices, b.indices)
+        np.testing.assert_array_equal(a.values, b.values)
+    for bad in ("{not json", "[1, 2]", '{"preferred": {"states": [0]}}', '{"preferred": 3, "rejected": 4}'):
+        with pytest.raises(MessageError) as exc:
+            parse_stored_message("preference", bad, grid)
+        assert exc.value.field == "(root)" or exc.value.field.startswith("preferred")
+    with pytest.raises(MessageError, match="out of range"):
+        parse_stored_message("oracle", '{"segment": {"states": [99], "actions": []}, "reward": 1}', grid)

@@ -586,6 +586,29 @@ def parse_message(kind: str, payload: Payload, mdp: MDP, *, max_stars: int = 10,
     return _parse_decoded(kind, obj, mdp, max_stars, limits)
 
 
+def parse_stored_message(kind: str, payload: Union[str, bytes], mdp: MDP, *,
+                         max_stars: int = 1_000_000) -> ParsedMessage:
+    """Rebuild a message that was validated when it was accepted (a durable store's payload).
+
+    Skips the JSON Schema check, which is about two thirds of :func:`parse_message`'s
+    cost, so reloading a store of a million items takes tens of seconds instead of
+    minutes.  The semantic checks against the MDP still run, and a payload that is
+    not a well-formed message (a tampered or foreign store) raises
+    :class:`MessageError` instead of anything else.
+    """
+    if kind not in _SEGMENT_FIELDS:
+        raise MessageError("kind", f"unknown feedback kind {kind!r}")
+    try:
+        obj = json.loads(payload)
+        if not isinstance(obj, dict):
+            raise TypeError("not a JSON object")
+        return _build(kind, obj, mdp, max_stars)
+    except MessageError:
+        raise
+    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise MessageError("(root)", f"stored payload is not a valid {kind} message: {exc}") from None
+
+
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
