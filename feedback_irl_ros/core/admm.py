@@ -668,8 +668,9 @@ def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: O
         v, g = maxent_dual(mdp, x, phi_hat)
         return v + 0.5 * l2 * float(x @ x), g + l2 * x
 
-    res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                   options={"maxiter": max_iterations, "gtol": gtol, "ftol": 1e-15, "maxcor": 20})
+    with threadpool_limits(limits=1, user_api="blas"):  # as in solve(): comparable timings
+        res = minimize(fun, x0, jac=True, method="L-BFGS-B",
+                       options={"maxiter": max_iterations, "gtol": gtol, "ftol": 1e-15, "maxcor": 20})
     return np.asarray(res.x), int(res.nit), time.perf_counter() - t0
 
 
