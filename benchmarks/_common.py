@@ -31,6 +31,7 @@ if str(REPO) not in sys.path:
 
 from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward  # noqa: E402
 from feedback_irl_ros.core.mdp import MDP  # noqa: E402
+from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
 from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy  # noqa: E402
 
 FIGURES = REPO / "benchmarks" / "figures"
@@ -83,6 +84,25 @@ def star_edges(world: World, n_samples: int = 20000, max_stars: int = 10) -> np.
     op = SyntheticOperator(world.mdp, world.true_theta, rng)
     values = np.array([op.value(t) for t in trajs])
     return np.quantile(values, np.linspace(0.0, 1.0, max_stars + 1)[1:-1])
+
+
+def reward_correlation(theta: np.ndarray, true_theta: np.ndarray) -> float:
+    """Pearson correlation of learned and true per-state reward (0 for a constant theta)."""
+    if np.std(theta) == 0:
+        return 0.0
+    return float(np.corrcoef(theta, true_theta)[0, 1])
+
+
+def rescaled_error(world, theta: np.ndarray) -> float:
+    """Misprediction error after scaling ``theta`` to the true reward's standard deviation.
+
+    Preferences and star ratings are invariant to the reward's scale, which for a
+    max-ent policy is its temperature; this diagnostic shows how much of the error
+    is scale (it uses the true reward's spread, so it is not a learnable quantity).
+    """
+    sd = float(np.std(theta))
+    scaled = theta * (float(np.std(world.true_theta)) / sd) if sd > 0 else theta
+    return misprediction_error(world.mdp, scaled, world.true_theta)
 
 
 def count_nonzero(multipliers: dict, tol: float = 1e-10) -> dict:
@@ -140,6 +160,25 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+def _round(obj: Any, digits: int = 6) -> Any:
+    if isinstance(obj, dict):
+        return {k: _round(v, digits) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_round(v, digits) for v in obj]
+    if isinstance(obj, float):
+        return float(f"{obj:.{digits}g}")
+    return obj
+
+
+def dump_json(doc: Any) -> str:
+    """Compact JSON (floats to 6 significant digits, one top-level key per line) for commit-sized files."""
+    doc = _round(to_jsonable(doc))
+    if not isinstance(doc, dict):
+        return json.dumps(doc, separators=(",", ":"))
+    body = ",\n".join(f"{json.dumps(k)}:{json.dumps(v, separators=(',', ':'))}" for k, v in doc.items())
+    return "{\n" + body + "\n}\n"
+
+
 class ResultFile:
     """Incrementally written JSON results (atomic replace after every unit).
 
@@ -182,7 +221,7 @@ class ResultFile:
         if summary is not None:
             doc["summary"] = to_jsonable(summary)
         tmp = self.path.with_suffix(self.path.suffix + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=1))
+        tmp.write_text(dump_json(doc))
         os.replace(tmp, self.path)
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (FIGURES, RESULTS, ResultFile, band, make_world, matplotlib_pyplot, print_table,  # noqa: E402
-                     star_edges, stream_rng)
+                     star_edges)
 
 from feedback_irl_ros.core import FeedbackItem, SolverSettings, solve  # noqa: E402
 from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402

@@ -40,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (FIGURES, RESULTS, ResultFile, band, count_nonzero, make_world, matplotlib_pyplot,  # noqa: E402
-                     print_table, star_edges)
+                     print_table, reward_correlation as _corr, rescaled_error as _rescaled_error, star_edges)
 
 from feedback_irl_ros.core import SolverSettings, solve  # noqa: E402
 from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
@@ -72,25 +72,6 @@ def _add(world, kind: str, op, edges, n: int, fb) -> None:
     else:
         items, _ = op.star_ratings(n, max_stars=10, bin_edges=edges)
         fb.extend(items)
-
-
-def _corr(theta: np.ndarray, true_theta: np.ndarray) -> float:
-    """Pearson correlation of learned and true per-state reward (0 for a constant theta)."""
-    if np.std(theta) == 0:
-        return 0.0
-    return float(np.corrcoef(theta, true_theta)[0, 1])
-
-
-def _rescaled_error(world, theta: np.ndarray) -> float:
-    """Misprediction error after scaling ``theta`` to the true reward's standard deviation.
-
-    Preferences and star ratings are invariant to the reward's scale, which for a
-    max-ent policy is its temperature; this diagnostic shows how much of the error
-    is scale (it uses the true reward's spread, so it is not a learnable quantity).
-    """
-    sd = float(np.std(theta))
-    scaled = theta * (float(np.std(world.true_theta)) / sd) if sd > 0 else theta
-    return misprediction_error(world.mdp, scaled, world.true_theta)
 
 
 def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[str], None]] = None,

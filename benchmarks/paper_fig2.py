@@ -36,7 +36,7 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (FIGURES, RESULTS, ResultFile, band, count_nonzero, make_world, matplotlib_pyplot,  # noqa: E402
-                     print_table, star_edges)
+                     print_table, rescaled_error, reward_correlation, star_edges)
 
 from feedback_irl_ros.core import SolverSettings, solve, solve_isolated  # noqa: E402
 from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
@@ -82,7 +82,8 @@ def run_seed(seed: int, grid: int, per_iteration: int, iterations: int, edge_sam
     base = solve(world.mdp, fb, cfg)
     rec = {"grid": grid, "isolated_before": iso_before, "edge_seconds": edge_seconds,
            "baseline": {"seconds": base.seconds, "iterations": base.iterations, "status": base.status.name,
-                        "error": misprediction_error(world.mdp, base.theta, world.true_theta)},
+                        "error": misprediction_error(world.mdp, base.theta, world.true_theta),
+                        "corr": reward_correlation(base.theta, world.true_theta)},
            "iterations": []}
     prev = base
     for it in range(1, iterations + 1):
@@ -110,6 +111,8 @@ def run_seed(seed: int, grid: int, per_iteration: int, iterations: int, edge_sam
                         "status": r.status.name, "primal_residual": r.primal_residual,
                         "dual_residual": r.dual_residual, "rho": r.rho,
                         "error": misprediction_error(world.mdp, r.theta, world.true_theta),
+                        "corr": reward_correlation(r.theta, world.true_theta),
+                        "error_rescaled": rescaled_error(world, r.theta),
                         "nonzero": count_nonzero(r.multipliers),
                         "ratio": r.seconds / iso["median"]}
         rec["iterations"].append(row)
@@ -142,6 +145,8 @@ def summarize(runs: dict) -> dict:
             entry[f"{tag}_ratio"] = band([x[tag]["ratio"] for x in rows])["mean"]
             entry[f"{tag}_evaluations"] = float(np.mean([x[tag]["evaluations"] for x in rows]))
             entry[f"{tag}_error"] = float(np.mean([x[tag]["error"] for x in rows]))
+            entry[f"{tag}_corr"] = float(np.mean([x[tag].get("corr", np.nan) for x in rows]))
+            entry[f"{tag}_error_rescaled"] = float(np.mean([x[tag].get("error_rescaled", np.nan) for x in rows]))
             entry[f"{tag}_status"] = [x[tag]["status"] for x in rows]
             entry[f"{tag}_nonzero"] = float(np.mean([x[tag]["nonzero"]["total"] for x in rows]))
         entry["theta_diff"] = float(max(x["theta_diff"] for x in rows))
@@ -203,10 +208,12 @@ def table(result: dict) -> str:
     rows = [[e["iteration"], f"{e['preferences']}+{e['star_ratings']}", e["isolated_seconds"],
              e["cold_seconds"], e["warm_seconds"],
              e["cold_ratio"], e["warm_ratio"], f"{e['cold_evaluations']:.0f}/{e['warm_evaluations']:.0f}",
-             f"{e['cold_error']:.4f}/{e['warm_error']:.4f}", f"{e['cold_nonzero']:.0f}",
+             f"{e['cold_error']:.4f}/{e['warm_error']:.4f}", e["cold_corr"], e["cold_error_rescaled"],
+             f"{e['cold_nonzero']:.0f}",
              ",".join(sorted(set(e["cold_status"] + e["warm_status"])))] for e in s["per_iteration"]]
     text = print_table(["iteration", "prefs+stars", "isolated s", "cold s", "warm s", "cold/isolated", "warm/isolated",
-                        "evals cold/warm", "error cold/warm", "non-zero mult.", "status"], rows)
+                        "evals cold/warm", "error cold/warm", "corr(θ, θ*)", "error θ rescaled", "non-zero mult.",
+                        "status"], rows)
     after = s["isolated_seconds_after"]
     line = (f"isolated IRL {s['isolated_seconds']:.3f}s before, "
             f"{'-' if after is None else format(after, '.3f')}s after; "
@@ -258,7 +265,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--grid", type=int, default=None, help="grid side (full 32, quick 12)")
     ap.add_argument("--per-iteration", type=int, default=None,
                     help="preferences and star ratings added per iteration (full 10000, quick 1000)")
-    ap.add_argument("--out", type=Path, default=None, help="results JSON (default benchmarks/results/fig2[_quick].json)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="results JSON (default benchmarks/results/fig2[_quick].json)")
     ap.add_argument("--figures", type=Path, default=FIGURES, help="directory for the PNG")
     ap.add_argument("--resume", action="store_true", help="reuse finished seeds from --out")
     args = ap.parse_args(argv)
