@@ -14,7 +14,7 @@ import pytest
 import scipy.linalg as sla
 from scipy.optimize import minimize
 
-from feedback_irl_ros.core.admm import (SolverSettings, SolverState, SolveResult, SolveStatus, augmented_objective,
+from feedback_irl_ros.core.admm import (SolverSettings, SolverState, SolveResult, SolveStatus, regularized_objective,
                                         solve, solve_isolated)
 from feedback_irl_ros.core.constraints import build_constraints
 from feedback_irl_ros.core.feedback import FeedbackItem, FeedbackSet, SparseCounts
@@ -687,11 +687,11 @@ def test_misprediction_falls_when_preferences_are_added(seed):
     assert with_prefs.max_violation["preference"] < 1e-3
 
 
-def test_augmented_objective_matches_reported_objective():
+def test_regularized_objective_matches_reported_objective():
     mdp, fs, _, _, _ = make_problem(3, 4, 0, *MIXES["all"])
     settings = SolverSettings(l2=L2)
     res = solve(mdp, fs, settings)
-    assert augmented_objective(mdp, fs, res.theta, settings) == pytest.approx(res.objective, rel=1e-12)
+    assert regularized_objective(mdp, fs, res.theta, settings) == pytest.approx(res.objective, rel=1e-12)
 
 
 def test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations():

@@ -53,7 +53,7 @@ from .lbfgs import LBFGSMemory, minimize_lbfgs
 from .reward_levels import minimize_reward_levels
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
-           "solve_isolated", "augmented_objective"]
+           "solve_isolated", "regularized_objective"]
 
 _BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
                "star_over": "star_rating"}
@@ -674,10 +674,10 @@ def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: O
     return np.asarray(res.x), int(res.nit), time.perf_counter() - t0
 
 
-def augmented_objective(mdp: MDP, feedback: FeedbackSet, theta: np.ndarray, settings: SolverSettings) -> float:
-    """``G + l2/2|theta|^2`` plus, with a cap, the exact L1 penalty at the best reward levels.
+def regularized_objective(mdp: MDP, feedback: FeedbackSet, theta: np.ndarray, settings: SolverSettings) -> float:
+    """``G(theta) + l2/2 |theta|^2``: what :attr:`SolveResult.objective` reports.
 
-    Useful to compare solutions from different solvers.
+    Useful to compare solutions from different solvers of the same problem.
     """
     g, _ = maxent_dual(mdp, theta, feedback.phi_hat)
     return g + 0.5 * settings.l2 * float(theta @ theta)
