@@ -59,6 +59,7 @@ from .core.admm import SolverSettings, SolverState, SolveResult, SolveStatus, so
 from .core.feedback import KINDS, FeedbackError, FeedbackSet
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
+from .node_main import StartupError, run_node
 from .offline import load_mdp_spec
 from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
                           parse_stored_message)
@@ -84,10 +85,6 @@ WORKER_NICENESS = 10
 #: so ratings are not re-checked against a (possibly lowered) ``max_stars``.
 _RELOAD_MAX_STARS = 2**31 - 1
 _NO_STORE = ("", "none", "None", "NONE", "off")
-
-
-class StartupError(RuntimeError):
-    """The learner cannot start: bad MDP, refused store ... (the message says why)."""
 
 
 # ----------------------------------------------------------------------------- world model
@@ -1579,49 +1576,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     int
         Exit status (see ``--help``).
     """
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-    from rclpy.logging import get_logger
-    from rclpy.utilities import remove_ros_args
+    from rclpy.executors import MultiThreadedExecutor
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        extra = remove_ros_args(["learner", *args])[1:]
-    except Exception as exc:  # noqa: BLE001 - RCLInvalidROSArgsError: a malformed --ros-args section
-        print(f"learner: {exc}", file=sys.stderr)
-        return 2
-    if any(a in ("-h", "--help") for a in extra):
-        print(_USAGE.format(name=NODE_NAME))
-        return 0
-    if extra:
-        print(f"learner: unexpected arguments {extra}; parameters go after --ros-args (see --help)", file=sys.stderr)
-        return 2
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # started in the background by a shell
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    rclpy.init(args=["learner", *args])
-    node = None
-    executor = None
-    code = 0
-    try:
-        executor = MultiThreadedExecutor(num_threads=4)
-        node = node_class()()
-        executor.add_node(node)
-        executor.spin()
-    except StartupError as exc:
-        get_logger(NODE_NAME).fatal(str(exc))
-        print(f"learner: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:  # noqa: BLE001
-        if rclpy.ok():
-            print(f"learner: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
-            code = 1
-        # else: SIGINT/SIGTERM arrived while starting up, a clean stop
-    finally:
-        _shutdown(node, executor)
-        rclpy.try_shutdown()
-    return code
+    return run_node("learner", list(sys.argv[1:] if argv is None else argv), _USAGE.format(name=NODE_NAME),
+                    lambda: MultiThreadedExecutor(num_threads=4), lambda: node_class()(), _shutdown)
 
 
 def _shutdown(node: Any, executor: Any) -> None:

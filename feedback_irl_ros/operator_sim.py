@@ -31,7 +31,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -46,7 +45,8 @@ from .core.mdp import MDP
 from .core.metrics import misprediction_probability
 from .core.sampling import Trajectory, sample_trajectories, uniform_policy
 from .io.messages import TOPIC_FOR_KIND, encode_message
-from .learner_node import StartupError, mdp_from_spec
+from .learner_node import mdp_from_spec
+from .node_main import StartupError, run_node
 
 __all__ = ["NODE_NAME", "true_reward", "FeedbackGenerator", "PolicyEvaluator", "main"]
 
@@ -395,52 +395,18 @@ def node_class() -> type:
 
 def main(argv: Optional[list[str]] = None) -> int:
     """Run the operator simulator until SIGINT/SIGTERM; returns the exit status (2: cannot start)."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.logging import get_logger
-    from rclpy.utilities import remove_ros_args
+    from rclpy.executors import SingleThreadedExecutor
 
-    args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        extra = remove_ros_args(["operator_sim", *args])[1:]
-    except Exception as exc:  # noqa: BLE001 - RCLInvalidROSArgsError: a malformed --ros-args section
-        print(f"operator_sim: {exc}", file=sys.stderr)
-        return 2
-    if any(a in ("-h", "--help") for a in extra):
-        print("usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
-              "Simulated operator station publishing feedback from a hidden true reward; see README.md.")
-        return 0
-    if extra:
-        print(f"operator_sim: unexpected arguments {extra}; parameters go after --ros-args", file=sys.stderr)
-        return 2
-    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    rclpy.init(args=["operator_sim", *args])
-    node = None
-    executor = None
-    code = 0
-    try:
-        executor = SingleThreadedExecutor()
-        node = node_class()()
-        executor.add_node(node)
-        executor.spin()
-    except StartupError as exc:
-        get_logger(NODE_NAME).fatal(str(exc))
-        print(f"operator_sim: {exc}", file=sys.stderr)
-        code = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:  # noqa: BLE001
-        if rclpy.ok():
-            print(f"operator_sim: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
-            code = 1
-    finally:
+    def teardown(node: Any, executor: Any) -> None:
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
         if node is not None:
             node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+
+    usage = ("usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
+             "Simulated operator station publishing feedback from a hidden true reward; see README.md.")
+    return run_node("operator_sim", list(sys.argv[1:] if argv is None else argv), usage, SingleThreadedExecutor,
+                    lambda: node_class()(), teardown)
 
 
 if __name__ == "__main__":
