@@ -78,8 +78,12 @@ def test_restart_reloads_and_first_solve_is_warm(start_learner, tmp_path):
     start_sender(tmp_path, "warm_a", first.ns, messages(5, 10, seed=12))
     st = first.wait_status(lambda s: (s["last_solve"] or {}).get("status") == "CONVERGED"
                            and s["last_solve"]["feedback_items"] == 40, 60, "a converged solve on 40 items")
-    weights_before = first.weights.latest()
+    # the weights travel on their own topic and may arrive after the status (or, if the subscription
+    # matched late, only as the transient-local latest): wait for them, and read the last one after
+    # the graceful stop, by which time every reliable sample the learner sent has been delivered
+    first.weights.wait_for(lambda m: m, 20, "weights from the first learner")
     assert first.proc.stop() == (0, "sigint")
+    weights_before = first.weights.latest()
 
     second = start_learner("_b", mdp="gridworld:5", store_path=store, solve_period=3600.0)
     st = second.wait_status(lambda s: s["store"]["reloaded"] == 40, 40, "the reload")
