@@ -143,6 +143,44 @@ def test_vectorised_many_thresholds_match_brute_force(seed, cap):
         assert etas[j] == pytest.approx(minimize_reward_level(*args), rel=1e-12, abs=1e-12)
 
 
+def _many_thresholds(rng: np.random.Generator, cap: float, n_groups: int, n_terms: int = 8):
+    """Concatenated random instances (one rho), shuffled; returns the vector form and the instances."""
+    instances = []
+    for _ in range(n_groups):
+        kind = KINDS[int(rng.integers(0, 3))]
+        while True:  # larger instances than the scalar tests: many breakpoints per threshold
+            args = random_instance(rng, cap, kind)
+            if args[0].size + args[3].size >= min(n_terms, 4):
+                break
+        instances.append(args)
+    rho = instances[0][6]
+    instances = [a[:6] + (rho, cap) for a in instances]
+    x = np.concatenate([np.r_[a[0], a[3]] for a in instances])
+    lam = np.concatenate([np.r_[a[1], a[4]] for a in instances])
+    s = np.concatenate([np.r_[a[2], a[5]] for a in instances])
+    group = np.concatenate([np.full(a[0].size + a[3].size, j) for j, a in enumerate(instances)])
+    upper = np.concatenate([np.r_[np.zeros(a[0].size, bool), np.ones(a[3].size, bool)] for a in instances])
+    perm = rng.permutation(x.size)
+    return (x[perm], lam[perm], s[perm], group[perm], upper[perm], n_groups, rho, cap), instances
+
+
+@pytest.mark.parametrize("seed", range(20))
+@pytest.mark.parametrize("cap", [np.inf, 0.5, 5.0])
+@pytest.mark.parametrize("start", ["exact", "near", "far", "zero"])
+def test_newton_from_a_start_gives_the_exact_minimisers(seed, cap, start):
+    """The warm-started path (bracketed Newton, sort fallback) returns what the sort returns."""
+    rng = np.random.default_rng([seed, 11])
+    vec, instances = _many_thresholds(rng, cap, n_groups=int(rng.integers(1, 8)))
+    exact = minimize_reward_levels(*vec)
+    guess = {"exact": exact, "near": exact + 1e-3 * rng.standard_normal(exact.size),
+             "far": exact + 50.0 * rng.standard_normal(exact.size), "zero": np.zeros(exact.size)}[start]
+    etas = minimize_reward_levels(*vec, start=guess)
+    for j, args in enumerate(instances):
+        check_minimiser(float(etas[j]), args)
+        if curvature_at(float(exact[j]), *args) > 0:  # unique minimiser: the same number
+            assert etas[j] == pytest.approx(exact[j], rel=1e-9, abs=1e-9)
+
+
 @pytest.mark.parametrize("seed", range(40))
 @pytest.mark.parametrize("cap", [np.inf, 2.0])
 def test_flat_minimum_returns_midpoint(seed, cap):

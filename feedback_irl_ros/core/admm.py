@@ -41,7 +41,7 @@ from typing import Callable, Optional
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.linalg import cho_solve, lu_factor, lu_solve
+from scipy.linalg import cho_factor, cho_solve
 from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
 
@@ -50,7 +50,7 @@ from .feedback import FeedbackSet
 from .maxent import maxent_dual
 from .mdp import MDP
 from .lbfgs import LBFGSMemory, minimize_lbfgs
-from .reward_levels import minimize_reward_levels
+from .reward_levels import GroupIndex, minimize_reward_levels
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
            "solve_isolated", "regularized_objective"]
@@ -288,8 +288,8 @@ class _Workspace:
         self.cap = settings.cap
         self.lo = np.where(self.sys.equality, -self.cap, 0.0)
         self.active = self.sys.active
-        self.at = self.sys.a.T.tocsr()
         self.n_eval = 0
+        self._eta_last: Optional[np.ndarray] = None
         # eta-step terms: every active star row couples to one threshold
         s = self.sys
         self.eta_rows = np.flatnonzero(s.eta_index >= 0)
@@ -299,8 +299,27 @@ class _Workspace:
         n_star = s.block_sizes["star_under"]
         self.eta_item = np.where(self.eta_upper, self.eta_rows - under0 - n_star, self.eta_rows - under0)
         self.eta_scale = s.scale[self.eta_rows]
+        self.eta_index = GroupIndex.of(self.eta_group, s.n_thresholds)
         self.star_rows = s.block_slice("star_under")
         self.star_matrix = s.a[self.star_rows]
+        # the star_over block is minus the star_under block: multiply by the distinct rows only
+        self.n_distinct = s.n_rows - s.block_sizes["star_over"]
+        self.distinct = s.a[:self.n_distinct]
+        self.distinct_t = self.distinct.T.tocsr()
+        self.over_rows = s.block_slice("star_over")
+        self.inactive_rows = np.flatnonzero(~self.active)
+        self.eta_coef_rows = s.eta_coef[self.eta_rows]
+
+    def a_times(self, theta: np.ndarray) -> np.ndarray:
+        """``A @ theta`` from the distinct rows (the star_over block is minus star_under)."""
+        part = self.distinct @ theta
+        return np.concatenate([part, -part[self.star_rows]])
+
+    def at_times(self, mu: np.ndarray) -> np.ndarray:
+        """``A.T @ mu``, folding the star_over multipliers onto their star_under rows."""
+        folded = mu[:self.n_distinct].copy()
+        folded[self.star_rows] -= mu[self.over_rows]
+        return self.distinct_t @ folded
 
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
         return self.sys.residual(theta, eta)
@@ -318,14 +337,18 @@ class _Workspace:
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
         if self.sys.n_rows:
-            a_theta = self.sys.a @ theta
+            a_theta = self.a_times(theta)
             eta = self.eta_step(theta, lam, rho, a_theta)
-            h = self.sys.residual(theta, eta, a_theta)
-            h_act = np.where(self.active, h, 0.0)
-            pen, mu = _psi(h_act, lam, rho, self.lo, self.cap)
-            mu = np.where(self.active, mu, 0.0)
-            val += float(pen[self.active].sum())
-            grad = grad + self.at @ mu
+            # h and psi of every row; inactive rows have h = mu = lam = 0, so psi = 0 there
+            h = a_theta - self.sys.c
+            if self.eta_rows.size:
+                h[self.eta_rows] += self.eta_coef_rows * eta[self.eta_group]
+            h[self.inactive_rows] = 0.0
+            pen, mu = _psi(h, lam, rho, self.lo, self.cap)
+            mu[self.inactive_rows] = 0.0
+            pen[self.inactive_rows] = 0.0
+            val += float(pen.sum())
+            grad = grad + self.at_times(mu)
         else:
             eta = np.zeros(0)
             mu = np.zeros(0)
@@ -372,19 +395,28 @@ class _Workspace:
             gamma = sy / float(y_g @ y_g) if sy > 0 else memory.gamma()
         else:
             gamma = 1.0 / max(self.l2, 1e-3)
-        u = sp.vstack([b, v], format="csr") if v is not None else b
-        signs = np.r_[np.ones(b.shape[0]), -np.ones(0 if v is None else v.shape[0])]
         k = self.mdp.n_features
         try:
-            if u.shape[0] <= k:
-                # Woodbury: gamma I - gamma^2 U^T (D^-1 + gamma U U^T)^-1 U with D = rho diag(signs)
-                small = (u @ u.T).toarray() * gamma
-                small[np.diag_indices_from(small)] += signs / rho
-                factor = lu_factor(small, check_finite=False)
-                ut = u.T.tocsr()
+            if b.shape[0] <= k:
+                # Woodbury around N = I/gamma + rho B^T B (SPD capacitance I/rho + gamma B B^T, Cholesky),
+                # then a second one for the q level rows: (N - rho V^T V)^-1 = N^-1 + Z S^-1 Z^T with
+                # Z = N^-1 V^T and S = I/rho - V Z (positive definite because the whole matrix is)
+                cap_matrix = (b @ b.T).toarray() * gamma
+                cap_matrix[np.diag_indices_from(cap_matrix)] += 1.0 / rho
+                factor = cho_factor(cap_matrix, check_finite=False)
+                bt = b.T.tocsr()
 
-                def apply(x: np.ndarray) -> np.ndarray:
-                    return gamma * x - gamma * gamma * (ut @ lu_solve(factor, u @ x, check_finite=False))
+                def n_inv(x: np.ndarray) -> np.ndarray:
+                    return gamma * x - gamma * gamma * (bt @ cho_solve(factor, b @ x, check_finite=False))
+                if v is None:
+                    apply = n_inv
+                else:
+                    z = n_inv(v.T.toarray())
+                    schur = np.eye(v.shape[0]) / rho - v @ z
+                    schur_factor = cho_factor(schur, check_finite=False)
+
+                    def apply(x: np.ndarray) -> np.ndarray:
+                        return n_inv(x) + z @ cho_solve(schur_factor, z.T @ x, check_finite=False)
             else:
                 # direct: a K x K factorization of I/gamma + rho (B^T B - V^T V)
                 big = (b.T @ b).toarray()
@@ -392,10 +424,10 @@ class _Workspace:
                     big -= (v.T @ v).toarray()
                 big *= rho
                 big[np.diag_indices_from(big)] += 1.0 / gamma
-                chol = np.linalg.cholesky(big)
+                chol = cho_factor(big, check_finite=False)
 
                 def apply(x: np.ndarray) -> np.ndarray:
-                    return cho_solve((chol, True), x, check_finite=False)
+                    return cho_solve(chol, x, check_finite=False)
         except (np.linalg.LinAlgError, ValueError):
             return None
         return apply
@@ -412,8 +444,11 @@ class _Workspace:
         # star reward x = phi . theta; the under rows hold phi / s
         scaled = a_theta[self.star_rows] if a_theta is not None else self.star_matrix @ theta
         x = scaled[self.eta_item] * self.eta_scale
-        return minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
-                                      s.n_thresholds, rho, self.cap)
+        # the previous levels are a good start: consecutive calls differ by one small step of theta
+        eta = minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
+                                     s.n_thresholds, rho, self.cap, start=self._eta_last, index=self.eta_index)
+        self._eta_last = eta
+        return eta
 
 
 def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> SolverState:
@@ -550,12 +585,12 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
         r_dual = float(np.abs(grad_al).max(initial=0.0))
         # relative tolerances scale with the magnitudes of the terms that must balance
         # (as OSQP does), not with the residuals themselves, which vanish at the optimum
-        atl = ws.at @ lam_new if n_rows else np.zeros_like(theta)
+        atl = ws.at_times(lam_new) if n_rows else np.zeros_like(theta)
         phi_tilde = grad_al - atl - ws.l2 * theta + ws.phi_hat
         dual_scale = max(float(np.abs(phi_tilde).max(initial=0.0)), float(np.abs(ws.phi_hat).max(initial=0.0)),
                          float(np.abs(ws.l2 * theta).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
         if n_rows:
-            ah = ws.sys.a @ theta
+            ah = ws.a_times(theta)
             prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
                              float(np.abs(ws.sys.c).max(initial=0.0)), 1.0)
         else:

@@ -27,9 +27,12 @@ thresholds are solved in one vectorised pass (one sort of all breakpoints).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 
-__all__ = ["reward_level_objective", "reward_level_derivative", "minimize_reward_level", "minimize_reward_levels"]
+__all__ = ["GroupIndex", "reward_level_objective", "reward_level_derivative", "minimize_reward_level", "minimize_reward_levels"]
 
 
 def _terms(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -55,8 +58,80 @@ def reward_level_derivative(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, 
     return float(np.sum(mu_up / s_up) - np.sum(mu_lo / s_lo))
 
 
+def _group_sort(points: np.ndarray, groups: np.ndarray, n_groups: int) -> np.ndarray:
+    """Permutation ordering by group, then by point (``np.lexsort((points, groups))``, faster).
+
+    A quicksort of the points followed by a stable sort of the groups: numpy's
+    stable sort of 16-bit integers is a radix sort, five times faster than
+    ``lexsort`` on the 20,000 events of 10,000 star ratings.
+    """
+    if n_groups > np.iinfo(np.int16).max:
+        return np.lexsort((points, groups))
+    by_point = np.argsort(points)
+    return by_point[np.argsort(groups[by_point].astype(np.int16), kind="stable")]
+
+
+@dataclass(frozen=True)
+class GroupIndex:
+    """The terms ordered by threshold, for per-threshold reductions (build once with :meth:`of`)."""
+
+    order: np.ndarray
+    groups: np.ndarray
+    starts: np.ndarray
+
+    @classmethod
+    def of(cls, groups: np.ndarray, n_groups: int) -> "GroupIndex":
+        """Index of ``groups`` (threshold of every term)."""
+        key = groups.astype(np.int16) if n_groups <= np.iinfo(np.int16).max else groups
+        order = np.argsort(key, kind="stable")
+        sorted_groups = groups[order]
+        starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]]) if groups.size \
+            else np.zeros(0, dtype=np.int64)
+        return cls(order, sorted_groups[starts], starts)
+
+    def reduce(self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float) -> np.ndarray:
+        """``ufunc.reduce`` of ``values`` per threshold (``empty`` for thresholds without terms)."""
+        out = np.full(n_groups, empty)
+        if values.size:
+            out[self.groups] = ufunc.reduceat(values[self.order], self.starts)
+        return out
+
+
+def _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi, todo,
+                   max_steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Bracketed Newton on the piecewise-linear ``f'`` of every threshold; returns (settled, eta).
+
+    ``f'`` is linear between breakpoints, so a Newton step taken inside the
+    root's piece lands on the root up to rounding; steps that would leave the
+    bracket ``[lo, hi]`` bisect instead.  A threshold is settled when ``|f'|`` is
+    at rounding level relative to the sum of its terms.
+    """
+    sign = np.where(upper, 1.0, -1.0)
+    inv_s = 1.0 / s
+    lo, hi = lo.copy(), hi.copy()
+    eta = np.where(todo, np.clip(np.nan_to_num(start, nan=0.0), lo, hi), 0.0)
+    eta = np.where(todo & ~np.isfinite(eta), 0.5 * (lo + hi), eta)
+    settled = np.zeros(n_groups, dtype=bool)
+    for _ in range(max_steps):
+        t = lam + (rho * sign) * (eta[group] - x) * inv_s
+        mu = np.clip(t, 0.0, cap)
+        d = np.bincount(group, weights=sign * mu * inv_s, minlength=n_groups)
+        scale = np.bincount(group, weights=mu * inv_s, minlength=n_groups)
+        settled = todo & (np.abs(d) <= 1e-13 * scale)
+        if settled.sum() == todo.sum():
+            break
+        slope = np.bincount(group, weights=np.where((t > 0) & (t < cap), w, 0.0), minlength=n_groups)
+        lo = np.where(d < 0, eta, lo)
+        hi = np.where(d > 0, eta, hi)
+        newton = eta - d / np.where(slope > 0, slope, 1.0)
+        ok = (slope > 0) & (newton > lo) & (newton < hi)
+        eta = np.where(settled | ~todo, eta, np.where(ok, newton, 0.5 * (lo + hi)))
+    return settled, eta
+
+
 def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group: np.ndarray, upper: np.ndarray,
-                           n_groups: int, rho: float, cap: float = np.inf) -> np.ndarray:
+                           n_groups: int, rho: float, cap: float = np.inf,
+                           start: Optional[np.ndarray] = None, index: Optional[GroupIndex] = None) -> np.ndarray:
     """Exact ``argmin f_j(eta_j)`` for many independent thresholds at once (vectorised).
 
     Parameters
@@ -69,12 +144,26 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
         True for an upper-level item (constraint ``x >= eta``), False for a lower one (``x <= eta``).
     n_groups : int
     rho, cap : float
+    start : (n_groups,) ndarray, optional
+        A guess (e.g. the previous solution when ``x`` changed a little): the
+        thresholds are then first sought by bracketed Newton steps on ``f'``, which
+        land on the exact root as soon as they reach its linear piece; thresholds
+        not settled after a few steps go through the exact breakpoint sort.
+    index : GroupIndex, optional
+        ``GroupIndex.of(group, n_groups)``, when the caller solves the same
+        structure many times.
 
     Returns
     -------
     (n_groups,) ndarray
         Minimisers; where the minimiser is not unique because every constraint is
         slack with a zero multiplier, the midpoint of that interval.
+
+    Notes
+    -----
+    For a threshold without a flat zero interval, ``f'(b) < 0 < f'(a)`` at
+    ``b = min`` of the upper terms' zero points and ``a = max`` of the lower
+    terms' ones, so ``[b, a]`` brackets the root.
     """
     finite_cap = bool(np.isfinite(cap))
     w = rho / s ** 2
@@ -82,14 +171,19 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     # point where mu leaves 0 (upper) / reaches 0 (lower)
     zero_pt = np.where(upper, x - s * lam / rho, x + s * lam / rho)
     # closed form: all lower terms reach 0 before all upper terms leave it -> flat zero interval
-    a = np.full(n_groups, -np.inf)
-    b = np.full(n_groups, np.inf)
-    np.maximum.at(a, group[lower], zero_pt[lower])
-    np.minimum.at(b, group[upper], zero_pt[upper])
+    index = index if index is not None else GroupIndex.of(group, n_groups)
+    a = index.reduce(np.where(lower, zero_pt, -np.inf), n_groups, np.maximum, -np.inf)
+    b = index.reduce(np.where(upper, zero_pt, np.inf), n_groups, np.minimum, np.inf)
     eta = 0.5 * (a + b)
     todo = a > b
     if not todo.any():
         return eta
+    if start is not None:
+        settled, value = _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, b, a, todo)
+        eta[settled] = value[settled]
+        todo &= ~settled
+        if not todo.any():
+            return eta
     sel = todo[group]
     g, xs, ls, ss, ws, up = group[sel], x[sel], lam[sel], s[sel], w[sel], upper[sel]
     zp = zero_pt[sel]
@@ -103,7 +197,7 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
         dls.append(np.where(up, -ws, ws))
         grp.append(g)
     pts_a, dl_a, grp_a = np.concatenate(pts), np.concatenate(dls), np.concatenate(grp)
-    order = np.lexsort((pts_a, grp_a))
+    order = _group_sort(pts_a, grp_a, n_groups)
     pts_a, dl_a, grp_a = pts_a[order], dl_a[order], grp_a[order]
     starts = np.flatnonzero(np.r_[True, grp_a[1:] != grp_a[:-1]])
     ends = np.r_[starts[1:], pts_a.size]
