@@ -3,11 +3,15 @@
 Figures (all ratios are measured in the same process, against a baseline run there):
 
 * one evaluation of the MaxEnt dual and its gradient (32x32 grid, T = 20);
-* isolated MaxEnt IRL from 50 demonstrations (the baseline);
+* isolated MaxEnt IRL from 50 demonstrations (the baseline: the median of five solves
+  before and five after the constrained ones, averaged);
 * the constrained solve with 10,000 preferences + 10,000 star ratings, as a ratio to the baseline;
 * a warm re-solve after appending 1% more feedback, as a ratio to the cold constrained solve
   of the same data (and the relative objective gap between the two);
 * memory of 1,000,000 stored 20-step feedback items (numeric buffers, and the process RSS growth).
+
+Each figure is measured on ``--seeds`` instances (own reward, demonstrations and
+feedback) and reported as the median with the per-instance values.
 
 Usage::
 
@@ -72,14 +76,15 @@ def bench_memory(n_items: int, n: int = 32, seed: int = 0) -> dict:
             "append_us": seconds / n_items * 1e6}
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
-    args = ap.parse_args(argv)
-    n, n_items, n_mem = (12, 1000, 100_000) if args.quick else (32, 10_000, 1_000_000)
-    rng = np.random.default_rng(args.seed)
+def _isolated_median(mdp, fb: FeedbackSet, settings: SolverSettings, repeats: int = 5):
+    """The baseline: median wall time of ``repeats`` isolated solves (the machine is shared and noisy)."""
+    runs = [solve(mdp, fb, settings) for _ in range(repeats)]
+    return float(np.median([r.seconds for r in runs])), runs[0]
+
+
+def run_seed(n: int, n_items: int, seed: int) -> dict:
+    """One instance: baseline, cold constrained solve, +1% then warm and cold re-solves."""
+    rng = np.random.default_rng(seed)
     mdp = gridworld(n)
     true_theta = rng.uniform(0, 100, mdp.n_features)
     op = SyntheticOperator(mdp, true_theta, rng)
@@ -90,11 +95,11 @@ def main(argv: list[str] | None = None) -> int:
     more_prefs = op.preferences(n_items // 100)
     more_stars, _ = op.star_ratings(n_items // 100, bin_edges=edges)
     settings = SolverSettings()
-
     fb = FeedbackSet(mdp.n_features)
     fb.extend(demos)
     grad_s = bench_gradient(mdp, np.zeros(mdp.n_features), fb.phi_hat)
-    iso = solve(mdp, fb, settings)
+    iso_before, iso = _isolated_median(mdp, fb, settings)
+    demos_only = fb.snapshot()
     fb.extend(prefs)
     fb.extend(stars)
     cold = solve(mdp, fb, settings)
@@ -102,20 +107,52 @@ def main(argv: list[str] | None = None) -> int:
     fb.extend(more_stars)
     warm = solve(mdp, fb, settings, state=cold.state)
     cold2 = solve(mdp, fb, settings)
-    gap = abs(warm.objective - cold2.objective) / abs(cold2.objective)
-    nonzero = int(sum((np.abs(v) > 0).sum() for v in cold.multipliers.values()))
+    iso_after = _isolated_median(mdp, demos_only, settings)[0]
+    iso_s = 0.5 * (iso_before + iso_after)  # the same machine load as the constrained solves, on average
+    return {
+        "seed": seed, "gradient_ms": grad_s * 1e3, "isolated_s": iso_s, "isolated_evaluations": iso.n_evaluations,
+        "constrained_s": cold.seconds, "constrained_ratio": cold.seconds / iso_s,
+        "constrained_iterations": cold.iterations, "constrained_evaluations": cold.n_evaluations,
+        "constrained_status": cold.status.name,
+        "nonzero_multipliers": int(sum((np.abs(v) > 0).sum() for v in cold.multipliers.values())),
+        "constraint_rows": int(sum(v.size for v in cold.multipliers.values())),
+        "warm_s": warm.seconds, "warm_evaluations": warm.n_evaluations, "warm_status": warm.status.name,
+        "cold_same_data_s": cold2.seconds, "cold_same_data_evaluations": cold2.n_evaluations,
+        "warm_ratio": warm.seconds / cold2.seconds,
+        "objective_gap": abs(warm.objective - cold2.objective) / abs(cold2.objective)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seed", type=int, default=0, help="first seed")
+    ap.add_argument("--seeds", type=int, default=3, help="instances (each its own reward and feedback)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    args = ap.parse_args(argv)
+    n, n_items, n_mem = (12, 1000, 100_000) if args.quick else (32, 10_000, 1_000_000)
+    runs = [run_seed(n, n_items, args.seed + i) for i in range(args.seeds)]
     mem = bench_memory(n_mem, n=32, seed=args.seed)
+
+    def med(key: str) -> float:
+        return float(np.median([r[key] for r in runs]))
+
+    def each(key: str, fmt: str) -> str:
+        return ", ".join(format(r[key], fmt) for r in runs)
     rows = [
-        ("grid", f"{n}x{n}, T={mdp.horizon}, K={mdp.n_features}"),
-        ("gradient evaluation", f"{grad_s * 1e3:.2f} ms"),
-        ("isolated IRL, 50 demos", f"{iso.seconds:.3f} s ({iso.n_evaluations} evaluations, {iso.status.name})"),
+        ("grid", f"{n}x{n}, T=20, K={n * n}; {args.seeds} instances (seeds {args.seed}..{args.seed + args.seeds - 1})"),
+        ("gradient evaluation", f"{med('gradient_ms'):.2f} ms"),
+        ("isolated IRL, 50 demos (baseline)",
+         f"{med('isolated_s'):.3f} s median ({each('isolated_evaluations', 'd')} evaluations)"),
         (f"constrained, {n_items} prefs + {n_items} ratings",
-         f"{cold.seconds:.3f} s = {cold.seconds / iso.seconds:.1f}x isolated "
-         f"({cold.iterations} iterations, {cold.n_evaluations} evaluations, {cold.status.name})"),
-        ("non-zero multipliers", f"{nonzero} of {cold.state.multipliers['preference'].size + 2 * n_items} rows"),
+         f"{med('constrained_ratio'):.1f}x isolated, median (per instance {each('constrained_ratio', '.1f')}; "
+         f"{each('constrained_s', '.2f')} s; {each('constrained_evaluations', 'd')} evaluations; "
+         f"{each('constrained_status', 's')})"),
+        ("non-zero multipliers", f"{each('nonzero_multipliers', 'd')} of {runs[0]['constraint_rows']} rows"),
         ("warm re-solve after +1%",
-         f"{warm.seconds:.3f} s = {warm.seconds / cold2.seconds:.2f}x the cold solve of the same data "
-         f"({cold2.seconds:.3f} s); objective gap {gap:.1e} ({warm.iterations} vs {cold2.iterations} iterations)"),
+         f"{med('warm_ratio'):.2f}x the cold solve of the same data, median (per instance "
+         f"{each('warm_ratio', '.2f')}; {each('warm_evaluations', 'd')} vs "
+         f"{each('cold_same_data_evaluations', 'd')} evaluations); objective gap <= "
+         f"{max(r['objective_gap'] for r in runs):.1e}"),
         (f"memory, {mem['items']:,} items", f"{mem['buffer_mb']:.0f} MB buffers, {mem['rss_growth_mb']:.0f} MB RSS "
                                             f"growth, {mem['append_us']:.1f} us per append"),
     ]
@@ -126,10 +163,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name.ljust(width)} | {value} |")
     if args.json:
         args.json.write_text(json.dumps({
-            "grid": n, "gradient_ms": grad_s * 1e3, "isolated_s": iso.seconds, "constrained_s": cold.seconds,
-            "constrained_ratio": cold.seconds / iso.seconds, "warm_s": warm.seconds, "cold_same_data_s": cold2.seconds,
-            "warm_ratio": warm.seconds / cold2.seconds, "objective_gap": gap, "nonzero_multipliers": nonzero,
-            "memory": mem}, indent=2))
+            "grid": n, "gradient_ms": med("gradient_ms"), "isolated_s": med("isolated_s"),
+            "constrained_ratio": med("constrained_ratio"), "warm_ratio": med("warm_ratio"),
+            "instances": runs, "memory": mem}, indent=2))
     return 0
 
 

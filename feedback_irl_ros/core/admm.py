@@ -8,9 +8,16 @@ Problem (with the scaled rows of :mod:`.constraints`)::
 
 Each iteration
 
-1. **theta-step**: L-BFGS (scipy) on the augmented Lagrangian
+1. **theta-step**: a quasi-Newton minimisation of the augmented Lagrangian
    ``A(theta) = G + l2/2 |theta|^2 + sum_i psi(h_i; lam_i)``, warm-started from the
-   previous theta;
+   previous theta.  The penalty part is piecewise quadratic and its curvature is
+   known exactly at every point, so the model is that exact curvature (kept
+   current as rows enter and leave their quadratic region,
+   :mod:`.penalty_model`) plus L-BFGS pairs of the MaxEnt part only, which stay
+   valid across multiplier, penalty and feedback changes; each line search starts
+   from the minimiser of a 1-D model with the exact penalty kinks along the
+   direction (:meth:`_Workspace.step_length_model`).  With ``precondition=False``
+   it is plain L-BFGS on ``A``;
 2. **eta-step**: exact 1-D minimisation per reward level
    (:func:`.reward_levels.minimize_reward_level`);
 3. **multiplier update** ``lam <- clip(lam + rho h, lo, C)``: the paper's
@@ -40,8 +47,6 @@ from enum import IntEnum
 from typing import Callable, Optional
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.linalg import cho_factor, cho_solve
 from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
 
@@ -49,7 +54,8 @@ from .constraints import BLOCKS, ConstraintSystem, build_constraints
 from .feedback import FeedbackSet
 from .maxent import maxent_dual
 from .mdp import MDP
-from .lbfgs import LBFGSMemory, minimize_lbfgs
+from .lbfgs import LBFGSMemory, minimize_lbfgs, minimize_quasi_newton
+from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
 from .reward_levels import GroupIndex, minimize_reward_levels
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
@@ -109,10 +115,11 @@ class SolverSettings:
     rho_growth : float
         Factor by which rho grows (or shrinks) when it adapts.
     precondition : bool
-        Precondition the theta-step with the exact curvature of the constraint rows
-        in the quadratic region of their penalty.
+        Model the penalty's exact curvature in the theta-step (structured
+        quasi-Newton, see the module docstring); False: plain L-BFGS.
     lbfgs_memory : int
-        Curvature pairs kept by the theta-step's L-BFGS (across calls, too).
+        Curvature pairs kept by the theta-step's L-BFGS (across calls, too; with
+        ``precondition`` they are pairs of the MaxEnt part alone).
     """
 
     l2: float = 0.01
@@ -309,6 +316,7 @@ class _Workspace:
         self.over_rows = s.block_slice("star_over")
         self.inactive_rows = np.flatnonzero(~self.active)
         self.eta_coef_rows = s.eta_coef[self.eta_rows]
+        self.penalty_rows = PenaltyRows(s.a, s.eta_index, s.eta_coef, s.n_thresholds)
 
     def a_times(self, theta: np.ndarray) -> np.ndarray:
         """``A @ theta`` from the distinct rows (the star_over block is minus star_under)."""
@@ -332,10 +340,88 @@ class _Workspace:
         partial gradient of ``A`` at the exact eta-step, so L-BFGS sees a smooth
         convex function of theta alone.
         """
+        val, grad, mu, eta, _, _ = self.evaluate(theta, lam, rho)
+        return val, grad, mu, eta
+
+    def quad_rows(self, mu: np.ndarray) -> np.ndarray:
+        """Rows in the quadratic region of their penalty (``lo < lam + rho h < C``), from ``mu``."""
+        return self.active & (mu > self.lo) & (mu < self.cap)
+
+    def theta_objective(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray], tuple]:
+        """``x -> (value, gradient, smooth-part gradient, (quadratic-region rows, mu, eta, h))``."""
+        def fun(x: np.ndarray) -> tuple:
+            val, grad, mu, eta, smooth, h = self.evaluate(x, lam, rho)
+            return val, grad, smooth, (self.quad_rows(mu), mu, eta, h)
+        return fun
+
+    def step_length_model(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray, tuple],
+                                                                          float]:
+        """First trial step of the theta-step's line search, from a 1-D model along the direction.
+
+        Along ``theta + t d`` the model is the smooth part's quadratic model plus the
+        *exact* piecewise-quadratic penalty, each row's residual moving by
+        ``t (a_i . d + c_i eps_j)`` where ``eps_j`` is the reward level's optimal
+        linear response (what the nested eta-step does within the current rows).
+        Without kinks in ``(0, 1]`` the model's minimiser is the unit Newton step;
+        rows that enter their quadratic region (curvature ``rho`` each) or leave it
+        move it, which the true line search would otherwise find by backtracking
+        one full evaluation at a time.
+        """
+        active_eta = self.eta_rows
+        coef = self.eta_coef_rows
+        n_levels = self.sys.n_thresholds
+
+        def first_step(d: np.ndarray, g: np.ndarray, g_smooth: np.ndarray, extra: tuple) -> float:
+            quad, _, _, h = extra
+            delta = self.a_times(d)
+            delta[self.inactive_rows] = 0.0
+            if active_eta.size and n_levels:
+                in_q = quad[active_eta]
+                num = np.bincount(self.eta_group, weights=np.where(in_q, coef * delta[active_eta], 0.0),
+                                  minlength=n_levels)
+                den = np.bincount(self.eta_group, weights=np.where(in_q, coef * coef, 0.0), minlength=n_levels)
+                eps = np.where(den > 0, -num / np.where(den > 0, den, 1.0), 0.0)
+                delta[active_eta] += coef * eps[self.eta_group]
+            slope = float(g @ d)
+            if not slope < 0:
+                return 1.0
+            # the model's total curvature along d is -g.d (Newton); the smooth part's is that minus the penalty's
+            curv_pen = rho * float(np.sum(np.where(quad, delta * delta, 0.0)))
+            c_smooth = max(-slope - curv_pen, 0.0)
+            g_s = float(g_smooth @ d)
+            base = lam + rho * h
+            step_d = rho * delta
+
+            def dphi(t: float) -> tuple[float, float]:
+                inner = base + t * step_d
+                mu = np.clip(inner, self.lo, self.cap)
+                inside = (inner > self.lo) & (inner < self.cap)
+                return (g_s + t * c_smooth + float(delta @ mu),
+                        c_smooth + rho * float(np.sum(np.where(inside, delta * delta, 0.0))))
+            lo_t, hi_t = 0.0, 1.0
+            value, curvature = dphi(1.0)
+            if value <= 0:
+                return 1.0
+            t = 1.0
+            for _ in range(12):  # safeguarded Newton on the monotone piecewise-linear phi'
+                hi_t = t if value > 0 else hi_t
+                lo_t = t if value < 0 else lo_t
+                t_new = t - value / curvature if curvature > 0 else 0.5 * (lo_t + hi_t)
+                t = t_new if lo_t < t_new < hi_t else 0.5 * (lo_t + hi_t)
+                value, curvature = dphi(t)
+                if abs(value) <= 1e-9 * abs(slope):
+                    break
+            return float(min(max(t, 1e-3), 1.0))
+        return first_step
+
+    def evaluate(self, theta: np.ndarray, lam: np.ndarray,
+                 rho: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`lagrangian_value_grad` plus the smooth part's gradient (``G + l2/2 |theta|^2``) and ``h``."""
         self.n_eval += 1
         g, grad = maxent_dual(self.mdp, theta, self.phi_hat)
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
+        smooth = grad
         if self.sys.n_rows:
             a_theta = self.a_times(theta)
             eta = self.eta_step(theta, lam, rho, a_theta)
@@ -352,85 +438,8 @@ class _Workspace:
         else:
             eta = np.zeros(0)
             mu = np.zeros(0)
-        return val, grad, mu, eta
-
-    def penalty_preconditioner(self, theta: np.ndarray, lam: np.ndarray, rho: float,
-                               memory: LBFGSMemory) -> Optional[Callable[[np.ndarray], np.ndarray]]:
-        """Initial inverse Hessian for L-BFGS: ``(I/gamma + rho (B^T B - V^T V))^-1``, by Woodbury.
-
-        ``B`` holds the constraint rows in the quadratic region of their penalty
-        (``0 < lam + rho h < C``, or any oracle row below the cap): their curvature is
-        known exactly, is large, and spans more directions than the L-BFGS memory can
-        learn.  Because the eta-step is nested in the theta-step, each reward level
-        removes the curvature along its rows' common direction: one row
-        ``v_j = sum_i c_i b_i / |c|`` per level (``c`` the rows' eta coefficients).
-        ``gamma`` models the MaxEnt dual's curvature from the newest curvature pair
-        after removing the known penalty part.  Returns None (plain L-BFGS scaling)
-        when no row is in that region.
-        """
-        if not self.sys.n_rows:
-            return None
-        eta = self.eta_step(theta, lam, rho)
-        inner = lam + rho * np.where(self.active, self.h(theta, eta), -np.inf)
-        quad = self.active & (inner < self.cap) & ((inner > 0) | (self.sys.equality & (inner > self.lo)))
-        rows = np.flatnonzero(quad)
-        if rows.size == 0:
-            return None
-        b = self.sys.a[rows]
-        # one downdate row per reward level with rows in the quadratic region
-        coef = np.where(self.sys.eta_index[rows] >= 0, self.sys.eta_coef[rows], 0.0)
-        groups = self.sys.eta_index[rows]
-        v = None
-        if np.any(coef != 0):
-            sel = np.flatnonzero(coef != 0)
-            g_ids, g_inv = np.unique(groups[sel], return_inverse=True)
-            weights = sp.csr_matrix((coef[sel], (g_inv, sel)), shape=(g_ids.size, rows.size))
-            norms = np.sqrt(np.asarray(weights.multiply(weights).sum(axis=1)).ravel())
-            v = sp.diags(1.0 / norms) @ (weights @ b)
-        if memory.pairs:
-            s_, y, _ = memory.pairs[-1]
-            curv = b.T @ (b @ s_) - (v.T @ (v @ s_) if v is not None else 0.0)
-            y_g = y - rho * curv
-            sy = float(s_ @ y_g)
-            gamma = sy / float(y_g @ y_g) if sy > 0 else memory.gamma()
-        else:
-            gamma = 1.0 / max(self.l2, 1e-3)
-        k = self.mdp.n_features
-        try:
-            if b.shape[0] <= k:
-                # Woodbury around N = I/gamma + rho B^T B (SPD capacitance I/rho + gamma B B^T, Cholesky),
-                # then a second one for the q level rows: (N - rho V^T V)^-1 = N^-1 + Z S^-1 Z^T with
-                # Z = N^-1 V^T and S = I/rho - V Z (positive definite because the whole matrix is)
-                cap_matrix = (b @ b.T).toarray() * gamma
-                cap_matrix[np.diag_indices_from(cap_matrix)] += 1.0 / rho
-                factor = cho_factor(cap_matrix, check_finite=False)
-                bt = b.T.tocsr()
-
-                def n_inv(x: np.ndarray) -> np.ndarray:
-                    return gamma * x - gamma * gamma * (bt @ cho_solve(factor, b @ x, check_finite=False))
-                if v is None:
-                    apply = n_inv
-                else:
-                    z = n_inv(v.T.toarray())
-                    schur = np.eye(v.shape[0]) / rho - v @ z
-                    schur_factor = cho_factor(schur, check_finite=False)
-
-                    def apply(x: np.ndarray) -> np.ndarray:
-                        return n_inv(x) + z @ cho_solve(schur_factor, z.T @ x, check_finite=False)
-            else:
-                # direct: a K x K factorization of I/gamma + rho (B^T B - V^T V)
-                big = (b.T @ b).toarray()
-                if v is not None:
-                    big -= (v.T @ v).toarray()
-                big *= rho
-                big[np.diag_indices_from(big)] += 1.0 / gamma
-                chol = cho_factor(big, check_finite=False)
-
-                def apply(x: np.ndarray) -> np.ndarray:
-                    return cho_solve(chol, x, check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
-            return None
-        return apply
+            h = np.zeros(0)
+        return val, grad, mu, eta, smooth, h
 
     def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float,
                  a_theta: Optional[np.ndarray] = None) -> np.ndarray:
@@ -460,13 +469,18 @@ def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[Sol
     if state.theta.shape != (k,):
         raise ValueError(f"state.theta: expected shape ({k},), got {state.theta.shape}")
     lam = {}
+    grown = False
     for b in BLOCKS:
         old = np.asarray(state.multipliers.get(b, np.zeros(0)), float)
         if old.size > sizes[b]:
             raise ValueError(f"state.multipliers[{b!r}]: has {old.size} rows but the feedback has {sizes[b]}; "
                              "a state can only be resumed on the same or a grown feedback set")
+        grown |= old.size < sizes[b]
         lam[b] = np.concatenate([old, np.zeros(sizes[b] - old.size)])
-    rho = float(np.clip(state.rho, settings.rho_min, settings.rho_max))
+    # resuming a cut-short solve continues with its penalty; after new constraints arrived, restart from
+    # the initial one: the new rows start at lam = 0 and are violated, and a large penalty on violated
+    # rows makes the first theta-steps crawl (measured: 265 vs 99 evaluations after +1% at 32x32)
+    rho = float(np.clip(settings.rho if grown else state.rho, settings.rho_min, settings.rho_max))
     return SolverState(theta=state.theta.astype(float).copy(), eta=state.eta.copy(), levels=state.levels.copy(),
                        multipliers=lam, rho=rho, total_iterations=state.total_iterations, memory=state.memory)
 
@@ -552,8 +566,8 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
     last_good = (theta.copy(), eta.copy(), lam.copy())
 
     memory = st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory)
-    current = ws.lagrangian_value_grad(theta, lam, rho)
     n_rows = ws.sys.n_rows
+    current: Optional[tuple] = None  # the theta-step objective at theta for the current lam, rho
 
     def deadline_passed() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
@@ -564,20 +578,32 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
             break
         # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
         gtol = dual_tol * float(np.clip(0.3 * r_prim_norm, 0.5, 1e3))
-        precondition = ws.penalty_preconditioner(theta, lam, rho, memory) if settings.precondition else None
-        out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory, gtol=gtol,
-                             max_iterations=settings.inner_iterations, f0=current[:2],
-                             should_stop=deadline_passed, initial=precondition)
+        if settings.precondition and n_rows:
+            # exact penalty curvature, kept current as rows change region; L-BFGS only for G
+            sigma = 1.0 / memory.gamma() if memory.pairs else max(ws.l2, 1e-3)
+            fun = ws.theta_objective(lam, rho)
+            start = fun(theta) if current is None else current
+            model = StructuredLBFGS(memory, PenaltyCurvature(ws.penalty_rows, start[3][0], rho, sigma),
+                                    quad_of=lambda extra: extra[0])
+            out = minimize_quasi_newton(fun, theta, model, gtol=gtol, max_iterations=settings.inner_iterations,
+                                        f0=start, should_stop=deadline_passed,
+                                        first_step=ws.step_length_model(lam, rho))
+        else:
+            out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory, gtol=gtol,
+                                 max_iterations=settings.inner_iterations,
+                                 f0=None if current is None else current[:2], should_stop=deadline_passed)
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             theta, eta, lam = last_good
             status = SolveStatus.NUMERICAL_ERROR
             break
         theta = out.x
-        _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
+        if out.extra is not None:  # the theta-step's last evaluation is at theta: reuse it
+            grad_al, (_, mu, eta, _) = out.grad, out.extra
+        else:
+            _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
         if out.interrupted and not out.converged:
             # cut short by the deadline: keep theta, leave the multipliers; the next call resumes here
             status = SolveStatus.TIME_LIMIT
-            current = ws.lagrangian_value_grad(theta, lam, rho)
             break
         # multiplier update: lam + rho g+  ==  clip(lam + rho h, lo, C)  ==  mu at the new point
         lam_new = mu
@@ -634,7 +660,7 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
                 rho = float(min(rho * settings.rho_growth, settings.rho_max))
             elif d_norm > settings.balance_ratio * max(r_prim_norm, 1.0):
                 rho = float(max(rho / settings.rho_growth, settings.rho_min))
-        current = ws.lagrangian_value_grad(theta, lam, rho)
+        current = None
 
     # ------------------------------------------------------------- report
     seconds = time.perf_counter() - t_start

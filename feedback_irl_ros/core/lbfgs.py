@@ -13,11 +13,11 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Callable, Optional, Protocol
 
 import numpy as np
 
-__all__ = ["LBFGSMemory", "LBFGSOutcome", "minimize_lbfgs"]
+__all__ = ["LBFGSMemory", "LBFGSOutcome", "QuasiNewtonModel", "minimize_lbfgs", "minimize_quasi_newton"]
 
 
 @dataclass
@@ -79,69 +79,154 @@ class LBFGSOutcome:
     evaluations: int
     converged: bool
     interrupted: bool
+    extra: object = None  # the objective's extra output at x, when it has one
+
+
+class QuasiNewtonModel(Protocol):
+    """What :func:`minimize_quasi_newton` needs of a model (e.g. ``penalty_model.StructuredLBFGS``)."""
+
+    def direction(self, g: np.ndarray) -> np.ndarray:
+        """A descent direction ``-H g``."""
+
+    def update(self, s: np.ndarray, y: np.ndarray, extra: object) -> None:
+        """Record an accepted step ``s`` with the gradient difference ``y`` and the new point's extra output."""
+
+    def reset(self) -> None:
+        """Forget what was learned (after a failed line search)."""
+
+
+class _MemoryModel:
+    """Plain L-BFGS on ``memory`` with an optional fixed initial inverse Hessian."""
+
+    def __init__(self, memory: LBFGSMemory, initial: Optional[Callable[[np.ndarray], np.ndarray]]) -> None:
+        self.memory = memory
+        self.initial = initial
+
+    def direction(self, g: np.ndarray) -> np.ndarray:
+        return self.memory.direction(g, self.initial)
+
+    def update(self, s: np.ndarray, y: np.ndarray, extra: object) -> None:
+        self.memory.push(s, y)
+
+    def reset(self) -> None:
+        self.memory.clear()
+
+    @property
+    def scaled(self) -> bool:
+        return bool(self.memory.pairs) or self.initial is not None
+
+
+def _line_search(fun, x: np.ndarray, fx: float, gx: np.ndarray, d: np.ndarray, slope: float, step: float):
+    """Backtracking from ``step``: Armijo, or approximate Wolfe where values stop resolving the decrease.
+
+    Returns ``(accepted, x_new, evaluation_at_x_new, n_evaluations)``.
+    """
+    tiny = 1e-10 * max(abs(fx), 1.0)
+    n_eval = 0
+    for _ in range(30):
+        xn = x + step * d
+        evaluation = fun(xn)
+        fn, gn = evaluation[0], evaluation[1]
+        n_eval += 1
+        if np.isfinite(fn):
+            if fn <= fx + 1e-4 * step * slope:
+                return True, xn, evaluation, n_eval
+            # approximate Wolfe (Hager-Zhang): near the optimum function values stop
+            # resolving the decrease, the directional derivative still does
+            slope_n = float(gn @ d)
+            if fn <= fx + tiny and 0.9 * slope <= slope_n <= -0.8 * slope:
+                return True, xn, evaluation, n_eval
+            # safeguarded quadratic interpolation of the step
+            denom = 2.0 * (fn - fx - step * slope)
+            new = -slope * step * step / denom if denom > 0 else 0.5 * step
+            step = float(np.clip(new, 0.1 * step, 0.5 * step))
+        else:
+            step *= 0.1
+    return False, x, None, n_eval
+
+
+def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, model, *, gtol: float,
+                          max_iterations: int, f0: Optional[tuple] = None,
+                          should_stop: Optional[Callable[[], bool]] = None, scaled: bool = True,
+                          first_step: Optional[Callable[..., float]] = None) -> LBFGSOutcome:
+    """Minimise a smooth convex ``fun`` from ``x0`` with the directions of ``model``.
+
+    Parameters
+    ----------
+    fun : callable
+        ``x -> (value, gradient)`` or ``(value, gradient, smooth_gradient, extra)``: with the
+        longer form the model learns from differences of ``smooth_gradient`` and sees ``extra``.
+    model : QuasiNewtonModel
+    gtol : float
+        Stop when ``max |grad| <= gtol``.
+    max_iterations : int
+        Quasi-Newton steps at most.
+    f0 : tuple, optional
+        ``fun(x0)`` if already known.
+    should_stop : callable, optional
+        Polled after every step; True interrupts (e.g. a deadline).
+    scaled : bool
+        The model's directions are well scaled (try the unit step first); False
+        starts the line search at ``1 / max |g|``.
+    first_step : callable, optional
+        ``(d, g, smooth_gradient, extra) -> t``: the first trial step for a
+        well-scaled direction (default 1), e.g. from a model of the objective along ``d``.
+    """
+    x = np.asarray(x0, dtype=np.float64).copy()
+    ev = f0 if f0 is not None else fun(x)
+    n_eval = 0 if f0 is not None else 1
+    fx, gx = ev[0], ev[1]
+    sx = ev[2] if len(ev) > 2 else gx
+    ex = ev[3] if len(ev) > 3 else None
+    it = 0
+    while it < max_iterations:
+        if float(np.abs(gx).max(initial=0.0)) <= gtol:
+            return LBFGSOutcome(x, fx, gx, it, n_eval, True, False, ex)
+        d = model.direction(gx)
+        slope = float(gx @ d)
+        if not np.isfinite(slope) or slope >= 0:
+            model.reset()
+            d = -gx
+            slope = float(gx @ d)
+            scaled = False
+        if not scaled:
+            step = min(1.0, 1.0 / max(float(np.abs(gx).max()), 1e-300))
+        elif first_step is not None and ex is not None:
+            step = first_step(d, gx, sx, ex)
+        else:
+            step = 1.0
+        accepted, xn, evn, used = _line_search(fun, x, fx, gx, d, slope, step)
+        n_eval += used
+        if not accepted:
+            model.reset()
+            return LBFGSOutcome(x, fx, gx, it, n_eval, False, False, ex)
+        fn, gn = evn[0], evn[1]
+        sn = evn[2] if len(evn) > 2 else gn
+        en = evn[3] if len(evn) > 3 else None
+        model.update(xn - x, sn - sx, en)
+        scaled = True
+        x, fx, gx, sx, ex = xn, fn, gn, sn, en
+        it += 1
+        if should_stop is not None and should_stop():
+            return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex)
+    return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex)
 
 
 def minimize_lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray, memory: LBFGSMemory, *,
                    gtol: float, max_iterations: int, f0: Optional[tuple[float, np.ndarray]] = None,
                    should_stop: Optional[Callable[[], bool]] = None,
                    initial: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> LBFGSOutcome:
-    """Minimise a smooth convex ``fun`` (returning value and gradient) from ``x0``.
+    """Minimise a smooth convex ``fun`` (returning value and gradient) from ``x0`` by L-BFGS.
 
     Parameters
     ----------
-    gtol : float
-        Stop when ``max |grad| <= gtol``.
-    max_iterations : int
-        Quasi-Newton steps at most.
-    f0 : (float, ndarray), optional
-        ``fun(x0)`` if already known.
-    should_stop : callable, optional
-        Polled after every step; True interrupts (e.g. a deadline).
+    memory : LBFGSMemory
+        Curvature pairs, used and updated (they carry over to the next call).
+    gtol, max_iterations, f0, should_stop
+        As in :func:`minimize_quasi_newton`.
     initial : callable, optional
         ``v -> H0 v``, a preconditioner (initial inverse Hessian) for the two-loop recursion.
     """
-    x = np.asarray(x0, dtype=np.float64).copy()
-    fx, gx = f0 if f0 is not None else fun(x)
-    n_eval = 0 if f0 is not None else 1
-    it = 0
-    while it < max_iterations:
-        if float(np.abs(gx).max(initial=0.0)) <= gtol:
-            return LBFGSOutcome(x, fx, gx, it, n_eval, True, False)
-        d = memory.direction(gx, initial)
-        slope = float(gx @ d)
-        if not np.isfinite(slope) or slope >= 0:
-            memory.clear()
-            d = -gx
-            slope = float(gx @ d)
-        step = 1.0 if (memory.pairs or initial is not None) else min(1.0, 1.0 / max(float(np.abs(gx).max()), 1e-300))
-        accepted = False
-        tiny = 1e-10 * max(abs(fx), 1.0)
-        for _ in range(30):
-            xn = x + step * d
-            fn, gn = fun(xn)
-            n_eval += 1
-            if np.isfinite(fn):
-                if fn <= fx + 1e-4 * step * slope:
-                    accepted = True
-                    break
-                # approximate Wolfe (Hager-Zhang): near the optimum function values stop
-                # resolving the decrease, the directional derivative still does
-                slope_n = float(gn @ d)
-                if fn <= fx + tiny and 0.9 * slope <= slope_n <= -0.8 * slope:
-                    accepted = True
-                    break
-                # safeguarded quadratic interpolation of the step
-                denom = 2.0 * (fn - fx - step * slope)
-                new = -slope * step * step / denom if denom > 0 else 0.5 * step
-                step = float(np.clip(new, 0.1 * step, 0.5 * step))
-            else:
-                step *= 0.1
-        if not accepted:
-            memory.clear()
-            return LBFGSOutcome(x, fx, gx, it, n_eval, False, False)
-        memory.push(xn - x, gn - gx)
-        x, fx, gx = xn, fn, gn
-        it += 1
-        if should_stop is not None and should_stop():
-            return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True)
-    return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False)
+    model = _MemoryModel(memory, initial)
+    return minimize_quasi_newton(fun, x0, model, gtol=gtol, max_iterations=max_iterations, f0=f0,
+                                 should_stop=should_stop, scaled=model.scaled)
