@@ -704,7 +704,7 @@ def test_regularized_objective_matches_reported_objective():
 def test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations():
     """The node's regime: re-solve after ~1% more feedback, warm from the last state.
 
-    Counts evaluations (deterministic), not seconds.  Measured: warm/cold = 0.23 summed over
+    Counts evaluations (deterministic), not seconds.  Measured: warm/cold = 0.25 (108 of 434) summed over
     these seeds; the paper-scale figures are in benchmarks/README.md.
     """
     warm_total = cold_total = 0

@@ -6,6 +6,8 @@ Runs ``benchmarks/paper_fig1.py``, ``paper_fig2.py`` and ``noisy_operator.py`` i
 * Fig. 1: the misprediction error falls with every feedback kind (last
   iteration's mean error below the first feedback iteration's, and below
   demonstrations only); cold and warm solves reach the same error; all solves converge.
+* Fig. 1 also: warm starts need fewer evaluations than cold solves for preferences and
+  star ratings (small appends, the node's regime), and no more for oracle values.
 * Fig. 2: warm-started solves reach the same optimum and cost no more than 1.3x the
   cold evaluations when the feedback doubles per iteration (they are not faster
   there: a measured limitation, reported in benchmarks/README.md).
@@ -65,6 +67,22 @@ def test_fig1_multipliers_sparse_for_preferences(fig1):
     assert 0 < nz["max"] < nz["of_rows"] / 2, nz
 
 
+@pytest.mark.parametrize("kind", ["preference", "star_rating"])
+def test_fig1_warm_costs_less_than_cold(fig1, kind):
+    """Fig. 1 adds feedback in small batches, as operators do: warm starts (the node's way) need fewer
+    evaluations than solving from scratch (measured in quick mode: 0.77x preferences, 0.85x star
+    ratings; the full run 0.48x the time for preferences).  Evaluation counts are deterministic."""
+    s = fig1["summary"][kind]
+    assert s["total_evaluations_warm"] < s["total_evaluations_cold"], s
+
+
+def test_fig1_warm_costs_no_more_than_cold_for_oracle_values(fig1):
+    """Oracle iterations add 5 equality rows that pin theta: every solve is short, warm or cold
+    (measured quick: 3,035 vs 3,052 evaluations over 78 solves)."""
+    s = fig1["summary"]["oracle"]
+    assert s["total_evaluations_warm"] <= 1.1 * s["total_evaluations_cold"], s
+
+
 def test_fig2_converges_and_agrees(fig2):
     s = fig2["summary"]
     assert s["iterations"] >= 2
@@ -75,7 +93,8 @@ def test_fig2_converges_and_agrees(fig2):
 
 def test_fig2_warm_costs_no_more_than_cold(fig2):
     """Known limitation, measured: when each iteration *doubles* the feedback (1,000 + 1,000 more),
-    a warm start needs about as many evaluations as a cold one (warm/cold 0.92-1.07 measured).
+    a warm start needs about as many evaluations as a cold one (warm/cold 1.03 in quick mode, 1.04
+    at 32x32): the old solution violates the new rows about as much as theta = 0 does.
     Guard against regressions with evaluation counts (deterministic), not seconds.  The node's
     regime -- small appends -- is where warm starts pay: see test_admm.py
     (test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations)."""
