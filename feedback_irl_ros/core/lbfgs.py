@@ -8,6 +8,10 @@ rebuilding it; this minimiser keeps the last ``memory`` curvature pairs so each
 new subproblem starts with a well-scaled model.  For a convex objective with
 ``l2 > 0`` every step satisfies ``s.y > 0``, so a backtracking Armijo line
 search is enough.
+
+:func:`minimize_quasi_newton` is the loop with a pluggable model (the solver's
+structured model lives in :mod:`.penalty_model`); :func:`minimize_lbfgs` is that
+loop with plain L-BFGS on a :class:`LBFGSMemory`.
 """
 from __future__ import annotations
 
