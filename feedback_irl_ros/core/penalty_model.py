@@ -125,6 +125,7 @@ class PenaltyCurvature:
         self.sigma = float(sigma)
         self.max_changes = int(max_changes)
         self.factorizations = 0
+        self.degraded = False  # True once a correction had to be dropped (see set_rows)
         self._refactor(np.asarray(quad, dtype=bool))
 
     def _refactor(self, quad: np.ndarray) -> None:
@@ -188,10 +189,14 @@ class PenaltyCurvature:
                     float(np.abs(schur).max()), 1e-300):
                 raise LinAlgError("singular correction")
         except (LinAlgError, ValueError):
-            if added.size + removed.size:
+            if added.size + removed.size:  # numerically singular correction: start from q itself
                 self._refactor(quad)
                 return True
-            raise
+            # only the level rows are left (sigma I + Pi_q >= sigma I cannot be singular, so this is
+            # rounding): model without the level downdates, a little stiffer along those directions
+            self._e = None
+            self.degraded = True
+            return True
         self._e, self._d, self._z, self._schur = e, d, z, factor
         return True
 
