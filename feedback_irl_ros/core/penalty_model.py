@@ -60,17 +60,11 @@ class PenaltyRows:
         """K."""
         return int(self.a.shape[1])
 
-    def level_rows(self, rows: np.ndarray) -> Optional[sp.csr_matrix]:
-        """``V_q``: one row ``sum_i c_i b_i / |c|`` per level with rows in ``rows`` (None if none)."""
-        coef = self.eta_coef[rows]
+    def level_weights(self, rows: np.ndarray, signs: Optional[np.ndarray] = None) -> sp.csr_matrix:
+        """``(n_levels, len(rows))``: ``sign_i c_i`` at (level of row i, i), for ``W @ a[rows]``."""
+        coef = self.eta_coef[rows] * (1.0 if signs is None else signs)
         sel = np.flatnonzero(coef != 0)
-        if sel.size == 0:
-            return None
-        groups = self.eta_index[rows[sel]]
-        ids, inverse = np.unique(groups, return_inverse=True)
-        weights = sp.csr_matrix((coef[sel], (inverse, sel)), shape=(ids.size, rows.size))
-        norms = np.sqrt(np.asarray(weights.multiply(weights).sum(axis=1)).ravel())
-        return sp.diags(1.0 / norms) @ (weights @ self.a[rows])
+        return sp.csr_matrix((coef[sel], (self.eta_index[rows[sel]], sel)), shape=(self.n_levels, rows.size))
 
 
 class _BaseFactor:
@@ -133,6 +127,14 @@ class PenaltyCurvature:
         self._b0 = self.rows.a[np.flatnonzero(quad)]
         self._base = _BaseFactor(self._b0, self.rho, self.sigma)
         self._columns: dict[int, np.ndarray] = {}
+        # per level: u_j = sum c_i b_i over the reference rows, N0^-1 u_j, and sum c_i^2; set_rows
+        # updates them with the rows that differ, so the level rows need no solve of their own
+        ref_rows = np.flatnonzero(quad)
+        if self.rows.n_levels:
+            weights = self.rows.level_weights(ref_rows)
+            self._u_ref = (weights @ self._b0).tocsr()
+            self._w_ref = self._base.solve(self._u_ref.T.toarray())
+            self._csq_ref = np.asarray(weights.multiply(weights).sum(axis=1)).ravel()
         self.factorizations += 1
         self.quad = None
         self.set_rows(quad)
@@ -153,7 +155,8 @@ class PenaltyCurvature:
             self._refactor(quad)
             return True
         diff = np.concatenate([added, removed])
-        parts, signs, columns = [], [], []
+        diff_signs = np.concatenate([np.ones(added.size), -np.ones(removed.size)])
+        parts, signs, z_parts = [], [], []
         if diff.size:
             # N0^-1 b_i of rows that differ from the reference: kept while the reference is
             new = [r for r in diff.tolist() if r not in self._columns]
@@ -161,25 +164,34 @@ class PenaltyCurvature:
                 solved = self._base.solve(self.rows.a[new].T.toarray())
                 for j, r in enumerate(new):
                     self._columns[r] = solved[:, j]
-            parts.append(self.rows.a[diff])
-            signs += [np.ones(added.size), -np.ones(removed.size)]
-            columns += [self._columns[r] for r in diff.tolist()]
+            b_diff = self.rows.a[diff]
+            cols = np.stack([self._columns[r] for r in diff.tolist()], axis=1)
+            parts.append(b_diff)
+            signs.append(diff_signs)
+            z_parts.append(cols)
             if len(self._columns) > 2 * diff.size + 64:  # forget rows that went back to the reference
                 keep = set(diff.tolist())
                 self._columns = {r: c for r, c in self._columns.items() if r in keep}
-        v = self.rows.level_rows(np.flatnonzero(quad))
         self.quad = quad.copy()
-        if v is None and not parts:
+        if self.rows.n_levels:
+            # level rows of q: the reference sums updated with the differing rows, then normalised
+            u, w, csq = self._u_ref, self._w_ref, self._csq_ref
+            if diff.size:
+                weights = self.rows.level_weights(diff, diff_signs)
+                u = u + weights @ b_diff
+                w = w + cols @ weights.T.toarray()
+                csq = csq + np.asarray(weights.multiply(self.rows.level_weights(diff)).sum(axis=1)).ravel()
+            live = np.flatnonzero(csq > 1e-12 * max(float(csq.max(initial=0.0)), 1e-300))
+            if live.size:
+                scale = 1.0 / np.sqrt(csq[live])
+                parts.append(sp.diags(scale) @ u[live])
+                signs.append(-np.ones(live.size))
+                z_parts.append(w[:, live] * scale)
+        if not parts:
             self._e = None
             return True
-        if v is not None:
-            parts.append(v)
-            signs.append(-np.ones(v.shape[0]))
         e = sp.vstack(parts, format="csr")
         d = np.concatenate(signs)
-        z_parts = [np.stack(columns, axis=1)] if columns else []
-        if v is not None:
-            z_parts.append(self._base.solve(v.T.toarray()))
         z = np.concatenate(z_parts, axis=1)
         schur = np.asarray(e @ z)
         schur[np.diag_indices_from(schur)] += 1.0 / (self.rho * d)
