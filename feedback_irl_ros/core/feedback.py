@@ -114,8 +114,11 @@ def segment_feature_counts(mdp: MDP, states: Sequence[int], actions: Sequence[in
             if a.size and (a.min() < 0 or a.max() >= mdp.n_actions):
                 raise FeedbackError("actions", f"action index out of range [0, {mdp.n_actions})")
         if _is_one_hot(mdp):
-            uniq, cnt = np.unique(s, return_counts=True)
-            return SparseCounts(uniq.astype(np.int32), cnt.astype(np.float64))
+            # bincount up to the largest state (at most S, whose S x S features exist anyway) is
+            # twice as fast as np.unique on 20-step segments
+            cnt = np.bincount(s)
+            uniq = np.flatnonzero(cnt)
+            return SparseCounts(uniq.astype(np.int32), cnt[uniq].astype(np.float64))
         return SparseCounts.from_dense(mdp.features[s].sum(axis=0))
     if actions is None:
         raise FeedbackError("actions", "required: this MDP has state-action features")
