@@ -63,6 +63,7 @@ from .node_main import StartupError, run_node
 from .offline import load_mdp_spec
 from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
                           parse_stored_message)
+from .io.reduced import decode_rows, encode_item
 from .io.schemas import get_validator
 from .io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError, StoreMismatchError,
                        default_store_path)
@@ -81,6 +82,8 @@ REJECTED_PREVIEW_CHARS = 256
 MAX_BATCH = 2000
 #: ``nice`` increment of the solver worker process: the node's ingestion has CPU priority.
 WORKER_NICENESS = 10
+#: Stored constraint rows decoded and appended per bulk call on reload.
+_RELOAD_BATCH = 50_000
 #: Stored items were validated when accepted; on reload only structural checks matter,
 #: so ratings are not re-checked against a (possibly lowered) ``max_stars``.
 _RELOAD_MAX_STARS = 2**31 - 1
@@ -630,8 +633,10 @@ class LearnerCore:
     def reload(self) -> ReloadReport:
         """Replay the store into the feedback set and restore the solver checkpoint.
 
-        Every stored payload is parsed again (an item that no longer parses is
-        skipped and counted).  The checkpoint is used only if the items up to
+        Items stored with their constraint row (every item this version
+        accepts) are decoded and appended in bulk; older items, and any whose
+        row does not decode or check, are parsed again from their payload (an
+        item that no longer parses is skipped and counted).  The checkpoint is used only if the items up to
         its ``upto_seq`` rebuild exactly the per-kind counts it was saved with,
         so its multipliers line up with the feedback rows; otherwise the first
         solve is cold.
@@ -655,21 +660,57 @@ class LearnerCore:
         counts_at_upto: Optional[dict[str, int]] = {k: 0 for k in KINDS} if upto == 0 else None
         skipped = skipped_upto = 0
         items = 0
+        # items with a stored constraint row are decoded and appended in bulk, per kind (rows are
+        # ordered within a kind only); an item without one, or whose row does not decode, is parsed
+        # from its payload after the pending rows of its kind
+        pending: dict[str, list] = {k: [] for k in KINDS}
+
+        def flush(kind: str) -> None:
+            nonlocal items
+            batch = pending[kind]
+            if not batch:
+                return
+            pending[kind] = []
+            ok, indptr, indices, data, values = decode_rows([s.reduced for s in batch])
+            if ok.all():
+                try:
+                    self._feedback.add_reduced(kind, indptr, indices, data, values, [s.item_id for s in batch])
+                    items += len(batch)
+                    return
+                except FeedbackError:
+                    pass
+            for stored in batch:  # something did not decode or check: one at a time, from the payload
+                add_parsed(stored)
+
+        def add_parsed(stored) -> None:
+            nonlocal items, skipped, skipped_upto
+            try:
+                parsed = parse_stored_message(stored.kind, stored.payload, self.mdp, max_stars=_RELOAD_MAX_STARS)
+                self._feedback.add(parsed.item)
+                items += 1
+            except (MessageError, FeedbackError):
+                skipped += 1
+                skipped_upto += stored.seq <= upto
+
         with self._lock:
             for stored in self.store.iter_items():
                 if stored.item_id is not None:
                     self._seen_ids.add(stored.item_id)
                 self._last_seq = stored.seq
-                try:
-                    parsed = parse_stored_message(stored.kind, stored.payload, self.mdp,
-                                                  max_stars=_RELOAD_MAX_STARS)
-                    self._feedback.add(parsed.item)
-                    items += 1
-                except (MessageError, FeedbackError):
-                    skipped += 1
-                    skipped_upto += stored.seq <= upto
+                if stored.reduced is not None and stored.kind in pending:
+                    pending[stored.kind].append(stored)
+                    if len(pending[stored.kind]) >= _RELOAD_BATCH:
+                        flush(stored.kind)
+                else:
+                    if stored.kind in pending:
+                        flush(stored.kind)
+                    add_parsed(stored)
                 if stored.seq == upto:
+                    for kind in KINDS:
+                        flush(kind)
                     counts_at_upto = self._feedback.counts_by_kind()
+            for kind in KINDS:
+                flush(kind)
             self._last_seq = max(self._last_seq, self.store.last_seq)
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
@@ -778,7 +819,8 @@ class LearnerCore:
                 fresh.append(entry)
             if fresh and self.store is not None:
                 try:
-                    seqs = self.store.append_many([(kind, text, parsed.item_id, ns) for parsed, text, ns in fresh])
+                    seqs = self.store.append_many([(kind, text, parsed.item_id, ns, encode_item(parsed.item))
+                                                   for parsed, text, ns in fresh])
                 except (StoreError, ValueError, TypeError) as exc:
                     self._error("store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}")
                     rejections += [Rejection.of(kind, text, "(store)", f"not stored, please re-send: {exc}",

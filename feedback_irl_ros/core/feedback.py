@@ -29,7 +29,7 @@ import scipy.sparse as sp
 from .mdp import MDP
 
 __all__ = ["KINDS", "SparseCounts", "FeedbackItem", "FeedbackSet", "GrowableRows", "segment_feature_counts",
-           "FeedbackError"]
+           "FeedbackError", "reduced_row"]
 
 Kind = Literal["demonstration", "preference", "star_rating", "oracle"]
 #: The feedback kinds, in a fixed order used for reporting.
@@ -221,6 +221,33 @@ class GrowableRows:
         self._view = None
         return self.n_rows - 1
 
+    def append_rows(self, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, values: np.ndarray) -> None:
+        """Append many rows at once (CSR pieces: ``indptr`` of length ``n + 1`` starting at 0)."""
+        n = int(values.size)
+        if n == 0:
+            return
+        if self._shared:
+            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._values, self._norms = self._values.copy(), self._norms.copy()
+            self._shared = False
+        k = int(indptr[-1])
+        self._reserve(n, k)
+        self._indices[self.nnz:self.nnz + k] = indices
+        self._data[self.nnz:self.nnz + k] = data
+        self._values[self.n_rows:self.n_rows + n] = values
+        squares = np.zeros(n)
+        lengths = np.diff(indptr)
+        nonempty = lengths > 0
+        if k:
+            sums = np.add.reduceat(data * data, indptr[:-1][nonempty])
+            squares[nonempty] = sums
+        norms = np.sqrt(squares)
+        self._norms[self.n_rows:self.n_rows + n] = np.where(norms > 0, norms, 1.0)
+        self._indptr[self.n_rows + 1:self.n_rows + n + 1] = self.nnz + indptr[1:]
+        self.nnz += k
+        self.n_rows += n
+        self._view = None
+
     def matrix(self) -> sp.csr_matrix:
         """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""
         if self._view is None:
@@ -273,6 +300,22 @@ def _difference(a: SparseCounts, b: SparseCounts) -> tuple[np.ndarray, np.ndarra
     np.add.at(out, inv, val)
     keep = out != 0
     return uniq[keep].astype(np.int32), out[keep]
+
+
+def reduced_row(item: FeedbackItem) -> tuple[np.ndarray, np.ndarray, float]:
+    """The row an item adds to its kind's constraint rows: ``(indices, data, value)``.
+
+    Demonstration: its counts; preference: ``phi(preferred) - phi(rejected)``;
+    star rating: its counts and the stars; oracle value: its counts and the
+    reward.  :meth:`FeedbackSet.add_reduced` appends such rows in bulk (a store
+    keeps them beside the payload so that a restart need not parse it again).
+    """
+    if item.kind == "preference":
+        idx, val = _difference(item.counts[0], item.counts[1])
+        return idx, val, 0.0
+    counts = item.counts[0]
+    value = 0.0 if item.value is None else float(item.value)
+    return counts.indices.astype(np.int32), counts.values.astype(np.float64), value
 
 
 @dataclass
@@ -361,6 +404,38 @@ class FeedbackSet:
         """Append many items."""
         for item in items:
             self.add(item)
+
+    def add_reduced(self, kind: str, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
+                    values: np.ndarray, ids: Sequence[Optional[str]]) -> None:
+        """Append many items of one kind given as their :func:`reduced_row` s (CSR pieces).
+
+        The same checks as the one-item methods run, vectorised; on a failure
+        nothing is appended.
+
+        Raises
+        ------
+        FeedbackError
+            An index outside ``[0, K)``, a non-finite number, or non-integer stars.
+        """
+        if kind not in KINDS:
+            raise FeedbackError("kind", f"unknown feedback kind {kind!r}")
+        n = int(values.size)
+        if len(ids) != n or indptr.size != n + 1 or int(indptr[-1]) != indices.size or indices.size != data.size:
+            raise FeedbackError("rows", "inconsistent CSR pieces")
+        if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= self.n_features):
+            raise FeedbackError("rows", f"feature index out of range [0, {self.n_features})")
+        if not (np.all(np.isfinite(data)) and np.all(np.isfinite(values))):
+            raise FeedbackError("rows", "feature counts and values must be finite")
+        if kind == "star_rating" and np.any(values != np.round(values)):
+            raise FeedbackError("stars", "must be integers")
+        if kind == "demonstration":
+            np.add.at(self.demo_sum, indices, data)
+            self.n_demonstrations += n
+        else:
+            rows = {"preference": self.preferences, "star_rating": self.star_ratings, "oracle": self.oracle}[kind]
+            rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data,
+                             np.zeros(n) if kind == "preference" else values)
+        self.ids[kind].extend(ids)
 
     # ----------------------------------------------------------------- views
     @property

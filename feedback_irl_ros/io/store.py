@@ -60,8 +60,9 @@ __all__ = [
     "MDPSignature", "StoredItem", "FeedbackStore", "default_store_path", "SCHEMA_VERSION",
 ]
 
-#: Version of the on-disk layout written by this module.
-SCHEMA_VERSION = 1
+#: Version of the on-disk layout written by this module (2 added ``items.reduced``; version-1
+#: stores are migrated on open, their items keep ``reduced = NULL``).
+SCHEMA_VERSION = 2
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
@@ -78,7 +79,8 @@ CREATE TABLE items (
     kind        TEXT    NOT NULL,
     item_id     TEXT,
     received_ns INTEGER NOT NULL,
-    payload     TEXT    NOT NULL
+    payload     TEXT    NOT NULL,
+    reduced     BLOB
 );
 CREATE UNIQUE INDEX items_item_id ON items(item_id);
 CREATE TABLE checkpoint (
@@ -153,6 +155,8 @@ class StoredItem:
         Wall-clock receive time in ns since the epoch.
     payload : str
         The raw JSON message text as accepted.
+    reduced : bytes or None
+        The item's constraint row (:mod:`.reduced`), when the writer stored it.
     """
 
     seq: int
@@ -160,6 +164,7 @@ class StoredItem:
     item_id: Optional[str]
     received_ns: int
     payload: str
+    reduced: Optional[bytes] = None
 
 
 def default_store_path() -> Path:
@@ -330,6 +335,8 @@ class FeedbackStore:
         if version > SCHEMA_VERSION:
             raise StoreError(f"{self.path}: store schema version {version} is newer than this software "
                              f"supports ({SCHEMA_VERSION}); upgrade feedback_irl_ros")
+        if version < 2:
+            self._migrate_to_2()
         expected = self.signature.as_meta()
         diffs = [f"{name}: stored {meta[name]}, current {expected[name]}"
                  for name in _SIGNATURE_FIELDS if meta[name] != expected[name]]
@@ -337,6 +344,21 @@ class FeedbackStore:
             raise StoreMismatchError(
                 f"{self.path}: feedback store was written for a different MDP ({'; '.join(diffs)}). "
                 "Use another store path for this MDP, or move the old store away to start over.")
+
+    def _migrate_to_2(self) -> None:
+        """Add ``items.reduced`` (NULL for the items already stored) in one transaction."""
+        conn = self._conn
+        assert conn is not None
+        columns = {r[1] for r in conn.execute("PRAGMA table_info(items)")}
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            if "reduced" not in columns:
+                conn.execute("ALTER TABLE items ADD COLUMN reduced BLOB")
+            conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
 
     def _close_quietly(self) -> None:
         if self._conn is not None:
@@ -353,7 +375,8 @@ class FeedbackStore:
 
     # ------------------------------------------------------------------ writing
     @staticmethod
-    def _row(kind: str, payload: str, item_id: Optional[str] = None, received_ns: Optional[int] = None) -> tuple:
+    def _row(kind: str, payload: str, item_id: Optional[str] = None, received_ns: Optional[int] = None,
+             reduced: Optional[bytes] = None) -> tuple:
         if not isinstance(kind, str) or not kind:
             raise ValueError(f"kind must be a non-empty string, got {kind!r}")
         if not isinstance(payload, str):
@@ -364,17 +387,19 @@ class FeedbackStore:
             received_ns = time.time_ns()
         elif isinstance(received_ns, bool) or not isinstance(received_ns, (int, np.integer)):
             raise TypeError(f"received_ns must be an int (ns since the epoch), got {received_ns!r}")
-        return kind, item_id, int(received_ns), payload
+        if reduced is not None and not isinstance(reduced, (bytes, bytearray, memoryview)):
+            raise TypeError(f"reduced must be bytes or None, got {type(reduced).__name__}")
+        return kind, item_id, int(received_ns), payload, None if reduced is None else bytes(reduced)
 
     def _insert(self, conn: sqlite3.Connection, row: tuple) -> Optional[int]:
-        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload) VALUES (?, ?, ?, ?) "
+        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload, reduced) VALUES (?, ?, ?, ?, ?) "
                            "ON CONFLICT(item_id) DO NOTHING", row)
         if cur.rowcount == 0:
             return None
         return int(cur.lastrowid)
 
     def append(self, kind: str, payload: str, item_id: Optional[str] = None,
-               received_ns: Optional[int] = None) -> Optional[int]:
+               received_ns: Optional[int] = None, reduced: Optional[bytes] = None) -> Optional[int]:
         """Store one accepted item; committed (and, with FULL, fsynced) on return.
 
         Parameters
@@ -387,6 +412,8 @@ class FeedbackStore:
             Sender's id.  Storing an id that is already present is a no-op.
         received_ns : int, optional
             Receive time in ns since the epoch (default: now).
+        reduced : bytes, optional
+            The item's constraint row (:mod:`.reduced`), for fast reloads.
 
         Returns
         -------
@@ -394,7 +421,7 @@ class FeedbackStore:
             The new ``seq``, or ``None`` if ``item_id`` was already stored
             (the first stored payload wins).
         """
-        row = self._row(kind, payload, item_id, received_ns)
+        row = self._row(kind, payload, item_id, received_ns, reduced)
         with self._lock:
             conn = self._connection()
             try:
@@ -412,8 +439,8 @@ class FeedbackStore:
         Parameters
         ----------
         rows : iterable of tuple
-            ``(kind, payload, item_id, received_ns)``; trailing ``item_id`` /
-            ``received_ns`` may be omitted.
+            ``(kind, payload, item_id, received_ns, reduced)``; trailing
+            ``item_id`` / ``received_ns`` / ``reduced`` may be omitted.
 
         Returns
         -------
@@ -487,7 +514,7 @@ class FeedbackStore:
         while True:
             with self._lock:
                 conn = self._connection()
-                rows = conn.execute("SELECT seq, kind, item_id, received_ns, payload FROM items "
+                rows = conn.execute("SELECT seq, kind, item_id, received_ns, payload, reduced FROM items "
                                     "WHERE seq > ? ORDER BY seq LIMIT ?", (last, batch)).fetchall()
             if not rows:
                 return

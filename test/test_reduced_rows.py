@@ -1,0 +1,168 @@
+"""Stored constraint rows: encoding, bulk append, store migration, and a restart that needs no parsing.
+
+A restart must rebuild exactly the feedback set the node had: the same rows,
+values, norms, demonstration sum and ids, whether the items carry their
+constraint row (this version), lack it (a version-1 store, migrated on open), or
+carry a damaged one (the payload is parsed instead).
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from feedback_irl_ros.core import FeedbackSet, gridworld
+from feedback_irl_ros.core.feedback import KINDS, FeedbackError, reduced_row
+from feedback_irl_ros.io.messages import parse_message
+from feedback_irl_ros.io.reduced import decode_rows, encode_item, encode_row
+from feedback_irl_ros.io.store import SCHEMA_VERSION, FeedbackStore, MDPSignature
+from feedback_irl_ros import learner_node
+from feedback_irl_ros.learner_node import LearnerCore
+from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return gridworld(5)
+
+
+@pytest.fixture(scope="module")
+def texts(grid) -> dict[str, list[str]]:
+    gen = FeedbackGenerator(grid, true_reward(grid, 3), np.random.default_rng(3), source="t")
+    return {k: gen.make(k, 25) for k in KINDS}
+
+
+def assert_same_feedback(a: FeedbackSet, b: FeedbackSet) -> None:
+    np.testing.assert_array_equal(a.demo_sum, b.demo_sum)
+    assert a.n_demonstrations == b.n_demonstrations
+    for name in ("preferences", "star_ratings", "oracle"):
+        ra, rb = getattr(a, name), getattr(b, name)
+        assert ra.n_rows == rb.n_rows, name
+        assert (ra.matrix() != rb.matrix()).nnz == 0, name
+        np.testing.assert_array_equal(ra.values, rb.values)
+        np.testing.assert_array_equal(ra.norms, rb.norms)
+    assert a.ids == b.ids
+
+
+def test_bulk_rows_rebuild_the_same_feedback_set(grid, texts):
+    one_by_one, bulk = FeedbackSet(grid.n_features), FeedbackSet(grid.n_features)
+    for kind in KINDS:
+        items = [parse_message(kind, t, grid).item for t in texts[kind]]
+        one_by_one.extend(items)
+        ok, indptr, indices, data, values = decode_rows([encode_item(it) for it in items])
+        assert ok.all()
+        bulk.add_reduced(kind, indptr, indices, data, values, [it.item_id for it in items])
+    assert_same_feedback(one_by_one, bulk)
+
+
+def test_a_row_round_trips_exactly_and_damaged_blobs_are_flagged(grid, texts):
+    item = parse_message("preference", texts["preference"][0], grid).item
+    idx, data, value = reduced_row(item)
+    blob = encode_row(idx, data, value)
+    assert len(blob) == 8 + 12 * idx.size
+    ok, indptr, indices, out, values = decode_rows([blob, None, blob[:-3], b"", blob])
+    assert ok.tolist() == [True, False, False, False, True]
+    np.testing.assert_array_equal(indices[:idx.size], idx)
+    np.testing.assert_array_equal(out[:idx.size], data)
+    assert indptr.tolist() == [0, idx.size, 2 * idx.size] and values.tolist() == [value, value]
+
+
+def test_bulk_rows_are_checked_like_single_items(grid):
+    fb = FeedbackSet(grid.n_features)
+    indptr = np.array([0, 1])
+    with pytest.raises(FeedbackError, match="out of range"):
+        fb.add_reduced("oracle", indptr, np.array([grid.n_features], np.int32), np.ones(1), np.zeros(1), [None])
+    with pytest.raises(FeedbackError, match="finite"):
+        fb.add_reduced("oracle", indptr, np.array([0], np.int32), np.array([np.nan]), np.zeros(1), [None])
+    with pytest.raises(FeedbackError, match="integers"):
+        fb.add_reduced("star_rating", indptr, np.array([0], np.int32), np.ones(1), np.array([2.5]), [None])
+    assert len(fb) == 0  # nothing appended on a failure
+
+
+def _ingest_all(core: LearnerCore, texts: dict[str, list[str]]) -> None:
+    for kind in KINDS:
+        report = core.ingest(kind, [(t, 0) for t in texts[kind]])
+        assert report.accepted == len(texts[kind])
+
+
+def test_restart_rebuilds_the_feedback_set_from_stored_rows(grid, texts, tmp_path, monkeypatch):
+    path, sig = tmp_path / "fb.sqlite3", MDPSignature.from_mdp(grid)
+    core = LearnerCore(grid, store=FeedbackStore(path, sig))
+    core.reload()
+    _ingest_all(core, texts)
+    before = core._feedback.snapshot()
+    core.close()
+    with sqlite3.connect(path) as conn:  # every accepted item carries its row
+        assert conn.execute("SELECT COUNT(*) FROM items WHERE reduced IS NULL").fetchone()[0] == 0
+    def no_parsing(*args, **kwargs):
+        raise AssertionError("a stored row was not used: the payload was parsed")
+    monkeypatch.setattr(learner_node, "parse_stored_message", no_parsing)
+    again = LearnerCore(grid, store=FeedbackStore(path, sig))
+    report = again.reload()
+    assert report.items == 100 and report.skipped == 0
+    assert_same_feedback(before, again._feedback)
+    again.close()
+
+
+def test_damaged_rows_fall_back_to_the_payload(grid, texts, tmp_path):
+    path, sig = tmp_path / "fb.sqlite3", MDPSignature.from_mdp(grid)
+    core = LearnerCore(grid, store=FeedbackStore(path, sig))
+    _ingest_all(core, texts)
+    before = core._feedback.snapshot()
+    core.close()
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE items SET reduced = X'0102' WHERE seq % 7 = 0")   # wrong length
+        conn.execute("UPDATE items SET reduced = ? WHERE seq % 11 = 0",        # decodes, fails the check
+                     (encode_row(np.array([10_000], np.int32), np.ones(1), 0.0),))
+        conn.execute("UPDATE items SET reduced = NULL WHERE seq % 13 = 0")
+    again = LearnerCore(grid, store=FeedbackStore(path, sig))
+    report = again.reload()
+    assert report.items == 100 and report.skipped == 0
+    assert_same_feedback(before, again._feedback)
+    again.close()
+
+
+_V1_ITEMS = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE items (seq INTEGER PRIMARY KEY, kind TEXT NOT NULL, item_id TEXT, received_ns INTEGER NOT NULL,
+                    payload TEXT NOT NULL);
+CREATE UNIQUE INDEX items_item_id ON items(item_id);
+CREATE TABLE checkpoint (id INTEGER PRIMARY KEY CHECK (id = 1), upto_seq INTEGER NOT NULL,
+                         saved_ns INTEGER NOT NULL, meta TEXT NOT NULL, blob BLOB NOT NULL, sha256 TEXT NOT NULL);
+"""
+
+
+def _write_v1_store(path: Path, grid, texts: dict[str, list[str]]) -> None:
+    with sqlite3.connect(path) as conn:
+        conn.executescript(_V1_ITEMS)
+        meta = {"schema_version": "1", "created_ns": "0", **MDPSignature.from_mdp(grid).as_meta()}
+        conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", meta.items())
+        for kind in KINDS:
+            for t in texts[kind]:
+                conn.execute("INSERT INTO items(kind, item_id, received_ns, payload) VALUES (?, ?, 0, ?)",
+                             (kind, json.loads(t)["id"], t))
+
+
+def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tmp_path):
+    path, sig = tmp_path / "v1.sqlite3", MDPSignature.from_mdp(grid)
+    _write_v1_store(path, grid, texts)
+    expected = FeedbackSet(grid.n_features)
+    for kind in KINDS:
+        expected.extend(parse_message(kind, t, grid).item for t in texts[kind])
+    core = LearnerCore(grid, store=FeedbackStore(path, sig))
+    report = core.reload()
+    assert report.items == 100 and report.skipped == 0
+    assert_same_feedback(expected, core._feedback)
+    gen = FeedbackGenerator(grid, true_reward(grid, 4), np.random.default_rng(4), source="new")
+    assert core.ingest("oracle", [(t, 0) for t in gen.make("oracle", 3)]).accepted == 3
+    core.close()
+    with sqlite3.connect(path) as conn:
+        version = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0]
+        nulls = conn.execute("SELECT COUNT(*) FROM items WHERE reduced IS NULL").fetchone()[0]
+    assert version == str(SCHEMA_VERSION) and nulls == 100  # old items keep NULL, new ones carry rows
+    again = LearnerCore(grid, store=FeedbackStore(path, sig))
+    assert again.reload().items == 103
+    again.close()
