@@ -8,7 +8,8 @@ then times :meth:`LearnerCore.reload` twice on it:
 * **rows**: every item carries its stored constraint row (this version): the
   rows are decoded and appended in bulk;
 * **payloads**: the same store with the rows removed (a store written by the
-  first version): every payload is parsed and counted again.
+  first version): every payload is parsed and counted again, and the rows are
+  stored for the next restart (the one-time cost after an upgrade).
 
 Usage::
 
@@ -87,7 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     table = [("items (20-step preferences, 20x20 grid)", f"{n:,}"),
              ("building the store", f"{build:.1f} s"),
              ("restart with stored rows", f"{rows_s:.2f} s ({rows_s / n * 1e6:.1f} us per item)"),
-             ("restart parsing the payloads", f"{payload_s:.2f} s ({payload_s / n * 1e6:.1f} us per item)"),
+             ("restart parsing the payloads (and storing their rows)",
+              f"{payload_s:.2f} s ({payload_s / n * 1e6:.1f} us per item)"),
              ("speed-up", f"{payload_s / rows_s:.1f}x")]
     for name, value in table:
         print(f"| {name} | {value} |")

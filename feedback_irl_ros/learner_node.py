@@ -663,54 +663,76 @@ class LearnerCore:
         # items with a stored constraint row are decoded and appended in bulk, per kind (rows are
         # ordered within a kind only); an item without one, or whose row does not decode, is parsed
         # from its payload after the pending rows of its kind
-        pending: dict[str, list] = {k: [] for k in KINDS}
+        pending: dict[str, list] = {k: [] for k in KINDS}  # (seq, kind, item_id, reduced) rows
+        backfill: list[tuple[int, bytes]] = []
 
         def flush(kind: str) -> None:
+            """Add the pending rows of one kind in order: runs with stored rows in bulk, the rest parsed."""
             nonlocal items
             batch = pending[kind]
-            if not batch:
-                return
             pending[kind] = []
-            ok, indptr, indices, data, values = decode_rows([s.reduced for s in batch])
-            if ok.all():
-                try:
-                    self._feedback.add_reduced(kind, indptr, indices, data, values, [s.item_id for s in batch])
-                    items += len(batch)
-                    return
-                except FeedbackError:
-                    pass
-            for stored in batch:  # something did not decode or check: one at a time, from the payload
-                add_parsed(stored)
+            i = 0
+            while i < len(batch):
+                has_row = batch[i][3] is not None
+                j = i
+                while j < len(batch) and (batch[j][3] is not None) == has_row:
+                    j += 1
+                run = batch[i:j]
+                i = j
+                if has_row:
+                    ok, indptr, indices, data, values = decode_rows([row[3] for row in run])
+                    if ok.all():
+                        try:
+                            self._feedback.add_reduced(kind, indptr, indices, data, values, [r[2] for r in run])
+                            items += len(run)
+                            continue
+                        except FeedbackError:
+                            pass
+                parse_run(run)  # no row, or something did not decode or check: from the payloads
 
-        def add_parsed(stored) -> None:
+        def parse_run(run: list) -> None:
             nonlocal items, skipped, skipped_upto
-            try:
-                parsed = parse_stored_message(stored.kind, stored.payload, self.mdp, max_stars=_RELOAD_MAX_STARS)
-                self._feedback.add(parsed.item)
-                items += 1
-            except (MessageError, FeedbackError):
-                skipped += 1
-                skipped_upto += stored.seq <= upto
+            texts = self.store.payloads([row[0] for row in run])
+            for seq, kind, _, reduced in run:
+                try:
+                    payload = texts.get(seq)
+                    if payload is None:
+                        raise MessageError("(root)", f"stored item {seq} vanished")
+                    parsed = parse_stored_message(kind, payload, self.mdp, max_stars=_RELOAD_MAX_STARS)
+                    self._feedback.add(parsed.item)
+                    items += 1
+                    if reduced is None:  # an item from before schema 2: store its row for the next restart
+                        backfill.append((seq, encode_item(parsed.item)))
+                except (MessageError, FeedbackError):
+                    skipped += 1
+                    skipped_upto += seq <= upto
 
         with self._lock:
-            for stored in self.store.iter_items():
-                if stored.item_id is not None:
-                    self._seen_ids.add(stored.item_id)
-                self._last_seq = stored.seq
-                if stored.reduced is not None and stored.kind in pending:
-                    pending[stored.kind].append(stored)
-                    if len(pending[stored.kind]) >= _RELOAD_BATCH:
-                        flush(stored.kind)
-                else:
-                    if stored.kind in pending:
-                        flush(stored.kind)
-                    add_parsed(stored)
-                if stored.seq == upto:
-                    for kind in KINDS:
+            seen = self._seen_ids
+            for row in self.store.iter_rows():
+                seq, kind, item_id, reduced = row
+                if item_id is not None:
+                    seen.add(item_id)
+                if kind in pending:
+                    rows_of_kind = pending[kind]
+                    rows_of_kind.append(row)
+                    if len(rows_of_kind) >= _RELOAD_BATCH:
                         flush(kind)
+                else:  # not a feedback kind this version knows
+                    skipped += 1
+                    skipped_upto += seq <= upto
+                if seq == upto:
+                    for k in KINDS:
+                        flush(k)
                     counts_at_upto = self._feedback.counts_by_kind()
-            for kind in KINDS:
-                flush(kind)
+                self._last_seq = seq
+            for k in KINDS:
+                flush(k)
+            if backfill:
+                try:
+                    self.store.fill_reduced(backfill)
+                except StoreError as exc:  # only the next restart's speed is at stake
+                    self._error("store", f"could not store the constraint rows of {len(backfill)} old items: {exc}")
             self._last_seq = max(self._last_seq, self.store.last_seq)
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()

@@ -3,7 +3,8 @@
 A restart must rebuild exactly the feedback set the node had: the same rows,
 values, norms, demonstration sum and ids, whether the items carry their
 constraint row (this version), lack it (a version-1 store, migrated on open), or
-carry a damaged one (the payload is parsed instead).
+carry a damaged one (the payload is parsed instead).  The first restart of a
+version-1 store also stores the rows it had to parse, so the next one parses nothing.
 """
 from __future__ import annotations
 
@@ -146,7 +147,7 @@ def _write_v1_store(path: Path, grid, texts: dict[str, list[str]]) -> None:
                              (kind, json.loads(t)["id"], t))
 
 
-def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tmp_path):
+def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tmp_path, monkeypatch):
     path, sig = tmp_path / "v1.sqlite3", MDPSignature.from_mdp(grid)
     _write_v1_store(path, grid, texts)
     expected = FeedbackSet(grid.n_features)
@@ -162,7 +163,10 @@ def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tm
     with sqlite3.connect(path) as conn:
         version = conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0]
         nulls = conn.execute("SELECT COUNT(*) FROM items WHERE reduced IS NULL").fetchone()[0]
-    assert version == str(SCHEMA_VERSION) and nulls == 100  # old items keep NULL, new ones carry rows
+    # migrated, and the first restart stored the old items' rows: the next one parses nothing
+    assert version == str(SCHEMA_VERSION) and nulls == 0
+    monkeypatch.setattr(learner_node, "parse_stored_message", lambda *a, **k: pytest.fail("parsed a payload"))
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     assert again.reload().items == 103
+    assert again._feedback.counts_by_kind() == {**expected.counts_by_kind(), "oracle": 25 + 3}
     again.close()

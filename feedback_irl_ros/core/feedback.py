@@ -171,6 +171,13 @@ class FeedbackItem:
             raise FeedbackError("counts", f"{self.kind} needs {expected} segment(s), got {len(self.counts)}")
 
 
+def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
+    """A new buffer of ``capacity`` holding the first ``used`` entries (``np.resize`` also fills the rest)."""
+    out = np.empty(capacity, dtype=array.dtype)
+    out[:used] = array[:used]
+    return out
+
+
 class GrowableRows:
     """Append-only sparse rows with amortised O(1) growth and zero-copy CSR views.
 
@@ -193,13 +200,13 @@ class GrowableRows:
     def _reserve(self, rows: int, nnz: int) -> None:
         if self.n_rows + rows + 1 > self._indptr.size:
             cap = max(2 * self._indptr.size, self.n_rows + rows + 1)
-            self._indptr = np.resize(self._indptr, cap)
-            self._values = np.resize(self._values, cap)
-            self._norms = np.resize(self._norms, cap)
+            self._indptr = _grown(self._indptr, self.n_rows + 1, cap)
+            self._values = _grown(self._values, self.n_rows, cap)
+            self._norms = _grown(self._norms, self.n_rows, cap)
         if self.nnz + nnz > self._indices.size:
             cap = max(2 * self._indices.size, self.nnz + nnz)
-            self._indices = np.resize(self._indices, cap)
-            self._data = np.resize(self._data, cap)
+            self._indices = _grown(self._indices, self.nnz, cap)
+            self._data = _grown(self._data, self.nnz, cap)
 
     def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
         """Append one row (``indices`` sorted, unique); returns its row number."""

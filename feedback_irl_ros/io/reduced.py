@@ -5,10 +5,11 @@ payloads again (and re-counting their segments) takes minutes; the row each
 item contributes (:func:`feedback_irl_ros.core.feedback.reduced_row`) is a few
 numbers, so the store keeps it as a blob and the reload only decodes it.
 
-Layout, little-endian: ``float64 value`` then ``nnz`` x ``int32`` indices then
-``nnz`` x ``float64`` data (``nnz`` follows from the length: 8 + 12 nnz bytes).
-A blob that does not fit this layout is reported as undecodable, and the caller
-falls back to the payload.
+Layout, little-endian: ``float64 value`` then ``nnz`` x ``float64`` data then
+``nnz`` x ``int32`` indices (``nnz`` follows from the length: 8 + 12 nnz bytes).
+The floats come first so that blobs joined with 8-byte padding can be decoded
+with aligned numpy views in one vectorised pass.  A blob that does not fit this
+layout is reported as undecodable, and the caller falls back to the payload.
 """
 from __future__ import annotations
 
@@ -26,8 +27,8 @@ _PER_NNZ = 12
 
 def encode_row(indices: np.ndarray, data: np.ndarray, value: float) -> bytes:
     """The blob of one row."""
-    return (np.asarray([value], dtype="<f8").tobytes() + np.asarray(indices, dtype="<i4").tobytes()
-            + np.asarray(data, dtype="<f8").tobytes())
+    return (np.asarray([value], dtype="<f8").tobytes() + np.asarray(data, dtype="<f8").tobytes()
+            + np.asarray(indices, dtype="<i4").tobytes())
 
 
 def encode_item(item: FeedbackItem) -> bytes:
@@ -37,7 +38,7 @@ def encode_item(item: FeedbackItem) -> bytes:
 
 def decode_rows(blobs: Sequence[Optional[bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                                            np.ndarray]:
-    """Decode many blobs into CSR pieces.
+    """Decode many blobs into CSR pieces (vectorised).
 
     Returns
     -------
@@ -46,30 +47,25 @@ def decode_rows(blobs: Sequence[Optional[bytes]]) -> tuple[np.ndarray, np.ndarra
     indptr, indices, data, values : ndarray
         The rows of the decoded blobs only, in order.
     """
-    ok = np.zeros(len(blobs), dtype=bool)
-    lengths = []
-    good = []
-    for i, blob in enumerate(blobs):
-        if blob is None:
-            continue
-        size = len(blob)
-        if size < _HEAD or (size - _HEAD) % _PER_NNZ:
-            continue
-        ok[i] = True
-        lengths.append((size - _HEAD) // _PER_NNZ)
-        good.append(blob)
-    n = len(good)
-    indptr = np.zeros(n + 1, dtype=np.int64)
-    if n:
-        np.cumsum(lengths, out=indptr[1:])
+    sizes = np.fromiter((-1 if b is None else len(b) for b in blobs), dtype=np.int64, count=len(blobs))
+    ok = (sizes >= _HEAD) & ((sizes - _HEAD) % _PER_NNZ == 0)
+    good = np.flatnonzero(ok)
+    nnz = (sizes[good] - _HEAD) // _PER_NNZ
+    indptr = np.zeros(good.size + 1, dtype=np.int64)
+    np.cumsum(nnz, out=indptr[1:])
     total = int(indptr[-1])
-    indices = np.empty(total, dtype=np.int32)
-    data = np.empty(total, dtype=np.float64)
-    values = np.empty(n, dtype=np.float64)
-    for j, blob in enumerate(good):
-        nnz = lengths[j]
-        a = int(indptr[j])
-        values[j] = np.frombuffer(blob, dtype="<f8", count=1)[0]
-        indices[a:a + nnz] = np.frombuffer(blob, dtype="<i4", count=nnz, offset=_HEAD)
-        data[a:a + nnz] = np.frombuffer(blob, dtype="<f8", count=nnz, offset=_HEAD + 4 * nnz)
+    if good.size == 0:
+        return ok, indptr, np.zeros(0, np.int32), np.zeros(0), np.zeros(0)
+    pad = (-sizes[good]) % 8  # 4 bytes after a blob with an odd nnz
+    zeros = b"\0" * 8
+    joined = b"".join(blobs[i] + zeros[:p] for i, p in zip(good.tolist(), pad.tolist()))
+    starts = np.zeros(good.size, dtype=np.int64)
+    np.cumsum((sizes[good] + pad)[:-1], out=starts[1:])
+    as_f8 = np.frombuffer(joined, dtype="<f8")
+    as_i4 = np.frombuffer(joined, dtype="<i4")
+    values = as_f8[starts // 8].astype(np.float64)
+    # element k of row j: data at word starts_j/8 + 1 + k, index at int starts_j/4 + 2 + 2 nnz_j + k
+    within = np.arange(total, dtype=np.int64) - np.repeat(indptr[:-1], nnz)
+    data = as_f8[np.repeat(starts // 8 + 1, nnz) + within].astype(np.float64)
+    indices = as_i4[np.repeat(starts // 4 + 2 + 2 * nnz, nnz) + within].astype(np.int32)
     return ok, indptr, indices, data, values

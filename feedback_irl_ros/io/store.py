@@ -524,6 +524,63 @@ class FeedbackStore:
             if len(rows) < batch:
                 return
 
+    def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
+        """Stream ``(seq, kind, item_id, reduced)`` tuples in ``seq`` order, without the payloads.
+
+        For a restart that rebuilds from the stored constraint rows: the payload
+        is most of each row's bytes, and :meth:`payload` fetches it for the few
+        items that need it.  Paginated like :meth:`iter_items`.
+        """
+        if batch < 1:
+            raise ValueError("batch must be >= 1")
+        last = int(after_seq)
+        while True:
+            with self._lock:
+                conn = self._connection()
+                rows = conn.execute("SELECT seq, kind, item_id, reduced FROM items WHERE seq > ? ORDER BY seq "
+                                    "LIMIT ?", (last, batch)).fetchall()
+            if not rows:
+                return
+            yield from rows
+            last = rows[-1][0]
+            if len(rows) < batch:
+                return
+
+    def fill_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
+        """Store constraint rows for items that lack one (``(seq, reduced)`` pairs), in one transaction.
+
+        Items that already carry a row are left alone.  Returns the number of items updated.
+        """
+        pairs = [(bytes(blob), int(seq)) for seq, blob in rows]
+        if not pairs:
+            return 0
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs)
+                    conn.execute("COMMIT")
+                except BaseException:
+                    conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: fill_reduced failed (nothing changed): {exc}") from exc
+        return int(cur.rowcount)
+
+    def payloads(self, seqs: Sequence[int], chunk: int = 500) -> dict[int, str]:
+        """The stored JSON payloads of items ``seqs`` (``{seq: payload}``; missing items are absent)."""
+        out: dict[int, str] = {}
+        seqs = [int(q) for q in seqs]
+        for start in range(0, len(seqs), chunk):
+            part = seqs[start:start + chunk]
+            marks = ",".join("?" * len(part))
+            with self._lock:
+                rows = self._connection().execute(f"SELECT seq, payload FROM items WHERE seq IN ({marks})",
+                                                  part).fetchall()
+            out.update(rows)
+        return out
+
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], upto_seq: int) -> None:
         """Atomically replace the checkpoint with the given solver state.
