@@ -47,6 +47,7 @@ def ros_env(**extra: str) -> dict[str, str]:
     paths = [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONFAULTHANDLER"] = "1"  # a crash in a node process leaves every thread's traceback in its log
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env.update(extra)
     return env

@@ -49,6 +49,7 @@ import sqlite3
 import threading
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence
@@ -92,6 +93,18 @@ CREATE TABLE checkpoint (
     sha256   TEXT    NOT NULL
 );
 """
+
+
+@contextmanager
+def _transaction(conn: sqlite3.Connection) -> Iterator[None]:
+    """``BEGIN IMMEDIATE`` ... ``COMMIT``, or ``ROLLBACK`` and re-raise on any exception."""
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        yield
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.execute("ROLLBACK")
+        raise
 
 
 class StoreError(RuntimeError):
@@ -308,18 +321,13 @@ class FeedbackStore:
     def _create(self) -> None:
         conn = self._conn
         assert conn is not None
-        conn.execute("BEGIN IMMEDIATE")
-        try:
+        with _transaction(conn):
             for stmt in _SCHEMA_SQL.strip().split(";"):
                 if stmt.strip():
                     conn.execute(stmt)
             meta = {"schema_version": str(SCHEMA_VERSION), "created_ns": str(time.time_ns()),
                     **self.signature.as_meta()}
             conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", meta.items())
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
 
     def _check_meta(self) -> None:
         conn = self._conn
@@ -350,15 +358,10 @@ class FeedbackStore:
         conn = self._conn
         assert conn is not None
         columns = {r[1] for r in conn.execute("PRAGMA table_info(items)")}
-        conn.execute("BEGIN IMMEDIATE")
-        try:
+        with _transaction(conn):
             if "reduced" not in columns:
                 conn.execute("ALTER TABLE items ADD COLUMN reduced BLOB")
             conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
 
     def _close_quietly(self) -> None:
         if self._conn is not None:
@@ -456,17 +459,12 @@ class FeedbackStore:
             conn = self._connection()
             added: dict[str, int] = {}
             try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _transaction(conn):
                     for row in prepared:
                         seq = self._insert(conn, row)
                         out.append(seq)
                         if seq is not None:
                             added[row[0]] = added.get(row[0], 0) + 1
-                    conn.execute("COMMIT")
-                except BaseException:
-                    conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: append_many failed (nothing stored): {exc}") from exc
             for kind, n in added.items():
@@ -501,12 +499,12 @@ class FeedbackStore:
         with self._lock:
             return self._max_seq
 
-    def iter_items(self, after_seq: int = 0, batch: int = 10_000) -> Iterator[StoredItem]:
-        """Stream stored items with ``seq > after_seq`` in ``seq`` order.
+    def _pages(self, columns: str, after_seq: int, batch: int) -> Iterator[tuple]:
+        """Raw ``items`` rows with ``seq > after_seq`` in ``seq`` order, fetched ``batch`` at a time.
 
-        Rows are fetched in batches of ``batch`` by keyset pagination; the lock
-        is only held while fetching a batch, so appends may continue (and
-        items appended meanwhile are picked up by later batches).
+        Keyset pagination; the lock is only held while fetching a batch, so
+        appends may continue (and items appended meanwhile are picked up by
+        later batches).
         """
         if batch < 1:
             raise ValueError("batch must be >= 1")
@@ -514,37 +512,28 @@ class FeedbackStore:
         while True:
             with self._lock:
                 conn = self._connection()
-                rows = conn.execute("SELECT seq, kind, item_id, received_ns, payload, reduced FROM items "
-                                    "WHERE seq > ? ORDER BY seq LIMIT ?", (last, batch)).fetchall()
-            if not rows:
-                return
-            for row in rows:
-                yield StoredItem(*row)
-            last = rows[-1][0]
-            if len(rows) < batch:
-                return
-
-    def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
-        """Stream ``(seq, kind, item_id, reduced)`` tuples in ``seq`` order, without the payloads.
-
-        For a restart that rebuilds from the stored constraint rows: the payload
-        is most of each row's bytes, and :meth:`payload` fetches it for the few
-        items that need it.  Paginated like :meth:`iter_items`.
-        """
-        if batch < 1:
-            raise ValueError("batch must be >= 1")
-        last = int(after_seq)
-        while True:
-            with self._lock:
-                conn = self._connection()
-                rows = conn.execute("SELECT seq, kind, item_id, reduced FROM items WHERE seq > ? ORDER BY seq "
-                                    "LIMIT ?", (last, batch)).fetchall()
+                rows = conn.execute(f"SELECT {columns} FROM items WHERE seq > ? ORDER BY seq LIMIT ?",
+                                    (last, batch)).fetchall()
             if not rows:
                 return
             yield from rows
             last = rows[-1][0]
             if len(rows) < batch:
                 return
+
+    def iter_items(self, after_seq: int = 0, batch: int = 10_000) -> Iterator[StoredItem]:
+        """Stream stored items with ``seq > after_seq`` in ``seq`` order (paginated, see :meth:`_pages`)."""
+        for row in self._pages("seq, kind, item_id, received_ns, payload, reduced", after_seq, batch):
+            yield StoredItem(*row)
+
+    def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
+        """Stream ``(seq, kind, item_id, reduced)`` tuples in ``seq`` order, without the payloads.
+
+        For a restart that rebuilds from the stored constraint rows: the payload
+        is most of each row's bytes, and :meth:`payloads` fetches it for the few
+        items that need it.
+        """
+        return self._pages("seq, kind, item_id, reduced", after_seq, batch)
 
     def fill_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
         """Store constraint rows for items that lack one (``(seq, reduced)`` pairs), in one transaction.
@@ -557,13 +546,8 @@ class FeedbackStore:
         with self._lock:
             conn = self._connection()
             try:
-                conn.execute("BEGIN IMMEDIATE")
-                try:
+                with _transaction(conn):
                     cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs)
-                    conn.execute("COMMIT")
-                except BaseException:
-                    conn.execute("ROLLBACK")
-                    raise
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: fill_reduced failed (nothing changed): {exc}") from exc
         return int(cur.rowcount)
