@@ -545,6 +545,25 @@ def test_two_oracle_values_for_one_segment_are_infeasible():
     assert res.max_violation["oracle"] > 0.1
 
 
+def test_a_residual_stalled_by_cut_short_theta_steps_is_not_called_infeasible():
+    # feasible feedback, but every theta-step is cut to one quasi-Newton step at the maximum penalty:
+    # the primal residual stalls for want of theta-steps, not because the constraints contradict
+    mdp = gridworld(5, horizon=8)
+    rng = np.random.default_rng(0)
+    theta = rng.uniform(0, 100, mdp.n_features)
+    op = SyntheticOperator(mdp, theta, rng)
+    fs = FeedbackSet(mdp.n_features)
+    fs.extend(op.demonstrations(3, policy_for_reward(mdp, theta)))
+    fs.extend(op.preferences(200))
+    fs.extend(op.star_ratings(100)[0])
+    settings = SolverSettings(rho=1e5, rho_max=1e5, inner_iterations=1)
+    res = solve(mdp, fs, settings, max_iterations=60)
+    assert res.status == SolveStatus.ITERATION_LIMIT and res.resumable
+    assert_finite_result(res)
+    # given real theta-steps, the same data converges
+    assert solve(mdp, fs, SolverSettings()).success
+
+
 def test_oracle_values_contradicting_a_preference_are_infeasible():
     mdp = gridworld(3, horizon=5)
     fs = _demo_set(mdp, seed=1)

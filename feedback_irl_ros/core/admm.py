@@ -111,7 +111,9 @@ class SolverSettings:
     balance_ratio : float
         Rescale rho when normalized residuals differ by more than this factor.
     stall_iterations : int
-        Window for infeasibility detection at ``rho_max``.
+        Window for infeasibility detection: INFEASIBLE when the primal residual
+        has not fallen for this many iterations at ``rho_max``, each with a
+        theta-step solved to its tolerance.
     rho_growth : float
         Factor by which rho grows (or shrinks) when it adapts.
     precondition : bool
@@ -562,6 +564,7 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
     dual_tol = settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
     history: list[float] = []
     rho_max_since: Optional[int] = None
+    unsolved_at = 0  # the last iteration whose theta-step stopped short of its tolerance
     iterations = 0
     last_good = (theta.copy(), eta.copy(), lam.copy())
 
@@ -638,13 +641,19 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
         if callback is not None and callback(st.total_iterations + iterations, r_prim, r_dual):
             status = SolveStatus.ITERATION_LIMIT
             break
-        # infeasibility: hard constraints whose residual stalls although rho is at its maximum
+        # infeasibility: hard constraints whose residual stalls although rho is at its maximum and every
+        # theta-step of the window was solved (a residual that stalls because the theta-steps are cut
+        # short says nothing about the constraints: measured on a feasible 5x5 instance with
+        # inner_iterations=1 at rho_max, which was reported infeasible before this check)
         history.append(r_prim)
+        if not out.converged:
+            unsolved_at = iterations
         if settings.multiplier_cap is None and n_rows:
             if rho >= settings.rho_max * (1 - 1e-12):
                 rho_max_since = iterations if rho_max_since is None else rho_max_since
                 w = settings.stall_iterations
-                if iterations - rho_max_since >= w and len(history) > w and history[-1] >= 0.99 * history[-1 - w]:
+                if (iterations - max(rho_max_since, unsolved_at) >= w and len(history) > w
+                        and history[-1] >= 0.99 * history[-1 - w]):
                     status = SolveStatus.INFEASIBLE
                     break
             if float(np.abs(lam).max(initial=0.0)) > 1e12:
