@@ -642,9 +642,8 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
             status = SolveStatus.ITERATION_LIMIT
             break
         # infeasibility: hard constraints whose residual stalls although rho is at its maximum and every
-        # theta-step of the window was solved (a residual that stalls because the theta-steps are cut
-        # short says nothing about the constraints: measured on a feasible 5x5 instance with
-        # inner_iterations=1 at rho_max, which was reported infeasible before this check)
+        # theta-step of the window was solved (a residual that stalls because the theta-steps were cut
+        # short says nothing about the constraints)
         history.append(r_prim)
         if not out.converged:
             unsolved_at = iterations
