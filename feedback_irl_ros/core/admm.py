@@ -115,7 +115,9 @@ class SolverSettings:
         has not fallen for this many iterations at ``rho_max``, each with a
         theta-step solved to its tolerance.
     rho_growth : float
-        Factor by which rho grows (or shrinks) when it adapts.
+        Factor by which rho grows (or shrinks) when it adapts.  Keep it small:
+        with many nearly active rows a large penalty makes the theta-steps crawl
+        (32x32, 20,000 items: 1,200 evaluations at 10 against 109 at 2).
     precondition : bool
         Model the penalty's exact curvature in the theta-step (structured
         quasi-Newton, see the module docstring); False: plain L-BFGS.
