@@ -51,7 +51,7 @@ def dense_curvature(ws: _Workspace, quad: np.ndarray, rho: float) -> np.ndarray:
 
 def quad_at(ws: _Workspace, theta: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     lam = np.where(ws.active, rng.uniform(0, 1, ws.sys.n_rows) * (rng.random(ws.sys.n_rows) < 0.3), 0.0)
-    _, _, mu, _, _, _ = ws.evaluate(theta, lam, RHO)
+    mu = ws.evaluate(theta, lam, RHO)[2]
     return ws.quad_rows(mu)
 
 

@@ -20,6 +20,10 @@ Each iteration
    it is plain L-BFGS on ``A``;
 2. **eta-step**: exact 1-D minimisation per reward level
    (:func:`.reward_levels.minimize_reward_level`);
+
+   both steps evaluate only the rows that can carry a penalty near the iterate
+   (exact safe screening, :mod:`.screening`), so late iterations touch the
+   rows near activity rather than all stored feedback;
 3. **multiplier update** ``lam <- clip(lam + rho h, lo, C)``: the paper's
    ``lam + rho g+`` with the clipped violations ``g+ = max(h, -lam/rho)``.
 
@@ -57,6 +61,7 @@ from .mdp import MDP
 from .lbfgs import LBFGSMemory, minimize_lbfgs, minimize_quasi_newton
 from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
 from .reward_levels import GroupIndex, minimize_reward_levels
+from .screening import Radii, RowScreen, screen_rows
 
 __all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
            "solve_isolated", "regularized_objective"]
@@ -124,6 +129,9 @@ class SolverSettings:
     lbfgs_memory : int
         Curvature pairs kept by the theta-step's L-BFGS (across calls, too; with
         ``precondition`` they are pairs of the MaxEnt part alone).
+    screening : bool
+        Evaluate only the rows that can carry a penalty near the iterate
+        (:mod:`.screening`; exact).  False: every row in every evaluation.
     """
 
     l2: float = 0.01
@@ -141,6 +149,7 @@ class SolverSettings:
     rho_growth: float = 2.0
     precondition: bool = True
     lbfgs_memory: int = 20
+    screening: bool = True
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
@@ -250,6 +259,10 @@ class SolveResult:
     warm_start : bool
     state : SolverState
         Pass back as ``state=`` to resume.
+    n_evaluations : int
+        Evaluations of the augmented Lagrangian (each one MaxEnt dual).
+    n_screened : int
+        Of these, the ones over the working rows alone (:mod:`.screening`).
     """
 
     theta: np.ndarray
@@ -270,6 +283,7 @@ class SolveResult:
     warm_start: bool
     state: SolverState
     n_evaluations: int = 0
+    n_screened: int = 0
 
     @property
     def success(self) -> bool:
@@ -321,6 +335,13 @@ class _Workspace:
         self.inactive_rows = np.flatnonzero(~self.active)
         self.eta_coef_rows = s.eta_coef[self.eta_rows]
         self.penalty_rows = PenaltyRows(s.a, s.eta_index, s.eta_coef, s.n_thresholds)
+        # safe screening (:mod:`.screening`): how fast each residual can move per unit of radius
+        self.row_norm_2 = np.sqrt(np.asarray(s.a.multiply(s.a).sum(axis=1)).ravel()) if s.n_rows else np.zeros(0)
+        self.row_norm_1 = np.asarray(abs(s.a).sum(axis=1)).ravel() if s.n_rows else np.zeros(0)
+        self.eta_abs = np.where(s.eta_index >= 0, np.abs(s.eta_coef), 0.0)
+        self.screenable = self.active & ~s.equality
+        self.screen: Optional[RowScreen] = None
+        self.n_full = 0  # evaluations that went over every row
 
     def a_times(self, theta: np.ndarray) -> np.ndarray:
         """``A @ theta`` from the distinct rows (the star_over block is minus star_under)."""
@@ -344,7 +365,7 @@ class _Workspace:
         partial gradient of ``A`` at the exact eta-step, so L-BFGS sees a smooth
         convex function of theta alone.
         """
-        val, grad, mu, eta, _, _ = self.evaluate(theta, lam, rho)
+        val, grad, mu, eta = self.evaluate(theta, lam, rho)[:4]
         return val, grad, mu, eta
 
     def quad_rows(self, mu: np.ndarray) -> np.ndarray:
@@ -352,10 +373,10 @@ class _Workspace:
         return self.active & (mu > self.lo) & (mu < self.cap)
 
     def theta_objective(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray], tuple]:
-        """``x -> (value, gradient, smooth-part gradient, (quadratic-region rows, mu, eta, h))``."""
+        """``x -> (value, gradient, smooth-part gradient, (quadratic-region rows, mu, eta, h, screen))``."""
         def fun(x: np.ndarray) -> tuple:
-            val, grad, mu, eta, smooth, h = self.evaluate(x, lam, rho)
-            return val, grad, smooth, (self.quad_rows(mu), mu, eta, h)
+            val, grad, mu, eta, smooth, h, screen = self.evaluate(x, lam, rho)
+            return val, grad, smooth, (self.quad_rows(mu), mu, eta, h, screen)
         return fun
 
     def step_length_model(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray, tuple],
@@ -376,16 +397,22 @@ class _Workspace:
         n_levels = self.sys.n_thresholds
 
         def first_step(d: np.ndarray, g: np.ndarray, g_smooth: np.ndarray, extra: tuple) -> float:
-            quad, _, _, h = extra
-            delta = self.a_times(d)
-            delta[self.inactive_rows] = 0.0
-            if active_eta.size and n_levels:
-                in_q = quad[active_eta]
-                num = np.bincount(self.eta_group, weights=np.where(in_q, coef * delta[active_eta], 0.0),
+            quad, _, _, h, screen = extra
+            if screen is None:  # every row
+                delta = self.a_times(d)
+                delta[self.inactive_rows] = 0.0
+                lam_r, lo_r, eta_at, eta_group, eta_coef = lam, self.lo, active_eta, self.eta_group, coef
+            else:  # the working rows of the evaluation's ball; the others stay inactive along the step
+                delta = screen.a @ d
+                lam_r, lo_r, quad = lam[screen.rows], screen.lo, quad[screen.rows]
+                eta_at, eta_group, eta_coef = screen.eta_pos, screen.eta_group, screen.eta_coef
+            if eta_at.size and n_levels:
+                in_q = quad[eta_at]
+                num = np.bincount(eta_group, weights=np.where(in_q, eta_coef * delta[eta_at], 0.0),
                                   minlength=n_levels)
-                den = np.bincount(self.eta_group, weights=np.where(in_q, coef * coef, 0.0), minlength=n_levels)
+                den = np.bincount(eta_group, weights=np.where(in_q, eta_coef * eta_coef, 0.0), minlength=n_levels)
                 eps = np.where(den > 0, -num / np.where(den > 0, den, 1.0), 0.0)
-                delta[active_eta] += coef * eps[self.eta_group]
+                delta[eta_at] += eta_coef * eps[eta_group]
             slope = float(g @ d)
             if not slope < 0:
                 return 1.0
@@ -393,13 +420,13 @@ class _Workspace:
             curv_pen = rho * float(np.sum(np.where(quad, delta * delta, 0.0)))
             c_smooth = max(-slope - curv_pen, 0.0)
             g_s = float(g_smooth @ d)
-            base = lam + rho * h
+            base = lam_r + rho * h
             step_d = rho * delta
 
             def dphi(t: float) -> tuple[float, float]:
                 inner = base + t * step_d
-                mu = np.clip(inner, self.lo, self.cap)
-                inside = (inner > self.lo) & (inner < self.cap)
+                mu = np.clip(inner, lo_r, self.cap)
+                inside = (inner > lo_r) & (inner < self.cap)
                 return (g_s + t * c_smooth + float(delta @ mu),
                         c_smooth + rho * float(np.sum(np.where(inside, delta * delta, 0.0))))
             lo_t, hi_t = 0.0, 1.0
@@ -418,32 +445,93 @@ class _Workspace:
             return float(min(max(t, 1e-3), 1.0))
         return first_step
 
-    def evaluate(self, theta: np.ndarray, lam: np.ndarray,
-                 rho: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """:meth:`lagrangian_value_grad` plus the smooth part's gradient (``G + l2/2 |theta|^2``) and ``h``."""
+    def evaluate(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> tuple:
+        """:meth:`lagrangian_value_grad` plus the smooth part's gradient, ``h`` and the screen used.
+
+        Returns ``(value, gradient, mu, eta, smooth_gradient, h, screen)``: ``mu`` has
+        every row; ``h`` has the rows of ``screen`` (every row when it is None).  Inside
+        the ball of :attr:`screen` only its working rows are evaluated, which is exact
+        (:mod:`.screening`); a point outside it is evaluated over every row and
+        screened again.
+        """
         self.n_eval += 1
         g, grad = maxent_dual(self.mdp, theta, self.phi_hat)
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
         smooth = grad
-        if self.sys.n_rows:
-            a_theta = self.a_times(theta)
-            eta = self.eta_step(theta, lam, rho, a_theta)
-            # h and psi of every row; inactive rows have h = mu = lam = 0, so psi = 0 there
-            h = a_theta - self.sys.c
-            if self.eta_rows.size:
-                h[self.eta_rows] += self.eta_coef_rows * eta[self.eta_group]
-            h[self.inactive_rows] = 0.0
-            pen, mu = _psi(h, lam, rho, self.lo, self.cap)
-            mu[self.inactive_rows] = 0.0
-            pen[self.inactive_rows] = 0.0
-            val += float(pen.sum())
-            grad = grad + self.at_times(mu)
-        else:
-            eta = np.zeros(0)
-            mu = np.zeros(0)
-            h = np.zeros(0)
-        return val, grad, mu, eta, smooth, h
+        if not self.sys.n_rows:
+            return val, grad, np.zeros(0), np.zeros(0), smooth, np.zeros(0), None
+        screen = self.screen
+        if screen is not None and screen.holds_theta(theta):
+            a_w = screen.a @ theta
+            eta = self._eta_step_rows(screen, a_w, lam, rho)
+            if screen.holds_eta(eta):
+                h = a_w - screen.c
+                if screen.eta_pos.size:
+                    h[screen.eta_pos] += screen.eta_coef * eta[screen.eta_group]
+                pen, mu_w = _psi(h, lam[screen.rows], rho, screen.lo, self.cap)
+                mu = np.zeros(self.sys.n_rows)
+                mu[screen.rows] = mu_w
+                return val + float(pen.sum()), grad + screen.a_t @ mu_w, mu, eta, smooth, h, screen
+        self.n_full += 1
+        a_theta = self.a_times(theta)
+        eta = self.eta_step(theta, lam, rho, a_theta)
+        h = self._residual(a_theta, eta)
+        pen, mu = _psi(h, lam, rho, self.lo, self.cap)
+        mu[self.inactive_rows] = 0.0
+        pen[self.inactive_rows] = 0.0
+        if screen is not None:  # left the ball: a wider one around this point
+            moved = Radii.of_motion(theta - screen.theta_ref, eta - screen.eta_ref, factor=1.0)
+            self.rescreen(theta, eta, lam, moved.widened(screen.radius).scaled(2.0), h=h)
+        return val + float(pen.sum()), grad + self.at_times(mu), mu, eta, smooth, h, None
+
+    def _residual(self, a_theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        """``h`` of every row from ``A @ theta`` (0 for inactive rows, whose ``psi`` and ``mu`` are 0)."""
+        h = a_theta - self.sys.c
+        if self.eta_rows.size:
+            h[self.eta_rows] += self.eta_coef_rows * eta[self.eta_group]
+        h[self.inactive_rows] = 0.0
+        return h
+
+    def rescreen(self, theta: np.ndarray, eta: np.ndarray, lam: np.ndarray, radius: Optional[Radii],
+                 h: Optional[np.ndarray] = None) -> None:
+        """Screen the rows for the ball of ``radius`` around ``(theta, eta)`` (multipliers ``lam``).
+
+        The top-rated item below and the lowest-rated item above every reward level
+        always work: they bound the level's interval when all its items are slack.
+        """
+        s = self.sys
+        if not s.n_rows or radius is None:
+            self.screen = None
+            return
+        if h is None:
+            h = self._residual(self.a_times(theta), eta)
+        keep = np.zeros(s.n_rows, dtype=bool)
+        if self.eta_rows.size and s.n_thresholds:
+            x = self.star_matrix @ theta  # the under rows hold phi / scale
+            x = x[self.eta_item] * self.eta_scale
+            top_lower = self.eta_index.reduce(np.where(self.eta_upper, -np.inf, x), s.n_thresholds, np.maximum,
+                                              -np.inf)
+            low_upper = self.eta_index.reduce(np.where(self.eta_upper, x, np.inf), s.n_thresholds, np.minimum,
+                                              np.inf)
+            extreme = np.where(self.eta_upper, x <= low_upper[self.eta_group], x >= top_lower[self.eta_group])
+            keep[self.eta_rows[extreme]] = True
+        slack = radius.slack(self.row_norm_2, self.row_norm_1, self.eta_abs)
+        self.screen = screen_rows(s.a, s.c, self.lo, s.eta_index, s.eta_coef, s.scale, slack, h, lam,
+                                  self.screenable, keep, theta, eta, radius, s.n_thresholds)
+
+    def _eta_step_rows(self, screen: RowScreen, a_w: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
+        """The exact eta-step from the working rows of ``screen`` (``a_w`` = their ``A @ theta``)."""
+        n_levels = self.sys.n_thresholds
+        if not n_levels:
+            return np.zeros(0)
+        # star reward of the row's item: the under rows hold phi / s (coefficient -1/s), the over rows -phi / s
+        x = -a_w[screen.eta_pos] / screen.eta_coef
+        eta = minimize_reward_levels(x, lam[screen.rows[screen.eta_pos]], screen.eta_scale, screen.eta_group,
+                                     screen.eta_upper, n_levels, rho, self.cap, start=self._eta_last,
+                                     index=screen.eta_index)
+        self._eta_last = eta
+        return eta
 
     def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float,
                  a_theta: Optional[np.ndarray] = None) -> np.ndarray:
@@ -499,6 +587,10 @@ def _split(vec: np.ndarray, sizes: dict) -> dict[str, np.ndarray]:
         out[b] = vec[start:start + sizes[b]].copy()
         start += sizes[b]
     return out
+
+
+# first screening radius of a warm start, relative to |theta|_inf (the ball widens whenever an iterate leaves it)
+_WARM_RADIUS = 1e-3
 
 
 class _Deadline(Exception):
@@ -577,10 +669,23 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
     def deadline_passed() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
 
+    theta_before: Optional[np.ndarray] = None  # theta and eta at the start of the previous outer iteration
+    eta_before = eta
     while iterations < limit:
         if deadline_passed():
             status = SolveStatus.TIME_LIMIT
             break
+        if settings.screening and n_rows:
+            # a ball twice as wide as the last outer iteration moved (a cold start moves too far to screen)
+            size = max(1.0, float(np.abs(theta).max(initial=0.0)))
+            if theta_before is not None:
+                radius = Radii.of_motion(theta - theta_before, eta - eta_before, floor=1e-9 * size)
+            elif state is not None:
+                radius = Radii(_WARM_RADIUS * size, _WARM_RADIUS * size, _WARM_RADIUS * size)
+            else:
+                radius = None
+            ws.rescreen(theta, eta, lam, radius)
+        theta_before, eta_before = theta.copy(), eta.copy()
         # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
         gtol = dual_tol * float(np.clip(0.3 * r_prim_norm, 0.5, 1e3))
         if settings.precondition and n_rows:
@@ -603,7 +708,7 @@ def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] =
             break
         theta = out.x
         if out.extra is not None:  # the theta-step's last evaluation is at theta: reuse it
-            grad_al, (_, mu, eta, _) = out.grad, out.extra
+            grad_al, (_, mu, eta, _, _) = out.grad, out.extra
         else:
             _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
         if out.interrupted and not out.converged:
@@ -719,7 +824,8 @@ def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, stat
                        multipliers=multipliers, rho=rho, status=status, message=message, iterations=iterations,
                        primal_residual=float(r_prim), dual_residual=float(r_dual), objective=float(objective),
                        penalty=penalty, max_violation=max_violation, conflicts=tuple(unique), seconds=seconds,
-                       warm_start=warm, state=new_state, n_evaluations=ws.n_eval)
+                       warm_start=warm, state=new_state, n_evaluations=ws.n_eval,
+                       n_screened=ws.n_eval - ws.n_full)
 
 
 def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: Optional[np.ndarray] = None,
