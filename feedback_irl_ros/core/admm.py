@@ -63,8 +63,8 @@ from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
 from .reward_levels import GroupIndex, minimize_reward_levels
 from .screening import Radii, RowScreen, screen_rows
 
-__all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
-           "solve_isolated", "regularized_objective"]
+__all__ = ["MODELS", "MODEL_L2", "SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict",
+           "solve", "solve_isolated", "regularized_objective"]
 
 _BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
                "star_over": "star_rating"}
@@ -90,15 +90,27 @@ _MESSAGES = {
 }
 
 
+#: The learning models: the paper's constraints (ADMM) and the probabilistic feedback model.
+MODELS: tuple[str, ...] = ("constraints", "likelihood")
+#: Default ``l2`` of each model.  The likelihood model's is its prior precision: 0.001 is a
+#: prior standard deviation of about 32 reward units per feature.  Measured on tuning seeds
+#: (8x8, 2 demonstrations, default noise priors), 0.01 shrank theta to a third of the scale
+#: that 0.001 found: clean preferences 0.17 -> 0.10, 500 noisy ratings 0.15 -> 0.11, mixed
+#: with noisy oracle values 0.13 -> 0.06 (0.0001 was no better on the noisy sets).
+MODEL_L2 = {"constraints": 0.01, "likelihood": 0.001}
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """Solver options.
 
     Attributes
     ----------
-    l2 : float
+    l2 : float, optional
         Weight of ``l2/2 |theta|^2``.  Needed: with a few sampled demonstrations
         the plain dual has no minimiser (unvisited states drive theta to -inf).
+        Default (None): the model's, :data:`MODEL_L2` (0.01 for the constraints,
+        0.001 for the likelihood model, whose prior this is).
     rho : float
         Initial penalty.
     multiplier_cap : float or None
@@ -132,9 +144,15 @@ class SolverSettings:
     screening : bool
         Evaluate only the rows that can carry a penalty near the iterate
         (:mod:`.screening`; exact).  False: every row in every evaluation.
+    model : {"constraints", "likelihood"}
+        The learning model: the paper's hard constraints solved by ADMM (this
+        module), or the probabilistic model with learned operator noise
+        (:mod:`.likelihood`; there ``l2`` is the prior precision of ``theta`` and
+        ``max_iterations`` / ``inner_iterations`` count quasi-Newton steps; the
+        ADMM-only fields are ignored).
     """
 
-    l2: float = 0.01
+    l2: Optional[float] = None
     rho: float = 30.0
     multiplier_cap: Optional[float] = None
     eps_abs: float = 1e-5
@@ -150,8 +168,13 @@ class SolverSettings:
     precondition: bool = True
     lbfgs_memory: int = 20
     screening: bool = True
+    model: str = "constraints"
 
     def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.l2 is None:
+            object.__setattr__(self, "l2", MODEL_L2[self.model])
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
             ok = np.isfinite(value) and (value >= 0 if allow_zero else value > 0)
             if not ok:
@@ -199,31 +222,63 @@ class SolverState:
     rho: float
     total_iterations: int = 0
     memory: Optional[LBFGSMemory] = field(default=None, repr=False, compare=False)
+    model: str = "constraints"
+    noise: dict = field(default_factory=dict)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Flat dict of arrays (for ``np.savez`` checkpoints)."""
+        """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects)."""
         out = {"theta": self.theta, "eta": self.eta, "levels": self.levels,
-               "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations)}
+               "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations),
+               "model": np.asarray(self.model)}
         out.update({f"lam_{b}": self.multipliers[b] for b in BLOCKS})
+        for kind, (names, values) in self.noise.items():
+            out[f"noise_{kind}"] = np.asarray(values, float)
+            out[f"noise_sources_{kind}"] = np.asarray(list(names), dtype=str)
         return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "SolverState":
-        """Inverse of :meth:`to_arrays`."""
+        """Inverse of :meth:`to_arrays` (checkpoints without a model are the constraints model's)."""
+        noise = {key[len("noise_"):]: ([str(n) for n in np.asarray(arrays[f"noise_sources_{key[len('noise_'):]}"])],
+                                       np.asarray(arrays[key], float))
+                 for key in arrays if key.startswith("noise_") and not key.startswith("noise_sources_")}
+        model = str(arrays["model"]) if "model" in arrays else "constraints"
+        if model not in MODELS:
+            raise ValueError(f"model: unknown model {model!r} in the state")
         return cls(theta=np.asarray(arrays["theta"], float), eta=np.asarray(arrays["eta"], float),
                    levels=np.asarray(arrays["levels"], float),
                    multipliers={b: np.asarray(arrays[f"lam_{b}"], float) for b in BLOCKS},
-                   rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]))
+                   rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]), model=model,
+                   noise=noise)
 
 
 @dataclass(frozen=True)
 class Conflict:
-    """A feedback item whose multiplier sits at the cap (it fights the rest)."""
+    """A feedback item that fights the rest.
+
+    Under the constraints model its multiplier sits at the cap; under the
+    likelihood model its observed answer is surprising (see :mod:`.likelihood`).
+
+    Attributes
+    ----------
+    kind : str
+    index : int
+        Row of the item within its kind.
+    item_id : str or None
+    multiplier : float
+        The multiplier (constraints model; NaN under the likelihood model).
+    probability : float or None
+        Likelihood model: the probability of the observed answer under the model.
+    error_probability : float or None
+        Likelihood model: the posterior probability that the answer is an error.
+    """
 
     kind: str
     index: int
     item_id: Optional[str]
     multiplier: float
+    probability: Optional[float] = None
+    error_probability: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -263,6 +318,10 @@ class SolveResult:
         Evaluations of the augmented Lagrangian (each one MaxEnt dual).
     n_screened : int
         Of these, the ones over the working rows alone (:mod:`.screening`).
+    model : str
+        The model that produced it (:data:`MODELS`).
+    noise : tuple of NoiseEstimate
+        The learned operator noise (likelihood model; empty otherwise).
     """
 
     theta: np.ndarray
@@ -284,6 +343,8 @@ class SolveResult:
     state: SolverState
     n_evaluations: int = 0
     n_screened: int = 0
+    model: str = "constraints"
+    noise: tuple = ()
 
     @property
     def success(self) -> bool:
@@ -603,6 +664,10 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
           callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
     """Learn reward weights consistent with all feedback.
 
+    ``settings.model`` picks the learning model: ``"constraints"`` (the paper's
+    method, this module) or ``"likelihood"`` (:func:`.likelihood.solve_likelihood`,
+    same arguments and result).  A ``state`` of the other model starts cold.
+
     Parameters
     ----------
     mdp : MDP
@@ -628,7 +693,15 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     numpy's and scipy's separate OpenBLAS thread pools otherwise spin against each
     other (measured: a 144x144 Cholesky took 212 ms instead of 0.3 ms on 2 cores).
     """
+    settings = settings or SolverSettings()
     with threadpool_limits(limits=1, user_api="blas"):
+        if settings.model == "likelihood":
+            from .likelihood import solve_likelihood  # imports this module's types
+
+            return solve_likelihood(mdp, feedback, settings, state=state, max_iterations=max_iterations,
+                                    max_seconds=max_seconds, callback=callback)
+        if state is not None and state.model != "constraints":
+            state = None  # another model's state: a clean (cold) solve
         return _solve(mdp, feedback, settings, state=state, max_iterations=max_iterations, max_seconds=max_seconds,
                       callback=callback)
 

@@ -156,12 +156,20 @@ class FeedbackItem:
         Stars (int) for a rating, reward for an oracle value, else None.
     item_id : str or None
         The message's ``id``; used to report conflicts.
+    source : str or None
+        The station that sent it (the probabilistic model learns each source's noise).
+    steps : (L, 3) int ndarray or None
+        For a demonstration given as states and actions: its ``(t, s_t, a_t)``
+        triples (0-based ``t``), which the causal trajectory likelihood needs.  None
+        for a demonstration given as a feature count.
     """
 
     kind: str
     counts: tuple[SparseCounts, ...]
     value: Optional[float] = None
     item_id: Optional[str] = None
+    source: Optional[str] = None
+    steps: Optional[np.ndarray] = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -169,6 +177,12 @@ class FeedbackItem:
         expected = 2 if self.kind == "preference" else 1
         if len(self.counts) != expected:
             raise FeedbackError("counts", f"{self.kind} needs {expected} segment(s), got {len(self.counts)}")
+        if self.steps is not None:
+            if self.kind != "demonstration":
+                raise FeedbackError("steps", "only a demonstration carries its (step, state, action) triples")
+            steps = np.asarray(self.steps)
+            if steps.ndim != 2 or steps.shape[1] != 3 or not np.issubdtype(steps.dtype, np.integer):
+                raise FeedbackError("steps", f"expected an (L, 3) integer array, got shape {steps.shape}")
 
 
 def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
@@ -339,23 +353,33 @@ class FeedbackSet:
     * ``preferences`` rows are ``phi(preferred) - phi(rejected)`` (the paper's ``Phi_P``).
     * ``star_ratings`` rows are item counts with ``values`` = stars.
     * ``oracle`` rows are counts with ``values`` = reward.
-    * Demonstrations only need their running sum and number.
+    * Demonstrations keep their running count sum and number (the paper's mean
+      count); those given as states and actions also keep their ``(t, s, a)``
+      triples (:attr:`demo_steps`) for the causal trajectory likelihood, and
+      :attr:`count_demo_sum` sums the count-only ones.
+    * ``ids`` and ``sources`` hold every item's ``id`` and ``source``, per kind.
     """
 
     n_features: int
     demo_sum: np.ndarray = field(init=False)
     n_demonstrations: int = field(init=False, default=0)
+    count_demo_sum: np.ndarray = field(init=False)
+    demo_steps: list[np.ndarray] = field(init=False)
     preferences: GrowableRows = field(init=False)
     star_ratings: GrowableRows = field(init=False)
     oracle: GrowableRows = field(init=False)
     ids: dict[str, list[Optional[str]]] = field(init=False)
+    sources: dict[str, list[Optional[str]]] = field(init=False)
 
     def __post_init__(self) -> None:
         self.demo_sum = np.zeros(self.n_features)
+        self.count_demo_sum = np.zeros(self.n_features)
+        self.demo_steps = []
         self.preferences = GrowableRows(self.n_features)
         self.star_ratings = GrowableRows(self.n_features)
         self.oracle = GrowableRows(self.n_features)
         self.ids = {k: [] for k in KINDS}
+        self.sources = {k: [] for k in KINDS}
 
     # ---------------------------------------------------------------- append
     def _check(self, counts: SparseCounts, field_name: str) -> None:
@@ -364,48 +388,64 @@ class FeedbackSet:
         if not np.all(np.isfinite(counts.values)):
             raise FeedbackError(field_name, "feature counts must be finite")
 
-    def add_demonstration(self, counts: SparseCounts, *, item_id: Optional[str] = None) -> None:
-        """Add one demonstration's feature count (a full-horizon trajectory)."""
+    def _meta(self, kind: str, item_id: Optional[str], source: Optional[str]) -> None:
+        self.ids[kind].append(item_id)
+        self.sources[kind].append(source)
+
+    def add_demonstration(self, counts: SparseCounts, *, item_id: Optional[str] = None,
+                          source: Optional[str] = None, steps: Optional[np.ndarray] = None) -> None:
+        """Add one demonstration's feature count (a full-horizon trajectory) and, if known, its steps."""
         self._check(counts, "trajectory")
+        if steps is not None:
+            steps = np.asarray(steps, dtype=np.int32).reshape(-1, 3)
+            if steps.size and steps.min() < 0:
+                raise FeedbackError("steps", "step, state and action indices must be >= 0")
         np.add.at(self.demo_sum, counts.indices, counts.values)
+        if steps is None:
+            np.add.at(self.count_demo_sum, counts.indices, counts.values)
+        else:
+            self.demo_steps.append(steps)
         self.n_demonstrations += 1
-        self.ids["demonstration"].append(item_id)
+        self._meta("demonstration", item_id, source)
 
     def add_preference(self, preferred: SparseCounts, rejected: SparseCounts, *,
-                       item_id: Optional[str] = None) -> None:
+                       item_id: Optional[str] = None, source: Optional[str] = None) -> None:
         """Add ``preferred >= rejected``."""
         self._check(preferred, "preferred")
         self._check(rejected, "rejected")
         idx, val = _difference(preferred, rejected)
         self.preferences.append(idx, val)
-        self.ids["preference"].append(item_id)
+        self._meta("preference", item_id, source)
 
-    def add_star_rating(self, counts: SparseCounts, stars: int, *, item_id: Optional[str] = None) -> None:
+    def add_star_rating(self, counts: SparseCounts, stars: int, *, item_id: Optional[str] = None,
+                        source: Optional[str] = None) -> None:
         """Add a segment rated ``stars`` (an integer)."""
         self._check(counts, "segment")
         if int(stars) != stars:
             raise FeedbackError("stars", f"must be an integer, got {stars!r}")
         self.star_ratings.append(counts.indices, counts.values, float(stars))
-        self.ids["star_rating"].append(item_id)
+        self._meta("star_rating", item_id, source)
 
-    def add_oracle(self, counts: SparseCounts, reward: float, *, item_id: Optional[str] = None) -> None:
+    def add_oracle(self, counts: SparseCounts, reward: float, *, item_id: Optional[str] = None,
+                   source: Optional[str] = None) -> None:
         """Add ``theta . phi(segment) == reward``."""
         self._check(counts, "segment")
         if not np.isfinite(reward):
             raise FeedbackError("reward", "must be finite")
         self.oracle.append(counts.indices, counts.values, float(reward))
-        self.ids["oracle"].append(item_id)
+        self._meta("oracle", item_id, source)
 
     def add(self, item: FeedbackItem) -> None:
         """Append a :class:`FeedbackItem` of any kind."""
+        meta = {"item_id": item.item_id, "source": item.source}
         if item.kind == "demonstration":
-            self.add_demonstration(item.counts[0], item_id=item.item_id)
+            self.add_demonstration(item.counts[0], steps=item.steps, **meta)
         elif item.kind == "preference":
-            self.add_preference(item.counts[0], item.counts[1], item_id=item.item_id)
+            self.add_preference(item.counts[0], item.counts[1], **meta)
         elif item.kind == "star_rating":
-            self.add_star_rating(item.counts[0], int(item.value), item_id=item.item_id)
+            self.add_star_rating(item.counts[0], int(item.value), **meta)
         else:
-            self.add_oracle(item.counts[0], float(item.value), item_id=item.item_id)
+            self.add_oracle(item.counts[0], float(item.value), **meta)
 
     def extend(self, items: Iterable[FeedbackItem]) -> None:
         """Append many items."""
@@ -413,7 +453,8 @@ class FeedbackSet:
             self.add(item)
 
     def add_reduced(self, kind: str, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
-                    values: np.ndarray, ids: Sequence[Optional[str]]) -> None:
+                    values: np.ndarray, ids: Sequence[Optional[str]],
+                    sources: Optional[Sequence[Optional[str]]] = None) -> None:
         """Append many items of one kind given as their :func:`reduced_row` s (CSR pieces).
 
         The same checks as the one-item methods run, vectorised; on a failure
@@ -435,14 +476,18 @@ class FeedbackSet:
             raise FeedbackError("rows", "feature counts and values must be finite")
         if kind == "star_rating" and np.any(values != np.round(values)):
             raise FeedbackError("stars", "must be integers")
-        if kind == "demonstration":
+        if sources is not None and len(sources) != n:
+            raise FeedbackError("sources", f"{len(sources)} sources for {n} rows")
+        if kind == "demonstration":  # counts only: these rows carry no steps
             np.add.at(self.demo_sum, indices, data)
+            np.add.at(self.count_demo_sum, indices, data)
             self.n_demonstrations += n
         else:
             rows = {"preference": self.preferences, "star_rating": self.star_ratings, "oracle": self.oracle}[kind]
             rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data,
                              np.zeros(n) if kind == "preference" else values)
         self.ids[kind].extend(ids)
+        self.sources[kind].extend(sources if sources is not None else [None] * n)
 
     # ----------------------------------------------------------------- views
     @property
@@ -451,6 +496,11 @@ class FeedbackSet:
         if self.n_demonstrations == 0:
             return np.zeros(self.n_features)
         return self.demo_sum / self.n_demonstrations
+
+    @property
+    def n_count_demonstrations(self) -> int:
+        """Demonstrations known only by their feature count (no steps)."""
+        return self.n_demonstrations - len(self.demo_steps)
 
     def counts_by_kind(self) -> dict[str, int]:
         """Number of items of each kind."""
@@ -474,11 +524,14 @@ class FeedbackSet:
         snap = FeedbackSet.__new__(FeedbackSet)
         snap.n_features = self.n_features
         snap.demo_sum = self.demo_sum.copy()
+        snap.count_demo_sum = self.count_demo_sum.copy()
+        snap.demo_steps = self.demo_steps[:]
         snap.n_demonstrations = self.n_demonstrations
         snap.preferences = self.preferences.snapshot()
         snap.star_ratings = self.star_ratings.snapshot()
         snap.oracle = self.oracle.snapshot()
         snap.ids = {k: v[:] for k, v in self.ids.items()}
+        snap.sources = {k: v[:] for k, v in self.sources.items()}
         return snap
 
     def nbytes(self) -> int:

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 from .mdp import MDP
 
 __all__ = ["SoftValues", "soft_value_iteration", "state_action_visitation", "expected_feature_counts",
-           "maxent_dual", "policy_for_reward"]
+           "maxent_dual", "demonstration_nll", "feature_variance", "policy_for_reward"]
 
 
 @dataclass(frozen=True)
@@ -189,6 +189,95 @@ def maxent_dual(mdp: MDP, theta: np.ndarray, phi_hat: np.ndarray) -> tuple[float
             ds = ops.pt @ dsa.ravel()
     grad = ops.feats_t @ occupancy.ravel() - phi_hat
     return value, grad
+
+
+def demonstration_nll(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> tuple[float, np.ndarray]:
+    """Negative causal log-likelihood of demonstrated actions, and its gradient.
+
+    ``L(theta) = -sum_t sum_{s,a} c[t, s, a] log pi_t(a | s)`` for the max-ent policy of
+    ``theta`` (paper eq. 3), where ``c`` counts how often the demonstrations took
+    action ``a`` in state ``s`` at step ``t``.  This is the MaxEnt (causal entropy)
+    trajectory likelihood: ``N`` demonstrations weigh ``N`` times one.
+
+    It differs from ``N`` times the dual :func:`maxent_dual` by the demonstrations'
+    *dynamics luck*: ``-log pi(tau) = V_1(s_1) - theta . phi(tau) - sum_t (V_{t+1}(s_{t+1})
+    - E[V_{t+1} | s_t, a_t])``.  The dual replaces the last sum (zero mean under the
+    dynamics) by its expectation, so both have the same expected value and gradient;
+    but with a few demonstrations on stochastic dynamics the dual can be lowered
+    without bound by rewarding the states the demonstrations happened to reach,
+    whereas this likelihood is bounded (``L >= 0``).
+
+    Parameters
+    ----------
+    mdp : MDP
+    theta : (K,) ndarray
+    visits : (T, S, A) ndarray
+        Demonstrated (step, state, action) counts; steps without a recorded action
+        (e.g. the last one of a state-only trajectory) are simply absent.
+
+    Returns
+    -------
+    value : float
+    grad : (K,) ndarray
+        By reverse-mode differentiation of soft value iteration: with
+        ``m_t = c_t + (P^T m_{t-1} - e_t) pi_t`` (``e_t`` the counts per state,
+        ``m_{-1} = 0``), ``dL/dtheta = -sum_t sum_{s,a} m_t(s, a) phi(s, a)``.  One
+        backward and one forward sweep, like the dual.
+    """
+    ops = _pass_for(mdp)
+    n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
+    theta = np.asarray(theta, dtype=np.float64)
+    r = ops.feats @ theta
+    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
+    policies = np.empty((horizon, n_s, n_a))
+    value = 0.0
+    v_next = None
+    for t in range(horizon - 1, -1, -1):
+        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
+        m = qt.max(axis=1)
+        e = np.exp(qt - m[:, None])
+        z = e.sum(axis=1)
+        v_next = m + np.log(z)
+        policies[t] = e / z[:, None]
+        ct = visits[t]
+        value -= float((ct * (qt - v_next[:, None])).sum())
+    carry = np.zeros(n_s)
+    total = np.zeros((n_s, n_a))
+    per_state = visits.sum(axis=2)
+    for t in range(horizon):
+        mt = visits[t] + (carry - per_state[t])[:, None] * policies[t]
+        total += mt
+        if t + 1 < horizon:
+            carry = ops.pt @ mt.ravel()
+    weights = total.sum(axis=1) if ops.state_only else total.ravel()
+    return value, -(ops.feats_t @ weights)
+
+
+def feature_variance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
+    """``sum_t Var_{D_t}[phi_k]``: a diagonal estimate of the MaxEnt curvature per feature.
+
+    The Hessian of the dual (and, in expectation, of one demonstration's negative
+    log-likelihood) is the covariance of the trajectory feature count under the
+    max-ent policy.  This keeps the per-step variances of each feature under the
+    visitation ``D_t`` and drops the covariances between steps: one backward and
+    one forward sweep, to scale a quasi-Newton model (not an exact Hessian).
+
+    Returns
+    -------
+    (K,) ndarray
+    """
+    ops = _pass_for(mdp)
+    n_s, n_a = mdp.n_states, mdp.n_actions
+    policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
+    visitation = state_action_visitation(mdp, policy)
+    feats = mdp.feature_matrix  # (S*A, K) or (S, K) for state-only features
+    out = np.zeros(mdp.n_features)
+    for t in range(mdp.horizon):
+        d = visitation[t].sum(axis=1) if ops.state_only else visitation[t].ravel()
+        mean = ops.feats_t @ d
+        second = (ops.feats_t.multiply(ops.feats_t) if sp.issparse(ops.feats_t) else feats.T ** 2) @ d
+        out += np.maximum(np.asarray(second).ravel() - mean * mean, 0.0)
+    return out
 
 
 def policy_for_reward(mdp: MDP, theta: np.ndarray) -> np.ndarray:

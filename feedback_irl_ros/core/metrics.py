@@ -21,7 +21,7 @@ import numpy as np
 from .maxent import policy_for_reward
 from .mdp import MDP
 
-__all__ = ["misprediction_probability", "misprediction_error"]
+__all__ = ["misprediction_probability", "misprediction_error", "argmax_disagreement"]
 
 
 def misprediction_probability(mdp: MDP, policy: np.ndarray, true_policy: np.ndarray) -> float:
@@ -41,3 +41,25 @@ def misprediction_error(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndar
     learned = policy_for_reward(mdp, learned_theta)
     return misprediction_probability(mdp, learned, true_policy) - misprediction_probability(mdp, true_policy,
                                                                                            true_policy)
+
+
+def argmax_disagreement(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndarray) -> float:
+    """Fraction of decision steps and states where the learned policy's most likely action is wrong.
+
+    The same steps and action equivalences as :func:`misprediction_probability`, but
+    scoring the learned policy's argmax instead of its probabilities: it does not
+    depend on the policy's temperature (the scale of the learned reward), only on
+    its ranking of the actions.
+    """
+    groups = mdp.duplicate_action_groups()
+    horizon = max(mdp.horizon - 1, 1)
+    true_policy = policy_for_reward(mdp, true_theta)[:horizon]
+    learned = policy_for_reward(mdp, learned_theta)[:horizon]
+    best = np.take_along_axis(np.broadcast_to(groups, (horizon,) + groups.shape),
+                              true_policy.argmax(axis=2)[:, :, None], axis=2)[:, :, 0]
+    # the learned policy's probability per group of equivalent actions; its argmax group
+    n_groups = int(groups.max()) + 1
+    mass = np.zeros((horizon, mdp.n_states, n_groups))
+    rows = np.broadcast_to(groups, (horizon,) + groups.shape)
+    np.add.at(mass, (np.arange(horizon)[:, None, None], np.arange(mdp.n_states)[None, :, None], rows), learned)
+    return float(np.mean(mass.argmax(axis=2) != best))

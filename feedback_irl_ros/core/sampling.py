@@ -13,7 +13,7 @@ import numpy as np
 from .feedback import FeedbackItem, SparseCounts, segment_feature_counts
 from .mdp import MDP
 
-__all__ = ["Trajectory", "sample_trajectories", "uniform_policy", "SyntheticOperator"]
+__all__ = ["Trajectory", "trajectory_steps", "sample_trajectories", "uniform_policy", "SyntheticOperator"]
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,12 @@ def sample_trajectories(mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Gen
     return [Trajectory(states[i], actions[i]) for i in range(n)]
 
 
+def trajectory_steps(traj: Trajectory) -> np.ndarray:
+    """The ``(t, s_t, a_t)`` triples of a trajectory (what a demonstration's likelihood needs)."""
+    n = min(len(traj.states), len(traj.actions))
+    return np.column_stack([np.arange(n), traj.states[:n], traj.actions[:n]]).astype(np.int32)
+
+
 @dataclass
 class SyntheticOperator:
     """Labels sampled trajectories with a hidden true reward, as the paper's experiments do.
@@ -87,7 +93,7 @@ class SyntheticOperator:
 
     def demonstrations(self, n: int, policy: np.ndarray) -> list[FeedbackItem]:
         """``n`` expert trajectories sampled from ``policy`` (e.g. the true max-ent policy)."""
-        return [FeedbackItem("demonstration", (self.counts(t),))
+        return [FeedbackItem("demonstration", (self.counts(t),), steps=trajectory_steps(t))
                 for t in sample_trajectories(self.mdp, policy, n, self.rng)]
 
     def preferences(self, n: int, *, flip_fraction: float = 0.0, length: int | None = None) -> list[FeedbackItem]:

@@ -526,11 +526,24 @@ def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
     if stamp is not None:
         stamp = _check_finite(stamp, "stamp")
     item_id = obj.get("id")
+    source = obj.get("source")
     try:
-        item = FeedbackItem(kind, tuple(counts), value, item_id)
+        item = FeedbackItem(kind, tuple(counts), value, item_id, source, _demonstration_steps(kind, obj))
     except FeedbackError as exc:
         raise MessageError(exc.field, exc.reason) from None
-    return ParsedMessage(kind=kind, item=item, item_id=item_id, source=obj.get("source"), stamp=stamp, message=obj)
+    return ParsedMessage(kind=kind, item=item, item_id=item_id, source=source, stamp=stamp, message=obj)
+
+
+def _demonstration_steps(kind: str, obj: dict) -> Optional[np.ndarray]:
+    """``(t, s_t, a_t)`` of a demonstration given as states and actions (validated already), else None.
+
+    A state-only trajectory may omit its last action; that step has no action to explain.
+    """
+    if kind != "demonstration" or "states" not in obj["trajectory"]:
+        return None
+    states, actions = obj["trajectory"]["states"], obj["trajectory"]["actions"]
+    n = min(len(states), len(actions))
+    return np.column_stack([np.arange(n), states[:n], actions[:n]]).astype(np.int32)
 
 
 def _check_max_stars(max_stars: int) -> None:

@@ -1,0 +1,889 @@
+"""The probabilistic feedback model: a MAP reward under explicit, learned operator noise.
+
+The paper's method (:mod:`.admm`) treats every preference, star rating and
+oracle value as a hard linear constraint.  One contradiction then pulls the
+reward to indifference, and zero-margin constraints carry no scale.  This module
+is the second learning model (``SolverSettings(model="likelihood")``): every item
+is an observation with a likelihood, and the learner finds the MAP estimate of
+``theta``, the star-rating cut points ``eta`` and the operators' noise.
+
+Noise model, one term per item (``r = theta . phi`` is a segment's reward)::
+
+    demonstration  -log prod_t pi_t(a_t | s_t)       causal MaxEnt trajectory likelihood
+                                                     (:func:`.maxent.demonstration_nll`);
+                                                     count-only demonstrations: N G(theta)
+    preference     P(a > b) = eps/2 + (1 - eps) sigmoid(beta (r_a - r_b))
+    star rating    P(y = k) = eps/L + (1 - eps) [sigmoid(beta (eta_k - r)) - sigmoid(beta (eta_{k-1} - r))]
+                   (ordered logit over the L non-empty levels, cut points eta increasing)
+    oracle value   v ~ Normal(r, sigma^2)
+    prior          theta ~ Normal(0, I / l2)
+
+``beta`` is a kind's *rationality* relative to the demonstrator (whose
+temperature is 1: demonstrations fix the scale of ``theta``), ``eps`` its
+*error rate* (the probability of a random answer, as imitation's
+``noise_prob``) and ``sigma`` an oracle's noise.  Each ``(kind, source)`` pair has
+its own.  They are estimated jointly with ``theta`` under weak priors::
+
+    log beta ~ Normal(0, 0.5^2)    the operator is about as rational as the demonstrator
+    eps      ~ Beta(1.01, 2)       errors are the exception
+    sigma    one pseudo-residual of 1% of the oracle values' RMS
+
+Why these, measured on tuning seeds (8x8, 2 demonstrations, 2,000 preferences
+with 20% flipped): a flat prior on ``log beta`` with the dual ``N G`` for the
+demonstrations found, on 2 of 3 seeds, a mode that overfits the two
+demonstrations (``|theta| = 819``) and declares 60-87% of the preferences random
+(error 0.61-0.63, against 0.16 on the third seed).  The causal likelihood is
+bounded, which removes that mode (errors 0.21-0.37, the error rate estimated at
+0.36-0.37 against a true 0.40); with ``log beta ~ N(0, 0.5^2)`` preference data
+also inform the scale of ``theta``, which the misprediction metric rewards
+(clean preferences 0.19-0.26 -> 0.17).
+
+Identifiability.  With demonstrations (or oracle values, which are in reward
+units) every ``beta`` is identified.  Without either, only the products
+``beta theta`` are: the first preference (else star-rating) source is then the
+reference, its ``beta`` is fixed at 1, and the others are relative to it.  The
+error rates are always identified.
+
+The objective is smooth.  For fixed noise it is convex in ``(theta, eta)``
+except for the lapse mixture (``eps > 0``) and the causal likelihood on
+stochastic dynamics (measured: 1 violation of midpoint convexity in 200 random
+segments at 8x8); it is minimised jointly with the noise by L-BFGS with a
+persistent memory (:mod:`.lbfgs`), warm-started from the previous solution and
+bounded like :func:`.admm.solve`.
+
+Conflicts are the items whose observed answer the model finds surprising: the
+posterior probability that the answer is a random error exceeds one half (for
+oracle values: a two-sided tail probability below 1%).  They are ranked by the
+probability of the observed answer, lowest first.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.special import expit, log_expit, logit, ndtr
+
+from .admm import Conflict, SolverSettings, SolverState, SolveResult, SolveStatus
+from .constraints import BLOCKS
+from .feedback import FeedbackSet
+from .lbfgs import LBFGSMemory, _MemoryModel, minimize_lbfgs, minimize_quasi_newton
+from .maxent import demonstration_nll, feature_variance, maxent_dual
+from .mdp import MDP
+
+__all__ = ["NoiseEstimate", "LikelihoodProblem", "solve_likelihood", "minimize_posterior", "LOG_BETA_PRIOR_SD",
+           "EPS_PRIOR", "ORACLE_FLOOR", "CONFLICT_POSTERIOR", "ORACLE_CONFLICT_P"]
+
+#: Prior standard deviation of ``log beta`` (rationality relative to the demonstrator).
+LOG_BETA_PRIOR_SD = 0.5
+#: ``Beta(a, b)`` prior of every error rate.
+EPS_PRIOR = (2.0, 18.0)
+#: One pseudo-residual of this fraction of the oracle values' RMS regularises ``sigma``.
+ORACLE_FLOOR = 0.01
+#: An item is a conflict when the posterior probability of a random answer exceeds this.
+CONFLICT_POSTERIOR = 0.5
+#: An oracle value is a conflict when its two-sided tail probability is below this.
+ORACLE_CONFLICT_P = 0.01
+#: Kinds with a (rationality, error rate) pair per source, then oracle (noise scale per source).
+NOISY_KINDS = ("preference", "star_rating", "oracle")
+_LOGIT_BOUND = 20.0  # error rates stay in [2e-9, 1 - 2e-9]
+#: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
+MAX_NOISE_STEP = 1.0
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """The learned noise of one source of one feedback kind.
+
+    Attributes
+    ----------
+    kind : str
+    source : str
+        ``""`` for messages without a ``source``.
+    n_items : int
+    rationality : float or None
+        ``beta`` (preferences, star ratings): 1 = as rational as the demonstrator.
+    rationality_interval : (float, float) or None
+        Approximate 95% interval (Laplace, conditional on ``theta``).
+    error_rate : float or None
+        ``eps``: probability of a random answer.
+    error_rate_interval : (float, float) or None
+    noise_scale : float or None
+        ``sigma`` of oracle values, in reward units.
+    noise_scale_interval : (float, float) or None
+    fixed : bool
+        True when ``beta`` is the reference (fixed at 1; see the module docstring).
+    """
+
+    kind: str
+    source: str
+    n_items: int
+    rationality: Optional[float] = None
+    rationality_interval: Optional[tuple[float, float]] = None
+    error_rate: Optional[float] = None
+    error_rate_interval: Optional[tuple[float, float]] = None
+    noise_scale: Optional[float] = None
+    noise_scale_interval: Optional[tuple[float, float]] = None
+    fixed: bool = False
+
+    def as_dict(self) -> dict:
+        """JSON-ready form (for ``learner_status`` and results)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def _log_diff_sigmoid(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``log(sigmoid(a) - sigmoid(b))`` for ``a > b`` (``a`` may be ``+inf``, ``b`` ``-inf``)."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        gap = np.log(-np.expm1(b - a))
+    return log_expit(a) + log_expit(-b) + np.where(np.isfinite(b - a), gap, 0.0)
+
+
+def _groups(sources: list) -> tuple[np.ndarray, list[str]]:
+    """Group index of every item by its source, and the group names in order of first appearance."""
+    names: dict[str, int] = {}
+    index = np.fromiter((names.setdefault(s or "", len(names)) for s in sources), dtype=np.int64,
+                        count=len(sources))
+    return index, list(names)
+
+
+@dataclass
+class _Terms:
+    """Per-item quantities of one evaluation (for conflicts and noise intervals)."""
+
+    p_pref: np.ndarray
+    lapse_pref: np.ndarray
+    p_star: np.ndarray
+    lapse_star: np.ndarray
+    res_oracle: np.ndarray
+
+
+class LikelihoodProblem:
+    """The negative log posterior of one feedback snapshot, as a function of one flat vector.
+
+    Layout of ``x``: ``theta (K) | eta (L-1) | (log beta, logit eps) per preference
+    source | (log beta, logit eps) per star-rating source | log sigma per oracle source``.
+
+    Parameters
+    ----------
+    mdp : MDP
+    feedback : FeedbackSet
+    l2 : float
+        Prior precision of ``theta``.
+    """
+
+    def __init__(self, mdp: MDP, feedback: FeedbackSet, l2: float) -> None:
+        self.mdp = mdp
+        self.l2 = float(l2)
+        k = mdp.n_features
+        self.n_features = k
+        # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
+        self.visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
+        if feedback.demo_steps:
+            steps = np.concatenate(feedback.demo_steps)
+            keep = (steps[:, 0] < mdp.horizon) & (steps[:, 1] < mdp.n_states) & (steps[:, 2] < mdp.n_actions)
+            steps = steps[keep]
+            flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
+            self.visits = np.bincount(flat, minlength=self.visits.size).astype(float).reshape(self.visits.shape)
+        self.n_trajectory_demos = len(feedback.demo_steps)
+        self.n_count_demos = feedback.n_count_demonstrations
+        self.count_phi_hat = (feedback.count_demo_sum / self.n_count_demos if self.n_count_demos
+                              else np.zeros(k))
+        self.n_demonstrations = feedback.n_demonstrations
+        feats = mdp.feature_matrix
+        observed = feats.T @ (self.visits.sum(axis=(0, 2)) if mdp.state_only_features
+                              else self.visits.sum(axis=0).ravel())
+        self.demo_scale = max(float(np.abs(observed).max(initial=0.0)),
+                              self.n_count_demos * float(np.abs(self.count_phi_hat).max(initial=0.0)))
+        # preferences: rows phi(preferred) - phi(rejected)
+        self.pref = feedback.preferences.matrix()
+        self.pref_group, self.pref_sources = _groups(feedback.sources["preference"])
+        # star ratings: rows phi, level index among the non-empty levels
+        self.star = feedback.star_ratings.matrix()
+        stars = feedback.star_ratings.values
+        self.levels = np.unique(stars) if stars.size else np.zeros(0)
+        self.star_level = np.searchsorted(self.levels, stars).astype(np.int64)
+        self.n_levels = int(self.levels.size)
+        self.star_group, self.star_sources = _groups(feedback.sources["star_rating"])
+        # oracle values
+        self.oracle = feedback.oracle.matrix()
+        self.oracle_values = feedback.oracle.values.copy()
+        self.oracle_group, self.oracle_sources = _groups(feedback.sources["oracle"])
+        self.oracle_floor = ORACLE_FLOOR * float(np.sqrt(np.mean(self.oracle_values ** 2))) \
+            if self.oracle_values.size else 1.0
+        self.oracle_floor = max(self.oracle_floor, 1e-6)
+        # layout
+        self.n_eta = max(self.n_levels - 1, 0) if self.star.shape[0] else 0
+        gp, gs, go = len(self.pref_sources), len(self.star_sources), len(self.oracle_sources)
+        self.sl_theta = slice(0, k)
+        self.sl_eta = slice(k, k + self.n_eta)
+        start = k + self.n_eta
+        self.sl_pref = slice(start, start + 2 * gp)
+        self.sl_star = slice(self.sl_pref.stop, self.sl_pref.stop + 2 * gs)
+        self.sl_oracle = slice(self.sl_star.stop, self.sl_star.stop + go)
+        self.size = self.sl_oracle.stop
+        # the reference rationality: without demonstrations and oracle values the scale of theta is
+        # not identified separately from the rationalities, so one is fixed at 1
+        self.fixed = np.zeros(self.size, dtype=bool)
+        if self.n_demonstrations == 0 and self.oracle.shape[0] == 0:
+            if gp:
+                self.fixed[self.sl_pref.start] = True
+            elif gs and self.n_eta:
+                self.fixed[self.sl_star.start] = True
+        self.n_eval = 0
+        self.diag_request = False
+        self._diag = np.ones(self.size)
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def n_items(self) -> int:
+        """Items that enter the likelihood."""
+        return self.n_demonstrations + self.pref.shape[0] + self.star.shape[0] + self.oracle.shape[0]
+
+    def initial(self) -> np.ndarray:
+        """A cold start: ``theta = 0``, cut points at the logits of the cumulative level frequencies."""
+        x = np.zeros(self.size)
+        if self.n_eta:
+            counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
+            cum = np.cumsum(counts)[:-1] / counts.sum()
+            x[self.sl_eta] = logit(np.clip(cum, 1e-6, 1 - 1e-6))
+        eps0 = logit(0.05)
+        x[self.sl_pref][1::2] = eps0
+        x[self.sl_star][1::2] = eps0
+        if self.oracle.shape[0]:
+            rms = np.sqrt(np.bincount(self.oracle_group, weights=self.oracle_values ** 2)
+                          / np.bincount(self.oracle_group))
+            x[self.sl_oracle] = np.log(np.maximum(rms, self.oracle_floor))
+        return x
+
+    def cold(self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-3) -> np.ndarray:
+        """A cold start at the demonstrations' own scale.
+
+        ``theta`` minimises the demonstrations' negative log-likelihood and the prior
+        alone (to a loose relative ``tolerance``); the cut points sit at the quantiles
+        of the rated segments' rewards under it that match the level frequencies.
+        Starting from ``theta = 0`` instead, every quasi-Newton method tried took most
+        of its steps growing ``theta`` to its scale, along which the likelihood is far
+        from quadratic (16x16, 2,500 + 2,500 items: 500+ steps).
+        """
+        x = self.initial()
+        k = self.n_features
+        if self.n_demonstrations:
+            def demos(theta: np.ndarray) -> tuple[float, np.ndarray]:
+                value, grad = 0.5 * self.l2 * float(theta @ theta), self.l2 * theta
+                if self.n_trajectory_demos:
+                    v, g = demonstration_nll(self.mdp, theta, self.visits)
+                    value, grad = value + v, grad + g
+                if self.n_count_demos:
+                    v, g = maxent_dual(self.mdp, theta, self.count_phi_hat)
+                    value, grad = value + self.n_count_demos * v, grad + self.n_count_demos * g
+                self.n_eval += 1
+                return value, grad
+            gtol = tolerance * max(self.demo_scale, 1.0)
+            out = minimize_lbfgs(demos, np.zeros(k), memory, gtol=gtol, max_iterations=500, should_stop=should_stop)
+            memory.clear()  # pairs of the demonstrations alone, in a different space
+            if np.all(np.isfinite(out.x)):
+                x[self.sl_theta] = out.x
+        if self.n_eta:
+            r = self.star @ x[self.sl_theta]
+            if np.ptp(r) > 0:
+                counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
+                cuts = np.quantile(r, np.cumsum(counts)[:-1] / counts.sum())
+                if np.all(np.diff(cuts) > 0):
+                    x[self.sl_eta] = cuts
+        return x
+
+    def warm(self, theta: np.ndarray, eta: np.ndarray, levels: np.ndarray,
+             noise: dict[str, tuple[list[str], np.ndarray]]) -> np.ndarray:
+        """A start from a previous solution, lined up with this snapshot's levels and sources.
+
+        Cut points between levels that were both present before keep their value;
+        new ones are interpolated (by star value) between their neighbours.  Noise
+        parameters are matched by source name; a new source starts at the prior.
+        """
+        x = self.initial()
+        x[self.sl_theta] = theta
+        if self.n_eta:
+            old_mid = 0.5 * (levels[:-1] + levels[1:]) if levels.size > 1 else np.zeros(0)
+            new_mid = 0.5 * (self.levels[:-1] + self.levels[1:])
+            if old_mid.size and eta.size == old_mid.size and np.all(np.diff(eta) > 0):
+                guess = np.interp(new_mid, old_mid, eta)
+                # beyond the old range: keep the old spacing
+                step = float(np.mean(np.diff(eta))) if eta.size > 1 else 1.0
+                spacing = step / max(float(np.mean(np.diff(old_mid))) if old_mid.size > 1 else 1.0, 1e-12)
+                guess = np.where(new_mid < old_mid[0], eta[0] - spacing * (old_mid[0] - new_mid), guess)
+                guess = np.where(new_mid > old_mid[-1], eta[-1] + spacing * (new_mid - old_mid[-1]), guess)
+                if np.all(np.diff(guess) > 0):
+                    x[self.sl_eta] = guess
+        for kind, sl, names, width in (("preference", self.sl_pref, self.pref_sources, 2),
+                                       ("star_rating", self.sl_star, self.star_sources, 2),
+                                       ("oracle", self.sl_oracle, self.oracle_sources, 1)):
+            old_names, values = noise.get(kind, ([], np.zeros((0, width))))
+            where = {n: i for i, n in enumerate(old_names)}
+            block = x[sl].reshape(-1, width)
+            for g, name in enumerate(names):
+                if name in where and values.shape[1:] == (width,):
+                    block[g] = values[where[name]]
+            x[sl] = block.ravel()
+        x[self.fixed] = 0.0
+        return x
+
+    def noise_arrays(self, x: np.ndarray) -> dict[str, tuple[list[str], np.ndarray]]:
+        """The noise parameters of ``x`` per kind: ``(source names, (G, 2) or (G, 1) array)``."""
+        return {"preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
+                "star_rating": (list(self.star_sources), x[self.sl_star].reshape(-1, 2).copy()),
+                "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy())}
+
+    # ------------------------------------------------------------------ evaluation
+    def diagonal(self, x: np.ndarray) -> np.ndarray:
+        """A positive diagonal curvature estimate at ``x``, to precondition L-BFGS.
+
+        The outer-product (BHHH) approximation ``sum_i (d l_i / dx)^2`` of every
+        per-item term (the Fisher information at the optimum), plus the exact
+        curvature of the priors.  The variables differ in scale by orders of
+        magnitude (rewards, cut points in reward units, log-rationalities), which
+        plain L-BFGS with a scalar initial Hessian takes thousands of steps to learn.
+        """
+        self.diag_request = True
+        try:
+            self.evaluate(x)
+        finally:
+            self.diag_request = False
+        d = self._diag
+        return d
+
+    def gauss_newton(self, x: np.ndarray) -> np.ndarray:
+        """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
+
+        ``sum_i J_i^T C_i J_i`` over the items, where ``J_i`` is the Jacobian of an
+        item's linear predictors (``z`` of a preference; ``a, b`` of a star rating;
+        ``r`` of an oracle value) in *all* variables, including the rationality, and
+        ``C_i`` the curvature of its negative log-likelihood in them: exact for the
+        ordered logit and the Gaussian, ``w sigma(z) sigma(-z)`` for a preference
+        (``w`` the posterior probability of a rational answer: the EM surrogate, which
+        stays positive where the lapse mixture is not convex).  Error rates and
+        oracle noise scales get their own (Gauss-Newton) curvature.  Because it holds
+        the ``theta``-``beta`` cross terms, the direction in which ``theta`` grows while
+        ``beta`` shrinks (the products unchanged) is left to the priors and the
+        demonstrations, which is where it belongs.  The demonstrations' curvature
+        enters as its diagonal estimate :func:`.maxent.feature_variance`; the L-BFGS
+        pairs learn the rest.
+
+        Returns
+        -------
+        (n, n) ndarray
+        """
+        k, n = self.n_features, self.size
+        theta = x[self.sl_theta]
+        mats: list = []
+        diag = np.zeros(n)
+        diag[:k] = self.l2
+        if self.n_demonstrations:  # the demonstrations' curvature, estimated per feature
+            diag[:k] += self.n_demonstrations * feature_variance(self.mdp, theta) + 1e-6
+        a_log, a_eps = EPS_PRIOR
+        rows_pref = self.pref.shape[0]
+        if rows_pref:
+            q = x[self.sl_pref].reshape(-1, 2)
+            beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+            g = self.pref_group
+            z = beta[g] * (self.pref @ theta)
+            log_rational = np.log1p(-eps[g]) + log_expit(z)
+            log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+            w = np.exp(log_rational - log_p)
+            c = w * expit(z) * expit(-z)
+            jac = sp.hstack([sp.diags(beta[g]) @ self.pref,
+                             sp.csr_matrix((z, (np.arange(rows_pref), self.sl_pref.start - k + 2 * g)),
+                                           shape=(rows_pref, n - k))], format="csr")
+            mats.append(jac.T @ sp.diags(c) @ jac)
+            de = -(0.5 - expit(z)) / np.exp(log_p) * eps[g] * (1 - eps[g])
+            diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
+        rows_star = self.star.shape[0]
+        if rows_star and self.n_eta:
+            eta = x[self.sl_eta]
+            q = x[self.sl_star].reshape(-1, 2)
+            beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+            g = self.star_group
+            bg = beta[g]
+            r = self.star @ theta
+            cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+            a = bg * (cuts[self.star_level + 1] - r)
+            b = bg * (cuts[self.star_level] - r)
+            fa, fb = np.isfinite(a), np.isfinite(b)
+            a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
+            sa, sb = expit(a0), expit(b0)
+            log_q = _log_diff_sigmoid(a, b)
+            log_p = np.logaddexp(np.log(eps[g] / self.n_levels), np.log1p(-eps[g]) + log_q)
+            # the Hessian of -log(sigmoid(a) - sigmoid(b)) in (a, b) (convex: a log-concave interval
+            # probability) times w = (1 - eps) q / p; every ratio in logs, as q underflows far from the level
+            log_w = np.log1p(-eps[g]) + log_q - log_p
+            with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+                ra = np.where(fa, np.exp(log_expit(a0) + log_expit(-a0) - log_q), 0.0)  # sigmoid'(a) / q
+                rb = np.where(fb, np.exp(log_expit(b0) + log_expit(-b0) - log_q), 0.0)
+                w = np.exp(log_w)
+                wa = np.where(fa, np.exp(log_w + log_expit(a0) + log_expit(-a0) - log_q), 0.0)  # w ra
+                wb = np.where(fb, np.exp(log_w + log_expit(b0) + log_expit(-b0) - log_q), 0.0)
+                haa = np.nan_to_num(-wa * (1 - 2 * sa) + wa * ra)
+                hbb = np.nan_to_num(wb * (1 - 2 * sb) + wb * rb)
+                hab = np.nan_to_num(-wa * rb)
+            idx = np.arange(rows_star)
+            eta_cols = self.sl_eta.start - k
+            beta_cols = self.sl_star.start - k + 2 * g
+            extra_a = sp.csr_matrix((np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
+                                     (np.concatenate([idx, idx]),
+                                      np.concatenate([eta_cols + np.minimum(self.star_level, self.n_eta - 1),
+                                                      beta_cols]))), shape=(rows_star, n - k))
+            extra_b = sp.csr_matrix((np.concatenate([np.where(fb, bg, 0.0), np.where(fb, b, 0.0)]),
+                                     (np.concatenate([idx, idx]),
+                                      np.concatenate([eta_cols + np.maximum(self.star_level - 1, 0),
+                                                      beta_cols]))), shape=(rows_star, n - k))
+            phi = sp.diags(-bg) @ self.star
+            ja = sp.hstack([sp.diags(fa.astype(float)) @ phi, extra_a], format="csr")
+            jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
+            cross = ja.T @ sp.diags(hab) @ jb
+            mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
+            de = -(1.0 / self.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
+            diag[self.sl_star.start + 1:self.sl_star.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
+        if self.oracle.shape[0]:
+            inv_var = np.exp(-2.0 * x[self.sl_oracle])
+            g = self.oracle_group
+            jo = sp.hstack([self.oracle, sp.csr_matrix((self.oracle.shape[0], n - k))], format="csr")
+            mats.append(jo.T @ sp.diags(inv_var[g]) @ jo)
+            res = self.oracle @ theta - self.oracle_values
+            sq = np.bincount(g, weights=res * res, minlength=inv_var.size)
+            diag[self.sl_oracle] += 2.0 * (sq + self.oracle_floor ** 2) * inv_var
+        for sl in (self.sl_pref, self.sl_star):
+            if sl.stop > sl.start:
+                eps = expit(np.clip(x[sl][1::2], -_LOGIT_BOUND, _LOGIT_BOUND))
+                diag[sl.start:sl.stop:2] += 1.0 / LOG_BETA_PRIOR_SD ** 2
+                diag[sl.start + 1:sl.stop:2] += (a_log + a_eps - 2) * eps * (1 - eps) + 1e-6
+        out = np.zeros((n, n))
+        for m in mats:
+            out += m.toarray()
+        out[np.diag_indices(n)] += diag
+        if self.fixed.any():
+            out[self.fixed, :] = 0.0
+            out[:, self.fixed] = 0.0
+            out[self.fixed, self.fixed] = 1.0
+        return out
+
+    def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
+        """Value and gradient of the negative log posterior at ``x``.
+
+        Returns ``(value, gradient)``, or ``(value, gradient, scale, _Terms)`` with
+        ``terms=True``, where ``scale`` is the magnitude of the terms whose gradients
+        balance at the optimum (for relative tolerances, as OSQP scales them): the
+        demonstrations' observed feature counts, and per feature the summed absolute
+        gradient contributions of the items of each kind.  Cut points that are not
+        increasing give ``+inf`` (the line search then backtracks).
+        """
+        self.n_eval += 1
+        k = self.n_features
+        theta = x[self.sl_theta]
+        grad = np.zeros(self.size)
+        value = 0.0
+        scale = 0.0
+        if self.n_trajectory_demos:
+            v, g = demonstration_nll(self.mdp, theta, self.visits)
+            value += v
+            grad[:k] += g
+        if self.n_count_demos:
+            v, g = maxent_dual(self.mdp, theta, self.count_phi_hat)
+            value += self.n_count_demos * v
+            grad[:k] += self.n_count_demos * g
+        value += 0.5 * self.l2 * float(theta @ theta)
+        grad[:k] += self.l2 * theta
+        if terms:  # the magnitudes of the terms that balance at the optimum (relative tolerances)
+            scale = max(self.demo_scale, self.l2 * float(np.abs(theta).max(initial=0.0)))
+        empty = np.zeros(0)
+        out = _Terms(empty, empty, empty, empty, empty)
+        a_log, a_eps = EPS_PRIOR
+        want_diag = self.diag_request
+        diag = np.zeros(self.size)
+        if want_diag:
+            diag[:k] = self.l2
+            if self.n_trajectory_demos or self.n_count_demos:
+                # the demonstrations' curvature is left to the L-BFGS pairs; a floor keeps it positive
+                diag[:k] += 1e-3 * max(self.n_demonstrations, 1)
+        # ---- preferences
+        if self.pref.shape[0]:
+            q = x[self.sl_pref].reshape(-1, 2)
+            log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
+            beta, eps = np.exp(log_beta), expit(eps_logit)
+            g = self.pref_group
+            margin = self.pref @ theta
+            z = beta[g] * margin
+            log_rational = np.log1p(-eps[g]) + log_expit(z)
+            log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+            w = np.exp(log_rational - log_p)           # posterior probability of a rational answer
+            value -= float(log_p.sum())
+            dz = -w * expit(-z)                          # d(-log p)/dz
+            grad[:k] += self.pref.T @ (dz * beta[g])
+            if terms:
+                scale = max(scale, float((abs(self.pref).T @ np.abs(dz * beta[g])).max(initial=0.0)))
+            gq = np.zeros_like(q)
+            gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
+            p = np.exp(log_p)
+            de = -(0.5 - expit(z)) / p                   # d(-log p)/d eps
+            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
+            grad[self.sl_pref] = gq.ravel()
+            if want_diag:
+                sq = self.pref.multiply(self.pref)
+                diag[:k] += sq.T @ ((dz * beta[g]) ** 2)
+                dq = np.zeros_like(q)
+                dq[:, 0] = np.bincount(g, weights=(dz * z) ** 2, minlength=q.shape[0])
+                dq[:, 1] = np.bincount(g, weights=(de * eps[g] * (1 - eps[g])) ** 2, minlength=q.shape[0])
+                diag[self.sl_pref] = dq.ravel()
+            if terms:
+                out.p_pref, out.lapse_pref = p, 1.0 - w
+        # ---- star ratings
+        if self.star.shape[0] and self.n_eta:
+            eta = x[self.sl_eta]
+            if not np.all(np.diff(eta) > 0):
+                return (np.inf, grad) if not terms else (np.inf, grad, scale, out)
+            q = x[self.sl_star].reshape(-1, 2)
+            log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
+            beta, eps = np.exp(log_beta), expit(eps_logit)
+            g = self.star_group
+            n_lv = float(self.n_levels)
+            r = self.star @ theta
+            cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+            bg = beta[g]
+            a = bg * (cuts[self.star_level + 1] - r)
+            b = bg * (cuts[self.star_level] - r)
+            log_q = _log_diff_sigmoid(a, b)
+            log_rational = np.log1p(-eps[g]) + log_q
+            log_p = np.logaddexp(np.log(eps[g] / n_lv), log_rational)
+            w = np.exp(log_rational - log_p)
+            value -= float(log_p.sum())
+            # d(-log p)/da = -(1 - eps) sigmoid'(a) / p, in logs (q underflows for answers far from their level)
+            lead = np.log1p(-eps[g]) - log_p
+            with np.errstate(over="ignore", invalid="ignore"):
+                ga = np.where(np.isfinite(a), -np.exp(lead + log_expit(a) + log_expit(-a)), 0.0)
+                gb = np.where(np.isfinite(b), np.exp(lead + log_expit(b) + log_expit(-b)), 0.0)
+            weight = -(ga + gb) * bg
+            grad[:k] += self.star.T @ weight
+            if terms:
+                scale = max(scale, float((abs(self.star).T @ np.abs(weight)).max(initial=0.0)))
+            ge = np.bincount(self.star_level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
+                + np.bincount(self.star_level, weights=gb * bg, minlength=self.n_levels + 1)
+            grad[self.sl_eta] = ge[1:-1]
+            gq = np.zeros_like(q)
+            with np.errstate(invalid="ignore"):
+                dlb = np.where(np.isfinite(a), ga * a, 0.0) + np.where(np.isfinite(b), gb * b, 0.0)
+            gq[:, 0] = np.bincount(g, weights=dlb, minlength=q.shape[0])
+            p = np.exp(log_p)
+            de = -(1.0 / n_lv - np.exp(log_q)) / p
+            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
+            grad[self.sl_star] = gq.ravel()
+            if want_diag:
+                sq = self.star.multiply(self.star)
+                diag[:k] += sq.T @ (((ga + gb) * bg) ** 2)
+                de2 = np.bincount(self.star_level + 1, weights=(ga * bg) ** 2, minlength=self.n_levels + 1) \
+                    + np.bincount(self.star_level, weights=(gb * bg) ** 2, minlength=self.n_levels + 1)
+                diag[self.sl_eta] = de2[1:-1]
+                dq = np.zeros_like(q)
+                dq[:, 0] = np.bincount(g, weights=dlb ** 2, minlength=q.shape[0])
+                dq[:, 1] = np.bincount(g, weights=(de * eps[g] * (1 - eps[g])) ** 2, minlength=q.shape[0])
+                diag[self.sl_star] = dq.ravel()
+            if terms:
+                out.p_star, out.lapse_star = p, 1.0 - w
+        # ---- oracle values
+        if self.oracle.shape[0]:
+            log_sigma = x[self.sl_oracle]
+            g = self.oracle_group
+            inv_var = np.exp(-2.0 * log_sigma)
+            res = self.oracle @ theta - self.oracle_values
+            value += float(0.5 * (res * res * inv_var[g]).sum() + log_sigma[g].sum())
+            grad[:k] += self.oracle.T @ (res * inv_var[g])
+            if terms:
+                scale = max(scale, float((abs(self.oracle).T @ np.abs(res * inv_var[g])).max(initial=0.0)))
+            sq = np.bincount(g, weights=res * res, minlength=log_sigma.size)
+            n = np.bincount(g, minlength=log_sigma.size)
+            # the floor: one pseudo-residual of size ORACLE_FLOOR * rms per source
+            floor2 = self.oracle_floor ** 2
+            value += float(0.5 * floor2 * inv_var.sum() + log_sigma.sum())
+            grad[self.sl_oracle] = -(sq + floor2) * inv_var + n + 1.0
+            if want_diag:
+                diag[:k] += self.oracle.multiply(self.oracle).T @ inv_var[g]
+                diag[self.sl_oracle] = 2.0 * (sq + floor2) * inv_var  # exact
+            if terms:
+                out.res_oracle = res
+        # ---- noise priors
+        for sl in (self.sl_pref, self.sl_star):
+            if sl.stop > sl.start:
+                q = x[sl].reshape(-1, 2)
+                value += float(0.5 * np.sum((q[:, 0] / LOG_BETA_PRIOR_SD) ** 2))
+                eps = expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+                value -= float(np.sum((a_log - 1) * np.log(eps) + (a_eps - 1) * np.log1p(-eps)))
+                gq = grad[sl].reshape(-1, 2)
+                gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD ** 2
+                gq[:, 1] -= (a_log - 1) * (1 - eps) - (a_eps - 1) * eps
+                grad[sl] = gq.ravel()
+                if want_diag:
+                    dq = diag[sl].reshape(-1, 2)
+                    dq[:, 0] += 1.0 / LOG_BETA_PRIOR_SD ** 2
+                    dq[:, 1] += (a_log + a_eps - 2) * eps * (1 - eps)
+                    diag[sl] = dq.ravel()
+        grad[self.fixed] = 0.0
+        if want_diag:
+            diag[self.fixed] = 1.0
+            floor = 1e-8 * max(float(diag.max(initial=0.0)), 1.0)
+            self._diag = np.maximum(diag, floor)
+        if not np.isfinite(value):
+            value = np.inf
+        if terms:
+            return value, grad, scale, out
+        return value, grad
+
+    # ------------------------------------------------------------------ reporting
+    def noise_estimates(self, x: np.ndarray) -> list[NoiseEstimate]:
+        """Every source's noise at ``x``, with approximate 95% intervals.
+
+        The intervals come from the curvature of the negative log posterior in that
+        source's own parameters with everything else held fixed (a Laplace
+        approximation conditional on ``theta``; it ignores their correlation with it).
+        """
+        out: list[NoiseEstimate] = []
+        for kind, sl, names, group in (("preference", self.sl_pref, self.pref_sources, self.pref_group),
+                                       ("star_rating", self.sl_star, self.star_sources, self.star_group)):
+            if not names or (kind == "star_rating" and not self.n_eta):
+                continue
+            q = x[sl].reshape(-1, 2)
+            sds = self._curvature_sd(x, sl, width=2)
+            counts = np.bincount(group, minlength=len(names))
+            for gi, name in enumerate(names):
+                lb, le = q[gi]
+                sd_b, sd_e = sds[gi]
+                fixed = bool(self.fixed[sl.start + 2 * gi])
+                out.append(NoiseEstimate(
+                    kind, name, int(counts[gi]), rationality=float(math.exp(lb)),
+                    rationality_interval=None if fixed else (float(math.exp(lb - 1.96 * sd_b)),
+                                                             float(math.exp(lb + 1.96 * sd_b))),
+                    error_rate=float(expit(le)),
+                    error_rate_interval=(float(expit(le - 1.96 * sd_e)), float(expit(le + 1.96 * sd_e))),
+                    fixed=fixed))
+        if self.oracle_sources:
+            ls = x[self.sl_oracle]
+            sds = self._curvature_sd(x, self.sl_oracle, width=1)
+            counts = np.bincount(self.oracle_group, minlength=len(self.oracle_sources))
+            for gi, name in enumerate(self.oracle_sources):
+                sd = sds[gi][0]
+                out.append(NoiseEstimate("oracle", name, int(counts[gi]), noise_scale=float(math.exp(ls[gi])),
+                                         noise_scale_interval=(float(math.exp(ls[gi] - 1.96 * sd)),
+                                                               float(math.exp(ls[gi] + 1.96 * sd)))))
+        return out
+
+    def _curvature_sd(self, x: np.ndarray, sl: slice, width: int) -> np.ndarray:
+        """Standard deviations of each group's parameters from the diagonal blocks of the Hessian."""
+        n = (sl.stop - sl.start) // width
+        base = self.evaluate(x)[1][sl]
+        hess = np.zeros((n, width, width))
+        h = 1e-5
+        for j in range(width):
+            xp = x.copy()
+            xp[sl.start + j:sl.stop:width] += h
+            d = (self.evaluate(xp)[1][sl] - base) / h
+            hess[:, :, j] = d.reshape(n, width)
+        out = np.full((n, width), np.inf)
+        for gi in range(n):
+            m = 0.5 * (hess[gi] + hess[gi].T)
+            try:
+                cov = np.linalg.inv(m)
+                diag = np.diag(cov)
+                out[gi] = np.sqrt(np.where(diag > 0, diag, np.inf))
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+    def surprises(self, x: np.ndarray) -> list[tuple[str, int, float, float]]:
+        """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
+
+        Sorted by the probability, lowest first.  For oracle values the
+        "probability" is the two-sided tail probability of the residual and the
+        error posterior is ``1 - tail``.
+        """
+        terms = self.evaluate(x, terms=True)[3]
+        found: list[tuple[str, int, float, float]] = []
+        for kind, p, lapse in (("preference", terms.p_pref, terms.lapse_pref),
+                               ("star_rating", terms.p_star, terms.lapse_star)):
+            for i in np.flatnonzero(lapse > CONFLICT_POSTERIOR):
+                found.append((kind, int(i), float(p[i]), float(lapse[i])))
+        if terms.res_oracle.size:
+            sigma = np.exp(x[self.sl_oracle])[self.oracle_group]
+            tail = 2.0 * ndtr(-np.abs(terms.res_oracle) / sigma)
+            for i in np.flatnonzero(tail < ORACLE_CONFLICT_P):
+                found.append(("oracle", int(i), float(tail[i]), float(1.0 - tail[i])))
+        found.sort(key=lambda c: c[2])
+        return found
+
+    def violations(self, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
+        """Largest violation of each kind's hard constraint, in reward units (as :mod:`.admm` reports)."""
+        out = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
+        if self.pref.shape[0]:
+            out["preference"] = float(np.maximum(-(self.pref @ theta), 0.0).max())
+        if self.star.shape[0] and self.n_eta:
+            r = self.star @ theta
+            cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+            over = np.maximum(r - cuts[self.star_level + 1], 0.0)
+            under = np.maximum(cuts[self.star_level] - r, 0.0)
+            out["star_rating"] = float(np.maximum(over, under).max())
+        if self.oracle.shape[0]:
+            out["oracle"] = float(np.abs(self.oracle @ theta - self.oracle_values).max())
+        return out
+
+
+def _preconditioner(problem: LikelihoodProblem, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """``v -> M^-1 v`` for the curvature model :meth:`LikelihoodProblem.gauss_newton` at ``x``."""
+    m = problem.gauss_newton(x)
+    if not np.all(np.isfinite(m)):
+        raise FloatingPointError("non-finite curvature model")  # a bug, not a property of the data
+    try:
+        factor = cho_factor(m, lower=True, check_finite=False)
+    except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
+        d = np.maximum(np.diag(m), 1e-12)
+        return lambda v: v / d
+    return lambda v: cho_solve(factor, v, check_finite=False)
+
+
+def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGSMemory, *, eps_abs: float,
+                       eps_rel: float, max_steps: int, chunk: int,
+                       should_stop: Callable[[], bool],
+                       callback: Optional[Callable[[int, float, float], bool]] = None,
+                       iteration_offset: int = 0) -> tuple[np.ndarray, int, str, float, float]:
+    """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
+
+    Returns ``(x, steps, reason, theta_residual, noise_residual)`` with reason one of
+    ``"converged"``, ``"iterations"``, ``"time"``, ``"callback"``, ``"stalled"``,
+    ``"numerical"``.  Converged means every gradient component is within
+    ``eps_abs + eps_rel * scale`` where ``scale`` is the largest gradient of any
+    single part of the objective (the terms that must balance at the optimum).
+    """
+    x = np.asarray(x0, dtype=np.float64).copy()
+    ev = problem.evaluate(x, terms=True)
+    if not np.isfinite(ev[0]):
+        return x, 0, "numerical", np.inf, np.inf
+    noise = slice(problem.sl_eta.stop, problem.size)
+
+    def objective(z: np.ndarray) -> tuple:
+        value, grad = problem.evaluate(z)
+        return value, grad, grad, True  # the long form, so that the line search asks first_step
+
+    def first_step(d: np.ndarray, *_: object) -> float:
+        # a trust region on the noise parameters: at most one unit of log-rationality, logit
+        # error rate or log noise scale per step (the model is poor far from the current point)
+        largest = float(np.abs(d[noise]).max(initial=0.0))
+        return 1.0 if largest <= MAX_NOISE_STEP else MAX_NOISE_STEP / largest
+    steps = 0
+    stalls = 0
+    k_end = problem.sl_eta.stop
+
+    def residuals(g: np.ndarray) -> tuple[float, float]:
+        return float(np.abs(g[:k_end]).max(initial=0.0)), float(np.abs(g[k_end:]).max(initial=0.0))
+
+    while True:
+        value, grad, scale = ev[0], ev[1], ev[2]
+        tol = eps_abs + eps_rel * max(scale, 1.0)
+        r_theta, r_noise = residuals(grad)
+        if max(r_theta, r_noise) <= tol:
+            return x, steps, "converged", r_theta, r_noise
+        if steps >= max_steps:
+            return x, steps, "iterations", r_theta, r_noise
+        if should_stop():
+            return x, steps, "time", r_theta, r_noise
+        model = _MemoryModel(memory, _preconditioner(problem, x))
+        out = minimize_quasi_newton(objective, x, model, gtol=tol, max_iterations=min(chunk, max_steps - steps),
+                                    f0=(value, grad, grad, True), should_stop=should_stop, first_step=first_step)
+        if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
+            return x, steps, "numerical", r_theta, r_noise
+        moved = out.iterations > 0
+        x = out.x
+        steps += out.iterations
+        ev = problem.evaluate(x, terms=True) if moved else ev
+        r_theta, r_noise = residuals(ev[1])
+        if callback is not None and moved and callback(iteration_offset + steps, r_noise, r_theta):
+            return x, steps, "callback", r_theta, r_noise
+        if not moved and not out.converged:
+            if out.interrupted:
+                return x, steps, "time", r_theta, r_noise
+            stalls += 1
+            if stalls > 1:  # a failed line search clears the memory; a second one in a row is final
+                return x, steps, "stalled", r_theta, r_noise
+        else:
+            stalls = 0
+        if out.interrupted and not out.converged:
+            return x, steps, "time", r_theta, r_noise
+
+
+def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, *,
+                     state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
+                     max_seconds: Optional[float] = None,
+                     callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    """MAP reward weights, cut points and operator noise of the probabilistic model.
+
+    The counterpart of :func:`.admm.solve` for ``settings.model == "likelihood"``
+    (called through it): same arguments, same result type.  ``iterations`` counts
+    quasi-Newton steps; ``dual_residual`` is the stationarity in ``(theta, eta)``,
+    ``primal_residual`` in the noise parameters; ``objective`` is the negative log
+    posterior; ``conflicts`` are the surprising items (:meth:`LikelihoodProblem.surprises`)
+    with their probabilities; ``noise`` the learned :class:`NoiseEstimate` s.  A state
+    of the other model (or none) starts cold.
+    """
+    t_start = time.perf_counter()
+    deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
+    limit = settings.max_iterations if max_iterations is None else int(max_iterations)
+    problem = LikelihoodProblem(mdp, feedback, settings.l2)
+    warm = state is not None and state.model == "likelihood"
+    if warm:
+        if state.theta.shape != (mdp.n_features,):
+            raise ValueError(f"state.theta: expected shape ({mdp.n_features},), got {state.theta.shape}")
+        x0 = problem.warm(state.theta, state.eta, state.levels, state.noise)
+        memory = state.memory if state.memory is not None else LBFGSMemory(settings.lbfgs_memory)
+        if memory.pairs and memory.pairs[0][0].size != problem.size:
+            memory = LBFGSMemory(settings.lbfgs_memory)  # a new source or star level changed the layout
+    total_before = state.total_iterations if warm else 0
+
+    def should_stop() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    if not warm:
+        memory = LBFGSMemory(settings.lbfgs_memory)
+        x0 = problem.cold(memory, should_stop)
+
+    x, steps, reason, r_theta, r_noise = minimize_posterior(
+        problem, x0, memory, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, max_steps=limit,
+        chunk=settings.inner_iterations, should_stop=should_stop, callback=callback, iteration_offset=total_before)
+    status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
+              "callback": SolveStatus.ITERATION_LIMIT, "time": SolveStatus.TIME_LIMIT,
+              "stalled": SolveStatus.ITERATION_LIMIT, "numerical": SolveStatus.NUMERICAL_ERROR}[reason]
+    message = _MESSAGES[reason]
+    if reason == "numerical":
+        x = x0
+    value, _, _, _ = problem.evaluate(x, terms=True)
+    theta, eta = x[problem.sl_theta].copy(), x[problem.sl_eta].copy()
+    ids = feedback.ids
+    conflicts = tuple(Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
+                      for kind, i, p, e in problem.surprises(x))
+    noise = tuple(problem.noise_estimates(x))
+    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=problem.levels.copy(),
+                            multipliers={b: np.zeros(0) for b in BLOCKS}, rho=0.0,
+                            total_iterations=total_before + steps, memory=memory, model="likelihood",
+                            noise=problem.noise_arrays(x))
+    return SolveResult(theta=theta, eta=eta, levels=problem.levels.copy(), multipliers=new_state.multipliers,
+                       rho=0.0, status=status, message=message, iterations=steps, primal_residual=r_noise,
+                       dual_residual=r_theta, objective=float(value), penalty=0.0,
+                       max_violation=problem.violations(theta, eta), conflicts=conflicts,
+                       seconds=time.perf_counter() - t_start, warm_start=warm, state=new_state,
+                       n_evaluations=problem.n_eval, model="likelihood", noise=noise)
+
+
+_MESSAGES = {
+    "converged": "converged: the gradient of the negative log posterior is within tolerance",
+    "iterations": "iteration limit reached; resume with the returned state",
+    "callback": "stopped by the callback; resume with the returned state",
+    "time": "time budget used up; resume with the returned state",
+    "stalled": "the line search made no progress before the tolerance was met; resume with the returned state",
+    "numerical": "non-finite values in the objective; the starting point was kept",
+}
