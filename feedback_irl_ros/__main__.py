@@ -32,11 +32,18 @@ _ROS_COMMANDS = {"learner": "feedback_irl_ros.learner_node", "operator-sim": "fe
 
 
 def _solver_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--l2", type=float, default=0.01, help="weight of l2/2 |theta|^2 (default 0.01)")
+    from .core.admm import DEFAULT_MODEL, MODEL_L2, MODELS
+
+    parser.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
+                        help=f"learning model (default {DEFAULT_MODEL}): the probabilistic feedback model with "
+                             "learned operator noise, or the paper's hard constraints solved by ADMM")
+    parser.add_argument("--l2", type=float, default=None,
+                        help="weight of l2/2 |theta|^2 (the likelihood model's prior precision); default: "
+                             + ", ".join(f"{m} {v:g}" for m, v in MODEL_L2.items()))
     parser.add_argument("--rho", type=float, default=None, help="initial ADMM penalty")
     parser.add_argument("--multiplier-cap", type=float, default=None,
-                        help="cap C on the multipliers: each constraint becomes an exact L1 penalty; "
-                             "omit for hard constraints")
+                        help="constraints model: cap C on the multipliers, each constraint becomes an exact "
+                             "L1 penalty; omit for hard constraints (no meaning under the likelihood model)")
     parser.add_argument("--eps-abs", type=float, default=None, help="absolute KKT tolerance")
     parser.add_argument("--eps-rel", type=float, default=None, help="relative KKT tolerance")
     parser.add_argument("--max-iterations", type=int, default=None, help="ADMM iteration bound")
@@ -46,7 +53,7 @@ def _solver_arguments(parser: argparse.ArgumentParser) -> None:
 def _settings(args: argparse.Namespace):
     from .core.admm import SolverSettings
 
-    kw = {"l2": args.l2, "multiplier_cap": args.multiplier_cap}
+    kw = {"l2": args.l2, "multiplier_cap": args.multiplier_cap, "model": args.model}
     for name in ("rho", "eps_abs", "eps_rel", "max_iterations"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)

@@ -55,15 +55,15 @@ from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .core.admm import SolverSettings, SolverState, SolveResult, SolveStatus, solve
-from .core.feedback import KINDS, FeedbackError, FeedbackSet
+from .core.admm import DEFAULT_MODEL, MODELS, SolverSettings, SolverState, SolveResult, SolveStatus, solve
+from .core.feedback import KINDS, FeedbackError, FeedbackItem, FeedbackSet, SparseCounts
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
 from .node_main import StartupError, run_node
 from .offline import load_mdp_spec
 from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
                           parse_stored_message)
-from .io.reduced import decode_rows, encode_item
+from .io.reduced import STEPS_MARKER, decode_rows, encode_item, steps_item
 from .io.schemas import get_validator
 from .io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError, StoreMismatchError,
                        default_store_path)
@@ -264,14 +264,14 @@ class LearnerConfig:
     Attributes
     ----------
     settings : SolverSettings
-        ``l2``, ``rho``, ``multiplier_cap``, ``eps_abs``, ``eps_rel``.
+        ``model``, ``l2``, ``rho``, ``multiplier_cap``, ``eps_abs``, ``eps_rel``.
     solve_time_budget : float
         Seconds one solver slice may take.
     max_stars : int
         Highest accepted star rating.
     """
 
-    settings: SolverSettings = field(default_factory=SolverSettings)
+    settings: SolverSettings = field(default_factory=lambda: SolverSettings(model=DEFAULT_MODEL))
     solve_time_budget: float = 0.5
     max_stars: int = 10
 
@@ -283,8 +283,11 @@ class LearnerConfig:
 
     @staticmethod
     def solver_settings(*, l2: float, rho: float, multiplier_cap: float, eps_abs: float,
-                        eps_rel: float) -> SolverSettings:
-        """SolverSettings from parameter values; ``multiplier_cap <= 0`` means no cap (hard constraints).
+                        eps_rel: float, model: str = DEFAULT_MODEL) -> SolverSettings:
+        """SolverSettings from parameter values.
+
+        ``multiplier_cap <= 0`` means no cap (hard constraints); ``l2 < 0`` the model's
+        default (:data:`~feedback_irl_ros.core.admm.MODEL_L2`).
 
         Raises
         ------
@@ -292,8 +295,27 @@ class LearnerConfig:
             Naming the offending field.
         """
         cap = None if multiplier_cap is None or multiplier_cap <= 0 else float(multiplier_cap)
-        return SolverSettings(l2=float(l2), rho=float(rho), multiplier_cap=cap, eps_abs=float(eps_abs),
-                              eps_rel=float(eps_rel))
+        return SolverSettings(l2=None if l2 is None or l2 < 0 else float(l2), rho=float(rho), multiplier_cap=cap,
+                              eps_abs=float(eps_abs), eps_rel=float(eps_rel), model=str(model))
+
+
+def _conflict_json(conflict: Any) -> dict[str, Any]:
+    """A conflict for ``learner_status``: multiplier (constraints) or probabilities (likelihood)."""
+    out: dict[str, Any] = {"kind": conflict.kind, "index": conflict.index, "id": conflict.item_id,
+                           "multiplier": _finite(conflict.multiplier)}
+    if conflict.probability is not None:
+        out["probability"] = _finite(conflict.probability)
+        out["error_probability"] = _finite(conflict.error_probability)
+    return out
+
+
+def _noise_json(estimate: Any) -> dict[str, Any]:
+    """A learned :class:`~feedback_irl_ros.core.likelihood.NoiseEstimate` for ``learner_status`` (no NaN/inf)."""
+    def clean(value: Any) -> Any:
+        if isinstance(value, (list, tuple)):
+            return [clean(v) for v in value]
+        return _finite(value) if isinstance(value, float) else value
+    return {k: clean(v) for k, v in estimate.as_dict().items()}
 
 
 # ----------------------------------------------------------------------------- solver runners
@@ -587,12 +609,20 @@ class LearnerCore:
         return self._config
 
     def configure(self, config: LearnerConfig) -> None:
-        """Replace the configuration; a changed solver setting triggers a new solve."""
+        """Replace the configuration; a changed solver setting triggers a new solve.
+
+        A change of ``settings.model`` also drops the solver state: the next solve
+        starts cold (the two models' states do not describe each other's problem).
+        """
         with self._lock:
             if config.settings != self._config.settings:
                 self._config_version += 1
+            model_changed = config.settings.model != self._config.settings.model
             self._config = config
             self._version += 1
+        if model_changed:
+            with self._solve_lock:
+                self._state, self._state_source, self._resumable = None, "cold", False
 
     def request_stop(self) -> None:
         """Make a running slice return at its next ADMM iteration, and refuse new slices."""
@@ -663,8 +693,10 @@ class LearnerCore:
         # items with a stored constraint row are decoded and appended in bulk, per kind (rows are
         # ordered within a kind only); an item without one, or whose row does not decode, is parsed
         # from its payload after the pending rows of its kind
-        pending: dict[str, list] = {k: [] for k in KINDS}  # (seq, kind, item_id, reduced) rows
+        pending: dict[str, list] = {k: [] for k in KINDS}  # (seq, kind, item_id, reduced, source) rows
         backfill: list[tuple[int, bytes]] = []
+        upgrade: list[tuple[int, bytes]] = []
+        old_demonstrations = self.store.upgraded_from is not None and self.store.upgraded_from < 3
 
         def flush(kind: str) -> None:
             """Add the pending rows of one kind in order: runs with stored rows in bulk, the rest parsed."""
@@ -672,10 +704,12 @@ class LearnerCore:
             batch = pending[kind]
             pending[kind] = []
             i = 0
+            # a demonstration stored before version 3 kept its feature count where its steps now are
+            usable = not (kind == "demonstration" and old_demonstrations)
             while i < len(batch):
-                has_row = batch[i][3] is not None
+                has_row = usable and batch[i][3] is not None
                 j = i
-                while j < len(batch) and (batch[j][3] is not None) == has_row:
+                while j < len(batch) and (usable and batch[j][3] is not None) == has_row:
                     j += 1
                 run = batch[i:j]
                 i = j
@@ -683,17 +717,36 @@ class LearnerCore:
                     ok, indptr, indices, data, values = decode_rows([row[3] for row in run])
                     if ok.all():
                         try:
-                            self._feedback.add_reduced(kind, indptr, indices, data, values, [r[2] for r in run])
+                            if kind == "demonstration":
+                                add_demonstrations(run, indptr, indices, data, values)
+                            else:
+                                self._feedback.add_reduced(kind, indptr, indices, data, values,
+                                                           [r[2] for r in run], [r[4] for r in run])
                             items += len(run)
                             continue
                         except FeedbackError:
                             pass
                 parse_run(run)  # no row, or something did not decode or check: from the payloads
 
+        def add_demonstrations(run: list, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
+                               values: np.ndarray) -> None:
+            """Demonstration rows: steps (:data:`STEPS_MARKER`) or feature counts; all of them or none."""
+            rebuilt = []
+            for n, row in enumerate(run):
+                a, b = indptr[n], indptr[n + 1]
+                if values[n] == STEPS_MARKER:
+                    rebuilt.append(steps_item(self.mdp, indices[a:b], data[a:b], row[2], row[4]))
+                else:
+                    rebuilt.append(FeedbackItem("demonstration", (SparseCounts(indices[a:b], data[a:b]),), None,
+                                                row[2], row[4]))
+            probe = FeedbackSet(self.mdp.n_features)
+            probe.extend(rebuilt)  # raises FeedbackError before anything is added to the real set
+            self._feedback.extend(rebuilt)
+
         def parse_run(run: list) -> None:
             nonlocal items, skipped, skipped_upto
             texts = self.store.payloads([row[0] for row in run])
-            for seq, kind, _, reduced in run:
+            for seq, kind, _, reduced, _source in run:
                 try:
                     payload = texts.get(seq)
                     if payload is None:
@@ -701,8 +754,10 @@ class LearnerCore:
                     parsed = parse_stored_message(kind, payload, self.mdp, max_stars=_RELOAD_MAX_STARS)
                     self._feedback.add(parsed.item)
                     items += 1
-                    if reduced is None:  # an item from before schema 2: store its row for the next restart
+                    if reduced is None:  # from before schema 2: store its row for the next restart
                         backfill.append((seq, encode_item(parsed.item)))
+                    elif kind == "demonstration" and old_demonstrations:  # its steps, instead of its count
+                        upgrade.append((seq, encode_item(parsed.item)))
                 except (MessageError, FeedbackError):
                     skipped += 1
                     skipped_upto += seq <= upto
@@ -710,7 +765,7 @@ class LearnerCore:
         with self._lock:
             seen = self._seen_ids
             for row in self.store.iter_rows():
-                seq, kind, item_id, reduced = row
+                seq, kind, item_id, reduced, _ = row
                 if item_id is not None:
                     seen.add(item_id)
                 if kind in pending:
@@ -733,6 +788,11 @@ class LearnerCore:
                     self.store.fill_reduced(backfill)
                 except StoreError as exc:  # only the next restart's speed is at stake
                     self._error("store", f"could not store the constraint rows of {len(backfill)} old items: {exc}")
+            if upgrade:
+                try:
+                    self.store.replace_reduced(upgrade)
+                except StoreError as exc:
+                    self._error("store", f"could not store the steps of {len(upgrade)} old demonstrations: {exc}")
             self._last_seq = max(self._last_seq, self.store.last_seq)
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
@@ -757,6 +817,8 @@ class LearnerCore:
             return f"ignored: unreadable solver state ({exc})"
         if state.theta.shape != (self.mdp.n_features,) or not np.all(np.isfinite(state.theta)):
             return f"ignored: theta of shape {state.theta.shape} does not fit K = {self.mdp.n_features}"
+        if state.model != self._config.settings.model:
+            return f"ignored: it was saved by the {state.model} model, the learner runs the {self._config.settings.model}"
         with self._solve_lock:
             self._state = state
             self._state_source = "checkpoint"
@@ -841,8 +903,8 @@ class LearnerCore:
                 fresh.append(entry)
             if fresh and self.store is not None:
                 try:
-                    seqs = self.store.append_many([(kind, text, parsed.item_id, ns, encode_item(parsed.item))
-                                                   for parsed, text, ns in fresh])
+                    seqs = self.store.append_many([(kind, text, parsed.item_id, ns, encode_item(parsed.item),
+                                                    parsed.source) for parsed, text, ns in fresh])
                 except (StoreError, ValueError, TypeError) as exc:
                     self._error("store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}")
                     rejections += [Rejection.of(kind, text, "(store)", f"not stored, please re-send: {exc}",
@@ -987,8 +1049,9 @@ class LearnerCore:
                 "objective": _finite(result.objective), "penalty": _finite(result.penalty),
                 "max_violation": {k: _finite(v) for k, v in result.max_violation.items()},
                 "n_conflicts": len(conflicts),
-                "conflicts": [{"kind": c.kind, "index": c.index, "id": c.item_id, "multiplier": _finite(c.multiplier)}
-                              for c in conflicts[:MAX_LISTED_CONFLICTS]],
+                "conflicts": [_conflict_json(c) for c in conflicts[:MAX_LISTED_CONFLICTS]],
+                "model": result.model,
+                "noise": [_noise_json(n) for n in result.noise],
                 "seconds": round(result.seconds, 6), "rho": _finite(result.rho),
             })
         with self._lock:
@@ -1005,7 +1068,8 @@ class LearnerCore:
             return
         s = config.settings
         meta = {"counts": counts, "n_items": sum(counts.values()), "mdp": self.mdp_spec, "saved": self._clock(),
-                "settings": {"l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap, "eps_abs": s.eps_abs,
+                "settings": {"model": s.model, "l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap,
+                             "eps_abs": s.eps_abs,
                              "eps_rel": s.eps_rel},
                 "objective": _finite(result.objective)}
         try:
@@ -1076,7 +1140,7 @@ class LearnerCore:
                     "solves": self._solves, "converged": self._converged, "failures": self._failures,
                     "total_iterations": self._state.total_iterations if self._state is not None else 0,
                     "state": self._state_source if self._state is not None else "cold",
-                    "settings": {"l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap,
+                    "settings": {"model": s.model, "l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap,
                                  "eps_abs": s.eps_abs, "eps_rel": s.eps_rel,
                                  "solve_time_budget": config.solve_time_budget, "max_stars": config.max_stars},
                 },
@@ -1110,6 +1174,12 @@ class LearnerCore:
                        "last_error": err["message"] if err else ""})
         for kind, v in (last.get("max_violation") or {}).items():
             values[f"max_violation.{kind}"] = v
+        values["model"] = st["solver"]["settings"]["model"]
+        for est in last.get("noise") or []:
+            where = f"noise.{est['kind']}[{est['source']}]"
+            for key in ("rationality", "error_rate", "noise_scale"):
+                if est.get(key) is not None:
+                    values[f"{where}.{key}"] = est[key]
         if st["store"] is not None:
             values["store_items"] = st["store"]["last_seq"]
             values["store_path"] = st["store"]["path"]
@@ -1120,12 +1190,14 @@ class LearnerCore:
             return "ERROR", f"store: {err['message']}", values
         if st["accepted"] == 0:
             return "WARN", "waiting for feedback", values
-        if last.get("n_conflicts"):
+        if last.get("n_conflicts") and last.get("model") != "likelihood":
+            # a noise model expects some wrong answers: under it conflicts are listed for review, not a warning
             return "WARN", f"{last['n_conflicts']} conflicting feedback items (multipliers at the cap)", values
         if recent:
             return "WARN", f"{recent} messages rejected in the last 10 s", values
         state = "converged" if last.get("status") == "CONVERGED" else (last.get("status") or "no solve yet").lower()
-        return "OK", f"learning from {st['accepted']} items; last solve {state}", values
+        surprising = f"; {last['n_conflicts']} surprising answers" if last.get("n_conflicts") else ""
+        return "OK", f"learning from {st['accepted']} items; last solve {state}{surprising}", values
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop solving, shut the solver down and close the store (idempotent)."""
@@ -1167,7 +1239,13 @@ def _make_node_class() -> type:
                                       0.01, 3600.0), "double"),
         "solve_time_budget": (0.5, _double("Seconds one solver slice may take; an unfinished solve resumes "
                                            "warm on the next tick", 0.001, 600.0), "double"),
-        "l2": (0.01, _double("Weight of the l2/2 |theta|^2 regulariser", 0.0, 1e6), "double"),
+        "model": (DEFAULT_MODEL, ParameterDescriptor(
+            description="Learning model: 'likelihood' (probabilistic feedback model with learned operator noise) "
+                        "or 'constraints' (the paper's hard constraints, solved by ADMM); a change re-solves "
+                        "from scratch", additional_constraints="one of: " + ", ".join(MODELS)), "string"),
+        "l2": (-1.0, _double("Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); "
+                             "negative = the model's default (constraints 0.01, likelihood 0.001)", -1.0, 1e6,
+                             "a number in [0, 1e6], or negative for the model's default"), "double"),
         "rho": (SolverSettings().rho, _double("Initial ADMM penalty (adapted during the solve)", 1e-6, 1e6),
                 "double"),
         "multiplier_cap": (10.0, _double(
@@ -1193,6 +1271,8 @@ def _make_node_class() -> type:
             additional_constraints="read-only after start", read_only=True), "string"),
     }
     solver_keys = ("l2", "rho", "multiplier_cap", "eps_abs", "eps_rel")
+    # the parameters that make up the LearnerConfig (numbers, and the model)
+    config_keys = [k for k in specs if specs[k][2] in ("double", "integer")] + ["model"]
 
     class LearnerNode(Node):
         """ROS 2 adapter of :class:`LearnerCore` (see the module docstring for the interface).
@@ -1272,14 +1352,15 @@ def _make_node_class() -> type:
             return self.get_parameter(name).value
 
         def _config_from(self, values: Mapping[str, Any]) -> LearnerConfig:
-            settings = LearnerConfig.solver_settings(**{k: float(values[k]) for k in solver_keys})
+            settings = LearnerConfig.solver_settings(**{k: float(values[k]) for k in solver_keys},
+                                                     model=str(values["model"]))
             return LearnerConfig(settings=settings, solve_time_budget=float(values["solve_time_budget"]),
                                  max_stars=int(values["max_stars"]))
 
         def _build_core(self) -> LearnerCore:
             spec = str(self._param("mdp"))
             mdp = mdp_from_spec(spec)
-            config = self._config_from({k: self._param(k) for k in specs if specs[k][2] in ("double", "integer")})
+            config = self._config_from({k: self._param(k) for k in config_keys})
             path = resolve_store_path(self._param("store_path"))
             store = None
             if path is not None:
@@ -1368,10 +1449,9 @@ def _make_node_class() -> type:
                 elif kind == "string" and not isinstance(value, str):
                     return SetParametersResult(successful=False, reason=f"{p.name}: must be a string, got {value!r}")
                 pending[p.name] = value
-            numeric = [k for k in specs if specs[k][2] in ("double", "integer")]
-            if any(k in pending for k in numeric):
+            if any(k in pending for k in config_keys):
                 merged = {}
-                for k in numeric:
+                for k in config_keys:
                     if k in pending:
                         merged[k] = pending[k]
                     elif self.has_parameter(k):
@@ -1388,9 +1468,8 @@ def _make_node_class() -> type:
             """Post-set callback: hand the new values to the core and the timer."""
             names = {p.name for p in params}
             try:
-                if names & {k for k in specs if specs[k][2] in ("double", "integer")}:
-                    self._core.configure(self._config_from({k: self._param(k) for k in specs
-                                                            if specs[k][2] in ("double", "integer")}))
+                if names & set(config_keys):
+                    self._core.configure(self._config_from({k: self._param(k) for k in config_keys}))
                 if "solve_period" in names:
                     self._solve_timer.timer_period_ns = int(float(self._param("solve_period")) * 1e9)
                 self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value!r}" for p in params))

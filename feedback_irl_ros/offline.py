@@ -21,7 +21,7 @@ from .core.maxent import policy_for_reward
 from .core.mdp import MDP, MDPValidationError, load_mdp
 from .io.messages import MessageError, MessageLimits, ParsedMessage, parse_message, read_feedback_jsonl
 
-__all__ = ["load_mdp_spec", "FeedbackLoad", "load_feedback", "learn", "write_result"]
+__all__ = ["load_mdp_spec", "FeedbackLoad", "load_feedback", "learn", "write_result", "summary", "noise_line"]
 
 
 def load_mdp_spec(spec: Union[str, Path]) -> MDP:
@@ -125,8 +125,13 @@ def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: 
     Keys: ``theta`` (K,), ``policy`` (T, S, A), ``eta`` and ``levels`` (star reward levels
     and the levels they separate), ``status`` (int), ``message``, ``iterations``,
     ``solve_seconds``, ``max_violation`` (one per kind in ``violation_kinds``),
-    ``objective``, ``conflict_ids`` (ids of items at the multiplier cap; '' for none),
-    ``conflict_kinds``, ``counts`` (items per kind in ``kinds``) and ``lam_<block>``.
+    ``objective``, ``model``, ``conflict_ids`` (the conflicting items' ids; '' for none),
+    ``conflict_kinds``, ``conflict_indices``, ``conflict_probabilities`` and
+    ``conflict_error_probabilities`` (likelihood model: the observed answer's probability and
+    the posterior probability that it is an error; NaN under the constraints model),
+    ``noise`` (the learned operator noise as a JSON array of
+    :class:`~feedback_irl_ros.core.likelihood.NoiseEstimate` s), ``counts`` (items per kind in
+    ``kinds``) and ``lam_<block>``.
     """
     kinds = ["preference", "star_rating", "oracle"]
     arrays = {
@@ -141,8 +146,15 @@ def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: 
         "objective": np.asarray(result.objective),
         "max_violation": np.array([result.max_violation[k] for k in kinds]),
         "violation_kinds": np.array(kinds),
+        "model": np.asarray(result.model),
         "conflict_ids": np.array([c.item_id or "" for c in result.conflicts], dtype=str),
         "conflict_kinds": np.array([c.kind for c in result.conflicts], dtype=str),
+        "conflict_indices": np.array([c.index for c in result.conflicts], dtype=np.int64),
+        "conflict_probabilities": np.array([np.nan if c.probability is None else c.probability
+                                            for c in result.conflicts], dtype=float),
+        "conflict_error_probabilities": np.array([np.nan if c.error_probability is None else c.error_probability
+                                                  for c in result.conflicts], dtype=float),
+        "noise": np.asarray(json.dumps([n.as_dict() for n in result.noise])),
         "counts": np.array([counts.get(k, 0) for k in KINDS]),
         "kinds": np.array(KINDS),
     }
@@ -160,11 +172,31 @@ def summary(result: SolveResult, counts: dict[str, int]) -> str:
              f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
              "max violation: " + ", ".join(f"{k}={v:.2e}" for k, v in result.max_violation.items()),
              f"conflicts: {len(result.conflicts)}"]
+    lines[1:1] = [f"model: {result.model}"]
+    for est in result.noise:
+        lines.append("noise: " + noise_line(est))
     return "\n".join(lines)
+
+
+def noise_line(est) -> str:
+    """One learned noise estimate as text, e.g. ``preference 'station-a' (2000 items): rationality 2.1 [1.6, 2.8],
+    error rate 0.18 [0.15, 0.21]``."""
+    def interval(pair) -> str:
+        return "" if pair is None else f" [{pair[0]:.3g}, {pair[1]:.3g}]"
+    parts = []
+    if est.rationality is not None:
+        parts.append(f"rationality {est.rationality:.3g}" + (" (reference)" if est.fixed
+                                                              else interval(est.rationality_interval)))
+    if est.error_rate is not None:
+        parts.append(f"error rate {est.error_rate:.3g}{interval(est.error_rate_interval)}")
+    if est.noise_scale is not None:
+        parts.append(f"noise scale {est.noise_scale:.3g}{interval(est.noise_scale_interval)}")
+    return f"{est.kind} {est.source!r} ({est.n_items} items): " + ", ".join(parts)
 
 
 def result_json(result: SolveResult) -> str:
     """Compact JSON of the scalar fields (for logs)."""
-    return json.dumps({"status": result.status.name, "iterations": result.iterations,
+    return json.dumps({"status": result.status.name, "model": result.model, "iterations": result.iterations,
                        "seconds": round(result.seconds, 4), "max_violation": result.max_violation,
-                       "conflicts": [c.item_id for c in result.conflicts][:20]})
+                       "conflicts": [c.item_id for c in result.conflicts][:20],
+                       "noise": [n.as_dict() for n in result.noise]})

@@ -176,7 +176,7 @@ def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: 
 def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     from rclpy.parameter import Parameter
     learner = start_learner(solve_period=0.5)
-    results = ros_client.set_parameters(learner.name, [Parameter("l2", value=-1.0)])
+    results = ros_client.set_parameters(learner.name, [Parameter("l2", value=-5.0)])
     assert not results[0].successful and "l2" in results[0].reason
     results = ros_client.set_parameters(learner.name, [Parameter("rho", value=0.0)])
     assert not results[0].successful and "rho" in results[0].reason
@@ -186,7 +186,7 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert not results[0].successful
     # nothing refused was applied: the defaults are still in place
     from feedback_irl_ros.core.admm import SolverSettings
-    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [0.01, SolverSettings().rho, 0.5]
+    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [-1.0, SolverSettings().rho, 0.5]
     results = ros_client.set_parameters(learner.name, [Parameter("l2", value=0.5),
                                                        Parameter("multiplier_cap", value=0.0)])
     assert all(r.successful for r in results)

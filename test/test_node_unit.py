@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import SolverSettings, SolveStatus, gridworld
+from feedback_irl_ros.core.admm import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.io.bags import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import (LearnerConfig, LearnerCore, StartupError, mdp_from_spec,
@@ -502,8 +503,11 @@ def test_solve_now_without_feedback(rcl_context, tmp_path):
 
 
 @pytest.mark.parametrize("name,value,ok,reason", [
-    ("l2", -1.0, False, "l2"),
+    ("l2", -5.0, False, "l2"),
+    ("l2", -1.0, True, ""),                    # negative: the model's default
     ("l2", 2, True, ""),                       # an integer is accepted for a double
+    ("model", "constraints", True, ""),
+    ("model", "bayes", False, "model"),
     ("l2", "abc", False, "number"),
     ("rho", 0.0, False, "rho"),
     ("solve_period", 0.0, False, "solve_period"),
@@ -529,7 +533,9 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
         if ok and name == "solve_period":
             assert node._solve_timer.timer_period_ns == int(value * 1e9)
         if ok and name == "l2":
-            assert node.core.config.settings.l2 == 2.0
+            assert node.core.config.settings.l2 == (2.0 if value > 0 else MODEL_L2[DEFAULT_MODEL])
+        if ok and name == "model":
+            assert node.core.config.settings.model == value
     finally:
         node.close()
         node.destroy_node()
@@ -538,8 +544,8 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
 def test_every_parameter_has_a_description(rcl_context, tmp_path):
     node = _node(rcl_context, tmp_path)
     try:
-        names = ["mdp", "solve_period", "solve_time_budget", "l2", "rho", "multiplier_cap", "eps_abs", "eps_rel",
-                 "max_stars", "store_path", "record_path"]
+        names = ["mdp", "model", "solve_period", "solve_time_budget", "l2", "rho", "multiplier_cap", "eps_abs",
+                 "eps_rel", "max_stars", "store_path", "record_path"]
         for desc in node.describe_parameters(names):
             assert desc.description, desc.name
         ranged = {d.name for d in node.describe_parameters(names) if d.floating_point_range or d.integer_range}
@@ -739,7 +745,7 @@ def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     text = (REPO / "README.md").read_text(encoding="utf-8")
     node = _node(rcl_context, tmp_path)
     try:
-        (result,) = node.set_parameters([Parameter("l2", value=-1.0)])
+        (result,) = node.set_parameters([Parameter("l2", value=-5.0)])
         assert f'refused: "{result.reason}"' in text
     finally:
         node.close()

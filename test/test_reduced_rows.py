@@ -18,7 +18,7 @@ import pytest
 from feedback_irl_ros.core import FeedbackSet, gridworld
 from feedback_irl_ros.core.feedback import KINDS, FeedbackError, reduced_row
 from feedback_irl_ros.io.messages import parse_message
-from feedback_irl_ros.io.reduced import decode_rows, encode_item, encode_row
+from feedback_irl_ros.io.reduced import STEPS_MARKER, decode_rows, encode_item, encode_row, steps_item
 from feedback_irl_ros.io.store import SCHEMA_VERSION, FeedbackStore, MDPSignature
 from feedback_irl_ros import learner_node
 from feedback_irl_ros.learner_node import LearnerCore
@@ -38,7 +38,11 @@ def texts(grid) -> dict[str, list[str]]:
 
 def assert_same_feedback(a: FeedbackSet, b: FeedbackSet) -> None:
     np.testing.assert_array_equal(a.demo_sum, b.demo_sum)
+    np.testing.assert_array_equal(a.count_demo_sum, b.count_demo_sum)
     assert a.n_demonstrations == b.n_demonstrations
+    assert len(a.demo_steps) == len(b.demo_steps)
+    for sa, sb in zip(a.demo_steps, b.demo_steps):
+        np.testing.assert_array_equal(sa, sb)
     for name in ("preferences", "star_ratings", "oracle"):
         ra, rb = getattr(a, name), getattr(b, name)
         assert ra.n_rows == rb.n_rows, name
@@ -46,6 +50,7 @@ def assert_same_feedback(a: FeedbackSet, b: FeedbackSet) -> None:
         np.testing.assert_array_equal(ra.values, rb.values)
         np.testing.assert_array_equal(ra.norms, rb.norms)
     assert a.ids == b.ids
+    assert a.sources == b.sources
 
 
 def test_bulk_rows_rebuild_the_same_feedback_set(grid, texts):
@@ -55,8 +60,27 @@ def test_bulk_rows_rebuild_the_same_feedback_set(grid, texts):
         one_by_one.extend(items)
         ok, indptr, indices, data, values = decode_rows([encode_item(it) for it in items])
         assert ok.all()
-        bulk.add_reduced(kind, indptr, indices, data, values, [it.item_id for it in items])
+        if kind == "demonstration":  # its steps: the items come back with the MDP
+            assert np.all(values == STEPS_MARKER)
+            bulk.extend(steps_item(grid, indices[a:b], data[a:b], it.item_id, it.source)
+                        for it, a, b in zip(items, indptr[:-1], indptr[1:]))
+            with pytest.raises(FeedbackError, match="holds steps"):
+                FeedbackSet(grid.n_features).add_reduced(kind, indptr, indices, data, values, [None] * len(items))
+        else:
+            bulk.add_reduced(kind, indptr, indices, data, values, [it.item_id for it in items],
+                             [it.source for it in items])
     assert_same_feedback(one_by_one, bulk)
+
+
+def test_a_demonstration_given_as_counts_keeps_a_count_row(grid):
+    text = json.dumps({"id": "d", "trajectory": {"feature_counts": [1.0] * grid.n_features}})
+    item = parse_message("demonstration", text, grid).item
+    assert item.steps is None
+    ok, indptr, indices, data, values = decode_rows([encode_item(item)])
+    assert ok.all() and values.tolist() == [0.0]
+    fb = FeedbackSet(grid.n_features)
+    fb.add_reduced("demonstration", indptr, indices, data, values, ["d"])
+    assert fb.n_count_demonstrations == 1 and not fb.demo_steps
 
 
 def test_a_row_round_trips_exactly_and_damaged_blobs_are_flagged(grid, texts):

@@ -63,7 +63,7 @@ from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
 from .reward_levels import GroupIndex, minimize_reward_levels
 from .screening import Radii, RowScreen, screen_rows
 
-__all__ = ["MODELS", "MODEL_L2", "SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict",
+__all__ = ["MODELS", "MODEL_L2", "DEFAULT_MODEL", "SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict",
            "solve", "solve_isolated", "regularized_objective"]
 
 _BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
@@ -98,6 +98,9 @@ MODELS: tuple[str, ...] = ("constraints", "likelihood")
 #: that 0.001 found: clean preferences 0.17 -> 0.10, 500 noisy ratings 0.15 -> 0.11, mixed
 #: with noisy oracle values 0.13 -> 0.06 (0.0001 was no better on the noisy sets).
 MODEL_L2 = {"constraints": 0.01, "likelihood": 0.001}
+#: The model the node, ``learn`` and the demo use unless told otherwise (``SolverSettings`` itself
+#: defaults to the paper's constraints, so that the core API means what it always meant).
+DEFAULT_MODEL = "likelihood"
 
 
 @dataclass(frozen=True)

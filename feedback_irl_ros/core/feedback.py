@@ -160,8 +160,9 @@ class FeedbackItem:
         The station that sent it (the probabilistic model learns each source's noise).
     steps : (L, 3) int ndarray or None
         For a demonstration given as states and actions: its ``(t, s_t, a_t)``
-        triples (0-based ``t``), which the causal trajectory likelihood needs.  None
-        for a demonstration given as a feature count.
+        triples (0-based ``t``; ``a_t = -1`` where a state-only trajectory omitted its
+        final action), which the causal trajectory likelihood needs.  None for a
+        demonstration given as a feature count.
     """
 
     kind: str
@@ -398,8 +399,8 @@ class FeedbackSet:
         self._check(counts, "trajectory")
         if steps is not None:
             steps = np.asarray(steps, dtype=np.int32).reshape(-1, 3)
-            if steps.size and steps.min() < 0:
-                raise FeedbackError("steps", "step, state and action indices must be >= 0")
+            if steps.size and (steps[:, :2].min() < 0 or steps[:, 2].min() < -1):
+                raise FeedbackError("steps", "steps and states must be >= 0, actions >= -1 (omitted)")
         np.add.at(self.demo_sum, counts.indices, counts.values)
         if steps is None:
             np.add.at(self.count_demo_sum, counts.indices, counts.values)
@@ -479,6 +480,9 @@ class FeedbackSet:
         if sources is not None and len(sources) != n:
             raise FeedbackError("sources", f"{len(sources)} sources for {n} rows")
         if kind == "demonstration":  # counts only: these rows carry no steps
+            if np.any(values != 0):
+                raise FeedbackError("rows", "a demonstration row with a value holds steps, not a feature count "
+                                            "(see io.reduced.steps_item)")
             np.add.at(self.demo_sum, indices, data)
             np.add.at(self.count_demo_sum, indices, data)
             self.n_demonstrations += n

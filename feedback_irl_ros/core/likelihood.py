@@ -184,7 +184,8 @@ class LikelihoodProblem:
         self.visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
         if feedback.demo_steps:
             steps = np.concatenate(feedback.demo_steps)
-            keep = (steps[:, 0] < mdp.horizon) & (steps[:, 1] < mdp.n_states) & (steps[:, 2] < mdp.n_actions)
+            keep = ((steps[:, 0] < mdp.horizon) & (steps[:, 1] < mdp.n_states) & (steps[:, 2] >= 0)
+                    & (steps[:, 2] < mdp.n_actions))  # a = -1: an omitted final action, nothing to explain
             steps = steps[keep]
             flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
             self.visits = np.bincount(flat, minlength=self.visits.size).astype(float).reshape(self.visits.shape)
@@ -701,23 +702,84 @@ class LikelihoodProblem:
     def surprises(self, x: np.ndarray) -> list[tuple[str, int, float, float]]:
         """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
 
-        Sorted by the probability, lowest first.  For oracle values the
-        "probability" is the two-sided tail probability of the residual and the
-        error posterior is ``1 - tail``.
+        Sorted by the probability, lowest first.  The probabilities are *predictive*:
+        they integrate over the uncertainty of ``theta`` (a Laplace approximation with
+        the covariance ``M^-1`` of :meth:`gauss_newton`), by MacKay's moderated output
+        ``sigmoid(z / sqrt(1 + pi v / 8))`` for a predictor ``z`` of variance ``v``.  With
+        little feedback the reward is uncertain and a surprising answer is not yet
+        evidence of an error (measured on a 5x5 grid with 4 items of each kind: the
+        plug-in posterior flagged a clean preference with error probability 1.0).  For
+        oracle values the "probability" is the two-sided tail probability of the
+        residual under the predictive variance ``sigma^2 + v``, and the error posterior is
+        ``1 - tail``.  Only the items the plug-in model already finds surprising are
+        moderated (the moderation only ever lowers the error posterior).
         """
         terms = self.evaluate(x, terms=True)[3]
+        candidates = {"preference": np.flatnonzero(terms.lapse_pref > CONFLICT_POSTERIOR),
+                      "star_rating": np.flatnonzero(terms.lapse_star > CONFLICT_POSTERIOR)}
+        oracle_sigma = np.exp(x[self.sl_oracle])[self.oracle_group] if terms.res_oracle.size else np.zeros(0)
+        oracle_tail = 2.0 * ndtr(-np.abs(terms.res_oracle) / oracle_sigma) if terms.res_oracle.size else np.zeros(0)
+        candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
+        if not any(c.size for c in candidates.values()):
+            return []
+        cov = self._theta_covariance(x)
+        theta = x[self.sl_theta]
         found: list[tuple[str, int, float, float]] = []
-        for kind, p, lapse in (("preference", terms.p_pref, terms.lapse_pref),
-                               ("star_rating", terms.p_star, terms.lapse_star)):
-            for i in np.flatnonzero(lapse > CONFLICT_POSTERIOR):
-                found.append((kind, int(i), float(p[i]), float(lapse[i])))
-        if terms.res_oracle.size:
-            sigma = np.exp(x[self.sl_oracle])[self.oracle_group]
-            tail = 2.0 * ndtr(-np.abs(terms.res_oracle) / sigma)
-            for i in np.flatnonzero(tail < ORACLE_CONFLICT_P):
-                found.append(("oracle", int(i), float(tail[i]), float(1.0 - tail[i])))
+
+        def variance(rows: np.ndarray) -> np.ndarray:
+            dense = rows.toarray()
+            return np.einsum("ij,jk,ik->i", dense, cov, dense)
+
+        if candidates["preference"].size:
+            idx = candidates["preference"]
+            q = x[self.sl_pref].reshape(-1, 2)
+            g = self.pref_group[idx]
+            beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+            rows = self.pref[idx]
+            z = beta * (rows @ theta) / np.sqrt(1.0 + np.pi * beta ** 2 * variance(rows) / 8.0)
+            rational = (1 - eps) * expit(z)
+            p = eps / 2 + rational
+            for i, pi, li in zip(idx, p, 1.0 - rational / p):
+                if li > CONFLICT_POSTERIOR:
+                    found.append(("preference", int(i), float(pi), float(li)))
+        if candidates["star_rating"].size:
+            idx = candidates["star_rating"]
+            q = x[self.sl_star].reshape(-1, 2)
+            g = self.star_group[idx]
+            beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+            rows = self.star[idx]
+            shrink = 1.0 / np.sqrt(1.0 + np.pi * beta ** 2 * variance(rows) / 8.0)
+            cuts = np.concatenate([[-np.inf], x[self.sl_eta], [np.inf]])
+            r = rows @ theta
+            level = self.star_level[idx]
+            with np.errstate(invalid="ignore"):
+                a = np.where(np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink, np.inf)
+                b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink, -np.inf)
+            rational = (1 - eps) * np.exp(_log_diff_sigmoid(a, b))
+            p = eps / self.n_levels + rational
+            for i, pi, li in zip(idx, p, 1.0 - rational / p):
+                if li > CONFLICT_POSTERIOR:
+                    found.append(("star_rating", int(i), float(pi), float(li)))
+        if candidates["oracle"].size:
+            idx = candidates["oracle"]
+            total = np.sqrt(oracle_sigma[idx] ** 2 + variance(self.oracle[idx]))
+            tail = 2.0 * ndtr(-np.abs(terms.res_oracle[idx]) / total)
+            for i, t in zip(idx, tail):
+                if t < ORACLE_CONFLICT_P:
+                    found.append(("oracle", int(i), float(t), float(1.0 - t)))
         found.sort(key=lambda c: c[2])
         return found
+
+    def _theta_covariance(self, x: np.ndarray) -> np.ndarray:
+        """The Laplace covariance of ``theta``: the ``theta`` block of ``M^-1`` (:meth:`gauss_newton`)."""
+        m = self.gauss_newton(x)
+        k = self.n_features
+        rhs = np.zeros((m.shape[0], k))
+        rhs[:k, :k] = np.eye(k)
+        try:
+            return cho_solve(cho_factor(m, lower=True, check_finite=False), rhs, check_finite=False)[:k]
+        except (LinAlgError, ValueError):
+            return np.linalg.pinv(m)[:k, :k]
 
     def violations(self, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
         """Largest violation of each kind's hard constraint, in reward units (as :mod:`.admm` reports)."""

@@ -64,8 +64,10 @@ def sample_trajectories(mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Gen
 
 def trajectory_steps(traj: Trajectory) -> np.ndarray:
     """The ``(t, s_t, a_t)`` triples of a trajectory (what a demonstration's likelihood needs)."""
-    n = min(len(traj.states), len(traj.actions))
-    return np.column_stack([np.arange(n), traj.states[:n], traj.actions[:n]]).astype(np.int32)
+    n = len(traj.states)
+    actions = np.full(n, -1, dtype=np.int64)
+    actions[:min(n, len(traj.actions))] = traj.actions[:n]
+    return np.column_stack([np.arange(n), traj.states, actions]).astype(np.int32)
 
 
 @dataclass

@@ -537,13 +537,14 @@ def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
 def _demonstration_steps(kind: str, obj: dict) -> Optional[np.ndarray]:
     """``(t, s_t, a_t)`` of a demonstration given as states and actions (validated already), else None.
 
-    A state-only trajectory may omit its last action; that step has no action to explain.
+    A state-only trajectory may omit its last action: that step gets ``a = -1`` (no
+    action to explain).
     """
     if kind != "demonstration" or "states" not in obj["trajectory"]:
         return None
     states, actions = obj["trajectory"]["states"], obj["trajectory"]["actions"]
-    n = min(len(states), len(actions))
-    return np.column_stack([np.arange(n), states[:n], actions[:n]]).astype(np.int32)
+    padded = list(actions[:len(states)]) + [-1] * max(len(states) - len(actions), 0)
+    return np.column_stack([np.arange(len(states)), states, padded]).astype(np.int32)
 
 
 def _check_max_stars(max_stars: int) -> None:

@@ -10,6 +10,12 @@ Layout, little-endian: ``float64 value`` then ``nnz`` x ``float64`` data then
 The floats come first so that blobs joined with 8-byte padding can be decoded
 with aligned numpy views in one vectorised pass.  A blob that does not fit this
 layout is reported as undecodable, and the caller falls back to the payload.
+
+A demonstration given as states and actions is stored as its *steps* instead of
+its feature count (the causal trajectory likelihood needs them): value
+:data:`STEPS_MARKER`, indices the states ``s_1..s_L``, data the actions (``-1``
+for an omitted final action).  :func:`steps_item` turns such a row back into
+the item, with the MDP.
 """
 from __future__ import annotations
 
@@ -17,12 +23,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ..core.feedback import FeedbackItem, reduced_row
+from ..core.feedback import FeedbackItem, reduced_row, segment_feature_counts
+from ..core.mdp import MDP
 
-__all__ = ["encode_row", "encode_item", "decode_rows"]
+__all__ = ["encode_row", "encode_item", "decode_rows", "STEPS_MARKER", "steps_item"]
 
 _HEAD = 8
 _PER_NNZ = 12
+#: The ``value`` of a demonstration row that holds the steps (a feature-count row has value 0).
+STEPS_MARKER = -1.0
 
 
 def encode_row(indices: np.ndarray, data: np.ndarray, value: float) -> bytes:
@@ -32,8 +41,28 @@ def encode_row(indices: np.ndarray, data: np.ndarray, value: float) -> bytes:
 
 
 def encode_item(item: FeedbackItem) -> bytes:
-    """The blob of an item's :func:`reduced_row`."""
+    """The blob of an item: its steps (a demonstration with steps) or its :func:`reduced_row`."""
+    if item.kind == "demonstration" and item.steps is not None:
+        steps = np.asarray(item.steps)
+        return encode_row(steps[:, 1], steps[:, 2].astype(np.float64), STEPS_MARKER)
     return encode_row(*reduced_row(item))
+
+
+def steps_item(mdp: MDP, states: np.ndarray, actions: np.ndarray, item_id: Optional[str],
+               source: Optional[str]) -> FeedbackItem:
+    """The demonstration a steps row encodes (:data:`STEPS_MARKER`).
+
+    Raises
+    ------
+    FeedbackError
+        States or actions that do not fit the MDP.
+    """
+    s = np.asarray(states, dtype=np.int64)
+    a = np.asarray(actions, dtype=np.int64)
+    known = a[a >= 0]
+    counts = segment_feature_counts(mdp, s, known if known.size else None)
+    steps = np.column_stack([np.arange(s.size), s, a]).astype(np.int32)
+    return FeedbackItem("demonstration", (counts,), None, item_id, source, steps)
 
 
 def decode_rows(blobs: Sequence[Optional[bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,

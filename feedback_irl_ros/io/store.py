@@ -61,9 +61,10 @@ __all__ = [
     "MDPSignature", "StoredItem", "FeedbackStore", "default_store_path", "SCHEMA_VERSION",
 ]
 
-#: Version of the on-disk layout written by this module (2 added ``items.reduced``; version-1
-#: stores are migrated on open, their items keep ``reduced = NULL``).
-SCHEMA_VERSION = 2
+#: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``;
+#: older stores are migrated on open: version-1 items keep ``reduced = NULL``, and the ``source`` of
+#: version-2 items is read from their payloads once).
+SCHEMA_VERSION = 3
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
@@ -81,7 +82,8 @@ CREATE TABLE items (
     item_id     TEXT,
     received_ns INTEGER NOT NULL,
     payload     TEXT    NOT NULL,
-    reduced     BLOB
+    reduced     BLOB,
+    source      TEXT
 );
 CREATE UNIQUE INDEX items_item_id ON items(item_id);
 CREATE TABLE checkpoint (
@@ -268,6 +270,8 @@ class FeedbackStore:
         self._conn: Optional[sqlite3.Connection] = None
         self._counts: dict[str, int] = {}
         self._max_seq = 0
+        #: The schema version this store had before it was migrated on open (None: it was current).
+        self.upgraded_from: Optional[int] = None
 
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -343,8 +347,12 @@ class FeedbackStore:
         if version > SCHEMA_VERSION:
             raise StoreError(f"{self.path}: store schema version {version} is newer than this software "
                              f"supports ({SCHEMA_VERSION}); upgrade feedback_irl_ros")
+        if version < SCHEMA_VERSION:
+            self.upgraded_from = version
         if version < 2:
             self._migrate_to_2()
+        if version < 3:
+            self._migrate_to_3()
         expected = self.signature.as_meta()
         diffs = [f"{name}: stored {meta[name]}, current {expected[name]}"
                  for name in _SIGNATURE_FIELDS if meta[name] != expected[name]]
@@ -363,6 +371,26 @@ class FeedbackStore:
                 conn.execute("ALTER TABLE items ADD COLUMN reduced BLOB")
             conn.execute("UPDATE meta SET value = '2' WHERE key = 'schema_version'")
 
+    def _migrate_to_3(self) -> None:
+        """Add ``items.source``, filled from the stored payloads, in one transaction.
+
+        The probabilistic model learns each source's noise, and a restart reads the
+        source beside the constraint row instead of parsing every payload again.
+        """
+        conn = self._conn
+        assert conn is not None
+        columns = {r[1] for r in conn.execute("PRAGMA table_info(items)")}
+        with _transaction(conn):
+            if "source" not in columns:
+                conn.execute("ALTER TABLE items ADD COLUMN source TEXT")
+            try:  # SQLite's JSON functions are built in since 3.38 (and in most builds before)
+                conn.execute("UPDATE items SET source = json_extract(payload, '$.source') "
+                             "WHERE source IS NULL AND json_valid(payload) "
+                             "AND json_type(payload, '$.source') = 'text'")
+            except sqlite3.OperationalError:
+                pass  # no JSON functions: the old items keep no source
+            conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+
     def _close_quietly(self) -> None:
         if self._conn is not None:
             try:
@@ -379,7 +407,7 @@ class FeedbackStore:
     # ------------------------------------------------------------------ writing
     @staticmethod
     def _row(kind: str, payload: str, item_id: Optional[str] = None, received_ns: Optional[int] = None,
-             reduced: Optional[bytes] = None) -> tuple:
+             reduced: Optional[bytes] = None, source: Optional[str] = None) -> tuple:
         if not isinstance(kind, str) or not kind:
             raise ValueError(f"kind must be a non-empty string, got {kind!r}")
         if not isinstance(payload, str):
@@ -392,17 +420,20 @@ class FeedbackStore:
             raise TypeError(f"received_ns must be an int (ns since the epoch), got {received_ns!r}")
         if reduced is not None and not isinstance(reduced, (bytes, bytearray, memoryview)):
             raise TypeError(f"reduced must be bytes or None, got {type(reduced).__name__}")
-        return kind, item_id, int(received_ns), payload, None if reduced is None else bytes(reduced)
+        if source is not None and not isinstance(source, str):
+            raise TypeError(f"source must be a string or None, got {type(source).__name__}")
+        return kind, item_id, int(received_ns), payload, None if reduced is None else bytes(reduced), source
 
     def _insert(self, conn: sqlite3.Connection, row: tuple) -> Optional[int]:
-        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload, reduced) VALUES (?, ?, ?, ?, ?) "
-                           "ON CONFLICT(item_id) DO NOTHING", row)
+        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload, reduced, source) "
+                           "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT(item_id) DO NOTHING", row)
         if cur.rowcount == 0:
             return None
         return int(cur.lastrowid)
 
     def append(self, kind: str, payload: str, item_id: Optional[str] = None,
-               received_ns: Optional[int] = None, reduced: Optional[bytes] = None) -> Optional[int]:
+               received_ns: Optional[int] = None, reduced: Optional[bytes] = None,
+               source: Optional[str] = None) -> Optional[int]:
         """Store one accepted item; committed (and, with FULL, fsynced) on return.
 
         Parameters
@@ -417,6 +448,8 @@ class FeedbackStore:
             Receive time in ns since the epoch (default: now).
         reduced : bytes, optional
             The item's constraint row (:mod:`.reduced`), for fast reloads.
+        source : str, optional
+            The message's ``source`` (kept beside the row for the same reason).
 
         Returns
         -------
@@ -424,7 +457,7 @@ class FeedbackStore:
             The new ``seq``, or ``None`` if ``item_id`` was already stored
             (the first stored payload wins).
         """
-        row = self._row(kind, payload, item_id, received_ns, reduced)
+        row = self._row(kind, payload, item_id, received_ns, reduced, source)
         with self._lock:
             conn = self._connection()
             try:
@@ -442,8 +475,8 @@ class FeedbackStore:
         Parameters
         ----------
         rows : iterable of tuple
-            ``(kind, payload, item_id, received_ns, reduced)``; trailing
-            ``item_id`` / ``received_ns`` / ``reduced`` may be omitted.
+            ``(kind, payload, item_id, received_ns, reduced, source)``; trailing
+            ``item_id`` / ``received_ns`` / ``reduced`` / ``source`` may be omitted.
 
         Returns
         -------
@@ -527,13 +560,13 @@ class FeedbackStore:
             yield StoredItem(*row)
 
     def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
-        """Stream ``(seq, kind, item_id, reduced)`` tuples in ``seq`` order, without the payloads.
+        """Stream ``(seq, kind, item_id, reduced, source)`` tuples in ``seq`` order, without the payloads.
 
         For a restart that rebuilds from the stored constraint rows: the payload
         is most of each row's bytes, and :meth:`payloads` fetches it for the few
         items that need it.
         """
-        return self._pages("seq, kind, item_id, reduced", after_seq, batch)
+        return self._pages("seq, kind, item_id, reduced, source", after_seq, batch)
 
     def fill_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
         """Store constraint rows for items that lack one (``(seq, reduced)`` pairs), in one transaction.
@@ -550,6 +583,25 @@ class FeedbackStore:
                     cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs)
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: fill_reduced failed (nothing changed): {exc}") from exc
+        return int(cur.rowcount)
+
+    def replace_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
+        """Overwrite the stored rows of items (``(seq, reduced)`` pairs), in one transaction.
+
+        For an upgrade that changes what an item's row holds (version 3 stores a
+        demonstration's steps instead of its feature count).  Returns the number of
+        items updated.
+        """
+        pairs = [(bytes(blob), int(seq)) for seq, blob in rows]
+        if not pairs:
+            return 0
+        with self._lock:
+            conn = self._connection()
+            try:
+                with _transaction(conn):
+                    cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ?", pairs)
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: replace_reduced failed (nothing changed): {exc}") from exc
         return int(cur.rowcount)
 
     def payloads(self, seqs: Sequence[int], chunk: int = 500) -> dict[int, str]:
