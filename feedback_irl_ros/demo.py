@@ -42,6 +42,8 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from .core.admm import DEFAULT_MODEL, MODELS
+
 __all__ = ["main", "DemoHistory"]
 
 _PACKAGE_ROOT = Path(__file__).resolve().parents[1]
@@ -206,11 +208,14 @@ def _progress_line(t: float, history: DemoHistory) -> str:
     solver = st.get("solver") or {}
     last = st.get("last_solve") or {}
     error = ev.get("error")
+    noise = "".join(f", {n['kind'][:4]} error rate {n['error_rate']:.2f}" for n in last.get("noise") or []
+                    if n.get("error_rate") is not None)
     return (f"[{t:6.1f} s] feedback {st.get('accepted', 0):5d} "
             f"(demo {counts.get('demonstration', 0)}, pref {counts.get('preference', 0)}, "
             f"stars {counts.get('star_rating', 0)}, oracle {counts.get('oracle', 0)}; "
             f"rejected {st.get('rejected', 0)}) | solves {solver.get('solves', 0)} "
-            f"(converged {solver.get('converged', 0)}, last {last.get('status', '-').lower()}) | "
+            f"(converged {solver.get('converged', 0)}, last {last.get('status', '-').lower()}, "
+            f"conflicts {last.get('n_conflicts', 0)}{noise}) | "
             f"misprediction error {'-' if error is None else f'{error:.4f}'}")
 
 
@@ -300,6 +305,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-scale", type=float, default=1.0,
                    help="multiply the operator's default rates (0.5 demos, 5 preferences, 2 ratings, 1 oracle /s)")
     p.add_argument("--contradiction", type=float, default=0.05, help="fraction of wrong answers (default 0.05)")
+    p.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
+                   help=f"the learner's model (default {DEFAULT_MODEL}); compare both with --contradiction 0.2")
     p.add_argument("--progress-every", type=float, default=5.0, help="seconds between progress lines")
     p.add_argument("--no-record", action="store_true", help="do not record a rosbag2 bag")
     return p
@@ -325,7 +332,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         os.environ[key] = env[key]
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
-    learner_params = {"mdp": args.mdp, "store_path": str(out / "feedback.sqlite3"),
+    learner_params = {"mdp": args.mdp, "model": args.model, "store_path": str(out / "feedback.sqlite3"),
                       "solve_period": args.solve_period, "solve_time_budget": args.solve_time_budget}
     if not args.no_record:
         learner_params["record_path"] = str(out / "bag")
@@ -339,8 +346,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             out_args += ["-p", f"{key}:={value}"]
         return out_args
 
-    print(f"demo: ROS_DOMAIN_ID={domain} (localhost only), {args.mdp}, {args.duration:g} s, output in {out}",
-          flush=True)
+    print(f"demo: ROS_DOMAIN_ID={domain} (localhost only), {args.mdp}, {args.model} model, {args.duration:g} s, "
+          f"{args.contradiction:g} contradictory answers, output in {out}", flush=True)
     t0 = time.monotonic()
     history = DemoHistory()
     monitor = _Monitor(history, t0)
@@ -372,7 +379,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     print(f"demo: operator_sim exit {sim_code} ({sim_how}); learner exit {learner_code} ({learner_how})", flush=True)
 
     written = _plot(out, history, args.mdp, args.seed)
-    summary: dict[str, Any] = {"domain_id": domain, "mdp": args.mdp, "seed": args.seed, "duration": args.duration,
+    summary: dict[str, Any] = {"domain_id": domain, "mdp": args.mdp, "model": args.model,
+                               "contradiction": args.contradiction, "seed": args.seed, "duration": args.duration,
                                "learner_exit": learner_code, "operator_sim_exit": sim_code,
                                "final_status": history.latest_status(), "final_evaluation": history.latest_evaluation(),
                                "first_error": history.evaluation[0][1].get("error") if history.evaluation else None,

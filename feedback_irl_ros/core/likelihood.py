@@ -25,8 +25,9 @@ temperature is 1: demonstrations fix the scale of ``theta``), ``eps`` its
 its own.  They are estimated jointly with ``theta`` under weak priors::
 
     log beta ~ Normal(0, 0.5^2)    the operator is about as rational as the demonstrator
-    eps      ~ Beta(1.01, 2)       errors are the exception
+    eps      ~ Beta(2, 18)         errors are the exception (mode 5.6%)
     sigma    one pseudo-residual of 1% of the oracle values' RMS
+    eta      gaps between cut points ~ gap^1 (keeps every level's band open)
 
 Why these, measured on tuning seeds (8x8, 2 demonstrations, 2,000 preferences
 with 20% flipped): a flat prior on ``log beta`` with the dual ``N G`` for the
@@ -78,6 +79,11 @@ from .mdp import MDP
 __all__ = ["NoiseEstimate", "LikelihoodProblem", "solve_likelihood", "minimize_posterior", "LOG_BETA_PRIOR_SD",
            "EPS_PRIOR", "ORACLE_FLOOR", "CONFLICT_POSTERIOR", "ORACLE_CONFLICT_P"]
 
+#: Weight of the prior ``-sum_k log(eta_{k+1} - eta_k)`` on the gaps between cut points (an improper
+#: ``gap^1`` density).  Without it a level with few ratings can make the MAP sit on the boundary where
+#: two cut points meet (its ratings explained as random answers), which no interior method reaches:
+#: 10 ratings over 10 levels on a 5x5 grid stalled the solver with two cut points 1e-4 apart.
+CUT_GAP_PRIOR = 1.0
 #: Prior standard deviation of ``log beta`` (rationality relative to the demonstrator).
 LOG_BETA_PRIOR_SD = 0.5
 #: ``Beta(a, b)`` prior of every error rate.
@@ -445,6 +451,14 @@ class LikelihoodProblem:
             jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
             cross = ja.T @ sp.diags(hab) @ jb
             mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
+            if self.n_eta > 1:  # the gap prior's exact curvature (convex)
+                c = CUT_GAP_PRIOR / np.diff(eta) ** 2
+                lo = self.sl_eta.start
+                rows = np.concatenate([np.arange(self.n_eta - 1), np.arange(1, self.n_eta),
+                                       np.arange(self.n_eta - 1), np.arange(1, self.n_eta)]) + lo
+                cols = np.concatenate([np.arange(self.n_eta - 1), np.arange(1, self.n_eta),
+                                       np.arange(1, self.n_eta), np.arange(self.n_eta - 1)]) + lo
+                mats.append(sp.csr_matrix((np.concatenate([c, c, -c, -c]), (rows, cols)), shape=(n, n)))
             de = -(1.0 / self.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
             diag[self.sl_star.start + 1:self.sl_star.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
         if self.oracle.shape[0]:
@@ -542,8 +556,13 @@ class LikelihoodProblem:
         # ---- star ratings
         if self.star.shape[0] and self.n_eta:
             eta = x[self.sl_eta]
-            if not np.all(np.diff(eta) > 0):
+            gaps = np.diff(eta)
+            if not np.all(gaps > 0):
                 return (np.inf, grad) if not terms else (np.inf, grad, scale, out)
+            # the gap prior keeps every level's probability band open (see CUT_GAP_PRIOR)
+            value -= CUT_GAP_PRIOR * float(np.log(gaps).sum())
+            grad[self.sl_eta.start:self.sl_eta.stop - 1] += CUT_GAP_PRIOR / gaps
+            grad[self.sl_eta.start + 1:self.sl_eta.stop] -= CUT_GAP_PRIOR / gaps
             q = x[self.sl_star].reshape(-1, 2)
             log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
             beta, eps = np.exp(log_beta), expit(eps_logit)
@@ -570,7 +589,7 @@ class LikelihoodProblem:
                 scale = max(scale, float((abs(self.star).T @ np.abs(weight)).max(initial=0.0)))
             ge = np.bincount(self.star_level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
                 + np.bincount(self.star_level, weights=gb * bg, minlength=self.n_levels + 1)
-            grad[self.sl_eta] = ge[1:-1]
+            grad[self.sl_eta] += ge[1:-1]
             gq = np.zeros_like(q)
             with np.errstate(invalid="ignore"):
                 dlb = np.where(np.isfinite(a), ga * a, 0.0) + np.where(np.isfinite(b), gb * b, 0.0)
@@ -831,13 +850,25 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
 
     def objective(z: np.ndarray) -> tuple:
         value, grad = problem.evaluate(z)
-        return value, grad, grad, True  # the long form, so that the line search asks first_step
+        return value, grad, grad, z  # the long form: the line search asks first_step, which sees the point
 
-    def first_step(d: np.ndarray, *_: object) -> float:
-        # a trust region on the noise parameters: at most one unit of log-rationality, logit
-        # error rate or log noise scale per step (the model is poor far from the current point)
+    def first_step(d: np.ndarray, _g: object, _s: object, point: np.ndarray) -> float:
+        # trust regions where the curvature model is poor far from the current point: at most one
+        # unit of log-rationality, logit error rate or log noise scale per step, and no cut point
+        # moving by more than the mean gap between the cut points (a level with few ratings has
+        # little curvature: an unbounded Newton step sent the lowest cut point to -1e4 on a 5x5
+        # test instance, where its ratings could only be explained as random answers)
+        t = 1.0
         largest = float(np.abs(d[noise]).max(initial=0.0))
-        return 1.0 if largest <= MAX_NOISE_STEP else MAX_NOISE_STEP / largest
+        if largest > MAX_NOISE_STEP:
+            t = MAX_NOISE_STEP / largest
+        if problem.n_eta > 1:
+            eta = point[problem.sl_eta]
+            gap = (float(eta[-1]) - float(eta[0])) / (problem.n_eta - 1)
+            move = float(np.abs(d[problem.sl_eta]).max(initial=0.0))
+            if gap > 0 and move * t > gap:
+                t = gap / move
+        return t
     steps = 0
     stalls = 0
     k_end = problem.sl_eta.stop
@@ -857,7 +888,7 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
             return x, steps, "time", r_theta, r_noise
         model = _MemoryModel(memory, _preconditioner(problem, x))
         out = minimize_quasi_newton(objective, x, model, gtol=tol, max_iterations=min(chunk, max_steps - steps),
-                                    f0=(value, grad, grad, True), should_stop=should_stop, first_step=first_step)
+                                    f0=(value, grad, grad, x), should_stop=should_stop, first_step=first_step)
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             return x, steps, "numerical", r_theta, r_noise
         moved = out.iterations > 0
@@ -910,13 +941,17 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     def should_stop() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
 
+    warmup_steps = 0
     if not warm:
         memory = LBFGSMemory(settings.lbfgs_memory)
-        x0 = problem.cold(memory, should_stop)
+        x0, warmup_steps = _without_lapses_first(problem, problem.cold(memory, should_stop), memory, settings,
+                                                 should_stop, limit)
 
     x, steps, reason, r_theta, r_noise = minimize_posterior(
-        problem, x0, memory, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel, max_steps=limit,
-        chunk=settings.inner_iterations, should_stop=should_stop, callback=callback, iteration_offset=total_before)
+        problem, x0, memory, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel,
+        max_steps=limit - warmup_steps, chunk=settings.inner_iterations, should_stop=should_stop,
+        callback=callback, iteration_offset=total_before + warmup_steps)
+    steps += warmup_steps
     status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
               "callback": SolveStatus.ITERATION_LIMIT, "time": SolveStatus.TIME_LIMIT,
               "stalled": SolveStatus.ITERATION_LIMIT, "numerical": SolveStatus.NUMERICAL_ERROR}[reason]
@@ -939,6 +974,63 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
                        max_violation=problem.violations(theta, eta), conflicts=conflicts,
                        seconds=time.perf_counter() - t_start, warm_start=warm, state=new_state,
                        n_evaluations=problem.n_eval, model="likelihood", noise=noise)
+
+
+#: Error rates during the lapse-free warm-up of a cold solve (logit: about 6e-6).
+_LAPSE_FREE_LOGIT = -12.0
+#: Oracle noise scale during that warm-up, as a fraction of the oracle values' RMS.
+_TRUSTED_ORACLE = 0.05
+#: Relative tolerance of that warm-up (it only has to find the basin).
+_WARMUP_TOLERANCE = 1e-3
+
+
+def _without_lapses_first(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGSMemory,
+                          settings: SolverSettings, should_stop: Callable[[], bool],
+                          max_steps: int) -> tuple[np.ndarray, int]:
+    """Solve a cold start first with all feedback trusted, then free the noise.
+
+    The error rates are held at about zero and the oracle noise scales at 5% of the
+    values' RMS.  Then every preference and rating pulls on ``theta`` (plain
+    Bradley-Terry and ordered logit: convex for fixed rationalities) and the oracle
+    values pin its scale, so the reward is found from all the feedback before the
+    noise model may explain answers away.  Started with the noise free, the solver can
+    settle in a worse local optimum where answers that contradict a poor early reward
+    are called random, or the oracle values noisy (8x8 tuning seed 100, 25% flipped
+    preferences: error 0.46 against 0.24 on the other seeds; a 5x5 test instance with 8
+    exact oracle values: negative log posterior 116 against 88).
+    Returns the warm-up's end point (error rates reset to the prior's mode) and its steps
+    (at most ``max_steps``: they count against the call's bound, and a bounded call that
+    ends inside the warm-up resumes with the full model).
+    """
+    eps_entries = np.zeros(problem.size, dtype=bool)
+    eps_entries[problem.sl_pref.start + 1:problem.sl_pref.stop:2] = True
+    eps_entries[problem.sl_star.start + 1:problem.sl_star.stop:2] = True
+    sigma_entries = np.zeros(problem.size, dtype=bool)
+    sigma_entries[problem.sl_oracle] = True
+    if not (eps_entries.any() or sigma_entries.any()):
+        return x0, 0
+    saved = problem.fixed.copy()
+    x = x0.copy()
+    x[eps_entries] = _LAPSE_FREE_LOGIT
+    x[sigma_entries] = np.log(_TRUSTED_ORACLE * problem.oracle_floor / ORACLE_FLOOR)
+    problem.fixed = saved | eps_entries | sigma_entries
+    try:
+        x, steps, reason, _, _ = minimize_posterior(
+            problem, x, memory, eps_abs=settings.eps_abs, eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
+            max_steps=max_steps, chunk=settings.inner_iterations, should_stop=should_stop)
+    finally:
+        problem.fixed = saved
+    if reason == "numerical":
+        return x0, 0
+    a, b = EPS_PRIOR
+    x[eps_entries] = logit((a - 1) / (a + b - 2))
+    if sigma_entries.any():  # from the residuals the warm-up left (the maximum-likelihood noise scale)
+        res = problem.oracle @ x[problem.sl_theta] - problem.oracle_values
+        g = problem.oracle_group
+        mean_sq = np.bincount(g, weights=res * res) / np.maximum(np.bincount(g), 1)
+        x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor ** 2))
+    memory.clear()  # pairs of another objective
+    return x, steps
 
 
 _MESSAGES = {

@@ -1,0 +1,314 @@
+"""The probabilistic feedback model (``core/likelihood.py``): derivatives, optimum, noise recovery, warm starts.
+
+The objective is checked against finite differences in every block of variables;
+the solver's optimum against scipy's L-BFGS-B on the whole problem (an
+independent solver); the noise estimates against planted noise; warm starts and
+bounded slices against cold solves.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from feedback_irl_ros.core import FeedbackItem, FeedbackSet, SolverSettings, SolveStatus, gridworld, solve
+from feedback_irl_ros.core.admm import SolverState
+from feedback_irl_ros.core.feedback import segment_feature_counts
+from feedback_irl_ros.core.lbfgs import LBFGSMemory
+from feedback_irl_ros.core.likelihood import LikelihoodProblem
+from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
+from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, trajectory_steps, uniform_policy
+
+LIKELIHOOD = SolverSettings(model="likelihood")
+
+
+@pytest.fixture(scope="module")
+def world():
+    mdp = gridworld(5)
+    rng = np.random.default_rng(11)
+    theta = rng.uniform(0, 10, mdp.n_features)
+    return mdp, theta
+
+
+def _edges(world) -> np.ndarray:
+    """One star scale per world (quantiles of many returns), so that batches rate alike."""
+    mdp, theta = world
+    _, edges = SyntheticOperator(mdp, theta, np.random.default_rng(99)).star_ratings(2000, max_stars=5)
+    return edges
+
+
+def _items(world, *, n_demos=3, n_pref=60, n_star=30, n_oracle=8, flip=0.0, seed=0, sources=("a", "b"),
+           oracle_source="m", count_demo=False):
+    """Feedback items from the hidden reward (a fraction ``flip`` of the preferences reversed)."""
+    mdp, theta = world
+    rng = np.random.default_rng(seed)
+    op = SyntheticOperator(mdp, theta, rng)
+    items = list(op.demonstrations(n_demos, policy_for_reward(mdp, theta)))
+    if count_demo:  # one demonstration known only by its feature count
+        items.append(FeedbackItem("demonstration", op.demonstrations(1, policy_for_reward(mdp, theta))[0].counts))
+    injected = []
+    for i, p in enumerate(op.preferences(n_pref)):
+        a, b = p.counts
+        if rng.random() < flip:
+            a, b = b, a
+            injected.append(i)
+        items.append(FeedbackItem("preference", (a, b), item_id=f"p{seed}-{i}", source=sources[i % len(sources)]))
+    stars, _ = op.star_ratings(n_star, max_stars=5, bin_edges=_edges(world))
+    items += [FeedbackItem("star_rating", s.counts, s.value, item_id=f"s{seed}-{i}", source="r")
+              for i, s in enumerate(stars)]
+    items += [FeedbackItem("oracle", o.counts, o.value, item_id=f"o{seed}-{i}", source=oracle_source)
+              for i, o in enumerate(op.oracle(n_oracle))]
+    return items, injected
+
+
+def _feedback(world, **kwargs):
+    items, injected = _items(world, **kwargs)
+    fb = FeedbackSet(world[0].n_features)
+    fb.extend(items)
+    return fb, injected
+
+
+def _random_point(problem: LikelihoodProblem, rng) -> np.ndarray:
+    x = problem.initial()
+    k = problem.n_features
+    x[:k] = rng.normal(0, 2, k)
+    if problem.n_eta:
+        x[problem.sl_eta] = np.sort(rng.normal(0, 15, problem.n_eta))
+    noise = slice(problem.sl_eta.stop, problem.size)
+    x[noise] += rng.normal(0, 0.4, problem.size - problem.sl_eta.stop)
+    x[problem.fixed] = 0.0
+    return x
+
+
+# ----------------------------------------------------------------------------- derivatives
+def test_demonstration_nll_gradient_and_weight(world):
+    mdp, theta = world
+    rng = np.random.default_rng(0)
+    trajs = sample_trajectories(mdp, policy_for_reward(mdp, theta), 4, rng)
+    visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
+    for tr in trajs:
+        steps = trajectory_steps(tr)
+        np.add.at(visits, (steps[:, 0], steps[:, 1], steps[:, 2]), 1.0)
+    x = rng.normal(0, 2, mdp.n_features)
+    value, grad = demonstration_nll(mdp, x, visits)
+    for k in range(3):
+        d = np.random.default_rng(k).normal(size=x.size)
+        h = 1e-6
+        fd = (demonstration_nll(mdp, x + h * d, visits)[0] - demonstration_nll(mdp, x - h * d, visits)[0]) / (2 * h)
+        assert fd == pytest.approx(grad @ d, rel=1e-6, abs=1e-6)
+    # N demonstrations weigh N times one: the likelihood is a sum over the demonstrated steps
+    assert demonstration_nll(mdp, x, 2 * visits)[0] == pytest.approx(2 * value, rel=1e-12)
+    assert value > 0  # a negative log-likelihood of actions: bounded below by 0
+    # the dual is the same in expectation: their gradients agree at the true reward on average over demos
+    many = sample_trajectories(mdp, policy_for_reward(mdp, theta), 2000, np.random.default_rng(1))
+    v2 = np.zeros_like(visits)
+    counts = np.zeros(mdp.n_features)
+    for tr in many:
+        st = trajectory_steps(tr)
+        np.add.at(v2, (st[:, 0], st[:, 1], st[:, 2]), 1.0)
+        counts += segment_feature_counts(mdp, tr.states, tr.actions).to_dense(mdp.n_features)
+    g_causal = demonstration_nll(mdp, theta, v2)[1] / len(many)
+    g_dual = maxent_dual(mdp, theta, counts / len(many))[1]
+    assert np.abs(g_causal - g_dual).max() < 0.25 and np.abs(g_causal).max() < 0.25
+
+
+@pytest.mark.parametrize("flip,count_demo,no_demos", [(0.0, False, False), (0.3, True, False), (0.1, False, True)])
+def test_objective_gradient_matches_finite_differences(world, flip, count_demo, no_demos):
+    fb, _ = _feedback(world, flip=flip, count_demo=count_demo, n_demos=0 if no_demos else 3,
+                      n_oracle=0 if no_demos else 8)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    if no_demos:
+        assert problem.fixed.sum() == 1  # the reference rationality
+    rng = np.random.default_rng(3)
+    for trial in range(3):
+        x = _random_point(problem, rng)
+        value, grad = problem.evaluate(x)
+        assert np.isfinite(value)
+        free = ~problem.fixed
+        for k in range(4):
+            d = np.random.default_rng(10 * trial + k).normal(size=x.size) * free
+            h = 1e-6
+            fd = (problem.evaluate(x + h * d)[0] - problem.evaluate(x - h * d)[0]) / (2 * h)
+            assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
+
+
+def test_cut_points_out_of_order_are_infeasible(world):
+    fb, _ = _feedback(world)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    x = problem.initial()
+    x[problem.sl_eta] = x[problem.sl_eta][::-1]
+    assert problem.evaluate(x)[0] == np.inf
+
+
+# ----------------------------------------------------------------------------- optimum
+def _independent_optimum(problem: LikelihoodProblem, x0: np.ndarray) -> tuple[float, np.ndarray]:
+    """scipy's BFGS on the whole problem, with the cut points increasing by construction.
+
+    ``eta = e_0 + cumsum(exp(u))`` maps every ``(e_0, u)`` to increasing cut points, so the
+    unconstrained method never meets the ordered logit's infeasible region.
+    """
+    k, ne = problem.n_features, problem.n_eta
+
+    def to_x(y):
+        x = y.copy()
+        x[problem.sl_eta] = y[k] + np.concatenate([[0.0], np.cumsum(np.exp(y[k + 1:k + ne]))])
+        return x
+
+    def fun(y):
+        value, g = problem.evaluate(to_x(y))
+        gy = g.copy()
+        ge = g[problem.sl_eta]
+        gy[k] = ge.sum()
+        gy[k + 1:k + ne] = np.cumsum(ge[::-1])[::-1][1:] * np.exp(y[k + 1:k + ne])
+        return value, gy
+    y0 = x0.copy()
+    y0[k + 1:k + ne] = np.log(np.diff(x0[problem.sl_eta]))
+    y0[k] = x0[problem.sl_eta][0]
+    ref = minimize(fun, y0, jac=True, method="BFGS", options={"maxiter": 20000, "gtol": 1e-8})
+    return float(ref.fun), to_x(ref.x)
+
+
+def test_optimum_matches_an_independent_solver(world):
+    # without wrong answers the problem has one optimum: both solvers must find it
+    fb, _ = _feedback(world, seed=4)
+    result = solve(world[0], fb, SolverSettings(model="likelihood", eps_abs=1e-8, eps_rel=1e-8))
+    assert result.status == SolveStatus.CONVERGED
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    ref_value, ref_x = _independent_optimum(problem, problem.cold(LBFGSMemory(20), lambda: False))
+    assert result.objective == pytest.approx(ref_value, rel=1e-7)
+    np.testing.assert_allclose(result.theta, ref_x[:problem.n_features], atol=1e-3 * np.abs(ref_x).max())
+
+
+def test_with_wrong_answers_the_solver_finds_an_optimum_as_good_as_an_independent_one(world):
+    # the lapse mixture has local optima; the lapse-free warm-up must not land in a worse one here (it can
+    # with few, very noisy answers: 60 preferences with 30% reversed gave 154 against 127 on seed 12)
+    for seed, flip in ((4, 0.05), (4, 0.15), (12, 0.1)):
+        fb, _ = _feedback(world, flip=flip, seed=seed)
+        result = solve(world[0], fb, LIKELIHOOD)
+        problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+        ref_value, _ = _independent_optimum(problem, problem.cold(LBFGSMemory(20), lambda: False))
+        assert result.objective <= ref_value + 1e-6 * abs(ref_value), (seed, flip)
+
+
+@pytest.mark.parametrize("flip", [0.0, 0.1])
+def test_warm_and_cold_reach_the_same_optimum(world, flip):
+    fb, _ = _feedback(world, flip=flip, seed=5)
+    first = solve(world[0], fb, LIKELIHOOD)
+    more, _ = _items(world, flip=flip, seed=6, n_demos=0, n_pref=10, n_star=5, n_oracle=2, oracle_source="new")
+    fb.extend(more)  # +20%, and a new oracle source
+    warm = solve(world[0], fb, LIKELIHOOD, state=first.state)
+    cold = solve(world[0], fb, LIKELIHOOD)
+    assert warm.success and cold.success and warm.warm_start and not cold.warm_start
+    if flip == 0:  # one optimum
+        assert warm.objective == pytest.approx(cold.objective, rel=1e-7)
+        np.testing.assert_allclose(warm.theta, cold.theta, atol=1e-3 * np.abs(cold.theta).max())
+    else:  # wrong answers give the lapse mixture local optima: warm may find a better one, never a worse
+        assert warm.objective <= cold.objective * (1 + 1e-7)
+    assert warm.n_evaluations < cold.n_evaluations
+    assert {(n.kind, n.source) for n in warm.noise} >= {("oracle", "new"), ("oracle", "m")}
+
+
+def test_bounded_slices_resume_to_the_same_optimum(world):
+    fb, _ = _feedback(world, seed=7)  # no wrong answers: one optimum (see the warm/cold test)
+    full = solve(world[0], fb, LIKELIHOOD)
+    state, calls = None, 0
+    while True:
+        part = solve(world[0], fb, LIKELIHOOD, state=state, max_iterations=7)
+        calls += 1
+        assert np.all(np.isfinite(part.theta))
+        if part.success:
+            break
+        assert part.status == SolveStatus.ITERATION_LIMIT and part.resumable and part.iterations == 7
+        state = part.state
+        assert calls < 100
+    assert calls > 1
+    assert part.objective == pytest.approx(full.objective, rel=1e-6)
+    timed = solve(world[0], fb, LIKELIHOOD, max_seconds=0.0)
+    assert timed.status == SolveStatus.TIME_LIMIT and np.all(np.isfinite(timed.theta))
+
+
+def test_state_round_trips_through_arrays_and_other_model_states_start_cold(world):
+    fb, _ = _feedback(world, seed=8)
+    result = solve(world[0], fb, LIKELIHOOD)
+    back = SolverState.from_arrays(result.state.to_arrays())
+    assert back.model == "likelihood"
+    assert back.noise.keys() == result.state.noise.keys()
+    for kind, (names, values) in result.state.noise.items():
+        assert back.noise[kind][0] == names
+        np.testing.assert_array_equal(back.noise[kind][1], values)
+    again = solve(world[0], fb, LIKELIHOOD, state=back)
+    assert again.success and again.iterations <= 2
+    constraints = solve(world[0], fb, SolverSettings())
+    assert not solve(world[0], fb, LIKELIHOOD, state=constraints.state).warm_start
+    assert not solve(world[0], fb, SolverSettings(), state=result.state).warm_start
+
+
+# ----------------------------------------------------------------------------- noise
+def _planted(mdp, theta, eps, beta, n, rng, source="op"):
+    """Preferences from the lapse model itself: P(a > b) = eps/2 + (1 - eps) sigmoid(beta (r_a - r_b))."""
+    trajs = sample_trajectories(mdp, uniform_policy(mdp), 2 * n, rng)
+    items, wrong = [], []
+    for i in range(n):
+        a = segment_feature_counts(mdp, trajs[2 * i].states, trajs[2 * i].actions)
+        b = segment_feature_counts(mdp, trajs[2 * i + 1].states, trajs[2 * i + 1].actions)
+        if a.dot(theta) < b.dot(theta):
+            a, b = b, a  # a is the better one; reporting b is a wrong answer
+        margin = beta * (a.dot(theta) - b.dot(theta))
+        p = eps / 2 + (1 - eps) / (1 + np.exp(-margin))
+        if rng.random() > p:
+            a, b = b, a
+            wrong.append(i)
+        items.append(FeedbackItem("preference", (a, b), item_id=f"{source}{i}", source=source))
+    return items, wrong
+
+
+def test_recovers_a_planted_error_rate_and_noise_scale():
+    mdp = gridworld(6)
+    rng = np.random.default_rng(21)
+    theta = rng.uniform(0, 3, mdp.n_features)
+    op = SyntheticOperator(mdp, theta, rng)
+    fb = FeedbackSet(mdp.n_features)
+    fb.extend(op.demonstrations(30, policy_for_reward(mdp, theta)))
+    noisy, wrong = _planted(mdp, theta, eps=0.3, beta=1.0, n=1500, rng=rng, source="noisy")
+    careful, _ = _planted(mdp, theta, eps=0.02, beta=1.0, n=1500, rng=rng, source="careful")
+    fb.extend(noisy)
+    fb.extend(careful)
+    for o in op.oracle(200):
+        fb.add(FeedbackItem("oracle", o.counts, o.value + rng.normal(0, 2.0), source="meter"))
+    result = solve(mdp, fb, LIKELIHOOD)
+    assert result.success
+    est = {(n.kind, n.source): n for n in result.noise}
+    noisy_est, careful_est = est[("preference", "noisy")], est[("preference", "careful")]
+    assert noisy_est.error_rate_interval[0] < 0.3 < noisy_est.error_rate_interval[1]
+    assert abs(noisy_est.error_rate - 0.3) < 0.08 and careful_est.error_rate < 0.08
+    assert 0.5 < noisy_est.rationality < 2.0 and 0.5 < careful_est.rationality < 2.0
+    sigma = est[("oracle", "meter")]
+    assert sigma.noise_scale_interval[0] < 2.0 < sigma.noise_scale_interval[1]
+    # the wrong answers of the noisy source come first among its conflicts, well above its base rate
+    flagged = {c.index for c in result.conflicts if c.kind == "preference" and c.index < 1500}
+    assert flagged and len(flagged & set(wrong)) / len(flagged) > 2 * len(wrong) / 1500
+    probs = [c.probability for c in result.conflicts]
+    assert probs == sorted(probs)
+    assert all(c.error_probability > 0.5 for c in result.conflicts)
+
+
+def test_without_demonstrations_the_first_preference_source_is_the_reference(world):
+    fb, _ = _feedback(world, n_demos=0, n_oracle=0, flip=0.1, seed=9)
+    result = solve(world[0], fb, LIKELIHOOD)
+    assert result.success and np.all(np.isfinite(result.theta))
+    ref = [n for n in result.noise if n.fixed]
+    assert len(ref) == 1 and ref[0].kind == "preference" and ref[0].rationality == 1.0
+    assert ref[0].rationality_interval is None
+    assert all(not n.fixed for n in result.noise if n is not ref[0])
+
+
+def test_clean_consistent_feedback_has_no_conflicts_and_no_nan(world):
+    fb, _ = _feedback(world, n_pref=200, n_star=80, n_oracle=30, seed=10)
+    result = solve(world[0], fb, LIKELIHOOD)
+    assert result.success
+    assert not result.conflicts
+    for est in result.noise:
+        if est.error_rate is not None:
+            assert est.error_rate < 0.05
+    for value in (result.objective, result.primal_residual, result.dual_residual):
+        assert np.isfinite(value)
