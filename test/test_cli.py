@@ -39,11 +39,12 @@ def small_files(tmp_path: Path) -> tuple[Path, Path]:
 def test_learn_writes_documented_keys(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
     out = tmp_path / "result.npz"
-    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(out), "--eps-abs", "1e-7",
-                 "--eps-rel", "1e-7"]) == 0
+    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(out), "--model", "constraints",
+                 "--eps-abs", "1e-7", "--eps-rel", "1e-7"]) == 0
     with np.load(out) as r:
         for key in ("theta", "policy", "eta", "status", "iterations", "solve_seconds", "max_violation"):
             assert key in r.files
+        assert str(r["model"]) == "constraints" and json.loads(str(r["noise"])) == []
         assert r["policy"].shape == (4, 9, 5)
         assert int(r["status"]) == 0
         theta = r["theta"]
@@ -53,6 +54,31 @@ def test_learn_writes_documented_keys(small_files, tmp_path: Path, capsys) -> No
         assert 2 * theta[4] >= theta[1] - 1e-4
         assert list(r["counts"]) == [1, 1, 2, 1]
     assert "CONVERGED" in capsys.readouterr().out
+
+
+def test_learn_with_the_likelihood_model_reports_the_learned_noise(small_files, tmp_path: Path, capsys) -> None:
+    mdp_path, fb_path = small_files
+    out = tmp_path / "result.npz"
+    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(out)]) == 0  # the default model
+    text = capsys.readouterr().out
+    assert "model: likelihood" in text and "noise: preference" in text and "noise: oracle" in text
+    with np.load(out) as r:
+        assert str(r["model"]) == "likelihood" and int(r["status"]) == 0
+        noise = json.loads(str(r["noise"]))
+        assert {(n["kind"], n["source"]) for n in noise} == {("preference", ""), ("star_rating", ""), ("oracle", "")}
+        for key in ("conflict_ids", "conflict_kinds", "conflict_indices", "conflict_probabilities",
+                    "conflict_error_probabilities"):
+            assert key in r.files
+        assert np.all(np.isfinite(r["theta"])) and np.all(np.isfinite(r["policy"]))
+        theta = r["theta"]
+        assert theta[8] > theta[0] and theta[4] > theta[1]  # the preference and the ratings, softly
+
+
+def test_learn_refuses_an_unknown_model(small_files, tmp_path: Path, capsys) -> None:
+    mdp_path, fb_path = small_files
+    with pytest.raises(SystemExit):
+        main(["learn", str(mdp_path), str(fb_path), "--out", str(tmp_path / "r.npz"), "--model", "bayes"])
+    assert "invalid choice" in capsys.readouterr().err
 
 
 def test_learn_accepts_gridworld_spec(small_files, tmp_path: Path) -> None:

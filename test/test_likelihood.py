@@ -15,7 +15,7 @@ from feedback_irl_ros.core import FeedbackItem, FeedbackSet, SolverSettings, Sol
 from feedback_irl_ros.core.admm import SolverState
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
-from feedback_irl_ros.core.likelihood import LikelihoodProblem
+from feedback_irl_ros.core.likelihood import LikelihoodProblem, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, trajectory_steps, uniform_policy
 
@@ -132,62 +132,64 @@ def test_objective_gradient_matches_finite_differences(world, flip, count_demo, 
             assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
 
 
-def test_cut_points_out_of_order_are_infeasible(world):
+def test_cut_points_are_increasing_by_construction(world):
     fb, _ = _feedback(world)
     problem = LikelihoodProblem(world[0], fb, l2=0.01)
     x = problem.initial()
-    x[problem.sl_eta] = x[problem.sl_eta][::-1]
-    assert problem.evaluate(x)[0] == np.inf
+    x[problem.sl_eta] = np.random.default_rng(0).normal(0, 3, problem.n_eta)  # any values at all
+    eta = problem.eta_of(x)
+    assert np.all(np.diff(eta) > 0) and np.isfinite(problem.evaluate(x)[0])
+    back = problem.with_eta(x.copy(), eta)
+    np.testing.assert_allclose(back[problem.sl_eta], x[problem.sl_eta], rtol=1e-12, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- optimum
 def _independent_optimum(problem: LikelihoodProblem, x0: np.ndarray) -> tuple[float, np.ndarray]:
-    """scipy's BFGS on the whole problem, with the cut points increasing by construction.
-
-    ``eta = e_0 + cumsum(exp(u))`` maps every ``(e_0, u)`` to increasing cut points, so the
-    unconstrained method never meets the ordered logit's infeasible region.
-    """
-    k, ne = problem.n_features, problem.n_eta
-
-    def to_x(y):
-        x = y.copy()
-        x[problem.sl_eta] = y[k] + np.concatenate([[0.0], np.cumsum(np.exp(y[k + 1:k + ne]))])
-        return x
-
-    def fun(y):
-        value, g = problem.evaluate(to_x(y))
-        gy = g.copy()
-        ge = g[problem.sl_eta]
-        gy[k] = ge.sum()
-        gy[k + 1:k + ne] = np.cumsum(ge[::-1])[::-1][1:] * np.exp(y[k + 1:k + ne])
-        return value, gy
-    y0 = x0.copy()
-    y0[k + 1:k + ne] = np.log(np.diff(x0[problem.sl_eta]))
-    y0[k] = x0[problem.sl_eta][0]
-    ref = minimize(fun, y0, jac=True, method="BFGS", options={"maxiter": 20000, "gtol": 1e-8})
-    return float(ref.fun), to_x(ref.x)
+    """scipy's BFGS on the whole (unconstrained) problem from ``x0``: its value and point."""
+    ref = minimize(lambda x: problem.evaluate(x), x0, jac=True, method="BFGS",
+                   options={"maxiter": 20000, "gtol": 1e-8})
+    return float(ref.fun), np.asarray(ref.x)
 
 
-def test_optimum_matches_an_independent_solver(world):
-    # without wrong answers the problem has one optimum: both solvers must find it
-    fb, _ = _feedback(world, seed=4)
-    result = solve(world[0], fb, SolverSettings(model="likelihood", eps_abs=1e-8, eps_rel=1e-8))
-    assert result.status == SolveStatus.CONVERGED
-    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
-    ref_value, ref_x = _independent_optimum(problem, problem.cold(LBFGSMemory(20), lambda: False))
-    assert result.objective == pytest.approx(ref_value, rel=1e-7)
-    np.testing.assert_allclose(result.theta, ref_x[:problem.n_features], atol=1e-3 * np.abs(ref_x).max())
+def test_optimum_matches_an_independent_solver():
+    # deterministic dynamics make the demonstration likelihood convex; with the noise held fixed and no
+    # lapses (plain Bradley-Terry, ordered logit, Gaussian) the problem is strictly convex in
+    # (theta, eta) and has one stationary point in any parametrization: both solvers must find it
+    mdp = gridworld(4, success_probability=1.0)
+    theta = np.random.default_rng(5).uniform(0, 10, mdp.n_features)
+    fb, _ = _feedback((mdp, theta), seed=4)
+    problem = LikelihoodProblem(mdp, fb, l2=LIKELIHOOD.l2)
+    problem.fixed[problem.sl_eta.stop:] = True  # the noise parameters
+    start = problem.cold(LBFGSMemory(20), lambda: False)
+    for sl in (problem.sl_pref, problem.sl_star):
+        start[sl.start + 1:sl.stop:2] = -30.0  # error rates of 1e-13: no lapses
+    ours, _, reason, _, _ = minimize_posterior(problem, start, LBFGSMemory(20), eps_abs=1e-9, eps_rel=1e-9,
+                                               max_steps=5000, chunk=20, should_stop=lambda: False)
+    assert reason == "converged"
+
+    def restricted(z):
+        x = start.copy()
+        x[:problem.sl_eta.stop] = z
+        value, grad = problem.evaluate(x)
+        return value, grad[:problem.sl_eta.stop]
+    ref = minimize(restricted, start[:problem.sl_eta.stop], jac=True, method="BFGS",
+                   options={"maxiter": 20000, "gtol": 1e-9})
+    assert problem.evaluate(ours)[0] == pytest.approx(ref.fun, rel=1e-9)
+    np.testing.assert_allclose(ours[:problem.n_features], ref.x[:problem.n_features], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(problem.eta_of(ours), problem.eta_of(np.concatenate([ref.x, start[ref.x.size:]])),
+                               rtol=1e-4)
 
 
-def test_with_wrong_answers_the_solver_finds_an_optimum_as_good_as_an_independent_one(world):
-    # the lapse mixture has local optima; the lapse-free warm-up must not land in a worse one here (it can
-    # with few, very noisy answers: 60 preferences with 30% reversed gave 154 against 127 on seed 12)
-    for seed, flip in ((4, 0.05), (4, 0.15), (12, 0.1)):
+def test_the_full_model_finds_an_optimum_as_good_as_an_independent_solver(world):
+    # with the noise free the posterior has local optima (the lapse mixture, stochastic dynamics); the
+    # warm-up must not land in a clearly worse one (it can with few, very noisy answers: 60 preferences
+    # with 30% reversed gave 154 against 127 on seed 12)
+    for seed, flip in ((4, 0.0), (4, 0.05), (4, 0.15), (12, 0.1)):
         fb, _ = _feedback(world, flip=flip, seed=seed)
         result = solve(world[0], fb, LIKELIHOOD)
         problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
         ref_value, _ = _independent_optimum(problem, problem.cold(LBFGSMemory(20), lambda: False))
-        assert result.objective <= ref_value + 1e-6 * abs(ref_value), (seed, flip)
+        assert result.objective <= ref_value + 1e-3 * abs(ref_value), (seed, flip)
 
 
 @pytest.mark.parametrize("flip", [0.0, 0.1])

@@ -194,6 +194,25 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert st["solver"]["settings"]["multiplier_cap"] is None  # 0 = hard constraints
 
 
+def test_the_model_changes_at_run_time_with_a_clean_re_solve(start_learner, tmp_path, ros_client: RosClient):
+    from rclpy.parameter import Parameter
+    learner = start_learner(solve_period=0.3)
+    start_sender(tmp_path, "station_m", learner.ns, messages("gridworld:8", 5))
+    st = learner.wait_status(lambda s: (s["last_solve"] or {}).get("status") == "CONVERGED"
+                             and s["last_solve"]["feedback_items"] == 20, 60, "a converged likelihood solve")
+    assert st["solver"]["settings"]["model"] == "likelihood" and st["last_solve"]["model"] == "likelihood"
+    assert {n["kind"] for n in st["last_solve"]["noise"]} == {"preference", "star_rating", "oracle"}
+    assert st["solver"]["settings"]["l2"] == 0.001  # l2 < 0: the model's default
+    (result,) = ros_client.set_parameters(learner.name, [Parameter("model", value="constraints")])
+    assert result.successful, result.reason
+    st = learner.wait_status(lambda s: (s["last_solve"] or {}).get("model") == "constraints"
+                             and s["last_solve"]["status"] == "CONVERGED", 60, "a converged constraints solve")
+    assert st["last_solve"]["warm"] is False and st["last_solve"]["noise"] == []  # a clean (cold) re-solve
+    assert st["solver"]["settings"]["l2"] == 0.01
+    (result,) = ros_client.set_parameters(learner.name, [Parameter("model", value="bayes")])
+    assert not result.successful and "model" in result.reason
+
+
 def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClient):
     from std_srvs.srv import Trigger
     learner = start_learner(solve_period=3600.0)  # the timer never fires: only solve_now solves

@@ -27,7 +27,7 @@ its own.  They are estimated jointly with ``theta`` under weak priors::
     log beta ~ Normal(0, 0.5^2)    the operator is about as rational as the demonstrator
     eps      ~ Beta(2, 18)         errors are the exception (mode 5.6%)
     sigma    one pseudo-residual of 1% of the oracle values' RMS
-    eta      gaps between cut points ~ gap^1 (keeps every level's band open)
+    bands    log(beta * gap between cut points) ~ Normal(log 4, 3^2)
 
 Why these, measured on tuning seeds (8x8, 2 demonstrations, 2,000 preferences
 with 20% flipped): a flat prior on ``log beta`` with the dual ``N G`` for the
@@ -79,11 +79,12 @@ from .mdp import MDP
 __all__ = ["NoiseEstimate", "LikelihoodProblem", "solve_likelihood", "minimize_posterior", "LOG_BETA_PRIOR_SD",
            "EPS_PRIOR", "ORACLE_FLOOR", "CONFLICT_POSTERIOR", "ORACLE_CONFLICT_P"]
 
-#: Weight of the prior ``-sum_k log(eta_{k+1} - eta_k)`` on the gaps between cut points (an improper
-#: ``gap^1`` density).  Without it a level with few ratings can make the MAP sit on the boundary where
-#: two cut points meet (its ratings explained as random answers), which no interior method reaches:
-#: 10 ratings over 10 levels on a 5x5 grid stalled the solver with two cut points 1e-4 apart.
-CUT_GAP_PRIOR = 1.0
+#: Prior of every rating band's width in logits, ``log(beta * gap) ~ Normal(log 4, 3^2)`` (``beta`` the
+#: star sources' mean log-rationality, ``gap`` between consecutive cut points): dimensionless and weak
+#: (a band 20x narrower or wider than 4 logits costs half a nat).  Without it the likelihood is flat
+#: where a level's ratings are all called random, and its band shrinks to nothing or grows without
+#: bound: on an 8x8 grid with 5 ratings a log-gap ran to 710 (overflow).
+BAND_PRIOR = (float(np.log(4.0)), 3.0)
 #: Prior standard deviation of ``log beta`` (rationality relative to the demonstrator).
 LOG_BETA_PRIOR_SD = 0.5
 #: ``Beta(a, b)`` prior of every error rate.
@@ -170,8 +171,9 @@ class _Terms:
 class LikelihoodProblem:
     """The negative log posterior of one feedback snapshot, as a function of one flat vector.
 
-    Layout of ``x``: ``theta (K) | eta (L-1) | (log beta, logit eps) per preference
-    source | (log beta, logit eps) per star-rating source | log sigma per oracle source``.
+    Layout of ``x``: ``theta (K) | eta_0, log(eta_k - eta_{k-1}) (L-1) | (log beta, logit eps)
+    per preference source | (log beta, logit eps) per star-rating source | log sigma per oracle
+    source``; :meth:`eta_of` gives the cut points.
 
     Parameters
     ----------
@@ -241,8 +243,6 @@ class LikelihoodProblem:
             elif gs and self.n_eta:
                 self.fixed[self.sl_star.start] = True
         self.n_eval = 0
-        self.diag_request = False
-        self._diag = np.ones(self.size)
 
     # ------------------------------------------------------------------ layout
     @property
@@ -256,7 +256,7 @@ class LikelihoodProblem:
         if self.n_eta:
             counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
             cum = np.cumsum(counts)[:-1] / counts.sum()
-            x[self.sl_eta] = logit(np.clip(cum, 1e-6, 1 - 1e-6))
+            self.with_eta(x, logit(np.clip(cum, 1e-6, 1 - 1e-6)))
         eps0 = logit(0.05)
         x[self.sl_pref][1::2] = eps0
         x[self.sl_star][1::2] = eps0
@@ -300,7 +300,7 @@ class LikelihoodProblem:
                 counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
                 cuts = np.quantile(r, np.cumsum(counts)[:-1] / counts.sum())
                 if np.all(np.diff(cuts) > 0):
-                    x[self.sl_eta] = cuts
+                    self.with_eta(x, cuts)
         return x
 
     def warm(self, theta: np.ndarray, eta: np.ndarray, levels: np.ndarray,
@@ -324,7 +324,7 @@ class LikelihoodProblem:
                 guess = np.where(new_mid < old_mid[0], eta[0] - spacing * (old_mid[0] - new_mid), guess)
                 guess = np.where(new_mid > old_mid[-1], eta[-1] + spacing * (new_mid - old_mid[-1]), guess)
                 if np.all(np.diff(guess) > 0):
-                    x[self.sl_eta] = guess
+                    self.with_eta(x, guess)
         for kind, sl, names, width in (("preference", self.sl_pref, self.pref_sources, 2),
                                        ("star_rating", self.sl_star, self.star_sources, 2),
                                        ("oracle", self.sl_oracle, self.oracle_sources, 1)):
@@ -338,6 +338,40 @@ class LikelihoodProblem:
         x[self.fixed] = 0.0
         return x
 
+    def eta_of(self, x: np.ndarray) -> np.ndarray:
+        """The cut points of ``x``: ``eta_0`` and the logs of the gaps between consecutive cut points.
+
+        The cut points are increasing by construction, so the ordered logit is defined
+        everywhere and a level whose ratings the model calls random can let its band
+        shrink towards zero width (a log-gap towards ``-inf``, where the gradient fades)
+        instead of pressing against a boundary the solver cannot reach: with the cut
+        points themselves as variables, 10 ratings over 10 levels on a 5x5 grid stalled
+        the solver with two cut points 1e-4 apart.
+        """
+        u = x[self.sl_eta]
+        if u.size == 0:
+            return np.zeros(0)
+        return u[0] + np.concatenate([[0.0], np.cumsum(np.exp(u[1:]))])
+
+    def with_eta(self, x: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        """``x`` with its cut-point variables set from increasing cut points ``eta`` (in place; returned)."""
+        eta = np.asarray(eta, dtype=np.float64)
+        if eta.size:
+            x[self.sl_eta] = np.concatenate([eta[:1], np.log(np.diff(eta))])
+        return x
+
+    def _eta_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``d eta / d (eta_0, log gaps)``: ones in the first column, ``exp(u_k)`` below the diagonal."""
+        u = x[self.sl_eta]
+        n = u.size
+        jac = np.zeros((n, n))
+        if n:
+            jac[:, 0] = 1.0
+            gaps = np.exp(u[1:])
+            for col in range(1, n):
+                jac[col:, col] = gaps[col - 1]
+        return jac
+
     def noise_arrays(self, x: np.ndarray) -> dict[str, tuple[list[str], np.ndarray]]:
         """The noise parameters of ``x`` per kind: ``(source names, (G, 2) or (G, 1) array)``."""
         return {"preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
@@ -345,23 +379,6 @@ class LikelihoodProblem:
                 "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy())}
 
     # ------------------------------------------------------------------ evaluation
-    def diagonal(self, x: np.ndarray) -> np.ndarray:
-        """A positive diagonal curvature estimate at ``x``, to precondition L-BFGS.
-
-        The outer-product (BHHH) approximation ``sum_i (d l_i / dx)^2`` of every
-        per-item term (the Fisher information at the optimum), plus the exact
-        curvature of the priors.  The variables differ in scale by orders of
-        magnitude (rewards, cut points in reward units, log-rationalities), which
-        plain L-BFGS with a scalar initial Hessian takes thousands of steps to learn.
-        """
-        self.diag_request = True
-        try:
-            self.evaluate(x)
-        finally:
-            self.diag_request = False
-        d = self._diag
-        return d
-
     def gauss_newton(self, x: np.ndarray) -> np.ndarray:
         """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
 
@@ -409,7 +426,7 @@ class LikelihoodProblem:
             diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
         rows_star = self.star.shape[0]
         if rows_star and self.n_eta:
-            eta = x[self.sl_eta]
+            eta = self.eta_of(x)
             q = x[self.sl_star].reshape(-1, 2)
             beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
             g = self.star_group
@@ -451,14 +468,6 @@ class LikelihoodProblem:
             jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
             cross = ja.T @ sp.diags(hab) @ jb
             mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
-            if self.n_eta > 1:  # the gap prior's exact curvature (convex)
-                c = CUT_GAP_PRIOR / np.diff(eta) ** 2
-                lo = self.sl_eta.start
-                rows = np.concatenate([np.arange(self.n_eta - 1), np.arange(1, self.n_eta),
-                                       np.arange(self.n_eta - 1), np.arange(1, self.n_eta)]) + lo
-                cols = np.concatenate([np.arange(self.n_eta - 1), np.arange(1, self.n_eta),
-                                       np.arange(1, self.n_eta), np.arange(self.n_eta - 1)]) + lo
-                mats.append(sp.csr_matrix((np.concatenate([c, c, -c, -c]), (rows, cols)), shape=(n, n)))
             de = -(1.0 / self.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
             diag[self.sl_star.start + 1:self.sl_star.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
         if self.oracle.shape[0]:
@@ -477,6 +486,12 @@ class LikelihoodProblem:
         out = np.zeros((n, n))
         for m in mats:
             out += m.toarray()
+        if self.n_eta:  # built in eta; the variables are (eta_0, log gaps): J^T M J (Gauss-Newton)
+            jac = self._eta_jacobian(x)
+            sl = self.sl_eta
+            out[:, sl] = out[:, sl] @ jac
+            out[sl, :] = jac.T @ out[sl, :]
+            diag[sl.start + 1:sl.stop] += 1.0 / BAND_PRIOR[1] ** 2  # the band-width prior (its log-gap part)
         out[np.diag_indices(n)] += diag
         if self.fixed.any():
             out[self.fixed, :] = 0.0
@@ -492,7 +507,7 @@ class LikelihoodProblem:
         balance at the optimum (for relative tolerances, as OSQP scales them): the
         demonstrations' observed feature counts, and per feature the summed absolute
         gradient contributions of the items of each kind.  Cut points that are not
-        increasing give ``+inf`` (the line search then backtracks).
+        increasing cannot occur (:meth:`eta_of`).
         """
         self.n_eval += 1
         k = self.n_features
@@ -515,13 +530,6 @@ class LikelihoodProblem:
         empty = np.zeros(0)
         out = _Terms(empty, empty, empty, empty, empty)
         a_log, a_eps = EPS_PRIOR
-        want_diag = self.diag_request
-        diag = np.zeros(self.size)
-        if want_diag:
-            diag[:k] = self.l2
-            if self.n_trajectory_demos or self.n_count_demos:
-                # the demonstrations' curvature is left to the L-BFGS pairs; a floor keeps it positive
-                diag[:k] += 1e-3 * max(self.n_demonstrations, 1)
         # ---- preferences
         if self.pref.shape[0]:
             q = x[self.sl_pref].reshape(-1, 2)
@@ -544,25 +552,11 @@ class LikelihoodProblem:
             de = -(0.5 - expit(z)) / p                   # d(-log p)/d eps
             gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
             grad[self.sl_pref] = gq.ravel()
-            if want_diag:
-                sq = self.pref.multiply(self.pref)
-                diag[:k] += sq.T @ ((dz * beta[g]) ** 2)
-                dq = np.zeros_like(q)
-                dq[:, 0] = np.bincount(g, weights=(dz * z) ** 2, minlength=q.shape[0])
-                dq[:, 1] = np.bincount(g, weights=(de * eps[g] * (1 - eps[g])) ** 2, minlength=q.shape[0])
-                diag[self.sl_pref] = dq.ravel()
             if terms:
                 out.p_pref, out.lapse_pref = p, 1.0 - w
         # ---- star ratings
         if self.star.shape[0] and self.n_eta:
-            eta = x[self.sl_eta]
-            gaps = np.diff(eta)
-            if not np.all(gaps > 0):
-                return (np.inf, grad) if not terms else (np.inf, grad, scale, out)
-            # the gap prior keeps every level's probability band open (see CUT_GAP_PRIOR)
-            value -= CUT_GAP_PRIOR * float(np.log(gaps).sum())
-            grad[self.sl_eta.start:self.sl_eta.stop - 1] += CUT_GAP_PRIOR / gaps
-            grad[self.sl_eta.start + 1:self.sl_eta.stop] -= CUT_GAP_PRIOR / gaps
+            eta = self.eta_of(x)
             q = x[self.sl_star].reshape(-1, 2)
             log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
             beta, eps = np.exp(log_beta), expit(eps_logit)
@@ -589,7 +583,12 @@ class LikelihoodProblem:
                 scale = max(scale, float((abs(self.star).T @ np.abs(weight)).max(initial=0.0)))
             ge = np.bincount(self.star_level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
                 + np.bincount(self.star_level, weights=gb * bg, minlength=self.n_levels + 1)
-            grad[self.sl_eta] += ge[1:-1]
+            grad[self.sl_eta] = self._eta_jacobian(x).T @ ge[1:-1]  # to (eta_0, log gaps)
+            if self.n_eta > 1:  # the band-width prior (see BAND_PRIOR)
+                dev = x[self.sl_eta.start + 1:self.sl_eta.stop] + float(log_beta.mean()) - BAND_PRIOR[0]
+                value += float(0.5 * np.sum((dev / BAND_PRIOR[1]) ** 2))
+                grad[self.sl_eta.start + 1:self.sl_eta.stop] += dev / BAND_PRIOR[1] ** 2
+                band_grad = float(dev.sum()) / BAND_PRIOR[1] ** 2 / q.shape[0]
             gq = np.zeros_like(q)
             with np.errstate(invalid="ignore"):
                 dlb = np.where(np.isfinite(a), ga * a, 0.0) + np.where(np.isfinite(b), gb * b, 0.0)
@@ -597,17 +596,9 @@ class LikelihoodProblem:
             p = np.exp(log_p)
             de = -(1.0 / n_lv - np.exp(log_q)) / p
             gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
+            if self.n_eta > 1:
+                gq[:, 0] += band_grad
             grad[self.sl_star] = gq.ravel()
-            if want_diag:
-                sq = self.star.multiply(self.star)
-                diag[:k] += sq.T @ (((ga + gb) * bg) ** 2)
-                de2 = np.bincount(self.star_level + 1, weights=(ga * bg) ** 2, minlength=self.n_levels + 1) \
-                    + np.bincount(self.star_level, weights=(gb * bg) ** 2, minlength=self.n_levels + 1)
-                diag[self.sl_eta] = de2[1:-1]
-                dq = np.zeros_like(q)
-                dq[:, 0] = np.bincount(g, weights=dlb ** 2, minlength=q.shape[0])
-                dq[:, 1] = np.bincount(g, weights=(de * eps[g] * (1 - eps[g])) ** 2, minlength=q.shape[0])
-                diag[self.sl_star] = dq.ravel()
             if terms:
                 out.p_star, out.lapse_star = p, 1.0 - w
         # ---- oracle values
@@ -626,9 +617,6 @@ class LikelihoodProblem:
             floor2 = self.oracle_floor ** 2
             value += float(0.5 * floor2 * inv_var.sum() + log_sigma.sum())
             grad[self.sl_oracle] = -(sq + floor2) * inv_var + n + 1.0
-            if want_diag:
-                diag[:k] += self.oracle.multiply(self.oracle).T @ inv_var[g]
-                diag[self.sl_oracle] = 2.0 * (sq + floor2) * inv_var  # exact
             if terms:
                 out.res_oracle = res
         # ---- noise priors
@@ -642,16 +630,7 @@ class LikelihoodProblem:
                 gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD ** 2
                 gq[:, 1] -= (a_log - 1) * (1 - eps) - (a_eps - 1) * eps
                 grad[sl] = gq.ravel()
-                if want_diag:
-                    dq = diag[sl].reshape(-1, 2)
-                    dq[:, 0] += 1.0 / LOG_BETA_PRIOR_SD ** 2
-                    dq[:, 1] += (a_log + a_eps - 2) * eps * (1 - eps)
-                    diag[sl] = dq.ravel()
         grad[self.fixed] = 0.0
-        if want_diag:
-            diag[self.fixed] = 1.0
-            floor = 1e-8 * max(float(diag.max(initial=0.0)), 1.0)
-            self._diag = np.maximum(diag, floor)
         if not np.isfinite(value):
             value = np.inf
         if terms:
@@ -768,7 +747,7 @@ class LikelihoodProblem:
             beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
             rows = self.star[idx]
             shrink = 1.0 / np.sqrt(1.0 + np.pi * beta ** 2 * variance(rows) / 8.0)
-            cuts = np.concatenate([[-np.inf], x[self.sl_eta], [np.inf]])
+            cuts = np.concatenate([[-np.inf], self.eta_of(x), [np.inf]])
             r = rows @ theta
             level = self.star_level[idx]
             with np.errstate(invalid="ignore"):
@@ -854,20 +833,24 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
 
     def first_step(d: np.ndarray, _g: object, _s: object, point: np.ndarray) -> float:
         # trust regions where the curvature model is poor far from the current point: at most one
-        # unit of log-rationality, logit error rate or log noise scale per step, and no cut point
-        # moving by more than the mean gap between the cut points (a level with few ratings has
-        # little curvature: an unbounded Newton step sent the lowest cut point to -1e4 on a 5x5
-        # test instance, where its ratings could only be explained as random answers)
+        # unit of log-rationality, logit error rate, log noise scale or log gap between cut points
+        # per step, and the lowest cut point moving by at most the larger of the mean gap and the
+        # spread of the rated rewards (a level with few ratings has little curvature: an unbounded
+        # Newton step sent the lowest cut point to -1e4 on a 5x5 test instance, where its ratings
+        # could only be explained as random answers; the gap alone froze collapsed cut points in
+        # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101)
         t = 1.0
-        largest = float(np.abs(d[noise]).max(initial=0.0))
+        largest = max(float(np.abs(d[noise]).max(initial=0.0)),
+                      float(np.abs(d[problem.sl_eta.start + 1:problem.sl_eta.stop]).max(initial=0.0)))
         if largest > MAX_NOISE_STEP:
             t = MAX_NOISE_STEP / largest
-        if problem.n_eta > 1:
-            eta = point[problem.sl_eta]
-            gap = (float(eta[-1]) - float(eta[0])) / (problem.n_eta - 1)
-            move = float(np.abs(d[problem.sl_eta]).max(initial=0.0))
-            if gap > 0 and move * t > gap:
-                t = gap / move
+        if problem.n_eta:
+            eta = problem.eta_of(point)
+            reach = max((float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1),
+                        float(np.std(problem.star @ point[problem.sl_theta])))
+            move = abs(float(d[problem.sl_eta.start]))
+            if reach > 0 and move * t > reach:
+                t = reach / move
         return t
     steps = 0
     stalls = 0
@@ -941,16 +924,17 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     def should_stop() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
 
+    def run(start: np.ndarray, mem: LBFGSMemory, budget: int, offset: int) -> tuple:
+        return minimize_posterior(problem, start, mem, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel,
+                                  max_steps=budget, chunk=settings.inner_iterations, should_stop=should_stop,
+                                  callback=callback, iteration_offset=offset)
+
     warmup_steps = 0
     if not warm:
         memory = LBFGSMemory(settings.lbfgs_memory)
         x0, warmup_steps = _without_lapses_first(problem, problem.cold(memory, should_stop), memory, settings,
                                                  should_stop, limit)
-
-    x, steps, reason, r_theta, r_noise = minimize_posterior(
-        problem, x0, memory, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel,
-        max_steps=limit - warmup_steps, chunk=settings.inner_iterations, should_stop=should_stop,
-        callback=callback, iteration_offset=total_before + warmup_steps)
+    x, steps, reason, r_theta, r_noise = run(x0, memory, limit - warmup_steps, total_before + warmup_steps)
     steps += warmup_steps
     status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
               "callback": SolveStatus.ITERATION_LIMIT, "time": SolveStatus.TIME_LIMIT,
@@ -959,7 +943,7 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     if reason == "numerical":
         x = x0
     value, _, _, _ = problem.evaluate(x, terms=True)
-    theta, eta = x[problem.sl_theta].copy(), x[problem.sl_eta].copy()
+    theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
     conflicts = tuple(Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
                       for kind, i, p, e in problem.surprises(x))
