@@ -60,8 +60,15 @@ GRID = 8
 LABEL = {"oracle": "oracle evaluations", "preference": "preferences", "star_rating": "star ratings"}
 
 
+#: The learning model of the run (``--model``); the paper's is the constraints model.
+MODEL = "constraints"
+#: Under the likelihood model a cold solve every this many iterations (warm ones every iteration):
+#: its cold solves take seconds each, and the node only ever runs warm ones.
+LIKELIHOOD_COLD_EVERY = 10
+
+
 def settings() -> SolverSettings:
-    return SolverSettings(l2=0.01)
+    return SolverSettings(l2=0.01) if MODEL == "constraints" else SolverSettings(model=MODEL)
 
 
 def _add(world, kind: str, op, edges, n: int, fb) -> None:
@@ -94,6 +101,8 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
     if edges is not None:
         rec["star_edges"] = edges.tolist()
     prev = base
+    cold_every = 1 if MODEL == "constraints" else LIKELIHOOD_COLD_EVERY
+    rc = None
     for it in range(1, iterations + 1):
         _add(world, kind, op, edges, PER_ITERATION[kind], fb)
 
@@ -102,32 +111,36 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
 
         def warm():
             return solve(world.mdp, fb, cfg, state=prev.state)
+        with_cold = it % cold_every == 0 or it == iterations or it == 1
         # alternate the order so neither variant systematically runs on a warmer cache
-        if it % 2:
+        if not with_cold:
+            rc, rw = None, warm()
+        elif it % 2:
             rc, rw = cold(), warm()
         else:
             rw, rc = warm(), cold()
-        ec = misprediction_error(world.mdp, rc.theta, world.true_theta)
         ew = misprediction_error(world.mdp, rw.theta, world.true_theta)
+        ec = misprediction_error(world.mdp, rc.theta, world.true_theta) if rc is not None else None
         rec["n_items"].append(it * PER_ITERATION[kind])
         for tag, r, e in (("cold", rc, ec), ("warm", rw, ew)):
             rec[f"error_{tag}"].append(e)
-            rec[f"seconds_{tag}"].append(r.seconds)
-            rec[f"iterations_{tag}"].append(r.iterations)
-            rec[f"evaluations_{tag}"].append(r.n_evaluations)
-            rec[f"status_{tag}"].append(r.status.name)
-            rec[f"nonzero_{tag}"].append(count_nonzero(r.multipliers)["total"])
-        rec["theta_diff"].append(float(np.abs(rc.theta - rw.theta).max()))
-        rec["corr_cold"].append(_corr(rc.theta, world.true_theta))
-        rec["error_rescaled_cold"].append(_rescaled_error(world, rc.theta))
+            rec[f"seconds_{tag}"].append(None if r is None else r.seconds)
+            rec[f"iterations_{tag}"].append(None if r is None else r.iterations)
+            rec[f"evaluations_{tag}"].append(None if r is None else r.n_evaluations)
+            rec[f"status_{tag}"].append(None if r is None else r.status.name)
+            rec[f"nonzero_{tag}"].append(None if r is None else count_nonzero(r.multipliers)["total"])
+        rec["theta_diff"].append(None if rc is None else float(np.abs(rc.theta - rw.theta).max()))
+        rec["corr_cold"].append(_corr((rc or rw).theta, world.true_theta))
+        rec["error_rescaled_cold"].append(_rescaled_error(world, (rc or rw).theta))
         prev = rw
-    rec["final_nonzero_cold"] = count_nonzero(rc.multipliers) if iterations else {}
+    rec["final_nonzero_cold"] = count_nonzero(rc.multipliers) if iterations and rc is not None else {}
     rec["final_nonzero_warm"] = count_nonzero(rw.multipliers) if iterations else {}
     rec["final_rows"] = int(fb.n_constraint_rows)
     rec["theta_finite"] = bool(np.all(np.isfinite(prev.theta)))
     if progress:
-        progress(f"fig1 {kind:11s} seed {seed:2d}: error {rec['error_cold'][0]:.3f} -> {rec['error_cold'][-1]:.3f} "
-                 f"(warm {rec['error_warm'][-1]:.3f}), cold {sum(rec['seconds_cold'][1:]):.1f}s "
+        cold_s = sum(t for t in rec["seconds_cold"][1:] if t is not None)
+        progress(f"fig1 {MODEL} {kind:11s} seed {seed:2d}: error {rec['error_cold'][0]:.3f} -> "
+                 f"{rec['error_cold'][-1]:.3f} (warm {rec['error_warm'][-1]:.3f}), cold {cold_s:.1f}s "
                  f"warm {sum(rec['seconds_warm'][1:]):.1f}s, non-zero multipliers {rec['nonzero_cold'][-1]}")
     return rec
 
@@ -139,16 +152,19 @@ def summarize(runs: dict) -> dict:
         recs = [by_seed[s] for s in sorted(by_seed, key=int)]
         if not recs:
             continue
-        ec = np.array([r["error_cold"] for r in recs])
+
+        def arr(key: str) -> np.ndarray:  # iterations without a cold solve (likelihood model) are NaN
+            return np.array([[np.nan if v is None else v for v in r[key]] for r in recs], dtype=float)
+        ec = arr("error_cold")
         ew = np.array([r["error_warm"] for r in recs])
-        sc = np.array([r["seconds_cold"] for r in recs])
+        sc = arr("seconds_cold")
         sw = np.array([r["seconds_warm"] for r in recs])
-        evc = np.array([r["evaluations_cold"] for r in recs])
+        evc = arr("evaluations_cold")
         evw = np.array([r["evaluations_warm"] for r in recs])
         corr = np.array([r["corr_cold"] for r in recs])
         resc = np.array([r["error_rescaled_cold"] for r in recs])
-        nz = np.array([r["nonzero_cold"][-1] for r in recs])
-        statuses = [s for r in recs for s in r["status_cold"][1:] + r["status_warm"][1:]]
+        nz = np.array([r["nonzero_cold"][-1] or 0 for r in recs])
+        statuses = [s for r in recs for s in r["status_cold"][1:] + r["status_warm"][1:] if s is not None]
         out[kind] = {
             "seeds": [int(s) for s in sorted(by_seed, key=int)],
             "per_iteration": PER_ITERATION[kind],
@@ -158,10 +174,11 @@ def summarize(runs: dict) -> dict:
             "evaluations_cold": band(evc), "evaluations_warm": band(evw),
             "corr_cold": band(corr), "error_rescaled_cold": band(resc),
             "last_corr_mean": float(corr[:, -1].mean()), "last_error_rescaled_mean": float(resc[:, -1].mean()),
-            "total_seconds_cold": float(sc[:, 1:].sum()), "total_seconds_warm": float(sw[:, 1:].sum()),
-            "total_evaluations_cold": int(evc[:, 1:].sum()), "total_evaluations_warm": int(evw[:, 1:].sum()),
-            "max_error_diff_cold_warm": float(np.abs(ec - ew).max()),
-            "max_theta_diff_cold_warm": float(max(max(r["theta_diff"]) for r in recs)),
+            "total_seconds_cold": float(np.nansum(sc[:, 1:])), "total_seconds_warm": float(sw[:, 1:].sum()),
+            "total_evaluations_cold": int(np.nansum(evc[:, 1:])), "total_evaluations_warm": int(evw[:, 1:].sum()),
+            "max_error_diff_cold_warm": float(np.nanmax(np.abs(ec - ew))),
+            "max_theta_diff_cold_warm": float(max(max(t for t in r["theta_diff"] if t is not None) for r in recs)),
+            "model": MODEL,
             "final_nonzero": {"mean": float(nz.mean()), "min": int(nz.min()), "max": int(nz.max()),
                               "of_rows": int(recs[0]["final_rows"])},
             "not_converged": int(sum(s != "CONVERGED" for s in statuses)),
@@ -196,7 +213,7 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[d
     iters.update(iterations or {})
     config = {"experiment": "paper_fig1", "grid": GRID, "horizon": 20, "demonstrations": 2, "seeds": n_seeds,
               "iterations": {k: iters[k] for k in kinds}, "per_iteration": PER_ITERATION,
-              "solver": {"l2": 0.01, "multiplier_cap": None, "eps_abs": settings().eps_abs,
+              "solver": {"model": MODEL, "l2": settings().l2, "multiplier_cap": None, "eps_abs": settings().eps_abs,
                          "eps_rel": settings().eps_rel},
               "star_edges_samples": EDGE_SAMPLES[quick]}
     store = ResultFile(out, config, resume=resume)
@@ -284,6 +301,37 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
     return paths
 
 
+def plot_models(results: dict, figdir: Path, prefix: str = "fig1") -> Path:
+    """Both models' error curves per kind (``results``: model name -> result of :func:`run`)."""
+    plt = matplotlib_pyplot()
+    figdir.mkdir(parents=True, exist_ok=True)
+    kinds = [k for k in KINDS if all(k in r["summary"] for r in results.values())]
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3.8 * len(kinds), 3.3), dpi=90, sharey=True, squeeze=False)
+    styles = {"constraints": ("k", "constraints (the paper's), cold"), "likelihood": ("tab:blue", "likelihood, warm")}
+    for ax, kind in zip(axes[0], kinds):
+        for model, result in results.items():
+            s = result["summary"][kind]
+            x = np.array(s["n_items"])
+            e = s["error_cold"] if model == "constraints" else s["error_warm"]
+            color, label = styles.get(model, ("tab:red", model))
+            ax.fill_between(x, e["lo"], e["hi"], color=color, alpha=0.15)
+            ax.plot(x, e["mean"], color=color, lw=2, label=label)
+            if model != "constraints":
+                c = np.array(s["error_cold"]["mean"], dtype=float)
+                ax.plot(x, c, "o", color=color, ms=3, label="likelihood, cold")
+        ax.axhline(0.0, color="grey", lw=0.5)
+        ax.set_xlabel(f"number of {LABEL[kind]}")
+        ax.set_title(LABEL[kind])
+    axes[0][0].set_ylabel("misprediction error (mean ±2σ)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Fig. 1, both models: 8x8 gridworld, 2 demonstrations + clean feedback", fontsize=10)
+    fig.tight_layout()
+    p = figdir / f"{prefix}_models.png"
+    fig.savefig(p)
+    plt.close(fig)
+    return p
+
+
 def _parse_iterations(text: Optional[str]) -> Optional[dict]:
     if not text:
         return None
@@ -310,18 +358,28 @@ def main(argv: Optional[list[str]] = None) -> int:
                          "benchmarks/figures/")
     ap.add_argument("--figures", type=Path, default=FIGURES, help="directory for the PNGs")
     ap.add_argument("--resume", action="store_true", help="reuse finished runs from --out")
+    ap.add_argument("--model", choices=("constraints", "likelihood"), default="constraints",
+                    help="learning model (default: the paper's constraints); the likelihood run also draws "
+                         "<figures>/fig1_models.png against the constraints results, when they exist")
     args = ap.parse_args(argv)
+    global MODEL
+    MODEL = args.model
     kinds = tuple(k for k in args.kinds.split(",") if k)
     for k in kinds:
         if k not in KINDS:
             raise SystemExit(f"--kinds: unknown kind {k!r}")
-    name = "fig1_quick" if args.quick else "fig1"
+    name = ("fig1_quick" if args.quick else "fig1") + ("" if MODEL == "constraints" else f"_{MODEL}")
     out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
     result = run(quick=args.quick, seeds=args.seeds, iterations=_parse_iterations(args.iterations), out=out,
                  resume=args.resume, kinds=kinds, progress=lambda m: print(m, flush=True))
     table(result)
     paths = plot(result, args.figures, prefix=name)
+    other = RESULTS / ("fig1_quick.json" if args.quick else "fig1.json")
+    if MODEL != "constraints" and other.exists() and not args.out:
+        import json
+        paths.append(plot_models({"constraints": json.loads(other.read_text()), MODEL: result}, args.figures,
+                                 prefix="fig1_quick" if args.quick else "fig1"))
     print(f"wrote {out} and {', '.join(str(p) for p in paths)} in {time.perf_counter() - t0:.1f}s")
     return 0
 

@@ -45,8 +45,12 @@ FULL = {"grid": 32, "per_iteration": 10000, "iterations": 3, "edge_samples": 200
 QUICK = {"grid": 12, "per_iteration": 1000, "iterations": 3, "edge_samples": 5000}
 
 
+#: The learning model of the run (``--model``); the paper's is the constraints model.
+MODEL = "constraints"
+
+
 def settings() -> SolverSettings:
-    return SolverSettings(l2=0.01)
+    return SolverSettings(l2=0.01) if MODEL == "constraints" else SolverSettings(model=MODEL)
 
 
 def isolated_seconds(world, min_repeats: int = 3, max_repeats: int = 15, min_total: float = 1.0) -> dict:
@@ -62,7 +66,7 @@ def isolated_seconds(world, min_repeats: int = 3, max_repeats: int = 15, min_tot
     # single-threaded BLAS, as solve() runs: otherwise OpenBLAS thread pools spin against each other
     with threadpool_limits(limits=1, user_api="blas"):
         while len(times) < min_repeats or (sum(times) < min_total and len(times) < max_repeats):
-            _, nit, sec = solve_isolated(world.mdp, phi_hat, l2=settings().l2)
+            _, nit, sec = solve_isolated(world.mdp, phi_hat, l2=0.01)  # the same baseline for every model
             times.append(sec)
             nits.append(nit)
     return {"median": float(np.median(times)), "all": times, "lbfgs_iterations": int(nits[0])}
@@ -182,8 +186,8 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[i
         mode["iterations"] = iterations
     n_seeds = 1 if seeds is None else seeds
     config = {"experiment": "paper_fig2", "horizon": 20, "demonstrations": 2, "seeds": n_seeds, **mode,
-              "solver": {"l2": 0.01, "multiplier_cap": None, "eps_abs": settings().eps_abs,
-                         "eps_rel": settings().eps_rel}}
+              "solver": {"model": MODEL, "l2": settings().l2, "multiplier_cap": None,
+                         "eps_abs": settings().eps_abs, "eps_rel": settings().eps_rel}}
     store = ResultFile(out, config, resume=resume)
     runs: dict = {}
     for seed in range(n_seeds):
@@ -238,7 +242,8 @@ def plot(result: dict, figdir: Path, prefix: str = "fig2") -> Path:
     ax.axhspan(40, 60, color="grey", alpha=0.15, label="paper: 40-60x")
     ax.set_xlabel("total preferences + star ratings")
     ax.set_ylabel("solve time / isolated IRL time")
-    ax.set_title(f"{cfg['grid']}x{cfg['grid']}, +{cfg['per_iteration']}+{cfg['per_iteration']} per iteration")
+    ax.set_title(f"{cfg['grid']}x{cfg['grid']}, +{cfg['per_iteration']}+{cfg['per_iteration']} per iteration, "
+                 f"{cfg['solver'].get('model', 'constraints')} model", fontsize=9)
     ax.set_xticks(x)
     ax.legend(fontsize=8)
     ax2.plot(x, [e["cold_seconds"] for e in s["per_iteration"]], "o-", label="cold [s]", color="tab:blue")
@@ -269,8 +274,12 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="results JSON (default benchmarks/results/fig2[_quick].json)")
     ap.add_argument("--figures", type=Path, default=FIGURES, help="directory for the PNG")
     ap.add_argument("--resume", action="store_true", help="reuse finished seeds from --out")
+    ap.add_argument("--model", choices=("constraints", "likelihood"), default="constraints",
+                    help="learning model (default: the paper's constraints)")
     args = ap.parse_args(argv)
-    name = "fig2_quick" if args.quick else "fig2"
+    global MODEL
+    MODEL = args.model
+    name = ("fig2_quick" if args.quick else "fig2") + ("" if MODEL == "constraints" else f"_{MODEL}")
     out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
     result = run(quick=args.quick, seeds=args.seeds, iterations=args.iterations, grid=args.grid,

@@ -215,7 +215,10 @@ class SolverState:
     """Everything needed to resume: ``theta``, ``eta``, multipliers per block, ``rho``.
 
     Multipliers are kept per block (see :data:`.constraints.BLOCKS`) so that rows
-    appended later line up: a longer feedback set pads each block with zeros.
+    appended later line up: a longer feedback set pads each block with zeros.  The
+    likelihood model keeps its noise parameters in ``noise`` (per kind: source names
+    and values) and in ``warmup_items`` the number of items at its last trusting
+    warm-up (:mod:`.likelihood`).
     """
 
     theta: np.ndarray
@@ -227,12 +230,13 @@ class SolverState:
     memory: Optional[LBFGSMemory] = field(default=None, repr=False, compare=False)
     model: str = "constraints"
     noise: dict = field(default_factory=dict)
+    warmup_items: int = 0
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects)."""
         out = {"theta": self.theta, "eta": self.eta, "levels": self.levels,
                "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations),
-               "model": np.asarray(self.model)}
+               "model": np.asarray(self.model), "warmup_items": np.asarray(self.warmup_items)}
         out.update({f"lam_{b}": self.multipliers[b] for b in BLOCKS})
         for kind, (names, values) in self.noise.items():
             out[f"noise_{kind}"] = np.asarray(values, float)
@@ -252,7 +256,7 @@ class SolverState:
                    levels=np.asarray(arrays["levels"], float),
                    multipliers={b: np.asarray(arrays[f"lam_{b}"], float) for b in BLOCKS},
                    rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]), model=model,
-                   noise=noise)
+                   noise=noise, warmup_items=int(arrays.get("warmup_items", 0)))
 
 
 @dataclass(frozen=True)

@@ -930,10 +930,15 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
                                   callback=callback, iteration_offset=offset)
 
     warmup_steps = 0
+    warmup_items = state.warmup_items if warm else 0
     if not warm:
         memory = LBFGSMemory(settings.lbfgs_memory)
-        x0, warmup_steps = _without_lapses_first(problem, problem.cold(memory, should_stop), memory, settings,
-                                                 should_stop, limit)
+        x0 = problem.cold(memory, should_stop)
+    if not warm or problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1):
+        # cold, or the feedback grew by half since the last warm-up: the previous reward can be
+        # confidently wrong about many new answers, which the lapse mixture would then call random
+        x0, warmup_steps = _without_lapses_first(problem, x0, memory, settings, should_stop, limit)
+        warmup_items = problem.n_items
     x, steps, reason, r_theta, r_noise = run(x0, memory, limit - warmup_steps, total_before + warmup_steps)
     steps += warmup_steps
     status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
@@ -951,7 +956,7 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=problem.levels.copy(),
                             multipliers={b: np.zeros(0) for b in BLOCKS}, rho=0.0,
                             total_iterations=total_before + steps, memory=memory, model="likelihood",
-                            noise=problem.noise_arrays(x))
+                            noise=problem.noise_arrays(x), warmup_items=warmup_items)
     return SolveResult(theta=theta, eta=eta, levels=problem.levels.copy(), multipliers=new_state.multipliers,
                        rho=0.0, status=status, message=message, iterations=steps, primal_residual=r_noise,
                        dual_residual=r_theta, objective=float(value), penalty=0.0,
@@ -960,6 +965,11 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
                        n_evaluations=problem.n_eval, model="likelihood", noise=noise)
 
 
+#: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
+#: one.  Measured (8x8, 100 preferences then +100): the plain warm start called the new answers that
+#: the 100-item reward got wrong random and ended at a negative log posterior of 48 (error rate 0.07),
+#: where the cold solve found 20 (0.009).  A factor keeps the warm-ups to one per 50% growth.
+REWARMUP_GROWTH = 1.5
 #: Error rates during the lapse-free warm-up of a cold solve (logit: about 6e-6).
 _LAPSE_FREE_LOGIT = -12.0
 #: Oracle noise scale during that warm-up, as a fraction of the oracle values' RMS.
