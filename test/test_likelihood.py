@@ -314,3 +314,24 @@ def test_clean_consistent_feedback_has_no_conflicts_and_no_nan(world):
             assert est.error_rate < 0.05
     for value in (result.objective, result.primal_residual, result.dual_residual):
         assert np.isfinite(value)
+
+
+def test_more_consistent_feedback_does_not_raise_the_error():
+    # the constraints model's error rose with more consistent feedback (its zero margins carry no scale);
+    # the likelihood model's scale comes from the demonstrations and the rationality prior
+    from feedback_irl_ros.core.metrics import misprediction_error
+    mdp = gridworld(8)
+    rng = np.random.default_rng(31)
+    theta = rng.uniform(0, 100, mdp.n_features)
+    op = SyntheticOperator(mdp, theta, rng)
+    fb = FeedbackSet(mdp.n_features)
+    fb.extend(op.demonstrations(2, policy_for_reward(mdp, theta)))
+    errors, state = [], None
+    for n in (100, 200, 400, 800):
+        fb.extend(op.preferences(n - fb.preferences.n_rows))
+        result = solve(mdp, fb, LIKELIHOOD, state=state)
+        assert result.success
+        state = result.state
+        errors.append(misprediction_error(mdp, result.theta, theta))
+    assert errors[-1] < errors[0]
+    assert all(b <= a + 0.03 for a, b in zip(errors, errors[1:])), errors

@@ -11,8 +11,9 @@ Runs ``benchmarks/paper_fig1.py``, ``paper_fig2.py`` and ``noisy_operator.py`` i
 * Fig. 2: warm-started solves reach the same optimum and cost no more than 1.3x the
   cold evaluations when the feedback doubles per iteration (they are not faster
   there: a measured limitation, reported in benchmarks/README.md).
-* Noisy operator: with a multiplier cap theta stays finite under noise, and the
-  conflict list's precision beats the injected base rate.
+* Noisy operator: every solve is finite; the likelihood model beats the hard
+  constraints under noise, its conflict list finds the wrong answers (precision at
+  least twice the base rate, recall at least one half) and it learns the error rate.
 """
 from __future__ import annotations
 
@@ -103,30 +104,43 @@ def test_fig2_warm_costs_no_more_than_cold(fig2):
         f"warm {s['warm_evaluations_after_first']:.0f} evaluations vs cold {s['cold_evaluations_after_first']:.0f}")
 
 
-def _cell(result, noise, setting):
-    return next(c for c in result["summary"]["cells"] if c["noise"] == noise and c["setting"] == setting)
+def _flat(x) -> list:
+    return list(x) if isinstance(x, list) else [x]
 
 
-def test_noisy_cap_keeps_theta_finite(noisy):
-    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
+def _cell(result, noise, setting, set_name):
+    return next(c for c in result["summary"]["cells"]
+                if c["noise"] == noise and c["setting"] == setting and c["set"] == set_name)
+
+
+@pytest.mark.parametrize("set_name", list(noisy_operator.QUICK_SETS))
+def test_noisy_every_solve_is_finite(noisy, set_name):
     for f in noisy["config"]["noise"]:
-        c = _cell(noisy, f, cap)
-        assert c["theta_finite"] == c["n"], c
-        assert c["error"] is not None
+        for setting in noisy["config"]["settings"]:
+            c = _cell(noisy, f, setting, set_name)
+            if setting == "likelihood":
+                assert c["converged"] == c["n"], c
+            assert c["error"] is not None and all(math.isfinite(x) for x in _flat(c["error"]["mean"])), c
 
 
-def test_noisy_cap_conflicts_beat_base_rate(noisy):
-    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
-    noisy_levels = [f for f in noisy["config"]["noise"] if f > 0]
-    assert noisy_levels
-    for f in noisy_levels:
-        c = _cell(noisy, f, cap)["all"]
-        assert c["found"] > 0, c
-        assert c["precision"] > c["base_rate"], (f, c)
-
-
-def test_noisy_cap_beats_hard_constraints_under_noise(noisy):
-    cap = noisy_operator.cap_name(noisy_operator.DEFAULT_CAP)
+@pytest.mark.parametrize("set_name", list(noisy_operator.QUICK_SETS))
+def test_noisy_likelihood_beats_hard_constraints_under_noise(noisy, set_name):
     f = 0.2
-    hard, capped = _cell(noisy, f, "hard"), _cell(noisy, f, cap)
-    assert capped["error"]["mean"] < hard["error"]["mean"], (capped["error"], hard["error"])
+    hard, lik = _cell(noisy, f, "hard", set_name), _cell(noisy, f, "likelihood", set_name)
+    assert _flat(lik["error"]["mean"])[0] + 0.1 < _flat(hard["error"]["mean"])[0], (lik["error"], hard["error"])
+
+
+def test_noisy_likelihood_conflicts_find_the_wrong_answers(noisy):
+    c = _cell(noisy, 0.2, "likelihood", "preference")["all"]
+    assert c["precision"] >= 2 * c["base_rate"] and c["recall"] >= 0.5, c
+
+
+def test_noisy_likelihood_learns_the_error_rate(noisy):
+    est = _cell(noisy, 0.2, "likelihood", "preference")["noise_estimates"]["preference"]
+    assert abs(est["learned"] - est["true"]) < 0.1, est
+    for set_name in ("preference", "star_rating"):
+        noisy_est = _cell(noisy, 0.2, "likelihood", set_name)["noise_estimates"][set_name]
+        clean = _cell(noisy, 0.0, "likelihood", set_name)["noise_estimates"][set_name]
+        # a rating moved by one star is partly explained by a lower rationality rather than as a lapse
+        # (150 ratings: learned 0.06 of 0.2): only its direction is asserted
+        assert clean["learned"] < 0.03 < noisy_est["learned"], (set_name, clean, noisy_est)
