@@ -14,7 +14,7 @@ BAGS = Path(__file__).resolve().parents[1] / "bags"
 MDP = gridworld(8)
 EPS = 1e-6
 PARAMS = dict(mdp="gridworld:8", solve_period=0.2, solve_time_budget=2.0, eps_abs=EPS, eps_rel=EPS,
-              multiplier_cap=0.0, rho=SolverSettings().rho)
+              multiplier_cap=0.0, rho=SolverSettings().rho, model="constraints")
 
 
 def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str) -> None:
@@ -35,14 +35,15 @@ def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
     return status, np.asarray(learner.weights.latest().data)
 
 
-@pytest.mark.parametrize("name", ["mixed", "star_ratings"])
+@pytest.mark.parametrize("name,model", [("mixed", "constraints"), ("star_ratings", "constraints"),
+                                        ("mixed", "likelihood")])
 def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothing(
-        name: str, start_learner, tmp_path: Path) -> None:
+        name: str, model: str, start_learner, tmp_path: Path) -> None:
     bag = BAGS / name
     loaded = load_feedback(bag, MDP)
-    offline = learn(MDP, loaded.items, SolverSettings(eps_abs=EPS, eps_rel=EPS))
+    offline = learn(MDP, loaded.items, SolverSettings(eps_abs=EPS, eps_rel=EPS, model=model))
     assert offline.success
-    learner = start_learner(**PARAMS)
+    learner = start_learner(**{**PARAMS, "model": model})
     _replay(tmp_path, bag, learner.ns, "1")
     status, theta = _final(learner, len(loaded.items))
     assert status["rejected"] == 0
