@@ -178,18 +178,27 @@ def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
     return out
 
 
+#: Largest number of stored entries that int32 row pointers and column indices can address.
+_INT32_MAX = int(np.iinfo(np.int32).max)
+
+
 class GrowableRows:
     """Append-only sparse rows with amortised O(1) growth and zero-copy CSR views.
 
     Each row also carries a float ``value`` and a float ``norm`` (its Euclidean norm,
     1 for an all-zero row) used to scale constraints.
+
+    Row pointers and column indices share one integer type (int32 until more
+    than 2**31 - 1 entries are stored, then int64): scipy multiplies a CSR matrix
+    with mixed index types 2.5x slower (1,000,000 rows of 37 entries: 0.09 s
+    against 0.035 s per product).
     """
 
     def __init__(self, n_cols: int, capacity_rows: int = 64, capacity_nnz: int = 1024) -> None:
         self.n_cols = n_cols
         self.n_rows = 0
         self.nnz = 0
-        self._indptr = np.zeros(capacity_rows + 1, dtype=np.int64)
+        self._indptr = np.zeros(capacity_rows + 1, dtype=np.int32)
         self._indices = np.empty(capacity_nnz, dtype=np.int32)
         self._data = np.empty(capacity_nnz, dtype=np.float64)
         self._values = np.empty(capacity_rows, dtype=np.float64)
@@ -198,6 +207,9 @@ class GrowableRows:
         self._shared = False  # True for a snapshot: copy the buffers before the first append
 
     def _reserve(self, rows: int, nnz: int) -> None:
+        if self.nnz + nnz > _INT32_MAX and self._indptr.dtype != np.int64:
+            self._indptr = self._indptr.astype(np.int64)
+            self._indices = self._indices.astype(np.int64)
         if self.n_rows + rows + 1 > self._indptr.size:
             cap = max(2 * self._indptr.size, self.n_rows + rows + 1)
             self._indptr = _grown(self._indptr, self.n_rows + 1, cap)
