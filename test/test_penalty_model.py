@@ -38,19 +38,19 @@ def workspace(n_items: int, seed: int) -> tuple[_Workspace, np.random.Generator]
 
 def dense_curvature(ws: _Workspace, quad: np.ndarray, rho: float) -> np.ndarray:
     rows = np.flatnonzero(quad)
-    b = ws.sys.a[rows].toarray()
+    b = ws.rows.take(rows).toarray()
     hess = b.T @ b
-    idx = ws.sys.eta_index[rows]
+    idx = ws.rows.eta_index[rows]
     for j in np.unique(idx[idx >= 0]):
         sel = idx == j
-        c = ws.sys.eta_coef[rows][sel]
+        c = ws.rows.eta_coef[rows][sel]
         v = c @ b[sel] / np.linalg.norm(c)
         hess -= np.outer(v, v)
     return rho * hess
 
 
 def quad_at(ws: _Workspace, theta: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    lam = np.where(ws.active, rng.uniform(0, 1, ws.sys.n_rows) * (rng.random(ws.sys.n_rows) < 0.3), 0.0)
+    lam = np.where(ws.active, rng.uniform(0, 1, ws.n_rows) * (rng.random(ws.n_rows) < 0.3), 0.0)
     mu = ws.evaluate(theta, lam, RHO)[2]
     return ws.quad_rows(mu)
 

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core.admm import SolverSettings, _Workspace, solve
-from feedback_irl_ros.core.constraints import BLOCKS
 from feedback_irl_ros.core.feedback import FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
@@ -46,11 +45,11 @@ def screened_workspace(settings: SolverSettings, seed: int) -> tuple:
     mdp, fs, _, rng, _ = feedback(6, seed, 300, 150, n_oracle=4)
     res = solve(mdp, fs, settings)
     ws = _Workspace(mdp, fs, settings)
-    lam = np.concatenate([res.multipliers[b] for b in BLOCKS])
+    lam = ws.rows.flatten(res.multipliers)
     theta, eta = res.theta, ws.evaluate(res.theta, lam, RHO)[3]
     radius = Radii(0.2, 0.05, 0.05)
     ws.rescreen(theta, eta, lam, radius)
-    assert ws.screen is not None and 0 < ws.screen.rows.size < 0.5 * ws.sys.n_rows
+    assert ws.screen is not None and 0 < ws.screen.rows.size < 0.5 * ws.n_rows
     return ws, theta, eta, lam, radius, rng
 
 
@@ -69,18 +68,18 @@ def test_screened_rows_stay_inactive_everywhere_in_the_ball(seed):
     for _ in range(20):
         t = theta + inside(rng, radius, theta.size)
         e = eta + rng.uniform(-radius.eta, radius.eta, eta.size)
-        h = ws.sys.residual(t, e)
+        h = ws.rows.residual(t, e)
         assert h[out].max() <= 0.0
     # the worst move in the ball for each of the screened rows closest to activity
-    h0 = ws.sys.residual(theta, eta)
+    h0 = ws.rows.residual(theta, eta)
     for i in out[np.argsort(-h0[out])[:20]]:
-        row = ws.sys.a[i].toarray().ravel()
+        row = ws.rows.take([i]).toarray().ravel()
         d = radius.theta_inf * np.sign(row)
         d *= min(1.0, radius.theta_2 / max(np.linalg.norm(d), 1e-300))
         e = eta.copy()
-        if ws.sys.eta_index[i] >= 0:
-            e[ws.sys.eta_index[i]] += radius.eta * np.sign(ws.sys.eta_coef[i])
-        assert ws.sys.residual(theta + d, e)[i] <= 0.0
+        if ws.rows.eta_index[i] >= 0:
+            e[ws.rows.eta_index[i]] += radius.eta * np.sign(ws.rows.eta_coef[i])
+        assert ws.rows.residual(theta + d, e)[i] <= 0.0
 
 
 @pytest.mark.parametrize("cap", [None, 0.5])
@@ -109,7 +108,7 @@ def test_leaving_the_ball_evaluates_every_row_and_screens_a_wider_one():
     far = theta + 3.0 * radius.theta_2 * d / np.linalg.norm(d)
     before = ws.n_full
     out = ws.evaluate(far, lam, RHO)
-    assert out[6] is None and out[5].size == ws.sys.n_rows
+    assert out[6] is None and out[5].size == ws.n_rows
     assert ws.n_full == before + 1
     assert ws.screen is None or (ws.screen.radius.theta_2 >= 2 * 3.0 * radius.theta_2 * (1 - 1e-12)
                                  and np.allclose(ws.screen.theta_ref, far))

@@ -42,10 +42,18 @@ Stopping uses KKT residuals with absolute and relative tolerances (infinity norm
 and ``rho`` adapts by residual balancing.  A call can be bounded by iterations or
 wall-clock seconds; the returned :class:`SolverState` resumes it, also after
 more feedback was appended (new constraints start at ``lam = 0``).
+
+:class:`ConstraintSolver` keeps its workspace (the constraint rows in append
+order with every per-row quantity, :mod:`.constraint_rows`) and its run between
+calls: a call appends the new feedback, costs the new rows, and continues an
+outer iteration that the previous call's deadline cut short.  :func:`solve` is
+one call of a fresh solver.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
+import uuid
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Callable, Optional
@@ -54,16 +62,18 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
 
-from .constraints import BLOCKS, ConstraintSystem, build_constraints
+from .buffers import GrowableArray
+from .constraint_rows import ConstraintRows, SyncReport
+from .constraints import BLOCKS
 from .feedback import FeedbackSet
 from .maxent import maxent_dual
 from .mdp import MDP
 from .lbfgs import LBFGSMemory, minimize_lbfgs, minimize_quasi_newton
 from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
-from .reward_levels import GroupIndex, minimize_reward_levels
+from .reward_levels import AppendableGroupIndex, minimize_reward_levels
 from .screening import Radii, RowScreen, screen_rows
 
-__all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "solve",
+__all__ = ["SolveStatus", "SolverSettings", "SolverState", "SolveResult", "Conflict", "ConstraintSolver", "solve",
            "solve_isolated", "regularized_objective"]
 
 _BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
@@ -199,6 +209,9 @@ class SolverState:
     rho: float
     total_iterations: int = 0
     memory: Optional[LBFGSMemory] = field(default=None, repr=False, compare=False)
+    #: Which :class:`ConstraintSolver` call returned this state (None for a state built elsewhere, e.g. a
+    #: checkpoint): passed back to that solver, it continues its run instead of starting one from the state.
+    token: Optional[str] = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints)."""
@@ -263,6 +276,18 @@ class SolveResult:
         Evaluations of the augmented Lagrangian (each one MaxEnt dual).
     n_screened : int
         Of these, the ones over the working rows alone (:mod:`.screening`).
+    setup_seconds : float
+        Of ``seconds``, the set-up: appending the new feedback to the workspace (or
+        building it), applying settings, preparing the run.
+    iteration_seconds : float
+        Of ``seconds``, the outer iterations (the rest is the report: objective,
+        violations, conflicts).
+    appended_rows : int
+        Constraint rows this call appended to the workspace.
+    rebuilt : bool
+        The workspace was rebuilt (the feedback was not an extension of the one held).
+    continued : bool
+        The call continued an outer iteration that an earlier call's deadline cut short.
     """
 
     theta: np.ndarray
@@ -284,6 +309,11 @@ class SolveResult:
     state: SolverState
     n_evaluations: int = 0
     n_screened: int = 0
+    setup_seconds: float = 0.0
+    iteration_seconds: float = 0.0
+    appended_rows: int = 0
+    rebuilt: bool = False
+    continued: bool = False
 
     @property
     def success(self) -> bool:
@@ -303,59 +333,149 @@ def _psi(h: np.ndarray, lam: np.ndarray, rho: float, lo: np.ndarray, hi: float) 
 
 
 class _Workspace:
-    """Per-call constants: the constraint system and bounds of the multipliers."""
+    """The solver's constants, kept across calls: the constraint rows held and the multipliers' bounds.
 
-    def __init__(self, mdp: MDP, feedback: FeedbackSet, settings: SolverSettings) -> None:
+    Built empty (or from ``feedback``) and grown by :meth:`sync`, which appends the
+    rows that are new since the previous call (:mod:`.constraint_rows`).  Rows have
+    stable ids in append order; every per-row vector here (``lo``, ``mu``, ``h``,
+    the screen's and the penalty model's row sets) is indexed by them.
+    """
+
+    def __init__(self, mdp: MDP, feedback: Optional[FeedbackSet] = None,
+                 settings: Optional[SolverSettings] = None) -> None:
+        settings = settings or SolverSettings()
         self.mdp = mdp
-        self.sys: ConstraintSystem = build_constraints(feedback)
-        self.phi_hat = feedback.phi_hat
+        self.rows = ConstraintRows(mdp.n_features)
         self.l2 = settings.l2
         self.cap = settings.cap
-        self.lo = np.where(self.sys.equality, -self.cap, 0.0)
-        self.active = self.sys.active
+        self._lo = GrowableArray(np.float64)
         self.n_eval = 0
         self._eta_last: Optional[np.ndarray] = None
-        # eta-step terms: every active star row couples to one threshold
-        s = self.sys
-        self.eta_rows = np.flatnonzero(s.eta_index >= 0)
-        self.eta_group = s.eta_index[self.eta_rows]
-        self.eta_upper = s.eta_coef[self.eta_rows] > 0
-        under0 = s.block_slice("star_under").start if s.n_thresholds else 0
-        n_star = s.block_sizes["star_under"]
-        self.eta_item = np.where(self.eta_upper, self.eta_rows - under0 - n_star, self.eta_rows - under0)
-        self.eta_scale = s.scale[self.eta_rows]
-        self.eta_index = GroupIndex.of(self.eta_group, s.n_thresholds)
-        self.star_rows = s.block_slice("star_under")
-        self.star_matrix = s.a[self.star_rows]
-        # the star_over block is minus the star_under block: multiply by the distinct rows only
-        self.n_distinct = s.n_rows - s.block_sizes["star_over"]
-        self.distinct = s.a[:self.n_distinct]
-        self.distinct_t = self.distinct.T.tocsr()
-        self.over_rows = s.block_slice("star_over")
-        self.inactive_rows = np.flatnonzero(~self.active)
-        self.eta_coef_rows = s.eta_coef[self.eta_rows]
-        self.penalty_rows = PenaltyRows(s.a, s.eta_index, s.eta_coef, s.n_thresholds)
-        # safe screening (:mod:`.screening`): how fast each residual can move per unit of radius
-        self.row_norm_2 = np.sqrt(np.asarray(s.a.multiply(s.a).sum(axis=1)).ravel()) if s.n_rows else np.zeros(0)
-        self.row_norm_1 = np.asarray(abs(s.a).sum(axis=1)).ravel() if s.n_rows else np.zeros(0)
-        self.eta_abs = np.where(s.eta_index >= 0, np.abs(s.eta_coef), 0.0)
-        self.screenable = self.active & ~s.equality
         self.screen: Optional[RowScreen] = None
         self.n_full = 0  # evaluations that went over every row
+        self._products: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None  # theta, A theta, star rewards
+        self._penalty_rows: Optional[PenaltyRows] = None
+        if feedback is not None:
+            self.sync(feedback)
+
+    # ------------------------------------------------------------------ growth and settings
+    def sync(self, feedback: FeedbackSet) -> SyncReport:
+        """Hold the rows of ``feedback``: append the new ones (or rebuild, see :meth:`ConstraintRows.sync`).
+
+        Appended rows invalidate the screen (they were not screened) and the cached
+        product; a rebuild or new star levels also the eta-step's warm start.
+        """
+        report = self.rows.sync(feedback)
+        if report.rebuilt:
+            self._lo.clear()
+        m = self.rows.n_rows
+        new = m - len(self._lo)
+        if new:
+            self._lo.extend(np.where(self.rows.equality[m - new:], -self.cap, 0.0))
+        if report.changed:
+            self._products = None
+            self.screen = None
+            self._penalty_rows = None
+        if report.rebuilt or report.levels_changed:
+            self._eta_last = None
+        return report
+
+    def configure(self, settings: SolverSettings) -> None:
+        """Use ``settings``: a new multiplier cap rewrites the bounds and drops the screen (O(rows))."""
+        self.l2 = settings.l2
+        if settings.cap != self.cap:
+            self.cap = settings.cap
+            self._lo.clear()
+            self._lo.extend(np.where(self.rows.equality, -self.cap, 0.0))
+            self.screen = None
+        if not settings.screening:
+            self.screen = None
+
+    # ------------------------------------------------------------------ per-row views (ids in append order)
+    @property
+    def n_rows(self) -> int:
+        """Constraint rows held."""
+        return self.rows.n_rows
+
+    @property
+    def phi_hat(self) -> np.ndarray:
+        """Mean demonstration feature count of the feedback held."""
+        return self.rows.phi_hat
+
+    @property
+    def lo(self) -> np.ndarray:
+        """Lower bound of every multiplier (``-C`` for oracle rows, else 0)."""
+        return self._lo.view
+
+    @property
+    def active(self) -> np.ndarray:
+        """False for star rows without a threshold on that side."""
+        return self.rows.active
+
+    @property
+    def screenable(self) -> np.ndarray:
+        """Rows that screening may leave out: active inequality rows."""
+        return self.rows.active & ~self.rows.equality
+
+    @property
+    def inactive_rows(self) -> np.ndarray:
+        return self.rows.inactive_rows
+
+    @property
+    def eta_rows(self) -> np.ndarray:
+        """Ids of the rows coupled to a reward level (the eta-step's terms)."""
+        return self.rows.eta_rows
+
+    @property
+    def eta_group(self) -> np.ndarray:
+        return self.rows.eta_group
+
+    @property
+    def eta_coef_rows(self) -> np.ndarray:
+        return self.rows.eta_coef_terms
+
+    @property
+    def eta_scale(self) -> np.ndarray:
+        return self.rows.eta_scale_terms
+
+    @property
+    def eta_upper(self) -> np.ndarray:
+        """True for a term of a rating above its level."""
+        return self.rows.eta_coef_terms > 0
+
+    @property
+    def eta_index(self) -> AppendableGroupIndex:
+        return self.rows.eta_index_of_terms
+
+    @property
+    def penalty_rows(self) -> PenaltyRows:
+        """The rows as the penalty model sees them (rebuilt after the rows changed)."""
+        if self._penalty_rows is None:
+            r = self.rows
+            self._penalty_rows = PenaltyRows(r, r.eta_index, r.eta_coef, r.n_thresholds)
+        return self._penalty_rows
+
+    # ------------------------------------------------------------------ products
+    def _full_products(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A @ theta, star rewards)``, cached for the last ``theta`` (an iteration's end and the next
+        iteration's screen, or the report, ask for the same point)."""
+        cached = self._products
+        if cached is not None and np.array_equal(cached[0], theta):
+            return cached[1], cached[2]
+        a_theta, x_star = self.rows.products(theta)
+        self._products = (np.array(theta, copy=True), a_theta, x_star)
+        return a_theta, x_star
 
     def a_times(self, theta: np.ndarray) -> np.ndarray:
-        """``A @ theta`` from the distinct rows (the star_over block is minus star_under)."""
-        part = self.distinct @ theta
-        return np.concatenate([part, -part[self.star_rows]])
+        """``A @ theta`` over every row."""
+        return self._full_products(theta)[0]
 
     def at_times(self, mu: np.ndarray) -> np.ndarray:
-        """``A.T @ mu``, folding the star_over multipliers onto their star_under rows."""
-        folded = mu[:self.n_distinct].copy()
-        folded[self.star_rows] -= mu[self.over_rows]
-        return self.distinct_t @ folded
+        """``A.T @ mu`` (from the rows with a non-zero ``mu`` when they are few)."""
+        return self.rows.rmatvec(mu)
 
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
-        return self.sys.residual(theta, eta)
+        return self.rows.residual(theta, eta, a_theta=self.a_times(theta))
 
     def lagrangian_value_grad(self, theta: np.ndarray, lam: np.ndarray,
                               rho: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -394,12 +514,12 @@ class _Workspace:
         """
         active_eta = self.eta_rows
         coef = self.eta_coef_rows
-        n_levels = self.sys.n_thresholds
+        n_levels = self.rows.n_thresholds
 
         def first_step(d: np.ndarray, g: np.ndarray, g_smooth: np.ndarray, extra: tuple) -> float:
             quad, _, _, h, screen = extra
             if screen is None:  # every row
-                delta = self.a_times(d)
+                delta = self.rows.products(d)[0]
                 delta[self.inactive_rows] = 0.0
                 lam_r, lo_r, eta_at, eta_group, eta_coef = lam, self.lo, active_eta, self.eta_group, coef
             else:  # the working rows of the evaluation's ball; the others stay inactive along the step
@@ -459,7 +579,8 @@ class _Workspace:
         val = g + 0.5 * self.l2 * float(theta @ theta)
         grad = grad + self.l2 * theta
         smooth = grad
-        if not self.sys.n_rows:
+        m = self.rows.n_rows
+        if not m:
             return val, grad, np.zeros(0), np.zeros(0), smooth, np.zeros(0), None
         screen = self.screen
         if screen is not None and screen.holds_theta(theta):
@@ -470,12 +591,12 @@ class _Workspace:
                 if screen.eta_pos.size:
                     h[screen.eta_pos] += screen.eta_coef * eta[screen.eta_group]
                 pen, mu_w = _psi(h, lam[screen.rows], rho, screen.lo, self.cap)
-                mu = np.zeros(self.sys.n_rows)
+                mu = np.zeros(m)
                 mu[screen.rows] = mu_w
                 return val + float(pen.sum()), grad + screen.a_t @ mu_w, mu, eta, smooth, h, screen
         self.n_full += 1
         a_theta = self.a_times(theta)
-        eta = self.eta_step(theta, lam, rho, a_theta)
+        eta = self.eta_step(theta, lam, rho)
         h = self._residual(a_theta, eta)
         pen, mu = _psi(h, lam, rho, self.lo, self.cap)
         mu[self.inactive_rows] = 0.0
@@ -487,7 +608,7 @@ class _Workspace:
 
     def _residual(self, a_theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
         """``h`` of every row from ``A @ theta`` (0 for inactive rows, whose ``psi`` and ``mu`` are 0)."""
-        h = a_theta - self.sys.c
+        h = a_theta - self.rows.c
         if self.eta_rows.size:
             h[self.eta_rows] += self.eta_coef_rows * eta[self.eta_group]
         h[self.inactive_rows] = 0.0
@@ -500,29 +621,30 @@ class _Workspace:
         The top-rated item below and the lowest-rated item above every reward level
         always work: they bound the level's interval when all its items are slack.
         """
-        s = self.sys
-        if not s.n_rows or radius is None:
+        r = self.rows
+        if not r.n_rows or radius is None:
             self.screen = None
             return
+        a_theta, x_star = self._full_products(theta)
         if h is None:
-            h = self._residual(self.a_times(theta), eta)
-        keep = np.zeros(s.n_rows, dtype=bool)
-        if self.eta_rows.size and s.n_thresholds:
-            x = self.star_matrix @ theta  # the under rows hold phi / scale
-            x = x[self.eta_item] * self.eta_scale
-            top_lower = self.eta_index.reduce(np.where(self.eta_upper, -np.inf, x), s.n_thresholds, np.maximum,
-                                              -np.inf)
-            low_upper = self.eta_index.reduce(np.where(self.eta_upper, x, np.inf), s.n_thresholds, np.minimum,
-                                              np.inf)
-            extreme = np.where(self.eta_upper, x <= low_upper[self.eta_group], x >= top_lower[self.eta_group])
+            h = self._residual(a_theta, eta)
+        keep = np.zeros(r.n_rows, dtype=bool)
+        n_levels = r.n_thresholds
+        if self.eta_rows.size and n_levels:
+            x = x_star[r.eta_item]  # the rated item's reward phi . theta
+            upper = self.eta_upper
+            group = self.eta_group
+            top_lower = self.eta_index.reduce(np.where(upper, -np.inf, x), n_levels, np.maximum, -np.inf)
+            low_upper = self.eta_index.reduce(np.where(upper, x, np.inf), n_levels, np.minimum, np.inf)
+            extreme = np.where(upper, x <= low_upper[group], x >= top_lower[group])
             keep[self.eta_rows[extreme]] = True
-        slack = radius.slack(self.row_norm_2, self.row_norm_1, self.eta_abs)
-        self.screen = screen_rows(s.a, s.c, self.lo, s.eta_index, s.eta_coef, s.scale, slack, h, lam,
-                                  self.screenable, keep, theta, eta, radius, s.n_thresholds)
+        slack = radius.slack(r.norm_2, r.norm_1, np.abs(r.eta_coef))
+        self.screen = screen_rows(r, r.c, self.lo, r.eta_index, r.eta_coef, r.scale, slack, h, lam,
+                                  self.screenable, keep, theta, eta, radius, n_levels)
 
     def _eta_step_rows(self, screen: RowScreen, a_w: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
         """The exact eta-step from the working rows of ``screen`` (``a_w`` = their ``A @ theta``)."""
-        n_levels = self.sys.n_thresholds
+        n_levels = self.rows.n_thresholds
         if not n_levels:
             return np.zeros(0)
         # star reward of the row's item: the under rows hold phi / s (coefficient -1/s), the over rows -phi / s
@@ -537,26 +659,25 @@ class _Workspace:
                  a_theta: Optional[np.ndarray] = None) -> np.ndarray:
         """Exact minimiser over all reward levels (:func:`.reward_levels.minimize_reward_levels`).
 
-        ``a_theta`` (``A @ theta``), when the caller has it, saves a mat-vec.
+        ``a_theta`` is accepted for compatibility; the star rewards come from the cached product.
         """
-        s = self.sys
-        if not s.n_thresholds:
+        n_levels = self.rows.n_thresholds
+        if not n_levels:
             return np.zeros(0)
-        # star reward x = phi . theta; the under rows hold phi / s
-        scaled = a_theta[self.star_rows] if a_theta is not None else self.star_matrix @ theta
-        x = scaled[self.eta_item] * self.eta_scale
+        x = self._full_products(theta)[1][self.rows.eta_item]  # star reward x = phi . theta of every term
         # the previous levels are a good start: consecutive calls differ by one small step of theta
         eta = minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
-                                     s.n_thresholds, rho, self.cap, start=self._eta_last, index=self.eta_index)
+                                     n_levels, rho, self.cap, start=self._eta_last, index=self.eta_index)
         self._eta_last = eta
         return eta
 
 
 def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> SolverState:
+    """The state a call starts from: cold, or ``state`` with its multipliers padded to the grown blocks."""
     k = ws.mdp.n_features
-    sizes = ws.sys.block_sizes
+    sizes = ws.rows.block_sizes()
     if state is None:
-        return SolverState(theta=np.zeros(k), eta=np.zeros(ws.sys.n_thresholds), levels=ws.sys.levels.copy(),
+        return SolverState(theta=np.zeros(k), eta=np.zeros(ws.rows.n_thresholds), levels=ws.rows.levels.copy(),
                            multipliers={b: np.zeros(sizes[b]) for b in BLOCKS}, rho=settings.rho)
     if state.theta.shape != (k,):
         raise ValueError(f"state.theta: expected shape ({k},), got {state.theta.shape}")
@@ -577,31 +698,376 @@ def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[Sol
                        multipliers=lam, rho=rho, total_iterations=state.total_iterations, memory=state.memory)
 
 
-def _flatten(lam: dict[str, np.ndarray]) -> np.ndarray:
-    return np.concatenate([lam[b] for b in BLOCKS]) if lam else np.zeros(0)
-
-
-def _split(vec: np.ndarray, sizes: dict) -> dict[str, np.ndarray]:
-    out, start = {}, 0
-    for b in BLOCKS:
-        out[b] = vec[start:start + sizes[b]].copy()
-        start += sizes[b]
-    return out
-
-
 # first screening radius of a warm start, relative to |theta|_inf (the ball widens whenever an iterate leaves it)
 _WARM_RADIUS = 1e-3
+# the iterations of a call get at least this share of its time budget, however long the set-up took
+_ITERATION_SHARE = 0.5
+# settings whose change alters the theta-step's objective or model: an outer iteration in flight restarts
+_THETA_STEP_SETTINGS = ("l2", "multiplier_cap", "screening", "precondition", "inner_iterations", "lbfgs_memory")
 
 
-class _Deadline(Exception):
-    pass
+@dataclass
+class _Iteration:
+    """An outer iteration whose theta-step a deadline cut short; the next call continues it.
+
+    ``model`` (the structured quasi-Newton model with its factorization) stays
+    valid while the rows, the multipliers and ``rho`` are unchanged; ``current``
+    is the theta-step objective's last evaluation, at the run's ``theta``.
+    """
+
+    gtol: float
+    inner_done: int = 0
+    model: Optional[StructuredLBFGS] = None
+    current: Optional[tuple] = None
+
+
+@dataclass
+class _Run:
+    """The iterate and the loop's bookkeeping, which a :class:`ConstraintSolver` keeps between calls."""
+
+    theta: np.ndarray
+    eta: np.ndarray
+    lam: np.ndarray          # one multiplier per row id (append order)
+    rho: float
+    total_iterations: int
+    memory: LBFGSMemory
+    warm: bool
+    r_prim_norm: float
+    dual_tol: float
+    r_prim: float = np.inf
+    r_dual: float = np.inf
+    history: list = field(default_factory=list)
+    rho_max_since: Optional[int] = None
+    unsolved_at: int = 0     # the last iteration whose theta-step stopped short of its tolerance
+    theta_before: Optional[np.ndarray] = None  # theta and eta at the start of the previous outer iteration
+    eta_before: Optional[np.ndarray] = None
+    last_good: tuple = ()
+    inflight: Optional[_Iteration] = None
+    restart_pending: bool = False  # start the next iteration as a fresh warm call would
+    grown: bool = False            # ... with the initial penalty (the feedback grew)
+
+    @classmethod
+    def start(cls, ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> "_Run":
+        """A run from ``state`` (None: cold), as every call of the functional :func:`solve` starts."""
+        st = _initial_state(ws, settings, state)
+        lam = np.clip(ws.rows.flatten(st.multipliers), ws.lo, ws.cap)
+        lam[~ws.active] = 0.0
+        eta = ws.eta_step(st.theta, lam, st.rho)
+        run = cls(theta=st.theta, eta=eta, lam=lam, rho=st.rho, total_iterations=st.total_iterations,
+                  memory=st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory),
+                  warm=state is not None,
+                  # cold: loose first theta-steps (the multipliers are far off anyway); warm: accurate from the start
+                  r_prim_norm=np.inf if state is None else 1.0, dual_tol=_initial_dual_tol(ws, settings))
+        run.eta_before = eta
+        run.last_good = (run.theta.copy(), eta.copy(), lam.copy())
+        return run
+
+    def restart(self, ws: _Workspace, settings: SolverSettings) -> None:
+        """Start the next outer iteration as a warm call from the current iterate would (after growth or
+        a settings change): the initial penalty if the feedback grew, fresh residual history and screen ball."""
+        rho = settings.rho if self.grown else self.rho
+        self.rho = float(np.clip(rho, settings.rho_min, settings.rho_max))
+        self.lam = np.clip(self.lam, ws.lo, ws.cap)
+        self.lam[~ws.active] = 0.0
+        self.eta = ws.eta_step(self.theta, self.lam, self.rho)
+        self.warm, self.r_prim_norm, self.dual_tol = True, 1.0, _initial_dual_tol(ws, settings)
+        self.r_prim = self.r_dual = np.inf
+        self.history, self.rho_max_since, self.unsolved_at = [], None, 0
+        self.theta_before, self.eta_before = None, self.eta
+        self.last_good = (self.theta.copy(), self.eta.copy(), self.lam.copy())
+        self.restart_pending = self.grown = False
+
+
+def _initial_dual_tol(ws: _Workspace, settings: SolverSettings) -> float:
+    return settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
+
+
+class ConstraintSolver:
+    """The paper's model (MaxEnt IRL with feedback as constraints, ADMM) with a workspace kept across calls.
+
+    Each :meth:`solve` call appends the feedback rows that are new since the
+    previous call to the workspace (:mod:`.constraint_rows`; cost: the new rows),
+    applies a settings change, and runs one bounded call of the iteration.  A call
+    cut short inside an outer iteration leaves that iteration *in flight*: the next
+    call that passes this solver's own last state continues it (its theta-step,
+    model and factorization), also after feedback was appended meanwhile.
+
+    Parameters
+    ----------
+    mdp : MDP
+    settings : SolverSettings, optional
+        Default settings of :meth:`solve`.
+
+    Notes
+    -----
+    What a change invalidates:
+
+    * appended feedback: nothing held; the new rows start at ``lam = 0``, the screen
+      is redone, an iteration in flight rebuilds its model and re-evaluates;
+    * a feedback set that is not an extension of the one held: everything (rebuilt);
+    * a new star level: the star rows' level coupling (rewritten for every rating);
+    * ``multiplier_cap``: the multipliers' bounds (rewritten) and the screen;
+    * ``l2``, ``screening``, ``precondition``, ``inner_iterations``, ``lbfgs_memory``:
+      only an iteration in flight (theta keeps its progress);
+    * ``rho``, ``eps_*``, the other settings: nothing.
+    """
+
+    #: The learning model this solver implements (``SolverSettings.model`` picks it in :func:`.solvers.make_solver`).
+    model = "constraints"
+
+    def __init__(self, mdp: MDP, settings: Optional[SolverSettings] = None) -> None:
+        self.mdp = mdp
+        self.settings = settings or SolverSettings()
+        self._ws = _Workspace(mdp, settings=self.settings)
+        self._run: Optional[_Run] = None
+        self._uid = uuid.uuid4().hex[:12]
+        self._calls = 0
+        self._token: Optional[str] = None  # the token of the state returned last
+
+    @property
+    def workspace(self) -> _Workspace:
+        """The persistent workspace (rows held, bounds, screen, counters)."""
+        return self._ws
+
+    def reset(self) -> None:
+        """Forget the workspace and the run (the next call rebuilds everything)."""
+        self._ws = _Workspace(self.mdp, settings=self.settings)
+        self._run, self._token = None, None
+
+    def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
+              state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
+              max_seconds: Optional[float] = None,
+              callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+        """One bounded call on ``feedback`` (which only ever grows between calls).
+
+        Parameters
+        ----------
+        feedback : FeedbackSet
+            Rows beyond those held are appended; a set that is not an extension of
+            the one held (e.g. fewer rows) is rebuilt from scratch.
+        settings : SolverSettings, optional
+            Default: the settings of the previous call (or of the constructor).
+        state : SolverState, optional
+            None: a cold start.  This solver's own last ``result.state``: continue its
+            run (an iteration in flight included).  Any other state (a checkpoint,
+            another solver's): start from it, as :func:`solve` does.
+        max_iterations, max_seconds, callback
+            As in :func:`solve`.  The iterations get at least half of ``max_seconds``
+            after the set-up, and a call that starts iterating takes at least one
+            theta-step, so consecutive calls always advance (``max_seconds=0`` does
+            nothing).
+
+        Returns
+        -------
+        SolveResult
+            With ``setup_seconds`` (workspace and run set-up) and ``iteration_seconds``.
+        """
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._solve(feedback, settings or self.settings, state, max_iterations, max_seconds, callback)
+
+    def _solve(self, feedback: FeedbackSet, settings: SolverSettings, state: Optional[SolverState],
+               max_iterations: Optional[int], max_seconds: Optional[float],
+               callback: Optional[Callable[[int, float, float], bool]]) -> SolveResult:
+        t_start = time.perf_counter()
+        ws = self._ws
+        ws.n_eval = ws.n_full = 0
+        previous = self.settings
+        ws.configure(settings)
+        radius = ws.screen.radius if ws.screen is not None else None
+        report = ws.sync(feedback)
+        own = (state is not None and self._run is not None and state.token is not None
+               and state.token == self._token and not report.rebuilt)
+        continued = False
+        if not own:
+            run = self._run = _Run.start(ws, settings, state)
+        else:
+            run = self._run
+            if report.appended_rows:
+                run.lam = np.concatenate([run.lam, np.zeros(report.appended_rows)])
+                run.last_good = (*run.last_good[:2], np.concatenate([run.last_good[2],
+                                                                     np.zeros(report.appended_rows)]))
+            if report.appended_rows or report.levels_changed:
+                run.grown = run.restart_pending = True
+            if settings != previous:
+                run.restart_pending = True
+            it = run.inflight
+            if it is not None and (report.levels_changed or any(
+                    getattr(settings, name) != getattr(previous, name) for name in _THETA_STEP_SETTINGS)):
+                run.inflight = it = None
+            if it is not None and report.appended_rows:
+                # the theta-step goes on with the new rows in its objective: new model, fresh evaluation,
+                # and a screen of the same size around the current point (the new rows were never screened)
+                it.model = it.current = None
+                if settings.screening:
+                    ws.rescreen(run.theta, run.eta, run.lam, radius)
+            continued = it is not None
+            if it is None and run.restart_pending:
+                run.restart(ws, settings)
+        self.settings = settings
+        t_iterate = time.perf_counter()
+        deadline = None
+        if max_seconds is not None:
+            budget = max(0.0, float(max_seconds))
+            deadline = max(t_start + budget, t_iterate + _ITERATION_SHARE * budget)
+        limit = settings.max_iterations if max_iterations is None else int(max_iterations)
+        status, iterations = self._advance(run, ws, settings, limit, deadline, callback,
+                                           must_step=max_seconds is None or max_seconds > 0)
+        run.total_iterations += iterations
+        t_report = time.perf_counter()
+        self._calls += 1
+        self._token = f"{self._uid}-{self._calls}"
+        result = _result(ws, settings, run, status, iterations, feedback, self._token)
+        seconds = time.perf_counter() - t_start
+        return dataclasses.replace(result, seconds=seconds, setup_seconds=t_iterate - t_start,
+                                   iteration_seconds=t_report - t_iterate, appended_rows=report.appended_rows,
+                                   rebuilt=report.rebuilt, continued=continued)
+
+    def _advance(self, run: _Run, ws: _Workspace, settings: SolverSettings, limit: int,
+                 deadline: Optional[float], callback: Optional[Callable[[int, float, float], bool]],
+                 must_step: bool) -> tuple[SolveStatus, int]:
+        """Outer iterations until convergence, a limit, the deadline or the callback; returns (status, count).
+
+        With ``must_step`` the first pass ignores the deadline, so the call takes at
+        least one theta-step (the theta-step polls the deadline only after a step).
+        """
+        status = SolveStatus.ITERATION_LIMIT
+        iterations = 0
+        n_rows = ws.n_rows
+        memory = run.memory
+
+        def deadline_passed() -> bool:
+            return deadline is not None and time.perf_counter() >= deadline
+
+        first = must_step
+        while iterations < limit:
+            if deadline_passed() and not first:
+                status = SolveStatus.TIME_LIMIT
+                break
+            first = False
+            if run.inflight is None:
+                if run.restart_pending:
+                    run.restart(ws, settings)
+                if settings.screening and n_rows:
+                    # a ball twice as wide as the last outer iteration moved (a cold start moves too far to screen)
+                    size = max(1.0, float(np.abs(run.theta).max(initial=0.0)))
+                    if run.theta_before is not None:
+                        radius = Radii.of_motion(run.theta - run.theta_before, run.eta - run.eta_before,
+                                                 floor=1e-9 * size)
+                    elif run.warm:
+                        radius = Radii(_WARM_RADIUS * size, _WARM_RADIUS * size, _WARM_RADIUS * size)
+                    else:
+                        radius = None
+                    ws.rescreen(run.theta, run.eta, run.lam, radius)
+                run.theta_before, run.eta_before = run.theta.copy(), run.eta.copy()
+                # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
+                run.inflight = _Iteration(gtol=run.dual_tol * float(np.clip(0.3 * run.r_prim_norm, 0.5, 1e3)))
+            it = run.inflight
+            theta, lam, rho = run.theta, run.lam, run.rho
+            remaining = max(settings.inner_iterations - it.inner_done, 0)
+            if settings.precondition and n_rows:
+                # exact penalty curvature, kept current as rows change region; L-BFGS only for G
+                fun = ws.theta_objective(lam, rho)
+                start = fun(theta) if it.current is None else it.current
+                if it.model is None:
+                    sigma = 1.0 / memory.gamma() if memory.pairs else max(ws.l2, 1e-3)
+                    it.model = StructuredLBFGS(memory, PenaltyCurvature(ws.penalty_rows, start[3][0], rho, sigma),
+                                               quad_of=lambda extra: extra[0])
+                out = minimize_quasi_newton(fun, theta, it.model, gtol=it.gtol, max_iterations=remaining,
+                                            f0=start, should_stop=deadline_passed,
+                                            first_step=ws.step_length_model(lam, rho))
+            else:
+                out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory,
+                                     gtol=it.gtol, max_iterations=remaining,
+                                     f0=None if it.current is None else it.current[:2], should_stop=deadline_passed)
+            if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
+                run.theta, run.eta, run.lam = (a.copy() for a in run.last_good)
+                run.inflight = None
+                status = SolveStatus.NUMERICAL_ERROR
+                break
+            theta = run.theta = out.x
+            it.inner_done += out.iterations
+            if out.extra is not None:  # the theta-step's last evaluation is at theta: reuse it
+                grad_al, (_, mu, eta, _, _) = out.grad, out.extra
+            else:
+                _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
+            run.eta = eta
+            if out.interrupted and not out.converged:
+                # cut short by the deadline: keep theta, leave the multipliers; the next call continues here
+                it.current = ((out.fun, out.grad, out.smooth_grad, out.extra) if out.extra is not None
+                              else (out.fun, out.grad))
+                status = SolveStatus.TIME_LIMIT
+                break
+            run.inflight = None
+            # multiplier update: lam + rho g+  ==  clip(lam + rho h, lo, C)  ==  mu at the new point
+            lam_new = mu
+            r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho if n_rows else 0.0
+            r_dual = float(np.abs(grad_al).max(initial=0.0))
+            # relative tolerances scale with the magnitudes of the terms that must balance
+            # (as OSQP does), not with the residuals themselves, which vanish at the optimum
+            atl = ws.at_times(lam_new) if n_rows else np.zeros_like(theta)
+            phi_tilde = grad_al - atl - ws.l2 * theta + ws.phi_hat
+            dual_scale = max(float(np.abs(phi_tilde).max(initial=0.0)), float(np.abs(ws.phi_hat).max(initial=0.0)),
+                             float(np.abs(ws.l2 * theta).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
+            if n_rows:
+                ah = ws.a_times(theta)
+                prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
+                                 float(np.abs(ws.rows.c).max(initial=0.0)), 1.0)
+            else:
+                prim_scale = 1.0
+            if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
+                    and np.all(np.isfinite(eta))):
+                run.theta, run.eta, run.lam = (a.copy() for a in run.last_good)
+                status = SolveStatus.NUMERICAL_ERROR
+                break
+            run.lam = lam = lam_new
+            run.r_prim, run.r_dual = r_prim, r_dual
+            iterations += 1
+            run.last_good = (theta.copy(), eta.copy(), lam.copy())
+            prim_tol = settings.eps_abs + settings.eps_rel * prim_scale
+            run.dual_tol = settings.eps_abs + settings.eps_rel * dual_scale
+            run.r_prim_norm = r_prim / prim_tol
+            if r_prim <= prim_tol and r_dual <= run.dual_tol:
+                status = SolveStatus.CONVERGED
+                break
+            if callback is not None and callback(run.total_iterations + iterations, r_prim, r_dual):
+                status = SolveStatus.ITERATION_LIMIT
+                break
+            # infeasibility: hard constraints whose residual stalls although rho is at its maximum and every
+            # theta-step of the window was solved (a residual that stalls because the theta-steps were cut
+            # short says nothing about the constraints)
+            history = run.history
+            history.append(r_prim)
+            if not out.converged:
+                run.unsolved_at = iterations
+            if settings.multiplier_cap is None and n_rows:
+                if rho >= settings.rho_max * (1 - 1e-12):
+                    run.rho_max_since = iterations if run.rho_max_since is None else run.rho_max_since
+                    w = settings.stall_iterations
+                    if (iterations - max(run.rho_max_since, run.unsolved_at) >= w and len(history) > w
+                            and history[-1] >= 0.99 * history[-1 - w]):
+                        status = SolveStatus.INFEASIBLE
+                        break
+                if float(np.abs(lam).max(initial=0.0)) > 1e12:
+                    status = SolveStatus.INFEASIBLE
+                    break
+            if settings.adaptive_rho and n_rows:
+                # residual balancing on normalized residuals, plus the classic augmented-Lagrangian rule:
+                # grow rho while the primal residual fails to halve (the preconditioned theta-step keeps
+                # the larger rho cheap); shrink it when the dual residual lags far behind
+                d_norm = r_dual / run.dual_tol
+                stalled = len(history) > 1 and r_prim > 0.5 * history[-2] and run.r_prim_norm > 1.0
+                if run.r_prim_norm > settings.balance_ratio * max(d_norm, 1.0) or stalled:
+                    run.rho = float(min(rho * settings.rho_growth, settings.rho_max))
+                elif d_norm > settings.balance_ratio * max(run.r_prim_norm, 1.0):
+                    run.rho = float(max(rho / settings.rho_growth, settings.rho_min))
+        return status, iterations
 
 
 def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = None, *,
           state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
           max_seconds: Optional[float] = None,
           callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
-    """Learn reward weights consistent with all feedback.
+    """Learn reward weights consistent with all feedback (one call of a fresh :class:`ConstraintSolver`).
 
     Parameters
     ----------
@@ -613,7 +1079,8 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
     max_iterations : int, optional
         ADMM iterations for this call (default ``settings.max_iterations``).
     max_seconds : float, optional
-        Wall-clock budget; checked inside the theta-step too.
+        Wall-clock budget; checked inside the theta-step too.  The iterations get
+        at least half of it, however long building the constraint rows took.
     callback : callable, optional
         ``callback(iteration, primal_residual, dual_residual) -> stop``; return True to stop.
 
@@ -624,191 +1091,42 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
 
     Notes
     -----
+    This builds the workspace over all feedback on every call; a caller that solves
+    the same growing feedback again and again (the node) keeps a :class:`ConstraintSolver`.
     BLAS runs single-threaded inside the call: the factorizations are small, and
     numpy's and scipy's separate OpenBLAS thread pools otherwise spin against each
     other (measured: a 144x144 Cholesky took 212 ms instead of 0.3 ms on 2 cores).
     """
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _solve(mdp, feedback, settings, state=state, max_iterations=max_iterations, max_seconds=max_seconds,
-                      callback=callback)
+    return ConstraintSolver(mdp, settings).solve(feedback, state=state, max_iterations=max_iterations,
+                                                 max_seconds=max_seconds, callback=callback)
 
 
-def _solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = None, *,
-           state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-           max_seconds: Optional[float] = None,
-           callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
-    """Body of :func:`solve` (BLAS limits already applied)."""
-    settings = settings or SolverSettings()
-    t_start = time.perf_counter()
-    deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
-    limit = settings.max_iterations if max_iterations is None else int(max_iterations)
-    ws = _Workspace(mdp, feedback, settings)
-    st = _initial_state(ws, settings, state)
-    sizes = ws.sys.block_sizes
-    cap = ws.cap
-    theta, rho = st.theta, st.rho
-    lam = np.clip(_flatten(st.multipliers), ws.lo, cap)
-    lam[~ws.active] = 0.0
-    eta = ws.eta_step(theta, lam, rho)
-
-    status = SolveStatus.ITERATION_LIMIT
-    # cold: loose first theta-steps (the multipliers are far off anyway); warm: accurate from the start
-    r_prim_norm = np.inf if state is None else 1.0
-    r_prim = r_dual = np.inf
-    dual_tol = settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
-    history: list[float] = []
-    rho_max_since: Optional[int] = None
-    unsolved_at = 0  # the last iteration whose theta-step stopped short of its tolerance
-    iterations = 0
-    last_good = (theta.copy(), eta.copy(), lam.copy())
-
-    memory = st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory)
-    n_rows = ws.sys.n_rows
-    current: Optional[tuple] = None  # the theta-step objective at theta for the current lam, rho
-
-    def deadline_passed() -> bool:
-        return deadline is not None and time.perf_counter() >= deadline
-
-    theta_before: Optional[np.ndarray] = None  # theta and eta at the start of the previous outer iteration
-    eta_before = eta
-    while iterations < limit:
-        if deadline_passed():
-            status = SolveStatus.TIME_LIMIT
-            break
-        if settings.screening and n_rows:
-            # a ball twice as wide as the last outer iteration moved (a cold start moves too far to screen)
-            size = max(1.0, float(np.abs(theta).max(initial=0.0)))
-            if theta_before is not None:
-                radius = Radii.of_motion(theta - theta_before, eta - eta_before, floor=1e-9 * size)
-            elif state is not None:
-                radius = Radii(_WARM_RADIUS * size, _WARM_RADIUS * size, _WARM_RADIUS * size)
-            else:
-                radius = None
-            ws.rescreen(theta, eta, lam, radius)
-        theta_before, eta_before = theta.copy(), eta.copy()
-        # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
-        gtol = dual_tol * float(np.clip(0.3 * r_prim_norm, 0.5, 1e3))
-        if settings.precondition and n_rows:
-            # exact penalty curvature, kept current as rows change region; L-BFGS only for G
-            sigma = 1.0 / memory.gamma() if memory.pairs else max(ws.l2, 1e-3)
-            fun = ws.theta_objective(lam, rho)
-            start = fun(theta) if current is None else current
-            model = StructuredLBFGS(memory, PenaltyCurvature(ws.penalty_rows, start[3][0], rho, sigma),
-                                    quad_of=lambda extra: extra[0])
-            out = minimize_quasi_newton(fun, theta, model, gtol=gtol, max_iterations=settings.inner_iterations,
-                                        f0=start, should_stop=deadline_passed,
-                                        first_step=ws.step_length_model(lam, rho))
-        else:
-            out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory, gtol=gtol,
-                                 max_iterations=settings.inner_iterations,
-                                 f0=None if current is None else current[:2], should_stop=deadline_passed)
-        if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
-            theta, eta, lam = last_good
-            status = SolveStatus.NUMERICAL_ERROR
-            break
-        theta = out.x
-        if out.extra is not None:  # the theta-step's last evaluation is at theta: reuse it
-            grad_al, (_, mu, eta, _, _) = out.grad, out.extra
-        else:
-            _, grad_al, mu, eta = ws.lagrangian_value_grad(theta, lam, rho)
-        if out.interrupted and not out.converged:
-            # cut short by the deadline: keep theta, leave the multipliers; the next call resumes here
-            status = SolveStatus.TIME_LIMIT
-            break
-        # multiplier update: lam + rho g+  ==  clip(lam + rho h, lo, C)  ==  mu at the new point
-        lam_new = mu
-        r_prim = float(np.abs(lam_new - lam).max(initial=0.0)) / rho if n_rows else 0.0
-        r_dual = float(np.abs(grad_al).max(initial=0.0))
-        # relative tolerances scale with the magnitudes of the terms that must balance
-        # (as OSQP does), not with the residuals themselves, which vanish at the optimum
-        atl = ws.at_times(lam_new) if n_rows else np.zeros_like(theta)
-        phi_tilde = grad_al - atl - ws.l2 * theta + ws.phi_hat
-        dual_scale = max(float(np.abs(phi_tilde).max(initial=0.0)), float(np.abs(ws.phi_hat).max(initial=0.0)),
-                         float(np.abs(ws.l2 * theta).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
-        if n_rows:
-            ah = ws.a_times(theta)
-            prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
-                             float(np.abs(ws.sys.c).max(initial=0.0)), 1.0)
-        else:
-            prim_scale = 1.0
-        if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
-                and np.all(np.isfinite(eta))):
-            theta, eta, lam = last_good
-            status = SolveStatus.NUMERICAL_ERROR
-            break
-        lam = lam_new
-        iterations += 1
-        last_good = (theta.copy(), eta.copy(), lam.copy())
-        prim_tol = settings.eps_abs + settings.eps_rel * prim_scale
-        dual_tol = settings.eps_abs + settings.eps_rel * dual_scale
-        r_prim_norm = r_prim / prim_tol
-        if r_prim <= prim_tol and r_dual <= dual_tol:
-            status = SolveStatus.CONVERGED
-            break
-        if callback is not None and callback(st.total_iterations + iterations, r_prim, r_dual):
-            status = SolveStatus.ITERATION_LIMIT
-            break
-        # infeasibility: hard constraints whose residual stalls although rho is at its maximum and every
-        # theta-step of the window was solved (a residual that stalls because the theta-steps were cut
-        # short says nothing about the constraints)
-        history.append(r_prim)
-        if not out.converged:
-            unsolved_at = iterations
-        if settings.multiplier_cap is None and n_rows:
-            if rho >= settings.rho_max * (1 - 1e-12):
-                rho_max_since = iterations if rho_max_since is None else rho_max_since
-                w = settings.stall_iterations
-                if (iterations - max(rho_max_since, unsolved_at) >= w and len(history) > w
-                        and history[-1] >= 0.99 * history[-1 - w]):
-                    status = SolveStatus.INFEASIBLE
-                    break
-            if float(np.abs(lam).max(initial=0.0)) > 1e12:
-                status = SolveStatus.INFEASIBLE
-                break
-        if settings.adaptive_rho and n_rows:
-            # residual balancing on normalized residuals, plus the classic augmented-Lagrangian rule:
-            # grow rho while the primal residual fails to halve (the preconditioned theta-step keeps
-            # the larger rho cheap); shrink it when the dual residual lags far behind
-            d_norm = r_dual / dual_tol
-            stalled = len(history) > 1 and r_prim > 0.5 * history[-2] and r_prim_norm > 1.0
-            if r_prim_norm > settings.balance_ratio * max(d_norm, 1.0) or stalled:
-                rho = float(min(rho * settings.rho_growth, settings.rho_max))
-            elif d_norm > settings.balance_ratio * max(r_prim_norm, 1.0):
-                rho = float(max(rho / settings.rho_growth, settings.rho_min))
-        current = None
-
-    # ------------------------------------------------------------- report
-    seconds = time.perf_counter() - t_start
-    return _result(ws, settings, theta, eta, lam, rho, status, iterations, r_prim, r_dual, seconds,
-                   state is not None, st.total_iterations + iterations, sizes, feedback, memory)
-
-
-def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, status, iterations, r_prim, r_dual,
-            seconds, warm, total_iterations, sizes, feedback: FeedbackSet, memory=None) -> SolveResult:
+def _result(ws: _Workspace, settings: SolverSettings, run: _Run, status: SolveStatus, iterations: int,
+            feedback: FeedbackSet, token: Optional[str]) -> SolveResult:
+    theta, eta, lam, rho = run.theta, run.eta, run.lam, run.rho
     g, _ = maxent_dual(ws.mdp, theta, ws.phi_hat)
     objective = g + 0.5 * settings.l2 * float(theta @ theta)
     max_violation = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
     penalty = 0.0
     conflicts: list[Conflict] = []
-    if ws.sys.n_rows:
+    rows = ws.rows
+    if rows.n_rows:
         h = ws.h(theta, eta)
-        viol = np.where(ws.sys.equality, np.abs(h), np.maximum(h, 0.0))
-        viol[~ws.active] = 0.0
+        viol = np.where(rows.equality, np.abs(h), np.maximum(h, 0.0))
+        viol[rows.inactive_rows] = 0.0
         if settings.multiplier_cap is not None:
             penalty = float(settings.multiplier_cap * viol.sum())
-        natural = viol * ws.sys.scale
-        start = 0
         for b in BLOCKS:
-            n = sizes[b]
-            if n:
+            pos = rows.block_rows(b)
+            if pos.size:
                 kind = _BLOCK_KIND[b]
-                max_violation[kind] = max(max_violation[kind], float(natural[start:start + n].max()))
+                max_violation[kind] = max(max_violation[kind], float((viol[pos] * rows.scale[pos]).max()))
                 if settings.multiplier_cap is not None:
-                    at_cap = np.flatnonzero(np.abs(lam[start:start + n]) >= ws.cap * (1 - 1e-9))
+                    lam_b = lam[pos]
+                    at_cap = np.flatnonzero(np.abs(lam_b) >= ws.cap * (1 - 1e-9))
                     ids = feedback.ids[kind]
                     conflicts += [Conflict(kind, int(i), ids[i] if i < len(ids) else None,
-                                           float(lam[start + i])) for i in at_cap]
-            start += n
+                                           float(lam_b[i])) for i in at_cap]
     # one conflict per item (a star item may hit the cap on both sides)
     seen: set = set()
     unique = []
@@ -817,14 +1135,16 @@ def _result(ws: _Workspace, settings: SolverSettings, theta, eta, lam, rho, stat
             seen.add((c.kind, c.index))
             unique.append(c)
     message = _MESSAGES[status]
-    multipliers = _split(lam, sizes)
-    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
-                            multipliers=multipliers, rho=rho, total_iterations=total_iterations, memory=memory)
-    return SolveResult(theta=theta.copy(), eta=eta.copy(), levels=ws.sys.levels.copy(),
+    multipliers = rows.split(lam)
+    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=rows.levels.copy(),
+                            multipliers=multipliers, rho=rho, total_iterations=run.total_iterations,
+                            memory=run.memory, token=token)
+    return SolveResult(theta=theta.copy(), eta=eta.copy(), levels=rows.levels.copy(),
                        multipliers=multipliers, rho=rho, status=status, message=message, iterations=iterations,
-                       primal_residual=float(r_prim), dual_residual=float(r_dual), objective=float(objective),
-                       penalty=penalty, max_violation=max_violation, conflicts=tuple(unique), seconds=seconds,
-                       warm_start=warm, state=new_state, n_evaluations=ws.n_eval,
+                       primal_residual=float(run.r_prim if iterations else np.inf),
+                       dual_residual=float(run.r_dual if iterations else np.inf), objective=float(objective),
+                       penalty=penalty, max_violation=max_violation, conflicts=tuple(unique), seconds=0.0,
+                       warm_start=run.warm, state=new_state, n_evaluations=ws.n_eval,
                        n_screened=ws.n_eval - ws.n_full)
 
 

@@ -102,9 +102,11 @@ class ConstraintSystem:
 
 
 def build_constraints(feedback: FeedbackSet) -> ConstraintSystem:
-    """Assemble the scaled constraint system of the feedback present now.
+    """Assemble the scaled constraint system of the feedback present now, in block order.
 
-    Cost is O(total nnz); the solver calls it once per solve call, never per append.
+    Cost is O(total nnz).  This is the reference form (tests, the SLSQP check); the
+    solver keeps the same rows in append order and grows them call by call
+    (:class:`~.constraint_rows.ConstraintRows`).
     """
     k = feedback.n_features
     pref, orc, star = feedback.preferences, feedback.oracle, feedback.star_ratings

@@ -84,6 +84,7 @@ class LBFGSOutcome:
     converged: bool
     interrupted: bool
     extra: object = None  # the objective's extra output at x, when it has one
+    smooth_grad: Optional[np.ndarray] = None  # the smooth part's gradient at x (f0 of a continued minimisation)
 
 
 class QuasiNewtonModel(Protocol):
@@ -185,7 +186,7 @@ def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, mo
     it = 0
     while it < max_iterations:
         if float(np.abs(gx).max(initial=0.0)) <= gtol:
-            return LBFGSOutcome(x, fx, gx, it, n_eval, True, False, ex)
+            return LBFGSOutcome(x, fx, gx, it, n_eval, True, False, ex, sx)
         d = model.direction(gx)
         slope = float(gx @ d)
         if not np.isfinite(slope) or slope >= 0:
@@ -203,7 +204,7 @@ def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, mo
         n_eval += used
         if not accepted:
             model.reset()
-            return LBFGSOutcome(x, fx, gx, it, n_eval, False, False, ex)
+            return LBFGSOutcome(x, fx, gx, it, n_eval, False, False, ex, sx)
         fn, gn = evn[0], evn[1]
         sn = evn[2] if len(evn) > 2 else gn
         en = evn[3] if len(evn) > 3 else None
@@ -212,8 +213,8 @@ def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, mo
         x, fx, gx, sx, ex = xn, fn, gn, sn, en
         it += 1
         if should_stop is not None and should_stop():
-            return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex)
-    return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex)
+            return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex, sx)
+    return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex, sx)
 
 
 def minimize_lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray, memory: LBFGSMemory, *,

@@ -40,25 +40,30 @@ class PenaltyRows:
 
     Parameters
     ----------
-    a : (m, K) csr_matrix
-        Scaled constraint rows.
+    a : (m, K) csr_matrix, or an object with ``take(rows) -> csr_matrix`` and ``shape``
+        Scaled constraint rows (e.g. :class:`~.constraint_rows.ConstraintRows`, which
+        materialises only the rows asked for).
     eta_index : (m,) int ndarray
         Reward level of every row (-1 for none).
     eta_coef : (m,) ndarray
-        Its coefficient in the row.
+        Its coefficient in the row (0 for rows without a level).
     n_levels : int
     """
 
-    def __init__(self, a: sp.csr_matrix, eta_index: np.ndarray, eta_coef: np.ndarray, n_levels: int) -> None:
+    def __init__(self, a, eta_index: np.ndarray, eta_coef: np.ndarray, n_levels: int) -> None:
         self.a = a
         self.eta_index = eta_index
-        self.eta_coef = np.where(eta_index >= 0, eta_coef, 0.0)
+        self.eta_coef = eta_coef
         self.n_levels = n_levels
 
     @property
     def n_features(self) -> int:
         """K."""
         return int(self.a.shape[1])
+
+    def take(self, rows: np.ndarray) -> sp.csr_matrix:
+        """The rows ``a[rows]``."""
+        return self.a[rows] if sp.issparse(self.a) else self.a.take(rows)
 
     def level_weights(self, rows: np.ndarray, signs: Optional[np.ndarray] = None) -> sp.csr_matrix:
         """``(n_levels, len(rows))``: ``sign_i c_i`` at (level of row i, i), for ``W @ a[rows]``."""
@@ -124,7 +129,7 @@ class PenaltyCurvature:
 
     def _refactor(self, quad: np.ndarray) -> None:
         self.reference = quad.copy()
-        self._b0 = self.rows.a[np.flatnonzero(quad)]
+        self._b0 = self.rows.take(np.flatnonzero(quad))
         self._base = _BaseFactor(self._b0, self.rho, self.sigma)
         self._columns: dict[int, np.ndarray] = {}
         # per level: u_j = sum c_i b_i over the reference rows, N0^-1 u_j, and sum c_i^2; set_rows
@@ -161,10 +166,10 @@ class PenaltyCurvature:
             # N0^-1 b_i of rows that differ from the reference: kept while the reference is
             new = [r for r in diff.tolist() if r not in self._columns]
             if new:
-                solved = self._base.solve(self.rows.a[new].T.toarray())
+                solved = self._base.solve(self.rows.take(np.asarray(new)).T.toarray())
                 for j, r in enumerate(new):
                     self._columns[r] = solved[:, j]
-            b_diff = self.rows.a[diff]
+            b_diff = self.rows.take(diff)
             cols = np.stack([self._columns[r] for r in diff.tolist()], axis=1)
             parts.append(b_diff)
             signs.append(diff_signs)

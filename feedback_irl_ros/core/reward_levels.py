@@ -32,7 +32,10 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["GroupIndex", "reward_level_objective", "reward_level_derivative", "minimize_reward_level", "minimize_reward_levels"]
+from .buffers import GrowableArray
+
+__all__ = ["GroupIndex", "AppendableGroupIndex", "reward_level_objective", "reward_level_derivative",
+           "minimize_reward_level", "minimize_reward_levels"]
 
 
 def _terms(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -97,6 +100,61 @@ class GroupIndex:
         return out
 
 
+class AppendableGroupIndex:
+    """A :class:`GroupIndex` of terms appended over time: a sorted base plus an unsorted tail.
+
+    :meth:`reduce` equals ``GroupIndex.of(groups, n_groups).reduce(...)`` of all terms
+    for order-free reductions (``np.maximum``, ``np.minimum``, the only ones the
+    eta-step uses): the base is reduced by segments, the tail folded in with
+    ``ufunc.at``.  The tail is merged into the base once it holds more than
+    ``1/16`` of the terms, so an append costs its own terms plus, amortised, 16
+    moved entries per term, never a sort of every stored term.
+
+    Parameters
+    ----------
+    n_groups : int
+        Number of thresholds.
+    """
+
+    _MIN_TAIL = 4096
+
+    def __init__(self, n_groups: int) -> None:
+        self.n_groups = int(n_groups)
+        self._groups = GrowableArray(np.int64)
+        self._base = GroupIndex.of(np.zeros(0, dtype=np.int64), self.n_groups)
+        self._n_base = 0
+        self.moved = 0  # entries re-sorted by merges
+
+    def __len__(self) -> int:
+        return len(self._groups)
+
+    def reset(self, groups: np.ndarray, n_groups: int) -> None:
+        """Index ``groups`` from scratch (e.g. after the thresholds were renumbered)."""
+        self.n_groups = int(n_groups)
+        self._groups.clear()
+        self._groups.extend(np.asarray(groups, dtype=np.int64))
+        self._merge()
+
+    def extend(self, groups: np.ndarray) -> None:
+        """Append the thresholds of new terms (they follow every earlier term)."""
+        self._groups.extend(np.asarray(groups, dtype=np.int64))
+        if len(self._groups) - self._n_base > max(self._MIN_TAIL, self._n_base // 16):
+            self._merge()
+
+    def _merge(self) -> None:
+        self._base = GroupIndex.of(self._groups.view, self.n_groups)
+        self._n_base = len(self._groups)
+        self.moved += self._n_base
+
+    def reduce(self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float) -> np.ndarray:
+        """``ufunc.reduce`` of ``values`` (one per term, in term order) per threshold."""
+        nb = self._n_base
+        out = self._base.reduce(values[:nb], n_groups, ufunc, empty) if nb else np.full(n_groups, empty)
+        if values.size > nb:
+            ufunc.at(out, self._groups.view[nb:values.size], values[nb:])
+        return out
+
+
 def _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi, todo,
                    max_steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Bracketed Newton on the piecewise-linear ``f'`` of every threshold; returns (settled, eta).
@@ -149,7 +207,7 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
         thresholds are then first sought by bracketed Newton steps on ``f'``, which
         land on the exact root as soon as they reach its linear piece; thresholds
         not settled after a few steps go through the exact breakpoint sort.
-    index : GroupIndex, optional
+    index : GroupIndex or AppendableGroupIndex, optional
         ``GroupIndex.of(group, n_groups)``, when the caller solves the same
         structure many times.
 

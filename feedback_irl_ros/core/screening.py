@@ -113,7 +113,7 @@ class Radii:
         return np.minimum(norm_2 * self.theta_2, norm_1 * self.theta_inf) + eta_abs * self.eta
 
 
-def screen_rows(a: sp.csr_matrix, c: np.ndarray, lo: np.ndarray, eta_index: np.ndarray, eta_coef: np.ndarray,
+def screen_rows(a, c: np.ndarray, lo: np.ndarray, eta_index: np.ndarray, eta_coef: np.ndarray,
                 scale: np.ndarray, slack: np.ndarray, h: np.ndarray, lam: np.ndarray, candidates: np.ndarray,
                 keep: np.ndarray, theta: np.ndarray, eta: np.ndarray, radius: Radii, n_levels: int,
                 max_fraction: float = 0.5) -> Optional[RowScreen]:
@@ -122,7 +122,8 @@ def screen_rows(a: sp.csr_matrix, c: np.ndarray, lo: np.ndarray, eta_index: np.n
     Parameters
     ----------
     a, c, lo, eta_index, eta_coef, scale : system arrays
-        Scaled rows, constants, multiplier lower bounds, reward level and its
+        Scaled rows (a csr_matrix, or an object with ``take(rows) -> csr_matrix``
+        such as :class:`~.constraint_rows.ConstraintRows`), constants, multiplier lower bounds, reward level and its
         coefficient per row (``eta_index = -1`` for none), row scales.
     slack : (m,) ndarray
         How far each ``h_i`` can move inside the ball (:meth:`Radii.slack`).
@@ -151,7 +152,7 @@ def screen_rows(a: sp.csr_matrix, c: np.ndarray, lo: np.ndarray, eta_index: np.n
     working = np.flatnonzero(~safe & (candidates | keep | (lam != 0) | (lo < 0)))
     if working.size > max_fraction * c.size:
         return None
-    sub = a[working]
+    sub = a[working] if sp.issparse(a) else a.take(working)
     lvl = eta_index[working]
     pos = np.flatnonzero(lvl >= 0)
     coef = eta_coef[working][pos]
