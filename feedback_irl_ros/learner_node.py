@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -55,10 +56,11 @@ from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
-from .core.admm import SolverSettings, SolverState, SolveResult, SolveStatus, solve
+from .core.admm import SolverSettings, SolverState, SolveResult, SolveStatus
 from .core.feedback import KINDS, FeedbackError, FeedbackSet
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
+from .core.solvers import Solver, fits, make_solver
 from .node_main import StartupError, run_node
 from .offline import load_mdp_spec
 from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
@@ -84,6 +86,15 @@ MAX_BATCH = 2000
 WORKER_NICENESS = 10
 #: Stored constraint rows decoded and appended per bulk call on reload.
 _RELOAD_BATCH = 50_000
+#: Feedback rows per message when a (re)started solver worker receives its replica.
+_SHIP_CHUNK = 50_000
+#: A slice's ``state`` is the one the worker returned last (it keeps it: the pipe carries only this marker).
+_SAME_STATE = "same-state"
+#: ``learner_status`` / ``/diagnostics`` warn when the published weights lag the accepted feedback by more
+#: than this many solve periods.
+LAG_WARN_PERIODS = 5.0
+#: Acceptance times kept for the lag (older ones are merged, which can only overstate the lag).
+_MAX_ACCEPT_LOG = 4096
 #: Stored items were validated when accepted; on reload only structural checks matter,
 #: so ratings are not re-checked against a (possibly lowered) ``max_stars``.
 _RELOAD_MAX_STARS = 2**31 - 1
@@ -269,15 +280,20 @@ class LearnerConfig:
         Seconds one solver slice may take.
     max_stars : int
         Highest accepted star rating.
+    solve_period : float
+        Seconds between solver ticks (the lag warning's unit, :data:`LAG_WARN_PERIODS`).
     """
 
     settings: SolverSettings = field(default_factory=SolverSettings)
     solve_time_budget: float = 0.5
     max_stars: int = 10
+    solve_period: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.solve_time_budget) and self.solve_time_budget > 0):
             raise ValueError(f"solve_time_budget: must be a finite number > 0, got {self.solve_time_budget!r}")
+        if not (math.isfinite(self.solve_period) and self.solve_period > 0):
+            raise ValueError(f"solve_period: must be a finite number > 0, got {self.solve_period!r}")
         if isinstance(self.max_stars, bool) or not isinstance(self.max_stars, int) or self.max_stars < 1:
             raise ValueError(f"max_stars: must be an integer >= 1, got {self.max_stars!r}")
 
@@ -304,8 +320,24 @@ def _wants_policy(result: SolveResult) -> bool:
     return bool((result.success or result.iterations > 0) and np.all(np.isfinite(result.theta)))
 
 
+def _named_conflicts(result: SolveResult, feedback: FeedbackSet) -> SolveResult:
+    """``result`` with the ids of its conflicts filled in from ``feedback`` (a worker's replica has none)."""
+    if not any(c.item_id is None for c in result.conflicts):
+        return result
+    named = []
+    for c in result.conflicts:
+        ids = feedback.ids.get(c.kind, [])
+        named.append(c if c.item_id is not None or c.index >= len(ids) else
+                     dataclasses.replace(c, item_id=ids[c.index]))
+    return dataclasses.replace(result, conflicts=tuple(named))
+
+
 class InlineSolver:
     """Runs solver slices in the calling thread (shares the GIL with ingestion).
+
+    Holds one solver (:func:`~feedback_irl_ros.core.solvers.make_solver`), whose
+    workspace grows with the snapshots it is given; it is replaced only when the
+    settings ask for another learning model.
 
     Parameters
     ----------
@@ -315,12 +347,15 @@ class InlineSolver:
     def __init__(self, mdp: MDP) -> None:
         self.mdp = mdp
         self._stop = threading.Event()
+        self._solver: Optional[Solver] = None
 
     def run(self, snapshot: FeedbackSet, new_items: Sequence[Any], n_items: int, settings: SolverSettings,
             state: Optional[SolverState], budget: float) -> tuple[SolveResult, Optional[np.ndarray]]:
         """One slice on ``snapshot``; returns the result and, if it is publishable, its policy."""
-        result = solve(self.mdp, snapshot, settings, state=state, max_seconds=budget,
-                       callback=lambda *_: self._stop.is_set())
+        if not fits(self._solver, settings):
+            self._solver = make_solver(self.mdp, settings)
+        result = self._solver.solve(snapshot, settings=settings, state=state, max_seconds=budget,
+                                    callback=lambda *_: self._stop.is_set())
         policy = policy_for_reward(self.mdp, result.theta) if _wants_policy(result) else None
         return result, policy
 
@@ -338,35 +373,72 @@ class SolverProcessError(RuntimeError):
 
 
 def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
-    """Entry point of the solver worker process: keeps a replica of the feedback set and solves slices.
+    """Entry point of the solver worker process: a replica of the feedback set and one solver beside it.
 
-    Requests (tuples over the pipe): ``("solve", reset, items, n_items, settings, state, budget)``
-    where ``reset`` is a full FeedbackSet (after a (re)start) or None and ``items`` the FeedbackItems
-    appended since the previous request; ``("close",)``.  Answers ``("ok", result, policy)`` or
-    ``("error", text, resync_needed)``.
+    Requests (tuples over the pipe):
+
+    * ``("reset", sizes, demo_sum, n_demonstrations)``: a new, empty replica with room
+      for ``sizes[kind] = (rows, non-zeros)``, followed by
+    * ``("rows", kind, indptr, indices, data, values)``: one chunk of its rows (no ids;
+      the parent names conflicts);
+    * ``("solve", items, n_items, settings, state, budget)``: append ``items`` (the
+      FeedbackItems accepted since the previous request), then one slice; ``state``
+      may be :data:`_SAME_STATE` (the state this worker returned last);
+    * ``("close",)``.
+
+    Only ``solve`` is answered: ``("ok", result, policy)`` or ``("error", text, resync_needed)``.
+    The solver keeps its workspace across slices and settings changes; it is
+    replaced only when the settings ask for another learning model.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)  # when CPUs are scarce, ingestion goes first
     feedback = FeedbackSet(mdp.n_features)
+    solver: Optional[Solver] = None
+    last_state: Optional[SolverState] = None
+    broken: Optional[str] = None  # why the replica cannot be trusted (a chunk failed)
     conn.send(("ready", os.getpid()))
     while True:
         try:
             request = conn.recv()
         except (EOFError, OSError):  # the parent is gone
             return
-        if request[0] != "solve":
+        what = request[0]
+        if what == "reset":
+            _, sizes, demo_sum, n_demonstrations = request
+            feedback = FeedbackSet(mdp.n_features)
+            for kind, (n_rows, nnz) in sizes.items():
+                getattr(feedback, _ROWS_ATTRIBUTE[kind]).reserve(n_rows, nnz)
+            feedback.demo_sum[:] = demo_sum
+            feedback.n_demonstrations = int(n_demonstrations)
+            feedback.ids["demonstration"] = [None] * int(n_demonstrations)
+            broken = None
+            continue
+        if what == "rows":
+            _, kind, indptr, indices, data, values = request
+            try:
+                feedback.add_reduced(kind, indptr, indices, data, values, [None] * int(values.size))
+            except FeedbackError as exc:
+                broken = f"replica chunk of {kind} rows rejected: {exc}"
+            continue
+        if what != "solve":
             return
-        _, reset, items, n_items, settings, state, budget = request
+        _, items, n_items, settings, state, budget = request
         try:
-            if reset is not None:
-                feedback = reset
+            if broken is not None:
+                conn.send(("error", broken, True))
+                continue
             feedback.extend(items)
             if len(feedback) != n_items:
                 conn.send(("error", f"replica has {len(feedback)} items, expected {n_items}", True))
                 continue
-            result = solve(mdp, feedback, settings, state=state, max_seconds=budget,
-                           callback=lambda *_: stop.is_set())
+            if isinstance(state, str) and state == _SAME_STATE:
+                state = last_state
+            if not fits(solver, settings):
+                solver = make_solver(mdp, settings)
+            result = solver.solve(feedback, settings=settings, state=state, max_seconds=budget,
+                                  callback=lambda *_: stop.is_set())
+            last_state = result.state
             policy = policy_for_reward(mdp, result.theta) if _wants_policy(result) else None
             conn.send(("ok", result, policy))
         except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps running
@@ -376,13 +448,39 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
                 return
 
 
+_ROWS_ATTRIBUTE = {"preference": "preferences", "star_rating": "star_ratings", "oracle": "oracle"}
+
+
+def _replica_messages(snapshot: FeedbackSet, chunk_rows: Optional[int] = None) -> Iterator[tuple]:
+    """The ``reset`` and ``rows`` requests that give a worker a replica of ``snapshot`` (chunks of
+    ``chunk_rows`` rows, default :data:`_SHIP_CHUNK`, so neither side holds a pickle of the whole set)."""
+    chunk_rows = int(chunk_rows or _SHIP_CHUNK)
+    sizes = {kind: (getattr(snapshot, attr).n_rows, getattr(snapshot, attr).nnz)
+             for kind, attr in _ROWS_ATTRIBUTE.items()}
+    yield ("reset", sizes, snapshot.demo_sum.copy(), snapshot.n_demonstrations)
+    for kind, attr in _ROWS_ATTRIBUTE.items():
+        rows = getattr(snapshot, attr)
+        if not rows.n_rows:
+            continue
+        mat = rows.matrix()
+        ip = mat.indptr
+        for start in range(0, rows.n_rows, chunk_rows):
+            stop = min(start + chunk_rows, rows.n_rows)
+            lo, hi = int(ip[start]), int(ip[stop])
+            yield ("rows", kind, (ip[start:stop + 1] - lo).astype(np.int64), mat.indices[lo:hi], mat.data[lo:hi],
+                   rows.values[start:stop].copy())
+
+
 class ProcessSolver:
     """Runs solver slices in a worker process, so that ingestion keeps the parent's GIL.
 
-    The worker holds a replica of the feedback set: the first slice after a
-    (re)start ships the whole snapshot, later slices only the items appended
-    since.  A worker that dies or overruns its budget by far is terminated and
-    restarted with a full resync on the next slice; the slice fails with
+    The worker holds a replica of the feedback set and one solver whose
+    workspace grows with it: the first slice after a (re)start ships the whole
+    snapshot (in chunks of rows), later slices only the items appended since,
+    and the solver state travels only when it is not the one the worker
+    returned last.  Conflicts come back without ids; they are named here from
+    the snapshot.  A worker that dies or overruns its budget by far is terminated
+    and restarted with a full resync on the next slice; the slice fails with
     :class:`SolverProcessError` (reported like any solver failure).
 
     Parameters
@@ -419,12 +517,14 @@ class ProcessSolver:
         child.close()
         self._proc, self._conn, self._synced = proc, parent, False
         self._ready = False
+        self._worker_state: Optional[SolverState] = None  # the state the worker returned last
         self.restarts += 1
 
     def _kill(self) -> None:
         proc, conn = self._proc, self._conn
         self._proc = self._conn = None
         self._synced = False
+        self._worker_state = None
         if conn is not None:
             with contextlib.suppress(OSError):
                 conn.close()
@@ -472,9 +572,13 @@ class ProcessSolver:
                     if not (isinstance(hello, tuple) and hello and hello[0] == "ready"):
                         raise SolverProcessError(f"unexpected greeting from the solver worker: {hello!r}")
                     self._ready = True
-                reset = None if self._synced else snapshot
-                self._conn.send(("solve", reset, [] if reset is not None else list(new_items), n_items, settings,
-                                 state, budget))
+                items = list(new_items)
+                if not self._synced:
+                    for message in _replica_messages(snapshot):
+                        self._conn.send(message)
+                    items = []
+                same = state is not None and state is self._worker_state
+                self._conn.send(("solve", items, n_items, settings, _SAME_STATE if same else state, budget))
                 self._synced = True
                 answer = self._receive(2.0 * budget + 30.0)
             except SolverProcessError:
@@ -484,7 +588,8 @@ class ProcessSolver:
                 self._kill()
                 raise SolverProcessError(f"talking to the solver worker failed: {exc}") from None
             if answer[0] == "ok":
-                return answer[1], answer[2]
+                self._worker_state = answer[1].state
+                return _named_conflicts(answer[1], snapshot), answer[2]
             if answer[2]:  # the replica lost track: resync on the next slice
                 self._synced = False
             raise RuntimeError(answer[1])
@@ -579,6 +684,10 @@ class LearnerCore:
         self._last_error: Optional[dict[str, Any]] = None
         self._published = {"count": 0, "feedback_items": 0, "stamp": None}
         self._published_theta: Optional[np.ndarray] = None
+        # (items accepted in total, when): the acceptance time of the oldest item no published weights include
+        self._accept_log: collections.deque = collections.deque()
+        self._checkpoint_items = 0
+        self._slice_seconds = 0.0
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -737,6 +846,8 @@ class LearnerCore:
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
             self._done_items = 0
+            self._accept_log.clear()
+            self._note_accepted()
             self._version += 1
         if checkpoint is not None and note == "pending":
             arrays, meta, _ = checkpoint
@@ -761,6 +872,7 @@ class LearnerCore:
             self._state = state
             self._state_source = "checkpoint"
             self._resumable = True
+            self._checkpoint_items = sum(counts_at_upto.values())
         return "loaded"
 
     def checkpoint_outputs(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
@@ -771,7 +883,7 @@ class LearnerCore:
         policy = policy_for_reward(self.mdp, state.theta)
         if not (np.all(np.isfinite(state.theta)) and np.all(np.isfinite(policy))):
             return None
-        self._mark_published(state.theta, self._reload.items if self._reload else 0)
+        self._mark_published(state.theta, self._checkpoint_items)  # the items its multipliers line up with
         return state.theta.copy(), policy
 
     # ------------------------------------------------------------------ ingestion
@@ -869,6 +981,8 @@ class LearnerCore:
                     self._seen_ids.add(parsed.item_id)
                 self._unsent.append(parsed.item)
                 accepted += 1
+            if accepted:
+                self._note_accepted()
             self._duplicates += duplicates
             self._batches += 1
             self._largest_batch = max(self._largest_batch, len(messages))
@@ -930,9 +1044,11 @@ class LearnerCore:
                    counts: dict[str, int], config: LearnerConfig, config_version: int, state: Optional[SolverState],
                    source: str) -> SliceOutcome:
         warm = "cold" if state is None else source
+        t0 = time.perf_counter()
         try:
             result, policy = self.solver.run(snapshot, new_items, n_items, config.settings, state,
                                              config.solve_time_budget)
+            self._slice_seconds = time.perf_counter() - t0
         except SolverProcessError as exc:  # the worker died or hung: it restarts, retry on the next tick
             return self._failure(None, n_items, config_version, warm, f"solver worker failed: {exc}", retry=True)
         except Exception as exc:  # noqa: BLE001 - a solver bug must not take the node down
@@ -990,6 +1106,13 @@ class LearnerCore:
                 "conflicts": [{"kind": c.kind, "index": c.index, "id": c.item_id, "multiplier": _finite(c.multiplier)}
                               for c in conflicts[:MAX_LISTED_CONFLICTS]],
                 "seconds": round(result.seconds, 6), "rho": _finite(result.rho),
+                # where the slice's time went: workspace set-up (appending the new feedback), iterations, and
+                # the whole slice as the learner saw it (worker transfer and policy included)
+                "setup_seconds": round(result.setup_seconds, 6),
+                "iteration_seconds": round(result.iteration_seconds, 6),
+                "slice_seconds": round(self._slice_seconds, 6),
+                "appended_rows": result.appended_rows, "workspace_rebuilt": result.rebuilt,
+                "continued_iteration": result.continued,
             })
         with self._lock:
             self._solves += 1
@@ -1018,7 +1141,32 @@ class LearnerCore:
             self._published_theta = np.array(theta, dtype=np.float64)
             self._published = {"count": self._published["count"] + 1, "feedback_items": n_items,
                                "stamp": self._clock()}
+            log = self._accept_log
+            while log and log[0][0] <= n_items:
+                log.popleft()
             self._version += 1
+
+    def _note_accepted(self) -> None:
+        """Log the acceptance time of the items accepted so far (under ``_lock``)."""
+        total = len(self._feedback)
+        log = self._accept_log
+        if not total or (log and log[-1][0] >= total):
+            return
+        log.append((total, self._clock()))
+        if len(log) > _MAX_ACCEPT_LOG:  # merge neighbours, keeping the older time: the lag can only be overstated
+            merged = list(log)
+            log.clear()
+            log.extend((merged[i + 1][0] if i + 1 < len(merged) else merged[i][0], merged[i][1])
+                       for i in range(0, len(merged), 2))
+
+    def _lag(self, accepted: int) -> dict[str, Any]:
+        """How far the published weights trail the accepted feedback (under ``_lock``)."""
+        items = max(accepted - int(self._published["feedback_items"]), 0)
+        since = self._accept_log[0][1] if items and self._accept_log else None
+        seconds = max(self._clock() - since, 0.0) if since is not None else 0.0
+        threshold = LAG_WARN_PERIODS * self._config.solve_period
+        return {"items": items, "seconds": round(seconds, 3), "warn_after_seconds": threshold,
+                "warn": bool(items and seconds > threshold)}
 
     def _error(self, where: str, message: str) -> None:
         self._last_error = {"where": where, "message": message, "stamp": self._clock()}
@@ -1082,6 +1230,7 @@ class LearnerCore:
                 },
                 "last_solve": self._last_solve,
                 "published": dict(self._published),
+                "lag": self._lag(sum(counts.values())),
                 "last_error": self._last_error,
             }
         return out
@@ -1090,8 +1239,10 @@ class LearnerCore:
         """``(level, message, key values)`` for ``/diagnostics``.
 
         ERROR when the last solve failed or the store failed since the last
-        good solve; WARN when there is no feedback yet, conflicts are reported
-        or messages were rejected in the last 10 s; OK otherwise.
+        good solve; WARN when there is no feedback yet, the published weights
+        lag the accepted feedback by more than :data:`LAG_WARN_PERIODS` solve
+        periods, conflicts are reported or messages were rejected in the last
+        10 s; OK otherwise.
         """
         st = self.status()
         last = st["last_solve"] or {}
@@ -1107,6 +1258,9 @@ class LearnerCore:
                        "conflicts": last.get("n_conflicts", 0), "solve_seconds": last.get("seconds", 0.0),
                        "warm": last.get("warm", False), "published": st["published"]["count"],
                        "published_items": st["published"]["feedback_items"],
+                       "lag_items": st["lag"]["items"], "lag_seconds": st["lag"]["seconds"],
+                       "setup_seconds": last.get("setup_seconds", 0.0),
+                       "iteration_seconds": last.get("iteration_seconds", 0.0),
                        "last_error": err["message"] if err else ""})
         for kind, v in (last.get("max_violation") or {}).items():
             values[f"max_violation.{kind}"] = v
@@ -1120,6 +1274,10 @@ class LearnerCore:
             return "ERROR", f"store: {err['message']}", values
         if st["accepted"] == 0:
             return "WARN", "waiting for feedback", values
+        lag = st["lag"]
+        if lag["warn"]:
+            return "WARN", (f"learner falling behind: the weights lag the accepted feedback by {lag['items']} items "
+                            f"and {lag['seconds']:.1f} s (more than {LAG_WARN_PERIODS:g} solve periods)"), values
         if last.get("n_conflicts"):
             return "WARN", f"{last['n_conflicts']} conflicting feedback items (multipliers at the cap)", values
         if recent:
@@ -1274,7 +1432,7 @@ def _make_node_class() -> type:
         def _config_from(self, values: Mapping[str, Any]) -> LearnerConfig:
             settings = LearnerConfig.solver_settings(**{k: float(values[k]) for k in solver_keys})
             return LearnerConfig(settings=settings, solve_time_budget=float(values["solve_time_budget"]),
-                                 max_stars=int(values["max_stars"]))
+                                 max_stars=int(values["max_stars"]), solve_period=float(values["solve_period"]))
 
         def _build_core(self) -> LearnerCore:
             spec = str(self._param("mdp"))

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from feedback_irl_ros.core import SolverSettings, SolveStatus, gridworld
+from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
 from feedback_irl_ros.io.bags import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import (LearnerConfig, LearnerCore, StartupError, mdp_from_spec,
@@ -194,6 +194,63 @@ def test_changed_settings_trigger_a_new_solve(grid, generator):
     assert core.status()["solver"]["settings"]["l2"] == 0.1
 
 
+def test_status_splits_each_slice_into_set_up_and_iterations(grid, generator):
+    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0))
+    for kind in KINDS:
+        core.ingest(kind, batch(generator.make(kind, 6)))
+    assert core.solve_step().converged
+    first = core.status()["last_solve"]
+    rows = 6 + 6 + 2 * 6  # preferences, oracle values, two rows per rating
+    assert first["appended_rows"] == rows and not first["workspace_rebuilt"] and not first["continued_iteration"]
+    for key in ("setup_seconds", "iteration_seconds", "slice_seconds"):
+        assert first[key] > 0, key
+    assert first["setup_seconds"] + first["iteration_seconds"] <= first["seconds"] <= first["slice_seconds"]
+    core.ingest("preference", batch(generator.make("preference", 1)))
+    assert core.solve_step().converged
+    second = core.status()["last_solve"]
+    assert second["appended_rows"] == 1 and not second["workspace_rebuilt"]  # the workspace was kept
+    level, _, values = core.health()
+    assert values["setup_seconds"] == second["setup_seconds"]
+    assert values["iteration_seconds"] == second["iteration_seconds"]
+
+
+def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
+    now = [1000.0]
+    config = LearnerConfig(solve_time_budget=20.0, solve_period=2.0)
+    core = LearnerCore(grid, config, clock=lambda: now[0])
+    core.ingest("preference", batch(generator.make("preference", 4)))
+    assert core.solve_step().converged
+    st = core.status()
+    assert st["lag"] == {"items": 0, "seconds": 0.0, "warn_after_seconds": 10.0, "warn": False}
+    now[0] += 1.0
+    core.ingest("preference", batch(generator.make("preference", 2)))
+    now[0] += 3.0
+    core.ingest("oracle", batch(generator.make("oracle", 1)))
+    now[0] += 6.0  # the oldest unpublished item is 9 s old: within 5 periods of 2 s
+    lag = core.status()["lag"]
+    assert (lag["items"], lag["seconds"], lag["warn"]) == (3, 9.0, False)
+    assert "behind" not in core.health()[1]
+    now[0] += 2.0
+    lag = core.status()["lag"]
+    assert (lag["items"], lag["seconds"], lag["warn"]) == (3, 11.0, True)
+    level, message, values = core.health()
+    assert level == "WARN" and "falling behind" in message and "3 items" in message and "11.0 s" in message
+    assert (values["lag_items"], values["lag_seconds"]) == (3, 11.0)
+    assert core.solve_step().converged
+    assert core.status()["lag"]["items"] == 0 and core.health()[0] == "OK"
+
+
+def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator):
+    now = [0.0]
+    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
+    for step in range(3 * learner_node._MAX_ACCEPT_LOG):  # more batches than the log keeps: merged, never younger
+        core.ingest("preference", batch([pref(step)]))
+        now[0] += 1.0
+    lag = core.status()["lag"]
+    assert lag["items"] == 3 * learner_node._MAX_ACCEPT_LOG and lag["seconds"] == now[0]
+    assert len(core._accept_log) <= learner_node._MAX_ACCEPT_LOG
+
+
 def _fake_result(grid, status: SolveStatus, theta: np.ndarray):
     from feedback_irl_ros.core import solve
     from feedback_irl_ros.core.feedback import FeedbackSet
@@ -216,7 +273,8 @@ def test_failed_or_non_finite_solves_publish_nothing(grid, generator, monkeypatc
     assert good.publish
     kept = core.published_theta
     core.ingest("preference", batch(generator.make("preference", 2)))
-    monkeypatch.setattr(learner_node, "solve", lambda *a, **k: _fake_result(grid, status, theta))
+    fake = _fake_result(grid, status, theta)
+    monkeypatch.setattr(ConstraintSolver, "solve", lambda self, *a, **k: fake)
     bad = core.solve_step()
     assert not bad.publish and bad.theta is None and bad.error
     np.testing.assert_array_equal(core.published_theta, kept)
@@ -238,7 +296,7 @@ def test_solver_exception_is_reported_not_raised(grid, generator, monkeypatch):
 
     def boom(*a, **k):
         raise RuntimeError("kaboom")
-    monkeypatch.setattr(learner_node, "solve", boom)
+    monkeypatch.setattr(ConstraintSolver, "solve", boom)
     out = core.solve_step()
     assert out.error and "kaboom" in out.error and not out.publish
     assert core.status()["last_solve"]["status"] == "EXCEPTION"
@@ -661,6 +719,40 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
     assert process.pid is None
     with pytest.raises(SolverProcessError):
         process.run(None, [], 0, SolverSettings(), None, 1.0)
+
+
+def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(grid, generator, monkeypatch):
+    from feedback_irl_ros.learner_node import ProcessSolver
+    monkeypatch.setattr(learner_node, "_SHIP_CHUNK", 3)  # several chunks per kind
+    config = LearnerConfig(settings=SolverSettings(multiplier_cap=0.05), solve_time_budget=20.0)
+    process = ProcessSolver(grid)
+    try:
+        inline_core = LearnerCore(grid, config)
+        process_core = LearnerCore(grid, config, solver=process)
+        texts = {k: generator.make(k, 8) for k in KINDS}
+        for core in (inline_core, process_core):
+            for kind in KINDS:
+                core.ingest(kind, batch(texts[kind]))
+        a, b = inline_core.solve_step(), process_core.solve_step()
+        assert a.converged and b.converged
+        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
+        # a small cap makes conflicts: the parent names them from its own ids
+        assert a.result.conflicts and [c.item_id for c in b.result.conflicts] == [c.item_id
+                                                                                 for c in a.result.conflicts]
+        assert all(c.item_id for c in b.result.conflicts)
+        more = generator.make("preference", 2)
+        for core in (inline_core, process_core):
+            core.ingest("preference", batch(more))
+        b = process_core.solve_step()
+        last = process_core.status()["last_solve"]
+        assert last["appended_rows"] == 2 and not last["workspace_rebuilt"]  # the worker appended 2 rows only
+        process_core.configure(LearnerConfig(settings=SolverSettings(multiplier_cap=0.05, l2=0.02),
+                                             solve_time_budget=20.0))
+        assert process_core.solve_step().converged
+        last = process_core.status()["last_solve"]
+        assert last["appended_rows"] == 0 and not last["workspace_rebuilt"]  # a new l2 keeps it too
+    finally:
+        process.close()
 
 
 def test_process_solver_crash_mid_slice_then_stop(grid):

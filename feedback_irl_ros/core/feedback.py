@@ -220,6 +220,15 @@ class GrowableRows:
             self._indices = _grown(self._indices, self.nnz, cap)
             self._data = _grown(self._data, self.nnz, cap)
 
+    def reserve(self, rows: int, nnz: int) -> None:
+        """Make room for ``rows`` more rows with ``nnz`` entries (no growth copies when the size is known)."""
+        if self._shared:
+            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._values, self._norms = self._values.copy(), self._norms.copy()
+            self._shared = False
+        self._reserve(int(rows), int(nnz))
+        self._view = None
+
     def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
         """Append one row (``indices`` sorted, unique); returns its row number."""
         if self._shared:
