@@ -295,6 +295,23 @@ def test_state_round_trips_through_arrays(growing_problem):
     assert rel(res.objective, cold.objective) < 1e-6
 
 
+def test_state_arrays_hold_the_multipliers_sparsely_and_dense_ones_still_load(growing_problem):
+    mdp, before, fs, settings, first = growing_problem
+    arrays = first.state.to_arrays()
+    for b, lam in first.state.multipliers.items():
+        assert int(arrays[f"lam_{b}_size"]) == lam.size
+        assert arrays[f"lam_{b}_index"].size == arrays[f"lam_{b}_value"].size == np.count_nonzero(lam)
+    dense = {k: v for k, v in arrays.items() if not k.startswith("lam_")}
+    dense.update({f"lam_{b}": lam for b, lam in first.state.multipliers.items()})  # a checkpoint of before
+    for form in (arrays, dense):
+        restored = SolverState.from_arrays(form)
+        for b, lam in first.state.multipliers.items():
+            np.testing.assert_array_equal(restored.multipliers[b], lam)
+    bad = dict(arrays, lam_preference_index=np.asarray([10**6]))
+    with pytest.raises(ValueError, match="lam_preference_index"):
+        SolverState.from_arrays(bad)
+
+
 def test_state_from_a_larger_feedback_set_is_rejected(growing_problem):
     mdp, before, fs, settings, _ = growing_problem
     big = solve(mdp, fs, settings, max_iterations=1)

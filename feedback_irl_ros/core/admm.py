@@ -214,18 +214,38 @@ class SolverState:
     token: Optional[str] = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Flat dict of arrays (for ``np.savez`` checkpoints)."""
+        """Flat dict of arrays (for ``np.savez`` checkpoints).
+
+        Each block's multipliers are stored sparsely, as its size and the indices and
+        values of its non-zeros (``lam_<block>_size``, ``_index``, ``_value``): at the
+        optimum only the rows near activity carry one (1,000,000 preferences: 8 MB
+        dense, a few kB sparse; a dense save took 0.3-0.5 s).
+        """
         out = {"theta": self.theta, "eta": self.eta, "levels": self.levels,
                "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations)}
-        out.update({f"lam_{b}": self.multipliers[b] for b in BLOCKS})
+        for b in BLOCKS:
+            lam = np.asarray(self.multipliers[b], float)
+            nz = np.flatnonzero(lam)
+            out.update({f"lam_{b}_size": np.asarray(lam.size), f"lam_{b}_index": nz.astype(np.int64),
+                        f"lam_{b}_value": lam[nz]})
         return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "SolverState":
-        """Inverse of :meth:`to_arrays`."""
+        """Inverse of :meth:`to_arrays` (also reads dense ``lam_<block>`` arrays, as older checkpoints hold)."""
+        multipliers = {}
+        for b in BLOCKS:
+            if f"lam_{b}" in arrays:
+                multipliers[b] = np.asarray(arrays[f"lam_{b}"], float)
+                continue
+            lam = np.zeros(int(arrays[f"lam_{b}_size"]))
+            index = np.asarray(arrays[f"lam_{b}_index"], np.int64)
+            if index.size and (index.min() < 0 or index.max() >= lam.size):
+                raise ValueError(f"lam_{b}_index: outside the block's {lam.size} rows")
+            lam[index] = np.asarray(arrays[f"lam_{b}_value"], float)
+            multipliers[b] = lam
         return cls(theta=np.asarray(arrays["theta"], float), eta=np.asarray(arrays["eta"], float),
-                   levels=np.asarray(arrays["levels"], float),
-                   multipliers={b: np.asarray(arrays[f"lam_{b}"], float) for b in BLOCKS},
+                   levels=np.asarray(arrays["levels"], float), multipliers=multipliers,
                    rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]))
 
 

@@ -1,0 +1,416 @@
+#!/usr/bin/env python3
+"""Lifelong learning through DDS: +1 item -> new weights, restart and memory, against the stored items.
+
+For every size (default 10,000 / 100,000 / 1,000,000 stored items on the 20x20
+gridworld: 20 expert demonstrations and consistent preferences from one hidden
+reward), a feedback store is built with the project's own API -- the messages
+come from :class:`~feedback_irl_ros.operator_sim.FeedbackGenerator` and go through
+:meth:`LearnerCore.ingest` into a :class:`FeedbackStore`, as the node ingests them --
+and solved to convergence with the node's default settings, which leaves the
+solver checkpoint a running node would have left.  Stores are cached in
+``--store-dir`` (a copy is used per run, since runs append to it).
+
+Then the learner node runs as its own process with default settings
+(``solve_period`` 1 s, ``solve_time_budget`` 0.5 s, ``multiplier_cap`` 10,
+solver worker process) on a copy of the store, and this script, a DDS
+participant of its own, measures:
+
+restart
+    seconds from starting the process to the first ``reward_weights`` message
+    (the checkpointed weights), and to the first ``learner_status`` whose last
+    solve CONVERGED over every stored item;
++1 item -> new weights
+    ``--trials`` times: one new consistent preference at a random phase of the
+    solver timer; the latency is the time until the ``reward_weights`` that
+    include it arrive (the first status with ``published.feedback_items``
+    covering it), with the set-up and iteration seconds of that slice;
+memory
+    resident memory of the learner process and its children (the solver worker),
+    sampled every 0.1 s: the peak of their sum, and each process's own peak
+    (``VmHWM``).
+
+Usage::
+
+    python benchmarks/bench_lifelong.py                       # ~1 h the first time (building the 1M store), then ~10 min
+    python benchmarks/bench_lifelong.py --sizes 10000 100000 --trials 10
+    python benchmarks/bench_lifelong.py --quick               # 2,000 / 20,000 items, 4 trials
+    python benchmarks/bench_lifelong.py --json benchmarks/results/lifelong.json --plot benchmarks/figures/lifelong.png
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DOMAIN = int(os.environ.get("ROS_DOMAIN_ID") or random.SystemRandom().randint(100, 200))
+os.environ.update({"ROS_DOMAIN_ID": str(DOMAIN), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                   "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")})
+os.environ.pop("ROS_LOCALHOST_ONLY", None)
+
+import numpy as np  # noqa: E402
+
+from feedback_irl_ros.core import gridworld  # noqa: E402
+from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
+from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
+from feedback_irl_ros.learner_node import LearnerConfig, LearnerCore, MAX_BATCH  # noqa: E402
+from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
+
+GRID = 20
+N_DEMONSTRATIONS = 20
+SEED = 0
+#: The node's default solver settings (its parameter defaults; SolverSettings' own eps are tighter).
+NODE_SETTINGS = dict(l2=0.01, rho=30.0, multiplier_cap=10.0, eps_abs=1e-4, eps_rel=1e-4)
+
+
+# ----------------------------------------------------------------------------- stores
+def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
+    """A store of ``n_items`` items (demonstrations + consistent preferences), solved to convergence.
+
+    Cached: a store whose sidecar ``.json`` matches is reused.
+    """
+    info_path = path.with_suffix(".json")
+    if path.exists() and info_path.exists():
+        info = json.loads(info_path.read_text())
+        if info.get("items") == n_items and info.get("seed") == seed and info.get("converged"):
+            return info
+    for p in (path, info_path, Path(f"{path}-wal"), Path(f"{path}-shm")):
+        p.unlink(missing_ok=True)
+    mdp = gridworld(GRID)
+    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source="stored")
+    config = LearnerConfig(settings=LearnerConfig.solver_settings(**NODE_SETTINGS), solve_time_budget=120.0)
+    store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
+    core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
+    t0 = time.perf_counter()
+    core.reload()
+    core.ingest("demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)])
+    left = n_items - N_DEMONSTRATIONS
+    while left > 0:
+        texts = gen.preferences(min(MAX_BATCH, left))
+        report = core.ingest("preference", [(t, time.time_ns()) for t in texts])
+        assert report.accepted == len(texts), report
+        left -= len(texts)
+    ingest_s = time.perf_counter() - t0
+    print(f"  built {n_items:,} items in {ingest_s:.0f} s; solving them to convergence", flush=True)
+    t0 = time.perf_counter()
+    slices = 0
+    while True:
+        out = core.solve_step(force=True)
+        slices += 1
+        assert out is not None and out.error is None, out and out.summary
+        if out.converged:
+            break
+    solve_s = time.perf_counter() - t0
+    last = core.status()["last_solve"]
+    core.close()
+    info = {"items": n_items, "seed": seed, "grid": GRID, "demonstrations": N_DEMONSTRATIONS,
+            "ingest_seconds": round(ingest_s, 1), "converge_seconds": round(solve_s, 1),
+            "converge_slices": slices, "converge_iterations": last["total_iterations"], "converged": True,
+            "settings": NODE_SETTINGS}
+    info_path.write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+# ----------------------------------------------------------------------------- DDS side
+class Watcher:
+    """An in-process DDS participant: learner_status and reward_weights arrivals, and a preference publisher."""
+
+    def __init__(self, namespace: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Float64MultiArray, String
+
+        from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
+
+        self.status: list[tuple[float, dict]] = []
+        self.weights: list[float] = []
+        self.lock = threading.Lock()
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node("lifelong_watcher", context=self.context)
+        self.node.create_subscription(String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS)
+        self.node.create_subscription(Float64MultiArray, f"{namespace}/reward_weights", self._on_weights,
+                                      LATCHED_QOS)
+        self.pref_pub = self.node.create_publisher(String, f"{namespace}/feedback/preference", FEEDBACK_QOS)
+        self.String = String
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def _on_status(self, msg: Any) -> None:
+        with self.lock:
+            self.status.append((time.monotonic(), json.loads(msg.data)))
+
+    def _on_weights(self, _msg: Any) -> None:
+        with self.lock:
+            self.weights.append(time.monotonic())
+
+    def latest(self) -> dict:
+        with self.lock:
+            return self.status[-1][1] if self.status else {}
+
+    def wait(self, predicate, timeout: float, what: str) -> tuple[float, dict]:
+        """The arrival time and content of the first status (from now on) that satisfies ``predicate``."""
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < deadline:
+            with self.lock:
+                fresh = self.status[seen:]
+                seen = len(self.status)
+            for t, st in fresh:
+                if predicate(st):
+                    return t, st
+            time.sleep(0.01)
+        raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}; last status: "
+                           f"{json.dumps(self.latest())[:600]}")
+
+    def publish_preference(self, text: str) -> None:
+        self.pref_pub.publish(self.String(data=text))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.executor.shutdown(timeout_sec=2)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+class MemorySampler:
+    """Resident memory of a process and its descendants, sampled in a thread from /proc."""
+
+    def __init__(self, pid: int, period: float = 0.1) -> None:
+        self.pid = pid
+        self.period = period
+        self.peak_sum = 0
+        self.peak_hwm: dict[int, int] = {}
+        self.names: dict[int, str] = {}
+        self.samples: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _status(pid: int) -> dict[str, str]:
+        out = {}
+        try:
+            with open(f"/proc/{pid}/status") as fh:
+                for line in fh:
+                    key, _, value = line.partition(":")
+                    out[key] = value.strip()
+        except OSError:
+            pass
+        return out
+
+    def _tree(self) -> list[int]:
+        children: dict[int, list[int]] = {}
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    with open(f"/proc/{entry}/stat") as fh:
+                        ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+                except (OSError, ValueError, IndexError):
+                    continue
+                children.setdefault(ppid, []).append(int(entry))
+        out, todo = [], [self.pid]
+        while todo:
+            pid = todo.pop()
+            out.append(pid)
+            todo += children.get(pid, [])
+        return out
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            total = 0
+            for pid in self._tree():
+                st = self._status(pid)
+                if not st:
+                    continue
+                rss = int(st.get("VmRSS", "0 kB").split()[0]) * 1024
+                hwm = int(st.get("VmHWM", "0 kB").split()[0]) * 1024
+                total += rss
+                self.peak_hwm[pid] = max(self.peak_hwm.get(pid, 0), hwm)
+                self.names[pid] = st.get("Name", "?")
+            self.peak_sum = max(self.peak_sum, total)
+            self.samples.append((time.monotonic(), total))
+            self._stop.wait(self.period)
+
+    def stop(self) -> dict[str, Any]:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        return {"peak_sum_mb": round(self.peak_sum / 1e6, 1),
+                "peak_per_process_mb": {f"{self.names.get(p, '?')}[{p}]": round(v / 1e6, 1)
+                                        for p, v in self.peak_hwm.items()},
+                "sum_of_process_peaks_mb": round(sum(self.peak_hwm.values()) / 1e6, 1)}
+
+
+def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED) -> dict[str, Any]:
+    """Restart the learner on ``store`` and measure restart, +1 latency and memory."""
+    ns = "/lifelong"
+    mdp = gridworld(GRID)
+    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed + 1000), source="trial")
+    extra = gen.preferences(trials)
+    watcher = Watcher(ns)
+    t_start = time.monotonic()
+    node = _Child("learner", ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}",
+                              "-p", f"mdp:=gridworld:{GRID}", "-p", f"store_path:={store}"],
+                  _child_env(DOMAIN), tmp / f"learner_{n_items}.log")
+    memory = MemorySampler(node.proc.pid)
+    out: dict[str, Any] = {"items": n_items}
+    try:
+        deadline = time.monotonic() + 120
+        while not watcher.weights and time.monotonic() < deadline:
+            if not node.alive():
+                raise RuntimeError(f"learner exited: {node.log_path.read_text()[-2000:]}")
+            time.sleep(0.01)
+        if not watcher.weights:
+            raise TimeoutError("no checkpointed weights within 120 s")
+        out["restart_first_weights_s"] = round(watcher.weights[0] - t_start, 2)
+        t_conv, st = watcher.wait(lambda s: (s.get("last_solve") or {}).get("status") == "CONVERGED"
+                                  and s["last_solve"]["feedback_items"] == n_items, 300, "the first converged solve")
+        out["restart_first_converged_s"] = round(t_conv - t_start, 2)
+        out["restart_reload_s"] = (st.get("store") or {}).get("reload_seconds")
+        out["restart_checkpoint"] = (st.get("store") or {}).get("checkpoint")
+        out["first_solve"] = {k: st["last_solve"].get(k) for k in ("seconds", "setup_seconds", "iteration_seconds",
+                                                                   "slice_seconds", "iterations", "warm_source")}
+        deadline = time.monotonic() + 20
+        while watcher.pref_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        rng = random.Random(0)
+        latencies, slices = [], []
+        n = n_items
+        for text in extra:
+            time.sleep(rng.uniform(0.3, 1.3))  # a random phase of the 1 s solver timer
+            with watcher.lock:
+                n_weights = len(watcher.weights)
+            t_pub = time.monotonic()
+            watcher.publish_preference(text)
+            n += 1
+            _, st = watcher.wait(lambda s, n=n: s["published"]["feedback_items"] >= n, 120, "the new weights")
+            with watcher.lock:
+                arrivals = watcher.weights[n_weights:]
+            latencies.append((arrivals[-1] if arrivals else time.monotonic()) - t_pub)
+            last = st.get("last_solve") or {}
+            slices.append({k: last.get(k) for k in ("status", "iterations", "seconds", "setup_seconds",
+                                                     "iteration_seconds", "slice_seconds", "appended_rows",
+                                                     "continued_iteration")})
+        out["latency_s"] = [round(x, 3) for x in latencies]
+        out["latency_median_s"] = round(statistics.median(latencies), 3)
+        out["latency_max_s"] = round(max(latencies), 3)
+        out["slices"] = slices
+        final = watcher.latest()
+        out["lag_at_end"] = final.get("lag")
+        out["solves"] = (final.get("solver") or {}).get("solves")
+    finally:
+        out["exit"] = node.stop(sigint_timeout=30)
+        out["memory"] = memory.stop()
+        watcher.close()
+    return out
+
+
+# ----------------------------------------------------------------------------- report
+def summary_rows(runs: list[dict]) -> list[str]:
+    rows = ["| stored items | +1 item -> new weights, median / max | set-up / iterations per slice (median of "
+            "the trials' slices) | restart: checkpointed weights / first converged solve | peak memory, learner + "
+            "worker (sum of per-process peaks) |",
+            "|---|---|---|---|---|"]
+    for r in runs:
+        setup = [s["setup_seconds"] for s in r["slices"] if s.get("setup_seconds") is not None]
+        iters = [s["iteration_seconds"] for s in r["slices"] if s.get("iteration_seconds") is not None]
+        split = (f"{statistics.median(setup):.3f} / {statistics.median(iters):.3f} s" if setup and iters
+                 else "n/a (not reported)")
+        rows.append(f"| {r['items']:,} | {r['latency_median_s']:.2f} / {r['latency_max_s']:.2f} s | {split} | "
+                    f"{r['restart_first_weights_s']:.1f} / {r['restart_first_converged_s']:.1f} s | "
+                    f"{r['memory']['peak_sum_mb'] / 1e3:.2f} GB ({r['memory']['sum_of_process_peaks_mb'] / 1e3:.2f} GB) |")
+    return rows
+
+
+def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for data, label, style in ((runs, "this version", "o-"), (reference or [], "before (d63ed6d)", "s--")):
+        if not data:
+            continue
+        x = [r["items"] for r in data]
+        ax.plot(x, [r["latency_median_s"] for r in data], style, label=f"{label}: median")
+        ax.plot(x, [r["latency_max_s"] for r in data], style, alpha=0.5, label=f"{label}: max")
+    ax.axhline(2.0, color="grey", lw=0.8, ls=":")
+    ax.axhline(4.0, color="grey", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("stored feedback items (20x20 gridworld)")
+    ax.set_ylabel("+1 item -> new weights [s]")
+    ax.set_title("Learner latency through DDS (solve_period 1 s, budget 0.5 s)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=None, help="stored items per run")
+    ap.add_argument("--trials", type=int, default=10, help="+1 item trials per size")
+    ap.add_argument("--quick", action="store_true", help="2,000 and 20,000 items, 4 trials")
+    ap.add_argument("--store-dir", type=Path, default=Path(tempfile.gettempdir()) / "feedback_irl_lifelong",
+                    help="where the built stores are cached")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
+    ap.add_argument("--plot", type=Path, default=None, help="PNG of latency against stored items")
+    ap.add_argument("--reference", type=Path, default=None, help="JSON of an earlier run to plot beside this one")
+    args = ap.parse_args(argv)
+    sizes = args.sizes or ([2_000, 20_000] if args.quick else [10_000, 100_000, 1_000_000])
+    trials = 4 if args.quick else args.trials
+    args.store_dir.mkdir(parents=True, exist_ok=True)
+    print(f"ROS_DOMAIN_ID={DOMAIN}; stores in {args.store_dir}", flush=True)
+    runs, builds = [], []
+    for n in sizes:
+        cached = args.store_dir / f"lifelong_{GRID}x{GRID}_{n}.sqlite3"
+        print(f"store of {n:,} items: {cached}", flush=True)
+        builds.append(build_store(cached, n))
+        with tempfile.TemporaryDirectory(prefix="lifelong_", dir=args.store_dir) as tmp_name:
+            tmp = Path(tmp_name)
+            store = tmp / "store.sqlite3"
+            shutil.copyfile(cached, store)
+            print(f"  learner node on a copy: restart, {trials} trials of +1 item", flush=True)
+            try:
+                run = run_node(store, n, trials, tmp)
+            except Exception:
+                logs = sorted(tmp.glob("*.log"))
+                if logs:
+                    print(logs[0].read_text()[-3000:], flush=True)
+                raise
+        runs.append(run)
+        print(json.dumps({k: v for k, v in run.items() if k != "slices"}, indent=1), flush=True)
+    print("\n".join(summary_rows(runs)))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        from _common import environment
+        args.json.write_text(json.dumps({"runs": runs, "stores": builds, "environment": environment()},
+                                        indent=2) + "\n")
+    if args.plot:
+        reference = json.loads(args.reference.read_text())["runs"] if args.reference else None
+        plot(runs, args.plot, reference)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
