@@ -262,8 +262,10 @@ class MemorySampler:
                 "sum_of_process_peaks_mb": round(sum(self.peak_hwm.values()) / 1e6, 1)}
 
 
-def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED) -> dict[str, Any]:
-    """Restart the learner on ``store`` and measure restart, +1 latency and memory."""
+def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED,
+             timeout: float = 120.0) -> dict[str, Any]:
+    """Restart the learner on ``store`` and measure restart, +1 latency and memory (``None``: not within
+    ``timeout`` seconds)."""
     ns = "/lifelong"
     mdp = gridworld(GRID)
     gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed + 1000), source="trial")
@@ -284,13 +286,19 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
         if not watcher.weights:
             raise TimeoutError("no checkpointed weights within 120 s")
         out["restart_first_weights_s"] = round(watcher.weights[0] - t_start, 2)
-        t_conv, st = watcher.wait(lambda s: (s.get("last_solve") or {}).get("status") == "CONVERGED"
-                                  and s["last_solve"]["feedback_items"] == n_items, 300, "the first converged solve")
-        out["restart_first_converged_s"] = round(t_conv - t_start, 2)
+        try:
+            t_conv, st = watcher.wait(lambda s: (s.get("last_solve") or {}).get("status") == "CONVERGED"
+                                      and s["last_solve"]["feedback_items"] == n_items, timeout,
+                                      "the first converged solve")
+            out["restart_first_converged_s"] = round(t_conv - t_start, 2)
+        except TimeoutError:
+            st = watcher.latest()
+            out["restart_first_converged_s"] = None  # not within the timeout
         out["restart_reload_s"] = (st.get("store") or {}).get("reload_seconds")
         out["restart_checkpoint"] = (st.get("store") or {}).get("checkpoint")
-        out["first_solve"] = {k: st["last_solve"].get(k) for k in ("seconds", "setup_seconds", "iteration_seconds",
-                                                                   "slice_seconds", "iterations", "warm_source")}
+        out["first_solve"] = {k: (st.get("last_solve") or {}).get(k)
+                              for k in ("status", "seconds", "setup_seconds", "iteration_seconds", "slice_seconds",
+                                        "iterations", "warm_source")}
         deadline = time.monotonic() + 20
         while watcher.pref_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -304,7 +312,12 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
             t_pub = time.monotonic()
             watcher.publish_preference(text)
             n += 1
-            _, st = watcher.wait(lambda s, n=n: s["published"]["feedback_items"] >= n, 120, "the new weights")
+            try:
+                _, st = watcher.wait(lambda s, n=n: s["published"]["feedback_items"] >= n, timeout, "the new weights")
+            except TimeoutError:
+                latencies.append(None)  # never within the timeout: no more trials
+                slices.append({"status": "no new weights", "seconds_waited": timeout})
+                break
             with watcher.lock:
                 arrivals = watcher.weights[n_weights:]
             latencies.append((arrivals[-1] if arrivals else time.monotonic()) - t_pub)
@@ -312,9 +325,10 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
             slices.append({k: last.get(k) for k in ("status", "iterations", "seconds", "setup_seconds",
                                                      "iteration_seconds", "slice_seconds", "appended_rows",
                                                      "continued_iteration")})
-        out["latency_s"] = [round(x, 3) for x in latencies]
-        out["latency_median_s"] = round(statistics.median(latencies), 3)
-        out["latency_max_s"] = round(max(latencies), 3)
+        out["latency_s"] = [None if x is None else round(x, 3) for x in latencies]
+        done = [x for x in latencies if x is not None]
+        out["latency_median_s"] = round(statistics.median(done), 3) if done and len(done) == len(latencies) else None
+        out["latency_max_s"] = round(max(done), 3) if done and len(done) == len(latencies) else None
         out["slices"] = slices
         final = watcher.latest()
         out["lag_at_end"] = final.get("lag")
@@ -332,13 +346,16 @@ def summary_rows(runs: list[dict]) -> list[str]:
             "the trials' slices) | restart: checkpointed weights / first converged solve | peak memory, learner + "
             "worker (sum of per-process peaks) |",
             "|---|---|---|---|---|"]
+    def sec(x: Optional[float], digits: int = 2) -> str:
+        return "never" if x is None else f"{x:.{digits}f}"
+
     for r in runs:
         setup = [s["setup_seconds"] for s in r["slices"] if s.get("setup_seconds") is not None]
         iters = [s["iteration_seconds"] for s in r["slices"] if s.get("iteration_seconds") is not None]
         split = (f"{statistics.median(setup):.3f} / {statistics.median(iters):.3f} s" if setup and iters
                  else "n/a (not reported)")
-        rows.append(f"| {r['items']:,} | {r['latency_median_s']:.2f} / {r['latency_max_s']:.2f} s | {split} | "
-                    f"{r['restart_first_weights_s']:.1f} / {r['restart_first_converged_s']:.1f} s | "
+        rows.append(f"| {r['items']:,} | {sec(r['latency_median_s'])} / {sec(r['latency_max_s'])} s | {split} | "
+                    f"{sec(r['restart_first_weights_s'], 1)} / {sec(r['restart_first_converged_s'], 1)} s | "
                     f"{r['memory']['peak_sum_mb'] / 1e3:.2f} GB ({r['memory']['sum_of_process_peaks_mb'] / 1e3:.2f} GB) |")
     return rows
 
@@ -351,6 +368,7 @@ def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -
     for data, label, style in ((runs, "this version", "o-"), (reference or [], "before (d63ed6d)", "s--")):
         if not data:
             continue
+        data = [r for r in data if r.get("latency_median_s") is not None]
         x = [r["items"] for r in data]
         ax.plot(x, [r["latency_median_s"] for r in data], style, label=f"{label}: median")
         ax.plot(x, [r["latency_max_s"] for r in data], style, alpha=0.5, label=f"{label}: max")
@@ -376,6 +394,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of latency against stored items")
     ap.add_argument("--reference", type=Path, default=None, help="JSON of an earlier run to plot beside this one")
+    ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for a result before 'never'")
     args = ap.parse_args(argv)
     sizes = args.sizes or ([2_000, 20_000] if args.quick else [10_000, 100_000, 1_000_000])
     trials = 4 if args.quick else args.trials
@@ -392,7 +411,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             shutil.copyfile(cached, store)
             print(f"  learner node on a copy: restart, {trials} trials of +1 item", flush=True)
             try:
-                run = run_node(store, n, trials, tmp)
+                run = run_node(store, n, trials, tmp, timeout=args.timeout)
             except Exception:
                 logs = sorted(tmp.glob("*.log"))
                 if logs:

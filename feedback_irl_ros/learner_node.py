@@ -774,6 +774,18 @@ class LearnerCore:
         # from its payload after the pending rows of its kind
         pending: dict[str, list] = {k: [] for k in KINDS}  # (seq, kind, item_id, reduced) rows
         backfill: list[tuple[int, bytes]] = []
+        stored = self.store.counts_by_kind()
+        reserved: set[str] = set()
+
+        def reserve(kind: str, n_rows: int, nnz: int) -> None:
+            """Room for every stored row of ``kind``, from the first chunk's entries per row: the buffers
+            then never double (a doubling holds the old and the new buffer at once)."""
+            if kind in reserved or kind not in _ROWS_ATTRIBUTE or not n_rows:
+                return
+            reserved.add(kind)
+            rows = getattr(self._feedback, _ROWS_ATTRIBUTE[kind])
+            left = max(int(stored.get(kind, 0)) - rows.n_rows, n_rows)
+            rows.reserve(left, int(math.ceil(1.02 * left * nnz / n_rows)) + 1024)
 
         def flush(kind: str) -> None:
             """Add the pending rows of one kind in order: runs with stored rows in bulk, the rest parsed."""
@@ -791,6 +803,7 @@ class LearnerCore:
                 if has_row:
                     ok, indptr, indices, data, values = decode_rows([row[3] for row in run])
                     if ok.all():
+                        reserve(kind, len(run), int(indices.size))
                         try:
                             self._feedback.add_reduced(kind, indptr, indices, data, values, [r[2] for r in run])
                             items += len(run)
