@@ -31,6 +31,7 @@ and rebuilds from scratch.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Optional
 
@@ -49,6 +50,9 @@ ROW_KINDS: tuple[str, ...] = ("preference", "oracle", "star_rating")
 _CODE = {b: i for i, b in enumerate(BLOCKS)}  # preference 0, oracle 1, star_under 2, star_over 3
 #: Use the rows with a non-zero multiplier for ``A^T mu`` when they are fewer than this fraction of all rows.
 _SPARSE_FRACTION = 1.0 / 32.0
+#: Feedback rows appended per vectorised pass: bounds the temporaries of a large first sync (1M rows of 37
+#: entries at once took 600 MB of them).
+_APPEND_CHUNK = 65_536
 
 
 @dataclass(frozen=True)
@@ -105,9 +109,6 @@ class ConstraintRows:
         ``K``.
     """
 
-    #: Rows of each kind compared with the feedback on every sync (besides the counts and non-zeros).
-    N_PROBES = 8
-
     def __init__(self, n_features: int) -> None:
         self.n_features = int(n_features)
         self._probe = np.random.default_rng(0x5EED).uniform(0.5, 1.5, self.n_features)
@@ -126,8 +127,9 @@ class ConstraintRows:
         self._active = GrowableArray(b1)           # False for a star side without a threshold
         self._equality = GrowableArray(b1)         # oracle rows
         self._norm_1 = GrowableArray(f8)           # |a_i|_1
-        self._norm_2 = GrowableArray(f8)           # |a_i|_2: exactly 1, or 0 for an empty row
-        self._signature = GrowableArray(f8)        # phi_i . w for a fixed random w: probes a row's content
+        self._norm_2 = GrowableArray(b1)           # |a_i|_2: exactly 1 (True), or 0 for an empty row
+        # phi_i . w (a fixed random w) of the probed feedback rows of each kind: rows 2**k and the last one
+        self._signatures: dict[str, dict[int, float]] = {k: {} for k in ROW_KINDS}
         self._pos = {b: GrowableArray(i8) for b in BLOCKS}  # ids of each block's rows, in feedback order
         self._kind_factor = {k: GrowableArray(f8) for k in ROW_KINDS}  # 1 / scale, in feedback order
         self._inactive = GrowableArray(i8)         # ids of inactive rows
@@ -146,7 +148,7 @@ class ConstraintRows:
 
     def _buffers(self) -> list:
         return [self._block, self._local, self._scale, self._c, self._eta_index, self._eta_coef, self._active,
-                self._equality, self._norm_1, self._norm_2, self._signature, self._inactive, self._star_level, self._eta_rows,
+                self._equality, self._norm_1, self._norm_2, self._inactive, self._star_level, self._eta_rows,
                 self._eta_item, self._eta_group, self._eta_coef_terms, self._eta_scale_terms, *self._pos.values(), *self._kind_factor.values()]
 
     def _moved(self) -> int:
@@ -210,7 +212,7 @@ class ConstraintRows:
 
     @property
     def norm_2(self) -> np.ndarray:
-        """(m,): ``|a_i|_2``, which is 1 by construction (0 for an empty row)."""
+        """(m,) bool: ``|a_i|_2``, which is 1 by construction (0 for an empty row)."""
         return self._norm_2.view
 
     @property
@@ -262,7 +264,14 @@ class ConstraintRows:
 
     # ------------------------------------------------------------------ sync
     def _extends(self, feedback: FeedbackSet) -> bool:
-        """Whether ``feedback`` starts with the rows held (counts, non-zeros and probed rows agree)."""
+        """Whether ``feedback`` starts with the rows held.
+
+        Checked: the row counts, the non-zeros of the rows held, and the scale, value
+        and content signature of the probed rows (rows ``2**k`` and the last one held,
+        O(log n)).  A set that is not an extension yet agrees in all of these is not
+        detected; a FeedbackSet only ever grows, so that takes a caller handing over a
+        different set of exactly the same shape (:meth:`ConstraintSolver.reset` then).
+        """
         if feedback.n_features != self.n_features:
             return False
         for kind, rows in self._kinds(feedback):
@@ -275,11 +284,11 @@ class ConstraintRows:
                 return False
             first_block = "star_under" if kind == "star_rating" else kind
             mat = rows.matrix()
-            for i in np.unique(np.linspace(0, n - 1, self.N_PROBES).astype(np.int64)).tolist():
+            for i, signature in self._signatures[kind].items():
                 row_id = self._pos[first_block].view[i]
                 if rows.norms[i] != self._scale.view[row_id]:
                     return False
-                if self._signatures(mat, i, i + 1)[0] != self._signature.view[row_id]:
+                if self._signature_of(mat, i) != signature:
                     return False
                 value = rows.values[i]
                 if kind == "oracle" and value / rows.norms[i] != self._c.view[row_id]:
@@ -321,8 +330,8 @@ class ConstraintRows:
             n0 = self._held[kind][0]
             n1 = rows.n_rows
             appended[kind] = n1 - n0
-            if n1 > n0:
-                written += self._append(kind, rows, n0, n1)
+            for start in range(n0, n1, _APPEND_CHUNK):
+                written += self._append(kind, rows, start, min(start + _APPEND_CHUNK, n1))
             self._held[kind] = (n1, int(rows.matrix().indptr[n1]) if n1 else 0)
             self._mats[kind] = rows.matrix()
         if levels_changed:
@@ -351,8 +360,8 @@ class ConstraintRows:
         scale = rows.norms[n0:n1]
         inv = 1.0 / scale
         norm_1 = _row_sums(np.abs(mat.data[lo:hi]), rel) * inv
-        signature = self._signatures(mat, n0, n1)
-        norm_2 = (np.diff(rel) > 0).astype(np.float64)
+        norm_2 = np.diff(rel) > 0
+        self._add_probes(kind, mat, n0, n1)
         k = n1 - n0
         local = np.arange(n0, n1, dtype=np.int64)
         self._kind_factor[kind].extend(inv)
@@ -371,7 +380,6 @@ class ConstraintRows:
             self._equality.extend(np.full(k, oracle))
             self._norm_1.extend(norm_1)
             self._norm_2.extend(norm_2)
-            self._signature.extend(signature)
             return k
         # ratings: two rows each, (under, over) side by side
         level = np.searchsorted(self.levels, rows.values[n0:n1]).astype(np.int64)
@@ -396,7 +404,6 @@ class ConstraintRows:
         self._equality.extend(np.zeros(2 * k, bool))
         self._norm_1.extend(pairs(norm_1, norm_1))
         self._norm_2.extend(pairs(norm_2, norm_2))
-        self._signature.extend(pairs(signature, signature))
         all_ids = pairs(ids, ids + 1)
         self._inactive.extend(all_ids[~active])
         coupled = eta_index >= 0
@@ -409,11 +416,30 @@ class ConstraintRows:
         self._eta_group_index.extend(eta_index[coupled])
         return 2 * k
 
-    def _signatures(self, mat: sp.csr_matrix, n0: int, n1: int) -> np.ndarray:
-        """``phi_i . w`` of feedback rows ``n0:n1`` (one segmented sum; :meth:`_extends` recomputes one row alike)."""
-        ip = mat.indptr[n0:n1 + 1].astype(np.int64)
-        lo, hi = int(ip[0]), int(ip[-1])
-        return _row_sums(mat.data[lo:hi] * self._probe[mat.indices[lo:hi]], ip - lo)
+    def _signature_of(self, mat: sp.csr_matrix, i: int) -> float:
+        """``phi_i . w`` of feedback row ``i`` (the fixed random ``w``): a probe of the row's content.
+
+        ``math.fsum`` of the elementwise products is exactly rounded, so the value
+        does not depend on summation order or buffer alignment (a replica's rows
+        give the same bits as the original's).
+        """
+        lo, hi = int(mat.indptr[i]), int(mat.indptr[i + 1])
+        return math.fsum((mat.data[lo:hi] * self._probe[mat.indices[lo:hi]]).tolist())
+
+    def _add_probes(self, kind: str, mat: sp.csr_matrix, n0: int, n1: int) -> None:
+        """Probe rows of feedback rows ``n0:n1``: every power of two and the new last row (O(log n) kept)."""
+        probes = self._signatures[kind]
+        last = n0 - 1
+        if last > 0 and last & (last - 1):  # the previous last row, unless it is a power of two (kept for good)
+            probes.pop(last, None)
+        rows = {n1 - 1} | ({0} if n0 == 0 else set())
+        p = 1
+        while p < n1:
+            if p >= n0:
+                rows.add(p)
+            p <<= 1
+        for i in sorted(rows):
+            probes[i] = self._signature_of(mat, i)
 
     def _recouple_stars(self, star: GrowableRows) -> int:
         """Renumber every rating's reward levels after new ones appeared; returns the rows written."""
