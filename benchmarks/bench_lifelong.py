@@ -368,12 +368,19 @@ def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -
     for data, label, style in ((runs, "this version", "o-"), (reference or [], "before (d63ed6d)", "s--")):
         if not data:
             continue
+        never = [r["items"] for r in data if r.get("latency_median_s") is None]
         data = [r for r in data if r.get("latency_median_s") is not None]
         x = [r["items"] for r in data]
         ax.plot(x, [r["latency_median_s"] for r in data], style, label=f"{label}: median")
         ax.plot(x, [r["latency_max_s"] for r in data], style, alpha=0.5, label=f"{label}: max")
+        for items in never:
+            ax.annotate(f"{label}:\nnever", (items, 3.0), ha="center", fontsize=8, color="tab:red")
+            ax.plot([items], [3.4], "v", color="tab:red")
     ax.axhline(2.0, color="grey", lw=0.8, ls=":")
     ax.axhline(4.0, color="grey", lw=0.8, ls=":")
+    ax.text(1.05 * min(r["items"] for r in runs), 2.05, "target at 1M: median <= 2 s", fontsize=7, color="grey")
+    ax.text(1.05 * min(r["items"] for r in runs), 4.05, "target at 1M: max <= 4 s", fontsize=7, color="grey")
+    ax.set_ylim(0, 4.5)
     ax.set_xscale("log")
     ax.set_xlabel("stored feedback items (20x20 gridworld)")
     ax.set_ylabel("+1 item -> new weights [s]")

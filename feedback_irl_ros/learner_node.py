@@ -408,7 +408,9 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
             _, sizes, demo_sum, n_demonstrations = request
             feedback = FeedbackSet(mdp.n_features)
             for kind, (n_rows, nnz) in sizes.items():
-                getattr(feedback, _ROWS_ATTRIBUTE[kind]).reserve(n_rows, nnz)
+                # twice the size: capacity never written is not resident, and the replica then grows for as
+                # long again before a doubling holds an old and a new buffer at once
+                getattr(feedback, _ROWS_ATTRIBUTE[kind]).reserve(2 * n_rows + 64, 2 * nnz + 1024)
             feedback.demo_sum[:] = demo_sum
             feedback.n_demonstrations = int(n_demonstrations)
             feedback.ids["demonstration"] = [None] * int(n_demonstrations)
@@ -778,14 +780,15 @@ class LearnerCore:
         reserved: set[str] = set()
 
         def reserve(kind: str, n_rows: int, nnz: int) -> None:
-            """Room for every stored row of ``kind``, from the first chunk's entries per row: the buffers
-            then never double (a doubling holds the old and the new buffer at once)."""
+            """Room for twice the stored rows of ``kind`` (entries per row from the first chunk): the buffers
+            do not double while reloading, nor soon after (a doubling holds the old and the new buffer at
+            once; capacity never written is not resident)."""
             if kind in reserved or kind not in _ROWS_ATTRIBUTE or not n_rows:
                 return
             reserved.add(kind)
             rows = getattr(self._feedback, _ROWS_ATTRIBUTE[kind])
             left = max(int(stored.get(kind, 0)) - rows.n_rows, n_rows)
-            rows.reserve(left, int(math.ceil(1.02 * left * nnz / n_rows)) + 1024)
+            rows.reserve(2 * left, int(math.ceil(2.0 * left * nnz / n_rows)) + 1024)
 
         def flush(kind: str) -> None:
             """Add the pending rows of one kind in order: runs with stored rows in bulk, the rest parsed."""
