@@ -139,6 +139,26 @@ def test_an_appended_workspace_equals_a_freshly_built_one():
                                           getattr(ref, name)[sl])
 
 
+def test_the_cached_product_grows_with_the_rows_and_equals_a_fresh_one():
+    mdp, fs, op, rng, _ = world(5, 17)
+    fs.extend(op.preferences(30))
+    stars, edges = op.star_ratings(40, max_stars=4)
+    fs.extend(stars[:20])
+    ws = _Workspace(mdp, fs)
+    theta = rng.normal(size=mdp.n_features)
+    ws.a_times(theta)
+    for step in range(4):
+        fs.extend(op.preferences(2))
+        fs.extend(op.oracle(1, length=3))
+        fs.extend(stars[20 + 5 * step:25 + 5 * step])
+        assert not ws.sync(fs).levels_changed
+        cached = ws._products
+        assert cached is not None  # extended, not dropped
+        a_theta, x_star = ws.rows.products(theta)
+        np.testing.assert_array_equal(cached[1], a_theta)
+        np.testing.assert_array_equal(cached[2], x_star)
+
+
 def test_an_append_writes_its_own_rows_whatever_is_stored():
     """The rows written by an append are those of the new items, for 300 or 30,000 stored items."""
     written = {}

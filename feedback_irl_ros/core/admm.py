@@ -385,6 +385,7 @@ class _Workspace:
         Appended rows invalidate the screen (they were not screened) and the cached
         product; a rebuild or new star levels also the eta-step's warm start.
         """
+        held, m_before = self.rows.held(), self.rows.n_rows
         report = self.rows.sync(feedback)
         if report.rebuilt:
             self._lo.clear()
@@ -393,7 +394,13 @@ class _Workspace:
         if new:
             self._lo.extend(np.where(self.rows.equality[m - new:], -self.cap, 0.0))
         if report.changed:
+            cached = self._products
             self._products = None
+            if cached is not None and not (report.rebuilt or report.levels_changed):
+                # the old rows' products still hold: add the new rows' (the next screen is at the same theta)
+                a_new, x_new = self.rows.products_since(cached[0], held, m_before)
+                self._products = (cached[0], np.concatenate([cached[1], a_new]),
+                                  np.concatenate([cached[2], x_new]) if x_new.size else cached[2])
             self.screen = None
             self._penalty_rows = None
         if report.rebuilt or report.levels_changed:

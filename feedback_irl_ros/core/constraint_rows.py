@@ -485,6 +485,32 @@ class ConstraintRows:
                 y[self._pos[kind].view] = -t if kind == "preference" else t
         return y, x_star
 
+    def held(self) -> dict[str, int]:
+        """Feedback rows held per kind (``preference``, ``oracle``, ``star_rating``)."""
+        return {k: n for k, (n, _) in self._held.items()}
+
+    def products_since(self, theta: np.ndarray, held: dict[str, int], first_row: int) -> tuple[np.ndarray,
+                                                                                               np.ndarray]:
+        """:meth:`products` of the rows appended since the rows of each kind were ``held`` (ids from
+        ``first_row`` on): ``(A @ theta of those rows, rewards of the new ratings)``, computed exactly as
+        :meth:`products` computes them.  Cost: the new rows."""
+        y = np.empty(self.n_rows - first_row)
+        x_star = np.zeros(0)
+        for kind in ROW_KINDS:
+            mat = self._mats.get(kind)
+            n0 = held.get(kind, 0)
+            if mat is None or mat.shape[0] <= n0:
+                continue
+            x = mat[n0:] @ theta
+            t = x * self._kind_factor[kind].view[n0:]
+            if kind == "star_rating":
+                x_star = x
+                y[self._pos["star_under"].view[n0:] - first_row] = t
+                y[self._pos["star_over"].view[n0:] - first_row] = -t
+            else:
+                y[self._pos[kind].view[n0:] - first_row] = -t if kind == "preference" else t
+        return y, x_star
+
     def rmatvec(self, mu: np.ndarray) -> np.ndarray:
         """``A.T @ mu`` (from the rows with ``mu != 0`` alone when they are few)."""
         out = np.zeros(self.n_features)
