@@ -382,8 +382,9 @@ class _Workspace:
     def sync(self, feedback: FeedbackSet) -> SyncReport:
         """Hold the rows of ``feedback``: append the new ones (or rebuild, see :meth:`ConstraintRows.sync`).
 
-        Appended rows invalidate the screen (they were not screened) and the cached
-        product; a rebuild or new star levels also the eta-step's warm start.
+        Appended rows invalidate the screen (they were not screened); the cached
+        product ``A theta`` is extended by the new rows.  A rebuild or new star levels
+        drop the product and the eta-step's warm start too.
         """
         held, m_before = self.rows.held(), self.rows.n_rows
         report = self.rows.sync(feedback)
@@ -945,7 +946,8 @@ class ConstraintSolver:
         self._token = f"{self._uid}-{self._calls}"
         result = _result(ws, settings, run, status, iterations, feedback, self._token)
         seconds = time.perf_counter() - t_start
-        return dataclasses.replace(result, seconds=seconds, setup_seconds=t_iterate - t_start,
+        return dataclasses.replace(result, warm_start=state is not None, seconds=seconds,
+                                   setup_seconds=t_iterate - t_start,
                                    iteration_seconds=t_report - t_iterate, appended_rows=report.appended_rows,
                                    rebuilt=report.rebuilt, continued=continued)
 
