@@ -240,15 +240,18 @@ def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
     assert core.status()["lag"]["items"] == 0 and core.health()[0] == "OK"
 
 
-def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator):
+def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator, monkeypatch):
+    monkeypatch.setattr(learner_node, "_MAX_ACCEPT_LOG", 16)
     now = [0.0]
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
-    for step in range(3 * learner_node._MAX_ACCEPT_LOG):  # more batches than the log keeps: merged, never younger
+    for step in range(50):  # more batches than the log keeps: merged, and never younger than the truth
         core.ingest("preference", batch([pref(step)]))
         now[0] += 1.0
     lag = core.status()["lag"]
-    assert lag["items"] == 3 * learner_node._MAX_ACCEPT_LOG and lag["seconds"] == now[0]
-    assert len(core._accept_log) <= learner_node._MAX_ACCEPT_LOG
+    assert lag["items"] == 50 and lag["seconds"] == now[0]
+    assert len(core._accept_log) <= 16
+    assert core.solve_step().converged
+    assert core.status()["lag"]["items"] == 0
 
 
 def _fake_result(grid, status: SolveStatus, theta: np.ndarray):

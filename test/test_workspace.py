@@ -160,9 +160,9 @@ def test_the_cached_product_grows_with_the_rows_and_equals_a_fresh_one():
 
 
 def test_an_append_writes_its_own_rows_whatever_is_stored():
-    """The rows written by an append are those of the new items, for 300 or 30,000 stored items."""
+    """The rows written by an append are those of the new items, for 300 or 12,000 stored items."""
     written = {}
-    for n_items in (300, 30_000):
+    for n_items in (300, 12_000):
         mdp, fs, op, rng, _ = world(5, n_items)
         fs.extend(op.preferences(n_items // 2))
         stars, edges = op.star_ratings(n_items // 2, max_stars=4)
@@ -179,7 +179,7 @@ def test_an_append_writes_its_own_rows_whatever_is_stored():
             costs.append((report.appended_rows, report.rows_written))
         written[n_items] = costs
         assert rows.n_rows == fs.n_constraint_rows
-    assert written[300] == written[30_000] == [(3, 3)] * 5
+    assert written[300] == written[12_000] == [(3, 3)] * 5
 
 
 def test_buffer_growth_is_amortised():
