@@ -20,6 +20,7 @@ append costs O(nnz of the item), never a rebuild.
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from typing import Iterable, Literal, Optional, Sequence
 
@@ -193,18 +194,27 @@ def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
     return out
 
 
+#: Largest number of stored entries that int32 row pointers and column indices can address.
+_INT32_MAX = int(np.iinfo(np.int32).max)
+
+
 class GrowableRows:
     """Append-only sparse rows with amortised O(1) growth and zero-copy CSR views.
 
     Each row also carries a float ``value`` and a float ``norm`` (its Euclidean norm,
     1 for an all-zero row) used to scale constraints.
+
+    Row pointers and column indices share one integer type (int32 until more
+    than 2**31 - 1 entries are stored, then int64): scipy multiplies a CSR matrix
+    with mixed index types 2.5x slower (1,000,000 rows of 37 entries: 0.09 s
+    against 0.035 s per product).
     """
 
     def __init__(self, n_cols: int, capacity_rows: int = 64, capacity_nnz: int = 1024) -> None:
         self.n_cols = n_cols
         self.n_rows = 0
         self.nnz = 0
-        self._indptr = np.zeros(capacity_rows + 1, dtype=np.int64)
+        self._indptr = np.zeros(capacity_rows + 1, dtype=np.int32)
         self._indices = np.empty(capacity_nnz, dtype=np.int32)
         self._data = np.empty(capacity_nnz, dtype=np.float64)
         self._values = np.empty(capacity_rows, dtype=np.float64)
@@ -213,6 +223,9 @@ class GrowableRows:
         self._shared = False  # True for a snapshot: copy the buffers before the first append
 
     def _reserve(self, rows: int, nnz: int) -> None:
+        if self.nnz + nnz > _INT32_MAX and self._indptr.dtype != np.int64:
+            self._indptr = self._indptr.astype(np.int64)
+            self._indices = self._indices.astype(np.int64)
         if self.n_rows + rows + 1 > self._indptr.size:
             cap = max(2 * self._indptr.size, self.n_rows + rows + 1)
             self._indptr = _grown(self._indptr, self.n_rows + 1, cap)
@@ -222,6 +235,15 @@ class GrowableRows:
             cap = max(2 * self._indices.size, self.nnz + nnz)
             self._indices = _grown(self._indices, self.nnz, cap)
             self._data = _grown(self._data, self.nnz, cap)
+
+    def reserve(self, rows: int, nnz: int) -> None:
+        """Make room for ``rows`` more rows with ``nnz`` entries (no growth copies when the size is known)."""
+        if self._shared:
+            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._values, self._norms = self._values.copy(), self._norms.copy()
+            self._shared = False
+        self._reserve(int(rows), int(nnz))
+        self._view = None
 
     def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
         """Append one row (``indices`` sorted, unique); returns its row number."""
@@ -391,7 +413,8 @@ class FeedbackSet:
 
     def _meta(self, kind: str, item_id: Optional[str], source: Optional[str]) -> None:
         self.ids[kind].append(item_id)
-        self.sources[kind].append(source)
+        # interned: a station sends thousands of items, which then share one string
+        self.sources[kind].append(sys.intern(source) if source else source)
 
     def add_demonstration(self, counts: SparseCounts, *, item_id: Optional[str] = None,
                           source: Optional[str] = None, steps: Optional[np.ndarray] = None) -> None:
@@ -491,7 +514,7 @@ class FeedbackSet:
             rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data,
                              np.zeros(n) if kind == "preference" else values)
         self.ids[kind].extend(ids)
-        self.sources[kind].extend(sources if sources is not None else [None] * n)
+        self.sources[kind].extend([sys.intern(x) if x else x for x in sources] if sources is not None else [None] * n)
 
     # ----------------------------------------------------------------- views
     @property

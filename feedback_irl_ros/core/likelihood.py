@@ -66,6 +66,7 @@ from typing import Callable, Optional
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit, logit, ndtr
 
@@ -76,7 +77,8 @@ from .lbfgs import LBFGSMemory, _MemoryModel, minimize_lbfgs, minimize_quasi_new
 from .maxent import demonstration_nll, feature_variance, maxent_dual
 from .mdp import MDP
 
-__all__ = ["NoiseEstimate", "LikelihoodProblem", "solve_likelihood", "minimize_posterior", "LOG_BETA_PRIOR_SD",
+__all__ = ["NoiseEstimate", "LikelihoodProblem", "LikelihoodSolver", "solve_likelihood", "minimize_posterior",
+           "LOG_BETA_PRIOR_SD",
            "EPS_PRIOR", "ORACLE_FLOOR", "CONFLICT_POSTERIOR", "ORACLE_CONFLICT_P"]
 
 #: Prior of every rating band's width in logits, ``log(beta * gap) ~ Normal(log 4, 3^2)`` (``beta`` the
@@ -911,6 +913,7 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
     limit = settings.max_iterations if max_iterations is None else int(max_iterations)
     problem = LikelihoodProblem(mdp, feedback, settings.l2)
+    setup_seconds = time.perf_counter() - t_start
     warm = state is not None and state.model == "likelihood"
     if warm:
         if state.theta.shape != (mdp.n_features,):
@@ -941,6 +944,7 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
         warmup_items = problem.n_items
     x, steps, reason, r_theta, r_noise = run(x0, memory, limit - warmup_steps, total_before + warmup_steps)
     steps += warmup_steps
+    iteration_seconds = time.perf_counter() - t_start - setup_seconds
     status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
               "callback": SolveStatus.ITERATION_LIMIT, "time": SolveStatus.TIME_LIMIT,
               "stalled": SolveStatus.ITERATION_LIMIT, "numerical": SolveStatus.NUMERICAL_ERROR}[reason]
@@ -962,7 +966,8 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
                        dual_residual=r_theta, objective=float(value), penalty=0.0,
                        max_violation=problem.violations(theta, eta), conflicts=conflicts,
                        seconds=time.perf_counter() - t_start, warm_start=warm, state=new_state,
-                       n_evaluations=problem.n_eval, model="likelihood", noise=noise)
+                       n_evaluations=problem.n_eval, model="likelihood", noise=noise,
+                       setup_seconds=setup_seconds, iteration_seconds=iteration_seconds)
 
 
 #: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
@@ -1035,3 +1040,32 @@ _MESSAGES = {
     "stalled": "the line search made no progress before the tolerance was met; resume with the returned state",
     "numerical": "non-finite values in the objective; the starting point was kept",
 }
+
+
+class LikelihoodSolver:
+    """The probabilistic model as a solver object (:class:`.solvers.Solver`), for callers that solve again and again.
+
+    Parameters
+    ----------
+    mdp : MDP
+    settings : SolverSettings, optional
+        Default settings of :meth:`solve`.
+    """
+
+    #: The learning model this solver implements (``SolverSettings.model``).
+    model = "likelihood"
+
+    def __init__(self, mdp: MDP, settings: Optional[SolverSettings] = None) -> None:
+        self.mdp = mdp
+        self.settings = settings or SolverSettings(model="likelihood")
+
+    def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
+              state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
+              max_seconds: Optional[float] = None,
+              callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+        """One bounded call on ``feedback``; see :func:`solve_likelihood`."""
+        settings = settings or self.settings
+        self.settings = settings
+        with threadpool_limits(limits=1, user_api="blas"):
+            return solve_likelihood(self.mdp, feedback, settings, state=state, max_iterations=max_iterations,
+                                    max_seconds=max_seconds, callback=callback)
