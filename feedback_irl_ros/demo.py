@@ -364,10 +364,16 @@ def main(argv: Optional[list[str]] = None) -> int:
         interrupted = True
         print("demo: interrupted, stopping", flush=True)
     finally:
-        sim_code, sim_how = sim.stop()
-        learner_code, learner_how = learner.stop()
-        time.sleep(0.2)
-        monitor.close()
+        # Stopping is bounded (SIGINT, SIGTERM, SIGKILL deadlines): a second Ctrl-C must not interrupt it
+        # half-way and leave the children and the monitor's participant behind.
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            sim_code, sim_how = sim.stop()
+            learner_code, learner_how = learner.stop()
+            time.sleep(0.2)
+            monitor.close()
+        finally:
+            signal.signal(signal.SIGINT, previous)
     print(_progress_line(time.monotonic() - t0, history), flush=True)
     print(f"demo: operator_sim exit {sim_code} ({sim_how}); learner exit {learner_code} ({learner_how})", flush=True)
 

@@ -337,6 +337,43 @@ class SolverProcessError(RuntimeError):
     """The solver worker process died, hung or could not start (it is restarted on the next slice)."""
 
 
+#: The signals a terminal (Ctrl-C) or a supervisor sends to a node's whole process group.
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _stop_signals_blocked() -> Iterator[None]:
+    """Block SIGINT/SIGTERM in the calling thread while it spawns the solver worker.
+
+    The worker inherits the mask through fork and exec, so a Ctrl-C that reaches
+    the process group while the new interpreter is still importing cannot end it
+    with a ``KeyboardInterrupt`` traceback; :func:`_leave_stop_signals_to_parent`
+    then discards what arrived.  The process itself misses nothing: a signal is
+    delivered to another thread, or to this one when the mask is restored.
+    """
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _leave_stop_signals_to_parent() -> None:
+    """First thing in the worker: leave the node's process group and drop the stop signals.
+
+    The node decides when its worker stops (``ProcessSolver.close``): in a
+    process group of its own the worker is out of reach of a terminal's Ctrl-C
+    and of ``kill -- -PGID``; SIGINT stays ignored, and SIGTERM gets its default
+    action back so that ``terminate()`` still ends a worker that hangs.
+    """
+    with contextlib.suppress(OSError):
+        os.setpgid(0, 0)
+    for sig in _STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)  # also discards one that arrived while blocked
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
     """Entry point of the solver worker process: keeps a replica of the feedback set and solves slices.
 
@@ -345,7 +382,7 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
     appended since the previous request; ``("close",)``.  Answers ``("ok", result, policy)`` or
     ``("error", text, resync_needed)``.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
+    _leave_stop_signals_to_parent()  # the parent decides when to stop
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)  # when CPUs are scarce, ingestion goes first
     feedback = FeedbackSet(mdp.n_features)
@@ -415,7 +452,8 @@ class ProcessSolver:
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(target=_solver_worker, args=(child, self.mdp, self._stop),
                                  name="feedback-irl-solver", daemon=True)
-        proc.start()
+        with _stop_signals_blocked():
+            proc.start()
         child.close()
         self._proc, self._conn, self._synced = proc, parent, False
         self._ready = False
@@ -434,6 +472,9 @@ class ProcessSolver:
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=2.0)
+        if proc is not None:
+            with contextlib.suppress(ValueError):  # still running (not reaped yet): the atexit handler reaps it
+                proc.close()
 
     def _receive(self, timeout: float) -> Any:
         conn, proc = self._conn, self._proc
@@ -1562,7 +1603,8 @@ def _make_node_class() -> type:
         def close(self, timeout: float = 5.0) -> bool:
             """Stop solving, wait for running callbacks, close the bag and the store (idempotent).
 
-            Call after ``executor.shutdown()`` and before ``destroy_node()``.
+            Call once the executor no longer dispatches callbacks (spinning stopped) and before
+            ``destroy_node()``; callbacks that still start afterwards return at once.
 
             Returns
             -------
@@ -1647,19 +1689,26 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 def _shutdown(node: Any, executor: Any) -> None:
-    """Ordered teardown: stop the solver, stop spinning, wait for callbacks, close bag and store, destroy."""
-    if node is not None:
-        node.core.request_stop()
-    if executor is not None:
-        executor.shutdown(timeout_sec=5.0)
+    """Ordered teardown, once the main thread has stopped spinning (see :mod:`.node_main`).
+
+    1. ``node.close()``: the solver is asked to stop, every callback becomes a no-op
+       (ingestion stops), the running ones are awaited, the solver worker is joined
+       and the bag and the store are closed;
+    2. the executor's thread pool runs what was dispatched before spinning stopped
+       (each such callback returns at once) and its threads end: rclpy's
+       ``MultiThreadedExecutor.shutdown`` waits only for callbacks that have started,
+       and one starting after it would trigger a destroyed guard condition;
+    3. ``executor.shutdown()``: nothing is in flight any more, so its guard
+       conditions are destroyed while nothing uses them;
+    4. ``destroy_node()``; ``run_node`` then shuts the context down.
+    """
     if node is not None and not node.close(timeout=10.0):
         print("learner: callbacks still running at shutdown", file=sys.stderr)
-    # rclpy's MultiThreadedExecutor.shutdown does not wait for its worker threads: drain them before the
-    # node's entities are destroyed under their feet (our own callbacks return at once once closed)
-    pool = getattr(executor, "_executor", None)
+    pool = getattr(executor, "_executor", None)  # the MultiThreadedExecutor's ThreadPoolExecutor (no public accessor)
     if pool is not None:
-        with contextlib.suppress(Exception):
-            pool.shutdown(wait=True, cancel_futures=True)
+        pool.shutdown(wait=True)
+    if executor is not None:
+        executor.shutdown(timeout_sec=5.0)
     if node is not None:
         node.destroy_node()
 
