@@ -428,7 +428,8 @@ def _install_schemas(dest: Path) -> None:
 def test_schema_lookup_falls_back_to_sys_prefix(tmp_path, monkeypatch, fresh_schema_caches, grid):
     monkeypatch.setattr(schemas, "__file__", str(tmp_path / "site" / "feedback_irl_ros" / "io" / "schemas.py"))
     monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
-    monkeypatch.setitem(sys.modules, "ament_index_python", None)  # not importable
+    monkeypatch.setattr(schemas, "_ament_share_directory", lambda package: None)  # not in an ament index
+    assert len(schemas.candidate_schema_dirs()) == 2
     with pytest.raises(schemas.SchemaNotFoundError, match="looked for"):
         schemas.find_schema_dir()
     schemas.clear_caches()
@@ -450,6 +451,26 @@ def test_schema_lookup_falls_back_to_ament(tmp_path, monkeypatch, fresh_schema_c
     monkeypatch.setitem(sys.modules, "ament_index_python.packages", packages)
     assert schemas.candidate_schema_dirs()[2] == share / "msg_schemas"
     assert schemas.find_schema_dir() == share / "msg_schemas"
+
+
+def test_ament_lookup_without_ament_index_python(monkeypatch):
+    # both names: in a sourced workspace ament_index_python.packages is usually imported already
+    monkeypatch.setitem(sys.modules, "ament_index_python", None)
+    monkeypatch.setitem(sys.modules, "ament_index_python.packages", None)
+    assert schemas._ament_share_directory("feedback_irl_ros") is None
+
+
+def test_ament_lookup_of_a_package_that_is_not_indexed(monkeypatch):
+    packages = types.ModuleType("ament_index_python.packages")
+
+    def not_found(name):
+        raise KeyError(f"package {name!r} not found")  # PackageNotFoundError is a KeyError
+    packages.get_package_share_directory = not_found
+    package = types.ModuleType("ament_index_python")
+    package.packages = packages
+    monkeypatch.setitem(sys.modules, "ament_index_python", package)
+    monkeypatch.setitem(sys.modules, "ament_index_python.packages", packages)
+    assert schemas._ament_share_directory("feedback_irl_ros") is None
 
 
 def test_registry_never_retrieves_remote_refs(monkeypatch):

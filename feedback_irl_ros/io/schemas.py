@@ -80,15 +80,26 @@ def candidate_schema_dirs() -> list[Path]:
     """
     dirs = [Path(__file__).resolve().parents[2] / "msg_schemas",
             Path(sys.prefix) / "share" / _PACKAGE / "msg_schemas"]
+    share = _ament_share_directory(_PACKAGE)
+    if share is not None:
+        dirs.append(share / "msg_schemas")
+    return dirs
+
+
+def _ament_share_directory(package: str) -> Path | None:
+    """The package's share directory in the ament index, or None (no ament_index_python, not indexed).
+
+    The only place that consults the ament index, so that a test can replace the
+    lookup as a whole (in a colcon workspace the package really is indexed).
+    """
     try:
         from ament_index_python.packages import get_package_share_directory
     except ImportError:
-        return dirs
+        return None
     try:
-        dirs.append(Path(get_package_share_directory(_PACKAGE)) / "msg_schemas")
+        return Path(get_package_share_directory(package))
     except Exception:  # PackageNotFoundError, or a broken AMENT_PREFIX_PATH
-        pass
-    return dirs
+        return None
 
 
 @functools.lru_cache(maxsize=None)
