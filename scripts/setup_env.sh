@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create (or reuse) the project virtual environment .venv and install the package with
-# its test/plot extras and the ROS 2 Jazzy PyPI wheels. Idempotent; sourced by demo.sh and test.sh.
+# its test/plot extras, the ROS 2 Jazzy PyPI wheels and colcon (for the packaging check of test.sh).
+# Idempotent; sourced by demo.sh and test.sh.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${FEEDBACK_IRL_VENV:-$root/.venv}"
@@ -8,10 +9,12 @@ python="${PYTHON:-python3}"
 if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
-stamp="$venv/.installed-$(cat "$root/setup.py" "$root/requirements-ros.txt" | sha256sum | cut -c1-16)"
+stamp="$venv/.installed-$(cat "$root/setup.py" "$root/requirements-ros.txt" "$root/requirements-colcon.txt" \
+  | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   "$venv/bin/python" -m pip install --quiet --upgrade pip
-  "$venv/bin/python" -m pip install --quiet -e "$root[test,plots]" -r "$root/requirements-ros.txt"
+  "$venv/bin/python" -m pip install --quiet -e "$root[test,plots]" -r "$root/requirements-ros.txt" \
+    -r "$root/requirements-colcon.txt"
   touch "$stamp"
 fi
 export PATH="$venv/bin:$PATH"

@@ -10,4 +10,11 @@ export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 100 + $$ % 100 ))}"
 export ROS_PYTHON_CHECK_FIELDS=1
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export MPLBACKEND=Agg
+# The packaging check (scripts/check_package.py: colcon build, plain and --symlink-install, into scratch
+# workspaces; the installed files; the installed learner started and stopped; a colcon test of the tests that
+# look at the install) runs before a full run. A run with pytest arguments (e.g. -k NAME) skips it, unless
+# FEEDBACK_IRL_PACKAGE_CHECK=1; FEEDBACK_IRL_PACKAGE_CHECK=0 skips it always.
+if [ "${FEEDBACK_IRL_PACKAGE_CHECK:-$([ $# -eq 0 ] && echo 1 || echo 0)}" = 1 ]; then
+  python scripts/check_package.py
+fi
 exec python -m pytest test "$@"
