@@ -17,14 +17,15 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-jsonschema</exec_depend>
-  <exec_depend>python3-referencing</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-threadpoolctl</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- The Python `mcap` library has no rosdep key: `pip install -r requirements.txt` installs it. -->
+  <!-- From pip, not rosdep (requirements.txt, see the README's workspace section): mcap, referencing and
+       threadpoolctl have no rosdep key, and Ubuntu 24.04's python3-jsonschema (4.10.3) predates the
+       `referencing` API (jsonschema >= 4.18) that the message validation uses. Every key above is checked
+       against rosdistro Jazzy by test/test_package_xml.py. -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>
