@@ -11,17 +11,20 @@ The node is ``feedback_irl`` (executable ``learner``), configured from
 arguments below override that file.  ``store_path`` / ``record_path`` take
 ``none`` for "off" (``store_path:=default`` is the XDG default location).
 """
+import os
+
+from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
-from launch_ros.substitutions import FindPackageShare
 
 
 def generate_launch_description() -> LaunchDescription:
     """The learner node with its parameters file and the overriding arguments."""
-    default_params = PathJoinSubstitution([FindPackageShare("feedback_irl_ros"), "config", "learner.yaml"])
+    # a plain path (not a substitution), so that `ros2 launch ... --show-args` prints it
+    default_params = os.path.join(get_package_share_directory("feedback_irl_ros"), "config", "learner.yaml")
     arguments = [
         DeclareLaunchArgument("namespace", default_value="", description="ROS namespace of the learner"),
         DeclareLaunchArgument("params_file", default_value=default_params,
