@@ -178,12 +178,28 @@ def test_constraints_are_binding_in_reference_cases():
         assert max(np.abs(m).max(initial=0.0) for m in res.multipliers.values()) > 1e-6
 
 
+def _newton_polish(mdp, phi_hat: np.ndarray, theta: np.ndarray, l2: float, h: float = 1e-5) -> np.ndarray:
+    """One Newton step on G + l2/2 |theta|^2 with a central-difference Hessian (K is tiny here).
+
+    scipy's L-BFGS-B stops on its relative-decrease test near |grad| ~ 1e-8, a little above or below
+    depending on the scipy version (1.01e-8 with Ubuntu 24.04's scipy 1.11.4, 9.6e-9 with 1.17); from
+    there one Newton step reaches the float64 floor, so the reference does not depend on scipy.
+    """
+    def grad(x: np.ndarray) -> np.ndarray:
+        return maxent_dual(mdp, x, phi_hat)[1] + l2 * x
+
+    eye = np.eye(theta.size) * h
+    hessian = np.column_stack([(grad(theta + e) - grad(theta - e)) / (2 * h) for e in eye])
+    return theta - np.linalg.solve(0.5 * (hessian + hessian.T), grad(theta))
+
+
 def test_demonstrations_only_tight_tolerance_converges():
-    """No constraints, eps = 1e-8: a smooth strongly convex problem whose optimum scipy's L-BFGS-B
-    reaches to |grad| < 1e-9; ADMM should report CONVERGED within a few iterations, not stall."""
+    """No constraints, eps = 1e-8: a smooth strongly convex problem whose optimum is attainable to
+    |grad| < 1e-8 in float64; ADMM should report CONVERGED within a few iterations, not stall."""
     mdp, fs, _, _, _ = make_problem(3, 4, 0)
     assert fs.n_constraint_rows == 0
     ref_theta, _, _ = solve_isolated(mdp, fs.phi_hat, l2=L2, gtol=1e-12)
+    ref_theta = _newton_polish(mdp, fs.phi_hat, ref_theta, L2)
     v, g = maxent_dual(mdp, ref_theta, fs.phi_hat)
     assert np.abs(g + L2 * ref_theta).max() < 1e-8  # the tolerance is attainable in float64
     res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT), max_iterations=50)
