@@ -21,8 +21,8 @@ setup(
     # workspace, or from requirements-ros.txt (PyPI wheels) in a plain virtual environment.
     install_requires=["numpy>=1.24", "scipy>=1.11", "jsonschema>=4.18", "referencing", "pyyaml", "mcap>=1.1", "threadpoolctl>=3"],
     extras_require={
-        "plots": ["matplotlib>=3.7"],
-        "test": ["pytest>=7", "pytest-timeout", "rosbags>=0.10", "mcap-ros2-support>=0.5", "matplotlib>=3.7"],
+        "plots": ["matplotlib>=3.6"],
+        "test": ["pytest>=7", "pytest-timeout", "rosbags>=0.10", "mcap-ros2-support>=0.5", "matplotlib>=3.6"],
     },
     zip_safe=True,
     maintainer="feedback_irl_ros maintainers",
