@@ -734,13 +734,30 @@ def test_documented_topic_pub_examples_are_valid_feedback():
     assert outcomes[4] == ("preference", "preferred.states[0]: state index 64 out of range [0, 64)")
 
 
+def test_documented_topic_echo_commands_print_whole_messages():
+    commands = _doc_commands("ros2 topic echo")
+    assert len(commands) >= 4
+    for argv in commands:
+        # without it, ros2 topic echo cuts strings and arrays after 128 characters / elements
+        assert "--full-length" in argv or "-f" in argv, argv
+
+
+def test_documented_service_call_output_is_what_ros2_service_call_prints():
+    from std_srvs.srv import Trigger
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    # ros2service's call verb prints the request and the response with %r
+    assert f"# requester: making request: {Trigger.Request()!r}\n#\n# response:\n" in text
+    response = repr(Trigger.Response(success=True, message="MESSAGE"))
+    assert "# " + response.split("MESSAGE")[0] + "converged after" in text
+
+
 def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
     text = (REPO / "README.md").read_text(encoding="utf-8")
     node = _node(rcl_context, tmp_path)
     try:
         (result,) = node.set_parameters([Parameter("l2", value=-1.0)])
-        assert f'refused: "{result.reason}"' in text
+        assert f"Setting parameter failed: {result.reason}" in text  # what ros2 param set prints
     finally:
         node.close()
         node.destroy_node()
