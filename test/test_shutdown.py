@@ -62,12 +62,13 @@ def test_stop_signals_released_without_a_stop_give_back_the_previous_handlers(re
         raise AssertionError("not expected")
 
     signal.signal(signal.SIGTERM, mine)
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN when started in the background
     stop = StopSignals()
     stop.install()
-    assert signal.getsignal(signal.SIGTERM) == stop._record
+    assert signal.getsignal(signal.SIGTERM) == stop._record == signal.getsignal(signal.SIGINT)
     stop.release()
     assert signal.getsignal(signal.SIGTERM) is mine
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_stop_signals_also_own_a_sigint_the_shell_ignored(restore_signal_handlers):

@@ -23,12 +23,23 @@ COUNT = int(os.environ.get("FEEDBACK_IRL_STOP_STRESS_COUNT", "3"))
 pytestmark = pytest.mark.timeout(120 + 30 * COUNT)
 
 
+def _stress_domain() -> int:
+    """A ROS domain of the stress's own, derived from the session's (as the demo test does).
+
+    Dozens of participants come and go during the stress; kept out of the session's domain, they cannot
+    load the session's own participant (Fast DDS 2.14 can deadlock deleting a writer while a remote
+    participant's liveliness timer fires) and the other tests see none of them.
+    """
+    session = int(os.environ["ROS_DOMAIN_ID"])
+    return 100 + (session - 100 + 25) % 101
+
+
 def test_every_stop_is_clean(tmp_path: Path):
     report = tmp_path / "stress.json"
     proc = subprocess.run([sys.executable, str(REPO / "scripts" / "stop_stress.py"), "--node", "both", "--mode", "all",
                            "--count", str(COUNT), "--jobs", "3", "--quiet", "--workdir", str(tmp_path / "work"),
                            "--json", str(report)],
-                          env=ros_env(), cwd=str(REPO), stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          env=ros_env(ROS_DOMAIN_ID=str(_stress_domain())), cwd=str(REPO), stdin=subprocess.DEVNULL, capture_output=True, text=True,
                           timeout=60 + 25 * COUNT)
     output = proc.stdout + proc.stderr
     runs = json.loads(report.read_text())["runs"] if report.exists() else []
