@@ -412,26 +412,27 @@ def main(argv: Optional[list[str]] = None) -> int:
     harness = Harness()
     results: list[RunResult] = []
     t0 = time.monotonic()
-    index = 0
     try:
+        # every run of every node and mode goes to one pool, so that --jobs runs are always in flight
+        plan = [(node, mode) for node in nodes for mode in modes for _ in range(args.count)]
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            for node in nodes:
-                for mode in modes:
-                    t_mode = time.monotonic()
-                    runs = [pool.submit(run_once, harness, node, mode, i, workdir, random.Random(f"{seed}/{i}"),
-                                        args.ready_timeout, args.exit_timeout, args.executable)
-                            for i in range(index, index + args.count)]
-                    index += args.count
-                    for future in runs:
-                        result = future.result()
-                        results.append(result)
-                        if not args.quiet or not result.clean:
-                            print(f"  {node} {mode} #{result.index}: "
-                                  + ("clean" if result.clean else "; ".join(result.problems) + f" (log {result.log})")
-                                  + f" [exit {result.returncode}, stopped in {result.stop_seconds} s]", flush=True)
-                    done = [r for r in results if r.node == node and r.mode == mode]
-                    print(f"stop_stress: {node} {mode}: {sum(r.clean for r in done)}/{len(done)} clean "
-                          f"in {time.monotonic() - t_mode:.0f} s", flush=True)
+            runs = [pool.submit(run_once, harness, node, mode, i, workdir, random.Random(f"{seed}/{i}"),
+                                args.ready_timeout, args.exit_timeout, args.executable)
+                    for i, (node, mode) in enumerate(plan)]
+            for future in runs:
+                result = future.result()
+                results.append(result)
+                if not args.quiet or not result.clean:
+                    print(f"  {result.node} {result.mode} #{result.index}: "
+                          + ("clean" if result.clean else "; ".join(result.problems) + f" (log {result.log})")
+                          + f" [exit {result.returncode}, stopped in {result.stop_seconds} s]", flush=True)
+        for node in nodes:
+            for mode in modes:
+                done = [r for r in results if r.node == node and r.mode == mode]
+                stops = sorted(r.stop_seconds for r in done if r.stop_seconds is not None)
+                timing = f", stopped in {stops[len(stops) // 2]:.2f} s median, {stops[-1]:.2f} s max" if stops else ""
+                print(f"stop_stress: {node} {mode}: {sum(r.clean for r in done)}/{len(done)} clean{timing}",
+                      flush=True)
     finally:
         harness.close()
     failed = [r for r in results if not r.clean]

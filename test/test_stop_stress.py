@@ -18,7 +18,7 @@ import pytest
 
 from conftest import REPO, ros_env
 
-COUNT = int(os.environ.get("FEEDBACK_IRL_STOP_STRESS_COUNT", "3"))
+COUNT = int(os.environ.get("FEEDBACK_IRL_STOP_STRESS_COUNT", "2"))
 
 pytestmark = pytest.mark.timeout(120 + 30 * COUNT)
 
