@@ -166,8 +166,10 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
 
 
 def test_time_budget_slices_resume(grid, generator):
+    # 0.25 s of wall clock per slice: enough for an ADMM iteration even when other work starves this
+    # process of CPU (0.03 s made no iteration in 40 slices at a load average of 9 on 2 cores)
     core = LearnerCore(grid, LearnerConfig(settings=SolverSettings(eps_abs=1e-12, eps_rel=1e-12),
-                                           solve_time_budget=0.03))
+                                           solve_time_budget=0.25))
     for kind in KINDS:
         core.ingest(kind, batch(generator.make(kind, 10)))
     totals = []
