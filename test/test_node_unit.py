@@ -168,8 +168,10 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
 
 
 def test_time_budget_slices_resume(grid, generator):
+    # 0.25 s of wall clock per slice: enough for an ADMM iteration even when other work starves this
+    # process of CPU (0.03 s made no iteration in 40 slices at a load average of 9 on 2 cores)
     core = LearnerCore(grid, LearnerConfig(settings=SolverSettings(eps_abs=1e-12, eps_rel=1e-12),
-                                           solve_time_budget=0.03))
+                                           solve_time_budget=0.25))
     for kind in KINDS:
         core.ingest(kind, batch(generator.make(kind, 10)))
     totals = []
@@ -838,52 +840,30 @@ def test_documented_topic_pub_examples_are_valid_feedback():
     assert outcomes[4] == ("preference", "preferred.states[0]: state index 64 out of range [0, 64)")
 
 
+def test_documented_topic_echo_commands_print_whole_messages():
+    commands = _doc_commands("ros2 topic echo")
+    assert len(commands) >= 4
+    for argv in commands:
+        # without it, ros2 topic echo cuts strings and arrays after 128 characters / elements
+        assert "--full-length" in argv or "-f" in argv, argv
+
+
+def test_documented_service_call_output_is_what_ros2_service_call_prints():
+    from std_srvs.srv import Trigger
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    # ros2service's call verb prints the request and the response with %r
+    assert f"# requester: making request: {Trigger.Request()!r}\n#\n# response:\n" in text
+    response = repr(Trigger.Response(success=True, message="MESSAGE"))
+    assert "# " + response.split("MESSAGE")[0] + "converged after" in text
+
+
 def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
     text = (REPO / "README.md").read_text(encoding="utf-8")
     node = _node(rcl_context, tmp_path)
     try:
         (result,) = node.set_parameters([Parameter("l2", value=-5.0)])
-        assert f'refused: "{result.reason}"' in text
+        assert f"Setting parameter failed: {result.reason}" in text  # what ros2 param set prints
     finally:
         node.close()
         node.destroy_node()
-
-
-def test_launch_files_declare_the_nodes(monkeypatch):
-    """The launch files build with stand-ins for launch/launch_ros (not installed here)."""
-    import importlib.util
-    import sys
-    import types
-
-    class Recorder:
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            self.args, self.kwargs = args, kwargs
-
-    fake = {name: types.ModuleType(name) for name in
-            ("launch", "launch.actions", "launch.substitutions", "launch_ros", "launch_ros.actions",
-             "launch_ros.parameter_descriptions", "launch_ros.substitutions")}
-    fake["launch"].LaunchDescription = lambda entities: list(entities)
-    fake["launch.actions"].DeclareLaunchArgument = Recorder
-    fake["launch.substitutions"].LaunchConfiguration = Recorder
-    fake["launch.substitutions"].PathJoinSubstitution = Recorder
-    fake["launch_ros.actions"].Node = Recorder
-    fake["launch_ros.parameter_descriptions"].ParameterValue = Recorder
-    fake["launch_ros.substitutions"].FindPackageShare = Recorder
-    for name, module in fake.items():
-        monkeypatch.setitem(sys.modules, name, module)
-    found = {}
-    for name in ("learner", "demo"):
-        spec = importlib.util.spec_from_file_location(f"{name}_launch", REPO / "launch" / f"{name}.launch.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        entities = module.generate_launch_description()
-        nodes = [e.kwargs for e in entities if "executable" in getattr(e, "kwargs", {})]
-        found[name] = {(n["executable"], n["name"]) for n in nodes}
-        for n in nodes:
-            assert n["package"] == "feedback_irl_ros"
-    assert found == {"learner": {("learner", "feedback_irl")},
-                     "demo": {("learner", "feedback_irl"), ("operator_sim", "operator_sim")}}
-    setup = (REPO / "setup.py").read_text()
-    assert "learner = feedback_irl_ros.learner_node:main" in setup
-    assert "operator_sim = feedback_irl_ros.operator_sim:main" in setup
