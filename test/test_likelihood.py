@@ -15,7 +15,7 @@ from feedback_irl_ros.core import FeedbackItem, FeedbackSet, SolverSettings, Sol
 from feedback_irl_ros.core.admm import SolverState
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
-from feedback_irl_ros.core.likelihood import LikelihoodProblem, minimize_posterior
+from feedback_irl_ros.core.likelihood import LikelihoodProblem, _SourceGroups, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, trajectory_steps, uniform_policy
 
@@ -335,3 +335,108 @@ def test_more_consistent_feedback_does_not_raise_the_error():
         errors.append(misprediction_error(mdp, result.theta, theta))
     assert errors[-1] < errors[0]
     assert all(b <= a + 0.03 for a, b in zip(errors, errors[1:])), errors
+
+
+def test_an_appended_problem_equals_a_fresh_one(world):
+    items, _ = _items(world, flip=0.1, seed=13, n_pref=40, n_star=20, n_oracle=6, count_demo=True)
+    fb = FeedbackSet(world[0].n_features)
+    held = LikelihoodProblem(world[0], fb, l2=0.001)
+    rng = np.random.default_rng(0)
+    for start in range(0, len(items), 7):  # batches that bring new sources and new star levels
+        fb.extend(items[start:start + 7])
+        appended, rebuilt = held.sync(fb)
+        assert appended == len(items[start:start + 7]) and not rebuilt
+        fresh = LikelihoodProblem(world[0], fb, l2=0.001)
+        for name in ("pref_sources", "star_sources", "oracle_sources", "n_eta", "size", "n_levels",
+                     "n_trajectory_demos", "n_count_demos", "oracle_floor", "demo_scale"):
+            assert getattr(held, name) == getattr(fresh, name), name
+        for name in ("pref_group", "star_group", "oracle_group", "levels", "star_level", "visits",
+                     "count_phi_hat", "fixed"):
+            np.testing.assert_array_equal(getattr(held, name), getattr(fresh, name), err_msg=name)
+        x = _random_point(fresh, rng)
+        v1, g1 = held.evaluate(x)
+        v2, g2 = fresh.evaluate(x)
+        assert v1 == v2 and np.array_equal(g1, g2)
+    smaller = FeedbackSet(world[0].n_features)
+    smaller.extend(items[:5])
+    assert held.sync(smaller) == (5, True)  # not an extension: rebuilt
+
+
+def test_an_append_costs_the_new_items_only(world):
+    items, _ = _items(world, n_pref=300, n_star=0, n_oracle=0, seed=14)
+    fb = FeedbackSet(world[0].n_features)
+    fb.extend(items[:-1])
+    held = LikelihoodProblem(world[0], fb, l2=0.001)
+    seen = []
+    original = _SourceGroups.sync
+
+    def counting(self, sources):
+        n = original(self, sources)
+        seen.append(n)
+        return n
+    _SourceGroups.sync = counting
+    try:
+        fb.extend(items[-1:])
+        held.sync(fb)
+    finally:
+        _SourceGroups.sync = original
+    assert sum(seen) == 1  # one source looked up, not 300
+
+
+
+def _screened_setup(world, monkeypatch):
+    import feedback_irl_ros.core.likelihood as lik
+    monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    fb, _ = _feedback(world, flip=0.1, seed=15, n_pref=200, n_star=80, n_oracle=5)
+    result = solve(world[0], fb, LIKELIHOOD)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = problem.warm(result.theta, result.eta, result.levels, result.state.noise)
+    x[problem.sl_theta] *= 20.0  # a large scale: most rows are far from their decisions
+    return problem, x
+
+
+def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkeypatch):
+    problem, x = _screened_setup(world, monkeypatch)
+    full_value, full_grad, _, full_terms = problem.evaluate(x, terms=True)
+    radii = (0.05 * np.linalg.norm(x[problem.sl_theta]), 1.0, 0.05)
+    problem.rescreen(x, radii)
+    screen = problem._screen
+    frozen = problem.pref.shape[0] - screen.pref_rows.size + problem.star.shape[0] - screen.star_rows.size
+    assert frozen > 0.5 * (problem.pref.shape[0] + problem.star.shape[0])  # the case screening is for
+    rng = np.random.default_rng(2)
+    for _ in range(5):  # anywhere in the ball, also at its edge
+        y = x.copy()
+        d = rng.normal(size=problem.n_features)
+        y[problem.sl_theta] += radii[0] * d / np.linalg.norm(d) * rng.uniform(0.5, 1.0)
+        y[problem.sl_pref.start + 1:problem.sl_pref.stop:2] += rng.normal(0, 0.3)  # error rates are free
+        assert problem._screen_at(y) is screen
+        value, grad = problem.evaluate(y)
+        problem._screen = None
+        ref_value, ref_grad = problem.evaluate(y)
+        problem._screen = screen
+        assert value == pytest.approx(ref_value, rel=1e-12, abs=1e-9)
+        np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9)
+    # outside the ball: a full evaluation
+    y = x.copy()
+    y[problem.sl_theta] += 2 * radii[0] / np.sqrt(problem.n_features)
+    assert problem._screen_at(y) is None
+    # the conflicts from the screen's lapsed rows are those of the full evaluation
+    problem._screen = None
+    plain = problem.surprises(x, full_terms)
+    problem.rescreen(x, radii)
+    assert problem.surprises(x) == plain
+    screened_violations = problem.violations(x[problem.sl_theta], problem.eta_of(x))
+    problem._screen = None
+    assert problem.violations(x[problem.sl_theta], problem.eta_of(x)) == screened_violations
+
+
+def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatch):
+    import feedback_irl_ros.core.likelihood as lik
+    fb, _ = _feedback(world, flip=0.1, seed=16, n_pref=300, n_star=100, n_oracle=5)
+    plain = solve(world[0], fb, LIKELIHOOD)
+    monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    screened = solve(world[0], fb, LIKELIHOOD)
+    assert plain.success and screened.success
+    assert screened.objective == pytest.approx(plain.objective, rel=1e-6)
+    np.testing.assert_allclose(screened.theta, plain.theta, atol=1e-3 * np.abs(plain.theta).max())
+    assert {(c.kind, c.index) for c in screened.conflicts} == {(c.kind, c.index) for c in plain.conflicts}

@@ -59,10 +59,11 @@ probability of the observed answer, lowest first.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -100,6 +101,11 @@ ORACLE_CONFLICT_P = 0.01
 #: Kinds with a (rationality, error rate) pair per source, then oracle (noise scale per source).
 NOISY_KINDS = ("preference", "star_rating", "oracle")
 _LOGIT_BOUND = 20.0  # error rates stay in [2e-9, 1 - 2e-9]
+#: A preference or rating whose linear predictor stays beyond this many logits is frozen by the screen
+#: (:class:`_Screen`): its log-likelihood is then exact to ``exp(-35)`` = 6e-16 per row.
+SATURATION = 35.0
+#: Screening pays only past this many preferences and ratings (a full evaluation is cheap below).
+SCREEN_MIN_ROWS = 20_000
 #: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
 MAX_NOISE_STEP = 1.0
 
@@ -151,23 +157,135 @@ def _log_diff_sigmoid(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return log_expit(a) + log_expit(-b) + np.where(np.isfinite(b - a), gap, 0.0)
 
 
-def _groups(sources: list) -> tuple[np.ndarray, list[str]]:
-    """Group index of every item by its source, and the group names in order of first appearance."""
-    names: dict[str, int] = {}
-    index = np.fromiter((names.setdefault(s or "", len(names)) for s in sources), dtype=np.int64,
-                        count=len(sources))
-    return index, list(names)
+class _SourceGroups:
+    """The source group of every item of one kind, kept up to date by appending.
+
+    Groups are numbered in order of first appearance; messages without a source
+    share the group ``""``.
+    """
+
+    def __init__(self) -> None:
+        self._codes: dict[str, int] = {}
+        self._index = np.zeros(64, dtype=np.int64)
+        self.n = 0
+
+    def sync(self, sources: list) -> int:
+        """Append the groups of ``sources[self.n:]``; returns how many were appended."""
+        new = sources[self.n:]
+        if not new:
+            return 0
+        end = self.n + len(new)
+        if end > self._index.size:
+            grown = np.zeros(max(2 * self._index.size, end), dtype=np.int64)
+            grown[:self.n] = self._index[:self.n]
+            self._index = grown
+        codes = self._codes
+        self._index[self.n:end] = np.fromiter((codes.setdefault(src or "", len(codes)) for src in new),
+                                              dtype=np.int64, count=len(new))
+        self.n = end
+        return len(new)
+
+    @property
+    def index(self) -> np.ndarray:
+        """Group of every item, shape ``(n,)``."""
+        return self._index[:self.n]
+
+    @property
+    def names(self) -> list[str]:
+        """Group names, by group number."""
+        return list(self._codes)
+
+
+@dataclass
+class _Curvature:
+    """The curvature model ``M`` at one point, factored (see :meth:`LikelihoodProblem.curvature`)."""
+
+    x: np.ndarray
+    matrix: np.ndarray
+    factor: Optional[tuple]
+
+    def solve(self, v: np.ndarray) -> np.ndarray:
+        """``M^-1 v`` (by its diagonal where ``M`` was numerically indefinite)."""
+        if self.factor is None:
+            return v / np.maximum(np.diag(self.matrix), 1e-12)
+        return cho_solve(self.factor, v, check_finite=False)
 
 
 @dataclass
 class _Terms:
-    """Per-item quantities of one evaluation (for conflicts and noise intervals)."""
+    """Per-item quantities of one evaluation (for conflicts).
+
+    ``p_*`` and ``lapse_*`` refer to the rows ``*_rows`` (every row, or a screen's
+    working rows); ``*_lapsed`` are the screened rows whose answer the model calls
+    random (saturated on the wrong side: probability ``eps/2`` or ``eps/L``).
+    """
 
     p_pref: np.ndarray
     lapse_pref: np.ndarray
     p_star: np.ndarray
     lapse_star: np.ndarray
     res_oracle: np.ndarray
+    pref_rows: Optional[np.ndarray] = None
+    star_rows: Optional[np.ndarray] = None
+    pref_lapsed: Optional[np.ndarray] = None
+    star_lapsed: Optional[np.ndarray] = None
+
+
+@dataclass
+class _Screen:
+    """The rows that can matter in a ball around one point, and the frozen statistics of the others.
+
+    A preference or rating whose linear predictor is beyond ``SATURATION`` logits for
+    every point of the ball contributes ``log(1 - eps/2)`` or ``log(eps/2)`` (ratings:
+    ``log(eps/L + 1 - eps)`` or ``log(eps/L)``) to the log-likelihood, to within
+    ``exp(-SATURATION)`` per row, and nothing to the gradient in ``theta``, the cut
+    points or the rationality: only its count per source and side is kept.
+
+    Attributes
+    ----------
+    theta, eta, log_beta_pref, log_beta_star : ndarray
+        The centre of the ball.
+    radius_theta : float
+        In the Euclidean norm of ``theta``.
+    radius_eta : float
+        In the largest change of a cut point (reward units).
+    radius_log_beta : float
+        In the largest change of a log-rationality.
+    pref_rows, star_rows : ndarray
+        The working rows (every other row is frozen).
+    pref_frozen, star_frozen : (G, 2) ndarray
+        Frozen rows per source: ``[:, 0]`` rational (saturated on the side of the
+        answer), ``[:, 1]`` lapsed (the other side).
+    pref_lapsed, star_lapsed : ndarray
+        The frozen lapsed rows (for the conflict list).
+    """
+
+    theta: np.ndarray
+    eta: np.ndarray
+    log_beta_pref: np.ndarray
+    log_beta_star: np.ndarray
+    radius_theta: float
+    radius_eta: float
+    radius_log_beta: float
+    pref_rows: np.ndarray
+    star_rows: np.ndarray
+    pref_frozen: np.ndarray
+    star_frozen: np.ndarray
+    pref_lapsed: np.ndarray
+    star_lapsed: np.ndarray
+    pref: Any = None
+    star: Any = None
+
+    def holds(self, theta: np.ndarray, eta: np.ndarray, log_beta_pref: np.ndarray,
+              log_beta_star: np.ndarray) -> bool:
+        """Whether the point is inside the ball."""
+        if theta.shape != self.theta.shape or eta.shape != self.eta.shape \
+                or log_beta_pref.shape != self.log_beta_pref.shape or log_beta_star.shape != self.log_beta_star.shape:
+            return False
+        return bool(np.linalg.norm(theta - self.theta) <= self.radius_theta
+                    and np.abs(eta - self.eta).max(initial=0.0) <= self.radius_eta
+                    and np.abs(log_beta_pref - self.log_beta_pref).max(initial=0.0) <= self.radius_log_beta
+                    and np.abs(log_beta_star - self.log_beta_star).max(initial=0.0) <= self.radius_log_beta)
 
 
 class LikelihoodProblem:
@@ -188,45 +306,101 @@ class LikelihoodProblem:
     def __init__(self, mdp: MDP, feedback: FeedbackSet, l2: float) -> None:
         self.mdp = mdp
         self.l2 = float(l2)
-        k = mdp.n_features
-        self.n_features = k
+        self.n_features = mdp.n_features
+        self.n_eval = 0
+        self._curvature: Optional[_Curvature] = None
+        self._screen: Optional[_Screen] = None
+        self._reset()
+        self.sync(feedback)
+
+    def _reset(self) -> None:
+        k = self.n_features
+        self.visits = np.zeros((self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions))
+        self._demo_lists = 0  # demonstrations with steps counted into ``visits``
+        self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
+        self.levels = np.zeros(0)
+        self._star_level = np.zeros(0, dtype=np.int64)
+        self._oracle_square_sum = 0.0
+        self._held = {kind: 0 for kind in ("demonstration", "preference", "star_rating", "oracle")}
+        self.count_phi_hat = np.zeros(k)
+
+    def sync(self, feedback: FeedbackSet) -> tuple[int, bool]:
+        """Take in the items of ``feedback`` beyond those held, in time proportional to them.
+
+        ``feedback`` only grows between calls (the node's snapshots, a benchmark's
+        set); a set with fewer items of some kind than held is not an extension of
+        it and rebuilds everything.  The rows themselves are never copied: the
+        problem works on the feedback set's own rows (zero-copy CSR views).
+
+        Returns
+        -------
+        appended : int
+            Items taken in.
+        rebuilt : bool
+            Whether everything was rebuilt.
+        """
+        counts = feedback.counts_by_kind()
+        rebuilt = any(counts[kind] < held for kind, held in self._held.items()) \
+            or len(feedback.demo_steps) < self._demo_lists
+        if rebuilt:
+            self._reset()
+        appended = sum(counts.values()) - sum(self._held.values())
+        mdp, k = self.mdp, self.n_features
         # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
-        self.visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
-        if feedback.demo_steps:
-            steps = np.concatenate(feedback.demo_steps)
+        if len(feedback.demo_steps) > self._demo_lists:
+            steps = np.concatenate(feedback.demo_steps[self._demo_lists:])
             keep = ((steps[:, 0] < mdp.horizon) & (steps[:, 1] < mdp.n_states) & (steps[:, 2] >= 0)
                     & (steps[:, 2] < mdp.n_actions))  # a = -1: an omitted final action, nothing to explain
             steps = steps[keep]
             flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
-            self.visits = np.bincount(flat, minlength=self.visits.size).astype(float).reshape(self.visits.shape)
-        self.n_trajectory_demos = len(feedback.demo_steps)
+            self.visits += np.bincount(flat, minlength=self.visits.size).reshape(self.visits.shape)
+            self._demo_lists = len(feedback.demo_steps)
+        self.n_trajectory_demos = self._demo_lists
         self.n_count_demos = feedback.n_count_demonstrations
         self.count_phi_hat = (feedback.count_demo_sum / self.n_count_demos if self.n_count_demos
                               else np.zeros(k))
         self.n_demonstrations = feedback.n_demonstrations
-        feats = mdp.feature_matrix
-        observed = feats.T @ (self.visits.sum(axis=(0, 2)) if mdp.state_only_features
-                              else self.visits.sum(axis=0).ravel())
+        observed = mdp.feature_matrix.T @ (self.visits.sum(axis=(0, 2)) if mdp.state_only_features
+                                           else self.visits.sum(axis=0).ravel())
         self.demo_scale = max(float(np.abs(observed).max(initial=0.0)),
                               self.n_count_demos * float(np.abs(self.count_phi_hat).max(initial=0.0)))
         # preferences: rows phi(preferred) - phi(rejected)
         self.pref = feedback.preferences.matrix()
-        self.pref_group, self.pref_sources = _groups(feedback.sources["preference"])
-        # star ratings: rows phi, level index among the non-empty levels
+        self.pref_norms = feedback.preferences.norms
+        # star ratings: rows phi, the level of each among the non-empty levels (all of them again only
+        # when a new level appears, at most once per distinct star value)
         self.star = feedback.star_ratings.matrix()
+        self.star_norms = feedback.star_ratings.norms
         stars = feedback.star_ratings.values
-        self.levels = np.unique(stars) if stars.size else np.zeros(0)
-        self.star_level = np.searchsorted(self.levels, stars).astype(np.int64)
+        new_stars = stars[self._held["star_rating"]:]
+        if new_stars.size and not np.isin(new_stars, self.levels).all():
+            self.levels = np.unique(stars)
+            self._star_level = np.searchsorted(self.levels, stars).astype(np.int64)
+        elif new_stars.size:
+            self._star_level = np.concatenate([self._star_level, np.searchsorted(self.levels, new_stars)])
+        self.star_level = self._star_level
         self.n_levels = int(self.levels.size)
-        self.star_group, self.star_sources = _groups(feedback.sources["star_rating"])
         # oracle values
         self.oracle = feedback.oracle.matrix()
-        self.oracle_values = feedback.oracle.values.copy()
-        self.oracle_group, self.oracle_sources = _groups(feedback.sources["oracle"])
-        self.oracle_floor = ORACLE_FLOOR * float(np.sqrt(np.mean(self.oracle_values ** 2))) \
-            if self.oracle_values.size else 1.0
-        self.oracle_floor = max(self.oracle_floor, 1e-6)
-        # layout
+        self.oracle_values = feedback.oracle.values
+        new_values = self.oracle_values[self._held["oracle"]:]
+        self._oracle_square_sum += float(new_values @ new_values)
+        rms = np.sqrt(self._oracle_square_sum / self.oracle_values.size) if self.oracle_values.size else 0.0
+        self.oracle_floor = max(ORACLE_FLOOR * rms if self.oracle_values.size else 1.0, 1e-6)
+        for kind in NOISY_KINDS:
+            self._groups[kind].sync(feedback.sources[kind])
+        self.pref_group, self.pref_sources = self._groups["preference"].index, self._groups["preference"].names
+        self.star_group, self.star_sources = self._groups["star_rating"].index, self._groups["star_rating"].names
+        self.oracle_group, self.oracle_sources = self._groups["oracle"].index, self._groups["oracle"].names
+        self._held = dict(counts)
+        self._layout()
+        if appended or rebuilt:
+            self._curvature = self._screen = None  # built for other feedback
+        return appended, rebuilt
+
+    def _layout(self) -> None:
+        """The slices of ``x`` and the fixed reference rationality, for the items held now."""
+        k = self.n_features
         self.n_eta = max(self.n_levels - 1, 0) if self.star.shape[0] else 0
         gp, gs, go = len(self.pref_sources), len(self.star_sources), len(self.oracle_sources)
         self.sl_theta = slice(0, k)
@@ -244,7 +418,6 @@ class LikelihoodProblem:
                 self.fixed[self.sl_pref.start] = True
             elif gs and self.n_eta:
                 self.fixed[self.sl_star.start] = True
-        self.n_eval = 0
 
     # ------------------------------------------------------------------ layout
     @property
@@ -381,6 +554,32 @@ class LikelihoodProblem:
                 "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy())}
 
     # ------------------------------------------------------------------ evaluation
+    def curvature(self, x: np.ndarray) -> _Curvature:
+        """The factored curvature model at ``x``, built once per point.
+
+        The optimizer builds it at the start of every chunk of quasi-Newton steps; the
+        report (noise intervals, the predictive conflict probabilities) reuses the last
+        one, which is at most one chunk of steps old, instead of building its own
+        (each build is a pass over all feedback).
+        """
+        last = self._curvature
+        if last is not None and last.x.shape == x.shape and np.array_equal(last.x, x):
+            return last
+        m = self.gauss_newton(x)
+        if not np.all(np.isfinite(m)):
+            raise FloatingPointError("non-finite curvature model")  # a bug, not a property of the data
+        try:
+            factor: Optional[tuple] = cho_factor(m, lower=True, check_finite=False)
+        except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
+            factor = None
+        self._curvature = _Curvature(x.copy(), m, factor)
+        return self._curvature
+
+    def _recent_curvature(self, x: np.ndarray) -> _Curvature:
+        """The last curvature model if it fits the layout of ``x``, else a new one at ``x``."""
+        last = self._curvature
+        return last if last is not None and last.x.shape == x.shape else self.curvature(x)
+
     def gauss_newton(self, x: np.ndarray) -> np.ndarray:
         """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
 
@@ -396,7 +595,9 @@ class LikelihoodProblem:
         ``beta`` shrinks (the products unchanged) is left to the priors and the
         demonstrations, which is where it belongs.  The demonstrations' curvature
         enters as its diagonal estimate :func:`.maxent.feature_variance`; the L-BFGS
-        pairs learn the rest.
+        pairs learn the rest.  Inside a screen's ball only its working rows carry
+        curvature in ``theta`` (a frozen row's is below ``exp(-35)``); the frozen rows
+        keep theirs in the error rates.
 
         Returns
         -------
@@ -410,33 +611,50 @@ class LikelihoodProblem:
         if self.n_demonstrations:  # the demonstrations' curvature, estimated per feature
             diag[:k] += self.n_demonstrations * feature_variance(self.mdp, theta) + 1e-6
         a_log, a_eps = EPS_PRIOR
-        rows_pref = self.pref.shape[0]
-        if rows_pref:
+        screen = self._screen_at(x)
+        pref = self.pref if screen is None else screen.pref
+        rows_pref = pref.shape[0]
+        if self.pref.shape[0]:
             q = x[self.sl_pref].reshape(-1, 2)
             beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
-            g = self.pref_group
-            z = beta[g] * (self.pref @ theta)
+            if screen is not None:  # the frozen rows' curvature in the error rates (de of the limits)
+                e = eps
+                frozen = (screen.pref_frozen[:, 0] * (0.5 / (1 - e / 2)) ** 2 + screen.pref_frozen[:, 1] / e ** 2) \
+                    * (e * (1 - e)) ** 2
+                diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += frozen
+        if rows_pref:
+            g = self.pref_group if screen is None else self.pref_group[screen.pref_rows]
+            z = beta[g] * (pref @ theta)
             log_rational = np.log1p(-eps[g]) + log_expit(z)
             log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
             w = np.exp(log_rational - log_p)
             c = w * expit(z) * expit(-z)
-            jac = sp.hstack([sp.diags(beta[g]) @ self.pref,
+            jac = sp.hstack([sp.diags(beta[g]) @ pref,
                              sp.csr_matrix((z, (np.arange(rows_pref), self.sl_pref.start - k + 2 * g)),
                                            shape=(rows_pref, n - k))], format="csr")
             mats.append(jac.T @ sp.diags(c) @ jac)
             de = -(0.5 - expit(z)) / np.exp(log_p) * eps[g] * (1 - eps[g])
             diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
-        rows_star = self.star.shape[0]
+        star = self.star if screen is None else screen.star
+        rows_star = star.shape[0]
+        if self.star.shape[0] and self.n_eta and screen is not None:
+            q = x[self.sl_star].reshape(-1, 2)
+            e = expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
+            inside = e / self.n_levels + 1 - e
+            frozen = (screen.star_frozen[:, 0] * ((1.0 / self.n_levels - 1.0) / inside) ** 2
+                      + screen.star_frozen[:, 1] / e ** 2) * (e * (1 - e)) ** 2
+            diag[self.sl_star.start + 1:self.sl_star.stop:2] += frozen
         if rows_star and self.n_eta:
             eta = self.eta_of(x)
             q = x[self.sl_star].reshape(-1, 2)
             beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
-            g = self.star_group
+            g = self.star_group if screen is None else self.star_group[screen.star_rows]
+            level = self.star_level if screen is None else self.star_level[screen.star_rows]
             bg = beta[g]
-            r = self.star @ theta
+            r = star @ theta
             cuts = np.concatenate([[-np.inf], eta, [np.inf]])
-            a = bg * (cuts[self.star_level + 1] - r)
-            b = bg * (cuts[self.star_level] - r)
+            a = bg * (cuts[level + 1] - r)
+            b = bg * (cuts[level] - r)
             fa, fb = np.isfinite(a), np.isfinite(b)
             a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
             sa, sb = expit(a0), expit(b0)
@@ -459,13 +677,13 @@ class LikelihoodProblem:
             beta_cols = self.sl_star.start - k + 2 * g
             extra_a = sp.csr_matrix((np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
                                      (np.concatenate([idx, idx]),
-                                      np.concatenate([eta_cols + np.minimum(self.star_level, self.n_eta - 1),
+                                      np.concatenate([eta_cols + np.minimum(level, self.n_eta - 1),
                                                       beta_cols]))), shape=(rows_star, n - k))
             extra_b = sp.csr_matrix((np.concatenate([np.where(fb, bg, 0.0), np.where(fb, b, 0.0)]),
                                      (np.concatenate([idx, idx]),
-                                      np.concatenate([eta_cols + np.maximum(self.star_level - 1, 0),
+                                      np.concatenate([eta_cols + np.maximum(level - 1, 0),
                                                       beta_cols]))), shape=(rows_star, n - k))
-            phi = sp.diags(-bg) @ self.star
+            phi = sp.diags(-bg) @ star
             ja = sp.hstack([sp.diags(fa.astype(float)) @ phi, extra_a], format="csr")
             jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
             cross = ja.T @ sp.diags(hab) @ jb
@@ -501,6 +719,70 @@ class LikelihoodProblem:
             out[self.fixed, self.fixed] = 1.0
         return out
 
+    def rescreen(self, x: np.ndarray, radii: Optional[tuple[float, float, float]]) -> None:
+        """Screen the preferences and ratings for the ball of ``radii`` around ``x`` (None: no screen).
+
+        ``radii`` = (``theta`` in the Euclidean norm, cut points in reward units,
+        log-rationalities).  A preference ``z = beta theta.dphi`` moves by at most
+        ``|dphi| r_theta`` in its margin and by the factor ``exp(r_beta)`` in its
+        rationality inside the ball; a rating's distances to its cut points by at most
+        ``|phi| r_theta + r_eta``.  Rows that stay saturated (:data:`SATURATION`) are
+        frozen (:class:`_Screen`).  Below :data:`SCREEN_MIN_ROWS` rows nothing is
+        screened.  On consistent feedback few rows are near their decision (100,000
+        preferences at 20x20: 1.4% within 35 logits), so an evaluation in the ball
+        costs those.
+        """
+        n_rows = self.pref.shape[0] + self.star.shape[0]
+        if radii is None or n_rows < SCREEN_MIN_ROWS:
+            self._screen = None
+            return
+        r_theta, r_eta, r_beta = (float(r) for r in radii)
+        theta = x[self.sl_theta]
+        eta = self.eta_of(x)
+        qp = x[self.sl_pref].reshape(-1, 2)
+        qs = x[self.sl_star].reshape(-1, 2)
+        empty = np.zeros(0, dtype=np.int64)
+        pref_rows, star_rows, pref_lapsed, star_lapsed = empty, empty, empty, empty
+        pref_frozen, star_frozen = np.zeros((qp.shape[0], 2)), np.zeros((qs.shape[0], 2))
+        if self.pref.shape[0]:
+            g = self.pref_group
+            margin = self.pref @ theta
+            reach = np.exp(qp[:, 0] - r_beta)[g] * (np.abs(margin) - self.pref_norms * r_theta)
+            saturated = reach >= SATURATION
+            rational, lapsed = saturated & (margin > 0), saturated & (margin < 0)
+            pref_rows = np.flatnonzero(~saturated)
+            pref_lapsed = np.flatnonzero(lapsed)
+            pref_frozen[:, 0] = np.bincount(g[rational], minlength=qp.shape[0])
+            pref_frozen[:, 1] = np.bincount(g[lapsed], minlength=qp.shape[0])
+        if self.star.shape[0] and self.n_eta:
+            g = self.star_group
+            r = self.star @ theta
+            cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+            below = cuts[self.star_level + 1] - r     # room to the cut above (inf at the top level)
+            above = r - cuts[self.star_level]         # room to the cut below (inf at the bottom level)
+            slack = self.star_norms * r_theta + r_eta
+            bmin = np.exp(qs[:, 0] - r_beta)[g]
+            with np.errstate(invalid="ignore"):
+                inside = (bmin * (below - slack) >= SATURATION) & (bmin * (above - slack) >= SATURATION)
+                outside = (bmin * (-below - slack) >= SATURATION) | (bmin * (-above - slack) >= SATURATION)
+            saturated = inside | outside
+            star_rows = np.flatnonzero(~saturated)
+            star_lapsed = np.flatnonzero(outside)
+            star_frozen[:, 0] = np.bincount(g[inside], minlength=qs.shape[0])
+            star_frozen[:, 1] = np.bincount(g[outside], minlength=qs.shape[0])
+        self._screen = _Screen(theta.copy(), eta.copy(), qp[:, 0].copy(), qs[:, 0].copy(), r_theta, r_eta, r_beta,
+                               pref_rows, star_rows, pref_frozen, star_frozen, pref_lapsed, star_lapsed,
+                               self.pref[pref_rows], self.star[star_rows])
+
+    def _screen_at(self, x: np.ndarray) -> Optional[_Screen]:
+        """The screen if ``x`` is in its ball (then evaluations use its working rows), else None."""
+        screen = self._screen
+        if screen is None:
+            return None
+        if screen.holds(x[self.sl_theta], self.eta_of(x), x[self.sl_pref][0::2], x[self.sl_star][0::2]):
+            return screen
+        return None
+
     def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
         """Value and gradient of the negative log posterior at ``x``.
 
@@ -532,43 +814,54 @@ class LikelihoodProblem:
         empty = np.zeros(0)
         out = _Terms(empty, empty, empty, empty, empty)
         a_log, a_eps = EPS_PRIOR
-        # ---- preferences
+        screen = self._screen_at(x)
+        # ---- preferences (a screen's working rows, and its frozen rows by their counts)
         if self.pref.shape[0]:
             q = x[self.sl_pref].reshape(-1, 2)
             log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
             beta, eps = np.exp(log_beta), expit(eps_logit)
-            g = self.pref_group
-            margin = self.pref @ theta
+            rows_p = self.pref if screen is None else screen.pref
+            g = self.pref_group if screen is None else self.pref_group[screen.pref_rows]
+            margin = rows_p @ theta
             z = beta[g] * margin
             log_rational = np.log1p(-eps[g]) + log_expit(z)
             log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
             w = np.exp(log_rational - log_p)           # posterior probability of a rational answer
             value -= float(log_p.sum())
             dz = -w * expit(-z)                          # d(-log p)/dz
-            grad[:k] += self.pref.T @ (dz * beta[g])
+            grad[:k] += rows_p.T @ (dz * beta[g])
             if terms:
-                scale = max(scale, float((abs(self.pref).T @ np.abs(dz * beta[g])).max(initial=0.0)))
+                scale = max(scale, float((abs(rows_p).T @ np.abs(dz * beta[g])).max(initial=0.0)))
             gq = np.zeros_like(q)
             gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
             p = np.exp(log_p)
             de = -(0.5 - expit(z)) / p                   # d(-log p)/d eps
-            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
+            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+            if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
+                n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
+                value -= float(np.sum(n_r * np.log1p(-eps / 2.0) + n_l * np.log(eps / 2.0)))
+                gq[:, 1] += n_r * 0.5 / (1.0 - eps / 2.0) - n_l / eps
+            gq[:, 1] *= eps * (1 - eps)
             grad[self.sl_pref] = gq.ravel()
             if terms:
                 out.p_pref, out.lapse_pref = p, 1.0 - w
+                if screen is not None:
+                    out.pref_rows, out.pref_lapsed = screen.pref_rows, screen.pref_lapsed
         # ---- star ratings
         if self.star.shape[0] and self.n_eta:
             eta = self.eta_of(x)
             q = x[self.sl_star].reshape(-1, 2)
             log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND)
             beta, eps = np.exp(log_beta), expit(eps_logit)
-            g = self.star_group
+            rows_s = self.star if screen is None else screen.star
+            g = self.star_group if screen is None else self.star_group[screen.star_rows]
+            level = self.star_level if screen is None else self.star_level[screen.star_rows]
             n_lv = float(self.n_levels)
-            r = self.star @ theta
+            r = rows_s @ theta
             cuts = np.concatenate([[-np.inf], eta, [np.inf]])
             bg = beta[g]
-            a = bg * (cuts[self.star_level + 1] - r)
-            b = bg * (cuts[self.star_level] - r)
+            a = bg * (cuts[level + 1] - r)
+            b = bg * (cuts[level] - r)
             log_q = _log_diff_sigmoid(a, b)
             log_rational = np.log1p(-eps[g]) + log_q
             log_p = np.logaddexp(np.log(eps[g] / n_lv), log_rational)
@@ -580,11 +873,11 @@ class LikelihoodProblem:
                 ga = np.where(np.isfinite(a), -np.exp(lead + log_expit(a) + log_expit(-a)), 0.0)
                 gb = np.where(np.isfinite(b), np.exp(lead + log_expit(b) + log_expit(-b)), 0.0)
             weight = -(ga + gb) * bg
-            grad[:k] += self.star.T @ weight
+            grad[:k] += rows_s.T @ weight
             if terms:
-                scale = max(scale, float((abs(self.star).T @ np.abs(weight)).max(initial=0.0)))
-            ge = np.bincount(self.star_level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
-                + np.bincount(self.star_level, weights=gb * bg, minlength=self.n_levels + 1)
+                scale = max(scale, float((abs(rows_s).T @ np.abs(weight)).max(initial=0.0)))
+            ge = np.bincount(level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
+                + np.bincount(level, weights=gb * bg, minlength=self.n_levels + 1)
             grad[self.sl_eta] = self._eta_jacobian(x).T @ ge[1:-1]  # to (eta_0, log gaps)
             if self.n_eta > 1:  # the band-width prior (see BAND_PRIOR)
                 dev = x[self.sl_eta.start + 1:self.sl_eta.stop] + float(log_beta.mean()) - BAND_PRIOR[0]
@@ -597,12 +890,20 @@ class LikelihoodProblem:
             gq[:, 0] = np.bincount(g, weights=dlb, minlength=q.shape[0])
             p = np.exp(log_p)
             de = -(1.0 / n_lv - np.exp(log_q)) / p
-            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps * (1 - eps)
+            gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+            if screen is not None:  # frozen: log(eps/L + 1 - eps) inside the band, log(eps/L) outside
+                n_i, n_o = screen.star_frozen[:, 0], screen.star_frozen[:, 1]
+                inside = eps / n_lv + 1.0 - eps
+                value -= float(np.sum(n_i * np.log(inside) + n_o * np.log(eps / n_lv)))
+                gq[:, 1] += -n_i * (1.0 / n_lv - 1.0) / inside - n_o / eps
+            gq[:, 1] *= eps * (1 - eps)
             if self.n_eta > 1:
                 gq[:, 0] += band_grad
             grad[self.sl_star] = gq.ravel()
             if terms:
                 out.p_star, out.lapse_star = p, 1.0 - w
+                if screen is not None:
+                    out.star_rows, out.star_lapsed = screen.star_rows, screen.star_lapsed
         # ---- oracle values
         if self.oracle.shape[0]:
             log_sigma = x[self.sl_oracle]
@@ -678,19 +979,13 @@ class LikelihoodProblem:
         return out
 
     def _curvature_sd(self, x: np.ndarray, sl: slice, width: int) -> np.ndarray:
-        """Standard deviations of each group's parameters from the diagonal blocks of the Hessian."""
+        """Standard deviations of each group's parameters from the diagonal blocks of the curvature model."""
         n = (sl.stop - sl.start) // width
-        base = self.evaluate(x)[1][sl]
-        hess = np.zeros((n, width, width))
-        h = 1e-5
-        for j in range(width):
-            xp = x.copy()
-            xp[sl.start + j:sl.stop:width] += h
-            d = (self.evaluate(xp)[1][sl] - base) / h
-            hess[:, :, j] = d.reshape(n, width)
+        model = self._recent_curvature(x).matrix
         out = np.full((n, width), np.inf)
         for gi in range(n):
-            m = 0.5 * (hess[gi] + hess[gi].T)
+            lo = sl.start + width * gi
+            m = model[lo:lo + width, lo:lo + width]
             try:
                 cov = np.linalg.inv(m)
                 diag = np.diag(cov)
@@ -699,7 +994,7 @@ class LikelihoodProblem:
                 pass
         return out
 
-    def surprises(self, x: np.ndarray) -> list[tuple[str, int, float, float]]:
+    def surprises(self, x: np.ndarray, terms: Optional[_Terms] = None) -> list[tuple[str, int, float, float]]:
         """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
 
         Sorted by the probability, lowest first.  The probabilities are *predictive*:
@@ -712,11 +1007,18 @@ class LikelihoodProblem:
         oracle values the "probability" is the two-sided tail probability of the
         residual under the predictive variance ``sigma^2 + v``, and the error posterior is
         ``1 - tail``.  Only the items the plug-in model already finds surprising are
-        moderated (the moderation only ever lowers the error posterior).
+        moderated (the moderation only ever lowers the error posterior).  ``terms``: those of
+        ``evaluate(x, terms=True)``, when the caller has them.
         """
-        terms = self.evaluate(x, terms=True)[3]
-        candidates = {"preference": np.flatnonzero(terms.lapse_pref > CONFLICT_POSTERIOR),
-                      "star_rating": np.flatnonzero(terms.lapse_star > CONFLICT_POSTERIOR)}
+        if terms is None:
+            terms = self.evaluate(x, terms=True)[3]
+        def rows_of(lapse: np.ndarray, rows: Optional[np.ndarray], lapsed: Optional[np.ndarray]) -> np.ndarray:
+            flagged = np.flatnonzero(lapse > CONFLICT_POSTERIOR)
+            if rows is None:  # every row was evaluated
+                return flagged
+            return np.union1d(rows[flagged], lapsed if lapsed is not None else np.zeros(0, np.int64))
+        candidates = {"preference": rows_of(terms.lapse_pref, terms.pref_rows, terms.pref_lapsed),
+                      "star_rating": rows_of(terms.lapse_star, terms.star_rows, terms.star_lapsed)}
         oracle_sigma = np.exp(x[self.sl_oracle])[self.oracle_group] if terms.res_oracle.size else np.zeros(0)
         oracle_tail = 2.0 * ndtr(-np.abs(terms.res_oracle) / oracle_sigma) if terms.res_oracle.size else np.zeros(0)
         candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
@@ -772,26 +1074,37 @@ class LikelihoodProblem:
 
     def _theta_covariance(self, x: np.ndarray) -> np.ndarray:
         """The Laplace covariance of ``theta``: the ``theta`` block of ``M^-1`` (:meth:`gauss_newton`)."""
-        m = self.gauss_newton(x)
+        model = self._recent_curvature(x)
         k = self.n_features
-        rhs = np.zeros((m.shape[0], k))
+        if model.factor is None:
+            return np.linalg.pinv(model.matrix)[:k, :k]
+        rhs = np.zeros((model.matrix.shape[0], k))
         rhs[:k, :k] = np.eye(k)
-        try:
-            return cho_solve(cho_factor(m, lower=True, check_finite=False), rhs, check_finite=False)[:k]
-        except (LinAlgError, ValueError):
-            return np.linalg.pinv(m)[:k, :k]
+        return cho_solve(model.factor, rhs, check_finite=False)[:k]
 
     def violations(self, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
-        """Largest violation of each kind's hard constraint, in reward units (as :mod:`.admm` reports)."""
+        """Largest violation of each kind's hard constraint, in reward units (as :mod:`.admm` reports).
+
+        Inside a screen's ball the frozen rational rows cannot violate theirs, so only
+        the working and the lapsed rows are looked at.
+        """
         out = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
+        screen = self._screen
+        if screen is not None and not screen.holds(theta, eta, screen.log_beta_pref, screen.log_beta_star):
+            screen = None
         if self.pref.shape[0]:
-            out["preference"] = float(np.maximum(-(self.pref @ theta), 0.0).max())
+            rows = None if screen is None else np.union1d(screen.pref_rows, screen.pref_lapsed)
+            pref = self.pref if rows is None else self.pref[rows]
+            out["preference"] = float(np.maximum(-(pref @ theta), 0.0).max(initial=0.0))
         if self.star.shape[0] and self.n_eta:
-            r = self.star @ theta
+            rows = None if screen is None else np.union1d(screen.star_rows, screen.star_lapsed)
+            star = self.star if rows is None else self.star[rows]
+            level = self.star_level if rows is None else self.star_level[rows]
+            r = star @ theta
             cuts = np.concatenate([[-np.inf], eta, [np.inf]])
-            over = np.maximum(r - cuts[self.star_level + 1], 0.0)
-            under = np.maximum(cuts[self.star_level] - r, 0.0)
-            out["star_rating"] = float(np.maximum(over, under).max())
+            over = np.maximum(r - cuts[level + 1], 0.0)
+            under = np.maximum(cuts[level] - r, 0.0)
+            out["star_rating"] = float(np.maximum(over, under).max(initial=0.0))
         if self.oracle.shape[0]:
             out["oracle"] = float(np.abs(self.oracle @ theta - self.oracle_values).max())
         return out
@@ -799,15 +1112,28 @@ class LikelihoodProblem:
 
 def _preconditioner(problem: LikelihoodProblem, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """``v -> M^-1 v`` for the curvature model :meth:`LikelihoodProblem.gauss_newton` at ``x``."""
-    m = problem.gauss_newton(x)
-    if not np.all(np.isfinite(m)):
-        raise FloatingPointError("non-finite curvature model")  # a bug, not a property of the data
-    try:
-        factor = cho_factor(m, lower=True, check_finite=False)
-    except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
-        d = np.maximum(np.diag(m), 1e-12)
-        return lambda v: v / d
-    return lambda v: cho_solve(factor, v, check_finite=False)
+    return problem.curvature(x).solve
+
+
+#: The first screen of a call covers this fraction of the current scale of each block.
+SCREEN_FIRST_RADIUS = 1e-3
+
+
+def _screen_radii(problem: LikelihoodProblem, x: np.ndarray, before: Optional[np.ndarray],
+                  previous: Optional[tuple[float, float, float]]) -> tuple[float, float, float]:
+    """Radii of the next screen around ``x``: twice the last chunk's motion (from ``before``), at least a
+    small fraction of the current scale (the first screen of a call: that fraction alone)."""
+    theta, eta = x[problem.sl_theta], problem.eta_of(x)
+    log_beta = np.concatenate([x[problem.sl_pref][0::2], x[problem.sl_star][0::2]])
+    floor = (SCREEN_FIRST_RADIUS * (1.0 + float(np.linalg.norm(theta))),
+             SCREEN_FIRST_RADIUS * (1.0 + float(np.abs(eta).max(initial=0.0))), 10.0 * SCREEN_FIRST_RADIUS)
+    if before is None or before.shape != x.shape:
+        return floor
+    moved = (float(np.linalg.norm(theta - before[problem.sl_theta])),
+             float(np.abs(eta - problem.eta_of(before)).max(initial=0.0)),
+             float(np.abs(log_beta - np.concatenate([before[problem.sl_pref][0::2],
+                                                     before[problem.sl_star][0::2]])).max(initial=0.0)))
+    return tuple(max(2.0 * m, f) for m, f in zip(moved, floor))  # type: ignore[return-value]
 
 
 def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGSMemory, *, eps_abs: float,
@@ -824,10 +1150,13 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
     single part of the objective (the terms that must balance at the optimum).
     """
     x = np.asarray(x0, dtype=np.float64).copy()
+    radii = _screen_radii(problem, x, None, None)
+    problem.rescreen(x, radii)
     ev = problem.evaluate(x, terms=True)
     if not np.isfinite(ev[0]):
         return x, 0, "numerical", np.inf, np.inf
     noise = slice(problem.sl_eta.stop, problem.size)
+    reach = [0.0]  # how far the lowest cut point may move in one step (set per chunk)
 
     def objective(z: np.ndarray) -> tuple:
         value, grad = problem.evaluate(z)
@@ -847,12 +1176,9 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
         if largest > MAX_NOISE_STEP:
             t = MAX_NOISE_STEP / largest
         if problem.n_eta:
-            eta = problem.eta_of(point)
-            reach = max((float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1),
-                        float(np.std(problem.star @ point[problem.sl_theta])))
             move = abs(float(d[problem.sl_eta.start]))
-            if reach > 0 and move * t > reach:
-                t = reach / move
+            if reach[0] > 0 and move * t > reach[0]:
+                t = reach[0] / move
         return t
     steps = 0
     stalls = 0
@@ -872,11 +1198,18 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
         if should_stop():
             return x, steps, "time", r_theta, r_noise
         model = _MemoryModel(memory, _preconditioner(problem, x))
+        if problem.n_eta:
+            eta = problem.eta_of(x)
+            rated = problem.star @ x[problem.sl_theta]
+            reach[0] = max((float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1), float(np.std(rated)))
         out = minimize_quasi_newton(objective, x, model, gtol=tol, max_iterations=min(chunk, max_steps - steps),
                                     f0=(value, grad, grad, x), should_stop=should_stop, first_step=first_step)
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             return x, steps, "numerical", r_theta, r_noise
         moved = out.iterations > 0
+        if moved:  # a new screen around the new point, twice as wide as the chunk moved
+            radii = _screen_radii(problem, out.x, x, radii)
+            problem.rescreen(out.x, radii)
         x = out.x
         steps += out.iterations
         ev = problem.evaluate(x, terms=True) if moved else ev
@@ -898,7 +1231,8 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
 def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, *,
                      state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
                      max_seconds: Optional[float] = None,
-                     callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+                     callback: Optional[Callable[[int, float, float], bool]] = None,
+                     problem: Optional[LikelihoodProblem] = None) -> SolveResult:
     """MAP reward weights, cut points and operator noise of the probabilistic model.
 
     The counterpart of :func:`.admm.solve` for ``settings.model == "likelihood"``
@@ -907,12 +1241,20 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     ``primal_residual`` in the noise parameters; ``objective`` is the negative log
     posterior; ``conflicts`` are the surprising items (:meth:`LikelihoodProblem.surprises`)
     with their probabilities; ``noise`` the learned :class:`NoiseEstimate` s.  A state
-    of the other model (or none) starts cold.
+    of the other model (or none) starts cold.  ``problem``: a problem held from an
+    earlier call (:class:`LikelihoodSolver`), brought up to date with ``feedback``
+    instead of built anew.
     """
     t_start = time.perf_counter()
     deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
     limit = settings.max_iterations if max_iterations is None else int(max_iterations)
-    problem = LikelihoodProblem(mdp, feedback, settings.l2)
+    if problem is None:
+        problem = LikelihoodProblem(mdp, feedback, settings.l2)
+        appended, rebuilt = problem.n_items, False
+    else:
+        problem.l2 = settings.l2
+        appended, rebuilt = problem.sync(feedback)
+    problem.n_eval = 0
     setup_seconds = time.perf_counter() - t_start
     warm = state is not None and state.model == "likelihood"
     if warm:
@@ -951,11 +1293,11 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     message = _MESSAGES[reason]
     if reason == "numerical":
         x = x0
-    value, _, _, _ = problem.evaluate(x, terms=True)
+    value, _, _, terms = problem.evaluate(x, terms=True)
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
     conflicts = tuple(Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
-                      for kind, i, p, e in problem.surprises(x))
+                      for kind, i, p, e in problem.surprises(x, terms))
     noise = tuple(problem.noise_estimates(x))
     new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=problem.levels.copy(),
                             multipliers={b: np.zeros(0) for b in BLOCKS}, rho=0.0,
@@ -967,7 +1309,8 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
                        max_violation=problem.violations(theta, eta), conflicts=conflicts,
                        seconds=time.perf_counter() - t_start, warm_start=warm, state=new_state,
                        n_evaluations=problem.n_eval, model="likelihood", noise=noise,
-                       setup_seconds=setup_seconds, iteration_seconds=iteration_seconds)
+                       setup_seconds=setup_seconds, iteration_seconds=iteration_seconds, appended_rows=appended,
+                       rebuilt=rebuilt)
 
 
 #: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
@@ -1058,14 +1401,30 @@ class LikelihoodSolver:
     def __init__(self, mdp: MDP, settings: Optional[SolverSettings] = None) -> None:
         self.mdp = mdp
         self.settings = settings or SolverSettings(model="likelihood")
+        self._problem: Optional[LikelihoodProblem] = None
 
     def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
               state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
               max_seconds: Optional[float] = None,
               callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
-        """One bounded call on ``feedback``; see :func:`solve_likelihood`."""
+        """One bounded call on ``feedback``; see :func:`solve_likelihood`.
+
+        The problem is kept across calls: a call takes in only the items appended
+        since the previous one (:meth:`LikelihoodProblem.sync`), and any state
+        continues (the likelihood model's state is complete: ``theta``, the cut
+        points, the noise and the quasi-Newton memory).
+        """
         settings = settings or self.settings
         self.settings = settings
         with threadpool_limits(limits=1, user_api="blas"):
+            if self._problem is None:
+                t0 = time.perf_counter()
+                self._problem = LikelihoodProblem(self.mdp, feedback, settings.l2)
+                built = time.perf_counter() - t0
+                result = solve_likelihood(self.mdp, feedback, settings, state=state, max_iterations=max_iterations,
+                                          max_seconds=max_seconds, callback=callback, problem=self._problem)
+                return dataclasses.replace(result, setup_seconds=result.setup_seconds + built,
+                                           seconds=result.seconds + built, appended_rows=self._problem.n_items,
+                                           rebuilt=True)
             return solve_likelihood(self.mdp, feedback, settings, state=state, max_iterations=max_iterations,
-                                    max_seconds=max_seconds, callback=callback)
+                                    max_seconds=max_seconds, callback=callback, problem=self._problem)
