@@ -1,4 +1,5 @@
 """Build script: ament_python layout (works with colcon and with plain pip)."""
+
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -19,10 +20,24 @@ setup(
     python_requires=">=3.10",
     # ROS 2 Jazzy itself (rclpy, std_msgs, ...) is not listed: it comes from apt in a ROS
     # workspace, or from requirements-ros.txt (PyPI wheels) in a plain virtual environment.
-    install_requires=["numpy>=1.24", "scipy>=1.11", "jsonschema>=4.18", "referencing", "pyyaml", "mcap>=1.1", "threadpoolctl>=3"],
+    install_requires=[
+        "numpy>=1.24",
+        "scipy>=1.11",
+        "jsonschema>=4.18",
+        "referencing",
+        "pyyaml",
+        "mcap>=1.1",
+        "threadpoolctl>=3",
+    ],
     extras_require={
         "plots": ["matplotlib>=3.6"],
-        "test": ["pytest>=7", "pytest-timeout", "rosbags>=0.10", "mcap-ros2-support>=0.5", "matplotlib>=3.6"],
+        "test": [
+            "pytest>=7",
+            "pytest-timeout",
+            "rosbags>=0.10",
+            "mcap-ros2-support>=0.5",
+            "matplotlib>=3.6",
+        ],
     },
     zip_safe=True,
     maintainer="feedback_irl_ros maintainers",

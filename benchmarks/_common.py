@@ -12,6 +12,7 @@
 * :class:`ResultFile` writes results as JSON after every finished unit of work
   (atomic replace), so long runs can be resumed with ``--resume``.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,7 +22,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -38,7 +39,15 @@ FIGURES = REPO / "benchmarks" / "figures"
 RESULTS = REPO / "benchmarks" / "results"
 
 #: Stream tags for :func:`stream_rng` (one independent generator per purpose).
-STREAMS = {"world": 0, "oracle": 1, "preference": 2, "star_rating": 3, "edges": 4, "noise": 5, "mixed": 6}
+STREAMS = {
+    "world": 0,
+    "oracle": 1,
+    "preference": 2,
+    "star_rating": 3,
+    "edges": 4,
+    "noise": 5,
+    "mixed": 6,
+}
 
 
 def stream_rng(seed: int, stream: str) -> np.random.Generator:
@@ -117,8 +126,12 @@ def band(values: np.ndarray, axis: int = 0) -> dict:
     v = np.asarray(values, dtype=float)
     mean = v.mean(axis=axis)
     std = v.std(axis=axis, ddof=1) if v.shape[axis] > 1 else np.zeros_like(mean)
-    return {"mean": mean.tolist(), "std": std.tolist(), "lo": (mean - 2 * std).tolist(),
-            "hi": (mean + 2 * std).tolist()}
+    return {
+        "mean": mean.tolist(),
+        "std": std.tolist(),
+        "lo": (mean - 2 * std).tolist(),
+        "hi": (mean + 2 * std).tolist(),
+    }
 
 
 def environment() -> dict:
@@ -127,19 +140,36 @@ def environment() -> dict:
         load = os.getloadavg()
     except OSError:
         load = (float("nan"),) * 3
-    return {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
-            "cpus": os.cpu_count(), "loadavg": [round(x, 2) for x in load],
-            "date": time.strftime("%Y-%m-%d %H:%M:%S"), **git_revision()}
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "loadavg": [round(x, 2) for x in load],
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        **git_revision(),
+    }
 
 
 def git_revision() -> dict:
     """The commit measured and whether the numerical core differs from it (read-only git calls)."""
     import subprocess
+
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "feedback_irl_ros/core"], cwd=REPO,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "feedback_irl_ros/core"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "core_modified": None}
     return {"commit": head or None, "core_modified": bool(dirty)}
@@ -175,7 +205,9 @@ def dump_json(doc: Any) -> str:
     doc = _round(to_jsonable(doc))
     if not isinstance(doc, dict):
         return json.dumps(doc, separators=(",", ":"))
-    body = ",\n".join(f"{json.dumps(k)}:{json.dumps(v, separators=(',', ':'))}" for k, v in doc.items())
+    body = ",\n".join(
+        f"{json.dumps(k)}:{json.dumps(v, separators=(',', ':'))}" for k, v in doc.items()
+    )
     return "{\n" + body + "\n}\n"
 
 
@@ -187,7 +219,7 @@ class ResultFile:
     is reloaded and its finished ``units`` are reused (never mixing solver versions).
     """
 
-    def __init__(self, path: Optional[Path], config: dict, resume: bool = False) -> None:
+    def __init__(self, path: Path | None, config: dict, resume: bool = False) -> None:
         self.path = path
         self.config = to_jsonable(config)
         self.units: dict[str, Any] = {}
@@ -198,8 +230,12 @@ class ResultFile:
             except (OSError, ValueError):
                 old = None
             env = (old or {}).get("environment", {})
-            same_code = (env.get("commit") == self.env.get("commit") and self.env.get("commit") is not None
-                         and not env.get("core_modified") and not self.env.get("core_modified"))
+            same_code = (
+                env.get("commit") == self.env.get("commit")
+                and self.env.get("commit") is not None
+                and not env.get("core_modified")
+                and not self.env.get("core_modified")
+            )
             if old and old.get("config") == self.config and same_code:
                 self.units = old.get("units", {})
 
@@ -209,11 +245,11 @@ class ResultFile:
     def get(self, key: str) -> Any:
         return self.units[key]
 
-    def put(self, key: str, value: Any, summary: Optional[dict] = None) -> None:
+    def put(self, key: str, value: Any, summary: dict | None = None) -> None:
         self.units[key] = to_jsonable(value)
         self.write(summary)
 
-    def write(self, summary: Optional[dict] = None) -> None:
+    def write(self, summary: dict | None = None) -> None:
         if self.path is None:
             return
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -228,21 +264,30 @@ class ResultFile:
 def matplotlib_pyplot():
     """``matplotlib.pyplot`` on the Agg backend."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
 def print_table(headers: list[str], rows: list[list[Any]]) -> str:
     """Print (and return) a GitHub-markdown table."""
+
     def fmt(x: Any) -> str:
         if isinstance(x, float):
             return f"{x:.4g}"
         return str(x)
+
     cells = [[fmt(c) for c in r] for r in rows]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(headers)]
-    lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(headers, widths)) + " |",
-             "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    widths = [
+        max(len(h), *(len(r[i]) for r in cells)) if cells else len(h)
+        for i, h in enumerate(headers)
+    ]
+    lines = [
+        "| " + " | ".join(h.ljust(w) for h, w in zip(headers, widths)) + " |",
+        "|" + "|".join("-" * (w + 2) for w in widths) + "|",
+    ]
     lines += ["| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |" for r in cells]
     text = "\n".join(lines)
     print(text)

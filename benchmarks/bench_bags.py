@@ -15,6 +15,7 @@ Usage::
     python benchmarks/bench_bags.py            # 100,000 messages
     python benchmarks/bench_bags.py --quick    # 5,000 messages
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,23 +29,37 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.io.bags import BagReader, BagWriter, TopicInfo, serialize_string  # noqa: E402
-from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
+from feedback_irl_ros.io.bags import BagReader, BagWriter, TopicInfo, serialize_string
+from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 
 
 def preference_payload(i: int, rng: random.Random, steps: int = 20) -> str:
     def segment() -> dict:
-        return {"states": [rng.randrange(400) for _ in range(steps)],
-                "actions": [rng.randrange(5) for _ in range(steps)]}
-    return json.dumps({"kind": "preference", "id": f"pref-{i:09d}", "preferred": segment(), "rejected": segment(),
-                       "operator": "operator-1", "stamp": 1_760_000_000.0 + i * 0.25}, separators=(",", ":"))
+        return {
+            "states": [rng.randrange(400) for _ in range(steps)],
+            "actions": [rng.randrange(5) for _ in range(steps)],
+        }
+
+    return json.dumps(
+        {
+            "kind": "preference",
+            "id": f"pref-{i:09d}",
+            "preferred": segment(),
+            "rejected": segment(),
+            "operator": "operator-1",
+            "stamp": 1_760_000_000.0 + i * 0.25,
+        },
+        separators=(",", ":"),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--messages", type=int, default=100_000)
     ap.add_argument("--quick", action="store_true", help="5,000 messages, for tests")
-    ap.add_argument("--dir", type=Path, default=None, help="where to write the bag (default: a temp dir)")
+    ap.add_argument(
+        "--dir", type=Path, default=None, help="where to write the bag (default: a temp dir)"
+    )
     args = ap.parse_args(argv)
     n = 5_000 if args.quick else args.messages
     n_store = 200 if args.quick else 2_000
@@ -82,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             from rclpy.serialization import serialize_message
             from std_msgs.msg import String
+
             t0 = time.perf_counter()
             for p in payloads:
                 serialize_message(String(data=p))
@@ -125,22 +141,38 @@ def main(argv: list[str] | None = None) -> int:
         rows += [
             ("messages", f"{n:,} x ~{payload_bytes / n:.0f} B JSON ({cdr_bytes / n:.0f} B CDR)"),
             ("write rate (serialize + write)", f"{n / t_loop:,.0f} msgs/s"),
-            ("payload throughput", f"{cdr_bytes / t_loop / 2**20:,.1f} MiB/s CDR, "
-                                   f"{file_bytes / t_total / 2**20:,.1f} MiB/s to file (incl. open/close)"),
+            (
+                "payload throughput",
+                f"{cdr_bytes / t_loop / 2**20:,.1f} MiB/s CDR, "
+                f"{file_bytes / t_total / 2**20:,.1f} MiB/s to file (incl. open/close)",
+            ),
             ("per message: serialize_string", f"{1e6 * t_ser:.2f} us"),
             ("per message: serialize + write", f"{1e6 * per_rec:.2f} us"),
-            ("per message: write, flush every 100", f"{1e6 * t_flush_loop / n:.2f} us (flush without fsync)"),
-            ("rclpy serialize_message (comparison)", "n/a" if t_rcl is None else f"{1e6 * t_rcl:.2f} us"),
+            (
+                "per message: write, flush every 100",
+                f"{1e6 * t_flush_loop / n:.2f} us (flush without fsync)",
+            ),
+            (
+                "rclpy serialize_message (comparison)",
+                "n/a" if t_rcl is None else f"{1e6 * t_rcl:.2f} us",
+            ),
             ("open / close bag", f"{1e3 * t_open:.1f} ms / {1e3 * t_close:.1f} ms"),
-            ("file size", f"{file_bytes / 2**20:,.2f} MiB ({file_bytes / n:.0f} B/msg, "
-                          f"{100 * (file_bytes / cdr_bytes - 1):.1f}% over CDR)"),
+            (
+                "file size",
+                f"{file_bytes / 2**20:,.2f} MiB ({file_bytes / n:.0f} B/msg, "
+                f"{100 * (file_bytes / cdr_bytes - 1):.1f}% over CDR)",
+            ),
             ("read back (BagReader)", f"{n_read / t_read:,.0f} msgs/s"),
             ("baseline: json.loads per message", f"{1e6 * t_parse:.2f} us"),
             ("baseline: json.loads + store append (FULL)", f"{1e6 * t_store:.1f} us"),
-            ("overhead vs parse only", f"x{(t_parse + per_rec) / t_parse:.2f} "
-                                       f"(+{100 * per_rec / t_parse:.0f}%)"),
-            ("overhead vs parse + durable store", f"x{(t_store + per_rec) / t_store:.3f} "
-                                                  f"(+{100 * per_rec / t_store:.2f}%)"),
+            (
+                "overhead vs parse only",
+                f"x{(t_parse + per_rec) / t_parse:.2f} (+{100 * per_rec / t_parse:.0f}%)",
+            ),
+            (
+                "overhead vs parse + durable store",
+                f"x{(t_store + per_rec) / t_store:.3f} (+{100 * per_rec / t_store:.2f}%)",
+            ),
         ]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

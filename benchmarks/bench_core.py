@@ -18,6 +18,7 @@ Usage::
     python benchmarks/bench_core.py            # paper scale
     python benchmarks/bench_core.py --quick    # 12x12 grid, 1,000 + 1,000 items, 100k memory items
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,11 +32,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.core.admm import SolverSettings, solve  # noqa: E402
-from feedback_irl_ros.core.feedback import FeedbackSet  # noqa: E402
-from feedback_irl_ros.core.gridworld import gridworld  # noqa: E402
-from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward  # noqa: E402
-from feedback_irl_ros.core.sampling import SyntheticOperator  # noqa: E402
+from feedback_irl_ros.core.admm import SolverSettings, solve
+from feedback_irl_ros.core.feedback import FeedbackSet
+from feedback_irl_ros.core.gridworld import gridworld
+from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward
+from feedback_irl_ros.core.sampling import SyntheticOperator
 
 
 def _rss_mb() -> float:
@@ -63,6 +64,7 @@ def bench_memory(n_items: int, n: int = 32, seed: int = 0) -> dict:
         states = rng.integers(0, mdp.n_states, 20)
         uniq, cnt = np.unique(states, return_counts=True)
         return SparseCounts(uniq.astype(np.int32), cnt.astype(float))
+
     for i in range(n_items):
         r = i % 5
         if r < 2:
@@ -72,8 +74,12 @@ def bench_memory(n_items: int, n: int = 32, seed: int = 0) -> dict:
         else:
             fb.add_oracle(seg(), float(i % 97), item_id=f"o{i}")
     seconds = time.perf_counter() - t0
-    return {"items": n_items, "buffer_mb": fb.nbytes() / 2**20, "rss_growth_mb": _rss_mb() - rss0,
-            "append_us": seconds / n_items * 1e6}
+    return {
+        "items": n_items,
+        "buffer_mb": fb.nbytes() / 2**20,
+        "rss_growth_mb": _rss_mb() - rss0,
+        "append_us": seconds / n_items * 1e6,
+    }
 
 
 def _isolated_median(mdp, fb: FeedbackSet, settings: SolverSettings, repeats: int = 5):
@@ -108,25 +114,40 @@ def run_seed(n: int, n_items: int, seed: int) -> dict:
     warm = solve(mdp, fb, settings, state=cold.state)
     cold2 = solve(mdp, fb, settings)
     iso_after = _isolated_median(mdp, demos_only, settings)[0]
-    iso_s = 0.5 * (iso_before + iso_after)  # the same machine load as the constrained solves, on average
+    iso_s = 0.5 * (
+        iso_before + iso_after
+    )  # the same machine load as the constrained solves, on average
     return {
-        "seed": seed, "gradient_ms": grad_s * 1e3, "isolated_s": iso_s, "isolated_evaluations": iso.n_evaluations,
-        "constrained_s": cold.seconds, "constrained_ratio": cold.seconds / iso_s,
-        "constrained_iterations": cold.iterations, "constrained_evaluations": cold.n_evaluations,
+        "seed": seed,
+        "gradient_ms": grad_s * 1e3,
+        "isolated_s": iso_s,
+        "isolated_evaluations": iso.n_evaluations,
+        "constrained_s": cold.seconds,
+        "constrained_ratio": cold.seconds / iso_s,
+        "constrained_iterations": cold.iterations,
+        "constrained_evaluations": cold.n_evaluations,
         "constrained_status": cold.status.name,
         "nonzero_multipliers": int(sum((np.abs(v) > 0).sum() for v in cold.multipliers.values())),
         "constraint_rows": int(sum(v.size for v in cold.multipliers.values())),
-        "warm_s": warm.seconds, "warm_evaluations": warm.n_evaluations, "warm_status": warm.status.name,
-        "cold_same_data_s": cold2.seconds, "cold_same_data_evaluations": cold2.n_evaluations,
+        "warm_s": warm.seconds,
+        "warm_evaluations": warm.n_evaluations,
+        "warm_status": warm.status.name,
+        "cold_same_data_s": cold2.seconds,
+        "cold_same_data_evaluations": cold2.n_evaluations,
         "warm_ratio": warm.seconds / cold2.seconds,
-        "objective_gap": abs(warm.objective - cold2.objective) / abs(cold2.objective)}
+        "objective_gap": abs(warm.objective - cold2.objective) / abs(cold2.objective),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seed", type=int, default=0, help="first seed")
-    ap.add_argument("--seeds", type=int, default=3, help="instances (each its own reward and feedback)")
+    ap.add_argument(
+        "--seeds", type=int, default=3, help="instances (each its own reward and feedback)"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
     n, n_items, n_mem = (12, 1000, 100_000) if args.quick else (32, 10_000, 1_000_000)
@@ -138,23 +159,39 @@ def main(argv: list[str] | None = None) -> int:
 
     def each(key: str, fmt: str) -> str:
         return ", ".join(format(r[key], fmt) for r in runs)
+
     rows = [
-        ("grid", f"{n}x{n}, T=20, K={n * n}; {args.seeds} instances (seeds {args.seed}..{args.seed + args.seeds - 1})"),
+        (
+            "grid",
+            f"{n}x{n}, T=20, K={n * n}; {args.seeds} instances (seeds {args.seed}..{args.seed + args.seeds - 1})",
+        ),
         ("gradient evaluation", f"{med('gradient_ms'):.2f} ms"),
-        ("isolated IRL, 50 demos (baseline)",
-         f"{med('isolated_s'):.3f} s median ({each('isolated_evaluations', 'd')} evaluations)"),
-        (f"constrained, {n_items} prefs + {n_items} ratings",
-         f"{med('constrained_ratio'):.1f}x isolated, median (per instance {each('constrained_ratio', '.1f')}; "
-         f"{each('constrained_s', '.2f')} s; {each('constrained_evaluations', 'd')} evaluations; "
-         f"{each('constrained_status', 's')})"),
-        ("non-zero multipliers", f"{each('nonzero_multipliers', 'd')} of {runs[0]['constraint_rows']} rows"),
-        ("warm re-solve after +1%",
-         f"{med('warm_ratio'):.2f}x the cold solve of the same data, median (per instance "
-         f"{each('warm_ratio', '.2f')}; {each('warm_evaluations', 'd')} vs "
-         f"{each('cold_same_data_evaluations', 'd')} evaluations); objective gap <= "
-         f"{max(r['objective_gap'] for r in runs):.1e}"),
-        (f"memory, {mem['items']:,} items", f"{mem['buffer_mb']:.0f} MB buffers, {mem['rss_growth_mb']:.0f} MB RSS "
-                                            f"growth, {mem['append_us']:.1f} us per append"),
+        (
+            "isolated IRL, 50 demos (baseline)",
+            f"{med('isolated_s'):.3f} s median ({each('isolated_evaluations', 'd')} evaluations)",
+        ),
+        (
+            f"constrained, {n_items} prefs + {n_items} ratings",
+            f"{med('constrained_ratio'):.1f}x isolated, median (per instance {each('constrained_ratio', '.1f')}; "
+            f"{each('constrained_s', '.2f')} s; {each('constrained_evaluations', 'd')} evaluations; "
+            f"{each('constrained_status', 's')})",
+        ),
+        (
+            "non-zero multipliers",
+            f"{each('nonzero_multipliers', 'd')} of {runs[0]['constraint_rows']} rows",
+        ),
+        (
+            "warm re-solve after +1%",
+            f"{med('warm_ratio'):.2f}x the cold solve of the same data, median (per instance "
+            f"{each('warm_ratio', '.2f')}; {each('warm_evaluations', 'd')} vs "
+            f"{each('cold_same_data_evaluations', 'd')} evaluations); objective gap <= "
+            f"{max(r['objective_gap'] for r in runs):.1e}",
+        ),
+        (
+            f"memory, {mem['items']:,} items",
+            f"{mem['buffer_mb']:.0f} MB buffers, {mem['rss_growth_mb']:.0f} MB RSS "
+            f"growth, {mem['append_us']:.1f} us per append",
+        ),
     ]
     width = max(len(r[0]) for r in rows)
     print("| figure".ljust(width + 2) + " | value |")
@@ -162,10 +199,20 @@ def main(argv: list[str] | None = None) -> int:
     for name, value in rows:
         print(f"| {name.ljust(width)} | {value} |")
     if args.json:
-        args.json.write_text(json.dumps({
-            "grid": n, "gradient_ms": med("gradient_ms"), "isolated_s": med("isolated_s"),
-            "constrained_ratio": med("constrained_ratio"), "warm_ratio": med("warm_ratio"),
-            "instances": runs, "memory": mem}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "grid": n,
+                    "gradient_ms": med("gradient_ms"),
+                    "isolated_s": med("isolated_s"),
+                    "constrained_ratio": med("constrained_ratio"),
+                    "warm_ratio": med("warm_ratio"),
+                    "instances": runs,
+                    "memory": mem,
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

@@ -31,11 +31,12 @@ memory
 
 Usage::
 
-    python benchmarks/bench_lifelong.py                       # ~1 h the first time (building the 1M store), then ~10 min
+    python benchmarks/bench_lifelong.py                      # ~1 h the first time (building the 1M store), then ~10 min
     python benchmarks/bench_lifelong.py --sizes 10000 100000 --trials 10
     python benchmarks/bench_lifelong.py --quick               # 2,000 / 20,000 items, 4 trials
     python benchmarks/bench_lifelong.py --json benchmarks/results/lifelong.json --plot benchmarks/figures/lifelong.png
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,14 +50,19 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 DOMAIN = int(os.environ.get("ROS_DOMAIN_ID") or random.SystemRandom().randint(100, 200))
-os.environ.update({"ROS_DOMAIN_ID": str(DOMAIN), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-                   "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")})
+os.environ.update(
+    {
+        "ROS_DOMAIN_ID": str(DOMAIN),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
+    }
+)
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
 import numpy as np  # noqa: E402
@@ -64,7 +70,7 @@ import numpy as np  # noqa: E402
 from feedback_irl_ros.core import gridworld  # noqa: E402
 from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
-from feedback_irl_ros.learner_node import LearnerConfig, LearnerCore, MAX_BATCH  # noqa: E402
+from feedback_irl_ros.learner_node import MAX_BATCH, LearnerConfig, LearnerCore  # noqa: E402
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
 
 GRID = 20
@@ -88,13 +94,19 @@ def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
     for p in (path, info_path, Path(f"{path}-wal"), Path(f"{path}-shm")):
         p.unlink(missing_ok=True)
     mdp = gridworld(GRID)
-    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source="stored")
-    config = LearnerConfig(settings=LearnerConfig.solver_settings(**NODE_SETTINGS), solve_time_budget=120.0)
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source="stored"
+    )
+    config = LearnerConfig(
+        settings=LearnerConfig.solver_settings(**NODE_SETTINGS), solve_time_budget=120.0
+    )
     store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
     core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
     t0 = time.perf_counter()
     core.reload()
-    core.ingest("demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)])
+    core.ingest(
+        "demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)]
+    )
     left = n_items - N_DEMONSTRATIONS
     while left > 0:
         texts = gen.preferences(min(MAX_BATCH, left))
@@ -102,7 +114,9 @@ def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
         assert report.accepted == len(texts), report
         left -= len(texts)
     ingest_s = time.perf_counter() - t0
-    print(f"  built {n_items:,} items in {ingest_s:.0f} s; solving them to convergence", flush=True)
+    print(
+        f"  built {n_items:,} items in {ingest_s:.0f} s; solving them to convergence", flush=True
+    )
     t0 = time.perf_counter()
     slices = 0
     while True:
@@ -114,10 +128,18 @@ def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
     solve_s = time.perf_counter() - t0
     last = core.status()["last_solve"]
     core.close()
-    info = {"items": n_items, "seed": seed, "grid": GRID, "demonstrations": N_DEMONSTRATIONS,
-            "ingest_seconds": round(ingest_s, 1), "converge_seconds": round(solve_s, 1),
-            "converge_slices": slices, "converge_iterations": last["total_iterations"], "converged": True,
-            "settings": NODE_SETTINGS}
+    info = {
+        "items": n_items,
+        "seed": seed,
+        "grid": GRID,
+        "demonstrations": N_DEMONSTRATIONS,
+        "ingest_seconds": round(ingest_s, 1),
+        "converge_seconds": round(solve_s, 1),
+        "converge_slices": slices,
+        "converge_iterations": last["total_iterations"],
+        "converged": True,
+        "settings": NODE_SETTINGS,
+    }
     info_path.write_text(json.dumps(info, indent=2) + "\n")
     return info
 
@@ -141,10 +163,15 @@ class Watcher:
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("lifelong_watcher", context=self.context)
-        self.node.create_subscription(String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS)
-        self.node.create_subscription(Float64MultiArray, f"{namespace}/reward_weights", self._on_weights,
-                                      LATCHED_QOS)
-        self.pref_pub = self.node.create_publisher(String, f"{namespace}/feedback/preference", FEEDBACK_QOS)
+        self.node.create_subscription(
+            String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS
+        )
+        self.node.create_subscription(
+            Float64MultiArray, f"{namespace}/reward_weights", self._on_weights, LATCHED_QOS
+        )
+        self.pref_pub = self.node.create_publisher(
+            String, f"{namespace}/feedback/preference", FEEDBACK_QOS
+        )
         self.String = String
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -180,8 +207,10 @@ class Watcher:
                 if predicate(st):
                     return t, st
             time.sleep(0.01)
-        raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}; last status: "
-                           f"{json.dumps(self.latest())[:600]}")
+        raise TimeoutError(
+            f"timed out after {timeout:.0f} s waiting for {what}; last status: "
+            f"{json.dumps(self.latest())[:600]}"
+        )
 
     def publish_preference(self, text: str) -> None:
         self.pref_pub.publish(self.String(data=text))
@@ -256,25 +285,45 @@ class MemorySampler:
     def stop(self) -> dict[str, Any]:
         self._stop.set()
         self._thread.join(timeout=5)
-        return {"peak_sum_mb": round(self.peak_sum / 1e6, 1),
-                "peak_per_process_mb": {f"{self.names.get(p, '?')}[{p}]": round(v / 1e6, 1)
-                                        for p, v in self.peak_hwm.items()},
-                "sum_of_process_peaks_mb": round(sum(self.peak_hwm.values()) / 1e6, 1)}
+        return {
+            "peak_sum_mb": round(self.peak_sum / 1e6, 1),
+            "peak_per_process_mb": {
+                f"{self.names.get(p, '?')}[{p}]": round(v / 1e6, 1)
+                for p, v in self.peak_hwm.items()
+            },
+            "sum_of_process_peaks_mb": round(sum(self.peak_hwm.values()) / 1e6, 1),
+        }
 
 
-def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED,
-             timeout: float = 120.0) -> dict[str, Any]:
+def run_node(
+    store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED, timeout: float = 120.0
+) -> dict[str, Any]:
     """Restart the learner on ``store`` and measure restart, +1 latency and memory (``None``: not within
     ``timeout`` seconds)."""
     ns = "/lifelong"
     mdp = gridworld(GRID)
-    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed + 1000), source="trial")
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed + 1000), source="trial"
+    )
     extra = gen.preferences(trials)
     watcher = Watcher(ns)
     t_start = time.monotonic()
-    node = _Child("learner", ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}",
-                              "-p", f"mdp:=gridworld:{GRID}", "-p", f"store_path:={store}"],
-                  _child_env(DOMAIN), tmp / f"learner_{n_items}.log")
+    node = _Child(
+        "learner",
+        [
+            "-m",
+            "feedback_irl_ros.learner_node",
+            "--ros-args",
+            "-r",
+            f"__ns:={ns}",
+            "-p",
+            f"mdp:=gridworld:{GRID}",
+            "-p",
+            f"store_path:={store}",
+        ],
+        _child_env(DOMAIN),
+        tmp / f"learner_{n_items}.log",
+    )
     memory = MemorySampler(node.proc.pid)
     out: dict[str, Any] = {"items": n_items}
     try:
@@ -287,18 +336,32 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
             raise TimeoutError("no checkpointed weights within 120 s")
         out["restart_first_weights_s"] = round(watcher.weights[0] - t_start, 2)
         try:
-            t_conv, st = watcher.wait(lambda s: (s.get("last_solve") or {}).get("status") == "CONVERGED"
-                                      and s["last_solve"]["feedback_items"] == n_items, timeout,
-                                      "the first converged solve")
+            t_conv, st = watcher.wait(
+                lambda s: (
+                    (s.get("last_solve") or {}).get("status") == "CONVERGED"
+                    and s["last_solve"]["feedback_items"] == n_items
+                ),
+                timeout,
+                "the first converged solve",
+            )
             out["restart_first_converged_s"] = round(t_conv - t_start, 2)
         except TimeoutError:
             st = watcher.latest()
             out["restart_first_converged_s"] = None  # not within the timeout
         out["restart_reload_s"] = (st.get("store") or {}).get("reload_seconds")
         out["restart_checkpoint"] = (st.get("store") or {}).get("checkpoint")
-        out["first_solve"] = {k: (st.get("last_solve") or {}).get(k)
-                              for k in ("status", "seconds", "setup_seconds", "iteration_seconds", "slice_seconds",
-                                        "iterations", "warm_source")}
+        out["first_solve"] = {
+            k: (st.get("last_solve") or {}).get(k)
+            for k in (
+                "status",
+                "seconds",
+                "setup_seconds",
+                "iteration_seconds",
+                "slice_seconds",
+                "iterations",
+                "warm_source",
+            )
+        }
         deadline = time.monotonic() + 20
         while watcher.pref_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -313,7 +376,11 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
             watcher.publish_preference(text)
             n += 1
             try:
-                _, st = watcher.wait(lambda s, n=n: s["published"]["feedback_items"] >= n, timeout, "the new weights")
+                _, st = watcher.wait(
+                    lambda s, n=n: s["published"]["feedback_items"] >= n,
+                    timeout,
+                    "the new weights",
+                )
             except TimeoutError:
                 latencies.append(None)  # never within the timeout: no more trials
                 slices.append({"status": "no new weights", "seconds_waited": timeout})
@@ -322,13 +389,29 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
                 arrivals = watcher.weights[n_weights:]
             latencies.append((arrivals[-1] if arrivals else time.monotonic()) - t_pub)
             last = st.get("last_solve") or {}
-            slices.append({k: last.get(k) for k in ("status", "iterations", "seconds", "setup_seconds",
-                                                     "iteration_seconds", "slice_seconds", "appended_rows",
-                                                     "continued_iteration")})
+            slices.append(
+                {
+                    k: last.get(k)
+                    for k in (
+                        "status",
+                        "iterations",
+                        "seconds",
+                        "setup_seconds",
+                        "iteration_seconds",
+                        "slice_seconds",
+                        "appended_rows",
+                        "continued_iteration",
+                    )
+                }
+            )
         out["latency_s"] = [None if x is None else round(x, 3) for x in latencies]
         done = [x for x in latencies if x is not None]
-        out["latency_median_s"] = round(statistics.median(done), 3) if done and len(done) == len(latencies) else None
-        out["latency_max_s"] = round(max(done), 3) if done and len(done) == len(latencies) else None
+        out["latency_median_s"] = (
+            round(statistics.median(done), 3) if done and len(done) == len(latencies) else None
+        )
+        out["latency_max_s"] = (
+            round(max(done), 3) if done and len(done) == len(latencies) else None
+        )
         out["slices"] = slices
         final = watcher.latest()
         out["lag_at_end"] = final.get("lag")
@@ -342,30 +425,45 @@ def run_node(store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED
 
 # ----------------------------------------------------------------------------- report
 def summary_rows(runs: list[dict]) -> list[str]:
-    rows = ["| stored items | +1 item -> new weights, median / max | set-up / iterations per slice (median of "
-            "the trials' slices) | restart: checkpointed weights / first converged solve | peak memory, learner + "
-            "worker (sum of per-process peaks) |",
-            "|---|---|---|---|---|"]
-    def sec(x: Optional[float], digits: int = 2) -> str:
+    rows = [
+        "| stored items | +1 item -> new weights, median / max | set-up / iterations per slice (median of "
+        "the trials' slices) | restart: checkpointed weights / first converged solve | peak memory, learner + "
+        "worker (sum of per-process peaks) |",
+        "|---|---|---|---|---|",
+    ]
+
+    def sec(x: float | None, digits: int = 2) -> str:
         return "never" if x is None else f"{x:.{digits}f}"
 
     for r in runs:
         setup = [s["setup_seconds"] for s in r["slices"] if s.get("setup_seconds") is not None]
-        iters = [s["iteration_seconds"] for s in r["slices"] if s.get("iteration_seconds") is not None]
-        split = (f"{statistics.median(setup):.3f} / {statistics.median(iters):.3f} s" if setup and iters
-                 else "n/a (not reported)")
-        rows.append(f"| {r['items']:,} | {sec(r['latency_median_s'])} / {sec(r['latency_max_s'])} s | {split} | "
-                    f"{sec(r['restart_first_weights_s'], 1)} / {sec(r['restart_first_converged_s'], 1)} s | "
-                    f"{r['memory']['peak_sum_mb'] / 1e3:.2f} GB ({r['memory']['sum_of_process_peaks_mb'] / 1e3:.2f} GB) |")
+        iters = [
+            s["iteration_seconds"] for s in r["slices"] if s.get("iteration_seconds") is not None
+        ]
+        split = (
+            f"{statistics.median(setup):.3f} / {statistics.median(iters):.3f} s"
+            if setup and iters
+            else "n/a (not reported)"
+        )
+        rows.append(
+            f"| {r['items']:,} | {sec(r['latency_median_s'])} / {sec(r['latency_max_s'])} s | {split} | "
+            f"{sec(r['restart_first_weights_s'], 1)} / {sec(r['restart_first_converged_s'], 1)} s | "
+            f"{r['memory']['peak_sum_mb'] / 1e3:.2f} GB ({r['memory']['sum_of_process_peaks_mb'] / 1e3:.2f} GB) |"
+        )
     return rows
 
 
-def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -> None:
+def plot(runs: list[dict], path: Path, reference: list[dict] | None = None) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for data, label, style in ((runs, "this version", "o-"), (reference or [], "before (d63ed6d)", "s--")):
+    for data, label, style in (
+        (runs, "this version", "o-"),
+        (reference or [], "before (d63ed6d)", "s--"),
+    ):
         if not data:
             continue
         never = [r["items"] for r in data if r.get("latency_median_s") is None]
@@ -378,8 +476,20 @@ def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -
             ax.plot([items], [3.4], "v", color="tab:red")
     ax.axhline(2.0, color="grey", lw=0.8, ls=":")
     ax.axhline(4.0, color="grey", lw=0.8, ls=":")
-    ax.text(1.05 * min(r["items"] for r in runs), 2.05, "target at 1M: median <= 2 s", fontsize=7, color="grey")
-    ax.text(1.05 * min(r["items"] for r in runs), 4.05, "target at 1M: max <= 4 s", fontsize=7, color="grey")
+    ax.text(
+        1.05 * min(r["items"] for r in runs),
+        2.05,
+        "target at 1M: median <= 2 s",
+        fontsize=7,
+        color="grey",
+    )
+    ax.text(
+        1.05 * min(r["items"] for r in runs),
+        4.05,
+        "target at 1M: max <= 4 s",
+        fontsize=7,
+        color="grey",
+    )
     ax.set_ylim(0, 4.5)
     ax.set_xscale("log")
     ax.set_xlabel("stored feedback items (20x20 gridworld)")
@@ -391,17 +501,30 @@ def plot(runs: list[dict], path: Path, reference: Optional[list[dict]] = None) -
     fig.savefig(path, dpi=120)
 
 
-def main(argv: Optional[list[str]] = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="stored items per run")
     ap.add_argument("--trials", type=int, default=10, help="+1 item trials per size")
     ap.add_argument("--quick", action="store_true", help="2,000 and 20,000 items, 4 trials")
-    ap.add_argument("--store-dir", type=Path, default=Path(tempfile.gettempdir()) / "feedback_irl_lifelong",
-                    help="where the built stores are cached")
+    ap.add_argument(
+        "--store-dir",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "feedback_irl_lifelong",
+        help="where the built stores are cached",
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of latency against stored items")
-    ap.add_argument("--reference", type=Path, default=None, help="JSON of an earlier run to plot beside this one")
-    ap.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for a result before 'never'")
+    ap.add_argument(
+        "--reference",
+        type=Path,
+        default=None,
+        help="JSON of an earlier run to plot beside this one",
+    )
+    ap.add_argument(
+        "--timeout", type=float, default=120.0, help="seconds to wait for a result before 'never'"
+    )
     args = ap.parse_args(argv)
     sizes = args.sizes or ([2_000, 20_000] if args.quick else [10_000, 100_000, 1_000_000])
     trials = 4 if args.quick else args.trials
@@ -430,8 +553,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         from _common import environment
-        args.json.write_text(json.dumps({"runs": runs, "stores": builds, "environment": environment()},
-                                        indent=2) + "\n")
+
+        args.json.write_text(
+            json.dumps({"runs": runs, "stores": builds, "environment": environment()}, indent=2)
+            + "\n"
+        )
     if args.plot:
         reference = json.loads(args.reference.read_text())["runs"] if args.reference else None
         plot(runs, args.plot, reference)

@@ -25,6 +25,7 @@ Usage::
     python benchmarks/bench_node.py --quick     # ~1 minute
     python benchmarks/bench_node.py --rate 3000 --seconds 20 --json out/bench_node.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 DOMAIN = random.SystemRandom().randint(100, 200)
-os.environ.update({"ROS_DOMAIN_ID": str(DOMAIN), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-                   "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")})
+os.environ.update(
+    {
+        "ROS_DOMAIN_ID": str(DOMAIN),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"),
+    }
+)
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
 import numpy as np  # noqa: E402
@@ -56,7 +62,7 @@ from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 #: A station publishing a JSON Lines file at a fixed rate: argv = file, namespace, name, rate (msg/s).
-RATE_SENDER = r'''
+RATE_SENDER = r"""
 import json, sys, time
 import rclpy
 from rclpy.duration import Duration
@@ -87,7 +93,7 @@ ok = all(p.wait_for_all_acked(Duration(seconds=120)) for p in pubs.values())
 node.destroy_node()
 rclpy.try_shutdown()
 sys.exit(0 if ok else 4)
-'''
+"""
 
 
 class Watcher:
@@ -108,10 +114,15 @@ class Watcher:
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("bench_watcher", context=self.context)
-        self.node.create_subscription(String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS)
-        self.node.create_subscription(Float64MultiArray, f"{namespace}/reward_weights", self._on_weights,
-                                      LATCHED_QOS)
-        self.pref_pub = self.node.create_publisher(String, f"{namespace}/feedback/preference", FEEDBACK_QOS)
+        self.node.create_subscription(
+            String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS
+        )
+        self.node.create_subscription(
+            Float64MultiArray, f"{namespace}/reward_weights", self._on_weights, LATCHED_QOS
+        )
+        self.pref_pub = self.node.create_publisher(
+            String, f"{namespace}/feedback/preference", FEEDBACK_QOS
+        )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -141,7 +152,9 @@ class Watcher:
             if st and predicate(st):
                 return st
             time.sleep(0.02)
-        raise TimeoutError(f"timed out waiting for {what}; last status: {json.dumps(self.latest())[:400]}")
+        raise TimeoutError(
+            f"timed out waiting for {what}; last status: {json.dumps(self.latest())[:400]}"
+        )
 
     def close(self) -> None:
         self._stop.set()
@@ -155,37 +168,61 @@ def learner(tmp: Path, namespace: str, params: dict[str, Any]) -> _Child:
     args = ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
     for key, value in params.items():
         args += ["-p", f"{key}:={value}"]
-    return _Child("learner", args, _child_env(DOMAIN), tmp / f"learner{namespace.replace('/', '_')}.log")
+    return _Child(
+        "learner", args, _child_env(DOMAIN), tmp / f"learner{namespace.replace('/', '_')}.log"
+    )
 
 
 def feedback(n_side: int, n: int, seed: int, source: str) -> list[tuple[str, str]]:
     mdp = gridworld(n_side)
-    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source)
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source
+    )
     per = {k: gen.make(k, (n + 3) // 4) for k in KINDS}
     return [(f"feedback/{k}", per[k][i]) for i in range((n + 3) // 4) for k in KINDS][:n]
 
 
-def sender(tmp: Path, name: str, namespace: str, items: list[tuple[str, str]], rate: float) -> _Child:
+def sender(
+    tmp: Path, name: str, namespace: str, items: list[tuple[str, str]], rate: float
+) -> _Child:
     path = tmp / f"{name}.jsonl"
     with open(path, "w", encoding="utf-8") as fh:
         for topic, data in items:
             fh.write(json.dumps({"topic": topic, "data": data}) + "\n")
-    return _Child(name, ["-c", RATE_SENDER, str(path), namespace, name, str(rate)], _child_env(DOMAIN),
-                  tmp / f"{name}.log")
+    return _Child(
+        name,
+        ["-c", RATE_SENDER, str(path), namespace, name, str(rate)],
+        _child_env(DOMAIN),
+        tmp / f"{name}.log",
+    )
 
 
-def bench_ingestion(tmp: Path, rate: float, seconds: float, n_side: int, backend: str) -> dict[str, Any]:
+def bench_ingestion(
+    tmp: Path, rate: float, seconds: float, n_side: int, backend: str
+) -> dict[str, Any]:
     ns = "/bench_ingest"
-    node = learner(tmp, ns, {"mdp": f"gridworld:{n_side}", "store_path": tmp / "ingest.sqlite3",
-                             "solve_period": 0.05, "solve_time_budget": 5.0, "eps_abs": 0.0, "eps_rel": 1e-300,
-                             "solver_process": backend == "process"})
+    node = learner(
+        tmp,
+        ns,
+        {
+            "mdp": f"gridworld:{n_side}",
+            "store_path": tmp / "ingest.sqlite3",
+            "solve_period": 0.05,
+            "solve_time_budget": 5.0,
+            "eps_abs": 0.0,
+            "eps_rel": 1e-300,
+            "solver_process": backend == "process",
+        },
+    )
     watcher = Watcher(ns)
     senders: list[_Child] = []
     try:
         watcher.wait(lambda s: True, 60, "the learner")
         warm = feedback(n_side, 200, 1, "warm")
         senders.append(sender(tmp, "warmup", ns, warm, 2000.0))
-        watcher.wait(lambda s: s["accepted"] == 200 and s["solver"]["running"], 90, "a running solve")
+        watcher.wait(
+            lambda s: s["accepted"] == 200 and s["solver"]["running"], 90, "a running solve"
+        )
         senders[0].stop()
         total = int(rate * seconds)
         half = total // 2
@@ -194,24 +231,35 @@ def bench_ingestion(tmp: Path, rate: float, seconds: float, n_side: int, backend
         t_start = time.monotonic()
         senders.append(sender(tmp, "station_a", ns, a, rate / 2))
         senders.append(sender(tmp, "station_b", ns, b, rate / 2))
-        final = watcher.wait(lambda s: s["accepted"] >= 200 + total, seconds * 6 + 120, "every item accepted")
+        final = watcher.wait(
+            lambda s: s["accepted"] >= 200 + total, seconds * 6 + 120, "every item accepted"
+        )
         with watcher.lock:
-            samples = [(t, s["accepted"], s["solver"]["running"], s["solver"]["solves"]) for t, s in watcher.status
-                       if t >= t_start]
+            samples = [
+                (t, s["accepted"], s["solver"]["running"], s["solver"]["solves"])
+                for t, s in watcher.status
+                if t >= t_start
+            ]
         first = next((t for t, n, _, _ in samples if n > 200), None)
         last = next(t for t, n, _, _ in samples if n >= 200 + total)
         during = [r for t, n, r, _ in samples if first is not None and first <= t <= last]
         sent_codes = [s.stop(sigint_timeout=60)[0] for s in senders[1:]]
         result = {
-            "offered_rate": rate, "messages": total, "accepted": final["accepted"] - 200,
-            "duplicates": final["duplicates"], "rejected": final["rejected"],
+            "offered_rate": rate,
+            "messages": total,
+            "accepted": final["accepted"] - 200,
+            "duplicates": final["duplicates"],
+            "rejected": final["rejected"],
             "lost": total - (final["accepted"] - 200),
             "ingest_seconds": round(last - (first or last), 3),
             "acknowledged_rate": round(total / max(1e-9, last - (first or last)), 1),
             "solver_running_fraction": round(sum(during) / max(1, len(during)), 3),
             "solver_slices_during": samples[-1][3] - samples[0][3] if samples else 0,
-            "largest_batch": final["ingest"]["largest_batch"], "batches": final["ingest"]["batches"],
-            "sender_exit": sent_codes, "mdp": f"gridworld:{n_side}", "solver_backend": backend,
+            "largest_batch": final["ingest"]["largest_batch"],
+            "batches": final["ingest"]["batches"],
+            "sender_exit": sent_codes,
+            "mdp": f"gridworld:{n_side}",
+            "solver_backend": backend,
         }
         return result
     finally:
@@ -223,19 +271,34 @@ def bench_ingestion(tmp: Path, rate: float, seconds: float, n_side: int, backend
 
 def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[str, Any]:
     from std_msgs.msg import String
+
     ns = "/bench_latency"
-    node = learner(tmp, ns, {"mdp": "gridworld:8", "store_path": tmp / "latency.sqlite3",
-                             "solve_period": period, "solve_time_budget": budget})
+    node = learner(
+        tmp,
+        ns,
+        {
+            "mdp": "gridworld:8",
+            "store_path": tmp / "latency.sqlite3",
+            "solve_period": period,
+            "solve_time_budget": budget,
+        },
+    )
     watcher = Watcher(ns)
     senders: list[_Child] = []
     try:
         watcher.wait(lambda s: True, 60, "the learner")
         senders.append(sender(tmp, "preload", ns, feedback(8, 200, 4, "preload"), 2000.0))
-        watcher.wait(lambda s: s["published"]["feedback_items"] == 200, 120, "a solve on the preload")
+        watcher.wait(
+            lambda s: s["published"]["feedback_items"] == 200, 120, "a solve on the preload"
+        )
         deadline = time.monotonic() + 20
         while watcher.pref_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
-        extra = [text for topic, text in feedback(8, 4 * trials, 5, "latency") if topic == "feedback/preference"]
+        extra = [
+            text
+            for topic, text in feedback(8, 4 * trials, 5, "latency")
+            if topic == "feedback/preference"
+        ]
         rng = random.Random(0)
         latencies, solve_seconds = [], []
         n = 200
@@ -246,17 +309,26 @@ def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[
             t_pub = time.monotonic()
             watcher.pref_pub.publish(String(data=text))
             n += 1
-            st = watcher.wait(lambda s, n=n: s["published"]["feedback_items"] >= n, 30, "the new weights")
+            st = watcher.wait(
+                lambda s, n=n: s["published"]["feedback_items"] >= n, 30, "the new weights"
+            )
             with watcher.lock:
                 arrivals = watcher.weights[n_weights:]
             t_weights = arrivals[-1] if arrivals else time.monotonic()
             latencies.append(t_weights - t_pub)
             solve_seconds.append(st["last_solve"]["seconds"])
         bound = period + max(solve_seconds)
-        return {"trials": trials, "solve_period": period, "solve_time_budget": budget,
-                "median_s": round(statistics.median(latencies), 3), "max_s": round(max(latencies), 3),
-                "min_s": round(min(latencies), 3), "max_solve_seconds": round(max(solve_seconds), 3),
-                "bound_period_plus_solve_s": round(bound, 3), "within_bound": max(latencies) <= bound + 0.05}
+        return {
+            "trials": trials,
+            "solve_period": period,
+            "solve_time_budget": budget,
+            "median_s": round(statistics.median(latencies), 3),
+            "max_s": round(max(latencies), 3),
+            "min_s": round(min(latencies), 3),
+            "max_solve_seconds": round(max(solve_seconds), 3),
+            "bound_period_plus_solve_s": round(bound, 3),
+            "within_bound": max(latencies) <= bound + 0.05,
+        }
     finally:
         for s in senders:
             s.stop()
@@ -266,16 +338,31 @@ def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--rate", type=float, default=2500.0, help="offered messages/s, both stations together")
+    p.add_argument(
+        "--rate", type=float, default=2500.0, help="offered messages/s, both stations together"
+    )
     p.add_argument("--seconds", type=float, default=12.0, help="seconds of sustained sending")
-    p.add_argument("--side", type=int, default=12, help="gridworld side for the ingestion run (bigger = slower solves)")
+    p.add_argument(
+        "--side",
+        type=int,
+        default=12,
+        help="gridworld side for the ingestion run (bigger = slower solves)",
+    )
     p.add_argument("--trials", type=int, default=10, help="latency trials")
     p.add_argument("--period", type=float, default=1.0, help="solve_period of the latency run")
-    p.add_argument("--budget", type=float, default=0.5, help="solve_time_budget of the latency run")
-    p.add_argument("--backend", choices=("process", "thread"), default="process",
-                   help="learner solver_process:=true (process, the default) or false (thread)")
+    p.add_argument(
+        "--budget", type=float, default=0.5, help="solve_time_budget of the latency run"
+    )
+    p.add_argument(
+        "--backend",
+        choices=("process", "thread"),
+        default="process",
+        help="learner solver_process:=true (process, the default) or false (thread)",
+    )
     p.add_argument("--skip-latency", action="store_true", help="only measure ingestion")
-    p.add_argument("--quick", action="store_true", help="shorter run (6 s of sending, 5 latency trials)")
+    p.add_argument(
+        "--quick", action="store_true", help="shorter run (6 s of sending, 5 latency trials)"
+    )
     p.add_argument("--json", type=Path, help="also write the results here")
     args = p.parse_args(argv)
     if args.quick:
@@ -294,11 +381,14 @@ def main(argv: list[str] | None = None) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2) + "\n")
     ok = ingest["lost"] == 0 and ingest["acknowledged_rate"] >= 2000 and latency["within_bound"]
-    print(f"targets: ingestion >= 2000 msg/s with none lost: "
-          f"{'met' if ingest['lost'] == 0 and ingest['acknowledged_rate'] >= 2000 else 'NOT met'} "
-          f"({ingest['acknowledged_rate']:.0f} msg/s, {ingest['lost']} lost); "
-          f"latency <= solve_period + solve: {'met' if latency['within_bound'] else 'NOT met'} "
-          f"(max {latency['max_s']:.3f} s, bound {latency['bound_period_plus_solve_s']:.3f} s)", flush=True)
+    print(
+        f"targets: ingestion >= 2000 msg/s with none lost: "
+        f"{'met' if ingest['lost'] == 0 and ingest['acknowledged_rate'] >= 2000 else 'NOT met'} "
+        f"({ingest['acknowledged_rate']:.0f} msg/s, {ingest['lost']} lost); "
+        f"latency <= solve_period + solve: {'met' if latency['within_bound'] else 'NOT met'} "
+        f"(max {latency['max_s']:.3f} s, bound {latency['bound_period_plus_solve_s']:.3f} s)",
+        flush=True,
+    )
     return 0 if ok else 1
 
 

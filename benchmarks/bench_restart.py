@@ -16,6 +16,7 @@ Usage::
     python benchmarks/bench_restart.py            # 1,000,000 items, about 4 minutes
     python benchmarks/bench_restart.py --quick    # 50,000 items, a few seconds
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,20 +30,26 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.core import gridworld  # noqa: E402
-from feedback_irl_ros.io.messages import parse_stored_message  # noqa: E402
-from feedback_irl_ros.io.reduced import encode_item  # noqa: E402
-from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
-from feedback_irl_ros.learner_node import LearnerCore  # noqa: E402
+from feedback_irl_ros.core import gridworld
+from feedback_irl_ros.io.messages import parse_stored_message
+from feedback_irl_ros.io.reduced import encode_item
+from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
+from feedback_irl_ros.learner_node import LearnerCore
 
 
 def preference_text(i: int, rng: random.Random, n_states: int, steps: int = 20) -> str:
     """A 20-step preference message as an operator station sends it."""
+
     def segment() -> dict:
-        return {"states": [rng.randrange(n_states) for _ in range(steps)],
-                "actions": [rng.randrange(5) for _ in range(steps)]}
-    return json.dumps({"id": f"pref-{i:09d}", "preferred": segment(), "rejected": segment()},
-                      separators=(",", ":"))
+        return {
+            "states": [rng.randrange(n_states) for _ in range(steps)],
+            "actions": [rng.randrange(5) for _ in range(steps)],
+        }
+
+    return json.dumps(
+        {"id": f"pref-{i:09d}", "preferred": segment(), "rejected": segment()},
+        separators=(",", ":"),
+    )
 
 
 def build_store(path: Path, mdp, n: int, batch: int = 10_000) -> float:
@@ -70,8 +77,12 @@ def timed_reload(path: Path, mdp) -> tuple[float, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--items", type=int, default=None, help="stored items (default 1,000,000; --quick 50,000)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--items", type=int, default=None, help="stored items (default 1,000,000; --quick 50,000)"
+    )
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
@@ -85,17 +96,30 @@ def main(argv: list[str] | None = None) -> int:
             conn.execute("UPDATE items SET reduced = NULL")
         payload_s, payload_n = timed_reload(path, mdp)
     assert rows_n == payload_n == n
-    table = [("items (20-step preferences, 20x20 grid)", f"{n:,}"),
-             ("building the store", f"{build:.1f} s"),
-             ("restart with stored rows", f"{rows_s:.2f} s ({rows_s / n * 1e6:.1f} us per item)"),
-             ("restart parsing the payloads (and storing their rows)",
-              f"{payload_s:.2f} s ({payload_s / n * 1e6:.1f} us per item)"),
-             ("speed-up", f"{payload_s / rows_s:.1f}x")]
+    table = [
+        ("items (20-step preferences, 20x20 grid)", f"{n:,}"),
+        ("building the store", f"{build:.1f} s"),
+        ("restart with stored rows", f"{rows_s:.2f} s ({rows_s / n * 1e6:.1f} us per item)"),
+        (
+            "restart parsing the payloads (and storing their rows)",
+            f"{payload_s:.2f} s ({payload_s / n * 1e6:.1f} us per item)",
+        ),
+        ("speed-up", f"{payload_s / rows_s:.1f}x"),
+    ]
     for name, value in table:
         print(f"| {name} | {value} |")
     if args.json:
-        args.json.write_text(json.dumps({"items": n, "rows_seconds": rows_s, "payload_seconds": payload_s,
-                                         "build_seconds": build}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "items": n,
+                    "rows_seconds": rows_s,
+                    "payload_seconds": payload_s,
+                    "build_seconds": build,
+                },
+                indent=2,
+            )
+        )
     return 0
 
 

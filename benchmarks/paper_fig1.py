@@ -28,22 +28,34 @@ Usage::
     PYTHONPATH=. python benchmarks/paper_fig1.py --resume         # full: 10 seeds (resumable)
     PYTHONPATH=. python benchmarks/paper_fig1.py --seeds 3 --iterations oracle=10,preference=20
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (FIGURES, RESULTS, ResultFile, band, count_nonzero, make_world, matplotlib_pyplot,  # noqa: E402
-                     print_table, reward_correlation as _corr, rescaled_error as _rescaled_error, star_edges)
+from _common import (
+    FIGURES,
+    RESULTS,
+    ResultFile,
+    band,
+    count_nonzero,
+    make_world,
+    matplotlib_pyplot,
+    print_table,
+    star_edges,
+)
+from _common import rescaled_error as _rescaled_error
+from _common import reward_correlation as _corr
 
-from feedback_irl_ros.core import SolverSettings, solve  # noqa: E402
-from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
+from feedback_irl_ros.core import SolverSettings, solve
+from feedback_irl_ros.core.metrics import misprediction_error
 
 KINDS: tuple[str, ...] = ("oracle", "preference", "star_rating")
 #: Items added per iteration (paper section IV).
@@ -57,7 +69,11 @@ QUICK_SEEDS = 3
 #: Uniform-policy returns sampled to fix the star scale (quick / full).
 EDGE_SAMPLES = {True: 5000, False: 20000}
 GRID = 8
-LABEL = {"oracle": "oracle evaluations", "preference": "preferences", "star_rating": "star ratings"}
+LABEL = {
+    "oracle": "oracle evaluations",
+    "preference": "preferences",
+    "star_rating": "star ratings",
+}
 
 
 #: The learning model of the run (``--model``); the paper's is the constraints model.
@@ -81,8 +97,13 @@ def _add(world, kind: str, op, edges, n: int, fb) -> None:
         fb.extend(items)
 
 
-def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[str], None]] = None,
-            edge_samples: int = 20000) -> dict:
+def run_one(
+    kind: str,
+    seed: int,
+    iterations: int,
+    progress: Callable[[str], None] | None = None,
+    edge_samples: int = 20000,
+) -> dict:
     """One seed of one feedback kind: per-iteration errors, times and multiplier counts."""
     world = make_world(GRID, seed)
     op = world.operator(kind)
@@ -91,13 +112,24 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
     cfg = settings()
     base = solve(world.mdp, fb, cfg)
     err0 = misprediction_error(world.mdp, base.theta, world.true_theta)
-    rec = {"n_items": [0], "error_cold": [err0], "error_warm": [err0], "seconds_cold": [base.seconds],
-           "seconds_warm": [base.seconds], "iterations_cold": [base.iterations], "iterations_warm": [base.iterations],
-           "evaluations_cold": [base.n_evaluations], "evaluations_warm": [base.n_evaluations],
-           "status_cold": [base.status.name], "status_warm": [base.status.name], "theta_diff": [0.0],
-           "nonzero_cold": [0], "nonzero_warm": [0],
-           "corr_cold": [_corr(base.theta, world.true_theta)],
-           "error_rescaled_cold": [_rescaled_error(world, base.theta)]}
+    rec = {
+        "n_items": [0],
+        "error_cold": [err0],
+        "error_warm": [err0],
+        "seconds_cold": [base.seconds],
+        "seconds_warm": [base.seconds],
+        "iterations_cold": [base.iterations],
+        "iterations_warm": [base.iterations],
+        "evaluations_cold": [base.n_evaluations],
+        "evaluations_warm": [base.n_evaluations],
+        "status_cold": [base.status.name],
+        "status_warm": [base.status.name],
+        "theta_diff": [0.0],
+        "nonzero_cold": [0],
+        "nonzero_warm": [0],
+        "corr_cold": [_corr(base.theta, world.true_theta)],
+        "error_rescaled_cold": [_rescaled_error(world, base.theta)],
+    }
     if edges is not None:
         rec["star_edges"] = edges.tolist()
     prev = base
@@ -110,7 +142,8 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
             return solve(world.mdp, fb, cfg)
 
         def warm():
-            return solve(world.mdp, fb, cfg, state=prev.state)
+            return solve(world.mdp, fb, cfg, state=prev.state)  # noqa: B023 (called in this iteration)
+
         with_cold = it % cold_every == 0 or it == iterations or it == 1
         # alternate the order so neither variant systematically runs on a warmer cache
         if not with_cold:
@@ -128,20 +161,26 @@ def run_one(kind: str, seed: int, iterations: int, progress: Optional[Callable[[
             rec[f"iterations_{tag}"].append(None if r is None else r.iterations)
             rec[f"evaluations_{tag}"].append(None if r is None else r.n_evaluations)
             rec[f"status_{tag}"].append(None if r is None else r.status.name)
-            rec[f"nonzero_{tag}"].append(None if r is None else count_nonzero(r.multipliers)["total"])
+            rec[f"nonzero_{tag}"].append(
+                None if r is None else count_nonzero(r.multipliers)["total"]
+            )
         rec["theta_diff"].append(None if rc is None else float(np.abs(rc.theta - rw.theta).max()))
         rec["corr_cold"].append(_corr((rc or rw).theta, world.true_theta))
         rec["error_rescaled_cold"].append(_rescaled_error(world, (rc or rw).theta))
         prev = rw
-    rec["final_nonzero_cold"] = count_nonzero(rc.multipliers) if iterations and rc is not None else {}
+    rec["final_nonzero_cold"] = (
+        count_nonzero(rc.multipliers) if iterations and rc is not None else {}
+    )
     rec["final_nonzero_warm"] = count_nonzero(rw.multipliers) if iterations else {}
     rec["final_rows"] = int(fb.n_constraint_rows)
     rec["theta_finite"] = bool(np.all(np.isfinite(prev.theta)))
     if progress:
         cold_s = sum(t for t in rec["seconds_cold"][1:] if t is not None)
-        progress(f"fig1 {MODEL} {kind:11s} seed {seed:2d}: error {rec['error_cold'][0]:.3f} -> "
-                 f"{rec['error_cold'][-1]:.3f} (warm {rec['error_warm'][-1]:.3f}), cold {cold_s:.1f}s "
-                 f"warm {sum(rec['seconds_warm'][1:]):.1f}s, non-zero multipliers {rec['nonzero_cold'][-1]}")
+        progress(
+            f"fig1 {MODEL} {kind:11s} seed {seed:2d}: error {rec['error_cold'][0]:.3f} -> "
+            f"{rec['error_cold'][-1]:.3f} (warm {rec['error_warm'][-1]:.3f}), cold {cold_s:.1f}s "
+            f"warm {sum(rec['seconds_warm'][1:]):.1f}s, non-zero multipliers {rec['nonzero_cold'][-1]}"
+        )
     return rec
 
 
@@ -153,8 +192,14 @@ def summarize(runs: dict) -> dict:
         if not recs:
             continue
 
-        def arr(key: str) -> np.ndarray:  # iterations without a cold solve (likelihood model) are NaN
-            return np.array([[np.nan if v is None else v for v in r[key]] for r in recs], dtype=float)
+        def arr(
+            key: str,
+        ) -> np.ndarray:  # iterations without a cold solve (likelihood model) are NaN
+            return np.array(
+                [[np.nan if v is None else v for v in r[key]] for r in recs],  # noqa: B023
+                dtype=float,
+            )
+
         ec = arr("error_cold")
         ew = np.array([r["error_warm"] for r in recs])
         sc = arr("seconds_cold")
@@ -164,35 +209,58 @@ def summarize(runs: dict) -> dict:
         corr = np.array([r["corr_cold"] for r in recs])
         resc = np.array([r["error_rescaled_cold"] for r in recs])
         nz = np.array([r["nonzero_cold"][-1] or 0 for r in recs])
-        statuses = [s for r in recs for s in r["status_cold"][1:] + r["status_warm"][1:] if s is not None]
+        statuses = [
+            s for r in recs for s in r["status_cold"][1:] + r["status_warm"][1:] if s is not None
+        ]
         out[kind] = {
             "seeds": [int(s) for s in sorted(by_seed, key=int)],
             "per_iteration": PER_ITERATION[kind],
             "n_items": recs[0]["n_items"],
-            "error_cold": band(ec), "error_warm": band(ew),
-            "seconds_cold": band(sc), "seconds_warm": band(sw),
-            "evaluations_cold": band(evc), "evaluations_warm": band(evw),
-            "corr_cold": band(corr), "error_rescaled_cold": band(resc),
-            "last_corr_mean": float(corr[:, -1].mean()), "last_error_rescaled_mean": float(resc[:, -1].mean()),
-            "total_seconds_cold": float(np.nansum(sc[:, 1:])), "total_seconds_warm": float(sw[:, 1:].sum()),
-            "total_evaluations_cold": int(np.nansum(evc[:, 1:])), "total_evaluations_warm": int(evw[:, 1:].sum()),
+            "error_cold": band(ec),
+            "error_warm": band(ew),
+            "seconds_cold": band(sc),
+            "seconds_warm": band(sw),
+            "evaluations_cold": band(evc),
+            "evaluations_warm": band(evw),
+            "corr_cold": band(corr),
+            "error_rescaled_cold": band(resc),
+            "last_corr_mean": float(corr[:, -1].mean()),
+            "last_error_rescaled_mean": float(resc[:, -1].mean()),
+            "total_seconds_cold": float(np.nansum(sc[:, 1:])),
+            "total_seconds_warm": float(sw[:, 1:].sum()),
+            "total_evaluations_cold": int(np.nansum(evc[:, 1:])),
+            "total_evaluations_warm": int(evw[:, 1:].sum()),
             "max_error_diff_cold_warm": float(np.nanmax(np.abs(ec - ew))),
-            "max_theta_diff_cold_warm": float(max(max(t for t in r["theta_diff"] if t is not None) for r in recs)),
+            "max_theta_diff_cold_warm": float(
+                max(max(t for t in r["theta_diff"] if t is not None) for r in recs)
+            ),
             "model": MODEL,
-            "final_nonzero": {"mean": float(nz.mean()), "min": int(nz.min()), "max": int(nz.max()),
-                              "of_rows": int(recs[0]["final_rows"])},
+            "final_nonzero": {
+                "mean": float(nz.mean()),
+                "min": int(nz.min()),
+                "max": int(nz.max()),
+                "of_rows": int(recs[0]["final_rows"]),
+            },
             "not_converged": int(sum(s != "CONVERGED" for s in statuses)),
             "solves": len(statuses),
-            "first_error_mean": float(ec[:, 1].mean()) if ec.shape[1] > 1 else float(ec[:, 0].mean()),
+            "first_error_mean": float(ec[:, 1].mean())
+            if ec.shape[1] > 1
+            else float(ec[:, 0].mean()),
             "baseline_error_mean": float(ec[:, 0].mean()),
             "last_error_mean": float(ec[:, -1].mean()),
         }
     return out
 
 
-def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[dict] = None,
-        out: Optional[Path] = None, resume: bool = False, kinds: tuple[str, ...] = KINDS,
-        progress: Optional[Callable[[str], None]] = None) -> dict:
+def run(
+    quick: bool = False,
+    seeds: int | None = None,
+    iterations: dict | None = None,
+    out: Path | None = None,
+    resume: bool = False,
+    kinds: tuple[str, ...] = KINDS,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Run experiment 1 and return ``{"config", "summary", "runs"}``.
 
     Parameters
@@ -211,11 +279,23 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[d
     n_seeds = seeds if seeds is not None else (QUICK_SEEDS if quick else FULL_SEEDS)
     iters = dict(QUICK_ITERATIONS if quick else FULL_ITERATIONS)
     iters.update(iterations or {})
-    config = {"experiment": "paper_fig1", "grid": GRID, "horizon": 20, "demonstrations": 2, "seeds": n_seeds,
-              "iterations": {k: iters[k] for k in kinds}, "per_iteration": PER_ITERATION,
-              "solver": {"model": MODEL, "l2": settings().l2, "multiplier_cap": None, "eps_abs": settings().eps_abs,
-                         "eps_rel": settings().eps_rel},
-              "star_edges_samples": EDGE_SAMPLES[quick]}
+    config = {
+        "experiment": "paper_fig1",
+        "grid": GRID,
+        "horizon": 20,
+        "demonstrations": 2,
+        "seeds": n_seeds,
+        "iterations": {k: iters[k] for k in kinds},
+        "per_iteration": PER_ITERATION,
+        "solver": {
+            "model": MODEL,
+            "l2": settings().l2,
+            "multiplier_cap": None,
+            "eps_abs": settings().eps_abs,
+            "eps_rel": settings().eps_rel,
+        },
+        "star_edges_samples": EDGE_SAMPLES[quick],
+    }
     store = ResultFile(out, config, resume=resume)
     runs: dict = {k: {} for k in kinds}
     for kind in kinds:
@@ -235,18 +315,46 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[d
 def table(result: dict) -> str:
     rows = []
     for kind, s in result["summary"].items():
-        rows.append([kind, s["n_items"][-1], len(s["seeds"]), s["baseline_error_mean"], s["first_error_mean"],
-                     s["last_error_mean"], s["error_cold"]["std"][-1], s["last_corr_mean"],
-                     s["last_error_rescaled_mean"], s["max_error_diff_cold_warm"],
-                     s["total_seconds_cold"], s["total_seconds_warm"],
-                     f"{s['total_evaluations_cold']}/{s['total_evaluations_warm']}",
-                     f"{s['final_nonzero']['mean']:.1f} ({s['final_nonzero']['min']}-{s['final_nonzero']['max']})"
-                     f" of {s['final_nonzero']['of_rows']}",
-                     f"{s['not_converged']}/{s['solves']}"])
-    return print_table(["kind", "items", "seeds", "err demo-only", "err it 1", "err last", "sd last",
-                        "corr(θ, θ*) last", "err last, θ rescaled",
-                        "max |cold-warm| err", "cold s", "warm s", "evals cold/warm", "non-zero mult. (end)",
-                        "not converged"], rows)
+        rows.append(
+            [
+                kind,
+                s["n_items"][-1],
+                len(s["seeds"]),
+                s["baseline_error_mean"],
+                s["first_error_mean"],
+                s["last_error_mean"],
+                s["error_cold"]["std"][-1],
+                s["last_corr_mean"],
+                s["last_error_rescaled_mean"],
+                s["max_error_diff_cold_warm"],
+                s["total_seconds_cold"],
+                s["total_seconds_warm"],
+                f"{s['total_evaluations_cold']}/{s['total_evaluations_warm']}",
+                f"{s['final_nonzero']['mean']:.1f} ({s['final_nonzero']['min']}-{s['final_nonzero']['max']})"
+                f" of {s['final_nonzero']['of_rows']}",
+                f"{s['not_converged']}/{s['solves']}",
+            ]
+        )
+    return print_table(
+        [
+            "kind",
+            "items",
+            "seeds",
+            "err demo-only",
+            "err it 1",
+            "err last",
+            "sd last",
+            "corr(θ, θ*) last",
+            "err last, θ rescaled",
+            "max |cold-warm| err",
+            "cold s",
+            "warm s",
+            "evals cold/warm",
+            "non-zero mult. (end)",
+            "not converged",
+        ],
+        rows,
+    )
 
 
 def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
@@ -262,8 +370,14 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         ax.fill_between(x, e["lo"], e["hi"], color=colors[kind], alpha=0.25, label="cold ±2σ")
         ax.plot(x, e["mean"], color=colors[kind], lw=2, label="cold (from scratch)")
         ax.plot(x, s["error_warm"]["mean"], "k--", lw=1, label="warm-started")
-        ax.plot(x, s["error_rescaled_cold"]["mean"], ":", color="grey", lw=1.5,
-                label="cold, θ rescaled to true spread")
+        ax.plot(
+            x,
+            s["error_rescaled_cold"]["mean"],
+            ":",
+            color="grey",
+            lw=1.5,
+            label="cold, θ rescaled to true spread",
+        )
         ax.axhline(0.0, color="grey", lw=0.5)
         ax.set_xlabel(f"number of {LABEL[kind]}")
         ax.set_ylabel("misprediction error")
@@ -271,7 +385,13 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         ax.legend(fontsize=8)
         for tag, style in (("cold", "-"), ("warm", "--")):
             t = s[f"seconds_{tag}"]
-            ax2.plot(x[1:], t["mean"][1:], style, color=colors[kind] if tag == "cold" else "k", label=tag)
+            ax2.plot(
+                x[1:],
+                t["mean"][1:],
+                style,
+                color=colors[kind] if tag == "cold" else "k",
+                label=tag,
+            )
         ax2.set_xlabel(f"number of {LABEL[kind]}")
         ax2.set_ylabel("solve time per iteration [s]")
         ax2.set_title("solve time (mean over seeds)")
@@ -281,7 +401,9 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         fig.savefig(p)
         plt.close(fig)
         paths.append(p)
-    fig, axes = plt.subplots(1, len(summary), figsize=(3.6 * len(summary), 3.2), dpi=90, sharey=True)
+    fig, axes = plt.subplots(
+        1, len(summary), figsize=(3.6 * len(summary), 3.2), dpi=90, sharey=True
+    )
     axes = np.atleast_1d(axes)
     for ax, (kind, s) in zip(axes, summary.items()):
         x = np.array(s["n_items"])
@@ -306,8 +428,13 @@ def plot_models(results: dict, figdir: Path, prefix: str = "fig1") -> Path:
     plt = matplotlib_pyplot()
     figdir.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in KINDS if all(k in r["summary"] for r in results.values())]
-    fig, axes = plt.subplots(1, len(kinds), figsize=(3.8 * len(kinds), 3.3), dpi=90, sharey=True, squeeze=False)
-    styles = {"constraints": ("k", "constraints (the paper's), cold"), "likelihood": ("tab:blue", "likelihood, warm")}
+    fig, axes = plt.subplots(
+        1, len(kinds), figsize=(3.8 * len(kinds), 3.3), dpi=90, sharey=True, squeeze=False
+    )
+    styles = {
+        "constraints": ("k", "constraints (the paper's), cold"),
+        "likelihood": ("tab:blue", "likelihood, warm"),
+    }
     for ax, kind in zip(axes[0], kinds):
         for model, result in results.items():
             s = result["summary"][kind]
@@ -324,7 +451,9 @@ def plot_models(results: dict, figdir: Path, prefix: str = "fig1") -> Path:
         ax.set_title(LABEL[kind])
     axes[0][0].set_ylabel("misprediction error (mean ±2σ)")
     axes[0][0].legend(fontsize=7)
-    fig.suptitle("Fig. 1, both models: 8x8 gridworld, 2 demonstrations + clean feedback", fontsize=10)
+    fig.suptitle(
+        "Fig. 1, both models: 8x8 gridworld, 2 demonstrations + clean feedback", fontsize=10
+    )
     fig.tight_layout()
     p = figdir / f"{prefix}_models.png"
     fig.savefig(p)
@@ -332,7 +461,7 @@ def plot_models(results: dict, figdir: Path, prefix: str = "fig1") -> Path:
     return p
 
 
-def _parse_iterations(text: Optional[str]) -> Optional[dict]:
+def _parse_iterations(text: str | None) -> dict | None:
     if not text:
         return None
     if text.isdigit():
@@ -341,26 +470,43 @@ def _parse_iterations(text: Optional[str]) -> Optional[dict]:
     for part in text.split(","):
         k, _, v = part.partition("=")
         if k not in KINDS or not v.isdigit():
-            raise SystemExit(f"--iterations: expected N or kind=N[,kind=N] with kind in {KINDS}, got {part!r}")
+            raise SystemExit(
+                f"--iterations: expected N or kind=N[,kind=N] with kind in {KINDS}, got {part!r}"
+            )
         out[k] = int(v)
     return out
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="3 seeds, few iterations (under a minute)")
+    ap.add_argument(
+        "--quick", action="store_true", help="3 seeds, few iterations (under a minute)"
+    )
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (full: 10)")
-    ap.add_argument("--iterations", default=None,
-                    help="N for every kind, or kind=N,... (full: oracle=20,preference=100,star_rating=50)")
-    ap.add_argument("--kinds", default=",".join(KINDS), help="comma-separated subset of " + ",".join(KINDS))
-    ap.add_argument("--out", type=Path, default=None,
-                    help="results JSON (default benchmarks/results/fig1[_quick].json); figures go to "
-                         "benchmarks/figures/")
+    ap.add_argument(
+        "--iterations",
+        default=None,
+        help="N for every kind, or kind=N,... (full: oracle=20,preference=100,star_rating=50)",
+    )
+    ap.add_argument(
+        "--kinds", default=",".join(KINDS), help="comma-separated subset of " + ",".join(KINDS)
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="results JSON (default benchmarks/results/fig1[_quick].json); figures go to "
+        "benchmarks/figures/",
+    )
     ap.add_argument("--figures", type=Path, default=FIGURES, help="directory for the PNGs")
     ap.add_argument("--resume", action="store_true", help="reuse finished runs from --out")
-    ap.add_argument("--model", choices=("constraints", "likelihood"), default="constraints",
-                    help="learning model (default: the paper's constraints); the likelihood run also draws "
-                         "<figures>/fig1_models.png against the constraints results, when they exist")
+    ap.add_argument(
+        "--model",
+        choices=("constraints", "likelihood"),
+        default="constraints",
+        help="learning model (default: the paper's constraints); the likelihood run also draws "
+        "<figures>/fig1_models.png against the constraints results, when they exist",
+    )
     args = ap.parse_args(argv)
     global MODEL
     MODEL = args.model
@@ -368,18 +514,33 @@ def main(argv: Optional[list[str]] = None) -> int:
     for k in kinds:
         if k not in KINDS:
             raise SystemExit(f"--kinds: unknown kind {k!r}")
-    name = ("fig1_quick" if args.quick else "fig1") + ("" if MODEL == "constraints" else f"_{MODEL}")
+    name = ("fig1_quick" if args.quick else "fig1") + (
+        "" if MODEL == "constraints" else f"_{MODEL}"
+    )
     out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
-    result = run(quick=args.quick, seeds=args.seeds, iterations=_parse_iterations(args.iterations), out=out,
-                 resume=args.resume, kinds=kinds, progress=lambda m: print(m, flush=True))
+    result = run(
+        quick=args.quick,
+        seeds=args.seeds,
+        iterations=_parse_iterations(args.iterations),
+        out=out,
+        resume=args.resume,
+        kinds=kinds,
+        progress=lambda m: print(m, flush=True),
+    )
     table(result)
     paths = plot(result, args.figures, prefix=name)
     other = RESULTS / ("fig1_quick.json" if args.quick else "fig1.json")
     if MODEL != "constraints" and other.exists() and not args.out:
         import json
-        paths.append(plot_models({"constraints": json.loads(other.read_text()), MODEL: result}, args.figures,
-                                 prefix="fig1_quick" if args.quick else "fig1"))
+
+        paths.append(
+            plot_models(
+                {"constraints": json.loads(other.read_text()), MODEL: result},
+                args.figures,
+                prefix="fig1_quick" if args.quick else "fig1",
+            )
+        )
     print(f"wrote {out} and {', '.join(str(p) for p in paths)} in {time.perf_counter() - t0:.1f}s")
     return 0
 

@@ -23,23 +23,35 @@ Usage::
     PYTHONPATH=. python benchmarks/paper_fig2.py --quick               # 12x12, ~30 s
     PYTHONPATH=. python benchmarks/paper_fig2.py --iterations 3        # 32x32 (many minutes)
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (FIGURES, RESULTS, ResultFile, band, count_nonzero, make_world, matplotlib_pyplot,  # noqa: E402
-                     print_table, rescaled_error, reward_correlation, star_edges)
+from _common import (
+    FIGURES,
+    RESULTS,
+    ResultFile,
+    band,
+    count_nonzero,
+    make_world,
+    matplotlib_pyplot,
+    print_table,
+    rescaled_error,
+    reward_correlation,
+    star_edges,
+)
 
-from feedback_irl_ros.core import SolverSettings, solve, solve_isolated  # noqa: E402
-from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
+from feedback_irl_ros.core import SolverSettings, solve, solve_isolated
+from feedback_irl_ros.core.metrics import misprediction_error
 
 FULL = {"grid": 32, "per_iteration": 10000, "iterations": 3, "edge_samples": 20000}
 QUICK = {"grid": 12, "per_iteration": 1000, "iterations": 3, "edge_samples": 5000}
@@ -53,7 +65,9 @@ def settings() -> SolverSettings:
     return SolverSettings(l2=0.01) if MODEL == "constraints" else SolverSettings(model=MODEL)
 
 
-def isolated_seconds(world, min_repeats: int = 3, max_repeats: int = 15, min_total: float = 1.0) -> dict:
+def isolated_seconds(
+    world, min_repeats: int = 3, max_repeats: int = 15, min_total: float = 1.0
+) -> dict:
     """Median wall time of the isolated MaxEnt IRL solve (demonstrations only).
 
     Repeated at least ``min_repeats`` times and until ``min_total`` seconds were
@@ -66,15 +80,23 @@ def isolated_seconds(world, min_repeats: int = 3, max_repeats: int = 15, min_tot
     # single-threaded BLAS, as solve() runs: otherwise OpenBLAS thread pools spin against each other
     with threadpool_limits(limits=1, user_api="blas"):
         while len(times) < min_repeats or (sum(times) < min_total and len(times) < max_repeats):
-            _, nit, sec = solve_isolated(world.mdp, phi_hat, l2=0.01)  # the same baseline for every model
+            _, nit, sec = solve_isolated(
+                world.mdp, phi_hat, l2=0.01
+            )  # the same baseline for every model
             times.append(sec)
             nits.append(nit)
     return {"median": float(np.median(times)), "all": times, "lbfgs_iterations": int(nits[0])}
 
 
-def run_seed(seed: int, grid: int, per_iteration: int, iterations: int, edge_samples: int,
-             on_iteration: Optional[Callable[[dict], None]] = None,
-             progress: Optional[Callable[[str], None]] = None) -> dict:
+def run_seed(
+    seed: int,
+    grid: int,
+    per_iteration: int,
+    iterations: int,
+    edge_samples: int,
+    on_iteration: Callable[[dict], None] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     world = make_world(grid, seed)
     cfg = settings()
     iso_before = isolated_seconds(world)
@@ -84,11 +106,19 @@ def run_seed(seed: int, grid: int, per_iteration: int, iterations: int, edge_sam
     edge_seconds = time.perf_counter() - t
     fb = world.feedback()
     base = solve(world.mdp, fb, cfg)
-    rec = {"grid": grid, "isolated_before": iso_before, "edge_seconds": edge_seconds,
-           "baseline": {"seconds": base.seconds, "iterations": base.iterations, "status": base.status.name,
-                        "error": misprediction_error(world.mdp, base.theta, world.true_theta),
-                        "corr": reward_correlation(base.theta, world.true_theta)},
-           "iterations": []}
+    rec = {
+        "grid": grid,
+        "isolated_before": iso_before,
+        "edge_seconds": edge_seconds,
+        "baseline": {
+            "seconds": base.seconds,
+            "iterations": base.iterations,
+            "status": base.status.name,
+            "error": misprediction_error(world.mdp, base.theta, world.true_theta),
+            "corr": reward_correlation(base.theta, world.true_theta),
+        },
+        "iterations": [],
+    }
     prev = base
     for it in range(1, iterations + 1):
         t = time.perf_counter()
@@ -101,31 +131,46 @@ def run_seed(seed: int, grid: int, per_iteration: int, iterations: int, edge_sam
             return solve(world.mdp, fb, cfg)
 
         def warm():
-            return solve(world.mdp, fb, cfg, state=prev.state)
+            return solve(world.mdp, fb, cfg, state=prev.state)  # noqa: B023 (called in this iteration)
+
         if it % 2:
             rc, rw = cold(), warm()
         else:
             rw, rc = warm(), cold()
         iso = isolated_seconds(world)  # right after the solves: the same machine load
-        row = {"iteration": it, "preferences": fb.preferences.n_rows, "star_ratings": fb.star_ratings.n_rows,
-               "isolated": iso, "constraint_rows": fb.n_constraint_rows, "sample_seconds": sample_seconds,
-               "theta_diff": float(np.abs(rc.theta - rw.theta).max())}
+        row = {
+            "iteration": it,
+            "preferences": fb.preferences.n_rows,
+            "star_ratings": fb.star_ratings.n_rows,
+            "isolated": iso,
+            "constraint_rows": fb.n_constraint_rows,
+            "sample_seconds": sample_seconds,
+            "theta_diff": float(np.abs(rc.theta - rw.theta).max()),
+        }
         for tag, r in (("cold", rc), ("warm", rw)):
-            row[tag] = {"seconds": r.seconds, "iterations": r.iterations, "evaluations": r.n_evaluations,
-                        "status": r.status.name, "primal_residual": r.primal_residual,
-                        "dual_residual": r.dual_residual, "rho": r.rho,
-                        "error": misprediction_error(world.mdp, r.theta, world.true_theta),
-                        "corr": reward_correlation(r.theta, world.true_theta),
-                        "error_rescaled": rescaled_error(world, r.theta),
-                        "nonzero": count_nonzero(r.multipliers),
-                        "ratio": r.seconds / iso["median"]}
+            row[tag] = {
+                "seconds": r.seconds,
+                "iterations": r.iterations,
+                "evaluations": r.n_evaluations,
+                "status": r.status.name,
+                "primal_residual": r.primal_residual,
+                "dual_residual": r.dual_residual,
+                "rho": r.rho,
+                "error": misprediction_error(world.mdp, r.theta, world.true_theta),
+                "corr": reward_correlation(r.theta, world.true_theta),
+                "error_rescaled": rescaled_error(world, r.theta),
+                "nonzero": count_nonzero(r.multipliers),
+                "ratio": r.seconds / iso["median"],
+            }
         rec["iterations"].append(row)
         if progress:
-            progress(f"fig2 {grid}x{grid} seed {seed} it {it}: {row['preferences']}+{row['star_ratings']} items, "
-                     f"cold {rc.seconds:.1f}s ({rc.n_evaluations} evals, {rc.status.name}) "
-                     f"warm {rw.seconds:.1f}s ({rw.n_evaluations} evals, {rw.status.name}), "
-                     f"ratio {row['cold']['ratio']:.1f}/{row['warm']['ratio']:.1f}, "
-                     f"error {row['cold']['error']:.3f}/{row['warm']['error']:.3f}")
+            progress(
+                f"fig2 {grid}x{grid} seed {seed} it {it}: {row['preferences']}+{row['star_ratings']} items, "
+                f"cold {rc.seconds:.1f}s ({rc.n_evaluations} evals, {rc.status.name}) "
+                f"warm {rw.seconds:.1f}s ({rw.n_evaluations} evals, {rw.status.name}), "
+                f"ratio {row['cold']['ratio']:.1f}/{row['warm']['ratio']:.1f}, "
+                f"error {row['cold']['error']:.3f}/{row['warm']['error']:.3f}"
+            )
         if on_iteration:
             on_iteration(rec)
         prev = rw
@@ -142,15 +187,21 @@ def summarize(runs: dict) -> dict:
     out = {"seeds": len(recs), "iterations": n_it, "per_iteration": []}
     for i in range(n_it):
         rows = [r["iterations"][i] for r in recs]
-        entry = {"iteration": i + 1, "preferences": rows[0]["preferences"], "star_ratings": rows[0]["star_ratings"],
-                 "isolated_seconds": float(np.mean([x["isolated"]["median"] for x in rows]))}
+        entry = {
+            "iteration": i + 1,
+            "preferences": rows[0]["preferences"],
+            "star_ratings": rows[0]["star_ratings"],
+            "isolated_seconds": float(np.mean([x["isolated"]["median"] for x in rows])),
+        }
         for tag in ("cold", "warm"):
             entry[f"{tag}_seconds"] = band([x[tag]["seconds"] for x in rows])["mean"]
             entry[f"{tag}_ratio"] = band([x[tag]["ratio"] for x in rows])["mean"]
             entry[f"{tag}_evaluations"] = float(np.mean([x[tag]["evaluations"] for x in rows]))
             entry[f"{tag}_error"] = float(np.mean([x[tag]["error"] for x in rows]))
             entry[f"{tag}_corr"] = float(np.mean([x[tag].get("corr", np.nan) for x in rows]))
-            entry[f"{tag}_error_rescaled"] = float(np.mean([x[tag].get("error_rescaled", np.nan) for x in rows]))
+            entry[f"{tag}_error_rescaled"] = float(
+                np.mean([x[tag].get("error_rescaled", np.nan) for x in rows])
+            )
             entry[f"{tag}_status"] = [x[tag]["status"] for x in rows]
             entry[f"{tag}_nonzero"] = float(np.mean([x[tag]["nonzero"]["total"] for x in rows]))
         entry["theta_diff"] = float(max(x["theta_diff"] for x in rows))
@@ -161,17 +212,30 @@ def summarize(runs: dict) -> dict:
     out["cold_evaluations_after_first"] = float(sum(e["cold_evaluations"] for e in after_first))
     out["warm_evaluations_after_first"] = float(sum(e["warm_evaluations"] for e in after_first))
     out["isolated_seconds"] = float(np.mean([r["isolated_before"]["median"] for r in recs]))
-    out["isolated_seconds_after"] = float(np.mean([r["isolated_after"]["median"] for r in recs
-                                                   if "isolated_after" in r])) if all(
-        "isolated_after" in r for r in recs) else None
-    out["all_converged"] = all(s == "CONVERGED" for e in out["per_iteration"] for t in ("cold", "warm")
-                               for s in e[f"{t}_status"])
+    out["isolated_seconds_after"] = (
+        float(np.mean([r["isolated_after"]["median"] for r in recs if "isolated_after" in r]))
+        if all("isolated_after" in r for r in recs)
+        else None
+    )
+    out["all_converged"] = all(
+        s == "CONVERGED"
+        for e in out["per_iteration"]
+        for t in ("cold", "warm")
+        for s in e[f"{t}_status"]
+    )
     return out
 
 
-def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[int] = None,
-        grid: Optional[int] = None, per_iteration: Optional[int] = None, out: Optional[Path] = None,
-        resume: bool = False, progress: Optional[Callable[[str], None]] = None) -> dict:
+def run(
+    quick: bool = False,
+    seeds: int | None = None,
+    iterations: int | None = None,
+    grid: int | None = None,
+    per_iteration: int | None = None,
+    out: Path | None = None,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     """Run experiment 2 and return ``{"config", "summary", "runs"}``.
 
     ``quick``: 12x12 grid, 1,000 + 1,000 items per iteration, 3 iterations.
@@ -185,9 +249,20 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[i
     if iterations is not None:
         mode["iterations"] = iterations
     n_seeds = 1 if seeds is None else seeds
-    config = {"experiment": "paper_fig2", "horizon": 20, "demonstrations": 2, "seeds": n_seeds, **mode,
-              "solver": {"model": MODEL, "l2": settings().l2, "multiplier_cap": None,
-                         "eps_abs": settings().eps_abs, "eps_rel": settings().eps_rel}}
+    config = {
+        "experiment": "paper_fig2",
+        "horizon": 20,
+        "demonstrations": 2,
+        "seeds": n_seeds,
+        **mode,
+        "solver": {
+            "model": MODEL,
+            "l2": settings().l2,
+            "multiplier_cap": None,
+            "eps_abs": settings().eps_abs,
+            "eps_rel": settings().eps_rel,
+        },
+    }
     store = ResultFile(out, config, resume=resume)
     runs: dict = {}
     for seed in range(n_seeds):
@@ -199,8 +274,16 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[i
         def partial(rec, key=key):
             runs[key] = rec
             store.put(key, rec, summarize(runs))
-        runs[key] = run_seed(seed, mode["grid"], mode["per_iteration"], mode["iterations"], mode["edge_samples"],
-                             on_iteration=partial, progress=progress)
+
+        runs[key] = run_seed(
+            seed,
+            mode["grid"],
+            mode["per_iteration"],
+            mode["iterations"],
+            mode["edge_samples"],
+            on_iteration=partial,
+            progress=progress,
+        )
         store.put(key, runs[key], summarize(runs))
     summary = summarize(runs)
     store.write(summary)
@@ -209,21 +292,50 @@ def run(quick: bool = False, seeds: Optional[int] = None, iterations: Optional[i
 
 def table(result: dict) -> str:
     s = result["summary"]
-    rows = [[e["iteration"], f"{e['preferences']}+{e['star_ratings']}", e["isolated_seconds"],
-             e["cold_seconds"], e["warm_seconds"],
-             e["cold_ratio"], e["warm_ratio"], f"{e['cold_evaluations']:.0f}/{e['warm_evaluations']:.0f}",
-             f"{e['cold_error']:.4f}/{e['warm_error']:.4f}", e["cold_corr"], e["cold_error_rescaled"],
-             f"{e['cold_nonzero']:.0f}",
-             ",".join(sorted(set(e["cold_status"] + e["warm_status"])))] for e in s["per_iteration"]]
-    text = print_table(["iteration", "prefs+stars", "isolated s", "cold s", "warm s", "cold/isolated", "warm/isolated",
-                        "evals cold/warm", "error cold/warm", "corr(θ, θ*)", "error θ rescaled", "non-zero mult.",
-                        "status"], rows)
+    rows = [
+        [
+            e["iteration"],
+            f"{e['preferences']}+{e['star_ratings']}",
+            e["isolated_seconds"],
+            e["cold_seconds"],
+            e["warm_seconds"],
+            e["cold_ratio"],
+            e["warm_ratio"],
+            f"{e['cold_evaluations']:.0f}/{e['warm_evaluations']:.0f}",
+            f"{e['cold_error']:.4f}/{e['warm_error']:.4f}",
+            e["cold_corr"],
+            e["cold_error_rescaled"],
+            f"{e['cold_nonzero']:.0f}",
+            ",".join(sorted(set(e["cold_status"] + e["warm_status"]))),
+        ]
+        for e in s["per_iteration"]
+    ]
+    text = print_table(
+        [
+            "iteration",
+            "prefs+stars",
+            "isolated s",
+            "cold s",
+            "warm s",
+            "cold/isolated",
+            "warm/isolated",
+            "evals cold/warm",
+            "error cold/warm",
+            "corr(θ, θ*)",
+            "error θ rescaled",
+            "non-zero mult.",
+            "status",
+        ],
+        rows,
+    )
     after = s["isolated_seconds_after"]
-    line = (f"isolated IRL {s['isolated_seconds']:.3f}s before, "
-            f"{'-' if after is None else format(after, '.3f')}s after; "
-            f"iterations after the first: cold {s['cold_seconds_after_first']:.2f}s, "
-            f"warm {s['warm_seconds_after_first']:.2f}s "
-            f"(evaluations {s['cold_evaluations_after_first']:.0f} / {s['warm_evaluations_after_first']:.0f})")
+    line = (
+        f"isolated IRL {s['isolated_seconds']:.3f}s before, "
+        f"{'-' if after is None else format(after, '.3f')}s after; "
+        f"iterations after the first: cold {s['cold_seconds_after_first']:.2f}s, "
+        f"warm {s['warm_seconds_after_first']:.2f}s "
+        f"(evaluations {s['cold_evaluations_after_first']:.0f} / {s['warm_evaluations_after_first']:.0f})"
+    )
     print(line)
     return text + "\n" + line
 
@@ -235,22 +347,49 @@ def plot(result: dict, figdir: Path, prefix: str = "fig2") -> Path:
     x = np.array([e["preferences"] + e["star_ratings"] for e in s["per_iteration"]])
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(9, 3.4), dpi=90)
     w = 0.35 * (x[1] - x[0] if x.size > 1 else x[0])
-    ax.bar(x - w / 2, [e["cold_ratio"] for e in s["per_iteration"]], width=w, label="cold (from scratch)",
-           color="tab:blue")
-    ax.bar(x + w / 2, [e["warm_ratio"] for e in s["per_iteration"]], width=w, label="warm-started",
-           color="tab:orange")
+    ax.bar(
+        x - w / 2,
+        [e["cold_ratio"] for e in s["per_iteration"]],
+        width=w,
+        label="cold (from scratch)",
+        color="tab:blue",
+    )
+    ax.bar(
+        x + w / 2,
+        [e["warm_ratio"] for e in s["per_iteration"]],
+        width=w,
+        label="warm-started",
+        color="tab:orange",
+    )
     ax.axhspan(40, 60, color="grey", alpha=0.15, label="paper: 40-60x")
     ax.set_xlabel("total preferences + star ratings")
     ax.set_ylabel("solve time / isolated IRL time")
-    ax.set_title(f"{cfg['grid']}x{cfg['grid']}, +{cfg['per_iteration']}+{cfg['per_iteration']} per iteration, "
-                 f"{cfg['solver'].get('model', 'constraints')} model", fontsize=9)
+    ax.set_title(
+        f"{cfg['grid']}x{cfg['grid']}, +{cfg['per_iteration']}+{cfg['per_iteration']} per iteration, "
+        f"{cfg['solver'].get('model', 'constraints')} model",
+        fontsize=9,
+    )
     ax.set_xticks(x)
     ax.legend(fontsize=8)
-    ax2.plot(x, [e["cold_seconds"] for e in s["per_iteration"]], "o-", label="cold [s]", color="tab:blue")
-    ax2.plot(x, [e["warm_seconds"] for e in s["per_iteration"]], "s--", label="warm [s]", color="tab:orange")
+    ax2.plot(
+        x,
+        [e["cold_seconds"] for e in s["per_iteration"]],
+        "o-",
+        label="cold [s]",
+        color="tab:blue",
+    )
+    ax2.plot(
+        x,
+        [e["warm_seconds"] for e in s["per_iteration"]],
+        "s--",
+        label="warm [s]",
+        color="tab:orange",
+    )
     ax2.set_xlabel("total preferences + star ratings")
     ax2.set_ylabel("seconds per iteration")
-    ax2.plot(x, [e["isolated_seconds"] for e in s["per_iteration"]], "k:", label="isolated IRL [s]")
+    ax2.plot(
+        x, [e["isolated_seconds"] for e in s["per_iteration"]], "k:", label="isolated IRL [s]"
+    )
     ax2.set_yscale("log")
     ax2.set_title("wall time per iteration")
     ax2.set_xticks(x)
@@ -262,29 +401,50 @@ def plot(result: dict, figdir: Path, prefix: str = "fig2") -> Path:
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="12x12 grid, 1,000 + 1,000 per iteration")
     ap.add_argument("--seeds", type=int, default=None, help="number of seeds (default 1)")
     ap.add_argument("--iterations", type=int, default=None, help="iterations (default 3)")
     ap.add_argument("--grid", type=int, default=None, help="grid side (full 32, quick 12)")
-    ap.add_argument("--per-iteration", type=int, default=None,
-                    help="preferences and star ratings added per iteration (full 10000, quick 1000)")
-    ap.add_argument("--out", type=Path, default=None,
-                    help="results JSON (default benchmarks/results/fig2[_quick].json)")
+    ap.add_argument(
+        "--per-iteration",
+        type=int,
+        default=None,
+        help="preferences and star ratings added per iteration (full 10000, quick 1000)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="results JSON (default benchmarks/results/fig2[_quick].json)",
+    )
     ap.add_argument("--figures", type=Path, default=FIGURES, help="directory for the PNG")
     ap.add_argument("--resume", action="store_true", help="reuse finished seeds from --out")
-    ap.add_argument("--model", choices=("constraints", "likelihood"), default="constraints",
-                    help="learning model (default: the paper's constraints)")
+    ap.add_argument(
+        "--model",
+        choices=("constraints", "likelihood"),
+        default="constraints",
+        help="learning model (default: the paper's constraints)",
+    )
     args = ap.parse_args(argv)
     global MODEL
     MODEL = args.model
-    name = ("fig2_quick" if args.quick else "fig2") + ("" if MODEL == "constraints" else f"_{MODEL}")
+    name = ("fig2_quick" if args.quick else "fig2") + (
+        "" if MODEL == "constraints" else f"_{MODEL}"
+    )
     out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
-    result = run(quick=args.quick, seeds=args.seeds, iterations=args.iterations, grid=args.grid,
-                 per_iteration=args.per_iteration, out=out, resume=args.resume,
-                 progress=lambda m: print(m, flush=True))
+    result = run(
+        quick=args.quick,
+        seeds=args.seeds,
+        iterations=args.iterations,
+        grid=args.grid,
+        per_iteration=args.per_iteration,
+        out=out,
+        resume=args.resume,
+        progress=lambda m: print(m, flush=True),
+    )
     table(result)
     p = plot(result, args.figures, prefix=name)
     print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")

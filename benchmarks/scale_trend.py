@@ -15,36 +15,51 @@ Usage::
     PYTHONPATH=. python benchmarks/scale_trend.py --quick       # 12x12 up to 10,000, about a minute
     PYTHONPATH=. python benchmarks/scale_trend.py               # 20x20 up to 100,000, 3 seeds
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import (FIGURES, RESULTS, ResultFile, band, make_world, matplotlib_pyplot, print_table,  # noqa: E402
-                     reward_correlation)
+from _common import (
+    FIGURES,
+    RESULTS,
+    ResultFile,
+    band,
+    make_world,
+    matplotlib_pyplot,
+    print_table,
+    reward_correlation,
+)
 
-from feedback_irl_ros.core import SolverSettings, solve  # noqa: E402
-from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
+from feedback_irl_ros.core import SolverSettings, solve
+from feedback_irl_ros.core.metrics import misprediction_error
 
 FULL = {"grid": 20, "sizes": [1000, 3000, 10000, 30000, 100000], "seeds": [0, 1, 2]}
 QUICK = {"grid": 12, "sizes": [300, 1000, 3000, 10000], "seeds": [0, 1]}
 DEMONSTRATIONS = 20
-MODELS = {"likelihood": SolverSettings(model="likelihood"), "constraints": SolverSettings(multiplier_cap=10.0)}
+MODELS = {
+    "likelihood": SolverSettings(model="likelihood"),
+    "constraints": SolverSettings(multiplier_cap=10.0),
+}
 
 
-def run_seed(seed: int, grid: int, sizes: list, models: list,
-             progress: Optional[Callable[[str], None]] = None) -> dict:
+def run_seed(
+    seed: int, grid: int, sizes: list, models: list, progress: Callable[[str], None] | None = None
+) -> dict:
     world = make_world(grid, seed, n_demonstrations=DEMONSTRATIONS)
     op = world.operator("preference")
     fb = world.feedback()
-    rec: dict = {m: {"error": [], "corr": [], "spread": [], "seconds": [], "evaluations": [], "status": []}
-                 for m in models}
+    rec: dict = {
+        m: {"error": [], "corr": [], "spread": [], "seconds": [], "evaluations": [], "status": []}
+        for m in models
+    }
     states = {m: None for m in models}
     for size in sizes:
         fb.extend(op.preferences(size - fb.preferences.n_rows))
@@ -59,9 +74,11 @@ def run_seed(seed: int, grid: int, sizes: list, models: list,
             row["evaluations"].append(r.n_evaluations)
             row["status"].append(r.status.name)
             if progress:
-                progress(f"scale {grid}x{grid} seed {seed} {m:11s} {size:7d} preferences: error {row['error'][-1]:.3f} "
-                         f"corr {row['corr'][-1]:.4f} spread {row['spread'][-1]:.1f} ({r.status.name}, "
-                         f"{r.seconds:.1f}s, {r.n_evaluations} evaluations)")
+                progress(
+                    f"scale {grid}x{grid} seed {seed} {m:11s} {size:7d} preferences: error {row['error'][-1]:.3f} "
+                    f"corr {row['corr'][-1]:.4f} spread {row['spread'][-1]:.1f} ({r.status.name}, "
+                    f"{r.seconds:.1f}s, {r.n_evaluations} evaluations)"
+                )
     rec["true_spread"] = float(np.std(world.true_theta))
     return rec
 
@@ -74,21 +91,34 @@ def summarize(runs: dict, sizes: list, models: list) -> dict:
         for key in ("error", "corr", "spread", "seconds", "evaluations"):
             cell[key] = band(np.array([r[m][key] for r in recs], dtype=float))
         errs = np.array([r[m]["error"] for r in recs], dtype=float)
-        cell["largest_rise"] = float(np.max(np.diff(errs, axis=1), initial=0.0)) if errs.shape[1] > 1 else 0.0
+        cell["largest_rise"] = (
+            float(np.max(np.diff(errs, axis=1), initial=0.0)) if errs.shape[1] > 1 else 0.0
+        )
         cell["statuses"] = sorted({s for r in recs for s in r[m]["status"]})
         out["models"][m] = cell
     out["true_spread"] = float(np.mean([r["true_spread"] for r in recs])) if recs else None
     return out
 
 
-def run(quick: bool = False, seeds: Optional[list] = None, models: Optional[list] = None,
-        out: Optional[Path] = None, resume: bool = False, progress: Optional[Callable[[str], None]] = None) -> dict:
+def run(
+    quick: bool = False,
+    seeds: list | None = None,
+    models: list | None = None,
+    out: Path | None = None,
+    resume: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> dict:
     mode = dict(QUICK if quick else FULL)
     if seeds is not None:
         mode["seeds"] = list(seeds)
     models = list(models or MODELS)
-    config = {"experiment": "scale_trend", "horizon": 20, "demonstrations": DEMONSTRATIONS, "models": models,
-              **mode}
+    config = {
+        "experiment": "scale_trend",
+        "horizon": 20,
+        "demonstrations": DEMONSTRATIONS,
+        "models": models,
+        **mode,
+    }
     store = ResultFile(out, config, resume=resume)
     runs: dict = {}
     for seed in mode["seeds"]:
@@ -108,14 +138,34 @@ def table(result: dict) -> str:
     rows = []
     for m, cell in s["models"].items():
         for i, size in enumerate(s["sizes"]):
-            rows.append([m, size, f"{np.ravel(cell['error']['mean'])[i]:.3f} ± {2 * np.ravel(cell['error']['std'])[i]:.3f}",
-                         f"{np.ravel(cell['corr']['mean'])[i]:.4f}", f"{np.ravel(cell['spread']['mean'])[i]:.1f}",
-                         f"{np.ravel(cell['seconds']['mean'])[i]:.2f}", f"{np.ravel(cell['evaluations']['mean'])[i]:.0f}"])
-    text = print_table(["model", "preferences", "error (±2σ)", "corr(θ, θ*)", "spread of θ", "s/solve (warm)",
-                        "evaluations"], rows)
+            rows.append(
+                [
+                    m,
+                    size,
+                    f"{np.ravel(cell['error']['mean'])[i]:.3f} ± {2 * np.ravel(cell['error']['std'])[i]:.3f}",
+                    f"{np.ravel(cell['corr']['mean'])[i]:.4f}",
+                    f"{np.ravel(cell['spread']['mean'])[i]:.1f}",
+                    f"{np.ravel(cell['seconds']['mean'])[i]:.2f}",
+                    f"{np.ravel(cell['evaluations']['mean'])[i]:.0f}",
+                ]
+            )
+    text = print_table(
+        [
+            "model",
+            "preferences",
+            "error (±2σ)",
+            "corr(θ, θ*)",
+            "spread of θ",
+            "s/solve (warm)",
+            "evaluations",
+        ],
+        rows,
+    )
     for m, cell in s["models"].items():
-        print(f"{m}: largest rise of the error between consecutive sizes (any seed) {cell['largest_rise']:+.3f}; "
-              f"statuses {cell['statuses']}")
+        print(
+            f"{m}: largest rise of the error between consecutive sizes (any seed) {cell['largest_rise']:+.3f}; "
+            f"statuses {cell['statuses']}"
+        )
     print(f"spread of the true reward: {s['true_spread']:.1f}")
     return text
 
@@ -131,14 +181,19 @@ def plot(result: dict, figdir: Path, prefix: str = "scale_trend") -> Path:
         e = cell["error"]
         ax.plot(x, np.ravel(e["mean"]), "-o", ms=4, color=colors.get(m), label=m)
         ax.fill_between(x, np.ravel(e["lo"]), np.ravel(e["hi"]), alpha=0.15, color=colors.get(m))
-        ax2.plot(x, np.ravel(cell["spread"]["mean"]), "-o", ms=4, color=colors.get(m), label=f"{m}")
+        ax2.plot(
+            x, np.ravel(cell["spread"]["mean"]), "-o", ms=4, color=colors.get(m), label=f"{m}"
+        )
     ax2.axhline(s["true_spread"], color="grey", ls="--", lw=1, label="true reward")
     for a in (ax, ax2):
         a.set_xscale("log")
         a.set_xlabel("consistent preferences")
         a.legend(fontsize=8)
     ax.set_ylabel("misprediction error (mean ±2σ)")
-    ax.set_title(f"{cfg['grid']}x{cfg['grid']}, {cfg['demonstrations']} demonstrations, warm solves", fontsize=9)
+    ax.set_title(
+        f"{cfg['grid']}x{cfg['grid']}, {cfg['demonstrations']} demonstrations, warm solves",
+        fontsize=9,
+    )
     ax2.set_ylabel("standard deviation of θ")
     ax2.set_yscale("log")
     ax2.set_title("scale of the learned reward (its temperature)", fontsize=9)
@@ -149,7 +204,7 @@ def plot(result: dict, figdir: Path, prefix: str = "scale_trend") -> Path:
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="12x12 up to 10,000 preferences, 2 seeds")
     ap.add_argument("--seeds", default=None, help="comma-separated seeds")
@@ -161,9 +216,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     name = "scale_trend_quick" if args.quick else "scale_trend"
     out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
-    result = run(quick=args.quick, seeds=[int(x) for x in args.seeds.split(",")] if args.seeds else None,
-                 models=args.models.split(",") if args.models else None, out=out, resume=args.resume,
-                 progress=lambda m: print(m, flush=True))
+    result = run(
+        quick=args.quick,
+        seeds=[int(x) for x in args.seeds.split(",")] if args.seeds else None,
+        models=args.models.split(",") if args.models else None,
+        out=out,
+        resume=args.resume,
+        progress=lambda m: print(m, flush=True),
+    )
     table(result)
     p = plot(result, args.figures, prefix=name)
     print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")

@@ -18,36 +18,55 @@ demo [--duration S]
 replay BAG [--rate R] [--loop] [--topics ...]
     Play a bag's feedback topics into a running learner.
 """
+
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
-_ROS_COMMANDS = {"learner": "feedback_irl_ros.learner_node", "operator-sim": "feedback_irl_ros.operator_sim",
-                 "demo": "feedback_irl_ros.demo", "replay": "feedback_irl_ros.replay"}
+_ROS_COMMANDS = {
+    "learner": "feedback_irl_ros.learner_node",
+    "operator-sim": "feedback_irl_ros.operator_sim",
+    "demo": "feedback_irl_ros.demo",
+    "replay": "feedback_irl_ros.replay",
+}
 
 
 def _solver_arguments(parser: argparse.ArgumentParser) -> None:
     from .core.admm import DEFAULT_MODEL, MODEL_L2, MODELS
 
-    parser.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
-                        help=f"learning model (default {DEFAULT_MODEL}): the probabilistic feedback model with "
-                             "learned operator noise, or the paper's hard constraints solved by ADMM")
-    parser.add_argument("--l2", type=float, default=None,
-                        help="weight of l2/2 |theta|^2 (the likelihood model's prior precision); default: "
-                             + ", ".join(f"{m} {v:g}" for m, v in MODEL_L2.items()))
+    parser.add_argument(
+        "--model",
+        choices=MODELS,
+        default=DEFAULT_MODEL,
+        help=f"learning model (default {DEFAULT_MODEL}): the probabilistic feedback model with "
+        "learned operator noise, or the paper's hard constraints solved by ADMM",
+    )
+    parser.add_argument(
+        "--l2",
+        type=float,
+        default=None,
+        help="weight of l2/2 |theta|^2 (the likelihood model's prior precision); default: "
+        + ", ".join(f"{m} {v:g}" for m, v in MODEL_L2.items()),
+    )
     parser.add_argument("--rho", type=float, default=None, help="initial ADMM penalty")
-    parser.add_argument("--multiplier-cap", type=float, default=None,
-                        help="constraints model: cap C on the multipliers, each constraint becomes an exact "
-                             "L1 penalty; omit for hard constraints (no meaning under the likelihood model)")
+    parser.add_argument(
+        "--multiplier-cap",
+        type=float,
+        default=None,
+        help="constraints model: cap C on the multipliers, each constraint becomes an exact "
+        "L1 penalty; omit for hard constraints (no meaning under the likelihood model)",
+    )
     parser.add_argument("--eps-abs", type=float, default=None, help="absolute KKT tolerance")
     parser.add_argument("--eps-rel", type=float, default=None, help="relative KKT tolerance")
     parser.add_argument("--max-iterations", type=int, default=None, help="ADMM iteration bound")
-    parser.add_argument("--max-stars", type=int, default=10, help="star ratings are 1..max_stars (default 10)")
+    parser.add_argument(
+        "--max-stars", type=int, default=10, help="star ratings are 1..max_stars (default 10)"
+    )
 
 
 def _settings(args: argparse.Namespace):
@@ -76,7 +95,9 @@ def _cmd_learn(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        loaded = load_feedback(args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid)
+        loaded = load_feedback(
+            args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid
+        )
     except FeedbackFileError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -114,10 +135,12 @@ def _cmd_example(args: argparse.Namespace) -> int:
     true_theta = rng.uniform(0, 100, mdp.n_features)
     save_mdp(mdp, out / "mdp.npz")
     station = SyntheticStation(mdp, true_theta, rng, source="example")
-    messages = ([station.demonstration() for _ in range(2)]
-                + [station.preference() for _ in range(args.preferences)]
-                + [station.star_rating() for _ in range(args.ratings)]
-                + [station.oracle() for _ in range(args.oracle)])
+    messages = (
+        [station.demonstration() for _ in range(2)]
+        + [station.preference() for _ in range(args.preferences)]
+        + [station.star_rating() for _ in range(args.ratings)]
+        + [station.oracle() for _ in range(args.oracle)]
+    )
     lines = [encode_feedback_line(kind, body) for kind, body in messages]
     (out / "feedback.jsonl").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'mdp.npz'} and {out / 'feedback.jsonl'} ({len(lines)} lines)")
@@ -135,7 +158,14 @@ def _cmd_example(args: argparse.Namespace) -> int:
     err_base = misprediction_error(mdp, base.theta, true_theta)
     err = misprediction_error(mdp, result.theta, true_theta)
     print(f"misprediction error: demonstrations only {err_base:.3f} -> all feedback {err:.3f}")
-    print(json.dumps({"misprediction_error_demos_only": round(err_base, 4), "misprediction_error_all": round(err, 4)}))
+    print(
+        json.dumps(
+            {
+                "misprediction_error_demos_only": round(err_base, 4),
+                "misprediction_error_all": round(err, 4),
+            }
+        )
+    )
     try:
         _plot_example(out / "reward_map.png", args.size, true_theta, base.theta, result.theta)
         print(f"wrote {out / 'reward_map.png'}")
@@ -151,8 +181,14 @@ def _plot_example(path: Path, n: int, true_theta, base_theta, theta) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.6))
-    for ax, (title, th) in zip(axes, [("true reward", true_theta), ("learned: demonstrations only", base_theta),
-                                      ("learned: all feedback", theta)]):
+    for ax, (title, th) in zip(
+        axes,
+        [
+            ("true reward", true_theta),
+            ("learned: demonstrations only", base_theta),
+            ("learned: all feedback", theta),
+        ],
+    ):
         im = ax.imshow(th.reshape(n, n), cmap="viridis")
         ax.set_title(title)
         ax.set_xticks([])
@@ -174,12 +210,17 @@ def _cmd_gridworld(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the offline commands (ROS commands parse their own)."""
-    parser = argparse.ArgumentParser(prog="python -m feedback_irl_ros", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m feedback_irl_ros",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("learn", help="learn offline from a JSONL file or a bag")
     p.add_argument("mdp", help="MDP .npz file, or gridworld:N")
-    p.add_argument("feedback", help="JSONL file ({kind, message} per line) or rosbag2 bag directory / .mcap")
+    p.add_argument(
+        "feedback", help="JSONL file ({kind, message} per line) or rosbag2 bag directory / .mcap"
+    )
     p.add_argument("--out", required=True, help="result .npz")
     p.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")
     _solver_arguments(p)
@@ -203,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _ROS_COMMANDS:

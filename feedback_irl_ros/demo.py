@@ -24,6 +24,7 @@
 Exit status 0 when both processes ran and stopped cleanly and the learner
 published weights, 1 otherwise.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,15 +37,16 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
 from .core.admm import DEFAULT_MODEL, MODELS
 
-__all__ = ["main", "DemoHistory"]
+__all__ = ["DemoHistory", "main"]
 
 _PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,12 +55,20 @@ _PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 class _Child:
     """A child process with a log file and an ordered, bounded stop."""
 
-    def __init__(self, name: str, args: Sequence[str], env: dict[str, str], log_path: Path) -> None:
+    def __init__(
+        self, name: str, args: Sequence[str], env: dict[str, str], log_path: Path
+    ) -> None:
         self.name = name
         self.log_path = log_path
-        self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, *args], env=env, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+        self._log = open(log_path, "wb")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(
+            [sys.executable, *args],
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -68,8 +78,10 @@ class _Child:
         how = "exited by itself"
         if self.proc.poll() is None:
             how = "sigkill"
-            for sig, timeout, name in ((signal.SIGINT, sigint_timeout, "SIGINT"),
-                                       (signal.SIGTERM, sigterm_timeout, "SIGTERM")):
+            for sig, timeout, name in (
+                (signal.SIGINT, sigint_timeout, "SIGINT"),
+                (signal.SIGTERM, sigterm_timeout, "SIGTERM"),
+            ):
                 try:
                     os.kill(self.proc.pid, sig)
                 except ProcessLookupError:
@@ -120,7 +132,7 @@ class DemoHistory:
 
     status: list = field(default_factory=list)
     evaluation: list = field(default_factory=list)
-    weights: Optional[np.ndarray] = None
+    weights: np.ndarray | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def latest_status(self) -> dict:
@@ -152,7 +164,9 @@ class _Monitor:
         self.node = rclpy.create_node("demo_monitor", context=self.context)
         self.node.create_subscription(String, "learner_status", self._on_status, LATCHED_QOS)
         self.node.create_subscription(String, EVALUATION_TOPIC, self._on_evaluation, EVENT_QOS)
-        self.node.create_subscription(Float64MultiArray, "reward_weights", self._on_weights, LATCHED_QOS)
+        self.node.create_subscription(
+            Float64MultiArray, "reward_weights", self._on_weights, LATCHED_QOS
+        )
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -163,7 +177,7 @@ class _Monitor:
         while not self._stop.is_set() and self.context.ok():
             try:
                 self.executor.spin_once(timeout_sec=0.1)
-            except Exception:  # noqa: BLE001
+            except Exception:
                 time.sleep(0.05)
 
     def _now(self) -> float:
@@ -208,20 +222,26 @@ def _progress_line(t: float, history: DemoHistory) -> str:
     solver = st.get("solver") or {}
     last = st.get("last_solve") or {}
     error = ev.get("error")
-    noise = "".join(f", {n['kind'][:4]} error rate {n['error_rate']:.2f}" for n in last.get("noise") or []
-                    if n.get("error_rate") is not None)
-    return (f"[{t:6.1f} s] feedback {st.get('accepted', 0):5d} "
-            f"(demo {counts.get('demonstration', 0)}, pref {counts.get('preference', 0)}, "
-            f"stars {counts.get('star_rating', 0)}, oracle {counts.get('oracle', 0)}; "
-            f"rejected {st.get('rejected', 0)}) | solves {solver.get('solves', 0)} "
-            f"(converged {solver.get('converged', 0)}, last {last.get('status', '-').lower()}, "
-            f"conflicts {last.get('n_conflicts', 0)}{noise}) | "
-            f"misprediction error {'-' if error is None else f'{error:.4f}'}")
+    noise = "".join(
+        f", {n['kind'][:4]} error rate {n['error_rate']:.2f}"
+        for n in last.get("noise") or []
+        if n.get("error_rate") is not None
+    )
+    return (
+        f"[{t:6.1f} s] feedback {st.get('accepted', 0):5d} "
+        f"(demo {counts.get('demonstration', 0)}, pref {counts.get('preference', 0)}, "
+        f"stars {counts.get('star_rating', 0)}, oracle {counts.get('oracle', 0)}; "
+        f"rejected {st.get('rejected', 0)}) | solves {solver.get('solves', 0)} "
+        f"(converged {solver.get('converged', 0)}, last {last.get('status', '-').lower()}, "
+        f"conflicts {last.get('n_conflicts', 0)}{noise}) | "
+        f"misprediction error {'-' if error is None else f'{error:.4f}'}"
+    )
 
 
 # ----------------------------------------------------------------------------- plots
 def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Path]:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -240,8 +260,16 @@ def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Pat
     st_n = np.array([s.get("accepted", 0) for _, s in status]) if status else np.zeros(0)
     ev_t = np.array([t for t, _ in evaluation]) if evaluation else np.zeros(0)
     ev_e = np.array([e.get("error", np.nan) for _, e in evaluation]) if evaluation else np.zeros(0)
-    ev_n = np.array([st_n[max(0, int(np.searchsorted(st_t, t, side="right")) - 1)] if st_n.size else 0
-                     for t in ev_t]) if ev_t.size else np.zeros(0)
+    ev_n = (
+        np.array(
+            [
+                st_n[max(0, int(np.searchsorted(st_t, t, side="right")) - 1)] if st_n.size else 0
+                for t in ev_t
+            ]
+        )
+        if ev_t.size
+        else np.zeros(0)
+    )
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     if ev_t.size:
         ax1.plot(ev_n, ev_e, ".-", color="tab:red")
@@ -271,18 +299,27 @@ def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Pat
         mdp = mdp_from_spec(mdp_spec)
         truth = true_reward(mdp, seed)
         fig, axes = plt.subplots(1, 2, figsize=(9.5, 4.2))
-        panels = [("true reward (hidden from the learner)", truth),
-                  ("learned reward weights", weights if weights is not None and weights.size == truth.size else None)]
+        panels = [
+            ("true reward (hidden from the learner)", truth),
+            (
+                "learned reward weights",
+                weights if weights is not None and weights.size == truth.size else None,
+            ),
+        ]
         for ax, (title, values) in zip(axes, panels):
             ax.set_title(title)
             ax.set_xticks([])
             ax.set_yticks([])
             if values is None:
-                ax.text(0.5, 0.5, "nothing published", ha="center", va="center", transform=ax.transAxes)
+                ax.text(
+                    0.5, 0.5, "nothing published", ha="center", va="center", transform=ax.transAxes
+                )
                 continue
             im = ax.imshow(np.asarray(values).reshape(n, n), cmap="viridis")
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-        fig.suptitle("reward per grid cell (learned weights are identifiable up to shift and scale)")
+        fig.suptitle(
+            "reward per grid cell (learned weights are identifiable up to shift and scale)"
+        )
         fig.tight_layout()
         path = out / "reward_maps.png"
         fig.savefig(path, dpi=110)
@@ -293,26 +330,54 @@ def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Pat
 
 # ----------------------------------------------------------------------------- main
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="demo", description="Run the learner and a simulated operator for a while, "
-                                                         "then plot how the learner did.")
+    p = argparse.ArgumentParser(
+        prog="demo",
+        description="Run the learner and a simulated operator for a while, "
+        "then plot how the learner did.",
+    )
     p.add_argument("--duration", type=float, default=75.0, help="seconds of learning (default 75)")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)")
+    p.add_argument(
+        "--out", type=Path, default=Path("out/demo"), help="output directory (default out/demo)"
+    )
     p.add_argument("--mdp", default="gridworld:8", help="world model (default gridworld:8)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the operator's hidden reward (default 0)")
-    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 100..200)")
-    p.add_argument("--solve-period", type=float, default=1.0, help="learner solve_period in s (default 1.0)")
-    p.add_argument("--solve-time-budget", type=float, default=0.8, help="learner solve_time_budget in s")
-    p.add_argument("--rate-scale", type=float, default=1.0,
-                   help="multiply the operator's default rates (0.5 demos, 5 preferences, 2 ratings, 1 oracle /s)")
-    p.add_argument("--contradiction", type=float, default=0.05, help="fraction of wrong answers (default 0.05)")
-    p.add_argument("--model", choices=MODELS, default=DEFAULT_MODEL,
-                   help=f"the learner's model (default {DEFAULT_MODEL}); compare both with --contradiction 0.2")
-    p.add_argument("--progress-every", type=float, default=5.0, help="seconds between progress lines")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the operator's hidden reward (default 0)"
+    )
+    p.add_argument(
+        "--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 100..200)"
+    )
+    p.add_argument(
+        "--solve-period", type=float, default=1.0, help="learner solve_period in s (default 1.0)"
+    )
+    p.add_argument(
+        "--solve-time-budget", type=float, default=0.8, help="learner solve_time_budget in s"
+    )
+    p.add_argument(
+        "--rate-scale",
+        type=float,
+        default=1.0,
+        help="multiply the operator's default rates (0.5 demos, 5 preferences, 2 ratings, 1 oracle /s)",
+    )
+    p.add_argument(
+        "--contradiction",
+        type=float,
+        default=0.05,
+        help="fraction of wrong answers (default 0.05)",
+    )
+    p.add_argument(
+        "--model",
+        choices=MODELS,
+        default=DEFAULT_MODEL,
+        help=f"the learner's model (default {DEFAULT_MODEL}); compare both with --contradiction 0.2",
+    )
+    p.add_argument(
+        "--progress-every", type=float, default=5.0, help="seconds between progress lines"
+    )
     p.add_argument("--no-record", action="store_true", help="do not record a rosbag2 bag")
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the demo; see the module docstring.  Returns the exit status."""
     args = _parser().parse_args(argv)
     if args.duration <= 0:
@@ -325,20 +390,36 @@ def main(argv: Optional[list[str]] = None) -> int:
             shutil.rmtree(stale)
         elif stale.exists():
             stale.unlink()
-    domain = args.domain_id if args.domain_id is not None else random.SystemRandom().randint(100, 200)
+    domain = (
+        args.domain_id if args.domain_id is not None else random.SystemRandom().randint(100, 200)
+    )
     env = _child_env(domain)
     # the monitor runs in this process: same domain, set before rclpy creates a participant
     for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "RMW_IMPLEMENTATION"):
         os.environ[key] = env[key]
     os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
-    learner_params = {"mdp": args.mdp, "model": args.model, "store_path": str(out / "feedback.sqlite3"),
-                      "solve_period": args.solve_period, "solve_time_budget": args.solve_time_budget}
+    learner_params = {
+        "mdp": args.mdp,
+        "model": args.model,
+        "store_path": str(out / "feedback.sqlite3"),
+        "solve_period": args.solve_period,
+        "solve_time_budget": args.solve_time_budget,
+    }
     if not args.no_record:
         learner_params["record_path"] = str(out / "bag")
-    rates = {"demonstration_rate": 0.5, "preference_rate": 5.0, "star_rating_rate": 2.0, "oracle_rate": 1.0}
-    sim_params = {"mdp": args.mdp, "seed": args.seed, "contradiction_fraction": args.contradiction,
-                  **{k: v * args.rate_scale for k, v in rates.items()}}
+    rates = {
+        "demonstration_rate": 0.5,
+        "preference_rate": 5.0,
+        "star_rating_rate": 2.0,
+        "oracle_rate": 1.0,
+    }
+    sim_params = {
+        "mdp": args.mdp,
+        "seed": args.seed,
+        "contradiction_fraction": args.contradiction,
+        **{k: v * args.rate_scale for k, v in rates.items()},
+    }
 
     def ros_args(params: dict[str, Any]) -> list[str]:
         out_args = ["--ros-args"]
@@ -346,15 +427,26 @@ def main(argv: Optional[list[str]] = None) -> int:
             out_args += ["-p", f"{key}:={value}"]
         return out_args
 
-    print(f"demo: ROS_DOMAIN_ID={domain} (localhost only), {args.mdp}, {args.model} model, {args.duration:g} s, "
-          f"{args.contradiction:g} contradictory answers, output in {out}", flush=True)
+    print(
+        f"demo: ROS_DOMAIN_ID={domain} (localhost only), {args.mdp}, {args.model} model, {args.duration:g} s, "
+        f"{args.contradiction:g} contradictory answers, output in {out}",
+        flush=True,
+    )
     t0 = time.monotonic()
     history = DemoHistory()
     monitor = _Monitor(history, t0)
-    learner = _Child("learner", ["-m", "feedback_irl_ros.learner_node", *ros_args(learner_params)], env,
-                     out / "learner.log")
-    sim = _Child("operator_sim", ["-m", "feedback_irl_ros.operator_sim", *ros_args(sim_params)], env,
-                 out / "operator_sim.log")
+    learner = _Child(
+        "learner",
+        ["-m", "feedback_irl_ros.learner_node", *ros_args(learner_params)],
+        env,
+        out / "learner.log",
+    )
+    sim = _Child(
+        "operator_sim",
+        ["-m", "feedback_irl_ros.operator_sim", *ros_args(sim_params)],
+        env,
+        out / "operator_sim.log",
+    )
     interrupted = False
     try:
         next_line = t0 + args.progress_every
@@ -382,33 +474,51 @@ def main(argv: Optional[list[str]] = None) -> int:
         finally:
             signal.signal(signal.SIGINT, previous)
     print(_progress_line(time.monotonic() - t0, history), flush=True)
-    print(f"demo: operator_sim exit {sim_code} ({sim_how}); learner exit {learner_code} ({learner_how})", flush=True)
+    print(
+        f"demo: operator_sim exit {sim_code} ({sim_how}); learner exit {learner_code} ({learner_how})",
+        flush=True,
+    )
 
     written = _plot(out, history, args.mdp, args.seed)
-    summary: dict[str, Any] = {"domain_id": domain, "mdp": args.mdp, "model": args.model,
-                               "contradiction": args.contradiction, "seed": args.seed, "duration": args.duration,
-                               "learner_exit": learner_code, "operator_sim_exit": sim_code,
-                               "final_status": history.latest_status(), "final_evaluation": history.latest_evaluation(),
-                               "first_error": history.evaluation[0][1].get("error") if history.evaluation else None,
-                               "plots": [p.name for p in written]}
+    summary: dict[str, Any] = {
+        "domain_id": domain,
+        "mdp": args.mdp,
+        "model": args.model,
+        "contradiction": args.contradiction,
+        "seed": args.seed,
+        "duration": args.duration,
+        "learner_exit": learner_code,
+        "operator_sim_exit": sim_code,
+        "final_status": history.latest_status(),
+        "final_evaluation": history.latest_evaluation(),
+        "first_error": history.evaluation[0][1].get("error") if history.evaluation else None,
+        "plots": [p.name for p in written],
+    }
     bag_dir = out / "bag"
     if bag_dir.is_dir():
         try:
             import warnings
 
             from .io.bags import BagReader
+
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 reader = BagReader(bag_dir)
-            summary["bag"] = {"path": str(bag_dir), "messages": reader.message_count,
-                              "per_topic": reader.message_counts, "complete": reader.complete}
+            summary["bag"] = {
+                "path": str(bag_dir),
+                "messages": reader.message_count,
+                "per_topic": reader.message_counts,
+                "complete": reader.complete,
+            }
             print(f"demo: recorded {reader.message_count} messages in {bag_dir}", flush=True)
-        except Exception as exc:  # noqa: BLE001 - the plots are still worth having
+        except Exception as exc:
             summary["bag"] = {"path": str(bag_dir), "error": str(exc)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8")
+    (out / "summary.json").write_text(
+        json.dumps(summary, indent=2, default=str) + "\n", encoding="utf-8"
+    )
     for path in written:
         print(f"demo: wrote {path}", flush=True)
-    ok = (not interrupted and learner_code == 0 and sim_code == 0 and history.weights is not None)
+    ok = not interrupted and learner_code == 0 and sim_code == 0 and history.weights is not None
     return 0 if ok else 1
 
 

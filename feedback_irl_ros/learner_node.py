@@ -37,6 +37,7 @@ the last published outputs and the last good solver state, and is reported in
 ``learner_status`` and ``/diagnostics``; it is retried when new feedback
 arrives, a solver parameter changes or ``~/solve_now`` is called.
 """
+
 from __future__ import annotations
 
 import collections
@@ -50,29 +51,55 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
-from .core.admm import DEFAULT_MODEL, MODELS, SolverSettings, SolverState, SolveResult, SolveStatus
+from .core.admm import DEFAULT_MODEL, MODELS, SolveResult, SolverSettings, SolverState, SolveStatus
 from .core.feedback import KINDS, FeedbackError, FeedbackItem, FeedbackSet, SparseCounts
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
 from .core.solvers import Solver, fits, make_solver
-from .node_main import StartupError, run_node
-from .offline import load_mdp_spec
-from .io.messages import (TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message,
-                          parse_stored_message)
+from .io.messages import (
+    TOPIC_FOR_KIND,
+    MessageError,
+    ParsedMessage,
+    parse_message,
+    parse_stored_message,
+)
 from .io.reduced import STEPS_MARKER, decode_rows, encode_item, steps_item
 from .io.schemas import get_validator
-from .io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError, StoreMismatchError,
-                       default_store_path)
+from .io.store import (
+    FeedbackStore,
+    MDPSignature,
+    StoreCorruptError,
+    StoreError,
+    StoreMismatchError,
+    default_store_path,
+)
+from .node_main import StartupError, run_node
+from .offline import load_mdp_spec
 
-__all__ = ["NODE_NAME", "mdp_from_spec", "resolve_store_path", "Rejection", "IngestReport", "SliceOutcome",
-           "InlineSolver", "ProcessSolver", "SolverProcessError",
-           "ReloadReport", "LearnerConfig", "LearnerCore", "node_class", "StartupError", "main"]
+__all__ = [
+    "NODE_NAME",
+    "IngestReport",
+    "InlineSolver",
+    "LearnerConfig",
+    "LearnerCore",
+    "ProcessSolver",
+    "Rejection",
+    "ReloadReport",
+    "SliceOutcome",
+    "SolverProcessError",
+    "StartupError",
+    "main",
+    "mdp_from_spec",
+    "node_class",
+    "resolve_store_path",
+]
 
 #: Default node name.
 NODE_NAME = "feedback_irl"
@@ -122,7 +149,7 @@ def mdp_from_spec(spec: str) -> MDP:
         raise StartupError(str(exc)) from None
 
 
-def resolve_store_path(value: str) -> Optional[Path]:
+def resolve_store_path(value: str) -> Path | None:
     """The ``store_path`` parameter as a path; ``""``/``"none"`` mean no store, ``"default"`` the XDG default."""
     value = str(value).strip()
     if value in _NO_STORE:
@@ -132,7 +159,7 @@ def resolve_store_path(value: str) -> Optional[Path]:
     return Path(value).expanduser()
 
 
-def _finite(value: Any) -> Optional[float]:
+def _finite(value: Any) -> float | None:
     """A float for JSON, or None when not finite (JSON has no inf/NaN)."""
     try:
         number = float(value)
@@ -141,7 +168,7 @@ def _finite(value: Any) -> Optional[float]:
     return number if math.isfinite(number) else None
 
 
-def _peek_id(text: str) -> Optional[str]:
+def _peek_id(text: str) -> str | None:
     """The ``id`` of a rejected message when it can still be read (for the rejection report)."""
     try:
         obj = json.loads(text)
@@ -176,21 +203,41 @@ class Rejection:
     kind: str
     field: str
     reason: str
-    item_id: Optional[str]
+    item_id: str | None
     preview: str
     size: int
 
     @classmethod
-    def of(cls, kind: str, text: str, field_name: str, reason: str,
-           item_id: Optional[str] = None) -> "Rejection":
+    def of(
+        cls, kind: str, text: str, field_name: str, reason: str, item_id: str | None = None
+    ) -> Rejection:
         """Build a rejection of ``text``, reading its id if not given."""
-        preview = text if len(text) <= REJECTED_PREVIEW_CHARS else text[:REJECTED_PREVIEW_CHARS - 3] + "..."
-        return cls(kind, field_name, reason, item_id if item_id is not None else _peek_id(text), preview, len(text))
+        preview = (
+            text
+            if len(text) <= REJECTED_PREVIEW_CHARS
+            else text[: REJECTED_PREVIEW_CHARS - 3] + "..."
+        )
+        return cls(
+            kind,
+            field_name,
+            reason,
+            item_id if item_id is not None else _peek_id(text),
+            preview,
+            len(text),
+        )
 
     def as_dict(self, topic: str) -> dict[str, Any]:
         """The ``feedback/rejected`` JSON object."""
-        return {"topic": topic, "kind": self.kind, "id": self.item_id, "field": self.field, "reason": self.reason,
-                "input": self.preview, "input_chars": self.size, "stamp": time.time()}
+        return {
+            "topic": topic,
+            "kind": self.kind,
+            "id": self.item_id,
+            "field": self.field,
+            "reason": self.reason,
+            "input": self.preview,
+            "input_chars": self.size,
+            "stamp": time.time(),
+        }
 
 
 @dataclass(frozen=True)
@@ -231,12 +278,12 @@ class SliceOutcome:
         One line for logs and the ``~/solve_now`` reply.
     """
 
-    result: Optional[SolveResult]
+    result: SolveResult | None
     publish: bool
-    theta: Optional[np.ndarray]
-    policy: Optional[np.ndarray]
+    theta: np.ndarray | None
+    policy: np.ndarray | None
     n_items: int
-    error: Optional[str]
+    error: str | None
     summary: str
 
     @property
@@ -291,15 +338,30 @@ class LearnerConfig:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.solve_time_budget) and self.solve_time_budget > 0):
-            raise ValueError(f"solve_time_budget: must be a finite number > 0, got {self.solve_time_budget!r}")
+            raise ValueError(
+                f"solve_time_budget: must be a finite number > 0, got {self.solve_time_budget!r}"
+            )
         if not (math.isfinite(self.solve_period) and self.solve_period > 0):
-            raise ValueError(f"solve_period: must be a finite number > 0, got {self.solve_period!r}")
-        if isinstance(self.max_stars, bool) or not isinstance(self.max_stars, int) or self.max_stars < 1:
+            raise ValueError(
+                f"solve_period: must be a finite number > 0, got {self.solve_period!r}"
+            )
+        if (
+            isinstance(self.max_stars, bool)
+            or not isinstance(self.max_stars, int)
+            or self.max_stars < 1
+        ):
             raise ValueError(f"max_stars: must be an integer >= 1, got {self.max_stars!r}")
 
     @staticmethod
-    def solver_settings(*, l2: float, rho: float, multiplier_cap: float, eps_abs: float,
-                        eps_rel: float, model: str = DEFAULT_MODEL) -> SolverSettings:
+    def solver_settings(
+        *,
+        l2: float,
+        rho: float,
+        multiplier_cap: float,
+        eps_abs: float,
+        eps_rel: float,
+        model: str = DEFAULT_MODEL,
+    ) -> SolverSettings:
         """SolverSettings from parameter values.
 
         ``multiplier_cap <= 0`` means no cap (hard constraints); ``l2 < 0`` the model's
@@ -311,14 +373,24 @@ class LearnerConfig:
             Naming the offending field.
         """
         cap = None if multiplier_cap is None or multiplier_cap <= 0 else float(multiplier_cap)
-        return SolverSettings(l2=None if l2 is None or l2 < 0 else float(l2), rho=float(rho), multiplier_cap=cap,
-                              eps_abs=float(eps_abs), eps_rel=float(eps_rel), model=str(model))
+        return SolverSettings(
+            l2=None if l2 is None or l2 < 0 else float(l2),
+            rho=float(rho),
+            multiplier_cap=cap,
+            eps_abs=float(eps_abs),
+            eps_rel=float(eps_rel),
+            model=str(model),
+        )
 
 
 def _conflict_json(conflict: Any) -> dict[str, Any]:
     """A conflict for ``learner_status``: multiplier (constraints) or probabilities (likelihood)."""
-    out: dict[str, Any] = {"kind": conflict.kind, "index": conflict.index, "id": conflict.item_id,
-                           "multiplier": _finite(conflict.multiplier)}
+    out: dict[str, Any] = {
+        "kind": conflict.kind,
+        "index": conflict.index,
+        "id": conflict.item_id,
+        "multiplier": _finite(conflict.multiplier),
+    }
     if conflict.probability is not None:
         out["probability"] = _finite(conflict.probability)
         out["error_probability"] = _finite(conflict.error_probability)
@@ -327,10 +399,12 @@ def _conflict_json(conflict: Any) -> dict[str, Any]:
 
 def _noise_json(estimate: Any) -> dict[str, Any]:
     """A learned :class:`~feedback_irl_ros.core.likelihood.NoiseEstimate` for ``learner_status`` (no NaN/inf)."""
+
     def clean(value: Any) -> Any:
         if isinstance(value, (list, tuple)):
             return [clean(v) for v in value]
         return _finite(value) if isinstance(value, float) else value
+
     return {k: clean(v) for k, v in estimate.as_dict().items()}
 
 
@@ -349,8 +423,11 @@ def _named_conflicts(result: SolveResult, feedback: FeedbackSet) -> SolveResult:
     named = []
     for c in result.conflicts:
         ids = feedback.ids.get(c.kind, [])
-        named.append(c if c.item_id is not None or c.index >= len(ids) else
-                     dataclasses.replace(c, item_id=ids[c.index]))
+        named.append(
+            c
+            if c.item_id is not None or c.index >= len(ids)
+            else dataclasses.replace(c, item_id=ids[c.index])
+        )
     return dataclasses.replace(result, conflicts=tuple(named))
 
 
@@ -369,15 +446,27 @@ class InlineSolver:
     def __init__(self, mdp: MDP) -> None:
         self.mdp = mdp
         self._stop = threading.Event()
-        self._solver: Optional[Solver] = None
+        self._solver: Solver | None = None
 
-    def run(self, snapshot: FeedbackSet, new_items: Sequence[Any], n_items: int, settings: SolverSettings,
-            state: Optional[SolverState], budget: float) -> tuple[SolveResult, Optional[np.ndarray]]:
+    def run(
+        self,
+        snapshot: FeedbackSet,
+        new_items: Sequence[Any],
+        n_items: int,
+        settings: SolverSettings,
+        state: SolverState | None,
+        budget: float,
+    ) -> tuple[SolveResult, np.ndarray | None]:
         """One slice on ``snapshot``; returns the result and, if it is publishable, its policy."""
         if not fits(self._solver, settings):
             self._solver = make_solver(self.mdp, settings)
-        result = self._solver.solve(snapshot, settings=settings, state=state, max_seconds=budget,
-                                    callback=lambda *_: self._stop.is_set())
+        result = self._solver.solve(
+            snapshot,
+            settings=settings,
+            state=state,
+            max_seconds=budget,
+            callback=lambda *_: self._stop.is_set(),
+        )
         policy = policy_for_reward(self.mdp, result.theta) if _wants_policy(result) else None
         return result, policy
 
@@ -455,9 +544,9 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)  # when CPUs are scarce, ingestion goes first
     feedback = FeedbackSet(mdp.n_features)
-    solver: Optional[Solver] = None
-    last_state: Optional[SolverState] = None
-    broken: Optional[str] = None  # why the replica cannot be trusted (a chunk failed)
+    solver: Solver | None = None
+    last_state: SolverState | None = None
+    broken: str | None = None  # why the replica cannot be trusted (a chunk failed)
     conn.send(("ready", os.getpid()))
     while True:
         try:
@@ -483,8 +572,15 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
         if what == "rows":
             _, kind, indptr, indices, data, values, (names, codes) = request
             try:
-                feedback.add_reduced(kind, indptr, indices, data, values, [None] * int(values.size),
-                                     [names[c] for c in codes.tolist()])
+                feedback.add_reduced(
+                    kind,
+                    indptr,
+                    indices,
+                    data,
+                    values,
+                    [None] * int(values.size),
+                    [names[c] for c in codes.tolist()],
+                )
             except FeedbackError as exc:
                 broken = f"replica chunk of {kind} rows rejected: {exc}"
             continue
@@ -497,18 +593,25 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
                 continue
             feedback.extend(items)
             if len(feedback) != n_items:
-                conn.send(("error", f"replica has {len(feedback)} items, expected {n_items}", True))
+                conn.send(
+                    ("error", f"replica has {len(feedback)} items, expected {n_items}", True)
+                )
                 continue
             if isinstance(state, str) and state == _SAME_STATE:
                 state = last_state
             if not fits(solver, settings):
                 solver = make_solver(mdp, settings)
-            result = solver.solve(feedback, settings=settings, state=state, max_seconds=budget,
-                                  callback=lambda *_: stop.is_set())
+            result = solver.solve(
+                feedback,
+                settings=settings,
+                state=state,
+                max_seconds=budget,
+                callback=lambda *_: stop.is_set(),
+            )
             last_state = result.state
             policy = policy_for_reward(mdp, result.theta) if _wants_policy(result) else None
             conn.send(("ok", result, policy))
-        except Exception as exc:  # noqa: BLE001 - reported to the parent, which keeps running
+        except Exception as exc:
             try:
                 conn.send(("error", f"{type(exc).__name__}: {exc}", False))
             except (OSError, ValueError):
@@ -518,14 +621,22 @@ def _solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
 _ROWS_ATTRIBUTE = {"preference": "preferences", "star_rating": "star_ratings", "oracle": "oracle"}
 
 
-def _replica_messages(snapshot: FeedbackSet, chunk_rows: Optional[int] = None) -> Iterator[tuple]:
+def _replica_messages(snapshot: FeedbackSet, chunk_rows: int | None = None) -> Iterator[tuple]:
     """The ``reset`` and ``rows`` requests that give a worker a replica of ``snapshot`` (chunks of
     ``chunk_rows`` rows, default :data:`_SHIP_CHUNK`, so neither side holds a pickle of the whole set)."""
     chunk_rows = int(chunk_rows or _SHIP_CHUNK)
-    sizes = {kind: (getattr(snapshot, attr).n_rows, getattr(snapshot, attr).nnz)
-             for kind, attr in _ROWS_ATTRIBUTE.items()}
-    yield ("reset", sizes, snapshot.demo_sum.copy(), snapshot.n_demonstrations, snapshot.count_demo_sum.copy(),
-           list(snapshot.demo_steps))
+    sizes = {
+        kind: (getattr(snapshot, attr).n_rows, getattr(snapshot, attr).nnz)
+        for kind, attr in _ROWS_ATTRIBUTE.items()
+    }
+    yield (
+        "reset",
+        sizes,
+        snapshot.demo_sum.copy(),
+        snapshot.n_demonstrations,
+        snapshot.count_demo_sum.copy(),
+        list(snapshot.demo_steps),
+    )
     for kind, attr in _ROWS_ATTRIBUTE.items():
         rows = getattr(snapshot, attr)
         if not rows.n_rows:
@@ -537,10 +648,20 @@ def _replica_messages(snapshot: FeedbackSet, chunk_rows: Optional[int] = None) -
             stop = min(start + chunk_rows, rows.n_rows)
             lo, hi = int(ip[start]), int(ip[stop])
             names: dict = {}
-            codes = np.fromiter((names.setdefault(src, len(names)) for src in sources[start:stop]), dtype=np.int32,
-                                count=stop - start)
-            yield ("rows", kind, (ip[start:stop + 1] - lo).astype(np.int64), mat.indices[lo:hi], mat.data[lo:hi],
-                   rows.values[start:stop].copy(), (list(names), codes))
+            codes = np.fromiter(
+                (names.setdefault(src, len(names)) for src in sources[start:stop]),
+                dtype=np.int32,
+                count=stop - start,
+            )
+            yield (
+                "rows",
+                kind,
+                (ip[start : stop + 1] - lo).astype(np.int64),
+                mat.indices[lo:hi],
+                mat.data[lo:hi],
+                rows.values[start:stop].copy(),
+                (list(names), codes),
+            )
 
 
 class ProcessSolver:
@@ -566,7 +687,9 @@ class ProcessSolver:
         import multiprocessing
 
         self.mdp = mdp
-        self._ctx = multiprocessing.get_context("spawn")  # never fork a process that runs DDS threads
+        self._ctx = multiprocessing.get_context(
+            "spawn"
+        )  # never fork a process that runs DDS threads
         self._stop = self._ctx.Event()
         self._start_timeout = start_timeout
         self._proc: Any = None
@@ -577,20 +700,24 @@ class ProcessSolver:
         self._start()
 
     @property
-    def pid(self) -> Optional[int]:
+    def pid(self) -> int | None:
         """The worker's pid (None when not running)."""
         return self._proc.pid if self._proc is not None else None
 
     def _start(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_solver_worker, args=(child, self.mdp, self._stop),
-                                 name="feedback-irl-solver", daemon=True)
+        proc = self._ctx.Process(
+            target=_solver_worker,
+            args=(child, self.mdp, self._stop),
+            name="feedback-irl-solver",
+            daemon=True,
+        )
         with _stop_signals_blocked():
             proc.start()
         child.close()
         self._proc, self._conn, self._synced = proc, parent, False
         self._ready = False
-        self._worker_state: Optional[SolverState] = None  # the state the worker returned last
+        self._worker_state: SolverState | None = None  # the state the worker returned last
         self.restarts += 1
 
     def _kill(self) -> None:
@@ -608,7 +735,9 @@ class ProcessSolver:
                 proc.kill()
                 proc.join(timeout=2.0)
         if proc is not None:
-            with contextlib.suppress(ValueError):  # still running (not reaped yet): the atexit handler reaps it
+            with contextlib.suppress(
+                ValueError
+            ):  # still running (not reaped yet): the atexit handler reaps it
                 proc.close()
 
     def _receive(self, timeout: float) -> Any:
@@ -625,8 +754,15 @@ class ProcessSolver:
             if time.monotonic() >= deadline:
                 raise SolverProcessError(f"solver worker did not answer within {timeout:.0f} s")
 
-    def run(self, snapshot: FeedbackSet, new_items: Sequence[Any], n_items: int, settings: SolverSettings,
-            state: Optional[SolverState], budget: float) -> tuple[SolveResult, Optional[np.ndarray]]:
+    def run(
+        self,
+        snapshot: FeedbackSet,
+        new_items: Sequence[Any],
+        n_items: int,
+        settings: SolverSettings,
+        state: SolverState | None,
+        budget: float,
+    ) -> tuple[SolveResult, np.ndarray | None]:
         """One slice in the worker; see :meth:`InlineSolver.run`.
 
         Raises
@@ -646,7 +782,9 @@ class ProcessSolver:
                 if not self._ready:
                     hello = self._receive(self._start_timeout)
                     if not (isinstance(hello, tuple) and hello and hello[0] == "ready"):
-                        raise SolverProcessError(f"unexpected greeting from the solver worker: {hello!r}")
+                        raise SolverProcessError(
+                            f"unexpected greeting from the solver worker: {hello!r}"
+                        )
                     self._ready = True
                 items = list(new_items)
                 if not self._synced:
@@ -654,7 +792,9 @@ class ProcessSolver:
                         self._conn.send(message)
                     items = []
                 same = state is not None and state is self._worker_state
-                self._conn.send(("solve", items, n_items, settings, _SAME_STATE if same else state, budget))
+                self._conn.send(
+                    ("solve", items, n_items, settings, _SAME_STATE if same else state, budget)
+                )
                 self._synced = True
                 answer = self._receive(2.0 * budget + 30.0)
             except SolverProcessError:
@@ -718,8 +858,16 @@ class LearnerCore:
     and never holds it while solving.  One slice runs at a time.
     """
 
-    def __init__(self, mdp: MDP, config: Optional[LearnerConfig] = None, *, store: Optional[FeedbackStore] = None,
-                 mdp_spec: str = "", solver: Any = None, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        mdp: MDP,
+        config: LearnerConfig | None = None,
+        *,
+        store: FeedbackStore | None = None,
+        mdp_spec: str = "",
+        solver: Any = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
         self.mdp = mdp
         self.mdp_spec = mdp_spec
         self.store = store
@@ -743,23 +891,23 @@ class LearnerCore:
         self._largest_batch = 0
         self._rejected = {k: 0 for k in KINDS}
         self._reject_buckets: collections.deque = collections.deque()  # [second, count]
-        self._reload: Optional[ReloadReport] = None
+        self._reload: ReloadReport | None = None
         self._version = 0
         # solver bookkeeping (under _solve_lock, read under _lock for the status)
-        self._state: Optional[SolverState] = None
+        self._state: SolverState | None = None
         self._state_source = "cold"
         self._resumable = False
         self._done_items = 0
         self._done_config_version = -1
-        self._running_since: Optional[float] = None
+        self._running_since: float | None = None
         self._solves = 0
         self._converged = 0
         self._failures = 0
         self._failed = False
-        self._last_solve: Optional[dict[str, Any]] = None
-        self._last_error: Optional[dict[str, Any]] = None
+        self._last_solve: dict[str, Any] | None = None
+        self._last_error: dict[str, Any] | None = None
         self._published = {"count": 0, "feedback_items": 0, "stamp": None}
-        self._published_theta: Optional[np.ndarray] = None
+        self._published_theta: np.ndarray | None = None
         # (items accepted in total, when): the acceptance time of the oldest item no published weights include
         self._accept_log: collections.deque = collections.deque()
         self._checkpoint_items = 0
@@ -817,7 +965,7 @@ class LearnerCore:
         return self._version
 
     @property
-    def published_theta(self) -> Optional[np.ndarray]:
+    def published_theta(self) -> np.ndarray | None:
         """The last published weights (a copy), or None."""
         theta = self._published_theta
         return None if theta is None else theta.copy()
@@ -850,13 +998,15 @@ class LearnerCore:
         if caught:
             note = "ignored: " + "; ".join(str(w.message) for w in caught)
         upto = checkpoint[2] if checkpoint is not None else -1
-        counts_at_upto: Optional[dict[str, int]] = {k: 0 for k in KINDS} if upto == 0 else None
+        counts_at_upto: dict[str, int] | None = {k: 0 for k in KINDS} if upto == 0 else None
         skipped = skipped_upto = 0
         items = 0
         # items with a stored constraint row are decoded and appended in bulk, per kind (rows are
         # ordered within a kind only); an item without one, or whose row does not decode, is parsed
         # from its payload after the pending rows of its kind
-        pending: dict[str, list] = {k: [] for k in KINDS}  # (seq, kind, item_id, reduced, source) rows
+        pending: dict[str, list] = {
+            k: [] for k in KINDS
+        }  # (seq, kind, item_id, reduced, source) rows
         backfill: list[tuple[int, bytes]] = []
         upgrade: list[tuple[int, bytes]] = []
         old_demonstrations = self.store.upgraded_from is not None and self.store.upgraded_from < 3
@@ -872,7 +1022,7 @@ class LearnerCore:
             reserved.add(kind)
             rows = getattr(self._feedback, _ROWS_ATTRIBUTE[kind])
             left = max(int(stored.get(kind, 0)) - rows.n_rows, n_rows)
-            rows.reserve(2 * left, int(math.ceil(2.0 * left * nnz / n_rows)) + 1024)
+            rows.reserve(2 * left, math.ceil(2.0 * left * nnz / n_rows) + 1024)
 
         def flush(kind: str) -> None:
             """Add the pending rows of one kind in order: runs with stored rows in bulk, the rest parsed."""
@@ -897,16 +1047,28 @@ class LearnerCore:
                             if kind == "demonstration":
                                 add_demonstrations(run, indptr, indices, data, values)
                             else:
-                                self._feedback.add_reduced(kind, indptr, indices, data, values,
-                                                           [r[2] for r in run], [r[4] for r in run])
+                                self._feedback.add_reduced(
+                                    kind,
+                                    indptr,
+                                    indices,
+                                    data,
+                                    values,
+                                    [r[2] for r in run],
+                                    [r[4] for r in run],
+                                )
                             items += len(run)
                             continue
                         except FeedbackError:
                             pass
                 parse_run(run)  # no row, or something did not decode or check: from the payloads
 
-        def add_demonstrations(run: list, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
-                               values: np.ndarray) -> None:
+        def add_demonstrations(
+            run: list,
+            indptr: np.ndarray,
+            indices: np.ndarray,
+            data: np.ndarray,
+            values: np.ndarray,
+        ) -> None:
             """Demonstration rows: steps (:data:`STEPS_MARKER`) or feature counts; all of them or none."""
             rebuilt = []
             for n, row in enumerate(run):
@@ -914,8 +1076,15 @@ class LearnerCore:
                 if values[n] == STEPS_MARKER:
                     rebuilt.append(steps_item(self.mdp, indices[a:b], data[a:b], row[2], row[4]))
                 else:
-                    rebuilt.append(FeedbackItem("demonstration", (SparseCounts(indices[a:b], data[a:b]),), None,
-                                                row[2], row[4]))
+                    rebuilt.append(
+                        FeedbackItem(
+                            "demonstration",
+                            (SparseCounts(indices[a:b], data[a:b]),),
+                            None,
+                            row[2],
+                            row[4],
+                        )
+                    )
             probe = FeedbackSet(self.mdp.n_features)
             probe.extend(rebuilt)  # raises FeedbackError before anything is added to the real set
             self._feedback.extend(rebuilt)
@@ -928,12 +1097,16 @@ class LearnerCore:
                     payload = texts.get(seq)
                     if payload is None:
                         raise MessageError("(root)", f"stored item {seq} vanished")
-                    parsed = parse_stored_message(kind, payload, self.mdp, max_stars=_RELOAD_MAX_STARS)
+                    parsed = parse_stored_message(
+                        kind, payload, self.mdp, max_stars=_RELOAD_MAX_STARS
+                    )
                     self._feedback.add(parsed.item)
                     items += 1
                     if reduced is None:  # from before schema 2: store its row for the next restart
                         backfill.append((seq, encode_item(parsed.item)))
-                    elif kind == "demonstration" and old_demonstrations:  # its steps, instead of its count
+                    elif (
+                        kind == "demonstration" and old_demonstrations
+                    ):  # its steps, instead of its count
                         upgrade.append((seq, encode_item(parsed.item)))
                 except (MessageError, FeedbackError):
                     skipped += 1
@@ -964,12 +1137,18 @@ class LearnerCore:
                 try:
                     self.store.fill_reduced(backfill)
                 except StoreError as exc:  # only the next restart's speed is at stake
-                    self._error("store", f"could not store the constraint rows of {len(backfill)} old items: {exc}")
+                    self._error(
+                        "store",
+                        f"could not store the constraint rows of {len(backfill)} old items: {exc}",
+                    )
             if upgrade:
                 try:
                     self.store.replace_reduced(upgrade)
                 except StoreError as exc:
-                    self._error("store", f"could not store the steps of {len(upgrade)} old demonstrations: {exc}")
+                    self._error(
+                        "store",
+                        f"could not store the steps of {len(upgrade)} old demonstrations: {exc}",
+                    )
             self._last_seq = max(self._last_seq, self.store.last_seq)
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
@@ -983,13 +1162,20 @@ class LearnerCore:
         self._reload = ReloadReport(items, skipped, time.perf_counter() - t0, note, counts)
         return self._reload
 
-    def _restore_checkpoint(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any],
-                            counts_at_upto: Optional[dict[str, int]], skipped_upto: int) -> str:
+    def _restore_checkpoint(
+        self,
+        arrays: Mapping[str, np.ndarray],
+        meta: Mapping[str, Any],
+        counts_at_upto: dict[str, int] | None,
+        skipped_upto: int,
+    ) -> str:
         if skipped_upto:
             return f"ignored: {skipped_upto} stored items before it no longer parse"
         if counts_at_upto is None or dict(meta.get("counts", {})) != counts_at_upto:
-            return (f"ignored: it was saved for counts {meta.get('counts')}, the store rebuilds "
-                    f"{counts_at_upto}")
+            return (
+                f"ignored: it was saved for counts {meta.get('counts')}, the store rebuilds "
+                f"{counts_at_upto}"
+            )
         try:
             state = SolverState.from_arrays(dict(arrays))
         except (KeyError, ValueError, TypeError) as exc:
@@ -997,7 +1183,10 @@ class LearnerCore:
         if state.theta.shape != (self.mdp.n_features,) or not np.all(np.isfinite(state.theta)):
             return f"ignored: theta of shape {state.theta.shape} does not fit K = {self.mdp.n_features}"
         if state.model != self._config.settings.model:
-            return f"ignored: it was saved by the {state.model} model, the learner runs the {self._config.settings.model}"
+            return (
+                f"ignored: it was saved by the {state.model} model, "
+                f"the learner runs the {self._config.settings.model}"
+            )
         with self._solve_lock:
             self._state = state
             self._state_source = "checkpoint"
@@ -1005,7 +1194,7 @@ class LearnerCore:
             self._checkpoint_items = sum(counts_at_upto.values())
         return "loaded"
 
-    def checkpoint_outputs(self) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    def checkpoint_outputs(self) -> tuple[np.ndarray, np.ndarray] | None:
         """``(theta, policy)`` of a restored checkpoint, to publish at start-up, or None."""
         state = self._state
         if state is None or self._state_source != "checkpoint":
@@ -1013,7 +1202,9 @@ class LearnerCore:
         policy = policy_for_reward(self.mdp, state.theta)
         if not (np.all(np.isfinite(state.theta)) and np.all(np.isfinite(policy))):
             return None
-        self._mark_published(state.theta, self._checkpoint_items)  # the items its multipliers line up with
+        self._mark_published(
+            state.theta, self._checkpoint_items
+        )  # the items its multipliers line up with
         return state.theta.copy(), policy
 
     # ------------------------------------------------------------------ ingestion
@@ -1083,12 +1274,33 @@ class LearnerCore:
                 fresh.append(entry)
             if fresh and self.store is not None:
                 try:
-                    seqs = self.store.append_many([(kind, text, parsed.item_id, ns, encode_item(parsed.item),
-                                                    parsed.source) for parsed, text, ns in fresh])
+                    seqs = self.store.append_many(
+                        [
+                            (
+                                kind,
+                                text,
+                                parsed.item_id,
+                                ns,
+                                encode_item(parsed.item),
+                                parsed.source,
+                            )
+                            for parsed, text, ns in fresh
+                        ]
+                    )
                 except (StoreError, ValueError, TypeError) as exc:
-                    self._error("store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}")
-                    rejections += [Rejection.of(kind, text, "(store)", f"not stored, please re-send: {exc}",
-                                                parsed.item_id) for parsed, text, _ in fresh]
+                    self._error(
+                        "store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}"
+                    )
+                    rejections += [
+                        Rejection.of(
+                            kind,
+                            text,
+                            "(store)",
+                            f"not stored, please re-send: {exc}",
+                            parsed.item_id,
+                        )
+                        for parsed, text, _ in fresh
+                    ]
                     fresh = []
                     seqs = []
                 kept = []
@@ -1105,7 +1317,9 @@ class LearnerCore:
                 try:
                     self._feedback.add(parsed.item)
                 except FeedbackError as exc:  # parse_message guarantees this does not happen
-                    rejections.append(Rejection.of(kind, text, exc.field, exc.reason, parsed.item_id))
+                    rejections.append(
+                        Rejection.of(kind, text, exc.field, exc.reason, parsed.item_id)
+                    )
                     continue
                 if parsed.item_id is not None:
                     self._seen_ids.add(parsed.item_id)
@@ -1131,7 +1345,7 @@ class LearnerCore:
             return False
         return self._resumable or n != self._done_items or version != self._done_config_version
 
-    def solve_step(self, *, force: bool = False) -> Optional[SliceOutcome]:
+    def solve_step(self, *, force: bool = False) -> SliceOutcome | None:
         """Run one solver slice bounded by ``solve_time_budget``.
 
         Parameters
@@ -1165,38 +1379,74 @@ class LearnerCore:
             if state is not None and state.model != config.settings.model:
                 state, source = None, "cold"  # the model changed since: a clean re-solve
             try:
-                return self._run_slice(snapshot, new_items, n_items, upto_seq, counts, config, config_version,
-                                       state, source)
+                return self._run_slice(
+                    snapshot,
+                    new_items,
+                    n_items,
+                    upto_seq,
+                    counts,
+                    config,
+                    config_version,
+                    state,
+                    source,
+                )
             finally:
                 with self._lock:
                     self._running_since = None
                     self._version += 1
 
-    def _run_slice(self, snapshot: FeedbackSet, new_items: list, n_items: int, upto_seq: int,
-                   counts: dict[str, int], config: LearnerConfig, config_version: int, state: Optional[SolverState],
-                   source: str) -> SliceOutcome:
+    def _run_slice(
+        self,
+        snapshot: FeedbackSet,
+        new_items: list,
+        n_items: int,
+        upto_seq: int,
+        counts: dict[str, int],
+        config: LearnerConfig,
+        config_version: int,
+        state: SolverState | None,
+        source: str,
+    ) -> SliceOutcome:
         warm = "cold" if state is None else source
         t0 = time.perf_counter()
         try:
-            result, policy = self.solver.run(snapshot, new_items, n_items, config.settings, state,
-                                             config.solve_time_budget)
+            result, policy = self.solver.run(
+                snapshot, new_items, n_items, config.settings, state, config.solve_time_budget
+            )
             self._slice_seconds = time.perf_counter() - t0
-        except SolverProcessError as exc:  # the worker died or hung: it restarts, retry on the next tick
-            return self._failure(None, n_items, config_version, warm, f"solver worker failed: {exc}", retry=True)
-        except Exception as exc:  # noqa: BLE001 - a solver bug must not take the node down
-            self._state, self._state_source = None, "cold"  # e.g. a state that no longer fits: retry cold
-            return self._failure(None, n_items, config_version, warm, f"solver raised {type(exc).__name__}: {exc}")
+        except (
+            SolverProcessError
+        ) as exc:  # the worker died or hung: it restarts, retry on the next tick
+            return self._failure(
+                None, n_items, config_version, warm, f"solver worker failed: {exc}", retry=True
+            )
+        except Exception as exc:
+            self._state, self._state_source = (
+                None,
+                "cold",
+            )  # e.g. a state that no longer fits: retry cold
+            return self._failure(
+                None, n_items, config_version, warm, f"solver raised {type(exc).__name__}: {exc}"
+            )
         if result.status in (SolveStatus.INFEASIBLE, SolveStatus.NUMERICAL_ERROR):
             return self._failure(result, n_items, config_version, warm, result.message)
         theta = result.theta
         if not np.all(np.isfinite(theta)):
-            return self._failure(result, n_items, config_version, warm, "non-finite weights; nothing published")
+            return self._failure(
+                result, n_items, config_version, warm, "non-finite weights; nothing published"
+            )
         publish = policy is not None
-        if publish and (policy.shape != (self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions)
-                        or not np.all(np.isfinite(policy))):
-            return self._failure(result, n_items, config_version, warm, "non-finite policy; nothing published")
+        if publish and (
+            policy.shape != (self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions)
+            or not np.all(np.isfinite(policy))
+        ):
+            return self._failure(
+                result, n_items, config_version, warm, "non-finite policy; nothing published"
+            )
         self._state, self._state_source = result.state, "previous"
-        self._resumable = not result.success and not self._stop.is_set()  # resume even after 0 iterations
+        self._resumable = (
+            not result.success and not self._stop.is_set()
+        )  # resume even after 0 iterations
         if result.success:
             self._done_items, self._done_config_version = n_items, config_version
         self._failed = False
@@ -1205,11 +1455,25 @@ class LearnerCore:
             self._save_checkpoint(result, counts, upto_seq, config)
         if publish:
             self._mark_published(theta, n_items)
-        return SliceOutcome(result, publish, theta if publish else None, policy, n_items, None,
-                            self._summary(result, n_items, warm, publish))
+        return SliceOutcome(
+            result,
+            publish,
+            theta if publish else None,
+            policy,
+            n_items,
+            None,
+            self._summary(result, n_items, warm, publish),
+        )
 
-    def _failure(self, result: Optional[SolveResult], n_items: int, config_version: int, warm: str,
-                 reason: str, retry: bool = False) -> SliceOutcome:
+    def _failure(
+        self,
+        result: SolveResult | None,
+        n_items: int,
+        config_version: int,
+        warm: str,
+        reason: str,
+        retry: bool = False,
+    ) -> SliceOutcome:
         """Record a failed slice; unless ``retry``, it is not retried before something changes."""
         self._resumable = retry and not self._stop.is_set()
         if not retry:
@@ -1217,36 +1481,67 @@ class LearnerCore:
         self._failed = True
         self._error("solve", reason)
         self._record_slice(result, n_items, 0, warm, False, reason)
-        kept = "kept the last published outputs" if self._published_theta is not None else "nothing published yet"
-        return SliceOutcome(result, False, None, None, n_items, reason,
-                            f"solve failed on {n_items} items: {reason}; {kept}")
+        kept = (
+            "kept the last published outputs"
+            if self._published_theta is not None
+            else "nothing published yet"
+        )
+        return SliceOutcome(
+            result,
+            False,
+            None,
+            None,
+            n_items,
+            reason,
+            f"solve failed on {n_items} items: {reason}; {kept}",
+        )
 
-    def _record_slice(self, result: Optional[SolveResult], n_items: int, upto_seq: int, warm: str,
-                      published: bool, error: Optional[str]) -> None:
-        info: dict[str, Any] = {"status": "EXCEPTION" if result is None else result.status.name,
-                                "feedback_items": n_items, "warm": warm != "cold", "warm_source": warm,
-                                "published": published, "error": error, "stamp": self._clock()}
+    def _record_slice(
+        self,
+        result: SolveResult | None,
+        n_items: int,
+        upto_seq: int,
+        warm: str,
+        published: bool,
+        error: str | None,
+    ) -> None:
+        info: dict[str, Any] = {
+            "status": "EXCEPTION" if result is None else result.status.name,
+            "feedback_items": n_items,
+            "warm": warm != "cold",
+            "warm_source": warm,
+            "published": published,
+            "error": error,
+            "stamp": self._clock(),
+        }
         if result is not None:
             conflicts = list(result.conflicts)
-            info.update({
-                "message": result.message, "iterations": result.iterations,
-                "total_iterations": result.state.total_iterations,
-                "primal_residual": _finite(result.primal_residual), "dual_residual": _finite(result.dual_residual),
-                "objective": _finite(result.objective), "penalty": _finite(result.penalty),
-                "max_violation": {k: _finite(v) for k, v in result.max_violation.items()},
-                "n_conflicts": len(conflicts),
-                "conflicts": [_conflict_json(c) for c in conflicts[:MAX_LISTED_CONFLICTS]],
-                "model": result.model,
-                "noise": [_noise_json(n) for n in result.noise],
-                "seconds": round(result.seconds, 6), "rho": _finite(result.rho),
-                # where the slice's time went: workspace set-up (appending the new feedback), iterations, and
-                # the whole slice as the learner saw it (worker transfer and policy included)
-                "setup_seconds": round(result.setup_seconds, 6),
-                "iteration_seconds": round(result.iteration_seconds, 6),
-                "slice_seconds": round(self._slice_seconds, 6),
-                "appended_rows": result.appended_rows, "workspace_rebuilt": result.rebuilt,
-                "continued_iteration": result.continued,
-            })
+            info.update(
+                {
+                    "message": result.message,
+                    "iterations": result.iterations,
+                    "total_iterations": result.state.total_iterations,
+                    "primal_residual": _finite(result.primal_residual),
+                    "dual_residual": _finite(result.dual_residual),
+                    "objective": _finite(result.objective),
+                    "penalty": _finite(result.penalty),
+                    "max_violation": {k: _finite(v) for k, v in result.max_violation.items()},
+                    "n_conflicts": len(conflicts),
+                    "conflicts": [_conflict_json(c) for c in conflicts[:MAX_LISTED_CONFLICTS]],
+                    "model": result.model,
+                    "noise": [_noise_json(n) for n in result.noise],
+                    "seconds": round(result.seconds, 6),
+                    "rho": _finite(result.rho),
+                    # where the slice's time went: workspace set-up (appending the new feedback), iterations, and
+                    # the whole slice as the learner saw it (worker transfer and policy included)
+                    "setup_seconds": round(result.setup_seconds, 6),
+                    "iteration_seconds": round(result.iteration_seconds, 6),
+                    "slice_seconds": round(self._slice_seconds, 6),
+                    "appended_rows": result.appended_rows,
+                    "workspace_rebuilt": result.rebuilt,
+                    "continued_iteration": result.continued,
+                }
+            )
         with self._lock:
             self._solves += 1
             if result is not None:
@@ -1255,16 +1550,27 @@ class LearnerCore:
             self._last_solve = info
             self._version += 1
 
-    def _save_checkpoint(self, result: SolveResult, counts: dict[str, int], upto_seq: int,
-                         config: LearnerConfig) -> None:
+    def _save_checkpoint(
+        self, result: SolveResult, counts: dict[str, int], upto_seq: int, config: LearnerConfig
+    ) -> None:
         if self.store is None:
             return
         s = config.settings
-        meta = {"counts": counts, "n_items": sum(counts.values()), "mdp": self.mdp_spec, "saved": self._clock(),
-                "settings": {"model": s.model, "l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap,
-                             "eps_abs": s.eps_abs,
-                             "eps_rel": s.eps_rel},
-                "objective": _finite(result.objective)}
+        meta = {
+            "counts": counts,
+            "n_items": sum(counts.values()),
+            "mdp": self.mdp_spec,
+            "saved": self._clock(),
+            "settings": {
+                "model": s.model,
+                "l2": s.l2,
+                "rho": s.rho,
+                "multiplier_cap": s.multiplier_cap,
+                "eps_abs": s.eps_abs,
+                "eps_rel": s.eps_rel,
+            },
+            "objective": _finite(result.objective),
+        }
         try:
             self.store.save_checkpoint(result.state.to_arrays(), meta, upto_seq)
         except (StoreError, ValueError, TypeError) as exc:
@@ -1273,8 +1579,11 @@ class LearnerCore:
     def _mark_published(self, theta: np.ndarray, n_items: int) -> None:
         with self._lock:
             self._published_theta = np.array(theta, dtype=np.float64)
-            self._published = {"count": self._published["count"] + 1, "feedback_items": n_items,
-                               "stamp": self._clock()}
+            self._published = {
+                "count": self._published["count"] + 1,
+                "feedback_items": n_items,
+                "stamp": self._clock(),
+            }
             log = self._accept_log
             while log and log[0][0] <= n_items:
                 log.popleft()
@@ -1287,11 +1596,15 @@ class LearnerCore:
         if not total or (log and log[-1][0] >= total):
             return
         log.append((total, self._clock()))
-        if len(log) > _MAX_ACCEPT_LOG:  # merge neighbours, keeping the older time: the lag can only be overstated
+        if (
+            len(log) > _MAX_ACCEPT_LOG
+        ):  # merge neighbours, keeping the older time: the lag can only be overstated
             merged = list(log)
             log.clear()
-            log.extend((merged[i + 1][0] if i + 1 < len(merged) else merged[i][0], merged[i][1])
-                       for i in range(0, len(merged), 2))
+            log.extend(
+                (merged[i + 1][0] if i + 1 < len(merged) else merged[i][0], merged[i][1])
+                for i in range(0, len(merged), 2)
+            )
 
     def _lag(self, accepted: int) -> dict[str, Any]:
         """How far the published weights trail the accepted feedback (under ``_lock``)."""
@@ -1299,8 +1612,12 @@ class LearnerCore:
         since = self._accept_log[0][1] if items and self._accept_log else None
         seconds = max(self._clock() - since, 0.0) if since is not None else 0.0
         threshold = LAG_WARN_PERIODS * self._config.solve_period
-        return {"items": items, "seconds": round(seconds, 3), "warn_after_seconds": threshold,
-                "warn": bool(items and seconds > threshold)}
+        return {
+            "items": items,
+            "seconds": round(seconds, 3),
+            "warn_after_seconds": threshold,
+            "warn": bool(items and seconds > threshold),
+        }
 
     def _error(self, where: str, message: str) -> None:
         self._last_error = {"where": where, "message": message, "stamp": self._clock()}
@@ -1308,10 +1625,15 @@ class LearnerCore:
 
     @staticmethod
     def _summary(result: SolveResult, n_items: int, warm: str, published: bool) -> str:
-        what = {SolveStatus.CONVERGED: "converged", SolveStatus.TIME_LIMIT: "time budget used up",
-                SolveStatus.ITERATION_LIMIT: "stopped"}.get(result.status, result.status.name.lower())
-        text = (f"{what} after {result.iterations} ADMM iterations ({result.seconds:.3f} s, {warm} start) "
-                f"on {n_items} items; primal {result.primal_residual:.3g}, dual {result.dual_residual:.3g}")
+        what = {
+            SolveStatus.CONVERGED: "converged",
+            SolveStatus.TIME_LIMIT: "time budget used up",
+            SolveStatus.ITERATION_LIMIT: "stopped",
+        }.get(result.status, result.status.name.lower())
+        text = (
+            f"{what} after {result.iterations} ADMM iterations ({result.seconds:.3f} s, {warm} start) "
+            f"on {n_items} items; primal {result.primal_residual:.3g}, dual {result.dual_residual:.3g}"
+        )
         if result.conflicts:
             text += f"; {len(result.conflicts)} conflicting items"
         text += "; published" if published else "; nothing new to publish"
@@ -1336,31 +1658,54 @@ class LearnerCore:
             out: dict[str, Any] = {
                 "stamp": self._clock(),
                 "uptime": round(self._clock() - self._started, 3),
-                "mdp": {"spec": self.mdp_spec, "n_states": self.mdp.n_states, "n_actions": self.mdp.n_actions,
-                        "n_features": self.mdp.n_features, "horizon": self.mdp.horizon},
+                "mdp": {
+                    "spec": self.mdp_spec,
+                    "n_states": self.mdp.n_states,
+                    "n_actions": self.mdp.n_actions,
+                    "n_features": self.mdp.n_features,
+                    "horizon": self.mdp.horizon,
+                },
                 "counts": counts,
                 "accepted": sum(counts.values()),
                 "rejected": sum(self._rejected.values()),
                 "rejected_by_kind": dict(self._rejected),
                 "duplicates": self._duplicates,
                 "ingest": {"batches": self._batches, "largest_batch": self._largest_batch},
-                "store": None if self.store is None else {
-                    "path": str(self.store.path), "last_seq": self._last_seq,
+                "store": None
+                if self.store is None
+                else {
+                    "path": str(self.store.path),
+                    "last_seq": self._last_seq,
                     "reloaded": reload.items if reload else 0,
                     "reload_skipped": reload.skipped if reload else 0,
                     "reload_seconds": round(reload.seconds, 3) if reload else 0.0,
-                    "checkpoint": reload.checkpoint if reload else "none"},
+                    "checkpoint": reload.checkpoint if reload else "none",
+                },
                 "solver": {
                     "backend": "process" if isinstance(self.solver, ProcessSolver) else "thread",
                     "running": self._running_since is not None,
-                    "running_for": (None if self._running_since is None
-                                    else round(self._clock() - self._running_since, 3)),
-                    "solves": self._solves, "converged": self._converged, "failures": self._failures,
-                    "total_iterations": self._state.total_iterations if self._state is not None else 0,
+                    "running_for": (
+                        None
+                        if self._running_since is None
+                        else round(self._clock() - self._running_since, 3)
+                    ),
+                    "solves": self._solves,
+                    "converged": self._converged,
+                    "failures": self._failures,
+                    "total_iterations": self._state.total_iterations
+                    if self._state is not None
+                    else 0,
                     "state": self._state_source if self._state is not None else "cold",
-                    "settings": {"model": s.model, "l2": s.l2, "rho": s.rho, "multiplier_cap": s.multiplier_cap,
-                                 "eps_abs": s.eps_abs, "eps_rel": s.eps_rel,
-                                 "solve_time_budget": config.solve_time_budget, "max_stars": config.max_stars},
+                    "settings": {
+                        "model": s.model,
+                        "l2": s.l2,
+                        "rho": s.rho,
+                        "multiplier_cap": s.multiplier_cap,
+                        "eps_abs": s.eps_abs,
+                        "eps_rel": s.eps_rel,
+                        "solve_time_budget": config.solve_time_budget,
+                        "max_stars": config.max_stars,
+                    },
                 },
                 "last_solve": self._last_solve,
                 "published": dict(self._published),
@@ -1381,21 +1726,35 @@ class LearnerCore:
         st = self.status()
         last = st["last_solve"] or {}
         err = st["last_error"]
-        values: dict[str, Any] = {"accepted": st["accepted"], "rejected": st["rejected"],
-                                  "duplicates": st["duplicates"]}
+        values: dict[str, Any] = {
+            "accepted": st["accepted"],
+            "rejected": st["rejected"],
+            "duplicates": st["duplicates"],
+        }
         values.update({f"count.{k}": v for k, v in st["counts"].items()})
-        values.update({"solves": st["solver"]["solves"], "converged": st["solver"]["converged"],
-                       "failures": st["solver"]["failures"], "solver_running": st["solver"]["running"],
-                       "last_status": last.get("status", "none"), "iterations": last.get("iterations", 0),
-                       "total_iterations": st["solver"]["total_iterations"],
-                       "primal_residual": last.get("primal_residual"), "dual_residual": last.get("dual_residual"),
-                       "conflicts": last.get("n_conflicts", 0), "solve_seconds": last.get("seconds", 0.0),
-                       "warm": last.get("warm", False), "published": st["published"]["count"],
-                       "published_items": st["published"]["feedback_items"],
-                       "lag_items": st["lag"]["items"], "lag_seconds": st["lag"]["seconds"],
-                       "setup_seconds": last.get("setup_seconds", 0.0),
-                       "iteration_seconds": last.get("iteration_seconds", 0.0),
-                       "last_error": err["message"] if err else ""})
+        values.update(
+            {
+                "solves": st["solver"]["solves"],
+                "converged": st["solver"]["converged"],
+                "failures": st["solver"]["failures"],
+                "solver_running": st["solver"]["running"],
+                "last_status": last.get("status", "none"),
+                "iterations": last.get("iterations", 0),
+                "total_iterations": st["solver"]["total_iterations"],
+                "primal_residual": last.get("primal_residual"),
+                "dual_residual": last.get("dual_residual"),
+                "conflicts": last.get("n_conflicts", 0),
+                "solve_seconds": last.get("seconds", 0.0),
+                "warm": last.get("warm", False),
+                "published": st["published"]["count"],
+                "published_items": st["published"]["feedback_items"],
+                "lag_items": st["lag"]["items"],
+                "lag_seconds": st["lag"]["seconds"],
+                "setup_seconds": last.get("setup_seconds", 0.0),
+                "iteration_seconds": last.get("iteration_seconds", 0.0),
+                "last_error": err["message"] if err else "",
+            }
+        )
         for kind, v in (last.get("max_violation") or {}).items():
             values[f"max_violation.{kind}"] = v
         values["model"] = st["solver"]["settings"]["model"]
@@ -1409,23 +1768,51 @@ class LearnerCore:
             values["store_path"] = st["store"]["path"]
         recent = self.rejected_recently(10.0)
         if self._failed:
-            return "ERROR", f"last solve failed: {last.get('error') or last.get('message')}", values
-        if err is not None and err["where"] == "store" and err["stamp"] >= (last.get("stamp") or 0):
+            return (
+                "ERROR",
+                f"last solve failed: {last.get('error') or last.get('message')}",
+                values,
+            )
+        if (
+            err is not None
+            and err["where"] == "store"
+            and err["stamp"] >= (last.get("stamp") or 0)
+        ):
             return "ERROR", f"store: {err['message']}", values
         if st["accepted"] == 0:
             return "WARN", "waiting for feedback", values
         lag = st["lag"]
         if lag["warn"]:
-            return "WARN", (f"learner falling behind: the weights lag the accepted feedback by {lag['items']} items "
-                            f"and {lag['seconds']:.1f} s (more than {LAG_WARN_PERIODS:g} solve periods)"), values
+            return (
+                "WARN",
+                (
+                    f"learner falling behind: the weights lag the accepted feedback by {lag['items']} items "
+                    f"and {lag['seconds']:.1f} s (more than {LAG_WARN_PERIODS:g} solve periods)"
+                ),
+                values,
+            )
         if last.get("n_conflicts") and last.get("model") != "likelihood":
             # a noise model expects some wrong answers: under it conflicts are listed for review, not a warning
-            return "WARN", f"{last['n_conflicts']} conflicting feedback items (multipliers at the cap)", values
+            return (
+                "WARN",
+                f"{last['n_conflicts']} conflicting feedback items (multipliers at the cap)",
+                values,
+            )
         if recent:
             return "WARN", f"{recent} messages rejected in the last 10 s", values
-        state = "converged" if last.get("status") == "CONVERGED" else (last.get("status") or "no solve yet").lower()
-        surprising = f"; {last['n_conflicts']} surprising answers" if last.get("n_conflicts") else ""
-        return "OK", f"learning from {st['accepted']} items; last solve {state}{surprising}", values
+        state = (
+            "converged"
+            if last.get("status") == "CONVERGED"
+            else (last.get("status") or "no solve yet").lower()
+        )
+        surprising = (
+            f"; {last['n_conflicts']} surprising answers" if last.get("n_conflicts") else ""
+        )
+        return (
+            "OK",
+            f"learning from {st['accepted']} items; last solve {state}{surprising}",
+            values,
+        )
 
     def close(self, timeout: float = 5.0) -> None:
         """Stop solving, shut the solver down and close the store (idempotent)."""
@@ -1438,65 +1825,148 @@ class LearnerCore:
 # ----------------------------------------------------------------------------- the node
 def _make_node_class() -> type:
     """Define :class:`LearnerNode` lazily so :class:`LearnerCore` imports without rclpy."""
-    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rcl_interfaces.msg import (
+        FloatingPointRange,
+        IntegerRange,
+        ParameterDescriptor,
+        SetParametersResult,
+    )
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.exceptions import InvalidHandle
     from rclpy.node import Node
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import Trigger
-    from diagnostic_msgs.msg import DiagnosticArray
 
     from .io.bags import BagWriter, TopicInfo
-    from .ros_conversions import (DIAGNOSTICS_QOS, EVENT_QOS, FEEDBACK_QOS, FEEDBACK_QUEUE_DEPTH, LATCHED_QOS,
-                                  array_to_multiarray, diagnostic_array, diagnostic_status, string_from_cdr,
-                                  take_pending)
+    from .ros_conversions import (
+        DIAGNOSTICS_QOS,
+        EVENT_QOS,
+        FEEDBACK_QOS,
+        FEEDBACK_QUEUE_DEPTH,
+        LATCHED_QOS,
+        array_to_multiarray,
+        diagnostic_array,
+        diagnostic_status,
+        string_from_cdr,
+        take_pending,
+    )
 
     def _double(description: str, low: float, high: float, extra: str = "") -> ParameterDescriptor:
-        return ParameterDescriptor(description=description, additional_constraints=extra or
-                                   f"a number in [{low:g}, {high:g}] (integers are accepted)",
-                                   floating_point_range=[FloatingPointRange(from_value=low, to_value=high)],
-                                   dynamic_typing=True)
+        return ParameterDescriptor(
+            description=description,
+            additional_constraints=extra
+            or f"a number in [{low:g}, {high:g}] (integers are accepted)",
+            floating_point_range=[FloatingPointRange(from_value=low, to_value=high)],
+            dynamic_typing=True,
+        )
 
     # name -> (default, descriptor, kind for validation)
     specs: dict[str, tuple[Any, ParameterDescriptor, str]] = {
-        "mdp": ("gridworld:8", ParameterDescriptor(
-            description="World model: 'gridworld:N' (the paper's N x N gridworld) or the path of an MDP .npz file",
-            additional_constraints="read-only after start", read_only=True), "string"),
-        "solve_period": (1.0, _double("Seconds between solver ticks (one time-bounded slice per tick)",
-                                      0.01, 3600.0), "double"),
-        "solve_time_budget": (0.5, _double("Seconds one solver slice may take; an unfinished solve resumes "
-                                           "warm on the next tick", 0.001, 600.0), "double"),
-        "model": (DEFAULT_MODEL, ParameterDescriptor(
-            description="Learning model: 'likelihood' (probabilistic feedback model with learned operator noise) "
-                        "or 'constraints' (the paper's hard constraints, solved by ADMM); a change re-solves "
-                        "from scratch", additional_constraints="one of: " + ", ".join(MODELS)), "string"),
-        "l2": (-1.0, _double("Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); "
-                             "negative = the model's default (constraints 0.01, likelihood 0.001)", -1.0, 1e6,
-                             "a number in [0, 1e6], or negative for the model's default"), "double"),
-        "rho": (SolverSettings().rho, _double("Initial ADMM penalty (adapted during the solve)", 1e-6, 1e6),
-                "double"),
-        "multiplier_cap": (10.0, _double(
-            "Cap C on the constraint multipliers: a finite C fits contradictory feedback with an exact L1 "
-            "penalty and reports items at the cap as conflicts; 0 or negative = no cap (hard constraints)",
-            -1e12, 1e12, "any number; <= 0 means hard constraints"), "double"),
+        "mdp": (
+            "gridworld:8",
+            ParameterDescriptor(
+                description="World model: 'gridworld:N' (the paper's N x N gridworld) or the path of an MDP .npz file",
+                additional_constraints="read-only after start",
+                read_only=True,
+            ),
+            "string",
+        ),
+        "solve_period": (
+            1.0,
+            _double(
+                "Seconds between solver ticks (one time-bounded slice per tick)", 0.01, 3600.0
+            ),
+            "double",
+        ),
+        "solve_time_budget": (
+            0.5,
+            _double(
+                "Seconds one solver slice may take; an unfinished solve resumes "
+                "warm on the next tick",
+                0.001,
+                600.0,
+            ),
+            "double",
+        ),
+        "model": (
+            DEFAULT_MODEL,
+            ParameterDescriptor(
+                description="Learning model: 'likelihood' (probabilistic feedback model with learned operator noise) "
+                "or 'constraints' (the paper's hard constraints, solved by ADMM); a change re-solves "
+                "from scratch",
+                additional_constraints="one of: " + ", ".join(MODELS),
+            ),
+            "string",
+        ),
+        "l2": (
+            -1.0,
+            _double(
+                "Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); "
+                "negative = the model's default (constraints 0.01, likelihood 0.001)",
+                -1.0,
+                1e6,
+                "a number in [0, 1e6], or negative for the model's default",
+            ),
+            "double",
+        ),
+        "rho": (
+            SolverSettings().rho,
+            _double("Initial ADMM penalty (adapted during the solve)", 1e-6, 1e6),
+            "double",
+        ),
+        "multiplier_cap": (
+            10.0,
+            _double(
+                "Cap C on the constraint multipliers: a finite C fits contradictory feedback with an exact L1 "
+                "penalty and reports items at the cap as conflicts; 0 or negative = no cap (hard constraints)",
+                -1e12,
+                1e12,
+                "any number; <= 0 means hard constraints",
+            ),
+            "double",
+        ),
         "eps_abs": (1e-4, _double("Absolute tolerance on the KKT residuals", 0.0, 1.0), "double"),
         "eps_rel": (1e-4, _double("Relative tolerance on the KKT residuals", 0.0, 1.0), "double"),
-        "max_stars": (10, ParameterDescriptor(
-            description="Highest accepted star rating (the lowest is 1)",
-            integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)]), "integer"),
-        "store_path": ("default", ParameterDescriptor(
-            description="SQLite feedback store; 'default' = $XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3, "
-                        "'' or 'none' = no store (nothing survives a restart)",
-            additional_constraints="read-only after start", read_only=True), "string"),
-        "solver_process": (True, ParameterDescriptor(
-            description="Run the solver in a worker process (true: ingestion never competes with the solver for "
-                        "the Python GIL) or in a thread of the node (false)",
-            additional_constraints="read-only after start", read_only=True), "bool"),
-        "record_path": ("", ParameterDescriptor(
-            description="rosbag2 (MCAP) directory to record inputs and outputs into; '' = no recording. "
-                        "An existing directory is not overwritten: a numbered sibling is used",
-            additional_constraints="read-only after start", read_only=True), "string"),
+        "max_stars": (
+            10,
+            ParameterDescriptor(
+                description="Highest accepted star rating (the lowest is 1)",
+                integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)],
+            ),
+            "integer",
+        ),
+        "store_path": (
+            "default",
+            ParameterDescriptor(
+                description="SQLite feedback store; 'default' = $XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3, "
+                "'' or 'none' = no store (nothing survives a restart)",
+                additional_constraints="read-only after start",
+                read_only=True,
+            ),
+            "string",
+        ),
+        "solver_process": (
+            True,
+            ParameterDescriptor(
+                description="Run the solver in a worker process (true: ingestion never competes with the solver for "
+                "the Python GIL) or in a thread of the node (false)",
+                additional_constraints="read-only after start",
+                read_only=True,
+            ),
+            "bool",
+        ),
+        "record_path": (
+            "",
+            ParameterDescriptor(
+                description="rosbag2 (MCAP) directory to record inputs and outputs into; '' = no recording. "
+                "An existing directory is not overwritten: a numbered sibling is used",
+                additional_constraints="read-only after start",
+                read_only=True,
+            ),
+            "string",
+        ),
     }
     solver_keys = ("l2", "rho", "multiplier_cap", "eps_abs", "eps_rel")
     # the parameters that make up the LearnerConfig (numbers, and the model)
@@ -1522,8 +1992,8 @@ def _make_node_class() -> type:
             self._closed = False
             self._busy_count = 0
             self._busy_cond = threading.Condition()
-            self._bag: Optional[BagWriter] = None
-            self._record_dir: Optional[Path] = None
+            self._bag: BagWriter | None = None
+            self._record_dir: Path | None = None
             self._last_status_version = -1
             self._warn_next = 0.0
             self._warn_suppressed = 0
@@ -1535,32 +2005,63 @@ def _make_node_class() -> type:
                 raise StartupError(f"invalid parameter: {exc}") from None
             self._core = self._build_core()
             try:
-                self._groups = {"ingest": MutuallyExclusiveCallbackGroup(), "solver": MutuallyExclusiveCallbackGroup(),
-                                "housekeeping": MutuallyExclusiveCallbackGroup()}
-                self._topics = {name: self.resolve_topic_name(name) for name in
-                                [*TOPIC_FOR_KIND.values(), "reward_weights", "policy", "learner_status",
-                                 "feedback/rejected", "/diagnostics"]}
+                self._groups = {
+                    "ingest": MutuallyExclusiveCallbackGroup(),
+                    "solver": MutuallyExclusiveCallbackGroup(),
+                    "housekeeping": MutuallyExclusiveCallbackGroup(),
+                }
+                self._topics = {
+                    name: self.resolve_topic_name(name)
+                    for name in [
+                        *TOPIC_FOR_KIND.values(),
+                        "reward_weights",
+                        "policy",
+                        "learner_status",
+                        "feedback/rejected",
+                        "/diagnostics",
+                    ]
+                }
                 self._pub = {
-                    "reward_weights": self.create_publisher(Float64MultiArray, "reward_weights", LATCHED_QOS),
+                    "reward_weights": self.create_publisher(
+                        Float64MultiArray, "reward_weights", LATCHED_QOS
+                    ),
                     "policy": self.create_publisher(Float64MultiArray, "policy", LATCHED_QOS),
                     "learner_status": self.create_publisher(String, "learner_status", LATCHED_QOS),
-                    "feedback/rejected": self.create_publisher(String, "feedback/rejected", EVENT_QOS),
-                    "/diagnostics": self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS),
+                    "feedback/rejected": self.create_publisher(
+                        String, "feedback/rejected", EVENT_QOS
+                    ),
+                    "/diagnostics": self.create_publisher(
+                        DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS
+                    ),
                 }
                 self._start_recording()
                 self._subs: dict[str, Any] = {}
                 for kind, topic in TOPIC_FOR_KIND.items():
-                    self._subs[kind] = self.create_subscription(String, topic, self._feedback_callback(kind),
-                                                                FEEDBACK_QOS, callback_group=self._groups["ingest"],
-                                                                raw=True)
-                self._solve_timer = self.create_timer(self._param("solve_period"), self._on_solve_tick,
-                                                      callback_group=self._groups["solver"])
-                self._solve_srv = self.create_service(Trigger, "~/solve_now", self._on_solve_now,
-                                                      callback_group=self._groups["solver"])
-                self._status_timer = self.create_timer(0.25, self._on_status_tick,
-                                                       callback_group=self._groups["housekeeping"])
-                self._diag_timer = self.create_timer(1.0, self._on_diagnostics_tick,
-                                                     callback_group=self._groups["housekeeping"])
+                    self._subs[kind] = self.create_subscription(
+                        String,
+                        topic,
+                        self._feedback_callback(kind),
+                        FEEDBACK_QOS,
+                        callback_group=self._groups["ingest"],
+                        raw=True,
+                    )
+                self._solve_timer = self.create_timer(
+                    self._param("solve_period"),
+                    self._on_solve_tick,
+                    callback_group=self._groups["solver"],
+                )
+                self._solve_srv = self.create_service(
+                    Trigger,
+                    "~/solve_now",
+                    self._on_solve_now,
+                    callback_group=self._groups["solver"],
+                )
+                self._status_timer = self.create_timer(
+                    0.25, self._on_status_tick, callback_group=self._groups["housekeeping"]
+                )
+                self._diag_timer = self.create_timer(
+                    1.0, self._on_diagnostics_tick, callback_group=self._groups["housekeeping"]
+                )
                 self.add_post_set_parameters_callback(self._apply_parameters)
                 outputs = self._core.checkpoint_outputs()
                 if outputs is not None:
@@ -1570,7 +2071,8 @@ def _make_node_class() -> type:
                     f"learning on {self._core.mdp_spec} (S={self._core.mdp.n_states}, A={self._core.mdp.n_actions}, "
                     f"K={self._core.mdp.n_features}, T={self._core.mdp.horizon}); "
                     f"store: {self._core.store.path if self._core.store else 'none'}; "
-                    f"recording: {self._record_dir or 'off'}")
+                    f"recording: {self._record_dir or 'off'}"
+                )
             except BaseException:
                 self.close(timeout=2.0)  # the solver worker, the bag and the store
                 raise
@@ -1580,10 +2082,15 @@ def _make_node_class() -> type:
             return self.get_parameter(name).value
 
         def _config_from(self, values: Mapping[str, Any]) -> LearnerConfig:
-            settings = LearnerConfig.solver_settings(**{k: float(values[k]) for k in solver_keys},
-                                                     model=str(values["model"]))
-            return LearnerConfig(settings=settings, solve_time_budget=float(values["solve_time_budget"]),
-                                 max_stars=int(values["max_stars"]), solve_period=float(values["solve_period"]))
+            settings = LearnerConfig.solver_settings(
+                **{k: float(values[k]) for k in solver_keys}, model=str(values["model"])
+            )
+            return LearnerConfig(
+                settings=settings,
+                solve_time_budget=float(values["solve_time_budget"]),
+                max_stars=int(values["max_stars"]),
+                solve_period=float(values["solve_period"]),
+            )
 
         def _build_core(self) -> LearnerCore:
             spec = str(self._param("mdp"))
@@ -1601,12 +2108,18 @@ def _make_node_class() -> type:
                 except StoreError as exc:
                     raise StartupError(f"cannot open the feedback store: {exc}") from None
             try:
-                solver = ProcessSolver(mdp) if bool(self._param("solver_process")) else InlineSolver(mdp)
-            except Exception as exc:  # noqa: BLE001 - e.g. no /dev/shm for multiprocessing
+                solver = (
+                    ProcessSolver(mdp)
+                    if bool(self._param("solver_process"))
+                    else InlineSolver(mdp)
+                )
+            except Exception as exc:
                 if store is not None:
                     store.close()
-                raise StartupError(f"cannot start the solver worker process: {exc} "
-                                   "(set solver_process:=false to solve in a thread)") from None
+                raise StartupError(
+                    f"cannot start the solver worker process: {exc} "
+                    "(set solver_process:=false to solve in a thread)"
+                ) from None
             core = LearnerCore(mdp, config, store=store, mdp_spec=spec, solver=solver)
             if store is not None:
                 try:
@@ -1617,7 +2130,12 @@ def _make_node_class() -> type:
                 self.get_logger().info(
                     f"reloaded {report.items} stored items {report.counts} from {store.path} in "
                     f"{report.seconds:.2f} s; checkpoint: {report.checkpoint}"
-                    + (f"; {report.skipped} stored items no longer parse and were skipped" if report.skipped else ""))
+                    + (
+                        f"; {report.skipped} stored items no longer parse and were skipped"
+                        if report.skipped
+                        else ""
+                    )
+                )
             return core
 
         def _start_recording(self) -> None:
@@ -1632,21 +2150,32 @@ def _make_node_class() -> type:
             if directory != base:
                 self.get_logger().warn(f"{base} exists; recording into {directory} instead")
             try:
-                bag = BagWriter(directory, flush_interval_s=None,
-                                custom_data={"recorded_by": self.get_fully_qualified_name()})
+                bag = BagWriter(
+                    directory,
+                    flush_interval_s=None,
+                    custom_data={"recorded_by": self.get_fully_qualified_name()},
+                )
             except (OSError, ValueError, RuntimeError) as exc:
                 raise StartupError(f"cannot record into {directory}: {exc}") from None
             latched = {"reward_weights", "policy", "learner_status"}
             for key, name in self._topics.items():
                 if key in TOPIC_FOR_KIND.values():
-                    info = TopicInfo(name, "std_msgs/msg/String", "reliable_volatile", FEEDBACK_QUEUE_DEPTH)
+                    info = TopicInfo(
+                        name, "std_msgs/msg/String", "reliable_volatile", FEEDBACK_QUEUE_DEPTH
+                    )
                 elif key in ("reward_weights", "policy"):
                     info = TopicInfo(name, "std_msgs/msg/Float64MultiArray", "latched")
                 elif key == "/diagnostics":
-                    info = TopicInfo(name, "diagnostic_msgs/msg/DiagnosticArray", "reliable_volatile")
+                    info = TopicInfo(
+                        name, "diagnostic_msgs/msg/DiagnosticArray", "reliable_volatile"
+                    )
                 else:
-                    info = TopicInfo(name, "std_msgs/msg/String", "latched" if key in latched else
-                                     "reliable_volatile", None if key in latched else 1000)
+                    info = TopicInfo(
+                        name,
+                        "std_msgs/msg/String",
+                        "latched" if key in latched else "reliable_volatile",
+                        None if key in latched else 1000,
+                    )
                 bag.add_topic(info)
             self._bag, self._record_dir = bag, directory
 
@@ -1662,20 +2191,33 @@ def _make_node_class() -> type:
                 value = p.value
                 if kind == "double":
                     if isinstance(value, bool) or not isinstance(value, (int, float)):
-                        return SetParametersResult(successful=False,
-                                                   reason=f"{p.name}: must be a number, got {value!r}")
+                        return SetParametersResult(
+                            successful=False, reason=f"{p.name}: must be a number, got {value!r}"
+                        )
                     rng = spec[1].floating_point_range[0]
-                    if not (math.isfinite(float(value)) and rng.from_value <= float(value) <= rng.to_value):
-                        return SetParametersResult(successful=False, reason=(
-                            f"{p.name}: must be in [{rng.from_value:g}, {rng.to_value:g}], got {value!r}"))
+                    if not (
+                        math.isfinite(float(value))
+                        and rng.from_value <= float(value) <= rng.to_value
+                    ):
+                        return SetParametersResult(
+                            successful=False,
+                            reason=(
+                                f"{p.name}: must be in [{rng.from_value:g}, {rng.to_value:g}], got {value!r}"
+                            ),
+                        )
                 elif kind == "integer":
                     if isinstance(value, bool) or not isinstance(value, int):
-                        return SetParametersResult(successful=False,
-                                                   reason=f"{p.name}: must be an integer, got {value!r}")
+                        return SetParametersResult(
+                            successful=False, reason=f"{p.name}: must be an integer, got {value!r}"
+                        )
                 elif kind == "bool" and not isinstance(value, bool):
-                    return SetParametersResult(successful=False, reason=f"{p.name}: must be a boolean, got {value!r}")
+                    return SetParametersResult(
+                        successful=False, reason=f"{p.name}: must be a boolean, got {value!r}"
+                    )
                 elif kind == "string" and not isinstance(value, str):
-                    return SetParametersResult(successful=False, reason=f"{p.name}: must be a string, got {value!r}")
+                    return SetParametersResult(
+                        successful=False, reason=f"{p.name}: must be a string, got {value!r}"
+                    )
                 pending[p.name] = value
             if any(k in pending for k in config_keys):
                 merged = {}
@@ -1697,11 +2239,17 @@ def _make_node_class() -> type:
             names = {p.name for p in params}
             try:
                 if names & set(config_keys):
-                    self._core.configure(self._config_from({k: self._param(k) for k in config_keys}))
+                    self._core.configure(
+                        self._config_from({k: self._param(k) for k in config_keys})
+                    )
                 if "solve_period" in names:
-                    self._solve_timer.timer_period_ns = int(float(self._param("solve_period")) * 1e9)
-                self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value!r}" for p in params))
-            except Exception as exc:  # noqa: BLE001 - validated already; never raise into rclpy
+                    self._solve_timer.timer_period_ns = int(
+                        float(self._param("solve_period")) * 1e9
+                    )
+                self.get_logger().info(
+                    "parameters changed: " + ", ".join(f"{p.name}={p.value!r}" for p in params)
+                )
+            except Exception as exc:
                 self.get_logger().error(f"applying parameters failed: {exc}")
 
         # ---------------------------------------------------------------- callbacks
@@ -1729,8 +2277,11 @@ def _make_node_class() -> type:
                         self._ingest(kind, batch)
                     except InvalidHandle:
                         pass
-                    except Exception as exc:  # noqa: BLE001 - keep the node running
-                        self.get_logger().error(f"ingesting {kind} feedback failed: {type(exc).__name__}: {exc}")
+                    except Exception as exc:
+                        self.get_logger().error(
+                            f"ingesting {kind} feedback failed: {type(exc).__name__}: {exc}"
+                        )
+
             return on_feedback
 
         def _ingest(self, kind: str, batch: list) -> None:
@@ -1743,10 +2294,14 @@ def _make_node_class() -> type:
                 try:
                     messages.append((string_from_cdr(raw), received))
                 except ValueError as exc:
-                    rejections.append(self._core.reject(kind, repr(bytes(raw)[:200]), "(root)", str(exc)))
+                    rejections.append(
+                        self._core.reject(kind, repr(bytes(raw)[:200]), "(root)", str(exc))
+                    )
             report = self._core.ingest(kind, messages)
             for rejection in rejections + report.rejections:
-                self._publish("feedback/rejected", String(data=json.dumps(rejection.as_dict(topic))))
+                self._publish(
+                    "feedback/rejected", String(data=json.dumps(rejection.as_dict(topic)))
+                )
                 self._warn_rejection(topic, rejection)
 
         def _warn_rejection(self, topic: str, rejection: Rejection) -> None:
@@ -1754,11 +2309,17 @@ def _make_node_class() -> type:
             if now < self._warn_next:
                 self._warn_suppressed += 1
                 return
-            more = f" (+{self._warn_suppressed} more rejected since the last warning)" if self._warn_suppressed else ""
+            more = (
+                f" (+{self._warn_suppressed} more rejected since the last warning)"
+                if self._warn_suppressed
+                else ""
+            )
             self._warn_suppressed = 0
             self._warn_next = now + 1.0
             ident = f" id={rejection.item_id!r}" if rejection.item_id else ""
-            self.get_logger().warn(f"rejected a message on {topic}{ident}: {rejection.field}: {rejection.reason}{more}")
+            self.get_logger().warn(
+                f"rejected a message on {topic}{ident}: {rejection.field}: {rejection.reason}{more}"
+            )
 
         def _on_solve_tick(self) -> None:
             with self._busy() as ok:
@@ -1773,17 +2334,20 @@ def _make_node_class() -> type:
                 outcome = self._solve(force=True)
                 if outcome is None:
                     response.success = False
-                    response.message = "no feedback yet: nothing to solve" if self._core.n_items == 0 \
+                    response.message = (
+                        "no feedback yet: nothing to solve"
+                        if self._core.n_items == 0
                         else "not solved: the learner is shutting down"
+                    )
                 else:
                     response.success = outcome.error is None
                     response.message = outcome.summary
             return response
 
-        def _solve(self, force: bool) -> Optional[SliceOutcome]:
+        def _solve(self, force: bool) -> SliceOutcome | None:
             try:
                 outcome = self._core.solve_step(force=force)
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 self.get_logger().error(f"solver tick failed: {type(exc).__name__}: {exc}")
                 return None
             if outcome is None:
@@ -1812,13 +2376,20 @@ def _make_node_class() -> type:
                     level, message, values = self._core.health()
                     if self._bag is not None:
                         values["recorded_messages"] = self._bag.message_count
-                    status = diagnostic_status(level, f"{self.get_name()}: feedback learner", message,
-                                               self.get_fully_qualified_name(), values)
+                    status = diagnostic_status(
+                        level,
+                        f"{self.get_name()}: feedback learner",
+                        message,
+                        self.get_fully_qualified_name(),
+                        values,
+                    )
                     self._publish("/diagnostics", diagnostic_array([status], time.time_ns()))
                     if self._bag is not None:
                         self._bag.flush()
-                except Exception as exc:  # noqa: BLE001
-                    self.get_logger().error(f"diagnostics/bag flush failed: {exc}", throttle_duration_sec=10.0)
+                except Exception as exc:
+                    self.get_logger().error(
+                        f"diagnostics/bag flush failed: {exc}", throttle_duration_sec=10.0
+                    )
 
         # ---------------------------------------------------------------- publishing
         def _record(self, topic: str, stamp_ns: int, cdr: bytes) -> None:
@@ -1827,17 +2398,19 @@ def _make_node_class() -> type:
                 return
             try:
                 bag.write(topic, stamp_ns, cdr)
-            except Exception as exc:  # noqa: BLE001 - recording must not stop learning
+            except Exception as exc:
                 self.get_logger().error(f"recording stopped: {exc}")
                 self._bag = None
 
         def _publish(self, key: str, msg: Any) -> None:
             try:
                 self._pub[key].publish(msg)
-            except Exception as exc:  # noqa: BLE001 - e.g. the context was shut down by a signal
+            except Exception as exc:
                 if self.context.ok():
-                    self.get_logger().error(f"publishing on {self._topics[key]} failed: {exc}",
-                                            throttle_duration_sec=5.0)
+                    self.get_logger().error(
+                        f"publishing on {self._topics[key]} failed: {exc}",
+                        throttle_duration_sec=5.0,
+                    )
                 return
             if self._bag is not None:
                 self._record(self._topics[key], time.time_ns(), serialize_message(msg))
@@ -1856,8 +2429,14 @@ def _make_node_class() -> type:
             self._last_status_version = version
             status = self._core.status()
             status["node"] = self.get_fully_qualified_name()
-            status["recording"] = None if self._record_dir is None else {
-                "path": str(self._record_dir), "messages": self._bag.message_count if self._bag else None}
+            status["recording"] = (
+                None
+                if self._record_dir is None
+                else {
+                    "path": str(self._record_dir),
+                    "messages": self._bag.message_count if self._bag else None,
+                }
+            )
             self._publish("learner_status", String(data=json.dumps(status, allow_nan=False)))
 
         # ---------------------------------------------------------------- lifecycle
@@ -1887,7 +2466,7 @@ def _make_node_class() -> type:
             if self._bag is not None:
                 try:
                     self._bag.close()
-                except Exception as exc:  # noqa: BLE001
+                except Exception as exc:
                     self.get_logger().error(f"closing the bag failed: {exc}")
                 self._bag = None
             self._core.close(timeout=max(1.0, deadline - time.monotonic()))
@@ -1905,7 +2484,7 @@ def _received_ns(info: Any) -> int:
     return time.time_ns()
 
 
-_NODE_CLASS: Optional[type] = None
+_NODE_CLASS: type | None = None
 
 
 def node_class() -> type:
@@ -1935,7 +2514,7 @@ Exit status: 0 after a clean shutdown (SIGINT/SIGTERM), 2 when it cannot start
 """
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the learner node until SIGINT/SIGTERM.
 
     Parameters
@@ -1950,8 +2529,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     """
     from rclpy.executors import MultiThreadedExecutor
 
-    return run_node("learner", list(sys.argv[1:] if argv is None else argv), _USAGE.format(name=NODE_NAME),
-                    lambda: MultiThreadedExecutor(num_threads=4), lambda: node_class()(), _shutdown)
+    return run_node(
+        "learner",
+        list(sys.argv[1:] if argv is None else argv),
+        _USAGE.format(name=NODE_NAME),
+        lambda: MultiThreadedExecutor(num_threads=4),
+        lambda: node_class()(),
+        _shutdown,
+    )
 
 
 def _shutdown(node: Any, executor: Any) -> None:
@@ -1970,7 +2555,9 @@ def _shutdown(node: Any, executor: Any) -> None:
     """
     if node is not None and not node.close(timeout=10.0):
         print("learner: callbacks still running at shutdown", file=sys.stderr)
-    pool = getattr(executor, "_executor", None)  # the MultiThreadedExecutor's ThreadPoolExecutor (no public accessor)
+    pool = getattr(
+        executor, "_executor", None
+    )  # the MultiThreadedExecutor's ThreadPoolExecutor (no public accessor)
     if pool is not None:
         pool.shutdown(wait=True)
     if executor is not None:

@@ -32,13 +32,15 @@ teardown is done both signals are ignored until the process has exited (the
 interpreter would otherwise restore their default, fatal, action while it
 finalises).
 """
+
 from __future__ import annotations
 
 import signal
 import sys
-from typing import Any, Callable, Optional, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
-__all__ = ["StartupError", "StopSignals", "SPIN_SLICE", "run_node", "spin_until_stopped"]
+__all__ = ["SPIN_SLICE", "StartupError", "StopSignals", "run_node", "spin_until_stopped"]
 
 #: Longest wait of one executor slice: the latency of a stop request.
 SPIN_SLICE = 0.1
@@ -71,7 +73,7 @@ class StopSignals:
         """Whether a stop signal arrived."""
         return bool(self.received)
 
-    def first_name(self) -> Optional[str]:
+    def first_name(self) -> str | None:
         """Name of the first signal received (``"SIGINT"``), or None."""
         return signal.Signals(self.received[0]).name if self.received else None
 
@@ -96,7 +98,9 @@ class StopSignals:
         self._previous.clear()
 
 
-def spin_until_stopped(executor: Any, stop: StopSignals, slice_seconds: float = SPIN_SLICE) -> None:
+def spin_until_stopped(
+    executor: Any, stop: StopSignals, slice_seconds: float = SPIN_SLICE
+) -> None:
     """Spin ``executor`` in the calling thread until a stop is requested or its context is shut down.
 
     Parameters
@@ -111,8 +115,14 @@ def spin_until_stopped(executor: Any, stop: StopSignals, slice_seconds: float = 
         executor.spin_once(timeout_sec=slice_seconds)
 
 
-def run_node(program: str, argv: Sequence[str], usage: str, make_executor: Callable[[], Any],
-             make_node: Callable[[], Any], teardown: Callable[[Any, Any], None]) -> int:
+def run_node(
+    program: str,
+    argv: Sequence[str],
+    usage: str,
+    make_executor: Callable[[], Any],
+    make_node: Callable[[], Any],
+    teardown: Callable[[Any, Any], None],
+) -> int:
     """Run one node until SIGINT/SIGTERM and return the process exit status.
 
     Meant as the body of a process's ``main()`` (see the module docstring): it
@@ -142,15 +152,17 @@ def run_node(program: str, argv: Sequence[str], usage: str, make_executor: Calla
     args = list(argv)
     try:
         extra = remove_ros_args([program, *args])[1:]
-    except Exception as exc:  # noqa: BLE001 - RCLInvalidROSArgsError: a malformed --ros-args section
+    except Exception as exc:
         print(f"{program}: {exc}", file=sys.stderr)
         return 2
     if any(a in ("-h", "--help") for a in extra):
         print(usage)
         return 0
     if extra:
-        print(f"{program}: unexpected arguments {extra}; parameters go after --ros-args (see --help)",
-              file=sys.stderr)
+        print(
+            f"{program}: unexpected arguments {extra}; parameters go after --ros-args (see --help)",
+            file=sys.stderr,
+        )
         return 2
     stop = StopSignals()
     stop.install()  # before rclpy.init: a signal while DDS starts is a stop request like any other
@@ -170,7 +182,7 @@ def run_node(program: str, argv: Sequence[str], usage: str, make_executor: Calla
         code = 2
     except ExternalShutdownException:
         pass
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         print(f"{program}: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
         code = 1
     finally:

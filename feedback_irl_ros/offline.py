@@ -5,26 +5,41 @@ exactly what the topic ``feedback/<kind>`` carries; a bag is read for its
 ``.../feedback/<kind>`` topics.  Both paths go through the same parser and
 validation as the live node, so offline and live learning see the same items.
 """
+
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Union
 
 import numpy as np
 
-from .core.admm import SolverSettings, SolveResult, solve
+from .core.admm import SolveResult, SolverSettings, solve
 from .core.feedback import KINDS, FeedbackSet
 from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP, MDPValidationError, load_mdp
-from .io.messages import MessageError, MessageLimits, ParsedMessage, parse_message, read_feedback_jsonl
+from .io.messages import (
+    MessageError,
+    MessageLimits,
+    ParsedMessage,
+    parse_message,
+    read_feedback_jsonl,
+)
 
-__all__ = ["load_mdp_spec", "FeedbackLoad", "load_feedback", "learn", "write_result", "summary", "noise_line"]
+__all__ = [
+    "FeedbackLoad",
+    "learn",
+    "load_feedback",
+    "load_mdp_spec",
+    "noise_line",
+    "summary",
+    "write_result",
+]
 
 
-def load_mdp_spec(spec: Union[str, Path]) -> MDP:
+def load_mdp_spec(spec: str | Path) -> MDP:
     """Load the world model named by a spec: ``gridworld`` / ``gridworld:N`` or an MDP ``.npz`` path.
 
     Raises
@@ -39,7 +54,9 @@ def load_mdp_spec(spec: Union[str, Path]) -> MDP:
         return gridworld(n)
     path = Path(spec).expanduser()
     if not path.is_file():
-        raise ValueError(f"mdp {spec!r}: expected 'gridworld:N' or the path of an MDP .npz file (no such file)")
+        raise ValueError(
+            f"mdp {spec!r}: expected 'gridworld:N' or the path of an MDP .npz file (no such file)"
+        )
     try:
         return load_mdp(path)
     except MDPValidationError as exc:
@@ -59,23 +76,39 @@ def _is_bag(path: Path) -> bool:
     return path.is_dir() or path.suffix == ".mcap"
 
 
-def _bag_messages(path: Path, mdp: MDP, max_stars: int, limits: MessageLimits) -> Iterator[tuple[str, object]]:
+def _bag_messages(
+    path: Path, mdp: MDP, max_stars: int, limits: MessageLimits
+) -> Iterator[tuple[str, object]]:
     from .io.bags import BagReader, deserialize_string  # local: only needed for bags
 
     reader = BagReader(path)
-    topics = {name: name.rsplit("/", 1)[-1] for name in reader.topics
-              if name.rsplit("/", 2)[-2:-1] == ["feedback"] and name.rsplit("/", 1)[-1] in KINDS}
+    topics = {
+        name: name.rsplit("/", 1)[-1]
+        for name in reader.topics
+        if name.rsplit("/", 2)[-2:-1] == ["feedback"] and name.rsplit("/", 1)[-1] in KINDS
+    }
     for topic, stamp, cdr in reader.messages(topics):
         kind = topics[topic]
         where = f"{path}:{topic}@{stamp}"
         try:
-            yield where, parse_message(kind, deserialize_string(cdr), mdp, max_stars=max_stars, limits=limits)
+            yield (
+                where,
+                parse_message(
+                    kind, deserialize_string(cdr), mdp, max_stars=max_stars, limits=limits
+                ),
+            )
         except MessageError as exc:
             yield where, exc
 
 
-def load_feedback(path: Union[str, Path], mdp: MDP, *, max_stars: int = 10,
-                  limits: MessageLimits = MessageLimits(), skip_invalid: bool = False) -> FeedbackLoad:
+def load_feedback(
+    path: str | Path,
+    mdp: MDP,
+    *,
+    max_stars: int = 10,
+    limits: MessageLimits = MessageLimits(),  # noqa: B008 (frozen, so a shared default is safe)
+    skip_invalid: bool = False,
+) -> FeedbackLoad:
     """Read every feedback item of a JSONL file or a bag, dropping repeated ids.
 
     Parameters
@@ -104,10 +137,14 @@ def load_feedback(path: Union[str, Path], mdp: MDP, *, max_stars: int = 10,
             else:
                 keep(got)
         return out
-    reader = read_feedback_jsonl(path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid)
+    reader = read_feedback_jsonl(
+        path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid
+    )
     for msg in reader:
         keep(msg)
-    out.rejected.extend((f"{e.path}:{e.line}", f"{e.field}: {e.reason}") for e in getattr(reader, "errors", []))
+    out.rejected.extend(
+        (f"{e.path}:{e.line}", f"{e.field}: {e.reason}") for e in getattr(reader, "errors", [])
+    )
     return out
 
 
@@ -119,7 +156,7 @@ def learn(mdp: MDP, messages: list[ParsedMessage], settings: SolverSettings) -> 
     return solve(mdp, fb, settings)
 
 
-def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: dict[str, int]) -> None:
+def write_result(path: str | Path, mdp: MDP, result: SolveResult, counts: dict[str, int]) -> None:
     """Write the result ``.npz``.
 
     Keys: ``theta`` (K,), ``policy`` (T, S, A), ``eta`` and ``levels`` (star reward levels
@@ -150,10 +187,17 @@ def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: 
         "conflict_ids": np.array([c.item_id or "" for c in result.conflicts], dtype=str),
         "conflict_kinds": np.array([c.kind for c in result.conflicts], dtype=str),
         "conflict_indices": np.array([c.index for c in result.conflicts], dtype=np.int64),
-        "conflict_probabilities": np.array([np.nan if c.probability is None else c.probability
-                                            for c in result.conflicts], dtype=float),
-        "conflict_error_probabilities": np.array([np.nan if c.error_probability is None else c.error_probability
-                                                  for c in result.conflicts], dtype=float),
+        "conflict_probabilities": np.array(
+            [np.nan if c.probability is None else c.probability for c in result.conflicts],
+            dtype=float,
+        ),
+        "conflict_error_probabilities": np.array(
+            [
+                np.nan if c.error_probability is None else c.error_probability
+                for c in result.conflicts
+            ],
+            dtype=float,
+        ),
         "noise": np.asarray(json.dumps([n.as_dict() for n in result.noise])),
         "counts": np.array([counts.get(k, 0) for k in KINDS]),
         "kinds": np.array(KINDS),
@@ -166,12 +210,14 @@ def write_result(path: Union[str, Path], mdp: MDP, result: SolveResult, counts: 
 
 def summary(result: SolveResult, counts: dict[str, int]) -> str:
     """A short human-readable report."""
-    lines = ["feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
-             f"status: {result.status.name} ({result.message})",
-             f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
-             f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
-             "max violation: " + ", ".join(f"{k}={v:.2e}" for k, v in result.max_violation.items()),
-             f"conflicts: {len(result.conflicts)}"]
+    lines = [
+        "feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
+        f"status: {result.status.name} ({result.message})",
+        f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
+        f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
+        "max violation: " + ", ".join(f"{k}={v:.2e}" for k, v in result.max_violation.items()),
+        f"conflicts: {len(result.conflicts)}",
+    ]
     lines[1:1] = [f"model: {result.model}"]
     for est in result.noise:
         lines.append("noise: " + noise_line(est))
@@ -181,12 +227,16 @@ def summary(result: SolveResult, counts: dict[str, int]) -> str:
 def noise_line(est) -> str:
     """One learned noise estimate as text, e.g. ``preference 'station-a' (2000 items): rationality 2.1 [1.6, 2.8],
     error rate 0.18 [0.15, 0.21]``."""
+
     def interval(pair) -> str:
         return "" if pair is None else f" [{pair[0]:.3g}, {pair[1]:.3g}]"
+
     parts = []
     if est.rationality is not None:
-        parts.append(f"rationality {est.rationality:.3g}" + (" (reference)" if est.fixed
-                                                              else interval(est.rationality_interval)))
+        parts.append(
+            f"rationality {est.rationality:.3g}"
+            + (" (reference)" if est.fixed else interval(est.rationality_interval))
+        )
     if est.error_rate is not None:
         parts.append(f"error rate {est.error_rate:.3g}{interval(est.error_rate_interval)}")
     if est.noise_scale is not None:
@@ -196,7 +246,14 @@ def noise_line(est) -> str:
 
 def result_json(result: SolveResult) -> str:
     """Compact JSON of the scalar fields (for logs)."""
-    return json.dumps({"status": result.status.name, "model": result.model, "iterations": result.iterations,
-                       "seconds": round(result.seconds, 4), "max_violation": result.max_violation,
-                       "conflicts": [c.item_id for c in result.conflicts][:20],
-                       "noise": [n.as_dict() for n in result.noise]})
+    return json.dumps(
+        {
+            "status": result.status.name,
+            "model": result.model,
+            "iterations": result.iterations,
+            "seconds": round(result.seconds, 4),
+            "max_violation": result.max_violation,
+            "conflicts": [c.item_id for c in result.conflicts][:20],
+            "noise": [n.as_dict() for n in result.noise],
+        }
+    )

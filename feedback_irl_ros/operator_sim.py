@@ -26,6 +26,7 @@ misprediction error of that policy against the true one (see
 :mod:`feedback_irl_ros.core.metrics`) in the log and as JSON on
 ``operator_sim/evaluation``.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,7 +35,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
@@ -48,7 +49,7 @@ from .io.messages import TOPIC_FOR_KIND, encode_message
 from .learner_node import mdp_from_spec
 from .node_main import StartupError, run_node
 
-__all__ = ["NODE_NAME", "true_reward", "FeedbackGenerator", "PolicyEvaluator", "main"]
+__all__ = ["NODE_NAME", "FeedbackGenerator", "PolicyEvaluator", "main", "true_reward"]
 
 #: Default node name.
 NODE_NAME = "operator_sim"
@@ -81,9 +82,17 @@ class FeedbackGenerator:
         Probability that an answer is wrong on purpose.
     """
 
-    def __init__(self, mdp: MDP, theta: np.ndarray, rng: np.random.Generator, *, source: str = "operator_sim",
-                 max_stars: int = 10, segment_length: Optional[int] = None,
-                 contradiction_fraction: float = 0.0) -> None:
+    def __init__(
+        self,
+        mdp: MDP,
+        theta: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        source: str = "operator_sim",
+        max_stars: int = 10,
+        segment_length: int | None = None,
+        contradiction_fraction: float = 0.0,
+    ) -> None:
         self.mdp = mdp
         self.theta = np.asarray(theta, dtype=np.float64)
         self.rng = rng
@@ -102,9 +111,16 @@ class FeedbackGenerator:
         self._edges = np.quantile(returns, np.linspace(0.0, 1.0, self.max_stars + 1)[1:-1])
 
     # -- helpers
-    def _segments(self, n: int, policy: Optional[np.ndarray] = None, length: Optional[int] = None) -> list:
-        return sample_trajectories(self.mdp, self._uniform if policy is None else policy, n, self.rng,
-                                   length or self.segment_length)
+    def _segments(
+        self, n: int, policy: np.ndarray | None = None, length: int | None = None
+    ) -> list:
+        return sample_trajectories(
+            self.mdp,
+            self._uniform if policy is None else policy,
+            n,
+            self.rng,
+            length or self.segment_length,
+        )
 
     def _return(self, traj: Trajectory) -> float:
         return segment_feature_counts(self.mdp, traj.states, traj.actions).dot(self.theta)
@@ -116,8 +132,11 @@ class FeedbackGenerator:
 
     def _meta(self, kind: str) -> dict[str, Any]:
         self.sent[kind] += 1
-        return {"id": f"{self.source}-{self.run_token}-{kind}-{self.sent[kind]}", "source": self.source,
-                "stamp": time.time()}
+        return {
+            "id": f"{self.source}-{self.run_token}-{kind}-{self.sent[kind]}",
+            "source": self.source,
+            "stamp": time.time(),
+        }
 
     @staticmethod
     def _segment(traj: Trajectory) -> dict[str, list[int]]:
@@ -144,8 +163,16 @@ class FeedbackGenerator:
                 a, b = b, a
             if self._contradict():
                 a, b = b, a
-            out.append(encode_message("preference", {"preferred": self._segment(a), "rejected": self._segment(b),
-                                                     **self._meta("preference")}))
+            out.append(
+                encode_message(
+                    "preference",
+                    {
+                        "preferred": self._segment(a),
+                        "rejected": self._segment(b),
+                        **self._meta("preference"),
+                    },
+                )
+            )
         return out
 
     def star_ratings(self, n: int) -> list[str]:
@@ -156,8 +183,12 @@ class FeedbackGenerator:
             if self._contradict() and self.max_stars > 1:
                 others = [k for k in range(1, self.max_stars + 1) if k != stars]
                 stars = int(self.rng.choice(others))
-            out.append(encode_message("star_rating", {"segment": self._segment(traj), "stars": stars,
-                                                      **self._meta("star_rating")}))
+            out.append(
+                encode_message(
+                    "star_rating",
+                    {"segment": self._segment(traj), "stars": stars, **self._meta("star_rating")},
+                )
+            )
         return out
 
     def oracle(self, n: int) -> list[str]:
@@ -167,14 +198,22 @@ class FeedbackGenerator:
             value = self._return(traj)
             if self._contradict():
                 value = float(self.rng.uniform(*self._return_range))
-            out.append(encode_message("oracle", {"segment": self._segment(traj), "reward": value,
-                                                 **self._meta("oracle")}))
+            out.append(
+                encode_message(
+                    "oracle",
+                    {"segment": self._segment(traj), "reward": value, **self._meta("oracle")},
+                )
+            )
         return out
 
     def make(self, kind: str, n: int) -> list[str]:
         """``n`` messages of ``kind``."""
-        return {"demonstration": self.demonstrations, "preference": self.preferences,
-                "star_rating": self.star_ratings, "oracle": self.oracle}[kind](n)
+        return {
+            "demonstration": self.demonstrations,
+            "preference": self.preferences,
+            "star_rating": self.star_ratings,
+            "oracle": self.oracle,
+        }[kind](n)
 
 
 class PolicyEvaluator:
@@ -207,7 +246,11 @@ class PolicyEvaluator:
         if not np.all(np.isfinite(policy)):
             raise ValueError("policy has non-finite entries")
         m = misprediction_probability(self.mdp, policy, self.true_policy)
-        return {"error": m - self.baseline, "misprediction": m, "true_misprediction": self.baseline}
+        return {
+            "error": m - self.baseline,
+            "misprediction": m,
+            "true_misprediction": self.baseline,
+        }
 
 
 @dataclass
@@ -225,45 +268,101 @@ class _Rates:
 
 # ----------------------------------------------------------------------------- the node
 def _make_node_class() -> type:
-    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+    from rcl_interfaces.msg import (
+        FloatingPointRange,
+        IntegerRange,
+        ParameterDescriptor,
+        SetParametersResult,
+    )
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray, String
 
-    from .ros_conversions import EVENT_QOS, FEEDBACK_QOS, LATCHED_QOS, MultiArrayLayoutError, multiarray_to_array
+    from .ros_conversions import (
+        EVENT_QOS,
+        FEEDBACK_QOS,
+        LATCHED_QOS,
+        MultiArrayLayoutError,
+        multiarray_to_array,
+    )
 
     def rate(description: str) -> ParameterDescriptor:
-        return ParameterDescriptor(description=description, additional_constraints="messages per second >= 0",
-                                   floating_point_range=[FloatingPointRange(from_value=0.0, to_value=10000.0)],
-                                   dynamic_typing=True)
+        return ParameterDescriptor(
+            description=description,
+            additional_constraints="messages per second >= 0",
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=10000.0)],
+            dynamic_typing=True,
+        )
 
     specs: dict[str, tuple[Any, ParameterDescriptor, str]] = {
-        "mdp": ("gridworld:8", ParameterDescriptor(description="World model, as the learner's 'mdp' parameter",
-                                                   read_only=True), "string"),
-        "seed": (0, ParameterDescriptor(description="Seed of the hidden true reward and of the sampling",
-                                        read_only=True), "integer"),
+        "mdp": (
+            "gridworld:8",
+            ParameterDescriptor(
+                description="World model, as the learner's 'mdp' parameter", read_only=True
+            ),
+            "string",
+        ),
+        "seed": (
+            0,
+            ParameterDescriptor(
+                description="Seed of the hidden true reward and of the sampling", read_only=True
+            ),
+            "integer",
+        ),
         "demonstration_rate": (0.5, rate("Demonstrations per second"), "double"),
         "preference_rate": (5.0, rate("Preferences per second"), "double"),
         "star_rating_rate": (2.0, rate("Star ratings per second"), "double"),
         "oracle_rate": (1.0, rate("Oracle values per second"), "double"),
-        "contradiction_fraction": (0.0, ParameterDescriptor(
-            description="Fraction of deliberately wrong answers",
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)], dynamic_typing=True), "double"),
-        "segment_length": (0, ParameterDescriptor(
-            description="Length of rated/compared/valued segments; 0 = the MDP horizon", read_only=True,
-            integer_range=[IntegerRange(from_value=0, to_value=100000, step=1)]), "integer"),
-        "max_stars": (10, ParameterDescriptor(description="Highest star rating (must not exceed the learner's)",
-                                              read_only=True,
-                                              integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)]),
-                      "integer"),
-        "source": ("", ParameterDescriptor(description="Station name written into each message; '' = node name",
-                                           read_only=True), "string"),
-        "max_messages": (0, ParameterDescriptor(
-            description="Stop publishing after this many messages in total; 0 = never",
-            integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)]), "integer"),
-        "wait_for_learner": (True, ParameterDescriptor(
-            description="Publish only once every feedback topic has a subscriber (no message lost at start)"),
-            "bool"),
+        "contradiction_fraction": (
+            0.0,
+            ParameterDescriptor(
+                description="Fraction of deliberately wrong answers",
+                floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)],
+                dynamic_typing=True,
+            ),
+            "double",
+        ),
+        "segment_length": (
+            0,
+            ParameterDescriptor(
+                description="Length of rated/compared/valued segments; 0 = the MDP horizon",
+                read_only=True,
+                integer_range=[IntegerRange(from_value=0, to_value=100000, step=1)],
+            ),
+            "integer",
+        ),
+        "max_stars": (
+            10,
+            ParameterDescriptor(
+                description="Highest star rating (must not exceed the learner's)",
+                read_only=True,
+                integer_range=[IntegerRange(from_value=1, to_value=1000, step=1)],
+            ),
+            "integer",
+        ),
+        "source": (
+            "",
+            ParameterDescriptor(
+                description="Station name written into each message; '' = node name",
+                read_only=True,
+            ),
+            "string",
+        ),
+        "max_messages": (
+            0,
+            ParameterDescriptor(
+                description="Stop publishing after this many messages in total; 0 = never",
+                integer_range=[IntegerRange(from_value=0, to_value=2**31 - 1, step=1)],
+            ),
+            "integer",
+        ),
+        "wait_for_learner": (
+            True,
+            ParameterDescriptor(
+                description="Publish only once every feedback topic has a subscriber (no message lost at start)"
+            ),
+            "bool",
+        ),
     }
     rate_keys = {f"{k}_rate": k for k in KINDS}
 
@@ -276,7 +375,7 @@ def _make_node_class() -> type:
             try:
                 for name, (default, descriptor, _) in specs.items():
                     self.declare_parameter(name, default, descriptor)
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 raise StartupError(f"invalid parameter: {exc}") from None
             p = self._param
             self.mdp = mdp_from_spec(str(p("mdp")))
@@ -284,28 +383,42 @@ def _make_node_class() -> type:
             self.theta = true_reward(self.mdp, seed)
             source = str(p("source")) or self.get_name()
             self.generator = FeedbackGenerator(
-                self.mdp, self.theta, np.random.default_rng([seed, 1]), source=source, max_stars=int(p("max_stars")),
+                self.mdp,
+                self.theta,
+                np.random.default_rng([seed, 1]),
+                source=source,
+                max_stars=int(p("max_stars")),
                 segment_length=int(p("segment_length")) or None,
-                contradiction_fraction=float(p("contradiction_fraction")))
+                contradiction_fraction=float(p("contradiction_fraction")),
+            )
             self.evaluator = PolicyEvaluator(self.mdp, self.theta)
             self._rates = _Rates(**{kind: float(p(key)) for key, kind in rate_keys.items()})
             self._tokens = {k: 0.0 for k in KINDS}
             self._total = 0
             self._policies = 0
-            self._last_error: Optional[float] = None
+            self._last_error: float | None = None
             self._ready_logged = False
             self._group = MutuallyExclusiveCallbackGroup()
-            self._pubs = {k: self.create_publisher(String, t, FEEDBACK_QOS) for k, t in TOPIC_FOR_KIND.items()}
+            self._pubs = {
+                k: self.create_publisher(String, t, FEEDBACK_QOS)
+                for k, t in TOPIC_FOR_KIND.items()
+            }
             self._eval_pub = self.create_publisher(String, EVALUATION_TOPIC, EVENT_QOS)
-            self.create_subscription(Float64MultiArray, "policy", self._on_policy, LATCHED_QOS,
-                                     callback_group=self._group)
+            self.create_subscription(
+                Float64MultiArray,
+                "policy",
+                self._on_policy,
+                LATCHED_QOS,
+                callback_group=self._group,
+            )
             self._last_tick = time.monotonic()
             self.create_timer(_TICK, self._on_tick, callback_group=self._group)
             self.add_post_set_parameters_callback(self._apply)
             self.get_logger().info(
                 f"operator '{source}' on {p('mdp')} (seed {seed}): rates/s "
                 + ", ".join(f"{k}={self._rates.get(k):g}" for k in KINDS)
-                + f", contradiction_fraction={float(p('contradiction_fraction')):g}")
+                + f", contradiction_fraction={float(p('contradiction_fraction')):g}"
+            )
 
         def _param(self, name: str) -> Any:
             return self.get_parameter(name).value
@@ -316,12 +429,22 @@ def _make_node_class() -> type:
                 if spec is None or spec[2] != "double":
                     continue
                 value = prm.value
-                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                    return SetParametersResult(successful=False, reason=f"{prm.name}: must be a number, got {value!r}")
+                if (
+                    isinstance(value, bool)
+                    or not isinstance(value, (int, float))
+                    or not math.isfinite(value)
+                ):
+                    return SetParametersResult(
+                        successful=False, reason=f"{prm.name}: must be a number, got {value!r}"
+                    )
                 rng = spec[1].floating_point_range[0]
                 if not rng.from_value <= value <= rng.to_value:
-                    return SetParametersResult(successful=False, reason=(
-                        f"{prm.name}: must be in [{rng.from_value:g}, {rng.to_value:g}], got {value!r}"))
+                    return SetParametersResult(
+                        successful=False,
+                        reason=(
+                            f"{prm.name}: must be in [{rng.from_value:g}, {rng.to_value:g}], got {value!r}"
+                        ),
+                    )
             return SetParametersResult(successful=True)
 
         def _apply(self, params: list) -> None:
@@ -349,7 +472,9 @@ def _make_node_class() -> type:
             limit = int(self._param("max_messages"))
             try:
                 for kind in KINDS:
-                    self._tokens[kind] = min(self._tokens[kind] + self._rates.get(kind) * dt, 1000.0)
+                    self._tokens[kind] = min(
+                        self._tokens[kind] + self._rates.get(kind) * dt, 1000.0
+                    )
                     n = int(self._tokens[kind])
                     if limit:
                         n = min(n, limit - self._total)
@@ -359,30 +484,42 @@ def _make_node_class() -> type:
                     for text in self.generator.make(kind, n):
                         self._pubs[kind].publish(String(data=text))
                     self._total += n
-            except Exception as exc:  # noqa: BLE001 - keep the station running
-                self.get_logger().error(f"generating feedback failed: {type(exc).__name__}: {exc}",
-                                        throttle_duration_sec=5.0)
+            except Exception as exc:
+                self.get_logger().error(
+                    f"generating feedback failed: {type(exc).__name__}: {exc}",
+                    throttle_duration_sec=5.0,
+                )
 
         def _on_policy(self, msg: Any) -> None:
             try:
                 policy, labels = multiarray_to_array(msg)
                 result = self.evaluator.error(policy)
             except (MultiArrayLayoutError, ValueError) as exc:
-                self.get_logger().warn(f"cannot evaluate the received policy: {exc}", throttle_duration_sec=10.0)
+                self.get_logger().warn(
+                    f"cannot evaluate the received policy: {exc}", throttle_duration_sec=10.0
+                )
                 return
             self._policies += 1
             self._last_error = result["error"]
-            report = {"stamp": time.time(), **result, "policies_received": self._policies,
-                      "sent": dict(self.generator.sent), "sent_total": sum(self.generator.sent.values()),
-                      "contradictory": self.generator.contradictory}
+            report = {
+                "stamp": time.time(),
+                **result,
+                "policies_received": self._policies,
+                "sent": dict(self.generator.sent),
+                "sent_total": sum(self.generator.sent.values()),
+                "contradictory": self.generator.contradictory,
+            }
             self._eval_pub.publish(String(data=json.dumps(report)))
-            self.get_logger().info(f"misprediction error {result['error']:.4f} after "
-                                   f"{report['sent_total']} messages sent", throttle_duration_sec=5.0)
+            self.get_logger().info(
+                f"misprediction error {result['error']:.4f} after "
+                f"{report['sent_total']} messages sent",
+                throttle_duration_sec=5.0,
+            )
 
     return OperatorSimNode
 
 
-_NODE_CLASS: Optional[type] = None
+_NODE_CLASS: type | None = None
 
 
 def node_class() -> type:
@@ -393,7 +530,7 @@ def node_class() -> type:
     return _NODE_CLASS
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the operator simulator until SIGINT/SIGTERM; returns the exit status (2: cannot start)."""
     from rclpy.executors import SingleThreadedExecutor
 
@@ -403,10 +540,18 @@ def main(argv: Optional[list[str]] = None) -> int:
         if node is not None:
             node.destroy_node()
 
-    usage = ("usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
-             "Simulated operator station publishing feedback from a hidden true reward; see README.md.")
-    return run_node("operator_sim", list(sys.argv[1:] if argv is None else argv), usage, SingleThreadedExecutor,
-                    lambda: node_class()(), teardown)
+    usage = (
+        "usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
+        "Simulated operator station publishing feedback from a hidden true reward; see README.md."
+    )
+    return run_node(
+        "operator_sim",
+        list(sys.argv[1:] if argv is None else argv),
+        usage,
+        SingleThreadedExecutor,
+        lambda: node_class()(),
+        teardown,
+    )
 
 
 if __name__ == "__main__":

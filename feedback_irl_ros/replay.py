@@ -10,13 +10,14 @@ Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwis
 ``--namespace NS`` plays ``/feedback/x`` on ``NS/feedback/x`` (ROS remapping
 arguments after ``--ros-args`` work too).
 """
+
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 from .core.feedback import KINDS
 
@@ -34,23 +35,37 @@ def feedback_topics(topic_names: Sequence[str]) -> list[str]:
 
 
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m feedback_irl_ros replay", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="python -m feedback_irl_ros replay",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("bag", type=Path, help="rosbag2 directory or .mcap file")
-    ap.add_argument("--rate", type=float, default=1.0, help="playback rate factor; 0 = as fast as possible")
+    ap.add_argument(
+        "--rate", type=float, default=1.0, help="playback rate factor; 0 = as fast as possible"
+    )
     ap.add_argument("--loop", action="store_true", help="play again and again (until Ctrl-C)")
-    ap.add_argument("--topics", nargs="+", default=None, help="topics to play (default: the feedback topics)")
-    ap.add_argument("--wait-for-subscribers", type=float, default=10.0, metavar="SECONDS",
-                    help="wait up to this long for a subscriber on every topic before playing (0: don't)")
+    ap.add_argument(
+        "--topics", nargs="+", default=None, help="topics to play (default: the feedback topics)"
+    )
+    ap.add_argument(
+        "--wait-for-subscribers",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="wait up to this long for a subscriber on every topic before playing (0: don't)",
+    )
     ap.add_argument("--qos-depth", type=int, default=10000, help="publisher queue depth")
-    ap.add_argument("--namespace", default="", help="prefix for the recorded topic names (e.g. /robot1)")
+    ap.add_argument(
+        "--namespace", default="", help="prefix for the recorded topic names (e.g. /robot1)"
+    )
     args = ap.parse_args(list(argv))
     if args.rate < 0:
         ap.error("--rate: must be >= 0")
     return args
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; ROS arguments after ``--ros-args`` go to rclpy."""
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -65,11 +80,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     topics = args.topics if args.topics else feedback_topics(list(reader.topics))
     missing = [t for t in topics if t not in reader.topics]
     if missing:
-        print(f"error: {args.bag}: no topic(s) {missing}; it has {sorted(reader.topics)}", file=sys.stderr)
+        print(
+            f"error: {args.bag}: no topic(s) {missing}; it has {sorted(reader.topics)}",
+            file=sys.stderr,
+        )
         return 2
     wrong = [t for t in topics if reader.topics[t].msgtype != "std_msgs/msg/String"]
     if wrong:
-        print(f"error: only std_msgs/msg/String topics can be replayed, not {wrong}", file=sys.stderr)
+        print(
+            f"error: only std_msgs/msg/String topics can be replayed, not {wrong}", file=sys.stderr
+        )
         return 2
     if not topics:
         print(f"error: {args.bag}: no feedback topics", file=sys.stderr)
@@ -77,10 +97,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     rclpy.init(args=["replay"] + argv)
     node = rclpy.create_node("feedback_replay")
-    qos = QoSProfile(depth=args.qos_depth, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
-                     durability=DurabilityPolicy.VOLATILE)
+    qos = QoSProfile(
+        depth=args.qos_depth,
+        history=HistoryPolicy.KEEP_LAST,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
     prefix = "/" + args.namespace.strip("/") if args.namespace.strip("/") else ""
-    publishers = {t: node.create_publisher(String, prefix + "/" + t.lstrip("/"), qos) for t in topics}
+    publishers = {
+        t: node.create_publisher(String, prefix + "/" + t.lstrip("/"), qos) for t in topics
+    }
     sent = 0
     try:
         deadline = time.monotonic() + args.wait_for_subscribers
@@ -108,7 +134,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         end = time.monotonic() + 1.0
         while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.05)
-        node.get_logger().info(f"replayed {sent} messages from {args.bag} on {len(topics)} topic(s)")
+        node.get_logger().info(
+            f"replayed {sent} messages from {args.bag} on {len(topics)} topic(s)"
+        )
     except KeyboardInterrupt:
         pass
     finally:

@@ -20,11 +20,13 @@ on the wire:
   from inside its callback, so that a burst becomes one batch (one store
   transaction) instead of one executor round trip per message.
 """
+
 from __future__ import annotations
 
 import array
 import math
-from typing import Any, Iterable, Mapping, Optional, Sequence, Union
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -35,31 +37,59 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from .io.bags import deserialize_string
 
 __all__ = [
-    "FEEDBACK_QOS", "LATCHED_QOS", "EVENT_QOS", "DIAGNOSTICS_QOS", "FEEDBACK_QUEUE_DEPTH",
-    "array_to_multiarray", "multiarray_to_array", "MultiArrayLayoutError",
-    "LEVELS", "level_name", "diagnostic_status", "diagnostic_array",
-    "string_message", "string_from_cdr", "take_pending", "time_from_ns",
+    "DIAGNOSTICS_QOS",
+    "EVENT_QOS",
+    "FEEDBACK_QOS",
+    "FEEDBACK_QUEUE_DEPTH",
+    "LATCHED_QOS",
+    "LEVELS",
+    "MultiArrayLayoutError",
+    "array_to_multiarray",
+    "diagnostic_array",
+    "diagnostic_status",
+    "level_name",
+    "multiarray_to_array",
+    "string_from_cdr",
+    "string_message",
+    "take_pending",
+    "time_from_ns",
 ]
 
 #: History depth of the feedback subscriptions: deep enough for bursts from several stations.
 FEEDBACK_QUEUE_DEPTH = 10_000
 
 #: Feedback inputs: reliable + volatile (what ``ros2 topic pub`` offers) with a deep queue.
-FEEDBACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=FEEDBACK_QUEUE_DEPTH,
-                          reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+FEEDBACK_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=FEEDBACK_QUEUE_DEPTH,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 #: Latched outputs (``reward_weights``, ``policy``, ``learner_status``): a late subscriber
 #: that asks for transient-local durability gets the latest message at once.
-LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 #: Event streams (``feedback/rejected``, ``operator_sim/evaluation``): reliable, volatile.
-EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000,
-                       reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 #: ``/diagnostics``, as ``diagnostic_updater`` publishes it (reliable, volatile, depth 10).
-DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
 
 # ----------------------------------------------------------------------------- multi-arrays
@@ -67,7 +97,9 @@ class MultiArrayLayoutError(ValueError):
     """A ``Float64MultiArray`` whose layout does not describe its data."""
 
 
-def array_to_multiarray(values: Union[np.ndarray, Sequence[float]], labels: Sequence[str]) -> Float64MultiArray:
+def array_to_multiarray(
+    values: np.ndarray | Sequence[float], labels: Sequence[str]
+) -> Float64MultiArray:
     """An N-d float array as ``std_msgs/msg/Float64MultiArray``.
 
     Parameters
@@ -97,7 +129,9 @@ def array_to_multiarray(values: Union[np.ndarray, Sequence[float]], labels: Sequ
     for i, label in enumerate(labels):
         stride = int(math.prod(arr.shape[i:]))
         if stride >= 2**32:
-            raise ValueError(f"array of shape {arr.shape} is too large for a MultiArrayLayout (uint32 strides)")
+            raise ValueError(
+                f"array of shape {arr.shape} is too large for a MultiArrayLayout (uint32 strides)"
+            )
         dims.append(MultiArrayDimension(label=str(label), size=int(arr.shape[i]), stride=stride))
     msg.layout.dim = dims
     msg.layout.data_offset = 0
@@ -131,23 +165,33 @@ def multiarray_to_array(msg: Float64MultiArray) -> tuple[np.ndarray, list[str]]:
     dense = [math.prod(sizes[i:]) for i in range(len(sizes))]
     if strides == dense or count == 0:
         if offset + count > flat.size:
-            raise MultiArrayLayoutError(f"layout {sizes} needs {offset + count} values, data has {flat.size}")
-        return flat[offset:offset + count].reshape(sizes).copy(), labels
+            raise MultiArrayLayoutError(
+                f"layout {sizes} needs {offset + count} values, data has {flat.size}"
+            )
+        return flat[offset : offset + count].reshape(sizes).copy(), labels
     mult = [strides[i + 1] for i in range(len(sizes) - 1)] + [1]
     last = offset + sum(m * (s - 1) for m, s in zip(mult, sizes))
     if last >= flat.size:
-        raise MultiArrayLayoutError(f"strides {strides} reach element {last}, data has {flat.size}")
-    view = np.lib.stride_tricks.as_strided(flat[offset:], shape=sizes, strides=[8 * m for m in mult])
+        raise MultiArrayLayoutError(
+            f"strides {strides} reach element {last}, data has {flat.size}"
+        )
+    view = np.lib.stride_tricks.as_strided(
+        flat[offset:], shape=sizes, strides=[8 * m for m in mult]
+    )
     return np.array(view), labels
 
 
 # ----------------------------------------------------------------------------- diagnostics
 #: Diagnostic level names and their ``DiagnosticStatus.level`` bytes.
-LEVELS: dict[str, bytes] = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN,
-                            "ERROR": DiagnosticStatus.ERROR, "STALE": DiagnosticStatus.STALE}
+LEVELS: dict[str, bytes] = {
+    "OK": DiagnosticStatus.OK,
+    "WARN": DiagnosticStatus.WARN,
+    "ERROR": DiagnosticStatus.ERROR,
+    "STALE": DiagnosticStatus.STALE,
+}
 
 
-def level_name(level: Union[bytes, int]) -> str:
+def level_name(level: bytes | int) -> str:
     """``b'\\x01'`` (or ``1``) -> ``"WARN"``."""
     value = level[0] if isinstance(level, (bytes, bytearray)) else int(level)
     for name, raw in LEVELS.items():
@@ -156,12 +200,14 @@ def level_name(level: Union[bytes, int]) -> str:
     return f"LEVEL_{value}"
 
 
-def _level_bytes(level: Union[str, bytes, int]) -> bytes:
+def _level_bytes(level: str | bytes | int) -> bytes:
     if isinstance(level, str):
         try:
             return LEVELS[level.upper()]
         except KeyError:
-            raise ValueError(f"unknown diagnostic level {level!r}; expected one of {sorted(LEVELS)}") from None
+            raise ValueError(
+                f"unknown diagnostic level {level!r}; expected one of {sorted(LEVELS)}"
+            ) from None
     if isinstance(level, (bytes, bytearray)):
         if len(level) != 1:
             raise ValueError(f"a diagnostic level is one byte, got {bytes(level)!r}")
@@ -177,8 +223,13 @@ def _text(value: Any) -> str:
     return str(value)
 
 
-def diagnostic_status(level: Union[str, bytes, int], name: str, message: str, hardware_id: str = "",
-                      values: Optional[Mapping[str, Any]] = None) -> DiagnosticStatus:
+def diagnostic_status(
+    level: str | bytes | int,
+    name: str,
+    message: str,
+    hardware_id: str = "",
+    values: Mapping[str, Any] | None = None,
+) -> DiagnosticStatus:
     """Build a ``DiagnosticStatus``.
 
     Parameters
@@ -217,7 +268,7 @@ def string_message(text: str) -> String:
     return String(data=text)
 
 
-def string_from_cdr(raw: Union[bytes, bytearray, memoryview]) -> str:
+def string_from_cdr(raw: bytes | bytearray | memoryview) -> str:
     """Decode the serialized ``std_msgs/msg/String`` a raw subscription receives.
 
     Raises
@@ -228,7 +279,9 @@ def string_from_cdr(raw: Union[bytes, bytearray, memoryview]) -> str:
     try:
         return deserialize_string(raw)
     except UnicodeDecodeError as exc:
-        raise ValueError(f"std_msgs/msg/String: data is not valid UTF-8 ({exc.reason} at byte {exc.start})") from None
+        raise ValueError(
+            f"std_msgs/msg/String: data is not valid UTF-8 ({exc.reason} at byte {exc.start})"
+        ) from None
 
 
 # ----------------------------------------------------------------------------- subscriptions

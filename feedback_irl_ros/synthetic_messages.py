@@ -4,10 +4,10 @@ The offline example, the committed bags and the tests need wire-format messages
 rather than core items: this module samples uniform-policy trajectories (expert
 ones for demonstrations) and labels them the way the paper's experiments do.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from .core.maxent import policy_for_reward
 from .core.mdp import MDP
 from .core.sampling import Trajectory, sample_trajectories, uniform_policy
 
-__all__ = ["segment_json", "SyntheticStation"]
+__all__ = ["SyntheticStation", "segment_json"]
 
 
 def segment_json(traj: Trajectory) -> dict:
@@ -44,10 +44,10 @@ class SyntheticStation:
     rng: np.random.Generator
     max_stars: int = 10
     id_prefix: str = ""
-    source: Optional[str] = None
+    source: str | None = None
     _counter: dict = field(default_factory=dict, repr=False)
-    _edges: Optional[np.ndarray] = field(default=None, repr=False)
-    _expert: Optional[np.ndarray] = field(default=None, repr=False)
+    _edges: np.ndarray | None = field(default=None, repr=False)
+    _expert: np.ndarray | None = field(default=None, repr=False)
 
     def value(self, traj: Trajectory) -> float:
         """True return of a trajectory."""
@@ -83,17 +83,22 @@ class SyntheticStation:
         a, b = self._uniform(2)
         if (self.value(a) < self.value(b)) != flip:
             a, b = b, a
-        return "preference", self._meta("preference", {"preferred": segment_json(a), "rejected": segment_json(b)})
+        return "preference", self._meta(
+            "preference", {"preferred": segment_json(a), "rejected": segment_json(b)}
+        )
 
     def star_rating(self, *, offset: int = 0) -> tuple[str, dict]:
         """A uniform-policy trajectory rated on the fixed scale (shifted by ``offset`` stars, clipped)."""
         traj = self._uniform(1)[0]
         stars = int(1 + np.searchsorted(self.star_edges(), self.value(traj), side="right"))
         stars = int(np.clip(stars + offset, 1, self.max_stars))
-        return "star_rating", self._meta("star_rating", {"segment": segment_json(traj), "stars": stars})
+        return "star_rating", self._meta(
+            "star_rating", {"segment": segment_json(traj), "stars": stars}
+        )
 
     def oracle(self, *, bias: float = 0.0) -> tuple[str, dict]:
         """The true return of a uniform-policy trajectory (plus ``bias``)."""
         traj = self._uniform(1)[0]
-        return "oracle", self._meta("oracle", {"segment": segment_json(traj),
-                                               "reward": round(self.value(traj) + bias, 9)})
+        return "oracle", self._meta(
+            "oracle", {"segment": segment_json(traj), "reward": round(self.value(traj) + bias, 9)}
+        )

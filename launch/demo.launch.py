@@ -15,12 +15,14 @@ their topics move under ``/robot1``.  Unlike ``python -m feedback_irl_ros demo``
 until Ctrl-C on the current ``ROS_DOMAIN_ID``.  By default nothing is stored
 (``store_path:=none``), so every run starts from scratch.
 """
-from launch import LaunchDescription
+
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
+
+from launch import LaunchDescription
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -29,27 +31,60 @@ def generate_launch_description() -> LaunchDescription:
     mdp = LaunchConfiguration("mdp")
     namespace = LaunchConfiguration("namespace")
     arguments = [
-        DeclareLaunchArgument("namespace", default_value="", description="ROS namespace of both nodes"),
-        DeclareLaunchArgument("mdp", default_value="gridworld:8", description="world model of both nodes"),
-        DeclareLaunchArgument("seed", default_value="0", description="seed of the operator's hidden reward"),
-        DeclareLaunchArgument("contradiction_fraction", default_value="0.05",
-                              description="fraction of deliberately wrong operator answers"),
-        DeclareLaunchArgument("store_path", default_value="none", description="learner feedback store"),
-        DeclareLaunchArgument("record_path", default_value="none", description="learner rosbag2 recording"),
+        DeclareLaunchArgument(
+            "namespace", default_value="", description="ROS namespace of both nodes"
+        ),
+        DeclareLaunchArgument(
+            "mdp", default_value="gridworld:8", description="world model of both nodes"
+        ),
+        DeclareLaunchArgument(
+            "seed", default_value="0", description="seed of the operator's hidden reward"
+        ),
+        DeclareLaunchArgument(
+            "contradiction_fraction",
+            default_value="0.05",
+            description="fraction of deliberately wrong operator answers",
+        ),
+        DeclareLaunchArgument(
+            "store_path", default_value="none", description="learner feedback store"
+        ),
+        DeclareLaunchArgument(
+            "record_path", default_value="none", description="learner rosbag2 recording"
+        ),
     ]
     learner = Node(
-        package="feedback_irl_ros", executable="learner", name="feedback_irl", namespace=namespace,
-        parameters=[PathJoinSubstitution([share, "config", "learner.yaml"]),
-                    {"mdp": ParameterValue(mdp, value_type=str),
-                     "store_path": ParameterValue(LaunchConfiguration("store_path"), value_type=str),
-                     "record_path": ParameterValue(LaunchConfiguration("record_path"), value_type=str)}],
-        output="screen", emulate_tty=True, sigterm_timeout="15")
+        package="feedback_irl_ros",
+        executable="learner",
+        name="feedback_irl",
+        namespace=namespace,
+        parameters=[
+            PathJoinSubstitution([share, "config", "learner.yaml"]),
+            {
+                "mdp": ParameterValue(mdp, value_type=str),
+                "store_path": ParameterValue(LaunchConfiguration("store_path"), value_type=str),
+                "record_path": ParameterValue(LaunchConfiguration("record_path"), value_type=str),
+            },
+        ],
+        output="screen",
+        emulate_tty=True,
+        sigterm_timeout="15",
+    )
     operator = Node(
-        package="feedback_irl_ros", executable="operator_sim", name="operator_sim", namespace=namespace,
-        parameters=[PathJoinSubstitution([share, "config", "operator_sim.yaml"]),
-                    {"mdp": ParameterValue(mdp, value_type=str),
-                     "seed": ParameterValue(LaunchConfiguration("seed"), value_type=int),
-                     "contradiction_fraction": ParameterValue(LaunchConfiguration("contradiction_fraction"),
-                                                              value_type=float)}],
-        output="screen", emulate_tty=True)
+        package="feedback_irl_ros",
+        executable="operator_sim",
+        name="operator_sim",
+        namespace=namespace,
+        parameters=[
+            PathJoinSubstitution([share, "config", "operator_sim.yaml"]),
+            {
+                "mdp": ParameterValue(mdp, value_type=str),
+                "seed": ParameterValue(LaunchConfiguration("seed"), value_type=int),
+                "contradiction_fraction": ParameterValue(
+                    LaunchConfiguration("contradiction_fraction"), value_type=float
+                ),
+            },
+        ],
+        output="screen",
+        emulate_tty=True,
+    )
     return LaunchDescription([*arguments, learner, operator])

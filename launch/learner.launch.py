@@ -11,30 +11,48 @@ The node is ``feedback_irl`` (executable ``learner``), configured from
 arguments below override that file.  ``store_path`` / ``record_path`` take
 ``none`` for "off" (``store_path:=default`` is the XDG default location).
 """
+
 import os
 
 from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from launch import LaunchDescription
+
 
 def generate_launch_description() -> LaunchDescription:
     """The learner node with its parameters file and the overriding arguments."""
     # a plain path (not a substitution), so that `ros2 launch ... --show-args` prints it
-    default_params = os.path.join(get_package_share_directory("feedback_irl_ros"), "config", "learner.yaml")
+    default_params = os.path.join(
+        get_package_share_directory("feedback_irl_ros"), "config", "learner.yaml"
+    )
     arguments = [
-        DeclareLaunchArgument("namespace", default_value="", description="ROS namespace of the learner"),
-        DeclareLaunchArgument("params_file", default_value=default_params,
-                              description="YAML parameters file of the learner"),
-        DeclareLaunchArgument("mdp", default_value="gridworld:8",
-                              description="'gridworld:N' or the path of an MDP .npz file"),
-        DeclareLaunchArgument("store_path", default_value="default",
-                              description="feedback store: 'default', 'none' or a path"),
-        DeclareLaunchArgument("record_path", default_value="none",
-                              description="rosbag2 directory to record into, or 'none'"),
+        DeclareLaunchArgument(
+            "namespace", default_value="", description="ROS namespace of the learner"
+        ),
+        DeclareLaunchArgument(
+            "params_file",
+            default_value=default_params,
+            description="YAML parameters file of the learner",
+        ),
+        DeclareLaunchArgument(
+            "mdp",
+            default_value="gridworld:8",
+            description="'gridworld:N' or the path of an MDP .npz file",
+        ),
+        DeclareLaunchArgument(
+            "store_path",
+            default_value="default",
+            description="feedback store: 'default', 'none' or a path",
+        ),
+        DeclareLaunchArgument(
+            "record_path",
+            default_value="none",
+            description="rosbag2 directory to record into, or 'none'",
+        ),
     ]
     learner = Node(
         package="feedback_irl_ros",
@@ -43,9 +61,11 @@ def generate_launch_description() -> LaunchDescription:
         namespace=LaunchConfiguration("namespace"),
         parameters=[
             LaunchConfiguration("params_file"),
-            {"mdp": ParameterValue(LaunchConfiguration("mdp"), value_type=str),
-             "store_path": ParameterValue(LaunchConfiguration("store_path"), value_type=str),
-             "record_path": ParameterValue(LaunchConfiguration("record_path"), value_type=str)},
+            {
+                "mdp": ParameterValue(LaunchConfiguration("mdp"), value_type=str),
+                "store_path": ParameterValue(LaunchConfiguration("store_path"), value_type=str),
+                "record_path": ParameterValue(LaunchConfiguration("record_path"), value_type=str),
+            },
         ],
         output="screen",
         emulate_tty=True,

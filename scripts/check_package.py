@@ -26,6 +26,7 @@ Usage::
 
 Exit status 0 when everything holds, 1 otherwise (the failing step's output is printed).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,16 +37,24 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGE = "feedback_irl_ros"
 EXECUTABLES = ("learner", "operator_sim", "feedback_irl")
-SHARE_FILES = ("package.xml", "launch/learner.launch.py", "launch/demo.launch.py", "config/learner.yaml",
-               "config/operator_sim.yaml", "msg_schemas/segment.schema.json",
-               "msg_schemas/demonstration.schema.json", "msg_schemas/preference.schema.json",
-               "msg_schemas/star_rating.schema.json", "msg_schemas/oracle.schema.json")
+SHARE_FILES = (
+    "package.xml",
+    "launch/learner.launch.py",
+    "launch/demo.launch.py",
+    "config/learner.yaml",
+    "config/operator_sim.yaml",
+    "msg_schemas/segment.schema.json",
+    "msg_schemas/demonstration.schema.json",
+    "msg_schemas/preference.schema.json",
+    "msg_schemas/star_rating.schema.json",
+    "msg_schemas/oracle.schema.json",
+)
 #: The tests ``colcon test`` runs in the check (those that look at the install, not the whole suite).
 COLCON_TEST_SELECTION = "ament or schema_lookup or package_xml or rosdep or launch"
 BAD_OUTPUT = ("Traceback", "leaked semaphore", "Fatal Python error", "Segmentation fault")
@@ -58,8 +67,20 @@ class CheckFailed(RuntimeError):
 def source_files(root: Path) -> list[str]:
     """Files a clone of ``root`` would have: tracked ones plus untracked ones git does not ignore."""
     try:
-        out = subprocess.run(["git", "-C", str(root), "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
-                             check=True, capture_output=True).stdout
+        out = subprocess.run(
+            [
+                "git",
+                "-C",
+                str(root),
+                "ls-files",
+                "-z",
+                "--cached",
+                "--others",
+                "--exclude-standard",
+            ],
+            check=True,
+            capture_output=True,
+        ).stdout
     except (OSError, subprocess.CalledProcessError) as exc:
         raise CheckFailed(f"cannot list the source files with git: {exc}") from None
     return sorted({name for name in out.decode().split("\0") if name and (root / name).is_file()})
@@ -75,10 +96,20 @@ def copy_source(root: Path, dest: Path) -> int:
     return len(files)
 
 
-def run(cmd: Sequence[str], cwd: Path, env: dict[str, str], what: str, timeout: float = 600.0) -> str:
+def run(
+    cmd: Sequence[str], cwd: Path, env: dict[str, str], what: str, timeout: float = 600.0
+) -> str:
     """Run ``cmd``; its output, or :class:`CheckFailed` with that output."""
-    proc = subprocess.run(list(cmd), cwd=str(cwd), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, timeout=timeout)
+    proc = subprocess.run(
+        list(cmd),
+        cwd=str(cwd),
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=timeout,
+    )
     if proc.returncode != 0:
         raise CheckFailed(f"{what} failed (exit {proc.returncode}):\n{proc.stdout[-6000:]}")
     return proc.stdout
@@ -86,8 +117,9 @@ def run(cmd: Sequence[str], cwd: Path, env: dict[str, str], what: str, timeout: 
 
 def sourced_env(setup: Path, env: dict[str, str]) -> dict[str, str]:
     """The environment after ``source <setup>`` in bash."""
-    out = subprocess.run(["bash", "-c", f'source "{setup}" && env -0'], env=env, check=True,
-                         capture_output=True).stdout
+    out = subprocess.run(
+        ["bash", "-c", f'source "{setup}" && env -0'], env=env, check=True, capture_output=True
+    ).stdout
     return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item)
 
 
@@ -95,22 +127,30 @@ def check_install_space(ws: Path, symlink: bool) -> None:
     """The files ``setup.py`` promises, in place (and, for ``--symlink-install``, links into ``src``)."""
     prefix = ws / "install" / PACKAGE
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
-    missing = [str(p) for p in [marker, *(prefix / "share" / PACKAGE / f for f in SHARE_FILES)] if not p.is_file()]
+    missing = [
+        str(p)
+        for p in [marker, *(prefix / "share" / PACKAGE / f for f in SHARE_FILES)]
+        if not p.is_file()
+    ]
     for name in EXECUTABLES:
         exe = prefix / "lib" / PACKAGE / name
         if not (exe.is_file() and os.access(exe, os.X_OK)):
             missing.append(f"{exe} (executable)")
         elif exe.read_text(errors="replace").splitlines()[0] != f"#!{sys.executable}":
-            raise CheckFailed(f"{exe} does not start with #!{sys.executable}: the nodes would run another Python")
+            raise CheckFailed(
+                f"{exe} does not start with #!{sys.executable}: the nodes would run another Python"
+            )
     if missing:
         raise CheckFailed("missing from the install space:\n  " + "\n  ".join(missing))
     if symlink:
         launch = prefix / "share" / PACKAGE / "launch" / "learner.launch.py"
         if not (launch.is_symlink() and launch.resolve().is_relative_to(ws / "src")):
-            raise CheckFailed(f"{launch} should link into the workspace's src with --symlink-install")
+            raise CheckFailed(
+                f"{launch} should link into the workspace's src with --symlink-install"
+            )
 
 
-_PROBE = r'''
+_PROBE = r"""
 import sys
 from pathlib import Path
 from ament_index_python.packages import get_package_share_directory
@@ -119,42 +159,58 @@ from feedback_irl_ros.io.schemas import find_schema_dir
 print(get_package_share_directory("feedback_irl_ros"))
 print(Path(feedback_irl_ros.__file__).resolve())
 print(find_schema_dir().resolve())
-'''
+"""
 
 
 def check_lookups(ws: Path, env: dict[str, str], symlink: bool) -> None:
     """With the workspace sourced: the ament index, the imported package and the schemas are the workspace's."""
-    share, module, schemas = run([sys.executable, "-c", _PROBE], ws, env, "the lookup probe").split()[-3:]
+    share, module, schemas = run(
+        [sys.executable, "-c", _PROBE], ws, env, "the lookup probe"
+    ).split()[-3:]
     share_dir = ws / "install" / PACKAGE / "share" / PACKAGE
     if Path(share) != share_dir:
         raise CheckFailed(f"ament index: {PACKAGE} found at {share}, expected {share_dir}")
     expected_code = ws / "src" / PACKAGE if symlink else ws / "install" / PACKAGE
     if not Path(module).is_relative_to(expected_code.resolve()):
         raise CheckFailed(f"{PACKAGE} imported from {module}, expected under {expected_code}")
-    expected_schemas = (ws / "src" / PACKAGE / "msg_schemas" if symlink else share_dir / "msg_schemas").resolve()
+    expected_schemas = (
+        ws / "src" / PACKAGE / "msg_schemas" if symlink else share_dir / "msg_schemas"
+    ).resolve()
     if Path(schemas) != expected_schemas:
         raise CheckFailed(f"schemas found in {schemas}, expected {expected_schemas}")
 
 
-def check_learner_runs(ws: Path, env: dict[str, str], log: Path, run_seconds: float = 3.0) -> float:
+def check_learner_runs(
+    ws: Path, env: dict[str, str], log: Path, run_seconds: float = 3.0
+) -> float:
     """Start the installed learner, let it run, SIGINT its process group; seconds it took to stop."""
     exe = ws / "install" / PACKAGE / "lib" / PACKAGE / "learner"
     ns = f"/package_check_{os.getpid()}"
     with open(log, "wb") as out:
-        proc = subprocess.Popen([str(exe), "--ros-args", "-r", f"__ns:={ns}", "-p", "store_path:=none"], cwd=str(ws),
-                                env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            [str(exe), "--ros-args", "-r", f"__ns:={ns}", "-p", "store_path:=none"],
+            cwd=str(ws),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     try:
         deadline = time.monotonic() + 60.0
         while "learning on" not in log.read_text(errors="replace"):
             if proc.poll() is not None or time.monotonic() > deadline:
-                raise CheckFailed(f"the installed learner did not start (exit {proc.poll()}):\n"
-                                  + log.read_text(errors="replace")[-4000:])
+                raise CheckFailed(
+                    f"the installed learner did not start (exit {proc.poll()}):\n"
+                    + log.read_text(errors="replace")[-4000:]
+                )
             time.sleep(0.1)
         time.sleep(run_seconds)
         if proc.poll() is not None:
-            raise CheckFailed(f"the installed learner exited by itself ({proc.returncode}):\n"
-                              + log.read_text(errors="replace")[-4000:])
+            raise CheckFailed(
+                f"the installed learner exited by itself ({proc.returncode}):\n"
+                + log.read_text(errors="replace")[-4000:]
+            )
         t0 = time.monotonic()
         os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C in the terminal of `ros2 run` does
         code = proc.wait(timeout=20.0)
@@ -166,8 +222,10 @@ def check_learner_runs(ws: Path, env: dict[str, str], log: Path, run_seconds: fl
     text = log.read_text(errors="replace")
     bad = [b for b in BAD_OUTPUT if b in text]
     if code != 0 or bad:
-        raise CheckFailed(f"the installed learner stopped with exit {code}{' and ' + ', '.join(bad) if bad else ''}:\n"
-                          + text[-4000:])
+        raise CheckFailed(
+            f"the installed learner stopped with exit {code}{' and ' + ', '.join(bad) if bad else ''}:\n"
+            + text[-4000:]
+        )
     return stop_seconds
 
 
@@ -185,48 +243,90 @@ def check_mode(scratch: Path, mode: str, base_env: dict[str, str], colcon_test: 
     env = sourced_env(ws / "install" / "setup.bash", base_env)
     check_lookups(ws, env, symlink)
     stop = check_learner_runs(ws, env, scratch / f"learner_{mode}.log")
-    print(f"check_package: {mode}: {n} source files, built, install space complete, installed learner ran and "
-          f"stopped on SIGINT in {stop:.1f} s with exit 0 ({time.monotonic() - t0:.0f} s)", flush=True)
+    print(
+        f"check_package: {mode}: {n} source files, built, install space complete, installed learner ran and "
+        f"stopped on SIGINT in {stop:.1f} s with exit 0 ({time.monotonic() - t0:.0f} s)",
+        flush=True,
+    )
     if colcon_test:
         t1 = time.monotonic()
-        out = run([sys.executable, "-m", "colcon", "test", "--packages-select", PACKAGE, "--pytest-args", "-q",
-                   "-k", COLCON_TEST_SELECTION], ws, base_env, "colcon test")
-        result = run([sys.executable, "-m", "colcon", "test-result", "--all", "--verbose"], ws, base_env,
-                     "colcon test-result (failed tests)")
+        out = run(
+            [
+                sys.executable,
+                "-m",
+                "colcon",
+                "test",
+                "--packages-select",
+                PACKAGE,
+                "--pytest-args",
+                "-q",
+                "-k",
+                COLCON_TEST_SELECTION,
+            ],
+            ws,
+            base_env,
+            "colcon test",
+        )
+        result = run(
+            [sys.executable, "-m", "colcon", "test-result", "--all", "--verbose"],
+            ws,
+            base_env,
+            "colcon test-result (failed tests)",
+        )
         summary = [line for line in result.splitlines() if line.startswith("Summary:")]
-        if not summary or " 0 errors, 0 failures" not in summary[-1] or "Summary: 0 tests" in summary[-1]:
-            raise CheckFailed(f"colcon test: {summary[-1] if summary else 'no summary'}\n{out[-3000:]}\n{result}")
-        print(f"check_package: {mode}: colcon test ({COLCON_TEST_SELECTION}): {summary[-1].split(': ', 1)[1]} "
-              f"({time.monotonic() - t1:.0f} s)", flush=True)
+        if (
+            not summary
+            or " 0 errors, 0 failures" not in summary[-1]
+            or "Summary: 0 tests" in summary[-1]
+        ):
+            raise CheckFailed(
+                f"colcon test: {summary[-1] if summary else 'no summary'}\n{out[-3000:]}\n{result}"
+            )
+        print(
+            f"check_package: {mode}: colcon test ({COLCON_TEST_SELECTION}): {summary[-1].split(': ', 1)[1]} "
+            f"({time.monotonic() - t1:.0f} s)",
+            flush=True,
+        )
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--modes", nargs="+", choices=("plain", "symlink"), default=["plain", "symlink"])
+    p.add_argument(
+        "--modes", nargs="+", choices=("plain", "symlink"), default=["plain", "symlink"]
+    )
     p.add_argument("--no-colcon-test", action="store_true", help="skip the colcon test step")
     p.add_argument("--keep", action="store_true", help="keep the scratch workspaces (printed)")
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the check; 0 when every step passed."""
     args = _parser().parse_args(argv)
     try:
         import colcon_core  # noqa: F401
     except ImportError:
-        print("check_package: colcon is not installed here (bash scripts/setup_env.sh installs it from "
-              "requirements-colcon.txt)", file=sys.stderr)
+        print(
+            "check_package: colcon is not installed here (bash scripts/setup_env.sh installs it from "
+            "requirements-colcon.txt)",
+            file=sys.stderr,
+        )
         return 1
     scratch = Path(tempfile.mkdtemp(prefix="feedback_irl_package_check_"))
     base_env = dict(os.environ)
-    for key in ("AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH", "PYTHONPATH"):  # nothing from another workspace
+    for key in (
+        "AMENT_PREFIX_PATH",
+        "COLCON_PREFIX_PATH",
+        "PYTHONPATH",
+    ):  # nothing from another workspace
         base_env.pop(key, None)
     base_env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     base_env["PYTHONUNBUFFERED"] = "1"
     t0 = time.monotonic()
     try:
         for mode in args.modes:
-            check_mode(scratch, mode, base_env, colcon_test=mode == "plain" and not args.no_colcon_test)
+            check_mode(
+                scratch, mode, base_env, colcon_test=mode == "plain" and not args.no_colcon_test
+            )
     except (CheckFailed, subprocess.TimeoutExpired) as exc:
         print(f"check_package: FAILED: {exc}", file=sys.stderr, flush=True)
         print(f"check_package: scratch workspaces kept in {scratch}", file=sys.stderr)

@@ -9,6 +9,7 @@ true reward is also stored in each bag's ``custom_data``.
 
 Usage: ``python scripts/make_bags.py [--out bags]``
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,10 +22,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.core.gridworld import gridworld  # noqa: E402
-from feedback_irl_ros.io.bags import BagWriter, TopicInfo, serialize_string  # noqa: E402
-from feedback_irl_ros.io.messages import encode_message  # noqa: E402
-from feedback_irl_ros.synthetic_messages import SyntheticStation  # noqa: E402
+from feedback_irl_ros.core.gridworld import gridworld
+from feedback_irl_ros.io.bags import BagWriter, TopicInfo, serialize_string
+from feedback_irl_ros.io.messages import encode_message
+from feedback_irl_ros.synthetic_messages import SyntheticStation
 
 SEED = 7
 KIND_ORDER = ("demonstration", "preference", "star_rating", "oracle")
@@ -36,13 +37,21 @@ def _malformed() -> list[tuple[str, str, str, str]]:
     return [
         ("preference", "{not json", "(root)", "JSON"),
         ("preference", json.dumps({"preferred": seg}), "rejected", "required"),
-        ("preference", json.dumps({"preferred": {"states": [0, 64], "actions": [0, 0]}, "rejected": seg}),
-         "preferred.states", "out of range"),
+        (
+            "preference",
+            json.dumps({"preferred": {"states": [0, 64], "actions": [0, 0]}, "rejected": seg}),
+            "preferred.states",
+            "out of range",
+        ),
         ("star_rating", json.dumps({"segment": seg, "stars": 11}), "stars", "max_stars"),
         ("star_rating", json.dumps({"segment": seg, "stars": 0}), "stars", ""),
         ("oracle", '{"segment": {"states": [0], "actions": []}, "reward": NaN}', "(root)", "NaN"),
-        ("oracle", json.dumps({"segment": {"feature_counts": [1.0, 2.0]}, "reward": 1.0}),
-         "segment.feature_counts", "64"),
+        (
+            "oracle",
+            json.dumps({"segment": {"feature_counts": [1.0, 2.0]}, "reward": 1.0}),
+            "segment.feature_counts",
+            "64",
+        ),
         ("demonstration", json.dumps({"trajectory": seg}), "trajectory.states", "20"),
         ("demonstration", json.dumps({"trajectory": seg, "colour": "red"}), "colour", ""),
     ]
@@ -50,9 +59,11 @@ def _malformed() -> list[tuple[str, str, str, str]]:
 
 def sessions(mdp, true_theta) -> dict[str, list[tuple[str, str]]]:
     """Bag name -> list of (kind, raw JSON text) in publication order."""
+
     def station(prefix: str, seed: int) -> SyntheticStation:
-        return SyntheticStation(mdp, true_theta, np.random.default_rng(seed), id_prefix=prefix,
-                                source="station-a")
+        return SyntheticStation(
+            mdp, true_theta, np.random.default_rng(seed), id_prefix=prefix, source="station-a"
+        )
 
     def text(msg: tuple[str, dict]) -> tuple[str, str]:
         return msg[0], encode_message(msg[0], msg[1])
@@ -61,17 +72,25 @@ def sessions(mdp, true_theta) -> dict[str, list[tuple[str, str]]]:
     s = station("demo/", 1)
     out["demonstrations"] = [text(s.demonstration()) for _ in range(20)]
     s = station("pref/", 2)
-    out["preferences"] = [text(s.demonstration()) for _ in range(2)] + [text(s.preference()) for _ in range(400)]
+    out["preferences"] = [text(s.demonstration()) for _ in range(2)] + [
+        text(s.preference()) for _ in range(400)
+    ]
     s = station("star/", 3)
-    out["star_ratings"] = [text(s.demonstration()) for _ in range(2)] + [text(s.star_rating()) for _ in range(150)]
+    out["star_ratings"] = [text(s.demonstration()) for _ in range(2)] + [
+        text(s.star_rating()) for _ in range(150)
+    ]
     s = station("oracle/", 4)
-    out["oracle"] = [text(s.demonstration()) for _ in range(2)] + [text(s.oracle()) for _ in range(15)]
+    out["oracle"] = [text(s.demonstration()) for _ in range(2)] + [
+        text(s.oracle()) for _ in range(15)
+    ]
     s = station("mixed/", 5)
     rng = np.random.default_rng(50)
     mixed = [text(s.demonstration()) for _ in range(3)]
     for _ in range(300):
         r = rng.random()
-        mixed.append(text(s.preference() if r < 0.6 else s.star_rating() if r < 0.9 else s.oracle()))
+        mixed.append(
+            text(s.preference() if r < 0.6 else s.star_rating() if r < 0.9 else s.oracle())
+        )
     out["mixed"] = mixed
     s = station("noisy/", 6)
     rng = np.random.default_rng(60)
@@ -93,7 +112,9 @@ def write_bag(directory: Path, messages: list[tuple[str, str]], custom: dict) ->
     writer = BagWriter(directory, custom_data={k: json.dumps(v) for k, v in custom.items()})
     kinds = [k for k in KIND_ORDER if any(kind == k for kind, _ in messages)]
     for kind in kinds:
-        writer.add_topic(TopicInfo(f"/feedback/{kind}", "std_msgs/msg/String", "reliable_volatile"))
+        writer.add_topic(
+            TopicInfo(f"/feedback/{kind}", "std_msgs/msg/String", "reliable_volatile")
+        )
     t0 = 1_765_000_000_000_000_000
     for i, (kind, raw) in enumerate(messages):
         writer.write(f"/feedback/{kind}", t0 + i * 10_000_000, serialize_string(raw))
@@ -101,15 +122,24 @@ def write_bag(directory: Path, messages: list[tuple[str, str]], custom: dict) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "bags")
     args = ap.parse_args(argv)
     mdp = gridworld(8)
     true_theta = np.random.default_rng(SEED).uniform(0, 100, mdp.n_features)
     args.out.mkdir(parents=True, exist_ok=True)
     for name, messages in sessions(mdp, true_theta).items():
-        write_bag(args.out / name, messages, {"mdp": "gridworld:8", "true_reward_seed": SEED,
-                                              "true_theta": [round(float(x), 6) for x in true_theta]})
+        write_bag(
+            args.out / name,
+            messages,
+            {
+                "mdp": "gridworld:8",
+                "true_reward_seed": SEED,
+                "true_theta": [round(float(x), 6) for x in true_theta],
+            },
+        )
         print(f"{name}: {len(messages)} messages")
     return 0
 

@@ -18,6 +18,7 @@ Usage::
     python scripts/rclpy_signal_race.py 3000; echo "exit $?"          # often 139 (SIGSEGV)
     python scripts/rclpy_signal_race.py 3000 --no-rclpy-handlers; echo "exit $?"   # 0
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,12 @@ import time
 def main() -> int:
     """Run the race once; 0 when the process survived it."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("count", type=int, nargs="?", default=3000, help="executors to create and shut down")
-    parser.add_argument("--no-rclpy-handlers", action="store_true", help="rclpy.init(signal_handler_options=NO)")
+    parser.add_argument(
+        "count", type=int, nargs="?", default=3000, help="executors to create and shut down"
+    )
+    parser.add_argument(
+        "--no-rclpy-handlers", action="store_true", help="rclpy.init(signal_handler_options=NO)"
+    )
     args = parser.parse_args()
 
     import rclpy
@@ -40,12 +45,16 @@ def main() -> int:
 
     signal.signal(signal.SIGINT, lambda signum, frame: None)  # Python's side: no KeyboardInterrupt
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO if args.no_rclpy_handlers else None)
-    executors = [SingleThreadedExecutor() for _ in range(args.count)]  # each registers a SIGINT guard condition
+    executors = [
+        SingleThreadedExecutor() for _ in range(args.count)
+    ]  # each registers a SIGINT guard condition
     done = threading.Event()
 
     def storm() -> None:
         while not done.is_set():
-            os.kill(os.getpid(), signal.SIGINT)  # with rclpy's handlers: wakes its deferred signal thread
+            os.kill(
+                os.getpid(), signal.SIGINT
+            )  # with rclpy's handlers: wakes its deferred signal thread
             time.sleep(0.0002)
 
     threading.Thread(target=storm, daemon=True).start()

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create (or reuse) the project virtual environment .venv and install the package with
-# its test/plot extras, the ROS 2 Jazzy PyPI wheels and colcon (for the packaging check of test.sh).
+# its test/plot extras, the ROS 2 Jazzy PyPI wheels, colcon (for the packaging check of test.sh) and the
+# lint/type gates (ruff, mypy).
 # Idempotent; sourced by demo.sh and test.sh.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -10,11 +11,11 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 stamp="$venv/.installed-$(cat "$root/setup.py" "$root/requirements-ros.txt" "$root/requirements-colcon.txt" \
-  | sha256sum | cut -c1-16)"
+  "$root/requirements-lint.txt" | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   "$venv/bin/python" -m pip install --quiet --upgrade pip
   "$venv/bin/python" -m pip install --quiet -e "$root[test,plots]" -r "$root/requirements-ros.txt" \
-    -r "$root/requirements-colcon.txt"
+    -r "$root/requirements-colcon.txt" -r "$root/requirements-lint.txt"
   touch "$stamp"
 fi
 export PATH="$venv/bin:$PATH"

@@ -41,6 +41,7 @@ Usage::
 The ROS domain is the environment's ``ROS_DOMAIN_ID``; every run uses a
 namespace of its own.  Exit status 0 when every run was clean, 1 otherwise.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,10 +56,11 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -67,8 +69,17 @@ if str(REPO) not in sys.path:
 MODES = ("sigint", "sigterm", "double-sigint")
 NODES = ("learner", "operator_sim")
 #: Output that must never appear when a node stops.
-BAD_OUTPUT = ("Traceback", "leaked semaphore", "Fatal Python error", "Segmentation fault", "core dumped")
-_MODULE = {"learner": "feedback_irl_ros.learner_node", "operator_sim": "feedback_irl_ros.operator_sim"}
+BAD_OUTPUT = (
+    "Traceback",
+    "leaked semaphore",
+    "Fatal Python error",
+    "Segmentation fault",
+    "core dumped",
+)
+_MODULE = {
+    "learner": "feedback_irl_ros.learner_node",
+    "operator_sim": "feedback_irl_ros.operator_sim",
+}
 _KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 
@@ -79,11 +90,11 @@ class RunResult:
     node: str
     mode: str
     index: int
-    returncode: Optional[int] = None
-    ready_seconds: Optional[float] = None
-    stop_seconds: Optional[float] = None
+    returncode: int | None = None
+    ready_seconds: float | None = None
+    stop_seconds: float | None = None
     problems: list[str] = field(default_factory=list)
-    log: Optional[str] = None
+    log: str | None = None
 
     @property
     def clean(self) -> bool:
@@ -115,8 +126,9 @@ class Harness:
         from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 
         self.mdp = gridworld(mdp_size)
-        self._generator = FeedbackGenerator(self.mdp, true_reward(self.mdp, 7), np.random.default_rng(7),
-                                            source="stop_stress")
+        self._generator = FeedbackGenerator(
+            self.mdp, true_reward(self.mdp, 7), np.random.default_rng(7), source="stop_stress"
+        )
         self._policy = policy_for_reward(self.mdp, np.zeros(self.mdp.n_features))
         self.context = Context()
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
@@ -129,8 +141,10 @@ class Harness:
         self._status: dict[str, dict] = {}
         self._received: dict[str, int] = {}
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._spin, name="stress-spin", daemon=True),
-                         threading.Thread(target=self._feed, name="stress-feed", daemon=True)]
+        self._threads = [
+            threading.Thread(target=self._spin, name="stress-spin", daemon=True),
+            threading.Thread(target=self._feed, name="stress-feed", daemon=True),
+        ]
         for thread in self._threads:
             thread.start()
 
@@ -139,7 +153,7 @@ class Harness:
         while not self._stop.is_set() and self.context.ok():
             try:
                 self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - an entity destroyed while waiting
+            except Exception:
                 time.sleep(0.01)
 
     def _feed(self) -> None:
@@ -148,7 +162,9 @@ class Harness:
         batches: dict[str, list[str]] = {k: [] for k in _KINDS}
         while not self._stop.is_set():
             with self._lock:
-                pubs = [(kind, pub) for per_ns in self._pubs.values() for kind, pub in per_ns.items()]
+                pubs = [
+                    (kind, pub) for per_ns in self._pubs.values() for kind, pub in per_ns.items()
+                ]
             for kind, pub in pubs:
                 if not batches[kind]:
                     batches[kind] = self._generator.make(kind, 50)
@@ -164,9 +180,16 @@ class Harness:
         from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
 
         with self._lock:
-            sub = self.node.create_subscription(String, f"{namespace}/learner_status",
-                                                lambda msg: self._on_status(namespace, msg), LATCHED_QOS)
-            pubs = {k: self.node.create_publisher(String, f"{namespace}/feedback/{k}", FEEDBACK_QOS) for k in _KINDS}
+            sub = self.node.create_subscription(
+                String,
+                f"{namespace}/learner_status",
+                lambda msg: self._on_status(namespace, msg),
+                LATCHED_QOS,
+            )
+            pubs = {
+                k: self.node.create_publisher(String, f"{namespace}/feedback/{k}", FEEDBACK_QOS)
+                for k in _KINDS
+            }
             self._entities[namespace] = [sub, *pubs.values()]
             self._pubs[namespace] = pubs
 
@@ -178,10 +201,18 @@ class Harness:
 
         with self._lock:
             self._received[namespace] = 0
-            entities = [self.node.create_subscription(String, f"{namespace}/feedback/{kind}",
-                                                      lambda msg: self._on_feedback(namespace), FEEDBACK_QOS)
-                        for kind in _KINDS]
-            policy = self.node.create_publisher(Float64MultiArray, f"{namespace}/policy", LATCHED_QOS)
+            entities = [
+                self.node.create_subscription(
+                    String,
+                    f"{namespace}/feedback/{kind}",
+                    lambda msg: self._on_feedback(namespace),
+                    FEEDBACK_QOS,
+                )
+                for kind in _KINDS
+            ]
+            policy = self.node.create_publisher(
+                Float64MultiArray, f"{namespace}/policy", LATCHED_QOS
+            )
             policy.publish(array_to_multiarray(self._policy, ("t", "s", "a")))
             self._entities[namespace] = [*entities, policy]
 
@@ -193,7 +224,12 @@ class Harness:
             status = self._status.get(namespace)
         solver = (status or {}).get("solver", {})
         # a slice already came back from the worker (so it is up and solving) and the next one is running
-        return bool(status and status.get("accepted", 0) > 0 and solver.get("solves", 0) >= 1 and solver.get("running"))
+        return bool(
+            status
+            and status.get("accepted", 0) > 0
+            and solver.get("solves", 0) >= 1
+            and solver.get("running")
+        )
 
     def forget(self, namespace: str) -> None:
         """Destroy one run's publishers and subscriptions."""
@@ -244,7 +280,7 @@ def _group_alive(pgid: int) -> bool:
     return True
 
 
-def _proc_stat(pid: int) -> Optional[tuple[str, int]]:
+def _proc_stat(pid: int) -> tuple[str, int] | None:
     """``(state, parent pid)`` of a process from ``/proc``, or None when it is gone."""
     try:
         text = Path(f"/proc/{pid}/stat").read_text()
@@ -279,17 +315,27 @@ def _wait(predicate: Callable[[], bool], timeout: float, interval: float = 0.02)
     return predicate()
 
 
-def node_command(node: str, namespace: str, workdir: Path, index: int,
-                 executable: Optional[Sequence[str]] = None) -> list[str]:
+def node_command(
+    node: str, namespace: str, workdir: Path, index: int, executable: Sequence[str] | None = None
+) -> list[str]:
     """The command line of one run's node process."""
     base = list(executable) if executable else [sys.executable, "-m", _MODULE[node]]
     args = ["--ros-args", "-r", f"__ns:={namespace}"]
     if node == "learner":
-        params = {"store_path": str(workdir / f"feedback_{index}.sqlite3"), "solve_period": "0.05",
-                  "solve_time_budget": "0.3", "eps_abs": "0.0", "eps_rel": "1e-300"}
+        params = {
+            "store_path": str(workdir / f"feedback_{index}.sqlite3"),
+            "solve_period": "0.05",
+            "solve_time_budget": "0.3",
+            "eps_abs": "0.0",
+            "eps_rel": "1e-300",
+        }
     else:
-        params = {"demonstration_rate": "20.0", "preference_rate": "200.0", "star_rating_rate": "50.0",
-                  "oracle_rate": "50.0"}
+        params = {
+            "demonstration_rate": "20.0",
+            "preference_rate": "200.0",
+            "star_rating_rate": "50.0",
+            "oracle_rate": "50.0",
+        }
     for key, value in params.items():
         args += ["-p", f"{key}:={value}"]
     return base + args
@@ -318,8 +364,17 @@ def send(pgid: int, mode: str, rng: random.Random) -> None:
             os.killpg(pgid, signal.SIGINT)
 
 
-def run_once(harness: Harness, node: str, mode: str, index: int, workdir: Path, rng: random.Random,
-             ready_timeout: float, exit_timeout: float, executable: Optional[Sequence[str]] = None) -> RunResult:
+def run_once(
+    harness: Harness,
+    node: str,
+    mode: str,
+    index: int,
+    workdir: Path,
+    rng: random.Random,
+    ready_timeout: float,
+    exit_timeout: float,
+    executable: Sequence[str] | None = None,
+) -> RunResult:
     """Start the node, wait until it is busy, stop it at a random moment and check the stop."""
     result = RunResult(node=node, mode=mode, index=index)
     children: list[int] = []
@@ -328,11 +383,19 @@ def run_once(harness: Harness, node: str, mode: str, index: int, workdir: Path, 
     (harness.watch_learner if node == "learner" else harness.watch_operator)(namespace)
     t0 = time.monotonic()
     with open(log_path, "wb") as log:
-        proc = subprocess.Popen(node_command(node, namespace, workdir, index, executable), env=node_env(),
-                                cwd=str(workdir), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        proc = subprocess.Popen(
+            node_command(node, namespace, workdir, index, executable),
+            env=node_env(),
+            cwd=str(workdir),
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
     try:
-        if not _wait(lambda: harness.busy(node, namespace) or proc.poll() is not None, ready_timeout):
+        if not _wait(
+            lambda: harness.busy(node, namespace) or proc.poll() is not None, ready_timeout
+        ):
             result.problems.append(f"not busy within {ready_timeout:.0f} s")
         elif proc.poll() is not None:
             result.problems.append("exited before it was stopped")
@@ -383,20 +446,36 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--node", choices=(*NODES, "both"), default="learner")
     p.add_argument("--mode", choices=(*MODES, "all"), default="all")
     p.add_argument("--count", type=int, default=10, help="runs per node and mode (default 10)")
-    p.add_argument("--jobs", type=int, default=1, help="runs in flight at once, each in its own namespace")
-    p.add_argument("--seed", type=int, default=None, help="seed of the random moments (default: random)")
-    p.add_argument("--ready-timeout", type=float, default=60.0, help="seconds to wait for a busy node")
-    p.add_argument("--exit-timeout", type=float, default=20.0, help="seconds a stopped node may take to exit")
-    p.add_argument("--workdir", type=Path, default=None,
-                   help="stores and logs of failed runs (default: a temporary directory, kept if a run failed)")
-    p.add_argument("--executable", nargs="+", default=None,
-                   help="command of the node instead of 'python -m <module>' (e.g. an installed learner)")
+    p.add_argument(
+        "--jobs", type=int, default=1, help="runs in flight at once, each in its own namespace"
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="seed of the random moments (default: random)"
+    )
+    p.add_argument(
+        "--ready-timeout", type=float, default=60.0, help="seconds to wait for a busy node"
+    )
+    p.add_argument(
+        "--exit-timeout", type=float, default=20.0, help="seconds a stopped node may take to exit"
+    )
+    p.add_argument(
+        "--workdir",
+        type=Path,
+        default=None,
+        help="stores and logs of failed runs (default: a temporary directory, kept if a run failed)",
+    )
+    p.add_argument(
+        "--executable",
+        nargs="+",
+        default=None,
+        help="command of the node instead of 'python -m <module>' (e.g. an installed learner)",
+    )
     p.add_argument("--json", type=Path, default=None, help="write every run's result here")
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
+def main(argv: list[str] | None = None) -> int:
     """Run the stress and print one summary line per node and mode; 0 when every run was clean."""
     args = _parser().parse_args(argv)
     if args.count < 1 or args.jobs < 1:
@@ -407,8 +486,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     seed = args.seed if args.seed is not None else random.SystemRandom().randrange(2**31)
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="stop_stress_"))
     workdir.mkdir(parents=True, exist_ok=True)
-    print(f"stop_stress: seed {seed}, {args.jobs} job(s), ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
-          f"workdir {workdir}", flush=True)
+    print(
+        f"stop_stress: seed {seed}, {args.jobs} job(s), ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', '0')}, "
+        f"workdir {workdir}",
+        flush=True,
+    )
     harness = Harness()
     results: list[RunResult] = []
     t0 = time.monotonic()
@@ -416,31 +498,60 @@ def main(argv: Optional[list[str]] = None) -> int:
         # every run of every node and mode goes to one pool, so that --jobs runs are always in flight
         plan = [(node, mode) for node in nodes for mode in modes for _ in range(args.count)]
         with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-            runs = [pool.submit(run_once, harness, node, mode, i, workdir, random.Random(f"{seed}/{i}"),
-                                args.ready_timeout, args.exit_timeout, args.executable)
-                    for i, (node, mode) in enumerate(plan)]
+            runs = [
+                pool.submit(
+                    run_once,
+                    harness,
+                    node,
+                    mode,
+                    i,
+                    workdir,
+                    random.Random(f"{seed}/{i}"),
+                    args.ready_timeout,
+                    args.exit_timeout,
+                    args.executable,
+                )
+                for i, (node, mode) in enumerate(plan)
+            ]
             for future in runs:
                 result = future.result()
                 results.append(result)
                 if not args.quiet or not result.clean:
-                    print(f"  {result.node} {result.mode} #{result.index}: "
-                          + ("clean" if result.clean else "; ".join(result.problems) + f" (log {result.log})")
-                          + f" [exit {result.returncode}, stopped in {result.stop_seconds} s]", flush=True)
+                    print(
+                        f"  {result.node} {result.mode} #{result.index}: "
+                        + (
+                            "clean"
+                            if result.clean
+                            else "; ".join(result.problems) + f" (log {result.log})"
+                        )
+                        + f" [exit {result.returncode}, stopped in {result.stop_seconds} s]",
+                        flush=True,
+                    )
         for node in nodes:
             for mode in modes:
                 done = [r for r in results if r.node == node and r.mode == mode]
                 stops = sorted(r.stop_seconds for r in done if r.stop_seconds is not None)
-                timing = f", stopped in {stops[len(stops) // 2]:.2f} s median, {stops[-1]:.2f} s max" if stops else ""
-                print(f"stop_stress: {node} {mode}: {sum(r.clean for r in done)}/{len(done)} clean{timing}",
-                      flush=True)
+                timing = (
+                    f", stopped in {stops[len(stops) // 2]:.2f} s median, {stops[-1]:.2f} s max"
+                    if stops
+                    else ""
+                )
+                print(
+                    f"stop_stress: {node} {mode}: {sum(r.clean for r in done)}/{len(done)} clean{timing}",
+                    flush=True,
+                )
     finally:
         harness.close()
     failed = [r for r in results if not r.clean]
-    print(f"stop_stress: {len(results) - len(failed)}/{len(results)} clean in {time.monotonic() - t0:.0f} s",
-          flush=True)
+    print(
+        f"stop_stress: {len(results) - len(failed)}/{len(results)} clean in {time.monotonic() - t0:.0f} s",
+        flush=True,
+    )
     if args.json is not None:
-        args.json.write_text(json.dumps({"seed": seed, "runs": [asdict(r) for r in results]}, indent=1) + "\n",
-                             encoding="utf-8")
+        args.json.write_text(
+            json.dumps({"seed": seed, "runs": [asdict(r) for r in results]}, indent=1) + "\n",
+            encoding="utf-8",
+        )
     if not failed and args.workdir is None:
         shutil.rmtree(workdir, ignore_errors=True)
     return 0 if not failed else 1

@@ -14,6 +14,9 @@ export MPLBACKEND=Agg
 # workspaces; the installed files; the installed learner started and stopped; a colcon test of the tests that
 # look at the install) runs before a full run. A run with pytest arguments (e.g. -k NAME) skips it, unless
 # FEEDBACK_IRL_PACKAGE_CHECK=1; FEEDBACK_IRL_PACKAGE_CHECK=0 skips it always.
+# Lint, format and type gates first: they take seconds.
+ruff check .
+ruff format --check .
 if [ "${FEEDBACK_IRL_PACKAGE_CHECK:-$([ $# -eq 0 ] && echo 1 || echo 0)}" = 1 ]; then
   python scripts/check_package.py
 fi

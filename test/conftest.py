@@ -14,6 +14,7 @@ with a deadline, so teardown never depends on one signal being honoured.
 :class:`RosClient` is the test's own rclpy participant (own context, executor
 spun in a background thread) with deadline-bounded helpers.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -25,14 +26,17 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Optional, Sequence
+from typing import Any
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 
-_DOMAIN_ID = os.environ.get("FEEDBACK_IRL_TEST_DOMAIN_ID") or str(random.SystemRandom().randint(100, 200))
+_DOMAIN_ID = os.environ.get("FEEDBACK_IRL_TEST_DOMAIN_ID") or str(
+    random.SystemRandom().randint(100, 200)
+)
 os.environ["ROS_DOMAIN_ID"] = _DOMAIN_ID
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ["ROS_PYTHON_CHECK_FIELDS"] = "1"
@@ -47,14 +51,20 @@ def ros_env(**extra: str) -> dict[str, str]:
     paths = [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     env["PYTHONUNBUFFERED"] = "1"
-    env["PYTHONFAULTHANDLER"] = "1"  # a crash in a node process leaves every thread's traceback in its log
+    env["PYTHONFAULTHANDLER"] = (
+        "1"  # a crash in a node process leaves every thread's traceback in its log
+    )
     env["RCUTILS_COLORIZED_OUTPUT"] = "0"
     env.update(extra)
     return env
 
 
-def wait_until(predicate: Callable[[], Any], timeout: float, interval: float = 0.05,
-               message: str = "condition") -> Any:
+def wait_until(
+    predicate: Callable[[], Any],
+    timeout: float,
+    interval: float = 0.05,
+    message: str = "condition",
+) -> Any:
     """Poll ``predicate`` until it returns a truthy value; fail the test after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
@@ -80,20 +90,28 @@ class NodeProcess:
         Default :func:`ros_env`.
     """
 
-    def __init__(self, args: Sequence[str], log_path: Path, env: Optional[dict[str, str]] = None) -> None:
+    def __init__(
+        self, args: Sequence[str], log_path: Path, env: dict[str, str] | None = None
+    ) -> None:
         self.args = list(args)
         self.log_path = Path(log_path)
-        self._log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen([sys.executable, *self.args], env=env or ros_env(), cwd=str(REPO),
-                                     stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 (closed in stop())
+        self.proc = subprocess.Popen(
+            [sys.executable, *self.args],
+            env=env or ros_env(),
+            cwd=str(REPO),
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
     @property
-    def returncode(self) -> Optional[int]:
+    def returncode(self) -> int | None:
         return self.proc.poll()
 
     def output(self) -> str:
@@ -102,7 +120,7 @@ class NodeProcess:
             self._log.flush()
         return self.log_path.read_text(encoding="utf-8", errors="replace")
 
-    def wait(self, timeout: float) -> Optional[int]:
+    def wait(self, timeout: float) -> int | None:
         """Wait for the process to exit; its return code, or None on timeout."""
         try:
             return self.proc.wait(timeout=timeout)
@@ -119,8 +137,10 @@ class NodeProcess:
         """SIGINT, then SIGTERM, then SIGKILL; ``(returncode, how)``, how in {exited, sigint, sigterm, sigkill}."""
         how = "exited"
         if self.proc.poll() is None:
-            for sig, timeout, name in ((signal.SIGINT, sigint_timeout, "sigint"),
-                                       (signal.SIGTERM, sigterm_timeout, "sigterm")):
+            for sig, timeout, name in (
+                (signal.SIGINT, sigint_timeout, "sigint"),
+                (signal.SIGTERM, sigterm_timeout, "sigterm"),
+            ):
                 try:
                     os.kill(self.proc.pid, sig)
                 except ProcessLookupError:
@@ -154,7 +174,7 @@ def _param_text(value: Any) -> str:
 
 #: A feedback sender run as its own process (another "operator station"):
 #: argv = jsonl file of {"topic", "data"}, namespace, node name, discovery timeout.
-SENDER_SOURCE = r'''
+SENDER_SOURCE = r"""
 import json, sys, time
 import rclpy
 from rclpy.duration import Duration
@@ -183,17 +203,24 @@ print("ACKED" if ok else "NOT ACKED", flush=True)
 node.destroy_node()
 rclpy.try_shutdown()
 sys.exit(0 if ok else 4)
-'''
+"""
 
 
-def start_sender(tmp_path: Path, name: str, namespace: str, items: Iterable[tuple[str, str]],
-                 wait_s: float = 20.0) -> NodeProcess:
+def start_sender(
+    tmp_path: Path,
+    name: str,
+    namespace: str,
+    items: Iterable[tuple[str, str]],
+    wait_s: float = 20.0,
+) -> NodeProcess:
     """Start a sender process publishing ``(relative topic, JSON text)`` pairs in order."""
     path = tmp_path / f"{name}.jsonl"
     with open(path, "w", encoding="utf-8") as fh:
         for topic, data in items:
             fh.write(json.dumps({"topic": topic, "data": data}) + "\n")
-    return NodeProcess(["-c", SENDER_SOURCE, str(path), namespace, name, str(wait_s)], tmp_path / f"{name}.log")
+    return NodeProcess(
+        ["-c", SENDER_SOURCE, str(path), namespace, name, str(wait_s)], tmp_path / f"{name}.log"
+    )
 
 
 # ----------------------------------------------------------------------------- in-process client
@@ -209,7 +236,9 @@ class Collector:
             self.messages.append(msg)
             self._cond.notify_all()
 
-    def wait_for(self, predicate: Callable[[list], Any], timeout: float, what: str = "messages") -> Any:
+    def wait_for(
+        self, predicate: Callable[[list], Any], timeout: float, what: str = "messages"
+    ) -> Any:
         """Wait until ``predicate(messages)`` is truthy (returns it); fail after ``timeout``."""
         deadline = time.monotonic() + timeout
         with self._cond:
@@ -220,8 +249,10 @@ class Collector:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     last = self.messages[-1] if self.messages else None
-                    pytest.fail(f"timed out after {timeout:.0f} s waiting for {what}; "
-                                f"{len(self.messages)} received, last: {str(last)[:600]}")
+                    pytest.fail(
+                        f"timed out after {timeout:.0f} s waiting for {what}; "
+                        f"{len(self.messages)} received, last: {str(last)[:600]}"
+                    )
                 self._cond.wait(timeout=min(left, 0.2))
 
     def latest(self) -> Any:
@@ -252,7 +283,7 @@ class RosClient:
         while not self._stop.is_set() and self.context.ok():
             try:
                 self.executor.spin_once(timeout_sec=0.05)
-            except Exception:  # noqa: BLE001 - entity destroyed while waiting
+            except Exception:
                 time.sleep(0.01)
 
     def subscribe(self, msg_type: type, topic: str, qos: Any) -> Collector:
@@ -266,8 +297,11 @@ class RosClient:
             return self.node.create_publisher(msg_type, topic, qos)
 
     def wait_for_subscribers(self, publisher: Any, timeout: float = 20.0) -> None:
-        wait_until(lambda: publisher.get_subscription_count() > 0, timeout,
-                   message=f"a subscriber on {publisher.topic_name}")
+        wait_until(
+            lambda: publisher.get_subscription_count() > 0,
+            timeout,
+            message=f"a subscriber on {publisher.topic_name}",
+        )
 
     def call(self, srv_type: type, name: str, request: Any, timeout: float = 30.0) -> Any:
         """Call a service and wait for the response (bounded)."""
@@ -291,7 +325,9 @@ class RosClient:
 
         request = SetParameters.Request()
         request.parameters = [p.to_parameter_msg() for p in params]
-        return list(self.call(SetParameters, f"{node_name}/set_parameters", request, timeout).results)
+        return list(
+            self.call(SetParameters, f"{node_name}/set_parameters", request, timeout).results
+        )
 
     def get_parameters(self, node_name: str, names: list[str], timeout: float = 20.0) -> list:
         from rcl_interfaces.srv import GetParameters
@@ -331,19 +367,25 @@ class Learner:
         self.name = f"{namespace}/feedback_irl"
         self.proc = proc
         self.status = client.subscribe(String, f"{namespace}/learner_status", LATCHED_QOS)
-        self.weights = client.subscribe(Float64MultiArray, f"{namespace}/reward_weights", LATCHED_QOS)
+        self.weights = client.subscribe(
+            Float64MultiArray, f"{namespace}/reward_weights", LATCHED_QOS
+        )
         self.policy = client.subscribe(Float64MultiArray, f"{namespace}/policy", LATCHED_QOS)
         self.rejected = client.subscribe(String, f"{namespace}/feedback/rejected", EVENT_QOS)
         self.diagnostics = client.subscribe(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
 
-    def wait_status(self, predicate: Callable[[dict], Any], timeout: float = 30.0, what: str = "status") -> dict:
+    def wait_status(
+        self, predicate: Callable[[dict], Any], timeout: float = 30.0, what: str = "status"
+    ) -> dict:
         """The first (latest-first) status report satisfying ``predicate``."""
+
         def check(msgs: list) -> Any:
             for msg in reversed(msgs[-5:]):
                 st = json.loads(msg.data)
                 if predicate(st):
                     return st
             return None
+
         try:
             return self.status.wait_for(check, timeout, what)
         except BaseException:
@@ -359,7 +401,9 @@ class Learner:
 
 
 @pytest.fixture
-def start_learner(ros_client: RosClient, tmp_path: Path, request: pytest.FixtureRequest) -> Iterable[Callable]:
+def start_learner(
+    ros_client: RosClient, tmp_path: Path, request: pytest.FixtureRequest
+) -> Iterable[Callable]:
     """Factory: ``start_learner(ns_suffix="", wait=True, **params) -> Learner``; stopped at teardown."""
     started: list[Learner] = []
     name = "".join(c if c.isalnum() else "_" for c in request.node.name)[:40]
@@ -369,7 +413,9 @@ def start_learner(ros_client: RosClient, tmp_path: Path, request: pytest.Fixture
 
     def start(suffix: str = "", wait: bool = True, **params: Any) -> Learner:
         ns = base + suffix
-        proc = NodeProcess(learner_args(ns, **params), tmp_path / f"learner{suffix}_{len(started)}.log")
+        proc = NodeProcess(
+            learner_args(ns, **params), tmp_path / f"learner{suffix}_{len(started)}.log"
+        )
         learner = Learner(ros_client, ns, proc)
         started.append(learner)
         if wait:

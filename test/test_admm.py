@@ -5,6 +5,7 @@ objective ``G(theta) + l2/2 |theta|^2`` from :func:`maxent_dual` and the constra
 rows of :func:`build_constraints` -- nothing of the ADMM machinery (multipliers,
 penalties, eta-step, L-BFGS) is shared.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,8 +15,15 @@ import pytest
 import scipy.linalg as sla
 from scipy.optimize import minimize
 
-from feedback_irl_ros.core.admm import (SolverSettings, SolverState, SolveResult, SolveStatus, regularized_objective,
-                                        solve, solve_isolated)
+from feedback_irl_ros.core.admm import (
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+    regularized_objective,
+    solve,
+    solve_isolated,
+)
 from feedback_irl_ros.core.constraints import build_constraints
 from feedback_irl_ros.core.feedback import FeedbackItem, FeedbackSet, SparseCounts
 from feedback_irl_ros.core.gridworld import gridworld
@@ -28,8 +36,19 @@ L2 = 0.01
 
 
 # ------------------------------------------------------------------ helpers
-def make_problem(n, horizon, seed, n_pref=0, n_star=0, n_oracle=0, *, n_demo=3, scale=1.0, oracle_length=3,
-                 max_stars=4):
+def make_problem(
+    n,
+    horizon,
+    seed,
+    n_pref=0,
+    n_star=0,
+    n_oracle=0,
+    *,
+    n_demo=3,
+    scale=1.0,
+    oracle_length=3,
+    max_stars=4,
+):
     mdp = gridworld(n, horizon=horizon)
     rng = np.random.default_rng(seed)
     theta = rng.uniform(0.0, scale, mdp.n_features)
@@ -71,7 +90,9 @@ def reference_solve(mdp, fs, l2=L2):
     jac[has, k + sys_.eta_index[has]] = sys_.eta_coef[has]
     ineq = np.flatnonzero(sys_.active & ~sys_.equality)
     eq = np.flatnonzero(sys_.equality)
-    eq = eq[independent_rows(jac[eq])]  # consistent data: dependent equalities carry no information
+    eq = eq[
+        independent_rows(jac[eq])
+    ]  # consistent data: dependent equalities carry no information
 
     def fun(z):
         v, g = maxent_dual(mdp, z[:k], fs.phi_hat)
@@ -80,14 +101,23 @@ def reference_solve(mdp, fs, l2=L2):
 
     cons = []
     if ineq.size:
-        cons.append(dict(type="ineq", fun=lambda z: -sys_.residual(z[:k], z[k:])[ineq], jac=lambda z: -jac[ineq]))
+        cons.append(
+            dict(
+                type="ineq",
+                fun=lambda z: -sys_.residual(z[:k], z[k:])[ineq],
+                jac=lambda z: -jac[ineq],
+            )
+        )
     if eq.size:
-        cons.append(dict(type="eq", fun=lambda z: sys_.residual(z[:k], z[k:])[eq], jac=lambda z: jac[eq]))
+        cons.append(
+            dict(type="eq", fun=lambda z: sys_.residual(z[:k], z[k:])[eq], jac=lambda z: jac[eq])
+        )
     z0 = np.zeros(k + n_eta)
     if n_eta:
         z0[k:] = np.arange(n_eta)  # any increasing start
-    res = minimize(fun, z0, jac=True, method="SLSQP", constraints=cons,
-                   options=dict(maxiter=2000, ftol=1e-14))
+    res = minimize(
+        fun, z0, jac=True, method="SLSQP", constraints=cons, options=dict(maxiter=2000, ftol=1e-14)
+    )
     assert res.success or res.status == 8, res.message
     theta, eta = res.x[:k], res.x[k:]
     h = sys_.residual(theta, eta)
@@ -96,7 +126,9 @@ def reference_solve(mdp, fs, l2=L2):
     return theta, eta, objective(mdp, fs, theta, l2)
 
 
-def natural_violations(fs: FeedbackSet, theta: np.ndarray, eta: np.ndarray, levels: np.ndarray) -> dict:
+def natural_violations(
+    fs: FeedbackSet, theta: np.ndarray, eta: np.ndarray, levels: np.ndarray
+) -> dict:
     """Largest violation per kind in reward units, computed from the raw feedback rows (not constraints.py)."""
     out = {"preference": 0.0, "oracle": 0.0, "star_rating": 0.0}
     if fs.preferences.n_rows:
@@ -111,7 +143,11 @@ def natural_violations(fs: FeedbackSet, theta: np.ndarray, eta: np.ndarray, leve
         assert eta.shape == (lv.size - 1,)
         worst = 0.0
         for j in range(lv.size - 1):
-            worst = max(worst, float(np.max(x[stars == lv[j]] - eta[j])), float(np.max(eta[j] - x[stars == lv[j + 1]])))
+            worst = max(
+                worst,
+                float(np.max(x[stars == lv[j]] - eta[j])),
+                float(np.max(eta[j] - x[stars == lv[j + 1]])),
+            )
         out["star_rating"] = max(worst, 0.0)
     return out
 
@@ -136,10 +172,22 @@ MIXES = {"prefs": (20, 0, 0), "stars": (0, 20, 0), "oracle": (0, 0, 12), "all": 
 
 # (grid side, horizon, mix, seed): small instances that exercise every constraint kind
 REFERENCE_CASES = [
-    (3, 5, "prefs", 0), (3, 5, "prefs", 1), (4, 5, "prefs", 1), (5, 4, "prefs", 2),
-    (3, 4, "stars", 0), (3, 4, "stars", 2), (4, 5, "stars", 1),
-    (3, 5, "oracle", 0), (3, 5, "oracle", 2), (4, 5, "oracle", 2), (5, 4, "oracle", 2),
-    (3, 4, "all", 0), (3, 4, "all", 2), (3, 5, "all", 1), (4, 5, "all", 1), (5, 8, "all", 0),
+    (3, 5, "prefs", 0),
+    (3, 5, "prefs", 1),
+    (4, 5, "prefs", 1),
+    (5, 4, "prefs", 2),
+    (3, 4, "stars", 0),
+    (3, 4, "stars", 2),
+    (4, 5, "stars", 1),
+    (3, 5, "oracle", 0),
+    (3, 5, "oracle", 2),
+    (4, 5, "oracle", 2),
+    (5, 4, "oracle", 2),
+    (3, 4, "all", 0),
+    (3, 4, "all", 2),
+    (3, 5, "all", 1),
+    (4, 5, "all", 1),
+    (5, 8, "all", 0),
 ]
 
 
@@ -178,13 +226,16 @@ def test_constraints_are_binding_in_reference_cases():
         assert max(np.abs(m).max(initial=0.0) for m in res.multipliers.values()) > 1e-6
 
 
-def _newton_polish(mdp, phi_hat: np.ndarray, theta: np.ndarray, l2: float, h: float = 1e-5) -> np.ndarray:
+def _newton_polish(
+    mdp, phi_hat: np.ndarray, theta: np.ndarray, l2: float, h: float = 1e-5
+) -> np.ndarray:
     """One Newton step on G + l2/2 |theta|^2 with a central-difference Hessian (K is tiny here).
 
     scipy's L-BFGS-B stops on its relative-decrease test near |grad| ~ 1e-8, a little above or below
     depending on the scipy version (1.01e-8 with Ubuntu 24.04's scipy 1.11.4, 9.6e-9 with 1.17); from
     there one Newton step reaches the float64 floor, so the reference does not depend on scipy.
     """
+
     def grad(x: np.ndarray) -> np.ndarray:
         return maxent_dual(mdp, x, phi_hat)[1] + l2 * x
 
@@ -205,7 +256,12 @@ def test_demonstrations_only_tight_tolerance_converges():
     res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT), max_iterations=50)
     assert_finite_result(res)
     assert np.abs(res.theta - ref_theta).max() < 1e-5
-    assert res.status == SolveStatus.CONVERGED, (res.status, res.iterations, res.n_evaluations, res.dual_residual)
+    assert res.status == SolveStatus.CONVERGED, (
+        res.status,
+        res.iterations,
+        res.n_evaluations,
+        res.dual_residual,
+    )
 
 
 def test_constrained_optimum_satisfies_kkt():
@@ -213,7 +269,9 @@ def test_constrained_optimum_satisfies_kkt():
     res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT))
     assert res.status == SolveStatus.CONVERGED
     sys_ = build_constraints(fs)
-    lam = np.concatenate([res.multipliers[b] for b in ("preference", "oracle", "star_under", "star_over")])
+    lam = np.concatenate(
+        [res.multipliers[b] for b in ("preference", "oracle", "star_under", "star_over")]
+    )
     h = sys_.residual(res.theta, res.eta)
     ineq = sys_.active & ~sys_.equality
     assert np.all(lam[ineq] >= 0)
@@ -225,7 +283,9 @@ def test_constrained_optimum_satisfies_kkt():
     grad = g + L2 * res.theta + sys_.a.T @ lam
     assert np.abs(grad).max() < 1e-5
     has = sys_.eta_index >= 0
-    g_eta = np.bincount(sys_.eta_index[has], weights=sys_.eta_coef[has] * lam[has], minlength=sys_.n_thresholds)
+    g_eta = np.bincount(
+        sys_.eta_index[has], weights=sys_.eta_coef[has] * lam[has], minlength=sys_.n_thresholds
+    )
     assert np.abs(g_eta).max() < 1e-5
 
 
@@ -316,9 +376,13 @@ def test_state_arrays_hold_the_multipliers_sparsely_and_dense_ones_still_load(gr
     arrays = first.state.to_arrays()
     for b, lam in first.state.multipliers.items():
         assert int(arrays[f"lam_{b}_size"]) == lam.size
-        assert arrays[f"lam_{b}_index"].size == arrays[f"lam_{b}_value"].size == np.count_nonzero(lam)
+        assert (
+            arrays[f"lam_{b}_index"].size == arrays[f"lam_{b}_value"].size == np.count_nonzero(lam)
+        )
     dense = {k: v for k, v in arrays.items() if not k.startswith("lam_")}
-    dense.update({f"lam_{b}": lam for b, lam in first.state.multipliers.items()})  # a checkpoint of before
+    dense.update(
+        {f"lam_{b}": lam for b, lam in first.state.multipliers.items()}
+    )  # a checkpoint of before
     for form in (arrays, dense):
         restored = SolverState.from_arrays(form)
         for b, lam in first.state.multipliers.items():
@@ -333,8 +397,9 @@ def test_state_from_a_larger_feedback_set_is_rejected(growing_problem):
     big = solve(mdp, fs, settings, max_iterations=1)
     with pytest.raises(ValueError, match="multipliers"):
         solve(mdp, before, settings, state=big.state)
-    bad = SolverState(theta=np.zeros(3), eta=np.zeros(0), levels=np.zeros(0),
-                      multipliers={}, rho=1.0)
+    bad = SolverState(
+        theta=np.zeros(3), eta=np.zeros(0), levels=np.zeros(0), multipliers={}, rho=1.0
+    )
     with pytest.raises(ValueError, match="theta"):
         solve(mdp, fs, settings, state=bad)
 
@@ -470,7 +535,7 @@ def flipped_preference_problem(seed, n_pref=30, flip_fraction=0.3):
     fs.extend(op.demonstrations(20, policy_for_reward(mdp, theta)))
     prefs = op.preferences(n_pref)
     flipped = np.zeros(n_pref, bool)
-    flipped[rng.permutation(n_pref)[:round(flip_fraction * n_pref)]] = True
+    flipped[rng.permutation(n_pref)[: round(flip_fraction * n_pref)]] = True
     for i, item in enumerate(prefs):
         a, b = item.counts
         if flipped[i]:
@@ -514,12 +579,20 @@ def l1_reference(mdp, fs, l2, cap):
 
     def fun(z):
         v, g = maxent_dual(mdp, z[:k], fs.phi_hat)
-        return v + 0.5 * l2 * z[:k] @ z[:k] + cap * z[k:].sum(), np.concatenate([g + l2 * z[:k], np.full(m, cap)])
+        return v + 0.5 * l2 * z[:k] @ z[:k] + cap * z[k:].sum(), np.concatenate(
+            [g + l2 * z[:k], np.full(m, cap)]
+        )
 
     jac = np.hstack([-a, np.eye(m)])
-    res = minimize(fun, np.zeros(k + m), jac=True, method="SLSQP",
-                   constraints=[dict(type="ineq", fun=lambda z: z[k:] - a @ z[:k], jac=lambda z: jac)],
-                   bounds=[(None, None)] * k + [(0, None)] * m, options=dict(maxiter=3000, ftol=1e-15))
+    res = minimize(
+        fun,
+        np.zeros(k + m),
+        jac=True,
+        method="SLSQP",
+        constraints=[dict(type="ineq", fun=lambda z: z[k:] - a @ z[:k], jac=lambda z: jac)],
+        bounds=[(None, None)] * k + [(0, None)] * m,
+        options=dict(maxiter=3000, ftol=1e-15),
+    )
     assert res.success or res.status == 8, res.message
     assert np.all(res.x[k:] - a @ res.x[:k] >= -1e-8)
     return res.x[:k], float(res.fun)
@@ -647,31 +720,37 @@ def test_demonstrations_only_and_empty_feedback():
     assert res.status == SolveStatus.CONVERGED
     # G = E[V_1] falls without bound along theta = -c 1; only l2 keeps the optimum finite:
     # by symmetry theta = -c 1 with T + l2 K c ... = 0, i.e. c = T / (l2 K)
-    np.testing.assert_allclose(res.theta, -mdp.horizon / (SolverSettings().l2 * mdp.n_features), rtol=1e-4)
+    np.testing.assert_allclose(
+        res.theta, -mdp.horizon / (SolverSettings().l2 * mdp.n_features), rtol=1e-4
+    )
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(l2=-1.0), "l2"),
-    (dict(l2=np.nan), "l2"),
-    (dict(rho=0.0), "rho"),
-    (dict(rho=np.inf), "rho"),
-    (dict(rho=-2.0), "rho"),
-    (dict(eps_abs=-1e-6), "eps_abs"),
-    (dict(eps_rel=np.nan), "eps_rel"),
-    (dict(eps_abs=0.0, eps_rel=0.0), "eps_abs"),
-    (dict(multiplier_cap=0.0), "multiplier_cap"),
-    (dict(multiplier_cap=-1.0), "multiplier_cap"),
-    (dict(multiplier_cap=np.nan), "multiplier_cap"),
-    (dict(max_iterations=0), "max_iterations"),
-    (dict(inner_iterations=0), "inner_iterations"),
-    (dict(rho_min=0.0), "rho_min"),
-    (dict(rho_max=-1.0), "rho_max"),
-    (dict(rho_min=10.0, rho_max=1.0), "rho_min"),
-    (dict(rho_growth=np.nan), "rho_growth"),
-    (dict(rho_growth=0.5), "rho_growth"),
-    (dict(balance_ratio=np.nan), "balance_ratio"),
-    (dict(stall_iterations=0), "stall_iterations"),
-], ids=lambda v: v if isinstance(v, str) else "-".join(f"{k}={w}" for k, w in v.items()))
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(l2=-1.0), "l2"),
+        (dict(l2=np.nan), "l2"),
+        (dict(rho=0.0), "rho"),
+        (dict(rho=np.inf), "rho"),
+        (dict(rho=-2.0), "rho"),
+        (dict(eps_abs=-1e-6), "eps_abs"),
+        (dict(eps_rel=np.nan), "eps_rel"),
+        (dict(eps_abs=0.0, eps_rel=0.0), "eps_abs"),
+        (dict(multiplier_cap=0.0), "multiplier_cap"),
+        (dict(multiplier_cap=-1.0), "multiplier_cap"),
+        (dict(multiplier_cap=np.nan), "multiplier_cap"),
+        (dict(max_iterations=0), "max_iterations"),
+        (dict(inner_iterations=0), "inner_iterations"),
+        (dict(rho_min=0.0), "rho_min"),
+        (dict(rho_max=-1.0), "rho_max"),
+        (dict(rho_min=10.0, rho_max=1.0), "rho_min"),
+        (dict(rho_growth=np.nan), "rho_growth"),
+        (dict(rho_growth=0.5), "rho_growth"),
+        (dict(balance_ratio=np.nan), "balance_ratio"),
+        (dict(stall_iterations=0), "stall_iterations"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else "-".join(f"{k}={w}" for k, w in v.items()),
+)
 def test_settings_reject_bad_values(kwargs, field):
     with pytest.raises(ValueError, match=field):
         SolverSettings(**kwargs)
@@ -694,7 +773,9 @@ def test_misprediction_error_basics():
     # shifting a one-hot reward by a constant does not change the policy
     assert misprediction_error(mdp, theta + 7.0, theta) == pytest.approx(0.0, abs=1e-9)
     # an inverted reward is worse than no reward
-    assert misprediction_error(mdp, -theta, theta) > misprediction_error(mdp, np.zeros(mdp.n_features), theta)
+    assert misprediction_error(mdp, -theta, theta) > misprediction_error(
+        mdp, np.zeros(mdp.n_features), theta
+    )
 
 
 def test_misprediction_counts_equivalent_actions_as_correct():
@@ -710,11 +791,15 @@ def test_misprediction_counts_equivalent_actions_as_correct():
     det = true_pi.copy()
     det[:, 0] = 0.0
     det[:, 0, 0] = 1.0  # always "up" in the corner
-    assert misprediction_probability(mdp, pi, true_pi) == pytest.approx(misprediction_probability(mdp, det, true_pi))
+    assert misprediction_probability(mdp, pi, true_pi) == pytest.approx(
+        misprediction_probability(mdp, det, true_pi)
+    )
     wrong = det.copy()
     wrong[:, 0] = 0.0
     wrong[:, 0, 1] = 1.0  # "down": a different choice
-    diff = misprediction_probability(mdp, wrong, true_pi) - misprediction_probability(mdp, det, true_pi)
+    diff = misprediction_probability(mdp, wrong, true_pi) - misprediction_probability(
+        mdp, det, true_pi
+    )
     assert diff == pytest.approx(1.0 / 9.0)  # one of 9 states wrong at every step t < T
 
 
@@ -741,16 +826,22 @@ def test_misprediction_falls_when_preferences_are_added(seed):
     settings = SolverSettings()
     sys_ = build_constraints(fs)
     h = sys_.residual(with_prefs.theta, with_prefs.eta)
-    tol = settings.eps_abs + settings.eps_rel * max(float(np.abs(sys_.a @ with_prefs.theta).max()), 1.0)
+    tol = settings.eps_abs + settings.eps_rel * max(
+        float(np.abs(sys_.a @ with_prefs.theta).max()), 1.0
+    )
     assert float(np.max(h)) <= tol * (1 + 1e-9), (float(np.max(h)), tol)
-    assert with_prefs.max_violation["preference"] <= float(np.max(np.maximum(h, 0) * sys_.scale)) * (1 + 1e-9)
+    assert with_prefs.max_violation["preference"] <= float(
+        np.max(np.maximum(h, 0) * sys_.scale)
+    ) * (1 + 1e-9)
 
 
 def test_regularized_objective_matches_reported_objective():
     mdp, fs, _, _, _ = make_problem(3, 4, 0, *MIXES["all"])
     settings = SolverSettings(l2=L2)
     res = solve(mdp, fs, settings)
-    assert regularized_objective(mdp, fs, res.theta, settings) == pytest.approx(res.objective, rel=1e-12)
+    assert regularized_objective(mdp, fs, res.theta, settings) == pytest.approx(
+        res.objective, rel=1e-12
+    )
 
 
 def test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations():

@@ -3,6 +3,7 @@
 Independent readers: ``rosbags`` (``rosbags.rosbag2.Reader`` + ``rosbags.typesys``), ``mcap_ros2``
 (decodes from the schema text stored in the file) and, when importable, ``rclpy`` deserialization.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,15 +24,26 @@ import pytest
 import yaml
 
 from feedback_irl_ros.io import bags
-from feedback_irl_ros.io.bags import (MESSAGE_DEFINITIONS, TYPE_DESCRIPTION_HASHES, BagError, BagReader, BagWarning,
-                                      BagWriter, TopicInfo, deserialize_float64_multiarray, deserialize_string,
-                                      reindex, serialize_float64_multiarray, serialize_string)
+from feedback_irl_ros.io.bags import (
+    MESSAGE_DEFINITIONS,
+    TYPE_DESCRIPTION_HASHES,
+    BagError,
+    BagReader,
+    BagWarning,
+    BagWriter,
+    TopicInfo,
+    deserialize_float64_multiarray,
+    deserialize_string,
+    reindex,
+    serialize_float64_multiarray,
+    serialize_string,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
 rosbags_typesys = pytest.importorskip("rosbags.typesys")
 from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
-from rosbags.typesys import Stores, get_typestore, get_types_from_msg  # noqa: E402
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 
@@ -39,6 +51,7 @@ try:  # rclpy is optional: it proves CDR compatibility with the real ROS 2 type 
     from rclpy.serialization import deserialize_message, serialize_message
     from std_msgs.msg import Float64MultiArray as RclFloat64MultiArray
     from std_msgs.msg import String as RclString
+
     HAVE_RCLPY = True
 except Exception:  # pragma: no cover - depends on the machine
     HAVE_RCLPY = False
@@ -50,17 +63,31 @@ DIAG = TopicInfo("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "best_ef
 
 
 def preference_json(i: int) -> str:
-    return json.dumps({"id": f"pref-{i}", "preferred": {"states": [(i + k) % 25 for k in range(20)]},
-                       "rejected": {"states": [(i * 3 + k) % 25 for k in range(20)]}})
+    return json.dumps(
+        {
+            "id": f"pref-{i}",
+            "preferred": {"states": [(i + k) % 25 for k in range(20)]},
+            "rejected": {"states": [(i * 3 + k) % 25 for k in range(20)]},
+        }
+    )
 
 
 def diag_cdr(i: int) -> bytes:
     t = TS.types
     msg = t["diagnostic_msgs/msg/DiagnosticArray"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=i, nanosec=7), frame_id="base"),
-        status=[t["diagnostic_msgs/msg/DiagnosticStatus"](
-            level=i % 3, name="learner", message=f"iteration {i}", hardware_id="",
-            values=[t["diagnostic_msgs/msg/KeyValue"](key="items", value=str(i))])])
+        header=t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=i, nanosec=7), frame_id="base"
+        ),
+        status=[
+            t["diagnostic_msgs/msg/DiagnosticStatus"](
+                level=i % 3,
+                name="learner",
+                message=f"iteration {i}",
+                hardware_id="",
+                values=[t["diagnostic_msgs/msg/KeyValue"](key="items", value=str(i))],
+            )
+        ],
+    )
     return bytes(TS.serialize_cdr(msg, "diagnostic_msgs/msg/DiagnosticArray"))
 
 
@@ -72,9 +99,14 @@ def write_sample_bag(path: Path, n: int = 30, **kwargs) -> list[tuple[str, int, 
             w.add_topic(info)
         for i in range(n):
             t0 = 1_700_000_000_000_000_000 + i * 1_000_000
-            items = [(PREF.name, t0, serialize_string(preference_json(i))),
-                     (WEIGHTS.name, t0 + 1, serialize_float64_multiarray(np.arange(6.0).reshape(2, 3) * i,
-                                                                         ["row", "col"]))]
+            items = [
+                (PREF.name, t0, serialize_string(preference_json(i))),
+                (
+                    WEIGHTS.name,
+                    t0 + 1,
+                    serialize_float64_multiarray(np.arange(6.0).reshape(2, 3) * i, ["row", "col"]),
+                ),
+            ]
             if i % 5 == 0:
                 items.append((DIAG.name, t0 + 2, diag_cdr(i)))
             for topic, t, cdr in items:
@@ -90,13 +122,18 @@ def test_message_definitions_follow_rosbag2_layout() -> None:
     assert "string data" in s and "MSG:" not in s
     f = MESSAGE_DEFINITIONS["std_msgs/msg/Float64MultiArray"]
     parts = f.split(sep)
-    assert [p.split("\n", 1)[0] for p in parts[1:]] == ["MSG: std_msgs/MultiArrayLayout",
-                                                         "MSG: std_msgs/MultiArrayDimension"]
+    assert [p.split("\n", 1)[0] for p in parts[1:]] == [
+        "MSG: std_msgs/MultiArrayLayout",
+        "MSG: std_msgs/MultiArrayDimension",
+    ]
     assert "float64[]         data" in parts[0]
     d = MESSAGE_DEFINITIONS["diagnostic_msgs/msg/DiagnosticArray"]
     assert [p.split("\n", 1)[0] for p in d.split(sep)[1:]] == [
-        "MSG: diagnostic_msgs/DiagnosticStatus", "MSG: diagnostic_msgs/KeyValue",
-        "MSG: std_msgs/Header", "MSG: builtin_interfaces/Time"]
+        "MSG: diagnostic_msgs/DiagnosticStatus",
+        "MSG: diagnostic_msgs/KeyValue",
+        "MSG: std_msgs/Header",
+        "MSG: builtin_interfaces/Time",
+    ]
 
 
 def test_message_definitions_are_the_installed_interface_files() -> None:
@@ -104,8 +141,11 @@ def test_message_definitions_are_the_installed_interface_files() -> None:
     for pkg in ("std_msgs", "diagnostic_msgs", "builtin_interfaces"):
         try:
             from ament_index_python.packages import get_package_share_directory
+
             shares[pkg] = Path(get_package_share_directory(pkg))
-        except Exception:  # no sourced workspace: pip-installed ROS wheels put share/ under the prefix
+        except (
+            Exception
+        ):  # no sourced workspace: pip-installed ROS wheels put share/ under the prefix
             candidate = Path(sys.prefix) / "share" / pkg
             if not (candidate / "msg").is_dir():
                 pytest.skip(f"ROS interface package {pkg} not installed")
@@ -134,13 +174,18 @@ def test_schema_text_parses_with_an_independent_parser() -> None:
 
 
 # --------------------------------------------------------------------------- CDR
-@pytest.mark.parametrize("text", ["", "hello", "hell", "ünïcødé ✓", preference_json(3), "x" * 1001])
+@pytest.mark.parametrize(
+    "text", ["", "hello", "hell", "ünïcødé ✓", preference_json(3), "x" * 1001]
+)
 def test_string_round_trip_and_rosbags(text: str) -> None:
     cdr = serialize_string(text)
     assert deserialize_string(cdr) == text
     assert TS.deserialize_cdr(cdr, "std_msgs/msg/String").data == text
-    be = bytes(TS.serialize_cdr(TS.types["std_msgs/msg/String"](data=text), "std_msgs/msg/String",
-                                little_endian=False))
+    be = bytes(
+        TS.serialize_cdr(
+            TS.types["std_msgs/msg/String"](data=text), "std_msgs/msg/String", little_endian=False
+        )
+    )
     assert deserialize_string(be) == text
 
 
@@ -166,7 +211,9 @@ def test_float64_multiarray_round_trip_and_rosbags(shape: tuple[int, ...]) -> No
     msg = TS.deserialize_cdr(cdr, "std_msgs/msg/Float64MultiArray")
     assert [d.label for d in msg.layout.dim] == labels
     assert [d.size for d in msg.layout.dim] == list(shape)
-    assert [d.stride for d in msg.layout.dim] == [int(np.prod(shape[i:])) for i in range(len(shape))]
+    assert [d.stride for d in msg.layout.dim] == [
+        int(np.prod(shape[i:])) for i in range(len(shape))
+    ]
     assert msg.layout.data_offset == 0
     np.testing.assert_array_equal(msg.data, arr.ravel())
     be = bytes(TS.serialize_cdr(msg, "std_msgs/msg/Float64MultiArray", little_endian=False))
@@ -196,10 +243,14 @@ def test_float64_multiarray_offset_and_strides() -> None:
     t = TS.types
     dim = t["std_msgs/msg/MultiArrayDimension"]
     msg = t["std_msgs/msg/Float64MultiArray"](
-        layout=t["std_msgs/msg/MultiArrayLayout"](dim=[dim(label="r", size=2, stride=6),
-                                                       dim(label="c", size=2, stride=3)], data_offset=1),
-        data=np.array([-1, 0, 1, 2, 10, 11, 12], dtype=np.float64))
-    arr, labels = deserialize_float64_multiarray(bytes(TS.serialize_cdr(msg, "std_msgs/msg/Float64MultiArray")))
+        layout=t["std_msgs/msg/MultiArrayLayout"](
+            dim=[dim(label="r", size=2, stride=6), dim(label="c", size=2, stride=3)], data_offset=1
+        ),
+        data=np.array([-1, 0, 1, 2, 10, 11, 12], dtype=np.float64),
+    )
+    arr, labels = deserialize_float64_multiarray(
+        bytes(TS.serialize_cdr(msg, "std_msgs/msg/Float64MultiArray"))
+    )
     assert labels == ["r", "c"]
     np.testing.assert_array_equal(arr, [[0, 1], [10, 11]])
     assert arr.flags.writeable
@@ -251,8 +302,12 @@ def test_bag_round_trip_with_three_readers(tmp_path: Path) -> None:
     assert [(tp, t) for tp, t, _ in rows] == [(tp, t) for tp, t, _ in written]
     for (topic, _, raw), (_, _, cdr) in zip(rows, written):
         assert bytes(raw) == cdr
-        msg = TS.deserialize_cdr(raw, {PREF.name: PREF.msgtype, WEIGHTS.name: WEIGHTS.msgtype,
-                                       DIAG.name: DIAG.msgtype}[topic])
+        msg = TS.deserialize_cdr(
+            raw,
+            {PREF.name: PREF.msgtype, WEIGHTS.name: WEIGHTS.msgtype, DIAG.name: DIAG.msgtype}[
+                topic
+            ],
+        )
         if topic == PREF.name:
             assert msg.data == deserialize_string(cdr)
         elif topic == WEIGHTS.name:
@@ -262,6 +317,7 @@ def test_bag_round_trip_with_three_readers(tmp_path: Path) -> None:
 
     # 3. mcap_ros2 decodes with the schema text stored in the file
     from mcap_ros2.reader import read_ros2_messages
+
     decoded = list(read_ros2_messages(str(bag / "session_0.mcap")))
     assert [(m.channel.topic, m.log_time_ns) for m in decoded] == [(tp, t) for tp, t, _ in written]
     for m, (topic, _, cdr) in zip(decoded, written):
@@ -292,10 +348,25 @@ def test_metadata_yaml_is_rosbag2_v9(tmp_path: Path) -> None:
     bag = tmp_path / "meta"
     written = write_sample_bag(bag, n=20, custom_data={"learner": "feedback_irl_ros"})
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert list(info) == ["version", "storage_identifier", "duration", "starting_time", "message_count",
-                          "topics_with_message_count", "compression_format", "compression_mode",
-                          "relative_file_paths", "files", "custom_data", "ros_distro"]
-    assert info["version"] == 9 and info["storage_identifier"] == "mcap" and info["ros_distro"] == "jazzy"
+    assert list(info) == [
+        "version",
+        "storage_identifier",
+        "duration",
+        "starting_time",
+        "message_count",
+        "topics_with_message_count",
+        "compression_format",
+        "compression_mode",
+        "relative_file_paths",
+        "files",
+        "custom_data",
+        "ros_distro",
+    ]
+    assert (
+        info["version"] == 9
+        and info["storage_identifier"] == "mcap"
+        and info["ros_distro"] == "jazzy"
+    )
     assert info["compression_format"] == "" and info["compression_mode"] == ""
     assert info["custom_data"] == {"learner": "feedback_irl_ros"}
     t_first, t_last = written[0][1], max(t for _, t, _ in written)
@@ -303,26 +374,47 @@ def test_metadata_yaml_is_rosbag2_v9(tmp_path: Path) -> None:
     assert info["duration"] == {"nanoseconds": t_last - t_first}
     assert info["message_count"] == len(written)
     assert info["relative_file_paths"] == ["meta_0.mcap"]
-    assert info["files"] == [{"path": "meta_0.mcap", "starting_time": {"nanoseconds_since_epoch": t_first},
-                              "duration": {"nanoseconds": t_last - t_first}, "message_count": len(written)}]
+    assert info["files"] == [
+        {
+            "path": "meta_0.mcap",
+            "starting_time": {"nanoseconds_since_epoch": t_first},
+            "duration": {"nanoseconds": t_last - t_first},
+            "message_count": len(written),
+        }
+    ]
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
-    assert {n: t["message_count"] for n, t in topics.items()} == {PREF.name: 20, WEIGHTS.name: 20, DIAG.name: 4}
+    assert {n: t["message_count"] for n, t in topics.items()} == {
+        PREF.name: 20,
+        WEIGHTS.name: 20,
+        DIAG.name: 4,
+    }
     inf = {"sec": 9223372036, "nsec": 854775807}
-    for name, expected in [(PREF.name, ("reliable", "volatile", 10)),
-                           (WEIGHTS.name, ("reliable", "transient_local", 1)),
-                           (DIAG.name, ("best_effort", "volatile", 5))]:
+    for name, expected in [
+        (PREF.name, ("reliable", "volatile", 10)),
+        (WEIGHTS.name, ("reliable", "transient_local", 1)),
+        (DIAG.name, ("best_effort", "volatile", 5)),
+    ]:
         tm = topics[name]["topic_metadata"]
         assert tm["serialization_format"] == "cdr"
         assert tm["type_description_hash"] == TYPE_DESCRIPTION_HASHES[tm["type"]]
         qos = tm["offered_qos_profiles"]
         assert isinstance(qos, list) and len(qos) == 1  # v9: a YAML list, not a string
-        assert qos[0] == {"history": "keep_last", "depth": expected[2], "reliability": expected[0],
-                          "durability": expected[1], "deadline": inf, "lifespan": inf, "liveliness": "automatic",
-                          "liveliness_lease_duration": inf, "avoid_ros_namespace_conventions": False}
+        assert qos[0] == {
+            "history": "keep_last",
+            "depth": expected[2],
+            "reliability": expected[0],
+            "durability": expected[1],
+            "deadline": inf,
+            "lifespan": inf,
+            "liveliness": "automatic",
+            "liveliness_lease_duration": inf,
+            "avoid_ros_namespace_conventions": False,
+        }
 
 
 def test_mcap_file_layout_matches_rosbag2_storage_mcap(tmp_path: Path) -> None:
     from mcap.reader import make_reader
+
     bag = tmp_path / "layout"
     write_sample_bag(bag, n=300, chunk_bytes=8 * 1024)
     with open(bag / "layout_0.mcap", "rb") as fh:
@@ -336,18 +428,29 @@ def test_mcap_file_layout_matches_rosbag2_storage_mcap(tmp_path: Path) -> None:
         schemas = {s.name: s for s in summary.schemas.values()}
         assert set(schemas) == set(MESSAGE_DEFINITIONS)
         for name, schema in schemas.items():
-            assert schema.encoding == "ros2msg" and schema.data.decode() == MESSAGE_DEFINITIONS[name]
+            assert (
+                schema.encoding == "ros2msg" and schema.data.decode() == MESSAGE_DEFINITIONS[name]
+            )
         for ch in summary.channels.values():
             assert ch.message_encoding == "cdr"
             assert ch.metadata["topic_type_hash"].startswith("RIHS01_")
-            qos = yaml.safe_load(ch.metadata["offered_qos_profiles"])  # a YAML *string* in the channel
-            assert isinstance(ch.metadata["offered_qos_profiles"], str) and qos[0]["history"] == "keep_last"
+            qos = yaml.safe_load(
+                ch.metadata["offered_qos_profiles"]
+            )  # a YAML *string* in the channel
+            assert (
+                isinstance(ch.metadata["offered_qos_profiles"], str)
+                and qos[0]["history"] == "keep_last"
+            )
         assert summary.statistics.message_count == 300 * 2 + 60
         records = [m for m in reader.iter_metadata() if m.name == "rosbag2"]
     assert len(records) == 2  # written after opening and before closing, like rosbag2
     final = yaml.safe_load(records[-1].metadata["serialized_metadata"])
-    assert final["version"] == 9 and final["message_count"] == 660 and final["ros_distro"] == "jazzy"
-    assert isinstance(final["topics_with_message_count"][0]["topic_metadata"]["offered_qos_profiles"], list)
+    assert (
+        final["version"] == 9 and final["message_count"] == 660 and final["ros_distro"] == "jazzy"
+    )
+    assert isinstance(
+        final["topics_with_message_count"][0]["topic_metadata"]["offered_qos_profiles"], list
+    )
 
 
 def test_single_mcap_file_and_time_order(tmp_path: Path) -> None:
@@ -414,7 +517,12 @@ def test_concurrent_writers(tmp_path: Path) -> None:
                 if k % 2:
                     w.write(PREF.name, k * 10_000 + i, serialize_string(preference_json(i)))
                 else:
-                    w.write(WEIGHTS.name, k * 10_000 + i, serialize_float64_multiarray(np.full(3, i), ["x"]))
+                    w.write(
+                        WEIGHTS.name,
+                        k * 10_000 + i,
+                        serialize_float64_multiarray(np.full(3, i), ["x"]),
+                    )
+
         threads = [threading.Thread(target=worker, args=(k,)) for k in range(6)]
         for th in threads:
             th.start()
@@ -444,7 +552,9 @@ def test_rollover_produces_several_listed_files(tmp_path: Path) -> None:
             w.write(WEIGHTS.name, 1_000 + 10 * i + 1, cdr)
             written.append((WEIGHTS.name, 1_000 + 10 * i + 1, cdr))
         if i == 1000:  # metadata.yaml already lists the closed files while recording
-            mid = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+            mid = yaml.safe_load((bag / "metadata.yaml").read_text())[
+                "rosbag2_bagfile_information"
+            ]
             assert len(mid["relative_file_paths"]) >= 2
     w.close()
     files = sorted(bag.glob("*.mcap"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
@@ -458,8 +568,10 @@ def test_rollover_produces_several_listed_files(tmp_path: Path) -> None:
     assert sum(f["message_count"] for f in info["files"]) == info["message_count"] == len(written)
     assert all(f["message_count"] > 0 for f in info["files"])
     for f_prev, f_next in zip(info["files"], info["files"][1:]):
-        assert f_prev["starting_time"]["nanoseconds_since_epoch"] + f_prev["duration"]["nanoseconds"] \
+        assert (
+            f_prev["starting_time"]["nanoseconds_since_epoch"] + f_prev["duration"]["nanoseconds"]
             < f_next["starting_time"]["nanoseconds_since_epoch"]
+        )
     assert list(BagReader(bag).messages()) == written
     with RosbagsReader(bag) as rb:
         assert rb.message_count == len(written)
@@ -467,7 +579,11 @@ def test_rollover_produces_several_listed_files(tmp_path: Path) -> None:
     for p in files:  # every file is a self-contained MCAP with all topics declared
         with open(p, "rb") as fh:
             from mcap.reader import make_reader
-            assert {c.topic for c in make_reader(fh).get_summary().channels.values()} == {PREF.name, WEIGHTS.name}
+
+            assert {c.topic for c in make_reader(fh).get_summary().channels.values()} == {
+                PREF.name,
+                WEIGHTS.name,
+            }
 
 
 @pytest.mark.filterwarnings("ignore:.*mcap_ros1.reader.*:DeprecationWarning")
@@ -482,6 +598,7 @@ def test_5000_messages_all_readable(tmp_path: Path) -> None:
     with RosbagsReader(bag) as rb:
         assert [bytes(raw) for _, _, raw in rb.messages()] == payloads
     from mcap_ros2.reader import read_ros2_messages
+
     assert sum(1 for _ in read_ros2_messages(str(bag / "five_0.mcap"))) == 5000
 
 
@@ -492,12 +609,15 @@ def _chunk_ends(path: Path) -> list[tuple[int, int, int]]:
     from mcap.reader import make_reader
     from mcap.records import Chunk, Message
     from mcap.stream_reader import breakup_chunk
+
     out, total = [], 0
     with open(path, "rb") as fh:
         summary = make_reader(fh).get_summary()
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             fh.seek(ci.chunk_start_offset + 9)
-            total += sum(isinstance(r, Message) for r in breakup_chunk(Chunk.read(ReadDataStream(fh))))
+            total += sum(
+                isinstance(r, Message) for r in breakup_chunk(Chunk.read(ReadDataStream(fh)))
+            )
             out.append((ci.chunk_start_offset, ci.chunk_start_offset + ci.chunk_length, total))
     return out
 
@@ -512,8 +632,23 @@ def test_bag_cut_in_the_middle_is_read_up_to_the_cut_and_reindexed(tmp_path: Pat
     ends = _chunk_ends(last)
     size = last.stat().st_size
     first_chunk_end = ends[0][1]
-    cuts = sorted({0, 5, 8, 30, first_chunk_end - 1, first_chunk_end, first_chunk_end + 3,
-                   ends[len(ends) // 2][1] + 100, ends[-1][1], ends[-1][1] + 50, size - 40, size - 8, size - 1})
+    cuts = sorted(
+        {
+            0,
+            5,
+            8,
+            30,
+            first_chunk_end - 1,
+            first_chunk_end,
+            first_chunk_end + 3,
+            ends[len(ends) // 2][1] + 100,
+            ends[-1][1],
+            ends[-1][1] + 50,
+            size - 40,
+            size - 8,
+            size - 1,
+        }
+    )
     prev = -1
     for cut in cuts:
         bag = tmp_path / f"cut_{cut}"
@@ -528,7 +663,7 @@ def test_bag_cut_in_the_middle_is_read_up_to_the_cut_and_reindexed(tmp_path: Pat
         assert any(issubclass(w.category, BagWarning) for w in caught)
         expected_last = max([n for _, end, n in ends if end <= cut], default=0)
         assert len(got) == in_earlier + expected_last, cut
-        assert got == written[:len(got)]  # a prefix, in order, byte-exact
+        assert got == written[: len(got)]  # a prefix, in order, byte-exact
         assert len(got) >= prev
         prev = len(got)
         assert set(r.topics) == {PREF.name, WEIGHTS.name, DIAG.name}
@@ -555,10 +690,12 @@ def test_reindex_without_repair_and_garbage_tail(tmp_path: Path) -> None:
     data = path.read_bytes()
     ends = _chunk_ends(path)
     cut = ends[2][1]
-    path.write_bytes(data[:cut] + b"\x00" * 5000)  # e.g. a file system that zero-filled after power loss
+    path.write_bytes(
+        data[:cut] + b"\x00" * 5000
+    )  # e.g. a file system that zero-filled after power loss
     with pytest.warns(BagWarning):
         r = BagReader(bag)
-    assert list(r.messages()) == written[:ends[2][2]]
+    assert list(r.messages()) == written[: ends[2][2]]
     with pytest.warns(BagWarning):
         reindex(bag, repair=False)
     assert path.read_bytes() == data[:cut] + b"\x00" * 5000  # untouched
@@ -572,12 +709,12 @@ def test_corrupted_chunk_is_detected_by_crc(tmp_path: Path) -> None:
     path = bag / "crc_0.mcap"
     ends = _chunk_ends(path)
     data = bytearray(path.read_bytes())
-    data = data[:ends[-1][1]]  # unfinished file ...
+    data = data[: ends[-1][1]]  # unfinished file ...
     data[ends[2][0] + 200] ^= 0xFF  # ... with a flipped byte inside the third chunk's records
     path.write_bytes(bytes(data))
     with pytest.warns(BagWarning, match="damaged"):
         got = list(BagReader(bag).messages())
-    assert got == written[:ends[1][2]]
+    assert got == written[: ends[1][2]]
 
 
 CHILD = textwrap.dedent("""
@@ -597,9 +734,16 @@ CHILD = textwrap.dedent("""
 
 def test_kill_9_during_recording_keeps_flushed_messages(tmp_path: Path) -> None:
     bag = tmp_path / "killed"
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(bag)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(bag)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
     flushed = 0
     try:
         sel = selectors.DefaultSelector()
@@ -608,7 +752,9 @@ def test_kill_9_during_recording_keeps_flushed_messages(tmp_path: Path) -> None:
         buf = b""
         while flushed < 2000:
             if time.monotonic() > deadline:
-                raise AssertionError(f"child too slow ({flushed} flushed); stderr {proc.stderr.read1(2000)!r}")
+                raise AssertionError(
+                    f"child too slow ({flushed} flushed); stderr {proc.stderr.read1(2000)!r}"
+                )
             if not sel.select(timeout=1.0):
                 continue
             chunk = os.read(proc.stdout.fileno(), 4096)
@@ -652,15 +798,27 @@ def test_works_without_ros(tmp_path: Path) -> None:
         assert [deserialize_string(d) for _, _, d in BagReader(sys.argv[1]).messages()] == ["ok"]
         assert not any(m.startswith("rclpy") and sys.modules[m] is not None for m in sys.modules)
     """)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run([sys.executable, "-c", script, str(tmp_path / "noros")], capture_output=True, text=True,
-                         timeout=60, env=env)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    res = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "noros")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     assert res.returncode == 0, res.stderr
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick_runs() -> None:
-    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_bags.py"), "--quick"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "bench_bags.py"), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     assert "msgs/s" in res.stdout and "overhead" in res.stdout

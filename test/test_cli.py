@@ -1,4 +1,5 @@
 """The offline command line: `learn` from JSONL, its output file, and its errors."""
+
 from __future__ import annotations
 
 import json
@@ -25,12 +26,26 @@ def small_files(tmp_path: Path) -> tuple[Path, Path]:
     mdp = gridworld(3, horizon=4)
     save_mdp(mdp, tmp_path / "mdp.npz")
     lines = [
-        _line("demonstration", {"trajectory": {"states": [0, 1, 2, 5], "actions": [3, 3, 1, 4]}, "id": "d1"}),
-        _line("preference", {"preferred": {"states": [8, 8], "actions": [4, 4]},
-                             "rejected": {"states": [0, 0], "actions": [4, 4]}, "id": "p1"}),
-        _line("star_rating", {"segment": {"feature_counts": {"indices": [4], "values": [2.0]}}, "stars": 3}),
+        _line(
+            "demonstration",
+            {"trajectory": {"states": [0, 1, 2, 5], "actions": [3, 3, 1, 4]}, "id": "d1"},
+        ),
+        _line(
+            "preference",
+            {
+                "preferred": {"states": [8, 8], "actions": [4, 4]},
+                "rejected": {"states": [0, 0], "actions": [4, 4]},
+                "id": "p1",
+            },
+        ),
+        _line(
+            "star_rating",
+            {"segment": {"feature_counts": {"indices": [4], "values": [2.0]}}, "stars": 3},
+        ),
         _line("star_rating", {"segment": {"states": [1], "actions": []}, "stars": 1}),
-        _line("oracle", {"segment": {"feature_counts": [0, 0, 0, 0, 0, 0, 0, 0, 1.0]}, "reward": 5.0}),
+        _line(
+            "oracle", {"segment": {"feature_counts": [0, 0, 0, 0, 0, 0, 0, 0, 1.0]}, "reward": 5.0}
+        ),
     ]
     (tmp_path / "fb.jsonl").write_text("\n".join(lines) + "\n")
     return tmp_path / "mdp.npz", tmp_path / "fb.jsonl"
@@ -39,10 +54,34 @@ def small_files(tmp_path: Path) -> tuple[Path, Path]:
 def test_learn_writes_documented_keys(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
     out = tmp_path / "result.npz"
-    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(out), "--model", "constraints",
-                 "--eps-abs", "1e-7", "--eps-rel", "1e-7"]) == 0
+    assert (
+        main(
+            [
+                "learn",
+                str(mdp_path),
+                str(fb_path),
+                "--out",
+                str(out),
+                "--model",
+                "constraints",
+                "--eps-abs",
+                "1e-7",
+                "--eps-rel",
+                "1e-7",
+            ]
+        )
+        == 0
+    )
     with np.load(out) as r:
-        for key in ("theta", "policy", "eta", "status", "iterations", "solve_seconds", "max_violation"):
+        for key in (
+            "theta",
+            "policy",
+            "eta",
+            "status",
+            "iterations",
+            "solve_seconds",
+            "max_violation",
+        ):
             assert key in r.files
         assert str(r["model"]) == "constraints" and json.loads(str(r["noise"])) == []
         assert r["policy"].shape == (4, 9, 5)
@@ -56,28 +95,53 @@ def test_learn_writes_documented_keys(small_files, tmp_path: Path, capsys) -> No
     assert "CONVERGED" in capsys.readouterr().out
 
 
-def test_learn_with_the_likelihood_model_reports_the_learned_noise(small_files, tmp_path: Path, capsys) -> None:
+def test_learn_with_the_likelihood_model_reports_the_learned_noise(
+    small_files, tmp_path: Path, capsys
+) -> None:
     mdp_path, fb_path = small_files
     out = tmp_path / "result.npz"
-    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(out)]) == 0  # the default model
+    assert (
+        main(["learn", str(mdp_path), str(fb_path), "--out", str(out)]) == 0
+    )  # the default model
     text = capsys.readouterr().out
     assert "model: likelihood" in text and "noise: preference" in text and "noise: oracle" in text
     with np.load(out) as r:
         assert str(r["model"]) == "likelihood" and int(r["status"]) == 0
         noise = json.loads(str(r["noise"]))
-        assert {(n["kind"], n["source"]) for n in noise} == {("preference", ""), ("star_rating", ""), ("oracle", "")}
-        for key in ("conflict_ids", "conflict_kinds", "conflict_indices", "conflict_probabilities",
-                    "conflict_error_probabilities"):
+        assert {(n["kind"], n["source"]) for n in noise} == {
+            ("preference", ""),
+            ("star_rating", ""),
+            ("oracle", ""),
+        }
+        for key in (
+            "conflict_ids",
+            "conflict_kinds",
+            "conflict_indices",
+            "conflict_probabilities",
+            "conflict_error_probabilities",
+        ):
             assert key in r.files
         assert np.all(np.isfinite(r["theta"])) and np.all(np.isfinite(r["policy"]))
         theta = r["theta"]
-        assert theta[8] > theta[0] and theta[4] > theta[1]  # the preference and the ratings, softly
+        assert (
+            theta[8] > theta[0] and theta[4] > theta[1]
+        )  # the preference and the ratings, softly
 
 
 def test_learn_refuses_an_unknown_model(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
     with pytest.raises(SystemExit):
-        main(["learn", str(mdp_path), str(fb_path), "--out", str(tmp_path / "r.npz"), "--model", "bayes"])
+        main(
+            [
+                "learn",
+                str(mdp_path),
+                str(fb_path),
+                "--out",
+                str(tmp_path / "r.npz"),
+                "--model",
+                "bayes",
+            ]
+        )
     assert "invalid choice" in capsys.readouterr().err
 
 
@@ -87,15 +151,34 @@ def test_learn_accepts_gridworld_spec(small_files, tmp_path: Path) -> None:
     # a 3x3 grid with T=4 differs from gridworld:3 (T=20): the demonstration has the wrong length
     assert main(["learn", "gridworld:3", str(fb_path), "--out", str(tmp_path / "r.npz")]) == 2
     (tmp_path / "ok.jsonl").write_text("\n".join(lines[1:]) + "\n")
-    assert main(["learn", "gridworld:3", str(tmp_path / "ok.jsonl"), "--out", str(tmp_path / "r.npz")]) == 0
+    assert (
+        main(
+            ["learn", "gridworld:3", str(tmp_path / "ok.jsonl"), "--out", str(tmp_path / "r.npz")]
+        )
+        == 0
+    )
 
 
 def test_learn_names_line_field_and_reason(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
-    bad = fb_path.read_text() + _line("preference", {"preferred": {"states": [0, 99], "actions": [0, 0]},
-                                                    "rejected": {"states": [0], "actions": [0]}}) + "\n"
+    bad = (
+        fb_path.read_text()
+        + _line(
+            "preference",
+            {
+                "preferred": {"states": [0, 99], "actions": [0, 0]},
+                "rejected": {"states": [0], "actions": [0]},
+            },
+        )
+        + "\n"
+    )
     (tmp_path / "bad.jsonl").write_text(bad)
-    assert main(["learn", str(mdp_path), str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "r.npz")]) == 2
+    assert (
+        main(
+            ["learn", str(mdp_path), str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "r.npz")]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "bad.jsonl:6:" in err and "preferred.states" in err and "out of range" in err
     assert not (tmp_path / "r.npz").exists()
@@ -103,24 +186,62 @@ def test_learn_names_line_field_and_reason(small_files, tmp_path: Path, capsys) 
 
 def test_learn_skip_invalid_reports_and_continues(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
-    bad = fb_path.read_text() + '{"kind": "oracle", "message": {"segment": {"states": [0], "actions": []}}}\n'
+    bad = (
+        fb_path.read_text()
+        + '{"kind": "oracle", "message": {"segment": {"states": [0], "actions": []}}}\n'
+    )
     (tmp_path / "bad.jsonl").write_text(bad)
-    assert main(["learn", str(mdp_path), str(tmp_path / "bad.jsonl"), "--out", str(tmp_path / "r.npz"),
-                 "--skip-invalid"]) == 0
+    assert (
+        main(
+            [
+                "learn",
+                str(mdp_path),
+                str(tmp_path / "bad.jsonl"),
+                "--out",
+                str(tmp_path / "r.npz"),
+                "--skip-invalid",
+            ]
+        )
+        == 0
+    )
     err = capsys.readouterr().err
     assert "bad.jsonl:6" in err and "reward" in err
 
 
 def test_bad_solver_setting_is_refused(small_files, tmp_path: Path, capsys) -> None:
     mdp_path, fb_path = small_files
-    assert main(["learn", str(mdp_path), str(fb_path), "--out", str(tmp_path / "r.npz"), "--l2", "-1"]) == 2
+    assert (
+        main(
+            ["learn", str(mdp_path), str(fb_path), "--out", str(tmp_path / "r.npz"), "--l2", "-1"]
+        )
+        == 2
+    )
     assert "l2" in capsys.readouterr().err
 
 
 def test_module_entry_point_runs_example(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "feedback_irl_ros", "example", "--out", str(tmp_path),
-                           "--size", "5", "--preferences", "100", "--ratings", "40", "--oracle", "4"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "feedback_irl_ros",
+            "example",
+            "--out",
+            str(tmp_path),
+            "--size",
+            "5",
+            "--preferences",
+            "100",
+            "--ratings",
+            "40",
+            "--oracle",
+            "4",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     numbers = json.loads(proc.stdout.strip().splitlines()[-2])
     assert numbers["misprediction_error_all"] < numbers["misprediction_error_demos_only"]

@@ -1,4 +1,5 @@
 """The committed bags in bags/ hold what bags/README.md says, and learning from them gives what it says."""
+
 from __future__ import annotations
 
 import json
@@ -51,16 +52,26 @@ def test_clean_bag_learns_as_documented(name: str) -> None:
     assert misprediction_error(MDP, result.theta, theta) == pytest.approx(error, abs=0.02)
     demos = [m for m in loaded.items if m.kind == "demonstration"][:2]
     if name != "demonstrations":
-        assert misprediction_error(MDP, result.theta, theta) < \
-            misprediction_error(MDP, learn(MDP, demos, SolverSettings()).theta, theta)
+        assert misprediction_error(MDP, result.theta, theta) < misprediction_error(
+            MDP, learn(MDP, demos, SolverSettings()).theta, theta
+        )
 
 
 def test_malformed_bag_rejects_with_documented_fields_and_caps_conflicts() -> None:
     bag = BAGS / "malformed_contradictory"
     loaded = load_feedback(bag, MDP)
     fields = [reason.split(":")[0] for _, reason in loaded.rejected]
-    assert fields == ["(root)", "rejected", "preferred.states[1]", "stars", "stars", "(root)",
-                      "segment.feature_counts", "trajectory.states", "colour"]
+    assert fields == [
+        "(root)",
+        "rejected",
+        "preferred.states[1]",
+        "stars",
+        "stars",
+        "(root)",
+        "segment.feature_counts",
+        "trajectory.states",
+        "colour",
+    ]
     assert loaded.duplicates == 1
     assert _counts(loaded.items) == {"demonstration": 2, "preference": 200, "star_rating": 50}
     theta = _true_theta(bag)
@@ -68,4 +79,7 @@ def test_malformed_bag_rejects_with_documented_fields_and_caps_conflicts() -> No
     capped = learn(MDP, loaded.items, SolverSettings(multiplier_cap=1.0))
     assert hard.success and capped.success
     assert len(hard.conflicts) == 0 and len(capped.conflicts) > 20
-    assert misprediction_error(MDP, capped.theta, theta) < misprediction_error(MDP, hard.theta, theta) - 0.05
+    assert (
+        misprediction_error(MDP, capped.theta, theta)
+        < misprediction_error(MDP, hard.theta, theta) - 0.05
+    )

@@ -3,6 +3,7 @@
 Real processes over real DDS (see ``conftest.py``); the crash is a real
 ``kill -9`` of the learner in the middle of a burst.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import NodeProcess, learner_args, start_sender
+
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.io.bags import BagReader, deserialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
@@ -27,9 +28,13 @@ KINDS = ("demonstration", "preference", "star_rating", "oracle")
 TOPIC = {k: f"feedback/{k}" for k in KINDS}
 
 
-def messages(n_side: int, per_kind: int, seed: int, source: str = "station") -> list[tuple[str, str]]:
+def messages(
+    n_side: int, per_kind: int, seed: int, source: str = "station"
+) -> list[tuple[str, str]]:
     mdp = gridworld(n_side)
-    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source)
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source
+    )
     per = {k: gen.make(k, per_kind) for k in KINDS}
     return [(TOPIC[k], per[k][i]) for i in range(per_kind) for k in KINDS]
 
@@ -55,7 +60,7 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     counts, ids = store_counts(store, 6)
     stored = sum(counts.values())
     print(f"kill -9 after {acknowledged} acknowledged; {stored} in the store")
-    assert stored >= acknowledged > 0        # every acknowledged item survived the crash
+    assert stored >= acknowledged > 0  # every acknowledged item survived the crash
     assert ids <= sent_ids and len(ids) == stored
 
     second = start_learner("_b", mdp="gridworld:6", store_path=store, solve_period=0.3)
@@ -64,8 +69,9 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     assert st["accepted"] == stored and st["store"]["reload_skipped"] == 0
     # re-sending the whole burst adds exactly what was missing: nothing lost, nothing doubled
     resend = start_sender(tmp_path, "crash_resend", second.ns, burst)
-    st = second.wait_status(lambda s: s["accepted"] == 4000,
-                            90, "the whole burst after the re-send")
+    st = second.wait_status(
+        lambda s: s["accepted"] == 4000, 90, "the whole burst after the re-send"
+    )
     assert st["duplicates"] == stored and st["counts"] == {k: 1000 for k in KINDS}
     assert resend.wait(60) == 0
     counts_after, ids_after = store_counts(store, 6)
@@ -76,8 +82,14 @@ def test_restart_reloads_and_first_solve_is_warm(start_learner, tmp_path):
     store = tmp_path / "feedback.sqlite3"
     first = start_learner("_a", mdp="gridworld:5", store_path=store, solve_period=0.2)
     start_sender(tmp_path, "warm_a", first.ns, messages(5, 10, seed=12))
-    st = first.wait_status(lambda s: (s["last_solve"] or {}).get("status") == "CONVERGED"
-                           and s["last_solve"]["feedback_items"] == 40, 60, "a converged solve on 40 items")
+    st = first.wait_status(
+        lambda s: (
+            (s["last_solve"] or {}).get("status") == "CONVERGED"
+            and s["last_solve"]["feedback_items"] == 40
+        ),
+        60,
+        "a converged solve on 40 items",
+    )
     # the weights travel on their own topic and may arrive after the status (or, if the subscription
     # matched late, only as the transient-local latest): wait for them, and read the last one after
     # the graceful stop, by which time every reliable sample the learner sent has been delivered
@@ -93,6 +105,7 @@ def test_restart_reloads_and_first_solve_is_warm(start_learner, tmp_path):
     assert second.latest_status()["solver"]["solves"] == 0
     np.testing.assert_allclose(np.asarray(weights.data), np.asarray(weights_before.data))
     from std_srvs.srv import Trigger
+
     reply = second.client.call(Trigger, f"{second.name}/solve_now", Trigger.Request(), 60)
     assert reply.success and "checkpoint start" in reply.message, reply.message
     st = second.wait_status(lambda s: s["solver"]["solves"] >= 1, 20, "the first solve")
@@ -100,7 +113,9 @@ def test_restart_reloads_and_first_solve_is_warm(start_learner, tmp_path):
 
 
 def _start_expecting_failure(tmp_path: Path, store: Path, mdp: str) -> tuple[int, str]:
-    proc = NodeProcess(learner_args("/t_refused", mdp=mdp, store_path=store), tmp_path / "refused.log")
+    proc = NodeProcess(
+        learner_args("/t_refused", mdp=mdp, store_path=store), tmp_path / "refused.log"
+    )
     code = proc.wait(40)
     output = proc.output()
     proc.stop()
@@ -127,8 +142,16 @@ def test_a_corrupt_store_is_detected_and_reported(tmp_path, damage):
             conn.execute("CREATE TABLE something_else (x INTEGER)")
     else:
         with FeedbackStore(store, MDPSignature.from_mdp(gridworld(4))) as st:
-            st.append_many([("oracle", json.dumps({"reward": i, "segment": {"feature_counts": [0.0] * 16}}),
-                             f"o{i}") for i in range(3000)])
+            st.append_many(
+                [
+                    (
+                        "oracle",
+                        json.dumps({"reward": i, "segment": {"feature_counts": [0.0] * 16}}),
+                        f"o{i}",
+                    )
+                    for i in range(3000)
+                ]
+            )
         size = store.stat().st_size
         with open(store, "r+b") as fh:
             fh.truncate(size // 2)
@@ -142,12 +165,21 @@ def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_
     learner = start_learner(mdp="gridworld:6", record_path=bag, solve_period=0.5)
     a = messages(6, 625, seed=13, source="rec_a")
     b = messages(6, 625, seed=14, source="rec_b")
-    invalid = [(TOPIC[KINDS[i % 4]], json.dumps({"id": f"junk-{i}", "nonsense": i})) for i in range(40)]
+    invalid = [
+        (TOPIC[KINDS[i % 4]], json.dumps({"id": f"junk-{i}", "nonsense": i})) for i in range(40)
+    ]
     s1 = start_sender(tmp_path, "rec_a", learner.ns, a + invalid[:20])
     s2 = start_sender(tmp_path, "rec_b", learner.ns, b + invalid[20:])
     assert s1.wait(90) == 0 and s2.wait(90) == 0
-    st = learner.wait_status(lambda s: s["accepted"] == 5000 and s["rejected"] == 40 and
-                             s["published"]["feedback_items"] == 5000, 90, "the burst learned from")
+    st = learner.wait_status(
+        lambda s: (
+            s["accepted"] == 5000
+            and s["rejected"] == 40
+            and s["published"]["feedback_items"] == 5000
+        ),
+        90,
+        "the burst learned from",
+    )
     learner.rejected.wait_for(lambda m: len(m) == 40, 20, "40 rejection reports")
     time.sleep(1.5)  # at least one more diagnostics message
     assert learner.proc.stop() == (0, "sigint")
@@ -163,7 +195,9 @@ def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_
     for topic, texts in sent.items():
         assert counts[f"{ns}/{topic}"] == len(texts)
         recorded = [deserialize_string(cdr) for _, _, cdr in reader.messages([f"{ns}/{topic}"])]
-        assert sorted(recorded) == sorted(texts)  # every input, byte for byte, rejected ones included
+        assert sorted(recorded) == sorted(
+            texts
+        )  # every input, byte for byte, rejected ones included
     assert counts[f"{ns}/feedback/rejected"] == 40
     for out in ("reward_weights", "policy", "learner_status"):
         assert counts[f"{ns}/{out}"] >= 1
@@ -171,5 +205,7 @@ def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_
     assert reader.topics[f"{ns}/policy"].qos == "latched"
     assert reader.topics[f"{ns}/feedback/preference"].qos == "reliable_volatile"
     assert reader.topics["/diagnostics"].msgtype == "diagnostic_msgs/msg/DiagnosticArray"
-    last_status = [deserialize_string(c) for _, _, c in reader.messages([f"{ns}/learner_status"])][-1]
+    last_status = [deserialize_string(c) for _, _, c in reader.messages([f"{ns}/learner_status"])][
+        -1
+    ]
     assert json.loads(last_status)["accepted"] == 5000

@@ -1,12 +1,20 @@
 """Tests of feature counts, sparse count vectors and the append-only feedback set."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from feedback_irl_ros.core.feedback import (KINDS, FeedbackError, FeedbackItem, FeedbackSet, GrowableRows,
-                                            SparseCounts, segment_feature_counts)
+from feedback_irl_ros.core.feedback import (
+    KINDS,
+    FeedbackError,
+    FeedbackItem,
+    FeedbackSet,
+    GrowableRows,
+    SparseCounts,
+    segment_feature_counts,
+)
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.mdp import MDP
 
@@ -15,15 +23,18 @@ def general_state_mdp(seed=0, n_states=5, n_actions=3, n_features=4) -> MDP:
     rng = np.random.default_rng(seed)
     p = rng.random((n_states, n_actions, n_states))
     p /= p.sum(axis=2, keepdims=True)
-    return MDP.from_arrays(p, rng.normal(size=(n_states, n_features)), np.full(n_states, 1 / n_states), 4)
+    return MDP.from_arrays(
+        p, rng.normal(size=(n_states, n_features)), np.full(n_states, 1 / n_states), 4
+    )
 
 
 def state_action_mdp(seed=0, n_states=5, n_actions=3, n_features=4) -> MDP:
     rng = np.random.default_rng(seed)
     p = rng.random((n_states, n_actions, n_states))
     p /= p.sum(axis=2, keepdims=True)
-    return MDP.from_arrays(p, rng.normal(size=(n_states, n_actions, n_features)),
-                           np.full(n_states, 1 / n_states), 4)
+    return MDP.from_arrays(
+        p, rng.normal(size=(n_states, n_actions, n_features)), np.full(n_states, 1 / n_states), 4
+    )
 
 
 def random_counts(rng: np.random.Generator, k: int, max_nnz: int = 12) -> SparseCounts:
@@ -79,11 +90,14 @@ class TestSegmentFeatureCounts:
         assert exc.value.field == "actions"
         assert "expected 3 actions" in str(exc.value)
 
-    @pytest.mark.parametrize("states, field, text", [
-        ([], "states", "empty"),
-        ([0, 9], "states", "9 out of range"),
-        ([-1, 0], "states", "-1 out of range"),
-    ])
+    @pytest.mark.parametrize(
+        "states, field, text",
+        [
+            ([], "states", "empty"),
+            ([0, 9], "states", "9 out of range"),
+            ([-1, 0], "states", "-1 out of range"),
+        ],
+    )
     def test_bad_states(self, states, field, text):
         with pytest.raises(FeedbackError) as exc:
             segment_feature_counts(gridworld(3), states)
@@ -206,7 +220,9 @@ class TestFeedbackSet:
         assert isinstance(pref, sp.csr_matrix)
         assert pref.shape == (len(ref["pref"]), k)
         np.testing.assert_array_equal(pref.toarray(), dense_rows(ref["pref"], k))
-        np.testing.assert_array_equal(fs.star_ratings.matrix().toarray(), dense_rows(ref["star"], k))
+        np.testing.assert_array_equal(
+            fs.star_ratings.matrix().toarray(), dense_rows(ref["star"], k)
+        )
         np.testing.assert_array_equal(fs.star_ratings.values, ref["star_v"])
         np.testing.assert_array_equal(fs.oracle.matrix().toarray(), dense_rows(ref["orc"], k))
         np.testing.assert_array_equal(fs.oracle.values, ref["orc_v"])
@@ -221,7 +237,9 @@ class TestFeedbackSet:
         # matrix products work on the zero-copy view
         x = rng.normal(size=k)
         np.testing.assert_allclose(pref @ x, dense_rows(ref["pref"], k) @ x)
-        np.testing.assert_allclose(pref.T @ np.ones(pref.shape[0]), dense_rows(ref["pref"], k).sum(axis=0))
+        np.testing.assert_allclose(
+            pref.T @ np.ones(pref.shape[0]), dense_rows(ref["pref"], k).sum(axis=0)
+        )
 
     def test_row_access(self):
         rng = np.random.default_rng(1)
@@ -231,7 +249,10 @@ class TestFeedbackSet:
 
     def test_preference_row_is_difference(self):
         fs = FeedbackSet(5)
-        fs.add_preference(SparseCounts.from_pairs([0, 2], [2.0, 1.0]), SparseCounts.from_pairs([2, 4], [1.0, 3.0]))
+        fs.add_preference(
+            SparseCounts.from_pairs([0, 2], [2.0, 1.0]),
+            SparseCounts.from_pairs([2, 4], [1.0, 3.0]),
+        )
         np.testing.assert_array_equal(fs.preferences.matrix().toarray(), [[2, 0, 0, 0, -3]])
         assert fs.preferences.norms[0] == pytest.approx(np.sqrt(13))
         # identical segments: an empty row, norm 1
@@ -307,12 +328,22 @@ class TestFeedbackSet:
         vice versa), although both share buffers with spare capacity.
         """
         fs = FeedbackSet(4)
-        fs.add_preference(SparseCounts.from_dense([1, 0, 0, 0]), SparseCounts.from_dense([0, 1, 0, 0]))
+        fs.add_preference(
+            SparseCounts.from_dense([1, 0, 0, 0]), SparseCounts.from_dense([0, 1, 0, 0])
+        )
         snap = fs.snapshot()
-        fs.add_preference(SparseCounts.from_dense([0, 0, 1, 0]), SparseCounts.from_dense([0, 0, 0, 1]))
-        snap.add_preference(SparseCounts.from_dense([0, 0, 0, 2]), SparseCounts.from_dense([3, 0, 0, 0]))
-        np.testing.assert_array_equal(fs.preferences.matrix().toarray(), [[1, -1, 0, 0], [0, 0, 1, -1]])
-        np.testing.assert_array_equal(snap.preferences.matrix().toarray(), [[1, -1, 0, 0], [-3, 0, 0, 2]])
+        fs.add_preference(
+            SparseCounts.from_dense([0, 0, 1, 0]), SparseCounts.from_dense([0, 0, 0, 1])
+        )
+        snap.add_preference(
+            SparseCounts.from_dense([0, 0, 0, 2]), SparseCounts.from_dense([3, 0, 0, 0])
+        )
+        np.testing.assert_array_equal(
+            fs.preferences.matrix().toarray(), [[1, -1, 0, 0], [0, 0, 1, -1]]
+        )
+        np.testing.assert_array_equal(
+            snap.preferences.matrix().toarray(), [[1, -1, 0, 0], [-3, 0, 0, 2]]
+        )
 
     def test_snapshot_demo_sum_is_copied(self):
         fs = FeedbackSet(2)
@@ -333,7 +364,12 @@ class TestFeedbackSet:
         for s in (1, 2, 2, 5):
             fs.add_star_rating(c, s)
         fs.add_oracle(c, 1.5, item_id="or")
-        assert fs.counts_by_kind() == {"demonstration": 2, "preference": 3, "star_rating": 4, "oracle": 1}
+        assert fs.counts_by_kind() == {
+            "demonstration": 2,
+            "preference": 3,
+            "star_rating": 4,
+            "oracle": 1,
+        }
         assert list(fs.counts_by_kind()) == list(KINDS)
         assert len(fs) == 10
         assert fs.n_constraint_rows == 3 + 2 * 4 + 1
@@ -344,17 +380,28 @@ class TestFeedbackSet:
         fs = FeedbackSet(3)
         np.testing.assert_array_equal(fs.phi_hat, np.zeros(3))
 
-    @pytest.mark.parametrize("call, field", [
-        (lambda fs: fs.add_demonstration(SparseCounts.from_pairs([3], [1.0])), "trajectory"),
-        (lambda fs: fs.add_preference(SparseCounts.from_pairs([3], [1.0]), SparseCounts.from_pairs([0], [1.0])),
-         "preferred"),
-        (lambda fs: fs.add_preference(SparseCounts.from_pairs([0], [1.0]), SparseCounts.from_pairs([-1], [1.0])),
-         "rejected"),
-        (lambda fs: fs.add_star_rating(SparseCounts.from_pairs([0], [np.nan]), 2), "segment"),
-        (lambda fs: fs.add_star_rating(SparseCounts.from_pairs([0], [1.0]), 2.5), "stars"),
-        (lambda fs: fs.add_oracle(SparseCounts.from_pairs([0], [1.0]), np.inf), "reward"),
-        (lambda fs: fs.add_oracle(SparseCounts.from_pairs([5], [1.0]), 1.0), "segment"),
-    ])
+    @pytest.mark.parametrize(
+        "call, field",
+        [
+            (lambda fs: fs.add_demonstration(SparseCounts.from_pairs([3], [1.0])), "trajectory"),
+            (
+                lambda fs: fs.add_preference(
+                    SparseCounts.from_pairs([3], [1.0]), SparseCounts.from_pairs([0], [1.0])
+                ),
+                "preferred",
+            ),
+            (
+                lambda fs: fs.add_preference(
+                    SparseCounts.from_pairs([0], [1.0]), SparseCounts.from_pairs([-1], [1.0])
+                ),
+                "rejected",
+            ),
+            (lambda fs: fs.add_star_rating(SparseCounts.from_pairs([0], [np.nan]), 2), "segment"),
+            (lambda fs: fs.add_star_rating(SparseCounts.from_pairs([0], [1.0]), 2.5), "stars"),
+            (lambda fs: fs.add_oracle(SparseCounts.from_pairs([0], [1.0]), np.inf), "reward"),
+            (lambda fs: fs.add_oracle(SparseCounts.from_pairs([5], [1.0]), 1.0), "segment"),
+        ],
+    )
     def test_rejects_bad_items_without_side_effects(self, call, field):
         fs = FeedbackSet(3)
         fs.add_oracle(SparseCounts.from_pairs([0], [1.0]), 1.0)

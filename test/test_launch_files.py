@@ -9,6 +9,7 @@ files, that every ``LaunchConfiguration`` is declared, and what
 the default: a plain string prints as itself, a substitution as its class).
 ``ament_index_python`` is the real one, over an ament index made in ``tmp_path``.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -40,6 +41,7 @@ def _recorder(kind: str, registry: list) -> type:
     def init(self: Recorded, *args: Any, **kwargs: Any) -> None:
         Recorded.__init__(self, *args, **kwargs)
         registry.append(self)
+
     return type(kind, (Recorded,), {"kind": kind, "__init__": init})
 
 
@@ -47,9 +49,18 @@ def _recorder(kind: str, registry: list) -> type:
 def launch_stand_ins(monkeypatch, tmp_path) -> list:
     """Stand-in launch/launch_ros modules; a prefix in AMENT_PREFIX_PATH that indexes the package."""
     made: list = []
-    modules = {name: types.ModuleType(name) for name in
-               ("launch", "launch.actions", "launch.substitutions", "launch_ros", "launch_ros.actions",
-                "launch_ros.parameter_descriptions", "launch_ros.substitutions")}
+    modules = {
+        name: types.ModuleType(name)
+        for name in (
+            "launch",
+            "launch.actions",
+            "launch.substitutions",
+            "launch_ros",
+            "launch_ros.actions",
+            "launch_ros.parameter_descriptions",
+            "launch_ros.substitutions",
+        )
+    }
     modules["launch"].LaunchDescription = lambda entities: list(entities)
     modules["launch.actions"].DeclareLaunchArgument = _recorder("DeclareLaunchArgument", made)
     modules["launch.substitutions"].LaunchConfiguration = _recorder("LaunchConfiguration", made)
@@ -63,13 +74,17 @@ def launch_stand_ins(monkeypatch, tmp_path) -> list:
     (prefix / "share" / "ament_index" / "resource_index" / "packages").mkdir(parents=True)
     (prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).write_text("")
     (prefix / "share" / PACKAGE / "config").mkdir(parents=True)
-    (prefix / "share" / PACKAGE / "config" / "learner.yaml").write_text((REPO / "config" / "learner.yaml").read_text())
+    (prefix / "share" / PACKAGE / "config" / "learner.yaml").write_text(
+        (REPO / "config" / "learner.yaml").read_text()
+    )
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(prefix))
     return made
 
 
 def _generate(name: str) -> list:
-    spec = importlib.util.spec_from_file_location(f"{name}_launch", REPO / "launch" / f"{name}.launch.py")
+    spec = importlib.util.spec_from_file_location(
+        f"{name}_launch", REPO / "launch" / f"{name}.launch.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module.generate_launch_description()
@@ -96,7 +111,9 @@ def test_learner_launch_declares_the_node_and_its_arguments(launch_stand_ins, tm
     assert set(nodes) == {"learner"}
     learner = nodes["learner"]
     assert (learner["package"], learner["name"]) == (PACKAGE, "feedback_irl")
-    assert learner["namespace"].kind == "LaunchConfiguration" and learner["namespace"].args == ("namespace",)
+    assert learner["namespace"].kind == "LaunchConfiguration" and learner["namespace"].args == (
+        "namespace",
+    )
     arguments = _arguments(entities)
     assert set(arguments) == {"namespace", "params_file", "mdp", "store_path", "record_path"}
     assert all(a.kwargs.get("description") for a in arguments.values())
@@ -114,12 +131,16 @@ def test_demo_launch_puts_both_nodes_in_one_namespace(launch_stand_ins):
     entities = _generate("demo")
     nodes = _nodes(entities)
     assert set(nodes) == {"learner", "operator_sim"}
-    assert {(n["package"], n["name"]) for n in nodes.values()} == {(PACKAGE, "feedback_irl"),
-                                                                   (PACKAGE, "operator_sim")}
+    assert {(n["package"], n["name"]) for n in nodes.values()} == {
+        (PACKAGE, "feedback_irl"),
+        (PACKAGE, "operator_sim"),
+    }
     arguments = _arguments(entities)
     assert arguments["namespace"].kwargs["default_value"] == ""
     for node in nodes.values():
-        assert node["namespace"].kind == "LaunchConfiguration" and node["namespace"].args == ("namespace",)
+        assert node["namespace"].kind == "LaunchConfiguration" and node["namespace"].args == (
+            "namespace",
+        )
 
 
 @pytest.mark.parametrize("name", ["learner", "demo"])

@@ -5,19 +5,34 @@ the solver's optimum against scipy's L-BFGS-B on the whole problem (an
 independent solver); the noise estimates against planted noise; warm starts and
 bounded slices against cold solves.
 """
+
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from feedback_irl_ros.core import FeedbackItem, FeedbackSet, SolverSettings, SolveStatus, gridworld, solve
+from feedback_irl_ros.core import (
+    FeedbackItem,
+    FeedbackSet,
+    SolverSettings,
+    SolveStatus,
+    gridworld,
+    solve,
+)
 from feedback_irl_ros.core.admm import SolverState
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
 from feedback_irl_ros.core.likelihood import LikelihoodProblem, _SourceGroups, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
-from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, trajectory_steps, uniform_policy
+from feedback_irl_ros.core.sampling import (
+    SyntheticOperator,
+    sample_trajectories,
+    trajectory_steps,
+    uniform_policy,
+)
 
 LIKELIHOOD = SolverSettings(model="likelihood")
 
@@ -33,31 +48,56 @@ def world():
 def _edges(world) -> np.ndarray:
     """One star scale per world (quantiles of many returns), so that batches rate alike."""
     mdp, theta = world
-    _, edges = SyntheticOperator(mdp, theta, np.random.default_rng(99)).star_ratings(2000, max_stars=5)
+    _, edges = SyntheticOperator(mdp, theta, np.random.default_rng(99)).star_ratings(
+        2000, max_stars=5
+    )
     return edges
 
 
-def _items(world, *, n_demos=3, n_pref=60, n_star=30, n_oracle=8, flip=0.0, seed=0, sources=("a", "b"),
-           oracle_source="m", count_demo=False):
+def _items(
+    world,
+    *,
+    n_demos=3,
+    n_pref=60,
+    n_star=30,
+    n_oracle=8,
+    flip=0.0,
+    seed=0,
+    sources=("a", "b"),
+    oracle_source="m",
+    count_demo=False,
+):
     """Feedback items from the hidden reward (a fraction ``flip`` of the preferences reversed)."""
     mdp, theta = world
     rng = np.random.default_rng(seed)
     op = SyntheticOperator(mdp, theta, rng)
     items = list(op.demonstrations(n_demos, policy_for_reward(mdp, theta)))
     if count_demo:  # one demonstration known only by its feature count
-        items.append(FeedbackItem("demonstration", op.demonstrations(1, policy_for_reward(mdp, theta))[0].counts))
+        items.append(
+            FeedbackItem(
+                "demonstration", op.demonstrations(1, policy_for_reward(mdp, theta))[0].counts
+            )
+        )
     injected = []
     for i, p in enumerate(op.preferences(n_pref)):
         a, b = p.counts
         if rng.random() < flip:
             a, b = b, a
             injected.append(i)
-        items.append(FeedbackItem("preference", (a, b), item_id=f"p{seed}-{i}", source=sources[i % len(sources)]))
+        items.append(
+            FeedbackItem(
+                "preference", (a, b), item_id=f"p{seed}-{i}", source=sources[i % len(sources)]
+            )
+        )
     stars, _ = op.star_ratings(n_star, max_stars=5, bin_edges=_edges(world))
-    items += [FeedbackItem("star_rating", s.counts, s.value, item_id=f"s{seed}-{i}", source="r")
-              for i, s in enumerate(stars)]
-    items += [FeedbackItem("oracle", o.counts, o.value, item_id=f"o{seed}-{i}", source=oracle_source)
-              for i, o in enumerate(op.oracle(n_oracle))]
+    items += [
+        FeedbackItem("star_rating", s.counts, s.value, item_id=f"s{seed}-{i}", source="r")
+        for i, s in enumerate(stars)
+    ]
+    items += [
+        FeedbackItem("oracle", o.counts, o.value, item_id=f"o{seed}-{i}", source=oracle_source)
+        for i, o in enumerate(op.oracle(n_oracle))
+    ]
     return items, injected
 
 
@@ -94,7 +134,10 @@ def test_demonstration_nll_gradient_and_weight(world):
     for k in range(3):
         d = np.random.default_rng(k).normal(size=x.size)
         h = 1e-6
-        fd = (demonstration_nll(mdp, x + h * d, visits)[0] - demonstration_nll(mdp, x - h * d, visits)[0]) / (2 * h)
+        fd = (
+            demonstration_nll(mdp, x + h * d, visits)[0]
+            - demonstration_nll(mdp, x - h * d, visits)[0]
+        ) / (2 * h)
         assert fd == pytest.approx(grad @ d, rel=1e-6, abs=1e-6)
     # N demonstrations weigh N times one: the likelihood is a sum over the demonstrated steps
     assert demonstration_nll(mdp, x, 2 * visits)[0] == pytest.approx(2 * value, rel=1e-12)
@@ -112,10 +155,17 @@ def test_demonstration_nll_gradient_and_weight(world):
     assert np.abs(g_causal - g_dual).max() < 0.25 and np.abs(g_causal).max() < 0.25
 
 
-@pytest.mark.parametrize("flip,count_demo,no_demos", [(0.0, False, False), (0.3, True, False), (0.1, False, True)])
+@pytest.mark.parametrize(
+    "flip,count_demo,no_demos", [(0.0, False, False), (0.3, True, False), (0.1, False, True)]
+)
 def test_objective_gradient_matches_finite_differences(world, flip, count_demo, no_demos):
-    fb, _ = _feedback(world, flip=flip, count_demo=count_demo, n_demos=0 if no_demos else 3,
-                      n_oracle=0 if no_demos else 8)
+    fb, _ = _feedback(
+        world,
+        flip=flip,
+        count_demo=count_demo,
+        n_demos=0 if no_demos else 3,
+        n_oracle=0 if no_demos else 8,
+    )
     problem = LikelihoodProblem(world[0], fb, l2=0.01)
     if no_demos:
         assert problem.fixed.sum() == 1  # the reference rationality
@@ -146,8 +196,13 @@ def test_cut_points_are_increasing_by_construction(world):
 # ----------------------------------------------------------------------------- optimum
 def _independent_optimum(problem: LikelihoodProblem, x0: np.ndarray) -> tuple[float, np.ndarray]:
     """scipy's BFGS on the whole (unconstrained) problem from ``x0``: its value and point."""
-    ref = minimize(lambda x: problem.evaluate(x), x0, jac=True, method="BFGS",
-                   options={"maxiter": 20000, "gtol": 1e-8})
+    ref = minimize(
+        lambda x: problem.evaluate(x),
+        x0,
+        jac=True,
+        method="BFGS",
+        options={"maxiter": 20000, "gtol": 1e-8},
+    )
     return float(ref.fun), np.asarray(ref.x)
 
 
@@ -159,25 +214,44 @@ def test_optimum_matches_an_independent_solver():
     theta = np.random.default_rng(5).uniform(0, 10, mdp.n_features)
     fb, _ = _feedback((mdp, theta), seed=4)
     problem = LikelihoodProblem(mdp, fb, l2=LIKELIHOOD.l2)
-    problem.fixed[problem.sl_eta.stop:] = True  # the noise parameters
+    problem.fixed[problem.sl_eta.stop :] = True  # the noise parameters
     start = problem.cold(LBFGSMemory(20), lambda: False)
     for sl in (problem.sl_pref, problem.sl_star):
-        start[sl.start + 1:sl.stop:2] = -30.0  # error rates of 1e-13: no lapses
-    ours, _, reason, _, _ = minimize_posterior(problem, start, LBFGSMemory(20), eps_abs=1e-9, eps_rel=1e-9,
-                                               max_steps=5000, chunk=20, should_stop=lambda: False)
+        start[sl.start + 1 : sl.stop : 2] = -30.0  # error rates of 1e-13: no lapses
+    ours, _, reason, _, _ = minimize_posterior(
+        problem,
+        start,
+        LBFGSMemory(20),
+        eps_abs=1e-9,
+        eps_rel=1e-9,
+        max_steps=5000,
+        chunk=20,
+        should_stop=lambda: False,
+    )
     assert reason == "converged"
 
     def restricted(z):
         x = start.copy()
-        x[:problem.sl_eta.stop] = z
+        x[: problem.sl_eta.stop] = z
         value, grad = problem.evaluate(x)
-        return value, grad[:problem.sl_eta.stop]
-    ref = minimize(restricted, start[:problem.sl_eta.stop], jac=True, method="BFGS",
-                   options={"maxiter": 20000, "gtol": 1e-9})
+        return value, grad[: problem.sl_eta.stop]
+
+    ref = minimize(
+        restricted,
+        start[: problem.sl_eta.stop],
+        jac=True,
+        method="BFGS",
+        options={"maxiter": 20000, "gtol": 1e-9},
+    )
     assert problem.evaluate(ours)[0] == pytest.approx(ref.fun, rel=1e-9)
-    np.testing.assert_allclose(ours[:problem.n_features], ref.x[:problem.n_features], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(problem.eta_of(ours), problem.eta_of(np.concatenate([ref.x, start[ref.x.size:]])),
-                               rtol=1e-4)
+    np.testing.assert_allclose(
+        ours[: problem.n_features], ref.x[: problem.n_features], rtol=1e-4, atol=1e-4
+    )
+    np.testing.assert_allclose(
+        problem.eta_of(ours),
+        problem.eta_of(np.concatenate([ref.x, start[ref.x.size :]])),
+        rtol=1e-4,
+    )
 
 
 def test_the_full_model_finds_an_optimum_as_good_as_an_independent_solver(world):
@@ -196,7 +270,9 @@ def test_the_full_model_finds_an_optimum_as_good_as_an_independent_solver(world)
 def test_warm_and_cold_reach_the_same_optimum(world, flip):
     fb, _ = _feedback(world, flip=flip, seed=5)
     first = solve(world[0], fb, LIKELIHOOD)
-    more, _ = _items(world, flip=flip, seed=6, n_demos=0, n_pref=10, n_star=5, n_oracle=2, oracle_source="new")
+    more, _ = _items(
+        world, flip=flip, seed=6, n_demos=0, n_pref=10, n_star=5, n_oracle=2, oracle_source="new"
+    )
     fb.extend(more)  # +20%, and a new oracle source
     warm = solve(world[0], fb, LIKELIHOOD, state=first.state)
     cold = solve(world[0], fb, LIKELIHOOD)
@@ -220,7 +296,9 @@ def test_bounded_slices_resume_to_the_same_optimum(world):
         assert np.all(np.isfinite(part.theta))
         if part.success:
             break
-        assert part.status == SolveStatus.ITERATION_LIMIT and part.resumable and part.iterations == 7
+        assert (
+            part.status == SolveStatus.ITERATION_LIMIT and part.resumable and part.iterations == 7
+        )
         state = part.state
         assert calls < 100
     assert calls > 1
@@ -320,6 +398,7 @@ def test_more_consistent_feedback_does_not_raise_the_error():
     # the constraints model's error rose with more consistent feedback (its zero margins carry no scale);
     # the likelihood model's scale comes from the demonstrations and the rationality prior
     from feedback_irl_ros.core.metrics import misprediction_error
+
     mdp = gridworld(8)
     rng = np.random.default_rng(31)
     theta = rng.uniform(0, 100, mdp.n_features)
@@ -334,7 +413,7 @@ def test_more_consistent_feedback_does_not_raise_the_error():
         state = result.state
         errors.append(misprediction_error(mdp, result.theta, theta))
     assert errors[-1] < errors[0]
-    assert all(b <= a + 0.03 for a, b in zip(errors, errors[1:])), errors
+    assert all(b <= a + 0.03 for a, b in itertools.pairwise(errors)), errors
 
 
 def test_an_appended_problem_equals_a_fresh_one(world):
@@ -343,15 +422,33 @@ def test_an_appended_problem_equals_a_fresh_one(world):
     held = LikelihoodProblem(world[0], fb, l2=0.001)
     rng = np.random.default_rng(0)
     for start in range(0, len(items), 7):  # batches that bring new sources and new star levels
-        fb.extend(items[start:start + 7])
+        fb.extend(items[start : start + 7])
         appended, rebuilt = held.sync(fb)
-        assert appended == len(items[start:start + 7]) and not rebuilt
+        assert appended == len(items[start : start + 7]) and not rebuilt
         fresh = LikelihoodProblem(world[0], fb, l2=0.001)
-        for name in ("pref_sources", "star_sources", "oracle_sources", "n_eta", "size", "n_levels",
-                     "n_trajectory_demos", "n_count_demos", "oracle_floor", "demo_scale"):
+        for name in (
+            "pref_sources",
+            "star_sources",
+            "oracle_sources",
+            "n_eta",
+            "size",
+            "n_levels",
+            "n_trajectory_demos",
+            "n_count_demos",
+            "oracle_floor",
+            "demo_scale",
+        ):
             assert getattr(held, name) == getattr(fresh, name), name
-        for name in ("pref_group", "star_group", "oracle_group", "levels", "star_level", "visits",
-                     "count_phi_hat", "fixed"):
+        for name in (
+            "pref_group",
+            "star_group",
+            "oracle_group",
+            "levels",
+            "star_level",
+            "visits",
+            "count_phi_hat",
+            "fixed",
+        ):
             np.testing.assert_array_equal(getattr(held, name), getattr(fresh, name), err_msg=name)
         x = _random_point(fresh, rng)
         v1, g1 = held.evaluate(x)
@@ -374,6 +471,7 @@ def test_an_append_costs_the_new_items_only(world):
         n = original(self, sources)
         seen.append(n)
         return n
+
     _SourceGroups.sync = counting
     try:
         fb.extend(items[-1:])
@@ -383,9 +481,9 @@ def test_an_append_costs_the_new_items_only(world):
     assert sum(seen) == 1  # one source looked up, not 300
 
 
-
 def _screened_setup(world, monkeypatch):
     import feedback_irl_ros.core.likelihood as lik
+
     monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
     fb, _ = _feedback(world, flip=0.1, seed=15, n_pref=200, n_star=80, n_oracle=5)
     result = solve(world[0], fb, LIKELIHOOD)
@@ -401,14 +499,23 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
     radii = (0.05 * np.linalg.norm(x[problem.sl_theta]), 1.0, 0.05)
     problem.rescreen(x, radii)
     screen = problem._screen
-    frozen = problem.pref.shape[0] - screen.pref_rows.size + problem.star.shape[0] - screen.star_rows.size
-    assert frozen > 0.5 * (problem.pref.shape[0] + problem.star.shape[0])  # the case screening is for
+    frozen = (
+        problem.pref.shape[0]
+        - screen.pref_rows.size
+        + problem.star.shape[0]
+        - screen.star_rows.size
+    )
+    assert frozen > 0.5 * (
+        problem.pref.shape[0] + problem.star.shape[0]
+    )  # the case screening is for
     rng = np.random.default_rng(2)
     for _ in range(5):  # anywhere in the ball, also at its edge
         y = x.copy()
         d = rng.normal(size=problem.n_features)
         y[problem.sl_theta] += radii[0] * d / np.linalg.norm(d) * rng.uniform(0.5, 1.0)
-        y[problem.sl_pref.start + 1:problem.sl_pref.stop:2] += rng.normal(0, 0.3)  # error rates are free
+        y[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += rng.normal(
+            0, 0.3
+        )  # error rates are free
         assert problem._screen_at(y) is screen
         value, grad = problem.evaluate(y)
         problem._screen = None
@@ -432,6 +539,7 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
 
 def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatch):
     import feedback_irl_ros.core.likelihood as lik
+
     fb, _ = _feedback(world, flip=0.1, seed=16, n_pref=300, n_star=100, n_oracle=5)
     plain = solve(world[0], fb, LIKELIHOOD)
     monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
@@ -439,4 +547,6 @@ def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatc
     assert plain.success and screened.success
     assert screened.objective == pytest.approx(plain.objective, rel=1e-6)
     np.testing.assert_allclose(screened.theta, plain.theta, atol=1e-3 * np.abs(plain.theta).max())
-    assert {(c.kind, c.index) for c in screened.conflicts} == {(c.kind, c.index) for c in plain.conflicts}
+    assert {(c.kind, c.index) for c in screened.conflicts} == {
+        (c.kind, c.index) for c in plain.conflicts
+    }

@@ -1,4 +1,5 @@
 """Tests of soft value iteration, visitation, the MaxEnt dual and isolated MaxEnt IRL."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,8 +8,13 @@ import pytest
 from feedback_irl_ros.core.admm import SolverSettings, SolveStatus, solve, solve_isolated
 from feedback_irl_ros.core.feedback import FeedbackSet, SparseCounts
 from feedback_irl_ros.core.gridworld import gridworld
-from feedback_irl_ros.core.maxent import (expected_feature_counts, maxent_dual, policy_for_reward,
-                                          soft_value_iteration, state_action_visitation)
+from feedback_irl_ros.core.maxent import (
+    expected_feature_counts,
+    maxent_dual,
+    policy_for_reward,
+    soft_value_iteration,
+    state_action_visitation,
+)
 from feedback_irl_ros.core.mdp import MDP
 
 
@@ -77,7 +83,9 @@ def test_dual_gradient_state_action_features_finite_difference(seed):
 def test_dual_gradient_random_state_only_features():
     rng = np.random.default_rng(7)
     base = random_sa_mdp(7)
-    mdp = MDP.from_arrays(base.transition_matrix(), rng.normal(size=(base.n_states, 3)), base.initial, 4)
+    mdp = MDP.from_arrays(
+        base.transition_matrix(), rng.normal(size=(base.n_states, 3)), base.initial, 4
+    )
     theta = rng.normal(size=3)
     phi_hat = rng.normal(size=3)
     _, grad = maxent_dual(mdp, theta, phi_hat)
@@ -94,7 +102,9 @@ def test_dual_consistent_with_soft_value_iteration_and_visitation():
     d = state_action_visitation(mdp, sv.policy)
     value, grad = maxent_dual(mdp, theta, phi_hat)
     assert value == pytest.approx(float(mdp.initial @ sv.v[0] - theta @ phi_hat), rel=1e-12)
-    np.testing.assert_allclose(grad, expected_feature_counts(mdp, d) - phi_hat, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        grad, expected_feature_counts(mdp, d) - phi_hat, rtol=1e-10, atol=1e-12
+    )
     # the gradient is zero when phi_hat is the policy's own expectation
     _, g0 = maxent_dual(mdp, theta, expected_feature_counts(mdp, d))
     assert np.abs(g0).max() < 1e-12
@@ -119,7 +129,9 @@ def test_policies_and_visitation_normalised(make):
     # the state distribution propagates through the dynamics
     p = mdp.transition_matrix()
     for t in range(mdp.horizon - 1):
-        np.testing.assert_allclose(d[t + 1].sum(axis=1), np.einsum("sa,sap->p", d[t], p), atol=1e-12)
+        np.testing.assert_allclose(
+            d[t + 1].sum(axis=1), np.einsum("sa,sap->p", d[t], p), atol=1e-12
+        )
     # counts sum to the horizon for one-hot features
     if mdp.state_only_features:
         assert expected_feature_counts(mdp, d).sum() == pytest.approx(mdp.horizon)
@@ -150,7 +162,9 @@ def test_large_rewards_stay_finite(scale, make):
     assert np.isfinite(value)
     assert np.all(np.isfinite(grad))
     sv = soft_value_iteration(mdp, mdp.reward(theta))
-    assert np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.policy))
+    assert (
+        np.all(np.isfinite(sv.q)) and np.all(np.isfinite(sv.v)) and np.all(np.isfinite(sv.policy))
+    )
     np.testing.assert_allclose(sv.policy.sum(axis=2), 1.0, atol=1e-12)
     d = state_action_visitation(mdp, sv.policy)
     assert np.all(np.isfinite(d))
@@ -219,7 +233,10 @@ def test_isolated_objective_not_worse_than_truth(isolated_problem):
     mdp, true_theta, _, phi_hat = isolated_problem
     l2 = 1e-3
     theta, _, _ = solve_isolated(mdp, phi_hat, l2=l2, gtol=1e-10)
-    obj = lambda x: maxent_dual(mdp, x, phi_hat)[0] + 0.5 * l2 * x @ x
+
+    def obj(x):
+        return maxent_dual(mdp, x, phi_hat)[0] + 0.5 * l2 * x @ x
+
     assert obj(theta) <= obj(true_theta) + 1e-10
     # shifting the one-hot reward by a constant leaves G unchanged, so l2 picks the minimum-norm shift
     g_shift = maxent_dual(mdp, true_theta + 3.0, phi_hat)[0]

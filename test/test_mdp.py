@@ -1,11 +1,17 @@
 """Tests of the tabular MDP model, its validation, its file format and the paper's gridworld."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from feedback_irl_ros.core.gridworld import ACTIONS, gridworld, parse_gridworld_spec, random_state_reward
+from feedback_irl_ros.core.gridworld import (
+    ACTIONS,
+    gridworld,
+    parse_gridworld_spec,
+    random_state_reward,
+)
 from feedback_irl_ros.core.maxent import soft_value_iteration, state_action_visitation
 from feedback_irl_ros.core.mdp import MDP, MDPValidationError, load_mdp, save_mdp
 
@@ -29,8 +35,9 @@ def reference_gridworld_transitions(n: int, p_success: float = 0.8) -> np.ndarra
     return p
 
 
-def random_mdp(rng: np.random.Generator, n_states=6, n_actions=3, n_features=4, horizon=5,
-               state_action=False) -> MDP:
+def random_mdp(
+    rng: np.random.Generator, n_states=6, n_actions=3, n_features=4, horizon=5, state_action=False
+) -> MDP:
     p = rng.random((n_states, n_actions, n_states)) ** 3
     p /= p.sum(axis=2, keepdims=True)
     shape = (n_states, n_actions, n_features) if state_action else (n_states, n_features)
@@ -63,7 +70,9 @@ class TestGridworld:
     @pytest.mark.parametrize("n", [1, 2, 3, 5])
     def test_transitions_match_reference_construction(self, n):
         mdp = gridworld(n)
-        np.testing.assert_allclose(mdp.transition_matrix(), reference_gridworld_transitions(n), atol=1e-15)
+        np.testing.assert_allclose(
+            mdp.transition_matrix(), reference_gridworld_transitions(n), atol=1e-15
+        )
         np.testing.assert_allclose(mdp.transition_matrix().sum(axis=2), 1.0, atol=1e-12)
 
     def test_interior_probabilities_are_08_and_005(self):
@@ -84,7 +93,9 @@ class TestGridworld:
         p = gridworld(n).transition_matrix()
         # top-left corner: up and left bump into walls
         s = 0
-        assert p[s, UP, s] == pytest.approx(0.8 + 0.05 + 0.05)   # up (wall) + slip left (wall) + slip stay
+        assert p[s, UP, s] == pytest.approx(
+            0.8 + 0.05 + 0.05
+        )  # up (wall) + slip left (wall) + slip stay
         assert p[s, UP, s + n] == pytest.approx(0.05)
         assert p[s, UP, s + 1] == pytest.approx(0.05)
         assert p[s, RIGHT, s + 1] == pytest.approx(0.8)
@@ -250,7 +261,12 @@ class TestValidation:
 
 # ---------------------------------------------------------------- file I/O
 def assert_same_mdp(a: MDP, b: MDP) -> None:
-    assert (a.n_states, a.n_actions, a.n_features, a.horizon) == (b.n_states, b.n_actions, b.n_features, b.horizon)
+    assert (a.n_states, a.n_actions, a.n_features, a.horizon) == (
+        b.n_states,
+        b.n_actions,
+        b.n_features,
+        b.horizon,
+    )
     np.testing.assert_array_equal(a.transition_matrix(), b.transition_matrix())
     np.testing.assert_array_equal(a.features, b.features)
     np.testing.assert_array_equal(a.initial, b.initial)
@@ -266,8 +282,12 @@ class TestFileFormat:
         with np.load(path) as data:
             keys = set(data.files)
             if sparse:
-                assert {"transitions_data", "transitions_indices", "transitions_indptr",
-                        "transitions_shape"} <= keys
+                assert {
+                    "transitions_data",
+                    "transitions_indices",
+                    "transitions_indptr",
+                    "transitions_shape",
+                } <= keys
                 assert "transitions" not in keys
                 np.testing.assert_array_equal(data["transitions_shape"], [16, 5])
             else:
@@ -298,9 +318,16 @@ class TestFileFormat:
         p, f, i, t = valid_parts()
         csr = sp.csr_matrix(p.reshape(6, 3))
         path = tmp_path / "hand_sparse.npz"
-        np.savez(path, transitions_data=csr.data, transitions_indices=csr.indices,
-                 transitions_indptr=csr.indptr, transitions_shape=np.array([3, 2]),
-                 features=f, initial=i, horizon=t)
+        np.savez(
+            path,
+            transitions_data=csr.data,
+            transitions_indices=csr.indices,
+            transitions_indptr=csr.indptr,
+            transitions_shape=np.array([3, 2]),
+            features=f,
+            initial=i,
+            horizon=t,
+        )
         np.testing.assert_array_equal(load_mdp(path).transition_matrix(), p)
 
     def test_missing_keys(self, tmp_path):
@@ -361,7 +388,9 @@ class TestStateActionFeatures:
         # last step: Q_T = r, so the policy is softmax of the state-action reward
         r = mdp.reward(theta)
         expect = np.exp(r - r.max(axis=1, keepdims=True))
-        np.testing.assert_allclose(sv.policy[-1], expect / expect.sum(axis=1, keepdims=True), atol=1e-12)
+        np.testing.assert_allclose(
+            sv.policy[-1], expect / expect.sum(axis=1, keepdims=True), atol=1e-12
+        )
         d = state_action_visitation(mdp, sv.policy)
         np.testing.assert_allclose(d.sum(axis=(1, 2)), 1.0, atol=1e-12)
 
@@ -371,5 +400,7 @@ class TestStateActionFeatures:
         b = MDP.from_arrays(a.transition_matrix(), a.features * 2, a.initial, a.horizon)
         c = MDP.from_arrays(a.transition_matrix(), a.features, a.initial, a.horizon + 1)
         assert len({a.signature(), b.signature(), c.signature()}) == 3
-        same = MDP.from_arrays(a.transition_matrix(), a.features.copy(), a.initial.copy(), a.horizon)
+        same = MDP.from_arrays(
+            a.transition_matrix(), a.features.copy(), a.initial.copy(), a.horizon
+        )
         assert same.signature() == a.signature()

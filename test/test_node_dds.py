@@ -6,6 +6,7 @@ feedback comes from sender processes (other "operator stations") or from the
 test's own participant.  Assertions are on counts and ordering reported by the
 node, never on wall-clock speed; every wait has a deadline.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,8 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import NodeProcess, RosClient, ros_env, start_sender
+
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, multiarray_to_array
@@ -28,11 +29,15 @@ TOPIC = {k: f"feedback/{k}" for k in KINDS}
 NEVER_CONVERGES = {"eps_abs": 0.0, "eps_rel": 1e-300}
 
 
-def messages(spec: str, per_kind: int, seed: int = 0, source: str = "station") -> list[tuple[str, str]]:
+def messages(
+    spec: str, per_kind: int, seed: int = 0, source: str = "station"
+) -> list[tuple[str, str]]:
     """Valid messages of all four kinds, interleaved, as (relative topic, JSON)."""
     n = int(spec.split(":")[1])
     mdp = gridworld(n)
-    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source)
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source
+    )
     per = {k: gen.make(k, per_kind) for k in KINDS}
     return [(TOPIC[k], per[k][i]) for i in range(per_kind) for k in KINDS]
 
@@ -45,14 +50,20 @@ def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path)
     learner = start_learner(solve_period=0.3)
     items = messages("gridworld:8", 10)
     sender = start_sender(tmp_path, "station_a", learner.ns, items)
-    st = learner.wait_status(lambda s: s["accepted"] == 40 and s["published"]["feedback_items"] == 40, 60,
-                             "40 accepted items folded into published outputs")
+    st = learner.wait_status(
+        lambda s: s["accepted"] == 40 and s["published"]["feedback_items"] == 40,
+        60,
+        "40 accepted items folded into published outputs",
+    )
     assert st["counts"] == {k: 10 for k in KINDS} and st["rejected"] == 0 and st["duplicates"] == 0
     assert st["mdp"]["n_states"] == 64 and st["mdp"]["horizon"] == 20
     weights = learner.weights.wait_for(lambda m: m, 10, "reward_weights")[-1]
     policy = learner.policy.wait_for(lambda m: m, 10, "policy")[-1]
     assert dims(weights) == [("feature", 64, 64)] and len(weights.data) == 64
-    assert dims(policy) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)] and policy.layout.data_offset == 0
+    assert (
+        dims(policy) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)]
+        and policy.layout.data_offset == 0
+    )
     pi, _ = multiarray_to_array(policy)
     np.testing.assert_allclose(pi.sum(axis=2), 1.0, atol=1e-9)
     assert np.all(np.isfinite(multiarray_to_array(weights)[0]))
@@ -61,7 +72,9 @@ def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path)
 
 def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_client: RosClient):
     from std_msgs.msg import Float64MultiArray, String
+
     from feedback_irl_ros.ros_conversions import LATCHED_QOS
+
     learner = start_learner(solve_period=0.2)
     start_sender(tmp_path, "station_b", learner.ns, messages("gridworld:8", 3))
     learner.wait_status(lambda s: s["published"]["feedback_items"] == 12, 60, "published outputs")
@@ -80,22 +93,71 @@ def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_c
 
 INVALID = [
     ("preference", "{not json", "(root)", "invalid JSON"),
-    ("preference", json.dumps({"id": "bad-pref", "preferred": {"states": [0]}, "rejected": {"states": [1]}}),
-     "rejected.actions", "missing"),
-    ("preference", json.dumps({"preferred": {"states": [64], "actions": [0]},
-                               "rejected": {"states": [0], "actions": [0]}}), "preferred.states[0]", "out of range"),
-    ("demonstration", json.dumps({"trajectory": {"states": [0, 1, 2], "actions": [0, 0, 0]}}), "trajectory.states",
-     "full horizon"),
-    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 0}), "stars", ">= 1"),
-    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 42}), "stars", "max_stars"),
-    ("oracle", '{"segment": {"states": [0], "actions": [0]}, "reward": Infinity}', "(root)", "non-finite"),
-    ("oracle", json.dumps({"segment": {"states": [0], "actions": [0]}, "reward": "high"}), "reward", "number"),
-    ("oracle", json.dumps({"segment": {"states": [0], "actions": [9]}, "reward": 1.0}), "segment.actions[0]",
-     "out of range"),
-    ("demonstration", json.dumps({"trajectory": {"feature_counts": [1.0] * 63}}), "trajectory.feature_counts",
-     "expected 64"),
-    ("demonstration", json.dumps({"trajectory": {"states": [0] * 20, "actions": [0] * 20}, "colour": "red"}),
-     "colour", "unexpected"),
+    (
+        "preference",
+        json.dumps({"id": "bad-pref", "preferred": {"states": [0]}, "rejected": {"states": [1]}}),
+        "rejected.actions",
+        "missing",
+    ),
+    (
+        "preference",
+        json.dumps(
+            {
+                "preferred": {"states": [64], "actions": [0]},
+                "rejected": {"states": [0], "actions": [0]},
+            }
+        ),
+        "preferred.states[0]",
+        "out of range",
+    ),
+    (
+        "demonstration",
+        json.dumps({"trajectory": {"states": [0, 1, 2], "actions": [0, 0, 0]}}),
+        "trajectory.states",
+        "full horizon",
+    ),
+    (
+        "star_rating",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 0}),
+        "stars",
+        ">= 1",
+    ),
+    (
+        "star_rating",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 42}),
+        "stars",
+        "max_stars",
+    ),
+    (
+        "oracle",
+        '{"segment": {"states": [0], "actions": [0]}, "reward": Infinity}',
+        "(root)",
+        "non-finite",
+    ),
+    (
+        "oracle",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "reward": "high"}),
+        "reward",
+        "number",
+    ),
+    (
+        "oracle",
+        json.dumps({"segment": {"states": [0], "actions": [9]}, "reward": 1.0}),
+        "segment.actions[0]",
+        "out of range",
+    ),
+    (
+        "demonstration",
+        json.dumps({"trajectory": {"feature_counts": [1.0] * 63}}),
+        "trajectory.feature_counts",
+        "expected 64",
+    ),
+    (
+        "demonstration",
+        json.dumps({"trajectory": {"states": [0] * 20, "actions": [0] * 20}, "colour": "red"}),
+        "colour",
+        "unexpected",
+    ),
     ("preference", "x" * 1_000_001, "(root)", "max_message_bytes"),
 ]
 
@@ -105,12 +167,15 @@ def test_invalid_messages_are_rejected_while_valid_ones_flow(start_learner, tmp_
     valid = messages("gridworld:8", 6, seed=1)
     items: list[tuple[str, str]] = []
     for i, (kind, text, _, _) in enumerate(INVALID):
-        items += valid[2 * i:2 * i + 2]
+        items += valid[2 * i : 2 * i + 2]
         items.append((TOPIC[kind], text))
-    items += valid[2 * len(INVALID):]
+    items += valid[2 * len(INVALID) :]
     start_sender(tmp_path, "station_c", learner.ns, items)
-    st = learner.wait_status(lambda s: s["accepted"] == len(valid) and s["rejected"] == len(INVALID), 60,
-                             "every valid message accepted and every invalid one rejected")
+    st = learner.wait_status(
+        lambda s: s["accepted"] == len(valid) and s["rejected"] == len(INVALID),
+        60,
+        "every valid message accepted and every invalid one rejected",
+    )
     assert st["published"]["feedback_items"] <= len(valid)
     learner.rejected.wait_for(lambda m: len(m) >= len(INVALID), 20, "feedback/rejected reports")
     reports = learner.rejections()
@@ -121,8 +186,10 @@ def test_invalid_messages_are_rejected_while_valid_ones_flow(start_learner, tmp_
         assert len(got) == len(expected), (kind, got)
         for case, report in zip(expected, got):
             _check_rejection(case, report)
-    assert [r for r in reports if r["field"] == "rejected.actions"][0]["id"] == "bad-pref"
-    learner.wait_status(lambda s: s["published"]["feedback_items"] == len(valid), 30, "solve after the rejections")
+    assert next(r for r in reports if r["field"] == "rejected.actions")["id"] == "bad-pref"
+    learner.wait_status(
+        lambda s: s["published"]["feedback_items"] == len(valid), 30, "solve after the rejections"
+    )
     assert learner.proc.returncode is None  # still running
 
 
@@ -144,7 +211,9 @@ def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path
     s2 = start_sender(tmp_path, "burst_b", learner.ns, b + replay)
     assert s1.wait(90) == 0, s1.output()
     assert s2.wait(90) == 0, s2.output()
-    st = learner.wait_status(lambda s: s["accepted"] + s["duplicates"] == 5100, 60, "5100 messages processed")
+    st = learner.wait_status(
+        lambda s: s["accepted"] + s["duplicates"] == 5100, 60, "5100 messages processed"
+    )
     assert st["accepted"] == 5000 and st["duplicates"] == 100 and st["rejected"] == 0
     assert st["counts"] == {k: 1250 for k in KINDS}
     assert st["ingest"]["largest_batch"] > 1  # bursts are drained in batches
@@ -152,17 +221,25 @@ def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path
 
 def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: RosClient):
     from std_msgs.msg import String
+
     # a big world and unreachable tolerances: every slice runs for its whole budget
-    learner = start_learner(mdp="gridworld:14", solve_period=0.05, solve_time_budget=8.0, **NEVER_CONVERGES)
+    learner = start_learner(
+        mdp="gridworld:14", solve_period=0.05, solve_time_budget=8.0, **NEVER_CONVERGES
+    )
     items = messages("gridworld:14", 250, seed=4)
-    pubs = {k: ros_client.publisher(String, f"{learner.ns}/{TOPIC[k]}", FEEDBACK_QOS) for k in KINDS}
+    pubs = {
+        k: ros_client.publisher(String, f"{learner.ns}/{TOPIC[k]}", FEEDBACK_QOS) for k in KINDS
+    }
     for pub in pubs.values():
         ros_client.wait_for_subscribers(pub)
     by_topic = {t: pubs[t.split("/")[1]] for t in TOPIC.values()}
     for topic, text in items[:200]:
         by_topic[topic].publish(String(data=text))
-    running = learner.wait_status(lambda s: s["accepted"] == 200 and s["solver"]["running"], 60,
-                                  "a solve running on the first 200 items")
+    running = learner.wait_status(
+        lambda s: s["accepted"] == 200 and s["solver"]["running"],
+        60,
+        "a solve running on the first 200 items",
+    )
     solves_before = running["solver"]["solves"]
     for topic, text in items[200:]:
         by_topic[topic].publish(String(data=text))
@@ -175,6 +252,7 @@ def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: 
 
 def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     from rclpy.parameter import Parameter
+
     learner = start_learner(solve_period=0.5)
     results = ros_client.set_parameters(learner.name, [Parameter("l2", value=-5.0)])
     assert not results[0].successful and "l2" in results[0].reason
@@ -186,28 +264,60 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert not results[0].successful
     # nothing refused was applied: the defaults are still in place
     from feedback_irl_ros.core.admm import SolverSettings
-    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [-1.0, SolverSettings().rho, 0.5]
-    results = ros_client.set_parameters(learner.name, [Parameter("l2", value=0.5),
-                                                       Parameter("multiplier_cap", value=0.0)])
+
+    assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [
+        -1.0,
+        SolverSettings().rho,
+        0.5,
+    ]
+    results = ros_client.set_parameters(
+        learner.name, [Parameter("l2", value=0.5), Parameter("multiplier_cap", value=0.0)]
+    )
     assert all(r.successful for r in results)
-    st = learner.wait_status(lambda s: s["solver"]["settings"]["l2"] == 0.5, 20, "the new l2 in the status")
+    st = learner.wait_status(
+        lambda s: s["solver"]["settings"]["l2"] == 0.5, 20, "the new l2 in the status"
+    )
     assert st["solver"]["settings"]["multiplier_cap"] is None  # 0 = hard constraints
 
 
-def test_the_model_changes_at_run_time_with_a_clean_re_solve(start_learner, tmp_path, ros_client: RosClient):
+def test_the_model_changes_at_run_time_with_a_clean_re_solve(
+    start_learner, tmp_path, ros_client: RosClient
+):
     from rclpy.parameter import Parameter
+
     learner = start_learner(solve_period=0.3)
     start_sender(tmp_path, "station_m", learner.ns, messages("gridworld:8", 5))
-    st = learner.wait_status(lambda s: (s["last_solve"] or {}).get("status") == "CONVERGED"
-                             and s["last_solve"]["feedback_items"] == 20, 60, "a converged likelihood solve")
-    assert st["solver"]["settings"]["model"] == "likelihood" and st["last_solve"]["model"] == "likelihood"
-    assert {n["kind"] for n in st["last_solve"]["noise"]} == {"preference", "star_rating", "oracle"}
+    st = learner.wait_status(
+        lambda s: (
+            (s["last_solve"] or {}).get("status") == "CONVERGED"
+            and s["last_solve"]["feedback_items"] == 20
+        ),
+        60,
+        "a converged likelihood solve",
+    )
+    assert (
+        st["solver"]["settings"]["model"] == "likelihood"
+        and st["last_solve"]["model"] == "likelihood"
+    )
+    assert {n["kind"] for n in st["last_solve"]["noise"]} == {
+        "preference",
+        "star_rating",
+        "oracle",
+    }
     assert st["solver"]["settings"]["l2"] == 0.001  # l2 < 0: the model's default
     (result,) = ros_client.set_parameters(learner.name, [Parameter("model", value="constraints")])
     assert result.successful, result.reason
-    st = learner.wait_status(lambda s: (s["last_solve"] or {}).get("model") == "constraints"
-                             and s["last_solve"]["status"] == "CONVERGED", 60, "a converged constraints solve")
-    assert st["last_solve"]["warm"] is False and st["last_solve"]["noise"] == []  # a clean (cold) re-solve
+    st = learner.wait_status(
+        lambda s: (
+            (s["last_solve"] or {}).get("model") == "constraints"
+            and s["last_solve"]["status"] == "CONVERGED"
+        ),
+        60,
+        "a converged constraints solve",
+    )
+    assert (
+        st["last_solve"]["warm"] is False and st["last_solve"]["noise"] == []
+    )  # a clean (cold) re-solve
     assert st["solver"]["settings"]["l2"] == 0.01
     (result,) = ros_client.set_parameters(learner.name, [Parameter("model", value="bayes")])
     assert not result.successful and "model" in result.reason
@@ -215,6 +325,7 @@ def test_the_model_changes_at_run_time_with_a_clean_re_solve(start_learner, tmp_
 
 def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClient):
     from std_srvs.srv import Trigger
+
     learner = start_learner(solve_period=3600.0)  # the timer never fires: only solve_now solves
     reply = ros_client.call(Trigger, f"{learner.name}/solve_now", Trigger.Request(), 30)
     assert not reply.success and "no feedback" in reply.message
@@ -225,25 +336,48 @@ def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClien
     assert reply.success and "8 items" in reply.message, reply.message
     learner.weights.wait_for(lambda m: m, 10, "weights after solve_now")
     diag = learner.diagnostics.wait_for(
-        lambda msgs: [s for m in msgs for s in m.status if s.hardware_id == learner.name and
-                      any(kv.key == "accepted" and kv.value == "8" for kv in s.values)], 20, "diagnostics")
+        lambda msgs: [
+            s
+            for m in msgs
+            for s in m.status
+            if s.hardware_id == learner.name
+            and any(kv.key == "accepted" and kv.value == "8" for kv in s.values)
+        ],
+        20,
+        "diagnostics",
+    )
     status = diag[-1]
     assert status.level in (b"\x00", b"\x01") and status.name.startswith("feedback_irl")
     keys = {kv.key for kv in status.values}
-    assert {"accepted", "rejected", "solves", "last_status", "primal_residual", "dual_residual",
-            "conflicts", "solve_seconds", "warm"} <= keys
+    assert {
+        "accepted",
+        "rejected",
+        "solves",
+        "last_status",
+        "primal_residual",
+        "dual_residual",
+        "conflicts",
+        "solve_seconds",
+        "warm",
+    } <= keys
 
 
 def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_client, tmp_path):
     from conftest import Learner
+
     ns = f"/t_default_{int(time.time()) % 10000}"
-    proc = NodeProcess(["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
-                       tmp_path / "default.log", env=ros_env(XDG_DATA_HOME=str(tmp_path / "xdg")))
+    proc = NodeProcess(
+        ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
+        tmp_path / "default.log",
+        env=ros_env(XDG_DATA_HOME=str(tmp_path / "xdg")),
+    )
     learner = Learner(ros_client, ns, proc)
     try:
         st = learner.wait_status(lambda s: True, 40, "the first status")
         assert st["mdp"]["spec"] == "gridworld:8" and st["mdp"]["n_states"] == 64
-        assert st["store"]["path"] == str(tmp_path / "xdg" / "feedback_irl_ros" / "feedback.sqlite3")
+        assert st["store"]["path"] == str(
+            tmp_path / "xdg" / "feedback_irl_ros" / "feedback.sqlite3"
+        )
         t0 = time.monotonic()
         proc.proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0, proc.output()
@@ -253,9 +387,13 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
 
 
 def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
-    learner = start_learner(mdp="gridworld:14", solve_period=0.05, solve_time_budget=20.0, **NEVER_CONVERGES)
+    learner = start_learner(
+        mdp="gridworld:14", solve_period=0.05, solve_time_budget=20.0, **NEVER_CONVERGES
+    )
     start_sender(tmp_path, "station_e", learner.ns, messages("gridworld:14", 25))
-    learner.wait_status(lambda s: s["accepted"] == 100 and s["solver"]["running"], 60, "a long solve")
+    learner.wait_status(
+        lambda s: s["accepted"] == 100 and s["solver"]["running"], 60, "a long solve"
+    )
     t0 = time.monotonic()
     code, how = learner.proc.stop(sigint_timeout=10)
     assert (code, how) == (0, "sigint"), learner.proc.output()
@@ -263,23 +401,61 @@ def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path
     assert "Traceback" not in learner.proc.output()
 
 
-def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(start_learner, ros_client: RosClient, tmp_path):
+def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
+    start_learner, ros_client: RosClient, tmp_path
+):
     from std_msgs.msg import String
+
     from feedback_irl_ros.ros_conversions import EVENT_QOS
+
     learner = start_learner(mdp="gridworld:5", solve_period=0.2)
     evaluation = ros_client.subscribe(String, f"{learner.ns}/operator_sim/evaluation", EVENT_QOS)
-    sim = NodeProcess(["-m", "feedback_irl_ros.operator_sim", "--ros-args", "-r", f"__ns:={learner.ns}",
-                       "-p", "mdp:=gridworld:5", "-p", "seed:=3", "-p", "demonstration_rate:=20.0",
-                       "-p", "preference_rate:=100.0", "-p", "star_rating_rate:=40.0", "-p", "oracle_rate:=20",
-                       "-p", "contradiction_fraction:=0.05", "-p", "max_messages:=360", "-p", "source:=sim_station"],
-                      tmp_path / "operator_sim.log")
+    sim = NodeProcess(
+        [
+            "-m",
+            "feedback_irl_ros.operator_sim",
+            "--ros-args",
+            "-r",
+            f"__ns:={learner.ns}",
+            "-p",
+            "mdp:=gridworld:5",
+            "-p",
+            "seed:=3",
+            "-p",
+            "demonstration_rate:=20.0",
+            "-p",
+            "preference_rate:=100.0",
+            "-p",
+            "star_rating_rate:=40.0",
+            "-p",
+            "oracle_rate:=20",
+            "-p",
+            "contradiction_fraction:=0.05",
+            "-p",
+            "max_messages:=360",
+            "-p",
+            "source:=sim_station",
+        ],
+        tmp_path / "operator_sim.log",
+    )
     try:
-        st = learner.wait_status(lambda s: s["accepted"] == 360 and s["published"]["feedback_items"] == 360, 90,
-                                 "the operator's 360 messages learned from")
-        assert st["rejected"] == 0 and st["duplicates"] == 0 and all(n > 0 for n in st["counts"].values())
-        reports = evaluation.wait_for(lambda msgs: [json.loads(m.data) for m in msgs
-                                                    if json.loads(m.data)["sent_total"] == 360], 30,
-                                      "an evaluation of the final policy")
+        st = learner.wait_status(
+            lambda s: s["accepted"] == 360 and s["published"]["feedback_items"] == 360,
+            90,
+            "the operator's 360 messages learned from",
+        )
+        assert (
+            st["rejected"] == 0
+            and st["duplicates"] == 0
+            and all(n > 0 for n in st["counts"].values())
+        )
+        reports = evaluation.wait_for(
+            lambda msgs: [
+                json.loads(m.data) for m in msgs if json.loads(m.data)["sent_total"] == 360
+            ],
+            30,
+            "an evaluation of the final policy",
+        )
         final = reports[-1]
         assert 0.0 <= final["misprediction"] <= 1.0 and np.isfinite(final["error"])
         assert final["error"] < 0.3, final
@@ -291,12 +467,29 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(start_learner, 
 
 def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     import os
+
     session = int(os.environ["ROS_DOMAIN_ID"])
     other = 100 + (session - 100 + 50) % 101  # a domain of its own, like a user's run
     out = tmp_path / "demo"
-    proc = NodeProcess(["-m", "feedback_irl_ros.demo", "--duration", "12", "--out", str(out), "--domain-id",
-                        str(other), "--progress-every", "3", "--rate-scale", "3", "--mdp", "gridworld:5"],
-                       tmp_path / "demo.log")
+    proc = NodeProcess(
+        [
+            "-m",
+            "feedback_irl_ros.demo",
+            "--duration",
+            "12",
+            "--out",
+            str(out),
+            "--domain-id",
+            str(other),
+            "--progress-every",
+            "3",
+            "--rate-scale",
+            "3",
+            "--mdp",
+            "gridworld:5",
+        ],
+        tmp_path / "demo.log",
+    )
     code = proc.wait(100)
     output = proc.output()
     proc.stop()
@@ -304,7 +497,13 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     lines = [line for line in output.splitlines() if line.startswith("[")]
     assert len(lines) >= 3 and "misprediction error" in lines[-1]
     assert "learner exit 0 (stopped by SIGINT)" in output
-    for name in ("learning_curve.png", "reward_maps.png", "summary.json", "learner.log", "operator_sim.log"):
+    for name in (
+        "learning_curve.png",
+        "reward_maps.png",
+        "summary.json",
+        "learner.log",
+        "operator_sim.log",
+    ):
         assert (out / name).is_file(), name
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((out / "summary.json").read_text())

@@ -4,6 +4,7 @@
 private rclpy context and its callbacks are called by hand (publishers are
 replaced by recorders), so nothing depends on discovery or timing.
 """
+
 from __future__ import annotations
 
 import json
@@ -14,14 +15,19 @@ from typing import Any
 import numpy as np
 import pytest
 
+from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
 from feedback_irl_ros.core.admm import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.core.likelihood import LikelihoodSolver
 from feedback_irl_ros.io.bags import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import (LearnerConfig, LearnerCore, StartupError, mdp_from_spec,
-                                           resolve_store_path)
-from feedback_irl_ros import learner_node
+from feedback_irl_ros.learner_node import (
+    LearnerConfig,
+    LearnerCore,
+    StartupError,
+    mdp_from_spec,
+    resolve_store_path,
+)
 from feedback_irl_ros.operator_sim import FeedbackGenerator, PolicyEvaluator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
@@ -45,8 +51,10 @@ def batch(texts: list[str]) -> list[tuple[str, int]]:
 
 
 def pref(i: int, item_id: Any = None) -> str:
-    body: dict[str, Any] = {"preferred": {"states": [i % 16] * 5, "actions": [4] * 5},
-                            "rejected": {"states": [(i + 1) % 16] * 5, "actions": [4] * 5}}
+    body: dict[str, Any] = {
+        "preferred": {"states": [i % 16] * 5, "actions": [4] * 5},
+        "rejected": {"states": [(i + 1) % 16] * 5, "actions": [4] * 5},
+    }
     if item_id is not None:
         body["id"] = item_id
     return json.dumps(body)
@@ -67,18 +75,59 @@ def test_accepts_all_four_kinds(grid, generator):
 BAD = [
     ("preference", "{not json", "(root)", "invalid JSON"),
     ("preference", "[1, 2]", "(root)", "object"),
-    ("preference", json.dumps({"preferred": {"states": [0], "actions": [0]}}), "rejected", "missing"),
-    ("preference", json.dumps({"preferred": {"states": [99], "actions": [0]},
-                               "rejected": {"states": [0], "actions": [0]}}), "preferred.states[0]", "out of range"),
-    ("demonstration", json.dumps({"trajectory": {"states": [0, 1], "actions": [0, 0]}}), "trajectory.states",
-     "full horizon"),
-    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 11}), "stars", "max_stars"),
-    ("star_rating", json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 2.5}), "stars", "integer"),
-    ("oracle", '{"segment": {"states": [0], "actions": [0]}, "reward": NaN}', "(root)", "non-finite"),
-    ("oracle", json.dumps({"segment": {"states": [0], "actions": [0]}, "reward": 1, "typo": 1}), "typo",
-     "unexpected"),
-    ("oracle", json.dumps({"segment": {"feature_counts": [1.0] * 3}, "reward": 1}), "segment.feature_counts",
-     "expected 16"),
+    (
+        "preference",
+        json.dumps({"preferred": {"states": [0], "actions": [0]}}),
+        "rejected",
+        "missing",
+    ),
+    (
+        "preference",
+        json.dumps(
+            {
+                "preferred": {"states": [99], "actions": [0]},
+                "rejected": {"states": [0], "actions": [0]},
+            }
+        ),
+        "preferred.states[0]",
+        "out of range",
+    ),
+    (
+        "demonstration",
+        json.dumps({"trajectory": {"states": [0, 1], "actions": [0, 0]}}),
+        "trajectory.states",
+        "full horizon",
+    ),
+    (
+        "star_rating",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 11}),
+        "stars",
+        "max_stars",
+    ),
+    (
+        "star_rating",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "stars": 2.5}),
+        "stars",
+        "integer",
+    ),
+    (
+        "oracle",
+        '{"segment": {"states": [0], "actions": [0]}, "reward": NaN}',
+        "(root)",
+        "non-finite",
+    ),
+    (
+        "oracle",
+        json.dumps({"segment": {"states": [0], "actions": [0]}, "reward": 1, "typo": 1}),
+        "typo",
+        "unexpected",
+    ),
+    (
+        "oracle",
+        json.dumps({"segment": {"feature_counts": [1.0] * 3}, "reward": 1}),
+        "segment.feature_counts",
+        "expected 16",
+    ),
 ]
 
 
@@ -100,8 +149,13 @@ def test_rejections_name_field_and_reason(grid, generator, kind, text, field, re
 
 def test_rejection_keeps_id_and_truncates_copy(grid):
     core = LearnerCore(grid)
-    text = json.dumps({"id": "bad-1", "preferred": {"states": [0] * 900, "actions": [0] * 900},
-                       "rejected": {"states": [99], "actions": [0]}})
+    text = json.dumps(
+        {
+            "id": "bad-1",
+            "preferred": {"states": [0] * 900, "actions": [0] * 900},
+            "rejected": {"states": [99], "actions": [0]},
+        }
+    )
     (rej,) = core.ingest("preference", batch([text])).rejections
     assert rej.item_id == "bad-1"
     assert len(rej.preview) == learner_node.REJECTED_PREVIEW_CHARS and rej.preview.endswith("...")
@@ -121,15 +175,22 @@ def test_duplicate_ids_are_ignored(grid):
     assert core.ingest("preference", batch([pref(1, "a"), pref(2, "b")])).accepted == 2
     report = core.ingest("preference", batch([pref(3, "a"), pref(4, "c"), pref(5, "c")]))
     assert (report.accepted, report.duplicates) == (1, 2)
-    assert core.ingest("preference", batch([pref(6), pref(6)])).accepted == 2  # no id: not deduplicated
+    assert (
+        core.ingest("preference", batch([pref(6), pref(6)])).accepted == 2
+    )  # no id: not deduplicated
     st = core.status()
     assert st["counts"]["preference"] == 5 and st["duplicates"] == 2
 
 
 def test_an_invalid_message_does_not_claim_its_id(grid):
     core = LearnerCore(grid)
-    bad = json.dumps({"id": "x", "preferred": {"states": [99], "actions": [0]},
-                      "rejected": {"states": [0], "actions": [0]}})
+    bad = json.dumps(
+        {
+            "id": "x",
+            "preferred": {"states": [99], "actions": [0]},
+            "rejected": {"states": [0], "actions": [0]},
+        }
+    )
     assert core.ingest("preference", batch([bad])).rejections
     assert core.ingest("preference", batch([pref(1, "x")])).accepted == 1
 
@@ -170,8 +231,12 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
 def test_time_budget_slices_resume(grid, generator):
     # 0.25 s of wall clock per slice: enough for an ADMM iteration even when other work starves this
     # process of CPU (0.03 s made no iteration in 40 slices at a load average of 9 on 2 cores)
-    core = LearnerCore(grid, LearnerConfig(settings=SolverSettings(eps_abs=1e-12, eps_rel=1e-12),
-                                           solve_time_budget=0.25))
+    core = LearnerCore(
+        grid,
+        LearnerConfig(
+            settings=SolverSettings(eps_abs=1e-12, eps_rel=1e-12), solve_time_budget=0.25
+        ),
+    )
     for kind in KINDS:
         core.ingest(kind, batch(generator.make(kind, 10)))
     totals = []
@@ -199,20 +264,32 @@ def test_changed_settings_trigger_a_new_solve(grid, generator):
 
 
 def test_status_splits_each_slice_into_set_up_and_iterations(grid, generator):
-    core = LearnerCore(grid, LearnerConfig(settings=SolverSettings(), solve_time_budget=20.0))  # constraints
+    core = LearnerCore(
+        grid, LearnerConfig(settings=SolverSettings(), solve_time_budget=20.0)
+    )  # constraints
     for kind in KINDS:
         core.ingest(kind, batch(generator.make(kind, 6)))
     assert core.solve_step().converged
     first = core.status()["last_solve"]
     rows = 6 + 6 + 2 * 6  # preferences, oracle values, two rows per rating
-    assert first["appended_rows"] == rows and not first["workspace_rebuilt"] and not first["continued_iteration"]
+    assert (
+        first["appended_rows"] == rows
+        and not first["workspace_rebuilt"]
+        and not first["continued_iteration"]
+    )
     for key in ("setup_seconds", "iteration_seconds", "slice_seconds"):
         assert first[key] > 0, key
-    assert first["setup_seconds"] + first["iteration_seconds"] <= first["seconds"] <= first["slice_seconds"]
+    assert (
+        first["setup_seconds"] + first["iteration_seconds"]
+        <= first["seconds"]
+        <= first["slice_seconds"]
+    )
     core.ingest("preference", batch(generator.make("preference", 1)))
     assert core.solve_step().converged
     second = core.status()["last_solve"]
-    assert second["appended_rows"] == 1 and not second["workspace_rebuilt"]  # the workspace was kept
+    assert (
+        second["appended_rows"] == 1 and not second["workspace_rebuilt"]
+    )  # the workspace was kept
     level, _, values = core.health()
     assert values["setup_seconds"] == second["setup_seconds"]
     assert values["iteration_seconds"] == second["iteration_seconds"]
@@ -238,7 +315,12 @@ def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
     lag = core.status()["lag"]
     assert (lag["items"], lag["seconds"], lag["warn"]) == (3, 11.0, True)
     level, message, values = core.health()
-    assert level == "WARN" and "falling behind" in message and "3 items" in message and "11.0 s" in message
+    assert (
+        level == "WARN"
+        and "falling behind" in message
+        and "3 items" in message
+        and "11.0 s" in message
+    )
     assert (values["lag_items"], values["lag_seconds"]) == (3, 11.0)
     assert core.solve_step().converged
     assert core.status()["lag"]["items"] == 0 and core.health()[0] == "OK"
@@ -248,7 +330,9 @@ def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator, 
     monkeypatch.setattr(learner_node, "_MAX_ACCEPT_LOG", 16)
     now = [0.0]
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
-    for step in range(50):  # more batches than the log keeps: merged, and never younger than the truth
+    for step in range(
+        50
+    ):  # more batches than the log keeps: merged, and never younger than the truth
         core.ingest("preference", batch([pref(step)]))
         now[0] += 1.0
     lag = core.status()["lag"]
@@ -264,15 +348,19 @@ def _fake_result(grid, status: SolveStatus, theta: np.ndarray):
 
     real = solve(grid, FeedbackSet(grid.n_features), SolverSettings(), max_iterations=1)
     import dataclasses
+
     return dataclasses.replace(real, status=status, theta=theta, iterations=3, message=status.name)
 
 
-@pytest.mark.parametrize("status,theta", [
-    (SolveStatus.CONVERGED, np.full(16, np.nan)),
-    (SolveStatus.TIME_LIMIT, np.full(16, np.inf)),
-    (SolveStatus.NUMERICAL_ERROR, np.zeros(16)),
-    (SolveStatus.INFEASIBLE, np.zeros(16)),
-])
+@pytest.mark.parametrize(
+    "status,theta",
+    [
+        (SolveStatus.CONVERGED, np.full(16, np.nan)),
+        (SolveStatus.TIME_LIMIT, np.full(16, np.inf)),
+        (SolveStatus.NUMERICAL_ERROR, np.zeros(16)),
+        (SolveStatus.INFEASIBLE, np.zeros(16)),
+    ],
+)
 def test_failed_or_non_finite_solves_publish_nothing(grid, generator, monkeypatch, status, theta):
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0))
     core.ingest("preference", batch(generator.make("preference", 5)))
@@ -304,6 +392,7 @@ def test_solver_exception_is_reported_not_raised(grid, generator, monkeypatch):
 
     def boom(*a, **k):
         raise RuntimeError("kaboom")
+
     for solver in (ConstraintSolver, LikelihoodSolver):
         monkeypatch.setattr(solver, "solve", boom)
     out = core.solve_step()
@@ -335,7 +424,9 @@ def test_items_are_durable_before_they_count_and_reload_warm(grid, generator, tm
     theta = core.published_theta
     core.close()
 
-    again = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
+    again = LearnerCore(
+        grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig)
+    )
     report = again.reload()
     assert report.items == 14 and report.skipped == 0 and report.checkpoint == "loaded"
     assert again.counts() == counts
@@ -344,7 +435,12 @@ def test_items_are_durable_before_they_count_and_reload_warm(grid, generator, tm
     np.testing.assert_allclose(outputs[0], theta)
     out = again.solve_step()
     assert out.result.warm_start and again.status()["last_solve"]["warm_source"] == "checkpoint"
-    assert again.ingest("preference", batch([json.loads(json.dumps(generator.make("preference", 1)[0]))])).accepted == 1
+    assert (
+        again.ingest(
+            "preference", batch([json.loads(json.dumps(generator.make("preference", 1)[0]))])
+        ).accepted
+        == 1
+    )
     again.close()
 
 
@@ -379,7 +475,9 @@ def test_checkpoint_is_ignored_when_items_do_not_line_up(grid, generator, tmp_pa
 
 
 def test_store_failure_rejects_and_counts_nothing(grid, generator, tmp_path):
-    core = LearnerCore(grid, store=FeedbackStore(tmp_path / "fb.sqlite3", MDPSignature.from_mdp(grid)))
+    core = LearnerCore(
+        grid, store=FeedbackStore(tmp_path / "fb.sqlite3", MDPSignature.from_mdp(grid))
+    )
     core.store.close()
     report = core.ingest("oracle", batch(generator.make("oracle", 3)))
     assert report.accepted == 0 and len(report.rejections) == 3
@@ -397,6 +495,7 @@ def test_mdp_spec_and_store_path(tmp_path):
     with pytest.raises(StartupError, match="no such file"):
         mdp_from_spec(str(tmp_path / "missing.npz"))
     from feedback_irl_ros.core import save_mdp
+
     save_mdp(gridworld(2), tmp_path / "g.npz")
     assert mdp_from_spec(str(tmp_path / "g.npz")).n_states == 4
     assert resolve_store_path("") is None and resolve_store_path("none") is None
@@ -406,7 +505,10 @@ def test_mdp_spec_and_store_path(tmp_path):
 
 def test_solver_settings_from_parameters():
     def cap(value: float):
-        return LearnerConfig.solver_settings(l2=0.1, rho=1, multiplier_cap=value, eps_abs=1e-4, eps_rel=0).multiplier_cap
+        return LearnerConfig.solver_settings(
+            l2=0.1, rho=1, multiplier_cap=value, eps_abs=1e-4, eps_rel=0
+        ).multiplier_cap
+
     assert cap(0) is None and cap(-3) is None and cap(2) == 2
     with pytest.raises(ValueError, match="eps_abs, eps_rel"):
         LearnerConfig.solver_settings(l2=0.1, rho=1, multiplier_cap=2, eps_abs=0, eps_rel=0)
@@ -416,8 +518,11 @@ def test_solver_settings_from_parameters():
 
 def test_generator_messages_are_valid_and_evaluator_is_zero_for_truth(grid):
     from feedback_irl_ros.io.messages import parse_message
+
     theta = true_reward(grid, 1)
-    gen = FeedbackGenerator(grid, theta, np.random.default_rng(0), source="s", contradiction_fraction=0.5)
+    gen = FeedbackGenerator(
+        grid, theta, np.random.default_rng(0), source="s", contradiction_fraction=0.5
+    )
     ids = set()
     for kind in KINDS:
         for text in gen.make(kind, 20):
@@ -428,24 +533,34 @@ def test_generator_messages_are_valid_and_evaluator_is_zero_for_truth(grid):
     ev = PolicyEvaluator(grid, theta)
     assert ev.error(ev.true_policy)["error"] == pytest.approx(0.0)
     from feedback_irl_ros.core.sampling import uniform_policy
+
     assert ev.error(uniform_policy(grid))["error"] > 0.3
     with pytest.raises(ValueError, match="shape"):
         ev.error(np.zeros((1, 2, 3)))
-    assert np.array_equal(true_reward(grid, 1), theta) and not np.array_equal(true_reward(grid, 2), theta)
+    assert np.array_equal(true_reward(grid, 1), theta) and not np.array_equal(
+        true_reward(grid, 2), theta
+    )
 
 
 # ----------------------------------------------------------------------------- ROS conversions
 def test_multiarray_layout_round_trip():
     from feedback_irl_ros.ros_conversions import array_to_multiarray, multiarray_to_array
+
     policy = np.random.default_rng(0).random((3, 4, 5))
     msg = array_to_multiarray(policy, ("t", "s", "a"))
-    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [("t", 3, 60), ("s", 4, 20), ("a", 5, 5)]
+    assert [(d.label, d.size, d.stride) for d in msg.layout.dim] == [
+        ("t", 3, 60),
+        ("s", 4, 20),
+        ("a", 5, 5),
+    ]
     assert msg.layout.data_offset == 0 and len(msg.data) == 60
     back, labels = multiarray_to_array(msg)
     assert labels == ["t", "s", "a"]
     np.testing.assert_array_equal(back, policy)
     from rclpy.serialization import serialize_message
+
     from feedback_irl_ros.io.bags import deserialize_float64_multiarray
+
     wire, wire_labels = deserialize_float64_multiarray(serialize_message(msg))
     assert wire_labels == ["t", "s", "a"]
     np.testing.assert_array_equal(wire, policy)
@@ -455,11 +570,15 @@ def test_multiarray_layout_round_trip():
 
 def test_multiarray_with_padding_strides_and_offset():
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
     from feedback_irl_ros.ros_conversions import MultiArrayLayoutError, multiarray_to_array
+
     msg = Float64MultiArray()
     # 2 x 3 matrix stored row-padded to 4 columns after 1 value of offset
-    msg.layout.dim = [MultiArrayDimension(label="r", size=2, stride=8),
-                      MultiArrayDimension(label="c", size=3, stride=4)]
+    msg.layout.dim = [
+        MultiArrayDimension(label="r", size=2, stride=8),
+        MultiArrayDimension(label="c", size=3, stride=4),
+    ]
     msg.layout.data_offset = 1
     msg.data = [float(x) for x in range(9)]
     arr, _ = multiarray_to_array(msg)
@@ -471,10 +590,17 @@ def test_multiarray_with_padding_strides_and_offset():
 
 def test_diagnostic_status_levels():
     from diagnostic_msgs.msg import DiagnosticStatus
+
     from feedback_irl_ros.ros_conversions import diagnostic_array, diagnostic_status, level_name
+
     st = diagnostic_status("WARN", "n", "m", "hw", {"a": 1, "b": 0.5, "c": True, "d": None})
     assert st.level == DiagnosticStatus.WARN == b"\x01" and level_name(st.level) == "WARN"
-    assert [(kv.key, kv.value) for kv in st.values] == [("a", "1"), ("b", "0.5"), ("c", "true"), ("d", "None")]
+    assert [(kv.key, kv.value) for kv in st.values] == [
+        ("a", "1"),
+        ("b", "0.5"),
+        ("c", "true"),
+        ("d", "None"),
+    ]
     arr = diagnostic_array([st], 1_500_000_000_123)
     assert (arr.header.stamp.sec, arr.header.stamp.nanosec) == (1500, 123)
     with pytest.raises(ValueError):
@@ -495,6 +621,7 @@ def rcl_context():
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
+
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     yield ctx
@@ -503,9 +630,12 @@ def rcl_context():
 
 def _node(ctx, tmp_path: Path, **params: Any):
     from rclpy.parameter import Parameter
+
     params.setdefault("store_path", "none")
     params.setdefault("mdp", "gridworld:4")
-    params.setdefault("solver_process", False)  # a worker process per node would only slow these tests down
+    params.setdefault(
+        "solver_process", False
+    )  # a worker process per node would only slow these tests down
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     node = learner_node.node_class()(context=ctx, parameter_overrides=overrides, namespace="/unit")
     node._pub = {k: _Recorder() for k in node._pub}
@@ -514,6 +644,7 @@ def _node(ctx, tmp_path: Path, **params: Any):
 
 def test_node_callbacks_validate_ingest_solve_and_publish(rcl_context, tmp_path, generator):
     from std_srvs.srv import Trigger
+
     node = _node(rcl_context, tmp_path, solve_time_budget=20.0, solver_process=True)
     try:
         assert node.core.status()["solver"]["backend"] == "process"
@@ -525,23 +656,42 @@ def test_node_callbacks_validate_ingest_solve_and_publish(rcl_context, tmp_path,
         assert node.core.counts()["preference"] == 5
         rejected = [json.loads(m.data) for m in node._pub["feedback/rejected"].messages]
         assert [r["field"] for r in rejected] == ["(root)", "(root)"]
-        assert rejected[0]["topic"] == "/unit/feedback/preference" and "invalid JSON" in rejected[0]["reason"]
+        assert (
+            rejected[0]["topic"] == "/unit/feedback/preference"
+            and "invalid JSON" in rejected[0]["reason"]
+        )
         assert "encapsulation" in rejected[1]["reason"]
         response = node._on_solve_now(Trigger.Request(), Trigger.Response())
         assert response.success and "converged" in response.message
         (weights,) = node._pub["reward_weights"].messages
         (policy,) = node._pub["policy"].messages
         assert [(d.label, d.size, d.stride) for d in weights.layout.dim] == [("feature", 16, 16)]
-        assert [(d.label, d.size, d.stride) for d in policy.layout.dim] == [("t", 20, 1600), ("s", 16, 80),
-                                                                             ("a", 5, 5)]
+        assert [(d.label, d.size, d.stride) for d in policy.layout.dim] == [
+            ("t", 20, 1600),
+            ("s", 16, 80),
+            ("a", 5, 5),
+        ]
         status = json.loads(node._pub["learner_status"].messages[-1].data)
-        assert status["node"] == "/unit/feedback_irl" and status["accepted"] == 5 and status["rejected"] == 2
+        assert (
+            status["node"] == "/unit/feedback_irl"
+            and status["accepted"] == 5
+            and status["rejected"] == 2
+        )
         node._on_diagnostics_tick()
         (diag,) = node._pub["/diagnostics"].messages[-1].status
-        assert diag.level == b"\x01" and "rejected" in diag.message  # WARN: rejections in the last 10 s
+        assert (
+            diag.level == b"\x01" and "rejected" in diag.message
+        )  # WARN: rejections in the last 10 s
         assert diag.hardware_id == "/unit/feedback_irl"
         keys = {kv.key for kv in diag.values}
-        assert {"accepted", "rejected", "last_status", "primal_residual", "conflicts", "warm"} <= keys
+        assert {
+            "accepted",
+            "rejected",
+            "last_status",
+            "primal_residual",
+            "conflicts",
+            "warm",
+        } <= keys
     finally:
         node.close()
         node.destroy_node()
@@ -559,6 +709,7 @@ def test_node_refuses_to_publish_non_finite(rcl_context, tmp_path):
 
 def test_solve_now_without_feedback(rcl_context, tmp_path):
     from std_srvs.srv import Trigger
+
     node = _node(rcl_context, tmp_path)
     try:
         response = node._on_solve_now(Trigger.Request(), Trigger.Response())
@@ -568,27 +719,31 @@ def test_solve_now_without_feedback(rcl_context, tmp_path):
         node.destroy_node()
 
 
-@pytest.mark.parametrize("name,value,ok,reason", [
-    ("l2", -5.0, False, "l2"),
-    ("l2", -1.0, True, ""),                    # negative: the model's default
-    ("l2", 2, True, ""),                       # an integer is accepted for a double
-    ("model", "constraints", True, ""),
-    ("model", "bayes", False, "model"),
-    ("l2", "abc", False, "number"),
-    ("rho", 0.0, False, "rho"),
-    ("solve_period", 0.0, False, "solve_period"),
-    ("solve_period", 0.5, True, ""),
-    ("solve_time_budget", float("nan"), False, "solve_time_budget"),
-    ("multiplier_cap", -1.0, True, ""),        # <= 0: hard constraints
-    ("multiplier_cap", 5.0, True, ""),
-    ("eps_abs", 2.0, False, "eps_abs"),
-    ("max_stars", 0, False, "max_stars"),
-    ("max_stars", 5.5, False, "type"),          # rclpy refuses the type before our check
-    ("mdp", "gridworld:3", False, "read-only"),
-    ("store_path", "/tmp/x", False, "read-only"),
-])
+@pytest.mark.parametrize(
+    "name,value,ok,reason",
+    [
+        ("l2", -5.0, False, "l2"),
+        ("l2", -1.0, True, ""),  # negative: the model's default
+        ("l2", 2, True, ""),  # an integer is accepted for a double
+        ("model", "constraints", True, ""),
+        ("model", "bayes", False, "model"),
+        ("l2", "abc", False, "number"),
+        ("rho", 0.0, False, "rho"),
+        ("solve_period", 0.0, False, "solve_period"),
+        ("solve_period", 0.5, True, ""),
+        ("solve_time_budget", float("nan"), False, "solve_time_budget"),
+        ("multiplier_cap", -1.0, True, ""),  # <= 0: hard constraints
+        ("multiplier_cap", 5.0, True, ""),
+        ("eps_abs", 2.0, False, "eps_abs"),
+        ("max_stars", 0, False, "max_stars"),
+        ("max_stars", 5.5, False, "type"),  # rclpy refuses the type before our check
+        ("mdp", "gridworld:3", False, "read-only"),
+        ("store_path", "/tmp/x", False, "read-only"),
+    ],
+)
 def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok, reason):
     from rclpy.parameter import Parameter
+
     node = _node(rcl_context, tmp_path)
     try:
         (result,) = node.set_parameters([Parameter(name, value=value)])
@@ -610,22 +765,41 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
 def test_every_parameter_has_a_description(rcl_context, tmp_path):
     node = _node(rcl_context, tmp_path)
     try:
-        names = ["mdp", "model", "solve_period", "solve_time_budget", "l2", "rho", "multiplier_cap", "eps_abs",
-                 "eps_rel", "max_stars", "store_path", "record_path"]
+        names = [
+            "mdp",
+            "model",
+            "solve_period",
+            "solve_time_budget",
+            "l2",
+            "rho",
+            "multiplier_cap",
+            "eps_abs",
+            "eps_rel",
+            "max_stars",
+            "store_path",
+            "record_path",
+        ]
         for desc in node.describe_parameters(names):
             assert desc.description, desc.name
-        ranged = {d.name for d in node.describe_parameters(names) if d.floating_point_range or d.integer_range}
+        ranged = {
+            d.name
+            for d in node.describe_parameters(names)
+            if d.floating_point_range or d.integer_range
+        }
         assert {"solve_period", "l2", "rho", "eps_abs", "max_stars"} <= ranged
     finally:
         node.close()
         node.destroy_node()
 
 
-@pytest.mark.parametrize("params,match", [
-    ({"mdp": "nowhere.npz"}, "no such file"),
-    ({"l2": -5.0}, "l2"),
-    ({"eps_abs": 0.0, "eps_rel": 0.0}, "eps_abs"),
-])
+@pytest.mark.parametrize(
+    "params,match",
+    [
+        ({"mdp": "nowhere.npz"}, "no such file"),
+        ({"l2": -5.0}, "l2"),
+        ({"eps_abs": 0.0, "eps_rel": 0.0}, "eps_abs"),
+    ],
+)
 def test_node_startup_errors(rcl_context, tmp_path, params, match):
     with pytest.raises(StartupError, match=match):
         _node(rcl_context, tmp_path, **params)
@@ -642,13 +816,23 @@ def test_params_file_configures_the_node(tmp_path):
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
-    text = (REPO / "config" / "learner.yaml").read_text().replace('store_path: "default"', 'store_path: "none"')
-    text = text.replace("solve_period: 1.0", "solve_period: 2.5").replace('mdp: "gridworld:8"', 'mdp: "gridworld:3"')
+
+    text = (
+        (REPO / "config" / "learner.yaml")
+        .read_text()
+        .replace('store_path: "default"', 'store_path: "none"')
+    )
+    text = text.replace("solve_period: 1.0", "solve_period: 2.5").replace(
+        'mdp: "gridworld:8"', 'mdp: "gridworld:3"'
+    )
     params = tmp_path / "learner.yaml"
     params.write_text(text)
     ctx = Context()
-    rclpy.init(context=ctx, args=["x", "--ros-args", "--params-file", str(params)],
-               signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(
+        context=ctx,
+        args=["x", "--ros-args", "--params-file", str(params)],
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
     try:
         node = learner_node.node_class()(context=ctx, namespace="/somewhere")
         try:
@@ -666,16 +850,29 @@ def test_operator_params_file_loads(tmp_path):
     import rclpy
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
+
     from feedback_irl_ros import operator_sim
+
     ctx = Context()
-    rclpy.init(context=ctx, args=["x", "--ros-args", "--params-file", str(REPO / "config" / "operator_sim.yaml"),
-                                  "-p", "mdp:=gridworld:3"], signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(
+        context=ctx,
+        args=[
+            "x",
+            "--ros-args",
+            "--params-file",
+            str(REPO / "config" / "operator_sim.yaml"),
+            "-p",
+            "mdp:=gridworld:3",
+        ],
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
     try:
         node = operator_sim.node_class()(context=ctx)
         try:
             assert node.get_parameter("preference_rate").value == 5.0
             assert node.mdp.n_states == 9
             from rclpy.parameter import Parameter
+
             (res,) = node.set_parameters([Parameter("preference_rate", value=-1.0)])
             assert not res.successful
             (res,) = node.set_parameters([Parameter("preference_rate", value=7)])
@@ -696,7 +893,9 @@ def test_main_help_and_bad_arguments(capsys):
 def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
     import os
     import signal as sig
+
     from feedback_irl_ros.learner_node import InlineSolver, ProcessSolver, SolverProcessError
+
     config = LearnerConfig(solve_time_budget=20.0)
     process = ProcessSolver(grid)
     try:
@@ -735,8 +934,11 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
         process.run(None, [], 0, SolverSettings(), None, 1.0)
 
 
-def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(grid, generator, monkeypatch):
+def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
+    grid, generator, monkeypatch
+):
     from feedback_irl_ros.learner_node import ProcessSolver
+
     monkeypatch.setattr(learner_node, "_SHIP_CHUNK", 3)  # several chunks per kind
     config = LearnerConfig(settings=SolverSettings(multiplier_cap=0.05), solve_time_budget=20.0)
     process = ProcessSolver(grid)
@@ -751,20 +953,28 @@ def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(grid, ge
         assert a.converged and b.converged
         np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
         # a small cap makes conflicts: the parent names them from its own ids
-        assert a.result.conflicts and [c.item_id for c in b.result.conflicts] == [c.item_id
-                                                                                 for c in a.result.conflicts]
+        assert a.result.conflicts and [c.item_id for c in b.result.conflicts] == [
+            c.item_id for c in a.result.conflicts
+        ]
         assert all(c.item_id for c in b.result.conflicts)
         more = generator.make("preference", 2)
         for core in (inline_core, process_core):
             core.ingest("preference", batch(more))
         b = process_core.solve_step()
         last = process_core.status()["last_solve"]
-        assert last["appended_rows"] == 2 and not last["workspace_rebuilt"]  # the worker appended 2 rows only
-        process_core.configure(LearnerConfig(settings=SolverSettings(multiplier_cap=0.05, l2=0.02),
-                                             solve_time_budget=20.0))
+        assert (
+            last["appended_rows"] == 2 and not last["workspace_rebuilt"]
+        )  # the worker appended 2 rows only
+        process_core.configure(
+            LearnerConfig(
+                settings=SolverSettings(multiplier_cap=0.05, l2=0.02), solve_time_budget=20.0
+            )
+        )
         assert process_core.solve_step().converged
         last = process_core.status()["last_solve"]
-        assert last["appended_rows"] == 0 and not last["workspace_rebuilt"]  # a new l2 keeps it too
+        assert (
+            last["appended_rows"] == 0 and not last["workspace_rebuilt"]
+        )  # a new l2 keeps it too
     finally:
         process.close()
 
@@ -773,12 +983,19 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
     import os
     import signal as sig
     import threading
+
     from feedback_irl_ros.learner_node import ProcessSolver
+
     big = gridworld(12)
     gen = FeedbackGenerator(big, true_reward(big, 0), np.random.default_rng(0))
     process = ProcessSolver(big)
-    core = LearnerCore(big, LearnerConfig(settings=SolverSettings(eps_abs=0.0, eps_rel=1e-300),
-                                          solve_time_budget=60.0), solver=process)
+    core = LearnerCore(
+        big,
+        LearnerConfig(
+            settings=SolverSettings(eps_abs=0.0, eps_rel=1e-300), solve_time_budget=60.0
+        ),
+        solver=process,
+    )
     for kind in KINDS:
         core.ingest(kind, batch(gen.make(kind, 30)))
 
@@ -798,7 +1015,9 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
         thread.join(timeout=30)
         assert outcome and outcome[0].error and "solver worker" in outcome[0].error
         assert not outcome[0].publish and core.health()[0] == "ERROR"
-        assert core.has_work()  # a worker failure is retried on the next tick, without new feedback
+        assert (
+            core.has_work()
+        )  # a worker failure is retried on the next tick, without new feedback
         thread, outcome = long_slice()  # restarted; now stop it
         t0 = time.monotonic()
         core.close(timeout=20.0)
@@ -812,13 +1031,18 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
 # ----------------------------------------------------------------------------- README.md (node interface)
 def _doc_commands(prefix: str) -> list[list[str]]:
     import shlex
+
     text = (REPO / "README.md").read_text(encoding="utf-8").replace("\\\n", " ")
-    return [shlex.split(line.strip()) for line in text.splitlines() if line.strip().startswith(prefix)]
+    return [
+        shlex.split(line.strip()) for line in text.splitlines() if line.strip().startswith(prefix)
+    ]
 
 
 def test_documented_topic_pub_examples_are_valid_feedback():
     import yaml
+
     from feedback_irl_ros.io.messages import MessageError, parse_message
+
     mdp = gridworld(8)
     commands = _doc_commands("ros2 topic pub")
     assert len(commands) == 5
@@ -837,7 +1061,10 @@ def test_documented_topic_pub_examples_are_valid_feedback():
         except MessageError as exc:
             outcomes.append((kind, f"{exc.field}: {exc.reason}"))
     assert outcomes[:4] == [(k, "ok") for k in KINDS]
-    assert outcomes[4] == ("preference", "preferred.states[0]: state index 64 out of range [0, 64)")
+    assert outcomes[4] == (
+        "preference",
+        "preferred.states[0]: state index 64 out of range [0, 64)",
+    )
 
 
 def test_documented_topic_echo_commands_print_whole_messages():
@@ -850,6 +1077,7 @@ def test_documented_topic_echo_commands_print_whole_messages():
 
 def test_documented_service_call_output_is_what_ros2_service_call_prints():
     from std_srvs.srv import Trigger
+
     text = (REPO / "README.md").read_text(encoding="utf-8")
     # ros2service's call verb prints the request and the response with %r
     assert f"# requester: making request: {Trigger.Request()!r}\n#\n# response:\n" in text
@@ -859,6 +1087,7 @@ def test_documented_service_call_output_is_what_ros2_service_call_prints():
 
 def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
+
     text = (REPO / "README.md").read_text(encoding="utf-8")
     node = _node(rcl_context, tmp_path)
     try:

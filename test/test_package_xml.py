@@ -6,6 +6,7 @@ dependency of ``setup.py`` either has such a key (rosdep installs it with apt)
 or is in ``requirements.txt`` (pip, in the workspace's venv); never neither.
 No network here: the keys were looked up by hand, where the comment says.
 """
+
 from __future__ import annotations
 
 import ast
@@ -41,9 +42,14 @@ NOT_USABLE: dict[str, str] = {
     "python3-jsonschema": "the key exists, but Ubuntu 24.04 ships 4.10.3-2ubuntu1; the validation needs >= 4.18",
 }
 #: The rosdep key that provides a PyPI distribution of setup.py, where there is one.
-ROSDEP_FOR_PYPI = {"numpy": "python3-numpy", "scipy": "python3-scipy", "pyyaml": "python3-yaml",
-                   "matplotlib": "python3-matplotlib", "pytest": "python3-pytest",
-                   "pytest-timeout": "python3-pytest-timeout"}
+ROSDEP_FOR_PYPI = {
+    "numpy": "python3-numpy",
+    "scipy": "python3-scipy",
+    "pyyaml": "python3-yaml",
+    "matplotlib": "python3-matplotlib",
+    "pytest": "python3-pytest",
+    "pytest-timeout": "python3-pytest-timeout",
+}
 
 
 def _depends() -> list[tuple[str, str]]:
@@ -63,9 +69,16 @@ def _requirement_names(path: Path) -> set[str]:
 def _setup_requirements() -> dict[str, list[str]]:
     """``install_requires`` and ``extras_require`` of setup.py, read without running it."""
     tree = ast.parse((REPO / "setup.py").read_text(encoding="utf-8"))
-    call = next(node for node in ast.walk(tree) if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "setup")
-    keywords = {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords
-                if kw.arg in ("install_requires", "extras_require")}
+    call = next(
+        node
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "setup"
+    )
+    keywords = {
+        kw.arg: ast.literal_eval(kw.value)
+        for kw in call.keywords
+        if kw.arg in ("install_requires", "extras_require")
+    }
     return {"install": keywords["install_requires"], **keywords["extras_require"]}
 
 
@@ -84,8 +97,10 @@ def test_every_rosdep_key_exists_in_jazzy():
     depends = _depends()
     assert depends, "no dependencies parsed"
     unknown = [f"<{tag}>{key}</{tag}>" for tag, key in depends if key not in JAZZY_KEYS]
-    assert not unknown, ("keys not known to exist in rosdistro Jazzy (look them up and add them to JAZZY_KEYS, "
-                         f"or install the dependency with pip via requirements.txt): {unknown}")
+    assert not unknown, (
+        "keys not known to exist in rosdistro Jazzy (look them up and add them to JAZZY_KEYS, "
+        f"or install the dependency with pip via requirements.txt): {unknown}"
+    )
     assert not [key for _, key in depends if key in NOT_USABLE]
     keys = [key for _, key in depends]
     assert len(keys) == len(set(keys)), "a key is declared twice"
@@ -101,12 +116,18 @@ def test_every_python_dependency_has_one_install_path():
             name = _name(requirement)
             via_rosdep = ROSDEP_FOR_PYPI.get(name) in declared
             via_pip = name in pip_path or (group == "test" and name in test_pip_path)
-            assert via_rosdep != via_pip, (f"{group} dependency {name!r}: rosdep {via_rosdep}, pip {via_pip}; "
-                                           "it needs exactly one way into a workspace")
-    assert not pip_path & set(ROSDEP_FOR_PYPI), "requirements.txt repeats something rosdep installs"
+            assert via_rosdep != via_pip, (
+                f"{group} dependency {name!r}: rosdep {via_rosdep}, pip {via_pip}; "
+                "it needs exactly one way into a workspace"
+            )
+    assert not pip_path & set(ROSDEP_FOR_PYPI), (
+        "requirements.txt repeats something rosdep installs"
+    )
 
 
 def test_requirements_txt_has_no_ros_packages():
     # in the workspace, ROS 2 comes from apt: the PyPI wheels are for the plain venv only (requirements-ros.txt)
     assert not [n for n in _requirement_names(REPO / "requirements.txt") if n.startswith("ros-")]
-    assert all(n.startswith("ros-jazzy-") for n in _requirement_names(REPO / "requirements-ros.txt"))
+    assert all(
+        n.startswith("ros-jazzy-") for n in _requirement_names(REPO / "requirements-ros.txt")
+    )

@@ -15,6 +15,7 @@ Runs ``benchmarks/paper_fig1.py``, ``paper_fig2.py`` and ``noisy_operator.py`` i
   constraints under noise, its conflict list finds the wrong answers (precision at
   least twice the base rate, recall at least one half) and it learns the error rate.
 """
+
 from __future__ import annotations
 
 import math
@@ -58,7 +59,9 @@ def test_fig1_error_falls_with_feedback(fig1, kind):
 @pytest.mark.parametrize("kind", paper_fig1.KINDS)
 def test_fig1_cold_and_warm_agree_and_converge(fig1, kind):
     s = fig1["summary"][kind]
-    assert s["not_converged"] == 0, f"{s['not_converged']} of {s['solves']} {kind} solves did not converge"
+    assert s["not_converged"] == 0, (
+        f"{s['not_converged']} of {s['solves']} {kind} solves did not converge"
+    )
     assert s["max_error_diff_cold_warm"] < 0.02, s["max_error_diff_cold_warm"]
 
 
@@ -101,7 +104,8 @@ def test_fig2_warm_costs_no_more_than_cold(fig2):
     (test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations)."""
     s = fig2["summary"]
     assert s["warm_evaluations_after_first"] <= 1.3 * s["cold_evaluations_after_first"], (
-        f"warm {s['warm_evaluations_after_first']:.0f} evaluations vs cold {s['cold_evaluations_after_first']:.0f}")
+        f"warm {s['warm_evaluations_after_first']:.0f} evaluations vs cold {s['cold_evaluations_after_first']:.0f}"
+    )
 
 
 def _flat(x) -> list:
@@ -109,8 +113,11 @@ def _flat(x) -> list:
 
 
 def _cell(result, noise, setting, set_name):
-    return next(c for c in result["summary"]["cells"]
-                if c["noise"] == noise and c["setting"] == setting and c["set"] == set_name)
+    return next(
+        c
+        for c in result["summary"]["cells"]
+        if c["noise"] == noise and c["setting"] == setting and c["set"] == set_name
+    )
 
 
 @pytest.mark.parametrize("set_name", list(noisy_operator.QUICK_SETS))
@@ -120,14 +127,19 @@ def test_noisy_every_solve_is_finite(noisy, set_name):
             c = _cell(noisy, f, setting, set_name)
             if setting == "likelihood":
                 assert c["converged"] == c["n"], c
-            assert c["error"] is not None and all(math.isfinite(x) for x in _flat(c["error"]["mean"])), c
+            assert c["error"] is not None and all(
+                math.isfinite(x) for x in _flat(c["error"]["mean"])
+            ), c
 
 
 @pytest.mark.parametrize("set_name", list(noisy_operator.QUICK_SETS))
 def test_noisy_likelihood_beats_hard_constraints_under_noise(noisy, set_name):
     f = 0.2
     hard, lik = _cell(noisy, f, "hard", set_name), _cell(noisy, f, "likelihood", set_name)
-    assert _flat(lik["error"]["mean"])[0] + 0.1 < _flat(hard["error"]["mean"])[0], (lik["error"], hard["error"])
+    assert _flat(lik["error"]["mean"])[0] + 0.1 < _flat(hard["error"]["mean"])[0], (
+        lik["error"],
+        hard["error"],
+    )
 
 
 def test_noisy_likelihood_conflicts_find_the_wrong_answers(noisy):

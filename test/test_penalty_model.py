@@ -9,6 +9,7 @@ matrices built here from the definition (per reward level, the direction
 ``sum_i c_i b_i / |c|`` that the nested eta-step removes), and the structured
 L-BFGS model against its secant equations.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,14 +56,18 @@ def quad_at(ws: _Workspace, theta: np.ndarray, rng: np.random.Generator) -> np.n
     return ws.quad_rows(mu)
 
 
-def assert_exact(model: PenaltyCurvature, ws: _Workspace, quad: np.ndarray, rng: np.random.Generator) -> None:
+def assert_exact(
+    model: PenaltyCurvature, ws: _Workspace, quad: np.ndarray, rng: np.random.Generator
+) -> None:
     pi = dense_curvature(ws, quad, RHO)
     k = pi.shape[0]
     x = rng.normal(size=(k, 3))
     np.testing.assert_allclose(model.times(x), pi @ x, rtol=1e-9, atol=1e-9 * np.abs(pi @ x).max())
     for j in range(3):
         expected = np.linalg.solve(pi + SIGMA * np.eye(k), x[:, j])
-        np.testing.assert_allclose(model.solve(x[:, j]), expected, rtol=1e-6, atol=1e-8 * np.abs(expected).max())
+        np.testing.assert_allclose(
+            model.solve(x[:, j]), expected, rtol=1e-6, atol=1e-8 * np.abs(expected).max()
+        )
 
 
 @pytest.mark.parametrize("n_items, branch", [(4, "woodbury"), (12, "woodbury"), (400, "direct")])
@@ -82,7 +87,7 @@ def test_penalty_model_stays_exact_as_rows_change_region(n_items):
     theta = rng.normal(0.0, 20.0, ws.mdp.n_features)
     quad = quad_at(ws, theta, rng)
     model = PenaltyCurvature(ws.penalty_rows, quad, RHO, SIGMA, max_changes=12)
-    for step in range(6):
+    for _step in range(6):
         flip = rng.choice(np.flatnonzero(ws.active), size=int(rng.integers(1, 6)), replace=False)
         quad = quad.copy()
         quad[flip] = ~quad[flip]

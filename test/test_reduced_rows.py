@@ -6,6 +6,7 @@ constraint row (this version), lack it (a version-1 store, migrated on open), or
 carry a damaged one (the payload is parsed instead).  The first restart of a
 version-1 store also stores the rows it had to parse, so the next one parses nothing.
 """
+
 from __future__ import annotations
 
 import json
@@ -15,12 +16,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import FeedbackSet, gridworld
 from feedback_irl_ros.core.feedback import KINDS, FeedbackError, reduced_row
 from feedback_irl_ros.io.messages import parse_message
-from feedback_irl_ros.io.reduced import STEPS_MARKER, decode_rows, encode_item, encode_row, steps_item
+from feedback_irl_ros.io.reduced import (
+    STEPS_MARKER,
+    decode_rows,
+    encode_item,
+    encode_row,
+    steps_item,
+)
 from feedback_irl_ros.io.store import SCHEMA_VERSION, FeedbackStore, MDPSignature
-from feedback_irl_ros import learner_node
 from feedback_irl_ros.learner_node import LearnerCore
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 
@@ -62,13 +69,24 @@ def test_bulk_rows_rebuild_the_same_feedback_set(grid, texts):
         assert ok.all()
         if kind == "demonstration":  # its steps: the items come back with the MDP
             assert np.all(values == STEPS_MARKER)
-            bulk.extend(steps_item(grid, indices[a:b], data[a:b], it.item_id, it.source)
-                        for it, a, b in zip(items, indptr[:-1], indptr[1:]))
+            bulk.extend(
+                steps_item(grid, indices[a:b], data[a:b], it.item_id, it.source)
+                for it, a, b in zip(items, indptr[:-1], indptr[1:])
+            )
             with pytest.raises(FeedbackError, match="holds steps"):
-                FeedbackSet(grid.n_features).add_reduced(kind, indptr, indices, data, values, [None] * len(items))
+                FeedbackSet(grid.n_features).add_reduced(
+                    kind, indptr, indices, data, values, [None] * len(items)
+                )
         else:
-            bulk.add_reduced(kind, indptr, indices, data, values, [it.item_id for it in items],
-                             [it.source for it in items])
+            bulk.add_reduced(
+                kind,
+                indptr,
+                indices,
+                data,
+                values,
+                [it.item_id for it in items],
+                [it.source for it in items],
+            )
     assert_same_feedback(one_by_one, bulk)
 
 
@@ -90,8 +108,8 @@ def test_a_row_round_trips_exactly_and_damaged_blobs_are_flagged(grid, texts):
     assert len(blob) == 8 + 12 * idx.size
     ok, indptr, indices, out, values = decode_rows([blob, None, blob[:-3], b"", blob])
     assert ok.tolist() == [True, False, False, False, True]
-    np.testing.assert_array_equal(indices[:idx.size], idx)
-    np.testing.assert_array_equal(out[:idx.size], data)
+    np.testing.assert_array_equal(indices[: idx.size], idx)
+    np.testing.assert_array_equal(out[: idx.size], data)
     assert indptr.tolist() == [0, idx.size, 2 * idx.size] and values.tolist() == [value, value]
 
 
@@ -99,11 +117,22 @@ def test_bulk_rows_are_checked_like_single_items(grid):
     fb = FeedbackSet(grid.n_features)
     indptr = np.array([0, 1])
     with pytest.raises(FeedbackError, match="out of range"):
-        fb.add_reduced("oracle", indptr, np.array([grid.n_features], np.int32), np.ones(1), np.zeros(1), [None])
+        fb.add_reduced(
+            "oracle",
+            indptr,
+            np.array([grid.n_features], np.int32),
+            np.ones(1),
+            np.zeros(1),
+            [None],
+        )
     with pytest.raises(FeedbackError, match="finite"):
-        fb.add_reduced("oracle", indptr, np.array([0], np.int32), np.array([np.nan]), np.zeros(1), [None])
+        fb.add_reduced(
+            "oracle", indptr, np.array([0], np.int32), np.array([np.nan]), np.zeros(1), [None]
+        )
     with pytest.raises(FeedbackError, match="integers"):
-        fb.add_reduced("star_rating", indptr, np.array([0], np.int32), np.ones(1), np.array([2.5]), [None])
+        fb.add_reduced(
+            "star_rating", indptr, np.array([0], np.int32), np.ones(1), np.array([2.5]), [None]
+        )
     assert len(fb) == 0  # nothing appended on a failure
 
 
@@ -122,8 +151,10 @@ def test_restart_rebuilds_the_feedback_set_from_stored_rows(grid, texts, tmp_pat
     core.close()
     with sqlite3.connect(path) as conn:  # every accepted item carries its row
         assert conn.execute("SELECT COUNT(*) FROM items WHERE reduced IS NULL").fetchone()[0] == 0
+
     def no_parsing(*args, **kwargs):
         raise AssertionError("a stored row was not used: the payload was parsed")
+
     monkeypatch.setattr(learner_node, "parse_stored_message", no_parsing)
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     report = again.reload()
@@ -139,9 +170,11 @@ def test_damaged_rows_fall_back_to_the_payload(grid, texts, tmp_path):
     before = core._feedback.snapshot()
     core.close()
     with sqlite3.connect(path) as conn:
-        conn.execute("UPDATE items SET reduced = X'0102' WHERE seq % 7 = 0")   # wrong length
-        conn.execute("UPDATE items SET reduced = ? WHERE seq % 11 = 0",        # decodes, fails the check
-                     (encode_row(np.array([10_000], np.int32), np.ones(1), 0.0),))
+        conn.execute("UPDATE items SET reduced = X'0102' WHERE seq % 7 = 0")  # wrong length
+        conn.execute(
+            "UPDATE items SET reduced = ? WHERE seq % 11 = 0",  # decodes, fails the check
+            (encode_row(np.array([10_000], np.int32), np.ones(1), 0.0),),
+        )
         conn.execute("UPDATE items SET reduced = NULL WHERE seq % 13 = 0")
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     report = again.reload()
@@ -167,11 +200,15 @@ def _write_v1_store(path: Path, grid, texts: dict[str, list[str]]) -> None:
         conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", meta.items())
         for kind in KINDS:
             for t in texts[kind]:
-                conn.execute("INSERT INTO items(kind, item_id, received_ns, payload) VALUES (?, ?, 0, ?)",
-                             (kind, json.loads(t)["id"], t))
+                conn.execute(
+                    "INSERT INTO items(kind, item_id, received_ns, payload) VALUES (?, ?, 0, ?)",
+                    (kind, json.loads(t)["id"], t),
+                )
 
 
-def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tmp_path, monkeypatch):
+def test_a_version_1_store_is_migrated_and_reloads_from_payloads(
+    grid, texts, tmp_path, monkeypatch
+):
     path, sig = tmp_path / "v1.sqlite3", MDPSignature.from_mdp(grid)
     _write_v1_store(path, grid, texts)
     expected = FeedbackSet(grid.n_features)
@@ -189,7 +226,9 @@ def test_a_version_1_store_is_migrated_and_reloads_from_payloads(grid, texts, tm
         nulls = conn.execute("SELECT COUNT(*) FROM items WHERE reduced IS NULL").fetchone()[0]
     # migrated, and the first restart stored the old items' rows: the next one parses nothing
     assert version == str(SCHEMA_VERSION) and nulls == 0
-    monkeypatch.setattr(learner_node, "parse_stored_message", lambda *a, **k: pytest.fail("parsed a payload"))
+    monkeypatch.setattr(
+        learner_node, "parse_stored_message", lambda *a, **k: pytest.fail("parsed a payload")
+    )
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     assert again.reload().items == 103
     assert again._feedback.counts_by_kind() == {**expected.counts_by_kind(), "oracle": 25 + 3}

@@ -1,25 +1,36 @@
 """Committed bags replayed into a live learner over DDS give what offline learning from the bag gives."""
+
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import NodeProcess
+
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.offline import learn, load_feedback
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 MDP = gridworld(8)
 EPS = 1e-6
-PARAMS = dict(mdp="gridworld:8", solve_period=0.2, solve_time_budget=2.0, eps_abs=EPS, eps_rel=EPS,
-              multiplier_cap=0.0, rho=SolverSettings().rho, model="constraints")
+PARAMS = dict(
+    mdp="gridworld:8",
+    solve_period=0.2,
+    solve_time_budget=2.0,
+    eps_abs=EPS,
+    eps_rel=EPS,
+    multiplier_cap=0.0,
+    rho=SolverSettings().rho,
+    model="constraints",
+)
 
 
 def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str) -> None:
-    proc = NodeProcess(["-m", "feedback_irl_ros", "replay", str(bag), "--rate", "0", "--namespace", namespace],
-                       tmp_path / f"replay_{tag}.log")
+    proc = NodeProcess(
+        ["-m", "feedback_irl_ros", "replay", str(bag), "--rate", "0", "--namespace", namespace],
+        tmp_path / f"replay_{tag}.log",
+    )
     code = proc.wait(90)
     assert code == 0, proc.output()[-3000:]
 
@@ -27,18 +38,27 @@ def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str) -> None:
 def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
     """Status and weights once a converged solve over all ``n_items`` has been published."""
     status = learner.wait_status(
-        lambda st: st["accepted"] == n_items and (st.get("last_solve") or {}).get("status") == "CONVERGED"
-        and (st.get("last_solve") or {}).get("feedback_items") == n_items
-        and st["published"].get("feedback_items") == n_items, timeout=120, what=f"a converged solve of {n_items}")
+        lambda st: (
+            st["accepted"] == n_items
+            and (st.get("last_solve") or {}).get("status") == "CONVERGED"
+            and (st.get("last_solve") or {}).get("feedback_items") == n_items
+            and st["published"].get("feedback_items") == n_items
+        ),
+        timeout=120,
+        what=f"a converged solve of {n_items}",
+    )
     count = status["published"]["count"]
     learner.weights.wait_for(lambda msgs: len(msgs) >= count, 30, "the published weights")
     return status, np.asarray(learner.weights.latest().data)
 
 
-@pytest.mark.parametrize("name,model", [("mixed", "constraints"), ("star_ratings", "constraints"),
-                                        ("mixed", "likelihood")])
+@pytest.mark.parametrize(
+    "name,model",
+    [("mixed", "constraints"), ("star_ratings", "constraints"), ("mixed", "likelihood")],
+)
 def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothing(
-        name: str, model: str, start_learner, tmp_path: Path) -> None:
+    name: str, model: str, start_learner, tmp_path: Path
+) -> None:
     bag = BAGS / name
     loaded = load_feedback(bag, MDP)
     offline = learn(MDP, loaded.items, SolverSettings(eps_abs=EPS, eps_rel=EPS, model=model))
@@ -51,21 +71,31 @@ def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothi
     np.testing.assert_allclose(theta, offline.theta, atol=2e-3 * scale)
     # replaying the same bag again: every message has an id already seen -> nothing changes
     _replay(tmp_path, bag, learner.ns, "2")
-    again = learner.wait_status(lambda st: st["duplicates"] >= len(loaded.items), timeout=60,
-                                what="the duplicates of the second replay")
+    again = learner.wait_status(
+        lambda st: st["duplicates"] >= len(loaded.items),
+        timeout=60,
+        what="the duplicates of the second replay",
+    )
     assert again["accepted"] == len(loaded.items) and again["counts"] == status["counts"]
     np.testing.assert_array_equal(np.asarray(learner.weights.latest().data), theta)
 
 
-def test_malformed_bag_is_rejected_live_with_the_offline_reasons(start_learner, tmp_path: Path) -> None:
+def test_malformed_bag_is_rejected_live_with_the_offline_reasons(
+    start_learner, tmp_path: Path
+) -> None:
     bag = BAGS / "malformed_contradictory"
     loaded = load_feedback(bag, MDP)
     offline_reasons = sorted(reason for _, reason in loaded.rejected)
     learner = start_learner(**PARAMS)
     _replay(tmp_path, bag, learner.ns, "1")
-    status = learner.wait_status(lambda st: st["accepted"] == len(loaded.items)
-                                 and st["rejected"] == len(offline_reasons), timeout=60, what="all rejections")
+    status = learner.wait_status(
+        lambda st: st["accepted"] == len(loaded.items) and st["rejected"] == len(offline_reasons),
+        timeout=60,
+        what="all rejections",
+    )
     assert status["duplicates"] == loaded.duplicates
-    learner.rejected.wait_for(lambda msgs: len(msgs) >= len(offline_reasons), 30, "feedback/rejected messages")
+    learner.rejected.wait_for(
+        lambda msgs: len(msgs) >= len(offline_reasons), 30, "feedback/rejected messages"
+    )
     live = sorted(f"{r['field']}: {r['reason']}" for r in learner.rejections())
     assert live == offline_reasons

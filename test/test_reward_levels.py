@@ -1,12 +1,17 @@
 """The exact eta-step against brute-force 1-D minimisation of the augmented Lagrangian term."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from feedback_irl_ros.core.reward_levels import (minimize_reward_level, minimize_reward_levels,
-                                                 reward_level_derivative, reward_level_objective)
+from feedback_irl_ros.core.reward_levels import (
+    minimize_reward_level,
+    minimize_reward_levels,
+    reward_level_derivative,
+    reward_level_objective,
+)
 
 
 def independent_objective(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -19,6 +24,7 @@ def independent_objective(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
     def psi(h, lam):
         mu = np.clip(lam + rho * h, 0.0, cap)  # the maximiser of a concave quadratic on [0, C]
         return mu * h - (mu - lam) ** 2 / (2 * rho)
+
     out = psi((x_lo - e) / s_lo, lam_lo).sum(axis=-1) + psi((e - x_up) / s_up, lam_up).sum(axis=-1)
     return float(out) if out.ndim == 0 else out
 
@@ -39,8 +45,12 @@ def brute_force_min(args) -> tuple[float, float]:
     vals = independent_objective(grid, *args)
     i = int(np.argmin(vals))
     a, b = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
-    res = minimize_scalar(lambda e: independent_objective(e, *args), bounds=(a, b), method="bounded",
-                          options={"xatol": 1e-13 * max(1.0, abs(grid[i]))})
+    res = minimize_scalar(
+        lambda e: independent_objective(e, *args),
+        bounds=(a, b),
+        method="bounded",
+        options={"xatol": 1e-13 * max(1.0, abs(grid[i]))},
+    )
     best_eta, best_val = (res.x, res.fun) if res.fun <= vals[i] else (grid[i], vals[i])
     return float(best_eta), float(best_val)
 
@@ -53,7 +63,7 @@ def random_instance(rng: np.random.Generator, cap: float, kind: str):
     lam_max = cap if np.isfinite(cap) else 5.0
     lam_lo = rng.uniform(0, lam_max, n_lo) * (rng.random(n_lo) < 0.7)
     lam_up = rng.uniform(0, lam_max, n_up) * (rng.random(n_up) < 0.7)
-    if kind == "overlap":      # rewards of the two levels interleave: constraints fight
+    if kind == "overlap":  # rewards of the two levels interleave: constraints fight
         x_lo = rng.normal(0.0, 3.0, n_lo)
         x_up = rng.normal(0.5, 3.0, n_up)
     elif kind == "separated":  # ordered levels, usually slack, occasionally touching
@@ -61,7 +71,7 @@ def random_instance(rng: np.random.Generator, cap: float, kind: str):
         x_up = rng.uniform(0.0, 5.0, n_up) + rng.uniform(0, 2)
         lam_lo *= 0.01
         lam_up *= 0.01
-    else:                      # reversed: every constraint is violated
+    else:  # reversed: every constraint is violated
         x_lo = rng.uniform(2.0, 6.0, n_lo)
         x_up = rng.uniform(-6.0, -2.0, n_up)
     return x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap
@@ -85,8 +95,10 @@ def curvature_at(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap) -> float
     """f'' at eta (sum of rho/s^2 over rows strictly inside their quadratic region)."""
     in_lo = lam_lo + rho * (x_lo - eta) / s_lo
     in_up = lam_up + rho * (eta - x_up) / s_up
-    return float(np.sum((rho / s_lo ** 2)[(in_lo > 0) & (in_lo < cap)])
-                 + np.sum((rho / s_up ** 2)[(in_up > 0) & (in_up < cap)]))
+    return float(
+        np.sum((rho / s_lo**2)[(in_lo > 0) & (in_lo < cap)])
+        + np.sum((rho / s_up**2)[(in_up > 0) & (in_up < cap)])
+    )
 
 
 def check_minimiser(eta, args) -> None:
@@ -124,7 +136,7 @@ def test_vectorised_many_thresholds_match_brute_force(seed, cap):
     n_groups = int(rng.integers(1, 6))
     parts, groups, uppers = [], [], []
     instances = []
-    for j in range(n_groups):
+    for _ in range(n_groups):
         args = random_instance(rng, cap, KINDS[int(rng.integers(0, 3))])
         instances.append(args)
     rho = instances[0][6]
@@ -159,7 +171,9 @@ def _many_thresholds(rng: np.random.Generator, cap: float, n_groups: int, n_term
     lam = np.concatenate([np.r_[a[1], a[4]] for a in instances])
     s = np.concatenate([np.r_[a[2], a[5]] for a in instances])
     group = np.concatenate([np.full(a[0].size + a[3].size, j) for j, a in enumerate(instances)])
-    upper = np.concatenate([np.r_[np.zeros(a[0].size, bool), np.ones(a[3].size, bool)] for a in instances])
+    upper = np.concatenate(
+        [np.r_[np.zeros(a[0].size, bool), np.ones(a[3].size, bool)] for a in instances]
+    )
     perm = rng.permutation(x.size)
     return (x[perm], lam[perm], s[perm], group[perm], upper[perm], n_groups, rho, cap), instances
 
@@ -172,8 +186,12 @@ def test_newton_from_a_start_gives_the_exact_minimisers(seed, cap, start):
     rng = np.random.default_rng([seed, 11])
     vec, instances = _many_thresholds(rng, cap, n_groups=int(rng.integers(1, 8)))
     exact = minimize_reward_levels(*vec)
-    guess = {"exact": exact, "near": exact + 1e-3 * rng.standard_normal(exact.size),
-             "far": exact + 50.0 * rng.standard_normal(exact.size), "zero": np.zeros(exact.size)}[start]
+    guess = {
+        "exact": exact,
+        "near": exact + 1e-3 * rng.standard_normal(exact.size),
+        "far": exact + 50.0 * rng.standard_normal(exact.size),
+        "zero": np.zeros(exact.size),
+    }[start]
     etas = minimize_reward_levels(*vec, start=guess)
     for j, args in enumerate(instances):
         check_minimiser(float(etas[j]), args)
@@ -208,25 +226,44 @@ def test_flat_minimum_returns_midpoint(seed, cap):
 
 def test_flat_minimum_zero_multipliers_simple():
     one = np.ones(1)
-    eta = minimize_reward_level(np.array([1.0]), np.zeros(1), one, np.array([3.0]), np.zeros(1), one, 10.0)
+    eta = minimize_reward_level(
+        np.array([1.0]), np.zeros(1), one, np.array([3.0]), np.zeros(1), one, 10.0
+    )
     assert eta == 2.0
-    eta = minimize_reward_level(np.array([1.0, -2.0, 0.5]), np.zeros(3), np.ones(3),
-                                np.array([4.0, 7.0]), np.zeros(2), np.ones(2), 1.0, 5.0)
+    eta = minimize_reward_level(
+        np.array([1.0, -2.0, 0.5]),
+        np.zeros(3),
+        np.ones(3),
+        np.array([4.0, 7.0]),
+        np.zeros(2),
+        np.ones(2),
+        1.0,
+        5.0,
+    )
     assert eta == 2.5
 
 
 def test_touching_levels_give_the_common_value():
     one = np.ones(1)
-    eta = minimize_reward_level(np.array([2.0]), np.zeros(1), one, np.array([2.0]), np.zeros(1), one, 3.0)
+    eta = minimize_reward_level(
+        np.array([2.0]), np.zeros(1), one, np.array([2.0]), np.zeros(1), one, 3.0
+    )
     assert eta == pytest.approx(2.0)
 
 
 def test_violated_pair_hard_constraints_closed_form():
     """One lower item above one upper item, lam = 0, C = inf: f = rho/2 ((x_lo-eta)^2/s_lo^2 + (eta-x_up)^2/s_up^2)."""
     x_lo, x_up, s_lo, s_up, rho = 3.0, -1.0, 1.0, 2.0, 4.0
-    eta = minimize_reward_level(np.array([x_lo]), np.zeros(1), np.array([s_lo]),
-                                np.array([x_up]), np.zeros(1), np.array([s_up]), rho)
-    w_lo, w_up = 1 / s_lo ** 2, 1 / s_up ** 2
+    eta = minimize_reward_level(
+        np.array([x_lo]),
+        np.zeros(1),
+        np.array([s_lo]),
+        np.array([x_up]),
+        np.zeros(1),
+        np.array([s_up]),
+        rho,
+    )
+    w_lo, w_up = 1 / s_lo**2, 1 / s_up**2
     assert eta == pytest.approx((w_lo * x_lo + w_up * x_up) / (w_lo + w_up), rel=1e-12)
 
 
@@ -242,4 +279,6 @@ def test_balanced_capped_plateau_is_a_minimiser():
 
 def test_needs_items_on_both_sides():
     with pytest.raises(ValueError, match="both sides"):
-        minimize_reward_level(np.zeros(0), np.zeros(0), np.zeros(0), np.ones(1), np.zeros(1), np.ones(1), 1.0)
+        minimize_reward_level(
+            np.zeros(0), np.zeros(0), np.zeros(0), np.ones(1), np.zeros(1), np.ones(1), 1.0
+        )

@@ -8,6 +8,7 @@ The claims checked here:
 * an iterate that leaves the ball is evaluated over every row and screened again, wider;
 * screened and unscreened solves, cold and warm, reach the same optimum.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -88,7 +89,9 @@ def test_an_evaluation_inside_the_ball_equals_one_over_every_row(cap):
     ws, theta, eta, lam, radius, rng = screened_workspace(settings, 3)
     screen = ws.screen
     for _ in range(5):
-        t = theta + inside(rng, radius, theta.size) * 0.2  # small enough that eta stays in the ball too
+        t = (
+            theta + inside(rng, radius, theta.size) * 0.2
+        )  # small enough that eta stays in the ball too
         val, grad, mu, e, smooth, h, used = ws.evaluate(t, lam, RHO)
         assert used is screen
         ws.screen = None
@@ -110,8 +113,10 @@ def test_leaving_the_ball_evaluates_every_row_and_screens_a_wider_one():
     out = ws.evaluate(far, lam, RHO)
     assert out[6] is None and out[5].size == ws.n_rows
     assert ws.n_full == before + 1
-    assert ws.screen is None or (ws.screen.radius.theta_2 >= 2 * 3.0 * radius.theta_2 * (1 - 1e-12)
-                                 and np.allclose(ws.screen.theta_ref, far))
+    assert ws.screen is None or (
+        ws.screen.radius.theta_2 >= 2 * 3.0 * radius.theta_2 * (1 - 1e-12)
+        and np.allclose(ws.screen.theta_ref, far)
+    )
 
 
 @pytest.mark.parametrize("cap, n_oracle", [(None, 0), (None, 6), (0.1, 0)])
@@ -122,7 +127,9 @@ def test_screened_solves_reach_the_unscreened_optimum_cold_and_warm(cap, n_oracl
     cold_on, cold_off = solve(mdp, fs, on), solve(mdp, fs, off)
     assert cold_on.success and cold_off.success
     assert cold_on.objective == pytest.approx(cold_off.objective, rel=1e-5)
-    np.testing.assert_allclose(cold_on.theta, cold_off.theta, atol=1e-3 * np.abs(cold_off.theta).max())
+    np.testing.assert_allclose(
+        cold_on.theta, cold_off.theta, atol=1e-3 * np.abs(cold_off.theta).max()
+    )
     assert cold_off.n_screened == 0
     fs.extend(op.preferences(12))
     fs.extend(op.star_ratings(6, bin_edges=edges)[0])
@@ -132,5 +139,7 @@ def test_screened_solves_reach_the_unscreened_optimum_cold_and_warm(cap, n_oracl
     assert warm_on.n_screened > 0  # the screen did work here, so the equality below is not vacuous
     # summation order differs between the two, and the iterates drift apart within the tolerances (1e-5)
     assert warm_on.objective == pytest.approx(warm_off.objective, rel=1e-5)
-    np.testing.assert_allclose(warm_on.theta, warm_off.theta, atol=1e-3 * np.abs(warm_off.theta).max())
+    np.testing.assert_allclose(
+        warm_on.theta, warm_off.theta, atol=1e-3 * np.abs(warm_off.theta).max()
+    )
     assert [c.index for c in warm_on.conflicts] == [c.index for c in warm_off.conflicts]

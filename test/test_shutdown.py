@@ -5,6 +5,7 @@ are restored afterwards) or to a real solver worker process.  The end-to-end
 check (nodes stopped at random moments, by one or two signals to their process
 group) is ``test_stop_stress.py``.
 """
+
 from __future__ import annotations
 
 import os
@@ -57,12 +58,16 @@ def test_stop_signals_only_record_and_a_second_signal_is_harmless(restore_signal
     _deliver(signal.SIGINT)
 
 
-def test_stop_signals_released_without_a_stop_give_back_the_previous_handlers(restore_signal_handlers):
+def test_stop_signals_released_without_a_stop_give_back_the_previous_handlers(
+    restore_signal_handlers,
+):
     def mine(signum, frame):
         raise AssertionError("not expected")
 
     signal.signal(signal.SIGTERM, mine)
-    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN when started in the background
+    before = signal.getsignal(
+        signal.SIGINT
+    )  # default_int_handler, or SIG_IGN when started in the background
     stop = StopSignals()
     stop.install()
     assert signal.getsignal(signal.SIGTERM) == stop._record == signal.getsignal(signal.SIGINT)
@@ -100,7 +105,9 @@ class _Executor:
             os.kill(os.getpid(), signal.SIGINT)
         time.sleep(0.01)
         if len(self.slices) > 50:
-            self.context.alive = False  # a stop that was never seen: end the test instead of hanging
+            self.context.alive = (
+                False  # a stop that was never seen: end the test instead of hanging
+            )
 
 
 def test_spinning_stops_at_the_first_slice_after_a_signal(restore_signal_handlers):
@@ -150,8 +157,12 @@ def test_solver_worker_leaves_stop_signals_to_the_node():
         assert os.getpgid(worker) == worker != os.getpgrp()
         status = _proc_status(worker)
         assert _in_mask(status["SigIgn"], signal.SIGINT)  # SIGINT is ignored for good
-        assert not _in_mask(status["SigIgn"], signal.SIGTERM)  # terminate() still works on a hung worker
-        assert not _in_mask(status["SigBlk"], signal.SIGINT) and not _in_mask(status["SigBlk"], signal.SIGTERM)
+        assert not _in_mask(
+            status["SigIgn"], signal.SIGTERM
+        )  # terminate() still works on a hung worker
+        assert not _in_mask(status["SigBlk"], signal.SIGINT) and not _in_mask(
+            status["SigBlk"], signal.SIGTERM
+        )
         os.kill(worker, signal.SIGINT)  # sent to the worker itself: ignored, it keeps serving
         core.ingest("oracle", [(gen.make("oracle", 1)[0], time.time_ns())])
         assert core.solve_step().error is None and solver.pid == worker

@@ -1,4 +1,5 @@
 """Tests of the durable feedback store, including a real ``kill -9`` crash test."""
+
 from __future__ import annotations
 
 import json
@@ -16,16 +17,29 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from feedback_irl_ros.io.store import (FeedbackStore, MDPSignature, StoreCorruptError, StoreError,
-                                       StoreMismatchError, StoreWarning, StoredItem, default_store_path)
+from feedback_irl_ros.io.store import (
+    FeedbackStore,
+    MDPSignature,
+    StoreCorruptError,
+    StoredItem,
+    StoreError,
+    StoreMismatchError,
+    StoreWarning,
+    default_store_path,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SIG = MDPSignature(n_states=25, n_actions=5, n_features=25, horizon=20, digest="0123456789abcdef")
 
 
 def payload(i: int) -> str:
-    return json.dumps({"id": f"p{i}", "preferred": {"states": list(range(i % 7, i % 7 + 20))},
-                       "rejected": {"states": list(range(20))}})
+    return json.dumps(
+        {
+            "id": f"p{i}",
+            "preferred": {"states": list(range(i % 7, i % 7 + 20))},
+            "rejected": {"states": list(range(20))},
+        }
+    )
 
 
 @pytest.fixture
@@ -63,7 +77,11 @@ def test_iter_items_streams_in_batches_after_seq(store_path: Path) -> None:
     with FeedbackStore(store_path, SIG) as st:
         seqs = [it.seq for it in st.iter_items(after_seq=100, batch=16)]
         assert seqs == list(range(101, 258))
-        assert [it.payload for it in st.iter_items(batch=1000)][:3] == [payload(0), payload(1), payload(2)]
+        assert [it.payload for it in st.iter_items(batch=1000)][:3] == [
+            payload(0),
+            payload(1),
+            payload(2),
+        ]
         assert list(st.iter_items(after_seq=257)) == []
         with pytest.raises(ValueError):
             next(st.iter_items(batch=0))
@@ -80,20 +98,29 @@ def test_idempotent_ids(store_path: Path) -> None:
         assert st.counts_by_kind() == {"preference": 1, "oracle": 2}
     with FeedbackStore(store_path, SIG) as st:
         assert st.append("preference", payload(3), "dup") is None  # also after reopen
-        assert [i.payload for i in st.iter_items()][0] == payload(1)
+        assert next(i.payload for i in st.iter_items()) == payload(1)
 
 
 def test_append_many(store_path: Path) -> None:
     with FeedbackStore(store_path, SIG) as st:
         st.append("preference", "{}", "a")
-        out = st.append_many([("preference", "{}", "a", 1),   # already stored
-                              ("oracle", "{}", "b", 2),
-                              ("oracle", "{}", "b", 3),        # duplicate inside the burst
-                              ("star_rating", "{}", None, 4),
-                              ("demonstration", "{}")])        # short form
+        out = st.append_many(
+            [
+                ("preference", "{}", "a", 1),  # already stored
+                ("oracle", "{}", "b", 2),
+                ("oracle", "{}", "b", 3),  # duplicate inside the burst
+                ("star_rating", "{}", None, 4),
+                ("demonstration", "{}"),
+            ]
+        )  # short form
         assert out == [None, 2, None, 3, 4]
         assert st.append_many([]) == []
-        assert st.counts_by_kind() == {"preference": 1, "oracle": 1, "star_rating": 1, "demonstration": 1}
+        assert st.counts_by_kind() == {
+            "preference": 1,
+            "oracle": 1,
+            "star_rating": 1,
+            "demonstration": 1,
+        }
         # a bad row aborts the whole burst before anything is written
         with pytest.raises(TypeError):
             st.append_many([("oracle", "{}", "c", 5), ("oracle", b"bytes", "d", 6)])
@@ -131,6 +158,7 @@ def test_concurrent_appends_from_threads(store_path: Path) -> None:
     lock = threading.Lock()
     errors: list[BaseException] = []
     with FeedbackStore(store_path, SIG, synchronous="NORMAL") as st:
+
         def worker(t: int) -> None:
             try:
                 for i in range(per_thread):
@@ -140,6 +168,7 @@ def test_concurrent_appends_from_threads(store_path: Path) -> None:
                         seqs.append(s)
             except BaseException as exc:  # pragma: no cover - reported below
                 errors.append(exc)
+
         threads = [threading.Thread(target=worker, args=(t,)) for t in range(n_threads)]
         for th in threads:
             th.start()
@@ -155,9 +184,15 @@ def test_default_store_path(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
     assert default_store_path() == tmp_path / "feedback_irl_ros" / "feedback.sqlite3"
     monkeypatch.setenv("XDG_DATA_HOME", "relative/ignored")
-    assert default_store_path() == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
+    assert (
+        default_store_path()
+        == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
+    )
     monkeypatch.delenv("XDG_DATA_HOME")
-    assert default_store_path() == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
+    assert (
+        default_store_path()
+        == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
+    )
 
 
 def test_wal_mode_and_synchronous(store_path: Path) -> None:
@@ -171,16 +206,31 @@ def test_wal_mode_and_synchronous(store_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- MDP mismatch
-@pytest.mark.parametrize("field,value", [("n_states", 36), ("n_actions", 4), ("n_features", 7),
-                                         ("horizon", 30), ("digest", "ffffffffffffffff")])
-def test_mdp_mismatch_is_refused_naming_the_field(store_path: Path, field: str, value: object) -> None:
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("n_states", 36),
+        ("n_actions", 4),
+        ("n_features", 7),
+        ("horizon", 30),
+        ("digest", "ffffffffffffffff"),
+    ],
+)
+def test_mdp_mismatch_is_refused_naming_the_field(
+    store_path: Path, field: str, value: object
+) -> None:
     with FeedbackStore(store_path, SIG) as st:
         st.append("oracle", "{}")
     other = MDPSignature(**{**SIG.__dict__, field: value})
     with pytest.raises(StoreMismatchError) as info:
         FeedbackStore(store_path, other)
     msg = str(info.value)
-    assert field in msg and str(getattr(SIG, field)) in msg and str(value) in msg and str(store_path) in msg
+    assert (
+        field in msg
+        and str(getattr(SIG, field)) in msg
+        and str(value) in msg
+        and str(store_path) in msg
+    )
     for f in ("n_states", "n_actions", "n_features", "horizon", "digest"):
         if f != field:
             assert f"{f}:" not in msg
@@ -190,7 +240,9 @@ def test_mdp_mismatch_is_refused_naming_the_field(store_path: Path, field: str, 
 
 def test_mismatch_lists_several_fields(store_path: Path) -> None:
     FeedbackStore(store_path, SIG).close()
-    with pytest.raises(StoreMismatchError, match=r"n_states: stored 25, current 9.*digest: stored"):
+    with pytest.raises(
+        StoreMismatchError, match=r"n_states: stored 25, current 9.*digest: stored"
+    ):
         FeedbackStore(store_path, MDPSignature(9, 5, 25, 20, "x"))
 
 
@@ -200,11 +252,18 @@ def test_signature_from_mdp() -> None:
 
         def signature(self) -> str:
             return "feedcafe"
+
     assert MDPSignature.from_mdp(Fake()) == MDPSignature(3, 2, 4, 5, "feedcafe")
     from feedback_irl_ros.core.gridworld import gridworld
+
     mdp = gridworld(5)
     sig = MDPSignature.from_mdp(mdp)
-    assert (sig.n_states, sig.n_actions, sig.horizon, sig.digest) == (25, mdp.n_actions, 20, mdp.signature())
+    assert (sig.n_states, sig.n_actions, sig.horizon, sig.digest) == (
+        25,
+        mdp.n_actions,
+        20,
+        mdp.signature(),
+    )
 
 
 # --------------------------------------------------------------------------- corruption
@@ -307,8 +366,11 @@ def test_checkpoint_round_trip_and_latest_wins(store_path: Path) -> None:
         st.append_many([("preference", payload(i), f"p{i}", i) for i in range(10)])
         theta = np.linspace(-1, 1, 25)
         mult = np.arange(12, dtype=np.float32).reshape(3, 4)
-        st.save_checkpoint({"theta": theta, "multipliers": mult, "rho": np.float64(2.5)},
-                           {"iterations": 17, "converged": True, "gap": 1e-9}, upto_seq=7)
+        st.save_checkpoint(
+            {"theta": theta, "multipliers": mult, "rho": np.float64(2.5)},
+            {"iterations": 17, "converged": True, "gap": 1e-9},
+            upto_seq=7,
+        )
         arrays, meta, upto = st.load_checkpoint()
         assert upto == 7 and meta == {"iterations": 17, "converged": True, "gap": 1e-9}
         np.testing.assert_array_equal(arrays["theta"], theta)
@@ -321,7 +383,9 @@ def test_checkpoint_round_trip_and_latest_wins(store_path: Path) -> None:
         assert upto == 10 and meta == {"iterations": 18} and set(arrays) == {"theta"}
         np.testing.assert_array_equal(arrays["theta"], theta * 2)
     con = sqlite3.connect(store_path)
-    assert con.execute("SELECT COUNT(*) FROM checkpoint").fetchone()[0] == 1  # only the latest is kept
+    assert (
+        con.execute("SELECT COUNT(*) FROM checkpoint").fetchone()[0] == 1
+    )  # only the latest is kept
     con.close()
 
 
@@ -384,7 +448,9 @@ def _read_lines(proc: subprocess.Popen, deadline: float, want: int | None) -> li
         while want is None or len(lines) < want:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
-                raise AssertionError(f"timed out with {len(lines)} lines; stderr: {proc.stderr.read1(4096)!r}")
+                raise AssertionError(
+                    f"timed out with {len(lines)} lines; stderr: {proc.stderr.read1(4096)!r}"
+                )
             if not sel.select(timeout=min(remaining, 1.0)):
                 continue
             chunk = os.read(proc.stdout.fileno(), 65536)
@@ -402,15 +468,34 @@ def _read_lines(proc: subprocess.Popen, deadline: float, want: int | None) -> li
 def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> None:
     path = tmp_path / "crash.sqlite3"
     n_ack = 150 if synchronous == "FULL" else 2000
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path), str(SIG.n_states), str(SIG.n_actions),
-                             str(SIG.n_features), str(SIG.horizon), SIG.digest, synchronous],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            CHILD,
+            str(path),
+            str(SIG.n_states),
+            str(SIG.n_actions),
+            str(SIG.n_features),
+            str(SIG.horizon),
+            SIG.digest,
+            synchronous,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
     try:
         deadline = time.monotonic() + 45
         lines = _read_lines(proc, deadline, n_ack + 1)
         os.kill(proc.pid, signal.SIGKILL)
-        lines += _read_lines(proc, time.monotonic() + 10, None)  # acks already in the pipe count too
+        lines += _read_lines(
+            proc, time.monotonic() + 10, None
+        )  # acks already in the pipe count too
         proc.wait(timeout=10)
     finally:
         if proc.poll() is None:
@@ -447,15 +532,27 @@ def test_works_without_ros(tmp_path: Path) -> None:
         with FeedbackStore(sys.argv[1], MDPSignature(1, 1, 1, 1, "d")) as st:
             assert st.append("oracle", "{}") == 1
     """)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run([sys.executable, "-c", script, str(tmp_path / "s.sqlite3")], capture_output=True,
-                         text=True, timeout=60, env=env)
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    res = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "s.sqlite3")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
     assert res.returncode == 0, res.stderr
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick_runs() -> None:
-    res = subprocess.run([sys.executable, str(REPO / "benchmarks" / "bench_store.py"), "--quick"],
-                         capture_output=True, text=True, timeout=120)
+    res = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "bench_store.py"), "--quick"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     assert "append (FULL" in res.stdout and "reload total" in res.stdout

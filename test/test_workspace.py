@@ -13,6 +13,7 @@ The claims checked here:
 * a slice whose budget is smaller than one set-up still advances, call after call,
   also while feedback keeps arriving, and reaches the optimum of one unbounded solve.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -21,7 +22,13 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward
-from feedback_irl_ros.core.admm import ConstraintSolver, SolverSettings, SolveStatus, _Workspace, solve
+from feedback_irl_ros.core.admm import (
+    ConstraintSolver,
+    SolverSettings,
+    SolveStatus,
+    _Workspace,
+    solve,
+)
 from feedback_irl_ros.core.constraint_rows import ConstraintRows
 from feedback_irl_ros.core.constraints import BLOCKS, build_constraints
 from feedback_irl_ros.core.feedback import SparseCounts
@@ -44,10 +51,12 @@ def world(n: int = 6, seed: int = 0, horizon: int = 8):
     return mdp, fs, op, rng, theta
 
 
-def grow(fs: FeedbackSet, op: SyntheticOperator, rng: np.random.Generator, stars: list, step: int) -> None:
+def grow(
+    fs: FeedbackSet, op: SyntheticOperator, rng: np.random.Generator, stars: list, step: int
+) -> None:
     """One irregular append: a few preferences, ratings (new levels appear on the way) and oracle values."""
     fs.extend(op.preferences(int(rng.integers(0, 6))))
-    fs.extend(stars[3 * step:3 * step + 3])
+    fs.extend(stars[3 * step : 3 * step + 3])
     fs.extend(op.oracle(int(rng.integers(0, 2)), length=3))
 
 
@@ -63,30 +72,45 @@ def assert_same_workspace(grown: _Workspace, fresh: _Workspace, rng: np.random.G
     np.testing.assert_array_equal(a.phi_hat, b.phi_hat)
     for block in BLOCKS:
         for name in PER_ROW:
-            np.testing.assert_array_equal(by_block(a, getattr(a, name), block), by_block(b, getattr(b, name), block),
-                                          err_msg=f"{block}.{name}")
+            np.testing.assert_array_equal(
+                by_block(a, getattr(a, name), block),
+                by_block(b, getattr(b, name), block),
+                err_msg=f"{block}.{name}",
+            )
         np.testing.assert_array_equal(by_block(a, grown.lo, block), by_block(b, fresh.lo, block))
         ra, rb = a.take(a.block_rows(block)), b.take(b.block_rows(block))
         assert (ra != rb).nnz == 0, block
+
     # the inactive rows and the eta-step's terms are the same rows (compared as (block, feedback row))
     def keyed(rows: ConstraintRows, ids: np.ndarray) -> set:
         return set(zip(rows.block[ids].tolist(), rows._local.view[ids].tolist()))
+
     assert keyed(a, a.inactive_rows) == keyed(b, b.inactive_rows)
     assert keyed(a, a.eta_rows) == keyed(b, b.eta_rows)
     # products, residuals, the exact eta-step and an evaluation at a random point, with random multipliers
     k = grown.mdp.n_features
     theta = rng.normal(0.0, 3.0, k)
     eta = np.sort(rng.normal(0.0, 3.0, a.n_thresholds))
-    lam_blocks = {blk: np.where(rng.random(n) < 0.3, rng.uniform(0.0, 2.0, n), 0.0)
-                  for blk, n in a.block_sizes().items()}
+    lam_blocks = {
+        blk: np.where(rng.random(n) < 0.3, rng.uniform(0.0, 2.0, n), 0.0)
+        for blk, n in a.block_sizes().items()
+    }
     lam_a, lam_b = a.flatten(lam_blocks), b.flatten(lam_blocks)
     lam_a[~a.active], lam_b[~b.active] = 0.0, 0.0
     for blk in BLOCKS:
-        np.testing.assert_array_equal(by_block(a, a.products(theta)[0], blk), by_block(b, b.products(theta)[0], blk))
-        np.testing.assert_array_equal(by_block(a, a.residual(theta, eta), blk), by_block(b, b.residual(theta, eta), blk))
+        np.testing.assert_array_equal(
+            by_block(a, a.products(theta)[0], blk), by_block(b, b.products(theta)[0], blk)
+        )
+        np.testing.assert_array_equal(
+            by_block(a, a.residual(theta, eta), blk), by_block(b, b.residual(theta, eta), blk)
+        )
     np.testing.assert_allclose(a.rmatvec(lam_a), b.rmatvec(lam_b), rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(grown.eta_step(theta, lam_a, RHO), fresh.eta_step(theta, lam_b, RHO), rtol=1e-12,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        grown.eta_step(theta, lam_a, RHO),
+        fresh.eta_step(theta, lam_b, RHO),
+        rtol=1e-12,
+        atol=1e-12,
+    )
     for ws in (grown, fresh):
         ws.screen = None
     va, ga, mua, ea = grown.evaluate(theta, lam_a, RHO)[:4]
@@ -95,7 +119,9 @@ def assert_same_workspace(grown: _Workspace, fresh: _Workspace, rng: np.random.G
     np.testing.assert_allclose(ga, gb, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(ea, eb, rtol=1e-12, atol=1e-12)
     for blk in BLOCKS:
-        np.testing.assert_allclose(by_block(a, mua, blk), by_block(b, mub, blk), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            by_block(a, mua, blk), by_block(b, mub, blk), rtol=1e-12, atol=1e-12
+        )
     # the screen of a ball around the point keeps the same rows
     grown.rescreen(theta, ea, lam_a, Radii(0.5, 0.2, 0.2))
     fresh.rescreen(theta, eb, lam_b, Radii(0.5, 0.2, 0.2))
@@ -116,7 +142,9 @@ def test_an_appended_workspace_equals_a_freshly_built_one():
     mdp, fs, op, rng, _ = world()
     stars, _ = op.star_ratings(60, max_stars=6)
     order = np.argsort([s.value for s in stars], kind="stable")
-    stars = [stars[i] for i in np.r_[order[20:40], order[:20], order[40:]]]  # the lowest and top levels come later
+    stars = [
+        stars[i] for i in np.r_[order[20:40], order[:20], order[40:]]
+    ]  # the lowest and top levels come later
     settings = SolverSettings(multiplier_cap=3.0)
     grown = _Workspace(mdp, settings=settings)
     saw_level_change = False
@@ -132,11 +160,16 @@ def test_an_appended_workspace_equals_a_freshly_built_one():
     ref = build_constraints(fs)
     for block in BLOCKS:
         sl = ref.block_slice(block)
-        np.testing.assert_allclose(grown.rows.take(grown.rows.block_rows(block)).toarray(), ref.a[sl].toarray(),
-                                   rtol=1e-15, atol=0)
+        np.testing.assert_allclose(
+            grown.rows.take(grown.rows.block_rows(block)).toarray(),
+            ref.a[sl].toarray(),
+            rtol=1e-15,
+            atol=0,
+        )
         for name in ("c", "scale", "eta_index", "eta_coef", "active", "equality"):
-            np.testing.assert_array_equal(getattr(grown.rows, name)[grown.rows.block_rows(block)],
-                                          getattr(ref, name)[sl])
+            np.testing.assert_array_equal(
+                getattr(grown.rows, name)[grown.rows.block_rows(block)], getattr(ref, name)[sl]
+            )
 
 
 def test_the_cached_product_grows_with_the_rows_and_equals_a_fresh_one():
@@ -150,7 +183,7 @@ def test_the_cached_product_grows_with_the_rows_and_equals_a_fresh_one():
     for step in range(4):
         fs.extend(op.preferences(2))
         fs.extend(op.oracle(1, length=3))
-        fs.extend(stars[20 + 5 * step:25 + 5 * step])
+        fs.extend(stars[20 + 5 * step : 25 + 5 * step])
         assert not ws.sync(fs).levels_changed
         cached = ws._products
         assert cached is not None  # extended, not dropped
@@ -195,7 +228,9 @@ def test_buffer_growth_is_amortised():
         report = rows.sync(fs)
         moved += report.entries_moved
         # a new star level rewrites the coupling of every rating held (at most once per level)
-        written += report.rows_written - (2 * fs.star_ratings.n_rows if report.levels_changed else 0)
+        written += report.rows_written - (
+            2 * fs.star_ratings.n_rows if report.levels_changed else 0
+        )
         level_changes += report.levels_changed
     assert written == rows.n_rows == 4500 and level_changes <= 3
     assert 0 < moved <= 64 * rows.n_rows, moved
@@ -234,7 +269,12 @@ def test_settings_that_do_not_touch_the_rows_keep_the_workspace():
     first = solver.solve(fs)
     assert first.success
     written = solver.workspace.rows.total_rows_written
-    for change in (dict(l2=0.05), dict(eps_abs=1e-6, eps_rel=1e-6), dict(rho=10.0), dict(multiplier_cap=0.5)):
+    for change in (
+        dict(l2=0.05),
+        dict(eps_abs=1e-6, eps_rel=1e-6),
+        dict(rho=10.0),
+        dict(multiplier_cap=0.5),
+    ):
         settings = replace(solver.settings, **change)
         res = solver.solve(fs, settings=settings, state=first.state)
         assert not res.rebuilt and res.appended_rows == 0
@@ -256,14 +296,16 @@ def test_continuing_calls_reach_the_optimum_of_one_solve_as_feedback_grows():
     res = solver.solve(fs)
     for step in range(6):
         fs.extend(op.preferences(3))
-        fs.extend(stars[40 + 5 * step:45 + 5 * step])
+        fs.extend(stars[40 + 5 * step : 45 + 5 * step])
         res = solver.solve(fs, state=res.state, max_iterations=3)
         assert res.appended_rows == 3 + 2 * 5 and not res.rebuilt
     res = solver.solve(fs, state=res.state)
     reference = solve(mdp, fs, settings)
     assert res.success and reference.success
     assert res.objective == pytest.approx(reference.objective, rel=1e-6)
-    np.testing.assert_allclose(res.theta, reference.theta, atol=1e-3 * np.abs(reference.theta).max())
+    np.testing.assert_allclose(
+        res.theta, reference.theta, atol=1e-3 * np.abs(reference.theta).max()
+    )
     for block, lam in res.multipliers.items():
         assert lam.shape == reference.multipliers[block].shape
 
@@ -291,7 +333,9 @@ def test_a_slice_smaller_than_one_set_up_still_advances_over_consecutive_ticks(s
     for _ in range(2000):
         res = solver.solve(fs, state=res.state, max_seconds=1e-6)
         assert res.status in (SolveStatus.TIME_LIMIT, SolveStatus.CONVERGED), res.message
-        assert not np.array_equal(res.theta, thetas[-1]) or res.iterations > 0  # every call advances
+        assert (
+            not np.array_equal(res.theta, thetas[-1]) or res.iterations > 0
+        )  # every call advances
         thetas.append(res.theta)
         completed += res.iterations
         continued += res.continued
@@ -331,7 +375,11 @@ def test_the_functional_solve_is_one_call_of_a_fresh_solver(sliced_problem):
     fresh = ConstraintSolver(mdp, settings).solve(fs)
     assert fresh.status == one.status and fresh.iterations == one.iterations
     assert fresh.n_evaluations == one.n_evaluations and fresh.objective == one.objective
-    assert one.setup_seconds > 0 and one.iteration_seconds > 0 and one.appended_rows == fs.n_constraint_rows
+    assert (
+        one.setup_seconds > 0
+        and one.iteration_seconds > 0
+        and one.appended_rows == fs.n_constraint_rows
+    )
     # a state from another solver (e.g. a checkpoint) starts a run; it does not continue one
     solver = ConstraintSolver(mdp, settings)
     res = solver.solve(fs, state=one.state)

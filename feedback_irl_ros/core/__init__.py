@@ -6,15 +6,53 @@ Floors: :mod:`.mdp` (world model) -> :mod:`.maxent` (soft value iteration, dual)
 (exact eta-step) -> :mod:`.admm` (the solver) -> :mod:`.solvers` (one persistent solver
 per learning model) -> :mod:`.metrics` (misprediction error).
 """
-from .admm import (Conflict, ConstraintSolver, SolverSettings, SolverState, SolveResult, SolveStatus, solve,
-                   solve_isolated)
-from .feedback import KINDS, FeedbackError, FeedbackItem, FeedbackSet, SparseCounts, segment_feature_counts
+
+from .admm import (
+    Conflict,
+    ConstraintSolver,
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+    solve,
+    solve_isolated,
+)
+from .feedback import (
+    KINDS,
+    FeedbackError,
+    FeedbackItem,
+    FeedbackSet,
+    SparseCounts,
+    segment_feature_counts,
+)
 from .gridworld import gridworld, parse_gridworld_spec
 from .maxent import maxent_dual, policy_for_reward, soft_value_iteration
 from .mdp import MDP, MDPValidationError, load_mdp, save_mdp
 from .solvers import make_solver
 
-__all__ = ["Conflict", "ConstraintSolver", "make_solver", "SolverSettings", "SolverState", "SolveResult", "SolveStatus", "solve", "solve_isolated",
-           "KINDS", "FeedbackError", "FeedbackItem", "FeedbackSet", "SparseCounts", "segment_feature_counts",
-           "gridworld", "parse_gridworld_spec", "maxent_dual", "policy_for_reward", "soft_value_iteration",
-           "MDP", "MDPValidationError", "load_mdp", "save_mdp"]
+__all__ = [
+    "KINDS",
+    "MDP",
+    "Conflict",
+    "ConstraintSolver",
+    "FeedbackError",
+    "FeedbackItem",
+    "FeedbackSet",
+    "MDPValidationError",
+    "SolveResult",
+    "SolveStatus",
+    "SolverSettings",
+    "SolverState",
+    "SparseCounts",
+    "gridworld",
+    "load_mdp",
+    "make_solver",
+    "maxent_dual",
+    "parse_gridworld_spec",
+    "policy_for_reward",
+    "save_mdp",
+    "segment_feature_counts",
+    "soft_value_iteration",
+    "solve",
+    "solve_isolated",
+]

@@ -49,35 +49,52 @@ calls: a call appends the new feedback, costs the new rows, and continues an
 outer iteration that the previous call's deadline cut short.  :func:`solve` is
 one call of a fresh solver.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Callable, Optional
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
 
 from .buffers import GrowableArray
 from .constraint_rows import ConstraintRows, SyncReport
 from .constraints import BLOCKS
 from .feedback import FeedbackSet
+from .lbfgs import LBFGSMemory, minimize_lbfgs, minimize_quasi_newton
 from .maxent import maxent_dual
 from .mdp import MDP
-from .lbfgs import LBFGSMemory, minimize_lbfgs, minimize_quasi_newton
 from .penalty_model import PenaltyCurvature, PenaltyRows, StructuredLBFGS
 from .reward_levels import AppendableGroupIndex, minimize_reward_levels
 from .screening import Radii, RowScreen, screen_rows
 
-__all__ = ["MODELS", "MODEL_L2", "DEFAULT_MODEL", "SolveStatus", "SolverSettings", "SolverState", "SolveResult",
-           "Conflict", "ConstraintSolver", "solve", "solve_isolated", "regularized_objective"]
+__all__ = [
+    "DEFAULT_MODEL",
+    "MODELS",
+    "MODEL_L2",
+    "Conflict",
+    "ConstraintSolver",
+    "SolveResult",
+    "SolveStatus",
+    "SolverSettings",
+    "SolverState",
+    "regularized_objective",
+    "solve",
+    "solve_isolated",
+]
 
-_BLOCK_KIND = {"preference": "preference", "oracle": "oracle", "star_under": "star_rating",
-               "star_over": "star_rating"}
+_BLOCK_KIND = {
+    "preference": "preference",
+    "oracle": "oracle",
+    "star_under": "star_rating",
+    "star_over": "star_rating",
+}
 
 
 class SolveStatus(IntEnum):
@@ -95,7 +112,7 @@ _MESSAGES = {
     SolveStatus.ITERATION_LIMIT: "iteration limit reached; resume with the returned state",
     SolveStatus.TIME_LIMIT: "time budget used up; resume with the returned state",
     SolveStatus.INFEASIBLE: "constraints appear infeasible: primal residual stalled at the maximum penalty "
-                            "(contradictory hard constraints; set a multiplier cap to get an L1 fit)",
+    "(contradictory hard constraints; set a multiplier cap to get an L1 fit)",
     SolveStatus.NUMERICAL_ERROR: "non-finite values in the solver; the last good state was kept",
 }
 
@@ -165,9 +182,9 @@ class SolverSettings:
         ADMM-only fields are ignored).
     """
 
-    l2: Optional[float] = None
+    l2: float | None = None
     rho: float = 30.0
-    multiplier_cap: Optional[float] = None
+    multiplier_cap: float | None = None
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
     max_iterations: int = 2000
@@ -188,10 +205,14 @@ class SolverSettings:
             raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {self.model!r}")
         if self.l2 is None:
             object.__setattr__(self, "l2", MODEL_L2[self.model])
+
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
             ok = np.isfinite(value) and (value >= 0 if allow_zero else value > 0)
             if not ok:
-                raise ValueError(f"{name}: must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}")
+                raise ValueError(
+                    f"{name}: must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}"
+                )
+
         positive("l2", self.l2, allow_zero=True)
         positive("rho", self.rho)
         positive("eps_abs", self.eps_abs, allow_zero=True)
@@ -237,13 +258,13 @@ class SolverState:
     multipliers: dict[str, np.ndarray]
     rho: float
     total_iterations: int = 0
-    memory: Optional[LBFGSMemory] = field(default=None, repr=False, compare=False)
+    memory: LBFGSMemory | None = field(default=None, repr=False, compare=False)
     model: str = "constraints"
     noise: dict = field(default_factory=dict)
     warmup_items: int = 0
     #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
     #: passed back to that solver, it continues its run instead of starting one from the state.
-    token: Optional[str] = field(default=None, repr=False, compare=False)
+    token: str | None = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).
@@ -253,21 +274,32 @@ class SolverState:
         optimum only the rows near activity carry one (1,000,000 preferences: 8 MB
         dense, a few kB sparse; a dense save took 0.3-0.5 s).
         """
-        out = {"theta": self.theta, "eta": self.eta, "levels": self.levels,
-               "rho": np.asarray(self.rho), "total_iterations": np.asarray(self.total_iterations),
-               "model": np.asarray(self.model), "warmup_items": np.asarray(self.warmup_items)}
+        out = {
+            "theta": self.theta,
+            "eta": self.eta,
+            "levels": self.levels,
+            "rho": np.asarray(self.rho),
+            "total_iterations": np.asarray(self.total_iterations),
+            "model": np.asarray(self.model),
+            "warmup_items": np.asarray(self.warmup_items),
+        }
         for b in BLOCKS:
             lam = np.asarray(self.multipliers[b], float)
             nz = np.flatnonzero(lam)
-            out.update({f"lam_{b}_size": np.asarray(lam.size), f"lam_{b}_index": nz.astype(np.int64),
-                        f"lam_{b}_value": lam[nz]})
+            out.update(
+                {
+                    f"lam_{b}_size": np.asarray(lam.size),
+                    f"lam_{b}_index": nz.astype(np.int64),
+                    f"lam_{b}_value": lam[nz],
+                }
+            )
         for kind, (names, values) in self.noise.items():
             out[f"noise_{kind}"] = np.asarray(values, float)
             out[f"noise_sources_{kind}"] = np.asarray(list(names), dtype=str)
         return out
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> "SolverState":
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SolverState:
         """Inverse of :meth:`to_arrays`.
 
         Also reads dense ``lam_<block>`` arrays, as older checkpoints hold; a checkpoint
@@ -284,16 +316,28 @@ class SolverState:
                 raise ValueError(f"lam_{b}_index: outside the block's {lam.size} rows")
             lam[index] = np.asarray(arrays[f"lam_{b}_value"], float)
             multipliers[b] = lam
-        noise = {key[len("noise_"):]: ([str(n) for n in np.asarray(arrays[f"noise_sources_{key[len('noise_'):]}"])],
-                                       np.asarray(arrays[key], float))
-                 for key in arrays if key.startswith("noise_") and not key.startswith("noise_sources_")}
+        noise = {
+            key[len("noise_") :]: (
+                [str(n) for n in np.asarray(arrays[f"noise_sources_{key[len('noise_') :]}"])],
+                np.asarray(arrays[key], float),
+            )
+            for key in arrays
+            if key.startswith("noise_") and not key.startswith("noise_sources_")
+        }
         model = str(arrays["model"]) if "model" in arrays else "constraints"
         if model not in MODELS:
             raise ValueError(f"model: unknown model {model!r} in the state")
-        return cls(theta=np.asarray(arrays["theta"], float), eta=np.asarray(arrays["eta"], float),
-                   levels=np.asarray(arrays["levels"], float), multipliers=multipliers,
-                   rho=float(arrays["rho"]), total_iterations=int(arrays["total_iterations"]), model=model,
-                   noise=noise, warmup_items=int(arrays.get("warmup_items", 0)))
+        return cls(
+            theta=np.asarray(arrays["theta"], float),
+            eta=np.asarray(arrays["eta"], float),
+            levels=np.asarray(arrays["levels"], float),
+            multipliers=multipliers,
+            rho=float(arrays["rho"]),
+            total_iterations=int(arrays["total_iterations"]),
+            model=model,
+            noise=noise,
+            warmup_items=int(arrays.get("warmup_items", 0)),
+        )
 
 
 @dataclass(frozen=True)
@@ -319,10 +363,10 @@ class Conflict:
 
     kind: str
     index: int
-    item_id: Optional[str]
+    item_id: str | None
     multiplier: float
-    probability: Optional[float] = None
-    error_probability: Optional[float] = None
+    probability: float | None = None
+    error_probability: float | None = None
 
 
 @dataclass(frozen=True)
@@ -418,7 +462,9 @@ class SolveResult:
         return self.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
 
 
-def _psi(h: np.ndarray, lam: np.ndarray, rho: float, lo: np.ndarray, hi: float) -> tuple[np.ndarray, np.ndarray]:
+def _psi(
+    h: np.ndarray, lam: np.ndarray, rho: float, lo: np.ndarray, hi: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Penalty values and their derivatives ``mu`` (the would-be multipliers)."""
     mu = np.clip(lam + rho * h, lo, hi)
     return mu * h - (mu - lam) ** 2 / (2.0 * rho), mu
@@ -433,8 +479,9 @@ class _Workspace:
     the screen's and the penalty model's row sets) is indexed by them.
     """
 
-    def __init__(self, mdp: MDP, feedback: Optional[FeedbackSet] = None,
-                 settings: Optional[SolverSettings] = None) -> None:
+    def __init__(
+        self, mdp: MDP, feedback: FeedbackSet | None = None, settings: SolverSettings | None = None
+    ) -> None:
         settings = settings or SolverSettings()
         self.mdp = mdp
         self.rows = ConstraintRows(mdp.n_features)
@@ -442,11 +489,13 @@ class _Workspace:
         self.cap = settings.cap
         self._lo = GrowableArray(np.float64)
         self.n_eval = 0
-        self._eta_last: Optional[np.ndarray] = None
-        self.screen: Optional[RowScreen] = None
+        self._eta_last: np.ndarray | None = None
+        self.screen: RowScreen | None = None
         self.n_full = 0  # evaluations that went over every row
-        self._products: Optional[tuple[np.ndarray, np.ndarray, np.ndarray]] = None  # theta, A theta, star rewards
-        self._penalty_rows: Optional[PenaltyRows] = None
+        self._products: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
+            None  # theta, A theta, star rewards
+        )
+        self._penalty_rows: PenaltyRows | None = None
         if feedback is not None:
             self.sync(feedback)
 
@@ -465,15 +514,18 @@ class _Workspace:
         m = self.rows.n_rows
         new = m - len(self._lo)
         if new:
-            self._lo.extend(np.where(self.rows.equality[m - new:], -self.cap, 0.0))
+            self._lo.extend(np.where(self.rows.equality[m - new :], -self.cap, 0.0))
         if report.changed:
             cached = self._products
             self._products = None
             if cached is not None and not (report.rebuilt or report.levels_changed):
                 # the old rows' products still hold: add the new rows' (the next screen is at the same theta)
                 a_new, x_new = self.rows.products_since(cached[0], held, m_before)
-                self._products = (cached[0], np.concatenate([cached[1], a_new]),
-                                  np.concatenate([cached[2], x_new]) if x_new.size else cached[2])
+                self._products = (
+                    cached[0],
+                    np.concatenate([cached[1], a_new]),
+                    np.concatenate([cached[2], x_new]) if x_new.size else cached[2],
+                )
             self.screen = None
             self._penalty_rows = None
         if report.rebuilt or report.levels_changed:
@@ -577,8 +629,9 @@ class _Workspace:
     def h(self, theta: np.ndarray, eta: np.ndarray) -> np.ndarray:
         return self.rows.residual(theta, eta, a_theta=self.a_times(theta))
 
-    def lagrangian_value_grad(self, theta: np.ndarray, lam: np.ndarray,
-                              rho: float) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    def lagrangian_value_grad(
+        self, theta: np.ndarray, lam: np.ndarray, rho: float
+    ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         """Augmented Lagrangian minimised over eta, its theta-gradient, ``mu`` and the optimal eta.
 
         By the envelope theorem the gradient of ``min_eta A(theta, eta)`` is the
@@ -594,13 +647,16 @@ class _Workspace:
 
     def theta_objective(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray], tuple]:
         """``x -> (value, gradient, smooth-part gradient, (quadratic-region rows, mu, eta, h, screen))``."""
+
         def fun(x: np.ndarray) -> tuple:
             val, grad, mu, eta, smooth, h, screen = self.evaluate(x, lam, rho)
             return val, grad, smooth, (self.quad_rows(mu), mu, eta, h, screen)
+
         return fun
 
-    def step_length_model(self, lam: np.ndarray, rho: float) -> Callable[[np.ndarray, np.ndarray, np.ndarray, tuple],
-                                                                          float]:
+    def step_length_model(
+        self, lam: np.ndarray, rho: float
+    ) -> Callable[[np.ndarray, np.ndarray, np.ndarray, tuple], float]:
         """First trial step of the theta-step's line search, from a 1-D model along the direction.
 
         Along ``theta + t d`` the model is the smooth part's quadratic model plus the
@@ -621,16 +677,27 @@ class _Workspace:
             if screen is None:  # every row
                 delta = self.rows.products(d)[0]
                 delta[self.inactive_rows] = 0.0
-                lam_r, lo_r, eta_at, eta_group, eta_coef = lam, self.lo, active_eta, self.eta_group, coef
+                lam_r, lo_r, eta_at, eta_group, eta_coef = (
+                    lam,
+                    self.lo,
+                    active_eta,
+                    self.eta_group,
+                    coef,
+                )
             else:  # the working rows of the evaluation's ball; the others stay inactive along the step
                 delta = screen.a @ d
                 lam_r, lo_r, quad = lam[screen.rows], screen.lo, quad[screen.rows]
                 eta_at, eta_group, eta_coef = screen.eta_pos, screen.eta_group, screen.eta_coef
             if eta_at.size and n_levels:
                 in_q = quad[eta_at]
-                num = np.bincount(eta_group, weights=np.where(in_q, eta_coef * delta[eta_at], 0.0),
-                                  minlength=n_levels)
-                den = np.bincount(eta_group, weights=np.where(in_q, eta_coef * eta_coef, 0.0), minlength=n_levels)
+                num = np.bincount(
+                    eta_group,
+                    weights=np.where(in_q, eta_coef * delta[eta_at], 0.0),
+                    minlength=n_levels,
+                )
+                den = np.bincount(
+                    eta_group, weights=np.where(in_q, eta_coef * eta_coef, 0.0), minlength=n_levels
+                )
                 eps = np.where(den > 0, -num / np.where(den > 0, den, 1.0), 0.0)
                 delta[eta_at] += eta_coef * eps[eta_group]
             slope = float(g @ d)
@@ -647,8 +714,11 @@ class _Workspace:
                 inner = base + t * step_d
                 mu = np.clip(inner, lo_r, self.cap)
                 inside = (inner > lo_r) & (inner < self.cap)
-                return (g_s + t * c_smooth + float(delta @ mu),
-                        c_smooth + rho * float(np.sum(np.where(inside, delta * delta, 0.0))))
+                return (
+                    g_s + t * c_smooth + float(delta @ mu),
+                    c_smooth + rho * float(np.sum(np.where(inside, delta * delta, 0.0))),
+                )
+
             lo_t, hi_t = 0.0, 1.0
             value, curvature = dphi(1.0)
             if value <= 0:
@@ -663,6 +733,7 @@ class _Workspace:
                 if abs(value) <= 1e-9 * abs(slope):
                     break
             return float(min(max(t, 1e-3), 1.0))
+
         return first_step
 
     def evaluate(self, theta: np.ndarray, lam: np.ndarray, rho: float) -> tuple:
@@ -714,8 +785,14 @@ class _Workspace:
         h[self.inactive_rows] = 0.0
         return h
 
-    def rescreen(self, theta: np.ndarray, eta: np.ndarray, lam: np.ndarray, radius: Optional[Radii],
-                 h: Optional[np.ndarray] = None) -> None:
+    def rescreen(
+        self,
+        theta: np.ndarray,
+        eta: np.ndarray,
+        lam: np.ndarray,
+        radius: Radii | None,
+        h: np.ndarray | None = None,
+    ) -> None:
         """Screen the rows for the ball of ``radius`` around ``(theta, eta)`` (multipliers ``lam``).
 
         The top-rated item below and the lowest-rated item above every reward level
@@ -734,29 +811,60 @@ class _Workspace:
             x = x_star[r.eta_item]  # the rated item's reward phi . theta
             upper = self.eta_upper
             group = self.eta_group
-            top_lower = self.eta_index.reduce(np.where(upper, -np.inf, x), n_levels, np.maximum, -np.inf)
-            low_upper = self.eta_index.reduce(np.where(upper, x, np.inf), n_levels, np.minimum, np.inf)
+            top_lower = self.eta_index.reduce(
+                np.where(upper, -np.inf, x), n_levels, np.maximum, -np.inf
+            )
+            low_upper = self.eta_index.reduce(
+                np.where(upper, x, np.inf), n_levels, np.minimum, np.inf
+            )
             extreme = np.where(upper, x <= low_upper[group], x >= top_lower[group])
             keep[self.eta_rows[extreme]] = True
         slack = radius.slack(r.norm_2, r.norm_1, np.abs(r.eta_coef))
-        self.screen = screen_rows(r, r.c, self.lo, r.eta_index, r.eta_coef, r.scale, slack, h, lam,
-                                  self.screenable, keep, theta, eta, radius, n_levels)
+        self.screen = screen_rows(
+            r,
+            r.c,
+            self.lo,
+            r.eta_index,
+            r.eta_coef,
+            r.scale,
+            slack,
+            h,
+            lam,
+            self.screenable,
+            keep,
+            theta,
+            eta,
+            radius,
+            n_levels,
+        )
 
-    def _eta_step_rows(self, screen: RowScreen, a_w: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
+    def _eta_step_rows(
+        self, screen: RowScreen, a_w: np.ndarray, lam: np.ndarray, rho: float
+    ) -> np.ndarray:
         """The exact eta-step from the working rows of ``screen`` (``a_w`` = their ``A @ theta``)."""
         n_levels = self.rows.n_thresholds
         if not n_levels:
             return np.zeros(0)
         # star reward of the row's item: the under rows hold phi / s (coefficient -1/s), the over rows -phi / s
         x = -a_w[screen.eta_pos] / screen.eta_coef
-        eta = minimize_reward_levels(x, lam[screen.rows[screen.eta_pos]], screen.eta_scale, screen.eta_group,
-                                     screen.eta_upper, n_levels, rho, self.cap, start=self._eta_last,
-                                     index=screen.eta_index)
+        eta = minimize_reward_levels(
+            x,
+            lam[screen.rows[screen.eta_pos]],
+            screen.eta_scale,
+            screen.eta_group,
+            screen.eta_upper,
+            n_levels,
+            rho,
+            self.cap,
+            start=self._eta_last,
+            index=screen.eta_index,
+        )
         self._eta_last = eta
         return eta
 
-    def eta_step(self, theta: np.ndarray, lam: np.ndarray, rho: float,
-                 a_theta: Optional[np.ndarray] = None) -> np.ndarray:
+    def eta_step(
+        self, theta: np.ndarray, lam: np.ndarray, rho: float, a_theta: np.ndarray | None = None
+    ) -> np.ndarray:
         """Exact minimiser over all reward levels (:func:`.reward_levels.minimize_reward_levels`).
 
         ``a_theta`` is accepted for compatibility; the star rewards come from the cached product.
@@ -764,21 +872,40 @@ class _Workspace:
         n_levels = self.rows.n_thresholds
         if not n_levels:
             return np.zeros(0)
-        x = self._full_products(theta)[1][self.rows.eta_item]  # star reward x = phi . theta of every term
+        x = self._full_products(theta)[1][
+            self.rows.eta_item
+        ]  # star reward x = phi . theta of every term
         # the previous levels are a good start: consecutive calls differ by one small step of theta
-        eta = minimize_reward_levels(x, lam[self.eta_rows], self.eta_scale, self.eta_group, self.eta_upper,
-                                     n_levels, rho, self.cap, start=self._eta_last, index=self.eta_index)
+        eta = minimize_reward_levels(
+            x,
+            lam[self.eta_rows],
+            self.eta_scale,
+            self.eta_group,
+            self.eta_upper,
+            n_levels,
+            rho,
+            self.cap,
+            start=self._eta_last,
+            index=self.eta_index,
+        )
         self._eta_last = eta
         return eta
 
 
-def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> SolverState:
+def _initial_state(
+    ws: _Workspace, settings: SolverSettings, state: SolverState | None
+) -> SolverState:
     """The state a call starts from: cold, or ``state`` with its multipliers padded to the grown blocks."""
     k = ws.mdp.n_features
     sizes = ws.rows.block_sizes()
     if state is None:
-        return SolverState(theta=np.zeros(k), eta=np.zeros(ws.rows.n_thresholds), levels=ws.rows.levels.copy(),
-                           multipliers={b: np.zeros(sizes[b]) for b in BLOCKS}, rho=settings.rho)
+        return SolverState(
+            theta=np.zeros(k),
+            eta=np.zeros(ws.rows.n_thresholds),
+            levels=ws.rows.levels.copy(),
+            multipliers={b: np.zeros(sizes[b]) for b in BLOCKS},
+            rho=settings.rho,
+        )
     if state.theta.shape != (k,):
         raise ValueError(f"state.theta: expected shape ({k},), got {state.theta.shape}")
     lam = {}
@@ -786,16 +913,25 @@ def _initial_state(ws: _Workspace, settings: SolverSettings, state: Optional[Sol
     for b in BLOCKS:
         old = np.asarray(state.multipliers.get(b, np.zeros(0)), float)
         if old.size > sizes[b]:
-            raise ValueError(f"state.multipliers[{b!r}]: has {old.size} rows but the feedback has {sizes[b]}; "
-                             "a state can only be resumed on the same or a grown feedback set")
+            raise ValueError(
+                f"state.multipliers[{b!r}]: has {old.size} rows but the feedback has {sizes[b]}; "
+                "a state can only be resumed on the same or a grown feedback set"
+            )
         grown |= old.size < sizes[b]
         lam[b] = np.concatenate([old, np.zeros(sizes[b] - old.size)])
     # resuming a cut-short solve continues with its penalty; after new constraints arrived, restart from
     # the initial one: the new rows start at lam = 0 and are violated, and a large penalty on violated
     # rows makes the first theta-steps crawl (measured: 265 vs 99 evaluations after +1% at 32x32)
     rho = float(np.clip(settings.rho if grown else state.rho, settings.rho_min, settings.rho_max))
-    return SolverState(theta=state.theta.astype(float).copy(), eta=state.eta.copy(), levels=state.levels.copy(),
-                       multipliers=lam, rho=rho, total_iterations=state.total_iterations, memory=state.memory)
+    return SolverState(
+        theta=state.theta.astype(float).copy(),
+        eta=state.eta.copy(),
+        levels=state.levels.copy(),
+        multipliers=lam,
+        rho=rho,
+        total_iterations=state.total_iterations,
+        memory=state.memory,
+    )
 
 
 # first screening radius of a warm start, relative to |theta|_inf (the ball widens whenever an iterate leaves it)
@@ -803,7 +939,14 @@ _WARM_RADIUS = 1e-3
 # the iterations of a call get at least this share of its time budget, however long the set-up took
 _ITERATION_SHARE = 0.5
 # settings whose change alters the theta-step's objective or model: an outer iteration in flight restarts
-_THETA_STEP_SETTINGS = ("l2", "multiplier_cap", "screening", "precondition", "inner_iterations", "lbfgs_memory")
+_THETA_STEP_SETTINGS = (
+    "l2",
+    "multiplier_cap",
+    "screening",
+    "precondition",
+    "inner_iterations",
+    "lbfgs_memory",
+)
 
 
 @dataclass
@@ -817,8 +960,8 @@ class _Iteration:
 
     gtol: float
     inner_done: int = 0
-    model: Optional[StructuredLBFGS] = None
-    current: Optional[tuple] = None
+    model: StructuredLBFGS | None = None
+    current: tuple | None = None
 
 
 @dataclass
@@ -827,7 +970,7 @@ class _Run:
 
     theta: np.ndarray
     eta: np.ndarray
-    lam: np.ndarray          # one multiplier per row id (append order)
+    lam: np.ndarray  # one multiplier per row id (append order)
     rho: float
     total_iterations: int
     memory: LBFGSMemory
@@ -837,27 +980,36 @@ class _Run:
     r_prim: float = np.inf
     r_dual: float = np.inf
     history: list = field(default_factory=list)
-    rho_max_since: Optional[int] = None
-    unsolved_at: int = 0     # the last iteration whose theta-step stopped short of its tolerance
-    theta_before: Optional[np.ndarray] = None  # theta and eta at the start of the previous outer iteration
-    eta_before: Optional[np.ndarray] = None
+    rho_max_since: int | None = None
+    unsolved_at: int = 0  # the last iteration whose theta-step stopped short of its tolerance
+    theta_before: np.ndarray | None = (
+        None  # theta and eta at the start of the previous outer iteration
+    )
+    eta_before: np.ndarray | None = None
     last_good: tuple = ()
-    inflight: Optional[_Iteration] = None
+    inflight: _Iteration | None = None
     restart_pending: bool = False  # start the next iteration as a fresh warm call would
-    grown: bool = False            # ... with the initial penalty (the feedback grew)
+    grown: bool = False  # ... with the initial penalty (the feedback grew)
 
     @classmethod
-    def start(cls, ws: _Workspace, settings: SolverSettings, state: Optional[SolverState]) -> "_Run":
+    def start(cls, ws: _Workspace, settings: SolverSettings, state: SolverState | None) -> _Run:
         """A run from ``state`` (None: cold), as every call of the functional :func:`solve` starts."""
         st = _initial_state(ws, settings, state)
         lam = np.clip(ws.rows.flatten(st.multipliers), ws.lo, ws.cap)
         lam[~ws.active] = 0.0
         eta = ws.eta_step(st.theta, lam, st.rho)
-        run = cls(theta=st.theta, eta=eta, lam=lam, rho=st.rho, total_iterations=st.total_iterations,
-                  memory=st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory),
-                  warm=state is not None,
-                  # cold: loose first theta-steps (the multipliers are far off anyway); warm: accurate from the start
-                  r_prim_norm=np.inf if state is None else 1.0, dual_tol=_initial_dual_tol(ws, settings))
+        run = cls(
+            theta=st.theta,
+            eta=eta,
+            lam=lam,
+            rho=st.rho,
+            total_iterations=st.total_iterations,
+            memory=st.memory if st.memory is not None else LBFGSMemory(settings.lbfgs_memory),
+            warm=state is not None,
+            # cold: loose first theta-steps (the multipliers are far off anyway); warm: accurate from the start
+            r_prim_norm=np.inf if state is None else 1.0,
+            dual_tol=_initial_dual_tol(ws, settings),
+        )
         run.eta_before = eta
         run.last_good = (run.theta.copy(), eta.copy(), lam.copy())
         return run
@@ -879,7 +1031,9 @@ class _Run:
 
 
 def _initial_dual_tol(ws: _Workspace, settings: SolverSettings) -> float:
-    return settings.eps_abs + settings.eps_rel * max(1.0, float(np.abs(ws.phi_hat).max(initial=0.0)))
+    return settings.eps_abs + settings.eps_rel * max(
+        1.0, float(np.abs(ws.phi_hat).max(initial=0.0))
+    )
 
 
 class ConstraintSolver:
@@ -915,14 +1069,14 @@ class ConstraintSolver:
     #: The learning model this solver implements (``SolverSettings.model`` picks it in :func:`.solvers.make_solver`).
     model = "constraints"
 
-    def __init__(self, mdp: MDP, settings: Optional[SolverSettings] = None) -> None:
+    def __init__(self, mdp: MDP, settings: SolverSettings | None = None) -> None:
         self.mdp = mdp
         self.settings = settings or SolverSettings()
         self._ws = _Workspace(mdp, settings=self.settings)
-        self._run: Optional[_Run] = None
+        self._run: _Run | None = None
         self._uid = uuid.uuid4().hex[:12]
         self._calls = 0
-        self._token: Optional[str] = None  # the token of the state returned last
+        self._token: str | None = None  # the token of the state returned last
 
     @property
     def workspace(self) -> _Workspace:
@@ -934,10 +1088,16 @@ class ConstraintSolver:
         self._ws = _Workspace(self.mdp, settings=self.settings)
         self._run, self._token = None, None
 
-    def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
-              state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-              max_seconds: Optional[float] = None,
-              callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    def solve(
+        self,
+        feedback: FeedbackSet,
+        *,
+        settings: SolverSettings | None = None,
+        state: SolverState | None = None,
+        max_iterations: int | None = None,
+        max_seconds: float | None = None,
+        callback: Callable[[int, float, float], bool] | None = None,
+    ) -> SolveResult:
         """One bounded call on ``feedback`` (which only ever grows between calls).
 
         Parameters
@@ -963,11 +1123,19 @@ class ConstraintSolver:
             With ``setup_seconds`` (workspace and run set-up) and ``iteration_seconds``.
         """
         with threadpool_limits(limits=1, user_api="blas"):
-            return self._solve(feedback, settings or self.settings, state, max_iterations, max_seconds, callback)
+            return self._solve(
+                feedback, settings or self.settings, state, max_iterations, max_seconds, callback
+            )
 
-    def _solve(self, feedback: FeedbackSet, settings: SolverSettings, state: Optional[SolverState],
-               max_iterations: Optional[int], max_seconds: Optional[float],
-               callback: Optional[Callable[[int, float, float], bool]]) -> SolveResult:
+    def _solve(
+        self,
+        feedback: FeedbackSet,
+        settings: SolverSettings,
+        state: SolverState | None,
+        max_iterations: int | None,
+        max_seconds: float | None,
+        callback: Callable[[int, float, float], bool] | None,
+    ) -> SolveResult:
         t_start = time.perf_counter()
         if state is not None and state.model != self.model:
             state = None  # another model's state: a clean (cold) solve
@@ -977,8 +1145,13 @@ class ConstraintSolver:
         ws.configure(settings)
         radius = ws.screen.radius if ws.screen is not None else None
         report = ws.sync(feedback)
-        own = (state is not None and self._run is not None and state.token is not None
-               and state.token == self._token and not report.rebuilt)
+        own = (
+            state is not None
+            and self._run is not None
+            and state.token is not None
+            and state.token == self._token
+            and not report.rebuilt
+        )
         continued = False
         if not own:
             run = self._run = _Run.start(ws, settings, state)
@@ -986,15 +1159,22 @@ class ConstraintSolver:
             run = self._run
             if report.appended_rows:
                 run.lam = np.concatenate([run.lam, np.zeros(report.appended_rows)])
-                run.last_good = (*run.last_good[:2], np.concatenate([run.last_good[2],
-                                                                     np.zeros(report.appended_rows)]))
+                run.last_good = (
+                    *run.last_good[:2],
+                    np.concatenate([run.last_good[2], np.zeros(report.appended_rows)]),
+                )
             if report.appended_rows or report.levels_changed:
                 run.grown = run.restart_pending = True
             if settings != previous:
                 run.restart_pending = True
             it = run.inflight
-            if it is not None and (report.levels_changed or any(
-                    getattr(settings, name) != getattr(previous, name) for name in _THETA_STEP_SETTINGS)):
+            if it is not None and (
+                report.levels_changed
+                or any(
+                    getattr(settings, name) != getattr(previous, name)
+                    for name in _THETA_STEP_SETTINGS
+                )
+            ):
                 run.inflight = it = None
             if it is not None and report.appended_rows:
                 # the theta-step goes on with the new rows in its objective: new model, fresh evaluation,
@@ -1012,22 +1192,42 @@ class ConstraintSolver:
             budget = max(0.0, float(max_seconds))
             deadline = max(t_start + budget, t_iterate + _ITERATION_SHARE * budget)
         limit = settings.max_iterations if max_iterations is None else int(max_iterations)
-        status, iterations = self._advance(run, ws, settings, limit, deadline, callback,
-                                           must_step=max_seconds is None or max_seconds > 0)
+        status, iterations = self._advance(
+            run,
+            ws,
+            settings,
+            limit,
+            deadline,
+            callback,
+            must_step=max_seconds is None or max_seconds > 0,
+        )
         run.total_iterations += iterations
         t_report = time.perf_counter()
         self._calls += 1
         self._token = f"{self._uid}-{self._calls}"
         result = _result(ws, settings, run, status, iterations, feedback, self._token)
         seconds = time.perf_counter() - t_start
-        return dataclasses.replace(result, warm_start=state is not None, seconds=seconds,
-                                   setup_seconds=t_iterate - t_start,
-                                   iteration_seconds=t_report - t_iterate, appended_rows=report.appended_rows,
-                                   rebuilt=report.rebuilt, continued=continued)
+        return dataclasses.replace(
+            result,
+            warm_start=state is not None,
+            seconds=seconds,
+            setup_seconds=t_iterate - t_start,
+            iteration_seconds=t_report - t_iterate,
+            appended_rows=report.appended_rows,
+            rebuilt=report.rebuilt,
+            continued=continued,
+        )
 
-    def _advance(self, run: _Run, ws: _Workspace, settings: SolverSettings, limit: int,
-                 deadline: Optional[float], callback: Optional[Callable[[int, float, float], bool]],
-                 must_step: bool) -> tuple[SolveStatus, int]:
+    def _advance(
+        self,
+        run: _Run,
+        ws: _Workspace,
+        settings: SolverSettings,
+        limit: int,
+        deadline: float | None,
+        callback: Callable[[int, float, float], bool] | None,
+        must_step: bool,
+    ) -> tuple[SolveStatus, int]:
         """Outer iterations until convergence, a limit, the deadline or the callback; returns (status, count).
 
         With ``must_step`` the first pass ignores the deadline, so the call takes at
@@ -1054,16 +1254,23 @@ class ConstraintSolver:
                     # a ball twice as wide as the last outer iteration moved (a cold start moves too far to screen)
                     size = max(1.0, float(np.abs(run.theta).max(initial=0.0)))
                     if run.theta_before is not None:
-                        radius = Radii.of_motion(run.theta - run.theta_before, run.eta - run.eta_before,
-                                                 floor=1e-9 * size)
+                        radius = Radii.of_motion(
+                            run.theta - run.theta_before,
+                            run.eta - run.eta_before,
+                            floor=1e-9 * size,
+                        )
                     elif run.warm:
-                        radius = Radii(_WARM_RADIUS * size, _WARM_RADIUS * size, _WARM_RADIUS * size)
+                        radius = Radii(
+                            _WARM_RADIUS * size, _WARM_RADIUS * size, _WARM_RADIUS * size
+                        )
                     else:
                         radius = None
                     ws.rescreen(run.theta, run.eta, run.lam, radius)
                 run.theta_before, run.eta_before = run.theta.copy(), run.eta.copy()
                 # theta-step (eta minimised exactly inside every evaluation), inexact early, exact late
-                run.inflight = _Iteration(gtol=run.dual_tol * float(np.clip(0.3 * run.r_prim_norm, 0.5, 1e3)))
+                run.inflight = _Iteration(
+                    gtol=run.dual_tol * float(np.clip(0.3 * run.r_prim_norm, 0.5, 1e3))
+                )
             it = run.inflight
             theta, lam, rho = run.theta, run.lam, run.rho
             remaining = max(settings.inner_iterations - it.inner_done, 0)
@@ -1073,15 +1280,31 @@ class ConstraintSolver:
                 start = fun(theta) if it.current is None else it.current
                 if it.model is None:
                     sigma = 1.0 / memory.gamma() if memory.pairs else max(ws.l2, 1e-3)
-                    it.model = StructuredLBFGS(memory, PenaltyCurvature(ws.penalty_rows, start[3][0], rho, sigma),
-                                               quad_of=lambda extra: extra[0])
-                out = minimize_quasi_newton(fun, theta, it.model, gtol=it.gtol, max_iterations=remaining,
-                                            f0=start, should_stop=deadline_passed,
-                                            first_step=ws.step_length_model(lam, rho))
+                    it.model = StructuredLBFGS(
+                        memory,
+                        PenaltyCurvature(ws.penalty_rows, start[3][0], rho, sigma),
+                        quad_of=lambda extra: extra[0],
+                    )
+                out = minimize_quasi_newton(
+                    fun,
+                    theta,
+                    it.model,
+                    gtol=it.gtol,
+                    max_iterations=remaining,
+                    f0=start,
+                    should_stop=deadline_passed,
+                    first_step=ws.step_length_model(lam, rho),
+                )
             else:
-                out = minimize_lbfgs(lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2], theta, memory,
-                                     gtol=it.gtol, max_iterations=remaining,
-                                     f0=None if it.current is None else it.current[:2], should_stop=deadline_passed)
+                out = minimize_lbfgs(
+                    lambda x: ws.lagrangian_value_grad(x, lam, rho)[:2],  # noqa: B023 (called now)
+                    theta,
+                    memory,
+                    gtol=it.gtol,
+                    max_iterations=remaining,
+                    f0=None if it.current is None else it.current[:2],
+                    should_stop=deadline_passed,
+                )
             if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
                 run.theta, run.eta, run.lam = (a.copy() for a in run.last_good)
                 run.inflight = None
@@ -1096,8 +1319,11 @@ class ConstraintSolver:
             run.eta = eta
             if out.interrupted and not out.converged:
                 # cut short by the deadline: keep theta, leave the multipliers; the next call continues here
-                it.current = ((out.fun, out.grad, out.smooth_grad, out.extra) if out.extra is not None
-                              else (out.fun, out.grad))
+                it.current = (
+                    (out.fun, out.grad, out.smooth_grad, out.extra)
+                    if out.extra is not None
+                    else (out.fun, out.grad)
+                )
                 status = SolveStatus.TIME_LIMIT
                 break
             run.inflight = None
@@ -1109,16 +1335,27 @@ class ConstraintSolver:
             # (as OSQP does), not with the residuals themselves, which vanish at the optimum
             atl = ws.at_times(lam_new) if n_rows else np.zeros_like(theta)
             phi_tilde = grad_al - atl - ws.l2 * theta + ws.phi_hat
-            dual_scale = max(float(np.abs(phi_tilde).max(initial=0.0)), float(np.abs(ws.phi_hat).max(initial=0.0)),
-                             float(np.abs(ws.l2 * theta).max(initial=0.0)), float(np.abs(atl).max(initial=0.0)))
+            dual_scale = max(
+                float(np.abs(phi_tilde).max(initial=0.0)),
+                float(np.abs(ws.phi_hat).max(initial=0.0)),
+                float(np.abs(ws.l2 * theta).max(initial=0.0)),
+                float(np.abs(atl).max(initial=0.0)),
+            )
             if n_rows:
                 ah = ws.a_times(theta)
-                prim_scale = max(float(np.abs(ah[ws.active]).max(initial=0.0)),
-                                 float(np.abs(ws.rows.c).max(initial=0.0)), 1.0)
+                prim_scale = max(
+                    float(np.abs(ah[ws.active]).max(initial=0.0)),
+                    float(np.abs(ws.rows.c).max(initial=0.0)),
+                    1.0,
+                )
             else:
                 prim_scale = 1.0
-            if not (np.isfinite(r_prim) and np.isfinite(r_dual) and np.all(np.isfinite(lam_new))
-                    and np.all(np.isfinite(eta))):
+            if not (
+                np.isfinite(r_prim)
+                and np.isfinite(r_dual)
+                and np.all(np.isfinite(lam_new))
+                and np.all(np.isfinite(eta))
+            ):
                 run.theta, run.eta, run.lam = (a.copy() for a in run.last_good)
                 status = SolveStatus.NUMERICAL_ERROR
                 break
@@ -1132,7 +1369,9 @@ class ConstraintSolver:
             if r_prim <= prim_tol and r_dual <= run.dual_tol:
                 status = SolveStatus.CONVERGED
                 break
-            if callback is not None and callback(run.total_iterations + iterations, r_prim, r_dual):
+            if callback is not None and callback(
+                run.total_iterations + iterations, r_prim, r_dual
+            ):
                 status = SolveStatus.ITERATION_LIMIT
                 break
             # infeasibility: hard constraints whose residual stalls although rho is at its maximum and every
@@ -1144,10 +1383,15 @@ class ConstraintSolver:
                 run.unsolved_at = iterations
             if settings.multiplier_cap is None and n_rows:
                 if rho >= settings.rho_max * (1 - 1e-12):
-                    run.rho_max_since = iterations if run.rho_max_since is None else run.rho_max_since
+                    run.rho_max_since = (
+                        iterations if run.rho_max_since is None else run.rho_max_since
+                    )
                     w = settings.stall_iterations
-                    if (iterations - max(run.rho_max_since, run.unsolved_at) >= w and len(history) > w
-                            and history[-1] >= 0.99 * history[-1 - w]):
+                    if (
+                        iterations - max(run.rho_max_since, run.unsolved_at) >= w
+                        and len(history) > w
+                        and history[-1] >= 0.99 * history[-1 - w]
+                    ):
                         status = SolveStatus.INFEASIBLE
                         break
                 if float(np.abs(lam).max(initial=0.0)) > 1e12:
@@ -1166,10 +1410,16 @@ class ConstraintSolver:
         return status, iterations
 
 
-def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = None, *,
-          state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-          max_seconds: Optional[float] = None,
-          callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+def solve(
+    mdp: MDP,
+    feedback: FeedbackSet,
+    settings: SolverSettings | None = None,
+    *,
+    state: SolverState | None = None,
+    max_iterations: int | None = None,
+    max_seconds: float | None = None,
+    callback: Callable[[int, float, float], bool] | None = None,
+) -> SolveResult:
     """Learn reward weights consistent with all feedback (one call of a fresh :class:`ConstraintSolver`).
 
     ``settings.model`` picks the learning model: ``"constraints"`` (the paper's
@@ -1209,14 +1459,33 @@ def solve(mdp: MDP, feedback: FeedbackSet, settings: Optional[SolverSettings] = 
         from .likelihood import solve_likelihood  # imports this module's types
 
         with threadpool_limits(limits=1, user_api="blas"):
-            return solve_likelihood(mdp, feedback, settings, state=state, max_iterations=max_iterations,
-                                    max_seconds=max_seconds, callback=callback)
-    return ConstraintSolver(mdp, settings).solve(feedback, state=state, max_iterations=max_iterations,
-                                                 max_seconds=max_seconds, callback=callback)
+            return solve_likelihood(
+                mdp,
+                feedback,
+                settings,
+                state=state,
+                max_iterations=max_iterations,
+                max_seconds=max_seconds,
+                callback=callback,
+            )
+    return ConstraintSolver(mdp, settings).solve(
+        feedback,
+        state=state,
+        max_iterations=max_iterations,
+        max_seconds=max_seconds,
+        callback=callback,
+    )
 
 
-def _result(ws: _Workspace, settings: SolverSettings, run: _Run, status: SolveStatus, iterations: int,
-            feedback: FeedbackSet, token: Optional[str]) -> SolveResult:
+def _result(
+    ws: _Workspace,
+    settings: SolverSettings,
+    run: _Run,
+    status: SolveStatus,
+    iterations: int,
+    feedback: FeedbackSet,
+    token: str | None,
+) -> SolveResult:
     theta, eta, lam, rho = run.theta, run.eta, run.lam, run.rho
     g, _ = maxent_dual(ws.mdp, theta, ws.phi_hat)
     objective = g + 0.5 * settings.l2 * float(theta @ theta)
@@ -1234,13 +1503,17 @@ def _result(ws: _Workspace, settings: SolverSettings, run: _Run, status: SolveSt
             pos = rows.block_rows(b)
             if pos.size:
                 kind = _BLOCK_KIND[b]
-                max_violation[kind] = max(max_violation[kind], float((viol[pos] * rows.scale[pos]).max()))
+                max_violation[kind] = max(
+                    max_violation[kind], float((viol[pos] * rows.scale[pos]).max())
+                )
                 if settings.multiplier_cap is not None:
                     lam_b = lam[pos]
                     at_cap = np.flatnonzero(np.abs(lam_b) >= ws.cap * (1 - 1e-9))
                     ids = feedback.ids[kind]
-                    conflicts += [Conflict(kind, int(i), ids[i] if i < len(ids) else None,
-                                           float(lam_b[i])) for i in at_cap]
+                    conflicts += [
+                        Conflict(kind, int(i), ids[i] if i < len(ids) else None, float(lam_b[i]))
+                        for i in at_cap
+                    ]
     # one conflict per item (a star item may hit the cap on both sides)
     seen: set = set()
     unique = []
@@ -1250,20 +1523,48 @@ def _result(ws: _Workspace, settings: SolverSettings, run: _Run, status: SolveSt
             unique.append(c)
     message = _MESSAGES[status]
     multipliers = rows.split(lam)
-    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=rows.levels.copy(),
-                            multipliers=multipliers, rho=rho, total_iterations=run.total_iterations,
-                            memory=run.memory, token=token)
-    return SolveResult(theta=theta.copy(), eta=eta.copy(), levels=rows.levels.copy(),
-                       multipliers=multipliers, rho=rho, status=status, message=message, iterations=iterations,
-                       primal_residual=float(run.r_prim if iterations else np.inf),
-                       dual_residual=float(run.r_dual if iterations else np.inf), objective=float(objective),
-                       penalty=penalty, max_violation=max_violation, conflicts=tuple(unique), seconds=0.0,
-                       warm_start=run.warm, state=new_state, n_evaluations=ws.n_eval,
-                       n_screened=ws.n_eval - ws.n_full)
+    new_state = SolverState(
+        theta=theta.copy(),
+        eta=eta.copy(),
+        levels=rows.levels.copy(),
+        multipliers=multipliers,
+        rho=rho,
+        total_iterations=run.total_iterations,
+        memory=run.memory,
+        token=token,
+    )
+    return SolveResult(
+        theta=theta.copy(),
+        eta=eta.copy(),
+        levels=rows.levels.copy(),
+        multipliers=multipliers,
+        rho=rho,
+        status=status,
+        message=message,
+        iterations=iterations,
+        primal_residual=float(run.r_prim if iterations else np.inf),
+        dual_residual=float(run.r_dual if iterations else np.inf),
+        objective=float(objective),
+        penalty=penalty,
+        max_violation=max_violation,
+        conflicts=tuple(unique),
+        seconds=0.0,
+        warm_start=run.warm,
+        state=new_state,
+        n_evaluations=ws.n_eval,
+        n_screened=ws.n_eval - ws.n_full,
+    )
 
 
-def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: Optional[np.ndarray] = None,
-                   gtol: float = 1e-6, max_iterations: int = 5000) -> tuple[np.ndarray, int, float]:
+def solve_isolated(
+    mdp: MDP,
+    phi_hat: np.ndarray,
+    *,
+    l2: float = 0.01,
+    theta0: np.ndarray | None = None,
+    gtol: float = 1e-6,
+    max_iterations: int = 5000,
+) -> tuple[np.ndarray, int, float]:
     """Plain regularised MaxEnt IRL: ``argmin G(theta) + l2/2 |theta|^2`` by L-BFGS.
 
     Returns
@@ -1280,12 +1581,19 @@ def solve_isolated(mdp: MDP, phi_hat: np.ndarray, *, l2: float = 0.01, theta0: O
         return v + 0.5 * l2 * float(x @ x), g + l2 * x
 
     with threadpool_limits(limits=1, user_api="blas"):  # as in solve(): comparable timings
-        res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                       options={"maxiter": max_iterations, "gtol": gtol, "ftol": 1e-15, "maxcor": 20})
+        res = minimize(
+            fun,
+            x0,
+            jac=True,
+            method="L-BFGS-B",
+            options={"maxiter": max_iterations, "gtol": gtol, "ftol": 1e-15, "maxcor": 20},
+        )
     return np.asarray(res.x), int(res.nit), time.perf_counter() - t0
 
 
-def regularized_objective(mdp: MDP, feedback: FeedbackSet, theta: np.ndarray, settings: SolverSettings) -> float:
+def regularized_objective(
+    mdp: MDP, feedback: FeedbackSet, theta: np.ndarray, settings: SolverSettings
+) -> float:
     """``G(theta) + l2/2 |theta|^2``: what :attr:`SolveResult.objective` reports.
 
     Useful to compare solutions from different solvers of the same problem.

@@ -6,6 +6,7 @@ on every call costs O(stored rows); :class:`GrowableArray` appends into spare
 capacity instead and doubles it when full, so a call pays for the new rows only
 (plus, amortised, at most one more copy of each entry).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,14 +40,14 @@ class GrowableArray:
     @property
     def view(self) -> np.ndarray:
         """The used entries (a view into the buffer; do not keep it across appends)."""
-        return self._data[:self._n]
+        return self._data[: self._n]
 
     def reserve(self, n: int) -> None:
         """Make room for ``n`` more entries (at least doubling the capacity when it grows)."""
         need = self._n + int(n)
         if need > self._data.size:
             grown = np.empty(max(need, 2 * self._data.size), dtype=self._data.dtype)
-            grown[:self._n] = self._data[:self._n]
+            grown[: self._n] = self._data[: self._n]
             self.moved += self._n
             self._data = grown
 
@@ -55,7 +56,7 @@ class GrowableArray:
         values = np.asarray(values)
         k = int(values.size)
         self.reserve(k)
-        self._data[self._n:self._n + k] = values.ravel()
+        self._data[self._n : self._n + k] = values.ravel()
         self._n += k
 
     def clear(self) -> None:

@@ -29,11 +29,11 @@ new since the previous one, not for the whole lifetime of the store:
 (fewer rows, or a prefix that differs in its non-zero count or in probed rows)
 and rebuilds from scratch.
 """
+
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -43,7 +43,7 @@ from .constraints import BLOCKS
 from .feedback import FeedbackSet, GrowableRows
 from .reward_levels import AppendableGroupIndex
 
-__all__ = ["ConstraintRows", "SyncReport", "ROW_KINDS"]
+__all__ = ["ROW_KINDS", "ConstraintRows", "SyncReport"]
 
 #: Feedback kinds that carry constraint rows, with the block codes of their rows.
 ROW_KINDS: tuple[str, ...] = ("preference", "oracle", "star_rating")
@@ -118,22 +118,28 @@ class ConstraintRows:
     # ------------------------------------------------------------------ storage
     def _clear(self) -> None:
         f8, i8, b1 = np.float64, np.int64, np.bool_
-        self._block = GrowableArray(np.int8)       # block code of every row
-        self._local = GrowableArray(i8)            # row of its kind in the feedback (the rating, for star rows)
-        self._scale = GrowableArray(f8)            # |phi_i| (1 for an empty row)
-        self._c = GrowableArray(f8)                # scaled offset (oracle reward / scale)
-        self._eta_index = GrowableArray(i8)        # reward level coupled to (-1: none)
-        self._eta_coef = GrowableArray(f8)         # its coefficient (0: none)
-        self._active = GrowableArray(b1)           # False for a star side without a threshold
-        self._equality = GrowableArray(b1)         # oracle rows
-        self._norm_1 = GrowableArray(f8)           # |a_i|_1
-        self._norm_2 = GrowableArray(b1)           # |a_i|_2: exactly 1 (True), or 0 for an empty row
+        self._block = GrowableArray(np.int8)  # block code of every row
+        self._local = GrowableArray(
+            i8
+        )  # row of its kind in the feedback (the rating, for star rows)
+        self._scale = GrowableArray(f8)  # |phi_i| (1 for an empty row)
+        self._c = GrowableArray(f8)  # scaled offset (oracle reward / scale)
+        self._eta_index = GrowableArray(i8)  # reward level coupled to (-1: none)
+        self._eta_coef = GrowableArray(f8)  # its coefficient (0: none)
+        self._active = GrowableArray(b1)  # False for a star side without a threshold
+        self._equality = GrowableArray(b1)  # oracle rows
+        self._norm_1 = GrowableArray(f8)  # |a_i|_1
+        self._norm_2 = GrowableArray(b1)  # |a_i|_2: exactly 1 (True), or 0 for an empty row
         # phi_i . w (a fixed random w) of the probed feedback rows of each kind: rows 2**k and the last one
         self._signatures: dict[str, dict[int, float]] = {k: {} for k in ROW_KINDS}
-        self._pos = {b: GrowableArray(i8) for b in BLOCKS}  # ids of each block's rows, in feedback order
-        self._kind_factor = {k: GrowableArray(f8) for k in ROW_KINDS}  # 1 / scale, in feedback order
-        self._inactive = GrowableArray(i8)         # ids of inactive rows
-        self._star_level = GrowableArray(i8)       # level index of every rating
+        self._pos = {
+            b: GrowableArray(i8) for b in BLOCKS
+        }  # ids of each block's rows, in feedback order
+        self._kind_factor = {
+            k: GrowableArray(f8) for k in ROW_KINDS
+        }  # 1 / scale, in feedback order
+        self._inactive = GrowableArray(i8)  # ids of inactive rows
+        self._star_level = GrowableArray(i8)  # level index of every rating
         self.levels = np.zeros(0)
         # terms of the eta-step: rows coupled to a reward level, in id order
         self._eta_rows = GrowableArray(i8)
@@ -147,9 +153,27 @@ class ConstraintRows:
         self.phi_hat = np.zeros(self.n_features)
 
     def _buffers(self) -> list:
-        return [self._block, self._local, self._scale, self._c, self._eta_index, self._eta_coef, self._active,
-                self._equality, self._norm_1, self._norm_2, self._inactive, self._star_level, self._eta_rows,
-                self._eta_item, self._eta_group, self._eta_coef_terms, self._eta_scale_terms, *self._pos.values(), *self._kind_factor.values()]
+        return [
+            self._block,
+            self._local,
+            self._scale,
+            self._c,
+            self._eta_index,
+            self._eta_coef,
+            self._active,
+            self._equality,
+            self._norm_1,
+            self._norm_2,
+            self._inactive,
+            self._star_level,
+            self._eta_rows,
+            self._eta_item,
+            self._eta_group,
+            self._eta_coef_terms,
+            self._eta_scale_terms,
+            *self._pos.values(),
+            *self._kind_factor.values(),
+        ]
 
     def _moved(self) -> int:
         return sum(b.moved for b in self._buffers()) + self._eta_group_index.moved
@@ -299,8 +323,11 @@ class ConstraintRows:
 
     @staticmethod
     def _kinds(feedback: FeedbackSet) -> tuple[tuple[str, GrowableRows], ...]:
-        return (("preference", feedback.preferences), ("oracle", feedback.oracle),
-                ("star_rating", feedback.star_ratings))
+        return (
+            ("preference", feedback.preferences),
+            ("oracle", feedback.oracle),
+            ("star_rating", feedback.star_ratings),
+        )
 
     def sync(self, feedback: FeedbackSet) -> SyncReport:
         """Append the rows of ``feedback`` beyond those held (or rebuild if it is not an extension).
@@ -338,9 +365,14 @@ class ConstraintRows:
             written += self._recouple_stars(star)
         self.phi_hat = feedback.phi_hat
         self.total_rows_written += written
-        return SyncReport(appended=appended, appended_rows=self.n_rows - m_before, rebuilt=rebuilt and held_before > 0,
-                          levels_changed=levels_changed, rows_written=written,
-                          entries_moved=self._moved() - moved_before)
+        return SyncReport(
+            appended=appended,
+            appended_rows=self.n_rows - m_before,
+            rebuilt=rebuilt and held_before > 0,
+            levels_changed=levels_changed,
+            rows_written=written,
+            entries_moved=self._moved() - moved_before,
+        )
 
     def _star_coupling(self, level: np.ndarray, scale: np.ndarray) -> tuple:
         """(eta_index, eta_coef, active) of the under and the over rows of ratings at ``level``."""
@@ -354,7 +386,7 @@ class ConstraintRows:
     def _append(self, kind: str, rows: GrowableRows, n0: int, n1: int) -> int:
         """Append feedback rows ``n0:n1`` of one kind; returns the constraint rows written."""
         mat = rows.matrix()
-        ip = mat.indptr[n0:n1 + 1].astype(np.int64)
+        ip = mat.indptr[n0 : n1 + 1].astype(np.int64)
         lo, hi = int(ip[0]), int(ip[-1])
         rel = ip - lo
         scale = rows.norms[n0:n1]
@@ -391,7 +423,12 @@ class ConstraintRows:
 
         def pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
             return np.stack([a, b], axis=1).ravel()
-        self._block.extend(pairs(np.full(k, _CODE["star_under"], np.int8), np.full(k, _CODE["star_over"], np.int8)))
+
+        self._block.extend(
+            pairs(
+                np.full(k, _CODE["star_under"], np.int8), np.full(k, _CODE["star_over"], np.int8)
+            )
+        )
         self._local.extend(pairs(local, local))
         self._scale.extend(pairs(scale, scale))
         self._c.extend(np.zeros(2 * k))
@@ -430,7 +467,9 @@ class ConstraintRows:
         """Probe rows of feedback rows ``n0:n1``: every power of two and the new last row (O(log n) kept)."""
         probes = self._signatures[kind]
         last = n0 - 1
-        if last > 0 and last & (last - 1):  # the previous last row, unless it is a power of two (kept for good)
+        if last > 0 and last & (
+            last - 1
+        ):  # the previous last row, unless it is a power of two (kept for good)
             probes.pop(last, None)
         rows = {n1 - 1} | ({0} if n0 == 0 else set())
         p = 1
@@ -450,7 +489,10 @@ class ConstraintRows:
         scale = star.norms[:n]
         under, over = self._star_coupling(level, scale)
         eta_index, eta_coef, active = self._eta_index.view, self._eta_coef.view, self._active.view
-        for ids, (idx, coef, act) in ((self._pos["star_under"].view, under), (self._pos["star_over"].view, over)):
+        for ids, (idx, coef, act) in (
+            (self._pos["star_under"].view, under),
+            (self._pos["star_over"].view, over),
+        ):
             eta_index[ids] = idx
             eta_coef[ids] = coef
             active[ids] = act
@@ -459,8 +501,12 @@ class ConstraintRows:
         rows = np.flatnonzero(eta_index >= 0)
         self._eta_rows.clear()
         self._eta_rows.extend(rows)
-        for buffer, values in ((self._eta_item, self._local.view[rows]), (self._eta_group, eta_index[rows]),
-                               (self._eta_coef_terms, eta_coef[rows]), (self._eta_scale_terms, self._scale.view[rows])):
+        for buffer, values in (
+            (self._eta_item, self._local.view[rows]),
+            (self._eta_group, eta_index[rows]),
+            (self._eta_coef_terms, eta_coef[rows]),
+            (self._eta_scale_terms, self._scale.view[rows]),
+        ):
             buffer.clear()
             buffer.extend(values)
         self._eta_group_index.reset(eta_index[rows], self.n_thresholds)
@@ -489,8 +535,9 @@ class ConstraintRows:
         """Feedback rows held per kind (``preference``, ``oracle``, ``star_rating``)."""
         return {k: n for k, (n, _) in self._held.items()}
 
-    def products_since(self, theta: np.ndarray, held: dict[str, int], first_row: int) -> tuple[np.ndarray,
-                                                                                               np.ndarray]:
+    def products_since(
+        self, theta: np.ndarray, held: dict[str, int], first_row: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`products` of the rows appended since the rows of each kind were ``held`` (ids from
         ``first_row`` on): ``(A @ theta of those rows, rewards of the new ratings)``, computed exactly as
         :meth:`products` computes them.  Cost: the new rows."""
@@ -548,7 +595,11 @@ class ConstraintRows:
             mat = self._mats.get(kind)
             if mat is None:
                 continue
-            sel = np.flatnonzero(np.isin(blk, codes)) if len(codes) > 1 else np.flatnonzero(blk == codes[0])
+            sel = (
+                np.flatnonzero(np.isin(blk, codes))
+                if len(codes) > 1
+                else np.flatnonzero(blk == codes[0])
+            )
             if not sel.size:
                 continue
             ip = mat.indptr
@@ -569,12 +620,16 @@ class ConstraintRows:
             if not count:
                 continue
             which = np.repeat(np.arange(sel.size), length)
-            within = np.arange(count, dtype=np.int64) - np.repeat(np.cumsum(length) - length, length)
+            within = np.arange(count, dtype=np.int64) - np.repeat(
+                np.cumsum(length) - length, length
+            )
             src = starts[sel][which] + within
             dst = indptr[sel][which] + within
             indices[dst] = mat.indices[src]
             data[dst] = mat.data[src] * factor[sel][which]
-        out = sp.csr_matrix((data, indices, indptr.astype(index_dtype)), shape=(n, self.n_features))
+        out = sp.csr_matrix(
+            (data, indices, indptr.astype(index_dtype)), shape=(n, self.n_features)
+        )
         out.has_sorted_indices = True
         return out
 
@@ -582,7 +637,9 @@ class ConstraintRows:
         """Every row as a CSR matrix in id order (a copy: for tests and diagnostics)."""
         return self.take(np.arange(self.n_rows))
 
-    def residual(self, theta: np.ndarray, eta: np.ndarray, a_theta: Optional[np.ndarray] = None) -> np.ndarray:
+    def residual(
+        self, theta: np.ndarray, eta: np.ndarray, a_theta: np.ndarray | None = None
+    ) -> np.ndarray:
         """``h(theta, eta)`` of every row (scaled); inactive rows get ``-inf``.  ``a_theta`` = ``A @ theta``."""
         h = (self.products(theta)[0] if a_theta is None else a_theta) - self.c
         if self.eta_rows.size:
@@ -597,7 +654,7 @@ class ConstraintRows:
         for b in BLOCKS:
             values = np.asarray(per_block.get(b, np.zeros(0)), dtype=np.float64)
             pos = self._pos[b].view
-            out[pos[:values.size]] = values[:pos.size]
+            out[pos[: values.size]] = values[: pos.size]
         return out
 
     def split(self, vector: np.ndarray) -> dict[str, np.ndarray]:

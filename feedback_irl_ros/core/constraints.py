@@ -17,6 +17,7 @@ Star rows exist for every rated item in both blocks; rows that do not apply
 (no threshold above / below the item's level) are *inactive* and keep a zero
 multiplier.  This keeps the multiplier layout stable when new levels appear.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ import scipy.sparse as sp
 
 from .feedback import FeedbackSet
 
-__all__ = ["ConstraintSystem", "BLOCKS", "build_constraints"]
+__all__ = ["BLOCKS", "ConstraintSystem", "build_constraints"]
 
 #: Row blocks in order.
 BLOCKS: tuple[str, ...] = ("preference", "oracle", "star_under", "star_over")
@@ -91,7 +92,9 @@ class ConstraintSystem:
             start += self.block_sizes[b]
         raise KeyError(name)
 
-    def residual(self, theta: np.ndarray, eta: np.ndarray, a_theta: np.ndarray | None = None) -> np.ndarray:
+    def residual(
+        self, theta: np.ndarray, eta: np.ndarray, a_theta: np.ndarray | None = None
+    ) -> np.ndarray:
         """``h(theta, eta)`` (scaled); inactive rows get ``-inf``.  ``a_theta`` = ``a @ theta`` if known."""
         h = (self.a @ theta if a_theta is None else a_theta) - self.c
         has = self.eta_index >= 0
@@ -146,8 +149,16 @@ def build_constraints(feedback: FeedbackSet) -> ConstraintSystem:
         active[over] = has_over
     scale = np.concatenate([pref.norms, orc.norms, star.norms, star.norms])
     equality = np.zeros(n_p + n_r + 2 * n_s, dtype=bool)
-    equality[n_p:n_p + n_r] = True
-    return ConstraintSystem(a=a, c=c, eta_index=eta_index, eta_coef=eta_coef, scale=scale, active=active,
-                            equality=equality,
-                            block_sizes={"preference": n_p, "oracle": n_r, "star_under": n_s, "star_over": n_s},
-                            levels=levels, star_level_index=level_index)
+    equality[n_p : n_p + n_r] = True
+    return ConstraintSystem(
+        a=a,
+        c=c,
+        eta_index=eta_index,
+        eta_coef=eta_coef,
+        scale=scale,
+        active=active,
+        equality=equality,
+        block_sizes={"preference": n_p, "oracle": n_r, "star_under": n_s, "star_over": n_s},
+        levels=levels,
+        star_level_index=level_index,
+    )

@@ -18,19 +18,29 @@ A :class:`FeedbackSet` grows by appending.  Rows live in amortised-doubling
 buffers (:class:`GrowableRows`) and are exposed as zero-copy CSR views, so one
 append costs O(nnz of the item), never a rebuild.
 """
+
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Literal, Optional, Sequence
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
 
 from .mdp import MDP
 
-__all__ = ["KINDS", "SparseCounts", "FeedbackItem", "FeedbackSet", "GrowableRows", "segment_feature_counts",
-           "FeedbackError", "reduced_row"]
+__all__ = [
+    "KINDS",
+    "FeedbackError",
+    "FeedbackItem",
+    "FeedbackSet",
+    "GrowableRows",
+    "SparseCounts",
+    "reduced_row",
+    "segment_feature_counts",
+]
 
 Kind = Literal["demonstration", "preference", "star_rating", "oracle"]
 #: The feedback kinds, in a fixed order used for reporting.
@@ -51,17 +61,17 @@ class SparseCounts:
     """A sparse feature-count vector: sorted unique ``indices`` with their ``values``."""
 
     indices: np.ndarray  # int32, sorted, unique
-    values: np.ndarray   # float64
+    values: np.ndarray  # float64
 
     @classmethod
-    def from_dense(cls, vector: Sequence[float] | np.ndarray) -> "SparseCounts":
+    def from_dense(cls, vector: Sequence[float] | np.ndarray) -> SparseCounts:
         """Keep the non-zero entries of a dense ``(K,)`` vector."""
         vec = np.asarray(vector, dtype=np.float64).ravel()
         idx = np.flatnonzero(vec)
         return cls(idx.astype(np.int32), vec[idx])
 
     @classmethod
-    def from_pairs(cls, indices: Sequence[int], values: Sequence[float]) -> "SparseCounts":
+    def from_pairs(cls, indices: Sequence[int], values: Sequence[float]) -> SparseCounts:
         """Sum duplicate indices and sort (``{"indices": [...], "values": [...]}`` form)."""
         idx = np.asarray(indices, dtype=np.int64).ravel()
         val = np.asarray(values, dtype=np.float64).ravel()
@@ -84,7 +94,9 @@ class SparseCounts:
         return float(self.values @ theta[self.indices])
 
 
-def segment_feature_counts(mdp: MDP, states: Sequence[int], actions: Sequence[int] | None = None) -> SparseCounts:
+def segment_feature_counts(
+    mdp: MDP, states: Sequence[int], actions: Sequence[int] | None = None
+) -> SparseCounts:
     """Feature count ``sum_t phi(s_t, a_t)`` of a state-action segment.
 
     Parameters
@@ -110,8 +122,10 @@ def segment_feature_counts(mdp: MDP, states: Sequence[int], actions: Sequence[in
         if actions is not None:
             a = np.asarray(actions, dtype=np.int64).ravel()
             if a.size not in (s.size, s.size - 1):
-                raise FeedbackError("actions", f"expected {s.size} or {s.size - 1} actions for {s.size} states, "
-                                               f"got {a.size}")
+                raise FeedbackError(
+                    "actions",
+                    f"expected {s.size} or {s.size - 1} actions for {s.size} states, got {a.size}",
+                )
             if a.size and (a.min() < 0 or a.max() >= mdp.n_actions):
                 raise FeedbackError("actions", f"action index out of range [0, {mdp.n_actions})")
         if _is_one_hot(mdp):
@@ -125,7 +139,9 @@ def segment_feature_counts(mdp: MDP, states: Sequence[int], actions: Sequence[in
         raise FeedbackError("actions", "required: this MDP has state-action features")
     a = np.asarray(actions, dtype=np.int64).ravel()
     if a.size != s.size:
-        raise FeedbackError("actions", f"expected {s.size} actions for {s.size} states, got {a.size}")
+        raise FeedbackError(
+            "actions", f"expected {s.size} actions for {s.size} states, got {a.size}"
+        )
     if a.min() < 0 or a.max() >= mdp.n_actions:
         raise FeedbackError("actions", f"action index out of range [0, {mdp.n_actions})")
     return SparseCounts.from_dense(mdp.features[s, a].sum(axis=0))
@@ -138,7 +154,9 @@ def _is_one_hot(mdp: MDP) -> bool:
     hit = _ONE_HOT_CACHE.get(id(mdp))
     if hit is None or hit[0] is not mdp:
         f = mdp.features
-        one_hot = bool(f.ndim == 2 and f.shape[0] == f.shape[1] and np.array_equal(f, np.eye(f.shape[0])))
+        one_hot = bool(
+            f.ndim == 2 and f.shape[0] == f.shape[1] and np.array_equal(f, np.eye(f.shape[0]))
+        )
         hit = (mdp, one_hot)
         _ONE_HOT_CACHE[id(mdp)] = hit
     return hit[1]
@@ -168,23 +186,33 @@ class FeedbackItem:
 
     kind: str
     counts: tuple[SparseCounts, ...]
-    value: Optional[float] = None
-    item_id: Optional[str] = None
-    source: Optional[str] = None
-    steps: Optional[np.ndarray] = field(default=None, compare=False, repr=False)
+    value: float | None = None
+    item_id: str | None = None
+    source: str | None = None
+    steps: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise FeedbackError("kind", f"unknown feedback kind {self.kind!r}")
         expected = 2 if self.kind == "preference" else 1
         if len(self.counts) != expected:
-            raise FeedbackError("counts", f"{self.kind} needs {expected} segment(s), got {len(self.counts)}")
+            raise FeedbackError(
+                "counts", f"{self.kind} needs {expected} segment(s), got {len(self.counts)}"
+            )
         if self.steps is not None:
             if self.kind != "demonstration":
-                raise FeedbackError("steps", "only a demonstration carries its (step, state, action) triples")
+                raise FeedbackError(
+                    "steps", "only a demonstration carries its (step, state, action) triples"
+                )
             steps = np.asarray(self.steps)
-            if steps.ndim != 2 or steps.shape[1] != 3 or not np.issubdtype(steps.dtype, np.integer):
-                raise FeedbackError("steps", f"expected an (L, 3) integer array, got shape {steps.shape}")
+            if (
+                steps.ndim != 2
+                or steps.shape[1] != 3
+                or not np.issubdtype(steps.dtype, np.integer)
+            ):
+                raise FeedbackError(
+                    "steps", f"expected an (L, 3) integer array, got shape {steps.shape}"
+                )
 
 
 def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
@@ -219,7 +247,7 @@ class GrowableRows:
         self._data = np.empty(capacity_nnz, dtype=np.float64)
         self._values = np.empty(capacity_rows, dtype=np.float64)
         self._norms = np.empty(capacity_rows, dtype=np.float64)
-        self._view: Optional[sp.csr_matrix] = None
+        self._view: sp.csr_matrix | None = None
         self._shared = False  # True for a snapshot: copy the buffers before the first append
 
     def _reserve(self, rows: int, nnz: int) -> None:
@@ -239,7 +267,11 @@ class GrowableRows:
     def reserve(self, rows: int, nnz: int) -> None:
         """Make room for ``rows`` more rows with ``nnz`` entries (no growth copies when the size is known)."""
         if self._shared:
-            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._indptr, self._indices, self._data = (
+                self._indptr.copy(),
+                self._indices.copy(),
+                self._data.copy(),
+            )
             self._values, self._norms = self._values.copy(), self._norms.copy()
             self._shared = False
         self._reserve(int(rows), int(nnz))
@@ -249,13 +281,17 @@ class GrowableRows:
         """Append one row (``indices`` sorted, unique); returns its row number."""
         if self._shared:
             # copy-on-write: a snapshot shares its buffers with the set it came from
-            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._indptr, self._indices, self._data = (
+                self._indptr.copy(),
+                self._indices.copy(),
+                self._data.copy(),
+            )
             self._values, self._norms = self._values.copy(), self._norms.copy()
             self._shared = False
         k = int(indices.size)
         self._reserve(1, k)
-        self._indices[self.nnz:self.nnz + k] = indices
-        self._data[self.nnz:self.nnz + k] = data
+        self._indices[self.nnz : self.nnz + k] = indices
+        self._data[self.nnz : self.nnz + k] = data
         self.nnz += k
         self._values[self.n_rows] = value
         norm = float(np.sqrt(data @ data)) if k else 0.0
@@ -265,20 +301,26 @@ class GrowableRows:
         self._view = None
         return self.n_rows - 1
 
-    def append_rows(self, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, values: np.ndarray) -> None:
+    def append_rows(
+        self, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, values: np.ndarray
+    ) -> None:
         """Append many rows at once (CSR pieces: ``indptr`` of length ``n + 1`` starting at 0)."""
         n = int(values.size)
         if n == 0:
             return
         if self._shared:
-            self._indptr, self._indices, self._data = self._indptr.copy(), self._indices.copy(), self._data.copy()
+            self._indptr, self._indices, self._data = (
+                self._indptr.copy(),
+                self._indices.copy(),
+                self._data.copy(),
+            )
             self._values, self._norms = self._values.copy(), self._norms.copy()
             self._shared = False
         k = int(indptr[-1])
         self._reserve(n, k)
-        self._indices[self.nnz:self.nnz + k] = indices
-        self._data[self.nnz:self.nnz + k] = data
-        self._values[self.n_rows:self.n_rows + n] = values
+        self._indices[self.nnz : self.nnz + k] = indices
+        self._data[self.nnz : self.nnz + k] = data
+        self._values[self.n_rows : self.n_rows + n] = values
         squares = np.zeros(n)
         lengths = np.diff(indptr)
         nonempty = lengths > 0
@@ -286,8 +328,8 @@ class GrowableRows:
             sums = np.add.reduceat(data * data, indptr[:-1][nonempty])
             squares[nonempty] = sums
         norms = np.sqrt(squares)
-        self._norms[self.n_rows:self.n_rows + n] = np.where(norms > 0, norms, 1.0)
-        self._indptr[self.n_rows + 1:self.n_rows + n + 1] = self.nnz + indptr[1:]
+        self._norms[self.n_rows : self.n_rows + n] = np.where(norms > 0, norms, 1.0)
+        self._indptr[self.n_rows + 1 : self.n_rows + n + 1] = self.nnz + indptr[1:]
         self.nnz += k
         self.n_rows += n
         self._view = None
@@ -296,28 +338,28 @@ class GrowableRows:
         """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""
         if self._view is None:
             m = sp.csr_matrix((self.n_rows, self.n_cols))
-            m.data = self._data[:self.nnz]
-            m.indices = self._indices[:self.nnz]
-            m.indptr = self._indptr[:self.n_rows + 1]
+            m.data = self._data[: self.nnz]
+            m.indices = self._indices[: self.nnz]
+            m.indptr = self._indptr[: self.n_rows + 1]
             self._view = m
         return self._view
 
     @property
     def values(self) -> np.ndarray:
         """Per-row value (stars, oracle reward, ...), shape ``(n_rows,)``."""
-        return self._values[:self.n_rows]
+        return self._values[: self.n_rows]
 
     @property
     def norms(self) -> np.ndarray:
         """Per-row Euclidean norm (1 for empty rows), shape ``(n_rows,)``."""
-        return self._norms[:self.n_rows]
+        return self._norms[: self.n_rows]
 
     def row(self, i: int) -> SparseCounts:
         """Row ``i`` as :class:`SparseCounts` (a copy)."""
         a, b = self._indptr[i], self._indptr[i + 1]
         return SparseCounts(self._indices[a:b].copy(), self._data[a:b].copy())
 
-    def snapshot(self) -> "GrowableRows":
+    def snapshot(self) -> GrowableRows:
         """An O(1) frozen view of the rows present now.
 
         Safe against later appends to either side: the original writes only past
@@ -333,7 +375,9 @@ class GrowableRows:
 
     def nbytes(self) -> int:
         """Bytes held by the buffers (including spare capacity)."""
-        return sum(a.nbytes for a in (self._indptr, self._indices, self._data, self._values, self._norms))
+        return sum(
+            a.nbytes for a in (self._indptr, self._indices, self._data, self._values, self._norms)
+        )
 
 
 def _difference(a: SparseCounts, b: SparseCounts) -> tuple[np.ndarray, np.ndarray]:
@@ -391,8 +435,8 @@ class FeedbackSet:
     preferences: GrowableRows = field(init=False)
     star_ratings: GrowableRows = field(init=False)
     oracle: GrowableRows = field(init=False)
-    ids: dict[str, list[Optional[str]]] = field(init=False)
-    sources: dict[str, list[Optional[str]]] = field(init=False)
+    ids: dict[str, list[str | None]] = field(init=False)
+    sources: dict[str, list[str | None]] = field(init=False)
 
     def __post_init__(self) -> None:
         self.demo_sum = np.zeros(self.n_features)
@@ -406,24 +450,34 @@ class FeedbackSet:
 
     # ---------------------------------------------------------------- append
     def _check(self, counts: SparseCounts, field_name: str) -> None:
-        if counts.indices.size and (counts.indices.min() < 0 or counts.indices.max() >= self.n_features):
+        if counts.indices.size and (
+            counts.indices.min() < 0 or counts.indices.max() >= self.n_features
+        ):
             raise FeedbackError(field_name, f"feature index out of range [0, {self.n_features})")
         if not np.all(np.isfinite(counts.values)):
             raise FeedbackError(field_name, "feature counts must be finite")
 
-    def _meta(self, kind: str, item_id: Optional[str], source: Optional[str]) -> None:
+    def _meta(self, kind: str, item_id: str | None, source: str | None) -> None:
         self.ids[kind].append(item_id)
         # interned: a station sends thousands of items, which then share one string
         self.sources[kind].append(sys.intern(source) if source else source)
 
-    def add_demonstration(self, counts: SparseCounts, *, item_id: Optional[str] = None,
-                          source: Optional[str] = None, steps: Optional[np.ndarray] = None) -> None:
+    def add_demonstration(
+        self,
+        counts: SparseCounts,
+        *,
+        item_id: str | None = None,
+        source: str | None = None,
+        steps: np.ndarray | None = None,
+    ) -> None:
         """Add one demonstration's feature count (a full-horizon trajectory) and, if known, its steps."""
         self._check(counts, "trajectory")
         if steps is not None:
             steps = np.asarray(steps, dtype=np.int32).reshape(-1, 3)
             if steps.size and (steps[:, :2].min() < 0 or steps[:, 2].min() < -1):
-                raise FeedbackError("steps", "steps and states must be >= 0, actions >= -1 (omitted)")
+                raise FeedbackError(
+                    "steps", "steps and states must be >= 0, actions >= -1 (omitted)"
+                )
         np.add.at(self.demo_sum, counts.indices, counts.values)
         if steps is None:
             np.add.at(self.count_demo_sum, counts.indices, counts.values)
@@ -432,8 +486,14 @@ class FeedbackSet:
         self.n_demonstrations += 1
         self._meta("demonstration", item_id, source)
 
-    def add_preference(self, preferred: SparseCounts, rejected: SparseCounts, *,
-                       item_id: Optional[str] = None, source: Optional[str] = None) -> None:
+    def add_preference(
+        self,
+        preferred: SparseCounts,
+        rejected: SparseCounts,
+        *,
+        item_id: str | None = None,
+        source: str | None = None,
+    ) -> None:
         """Add ``preferred >= rejected``."""
         self._check(preferred, "preferred")
         self._check(rejected, "rejected")
@@ -441,8 +501,14 @@ class FeedbackSet:
         self.preferences.append(idx, val)
         self._meta("preference", item_id, source)
 
-    def add_star_rating(self, counts: SparseCounts, stars: int, *, item_id: Optional[str] = None,
-                        source: Optional[str] = None) -> None:
+    def add_star_rating(
+        self,
+        counts: SparseCounts,
+        stars: int,
+        *,
+        item_id: str | None = None,
+        source: str | None = None,
+    ) -> None:
         """Add a segment rated ``stars`` (an integer)."""
         self._check(counts, "segment")
         if int(stars) != stars:
@@ -450,8 +516,14 @@ class FeedbackSet:
         self.star_ratings.append(counts.indices, counts.values, float(stars))
         self._meta("star_rating", item_id, source)
 
-    def add_oracle(self, counts: SparseCounts, reward: float, *, item_id: Optional[str] = None,
-                   source: Optional[str] = None) -> None:
+    def add_oracle(
+        self,
+        counts: SparseCounts,
+        reward: float,
+        *,
+        item_id: str | None = None,
+        source: str | None = None,
+    ) -> None:
         """Add ``theta . phi(segment) == reward``."""
         self._check(counts, "segment")
         if not np.isfinite(reward):
@@ -476,9 +548,16 @@ class FeedbackSet:
         for item in items:
             self.add(item)
 
-    def add_reduced(self, kind: str, indptr: np.ndarray, indices: np.ndarray, data: np.ndarray,
-                    values: np.ndarray, ids: Sequence[Optional[str]],
-                    sources: Optional[Sequence[Optional[str]]] = None) -> None:
+    def add_reduced(
+        self,
+        kind: str,
+        indptr: np.ndarray,
+        indices: np.ndarray,
+        data: np.ndarray,
+        values: np.ndarray,
+        ids: Sequence[str | None],
+        sources: Sequence[str | None] | None = None,
+    ) -> None:
         """Append many items of one kind given as their :func:`reduced_row` s (CSR pieces).
 
         The same checks as the one-item methods run, vectorised; on a failure
@@ -492,7 +571,12 @@ class FeedbackSet:
         if kind not in KINDS:
             raise FeedbackError("kind", f"unknown feedback kind {kind!r}")
         n = int(values.size)
-        if len(ids) != n or indptr.size != n + 1 or int(indptr[-1]) != indices.size or indices.size != data.size:
+        if (
+            len(ids) != n
+            or indptr.size != n + 1
+            or int(indptr[-1]) != indices.size
+            or indices.size != data.size
+        ):
             raise FeedbackError("rows", "inconsistent CSR pieces")
         if indices.size and (int(indices.min()) < 0 or int(indices.max()) >= self.n_features):
             raise FeedbackError("rows", f"feature index out of range [0, {self.n_features})")
@@ -504,17 +588,30 @@ class FeedbackSet:
             raise FeedbackError("sources", f"{len(sources)} sources for {n} rows")
         if kind == "demonstration":  # counts only: these rows carry no steps
             if np.any(values != 0):
-                raise FeedbackError("rows", "a demonstration row with a value holds steps, not a feature count "
-                                            "(see io.reduced.steps_item)")
+                raise FeedbackError(
+                    "rows",
+                    "a demonstration row with a value holds steps, not a feature count "
+                    "(see io.reduced.steps_item)",
+                )
             np.add.at(self.demo_sum, indices, data)
             np.add.at(self.count_demo_sum, indices, data)
             self.n_demonstrations += n
         else:
-            rows = {"preference": self.preferences, "star_rating": self.star_ratings, "oracle": self.oracle}[kind]
-            rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data,
-                             np.zeros(n) if kind == "preference" else values)
+            rows = {
+                "preference": self.preferences,
+                "star_rating": self.star_ratings,
+                "oracle": self.oracle,
+            }[kind]
+            rows.append_rows(
+                np.asarray(indptr, dtype=np.int64),
+                indices,
+                data,
+                np.zeros(n) if kind == "preference" else values,
+            )
         self.ids[kind].extend(ids)
-        self.sources[kind].extend([sys.intern(x) if x else x for x in sources] if sources is not None else [None] * n)
+        self.sources[kind].extend(
+            [sys.intern(x) if x else x for x in sources] if sources is not None else [None] * n
+        )
 
     # ----------------------------------------------------------------- views
     @property
@@ -531,8 +628,12 @@ class FeedbackSet:
 
     def counts_by_kind(self) -> dict[str, int]:
         """Number of items of each kind."""
-        return {"demonstration": self.n_demonstrations, "preference": self.preferences.n_rows,
-                "star_rating": self.star_ratings.n_rows, "oracle": self.oracle.n_rows}
+        return {
+            "demonstration": self.n_demonstrations,
+            "preference": self.preferences.n_rows,
+            "star_rating": self.star_ratings.n_rows,
+            "oracle": self.oracle.n_rows,
+        }
 
     def __len__(self) -> int:
         return sum(self.counts_by_kind().values())
@@ -542,7 +643,7 @@ class FeedbackSet:
         """Rows the solver carries multipliers for (preferences + 2 x ratings + oracle)."""
         return self.preferences.n_rows + 2 * self.star_ratings.n_rows + self.oracle.n_rows
 
-    def snapshot(self) -> "FeedbackSet":
+    def snapshot(self) -> FeedbackSet:
         """A frozen copy-on-nothing view for a solver thread while appends continue.
 
         The caller must not append concurrently *during* this call (hold the same
@@ -563,4 +664,9 @@ class FeedbackSet:
 
     def nbytes(self) -> int:
         """Approximate memory held by the numeric buffers (excludes the id lists)."""
-        return self.demo_sum.nbytes + self.preferences.nbytes() + self.star_ratings.nbytes() + self.oracle.nbytes()
+        return (
+            self.demo_sum.nbytes
+            + self.preferences.nbytes()
+            + self.star_ratings.nbytes()
+            + self.oracle.nbytes()
+        )

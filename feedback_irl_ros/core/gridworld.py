@@ -6,6 +6,7 @@ uniformly.  A move off the grid leaves the agent in place.  Features are one-hot
 per state, the horizon is T = 20 and the initial distribution is uniform.  The
 true reward of each state is drawn uniformly from [0, 100].
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -13,7 +14,7 @@ import scipy.sparse as sp
 
 from .mdp import MDP
 
-__all__ = ["ACTIONS", "gridworld", "random_state_reward", "parse_gridworld_spec"]
+__all__ = ["ACTIONS", "gridworld", "parse_gridworld_spec", "random_state_reward"]
 
 #: Action names in index order.
 ACTIONS: tuple[str, ...] = ("up", "down", "left", "right", "stay")
@@ -51,8 +52,10 @@ def gridworld(n: int, *, horizon: int = 20, success_probability: float = 0.8) ->
     prob = np.full((n_actions, n_actions), slip)
     np.fill_diagonal(prob, success_probability)  # prob[chosen, executed]
     r_idx = np.repeat(np.arange(n_states * n_actions), n_actions)
-    c_idx = nxt[np.repeat(np.arange(n_states), n_actions * n_actions),
-                np.tile(np.arange(n_actions), n_states * n_actions)]
+    c_idx = nxt[
+        np.repeat(np.arange(n_states), n_actions * n_actions),
+        np.tile(np.arange(n_actions), n_states * n_actions),
+    ]
     vals = np.tile(prob.ravel(), n_states)
     transitions = sp.csr_matrix((vals, (r_idx, c_idx)), shape=(n_states * n_actions, n_states))
     features = sp.identity(n_states, format="csr").toarray()
@@ -60,7 +63,9 @@ def gridworld(n: int, *, horizon: int = 20, success_probability: float = 0.8) ->
     return MDP(transitions=transitions, features=features, initial=initial, horizon=horizon)
 
 
-def random_state_reward(n_states: int, rng: np.random.Generator, low: float = 0.0, high: float = 100.0) -> np.ndarray:
+def random_state_reward(
+    n_states: int, rng: np.random.Generator, low: float = 0.0, high: float = 100.0
+) -> np.ndarray:
     """True reward per state, uniform in ``[low, high]`` as in the paper."""
     return rng.uniform(low, high, size=n_states)
 

@@ -13,15 +13,23 @@ search is enough.
 structured model lives in :mod:`.penalty_model`); :func:`minimize_lbfgs` is that
 loop with plain L-BFGS on a :class:`LBFGSMemory`.
 """
+
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Protocol
+from typing import Protocol
 
 import numpy as np
 
-__all__ = ["LBFGSMemory", "LBFGSOutcome", "QuasiNewtonModel", "minimize_lbfgs", "minimize_quasi_newton"]
+__all__ = [
+    "LBFGSMemory",
+    "LBFGSOutcome",
+    "QuasiNewtonModel",
+    "minimize_lbfgs",
+    "minimize_quasi_newton",
+]
 
 
 @dataclass
@@ -50,7 +58,9 @@ class LBFGSMemory:
         s, y, _ = self.pairs[-1]
         return float(s @ y) / float(y @ y)
 
-    def direction(self, g: np.ndarray, initial: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> np.ndarray:
+    def direction(
+        self, g: np.ndarray, initial: Callable[[np.ndarray], np.ndarray] | None = None
+    ) -> np.ndarray:
         """``-H g`` by the two-loop recursion.
 
         ``initial`` applies the initial inverse-Hessian approximation ``H0``; by
@@ -84,7 +94,9 @@ class LBFGSOutcome:
     converged: bool
     interrupted: bool
     extra: object = None  # the objective's extra output at x, when it has one
-    smooth_grad: Optional[np.ndarray] = None  # the smooth part's gradient at x (f0 of a continued minimisation)
+    smooth_grad: np.ndarray | None = (
+        None  # the smooth part's gradient at x (f0 of a continued minimisation)
+    )
 
 
 class QuasiNewtonModel(Protocol):
@@ -103,7 +115,9 @@ class QuasiNewtonModel(Protocol):
 class _MemoryModel:
     """Plain L-BFGS on ``memory`` with an optional fixed initial inverse Hessian."""
 
-    def __init__(self, memory: LBFGSMemory, initial: Optional[Callable[[np.ndarray], np.ndarray]]) -> None:
+    def __init__(
+        self, memory: LBFGSMemory, initial: Callable[[np.ndarray], np.ndarray] | None
+    ) -> None:
         self.memory = memory
         self.initial = initial
 
@@ -121,7 +135,9 @@ class _MemoryModel:
         return bool(self.memory.pairs) or self.initial is not None
 
 
-def _line_search(fun, x: np.ndarray, fx: float, gx: np.ndarray, d: np.ndarray, slope: float, step: float):
+def _line_search(
+    fun, x: np.ndarray, fx: float, gx: np.ndarray, d: np.ndarray, slope: float, step: float
+):
     """Backtracking from ``step``: Armijo, or approximate Wolfe where values stop resolving the decrease.
 
     Returns ``(accepted, x_new, evaluation_at_x_new, n_evaluations)``.
@@ -150,10 +166,18 @@ def _line_search(fun, x: np.ndarray, fx: float, gx: np.ndarray, d: np.ndarray, s
     return False, x, None, n_eval
 
 
-def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, model, *, gtol: float,
-                          max_iterations: int, f0: Optional[tuple] = None,
-                          should_stop: Optional[Callable[[], bool]] = None, scaled: bool = True,
-                          first_step: Optional[Callable[..., float]] = None) -> LBFGSOutcome:
+def minimize_quasi_newton(
+    fun: Callable[[np.ndarray], tuple],
+    x0: np.ndarray,
+    model,
+    *,
+    gtol: float,
+    max_iterations: int,
+    f0: tuple | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    scaled: bool = True,
+    first_step: Callable[..., float] | None = None,
+) -> LBFGSOutcome:
     """Minimise a smooth convex ``fun`` from ``x0`` with the directions of ``model``.
 
     Parameters
@@ -213,14 +237,25 @@ def minimize_quasi_newton(fun: Callable[[np.ndarray], tuple], x0: np.ndarray, mo
         x, fx, gx, sx, ex = xn, fn, gn, sn, en
         it += 1
         if should_stop is not None and should_stop():
-            return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex, sx)
-    return LBFGSOutcome(x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex, sx)
+            return LBFGSOutcome(
+                x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex, sx
+            )
+    return LBFGSOutcome(
+        x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex, sx
+    )
 
 
-def minimize_lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray, memory: LBFGSMemory, *,
-                   gtol: float, max_iterations: int, f0: Optional[tuple[float, np.ndarray]] = None,
-                   should_stop: Optional[Callable[[], bool]] = None,
-                   initial: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> LBFGSOutcome:
+def minimize_lbfgs(
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    *,
+    gtol: float,
+    max_iterations: int,
+    f0: tuple[float, np.ndarray] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    initial: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> LBFGSOutcome:
     """Minimise a smooth convex ``fun`` (returning value and gradient) from ``x0`` by L-BFGS.
 
     Parameters
@@ -233,5 +268,13 @@ def minimize_lbfgs(fun: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np
         ``v -> H0 v``, a preconditioner (initial inverse Hessian) for the two-loop recursion.
     """
     model = _MemoryModel(memory, initial)
-    return minimize_quasi_newton(fun, x0, model, gtol=gtol, max_iterations=max_iterations, f0=f0,
-                                 should_stop=should_stop, scaled=model.scaled)
+    return minimize_quasi_newton(
+        fun,
+        x0,
+        model,
+        gtol=gtol,
+        max_iterations=max_iterations,
+        f0=f0,
+        should_stop=should_stop,
+        scaled=model.scaled,
+    )

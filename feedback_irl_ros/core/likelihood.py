@@ -57,30 +57,41 @@ posterior probability that the answer is a random error exceeds one half (for
 oracle values: a two-sided tail probability below 1%).  They are ranked by the
 probability of the observed answer, lowest first.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from threadpoolctl import threadpool_limits
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit, logit, ndtr
+from threadpoolctl import threadpool_limits
 
-from .admm import Conflict, SolverSettings, SolverState, SolveResult, SolveStatus
+from .admm import Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
 from .constraints import BLOCKS
 from .feedback import FeedbackSet
 from .lbfgs import LBFGSMemory, _MemoryModel, minimize_lbfgs, minimize_quasi_newton
 from .maxent import demonstration_nll, feature_variance, maxent_dual
 from .mdp import MDP
 
-__all__ = ["NoiseEstimate", "LikelihoodProblem", "LikelihoodSolver", "solve_likelihood", "minimize_posterior",
-           "LOG_BETA_PRIOR_SD",
-           "EPS_PRIOR", "ORACLE_FLOOR", "CONFLICT_POSTERIOR", "ORACLE_CONFLICT_P"]
+__all__ = [
+    "CONFLICT_POSTERIOR",
+    "EPS_PRIOR",
+    "LOG_BETA_PRIOR_SD",
+    "ORACLE_CONFLICT_P",
+    "ORACLE_FLOOR",
+    "LikelihoodProblem",
+    "LikelihoodSolver",
+    "NoiseEstimate",
+    "minimize_posterior",
+    "solve_likelihood",
+]
 
 #: Prior of every rating band's width in logits, ``log(beta * gap) ~ Normal(log 4, 3^2)`` (``beta`` the
 #: star sources' mean log-rationality, ``gap`` between consecutive cut points): dimensionless and weak
@@ -137,12 +148,12 @@ class NoiseEstimate:
     kind: str
     source: str
     n_items: int
-    rationality: Optional[float] = None
-    rationality_interval: Optional[tuple[float, float]] = None
-    error_rate: Optional[float] = None
-    error_rate_interval: Optional[tuple[float, float]] = None
-    noise_scale: Optional[float] = None
-    noise_scale_interval: Optional[tuple[float, float]] = None
+    rationality: float | None = None
+    rationality_interval: tuple[float, float] | None = None
+    error_rate: float | None = None
+    error_rate_interval: tuple[float, float] | None = None
+    noise_scale: float | None = None
+    noise_scale_interval: tuple[float, float] | None = None
     fixed: bool = False
 
     def as_dict(self) -> dict:
@@ -171,24 +182,27 @@ class _SourceGroups:
 
     def sync(self, sources: list) -> int:
         """Append the groups of ``sources[self.n:]``; returns how many were appended."""
-        new = sources[self.n:]
+        new = sources[self.n :]
         if not new:
             return 0
         end = self.n + len(new)
         if end > self._index.size:
             grown = np.zeros(max(2 * self._index.size, end), dtype=np.int64)
-            grown[:self.n] = self._index[:self.n]
+            grown[: self.n] = self._index[: self.n]
             self._index = grown
         codes = self._codes
-        self._index[self.n:end] = np.fromiter((codes.setdefault(src or "", len(codes)) for src in new),
-                                              dtype=np.int64, count=len(new))
+        self._index[self.n : end] = np.fromiter(
+            (codes.setdefault(src or "", len(codes)) for src in new),
+            dtype=np.int64,
+            count=len(new),
+        )
         self.n = end
         return len(new)
 
     @property
     def index(self) -> np.ndarray:
         """Group of every item, shape ``(n,)``."""
-        return self._index[:self.n]
+        return self._index[: self.n]
 
     @property
     def names(self) -> list[str]:
@@ -202,7 +216,7 @@ class _Curvature:
 
     x: np.ndarray
     matrix: np.ndarray
-    factor: Optional[tuple]
+    factor: tuple | None
 
     def solve(self, v: np.ndarray) -> np.ndarray:
         """``M^-1 v`` (by its diagonal where ``M`` was numerically indefinite)."""
@@ -225,10 +239,10 @@ class _Terms:
     p_star: np.ndarray
     lapse_star: np.ndarray
     res_oracle: np.ndarray
-    pref_rows: Optional[np.ndarray] = None
-    star_rows: Optional[np.ndarray] = None
-    pref_lapsed: Optional[np.ndarray] = None
-    star_lapsed: Optional[np.ndarray] = None
+    pref_rows: np.ndarray | None = None
+    star_rows: np.ndarray | None = None
+    pref_lapsed: np.ndarray | None = None
+    star_lapsed: np.ndarray | None = None
 
 
 @dataclass
@@ -276,16 +290,27 @@ class _Screen:
     pref: Any = None
     star: Any = None
 
-    def holds(self, theta: np.ndarray, eta: np.ndarray, log_beta_pref: np.ndarray,
-              log_beta_star: np.ndarray) -> bool:
+    def holds(
+        self,
+        theta: np.ndarray,
+        eta: np.ndarray,
+        log_beta_pref: np.ndarray,
+        log_beta_star: np.ndarray,
+    ) -> bool:
         """Whether the point is inside the ball."""
-        if theta.shape != self.theta.shape or eta.shape != self.eta.shape \
-                or log_beta_pref.shape != self.log_beta_pref.shape or log_beta_star.shape != self.log_beta_star.shape:
+        if (
+            theta.shape != self.theta.shape
+            or eta.shape != self.eta.shape
+            or log_beta_pref.shape != self.log_beta_pref.shape
+            or log_beta_star.shape != self.log_beta_star.shape
+        ):
             return False
-        return bool(np.linalg.norm(theta - self.theta) <= self.radius_theta
-                    and np.abs(eta - self.eta).max(initial=0.0) <= self.radius_eta
-                    and np.abs(log_beta_pref - self.log_beta_pref).max(initial=0.0) <= self.radius_log_beta
-                    and np.abs(log_beta_star - self.log_beta_star).max(initial=0.0) <= self.radius_log_beta)
+        return bool(
+            np.linalg.norm(theta - self.theta) <= self.radius_theta
+            and np.abs(eta - self.eta).max(initial=0.0) <= self.radius_eta
+            and np.abs(log_beta_pref - self.log_beta_pref).max(initial=0.0) <= self.radius_log_beta
+            and np.abs(log_beta_star - self.log_beta_star).max(initial=0.0) <= self.radius_log_beta
+        )
 
 
 class LikelihoodProblem:
@@ -308,8 +333,8 @@ class LikelihoodProblem:
         self.l2 = float(l2)
         self.n_features = mdp.n_features
         self.n_eval = 0
-        self._curvature: Optional[_Curvature] = None
-        self._screen: Optional[_Screen] = None
+        self._curvature: _Curvature | None = None
+        self._screen: _Screen | None = None
         self._reset()
         self.sync(feedback)
 
@@ -340,30 +365,42 @@ class LikelihoodProblem:
             Whether everything was rebuilt.
         """
         counts = feedback.counts_by_kind()
-        rebuilt = any(counts[kind] < held for kind, held in self._held.items()) \
+        rebuilt = (
+            any(counts[kind] < held for kind, held in self._held.items())
             or len(feedback.demo_steps) < self._demo_lists
+        )
         if rebuilt:
             self._reset()
         appended = sum(counts.values()) - sum(self._held.values())
         mdp, k = self.mdp, self.n_features
         # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
         if len(feedback.demo_steps) > self._demo_lists:
-            steps = np.concatenate(feedback.demo_steps[self._demo_lists:])
-            keep = ((steps[:, 0] < mdp.horizon) & (steps[:, 1] < mdp.n_states) & (steps[:, 2] >= 0)
-                    & (steps[:, 2] < mdp.n_actions))  # a = -1: an omitted final action, nothing to explain
+            steps = np.concatenate(feedback.demo_steps[self._demo_lists :])
+            keep = (
+                (steps[:, 0] < mdp.horizon)
+                & (steps[:, 1] < mdp.n_states)
+                & (steps[:, 2] >= 0)
+                & (steps[:, 2] < mdp.n_actions)
+            )  # a = -1: an omitted final action, nothing to explain
             steps = steps[keep]
             flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
             self.visits += np.bincount(flat, minlength=self.visits.size).reshape(self.visits.shape)
             self._demo_lists = len(feedback.demo_steps)
         self.n_trajectory_demos = self._demo_lists
         self.n_count_demos = feedback.n_count_demonstrations
-        self.count_phi_hat = (feedback.count_demo_sum / self.n_count_demos if self.n_count_demos
-                              else np.zeros(k))
+        self.count_phi_hat = (
+            feedback.count_demo_sum / self.n_count_demos if self.n_count_demos else np.zeros(k)
+        )
         self.n_demonstrations = feedback.n_demonstrations
-        observed = mdp.feature_matrix.T @ (self.visits.sum(axis=(0, 2)) if mdp.state_only_features
-                                           else self.visits.sum(axis=0).ravel())
-        self.demo_scale = max(float(np.abs(observed).max(initial=0.0)),
-                              self.n_count_demos * float(np.abs(self.count_phi_hat).max(initial=0.0)))
+        observed = mdp.feature_matrix.T @ (
+            self.visits.sum(axis=(0, 2))
+            if mdp.state_only_features
+            else self.visits.sum(axis=0).ravel()
+        )
+        self.demo_scale = max(
+            float(np.abs(observed).max(initial=0.0)),
+            self.n_count_demos * float(np.abs(self.count_phi_hat).max(initial=0.0)),
+        )
         # preferences: rows phi(preferred) - phi(rejected)
         self.pref = feedback.preferences.matrix()
         self.pref_norms = feedback.preferences.norms
@@ -372,26 +409,41 @@ class LikelihoodProblem:
         self.star = feedback.star_ratings.matrix()
         self.star_norms = feedback.star_ratings.norms
         stars = feedback.star_ratings.values
-        new_stars = stars[self._held["star_rating"]:]
+        new_stars = stars[self._held["star_rating"] :]
         if new_stars.size and not np.isin(new_stars, self.levels).all():
             self.levels = np.unique(stars)
             self._star_level = np.searchsorted(self.levels, stars).astype(np.int64)
         elif new_stars.size:
-            self._star_level = np.concatenate([self._star_level, np.searchsorted(self.levels, new_stars)])
+            self._star_level = np.concatenate(
+                [self._star_level, np.searchsorted(self.levels, new_stars)]
+            )
         self.star_level = self._star_level
         self.n_levels = int(self.levels.size)
         # oracle values
         self.oracle = feedback.oracle.matrix()
         self.oracle_values = feedback.oracle.values
-        new_values = self.oracle_values[self._held["oracle"]:]
+        new_values = self.oracle_values[self._held["oracle"] :]
         self._oracle_square_sum += float(new_values @ new_values)
-        rms = np.sqrt(self._oracle_square_sum / self.oracle_values.size) if self.oracle_values.size else 0.0
+        rms = (
+            np.sqrt(self._oracle_square_sum / self.oracle_values.size)
+            if self.oracle_values.size
+            else 0.0
+        )
         self.oracle_floor = max(ORACLE_FLOOR * rms if self.oracle_values.size else 1.0, 1e-6)
         for kind in NOISY_KINDS:
             self._groups[kind].sync(feedback.sources[kind])
-        self.pref_group, self.pref_sources = self._groups["preference"].index, self._groups["preference"].names
-        self.star_group, self.star_sources = self._groups["star_rating"].index, self._groups["star_rating"].names
-        self.oracle_group, self.oracle_sources = self._groups["oracle"].index, self._groups["oracle"].names
+        self.pref_group, self.pref_sources = (
+            self._groups["preference"].index,
+            self._groups["preference"].names,
+        )
+        self.star_group, self.star_sources = (
+            self._groups["star_rating"].index,
+            self._groups["star_rating"].names,
+        )
+        self.oracle_group, self.oracle_sources = (
+            self._groups["oracle"].index,
+            self._groups["oracle"].names,
+        )
         self._held = dict(counts)
         self._layout()
         if appended or rebuilt:
@@ -423,7 +475,9 @@ class LikelihoodProblem:
     @property
     def n_items(self) -> int:
         """Items that enter the likelihood."""
-        return self.n_demonstrations + self.pref.shape[0] + self.star.shape[0] + self.oracle.shape[0]
+        return (
+            self.n_demonstrations + self.pref.shape[0] + self.star.shape[0] + self.oracle.shape[0]
+        )
 
     def initial(self) -> np.ndarray:
         """A cold start: ``theta = 0``, cut points at the logits of the cumulative level frequencies."""
@@ -436,12 +490,16 @@ class LikelihoodProblem:
         x[self.sl_pref][1::2] = eps0
         x[self.sl_star][1::2] = eps0
         if self.oracle.shape[0]:
-            rms = np.sqrt(np.bincount(self.oracle_group, weights=self.oracle_values ** 2)
-                          / np.bincount(self.oracle_group))
+            rms = np.sqrt(
+                np.bincount(self.oracle_group, weights=self.oracle_values**2)
+                / np.bincount(self.oracle_group)
+            )
             x[self.sl_oracle] = np.log(np.maximum(rms, self.oracle_floor))
         return x
 
-    def cold(self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-3) -> np.ndarray:
+    def cold(
+        self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-3
+    ) -> np.ndarray:
         """A cold start at the demonstrations' own scale.
 
         ``theta`` minimises the demonstrations' negative log-likelihood and the prior
@@ -454,6 +512,7 @@ class LikelihoodProblem:
         x = self.initial()
         k = self.n_features
         if self.n_demonstrations:
+
             def demos(theta: np.ndarray) -> tuple[float, np.ndarray]:
                 value, grad = 0.5 * self.l2 * float(theta @ theta), self.l2 * theta
                 if self.n_trajectory_demos:
@@ -464,8 +523,11 @@ class LikelihoodProblem:
                     value, grad = value + self.n_count_demos * v, grad + self.n_count_demos * g
                 self.n_eval += 1
                 return value, grad
+
             gtol = tolerance * max(self.demo_scale, 1.0)
-            out = minimize_lbfgs(demos, np.zeros(k), memory, gtol=gtol, max_iterations=500, should_stop=should_stop)
+            out = minimize_lbfgs(
+                demos, np.zeros(k), memory, gtol=gtol, max_iterations=500, should_stop=should_stop
+            )
             memory.clear()  # pairs of the demonstrations alone, in a different space
             if np.all(np.isfinite(out.x)):
                 x[self.sl_theta] = out.x
@@ -478,8 +540,13 @@ class LikelihoodProblem:
                     self.with_eta(x, cuts)
         return x
 
-    def warm(self, theta: np.ndarray, eta: np.ndarray, levels: np.ndarray,
-             noise: dict[str, tuple[list[str], np.ndarray]]) -> np.ndarray:
+    def warm(
+        self,
+        theta: np.ndarray,
+        eta: np.ndarray,
+        levels: np.ndarray,
+        noise: dict[str, tuple[list[str], np.ndarray]],
+    ) -> np.ndarray:
         """A start from a previous solution, lined up with this snapshot's levels and sources.
 
         Cut points between levels that were both present before keep their value;
@@ -495,14 +562,22 @@ class LikelihoodProblem:
                 guess = np.interp(new_mid, old_mid, eta)
                 # beyond the old range: keep the old spacing
                 step = float(np.mean(np.diff(eta))) if eta.size > 1 else 1.0
-                spacing = step / max(float(np.mean(np.diff(old_mid))) if old_mid.size > 1 else 1.0, 1e-12)
-                guess = np.where(new_mid < old_mid[0], eta[0] - spacing * (old_mid[0] - new_mid), guess)
-                guess = np.where(new_mid > old_mid[-1], eta[-1] + spacing * (new_mid - old_mid[-1]), guess)
+                spacing = step / max(
+                    float(np.mean(np.diff(old_mid))) if old_mid.size > 1 else 1.0, 1e-12
+                )
+                guess = np.where(
+                    new_mid < old_mid[0], eta[0] - spacing * (old_mid[0] - new_mid), guess
+                )
+                guess = np.where(
+                    new_mid > old_mid[-1], eta[-1] + spacing * (new_mid - old_mid[-1]), guess
+                )
                 if np.all(np.diff(guess) > 0):
                     self.with_eta(x, guess)
-        for kind, sl, names, width in (("preference", self.sl_pref, self.pref_sources, 2),
-                                       ("star_rating", self.sl_star, self.star_sources, 2),
-                                       ("oracle", self.sl_oracle, self.oracle_sources, 1)):
+        for kind, sl, names, width in (
+            ("preference", self.sl_pref, self.pref_sources, 2),
+            ("star_rating", self.sl_star, self.star_sources, 2),
+            ("oracle", self.sl_oracle, self.oracle_sources, 1),
+        ):
             old_names, values = noise.get(kind, ([], np.zeros((0, width))))
             where = {n: i for i, n in enumerate(old_names)}
             block = x[sl].reshape(-1, width)
@@ -549,9 +624,11 @@ class LikelihoodProblem:
 
     def noise_arrays(self, x: np.ndarray) -> dict[str, tuple[list[str], np.ndarray]]:
         """The noise parameters of ``x`` per kind: ``(source names, (G, 2) or (G, 1) array)``."""
-        return {"preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
-                "star_rating": (list(self.star_sources), x[self.sl_star].reshape(-1, 2).copy()),
-                "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy())}
+        return {
+            "preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
+            "star_rating": (list(self.star_sources), x[self.sl_star].reshape(-1, 2).copy()),
+            "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy()),
+        }
 
     # ------------------------------------------------------------------ evaluation
     def curvature(self, x: np.ndarray) -> _Curvature:
@@ -567,9 +644,11 @@ class LikelihoodProblem:
             return last
         m = self.gauss_newton(x)
         if not np.all(np.isfinite(m)):
-            raise FloatingPointError("non-finite curvature model")  # a bug, not a property of the data
+            raise FloatingPointError(
+                "non-finite curvature model"
+            )  # a bug, not a property of the data
         try:
-            factor: Optional[tuple] = cho_factor(m, lower=True, check_finite=False)
+            factor: tuple | None = cho_factor(m, lower=True, check_finite=False)
         except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
             factor = None
         self._curvature = _Curvature(x.copy(), m, factor)
@@ -617,11 +696,15 @@ class LikelihoodProblem:
         if self.pref.shape[0]:
             q = x[self.sl_pref].reshape(-1, 2)
             beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
-            if screen is not None:  # the frozen rows' curvature in the error rates (de of the limits)
+            if (
+                screen is not None
+            ):  # the frozen rows' curvature in the error rates (de of the limits)
                 e = eps
-                frozen = (screen.pref_frozen[:, 0] * (0.5 / (1 - e / 2)) ** 2 + screen.pref_frozen[:, 1] / e ** 2) \
-                    * (e * (1 - e)) ** 2
-                diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += frozen
+                frozen = (
+                    screen.pref_frozen[:, 0] * (0.5 / (1 - e / 2)) ** 2
+                    + screen.pref_frozen[:, 1] / e**2
+                ) * (e * (1 - e)) ** 2
+                diag[self.sl_pref.start + 1 : self.sl_pref.stop : 2] += frozen
         if rows_pref:
             g = self.pref_group if screen is None else self.pref_group[screen.pref_rows]
             z = beta[g] * (pref @ theta)
@@ -629,21 +712,32 @@ class LikelihoodProblem:
             log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
             w = np.exp(log_rational - log_p)
             c = w * expit(z) * expit(-z)
-            jac = sp.hstack([sp.diags(beta[g]) @ pref,
-                             sp.csr_matrix((z, (np.arange(rows_pref), self.sl_pref.start - k + 2 * g)),
-                                           shape=(rows_pref, n - k))], format="csr")
+            jac = sp.hstack(
+                [
+                    sp.diags(beta[g]) @ pref,
+                    sp.csr_matrix(
+                        (z, (np.arange(rows_pref), self.sl_pref.start - k + 2 * g)),
+                        shape=(rows_pref, n - k),
+                    ),
+                ],
+                format="csr",
+            )
             mats.append(jac.T @ sp.diags(c) @ jac)
             de = -(0.5 - expit(z)) / np.exp(log_p) * eps[g] * (1 - eps[g])
-            diag[self.sl_pref.start + 1:self.sl_pref.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
+            diag[self.sl_pref.start + 1 : self.sl_pref.stop : 2] += np.bincount(
+                g, weights=de * de, minlength=q.shape[0]
+            )
         star = self.star if screen is None else screen.star
         rows_star = star.shape[0]
         if self.star.shape[0] and self.n_eta and screen is not None:
             q = x[self.sl_star].reshape(-1, 2)
             e = expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
             inside = e / self.n_levels + 1 - e
-            frozen = (screen.star_frozen[:, 0] * ((1.0 / self.n_levels - 1.0) / inside) ** 2
-                      + screen.star_frozen[:, 1] / e ** 2) * (e * (1 - e)) ** 2
-            diag[self.sl_star.start + 1:self.sl_star.stop:2] += frozen
+            frozen = (
+                screen.star_frozen[:, 0] * ((1.0 / self.n_levels - 1.0) / inside) ** 2
+                + screen.star_frozen[:, 1] / e**2
+            ) * (e * (1 - e)) ** 2
+            diag[self.sl_star.start + 1 : self.sl_star.stop : 2] += frozen
         if rows_star and self.n_eta:
             eta = self.eta_of(x)
             q = x[self.sl_star].reshape(-1, 2)
@@ -664,10 +758,14 @@ class LikelihoodProblem:
             # probability) times w = (1 - eps) q / p; every ratio in logs, as q underflows far from the level
             log_w = np.log1p(-eps[g]) + log_q - log_p
             with np.errstate(over="ignore", invalid="ignore", under="ignore"):
-                ra = np.where(fa, np.exp(log_expit(a0) + log_expit(-a0) - log_q), 0.0)  # sigmoid'(a) / q
+                ra = np.where(
+                    fa, np.exp(log_expit(a0) + log_expit(-a0) - log_q), 0.0
+                )  # sigmoid'(a) / q
                 rb = np.where(fb, np.exp(log_expit(b0) + log_expit(-b0) - log_q), 0.0)
                 w = np.exp(log_w)
-                wa = np.where(fa, np.exp(log_w + log_expit(a0) + log_expit(-a0) - log_q), 0.0)  # w ra
+                wa = np.where(
+                    fa, np.exp(log_w + log_expit(a0) + log_expit(-a0) - log_q), 0.0
+                )  # w ra
                 wb = np.where(fb, np.exp(log_w + log_expit(b0) + log_expit(-b0) - log_q), 0.0)
                 haa = np.nan_to_num(-wa * (1 - 2 * sa) + wa * ra)
                 hbb = np.nan_to_num(wb * (1 - 2 * sb) + wb * rb)
@@ -675,34 +773,50 @@ class LikelihoodProblem:
             idx = np.arange(rows_star)
             eta_cols = self.sl_eta.start - k
             beta_cols = self.sl_star.start - k + 2 * g
-            extra_a = sp.csr_matrix((np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
-                                     (np.concatenate([idx, idx]),
-                                      np.concatenate([eta_cols + np.minimum(level, self.n_eta - 1),
-                                                      beta_cols]))), shape=(rows_star, n - k))
-            extra_b = sp.csr_matrix((np.concatenate([np.where(fb, bg, 0.0), np.where(fb, b, 0.0)]),
-                                     (np.concatenate([idx, idx]),
-                                      np.concatenate([eta_cols + np.maximum(level - 1, 0),
-                                                      beta_cols]))), shape=(rows_star, n - k))
+            extra_a = sp.csr_matrix(
+                (
+                    np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
+                    (
+                        np.concatenate([idx, idx]),
+                        np.concatenate([eta_cols + np.minimum(level, self.n_eta - 1), beta_cols]),
+                    ),
+                ),
+                shape=(rows_star, n - k),
+            )
+            extra_b = sp.csr_matrix(
+                (
+                    np.concatenate([np.where(fb, bg, 0.0), np.where(fb, b, 0.0)]),
+                    (
+                        np.concatenate([idx, idx]),
+                        np.concatenate([eta_cols + np.maximum(level - 1, 0), beta_cols]),
+                    ),
+                ),
+                shape=(rows_star, n - k),
+            )
             phi = sp.diags(-bg) @ star
             ja = sp.hstack([sp.diags(fa.astype(float)) @ phi, extra_a], format="csr")
             jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
             cross = ja.T @ sp.diags(hab) @ jb
             mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
             de = -(1.0 / self.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
-            diag[self.sl_star.start + 1:self.sl_star.stop:2] += np.bincount(g, weights=de * de, minlength=q.shape[0])
+            diag[self.sl_star.start + 1 : self.sl_star.stop : 2] += np.bincount(
+                g, weights=de * de, minlength=q.shape[0]
+            )
         if self.oracle.shape[0]:
             inv_var = np.exp(-2.0 * x[self.sl_oracle])
             g = self.oracle_group
-            jo = sp.hstack([self.oracle, sp.csr_matrix((self.oracle.shape[0], n - k))], format="csr")
+            jo = sp.hstack(
+                [self.oracle, sp.csr_matrix((self.oracle.shape[0], n - k))], format="csr"
+            )
             mats.append(jo.T @ sp.diags(inv_var[g]) @ jo)
             res = self.oracle @ theta - self.oracle_values
             sq = np.bincount(g, weights=res * res, minlength=inv_var.size)
-            diag[self.sl_oracle] += 2.0 * (sq + self.oracle_floor ** 2) * inv_var
+            diag[self.sl_oracle] += 2.0 * (sq + self.oracle_floor**2) * inv_var
         for sl in (self.sl_pref, self.sl_star):
             if sl.stop > sl.start:
                 eps = expit(np.clip(x[sl][1::2], -_LOGIT_BOUND, _LOGIT_BOUND))
-                diag[sl.start:sl.stop:2] += 1.0 / LOG_BETA_PRIOR_SD ** 2
-                diag[sl.start + 1:sl.stop:2] += (a_log + a_eps - 2) * eps * (1 - eps) + 1e-6
+                diag[sl.start : sl.stop : 2] += 1.0 / LOG_BETA_PRIOR_SD**2
+                diag[sl.start + 1 : sl.stop : 2] += (a_log + a_eps - 2) * eps * (1 - eps) + 1e-6
         out = np.zeros((n, n))
         for m in mats:
             out += m.toarray()
@@ -711,7 +825,9 @@ class LikelihoodProblem:
             sl = self.sl_eta
             out[:, sl] = out[:, sl] @ jac
             out[sl, :] = jac.T @ out[sl, :]
-            diag[sl.start + 1:sl.stop] += 1.0 / BAND_PRIOR[1] ** 2  # the band-width prior (its log-gap part)
+            diag[sl.start + 1 : sl.stop] += (
+                1.0 / BAND_PRIOR[1] ** 2
+            )  # the band-width prior (its log-gap part)
         out[np.diag_indices(n)] += diag
         if self.fixed.any():
             out[self.fixed, :] = 0.0
@@ -719,7 +835,7 @@ class LikelihoodProblem:
             out[self.fixed, self.fixed] = 1.0
         return out
 
-    def rescreen(self, x: np.ndarray, radii: Optional[tuple[float, float, float]]) -> None:
+    def rescreen(self, x: np.ndarray, radii: tuple[float, float, float] | None) -> None:
         """Screen the preferences and ratings for the ball of ``radii`` around ``x`` (None: no screen).
 
         ``radii`` = (``theta`` in the Euclidean norm, cut points in reward units,
@@ -758,28 +874,48 @@ class LikelihoodProblem:
             g = self.star_group
             r = self.star @ theta
             cuts = np.concatenate([[-np.inf], eta, [np.inf]])
-            below = cuts[self.star_level + 1] - r     # room to the cut above (inf at the top level)
-            above = r - cuts[self.star_level]         # room to the cut below (inf at the bottom level)
+            below = cuts[self.star_level + 1] - r  # room to the cut above (inf at the top level)
+            above = r - cuts[self.star_level]  # room to the cut below (inf at the bottom level)
             slack = self.star_norms * r_theta + r_eta
             bmin = np.exp(qs[:, 0] - r_beta)[g]
             with np.errstate(invalid="ignore"):
-                inside = (bmin * (below - slack) >= SATURATION) & (bmin * (above - slack) >= SATURATION)
-                outside = (bmin * (-below - slack) >= SATURATION) | (bmin * (-above - slack) >= SATURATION)
+                inside = (bmin * (below - slack) >= SATURATION) & (
+                    bmin * (above - slack) >= SATURATION
+                )
+                outside = (bmin * (-below - slack) >= SATURATION) | (
+                    bmin * (-above - slack) >= SATURATION
+                )
             saturated = inside | outside
             star_rows = np.flatnonzero(~saturated)
             star_lapsed = np.flatnonzero(outside)
             star_frozen[:, 0] = np.bincount(g[inside], minlength=qs.shape[0])
             star_frozen[:, 1] = np.bincount(g[outside], minlength=qs.shape[0])
-        self._screen = _Screen(theta.copy(), eta.copy(), qp[:, 0].copy(), qs[:, 0].copy(), r_theta, r_eta, r_beta,
-                               pref_rows, star_rows, pref_frozen, star_frozen, pref_lapsed, star_lapsed,
-                               self.pref[pref_rows], self.star[star_rows])
+        self._screen = _Screen(
+            theta.copy(),
+            eta.copy(),
+            qp[:, 0].copy(),
+            qs[:, 0].copy(),
+            r_theta,
+            r_eta,
+            r_beta,
+            pref_rows,
+            star_rows,
+            pref_frozen,
+            star_frozen,
+            pref_lapsed,
+            star_lapsed,
+            self.pref[pref_rows],
+            self.star[star_rows],
+        )
 
-    def _screen_at(self, x: np.ndarray) -> Optional[_Screen]:
+    def _screen_at(self, x: np.ndarray) -> _Screen | None:
         """The screen if ``x`` is in its ball (then evaluations use its working rows), else None."""
         screen = self._screen
         if screen is None:
             return None
-        if screen.holds(x[self.sl_theta], self.eta_of(x), x[self.sl_pref][0::2], x[self.sl_star][0::2]):
+        if screen.holds(
+            x[self.sl_theta], self.eta_of(x), x[self.sl_pref][0::2], x[self.sl_star][0::2]
+        ):
             return screen
         return None
 
@@ -826,16 +962,16 @@ class LikelihoodProblem:
             z = beta[g] * margin
             log_rational = np.log1p(-eps[g]) + log_expit(z)
             log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
-            w = np.exp(log_rational - log_p)           # posterior probability of a rational answer
+            w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
             value -= float(log_p.sum())
-            dz = -w * expit(-z)                          # d(-log p)/dz
+            dz = -w * expit(-z)  # d(-log p)/dz
             grad[:k] += rows_p.T @ (dz * beta[g])
             if terms:
                 scale = max(scale, float((abs(rows_p).T @ np.abs(dz * beta[g])).max(initial=0.0)))
             gq = np.zeros_like(q)
             gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
             p = np.exp(log_p)
-            de = -(0.5 - expit(z)) / p                   # d(-log p)/d eps
+            de = -(0.5 - expit(z)) / p  # d(-log p)/d eps
             gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
             if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
                 n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
@@ -876,13 +1012,18 @@ class LikelihoodProblem:
             grad[:k] += rows_s.T @ weight
             if terms:
                 scale = max(scale, float((abs(rows_s).T @ np.abs(weight)).max(initial=0.0)))
-            ge = np.bincount(level + 1, weights=ga * bg, minlength=self.n_levels + 1) \
-                + np.bincount(level, weights=gb * bg, minlength=self.n_levels + 1)
+            ge = np.bincount(
+                level + 1, weights=ga * bg, minlength=self.n_levels + 1
+            ) + np.bincount(level, weights=gb * bg, minlength=self.n_levels + 1)
             grad[self.sl_eta] = self._eta_jacobian(x).T @ ge[1:-1]  # to (eta_0, log gaps)
             if self.n_eta > 1:  # the band-width prior (see BAND_PRIOR)
-                dev = x[self.sl_eta.start + 1:self.sl_eta.stop] + float(log_beta.mean()) - BAND_PRIOR[0]
+                dev = (
+                    x[self.sl_eta.start + 1 : self.sl_eta.stop]
+                    + float(log_beta.mean())
+                    - BAND_PRIOR[0]
+                )
                 value += float(0.5 * np.sum((dev / BAND_PRIOR[1]) ** 2))
-                grad[self.sl_eta.start + 1:self.sl_eta.stop] += dev / BAND_PRIOR[1] ** 2
+                grad[self.sl_eta.start + 1 : self.sl_eta.stop] += dev / BAND_PRIOR[1] ** 2
                 band_grad = float(dev.sum()) / BAND_PRIOR[1] ** 2 / q.shape[0]
             gq = np.zeros_like(q)
             with np.errstate(invalid="ignore"):
@@ -891,7 +1032,9 @@ class LikelihoodProblem:
             p = np.exp(log_p)
             de = -(1.0 / n_lv - np.exp(log_q)) / p
             gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
-            if screen is not None:  # frozen: log(eps/L + 1 - eps) inside the band, log(eps/L) outside
+            if (
+                screen is not None
+            ):  # frozen: log(eps/L + 1 - eps) inside the band, log(eps/L) outside
                 n_i, n_o = screen.star_frozen[:, 0], screen.star_frozen[:, 1]
                 inside = eps / n_lv + 1.0 - eps
                 value -= float(np.sum(n_i * np.log(inside) + n_o * np.log(eps / n_lv)))
@@ -913,11 +1056,13 @@ class LikelihoodProblem:
             value += float(0.5 * (res * res * inv_var[g]).sum() + log_sigma[g].sum())
             grad[:k] += self.oracle.T @ (res * inv_var[g])
             if terms:
-                scale = max(scale, float((abs(self.oracle).T @ np.abs(res * inv_var[g])).max(initial=0.0)))
+                scale = max(
+                    scale, float((abs(self.oracle).T @ np.abs(res * inv_var[g])).max(initial=0.0))
+                )
             sq = np.bincount(g, weights=res * res, minlength=log_sigma.size)
             n = np.bincount(g, minlength=log_sigma.size)
             # the floor: one pseudo-residual of size ORACLE_FLOOR * rms per source
-            floor2 = self.oracle_floor ** 2
+            floor2 = self.oracle_floor**2
             value += float(0.5 * floor2 * inv_var.sum() + log_sigma.sum())
             grad[self.sl_oracle] = -(sq + floor2) * inv_var + n + 1.0
             if terms:
@@ -930,7 +1075,7 @@ class LikelihoodProblem:
                 eps = expit(np.clip(q[:, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
                 value -= float(np.sum((a_log - 1) * np.log(eps) + (a_eps - 1) * np.log1p(-eps)))
                 gq = grad[sl].reshape(-1, 2)
-                gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD ** 2
+                gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD**2
                 gq[:, 1] -= (a_log - 1) * (1 - eps) - (a_eps - 1) * eps
                 grad[sl] = gq.ravel()
         grad[self.fixed] = 0.0
@@ -949,8 +1094,10 @@ class LikelihoodProblem:
         approximation conditional on ``theta``; it ignores their correlation with it).
         """
         out: list[NoiseEstimate] = []
-        for kind, sl, names, group in (("preference", self.sl_pref, self.pref_sources, self.pref_group),
-                                       ("star_rating", self.sl_star, self.star_sources, self.star_group)):
+        for kind, sl, names, group in (
+            ("preference", self.sl_pref, self.pref_sources, self.pref_group),
+            ("star_rating", self.sl_star, self.star_sources, self.star_group),
+        ):
             if not names or (kind == "star_rating" and not self.n_eta):
                 continue
             q = x[sl].reshape(-1, 2)
@@ -960,22 +1107,44 @@ class LikelihoodProblem:
                 lb, le = q[gi]
                 sd_b, sd_e = sds[gi]
                 fixed = bool(self.fixed[sl.start + 2 * gi])
-                out.append(NoiseEstimate(
-                    kind, name, int(counts[gi]), rationality=float(math.exp(lb)),
-                    rationality_interval=None if fixed else (float(math.exp(lb - 1.96 * sd_b)),
-                                                             float(math.exp(lb + 1.96 * sd_b))),
-                    error_rate=float(expit(le)),
-                    error_rate_interval=(float(expit(le - 1.96 * sd_e)), float(expit(le + 1.96 * sd_e))),
-                    fixed=fixed))
+                out.append(
+                    NoiseEstimate(
+                        kind,
+                        name,
+                        int(counts[gi]),
+                        rationality=float(math.exp(lb)),
+                        rationality_interval=None
+                        if fixed
+                        else (
+                            float(math.exp(lb - 1.96 * sd_b)),
+                            float(math.exp(lb + 1.96 * sd_b)),
+                        ),
+                        error_rate=float(expit(le)),
+                        error_rate_interval=(
+                            float(expit(le - 1.96 * sd_e)),
+                            float(expit(le + 1.96 * sd_e)),
+                        ),
+                        fixed=fixed,
+                    )
+                )
         if self.oracle_sources:
             ls = x[self.sl_oracle]
             sds = self._curvature_sd(x, self.sl_oracle, width=1)
             counts = np.bincount(self.oracle_group, minlength=len(self.oracle_sources))
             for gi, name in enumerate(self.oracle_sources):
                 sd = sds[gi][0]
-                out.append(NoiseEstimate("oracle", name, int(counts[gi]), noise_scale=float(math.exp(ls[gi])),
-                                         noise_scale_interval=(float(math.exp(ls[gi] - 1.96 * sd)),
-                                                               float(math.exp(ls[gi] + 1.96 * sd)))))
+                out.append(
+                    NoiseEstimate(
+                        "oracle",
+                        name,
+                        int(counts[gi]),
+                        noise_scale=float(math.exp(ls[gi])),
+                        noise_scale_interval=(
+                            float(math.exp(ls[gi] - 1.96 * sd)),
+                            float(math.exp(ls[gi] + 1.96 * sd)),
+                        ),
+                    )
+                )
         return out
 
     def _curvature_sd(self, x: np.ndarray, sl: slice, width: int) -> np.ndarray:
@@ -985,7 +1154,7 @@ class LikelihoodProblem:
         out = np.full((n, width), np.inf)
         for gi in range(n):
             lo = sl.start + width * gi
-            m = model[lo:lo + width, lo:lo + width]
+            m = model[lo : lo + width, lo : lo + width]
             try:
                 cov = np.linalg.inv(m)
                 diag = np.diag(cov)
@@ -994,7 +1163,9 @@ class LikelihoodProblem:
                 pass
         return out
 
-    def surprises(self, x: np.ndarray, terms: Optional[_Terms] = None) -> list[tuple[str, int, float, float]]:
+    def surprises(
+        self, x: np.ndarray, terms: _Terms | None = None
+    ) -> list[tuple[str, int, float, float]]:
         """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
 
         Sorted by the probability, lowest first.  The probabilities are *predictive*:
@@ -1012,15 +1183,29 @@ class LikelihoodProblem:
         """
         if terms is None:
             terms = self.evaluate(x, terms=True)[3]
-        def rows_of(lapse: np.ndarray, rows: Optional[np.ndarray], lapsed: Optional[np.ndarray]) -> np.ndarray:
+
+        def rows_of(
+            lapse: np.ndarray, rows: np.ndarray | None, lapsed: np.ndarray | None
+        ) -> np.ndarray:
             flagged = np.flatnonzero(lapse > CONFLICT_POSTERIOR)
             if rows is None:  # every row was evaluated
                 return flagged
-            return np.union1d(rows[flagged], lapsed if lapsed is not None else np.zeros(0, np.int64))
-        candidates = {"preference": rows_of(terms.lapse_pref, terms.pref_rows, terms.pref_lapsed),
-                      "star_rating": rows_of(terms.lapse_star, terms.star_rows, terms.star_lapsed)}
-        oracle_sigma = np.exp(x[self.sl_oracle])[self.oracle_group] if terms.res_oracle.size else np.zeros(0)
-        oracle_tail = 2.0 * ndtr(-np.abs(terms.res_oracle) / oracle_sigma) if terms.res_oracle.size else np.zeros(0)
+            return np.union1d(
+                rows[flagged], lapsed if lapsed is not None else np.zeros(0, np.int64)
+            )
+
+        candidates = {
+            "preference": rows_of(terms.lapse_pref, terms.pref_rows, terms.pref_lapsed),
+            "star_rating": rows_of(terms.lapse_star, terms.star_rows, terms.star_lapsed),
+        }
+        oracle_sigma = (
+            np.exp(x[self.sl_oracle])[self.oracle_group] if terms.res_oracle.size else np.zeros(0)
+        )
+        oracle_tail = (
+            2.0 * ndtr(-np.abs(terms.res_oracle) / oracle_sigma)
+            if terms.res_oracle.size
+            else np.zeros(0)
+        )
         candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
         if not any(c.size for c in candidates.values()):
             return []
@@ -1038,7 +1223,7 @@ class LikelihoodProblem:
             g = self.pref_group[idx]
             beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
             rows = self.pref[idx]
-            z = beta * (rows @ theta) / np.sqrt(1.0 + np.pi * beta ** 2 * variance(rows) / 8.0)
+            z = beta * (rows @ theta) / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
             rational = (1 - eps) * expit(z)
             p = eps / 2 + rational
             for i, pi, li in zip(idx, p, 1.0 - rational / p):
@@ -1050,12 +1235,14 @@ class LikelihoodProblem:
             g = self.star_group[idx]
             beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -_LOGIT_BOUND, _LOGIT_BOUND))
             rows = self.star[idx]
-            shrink = 1.0 / np.sqrt(1.0 + np.pi * beta ** 2 * variance(rows) / 8.0)
+            shrink = 1.0 / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
             cuts = np.concatenate([[-np.inf], self.eta_of(x), [np.inf]])
             r = rows @ theta
             level = self.star_level[idx]
             with np.errstate(invalid="ignore"):
-                a = np.where(np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink, np.inf)
+                a = np.where(
+                    np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink, np.inf
+                )
                 b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink, -np.inf)
             rational = (1 - eps) * np.exp(_log_diff_sigmoid(a, b))
             p = eps / self.n_levels + rational
@@ -1090,7 +1277,9 @@ class LikelihoodProblem:
         """
         out = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
         screen = self._screen
-        if screen is not None and not screen.holds(theta, eta, screen.log_beta_pref, screen.log_beta_star):
+        if screen is not None and not screen.holds(
+            theta, eta, screen.log_beta_pref, screen.log_beta_star
+        ):
             screen = None
         if self.pref.shape[0]:
             rows = None if screen is None else np.union1d(screen.pref_rows, screen.pref_lapsed)
@@ -1110,7 +1299,9 @@ class LikelihoodProblem:
         return out
 
 
-def _preconditioner(problem: LikelihoodProblem, x: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+def _preconditioner(
+    problem: LikelihoodProblem, x: np.ndarray
+) -> Callable[[np.ndarray], np.ndarray]:
     """``v -> M^-1 v`` for the curvature model :meth:`LikelihoodProblem.gauss_newton` at ``x``."""
     return problem.curvature(x).solve
 
@@ -1119,28 +1310,49 @@ def _preconditioner(problem: LikelihoodProblem, x: np.ndarray) -> Callable[[np.n
 SCREEN_FIRST_RADIUS = 1e-3
 
 
-def _screen_radii(problem: LikelihoodProblem, x: np.ndarray, before: Optional[np.ndarray],
-                  previous: Optional[tuple[float, float, float]]) -> tuple[float, float, float]:
+def _screen_radii(
+    problem: LikelihoodProblem,
+    x: np.ndarray,
+    before: np.ndarray | None,
+    previous: tuple[float, float, float] | None,
+) -> tuple[float, float, float]:
     """Radii of the next screen around ``x``: twice the last chunk's motion (from ``before``), at least a
     small fraction of the current scale (the first screen of a call: that fraction alone)."""
     theta, eta = x[problem.sl_theta], problem.eta_of(x)
     log_beta = np.concatenate([x[problem.sl_pref][0::2], x[problem.sl_star][0::2]])
-    floor = (SCREEN_FIRST_RADIUS * (1.0 + float(np.linalg.norm(theta))),
-             SCREEN_FIRST_RADIUS * (1.0 + float(np.abs(eta).max(initial=0.0))), 10.0 * SCREEN_FIRST_RADIUS)
+    floor = (
+        SCREEN_FIRST_RADIUS * (1.0 + float(np.linalg.norm(theta))),
+        SCREEN_FIRST_RADIUS * (1.0 + float(np.abs(eta).max(initial=0.0))),
+        10.0 * SCREEN_FIRST_RADIUS,
+    )
     if before is None or before.shape != x.shape:
         return floor
-    moved = (float(np.linalg.norm(theta - before[problem.sl_theta])),
-             float(np.abs(eta - problem.eta_of(before)).max(initial=0.0)),
-             float(np.abs(log_beta - np.concatenate([before[problem.sl_pref][0::2],
-                                                     before[problem.sl_star][0::2]])).max(initial=0.0)))
+    moved = (
+        float(np.linalg.norm(theta - before[problem.sl_theta])),
+        float(np.abs(eta - problem.eta_of(before)).max(initial=0.0)),
+        float(
+            np.abs(
+                log_beta
+                - np.concatenate([before[problem.sl_pref][0::2], before[problem.sl_star][0::2]])
+            ).max(initial=0.0)
+        ),
+    )
     return tuple(max(2.0 * m, f) for m, f in zip(moved, floor))  # type: ignore[return-value]
 
 
-def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGSMemory, *, eps_abs: float,
-                       eps_rel: float, max_steps: int, chunk: int,
-                       should_stop: Callable[[], bool],
-                       callback: Optional[Callable[[int, float, float], bool]] = None,
-                       iteration_offset: int = 0) -> tuple[np.ndarray, int, str, float, float]:
+def minimize_posterior(
+    problem: LikelihoodProblem,
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    *,
+    eps_abs: float,
+    eps_rel: float,
+    max_steps: int,
+    chunk: int,
+    should_stop: Callable[[], bool],
+    callback: Callable[[int, float, float], bool] | None = None,
+    iteration_offset: int = 0,
+) -> tuple[np.ndarray, int, str, float, float]:
     """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
 
     Returns ``(x, steps, reason, theta_residual, noise_residual)`` with reason one of
@@ -1160,7 +1372,12 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
 
     def objective(z: np.ndarray) -> tuple:
         value, grad = problem.evaluate(z)
-        return value, grad, grad, z  # the long form: the line search asks first_step, which sees the point
+        return (
+            value,
+            grad,
+            grad,
+            z,
+        )  # the long form: the line search asks first_step, which sees the point
 
     def first_step(d: np.ndarray, _g: object, _s: object, point: np.ndarray) -> float:
         # trust regions where the curvature model is poor far from the current point: at most one
@@ -1171,8 +1388,10 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
         # could only be explained as random answers; the gap alone froze collapsed cut points in
         # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101)
         t = 1.0
-        largest = max(float(np.abs(d[noise]).max(initial=0.0)),
-                      float(np.abs(d[problem.sl_eta.start + 1:problem.sl_eta.stop]).max(initial=0.0)))
+        largest = max(
+            float(np.abs(d[noise]).max(initial=0.0)),
+            float(np.abs(d[problem.sl_eta.start + 1 : problem.sl_eta.stop]).max(initial=0.0)),
+        )
         if largest > MAX_NOISE_STEP:
             t = MAX_NOISE_STEP / largest
         if problem.n_eta:
@@ -1180,6 +1399,7 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
             if reach[0] > 0 and move * t > reach[0]:
                 t = reach[0] / move
         return t
+
     steps = 0
     stalls = 0
     k_end = problem.sl_eta.stop
@@ -1201,9 +1421,19 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
         if problem.n_eta:
             eta = problem.eta_of(x)
             rated = problem.star @ x[problem.sl_theta]
-            reach[0] = max((float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1), float(np.std(rated)))
-        out = minimize_quasi_newton(objective, x, model, gtol=tol, max_iterations=min(chunk, max_steps - steps),
-                                    f0=(value, grad, grad, x), should_stop=should_stop, first_step=first_step)
+            reach[0] = max(
+                (float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1), float(np.std(rated))
+            )
+        out = minimize_quasi_newton(
+            objective,
+            x,
+            model,
+            gtol=tol,
+            max_iterations=min(chunk, max_steps - steps),
+            f0=(value, grad, grad, x),
+            should_stop=should_stop,
+            first_step=first_step,
+        )
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             return x, steps, "numerical", r_theta, r_noise
         moved = out.iterations > 0
@@ -1220,7 +1450,9 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
             if out.interrupted:
                 return x, steps, "time", r_theta, r_noise
             stalls += 1
-            if stalls > 1:  # a failed line search clears the memory; a second one in a row is final
+            if (
+                stalls > 1
+            ):  # a failed line search clears the memory; a second one in a row is final
                 return x, steps, "stalled", r_theta, r_noise
         else:
             stalls = 0
@@ -1228,11 +1460,17 @@ def minimize_posterior(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGS
             return x, steps, "time", r_theta, r_noise
 
 
-def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, *,
-                     state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-                     max_seconds: Optional[float] = None,
-                     callback: Optional[Callable[[int, float, float], bool]] = None,
-                     problem: Optional[LikelihoodProblem] = None) -> SolveResult:
+def solve_likelihood(
+    mdp: MDP,
+    feedback: FeedbackSet,
+    settings: SolverSettings,
+    *,
+    state: SolverState | None = None,
+    max_iterations: int | None = None,
+    max_seconds: float | None = None,
+    callback: Callable[[int, float, float], bool] | None = None,
+    problem: LikelihoodProblem | None = None,
+) -> SolveResult:
     """MAP reward weights, cut points and operator noise of the probabilistic model.
 
     The counterpart of :func:`.admm.solve` for ``settings.model == "likelihood"``
@@ -1259,20 +1497,33 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
     warm = state is not None and state.model == "likelihood"
     if warm:
         if state.theta.shape != (mdp.n_features,):
-            raise ValueError(f"state.theta: expected shape ({mdp.n_features},), got {state.theta.shape}")
+            raise ValueError(
+                f"state.theta: expected shape ({mdp.n_features},), got {state.theta.shape}"
+            )
         x0 = problem.warm(state.theta, state.eta, state.levels, state.noise)
         memory = state.memory if state.memory is not None else LBFGSMemory(settings.lbfgs_memory)
         if memory.pairs and memory.pairs[0][0].size != problem.size:
-            memory = LBFGSMemory(settings.lbfgs_memory)  # a new source or star level changed the layout
+            memory = LBFGSMemory(
+                settings.lbfgs_memory
+            )  # a new source or star level changed the layout
     total_before = state.total_iterations if warm else 0
 
     def should_stop() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
 
     def run(start: np.ndarray, mem: LBFGSMemory, budget: int, offset: int) -> tuple:
-        return minimize_posterior(problem, start, mem, eps_abs=settings.eps_abs, eps_rel=settings.eps_rel,
-                                  max_steps=budget, chunk=settings.inner_iterations, should_stop=should_stop,
-                                  callback=callback, iteration_offset=offset)
+        return minimize_posterior(
+            problem,
+            start,
+            mem,
+            eps_abs=settings.eps_abs,
+            eps_rel=settings.eps_rel,
+            max_steps=budget,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+            callback=callback,
+            iteration_offset=offset,
+        )
 
     warmup_steps = 0
     warmup_items = state.warmup_items if warm else 0
@@ -1284,33 +1535,68 @@ def solve_likelihood(mdp: MDP, feedback: FeedbackSet, settings: SolverSettings, 
         # confidently wrong about many new answers, which the lapse mixture would then call random
         x0, warmup_steps = _without_lapses_first(problem, x0, memory, settings, should_stop, limit)
         warmup_items = problem.n_items
-    x, steps, reason, r_theta, r_noise = run(x0, memory, limit - warmup_steps, total_before + warmup_steps)
+    x, steps, reason, r_theta, r_noise = run(
+        x0, memory, limit - warmup_steps, total_before + warmup_steps
+    )
     steps += warmup_steps
     iteration_seconds = time.perf_counter() - t_start - setup_seconds
-    status = {"converged": SolveStatus.CONVERGED, "iterations": SolveStatus.ITERATION_LIMIT,
-              "callback": SolveStatus.ITERATION_LIMIT, "time": SolveStatus.TIME_LIMIT,
-              "stalled": SolveStatus.ITERATION_LIMIT, "numerical": SolveStatus.NUMERICAL_ERROR}[reason]
+    status = {
+        "converged": SolveStatus.CONVERGED,
+        "iterations": SolveStatus.ITERATION_LIMIT,
+        "callback": SolveStatus.ITERATION_LIMIT,
+        "time": SolveStatus.TIME_LIMIT,
+        "stalled": SolveStatus.ITERATION_LIMIT,
+        "numerical": SolveStatus.NUMERICAL_ERROR,
+    }[reason]
     message = _MESSAGES[reason]
     if reason == "numerical":
         x = x0
     value, _, _, terms = problem.evaluate(x, terms=True)
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
-    conflicts = tuple(Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
-                      for kind, i, p, e in problem.surprises(x, terms))
+    conflicts = tuple(
+        Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
+        for kind, i, p, e in problem.surprises(x, terms)
+    )
     noise = tuple(problem.noise_estimates(x))
-    new_state = SolverState(theta=theta.copy(), eta=eta.copy(), levels=problem.levels.copy(),
-                            multipliers={b: np.zeros(0) for b in BLOCKS}, rho=0.0,
-                            total_iterations=total_before + steps, memory=memory, model="likelihood",
-                            noise=problem.noise_arrays(x), warmup_items=warmup_items)
-    return SolveResult(theta=theta, eta=eta, levels=problem.levels.copy(), multipliers=new_state.multipliers,
-                       rho=0.0, status=status, message=message, iterations=steps, primal_residual=r_noise,
-                       dual_residual=r_theta, objective=float(value), penalty=0.0,
-                       max_violation=problem.violations(theta, eta), conflicts=conflicts,
-                       seconds=time.perf_counter() - t_start, warm_start=warm, state=new_state,
-                       n_evaluations=problem.n_eval, model="likelihood", noise=noise,
-                       setup_seconds=setup_seconds, iteration_seconds=iteration_seconds, appended_rows=appended,
-                       rebuilt=rebuilt)
+    new_state = SolverState(
+        theta=theta.copy(),
+        eta=eta.copy(),
+        levels=problem.levels.copy(),
+        multipliers={b: np.zeros(0) for b in BLOCKS},
+        rho=0.0,
+        total_iterations=total_before + steps,
+        memory=memory,
+        model="likelihood",
+        noise=problem.noise_arrays(x),
+        warmup_items=warmup_items,
+    )
+    return SolveResult(
+        theta=theta,
+        eta=eta,
+        levels=problem.levels.copy(),
+        multipliers=new_state.multipliers,
+        rho=0.0,
+        status=status,
+        message=message,
+        iterations=steps,
+        primal_residual=r_noise,
+        dual_residual=r_theta,
+        objective=float(value),
+        penalty=0.0,
+        max_violation=problem.violations(theta, eta),
+        conflicts=conflicts,
+        seconds=time.perf_counter() - t_start,
+        warm_start=warm,
+        state=new_state,
+        n_evaluations=problem.n_eval,
+        model="likelihood",
+        noise=noise,
+        setup_seconds=setup_seconds,
+        iteration_seconds=iteration_seconds,
+        appended_rows=appended,
+        rebuilt=rebuilt,
+    )
 
 
 #: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
@@ -1326,9 +1612,14 @@ _TRUSTED_ORACLE = 0.05
 _WARMUP_TOLERANCE = 1e-3
 
 
-def _without_lapses_first(problem: LikelihoodProblem, x0: np.ndarray, memory: LBFGSMemory,
-                          settings: SolverSettings, should_stop: Callable[[], bool],
-                          max_steps: int) -> tuple[np.ndarray, int]:
+def _without_lapses_first(
+    problem: LikelihoodProblem,
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    settings: SolverSettings,
+    should_stop: Callable[[], bool],
+    max_steps: int,
+) -> tuple[np.ndarray, int]:
     """Solve a cold start first with all feedback trusted, then free the noise.
 
     The error rates are held at about zero and the oracle noise scales at 5% of the
@@ -1345,8 +1636,8 @@ def _without_lapses_first(problem: LikelihoodProblem, x0: np.ndarray, memory: LB
     ends inside the warm-up resumes with the full model).
     """
     eps_entries = np.zeros(problem.size, dtype=bool)
-    eps_entries[problem.sl_pref.start + 1:problem.sl_pref.stop:2] = True
-    eps_entries[problem.sl_star.start + 1:problem.sl_star.stop:2] = True
+    eps_entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
+    eps_entries[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
     sigma_entries = np.zeros(problem.size, dtype=bool)
     sigma_entries[problem.sl_oracle] = True
     if not (eps_entries.any() or sigma_entries.any()):
@@ -1358,19 +1649,28 @@ def _without_lapses_first(problem: LikelihoodProblem, x0: np.ndarray, memory: LB
     problem.fixed = saved | eps_entries | sigma_entries
     try:
         x, steps, reason, _, _ = minimize_posterior(
-            problem, x, memory, eps_abs=settings.eps_abs, eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
-            max_steps=max_steps, chunk=settings.inner_iterations, should_stop=should_stop)
+            problem,
+            x,
+            memory,
+            eps_abs=settings.eps_abs,
+            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
+            max_steps=max_steps,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+        )
     finally:
         problem.fixed = saved
     if reason == "numerical":
         return x0, 0
     a, b = EPS_PRIOR
     x[eps_entries] = logit((a - 1) / (a + b - 2))
-    if sigma_entries.any():  # from the residuals the warm-up left (the maximum-likelihood noise scale)
+    if (
+        sigma_entries.any()
+    ):  # from the residuals the warm-up left (the maximum-likelihood noise scale)
         res = problem.oracle @ x[problem.sl_theta] - problem.oracle_values
         g = problem.oracle_group
         mean_sq = np.bincount(g, weights=res * res) / np.maximum(np.bincount(g), 1)
-        x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor ** 2))
+        x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor**2))
     memory.clear()  # pairs of another objective
     return x, steps
 
@@ -1398,15 +1698,21 @@ class LikelihoodSolver:
     #: The learning model this solver implements (``SolverSettings.model``).
     model = "likelihood"
 
-    def __init__(self, mdp: MDP, settings: Optional[SolverSettings] = None) -> None:
+    def __init__(self, mdp: MDP, settings: SolverSettings | None = None) -> None:
         self.mdp = mdp
         self.settings = settings or SolverSettings(model="likelihood")
-        self._problem: Optional[LikelihoodProblem] = None
+        self._problem: LikelihoodProblem | None = None
 
-    def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
-              state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-              max_seconds: Optional[float] = None,
-              callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    def solve(
+        self,
+        feedback: FeedbackSet,
+        *,
+        settings: SolverSettings | None = None,
+        state: SolverState | None = None,
+        max_iterations: int | None = None,
+        max_seconds: float | None = None,
+        callback: Callable[[int, float, float], bool] | None = None,
+    ) -> SolveResult:
         """One bounded call on ``feedback``; see :func:`solve_likelihood`.
 
         The problem is kept across calls: a call takes in only the items appended
@@ -1421,10 +1727,30 @@ class LikelihoodSolver:
                 t0 = time.perf_counter()
                 self._problem = LikelihoodProblem(self.mdp, feedback, settings.l2)
                 built = time.perf_counter() - t0
-                result = solve_likelihood(self.mdp, feedback, settings, state=state, max_iterations=max_iterations,
-                                          max_seconds=max_seconds, callback=callback, problem=self._problem)
-                return dataclasses.replace(result, setup_seconds=result.setup_seconds + built,
-                                           seconds=result.seconds + built, appended_rows=self._problem.n_items,
-                                           rebuilt=True)
-            return solve_likelihood(self.mdp, feedback, settings, state=state, max_iterations=max_iterations,
-                                    max_seconds=max_seconds, callback=callback, problem=self._problem)
+                result = solve_likelihood(
+                    self.mdp,
+                    feedback,
+                    settings,
+                    state=state,
+                    max_iterations=max_iterations,
+                    max_seconds=max_seconds,
+                    callback=callback,
+                    problem=self._problem,
+                )
+                return dataclasses.replace(
+                    result,
+                    setup_seconds=result.setup_seconds + built,
+                    seconds=result.seconds + built,
+                    appended_rows=self._problem.n_items,
+                    rebuilt=True,
+                )
+            return solve_likelihood(
+                self.mdp,
+                feedback,
+                settings,
+                state=state,
+                max_iterations=max_iterations,
+                max_seconds=max_seconds,
+                callback=callback,
+                problem=self._problem,
+            )

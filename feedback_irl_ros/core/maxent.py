@@ -13,6 +13,7 @@ over ``t = 1..T`` because ``theta`` is stationary.
 
 Time is 0-based in arrays: ``policy[t]`` is the paper's ``pi_{t+1}``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,8 +23,16 @@ import scipy.sparse as sp
 
 from .mdp import MDP
 
-__all__ = ["SoftValues", "soft_value_iteration", "state_action_visitation", "expected_feature_counts",
-           "maxent_dual", "demonstration_nll", "feature_variance", "policy_for_reward"]
+__all__ = [
+    "SoftValues",
+    "demonstration_nll",
+    "expected_feature_counts",
+    "feature_variance",
+    "maxent_dual",
+    "policy_for_reward",
+    "soft_value_iteration",
+    "state_action_visitation",
+]
 
 
 @dataclass(frozen=True)
@@ -116,7 +125,7 @@ def expected_feature_counts(mdp: MDP, visitation: np.ndarray) -> np.ndarray:
 class _Pass:
     """Precomputed operators reused across many dual evaluations of one MDP."""
 
-    __slots__ = ("p", "pt", "feats", "feats_t", "state_only")
+    __slots__ = ("feats", "feats_t", "p", "pt", "state_only")
 
     def __init__(self, mdp: MDP) -> None:
         self.p = mdp.transitions
@@ -267,7 +276,6 @@ def feature_variance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
     (K,) ndarray
     """
     ops = _pass_for(mdp)
-    n_s, n_a = mdp.n_states, mdp.n_actions
     policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
     visitation = state_action_visitation(mdp, policy)
     feats = mdp.feature_matrix  # (S*A, K) or (S, K) for state-only features
@@ -275,7 +283,9 @@ def feature_variance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
     for t in range(mdp.horizon):
         d = visitation[t].sum(axis=1) if ops.state_only else visitation[t].ravel()
         mean = ops.feats_t @ d
-        second = (ops.feats_t.multiply(ops.feats_t) if sp.issparse(ops.feats_t) else feats.T ** 2) @ d
+        second = (
+            ops.feats_t.multiply(ops.feats_t) if sp.issparse(ops.feats_t) else feats.T**2
+        ) @ d
         out += np.maximum(np.asarray(second).ravel() - mean * mean, 0.0)
     return out
 

@@ -23,12 +23,12 @@ File format (``.npz``, see :func:`save_mdp` / :func:`load_mdp`):
 ``horizon``
     scalar int ``T >= 1``.
 """
+
 from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Union
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,10 +42,12 @@ class MDPValidationError(ValueError):
     """An MDP definition is inconsistent (shapes, probabilities, NaN, ...)."""
 
 
-ArrayLike = Union[np.ndarray, sp.spmatrix, sp.sparray]
+ArrayLike = np.ndarray | sp.spmatrix | sp.sparray
 
 
-def _as_transition_csr(transitions: ArrayLike, n_states: int | None, n_actions: int | None) -> tuple[sp.csr_matrix, int, int]:
+def _as_transition_csr(
+    transitions: ArrayLike, n_states: int | None, n_actions: int | None
+) -> tuple[sp.csr_matrix, int, int]:
     if sp.issparse(transitions):
         if n_states is None or n_actions is None:
             raise MDPValidationError("sparse transitions need n_states and n_actions")
@@ -53,7 +55,8 @@ def _as_transition_csr(transitions: ArrayLike, n_states: int | None, n_actions: 
         if csr.shape != (n_states * n_actions, n_states):
             raise MDPValidationError(
                 f"transitions: sparse matrix must have shape (S*A, S) = ({n_states * n_actions}, {n_states}), "
-                f"got {csr.shape}")
+                f"got {csr.shape}"
+            )
         return csr, n_states, n_actions
     dense = np.asarray(transitions, dtype=np.float64)
     if dense.ndim != 3 or dense.shape[0] != dense.shape[2]:
@@ -89,7 +92,9 @@ class MDP:
     def __post_init__(self) -> None:
         csr = self.transitions
         if not sp.issparse(csr):
-            raise MDPValidationError("transitions must be a sparse (S*A, S) matrix; use MDP.from_arrays")
+            raise MDPValidationError(
+                "transitions must be a sparse (S*A, S) matrix; use MDP.from_arrays"
+            )
         n_states = csr.shape[1]
         if n_states == 0 or csr.shape[0] % n_states:
             raise MDPValidationError(f"transitions: shape {csr.shape} is not (S*A, S)")
@@ -110,18 +115,24 @@ class MDP:
             s, a = divmod(int(bad[0]), n_actions)
             raise MDPValidationError(
                 f"transitions: row P[s={s}, a={a}, :] sums to {sums[bad[0]]:.6g}, not 1 "
-                f"({bad.size} such rows)")
+                f"({bad.size} such rows)"
+            )
 
         feats = np.asarray(self.features, dtype=np.float64)
         if feats.ndim == 2:
             if feats.shape[0] != n_states:
-                raise MDPValidationError(f"features: expected (S={n_states}, K), got {feats.shape}")
+                raise MDPValidationError(
+                    f"features: expected (S={n_states}, K), got {feats.shape}"
+                )
         elif feats.ndim == 3:
             if feats.shape[:2] != (n_states, n_actions):
                 raise MDPValidationError(
-                    f"features: expected (S={n_states}, A={n_actions}, K), got {feats.shape}")
+                    f"features: expected (S={n_states}, A={n_actions}, K), got {feats.shape}"
+                )
         else:
-            raise MDPValidationError(f"features: expected (S, K) or (S, A, K), got shape {feats.shape}")
+            raise MDPValidationError(
+                f"features: expected (S, K) or (S, A, K), got shape {feats.shape}"
+            )
         if feats.shape[-1] == 0:
             raise MDPValidationError("features: K must be at least 1")
         if not np.all(np.isfinite(feats)):
@@ -149,12 +160,24 @@ class MDP:
 
     # ------------------------------------------------------------------ build
     @classmethod
-    def from_arrays(cls, transitions: ArrayLike, features: np.ndarray, initial: np.ndarray,
-                    horizon: int, *, n_states: int | None = None, n_actions: int | None = None) -> "MDP":
+    def from_arrays(
+        cls,
+        transitions: ArrayLike,
+        features: np.ndarray,
+        initial: np.ndarray,
+        horizon: int,
+        *,
+        n_states: int | None = None,
+        n_actions: int | None = None,
+    ) -> MDP:
         """Build from a dense ``(S, A, S)`` array (or an ``(S*A, S)`` sparse matrix)."""
         csr, _, _ = _as_transition_csr(transitions, n_states, n_actions)
-        return cls(transitions=csr, features=np.asarray(features), initial=np.asarray(initial),
-                   horizon=horizon)
+        return cls(
+            transitions=csr,
+            features=np.asarray(features),
+            initial=np.asarray(initial),
+            horizon=horizon,
+        )
 
     # ------------------------------------------------------------- properties
     @property
@@ -181,9 +204,18 @@ class MDP:
     def signature(self) -> str:
         """A short content hash identifying this MDP (dimensions, dynamics, features)."""
         h = hashlib.sha256()
-        h.update(np.array([self.n_states, self.n_actions, self.n_features, self.horizon], np.int64).tobytes())
-        for arr in (self.transitions.indptr, self.transitions.indices, self.transitions.data,
-                    self.features, self.initial):
+        h.update(
+            np.array(
+                [self.n_states, self.n_actions, self.n_features, self.horizon], np.int64
+            ).tobytes()
+        )
+        for arr in (
+            self.transitions.indptr,
+            self.transitions.indices,
+            self.transitions.data,
+            self.features,
+            self.initial,
+        ):
             h.update(np.ascontiguousarray(arr).tobytes())
         return h.hexdigest()[:16]
 
@@ -210,7 +242,7 @@ class MDP:
         groups = np.empty((self.n_states, self.n_actions), dtype=np.int64)
         feats = None if self.state_only_features else self.features
         for s in range(self.n_states):
-            rows = dense_rows[s * self.n_actions:(s + 1) * self.n_actions].toarray()
+            rows = dense_rows[s * self.n_actions : (s + 1) * self.n_actions].toarray()
             if feats is not None:
                 rows = np.hstack([rows, feats[s]])
             labels: list[int] = []
@@ -225,7 +257,7 @@ class MDP:
         return groups
 
 
-def save_mdp(mdp: MDP, path: Union[str, Path], *, sparse: bool | None = None) -> None:
+def save_mdp(mdp: MDP, path: str | Path, *, sparse: bool | None = None) -> None:
     """Write an MDP to ``.npz`` (sparse transition form when ``S*A*S`` is large)."""
     if sparse is None:
         sparse = mdp.n_states * mdp.n_actions * mdp.n_states > 2_000_000
@@ -235,15 +267,18 @@ def save_mdp(mdp: MDP, path: Union[str, Path], *, sparse: bool | None = None) ->
         "horizon": np.asarray(mdp.horizon, dtype=np.int64),
     }
     if sparse:
-        arrays.update(transitions_data=mdp.transitions.data, transitions_indices=mdp.transitions.indices,
-                      transitions_indptr=mdp.transitions.indptr,
-                      transitions_shape=np.array([mdp.n_states, mdp.n_actions], np.int64))
+        arrays.update(
+            transitions_data=mdp.transitions.data,
+            transitions_indices=mdp.transitions.indices,
+            transitions_indptr=mdp.transitions.indptr,
+            transitions_shape=np.array([mdp.n_states, mdp.n_actions], np.int64),
+        )
     else:
         arrays["transitions"] = mdp.transition_matrix()
     np.savez_compressed(path, **arrays)
 
 
-def load_mdp(path: Union[str, Path]) -> MDP:
+def load_mdp(path: str | Path) -> MDP:
     """Read an MDP written by :func:`save_mdp` (dense or sparse transitions).
 
     Raises
@@ -260,15 +295,31 @@ def load_mdp(path: Union[str, Path]) -> MDP:
             if "transitions" in keys:
                 transitions: ArrayLike = data["transitions"]
                 n_s = n_a = None
-            elif {"transitions_data", "transitions_indices", "transitions_indptr", "transitions_shape"} <= keys:
+            elif {
+                "transitions_data",
+                "transitions_indices",
+                "transitions_indptr",
+                "transitions_shape",
+            } <= keys:
                 n_s, n_a = (int(x) for x in data["transitions_shape"])
                 transitions = sp.csr_matrix(
-                    (data["transitions_data"], data["transitions_indices"], data["transitions_indptr"]),
-                    shape=(n_s * n_a, n_s))
+                    (
+                        data["transitions_data"],
+                        data["transitions_indices"],
+                        data["transitions_indptr"],
+                    ),
+                    shape=(n_s * n_a, n_s),
+                )
             else:
                 raise MDPValidationError(f"{path}: missing key 'transitions' (or its sparse form)")
-            return MDP.from_arrays(transitions, data["features"], data["initial"], int(data["horizon"]),
-                                   n_states=n_s, n_actions=n_a)
+            return MDP.from_arrays(
+                transitions,
+                data["features"],
+                data["initial"],
+                int(data["horizon"]),
+                n_states=n_s,
+                n_actions=n_a,
+            )
     except (OSError, ValueError) as exc:
         if isinstance(exc, MDPValidationError):
             raise

@@ -14,6 +14,7 @@ features its policy is uniform whatever the reward.  The misprediction *error*
 is ``m(pi_learned) - m(pi_true)``, which removes the stochasticity the max-ent
 true policy has itself; 0 means as good as the true reward.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,16 +22,17 @@ import numpy as np
 from .maxent import policy_for_reward
 from .mdp import MDP
 
-__all__ = ["misprediction_probability", "misprediction_error", "argmax_disagreement"]
+__all__ = ["argmax_disagreement", "misprediction_error", "misprediction_probability"]
 
 
 def misprediction_probability(mdp: MDP, policy: np.ndarray, true_policy: np.ndarray) -> float:
     """``m(policy)`` with respect to the best actions of ``true_policy`` (both ``(T, S, A)``)."""
     groups = mdp.duplicate_action_groups()
     horizon = max(mdp.horizon - 1, 1)
-    best = true_policy[:horizon].argmax(axis=2)                       # (T-1, S)
+    best = true_policy[:horizon].argmax(axis=2)  # (T-1, S)
     same = groups[None, :, :] == np.take_along_axis(
-        np.broadcast_to(groups, (horizon,) + groups.shape), best[:, :, None], axis=2)  # (T-1, S, A)
+        np.broadcast_to(groups, (horizon,) + groups.shape), best[:, :, None], axis=2
+    )  # (T-1, S, A)
     correct = (policy[:horizon] * same).sum(axis=2)
     return float(1.0 - correct.mean())
 
@@ -39,8 +41,9 @@ def misprediction_error(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndar
     """``m(pi_learned) - m(pi_true)`` for max-ent policies of two weight vectors."""
     true_policy = policy_for_reward(mdp, true_theta)
     learned = policy_for_reward(mdp, learned_theta)
-    return misprediction_probability(mdp, learned, true_policy) - misprediction_probability(mdp, true_policy,
-                                                                                           true_policy)
+    return misprediction_probability(mdp, learned, true_policy) - misprediction_probability(
+        mdp, true_policy, true_policy
+    )
 
 
 def argmax_disagreement(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndarray) -> float:
@@ -55,11 +58,18 @@ def argmax_disagreement(mdp: MDP, learned_theta: np.ndarray, true_theta: np.ndar
     horizon = max(mdp.horizon - 1, 1)
     true_policy = policy_for_reward(mdp, true_theta)[:horizon]
     learned = policy_for_reward(mdp, learned_theta)[:horizon]
-    best = np.take_along_axis(np.broadcast_to(groups, (horizon,) + groups.shape),
-                              true_policy.argmax(axis=2)[:, :, None], axis=2)[:, :, 0]
+    best = np.take_along_axis(
+        np.broadcast_to(groups, (horizon,) + groups.shape),
+        true_policy.argmax(axis=2)[:, :, None],
+        axis=2,
+    )[:, :, 0]
     # the learned policy's probability per group of equivalent actions; its argmax group
     n_groups = int(groups.max()) + 1
     mass = np.zeros((horizon, mdp.n_states, n_groups))
     rows = np.broadcast_to(groups, (horizon,) + groups.shape)
-    np.add.at(mass, (np.arange(horizon)[:, None, None], np.arange(mdp.n_states)[None, :, None], rows), learned)
+    np.add.at(
+        mass,
+        (np.arange(horizon)[:, None, None], np.arange(mdp.n_states)[None, :, None], rows),
+        learned,
+    )
     return float(np.mean(mass.argmax(axis=2) != best))

@@ -22,9 +22,10 @@ reference set once, and applies the difference (rows added, rows removed, the
 level rows) by a Woodbury correction of the size of that difference; it
 refactors when the difference grows past ``max_changes`` rows.
 """
+
 from __future__ import annotations
 
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -32,7 +33,7 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve, lu_factor, lu_solve
 
 from .lbfgs import LBFGSMemory
 
-__all__ = ["PenaltyRows", "PenaltyCurvature", "StructuredLBFGS"]
+__all__ = ["PenaltyCurvature", "PenaltyRows", "StructuredLBFGS"]
 
 
 class PenaltyRows:
@@ -65,11 +66,13 @@ class PenaltyRows:
         """The rows ``a[rows]``."""
         return self.a[rows] if sp.issparse(self.a) else self.a.take(rows)
 
-    def level_weights(self, rows: np.ndarray, signs: Optional[np.ndarray] = None) -> sp.csr_matrix:
+    def level_weights(self, rows: np.ndarray, signs: np.ndarray | None = None) -> sp.csr_matrix:
         """``(n_levels, len(rows))``: ``sign_i c_i`` at (level of row i, i), for ``W @ a[rows]``."""
         coef = self.eta_coef[rows] * (1.0 if signs is None else signs)
         sel = np.flatnonzero(coef != 0)
-        return sp.csr_matrix((coef[sel], (self.eta_index[rows[sel]], sel)), shape=(self.n_levels, rows.size))
+        return sp.csr_matrix(
+            (coef[sel], (self.eta_index[rows[sel]], sel)), shape=(self.n_levels, rows.size)
+        )
 
 
 class _BaseFactor:
@@ -117,8 +120,9 @@ class PenaltyCurvature:
         Refactor once ``q`` differs from the reference set in more rows than this.
     """
 
-    def __init__(self, rows: PenaltyRows, quad: np.ndarray, rho: float, sigma: float,
-                 max_changes: int = 120) -> None:
+    def __init__(
+        self, rows: PenaltyRows, quad: np.ndarray, rho: float, sigma: float, max_changes: int = 120
+    ) -> None:
         self.rows = rows
         self.rho = float(rho)
         self.sigma = float(sigma)
@@ -174,7 +178,9 @@ class PenaltyCurvature:
             parts.append(b_diff)
             signs.append(diff_signs)
             z_parts.append(cols)
-            if len(self._columns) > 2 * diff.size + 64:  # forget rows that went back to the reference
+            if (
+                len(self._columns) > 2 * diff.size + 64
+            ):  # forget rows that went back to the reference
                 keep = set(diff.tolist())
                 self._columns = {r: c for r, c in self._columns.items() if r in keep}
         self.quad = quad.copy()
@@ -185,7 +191,12 @@ class PenaltyCurvature:
                 weights = self.rows.level_weights(diff, diff_signs)
                 u = u + weights @ b_diff
                 w = w + cols @ weights.T.toarray()
-                csq = csq + np.asarray(weights.multiply(self.rows.level_weights(diff)).sum(axis=1)).ravel()
+                csq = (
+                    csq
+                    + np.asarray(
+                        weights.multiply(self.rows.level_weights(diff)).sum(axis=1)
+                    ).ravel()
+                )
             live = np.flatnonzero(csq > 1e-12 * max(float(csq.max(initial=0.0)), 1e-300))
             if live.size:
                 scale = 1.0 / np.sqrt(csq[live])
@@ -202,8 +213,9 @@ class PenaltyCurvature:
         schur[np.diag_indices_from(schur)] += 1.0 / (self.rho * d)
         try:
             factor = lu_factor(schur, check_finite=False)
-            if not np.all(np.isfinite(factor[0])) or np.min(np.abs(np.diag(factor[0]))) <= 1e-13 * max(
-                    float(np.abs(schur).max()), 1e-300):
+            if not np.all(np.isfinite(factor[0])) or np.min(
+                np.abs(np.diag(factor[0]))
+            ) <= 1e-13 * max(float(np.abs(schur).max()), 1e-300):
                 raise LinAlgError("singular correction")
         except (LinAlgError, ValueError):
             if added.size + removed.size:  # numerically singular correction: start from q itself
@@ -250,12 +262,16 @@ class StructuredLBFGS:
         Maps the extra output of the objective at a point to its set ``q``.
     """
 
-    def __init__(self, memory: LBFGSMemory, curvature: PenaltyCurvature,
-                 quad_of: Callable[[object], np.ndarray]) -> None:
+    def __init__(
+        self,
+        memory: LBFGSMemory,
+        curvature: PenaltyCurvature,
+        quad_of: Callable[[object], np.ndarray],
+    ) -> None:
         self.memory = memory
         self.curvature = curvature
         self.quad_of = quad_of
-        self._corrected: Optional[list] = None
+        self._corrected: list | None = None
 
     def _pairs(self) -> list:
         if self._corrected is None:

@@ -25,17 +25,23 @@ constraint slack with zero multiplier), the midpoint of that interval -- the
 maximum-margin level -- is returned, so the result is deterministic.  All
 thresholds are solved in one vectorised pass (one sort of all breakpoints).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
 from .buffers import GrowableArray
 
-__all__ = ["GroupIndex", "AppendableGroupIndex", "reward_level_objective", "reward_level_derivative",
-           "minimize_reward_level", "minimize_reward_levels"]
+__all__ = [
+    "AppendableGroupIndex",
+    "GroupIndex",
+    "minimize_reward_level",
+    "minimize_reward_levels",
+    "reward_level_derivative",
+    "reward_level_objective",
+]
 
 
 def _terms(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
@@ -44,18 +50,30 @@ def _terms(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap):
     return mu_lo, mu_up
 
 
-def reward_level_objective(eta: float, x_lo: np.ndarray, lam_lo: np.ndarray, s_lo: np.ndarray,
-                           x_up: np.ndarray, lam_up: np.ndarray, s_up: np.ndarray,
-                           rho: float, cap: float = np.inf) -> float:
+def reward_level_objective(
+    eta: float,
+    x_lo: np.ndarray,
+    lam_lo: np.ndarray,
+    s_lo: np.ndarray,
+    x_up: np.ndarray,
+    lam_up: np.ndarray,
+    s_up: np.ndarray,
+    rho: float,
+    cap: float = np.inf,
+) -> float:
     """``f(eta)``: the augmented-Lagrangian terms that depend on one reward level."""
     h_lo = (x_lo - eta) / s_lo
     h_up = (eta - x_up) / s_up
     mu_lo, mu_up = _terms(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
-    return float(np.sum(mu_lo * h_lo - (mu_lo - lam_lo) ** 2 / (2 * rho))
-                 + np.sum(mu_up * h_up - (mu_up - lam_up) ** 2 / (2 * rho)))
+    return float(
+        np.sum(mu_lo * h_lo - (mu_lo - lam_lo) ** 2 / (2 * rho))
+        + np.sum(mu_up * h_up - (mu_up - lam_up) ** 2 / (2 * rho))
+    )
 
 
-def reward_level_derivative(eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap=np.inf) -> float:
+def reward_level_derivative(
+    eta: float, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap=np.inf
+) -> float:
     """``f'(eta)``."""
     mu_lo, mu_up = _terms(eta, x_lo, lam_lo, s_lo, x_up, lam_up, s_up, rho, cap)
     return float(np.sum(mu_up / s_up) - np.sum(mu_lo / s_lo))
@@ -83,16 +101,21 @@ class GroupIndex:
     starts: np.ndarray
 
     @classmethod
-    def of(cls, groups: np.ndarray, n_groups: int) -> "GroupIndex":
+    def of(cls, groups: np.ndarray, n_groups: int) -> GroupIndex:
         """Index of ``groups`` (threshold of every term)."""
         key = groups.astype(np.int16) if n_groups <= np.iinfo(np.int16).max else groups
         order = np.argsort(key, kind="stable")
         sorted_groups = groups[order]
-        starts = np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]]) if groups.size \
+        starts = (
+            np.flatnonzero(np.r_[True, sorted_groups[1:] != sorted_groups[:-1]])
+            if groups.size
             else np.zeros(0, dtype=np.int64)
+        )
         return cls(order, sorted_groups[starts], starts)
 
-    def reduce(self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float) -> np.ndarray:
+    def reduce(
+        self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float
+    ) -> np.ndarray:
         """``ufunc.reduce`` of ``values`` per threshold (``empty`` for thresholds without terms)."""
         out = np.full(n_groups, empty)
         if values.size:
@@ -146,17 +169,24 @@ class AppendableGroupIndex:
         self._n_base = len(self._groups)
         self.moved += self._n_base
 
-    def reduce(self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float) -> np.ndarray:
+    def reduce(
+        self, values: np.ndarray, n_groups: int, ufunc: np.ufunc, empty: float
+    ) -> np.ndarray:
         """``ufunc.reduce`` of ``values`` (one per term, in term order) per threshold."""
         nb = self._n_base
-        out = self._base.reduce(values[:nb], n_groups, ufunc, empty) if nb else np.full(n_groups, empty)
+        out = (
+            self._base.reduce(values[:nb], n_groups, ufunc, empty)
+            if nb
+            else np.full(n_groups, empty)
+        )
         if values.size > nb:
-            ufunc.at(out, self._groups.view[nb:values.size], values[nb:])
+            ufunc.at(out, self._groups.view[nb : values.size], values[nb:])
         return out
 
 
-def _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi, todo,
-                   max_steps: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def _newton_levels(
+    x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi, todo, max_steps: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
     """Bracketed Newton on the piecewise-linear ``f'`` of every threshold; returns (settled, eta).
 
     ``f'`` is linear between breakpoints, so a Newton step taken inside the
@@ -178,7 +208,9 @@ def _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi
         settled = todo & (np.abs(d) <= 1e-13 * scale)
         if settled.sum() == todo.sum():
             break
-        slope = np.bincount(group, weights=np.where((t > 0) & (t < cap), w, 0.0), minlength=n_groups)
+        slope = np.bincount(
+            group, weights=np.where((t > 0) & (t < cap), w, 0.0), minlength=n_groups
+        )
         lo = np.where(d < 0, eta, lo)
         hi = np.where(d > 0, eta, hi)
         newton = eta - d / np.where(slope > 0, slope, 1.0)
@@ -187,9 +219,18 @@ def _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, lo, hi
     return settled, eta
 
 
-def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group: np.ndarray, upper: np.ndarray,
-                           n_groups: int, rho: float, cap: float = np.inf,
-                           start: Optional[np.ndarray] = None, index: Optional[GroupIndex] = None) -> np.ndarray:
+def minimize_reward_levels(
+    x: np.ndarray,
+    lam: np.ndarray,
+    s: np.ndarray,
+    group: np.ndarray,
+    upper: np.ndarray,
+    n_groups: int,
+    rho: float,
+    cap: float = np.inf,
+    start: np.ndarray | None = None,
+    index: GroupIndex | None = None,
+) -> np.ndarray:
     """Exact ``argmin f_j(eta_j)`` for many independent thresholds at once (vectorised).
 
     Parameters
@@ -224,7 +265,7 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     terms' ones, so ``[b, a]`` brackets the root.
     """
     finite_cap = bool(np.isfinite(cap))
-    w = rho / s ** 2
+    w = rho / s**2
     lower = ~upper
     # point where mu leaves 0 (upper) / reaches 0 (lower)
     zero_pt = np.where(upper, x - s * lam / rho, x + s * lam / rho)
@@ -237,7 +278,9 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     if not todo.any():
         return eta
     if start is not None:
-        settled, value = _newton_levels(x, lam, s, w, group, upper, n_groups, rho, cap, start, b, a, todo)
+        settled, value = _newton_levels(
+            x, lam, s, w, group, upper, n_groups, rho, cap, start, b, a, todo
+        )
         eta[settled] = value[settled]
         todo &= ~settled
         if not todo.any():
@@ -267,8 +310,11 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     mu = np.clip(ls + rho * np.where(up, at - xs, xs - at) / ss, 0.0, cap)
     d_first = np.bincount(g, weights=np.where(up, mu, -mu) / ss, minlength=n_groups)[gid]
     # slope just left of the first event: lower terms active towards -inf (hard constraints only)
-    slope0_all = np.bincount(g, weights=np.where(~up, ws, 0.0), minlength=n_groups) if not finite_cap \
+    slope0_all = (
+        np.bincount(g, weights=np.where(~up, ws, 0.0), minlength=n_groups)
+        if not finite_cap
         else np.zeros(n_groups)
+    )
     slope0 = slope0_all[gid]
     # slope right of each event, and f' at each event, by segmented cumulative sums
     seg = np.repeat(np.arange(starts.size), ends - starts)
@@ -295,12 +341,17 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     # root beyond the last event
     last = ends - 1
     sl = slope_right[last]
-    out[none] = np.where(sl[none] > 0, pts_a[last][none] - dvals[last][none] / np.where(sl[none] > 0, sl[none], 1.0),
-                         pts_a[last][none])
+    out[none] = np.where(
+        sl[none] > 0,
+        pts_a[last][none] - dvals[last][none] / np.where(sl[none] > 0, sl[none], 1.0),
+        pts_a[last][none],
+    )
     left = (~none) & (idx == starts)
-    out[left] = np.where(slope0[left] > 0, pts_a[idx[left]] - dvals[idx[left]] / np.where(slope0[left] > 0,
-                                                                                           slope0[left], 1.0),
-                         pts_a[idx[left]])
+    out[left] = np.where(
+        slope0[left] > 0,
+        pts_a[idx[left]] - dvals[idx[left]] / np.where(slope0[left] > 0, slope0[left], 1.0),
+        pts_a[idx[left]],
+    )
     mid = (~none) & (idx > starts)
     k = idx[mid]
     sk = slope_right[k - 1]
@@ -310,9 +361,16 @@ def minimize_reward_levels(x: np.ndarray, lam: np.ndarray, s: np.ndarray, group:
     return eta
 
 
-def minimize_reward_level(x_lo: np.ndarray, lam_lo: np.ndarray, s_lo: np.ndarray,
-                          x_up: np.ndarray, lam_up: np.ndarray, s_up: np.ndarray,
-                          rho: float, cap: float = np.inf) -> float:
+def minimize_reward_level(
+    x_lo: np.ndarray,
+    lam_lo: np.ndarray,
+    s_lo: np.ndarray,
+    x_up: np.ndarray,
+    lam_up: np.ndarray,
+    s_up: np.ndarray,
+    rho: float,
+    cap: float = np.inf,
+) -> float:
     """Exact ``argmin_eta f(eta)`` for one threshold (see :func:`minimize_reward_levels`).
 
     Parameters
@@ -329,6 +387,15 @@ def minimize_reward_level(x_lo: np.ndarray, lam_lo: np.ndarray, s_lo: np.ndarray
     if x_lo.size == 0 or x_up.size == 0:
         raise ValueError("a reward level needs items on both sides")
     n_lo, n_up = x_lo.size, x_up.size
-    return float(minimize_reward_levels(
-        np.concatenate([x_lo, x_up]), np.concatenate([lam_lo, lam_up]), np.concatenate([s_lo, s_up]),
-        np.zeros(n_lo + n_up, dtype=np.int64), np.r_[np.zeros(n_lo, bool), np.ones(n_up, bool)], 1, rho, cap)[0])
+    return float(
+        minimize_reward_levels(
+            np.concatenate([x_lo, x_up]),
+            np.concatenate([lam_lo, lam_up]),
+            np.concatenate([s_lo, s_up]),
+            np.zeros(n_lo + n_up, dtype=np.int64),
+            np.r_[np.zeros(n_lo, bool), np.ones(n_up, bool)],
+            1,
+            rho,
+            cap,
+        )[0]
+    )

@@ -4,6 +4,7 @@ Used by the simulated operator station, the benchmarks and the tests: the
 paper's experiments sample trajectories from a uniform policy and label them
 with the true reward.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,7 +14,13 @@ import numpy as np
 from .feedback import FeedbackItem, SparseCounts, segment_feature_counts
 from .mdp import MDP
 
-__all__ = ["Trajectory", "trajectory_steps", "sample_trajectories", "uniform_policy", "SyntheticOperator"]
+__all__ = [
+    "SyntheticOperator",
+    "Trajectory",
+    "sample_trajectories",
+    "trajectory_steps",
+    "uniform_policy",
+]
 
 
 @dataclass(frozen=True)
@@ -29,8 +36,9 @@ def uniform_policy(mdp: MDP) -> np.ndarray:
     return np.full((mdp.horizon, mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)
 
 
-def sample_trajectories(mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Generator,
-                        length: int | None = None) -> list[Trajectory]:
+def sample_trajectories(
+    mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Generator, length: int | None = None
+) -> list[Trajectory]:
     """Sample ``n`` trajectories of ``length`` (default T) steps, vectorised over trajectories.
 
     Parameters
@@ -57,7 +65,9 @@ def sample_trajectories(mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Gen
             for i in range(n):
                 lo, hi = rows.indptr[i], rows.indptr[i + 1]
                 c = np.cumsum(rows.data[lo:hi])
-                nxt[i] = rows.indices[lo + min(int(np.searchsorted(c, u[i] * c[-1], side="right")), hi - lo - 1)]
+                nxt[i] = rows.indices[
+                    lo + min(int(np.searchsorted(c, u[i] * c[-1], side="right")), hi - lo - 1)
+                ]
             s = nxt
     return [Trajectory(states[i], actions[i]) for i in range(n)]
 
@@ -66,7 +76,7 @@ def trajectory_steps(traj: Trajectory) -> np.ndarray:
     """The ``(t, s_t, a_t)`` triples of a trajectory (what a demonstration's likelihood needs)."""
     n = len(traj.states)
     actions = np.full(n, -1, dtype=np.int64)
-    actions[:min(n, len(traj.actions))] = traj.actions[:n]
+    actions[: min(n, len(traj.actions))] = traj.actions[:n]
     return np.column_stack([np.arange(n), traj.states, actions]).astype(np.int32)
 
 
@@ -95,10 +105,14 @@ class SyntheticOperator:
 
     def demonstrations(self, n: int, policy: np.ndarray) -> list[FeedbackItem]:
         """``n`` expert trajectories sampled from ``policy`` (e.g. the true max-ent policy)."""
-        return [FeedbackItem("demonstration", (self.counts(t),), steps=trajectory_steps(t))
-                for t in sample_trajectories(self.mdp, policy, n, self.rng)]
+        return [
+            FeedbackItem("demonstration", (self.counts(t),), steps=trajectory_steps(t))
+            for t in sample_trajectories(self.mdp, policy, n, self.rng)
+        ]
 
-    def preferences(self, n: int, *, flip_fraction: float = 0.0, length: int | None = None) -> list[FeedbackItem]:
+    def preferences(
+        self, n: int, *, flip_fraction: float = 0.0, length: int | None = None
+    ) -> list[FeedbackItem]:
         """``n`` pairs of uniform-policy trajectories ordered by true return (a fraction flipped)."""
         trajs = sample_trajectories(self.mdp, uniform_policy(self.mdp), 2 * n, self.rng, length)
         out = []
@@ -111,8 +125,14 @@ class SyntheticOperator:
             out.append(FeedbackItem("preference", (a, b)))
         return out
 
-    def star_ratings(self, n: int, *, max_stars: int = 10, bin_edges: np.ndarray | None = None,
-                     length: int | None = None) -> tuple[list[FeedbackItem], np.ndarray]:
+    def star_ratings(
+        self,
+        n: int,
+        *,
+        max_stars: int = 10,
+        bin_edges: np.ndarray | None = None,
+        length: int | None = None,
+    ) -> tuple[list[FeedbackItem], np.ndarray]:
         """``n`` uniform-policy trajectories rated 1..max_stars by true return.
 
         ``bin_edges`` (``max_stars - 1`` increasing returns) fix the rating scale; by
@@ -125,7 +145,9 @@ class SyntheticOperator:
         if bin_edges is None:
             bin_edges = np.quantile(values, np.linspace(0, 1, max_stars + 1)[1:-1])
         stars = 1 + np.searchsorted(bin_edges, values, side="right")
-        return [FeedbackItem("star_rating", (c,), float(k)) for c, k in zip(counts, stars)], bin_edges
+        return [
+            FeedbackItem("star_rating", (c,), float(k)) for c, k in zip(counts, stars)
+        ], bin_edges
 
     def oracle(self, n: int, *, length: int | None = None) -> list[FeedbackItem]:
         """True returns of ``n`` uniform-policy trajectories."""

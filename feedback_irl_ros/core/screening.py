@@ -18,10 +18,10 @@ screens again, with one pass over all rows, when they leave it.
 Only the rows near activity are touched per evaluation, so the cost of an iteration
 follows the active rows, not the whole lifetime of stored feedback.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
@@ -70,13 +70,15 @@ class RowScreen:
     eta_index: GroupIndex
     theta_ref: np.ndarray
     eta_ref: np.ndarray
-    radius: "Radii"
+    radius: Radii
 
     def holds_theta(self, theta: np.ndarray) -> bool:
         """True while ``theta`` is inside the ball."""
         d = theta - self.theta_ref
-        return (float(np.linalg.norm(d)) <= self.radius.theta_2
-                and float(np.abs(d).max(initial=0.0)) <= self.radius.theta_inf)
+        return (
+            float(np.linalg.norm(d)) <= self.radius.theta_2
+            and float(np.abs(d).max(initial=0.0)) <= self.radius.theta_inf
+        )
 
     def holds_eta(self, eta: np.ndarray) -> bool:
         """True while ``eta`` is inside the ball."""
@@ -92,19 +94,25 @@ class Radii:
     eta: float
 
     @classmethod
-    def of_motion(cls, d_theta: np.ndarray, d_eta: np.ndarray, factor: float = 2.0,
-                  floor: float = 0.0) -> "Radii":
+    def of_motion(
+        cls, d_theta: np.ndarray, d_eta: np.ndarray, factor: float = 2.0, floor: float = 0.0
+    ) -> Radii:
         """``factor`` times a motion, in each norm (at least ``floor``)."""
-        return cls(max(factor * float(np.linalg.norm(d_theta)), floor),
-                   max(factor * float(np.abs(d_theta).max(initial=0.0)), floor),
-                   max(factor * float(np.abs(d_eta).max(initial=0.0)), floor))
+        return cls(
+            max(factor * float(np.linalg.norm(d_theta)), floor),
+            max(factor * float(np.abs(d_theta).max(initial=0.0)), floor),
+            max(factor * float(np.abs(d_eta).max(initial=0.0)), floor),
+        )
 
-    def widened(self, other: "Radii") -> "Radii":
+    def widened(self, other: Radii) -> Radii:
         """The larger of two balls in every norm."""
-        return Radii(max(self.theta_2, other.theta_2), max(self.theta_inf, other.theta_inf),
-                     max(self.eta, other.eta))
+        return Radii(
+            max(self.theta_2, other.theta_2),
+            max(self.theta_inf, other.theta_inf),
+            max(self.eta, other.eta),
+        )
 
-    def scaled(self, factor: float) -> "Radii":
+    def scaled(self, factor: float) -> Radii:
         """The ball ``factor`` times as wide."""
         return Radii(factor * self.theta_2, factor * self.theta_inf, factor * self.eta)
 
@@ -113,10 +121,24 @@ class Radii:
         return np.minimum(norm_2 * self.theta_2, norm_1 * self.theta_inf) + eta_abs * self.eta
 
 
-def screen_rows(a, c: np.ndarray, lo: np.ndarray, eta_index: np.ndarray, eta_coef: np.ndarray,
-                scale: np.ndarray, slack: np.ndarray, h: np.ndarray, lam: np.ndarray, candidates: np.ndarray,
-                keep: np.ndarray, theta: np.ndarray, eta: np.ndarray, radius: Radii, n_levels: int,
-                max_fraction: float = 0.5) -> Optional[RowScreen]:
+def screen_rows(
+    a,
+    c: np.ndarray,
+    lo: np.ndarray,
+    eta_index: np.ndarray,
+    eta_coef: np.ndarray,
+    scale: np.ndarray,
+    slack: np.ndarray,
+    h: np.ndarray,
+    lam: np.ndarray,
+    candidates: np.ndarray,
+    keep: np.ndarray,
+    theta: np.ndarray,
+    eta: np.ndarray,
+    radius: Radii,
+    n_levels: int,
+    max_fraction: float = 0.5,
+) -> RowScreen | None:
     """The rows that may carry a penalty within ``radius`` of ``(theta, eta)``.
 
     Parameters
@@ -157,7 +179,19 @@ def screen_rows(a, c: np.ndarray, lo: np.ndarray, eta_index: np.ndarray, eta_coe
     pos = np.flatnonzero(lvl >= 0)
     coef = eta_coef[working][pos]
     group = lvl[pos]
-    return RowScreen(rows=working, a=sub, a_t=sub.T.tocsr(), c=c[working], lo=lo[working], eta_pos=pos,
-                     eta_group=group, eta_coef=coef, eta_scale=scale[working][pos], eta_upper=coef > 0,
-                     eta_index=GroupIndex.of(group, n_levels), theta_ref=theta.copy(), eta_ref=eta.copy(),
-                     radius=radius)
+    return RowScreen(
+        rows=working,
+        a=sub,
+        a_t=sub.T.tocsr(),
+        c=c[working],
+        lo=lo[working],
+        eta_pos=pos,
+        eta_group=group,
+        eta_coef=coef,
+        eta_scale=scale[working][pos],
+        eta_upper=coef > 0,
+        eta_index=GroupIndex.of(group, n_levels),
+        theta_ref=theta.copy(),
+        eta_ref=eta.copy(),
+        radius=radius,
+    )

@@ -13,15 +13,17 @@ The node's solver backends (the worker process and the in-thread solver) hold
 one such object beside their feedback set, and replace it only when
 :func:`fits` says the settings ask for another model.
 """
+
 from __future__ import annotations
 
-from typing import Callable, Optional, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
-from .admm import ConstraintSolver, SolverSettings, SolverState, SolveResult
+from .admm import ConstraintSolver, SolveResult, SolverSettings, SolverState
 from .feedback import FeedbackSet
 from .mdp import MDP
 
-__all__ = ["Solver", "make_solver", "fits", "model_of"]
+__all__ = ["Solver", "fits", "make_solver", "model_of"]
 
 
 class Solver(Protocol):
@@ -30,19 +32,25 @@ class Solver(Protocol):
     #: Name of the model (the value of ``SolverSettings.model`` that selects it).
     model: str
 
-    def solve(self, feedback: FeedbackSet, *, settings: Optional[SolverSettings] = None,
-              state: Optional[SolverState] = None, max_iterations: Optional[int] = None,
-              max_seconds: Optional[float] = None,
-              callback: Optional[Callable[[int, float, float], bool]] = None) -> SolveResult:
+    def solve(
+        self,
+        feedback: FeedbackSet,
+        *,
+        settings: SolverSettings | None = None,
+        state: SolverState | None = None,
+        max_iterations: int | None = None,
+        max_seconds: float | None = None,
+        callback: Callable[[int, float, float], bool] | None = None,
+    ) -> SolveResult:
         """One bounded call on ``feedback`` (appended to the workspace first)."""
 
 
-def model_of(settings: Optional[SolverSettings]) -> str:
+def model_of(settings: SolverSettings | None) -> str:
     """The learning model ``settings`` ask for (``"constraints"`` until settings name another)."""
     return str(getattr(settings, "model", "constraints") or "constraints")
 
 
-def make_solver(mdp: MDP, settings: Optional[SolverSettings] = None) -> Solver:
+def make_solver(mdp: MDP, settings: SolverSettings | None = None) -> Solver:
     """A new solver for the model ``settings`` ask for (:func:`model_of`).
 
     Raises
@@ -60,6 +68,6 @@ def make_solver(mdp: MDP, settings: Optional[SolverSettings] = None) -> Solver:
     raise ValueError(f"model: unknown learning model {model!r}")
 
 
-def fits(solver: Optional[Solver], settings: Optional[SolverSettings]) -> bool:
+def fits(solver: Solver | None, settings: SolverSettings | None) -> bool:
     """Whether ``solver`` can go on with ``settings`` (same model), so its workspace is kept."""
     return solver is not None and solver.model == model_of(settings)

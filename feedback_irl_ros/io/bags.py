@@ -51,6 +51,7 @@ This module does not import rclpy.  CDR helpers for ``std_msgs/msg/String``
 and ``std_msgs/msg/Float64MultiArray`` are provided; other types may be
 passed as CDR bytes serialized by the caller.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -63,9 +64,10 @@ import tempfile
 import threading
 import time
 import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO, Iterable, Iterator, Mapping, Optional, Sequence
+from typing import Any, BinaryIO
 
 import numpy as np
 import yaml
@@ -77,9 +79,20 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 
 __all__ = [
-    "BagError", "BagWarning", "TopicInfo", "QOS_PRESETS", "MESSAGE_DEFINITIONS", "TYPE_DESCRIPTION_HASHES",
-    "serialize_string", "deserialize_string", "serialize_float64_multiarray", "deserialize_float64_multiarray",
-    "BagWriter", "BagReader", "reindex", "METADATA_VERSION",
+    "MESSAGE_DEFINITIONS",
+    "METADATA_VERSION",
+    "QOS_PRESETS",
+    "TYPE_DESCRIPTION_HASHES",
+    "BagError",
+    "BagReader",
+    "BagWarning",
+    "BagWriter",
+    "TopicInfo",
+    "deserialize_float64_multiarray",
+    "deserialize_string",
+    "reindex",
+    "serialize_float64_multiarray",
+    "serialize_string",
 ]
 
 #: rosbag2 metadata version written (rosbag2 Jazzy).
@@ -233,14 +246,29 @@ uint32 nanosec
 TYPE_DESCRIPTION_HASHES: dict[str, str] = {
     "std_msgs/msg/String": "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
     "std_msgs/msg/Float64MultiArray": "RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f",
-    "diagnostic_msgs/msg/DiagnosticArray":
-        "RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e",
+    "diagnostic_msgs/msg/DiagnosticArray": "RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e",
 }
 
 # rosbag2_cpp's MSG_FIELD_TYPE_REGEX: the type at the start of each field line.
 _FIELD_TYPE_RE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
-_PRIMITIVES = frozenset({"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
-                         "int32", "uint32", "int64", "uint64", "string"})
+_PRIMITIVES = frozenset(
+    {
+        "bool",
+        "byte",
+        "char",
+        "float32",
+        "float64",
+        "int8",
+        "uint8",
+        "int16",
+        "uint16",
+        "int32",
+        "uint32",
+        "int64",
+        "uint64",
+        "string",
+    }
+)
 
 
 def _msg_dependencies(text: str, package: str) -> list[str]:
@@ -309,13 +337,20 @@ class TopicInfo:
     name: str
     msgtype: str
     qos: str = "reliable_volatile"
-    depth: Optional[int] = None
+    depth: int | None = None
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or not self.name.startswith("/") or self.name.endswith("/") \
-                or "//" in self.name or any(c.isspace() for c in self.name):
-            raise ValueError(f"topic name must be fully qualified like '/ns/topic', got {self.name!r} "
-                             "(resolve relative names with node.resolve_topic_name first)")
+        if (
+            not isinstance(self.name, str)
+            or not self.name.startswith("/")
+            or self.name.endswith("/")
+            or "//" in self.name
+            or any(c.isspace() for c in self.name)
+        ):
+            raise ValueError(
+                f"topic name must be fully qualified like '/ns/topic', got {self.name!r} "
+                "(resolve relative names with node.resolve_topic_name first)"
+            )
         if not isinstance(self.msgtype, str) or self.msgtype.count("/") != 2:
             raise ValueError(f"msgtype must look like 'pkg/msg/Type', got {self.msgtype!r}")
         if self.qos not in QOS_PRESETS:
@@ -331,24 +366,28 @@ class TopicInfo:
     def offered_qos_profiles(self) -> list[dict[str, Any]]:
         """The ``offered_qos_profiles`` list as rosbag2 Jazzy writes it (v9 spelling)."""
         reliability, durability, _ = QOS_PRESETS[self.qos]
-        return [{
-            "history": "keep_last",
-            "depth": self.history_depth,
-            "reliability": reliability,
-            "durability": durability,
-            "deadline": dict(_INFINITE),
-            "lifespan": dict(_INFINITE),
-            "liveliness": "automatic",
-            "liveliness_lease_duration": dict(_INFINITE),
-            "avoid_ros_namespace_conventions": False,
-        }]
+        return [
+            {
+                "history": "keep_last",
+                "depth": self.history_depth,
+                "reliability": reliability,
+                "durability": durability,
+                "deadline": dict(_INFINITE),
+                "lifespan": dict(_INFINITE),
+                "liveliness": "automatic",
+                "liveliness_lease_duration": dict(_INFINITE),
+                "avoid_ros_namespace_conventions": False,
+            }
+        ]
 
 
 def _dump_yaml(data: Any) -> str:
-    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False, allow_unicode=True, width=1 << 16)
+    return yaml.safe_dump(
+        data, sort_keys=False, default_flow_style=False, allow_unicode=True, width=1 << 16
+    )
 
 
-def _qos_from_profiles(profiles: Any) -> tuple[str, Optional[int]]:
+def _qos_from_profiles(profiles: Any) -> tuple[str, int | None]:
     """Map recorded QoS profiles (v9 strings or v8 integers) back to a preset and depth."""
     if isinstance(profiles, str):
         try:
@@ -385,7 +424,9 @@ class _CdrReader:
         elif buf[:2] == _CDR_BE[:2]:
             self.endian = ">"
         else:
-            raise ValueError(f"{what}: unsupported CDR encapsulation {buf[:4].hex()} (want plain CDR)")
+            raise ValueError(
+                f"{what}: unsupported CDR encapsulation {buf[:4].hex()} (want plain CDR)"
+            )
         self.buf = buf
         self.pos = 4
         self.what = what
@@ -396,7 +437,7 @@ class _CdrReader:
     def take(self, n: int) -> bytes:
         if self.pos + n > len(self.buf):
             raise ValueError(f"{self.what}: CDR data truncated at byte {self.pos} (need {n} more)")
-        out = self.buf[self.pos:self.pos + n]
+        out = self.buf[self.pos : self.pos + n]
         self.pos += n
         return out
 
@@ -443,7 +484,9 @@ def deserialize_string(data: bytes | bytearray | memoryview) -> str:
     return _CdrReader(data, "std_msgs/msg/String").string()
 
 
-def serialize_float64_multiarray(array: np.ndarray | Sequence[float], labels: Sequence[str]) -> bytes:
+def serialize_float64_multiarray(
+    array: np.ndarray | Sequence[float], labels: Sequence[str]
+) -> bytes:
     """CDR of ``std_msgs/msg/Float64MultiArray`` for an N-d array.
 
     Parameters
@@ -484,7 +527,9 @@ def serialize_float64_multiarray(array: np.ndarray | Sequence[float], labels: Se
     return bytes(buf)
 
 
-def deserialize_float64_multiarray(data: bytes | bytearray | memoryview) -> tuple[np.ndarray, list[str]]:
+def deserialize_float64_multiarray(
+    data: bytes | bytearray | memoryview,
+) -> tuple[np.ndarray, list[str]]:
     """Decode ``std_msgs/msg/Float64MultiArray`` CDR into ``(array, labels)``.
 
     The array gets the shape of ``layout.dim`` (1-d when there are no dims),
@@ -514,18 +559,20 @@ def deserialize_float64_multiarray(data: bytes | bytearray | memoryview) -> tupl
     if strides == dense or count == 0:
         if offset + count > flat.size:
             raise ValueError(f"{what}: layout needs {offset + count} values, data has {flat.size}")
-        return flat[offset:offset + count].reshape(shape).copy(), labels
+        return flat[offset : offset + count].reshape(shape).copy(), labels
     # General strides: element (i, j, k) is at offset + stride[1]*i + stride[2]*j + k.
     mult = [strides[i + 1] for i in range(n_dims - 1)] + [1]
     last = offset + sum(m * (s - 1) for m, s in zip(mult, sizes))
     if last >= flat.size:
         raise ValueError(f"{what}: strides {strides} reach element {last}, data has {flat.size}")
-    view = np.lib.stride_tricks.as_strided(flat[offset:], shape=shape, strides=[8 * m for m in mult])
+    view = np.lib.stride_tricks.as_strided(
+        flat[offset:], shape=shape, strides=[8 * m for m in mult]
+    )
     return np.array(view), labels
 
 
 # ---------------------------------------------------------------------------- metadata helpers
-def _time_block(start: Optional[int], end: Optional[int]) -> tuple[dict, dict]:
+def _time_block(start: int | None, end: int | None) -> tuple[dict, dict]:
     if start is None:
         return {"nanoseconds_since_epoch": _INT64_MAX}, {"nanoseconds": 0}
     return {"nanoseconds_since_epoch": int(start)}, {"nanoseconds": int(end - start)}
@@ -537,8 +584,8 @@ class _FileStats:
 
     path: Path
     count: int = 0
-    start: Optional[int] = None
-    end: Optional[int] = None
+    start: int | None = None
+    end: int | None = None
 
     def add(self, ts: int) -> None:
         self.count += 1
@@ -546,8 +593,12 @@ class _FileStats:
         self.end = ts if self.end is None or ts > self.end else self.end
 
 
-def _bag_metadata(topics: Sequence[tuple[TopicInfo, str, Any, int]], files: Sequence[_FileStats],
-                  custom_data: Optional[Mapping[str, str]], ros_distro: str = ROS_DISTRO) -> dict[str, Any]:
+def _bag_metadata(
+    topics: Sequence[tuple[TopicInfo, str, Any, int]],
+    files: Sequence[_FileStats],
+    custom_data: Mapping[str, str] | None,
+    ros_distro: str = ROS_DISTRO,
+) -> dict[str, Any]:
     """The ``rosbag2_bagfile_information`` map, keys in rosbag2's order.
 
     ``topics`` holds ``(info, type_hash, offered_qos_profiles, message_count)``.
@@ -558,7 +609,9 @@ def _bag_metadata(topics: Sequence[tuple[TopicInfo, str, Any, int]], files: Sequ
     file_entries = []
     for f in files:
         fs, fd = _time_block(f.start, f.end)
-        file_entries.append({"path": f.path.name, "starting_time": fs, "duration": fd, "message_count": f.count})
+        file_entries.append(
+            {"path": f.path.name, "starting_time": fs, "duration": fd, "message_count": f.count}
+        )
     return {
         "version": METADATA_VERSION,
         "storage_identifier": STORAGE_ID,
@@ -566,10 +619,18 @@ def _bag_metadata(topics: Sequence[tuple[TopicInfo, str, Any, int]], files: Sequ
         "starting_time": start,
         "message_count": sum(f.count for f in files),
         "topics_with_message_count": [
-            {"topic_metadata": {"name": info.name, "type": info.msgtype, "serialization_format": "cdr",
-                                "offered_qos_profiles": qos, "type_description_hash": type_hash},
-             "message_count": int(count)}
-            for info, type_hash, qos, count in topics],
+            {
+                "topic_metadata": {
+                    "name": info.name,
+                    "type": info.msgtype,
+                    "serialization_format": "cdr",
+                    "offered_qos_profiles": qos,
+                    "type_description_hash": type_hash,
+                },
+                "message_count": int(count),
+            }
+            for info, type_hash, qos, count in topics
+        ],
         "compression_format": "",
         "compression_mode": "",
         "relative_file_paths": [f.path.name for f in files],
@@ -662,15 +723,24 @@ class BagWriter:
     :class:`BagReader` / :func:`reindex`.
     """
 
-    def __init__(self, directory: str | Path, *, max_file_bytes: int = 64 * 2**20, chunk_bytes: int = 1 * 2**20,
-                 flush_interval_s: Optional[float] = 1.0, fsync_on_flush: bool = True,
-                 custom_data: Optional[Mapping[str, str]] = None) -> None:
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        max_file_bytes: int = 64 * 2**20,
+        chunk_bytes: int = 1 * 2**20,
+        flush_interval_s: float | None = 1.0,
+        fsync_on_flush: bool = True,
+        custom_data: Mapping[str, str] | None = None,
+    ) -> None:
         self.directory = Path(directory).expanduser()
         if max_file_bytes < 4096:
             raise ValueError(f"max_file_bytes must be >= 4096, got {max_file_bytes}")
         if chunk_bytes < 1:
             raise ValueError(f"chunk_bytes must be >= 1, got {chunk_bytes}")
-        if custom_data and not all(isinstance(k, str) and isinstance(v, str) for k, v in custom_data.items()):
+        if custom_data and not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in custom_data.items()
+        ):
             raise TypeError("custom_data must map str to str")
         self.max_file_bytes = int(max_file_bytes)
         self.chunk_bytes = int(chunk_bytes)
@@ -681,11 +751,13 @@ class BagWriter:
         self._topics: dict[str, TopicInfo] = {}
         self._counts: dict[str, int] = {}
         self._closed_files: list[_FileStats] = []
-        self._file: Optional[_OpenFile] = None
+        self._file: _OpenFile | None = None
         self._closed = False
         self._last_flush = time.monotonic()
         if self.directory.exists():
-            raise FileExistsError(f"{self.directory}: bag directory already exists (refusing to overwrite)")
+            raise FileExistsError(
+                f"{self.directory}: bag directory already exists (refusing to overwrite)"
+            )
         try:
             self.directory.mkdir(parents=True)
         except OSError as exc:
@@ -724,37 +796,61 @@ class BagWriter:
         return self._closed_files + ([self._file.stats] if self._file is not None else [])
 
     def _metadata(self) -> dict[str, Any]:
-        topics = [(info, TYPE_DESCRIPTION_HASHES[info.msgtype], info.offered_qos_profiles(), self._counts[name])
-                  for name, info in self._topics.items()]
+        topics = [
+            (
+                info,
+                TYPE_DESCRIPTION_HASHES[info.msgtype],
+                info.offered_qos_profiles(),
+                self._counts[name],
+            )
+            for name, info in self._topics.items()
+        ]
         return _bag_metadata(topics, self._all_files(), self.custom_data)
 
     def _write_rosbag2_record(self) -> None:
         assert self._file is not None
-        self._file.writer.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(self._metadata())})
+        self._file.writer.add_metadata(
+            "rosbag2", {"serialized_metadata": _dump_yaml(self._metadata())}
+        )
 
     def _register(self, info: TopicInfo) -> None:
         f = self._file
         assert f is not None
         schema_id = f.schemas.get(info.msgtype)
         if schema_id is None:
-            schema_id = f.writer.register_schema(info.msgtype, "ros2msg",
-                                                 MESSAGE_DEFINITIONS[info.msgtype].encode("utf-8"))
+            schema_id = f.writer.register_schema(
+                info.msgtype, "ros2msg", MESSAGE_DEFINITIONS[info.msgtype].encode("utf-8")
+            )
             f.schemas[info.msgtype] = schema_id
         f.channels[info.name] = f.writer.register_channel(
-            info.name, "cdr", schema_id,
-            {"offered_qos_profiles": _dump_yaml(info.offered_qos_profiles()),
-             "topic_type_hash": TYPE_DESCRIPTION_HASHES[info.msgtype]})
+            info.name,
+            "cdr",
+            schema_id,
+            {
+                "offered_qos_profiles": _dump_yaml(info.offered_qos_profiles()),
+                "topic_type_hash": TYPE_DESCRIPTION_HASHES[info.msgtype],
+            },
+        )
 
     def _open_file(self) -> None:
         index = len(self._closed_files)
         path = self.directory / f"{self.directory.name}_{index}.mcap"
         try:
-            fh = open(path, "xb")
+            fh = open(path, "xb")  # noqa: SIM115 (the writer owns it)
         except OSError as exc:
             raise BagError(f"{path}: cannot create bag file: {exc}") from exc
-        writer = Writer(fh, chunk_size=self.chunk_bytes, compression=CompressionType.NONE,
-                        index_types=IndexType.ALL, repeat_channels=True, repeat_schemas=True, use_chunking=True,
-                        use_statistics=True, use_summary_offsets=True, enable_crcs=True)
+        writer = Writer(
+            fh,
+            chunk_size=self.chunk_bytes,
+            compression=CompressionType.NONE,
+            index_types=IndexType.ALL,
+            repeat_channels=True,
+            repeat_schemas=True,
+            use_chunking=True,
+            use_statistics=True,
+            use_summary_offsets=True,
+            enable_crcs=True,
+        )
         writer.start(profile="ros2", library=f"feedback_irl_ros ({LIBRARY_IDENTIFIER})")
         self._file = _OpenFile(_FileStats(path), fh, writer)
         for info in self._topics.values():
@@ -782,14 +878,18 @@ class BagWriter:
         if self._closed:
             raise BagError(f"{self.directory}: bag writer is closed")
         if self._file is None:
-            raise BagError(f"{self.directory}: bag writer failed earlier (could not start a new file)")
+            raise BagError(
+                f"{self.directory}: bag writer failed earlier (could not start a new file)"
+            )
 
     # -- public API
     def add_topic(self, info: TopicInfo) -> None:
         """Declare a topic before writing to it (re-adding the same info is a no-op)."""
         if info.msgtype not in MESSAGE_DEFINITIONS:
-            raise ValueError(f"{info.name}: no message definition for {info.msgtype!r}; "
-                             f"supported: {', '.join(sorted(MESSAGE_DEFINITIONS))}")
+            raise ValueError(
+                f"{info.name}: no message definition for {info.msgtype!r}; "
+                f"supported: {', '.join(sorted(MESSAGE_DEFINITIONS))}"
+            )
         with self._lock:
             self._check_open()
             old = self._topics.get(info.name)
@@ -807,8 +907,11 @@ class BagWriter:
         Starts a new file first if this message would take the current one
         past ``max_file_bytes``.
         """
-        if isinstance(timestamp_ns, bool) or not isinstance(timestamp_ns, (int, np.integer)) \
-                or not 0 <= int(timestamp_ns) <= _INT64_MAX:
+        if (
+            isinstance(timestamp_ns, bool)
+            or not isinstance(timestamp_ns, (int, np.integer))
+            or not 0 <= int(timestamp_ns) <= _INT64_MAX
+        ):
             raise ValueError(f"timestamp_ns must be an int in [0, 2**63), got {timestamp_ns!r}")
         if not isinstance(cdr, (bytes, bytearray, memoryview)):
             raise TypeError(f"cdr must be bytes, got {type(cdr).__name__}")
@@ -817,7 +920,9 @@ class BagWriter:
         with self._lock:
             self._check_open()
             if topic not in self._topics:
-                raise KeyError(f"{self.directory}: topic {topic!r} was not added (call add_topic first)")
+                raise KeyError(
+                    f"{self.directory}: topic {topic!r} was not added (call add_topic first)"
+                )
             f = self._file
             assert f is not None
             pos = f.fh.tell()
@@ -830,12 +935,20 @@ class BagWriter:
                 f = self._file
                 assert f is not None
                 f.last_pos = f.fh.tell()
-            f.writer.add_message(f.channels[topic], log_time=ts, data=data, publish_time=ts,
-                                 sequence=self._counts[topic] & 0xFFFFFFFF)
+            f.writer.add_message(
+                f.channels[topic],
+                log_time=ts,
+                data=data,
+                publish_time=ts,
+                sequence=self._counts[topic] & 0xFFFFFFFF,
+            )
             f.pending += len(data) + _MSG_OVERHEAD
             f.stats.add(ts)
             self._counts[topic] += 1
-            if self.flush_interval_s is not None and time.monotonic() - self._last_flush >= self.flush_interval_s:
+            if (
+                self.flush_interval_s is not None
+                and time.monotonic() - self._last_flush >= self.flush_interval_s
+            ):
                 self._flush_locked(fsync=self.fsync_on_flush)
 
     def _flush_locked(self, fsync: bool) -> None:
@@ -870,7 +983,7 @@ class BagWriter:
                 self._close_file()
             _write_metadata_yaml(self.directory, self._metadata())
 
-    def __enter__(self) -> "BagWriter":
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -887,14 +1000,14 @@ class _Scan:
 
     path: Path
     complete: bool = False
-    problem: Optional[str] = None
+    problem: str | None = None
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     counts: dict[int, int] = field(default_factory=dict)
-    start: Optional[int] = None
-    end: Optional[int] = None
-    rosbag2: Optional[dict] = None
-    header: Optional[Header] = None
+    start: int | None = None
+    end: int | None = None
+    rosbag2: dict | None = None
+    header: Header | None = None
     indexed: bool = False  # scanned via a valid summary: messages can be read with the index
 
     @property
@@ -920,7 +1033,9 @@ class _Scan:
                 profiles = []
             if not isinstance(profiles, list):
                 profiles = []
-            type_hash = ch.metadata.get("topic_type_hash") or TYPE_DESCRIPTION_HASHES.get(schema.name, "")
+            type_hash = ch.metadata.get("topic_type_hash") or TYPE_DESCRIPTION_HASHES.get(
+                schema.name, ""
+            )
             out[ch.topic] = (info, type_hash, profiles)
         return out
 
@@ -928,7 +1043,7 @@ class _Scan:
         return _FileStats(self.path, self.message_count, self.start, self.end)
 
 
-def _parse_rosbag2_record(record: Metadata) -> Optional[dict]:
+def _parse_rosbag2_record(record: Metadata) -> dict | None:
     if record.name != "rosbag2":
         return None
     text = record.metadata.get("serialized_metadata")
@@ -941,7 +1056,7 @@ def _parse_rosbag2_record(record: Metadata) -> Optional[dict]:
     return data if isinstance(data, dict) else None
 
 
-def _summary_scan(path: Path) -> Optional[_Scan]:
+def _summary_scan(path: Path) -> _Scan | None:
     """Scan a finished file via its summary, or ``None`` if it has no usable one."""
     try:
         with open(path, "rb") as fh:
@@ -957,8 +1072,14 @@ def _summary_scan(path: Path) -> Optional[_Scan]:
             if summary is None or summary.statistics is None:
                 return None
             header = reader.get_header()
-            scan = _Scan(path, complete=True, header=header, schemas=dict(summary.schemas),
-                         channels=dict(summary.channels), indexed=True)
+            scan = _Scan(
+                path,
+                complete=True,
+                header=header,
+                schemas=dict(summary.schemas),
+                channels=dict(summary.channels),
+                indexed=True,
+            )
             stats = summary.statistics
             scan.counts = {cid: int(n) for cid, n in stats.channel_message_counts.items()}
             if stats.message_count:
@@ -993,9 +1114,12 @@ def _stream_records(fh: BinaryIO, size: int, scan: _Scan) -> Iterator[Any]:
             return
         opcode, length = struct.unpack("<BQ", head)
         if opcode == 0 or pos + 9 + length > size:
-            scan.problem = (f"invalid record (opcode {opcode}) at byte {pos}" if opcode == 0 else
-                            f"record at byte {pos} is cut off ({length} bytes declared, "
-                            f"{size - pos - 9} available)")
+            scan.problem = (
+                f"invalid record (opcode {opcode}) at byte {pos}"
+                if opcode == 0
+                else f"record at byte {pos} is cut off ({length} bytes declared, "
+                f"{size - pos - 9} available)"
+            )
             return
         body = fh.read(length)
         if len(body) != length:
@@ -1029,7 +1153,9 @@ def _stream_records(fh: BinaryIO, size: int, scan: _Scan) -> Iterator[Any]:
         pos += 9 + length
 
 
-def _linear_scan(path: Path, want_messages: bool) -> tuple[_Scan, list[tuple[int, int, int, bytes]]]:
+def _linear_scan(
+    path: Path, want_messages: bool
+) -> tuple[_Scan, list[tuple[int, int, int, bytes]]]:
     """Read a file front to back, tolerating damage; optionally collect its messages."""
     scan = _Scan(path)
     messages: list[tuple[int, int, int, bytes]] = []
@@ -1076,7 +1202,7 @@ def _scan_file(path: Path) -> _Scan:
     return scan
 
 
-def _load_metadata_yaml(path: Path) -> tuple[Optional[dict], Optional[str]]:
+def _load_metadata_yaml(path: Path) -> tuple[dict | None, str | None]:
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
@@ -1118,7 +1244,7 @@ class BagReader:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path).expanduser()
         self.problems: list[str] = []
-        meta: Optional[dict] = None
+        meta: dict | None = None
         if self.path.is_dir():
             self.directory = self.path
             listed: list[Path] = []
@@ -1128,17 +1254,24 @@ class BagReader:
                 if err:
                     self._problem(err + "; reconstructing from the .mcap files")
                 elif meta is not None:
-                    listed = [self.path / Path(str(p)).name for p in meta.get("relative_file_paths") or []]
+                    listed = [
+                        self.path / Path(str(p)).name
+                        for p in meta.get("relative_file_paths") or []
+                    ]
                     for p in listed:
                         if not p.exists():
                             self._problem(f"{p}: listed in {METADATA_FILE} but missing")
             else:
-                self._problem(f"{meta_path}: missing (crashed recording?); reconstructing from the .mcap files")
+                self._problem(
+                    f"{meta_path}: missing (crashed recording?); reconstructing from the .mcap files"
+                )
             on_disk = sorted(self.path.glob("*.mcap"), key=_file_index)
             extra = [p for p in on_disk if p not in listed]
             if meta is not None and extra:
-                self._problem(f"{self.path}: {', '.join(p.name for p in extra)} not listed in {METADATA_FILE} "
-                              "(unfinished recording?); reading them too — run reindex() to update it")
+                self._problem(
+                    f"{self.path}: {', '.join(p.name for p in extra)} not listed in {METADATA_FILE} "
+                    "(unfinished recording?); reading them too — run reindex() to update it"
+                )
             files = [p for p in listed if p.exists()] + extra
             self.files = sorted(dict.fromkeys(files), key=_file_index)
             if not self.files:
@@ -1152,7 +1285,9 @@ class BagReader:
         self._scans = [_scan_file(p) for p in self.files]
         for scan in self._scans:
             if scan.problem:
-                self._problem(f"{scan.path}: {scan.problem}; read {scan.message_count} messages up to there")
+                self._problem(
+                    f"{scan.path}: {scan.problem}; read {scan.message_count} messages up to there"
+                )
 
         infos: dict[str, tuple[TopicInfo, str, Any]] = {}
         for scan in self._scans:
@@ -1166,8 +1301,11 @@ class BagReader:
                     continue
                 qos, depth = _qos_from_profiles(tm.get("offered_qos_profiles"))
                 try:
-                    infos[name] = (TopicInfo(name, msgtype, qos, depth), str(tm.get("type_description_hash", "")),
-                                   tm.get("offered_qos_profiles") or [])
+                    infos[name] = (
+                        TopicInfo(name, msgtype, qos, depth),
+                        str(tm.get("type_description_hash", "")),
+                        tm.get("offered_qos_profiles") or [],
+                    )
                 except ValueError:
                     continue
         self._infos = infos
@@ -1189,9 +1327,16 @@ class BagReader:
 
     def _reconstruct(self) -> dict[str, Any]:
         counts = self._topic_counts()
-        topics = [(info, type_hash, qos, counts[name]) for name, (info, type_hash, qos) in self._infos.items()]
+        topics = [
+            (info, type_hash, qos, counts[name])
+            for name, (info, type_hash, qos) in self._infos.items()
+        ]
         last_meta = next((s.rosbag2 for s in reversed(self._scans) if s.rosbag2), None) or {}
-        custom = last_meta.get("custom_data") if isinstance(last_meta.get("custom_data"), dict) else None
+        custom = (
+            last_meta.get("custom_data")
+            if isinstance(last_meta.get("custom_data"), dict)
+            else None
+        )
         distro = str(last_meta.get("ros_distro") or ROS_DISTRO)
         return _bag_metadata(topics, [s.stats() for s in self._scans], custom, distro)
 
@@ -1210,38 +1355,50 @@ class BagReader:
         """Whether every file is finished and undamaged."""
         return all(s.complete for s in self._scans) and not any(s.problem for s in self._scans)
 
-    def _file_messages(self, scan: _Scan, wanted: Optional[set[str]]) -> Iterator[tuple[int, int, str, bytes]]:
+    def _file_messages(
+        self, scan: _Scan, wanted: set[str] | None
+    ) -> Iterator[tuple[int, int, str, bytes]]:
         if scan.indexed:
             n = 0
             try:
                 with open(scan.path, "rb") as fh:
                     reader = SeekingReader(fh, validate_crcs=True)
                     for _, channel, message in reader.iter_messages(
-                            topics=None if wanted is None else sorted(wanted), log_time_order=True):
+                        topics=None if wanted is None else sorted(wanted), log_time_order=True
+                    ):
                         yield int(message.log_time), n, channel.topic, bytes(message.data)
                         n += 1
                 return
             except (McapError, OSError, ValueError, struct.error, KeyError, EOFError) as exc:
                 if n:
-                    self._problem(f"{scan.path}: damaged despite a valid summary ({exc}); "
-                                  f"stopped after {n} messages")
+                    self._problem(
+                        f"{scan.path}: damaged despite a valid summary ({exc}); "
+                        f"stopped after {n} messages"
+                    )
                     return
-                self._problem(f"{scan.path}: indexed read failed ({exc}); falling back to a linear scan")
+                self._problem(
+                    f"{scan.path}: indexed read failed ({exc}); falling back to a linear scan"
+                )
         lin, messages = _linear_scan(scan.path, want_messages=True)
         for t, n, cid, data in messages:
             ch = lin.channels.get(cid)
             if ch is not None and (wanted is None or ch.topic in wanted):
                 yield t, n, ch.topic, data
 
-    def messages(self, topics: Optional[Iterable[str]] = None) -> Iterator[tuple[str, int, bytes]]:
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
         """Yield ``(topic, log_time_ns, cdr)`` of all (or the given) topics in time order."""
         wanted = None if topics is None else ({topics} if isinstance(topics, str) else set(topics))
-        streams = [self._tagged(self._file_messages(scan, wanted), i) for i, scan in enumerate(self._scans)]
+        streams = [
+            self._tagged(self._file_messages(scan, wanted), i)
+            for i, scan in enumerate(self._scans)
+        ]
         for (t, _, _), topic, data in heapq.merge(*streams):
             yield topic, t, data
 
     @staticmethod
-    def _tagged(stream: Iterator[tuple[int, int, str, bytes]], index: int) -> Iterator[tuple[tuple, str, bytes]]:
+    def _tagged(
+        stream: Iterator[tuple[int, int, str, bytes]], index: int
+    ) -> Iterator[tuple[tuple, str, bytes]]:
         for t, n, topic, data in stream:
             yield (t, index, n), topic, data
 
@@ -1258,24 +1415,39 @@ def _rewrite_finished(scan: _Scan, messages: list[tuple[int, int, int, bytes]]) 
     """
     tmp = scan.path.with_name(scan.path.name + ".reindex.tmp")
     with open(tmp, "wb") as fh:
-        writer = Writer(fh, chunk_size=1 * 2**20, compression=CompressionType.NONE, index_types=IndexType.ALL,
-                        enable_crcs=True)
-        writer.start(profile=scan.header.profile if scan.header else "ros2",
-                     library=f"feedback_irl_ros reindex ({LIBRARY_IDENTIFIER})")
-        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in scan.schemas.items()}
+        writer = Writer(
+            fh,
+            chunk_size=1 * 2**20,
+            compression=CompressionType.NONE,
+            index_types=IndexType.ALL,
+            enable_crcs=True,
+        )
+        writer.start(
+            profile=scan.header.profile if scan.header else "ros2",
+            library=f"feedback_irl_ros reindex ({LIBRARY_IDENTIFIER})",
+        )
+        schema_ids = {
+            sid: writer.register_schema(s.name, s.encoding, s.data)
+            for sid, s in scan.schemas.items()
+        }
         channel_ids = {}
         for cid, ch in scan.channels.items():
-            channel_ids[cid] = writer.register_channel(ch.topic, ch.message_encoding,
-                                                       schema_ids.get(ch.schema_id, 0), dict(ch.metadata))
+            channel_ids[cid] = writer.register_channel(
+                ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), dict(ch.metadata)
+            )
         old = scan.rosbag2 or {}
         counts: dict[str, int] = {}
         for cid, n in scan.counts.items():
             if cid in scan.channels:
                 counts[scan.channels[cid].topic] = counts.get(scan.channels[cid].topic, 0) + n
-        topics = [(info, type_hash, qos, counts.get(name, 0))
-                  for name, (info, type_hash, qos) in scan.topic_infos().items()]
+        topics = [
+            (info, type_hash, qos, counts.get(name, 0))
+            for name, (info, type_hash, qos) in scan.topic_infos().items()
+        ]
         custom = old.get("custom_data") if isinstance(old.get("custom_data"), dict) else None
-        record = _bag_metadata(topics, [scan.stats()], custom, str(old.get("ros_distro") or ROS_DISTRO))
+        record = _bag_metadata(
+            topics, [scan.stats()], custom, str(old.get("ros_distro") or ROS_DISTRO)
+        )
         writer.add_metadata("rosbag2", {"serialized_metadata": _dump_yaml(record)})
         for t, _, cid, data in messages:
             writer.add_message(channel_ids[cid], log_time=t, data=data, publish_time=t)
@@ -1311,8 +1483,11 @@ def reindex(directory: str | Path, *, repair: bool = True) -> None:
         if scan is None:
             scan, messages = _linear_scan(path, want_messages=repair)
             if scan.problem:
-                warnings.warn(f"{path}: {scan.problem}; keeping {scan.message_count} readable messages",
-                              BagWarning, stacklevel=2)
+                warnings.warn(
+                    f"{path}: {scan.problem}; keeping {scan.message_count} readable messages",
+                    BagWarning,
+                    stacklevel=2,
+                )
             if repair:
                 _rewrite_finished(scan, messages)
                 _fsync_dir(directory)
@@ -1326,8 +1501,15 @@ def reindex(directory: str | Path, *, repair: bool = True) -> None:
             ch = scan.channels.get(cid)
             if ch is not None:
                 counts[ch.topic] = counts.get(ch.topic, 0) + n
-    topics = [(info, type_hash, qos, counts.get(name, 0)) for name, (info, type_hash, qos) in infos.items()]
+    topics = [
+        (info, type_hash, qos, counts.get(name, 0))
+        for name, (info, type_hash, qos) in infos.items()
+    ]
     last_meta = next((s.rosbag2 for s in reversed(scans) if s.rosbag2), None) or {}
-    custom = last_meta.get("custom_data") if isinstance(last_meta.get("custom_data"), dict) else None
+    custom = (
+        last_meta.get("custom_data") if isinstance(last_meta.get("custom_data"), dict) else None
+    )
     distro = str(last_meta.get("ros_distro") or ROS_DISTRO)
-    _write_metadata_yaml(directory, _bag_metadata(topics, [s.stats() for s in scans], custom, distro))
+    _write_metadata_yaml(
+        directory, _bag_metadata(topics, [s.stats() for s in scans], custom, distro)
+    )

@@ -41,24 +41,46 @@ is meant for the operator.
 Offline, the ``learn`` command reads JSON Lines files with one
 ``{"kind": ..., "message": {...}}`` object per line (:func:`read_feedback_jsonl`).
 """
+
 from __future__ import annotations
 
 import json
 import math
 import os
-from dataclasses import dataclass, field as dc_field
-from typing import Any, Iterator, Mapping, Optional, Sequence, Union
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from dataclasses import field as dc_field
+from typing import Any
 
 import numpy as np
 from jsonschema.exceptions import ValidationError, best_match
 
-from ..core.feedback import KINDS, FeedbackError, FeedbackItem, SparseCounts, segment_feature_counts
+from ..core.feedback import (
+    KINDS,
+    FeedbackError,
+    FeedbackItem,
+    SparseCounts,
+    segment_feature_counts,
+)
 from ..core.mdp import MDP
 from .schemas import get_validator
 
-__all__ = ["TOPIC_FOR_KIND", "KIND_FOR_TOPIC", "MessageError", "MessageLimits", "ParsedMessage", "parse_message",
-           "validate_against_schema", "encode_message", "encode_feedback_line", "parse_feedback_line",
-           "FeedbackFileError", "FeedbackFileReader", "read_feedback_jsonl", "DEFAULT_LIMITS"]
+__all__ = [
+    "DEFAULT_LIMITS",
+    "KIND_FOR_TOPIC",
+    "TOPIC_FOR_KIND",
+    "FeedbackFileError",
+    "FeedbackFileReader",
+    "MessageError",
+    "MessageLimits",
+    "ParsedMessage",
+    "encode_feedback_line",
+    "encode_message",
+    "parse_feedback_line",
+    "parse_message",
+    "read_feedback_jsonl",
+    "validate_against_schema",
+]
 
 #: Topic (relative name) each feedback kind is published on.
 TOPIC_FOR_KIND: dict[str, str] = {
@@ -108,7 +130,7 @@ class MessageError(ValueError):
     def __reduce__(self) -> tuple:  # keep picklable despite the two-argument constructor
         return (type(self), (self.field, self.reason))
 
-    def prefixed(self, prefix: str) -> "MessageError":
+    def prefixed(self, prefix: str) -> MessageError:
         """The same error with its ``field`` nested under ``prefix`` (e.g. ``"message"``)."""
         return MessageError(_join(prefix, self.field), self.reason)
 
@@ -139,7 +161,7 @@ def _short(value: Any, limit: int = 40) -> str:
         text = json.dumps(value, separators=(",", ":"), allow_nan=True, default=repr)
     except (TypeError, ValueError, RecursionError):
         text = repr(value)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _json_type(value: Any) -> str:
@@ -170,8 +192,15 @@ def _describe(value: Any) -> str:
     return f"{kind} {_short(value)}"
 
 
-_ARTICLE = {"integer": "an integer", "number": "a number", "string": "a string", "array": "an array",
-            "object": "an object", "boolean": "a boolean", "null": "null"}
+_ARTICLE = {
+    "integer": "an integer",
+    "number": "a number",
+    "string": "a string",
+    "array": "an array",
+    "object": "an object",
+    "boolean": "a boolean",
+    "null": "null",
+}
 
 
 # ----------------------------------------------------------------------------- limits / result
@@ -228,9 +257,9 @@ class ParsedMessage:
 
     kind: str
     item: FeedbackItem
-    item_id: Optional[str]
-    source: Optional[str]
-    stamp: Optional[float]
+    item_id: str | None
+    source: str | None
+    stamp: float | None
     message: dict = dc_field(repr=False, compare=False)
 
 
@@ -250,20 +279,24 @@ def _object_without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return obj
 
 
-_DECODER = json.JSONDecoder(parse_constant=_reject_constant, object_pairs_hook=_object_without_duplicates)
+_DECODER = json.JSONDecoder(
+    parse_constant=_reject_constant, object_pairs_hook=_object_without_duplicates
+)
 
-Payload = Union[str, bytes, bytearray, Mapping[str, Any]]
+Payload = str | bytes | bytearray | Mapping[str, Any]
 
 
-def _check_size(payload: Union[str, bytes, bytearray], limit: int) -> None:
+def _check_size(payload: str | bytes | bytearray, limit: int) -> None:
     n = len(payload)
     if isinstance(payload, str) and limit < 4 * n <= 4 * limit:
-        n = len(payload.encode("utf-8", "surrogatepass"))  # only when the char count is not conclusive
+        n = len(
+            payload.encode("utf-8", "surrogatepass")
+        )  # only when the char count is not conclusive
     if n > limit:
         raise MessageError(ROOT, f"message of {n} bytes exceeds max_message_bytes = {limit}")
 
 
-def _decode(payload: Union[str, bytes, bytearray], limits: MessageLimits) -> Any:
+def _decode(payload: str | bytes | bytearray, limits: MessageLimits) -> Any:
     """Size check then strict JSON decoding; every failure is a ``(root)`` :class:`MessageError`."""
     _check_size(payload, limits.max_message_bytes)
     if isinstance(payload, (bytes, bytearray)):
@@ -274,7 +307,9 @@ def _decode(payload: Union[str, bytes, bytearray], limits: MessageLimits) -> Any
     try:
         return _DECODER.decode(payload)
     except json.JSONDecodeError as exc:
-        raise MessageError(ROOT, f"invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})") from None
+        raise MessageError(
+            ROOT, f"invalid JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})"
+        ) from None
     except RecursionError:
         raise MessageError(ROOT, "invalid JSON: nested too deeply") from None
 
@@ -291,27 +326,37 @@ def _check_list_limits(kind: str, obj: Any, mdp: MDP, limits: MessageLimits) -> 
         for name in ("states", "actions"):
             values = seg.get(name)
             if isinstance(values, list) and len(values) > limits.max_segment_length:
-                raise MessageError(f"{key}.{name}", f"{len(values)} entries exceed max_segment_length = "
-                                                    f"{limits.max_segment_length}")
+                raise MessageError(
+                    f"{key}.{name}",
+                    f"{len(values)} entries exceed max_segment_length = "
+                    f"{limits.max_segment_length}",
+                )
         counts = seg.get("feature_counts")
         if isinstance(counts, list) and len(counts) > mdp.n_features:
-            raise MessageError(f"{key}.feature_counts", f"expected {mdp.n_features} values (one per feature), "
-                                                        f"got {len(counts)}")
+            raise MessageError(
+                f"{key}.feature_counts",
+                f"expected {mdp.n_features} values (one per feature), got {len(counts)}",
+            )
         if isinstance(counts, dict):
             for name in ("indices", "values"):
                 values = counts.get(name)
                 if isinstance(values, list) and len(values) > limits.max_sparse_entries:
-                    raise MessageError(f"{key}.feature_counts.{name}",
-                                       f"{len(values)} entries exceed max_sparse_entries = "
-                                       f"{limits.max_sparse_entries}")
+                    raise MessageError(
+                        f"{key}.feature_counts.{name}",
+                        f"{len(values)} entries exceed max_sparse_entries = "
+                        f"{limits.max_sparse_entries}",
+                    )
 
 
 def _matches_type(instance: Any, schema_type: Any) -> bool:
     types = schema_type if isinstance(schema_type, list) else [schema_type]
-    return any(_json_type(instance) == t or (t == "number" and _json_type(instance) == "integer") for t in types)
+    return any(
+        _json_type(instance) == t or (t == "number" and _json_type(instance) == "integer")
+        for t in types
+    )
 
 
-def _pick_branch(error: ValidationError) -> Optional[int]:
+def _pick_branch(error: ValidationError) -> int | None:
     """The ``oneOf`` alternative the sender evidently meant, or None when ambiguous.
 
     An alternative is a candidate when the instance has its JSON type and, for
@@ -327,7 +372,11 @@ def _pick_branch(error: ValidationError) -> Optional[int]:
         if "type" in branch and not _matches_type(instance, branch["type"]):
             continue
         required = branch.get("required", [])
-        if isinstance(instance, dict) and required and not any(name in instance for name in required):
+        if (
+            isinstance(instance, dict)
+            and required
+            and not any(name in instance for name in required)
+        ):
             continue
         candidates.append(index)
     return candidates[0] if len(candidates) == 1 else None
@@ -343,8 +392,9 @@ def _one_of_reason(error: ValidationError) -> str:
     return f"must be {' or '.join(titles)} ({got})"
 
 
-def _select_error(errors: list[ValidationError], parent: Optional[ValidationError] = None
-                  ) -> tuple[ValidationError, bool]:
+def _select_error(
+    errors: list[ValidationError], parent: ValidationError | None = None
+) -> tuple[ValidationError, bool]:
     """Most relevant error; ``(error, True)`` when it is an ambiguous ``oneOf`` to report as a whole.
 
     :func:`jsonschema.exceptions.best_match` ranks the errors; when its pick lies
@@ -354,7 +404,7 @@ def _select_error(errors: list[ValidationError], parent: Optional[ValidationErro
     """
     best = best_match(errors)
     chain = []
-    node: Optional[ValidationError] = best
+    node: ValidationError | None = best
     while node is not None and node is not parent:
         chain.append(node)
         node = node.parent
@@ -362,7 +412,11 @@ def _select_error(errors: list[ValidationError], parent: Optional[ValidationErro
         if ancestor.validator != "oneOf":
             continue
         branch = _pick_branch(ancestor)
-        sub = [e for e in ancestor.context if e.relative_schema_path and e.relative_schema_path[0] == branch]
+        sub = [
+            e
+            for e in ancestor.context
+            if e.relative_schema_path and e.relative_schema_path[0] == branch
+        ]
         if branch is None or not sub:
             return ancestor, True
         return _select_error(sub, ancestor)
@@ -383,8 +437,9 @@ def _schema_error(error: ValidationError, ambiguous_one_of: bool) -> MessageErro
         extra = [str(k) for k in instance if k not in allowed]
         if extra:
             also = f"; also unexpected: {', '.join(extra[1:])}" if len(extra) > 1 else ""
-            return MessageError(_join(path, extra[0]),
-                                f"unexpected property (allowed: {', '.join(allowed)}){also}")
+            return MessageError(
+                _join(path, extra[0]), f"unexpected property (allowed: {', '.join(allowed)}){also}"
+            )
     if keyword == "type":
         types = value if isinstance(value, list) else [value]
         want = " or ".join(_ARTICLE.get(t, t) for t in types)
@@ -394,11 +449,15 @@ def _schema_error(error: ValidationError, ambiguous_one_of: bool) -> MessageErro
     if keyword == "maximum":
         return MessageError(path, f"must be <= {value}, got {_short(instance)}")
     if keyword == "minItems":
-        return MessageError(path, "must not be empty" if value == 1 else f"must have at least {value} items")
+        return MessageError(
+            path, "must not be empty" if value == 1 else f"must have at least {value} items"
+        )
     if keyword == "maxItems":
         return MessageError(path, f"must have at most {value} items, got {len(instance)}")
     if keyword == "minLength":
-        return MessageError(path, "must not be empty" if value == 1 else f"must have at least {value} characters")
+        return MessageError(
+            path, "must not be empty" if value == 1 else f"must have at least {value} characters"
+        )
     if keyword == "maxLength":
         return MessageError(path, f"must have at most {value} characters, got {len(instance)}")
     message = error.message
@@ -433,7 +492,9 @@ def validate_against_schema(kind: str, obj: Any) -> None:
 
 def _validator(kind: str) -> Any:
     if kind not in TOPIC_FOR_KIND:
-        raise MessageError("kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}")
+        raise MessageError(
+            "kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}"
+        )
     return get_validator(kind)
 
 
@@ -480,7 +541,9 @@ def _segment_counts(seg: dict, path: str, mdp: MDP, full_horizon: bool) -> Spars
         where = f"{path}.feature_counts"
         if isinstance(counts, list):
             if len(counts) != n_features:
-                raise MessageError(where, f"expected {n_features} values (one per feature), got {len(counts)}")
+                raise MessageError(
+                    where, f"expected {n_features} values (one per feature), got {len(counts)}"
+                )
             return SparseCounts.from_dense(_finite_array(counts, where))
         indices, values = counts["indices"], counts["values"]
         if len(indices) != len(values):
@@ -492,16 +555,23 @@ def _segment_counts(seg: dict, path: str, mdp: MDP, full_horizon: bool) -> Spars
     states, actions = seg["states"], seg["actions"]
     n = len(states)
     if full_horizon and n != mdp.horizon:
-        raise MessageError(f"{path}.states", f"a demonstration must cover the full horizon: expected "
-                                             f"{mdp.horizon} states, got {n}")
+        raise MessageError(
+            f"{path}.states",
+            f"a demonstration must cover the full horizon: expected {mdp.horizon} states, got {n}",
+        )
     _check_index_range(states, mdp.n_states, f"{path}.states", "state")
     if mdp.state_only_features:
         if len(actions) not in (n, n - 1):
-            raise MessageError(f"{path}.actions", f"expected {n} or {n - 1} actions for {n} states "
-                                                  f"(state-only features), got {len(actions)}")
+            raise MessageError(
+                f"{path}.actions",
+                f"expected {n} or {n - 1} actions for {n} states "
+                f"(state-only features), got {len(actions)}",
+            )
     elif len(actions) != n:
-        raise MessageError(f"{path}.actions", f"expected {n} actions for {n} states (state-action features), "
-                                              f"got {len(actions)}")
+        raise MessageError(
+            f"{path}.actions",
+            f"expected {n} actions for {n} states (state-action features), got {len(actions)}",
+        )
     _check_index_range(actions, mdp.n_actions, f"{path}.actions", "action")
     return segment_feature_counts(mdp, states, actions)
 
@@ -511,10 +581,12 @@ def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
     counts = []
     for key in _SEGMENT_FIELDS[kind]:
         try:
-            counts.append(_segment_counts(obj[key], key, mdp, full_horizon=(kind == "demonstration")))
+            counts.append(
+                _segment_counts(obj[key], key, mdp, full_horizon=(kind == "demonstration"))
+            )
         except FeedbackError as exc:
             raise MessageError(_join(key, exc.field), exc.reason) from None
-    value: Optional[float] = None
+    value: float | None = None
     if kind == "star_rating":
         stars = obj["stars"]
         if stars > max_stars:
@@ -528,13 +600,17 @@ def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
     item_id = obj.get("id")
     source = obj.get("source")
     try:
-        item = FeedbackItem(kind, tuple(counts), value, item_id, source, _demonstration_steps(kind, obj))
+        item = FeedbackItem(
+            kind, tuple(counts), value, item_id, source, _demonstration_steps(kind, obj)
+        )
     except FeedbackError as exc:
         raise MessageError(exc.field, exc.reason) from None
-    return ParsedMessage(kind=kind, item=item, item_id=item_id, source=source, stamp=stamp, message=obj)
+    return ParsedMessage(
+        kind=kind, item=item, item_id=item_id, source=source, stamp=stamp, message=obj
+    )
 
 
-def _demonstration_steps(kind: str, obj: dict) -> Optional[np.ndarray]:
+def _demonstration_steps(kind: str, obj: dict) -> np.ndarray | None:
     """``(t, s_t, a_t)`` of a demonstration given as states and actions (validated already), else None.
 
     A state-only trajectory may omit its last action: that step gets ``a = -1`` (no
@@ -543,16 +619,22 @@ def _demonstration_steps(kind: str, obj: dict) -> Optional[np.ndarray]:
     if kind != "demonstration" or "states" not in obj["trajectory"]:
         return None
     states, actions = obj["trajectory"]["states"], obj["trajectory"]["actions"]
-    padded = list(actions[:len(states)]) + [-1] * max(len(states) - len(actions), 0)
+    padded = list(actions[: len(states)]) + [-1] * max(len(states) - len(actions), 0)
     return np.column_stack([np.arange(len(states)), states, padded]).astype(np.int32)
 
 
 def _check_max_stars(max_stars: int) -> None:
-    if not isinstance(max_stars, (int, np.integer)) or isinstance(max_stars, bool) or max_stars < 1:
+    if (
+        not isinstance(max_stars, (int, np.integer))
+        or isinstance(max_stars, bool)
+        or max_stars < 1
+    ):
         raise ValueError(f"max_stars must be an integer >= 1, got {max_stars!r}")
 
 
-def _parse_decoded(kind: str, obj: Any, mdp: MDP, max_stars: int, limits: MessageLimits) -> ParsedMessage:
+def _parse_decoded(
+    kind: str, obj: Any, mdp: MDP, max_stars: int, limits: MessageLimits
+) -> ParsedMessage:
     _validator(kind)
     _check_list_limits(kind, obj, mdp, limits)
     validate_against_schema(kind, obj)
@@ -560,8 +642,14 @@ def _parse_decoded(kind: str, obj: Any, mdp: MDP, max_stars: int, limits: Messag
 
 
 # ----------------------------------------------------------------------------- public API
-def parse_message(kind: str, payload: Payload, mdp: MDP, *, max_stars: int = 10,
-                  limits: MessageLimits = DEFAULT_LIMITS) -> ParsedMessage:
+def parse_message(
+    kind: str,
+    payload: Payload,
+    mdp: MDP,
+    *,
+    max_stars: int = 10,
+    limits: MessageLimits = DEFAULT_LIMITS,
+) -> ParsedMessage:
     """Parse, validate and reduce one feedback message.
 
     Parameters
@@ -600,8 +688,9 @@ def parse_message(kind: str, payload: Payload, mdp: MDP, *, max_stars: int = 10,
     return _parse_decoded(kind, obj, mdp, max_stars, limits)
 
 
-def parse_stored_message(kind: str, payload: Union[str, bytes], mdp: MDP, *,
-                         max_stars: int = 1_000_000) -> ParsedMessage:
+def parse_stored_message(
+    kind: str, payload: str | bytes, mdp: MDP, *, max_stars: int = 1_000_000
+) -> ParsedMessage:
     """Rebuild a message that was validated when it was accepted (a durable store's payload).
 
     Skips the JSON Schema check, which is about two thirds of :func:`parse_message`'s
@@ -620,7 +709,9 @@ def parse_stored_message(kind: str, payload: Union[str, bytes], mdp: MDP, *,
     except MessageError:
         raise
     except (ValueError, TypeError, KeyError, AttributeError) as exc:
-        raise MessageError("(root)", f"stored payload is not a valid {kind} message: {exc}") from None
+        raise MessageError(
+            "(root)", f"stored payload is not a valid {kind} message: {exc}"
+        ) from None
 
 
 def _json_default(value: Any) -> Any:
@@ -651,15 +742,20 @@ def encode_message(kind: str, body: Mapping[str, Any]) -> str:
 def encode_feedback_line(kind: str, body: Mapping[str, Any]) -> str:
     """One JSON Lines record ``{"kind": ..., "message": ...}`` (no trailing newline); see :func:`encode_message`."""
     _validator(kind)
-    return json.dumps({"kind": kind, "message": body}, separators=(",", ":"), allow_nan=False,
-                      default=_json_default)
+    return json.dumps(
+        {"kind": kind, "message": body},
+        separators=(",", ":"),
+        allow_nan=False,
+        default=_json_default,
+    )
 
 
 _LINE_KEYS = ("kind", "message")
 
 
-def parse_feedback_line(line: Union[str, bytes], mdp: MDP, *, max_stars: int = 10,
-                        limits: MessageLimits = DEFAULT_LIMITS) -> ParsedMessage:
+def parse_feedback_line(
+    line: str | bytes, mdp: MDP, *, max_stars: int = 10, limits: MessageLimits = DEFAULT_LIMITS
+) -> ParsedMessage:
     """Parse one JSON Lines record ``{"kind": "<kind>", "message": {...}}``.
 
     Parameters
@@ -688,7 +784,9 @@ def parse_feedback_line(line: Union[str, bytes], mdp: MDP, *, max_stars: int = 1
             raise MessageError(key, "required property is missing")
     kind, message = record["kind"], record["message"]
     if not isinstance(kind, str) or kind not in TOPIC_FOR_KIND:
-        raise MessageError("kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}")
+        raise MessageError(
+            "kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}"
+        )
     if not isinstance(message, dict):
         raise MessageError("message", f"must be an object, got {_describe(message)}")
     try:
@@ -714,7 +812,7 @@ class FeedbackFileError(ValueError):
     ``str(exc) == f"{path}:{line}: {field}: {reason}"``.
     """
 
-    def __init__(self, path: Union[str, os.PathLike], line: int, field: str, reason: str) -> None:
+    def __init__(self, path: str | os.PathLike, line: int, field: str, reason: str) -> None:
         self.path = os.fspath(path)
         self.line = line
         self.field = field
@@ -756,8 +854,15 @@ class FeedbackFileReader(Iterator[ParsedMessage]):
         The file cannot be opened or read (from the first ``next``).
     """
 
-    def __init__(self, path: Union[str, os.PathLike], mdp: MDP, *, max_stars: int = 10,
-                 limits: MessageLimits = DEFAULT_LIMITS, skip_invalid: bool = False) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        mdp: MDP,
+        *,
+        max_stars: int = 10,
+        limits: MessageLimits = DEFAULT_LIMITS,
+        skip_invalid: bool = False,
+    ) -> None:
         _check_max_stars(max_stars)
         self.path = os.fspath(path)
         self.mdp = mdp
@@ -768,7 +873,7 @@ class FeedbackFileReader(Iterator[ParsedMessage]):
         self.n_records = 0
         self._lines = self._generate()
 
-    def __iter__(self) -> "FeedbackFileReader":
+    def __iter__(self) -> FeedbackFileReader:
         return self
 
     def __next__(self) -> ParsedMessage:
@@ -788,7 +893,9 @@ class FeedbackFileReader(Iterator[ParsedMessage]):
                     continue
                 self.n_records += 1
                 try:
-                    parsed = parse_feedback_line(text, self.mdp, max_stars=self.max_stars, limits=self.limits)
+                    parsed = parse_feedback_line(
+                        text, self.mdp, max_stars=self.max_stars, limits=self.limits
+                    )
                 except MessageError as exc:
                     err = FeedbackFileError(self.path, lineno, exc.field, exc.reason)
                     if not self.skip_invalid:
@@ -798,8 +905,14 @@ class FeedbackFileReader(Iterator[ParsedMessage]):
                 yield parsed
 
 
-def read_feedback_jsonl(path: Union[str, os.PathLike], mdp: MDP, *, max_stars: int = 10,
-                        limits: MessageLimits = DEFAULT_LIMITS, skip_invalid: bool = False) -> FeedbackFileReader:
+def read_feedback_jsonl(
+    path: str | os.PathLike,
+    mdp: MDP,
+    *,
+    max_stars: int = 10,
+    limits: MessageLimits = DEFAULT_LIMITS,
+    skip_invalid: bool = False,
+) -> FeedbackFileReader:
     """Read a feedback JSON Lines file (the offline ``learn`` command's input).
 
     Returns a :class:`FeedbackFileReader`: iterate it for the
@@ -812,4 +925,6 @@ def read_feedback_jsonl(path: Union[str, os.PathLike], mdp: MDP, *, max_stars: i
     >>> items = [m.item for m in reader]                                         # doctest: +SKIP
     >>> for err in reader.errors: print(err)                                     # doctest: +SKIP
     """
-    return FeedbackFileReader(path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid)
+    return FeedbackFileReader(
+        path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid
+    )

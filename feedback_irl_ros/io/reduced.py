@@ -17,16 +17,17 @@ its feature count (the causal trajectory likelihood needs them): value
 for an omitted final action).  :func:`steps_item` turns such a row back into
 the item, with the MDP.
 """
+
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from ..core.feedback import FeedbackItem, reduced_row, segment_feature_counts
 from ..core.mdp import MDP
 
-__all__ = ["encode_row", "encode_item", "decode_rows", "STEPS_MARKER", "steps_item"]
+__all__ = ["STEPS_MARKER", "decode_rows", "encode_item", "encode_row", "steps_item"]
 
 _HEAD = 8
 _PER_NNZ = 12
@@ -36,8 +37,11 @@ STEPS_MARKER = -1.0
 
 def encode_row(indices: np.ndarray, data: np.ndarray, value: float) -> bytes:
     """The blob of one row."""
-    return (np.asarray([value], dtype="<f8").tobytes() + np.asarray(data, dtype="<f8").tobytes()
-            + np.asarray(indices, dtype="<i4").tobytes())
+    return (
+        np.asarray([value], dtype="<f8").tobytes()
+        + np.asarray(data, dtype="<f8").tobytes()
+        + np.asarray(indices, dtype="<i4").tobytes()
+    )
 
 
 def encode_item(item: FeedbackItem) -> bytes:
@@ -48,8 +52,9 @@ def encode_item(item: FeedbackItem) -> bytes:
     return encode_row(*reduced_row(item))
 
 
-def steps_item(mdp: MDP, states: np.ndarray, actions: np.ndarray, item_id: Optional[str],
-               source: Optional[str]) -> FeedbackItem:
+def steps_item(
+    mdp: MDP, states: np.ndarray, actions: np.ndarray, item_id: str | None, source: str | None
+) -> FeedbackItem:
     """The demonstration a steps row encodes (:data:`STEPS_MARKER`).
 
     Raises
@@ -65,8 +70,9 @@ def steps_item(mdp: MDP, states: np.ndarray, actions: np.ndarray, item_id: Optio
     return FeedbackItem("demonstration", (counts,), None, item_id, source, steps)
 
 
-def decode_rows(blobs: Sequence[Optional[bytes]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                                           np.ndarray]:
+def decode_rows(
+    blobs: Sequence[bytes | None],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Decode many blobs into CSR pieces (vectorised).
 
     Returns
@@ -76,7 +82,9 @@ def decode_rows(blobs: Sequence[Optional[bytes]]) -> tuple[np.ndarray, np.ndarra
     indptr, indices, data, values : ndarray
         The rows of the decoded blobs only, in order.
     """
-    sizes = np.fromiter((-1 if b is None else len(b) for b in blobs), dtype=np.int64, count=len(blobs))
+    sizes = np.fromiter(
+        (-1 if b is None else len(b) for b in blobs), dtype=np.int64, count=len(blobs)
+    )
     ok = (sizes >= _HEAD) & ((sizes - _HEAD) % _PER_NNZ == 0)
     good = np.flatnonzero(ok)
     nnz = (sizes[good] - _HEAD) // _PER_NNZ

@@ -32,13 +32,15 @@ already fail on ``type``/``required`` when the remaining one validates.  On any
 failure the stock keyword implementation runs, so error reports are unchanged.
 A 20-step preference validates in well under 0.1 ms.
 """
+
 from __future__ import annotations
 
 import functools
 import json
 import sys
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 from jsonschema import validators
 from jsonschema.protocols import Validator
@@ -46,9 +48,18 @@ from referencing import Registry, Resource
 from referencing.exceptions import NoSuchResource
 from referencing.jsonschema import DRAFT202012
 
-__all__ = ["KIND_SCHEMA_FILES", "SEGMENT_SCHEMA_FILE", "SCHEMA_FILES", "SchemaNotFoundError",
-           "candidate_schema_dirs", "find_schema_dir", "load_schema", "schema_registry", "get_validator",
-           "clear_caches"]
+__all__ = [
+    "KIND_SCHEMA_FILES",
+    "SCHEMA_FILES",
+    "SEGMENT_SCHEMA_FILE",
+    "SchemaNotFoundError",
+    "candidate_schema_dirs",
+    "clear_caches",
+    "find_schema_dir",
+    "get_validator",
+    "load_schema",
+    "schema_registry",
+]
 
 #: Schema file of each feedback kind.
 KIND_SCHEMA_FILES: dict[str, str] = {
@@ -78,8 +89,10 @@ def candidate_schema_dirs() -> list[Path]:
         Repo-relative, ``sys.prefix`` share, then the ament share directory (the
         last only when :mod:`ament_index_python` is importable and knows the package).
     """
-    dirs = [Path(__file__).resolve().parents[2] / "msg_schemas",
-            Path(sys.prefix) / "share" / _PACKAGE / "msg_schemas"]
+    dirs = [
+        Path(__file__).resolve().parents[2] / "msg_schemas",
+        Path(sys.prefix) / "share" / _PACKAGE / "msg_schemas",
+    ]
     share = _ament_share_directory(_PACKAGE)
     if share is not None:
         dirs.append(share / "msg_schemas")
@@ -102,7 +115,7 @@ def _ament_share_directory(package: str) -> Path | None:
         return None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def find_schema_dir() -> Path:
     """The first candidate directory that contains every schema file.
 
@@ -116,11 +129,14 @@ def find_schema_dir() -> Path:
         if all((d / name).is_file() for name in SCHEMA_FILES):
             return d
     raise SchemaNotFoundError(
-        "feedback message schemas not found; looked for " + ", ".join(SCHEMA_FILES) + " in: "
-        + "; ".join(str(d) for d in tried))
+        "feedback message schemas not found; looked for "
+        + ", ".join(SCHEMA_FILES)
+        + " in: "
+        + "; ".join(str(d) for d in tried)
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _load_file(name: str) -> Mapping[str, Any]:
     path = find_schema_dir() / name
     with open(path, encoding="utf-8") as fh:
@@ -142,8 +158,10 @@ def load_schema(kind_or_file: str) -> dict[str, Any]:
     """
     name = KIND_SCHEMA_FILES.get(kind_or_file, kind_or_file)
     if name not in SCHEMA_FILES:
-        raise KeyError(f"unknown schema {kind_or_file!r}; expected one of {sorted(KIND_SCHEMA_FILES)} "
-                       f"or {list(SCHEMA_FILES)}")
+        raise KeyError(
+            f"unknown schema {kind_or_file!r}; expected one of {sorted(KIND_SCHEMA_FILES)} "
+            f"or {list(SCHEMA_FILES)}"
+        )
     return json.loads(json.dumps(_load_file(name)))
 
 
@@ -152,7 +170,7 @@ def _refuse_retrieval(uri: str) -> Resource:
     raise NoSuchResource(ref=uri)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def schema_registry() -> Registry:
     """An offline registry holding every shipped schema under its ``$id``.
 
@@ -161,8 +179,12 @@ def schema_registry() -> Registry:
     instead of being retrieved over the network.
     """
     resources: Iterable[tuple[str, Resource]] = [
-        (_load_file(name)["$id"], Resource.from_contents(_load_file(name), default_specification=DRAFT202012))
-        for name in SCHEMA_FILES]
+        (
+            _load_file(name)["$id"],
+            Resource.from_contents(_load_file(name), default_specification=DRAFT202012),
+        )
+        for name in SCHEMA_FILES
+    ]
     return Registry(retrieve=_refuse_retrieval).with_resources(resources).crawl()
 
 
@@ -194,10 +216,16 @@ _FAST_ITEM_CHECKS: dict[tuple, Any] = {
 
 
 def _make_fast_items(generic: Any) -> Any:
-    def items(validator: Any, item_schema: Any, instance: Any, schema: Mapping[str, Any]) -> Iterable[Any]:
+    def items(
+        validator: Any, item_schema: Any, instance: Any, schema: Mapping[str, Any]
+    ) -> Iterable[Any]:
         # jsonschema descends once per element (~4 us each); long integer arrays
         # are the bulk of every message, so check them in one pass first.
-        if type(instance) is list and isinstance(item_schema, dict) and "prefixItems" not in schema:
+        if (
+            type(instance) is list
+            and isinstance(item_schema, dict)
+            and "prefixItems" not in schema
+        ):
             try:
                 fast = _FAST_ITEM_CHECKS.get(tuple(sorted(item_schema.items())))
             except TypeError:  # unhashable keyword values: no fast path
@@ -205,6 +233,7 @@ def _make_fast_items(generic: Any) -> Any:
             if fast is not None and fast(instance):
                 return
         yield from generic(validator, item_schema, instance, schema)
+
     return items
 
 
@@ -216,34 +245,49 @@ def _certainly_fails(validator: Any, branch: Any, instance: Any) -> bool:
     if isinstance(expected, str) and not validator.is_type(instance, expected):
         return True
     required = branch.get("required")
-    return (isinstance(required, list) and isinstance(instance, dict)
-            and any(name not in instance for name in required))
+    return (
+        isinstance(required, list)
+        and isinstance(instance, dict)
+        and any(name not in instance for name in required)
+    )
 
 
 def _make_fast_one_of(generic: Any) -> Any:
-    def one_of(validator: Any, branches: Any, instance: Any, schema: Mapping[str, Any]) -> Iterable[Any]:
+    def one_of(
+        validator: Any, branches: Any, instance: Any, schema: Mapping[str, Any]
+    ) -> Iterable[Any]:
         # The segment alternatives are told apart by their required keys: when
         # exactly one alternative survives that cheap screen and validates, the
         # instance is valid and nothing else need be descended into.  In every
         # other case the generic keyword runs and reports the usual errors.
         if isinstance(branches, list):
-            possible = [i for i, b in enumerate(branches) if not _certainly_fails(validator, b, instance)]
+            possible = [
+                i for i, b in enumerate(branches) if not _certainly_fails(validator, b, instance)
+            ]
             if len(possible) == 1:
                 index = possible[0]
-                if next(validator.descend(instance, branches[index], schema_path=index), None) is None:
+                if (
+                    next(validator.descend(instance, branches[index], schema_path=index), None)
+                    is None
+                ):
                     return
         yield from generic(validator, branches, instance, schema)
+
     return one_of
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _validator_class(base: type) -> type:
     """``base`` with strict integers and fast ``items``/``oneOf`` keywords (a new class, not registered globally)."""
     type_checker = base.TYPE_CHECKER.redefine("integer", _is_strict_integer)
-    return validators.extend(base, type_checker=type_checker, validators={
-        "items": _make_fast_items(base.VALIDATORS["items"]),
-        "oneOf": _make_fast_one_of(base.VALIDATORS["oneOf"]),
-    })
+    return validators.extend(
+        base,
+        type_checker=type_checker,
+        validators={
+            "items": _make_fast_items(base.VALIDATORS["items"]),
+            "oneOf": _make_fast_one_of(base.VALIDATORS["oneOf"]),
+        },
+    )
 
 
 _DROP_WHEN_INLINED = ("$schema", "$id", "$defs", "examples")
@@ -268,8 +312,9 @@ def _bundle(node: Any, resolver: Any, depth: int = 0) -> Any:
         target = _bundle(resolved.contents, resolved.resolver, depth + 1)
         if isinstance(target, dict):
             target = {k: v for k, v in target.items() if k not in _DROP_WHEN_INLINED}
-        siblings = {k: _bundle(v, resolver, depth) for k, v in node.items()
-                    if k not in ("$ref", "$schema")}
+        siblings = {
+            k: _bundle(v, resolver, depth) for k, v in node.items() if k not in ("$ref", "$schema")
+        }
         if not siblings:
             return target
         return {**siblings, "allOf": [*siblings.pop("allOf", []), target]}
@@ -284,7 +329,7 @@ def _bundle(node: Any, resolver: Any, depth: int = 0) -> Any:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def get_validator(kind: str) -> Validator:
     """The compiled, cached validator of a feedback kind's schema.
 
@@ -304,7 +349,9 @@ def get_validator(kind: str) -> Validator:
         A ``$ref`` names a schema that is not shipped (never fetched remotely).
     """
     if kind not in KIND_SCHEMA_FILES:
-        raise KeyError(f"unknown feedback kind {kind!r}; expected one of {sorted(KIND_SCHEMA_FILES)}")
+        raise KeyError(
+            f"unknown feedback kind {kind!r}; expected one of {sorted(KIND_SCHEMA_FILES)}"
+        )
     schema = _load_file(KIND_SCHEMA_FILES[kind])
     base = validators.validator_for(schema)
     for name in (SEGMENT_SCHEMA_FILE, KIND_SCHEMA_FILES[kind]):

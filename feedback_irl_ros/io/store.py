@@ -39,6 +39,7 @@ its own transaction and is committed when the call returns:
 One process should write a store at a time (the node); other processes may
 read it.  The in-memory per-kind counters assume this single writer.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -49,16 +50,24 @@ import sqlite3
 import threading
 import time
 import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Optional, Sequence
+from typing import Any
 
 import numpy as np
 
 __all__ = [
-    "StoreError", "StoreMismatchError", "StoreCorruptError", "StoreWarning",
-    "MDPSignature", "StoredItem", "FeedbackStore", "default_store_path", "SCHEMA_VERSION",
+    "SCHEMA_VERSION",
+    "FeedbackStore",
+    "MDPSignature",
+    "StoreCorruptError",
+    "StoreError",
+    "StoreMismatchError",
+    "StoreWarning",
+    "StoredItem",
+    "default_store_path",
 ]
 
 #: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``;
@@ -144,10 +153,15 @@ class MDPSignature:
     digest: str
 
     @classmethod
-    def from_mdp(cls, mdp: Any) -> "MDPSignature":
+    def from_mdp(cls, mdp: Any) -> MDPSignature:
         """Build the signature of a :class:`feedback_irl_ros.core.mdp.MDP`."""
-        return cls(int(mdp.n_states), int(mdp.n_actions), int(mdp.n_features), int(mdp.horizon),
-                   str(mdp.signature()))
+        return cls(
+            int(mdp.n_states),
+            int(mdp.n_actions),
+            int(mdp.n_features),
+            int(mdp.horizon),
+            str(mdp.signature()),
+        )
 
     def as_meta(self) -> dict[str, str]:
         """The ``meta`` table rows describing this signature."""
@@ -176,10 +190,10 @@ class StoredItem:
 
     seq: int
     kind: str
-    item_id: Optional[str]
+    item_id: str | None
     received_ns: int
     payload: str
-    reduced: Optional[bytes] = None
+    reduced: bytes | None = None
 
 
 def default_store_path() -> Path:
@@ -205,8 +219,10 @@ def _check_sqlite_header(path: Path) -> None:
     with open(path, "rb") as fh:
         header = fh.read(100)
     if len(header) < 100 or not header.startswith(_SQLITE_MAGIC):
-        raise StoreCorruptError(f"{path}: not an SQLite database (bad or missing file header); "
-                                "refusing to open it as a feedback store")
+        raise StoreCorruptError(
+            f"{path}: not an SQLite database (bad or missing file header); "
+            "refusing to open it as a feedback store"
+        )
     page_size = int.from_bytes(header[16:18], "big")
     page_size = 65536 if page_size == 1 else page_size
     if page_size < 512 or page_size & (page_size - 1):
@@ -220,8 +236,10 @@ def _check_sqlite_header(path: Path) -> None:
         # file is extended; SQLite completes the checkpoint from the WAL, so only quick_check decides.
         return
     if n_pages and change_counter == valid_for and size < n_pages * page_size:
-        raise StoreCorruptError(f"{path}: database file is truncated ({size} bytes, header declares "
-                                f"{n_pages} pages of {page_size} bytes = {n_pages * page_size} bytes)")
+        raise StoreCorruptError(
+            f"{path}: database file is truncated ({size} bytes, header declares "
+            f"{n_pages} pages of {page_size} bytes = {n_pages * page_size} bytes)"
+        )
 
 
 class FeedbackStore:
@@ -258,20 +276,28 @@ class FeedbackStore:
     subscription callbacks on different executor threads may append at once.
     """
 
-    def __init__(self, path: str | Path, signature: MDPSignature, *, synchronous: str = "FULL",
-                 verify: bool = True) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        signature: MDPSignature,
+        *,
+        synchronous: str = "FULL",
+        verify: bool = True,
+    ) -> None:
         self.path = Path(path).expanduser()
         self.signature = signature
         sync = str(synchronous).upper()
         if sync not in _SYNCHRONOUS_MODES:
-            raise ValueError(f"synchronous must be one of {_SYNCHRONOUS_MODES}, got {synchronous!r}")
+            raise ValueError(
+                f"synchronous must be one of {_SYNCHRONOUS_MODES}, got {synchronous!r}"
+            )
         self.synchronous = sync
         self._lock = threading.Lock()
-        self._conn: Optional[sqlite3.Connection] = None
+        self._conn: sqlite3.Connection | None = None
         self._counts: dict[str, int] = {}
         self._max_seq = 0
         #: The schema version this store had before it was migrated on open (None: it was current).
-        self.upgraded_from: Optional[int] = None
+        self.upgraded_from: int | None = None
 
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -282,8 +308,9 @@ class FeedbackStore:
                 raise StoreError(f"{self.path}: exists and is not a regular file")
             _check_sqlite_header(self.path)
         try:
-            self._conn = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
-                                         timeout=10.0)
+            self._conn = sqlite3.connect(
+                str(self.path), check_same_thread=False, isolation_level=None, timeout=10.0
+            )
             self._open(verify)
         except StoreError:
             self._close_quietly()
@@ -302,24 +329,34 @@ class FeedbackStore:
         conn.execute("PRAGMA busy_timeout = 10000")
         mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
         if str(mode).lower() != "wal":
-            raise StoreError(f"{self.path}: cannot enable WAL journal mode (got {mode!r}); "
-                             "is the file system read-only or without shared-memory support?")
+            raise StoreError(
+                f"{self.path}: cannot enable WAL journal mode (got {mode!r}); "
+                "is the file system read-only or without shared-memory support?"
+            )
         conn.execute(f"PRAGMA synchronous = {self.synchronous}")
         if verify:
             rows = [r[0] for r in conn.execute("PRAGMA quick_check(5)")]
             if rows != ["ok"]:
-                raise StoreCorruptError(f"{self.path}: database failed PRAGMA quick_check: {'; '.join(rows)}")
-        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+                raise StoreCorruptError(
+                    f"{self.path}: database failed PRAGMA quick_check: {'; '.join(rows)}"
+                )
+        tables = {
+            r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+        }
         user_tables = {t for t in tables if not t.startswith("sqlite_")}
         if not user_tables:
             self._create()
         else:
             missing = [t for t in _REQUIRED_TABLES if t not in tables]
             if missing:
-                raise StoreCorruptError(f"{self.path}: not a feedback store: missing table(s) {', '.join(missing)} "
-                                        f"(found {', '.join(sorted(user_tables))})")
+                raise StoreCorruptError(
+                    f"{self.path}: not a feedback store: missing table(s) {', '.join(missing)} "
+                    f"(found {', '.join(sorted(user_tables))})"
+                )
             self._check_meta()
-        self._counts = {k: int(n) for k, n in conn.execute("SELECT kind, COUNT(*) FROM items GROUP BY kind")}
+        self._counts = {
+            k: int(n) for k, n in conn.execute("SELECT kind, COUNT(*) FROM items GROUP BY kind")
+        }
         self._max_seq = int(conn.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0])
 
     def _create(self) -> None:
@@ -329,8 +366,11 @@ class FeedbackStore:
             for stmt in _SCHEMA_SQL.strip().split(";"):
                 if stmt.strip():
                     conn.execute(stmt)
-            meta = {"schema_version": str(SCHEMA_VERSION), "created_ns": str(time.time_ns()),
-                    **self.signature.as_meta()}
+            meta = {
+                "schema_version": str(SCHEMA_VERSION),
+                "created_ns": str(time.time_ns()),
+                **self.signature.as_meta(),
+            }
             conn.executemany("INSERT INTO meta(key, value) VALUES (?, ?)", meta.items())
 
     def _check_meta(self) -> None:
@@ -339,14 +379,20 @@ class FeedbackStore:
         meta = dict(conn.execute("SELECT key, value FROM meta"))
         missing = [k for k in ("schema_version", *_SIGNATURE_FIELDS) if k not in meta]
         if missing:
-            raise StoreCorruptError(f"{self.path}: feedback store meta table lacks {', '.join(missing)}")
+            raise StoreCorruptError(
+                f"{self.path}: feedback store meta table lacks {', '.join(missing)}"
+            )
         try:
             version = int(meta["schema_version"])
         except ValueError:
-            raise StoreCorruptError(f"{self.path}: bad schema_version {meta['schema_version']!r}") from None
+            raise StoreCorruptError(
+                f"{self.path}: bad schema_version {meta['schema_version']!r}"
+            ) from None
         if version > SCHEMA_VERSION:
-            raise StoreError(f"{self.path}: store schema version {version} is newer than this software "
-                             f"supports ({SCHEMA_VERSION}); upgrade feedback_irl_ros")
+            raise StoreError(
+                f"{self.path}: store schema version {version} is newer than this software "
+                f"supports ({SCHEMA_VERSION}); upgrade feedback_irl_ros"
+            )
         if version < SCHEMA_VERSION:
             self.upgraded_from = version
         if version < 2:
@@ -354,12 +400,16 @@ class FeedbackStore:
         if version < 3:
             self._migrate_to_3()
         expected = self.signature.as_meta()
-        diffs = [f"{name}: stored {meta[name]}, current {expected[name]}"
-                 for name in _SIGNATURE_FIELDS if meta[name] != expected[name]]
+        diffs = [
+            f"{name}: stored {meta[name]}, current {expected[name]}"
+            for name in _SIGNATURE_FIELDS
+            if meta[name] != expected[name]
+        ]
         if diffs:
             raise StoreMismatchError(
                 f"{self.path}: feedback store was written for a different MDP ({'; '.join(diffs)}). "
-                "Use another store path for this MDP, or move the old store away to start over.")
+                "Use another store path for this MDP, or move the old store away to start over."
+            )
 
     def _migrate_to_2(self) -> None:
         """Add ``items.reduced`` (NULL for the items already stored) in one transaction."""
@@ -384,9 +434,11 @@ class FeedbackStore:
             if "source" not in columns:
                 conn.execute("ALTER TABLE items ADD COLUMN source TEXT")
             try:  # SQLite's JSON functions are built in since 3.38 (and in most builds before)
-                conn.execute("UPDATE items SET source = json_extract(payload, '$.source') "
-                             "WHERE source IS NULL AND json_valid(payload) "
-                             "AND json_type(payload, '$.source') = 'text'")
+                conn.execute(
+                    "UPDATE items SET source = json_extract(payload, '$.source') "
+                    "WHERE source IS NULL AND json_valid(payload) "
+                    "AND json_type(payload, '$.source') = 'text'"
+                )
             except sqlite3.OperationalError:
                 pass  # no JSON functions: the old items keep no source
             conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
@@ -406,8 +458,14 @@ class FeedbackStore:
 
     # ------------------------------------------------------------------ writing
     @staticmethod
-    def _row(kind: str, payload: str, item_id: Optional[str] = None, received_ns: Optional[int] = None,
-             reduced: Optional[bytes] = None, source: Optional[str] = None) -> tuple:
+    def _row(
+        kind: str,
+        payload: str,
+        item_id: str | None = None,
+        received_ns: int | None = None,
+        reduced: bytes | None = None,
+        source: str | None = None,
+    ) -> tuple:
         if not isinstance(kind, str) or not kind:
             raise ValueError(f"kind must be a non-empty string, got {kind!r}")
         if not isinstance(payload, str):
@@ -417,23 +475,41 @@ class FeedbackStore:
         if received_ns is None:
             received_ns = time.time_ns()
         elif isinstance(received_ns, bool) or not isinstance(received_ns, (int, np.integer)):
-            raise TypeError(f"received_ns must be an int (ns since the epoch), got {received_ns!r}")
+            raise TypeError(
+                f"received_ns must be an int (ns since the epoch), got {received_ns!r}"
+            )
         if reduced is not None and not isinstance(reduced, (bytes, bytearray, memoryview)):
             raise TypeError(f"reduced must be bytes or None, got {type(reduced).__name__}")
         if source is not None and not isinstance(source, str):
             raise TypeError(f"source must be a string or None, got {type(source).__name__}")
-        return kind, item_id, int(received_ns), payload, None if reduced is None else bytes(reduced), source
+        return (
+            kind,
+            item_id,
+            int(received_ns),
+            payload,
+            None if reduced is None else bytes(reduced),
+            source,
+        )
 
-    def _insert(self, conn: sqlite3.Connection, row: tuple) -> Optional[int]:
-        cur = conn.execute("INSERT INTO items(kind, item_id, received_ns, payload, reduced, source) "
-                           "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT(item_id) DO NOTHING", row)
+    def _insert(self, conn: sqlite3.Connection, row: tuple) -> int | None:
+        cur = conn.execute(
+            "INSERT INTO items(kind, item_id, received_ns, payload, reduced, source) "
+            "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT(item_id) DO NOTHING",
+            row,
+        )
         if cur.rowcount == 0:
             return None
         return int(cur.lastrowid)
 
-    def append(self, kind: str, payload: str, item_id: Optional[str] = None,
-               received_ns: Optional[int] = None, reduced: Optional[bytes] = None,
-               source: Optional[str] = None) -> Optional[int]:
+    def append(
+        self,
+        kind: str,
+        payload: str,
+        item_id: str | None = None,
+        received_ns: int | None = None,
+        reduced: bytes | None = None,
+        source: str | None = None,
+    ) -> int | None:
         """Store one accepted item; committed (and, with FULL, fsynced) on return.
 
         Parameters
@@ -469,7 +545,7 @@ class FeedbackStore:
                 self._max_seq = seq
             return seq
 
-    def append_many(self, rows: Iterable[Sequence[Any]]) -> list[Optional[int]]:
+    def append_many(self, rows: Iterable[Sequence[Any]]) -> list[int | None]:
         """Store a burst of items in one transaction (all or nothing).
 
         Parameters
@@ -487,7 +563,7 @@ class FeedbackStore:
         prepared = [self._row(*r) for r in rows]
         if not prepared:
             return []
-        out: list[Optional[int]] = []
+        out: list[int | None] = []
         with self._lock:
             conn = self._connection()
             added: dict[str, int] = {}
@@ -499,7 +575,9 @@ class FeedbackStore:
                         if seq is not None:
                             added[row[0]] = added.get(row[0], 0) + 1
             except sqlite3.Error as exc:
-                raise StoreError(f"{self.path}: append_many failed (nothing stored): {exc}") from exc
+                raise StoreError(
+                    f"{self.path}: append_many failed (nothing stored): {exc}"
+                ) from exc
             for kind, n in added.items():
                 self._counts[kind] = self._counts.get(kind, 0) + n
             stored = [s for s in out if s is not None]
@@ -512,7 +590,10 @@ class FeedbackStore:
         """Whether an item with this id is stored."""
         with self._lock:
             conn = self._connection()
-            return conn.execute("SELECT 1 FROM items WHERE item_id = ?", (item_id,)).fetchone() is not None
+            return (
+                conn.execute("SELECT 1 FROM items WHERE item_id = ?", (item_id,)).fetchone()
+                is not None
+            )
 
     def count(self) -> int:
         """Number of stored items."""
@@ -545,8 +626,10 @@ class FeedbackStore:
         while True:
             with self._lock:
                 conn = self._connection()
-                rows = conn.execute(f"SELECT {columns} FROM items WHERE seq > ? ORDER BY seq LIMIT ?",
-                                    (last, batch)).fetchall()
+                rows = conn.execute(
+                    f"SELECT {columns} FROM items WHERE seq > ? ORDER BY seq LIMIT ?",
+                    (last, batch),
+                ).fetchall()
             if not rows:
                 return
             yield from rows
@@ -556,7 +639,9 @@ class FeedbackStore:
 
     def iter_items(self, after_seq: int = 0, batch: int = 10_000) -> Iterator[StoredItem]:
         """Stream stored items with ``seq > after_seq`` in ``seq`` order (paginated, see :meth:`_pages`)."""
-        for row in self._pages("seq, kind, item_id, received_ns, payload, reduced", after_seq, batch):
+        for row in self._pages(
+            "seq, kind, item_id, received_ns, payload, reduced", after_seq, batch
+        ):
             yield StoredItem(*row)
 
     def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
@@ -580,9 +665,13 @@ class FeedbackStore:
             conn = self._connection()
             try:
                 with _transaction(conn):
-                    cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs)
+                    cur = conn.executemany(
+                        "UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs
+                    )
             except sqlite3.Error as exc:
-                raise StoreError(f"{self.path}: fill_reduced failed (nothing changed): {exc}") from exc
+                raise StoreError(
+                    f"{self.path}: fill_reduced failed (nothing changed): {exc}"
+                ) from exc
         return int(cur.rowcount)
 
     def replace_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
@@ -601,7 +690,9 @@ class FeedbackStore:
                 with _transaction(conn):
                     cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ?", pairs)
             except sqlite3.Error as exc:
-                raise StoreError(f"{self.path}: replace_reduced failed (nothing changed): {exc}") from exc
+                raise StoreError(
+                    f"{self.path}: replace_reduced failed (nothing changed): {exc}"
+                ) from exc
         return int(cur.rowcount)
 
     def payloads(self, seqs: Sequence[int], chunk: int = 500) -> dict[int, str]:
@@ -609,16 +700,21 @@ class FeedbackStore:
         out: dict[int, str] = {}
         seqs = [int(q) for q in seqs]
         for start in range(0, len(seqs), chunk):
-            part = seqs[start:start + chunk]
+            part = seqs[start : start + chunk]
             marks = ",".join("?" * len(part))
             with self._lock:
-                rows = self._connection().execute(f"SELECT seq, payload FROM items WHERE seq IN ({marks})",
-                                                  part).fetchall()
+                rows = (
+                    self._connection()
+                    .execute(f"SELECT seq, payload FROM items WHERE seq IN ({marks})", part)
+                    .fetchall()
+                )
             out.update(rows)
         return out
 
     # ------------------------------------------------------------------ checkpoints
-    def save_checkpoint(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], upto_seq: int) -> None:
+    def save_checkpoint(
+        self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], upto_seq: int
+    ) -> None:
         """Atomically replace the checkpoint with the given solver state.
 
         Parameters
@@ -637,7 +733,9 @@ class FeedbackStore:
         for name, arr in arrays.items():
             a = np.asarray(arr)
             if a.dtype.hasobject:
-                raise TypeError(f"checkpoint array {name!r} has object dtype; only numeric arrays are stored")
+                raise TypeError(
+                    f"checkpoint array {name!r} has object dtype; only numeric arrays are stored"
+                )
             clean[str(name)] = a
         np.savez(buf, **clean)
         blob = buf.getvalue()
@@ -648,12 +746,15 @@ class FeedbackStore:
             if upto < 0 or upto > self._max_seq:
                 raise ValueError(f"upto_seq {upto} outside the stored items [0, {self._max_seq}]")
             try:
-                conn.execute("INSERT OR REPLACE INTO checkpoint(id, upto_seq, saved_ns, meta, blob, sha256) "
-                             "VALUES (1, ?, ?, ?, ?, ?)", (upto, time.time_ns(), meta_text, blob, digest))
+                conn.execute(
+                    "INSERT OR REPLACE INTO checkpoint(id, upto_seq, saved_ns, meta, blob, sha256) "
+                    "VALUES (1, ?, ?, ?, ?, ?)",
+                    (upto, time.time_ns(), meta_text, blob, digest),
+                )
             except sqlite3.Error as exc:
                 raise StoreError(f"{self.path}: saving the checkpoint failed: {exc}") from exc
 
-    def load_checkpoint(self) -> Optional[tuple[dict[str, np.ndarray], dict[str, Any], int]]:
+    def load_checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any], int] | None:
         """The latest checkpoint as ``(arrays, meta, upto_seq)``, or ``None``.
 
         A checkpoint that fails validation (hash, ``np.load``, JSON, or an
@@ -663,7 +764,9 @@ class FeedbackStore:
         """
         with self._lock:
             conn = self._connection()
-            row = conn.execute("SELECT upto_seq, meta, blob, sha256 FROM checkpoint WHERE id = 1").fetchone()
+            row = conn.execute(
+                "SELECT upto_seq, meta, blob, sha256 FROM checkpoint WHERE id = 1"
+            ).fetchone()
             max_seq = self._max_seq
         if row is None:
             return None
@@ -679,9 +782,13 @@ class FeedbackStore:
             upto = int(upto)
             if upto < 0 or upto > max_seq:
                 raise ValueError(f"upto_seq {upto} beyond the stored items (last seq {max_seq})")
-        except Exception as exc:  # noqa: BLE001 - any defect means "no usable checkpoint"
-            warnings.warn(f"{self.path}: ignoring corrupt checkpoint ({exc}); learning will be rebuilt "
-                          "from the stored items", StoreWarning, stacklevel=2)
+        except Exception as exc:
+            warnings.warn(
+                f"{self.path}: ignoring corrupt checkpoint ({exc}); learning will be rebuilt "
+                "from the stored items",
+                StoreWarning,
+                stacklevel=2,
+            )
             return None
         return arrays, meta, upto
 
@@ -700,7 +807,7 @@ class FeedbackStore:
         """Whether :meth:`close` was called."""
         return self._conn is None
 
-    def __enter__(self) -> "FeedbackStore":
+    def __enter__(self) -> FeedbackStore:
         return self
 
     def __exit__(self, *exc: object) -> None:
