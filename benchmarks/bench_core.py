@@ -88,8 +88,12 @@ def _isolated_median(mdp, fb: FeedbackSet, settings: SolverSettings, repeats: in
     return float(np.median([r.seconds for r in runs])), runs[0]
 
 
-def run_seed(n: int, n_items: int, seed: int) -> dict:
-    """One instance: baseline, cold constrained solve, +1% then warm and cold re-solves."""
+def run_seed(n: int, n_items: int, seed: int, model: str = "constraints") -> dict:
+    """One instance: baseline, cold solve of ``model``, +1% then warm and cold re-solves.
+
+    The baseline is always the isolated MaxEnt solve (demonstrations only, the paper's
+    solver), so that both models are measured against the same yardstick.
+    """
     rng = np.random.default_rng(seed)
     mdp = gridworld(n)
     true_theta = rng.uniform(0, 100, mdp.n_features)
@@ -100,11 +104,12 @@ def run_seed(n: int, n_items: int, seed: int) -> dict:
     stars, edges = op.star_ratings(n_items)
     more_prefs = op.preferences(n_items // 100)
     more_stars, _ = op.star_ratings(n_items // 100, bin_edges=edges)
-    settings = SolverSettings()
+    baseline = SolverSettings()
+    settings = SolverSettings(model=model)
     fb = FeedbackSet(mdp.n_features)
     fb.extend(demos)
     grad_s = bench_gradient(mdp, np.zeros(mdp.n_features), fb.phi_hat)
-    iso_before, iso = _isolated_median(mdp, fb, settings)
+    iso_before, iso = _isolated_median(mdp, fb, baseline)
     demos_only = fb.snapshot()
     fb.extend(prefs)
     fb.extend(stars)
@@ -113,7 +118,7 @@ def run_seed(n: int, n_items: int, seed: int) -> dict:
     fb.extend(more_stars)
     warm = solve(mdp, fb, settings, state=cold.state)
     cold2 = solve(mdp, fb, settings)
-    iso_after = _isolated_median(mdp, demos_only, settings)[0]
+    iso_after = _isolated_median(mdp, demos_only, baseline)[0]
     iso_s = 0.5 * (
         iso_before + iso_after
     )  # the same machine load as the constrained solves, on average
@@ -127,8 +132,10 @@ def run_seed(n: int, n_items: int, seed: int) -> dict:
         "constrained_iterations": cold.iterations,
         "constrained_evaluations": cold.n_evaluations,
         "constrained_status": cold.status.name,
-        "nonzero_multipliers": int(sum((np.abs(v) > 0).sum() for v in cold.multipliers.values())),
-        "constraint_rows": int(sum(v.size for v in cold.multipliers.values())),
+        "nonzero_multipliers": int(
+            sum((np.abs(v) > 0).sum() for v in (cold.multipliers or {}).values())
+        ),
+        "constraint_rows": int(sum(v.size for v in (cold.multipliers or {}).values())),
         "warm_s": warm.seconds,
         "warm_evaluations": warm.n_evaluations,
         "warm_status": warm.status.name,
@@ -148,10 +155,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--seeds", type=int, default=3, help="instances (each its own reward and feedback)"
     )
+    ap.add_argument(
+        "--model",
+        choices=("constraints", "likelihood"),
+        default="constraints",
+        help="the learning model of the solves measured against the isolated MaxEnt baseline",
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     args = ap.parse_args(argv)
     n, n_items, n_mem = (12, 1000, 100_000) if args.quick else (32, 10_000, 1_000_000)
-    runs = [run_seed(n, n_items, args.seed + i) for i in range(args.seeds)]
+    runs = [run_seed(n, n_items, args.seed + i, args.model) for i in range(args.seeds)]
     mem = bench_memory(n_mem, n=32, seed=args.seed)
 
     def med(key: str) -> float:
@@ -171,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{med('isolated_s'):.3f} s median ({each('isolated_evaluations', 'd')} evaluations)",
         ),
         (
-            f"constrained, {n_items} prefs + {n_items} ratings",
+            f"{args.model} model, {n_items} prefs + {n_items} ratings",
             f"{med('constrained_ratio'):.1f}x isolated, median (per instance {each('constrained_ratio', '.1f')}; "
             f"{each('constrained_s', '.2f')} s; {each('constrained_evaluations', 'd')} evaluations; "
             f"{each('constrained_status', 's')})",
@@ -203,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
             json.dumps(
                 {
                     "grid": n,
+                    "model": args.model,
                     "gradient_ms": med("gradient_ms"),
                     "isolated_s": med("isolated_s"),
                     "constrained_ratio": med("constrained_ratio"),

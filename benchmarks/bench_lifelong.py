@@ -77,42 +77,72 @@ GRID = 20
 N_DEMONSTRATIONS = 20
 SEED = 0
 #: The node's default solver settings (its parameter defaults; SolverSettings' own eps are tighter).
-NODE_SETTINGS = dict(l2=0.01, rho=30.0, multiplier_cap=10.0, eps_abs=1e-4, eps_rel=1e-4)
+#: ``l2 = -1``: the model's own default, as the node's parameter.
+NODE_SETTINGS = dict(l2=-1.0, rho=30.0, multiplier_cap=10.0, eps_abs=1e-4, eps_rel=1e-4)
+MODELS = ("likelihood", "constraints")
+
+
+def store_name(n_items: int, model: str) -> str:
+    """The cached store's file name (the constraints model's stores keep their original names)."""
+    suffix = "" if model == "constraints" else f"_{model}"
+    return f"lifelong_{GRID}x{GRID}_{n_items}{suffix}.sqlite3"
 
 
 # ----------------------------------------------------------------------------- stores
-def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
+def build_store(
+    path: Path, n_items: int, seed: int = SEED, model: str = "constraints"
+) -> dict[str, Any]:
     """A store of ``n_items`` items (demonstrations + consistent preferences), solved to convergence.
 
-    Cached: a store whose sidecar ``.json`` matches is reused.
+    Cached: a store whose sidecar ``.json`` matches is reused.  The items do not depend on
+    the model: a model's store starts as a copy of another model's cached store of the same
+    items, when there is one, and only its solve (the checkpoint) is redone.
     """
     info_path = path.with_suffix(".json")
-    if path.exists() and info_path.exists():
-        info = json.loads(info_path.read_text())
-        if info.get("items") == n_items and info.get("seed") == seed and info.get("converged"):
-            return info
+
+    def cached(p: Path) -> dict[str, Any] | None:
+        info_p = p.with_suffix(".json")
+        if not (p.exists() and info_p.exists()):
+            return None
+        info = json.loads(info_p.read_text())
+        ok = info.get("items") == n_items and info.get("seed") == seed and info.get("converged")
+        return info if ok else None
+
+    info = cached(path)
+    if info is not None and info.get("model", "constraints") == model:
+        return info
     for p in (path, info_path, Path(f"{path}-wal"), Path(f"{path}-shm")):
         p.unlink(missing_ok=True)
     mdp = gridworld(GRID)
-    gen = FeedbackGenerator(
-        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source="stored"
-    )
+    settings = dict(NODE_SETTINGS, model=model)
     config = LearnerConfig(
-        settings=LearnerConfig.solver_settings(**NODE_SETTINGS), solve_time_budget=120.0
+        settings=LearnerConfig.solver_settings(**settings), solve_time_budget=120.0
     )
-    store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
-    core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
+    others = [path.with_name(store_name(n_items, m)) for m in MODELS if m != model]
+    source = next((p for p in others if cached(p) is not None), None)
     t0 = time.perf_counter()
-    core.reload()
-    core.ingest(
-        "demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)]
-    )
-    left = n_items - N_DEMONSTRATIONS
-    while left > 0:
-        texts = gen.preferences(min(MAX_BATCH, left))
-        report = core.ingest("preference", [(t, time.time_ns()) for t in texts])
-        assert report.accepted == len(texts), report
-        left -= len(texts)
+    if source is not None:
+        print(f"  items copied from {source}", flush=True)
+        shutil.copyfile(source, path)
+        store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
+        core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
+        core.reload()
+    else:
+        gen = FeedbackGenerator(
+            mdp, true_reward(mdp, seed), np.random.default_rng(seed), source="stored"
+        )
+        store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
+        core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
+        core.reload()
+        core.ingest(
+            "demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)]
+        )
+        left = n_items - N_DEMONSTRATIONS
+        while left > 0:
+            texts = gen.preferences(min(MAX_BATCH, left))
+            report = core.ingest("preference", [(t, time.time_ns()) for t in texts])
+            assert report.accepted == len(texts), report
+            left -= len(texts)
     ingest_s = time.perf_counter() - t0
     print(
         f"  built {n_items:,} items in {ingest_s:.0f} s; solving them to convergence", flush=True
@@ -138,7 +168,8 @@ def build_store(path: Path, n_items: int, seed: int = SEED) -> dict[str, Any]:
         "converge_slices": slices,
         "converge_iterations": last["total_iterations"],
         "converged": True,
-        "settings": NODE_SETTINGS,
+        "model": model,
+        "settings": settings,
     }
     info_path.write_text(json.dumps(info, indent=2) + "\n")
     return info
@@ -296,7 +327,13 @@ class MemorySampler:
 
 
 def run_node(
-    store: Path, n_items: int, trials: int, tmp: Path, seed: int = SEED, timeout: float = 120.0
+    store: Path,
+    n_items: int,
+    trials: int,
+    tmp: Path,
+    seed: int = SEED,
+    timeout: float = 120.0,
+    model: str = "likelihood",
 ) -> dict[str, Any]:
     """Restart the learner on ``store`` and measure restart, +1 latency and memory (``None``: not within
     ``timeout`` seconds)."""
@@ -320,12 +357,14 @@ def run_node(
             f"mdp:=gridworld:{GRID}",
             "-p",
             f"store_path:={store}",
+            "-p",
+            f"model:={model}",
         ],
         _child_env(DOMAIN),
         tmp / f"learner_{n_items}.log",
     )
     memory = MemorySampler(node.proc.pid)
-    out: dict[str, Any] = {"items": n_items}
+    out: dict[str, Any] = {"items": n_items, "model": model}
     try:
         deadline = time.monotonic() + 120
         while not watcher.weights and time.monotonic() < deadline:
@@ -514,6 +553,12 @@ def main(argv: list[str] | None = None) -> int:
         default=Path(tempfile.gettempdir()) / "feedback_irl_lifelong",
         help="where the built stores are cached",
     )
+    ap.add_argument(
+        "--model",
+        choices=MODELS,
+        default=MODELS[0],
+        help="the learner's model (default: the node's default, likelihood)",
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of latency against stored items")
     ap.add_argument(
@@ -532,16 +577,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ROS_DOMAIN_ID={DOMAIN}; stores in {args.store_dir}", flush=True)
     runs, builds = [], []
     for n in sizes:
-        cached = args.store_dir / f"lifelong_{GRID}x{GRID}_{n}.sqlite3"
+        cached = args.store_dir / store_name(n, args.model)
         print(f"store of {n:,} items: {cached}", flush=True)
-        builds.append(build_store(cached, n))
+        builds.append(build_store(cached, n, model=args.model))
         with tempfile.TemporaryDirectory(prefix="lifelong_", dir=args.store_dir) as tmp_name:
             tmp = Path(tmp_name)
             store = tmp / "store.sqlite3"
             shutil.copyfile(cached, store)
             print(f"  learner node on a copy: restart, {trials} trials of +1 item", flush=True)
             try:
-                run = run_node(store, n, trials, tmp, timeout=args.timeout)
+                run = run_node(store, n, trials, tmp, timeout=args.timeout, model=args.model)
             except Exception:
                 logs = sorted(tmp.glob("*.log"))
                 if logs:

@@ -117,6 +117,10 @@ _LOGIT_BOUND = 20.0  # error rates stay in [2e-9, 1 - 2e-9]
 SATURATION = 35.0
 #: Screening pays only past this many preferences and ratings (a full evaluation is cheap below).
 SCREEN_MIN_ROWS = 20_000
+#: The report (noise intervals, conflict probabilities) reuses a curvature model that lacks at most
+#: this fraction of the items.  Measured (20x20, 10,000 preferences, +1 item per call): building it
+#: anew took 75% of a warm call (0.15 of 0.20 s) that converged without a step.
+STALE_CURVATURE = 0.01
 #: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
 MAX_NOISE_STEP = 1.0
 
@@ -217,6 +221,7 @@ class _Curvature:
     x: np.ndarray
     matrix: np.ndarray
     factor: tuple | None
+    items: int  # the feedback items it was built over
 
     def solve(self, v: np.ndarray) -> np.ndarray:
         """``M^-1 v`` (by its diagonal where ``M`` was numerically indefinite)."""
@@ -446,8 +451,10 @@ class LikelihoodProblem:
         )
         self._held = dict(counts)
         self._layout()
+        if rebuilt:
+            self._curvature = None
         if appended or rebuilt:
-            self._curvature = self._screen = None  # built for other feedback
+            self._screen = None  # it has not classified the new rows
         return appended, rebuilt
 
     def _layout(self) -> None:
@@ -640,7 +647,12 @@ class LikelihoodProblem:
         (each build is a pass over all feedback).
         """
         last = self._curvature
-        if last is not None and last.x.shape == x.shape and np.array_equal(last.x, x):
+        if (
+            last is not None
+            and last.items == self.n_items
+            and last.x.shape == x.shape
+            and np.array_equal(last.x, x)
+        ):
             return last
         m = self.gauss_newton(x)
         if not np.all(np.isfinite(m)):
@@ -651,13 +663,21 @@ class LikelihoodProblem:
             factor: tuple | None = cho_factor(m, lower=True, check_finite=False)
         except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
             factor = None
-        self._curvature = _Curvature(x.copy(), m, factor)
+        self._curvature = _Curvature(x.copy(), m, factor, self.n_items)
         return self._curvature
 
     def _recent_curvature(self, x: np.ndarray) -> _Curvature:
-        """The last curvature model if it fits the layout of ``x``, else a new one at ``x``."""
+        """The last curvature model if it fits the layout of ``x`` and misses at most
+        :data:`STALE_CURVATURE` of the items, else a new one at ``x``.
+
+        A warm call after a few new items often converges without a step; its report
+        then reuses the model of the previous call, which lacks only those items.
+        """
         last = self._curvature
-        return last if last is not None and last.x.shape == x.shape else self.curvature(x)
+        fits = last is not None and last.x.shape == x.shape
+        if fits and self.n_items - last.items <= STALE_CURVATURE * last.items:
+            return last
+        return self.curvature(x)
 
     def gauss_newton(self, x: np.ndarray) -> np.ndarray:
         """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
