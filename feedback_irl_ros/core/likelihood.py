@@ -1360,6 +1360,100 @@ def _screen_radii(
     return tuple(max(2.0 * m, f) for m, f in zip(moved, floor))  # type: ignore[return-value]
 
 
+#: Evaluations of one :func:`_scale_step` at most.
+SCALE_STEP_EVALUATIONS = 6
+#: Chunks a scale step is skipped for after one that found the scale already right (``|s| < 0.01``).
+SCALE_STEP_PAUSE = 2
+
+
+def _scaled(problem: LikelihoodProblem, x: np.ndarray, s: float) -> np.ndarray:
+    """``x`` moved along the scale curve by ``s``: the reward and cut points times ``e^s``, every
+    rationality times ``e^-s`` (their products, and with them every preference and rating, unchanged)."""
+    y = x.copy()
+    y[problem.sl_theta] *= math.exp(s)
+    if problem.n_eta:
+        y[problem.sl_eta.start] *= math.exp(s)
+        y[problem.sl_eta.start + 1 : problem.sl_eta.stop] += s  # the log gaps
+    y[problem.sl_pref.start : problem.sl_pref.stop : 2] -= s
+    y[problem.sl_star.start : problem.sl_star.stop : 2] -= s
+    return y
+
+
+def _scale_tangent(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
+    """``d x(s) / ds`` of :func:`_scaled` at ``s = 0``."""
+    t = np.zeros_like(x)
+    t[problem.sl_theta] = x[problem.sl_theta]
+    if problem.n_eta:
+        t[problem.sl_eta.start] = x[problem.sl_eta.start]
+        t[problem.sl_eta.start + 1 : problem.sl_eta.stop] = 1.0
+    t[problem.sl_pref.start : problem.sl_pref.stop : 2] = -1.0
+    t[problem.sl_star.start : problem.sl_star.stop : 2] = -1.0
+    return t
+
+
+def _scale_step(
+    problem: LikelihoodProblem, x: np.ndarray, value: float, grad: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """Minimise the negative log posterior along the scale curve :func:`_scaled` through ``x``.
+
+    Along that curve the preferences and ratings do not change; only the demonstrations,
+    the oracle values and the priors do, and they are weak when demonstrations are few.
+    The curvature model of :meth:`LikelihoodProblem.gauss_newton` leaves that direction
+    to them, so quasi-Newton steps crawl along it: on a 16x16 grid with 2 demonstrations
+    and 2,500 clean preferences and ratings, ``|theta|`` grew from 33 to 130 over 500
+    evaluations, 90% of the solve.  A one-dimensional safeguarded secant search on the
+    curve's slope takes that walk in a few evaluations.
+
+    Returns ``(x, s)``: the best point found (``x`` itself, ``s = 0``, if none is lower)
+    and how far it moved.  Not used when a rationality is the fixed reference (the curve
+    would then change the answers' probabilities).
+    """
+    curve = _scale_tangent(problem, np.ones_like(x)) != 0.0  # the entries the curve moves
+    if (problem.fixed & curve).any() or not (problem.pref.shape[0] or problem.n_eta):
+        return x, 0.0
+    slope0 = float(grad @ _scale_tangent(problem, x))
+    if not np.isfinite(slope0) or slope0 == 0.0:
+        return x, 0.0
+    best_x, best_v, best_s = x, value, 0.0
+    a, slope_a = 0.0, slope0
+    b = -math.copysign(0.1, slope0)
+    bracket: tuple[float, float, float, float] | None = None  # (lo, slope_lo, hi, slope_hi)
+    for _ in range(SCALE_STEP_EVALUATIONS):
+        y = _scaled(problem, x, b)
+        v, g = problem.evaluate(y)
+        slope_b = float(g @ _scale_tangent(problem, y))
+        if not (np.isfinite(v) and np.isfinite(slope_b)):
+            b = 0.5 * (a + b)  # too far: back off
+            continue
+        if v < best_v:
+            best_x, best_v, best_s = y, v, b
+        if abs(slope_b) <= 0.05 * abs(slope0):
+            break
+        if bracket is None and math.copysign(1.0, slope_b) == math.copysign(1.0, slope0):
+            # not past the minimum yet: secant extrapolation, between 1x and 4x the last stride
+            stride = b - a
+            if slope_a != slope_b:
+                nxt = b - slope_b * (b - a) / (slope_b - slope_a)
+            else:
+                nxt = b + 4.0 * stride
+            lo, hi = sorted((b + stride, b + 4.0 * stride))
+            a, slope_a, b = b, slope_b, float(np.clip(nxt, lo, hi))
+            continue
+        if bracket is None:
+            bracket = (a, slope_a, b, slope_b)
+        else:  # keep the end whose slope has the other sign
+            lo, s_lo, hi, s_hi = bracket
+            if math.copysign(1.0, slope_b) == math.copysign(1.0, s_lo):
+                bracket = (b, slope_b, hi, s_hi)
+            else:
+                bracket = (lo, s_lo, b, slope_b)
+        lo, s_lo, hi, s_hi = bracket
+        b = lo - s_lo * (hi - lo) / (s_hi - s_lo)  # the secant inside the bracket
+        if not min(lo, hi) < b < max(lo, hi):
+            b = 0.5 * (lo + hi)
+    return best_x, best_s
+
+
 def minimize_posterior(
     problem: LikelihoodProblem,
     x0: np.ndarray,
@@ -1422,6 +1516,7 @@ def minimize_posterior(
 
     steps = 0
     stalls = 0
+    pause = 0  # chunks left without a scale step
     k_end = problem.sl_eta.stop
 
     def residuals(g: np.ndarray) -> tuple[float, float]:
@@ -1437,6 +1532,17 @@ def minimize_posterior(
             return x, steps, "iterations", r_theta, r_noise
         if should_stop():
             return x, steps, "time", r_theta, r_noise
+        if pause > 0:
+            pause -= 1
+        else:
+            x_scaled, moved_by = _scale_step(problem, x, value, grad)
+            if moved_by != 0.0:
+                x = x_scaled
+                problem.rescreen(x, _screen_radii(problem, x, None, None))
+                ev = problem.evaluate(x, terms=True)
+                value, grad, scale = ev[0], ev[1], ev[2]
+            if abs(moved_by) < 0.01:
+                pause = SCALE_STEP_PAUSE
         model = _MemoryModel(memory, _preconditioner(problem, x))
         if problem.n_eta:
             eta = problem.eta_of(x)
