@@ -48,7 +48,7 @@ setup(
     entry_points={
         "console_scripts": [
             "learner = feedback_irl_ros.learner_node:main",
-            "operator_sim = feedback_irl_ros.operator_sim:main",
+            "operator_sim = feedback_irl_ros.nodes.operator_sim_node:main",
             "feedback_irl = feedback_irl_ros.__main__:main",
         ],
     },

@@ -33,7 +33,8 @@ if str(REPO) not in sys.path:
 from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward  # noqa: E402
 from feedback_irl_ros.core.mdp import MDP  # noqa: E402
 from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
-from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy  # noqa: E402
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator  # noqa: E402
+from feedback_irl_ros.sim.labeller import HiddenRewardLabeller  # noqa: E402
 
 FIGURES = REPO / "benchmarks" / "figures"
 RESULTS = REPO / "benchmarks" / "results"
@@ -88,11 +89,9 @@ def make_world(n: int, seed: int, n_demonstrations: int = 2) -> World:
 
 def star_edges(world: World, n_samples: int = 20000, max_stars: int = 10) -> np.ndarray:
     """Fixed star-rating bin edges: quantiles of ``n_samples`` uniform-policy returns."""
-    rng = stream_rng(world.seed, "edges")
-    trajs = sample_trajectories(world.mdp, uniform_policy(world.mdp), n_samples, rng)
-    op = SyntheticOperator(world.mdp, world.true_theta, rng)
-    values = np.array([op.value(t) for t in trajs])
-    return np.quantile(values, np.linspace(0.0, 1.0, max_stars + 1)[1:-1])
+    labeller = HiddenRewardLabeller(world.mdp, world.true_theta)
+    trajs = labeller.segments(n_samples, stream_rng(world.seed, "edges"))
+    return labeller.scale(trajs, max_stars).edges
 
 
 def reward_correlation(theta: np.ndarray, true_theta: np.ndarray) -> float:

@@ -4,7 +4,7 @@
 For every size (default 10,000 / 100,000 / 1,000,000 stored items on the 20x20
 gridworld: 20 expert demonstrations and consistent preferences from one hidden
 reward), a feedback store is built with the project's own API -- the messages
-come from :class:`~feedback_irl_ros.operator_sim.FeedbackGenerator` and go through
+come from :class:`~feedback_irl_ros.sim.operator.FeedbackGenerator` and go through
 :meth:`LearnerCore.ingest` into a :class:`FeedbackStore`, as the node ingests them --
 and solved to convergence with the node's default settings, which leaves the
 solver checkpoint a running node would have left.  Stores are cached in
@@ -71,7 +71,7 @@ from feedback_irl_ros.core import gridworld  # noqa: E402
 from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
 from feedback_irl_ros.learner_node import MAX_BATCH, LearnerConfig, LearnerCore  # noqa: E402
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward  # noqa: E402
 
 GRID = 20
 N_DEMONSTRATIONS = 20

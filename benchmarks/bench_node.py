@@ -57,7 +57,7 @@ import numpy as np  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
 from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward  # noqa: E402
 
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 

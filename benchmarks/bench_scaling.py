@@ -30,7 +30,7 @@ from feedback_irl_ros.core.admm import SolverSettings, solve
 from feedback_irl_ros.core.feedback import FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
-from feedback_irl_ros.core.sampling import SyntheticOperator
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 
 def run_size(n: int, n_items: int, seed: int) -> dict:

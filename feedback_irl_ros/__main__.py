@@ -30,7 +30,7 @@ from pathlib import Path
 
 _ROS_COMMANDS = {
     "learner": "feedback_irl_ros.learner_node",
-    "operator-sim": "feedback_irl_ros.operator_sim",
+    "operator-sim": "feedback_irl_ros.nodes.operator_sim_node",
     "demo": "feedback_irl_ros.demo",
     "replay": "feedback_irl_ros.replay",
 }
@@ -126,7 +126,7 @@ def _cmd_example(args: argparse.Namespace) -> int:
     from .core.metrics import misprediction_error
     from .io.messages import encode_feedback_line
     from .offline import learn, load_feedback, summary, write_result
-    from .synthetic_messages import SyntheticStation
+    from .sim.synthetic_messages import SyntheticStation
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -154,7 +154,7 @@ class _Monitor:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64MultiArray, String
 
-        from .operator_sim import EVALUATION_TOPIC
+        from .nodes.operator_sim_node import EVALUATION_TOPIC
         from .ros_conversions import EVENT_QOS, LATCHED_QOS, multiarray_to_array
 
         self._history, self._t0 = history, t0
@@ -247,7 +247,7 @@ def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Pat
 
     from .core.gridworld import parse_gridworld_spec
     from .learner_node import mdp_from_spec
-    from .operator_sim import true_reward
+    from .sim.operator import true_reward
 
     written: list[Path] = []
     with history.lock:
@@ -443,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     sim = _Child(
         "operator_sim",
-        ["-m", "feedback_irl_ros.operator_sim", *ros_args(sim_params)],
+        ["-m", "feedback_irl_ros.nodes.operator_sim_node", *ros_args(sim_params)],
         env,
         out / "operator_sim.log",
     )

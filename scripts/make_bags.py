@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.io.bags import BagWriter, TopicInfo, serialize_string
 from feedback_irl_ros.io.messages import encode_message
-from feedback_irl_ros.synthetic_messages import SyntheticStation
+from feedback_irl_ros.sim.synthetic_messages import SyntheticStation
 
 SEED = 7
 KIND_ORDER = ("demonstration", "preference", "star_rating", "oracle")

@@ -78,7 +78,7 @@ BAD_OUTPUT = (
 )
 _MODULE = {
     "learner": "feedback_irl_ros.learner_node",
-    "operator_sim": "feedback_irl_ros.operator_sim",
+    "operator_sim": "feedback_irl_ros.nodes.operator_sim_node",
 }
 _KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
@@ -123,7 +123,7 @@ class Harness:
 
         from feedback_irl_ros.core import gridworld
         from feedback_irl_ros.core.maxent import policy_for_reward
-        from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+        from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
         self.mdp = gridworld(mdp_size)
         self._generator = FeedbackGenerator(

@@ -29,7 +29,8 @@ from feedback_irl_ros.core.feedback import FeedbackItem, FeedbackSet, SparseCoun
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward
 from feedback_irl_ros.core.metrics import misprediction_error, misprediction_probability
-from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy
+from feedback_irl_ros.core.sampling import sample_trajectories, uniform_policy
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 TIGHT = dict(eps_abs=1e-8, eps_rel=1e-8)
 L2 = 0.01

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.core.metrics import misprediction_error
-from feedback_irl_ros.io.bags import BagReader
+from feedback_irl_ros.io.bags import BagReader, deserialize_string
 from feedback_irl_ros.offline import learn, load_feedback
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
@@ -83,3 +84,28 @@ def test_malformed_bag_rejects_with_documented_fields_and_caps_conflicts() -> No
         misprediction_error(MDP, capped.theta, theta)
         < misprediction_error(MDP, hard.theta, theta) - 0.05
     )
+
+
+def _make_bags_module():
+    spec = importlib.util.spec_from_file_location(
+        "make_bags", BAGS.parent / "scripts" / "make_bags.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bags_are_what_the_labeller_makes_today() -> None:
+    """scripts/make_bags.py with the hidden-reward labeller of feedback_irl_ros.sim rebuilds every
+    committed message byte for byte (same random streams, same feedback)."""
+    make_bags = _make_bags_module()
+    true_theta = np.random.default_rng(make_bags.SEED).uniform(0, 100, MDP.n_features)
+    sessions = make_bags.sessions(MDP, true_theta)
+    assert set(sessions) == set(EXPECTED) | {"malformed_contradictory"}
+    for name, messages in sessions.items():
+        recorded = [
+            (topic.removeprefix("/feedback/"), deserialize_string(data))
+            for topic, _, data in BagReader(BAGS / name).messages()
+        ]
+        assert recorded == messages, name

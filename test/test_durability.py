@@ -20,7 +20,7 @@ from conftest import NodeProcess, learner_args, start_sender
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.io.bags import BagReader, deserialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(150)
 

@@ -27,12 +27,8 @@ from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
 from feedback_irl_ros.core.likelihood import LikelihoodProblem, _SourceGroups, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
-from feedback_irl_ros.core.sampling import (
-    SyntheticOperator,
-    sample_trajectories,
-    trajectory_steps,
-    uniform_policy,
-)
+from feedback_irl_ros.core.sampling import sample_trajectories, trajectory_steps, uniform_policy
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 LIKELIHOOD = SolverSettings(model="likelihood")
 

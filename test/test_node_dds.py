@@ -18,8 +18,8 @@ import pytest
 from conftest import NodeProcess, RosClient, ros_env, start_sender
 
 from feedback_irl_ros.core import gridworld
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, multiarray_to_array
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -413,7 +413,7 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
     sim = NodeProcess(
         [
             "-m",
-            "feedback_irl_ros.operator_sim",
+            "feedback_irl_ros.nodes.operator_sim_node",
             "--ros-args",
             "-r",
             f"__ns:={learner.ns}",

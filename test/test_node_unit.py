@@ -28,7 +28,8 @@ from feedback_irl_ros.learner_node import (
     mdp_from_spec,
     resolve_store_path,
 )
-from feedback_irl_ros.operator_sim import FeedbackGenerator, PolicyEvaluator, true_reward
+from feedback_irl_ros.sim.evaluation import PolicyEvaluator
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -851,7 +852,7 @@ def test_operator_params_file_loads(tmp_path):
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
-    from feedback_irl_ros import operator_sim
+    from feedback_irl_ros.nodes.operator_sim_node import OperatorSimNode
 
     ctx = Context()
     rclpy.init(
@@ -867,7 +868,7 @@ def test_operator_params_file_loads(tmp_path):
         signal_handler_options=SignalHandlerOptions.NO,
     )
     try:
-        node = operator_sim.node_class()(context=ctx)
+        node = OperatorSimNode(context=ctx)
         try:
             assert node.get_parameter("preference_rate").value == 5.0
             assert node.mdp.n_states == 9

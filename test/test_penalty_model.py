@@ -19,7 +19,7 @@ from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward
 from feedback_irl_ros.core.admm import SolverSettings, _Workspace
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
 from feedback_irl_ros.core.penalty_model import PenaltyCurvature, StructuredLBFGS
-from feedback_irl_ros.core.sampling import SyntheticOperator
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 RHO = 30.0
 SIGMA = 0.05

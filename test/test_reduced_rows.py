@@ -29,7 +29,7 @@ from feedback_irl_ros.io.reduced import (
 )
 from feedback_irl_ros.io.store import SCHEMA_VERSION, FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import LearnerCore
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 
 @pytest.fixture(scope="module")

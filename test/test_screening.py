@@ -20,8 +20,8 @@ from feedback_irl_ros.core.admm import SolverSettings, _Workspace, solve
 from feedback_irl_ros.core.feedback import FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
-from feedback_irl_ros.core.sampling import SyntheticOperator
 from feedback_irl_ros.core.screening import Radii
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 RHO = 30.0
 

@@ -19,7 +19,7 @@ import pytest
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.learner_node import LearnerConfig, LearnerCore, ProcessSolver
 from feedback_irl_ros.node_main import StopSignals, spin_until_stopped
-from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
+from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -33,9 +33,9 @@ from feedback_irl_ros.core.constraint_rows import ConstraintRows
 from feedback_irl_ros.core.constraints import BLOCKS, build_constraints
 from feedback_irl_ros.core.feedback import SparseCounts
 from feedback_irl_ros.core.penalty_model import PenaltyCurvature
-from feedback_irl_ros.core.sampling import SyntheticOperator
 from feedback_irl_ros.core.screening import Radii
 from feedback_irl_ros.core.solvers import fits, make_solver
+from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 RHO = 30.0
 PER_ROW = ("c", "scale", "eta_index", "eta_coef", "active", "equality", "norm_1", "norm_2")

@@ -1,8 +1,8 @@
-"""Sampling trajectories from an MDP, and synthetic feedback from a true reward.
+"""Sampling trajectories from a policy on an MDP.
 
-Used by the simulated operator station, the benchmarks and the tests: the
-paper's experiments sample trajectories from a uniform policy and label them
-with the true reward.
+The paper's experiments sample trajectories from a uniform policy (and expert
+ones from the true reward's max-ent policy); labelling them with a hidden reward
+is :mod:`feedback_irl_ros.sim`'s business.
 """
 
 from __future__ import annotations
@@ -11,11 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .feedback import FeedbackItem, SparseCounts, segment_feature_counts
 from .mdp import MDP
 
 __all__ = [
-    "SyntheticOperator",
     "Trajectory",
     "sample_trajectories",
     "trajectory_steps",
@@ -78,78 +76,3 @@ def trajectory_steps(traj: Trajectory) -> np.ndarray:
     actions = np.full(n, -1, dtype=np.int64)
     actions[: min(n, len(traj.actions))] = traj.actions[:n]
     return np.column_stack([np.arange(n), traj.states, actions]).astype(np.int32)
-
-
-@dataclass
-class SyntheticOperator:
-    """Labels sampled trajectories with a hidden true reward, as the paper's experiments do.
-
-    Parameters
-    ----------
-    mdp : MDP
-    true_theta : (K,) ndarray
-    rng : numpy Generator
-    """
-
-    mdp: MDP
-    true_theta: np.ndarray
-    rng: np.random.Generator
-
-    def counts(self, traj: Trajectory) -> SparseCounts:
-        """Feature count of a trajectory."""
-        return segment_feature_counts(self.mdp, traj.states, traj.actions)
-
-    def value(self, traj: Trajectory) -> float:
-        """True return of a trajectory."""
-        return self.counts(traj).dot(self.true_theta)
-
-    def demonstrations(self, n: int, policy: np.ndarray) -> list[FeedbackItem]:
-        """``n`` expert trajectories sampled from ``policy`` (e.g. the true max-ent policy)."""
-        return [
-            FeedbackItem("demonstration", (self.counts(t),), steps=trajectory_steps(t))
-            for t in sample_trajectories(self.mdp, policy, n, self.rng)
-        ]
-
-    def preferences(
-        self, n: int, *, flip_fraction: float = 0.0, length: int | None = None
-    ) -> list[FeedbackItem]:
-        """``n`` pairs of uniform-policy trajectories ordered by true return (a fraction flipped)."""
-        trajs = sample_trajectories(self.mdp, uniform_policy(self.mdp), 2 * n, self.rng, length)
-        out = []
-        for i in range(n):
-            a, b = self.counts(trajs[2 * i]), self.counts(trajs[2 * i + 1])
-            if a.dot(self.true_theta) < b.dot(self.true_theta):
-                a, b = b, a
-            if self.rng.random() < flip_fraction:
-                a, b = b, a
-            out.append(FeedbackItem("preference", (a, b)))
-        return out
-
-    def star_ratings(
-        self,
-        n: int,
-        *,
-        max_stars: int = 10,
-        bin_edges: np.ndarray | None = None,
-        length: int | None = None,
-    ) -> tuple[list[FeedbackItem], np.ndarray]:
-        """``n`` uniform-policy trajectories rated 1..max_stars by true return.
-
-        ``bin_edges`` (``max_stars - 1`` increasing returns) fix the rating scale; by
-        default they are the quantiles of this batch, so counts per rating are about equal.
-        Returns the items and the edges used.
-        """
-        trajs = sample_trajectories(self.mdp, uniform_policy(self.mdp), n, self.rng, length)
-        counts = [self.counts(t) for t in trajs]
-        values = np.array([c.dot(self.true_theta) for c in counts])
-        if bin_edges is None:
-            bin_edges = np.quantile(values, np.linspace(0, 1, max_stars + 1)[1:-1])
-        stars = 1 + np.searchsorted(bin_edges, values, side="right")
-        return [
-            FeedbackItem("star_rating", (c,), float(k)) for c, k in zip(counts, stars)
-        ], bin_edges
-
-    def oracle(self, n: int, *, length: int | None = None) -> list[FeedbackItem]:
-        """True returns of ``n`` uniform-policy trajectories."""
-        trajs = sample_trajectories(self.mdp, uniform_policy(self.mdp), n, self.rng, length)
-        return [FeedbackItem("oracle", (self.counts(t),), self.value(t)) for t in trajs]

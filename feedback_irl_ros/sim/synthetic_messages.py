@@ -2,7 +2,8 @@
 
 The offline example, the committed bags and the tests need wire-format messages
 rather than core items: this module samples uniform-policy trajectories (expert
-ones for demonstrations) and labels them the way the paper's experiments do.
+ones for demonstrations) and has the :class:`~.labeller.HiddenRewardLabeller`
+label them the way the paper's experiments do, one message per call.
 """
 
 from __future__ import annotations
@@ -11,10 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .core.feedback import segment_feature_counts
-from .core.maxent import policy_for_reward
-from .core.mdp import MDP
-from .core.sampling import Trajectory, sample_trajectories, uniform_policy
+from ..core.mdp import MDP
+from ..core.sampling import Trajectory
+from .labeller import SCALE_SAMPLE, HiddenRewardLabeller, ReturnScale
 
 __all__ = ["SyntheticStation", "segment_json"]
 
@@ -46,12 +46,15 @@ class SyntheticStation:
     id_prefix: str = ""
     source: str | None = None
     _counter: dict = field(default_factory=dict, repr=False)
-    _edges: np.ndarray | None = field(default=None, repr=False)
-    _expert: np.ndarray | None = field(default=None, repr=False)
+    _scale: ReturnScale | None = field(default=None, repr=False)
+    _labeller: HiddenRewardLabeller = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._labeller = HiddenRewardLabeller(self.mdp, self.true_theta)
 
     def value(self, traj: Trajectory) -> float:
         """True return of a trajectory."""
-        return segment_feature_counts(self.mdp, traj.states, traj.actions).dot(self.true_theta)
+        return self._labeller.value(traj)
 
     def _meta(self, kind: str, body: dict) -> dict:
         n = self._counter.get(kind, 0)
@@ -62,27 +65,26 @@ class SyntheticStation:
         return body
 
     def _uniform(self, n: int) -> list[Trajectory]:
-        return sample_trajectories(self.mdp, uniform_policy(self.mdp), n, self.rng)
+        return self._labeller.segments(n, self.rng)
+
+    def scale(self) -> ReturnScale:
+        """The rating scale: from 2,000 uniform-policy returns, sampled at the first need (fixed once)."""
+        if self._scale is None:
+            self._scale = self._labeller.scale(self._uniform(SCALE_SAMPLE), self.max_stars)
+        return self._scale
 
     def star_edges(self) -> np.ndarray:
-        """Return thresholds of the rating scale: quantiles of 2,000 uniform-policy returns (fixed once)."""
-        if self._edges is None:
-            values = np.array([self.value(t) for t in self._uniform(2000)])
-            self._edges = np.quantile(values, np.linspace(0, 1, self.max_stars + 1)[1:-1])
-        return self._edges
+        """Return thresholds of the rating scale (see :meth:`scale`)."""
+        return self.scale().edges
 
     def demonstration(self) -> tuple[str, dict]:
         """A full-horizon trajectory of the true max-ent policy."""
-        if self._expert is None:
-            self._expert = policy_for_reward(self.mdp, self.true_theta)
-        traj = sample_trajectories(self.mdp, self._expert, 1, self.rng)[0]
+        traj = self._labeller.demonstrations(1, self.rng)[0]
         return "demonstration", self._meta("demonstration", {"trajectory": segment_json(traj)})
 
     def preference(self, *, flip: bool = False) -> tuple[str, dict]:
         """Two uniform-policy trajectories ordered by true return (reversed if ``flip``)."""
-        a, b = self._uniform(2)
-        if (self.value(a) < self.value(b)) != flip:
-            a, b = b, a
+        a, b = self._labeller.preference(*self._uniform(2), flip=flip)
         return "preference", self._meta(
             "preference", {"preferred": segment_json(a), "rejected": segment_json(b)}
         )
@@ -90,8 +92,7 @@ class SyntheticStation:
     def star_rating(self, *, offset: int = 0) -> tuple[str, dict]:
         """A uniform-policy trajectory rated on the fixed scale (shifted by ``offset`` stars, clipped)."""
         traj = self._uniform(1)[0]
-        stars = int(1 + np.searchsorted(self.star_edges(), self.value(traj), side="right"))
-        stars = int(np.clip(stars + offset, 1, self.max_stars))
+        stars = self._labeller.star_rating(traj, self.scale(), offset=offset)
         return "star_rating", self._meta(
             "star_rating", {"segment": segment_json(traj), "stars": stars}
         )
@@ -99,6 +100,5 @@ class SyntheticStation:
     def oracle(self, *, bias: float = 0.0) -> tuple[str, dict]:
         """The true return of a uniform-policy trajectory (plus ``bias``)."""
         traj = self._uniform(1)[0]
-        return "oracle", self._meta(
-            "oracle", {"segment": segment_json(traj), "reward": round(self.value(traj) + bias, 9)}
-        )
+        reward = round(self._labeller.oracle(traj) + bias, 9)
+        return "oracle", self._meta("oracle", {"segment": segment_json(traj), "reward": reward})
