@@ -11,7 +11,7 @@ from conftest import NodeProcess
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.offline import learn, load_feedback
 
-BAGS = Path(__file__).resolve().parents[1] / "bags"
+BAGS = Path(__file__).resolve().parents[2] / "bags"
 MDP = gridworld(8)
 EPS = 1e-6
 PARAMS = dict(

@@ -28,7 +28,7 @@ from feedback_irl_ros.io.store import (
     default_store_path,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SIG = MDPSignature(n_states=25, n_actions=5, n_features=25, horizon=20, digest="0123456789abcdef")
 
 

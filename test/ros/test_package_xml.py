@@ -14,7 +14,7 @@ import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 _DISTRIBUTION = "ros/rosdistro jazzy/distribution.yaml, repository {} (release {})"
 _PYTHON_YAML = "ros/rosdistro rosdep/python.yaml, ubuntu: [{}]"

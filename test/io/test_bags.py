@@ -1,7 +1,8 @@
 """Tests of the rosbag2/MCAP bag writer and reader, checked against independent readers.
 
-Independent readers: ``rosbags`` (``rosbags.rosbag2.Reader`` + ``rosbags.typesys``), ``mcap_ros2``
-(decodes from the schema text stored in the file) and, when importable, ``rclpy`` deserialization.
+Independent readers: ``rosbags`` (``rosbags.rosbag2.Reader`` + ``rosbags.typesys``) and ``mcap_ros2``
+(decodes from the schema text stored in the file); the check against ``rclpy``'s own serialization is
+``test/ros/test_bag_cdr_rclpy.py``.
 """
 
 from __future__ import annotations
@@ -39,23 +40,13 @@ from feedback_irl_ros.io.bags import (
     serialize_string,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 rosbags_typesys = pytest.importorskip("rosbags.typesys")
 from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
 TS = get_typestore(Stores.ROS2_JAZZY)
-
-try:  # rclpy is optional: it proves CDR compatibility with the real ROS 2 type support
-    from rclpy.serialization import deserialize_message, serialize_message
-    from std_msgs.msg import Float64MultiArray as RclFloat64MultiArray
-    from std_msgs.msg import String as RclString
-
-    HAVE_RCLPY = True
-except Exception:  # pragma: no cover - depends on the machine
-    HAVE_RCLPY = False
-needs_rclpy = pytest.mark.skipif(not HAVE_RCLPY, reason="rclpy / std_msgs not importable")
 
 PREF = TopicInfo("/feedback/preference", "std_msgs/msg/String", "reliable_volatile")
 WEIGHTS = TopicInfo("/reward_weights", "std_msgs/msg/Float64MultiArray", "latched")
@@ -189,14 +180,6 @@ def test_string_round_trip_and_rosbags(text: str) -> None:
     assert deserialize_string(be) == text
 
 
-@needs_rclpy
-@pytest.mark.parametrize("text", ["", "hello", "hell", "ünïcødé ✓", preference_json(3)])
-def test_string_is_byte_identical_to_rclpy(text: str) -> None:
-    assert serialize_string(text) == serialize_message(RclString(data=text))
-    assert deserialize_message(serialize_string(text), RclString).data == text
-    assert deserialize_string(serialize_message(RclString(data=text))) == text
-
-
 SHAPES = [(0,), (1,), (7,), (2, 3), (3, 1, 4), (2, 0, 3)]
 
 
@@ -218,24 +201,6 @@ def test_float64_multiarray_round_trip_and_rosbags(shape: tuple[int, ...]) -> No
     np.testing.assert_array_equal(msg.data, arr.ravel())
     be = bytes(TS.serialize_cdr(msg, "std_msgs/msg/Float64MultiArray", little_endian=False))
     np.testing.assert_array_equal(deserialize_float64_multiarray(be)[0], arr)
-
-
-@needs_rclpy
-@pytest.mark.parametrize("shape", SHAPES)
-def test_float64_multiarray_matches_rclpy(shape: tuple[int, ...]) -> None:
-    arr = np.random.default_rng(1).normal(size=shape)
-    labels = [f"dim{i}" for i in range(len(shape))]
-    ours = serialize_float64_multiarray(arr, labels)
-    msg = deserialize_message(ours, RclFloat64MultiArray)
-    assert [d.label for d in msg.layout.dim] == labels
-    assert [d.size for d in msg.layout.dim] == list(shape)
-    np.testing.assert_array_equal(np.asarray(msg.data), arr.ravel())
-    theirs = serialize_message(msg)
-    # same layout (rclpy's padding bytes are uninitialised, and it pads after an empty sequence)
-    assert len(theirs) == len(ours) + (4 if arr.size == 0 and len(ours) % 8 == 0 else 0)
-    back, back_labels = deserialize_float64_multiarray(theirs)
-    np.testing.assert_array_equal(back, arr)
-    assert back_labels == labels
 
 
 def test_float64_multiarray_offset_and_strides() -> None:
@@ -330,18 +295,6 @@ def test_bag_round_trip_with_three_readers(tmp_path: Path) -> None:
         else:
             assert m.ros_msg.status[0].values[0].key == "items"
             assert m.ros_msg.header.stamp.nanosec == 7
-
-
-@needs_rclpy
-def test_recorded_cdr_deserializes_with_rclpy(tmp_path: Path) -> None:
-    bag = tmp_path / "rcl"
-    write_sample_bag(bag, n=5)
-    for topic, _, cdr in BagReader(bag).messages([PREF.name, WEIGHTS.name]):
-        if topic == PREF.name:
-            assert json.loads(deserialize_message(cdr, RclString).data)["id"].startswith("pref-")
-        else:
-            msg = deserialize_message(cdr, RclFloat64MultiArray)
-            assert [d.size for d in msg.layout.dim] == [2, 3] and len(msg.data) == 6
 
 
 def test_metadata_yaml_is_rosbag2_v9(tmp_path: Path) -> None:

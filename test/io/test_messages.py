@@ -33,7 +33,7 @@ from feedback_irl_ros.io.messages import (
     validate_against_schema,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 

@@ -14,7 +14,7 @@ from feedback_irl_ros.core.metrics import misprediction_error
 from feedback_irl_ros.io.bags import BagReader, deserialize_string
 from feedback_irl_ros.offline import learn, load_feedback
 
-BAGS = Path(__file__).resolve().parents[1] / "bags"
+BAGS = Path(__file__).resolve().parents[2] / "bags"
 MDP = gridworld(8)
 
 # bag -> (counts per kind, misprediction error from bags/README.md)

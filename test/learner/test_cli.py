@@ -14,7 +14,7 @@ from feedback_irl_ros.__main__ import main
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.mdp import save_mdp
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _line(kind: str, message: dict) -> str:
