@@ -32,11 +32,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.core.admm import SolverSettings, solve
 from feedback_irl_ros.core.feedback import FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import SyntheticOperator
+from feedback_irl_ros.core.solvers import SolverSettings, solve
 
 
 def _rss_mb() -> float:

@@ -37,7 +37,7 @@ _ROS_COMMANDS = {
 
 
 def _solver_arguments(parser: argparse.ArgumentParser) -> None:
-    from .core.admm import DEFAULT_MODEL, MODEL_L2, MODELS
+    from .core.solvers import DEFAULT_MODEL, MODEL_L2, MODELS
 
     parser.add_argument(
         "--model",
@@ -70,7 +70,7 @@ def _solver_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _settings(args: argparse.Namespace):
-    from .core.admm import SolverSettings
+    from .core.solvers import SolverSettings
 
     kw = {"l2": args.l2, "multiplier_cap": args.multiplier_cap, "model": args.model}
     for name in ("rho", "eps_abs", "eps_rel", "max_iterations"):

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from .core.admm import DEFAULT_MODEL, MODELS
+from .core.solvers import DEFAULT_MODEL, MODELS
 
 __all__ = ["DemoHistory", "main"]
 

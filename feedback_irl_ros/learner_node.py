@@ -58,11 +58,20 @@ from typing import Any
 
 import numpy as np
 
-from .core.admm import DEFAULT_MODEL, MODELS, SolveResult, SolverSettings, SolverState, SolveStatus
 from .core.feedback import KINDS, FeedbackError, FeedbackItem, FeedbackSet, SparseCounts
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP
-from .core.solvers import Solver, fits, make_solver
+from .core.solvers import (
+    DEFAULT_MODEL,
+    MODELS,
+    Solver,
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+    fits,
+    make_solver,
+)
 from .io.messages import (
     TOPIC_FOR_KIND,
     MessageError,

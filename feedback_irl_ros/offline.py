@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.admm import SolveResult, SolverSettings, solve
 from .core.feedback import KINDS, FeedbackSet
 from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP, MDPValidationError, load_mdp
+from .core.solvers import SolveResult, SolverSettings, solve
 from .io.messages import (
     MessageError,
     MessageLimits,

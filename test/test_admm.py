@@ -15,7 +15,12 @@ import pytest
 import scipy.linalg as sla
 from scipy.optimize import minimize
 
-from feedback_irl_ros.core.admm import (
+from feedback_irl_ros.core.feedback import FeedbackItem, FeedbackSet, SparseCounts
+from feedback_irl_ros.core.gridworld import gridworld
+from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward
+from feedback_irl_ros.core.metrics import misprediction_error, misprediction_probability
+from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy
+from feedback_irl_ros.core.solvers import (
     SolveResult,
     SolverSettings,
     SolverState,
@@ -24,12 +29,7 @@ from feedback_irl_ros.core.admm import (
     solve,
     solve_isolated,
 )
-from feedback_irl_ros.core.constraints import build_constraints
-from feedback_irl_ros.core.feedback import FeedbackItem, FeedbackSet, SparseCounts
-from feedback_irl_ros.core.gridworld import gridworld
-from feedback_irl_ros.core.maxent import maxent_dual, policy_for_reward
-from feedback_irl_ros.core.metrics import misprediction_error, misprediction_probability
-from feedback_irl_ros.core.sampling import SyntheticOperator, sample_trajectories, uniform_policy
+from feedback_irl_ros.core.solvers.constraints.system import build_constraints
 
 TIGHT = dict(eps_abs=1e-8, eps_rel=1e-8)
 L2 = 0.01

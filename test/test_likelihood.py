@@ -22,10 +22,8 @@ from feedback_irl_ros.core import (
     gridworld,
     solve,
 )
-from feedback_irl_ros.core.admm import SolverState
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
-from feedback_irl_ros.core.likelihood import LikelihoodProblem, _SourceGroups, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import (
     SyntheticOperator,
@@ -33,6 +31,9 @@ from feedback_irl_ros.core.sampling import (
     trajectory_steps,
     uniform_policy,
 )
+from feedback_irl_ros.core.solvers import SolverState
+from feedback_irl_ros.core.solvers.likelihood.optimize import minimize_posterior
+from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem, _SourceGroups
 
 LIKELIHOOD = SolverSettings(model="likelihood")
 
@@ -482,7 +483,7 @@ def test_an_append_costs_the_new_items_only(world):
 
 
 def _screened_setup(world, monkeypatch):
-    import feedback_irl_ros.core.likelihood as lik
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
 
     monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
     fb, _ = _feedback(world, flip=0.1, seed=15, n_pref=200, n_star=80, n_oracle=5)
@@ -538,7 +539,7 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
 
 
 def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatch):
-    import feedback_irl_ros.core.likelihood as lik
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
 
     fb, _ = _feedback(world, flip=0.1, seed=16, n_pref=300, n_star=100, n_oracle=5)
     plain = solve(world[0], fb, LIKELIHOOD)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from feedback_irl_ros.core.admm import SolverSettings, SolveStatus, solve, solve_isolated
 from feedback_irl_ros.core.feedback import FeedbackSet, SparseCounts
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import (
@@ -16,6 +15,7 @@ from feedback_irl_ros.core.maxent import (
     state_action_visitation,
 )
 from feedback_irl_ros.core.mdp import MDP
+from feedback_irl_ros.core.solvers import SolverSettings, SolveStatus, solve, solve_isolated
 
 
 def random_sa_mdp(seed: int, n_states=7, n_actions=3, n_features=5, horizon=6) -> MDP:

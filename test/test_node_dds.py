@@ -263,7 +263,7 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     results = ros_client.set_parameters(learner.name, [Parameter("solve_period", value="fast")])
     assert not results[0].successful
     # nothing refused was applied: the defaults are still in place
-    from feedback_irl_ros.core.admm import SolverSettings
+    from feedback_irl_ros.core.solvers import SolverSettings
 
     assert ros_client.get_parameters(learner.name, ["l2", "rho", "solve_period"]) == [
         -1.0,

@@ -17,8 +17,7 @@ import pytest
 
 from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
-from feedback_irl_ros.core.admm import DEFAULT_MODEL, MODEL_L2
-from feedback_irl_ros.core.likelihood import LikelihoodSolver
+from feedback_irl_ros.core.solvers import DEFAULT_MODEL, MODEL_L2, LikelihoodSolver
 from feedback_irl_ros.io.bags import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import (

@@ -16,10 +16,14 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward
-from feedback_irl_ros.core.admm import SolverSettings, _Workspace
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
-from feedback_irl_ros.core.penalty_model import PenaltyCurvature, StructuredLBFGS
 from feedback_irl_ros.core.sampling import SyntheticOperator
+from feedback_irl_ros.core.solvers import SolverSettings
+from feedback_irl_ros.core.solvers.constraints.penalty_model import (
+    PenaltyCurvature,
+    StructuredLBFGS,
+)
+from feedback_irl_ros.core.solvers.constraints.workspace import Workspace as _Workspace
 
 RHO = 30.0
 SIGMA = 0.05

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from feedback_irl_ros.core.reward_levels import (
+from feedback_irl_ros.core.solvers.constraints.reward_levels import (
     minimize_reward_level,
     minimize_reward_levels,
     reward_level_derivative,

@@ -16,12 +16,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from feedback_irl_ros.core.admm import SolverSettings, _Workspace, solve
 from feedback_irl_ros.core.feedback import FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
 from feedback_irl_ros.core.sampling import SyntheticOperator
-from feedback_irl_ros.core.screening import Radii
+from feedback_irl_ros.core.solvers import SolverSettings, solve
+from feedback_irl_ros.core.solvers.constraints.screening import Radii
+from feedback_irl_ros.core.solvers.constraints.workspace import Workspace as _Workspace
 
 RHO = 30.0
 

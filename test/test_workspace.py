@@ -22,20 +22,21 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward
-from feedback_irl_ros.core.admm import (
+from feedback_irl_ros.core.feedback import SparseCounts
+from feedback_irl_ros.core.sampling import SyntheticOperator
+from feedback_irl_ros.core.solvers import (
     ConstraintSolver,
     SolverSettings,
     SolveStatus,
-    _Workspace,
+    fits,
+    make_solver,
     solve,
 )
-from feedback_irl_ros.core.constraint_rows import ConstraintRows
-from feedback_irl_ros.core.constraints import BLOCKS, build_constraints
-from feedback_irl_ros.core.feedback import SparseCounts
-from feedback_irl_ros.core.penalty_model import PenaltyCurvature
-from feedback_irl_ros.core.sampling import SyntheticOperator
-from feedback_irl_ros.core.screening import Radii
-from feedback_irl_ros.core.solvers import fits, make_solver
+from feedback_irl_ros.core.solvers.constraints.penalty_model import PenaltyCurvature
+from feedback_irl_ros.core.solvers.constraints.rows import ConstraintRows
+from feedback_irl_ros.core.solvers.constraints.screening import Radii
+from feedback_irl_ros.core.solvers.constraints.system import BLOCKS, build_constraints
+from feedback_irl_ros.core.solvers.constraints.workspace import Workspace as _Workspace
 
 RHO = 30.0
 PER_ROW = ("c", "scale", "eta_index", "eta_coef", "active", "equality", "norm_1", "norm_2")

@@ -1,22 +1,13 @@
 """Numerical core of feedback_irl_ros: numpy/scipy only, no ROS.
 
 Floors: :mod:`.mdp` (world model) -> :mod:`.maxent` (soft value iteration, dual)
--> :mod:`.feedback` / :mod:`.constraints` (feedback as linear constraints)
--> :mod:`.constraint_rows` (the same rows, grown call by call) -> :mod:`.reward_levels`
-(exact eta-step) -> :mod:`.admm` (the solver) -> :mod:`.solvers` (one persistent solver
-per learning model) -> :mod:`.metrics` (misprediction error).
+-> :mod:`.feedback` (feedback items and the growing set) -> :mod:`.solvers` (the two
+learning models behind one entry point: :mod:`.solvers.types`, the constraints model
+:mod:`.solvers.constraints`, the likelihood model :mod:`.solvers.likelihood`)
+-> :mod:`.metrics` (misprediction error).  Generic numerics the models share:
+:mod:`.lbfgs` (L-BFGS with a persistent memory), :mod:`.buffers` (growable arrays).
 """
 
-from .admm import (
-    Conflict,
-    ConstraintSolver,
-    SolveResult,
-    SolverSettings,
-    SolverState,
-    SolveStatus,
-    solve,
-    solve_isolated,
-)
 from .feedback import (
     KINDS,
     FeedbackError,
@@ -28,7 +19,17 @@ from .feedback import (
 from .gridworld import gridworld, parse_gridworld_spec
 from .maxent import maxent_dual, policy_for_reward, soft_value_iteration
 from .mdp import MDP, MDPValidationError, load_mdp, save_mdp
-from .solvers import make_solver
+from .solvers import (
+    Conflict,
+    ConstraintSolver,
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+    make_solver,
+    solve,
+    solve_isolated,
+)
 
 __all__ = [
     "KINDS",

@@ -95,7 +95,9 @@ class SparseCounts:
 
 
 def segment_feature_counts(
-    mdp: MDP, states: Sequence[int], actions: Sequence[int] | None = None
+    mdp: MDP,
+    states: Sequence[int] | np.ndarray,
+    actions: Sequence[int] | np.ndarray | None = None,
 ) -> SparseCounts:
     """Feature count ``sum_t phi(s_t, a_t)`` of a state-action segment.
 
@@ -538,6 +540,8 @@ class FeedbackSet:
             self.add_demonstration(item.counts[0], steps=item.steps, **meta)
         elif item.kind == "preference":
             self.add_preference(item.counts[0], item.counts[1], **meta)
+        elif item.value is None:
+            raise FeedbackError("value", f"a {item.kind} item needs its value")
         elif item.kind == "star_rating":
             self.add_star_rating(item.counts[0], int(item.value), **meta)
         else:

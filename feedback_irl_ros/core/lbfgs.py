@@ -10,7 +10,7 @@ new subproblem starts with a well-scaled model.  For a convex objective with
 search is enough.
 
 :func:`minimize_quasi_newton` is the loop with a pluggable model (the solver's
-structured model lives in :mod:`.penalty_model`); :func:`minimize_lbfgs` is that
+structured model lives in :mod:`.solvers.constraints.penalty_model`); :func:`minimize_lbfgs` is that
 loop with plain L-BFGS on a :class:`LBFGSMemory`.
 """
 
@@ -26,6 +26,7 @@ import numpy as np
 __all__ = [
     "LBFGSMemory",
     "LBFGSOutcome",
+    "MemoryModel",
     "QuasiNewtonModel",
     "minimize_lbfgs",
     "minimize_quasi_newton",
@@ -100,7 +101,7 @@ class LBFGSOutcome:
 
 
 class QuasiNewtonModel(Protocol):
-    """What :func:`minimize_quasi_newton` needs of a model (e.g. ``penalty_model.StructuredLBFGS``)."""
+    """What :func:`minimize_quasi_newton` needs of a model (e.g. the constraints model's ``StructuredLBFGS``)."""
 
     def direction(self, g: np.ndarray) -> np.ndarray:
         """A descent direction ``-H g``."""
@@ -112,7 +113,7 @@ class QuasiNewtonModel(Protocol):
         """Forget what was learned (after a failed line search)."""
 
 
-class _MemoryModel:
+class MemoryModel:
     """Plain L-BFGS on ``memory`` with an optional fixed initial inverse Hessian."""
 
     def __init__(
@@ -267,7 +268,7 @@ def minimize_lbfgs(
     initial : callable, optional
         ``v -> H0 v``, a preconditioner (initial inverse Hessian) for the two-loop recursion.
     """
-    model = _MemoryModel(memory, initial)
+    model = MemoryModel(memory, initial)
     return minimize_quasi_newton(
         fun,
         x0,

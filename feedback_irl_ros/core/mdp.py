@@ -29,6 +29,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeAlias
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,7 +43,8 @@ class MDPValidationError(ValueError):
     """An MDP definition is inconsistent (shapes, probabilities, NaN, ...)."""
 
 
-ArrayLike = np.ndarray | sp.spmatrix | sp.sparray
+#: A transition array: dense, or a scipy sparse matrix or array.
+ArrayLike: TypeAlias = np.ndarray | sp.spmatrix | sp.sparray
 
 
 def _as_transition_csr(
@@ -152,7 +154,9 @@ class MDP:
         horizon = self.horizon
         if isinstance(horizon, np.ndarray):
             horizon = horizon.item()
-        if isinstance(horizon, float) and horizon.is_integer():
+        if (
+            isinstance(horizon, float) and float(horizon).is_integer()
+        ):  # (int has none before 3.12)
             horizon = int(horizon)
         if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 1:
             raise MDPValidationError(f"horizon: must be an integer >= 1, got {self.horizon!r}")
@@ -275,7 +279,8 @@ def save_mdp(mdp: MDP, path: str | Path, *, sparse: bool | None = None) -> None:
         )
     else:
         arrays["transitions"] = mdp.transition_matrix()
-    np.savez_compressed(path, **arrays)
+    # numpy's stubs type **kwds against the keyword allow_pickle: bool
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
 def load_mdp(path: str | Path) -> MDP:

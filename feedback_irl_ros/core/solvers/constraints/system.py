@@ -1,4 +1,4 @@
-"""The feedback set as one scaled linear constraint system on ``(theta, eta)``.
+"""The feedback set as one scaled linear constraint system on ``(theta, eta)``: the reference form.
 
 Every constraint is written ``h_i(theta, eta) = a_i . theta + b_i eta_{j(i)} - c_i``
 with ``h_i <= 0`` (preferences, star ratings) or ``h_i == 0`` (oracle values).
@@ -25,12 +25,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .feedback import FeedbackSet
+from ...feedback import FeedbackSet
+from ..types import BLOCKS
 
 __all__ = ["BLOCKS", "ConstraintSystem", "build_constraints"]
-
-#: Row blocks in order.
-BLOCKS: tuple[str, ...] = ("preference", "oracle", "star_under", "star_over")
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,7 +107,7 @@ def build_constraints(feedback: FeedbackSet) -> ConstraintSystem:
 
     Cost is O(total nnz).  This is the reference form (tests, the SLSQP check); the
     solver keeps the same rows in append order and grows them call by call
-    (:class:`~.constraint_rows.ConstraintRows`).
+    (:class:`~.rows.ConstraintRows`).
     """
     k = feedback.n_features
     pref, orc, star = feedback.preferences, feedback.oracle, feedback.star_ratings

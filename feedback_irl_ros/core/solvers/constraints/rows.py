@@ -1,6 +1,6 @@
 """The scaled constraint rows of a growing feedback set, kept by the solver across calls.
 
-The rows are those of :mod:`.constraints` (same scaling, same blocks, same
+The rows are those of :mod:`.system` (same scaling, same blocks, same
 reward-level coupling), but stored so that a call pays for the feedback that is
 new since the previous one, not for the whole lifetime of the store:
 
@@ -10,14 +10,14 @@ new since the previous one, not for the whole lifetime of the store:
   screening and penalty-model row sets) are indexed by these ids, so nothing
   already held moves when feedback arrives.  Per block, :meth:`block_rows` maps
   the block's rows, in feedback order, to their ids: that is how multipliers
-  travel in and out per block (:class:`~.admm.SolverState`).
+  travel in and out per block (:class:`~feedback_irl_ros.core.solvers.types.SolverState`).
 * **No copy of the matrix.**  ``A`` is the feedback's own rows (zero-copy CSR
-  views of :class:`~.feedback.GrowableRows`) times a per-row factor
+  views of :class:`~feedback_irl_ros.core.feedback.GrowableRows`) times a per-row factor
   ``sign / |phi_i|``: ``A theta`` is one product per kind, scaled and scattered
   to the ids; ``A^T mu`` gathers, scales and multiplies the transposed views.
   Rows are materialised only for small subsets (:meth:`take`: the working rows
   of a screen, the penalty model's quadratic-region rows).
-* **Per-row arrays grow** (:class:`~.buffers.GrowableArray`): scale, factor,
+* **Per-row arrays grow** (:class:`~feedback_irl_ros.core.buffers.GrowableArray`): scale, factor,
   offset, level coupling, activity, equality, 1-norm.  An append writes its
   own rows (:attr:`SyncReport.rows_written`); buffers double when full
   (:attr:`SyncReport.entries_moved`, amortised O(1) per row).
@@ -38,9 +38,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .buffers import GrowableArray
-from .constraints import BLOCKS
-from .feedback import FeedbackSet, GrowableRows
+from ...buffers import GrowableArray
+from ...feedback import FeedbackSet, GrowableRows
+from ..types import BLOCKS
 from .reward_levels import AppendableGroupIndex
 
 __all__ = ["ROW_KINDS", "ConstraintRows", "SyncReport"]

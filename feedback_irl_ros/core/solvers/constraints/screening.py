@@ -145,7 +145,7 @@ def screen_rows(
     ----------
     a, c, lo, eta_index, eta_coef, scale : system arrays
         Scaled rows (a csr_matrix, or an object with ``take(rows) -> csr_matrix``
-        such as :class:`~.constraint_rows.ConstraintRows`), constants, multiplier lower bounds, reward level and its
+        such as :class:`~.rows.ConstraintRows`), constants, multiplier lower bounds, reward level and its
         coefficient per row (``eta_index = -1`` for none), row scales.
     slack : (m,) ndarray
         How far each ``h_i`` can move inside the ball (:meth:`Radii.slack`).

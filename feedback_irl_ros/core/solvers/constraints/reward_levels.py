@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .buffers import GrowableArray
+from ...buffers import GrowableArray
 
 __all__ = [
     "AppendableGroupIndex",
@@ -229,7 +229,7 @@ def minimize_reward_levels(
     rho: float,
     cap: float = np.inf,
     start: np.ndarray | None = None,
-    index: GroupIndex | None = None,
+    index: GroupIndex | AppendableGroupIndex | None = None,
 ) -> np.ndarray:
     """Exact ``argmin f_j(eta_j)`` for many independent thresholds at once (vectorised).
 

@@ -26,12 +26,13 @@ refactors when the difference grows past ``max_changes`` rows.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cho_factor, cho_solve, lu_factor, lu_solve
 
-from .lbfgs import LBFGSMemory
+from ...lbfgs import LBFGSMemory
 
 __all__ = ["PenaltyCurvature", "PenaltyRows", "StructuredLBFGS"]
 
@@ -42,7 +43,7 @@ class PenaltyRows:
     Parameters
     ----------
     a : (m, K) csr_matrix, or an object with ``take(rows) -> csr_matrix`` and ``shape``
-        Scaled constraint rows (e.g. :class:`~.constraint_rows.ConstraintRows`, which
+        Scaled constraint rows (e.g. :class:`~.rows.ConstraintRows`, which
         materialises only the rows asked for).
     eta_index : (m,) int ndarray
         Reward level of every row (-1 for none).
@@ -151,7 +152,7 @@ class PenaltyCurvature:
     @property
     def n_rows(self) -> int:
         """Rows in the current set ``q``."""
-        return int(np.count_nonzero(self.quad))
+        return 0 if self.quad is None else int(np.count_nonzero(self.quad))
 
     def set_rows(self, quad: np.ndarray) -> bool:
         """Make ``q = quad`` current; returns True when it changed anything."""
@@ -266,7 +267,7 @@ class StructuredLBFGS:
         self,
         memory: LBFGSMemory,
         curvature: PenaltyCurvature,
-        quad_of: Callable[[object], np.ndarray],
+        quad_of: Callable[[Any], np.ndarray],  # the extra output is the objective's own
     ) -> None:
         self.memory = memory
         self.curvature = curvature

@@ -1,0 +1,241 @@
+"""The likelihood model's curvature: a positive semi-definite Gauss-Newton model, factored once per point.
+
+The optimizer preconditions its quasi-Newton steps with it (:mod:`.optimize`); the
+report reuses the last one for the noise intervals (:mod:`.noise`) and the
+predictive conflict probabilities (:mod:`.report`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
+from scipy.special import expit, log_expit
+
+from ...maxent import feature_variance
+from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
+from .screening import screen_at
+
+if TYPE_CHECKING:
+    from .problem import LikelihoodProblem
+
+__all__ = ["Curvature", "curvature", "gauss_newton", "recent_curvature"]
+
+
+@dataclass
+class Curvature:
+    """The curvature model ``M`` at one point, factored (see :func:`curvature`)."""
+
+    x: np.ndarray
+    matrix: np.ndarray
+    factor: tuple | None
+
+    def solve(self, v: np.ndarray) -> np.ndarray:
+        """``M^-1 v`` (by its diagonal where ``M`` was numerically indefinite)."""
+        if self.factor is None:
+            return v / np.maximum(np.diag(self.matrix), 1e-12)
+        return cho_solve(self.factor, v, check_finite=False)
+
+
+def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
+    """The factored curvature model at ``x``, built once per point.
+
+    The optimizer builds it at the start of every chunk of quasi-Newton steps; the
+    report (noise intervals, the predictive conflict probabilities) reuses the last
+    one, which is at most one chunk of steps old, instead of building its own
+    (each build is a pass over all feedback).
+    """
+    last = problem._last_curvature
+    if last is not None and last.x.shape == x.shape and np.array_equal(last.x, x):
+        return last
+    m = gauss_newton(problem, x)
+    if not np.all(np.isfinite(m)):
+        raise FloatingPointError("non-finite curvature model")  # a bug, not a property of the data
+    try:
+        factor: tuple | None = cho_factor(m, lower=True, check_finite=False)
+    except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
+        factor = None
+    problem._last_curvature = Curvature(x.copy(), m, factor)
+    return problem._last_curvature
+
+
+def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
+    """The last curvature model if it fits the layout of ``x``, else a new one at ``x``."""
+    last = problem._last_curvature
+    return last if last is not None and last.x.shape == x.shape else curvature(problem, x)
+
+
+def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
+    """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
+
+    ``sum_i J_i^T C_i J_i`` over the items, where ``J_i`` is the Jacobian of an
+    item's linear predictors (``z`` of a preference; ``a, b`` of a star rating;
+    ``r`` of an oracle value) in *all* variables, including the rationality, and
+    ``C_i`` the curvature of its negative log-likelihood in them: exact for the
+    ordered logit and the Gaussian, ``w sigma(z) sigma(-z)`` for a preference
+    (``w`` the posterior probability of a rational answer: the EM surrogate, which
+    stays positive where the lapse mixture is not convex).  Error rates and
+    oracle noise scales get their own (Gauss-Newton) curvature.  Because it holds
+    the ``theta``-``beta`` cross terms, the direction in which ``theta`` grows while
+    ``beta`` shrinks (the products unchanged) is left to the priors and the
+    demonstrations, which is where it belongs.  The demonstrations' curvature
+    enters as its diagonal estimate :func:`~feedback_irl_ros.core.maxent.feature_variance`; the L-BFGS
+    pairs learn the rest.  Inside a screen's ball only its working rows carry
+    curvature in ``theta`` (a frozen row's is below ``exp(-35)``); the frozen rows
+    keep theirs in the error rates.
+
+    Returns
+    -------
+    (n, n) ndarray
+    """
+    k, n = problem.n_features, problem.size
+    theta = x[problem.sl_theta]
+    mats: list = []
+    diag = np.zeros(n)
+    diag[:k] = problem.l2
+    if problem.n_demonstrations:  # the demonstrations' curvature, estimated per feature
+        diag[:k] += problem.n_demonstrations * feature_variance(problem.mdp, theta) + 1e-6
+    a_log, a_eps = EPS_PRIOR
+    screen = screen_at(problem, x)
+    pref = problem.pref if screen is None else screen.pref
+    rows_pref = pref.shape[0]
+    if problem.pref.shape[0]:
+        q = x[problem.sl_pref].reshape(-1, 2)
+        beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
+        if screen is not None:  # the frozen rows' curvature in the error rates (de of the limits)
+            e = eps
+            frozen = (
+                screen.pref_frozen[:, 0] * (0.5 / (1 - e / 2)) ** 2
+                + screen.pref_frozen[:, 1] / e**2
+            ) * (e * (1 - e)) ** 2
+            diag[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += frozen
+    if rows_pref:
+        g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
+        z = beta[g] * (pref @ theta)
+        log_rational = np.log1p(-eps[g]) + log_expit(z)
+        log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+        w = np.exp(log_rational - log_p)
+        c = w * expit(z) * expit(-z)
+        jac = sp.hstack(
+            [
+                sp.diags(beta[g]) @ pref,
+                sp.csr_matrix(
+                    (z, (np.arange(rows_pref), problem.sl_pref.start - k + 2 * g)),
+                    shape=(rows_pref, n - k),
+                ),
+            ],
+            format="csr",
+        )
+        mats.append(jac.T @ sp.diags(c) @ jac)
+        de = -(0.5 - expit(z)) / np.exp(log_p) * eps[g] * (1 - eps[g])
+        diag[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += np.bincount(
+            g, weights=de * de, minlength=q.shape[0]
+        )
+    star = problem.star if screen is None else screen.star
+    rows_star = star.shape[0]
+    if problem.star.shape[0] and problem.n_eta and screen is not None:
+        q = x[problem.sl_star].reshape(-1, 2)
+        e = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
+        inside = e / problem.n_levels + 1 - e
+        frozen = (
+            screen.star_frozen[:, 0] * ((1.0 / problem.n_levels - 1.0) / inside) ** 2
+            + screen.star_frozen[:, 1] / e**2
+        ) * (e * (1 - e)) ** 2
+        diag[problem.sl_star.start + 1 : problem.sl_star.stop : 2] += frozen
+    if rows_star and problem.n_eta:
+        eta = problem.eta_of(x)
+        q = x[problem.sl_star].reshape(-1, 2)
+        beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
+        g = problem.star_group if screen is None else problem.star_group[screen.star_rows]
+        level = problem.star_level if screen is None else problem.star_level[screen.star_rows]
+        bg = beta[g]
+        r = star @ theta
+        cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+        a = bg * (cuts[level + 1] - r)
+        b = bg * (cuts[level] - r)
+        fa, fb = np.isfinite(a), np.isfinite(b)
+        a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
+        sa, sb = expit(a0), expit(b0)
+        log_q = log_diff_sigmoid(a, b)
+        log_p = np.logaddexp(np.log(eps[g] / problem.n_levels), np.log1p(-eps[g]) + log_q)
+        # the Hessian of -log(sigmoid(a) - sigmoid(b)) in (a, b) (convex: a log-concave interval
+        # probability) times w = (1 - eps) q / p; every ratio in logs, as q underflows far from the level
+        log_w = np.log1p(-eps[g]) + log_q - log_p
+        with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+            ra = np.where(
+                fa, np.exp(log_expit(a0) + log_expit(-a0) - log_q), 0.0
+            )  # sigmoid'(a) / q
+            rb = np.where(fb, np.exp(log_expit(b0) + log_expit(-b0) - log_q), 0.0)
+            w = np.exp(log_w)
+            wa = np.where(fa, np.exp(log_w + log_expit(a0) + log_expit(-a0) - log_q), 0.0)  # w ra
+            wb = np.where(fb, np.exp(log_w + log_expit(b0) + log_expit(-b0) - log_q), 0.0)
+            haa = np.nan_to_num(-wa * (1 - 2 * sa) + wa * ra)
+            hbb = np.nan_to_num(wb * (1 - 2 * sb) + wb * rb)
+            hab = np.nan_to_num(-wa * rb)
+        idx = np.arange(rows_star)
+        eta_cols = problem.sl_eta.start - k
+        beta_cols = problem.sl_star.start - k + 2 * g
+        extra_a = sp.csr_matrix(
+            (
+                np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
+                (
+                    np.concatenate([idx, idx]),
+                    np.concatenate([eta_cols + np.minimum(level, problem.n_eta - 1), beta_cols]),
+                ),
+            ),
+            shape=(rows_star, n - k),
+        )
+        extra_b = sp.csr_matrix(
+            (
+                np.concatenate([np.where(fb, bg, 0.0), np.where(fb, b, 0.0)]),
+                (
+                    np.concatenate([idx, idx]),
+                    np.concatenate([eta_cols + np.maximum(level - 1, 0), beta_cols]),
+                ),
+            ),
+            shape=(rows_star, n - k),
+        )
+        phi = sp.diags(-bg) @ star
+        ja = sp.hstack([sp.diags(fa.astype(float)) @ phi, extra_a], format="csr")
+        jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
+        cross = ja.T @ sp.diags(hab) @ jb
+        mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
+        de = -(1.0 / problem.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
+        diag[problem.sl_star.start + 1 : problem.sl_star.stop : 2] += np.bincount(
+            g, weights=de * de, minlength=q.shape[0]
+        )
+    if problem.oracle.shape[0]:
+        inv_var = np.exp(-2.0 * x[problem.sl_oracle])
+        g = problem.oracle_group
+        jo = sp.hstack(
+            [problem.oracle, sp.csr_matrix((problem.oracle.shape[0], n - k))], format="csr"
+        )
+        mats.append(jo.T @ sp.diags(inv_var[g]) @ jo)
+        res = problem.oracle @ theta - problem.oracle_values
+        sq = np.bincount(g, weights=res * res, minlength=inv_var.size)
+        diag[problem.sl_oracle] += 2.0 * (sq + problem.oracle_floor**2) * inv_var
+    for sl in (problem.sl_pref, problem.sl_star):
+        if sl.stop > sl.start:
+            eps = expit(np.clip(x[sl][1::2], -LOGIT_BOUND, LOGIT_BOUND))
+            diag[sl.start : sl.stop : 2] += 1.0 / LOG_BETA_PRIOR_SD**2
+            diag[sl.start + 1 : sl.stop : 2] += (a_log + a_eps - 2) * eps * (1 - eps) + 1e-6
+    out = np.zeros((n, n))
+    for m in mats:
+        out += m.toarray()
+    if problem.n_eta:  # built in eta; the variables are (eta_0, log gaps): J^T M J (Gauss-Newton)
+        jac = problem.eta_jacobian(x)
+        sl = problem.sl_eta
+        out[:, sl] = out[:, sl] @ jac
+        out[sl, :] = jac.T @ out[sl, :]
+        diag[sl.start + 1 : sl.stop] += (
+            1.0 / BAND_PRIOR[1] ** 2
+        )  # the band-width prior (its log-gap part)
+    out[np.diag_indices(n)] += diag
+    if problem.fixed.any():
+        out[problem.fixed, :] = 0.0
+        out[:, problem.fixed] = 0.0
+        out[problem.fixed, problem.fixed] = 1.0
+    return out

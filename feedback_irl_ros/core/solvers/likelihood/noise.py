@@ -1,0 +1,100 @@
+"""The learned operator noise of every source, with approximate 95% intervals.
+
+The intervals come from the diagonal blocks of the curvature model
+(:mod:`.curvature`): a Laplace approximation in each source's own parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.special import expit
+
+from ..types import NoiseEstimate
+from .curvature import recent_curvature
+
+if TYPE_CHECKING:
+    from .problem import LikelihoodProblem
+
+__all__ = ["curvature_sd", "noise_estimates"]
+
+
+def noise_estimates(problem: LikelihoodProblem, x: np.ndarray) -> list[NoiseEstimate]:
+    """Every source's noise at ``x``, with approximate 95% intervals.
+
+    The intervals come from the curvature of the negative log posterior in that
+    source's own parameters with everything else held fixed (a Laplace
+    approximation conditional on ``theta``; it ignores their correlation with it).
+    """
+    out: list[NoiseEstimate] = []
+    for kind, sl, names, group in (
+        ("preference", problem.sl_pref, problem.pref_sources, problem.pref_group),
+        ("star_rating", problem.sl_star, problem.star_sources, problem.star_group),
+    ):
+        if not names or (kind == "star_rating" and not problem.n_eta):
+            continue
+        q = x[sl].reshape(-1, 2)
+        sds = curvature_sd(problem, x, sl, width=2)
+        counts = np.bincount(group, minlength=len(names))
+        for gi, name in enumerate(names):
+            lb, le = q[gi]
+            sd_b, sd_e = sds[gi]
+            fixed = bool(problem.fixed[sl.start + 2 * gi])
+            out.append(
+                NoiseEstimate(
+                    kind,
+                    name,
+                    int(counts[gi]),
+                    rationality=float(math.exp(lb)),
+                    rationality_interval=None
+                    if fixed
+                    else (
+                        float(math.exp(lb - 1.96 * sd_b)),
+                        float(math.exp(lb + 1.96 * sd_b)),
+                    ),
+                    error_rate=float(expit(le)),
+                    error_rate_interval=(
+                        float(expit(le - 1.96 * sd_e)),
+                        float(expit(le + 1.96 * sd_e)),
+                    ),
+                    fixed=fixed,
+                )
+            )
+    if problem.oracle_sources:
+        ls = x[problem.sl_oracle]
+        sds = curvature_sd(problem, x, problem.sl_oracle, width=1)
+        counts = np.bincount(problem.oracle_group, minlength=len(problem.oracle_sources))
+        for gi, name in enumerate(problem.oracle_sources):
+            sd = sds[gi][0]
+            out.append(
+                NoiseEstimate(
+                    "oracle",
+                    name,
+                    int(counts[gi]),
+                    noise_scale=float(math.exp(ls[gi])),
+                    noise_scale_interval=(
+                        float(math.exp(ls[gi] - 1.96 * sd)),
+                        float(math.exp(ls[gi] + 1.96 * sd)),
+                    ),
+                )
+            )
+    return out
+
+
+def curvature_sd(problem: LikelihoodProblem, x: np.ndarray, sl: slice, width: int) -> np.ndarray:
+    """Standard deviations of each group's parameters from the diagonal blocks of the curvature model."""
+    n = (sl.stop - sl.start) // width
+    model = recent_curvature(problem, x).matrix
+    out = np.full((n, width), np.inf)
+    for gi in range(n):
+        lo = sl.start + width * gi
+        m = model[lo : lo + width, lo : lo + width]
+        try:
+            cov = np.linalg.inv(m)
+            diag = np.diag(cov)
+            out[gi] = np.sqrt(np.where(diag > 0, diag, np.inf))
+        except np.linalg.LinAlgError:
+            pass
+    return out

@@ -1,0 +1,208 @@
+"""The negative log posterior of the likelihood model and its gradient, in one pass over the feedback.
+
+One term per item (see :mod:`feedback_irl_ros.core.solvers.likelihood`); inside a
+screen's ball (:mod:`.screening`) the working rows are evaluated and the frozen
+rows enter by their counts per source.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.special import expit, log_expit
+
+from ...maxent import demonstration_nll, maxent_dual
+from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
+from .screening import screen_at
+
+if TYPE_CHECKING:
+    from .problem import LikelihoodProblem
+
+__all__ = ["Terms", "evaluate"]
+
+
+@dataclass
+class Terms:
+    """Per-item quantities of one evaluation (for conflicts).
+
+    ``p_*`` and ``lapse_*`` refer to the rows ``*_rows`` (every row, or a screen's
+    working rows); ``*_lapsed`` are the screened rows whose answer the model calls
+    random (saturated on the wrong side: probability ``eps/2`` or ``eps/L``).
+    """
+
+    p_pref: np.ndarray
+    lapse_pref: np.ndarray
+    p_star: np.ndarray
+    lapse_star: np.ndarray
+    res_oracle: np.ndarray
+    pref_rows: np.ndarray | None = None
+    star_rows: np.ndarray | None = None
+    pref_lapsed: np.ndarray | None = None
+    star_lapsed: np.ndarray | None = None
+
+
+def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
+    """Value and gradient of the negative log posterior at ``x``.
+
+    Returns ``(value, gradient)``, or ``(value, gradient, scale, Terms)`` with
+    ``terms=True``, where ``scale`` is the magnitude of the terms whose gradients
+    balance at the optimum (for relative tolerances, as OSQP scales them): the
+    demonstrations' observed feature counts, and per feature the summed absolute
+    gradient contributions of the items of each kind.  Cut points that are not
+    increasing cannot occur (:meth:`.LikelihoodProblem.eta_of`).
+    """
+    problem.n_eval += 1
+    k = problem.n_features
+    theta = x[problem.sl_theta]
+    grad = np.zeros(problem.size)
+    value = 0.0
+    scale = 0.0
+    if problem.n_trajectory_demos:
+        v, g = demonstration_nll(problem.mdp, theta, problem.visits)
+        value += v
+        grad[:k] += g
+    if problem.n_count_demos:
+        v, g = maxent_dual(problem.mdp, theta, problem.count_phi_hat)
+        value += problem.n_count_demos * v
+        grad[:k] += problem.n_count_demos * g
+    value += 0.5 * problem.l2 * float(theta @ theta)
+    grad[:k] += problem.l2 * theta
+    if terms:  # the magnitudes of the terms that balance at the optimum (relative tolerances)
+        scale = max(problem.demo_scale, problem.l2 * float(np.abs(theta).max(initial=0.0)))
+    empty = np.zeros(0)
+    out = Terms(empty, empty, empty, empty, empty)
+    a_log, a_eps = EPS_PRIOR
+    screen = screen_at(problem, x)
+    # ---- preferences (a screen's working rows, and its frozen rows by their counts)
+    if problem.pref.shape[0]:
+        q = x[problem.sl_pref].reshape(-1, 2)
+        log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND)
+        beta, eps = np.exp(log_beta), expit(eps_logit)
+        rows_p = problem.pref if screen is None else screen.pref
+        g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
+        margin = rows_p @ theta
+        z = beta[g] * margin
+        log_rational = np.log1p(-eps[g]) + log_expit(z)
+        log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+        w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
+        value -= float(log_p.sum())
+        dz = -w * expit(-z)  # d(-log p)/dz
+        grad[:k] += rows_p.T @ (dz * beta[g])
+        if terms:
+            scale = max(scale, float((abs(rows_p).T @ np.abs(dz * beta[g])).max(initial=0.0)))
+        gq = np.zeros_like(q)
+        gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
+        p = np.exp(log_p)
+        de = -(0.5 - expit(z)) / p  # d(-log p)/d eps
+        gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+        if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
+            n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
+            value -= float(np.sum(n_r * np.log1p(-eps / 2.0) + n_l * np.log(eps / 2.0)))
+            gq[:, 1] += n_r * 0.5 / (1.0 - eps / 2.0) - n_l / eps
+        gq[:, 1] *= eps * (1 - eps)
+        grad[problem.sl_pref] = gq.ravel()
+        if terms:
+            out.p_pref, out.lapse_pref = p, 1.0 - w
+            if screen is not None:
+                out.pref_rows, out.pref_lapsed = screen.pref_rows, screen.pref_lapsed
+    # ---- star ratings
+    if problem.star.shape[0] and problem.n_eta:
+        eta = problem.eta_of(x)
+        q = x[problem.sl_star].reshape(-1, 2)
+        log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND)
+        beta, eps = np.exp(log_beta), expit(eps_logit)
+        rows_s = problem.star if screen is None else screen.star
+        g = problem.star_group if screen is None else problem.star_group[screen.star_rows]
+        level = problem.star_level if screen is None else problem.star_level[screen.star_rows]
+        n_lv = float(problem.n_levels)
+        r = rows_s @ theta
+        cuts = np.concatenate([[-np.inf], eta, [np.inf]])
+        bg = beta[g]
+        a = bg * (cuts[level + 1] - r)
+        b = bg * (cuts[level] - r)
+        log_q = log_diff_sigmoid(a, b)
+        log_rational = np.log1p(-eps[g]) + log_q
+        log_p = np.logaddexp(np.log(eps[g] / n_lv), log_rational)
+        w = np.exp(log_rational - log_p)
+        value -= float(log_p.sum())
+        # d(-log p)/da = -(1 - eps) sigmoid'(a) / p, in logs (q underflows for answers far from their level)
+        lead = np.log1p(-eps[g]) - log_p
+        with np.errstate(over="ignore", invalid="ignore"):
+            ga = np.where(np.isfinite(a), -np.exp(lead + log_expit(a) + log_expit(-a)), 0.0)
+            gb = np.where(np.isfinite(b), np.exp(lead + log_expit(b) + log_expit(-b)), 0.0)
+        weight = -(ga + gb) * bg
+        grad[:k] += rows_s.T @ weight
+        if terms:
+            scale = max(scale, float((abs(rows_s).T @ np.abs(weight)).max(initial=0.0)))
+        ge = np.bincount(level + 1, weights=ga * bg, minlength=problem.n_levels + 1) + np.bincount(
+            level, weights=gb * bg, minlength=problem.n_levels + 1
+        )
+        grad[problem.sl_eta] = problem.eta_jacobian(x).T @ ge[1:-1]  # to (eta_0, log gaps)
+        if problem.n_eta > 1:  # the band-width prior (see BAND_PRIOR)
+            dev = (
+                x[problem.sl_eta.start + 1 : problem.sl_eta.stop]
+                + float(log_beta.mean())
+                - BAND_PRIOR[0]
+            )
+            value += float(0.5 * np.sum((dev / BAND_PRIOR[1]) ** 2))
+            grad[problem.sl_eta.start + 1 : problem.sl_eta.stop] += dev / BAND_PRIOR[1] ** 2
+            band_grad = float(dev.sum()) / BAND_PRIOR[1] ** 2 / q.shape[0]
+        gq = np.zeros_like(q)
+        with np.errstate(invalid="ignore"):
+            dlb = np.where(np.isfinite(a), ga * a, 0.0) + np.where(np.isfinite(b), gb * b, 0.0)
+        gq[:, 0] = np.bincount(g, weights=dlb, minlength=q.shape[0])
+        p = np.exp(log_p)
+        de = -(1.0 / n_lv - np.exp(log_q)) / p
+        gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+        if screen is not None:  # frozen: log(eps/L + 1 - eps) inside the band, log(eps/L) outside
+            n_i, n_o = screen.star_frozen[:, 0], screen.star_frozen[:, 1]
+            inside = eps / n_lv + 1.0 - eps
+            value -= float(np.sum(n_i * np.log(inside) + n_o * np.log(eps / n_lv)))
+            gq[:, 1] += -n_i * (1.0 / n_lv - 1.0) / inside - n_o / eps
+        gq[:, 1] *= eps * (1 - eps)
+        if problem.n_eta > 1:
+            gq[:, 0] += band_grad
+        grad[problem.sl_star] = gq.ravel()
+        if terms:
+            out.p_star, out.lapse_star = p, 1.0 - w
+            if screen is not None:
+                out.star_rows, out.star_lapsed = screen.star_rows, screen.star_lapsed
+    # ---- oracle values
+    if problem.oracle.shape[0]:
+        log_sigma = x[problem.sl_oracle]
+        g = problem.oracle_group
+        inv_var = np.exp(-2.0 * log_sigma)
+        res = problem.oracle @ theta - problem.oracle_values
+        value += float(0.5 * (res * res * inv_var[g]).sum() + log_sigma[g].sum())
+        grad[:k] += problem.oracle.T @ (res * inv_var[g])
+        if terms:
+            scale = max(
+                scale, float((abs(problem.oracle).T @ np.abs(res * inv_var[g])).max(initial=0.0))
+            )
+        sq = np.bincount(g, weights=res * res, minlength=log_sigma.size)
+        n = np.bincount(g, minlength=log_sigma.size)
+        # the floor: one pseudo-residual of size ORACLE_FLOOR * rms per source
+        floor2 = problem.oracle_floor**2
+        value += float(0.5 * floor2 * inv_var.sum() + log_sigma.sum())
+        grad[problem.sl_oracle] = -(sq + floor2) * inv_var + n + 1.0
+        if terms:
+            out.res_oracle = res
+    # ---- noise priors
+    for sl in (problem.sl_pref, problem.sl_star):
+        if sl.stop > sl.start:
+            q = x[sl].reshape(-1, 2)
+            value += float(0.5 * np.sum((q[:, 0] / LOG_BETA_PRIOR_SD) ** 2))
+            eps = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
+            value -= float(np.sum((a_log - 1) * np.log(eps) + (a_eps - 1) * np.log1p(-eps)))
+            gq = grad[sl].reshape(-1, 2)
+            gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD**2
+            gq[:, 1] -= (a_log - 1) * (1 - eps) - (a_eps - 1) * eps
+            grad[sl] = gq.ravel()
+    grad[problem.fixed] = 0.0
+    if not np.isfinite(value):
+        value = np.inf
+    if terms:
+        return value, grad, scale, out
+    return value, grad

@@ -1,0 +1,227 @@
+"""The likelihood model's optimizer: preconditioned L-BFGS in chunks, and the lapse-free warm-up.
+
+:func:`minimize_posterior` runs quasi-Newton steps with a persistent L-BFGS memory,
+preconditioned by the Gauss-Newton model (:mod:`.curvature`) rebuilt at the start
+of every chunk, with trust regions on the noise parameters and the cut points,
+and a new screen (:mod:`.screening`) after every chunk.  :func:`without_lapses_first`
+solves a cold start with all feedback trusted before the noise is freed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.special import logit
+
+from ...lbfgs import LBFGSMemory, MemoryModel, minimize_quasi_newton
+from ..types import SolverSettings
+from .priors import EPS_PRIOR, ORACLE_FLOOR
+from .screening import screen_radii
+
+if TYPE_CHECKING:
+    from .problem import LikelihoodProblem
+
+__all__ = ["MAX_NOISE_STEP", "minimize_posterior", "preconditioner", "without_lapses_first"]
+
+#: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
+MAX_NOISE_STEP = 1.0
+
+
+def preconditioner(
+    problem: LikelihoodProblem, x: np.ndarray
+) -> Callable[[np.ndarray], np.ndarray]:
+    """``v -> M^-1 v`` for the curvature model :meth:`LikelihoodProblem.gauss_newton` at ``x``."""
+    return problem.curvature(x).solve
+
+
+def minimize_posterior(
+    problem: LikelihoodProblem,
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    *,
+    eps_abs: float,
+    eps_rel: float,
+    max_steps: int,
+    chunk: int,
+    should_stop: Callable[[], bool],
+    callback: Callable[[int, float, float], bool] | None = None,
+    iteration_offset: int = 0,
+) -> tuple[np.ndarray, int, str, float, float]:
+    """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
+
+    Returns ``(x, steps, reason, theta_residual, noise_residual)`` with reason one of
+    ``"converged"``, ``"iterations"``, ``"time"``, ``"callback"``, ``"stalled"``,
+    ``"numerical"``.  Converged means every gradient component is within
+    ``eps_abs + eps_rel * scale`` where ``scale`` is the largest gradient of any
+    single part of the objective (the terms that must balance at the optimum).
+    """
+    x = np.asarray(x0, dtype=np.float64).copy()
+    radii = screen_radii(problem, x, None, None)
+    problem.rescreen(x, radii)
+    ev = problem.evaluate(x, terms=True)
+    if not np.isfinite(ev[0]):
+        return x, 0, "numerical", np.inf, np.inf
+    noise = slice(problem.sl_eta.stop, problem.size)
+    reach = [0.0]  # how far the lowest cut point may move in one step (set per chunk)
+
+    def objective(z: np.ndarray) -> tuple:
+        value, grad = problem.evaluate(z)
+        return (
+            value,
+            grad,
+            grad,
+            z,
+        )  # the long form: the line search asks first_step, which sees the point
+
+    def first_step(d: np.ndarray, _g: object, _s: object, point: np.ndarray) -> float:
+        # trust regions where the curvature model is poor far from the current point: at most one
+        # unit of log-rationality, logit error rate, log noise scale or log gap between cut points
+        # per step, and the lowest cut point moving by at most the larger of the mean gap and the
+        # spread of the rated rewards (a level with few ratings has little curvature: an unbounded
+        # Newton step sent the lowest cut point to -1e4 on a 5x5 test instance, where its ratings
+        # could only be explained as random answers; the gap alone froze collapsed cut points in
+        # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101)
+        t = 1.0
+        largest = max(
+            float(np.abs(d[noise]).max(initial=0.0)),
+            float(np.abs(d[problem.sl_eta.start + 1 : problem.sl_eta.stop]).max(initial=0.0)),
+        )
+        if largest > MAX_NOISE_STEP:
+            t = MAX_NOISE_STEP / largest
+        if problem.n_eta:
+            move = abs(float(d[problem.sl_eta.start]))
+            if reach[0] > 0 and move * t > reach[0]:
+                t = reach[0] / move
+        return t
+
+    steps = 0
+    stalls = 0
+    k_end = problem.sl_eta.stop
+
+    def residuals(g: np.ndarray) -> tuple[float, float]:
+        return float(np.abs(g[:k_end]).max(initial=0.0)), float(np.abs(g[k_end:]).max(initial=0.0))
+
+    while True:
+        value, grad, scale = ev[0], ev[1], ev[2]
+        tol = eps_abs + eps_rel * max(scale, 1.0)
+        r_theta, r_noise = residuals(grad)
+        if max(r_theta, r_noise) <= tol:
+            return x, steps, "converged", r_theta, r_noise
+        if steps >= max_steps:
+            return x, steps, "iterations", r_theta, r_noise
+        if should_stop():
+            return x, steps, "time", r_theta, r_noise
+        model = MemoryModel(memory, preconditioner(problem, x))
+        if problem.n_eta:
+            eta = problem.eta_of(x)
+            rated = problem.star @ x[problem.sl_theta]
+            reach[0] = max(
+                (float(eta[-1]) - float(eta[0])) / max(problem.n_eta - 1, 1), float(np.std(rated))
+            )
+        out = minimize_quasi_newton(
+            objective,
+            x,
+            model,
+            gtol=tol,
+            max_iterations=min(chunk, max_steps - steps),
+            f0=(value, grad, grad, x),
+            should_stop=should_stop,
+            first_step=first_step,
+        )
+        if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
+            return x, steps, "numerical", r_theta, r_noise
+        moved = out.iterations > 0
+        if moved:  # a new screen around the new point, twice as wide as the chunk moved
+            radii = screen_radii(problem, out.x, x, radii)
+            problem.rescreen(out.x, radii)
+        x = out.x
+        steps += out.iterations
+        ev = problem.evaluate(x, terms=True) if moved else ev
+        r_theta, r_noise = residuals(ev[1])
+        if callback is not None and moved and callback(iteration_offset + steps, r_noise, r_theta):
+            return x, steps, "callback", r_theta, r_noise
+        if not moved and not out.converged:
+            if out.interrupted:
+                return x, steps, "time", r_theta, r_noise
+            stalls += 1
+            if (
+                stalls > 1
+            ):  # a failed line search clears the memory; a second one in a row is final
+                return x, steps, "stalled", r_theta, r_noise
+        else:
+            stalls = 0
+        if out.interrupted and not out.converged:
+            return x, steps, "time", r_theta, r_noise
+
+
+#: Error rates during the lapse-free warm-up of a cold solve (logit: about 6e-6).
+_LAPSE_FREE_LOGIT = -12.0
+#: Oracle noise scale during that warm-up, as a fraction of the oracle values' RMS.
+_TRUSTED_ORACLE = 0.05
+#: Relative tolerance of that warm-up (it only has to find the basin).
+_WARMUP_TOLERANCE = 1e-3
+
+
+def without_lapses_first(
+    problem: LikelihoodProblem,
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    settings: SolverSettings,
+    should_stop: Callable[[], bool],
+    max_steps: int,
+) -> tuple[np.ndarray, int]:
+    """Solve a cold start first with all feedback trusted, then free the noise.
+
+    The error rates are held at about zero and the oracle noise scales at 5% of the
+    values' RMS.  Then every preference and rating pulls on ``theta`` (plain
+    Bradley-Terry and ordered logit: convex for fixed rationalities) and the oracle
+    values pin its scale, so the reward is found from all the feedback before the
+    noise model may explain answers away.  Started with the noise free, the solver can
+    settle in a worse local optimum where answers that contradict a poor early reward
+    are called random, or the oracle values noisy (8x8 tuning seed 100, 25% flipped
+    preferences: error 0.46 against 0.24 on the other seeds; a 5x5 test instance with 8
+    exact oracle values: negative log posterior 116 against 88).
+    Returns the warm-up's end point (error rates reset to the prior's mode) and its steps
+    (at most ``max_steps``: they count against the call's bound, and a bounded call that
+    ends inside the warm-up resumes with the full model).
+    """
+    eps_entries = np.zeros(problem.size, dtype=bool)
+    eps_entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
+    eps_entries[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
+    sigma_entries = np.zeros(problem.size, dtype=bool)
+    sigma_entries[problem.sl_oracle] = True
+    if not (eps_entries.any() or sigma_entries.any()):
+        return x0, 0
+    saved = problem.fixed.copy()
+    x = x0.copy()
+    x[eps_entries] = _LAPSE_FREE_LOGIT
+    x[sigma_entries] = np.log(_TRUSTED_ORACLE * problem.oracle_floor / ORACLE_FLOOR)
+    problem.fixed = saved | eps_entries | sigma_entries
+    try:
+        x, steps, reason, _, _ = minimize_posterior(
+            problem,
+            x,
+            memory,
+            eps_abs=settings.eps_abs,
+            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
+            max_steps=max_steps,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+        )
+    finally:
+        problem.fixed = saved
+    if reason == "numerical":
+        return x0, 0
+    a, b = EPS_PRIOR
+    x[eps_entries] = logit((a - 1) / (a + b - 2))
+    if (
+        sigma_entries.any()
+    ):  # from the residuals the warm-up left (the maximum-likelihood noise scale)
+        res = problem.oracle @ x[problem.sl_theta] - problem.oracle_values
+        g = problem.oracle_group
+        mean_sq = np.bincount(g, weights=res * res) / np.maximum(np.bincount(g), 1)
+        x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor**2))
+    memory.clear()  # pairs of another objective
+    return x, steps

@@ -1,0 +1,428 @@
+"""The likelihood model's problem: the feedback held, the layout of the variables, the starting points.
+
+:class:`LikelihoodProblem` is the negative log posterior of one growing feedback
+snapshot as a function of one flat vector.  It holds the feedback's rows
+(zero-copy views), the source groups, the star levels and the layout; its
+evaluation (:mod:`.objective`), curvature (:mod:`.curvature`), screen
+(:mod:`.screening`), noise estimates (:mod:`.noise`) and report (:mod:`.report`)
+are functions of it, reached through its methods.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.special import logit
+
+from ...feedback import FeedbackSet
+from ...lbfgs import LBFGSMemory, minimize_lbfgs
+from ...maxent import demonstration_nll, maxent_dual
+from ...mdp import MDP
+from ..types import NoiseEstimate
+from . import curvature as _curvature
+from . import noise as _noise
+from . import objective as _objective
+from . import report as _report
+from . import screening as _screening
+from .priors import NOISY_KINDS, ORACLE_FLOOR
+
+__all__ = ["LikelihoodProblem"]
+
+
+class _SourceGroups:
+    """The source group of every item of one kind, kept up to date by appending.
+
+    Groups are numbered in order of first appearance; messages without a source
+    share the group ``""``.
+    """
+
+    def __init__(self) -> None:
+        self._codes: dict[str, int] = {}
+        self._index = np.zeros(64, dtype=np.int64)
+        self.n = 0
+
+    def sync(self, sources: list) -> int:
+        """Append the groups of ``sources[self.n:]``; returns how many were appended."""
+        new = sources[self.n :]
+        if not new:
+            return 0
+        end = self.n + len(new)
+        if end > self._index.size:
+            grown = np.zeros(max(2 * self._index.size, end), dtype=np.int64)
+            grown[: self.n] = self._index[: self.n]
+            self._index = grown
+        codes = self._codes
+        self._index[self.n : end] = np.fromiter(
+            (codes.setdefault(src or "", len(codes)) for src in new),
+            dtype=np.int64,
+            count=len(new),
+        )
+        self.n = end
+        return len(new)
+
+    @property
+    def index(self) -> np.ndarray:
+        """Group of every item, shape ``(n,)``."""
+        return self._index[: self.n]
+
+    @property
+    def names(self) -> list[str]:
+        """Group names, by group number."""
+        return list(self._codes)
+
+
+class LikelihoodProblem:
+    """The negative log posterior of one feedback snapshot, as a function of one flat vector.
+
+    Layout of ``x``: ``theta (K) | eta_0, log(eta_k - eta_{k-1}) (L-1) | (log beta, logit eps)
+    per preference source | (log beta, logit eps) per star-rating source | log sigma per oracle
+    source``; :meth:`eta_of` gives the cut points.
+
+    Parameters
+    ----------
+    mdp : MDP
+    feedback : FeedbackSet
+    l2 : float
+        Prior precision of ``theta``.
+    """
+
+    def __init__(self, mdp: MDP, feedback: FeedbackSet, l2: float) -> None:
+        self.mdp = mdp
+        self.l2 = float(l2)
+        self.n_features = mdp.n_features
+        self.n_eval = 0
+        self._last_curvature: _curvature.Curvature | None = (
+            None  # the last model built (:mod:`.curvature`)
+        )
+        self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
+        self._reset()
+        self.sync(feedback)
+
+    def _reset(self) -> None:
+        k = self.n_features
+        self.visits = np.zeros((self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions))
+        self._demo_lists = 0  # demonstrations with steps counted into ``visits``
+        self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
+        self.levels = np.zeros(0)
+        self._star_level = np.zeros(0, dtype=np.int64)
+        self._oracle_square_sum = 0.0
+        self._held = {kind: 0 for kind in ("demonstration", "preference", "star_rating", "oracle")}
+        self.count_phi_hat = np.zeros(k)
+
+    def sync(self, feedback: FeedbackSet) -> tuple[int, bool]:
+        """Take in the items of ``feedback`` beyond those held, in time proportional to them.
+
+        ``feedback`` only grows between calls (the node's snapshots, a benchmark's
+        set); a set with fewer items of some kind than held is not an extension of
+        it and rebuilds everything.  The rows themselves are never copied: the
+        problem works on the feedback set's own rows (zero-copy CSR views).
+
+        Returns
+        -------
+        appended : int
+            Items taken in.
+        rebuilt : bool
+            Whether everything was rebuilt.
+        """
+        counts = feedback.counts_by_kind()
+        rebuilt = (
+            any(counts[kind] < held for kind, held in self._held.items())
+            or len(feedback.demo_steps) < self._demo_lists
+        )
+        if rebuilt:
+            self._reset()
+        appended = sum(counts.values()) - sum(self._held.values())
+        mdp, k = self.mdp, self.n_features
+        # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
+        if len(feedback.demo_steps) > self._demo_lists:
+            steps = np.concatenate(feedback.demo_steps[self._demo_lists :])
+            keep = (
+                (steps[:, 0] < mdp.horizon)
+                & (steps[:, 1] < mdp.n_states)
+                & (steps[:, 2] >= 0)
+                & (steps[:, 2] < mdp.n_actions)
+            )  # a = -1: an omitted final action, nothing to explain
+            steps = steps[keep]
+            flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
+            self.visits += np.bincount(flat, minlength=self.visits.size).reshape(self.visits.shape)
+            self._demo_lists = len(feedback.demo_steps)
+        self.n_trajectory_demos = self._demo_lists
+        self.n_count_demos = feedback.n_count_demonstrations
+        self.count_phi_hat = (
+            feedback.count_demo_sum / self.n_count_demos if self.n_count_demos else np.zeros(k)
+        )
+        self.n_demonstrations = feedback.n_demonstrations
+        observed = mdp.feature_matrix.T @ (
+            self.visits.sum(axis=(0, 2))
+            if mdp.state_only_features
+            else self.visits.sum(axis=0).ravel()
+        )
+        self.demo_scale = max(
+            float(np.abs(observed).max(initial=0.0)),
+            self.n_count_demos * float(np.abs(self.count_phi_hat).max(initial=0.0)),
+        )
+        # preferences: rows phi(preferred) - phi(rejected)
+        self.pref = feedback.preferences.matrix()
+        self.pref_norms = feedback.preferences.norms
+        # star ratings: rows phi, the level of each among the non-empty levels (all of them again only
+        # when a new level appears, at most once per distinct star value)
+        self.star = feedback.star_ratings.matrix()
+        self.star_norms = feedback.star_ratings.norms
+        stars = feedback.star_ratings.values
+        new_stars = stars[self._held["star_rating"] :]
+        if new_stars.size and not np.isin(new_stars, self.levels).all():
+            self.levels = np.unique(stars)
+            self._star_level = np.searchsorted(self.levels, stars).astype(np.int64)
+        elif new_stars.size:
+            self._star_level = np.concatenate(
+                [self._star_level, np.searchsorted(self.levels, new_stars)]
+            )
+        self.star_level = self._star_level
+        self.n_levels = int(self.levels.size)
+        # oracle values
+        self.oracle = feedback.oracle.matrix()
+        self.oracle_values = feedback.oracle.values
+        new_values = self.oracle_values[self._held["oracle"] :]
+        self._oracle_square_sum += float(new_values @ new_values)
+        rms = (
+            np.sqrt(self._oracle_square_sum / self.oracle_values.size)
+            if self.oracle_values.size
+            else 0.0
+        )
+        self.oracle_floor = max(ORACLE_FLOOR * rms if self.oracle_values.size else 1.0, 1e-6)
+        for kind in NOISY_KINDS:
+            self._groups[kind].sync(feedback.sources[kind])
+        self.pref_group, self.pref_sources = (
+            self._groups["preference"].index,
+            self._groups["preference"].names,
+        )
+        self.star_group, self.star_sources = (
+            self._groups["star_rating"].index,
+            self._groups["star_rating"].names,
+        )
+        self.oracle_group, self.oracle_sources = (
+            self._groups["oracle"].index,
+            self._groups["oracle"].names,
+        )
+        self._held = dict(counts)
+        self._layout()
+        if appended or rebuilt:
+            self._last_curvature = self._screen = None  # built for other feedback
+        return appended, rebuilt
+
+    def _layout(self) -> None:
+        """The slices of ``x`` and the fixed reference rationality, for the items held now."""
+        k = self.n_features
+        self.n_eta = max(self.n_levels - 1, 0) if self.star.shape[0] else 0
+        gp, gs, go = len(self.pref_sources), len(self.star_sources), len(self.oracle_sources)
+        self.sl_theta = slice(0, k)
+        self.sl_eta = slice(k, k + self.n_eta)
+        start = k + self.n_eta
+        self.sl_pref = slice(start, start + 2 * gp)
+        self.sl_star = slice(self.sl_pref.stop, self.sl_pref.stop + 2 * gs)
+        self.sl_oracle = slice(self.sl_star.stop, self.sl_star.stop + go)
+        self.size = self.sl_oracle.stop
+        # the reference rationality: without demonstrations and oracle values the scale of theta is
+        # not identified separately from the rationalities, so one is fixed at 1
+        self.fixed = np.zeros(self.size, dtype=bool)
+        if self.n_demonstrations == 0 and self.oracle.shape[0] == 0:
+            if gp:
+                self.fixed[self.sl_pref.start] = True
+            elif gs and self.n_eta:
+                self.fixed[self.sl_star.start] = True
+
+    # ------------------------------------------------------------------ layout
+    @property
+    def n_items(self) -> int:
+        """Items that enter the likelihood."""
+        return (
+            self.n_demonstrations + self.pref.shape[0] + self.star.shape[0] + self.oracle.shape[0]
+        )
+
+    def initial(self) -> np.ndarray:
+        """A cold start: ``theta = 0``, cut points at the logits of the cumulative level frequencies."""
+        x = np.zeros(self.size)
+        if self.n_eta:
+            counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
+            cum = np.cumsum(counts)[:-1] / counts.sum()
+            self.with_eta(x, logit(np.clip(cum, 1e-6, 1 - 1e-6)))
+        eps0 = logit(0.05)
+        x[self.sl_pref][1::2] = eps0
+        x[self.sl_star][1::2] = eps0
+        if self.oracle.shape[0]:
+            rms = np.sqrt(
+                np.bincount(self.oracle_group, weights=self.oracle_values**2)
+                / np.bincount(self.oracle_group)
+            )
+            x[self.sl_oracle] = np.log(np.maximum(rms, self.oracle_floor))
+        return x
+
+    def cold(
+        self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-3
+    ) -> np.ndarray:
+        """A cold start at the demonstrations' own scale.
+
+        ``theta`` minimises the demonstrations' negative log-likelihood and the prior
+        alone (to a loose relative ``tolerance``); the cut points sit at the quantiles
+        of the rated segments' rewards under it that match the level frequencies.
+        Starting from ``theta = 0`` instead, every quasi-Newton method tried took most
+        of its steps growing ``theta`` to its scale, along which the likelihood is far
+        from quadratic (16x16, 2,500 + 2,500 items: 500+ steps).
+        """
+        x = self.initial()
+        k = self.n_features
+        if self.n_demonstrations:
+
+            def demos(theta: np.ndarray) -> tuple[float, np.ndarray]:
+                value, grad = 0.5 * self.l2 * float(theta @ theta), self.l2 * theta
+                if self.n_trajectory_demos:
+                    v, g = demonstration_nll(self.mdp, theta, self.visits)
+                    value, grad = value + v, grad + g
+                if self.n_count_demos:
+                    v, g = maxent_dual(self.mdp, theta, self.count_phi_hat)
+                    value, grad = value + self.n_count_demos * v, grad + self.n_count_demos * g
+                self.n_eval += 1
+                return value, grad
+
+            gtol = tolerance * max(self.demo_scale, 1.0)
+            out = minimize_lbfgs(
+                demos, np.zeros(k), memory, gtol=gtol, max_iterations=500, should_stop=should_stop
+            )
+            memory.clear()  # pairs of the demonstrations alone, in a different space
+            if np.all(np.isfinite(out.x)):
+                x[self.sl_theta] = out.x
+        if self.n_eta:
+            r = self.star @ x[self.sl_theta]
+            if np.ptp(r) > 0:
+                counts = np.bincount(self.star_level, minlength=self.n_levels).astype(float)
+                cuts = np.quantile(r, np.cumsum(counts)[:-1] / counts.sum())
+                if np.all(np.diff(cuts) > 0):
+                    self.with_eta(x, cuts)
+        return x
+
+    def warm(
+        self,
+        theta: np.ndarray,
+        eta: np.ndarray,
+        levels: np.ndarray,
+        noise: dict[str, tuple[list[str], np.ndarray]],
+    ) -> np.ndarray:
+        """A start from a previous solution, lined up with this snapshot's levels and sources.
+
+        Cut points between levels that were both present before keep their value;
+        new ones are interpolated (by star value) between their neighbours.  Noise
+        parameters are matched by source name; a new source starts at the prior.
+        """
+        x = self.initial()
+        x[self.sl_theta] = theta
+        if self.n_eta:
+            old_mid = 0.5 * (levels[:-1] + levels[1:]) if levels.size > 1 else np.zeros(0)
+            new_mid = 0.5 * (self.levels[:-1] + self.levels[1:])
+            if old_mid.size and eta.size == old_mid.size and np.all(np.diff(eta) > 0):
+                guess = np.interp(new_mid, old_mid, eta)
+                # beyond the old range: keep the old spacing
+                step = float(np.mean(np.diff(eta))) if eta.size > 1 else 1.0
+                spacing = step / max(
+                    float(np.mean(np.diff(old_mid))) if old_mid.size > 1 else 1.0, 1e-12
+                )
+                guess = np.where(
+                    new_mid < old_mid[0], eta[0] - spacing * (old_mid[0] - new_mid), guess
+                )
+                guess = np.where(
+                    new_mid > old_mid[-1], eta[-1] + spacing * (new_mid - old_mid[-1]), guess
+                )
+                if np.all(np.diff(guess) > 0):
+                    self.with_eta(x, guess)
+        for kind, sl, names, width in (
+            ("preference", self.sl_pref, self.pref_sources, 2),
+            ("star_rating", self.sl_star, self.star_sources, 2),
+            ("oracle", self.sl_oracle, self.oracle_sources, 1),
+        ):
+            old_names, values = noise.get(kind, ([], np.zeros((0, width))))
+            where = {n: i for i, n in enumerate(old_names)}
+            block = x[sl].reshape(-1, width)
+            for g, name in enumerate(names):
+                if name in where and values.shape[1:] == (width,):
+                    block[g] = values[where[name]]
+            x[sl] = block.ravel()
+        x[self.fixed] = 0.0
+        return x
+
+    def eta_of(self, x: np.ndarray) -> np.ndarray:
+        """The cut points of ``x``: ``eta_0`` and the logs of the gaps between consecutive cut points.
+
+        The cut points are increasing by construction, so the ordered logit is defined
+        everywhere and a level whose ratings the model calls random can let its band
+        shrink towards zero width (a log-gap towards ``-inf``, where the gradient fades)
+        instead of pressing against a boundary the solver cannot reach: with the cut
+        points themselves as variables, 10 ratings over 10 levels on a 5x5 grid stalled
+        the solver with two cut points 1e-4 apart.
+        """
+        u = x[self.sl_eta]
+        if u.size == 0:
+            return np.zeros(0)
+        return u[0] + np.concatenate([[0.0], np.cumsum(np.exp(u[1:]))])
+
+    def with_eta(self, x: np.ndarray, eta: np.ndarray) -> np.ndarray:
+        """``x`` with its cut-point variables set from increasing cut points ``eta`` (in place; returned)."""
+        eta = np.asarray(eta, dtype=np.float64)
+        if eta.size:
+            x[self.sl_eta] = np.concatenate([eta[:1], np.log(np.diff(eta))])
+        return x
+
+    def eta_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """``d eta / d (eta_0, log gaps)``: ones in the first column, ``exp(u_k)`` below the diagonal."""
+        u = x[self.sl_eta]
+        n = u.size
+        jac = np.zeros((n, n))
+        if n:
+            jac[:, 0] = 1.0
+            gaps = np.exp(u[1:])
+            for col in range(1, n):
+                jac[col:, col] = gaps[col - 1]
+        return jac
+
+    def noise_arrays(self, x: np.ndarray) -> dict[str, tuple[list[str], np.ndarray]]:
+        """The noise parameters of ``x`` per kind: ``(source names, (G, 2) or (G, 1) array)``."""
+        return {
+            "preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
+            "star_rating": (list(self.star_sources), x[self.sl_star].reshape(-1, 2).copy()),
+            "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy()),
+        }
+
+    # ------------------------------------------------------------------ evaluation (other modules)
+    def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
+        """Value and gradient of the negative log posterior at ``x``: :func:`.objective.evaluate`."""
+        return _objective.evaluate(self, x, terms=terms)
+
+    def curvature(self, x: np.ndarray) -> _curvature.Curvature:
+        """The factored curvature model at ``x``: :func:`.curvature.curvature`."""
+        return _curvature.curvature(self, x)
+
+    def gauss_newton(self, x: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton curvature model at ``x``: :func:`.curvature.gauss_newton`."""
+        return _curvature.gauss_newton(self, x)
+
+    def rescreen(self, x: np.ndarray, radii: tuple[float, float, float] | None) -> None:
+        """Screen the rows for the ball of ``radii`` around ``x``: :func:`.screening.rescreen`."""
+        _screening.rescreen(self, x, radii)
+
+    def _screen_at(self, x: np.ndarray) -> _screening.Screen | None:
+        """The screen if ``x`` is in its ball, else None: :func:`.screening.screen_at`."""
+        return _screening.screen_at(self, x)
+
+    # ------------------------------------------------------------------ reporting (other modules)
+    def noise_estimates(self, x: np.ndarray) -> list[NoiseEstimate]:
+        """Every source's noise at ``x``, with intervals: :func:`.noise.noise_estimates`."""
+        return _noise.noise_estimates(self, x)
+
+    def surprises(
+        self, x: np.ndarray, terms: _objective.Terms | None = None
+    ) -> list[tuple[str, int, float, float]]:
+        """Conflicts at ``x``, least probable first: :func:`.report.surprises`."""
+        return _report.surprises(self, x, terms)
+
+    def violations(self, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
+        """Largest violation of each kind's hard constraint: :func:`.report.violations`."""
+        return _report.violations(self, theta, eta)

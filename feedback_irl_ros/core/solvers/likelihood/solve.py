@@ -1,0 +1,259 @@
+"""The likelihood model as one solve call and as a solver object that keeps its problem across calls.
+
+:func:`solve_likelihood` starts cold (at the demonstrations' own scale, then the
+lapse-free warm-up) or warm from a state, runs :func:`.optimize.minimize_posterior`
+and assembles the result; :class:`LikelihoodSolver` keeps the
+:class:`~.problem.LikelihoodProblem`, so that a call takes in only the items
+appended since the previous one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from ...feedback import FeedbackSet
+from ...lbfgs import LBFGSMemory
+from ...mdp import MDP
+from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
+from .optimize import minimize_posterior, without_lapses_first
+from .problem import LikelihoodProblem
+
+__all__ = ["MESSAGES", "REWARMUP_GROWTH", "LikelihoodSolver", "solve_likelihood"]
+
+#: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
+#: one.  Measured (8x8, 100 preferences then +100): the plain warm start called the new answers that
+#: the 100-item reward got wrong random and ended at a negative log posterior of 48 (error rate 0.07),
+#: where the cold solve found 20 (0.009).  A factor keeps the warm-ups to one per 50% growth.
+REWARMUP_GROWTH = 1.5
+
+#: The message of each reason the optimizer stopped.
+MESSAGES = {
+    "converged": "converged: the gradient of the negative log posterior is within tolerance",
+    "iterations": "iteration limit reached; resume with the returned state",
+    "callback": "stopped by the callback; resume with the returned state",
+    "time": "time budget used up; resume with the returned state",
+    "stalled": "the line search made no progress before the tolerance was met; resume with the returned state",
+    "numerical": "non-finite values in the objective; the starting point was kept",
+}
+
+
+def solve_likelihood(
+    mdp: MDP,
+    feedback: FeedbackSet,
+    settings: SolverSettings,
+    *,
+    state: SolverState | None = None,
+    max_iterations: int | None = None,
+    max_seconds: float | None = None,
+    callback: Callable[[int, float, float], bool] | None = None,
+    problem: LikelihoodProblem | None = None,
+) -> SolveResult:
+    """MAP reward weights, cut points and operator noise of the probabilistic model.
+
+    The counterpart of the constraints model for ``settings.model == "likelihood"``
+    (:func:`feedback_irl_ros.core.solvers.solve` calls it): same arguments, same result type.  ``iterations`` counts
+    quasi-Newton steps; ``dual_residual`` is the stationarity in ``(theta, eta)``,
+    ``primal_residual`` in the noise parameters; ``objective`` is the negative log
+    posterior; ``conflicts`` are the surprising items (:func:`.report.surprises`)
+    with their probabilities; ``noise`` the learned :class:`NoiseEstimate` s.  A state
+    of the other model (or none) starts cold.  ``problem``: a problem held from an
+    earlier call (:class:`LikelihoodSolver`), brought up to date with ``feedback``
+    instead of built anew.
+    """
+    t_start = time.perf_counter()
+    deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
+    limit = settings.max_iterations if max_iterations is None else int(max_iterations)
+    if problem is None:
+        problem = LikelihoodProblem(mdp, feedback, settings.l2_weight)
+        appended, rebuilt = problem.n_items, False
+    else:
+        problem.l2 = settings.l2_weight
+        appended, rebuilt = problem.sync(feedback)
+    problem.n_eval = 0
+    setup_seconds = time.perf_counter() - t_start
+    start_state = state if state is not None and state.model == "likelihood" else None
+    warm = start_state is not None
+    if start_state is not None:
+        if start_state.theta.shape != (mdp.n_features,):
+            raise ValueError(
+                f"state.theta: expected shape ({mdp.n_features},), got {start_state.theta.shape}"
+            )
+        x0 = problem.warm(
+            start_state.theta, start_state.eta, start_state.levels, start_state.noise
+        )
+        memory = (
+            start_state.memory
+            if start_state.memory is not None
+            else LBFGSMemory(settings.lbfgs_memory)
+        )
+        if memory.pairs and memory.pairs[0][0].size != problem.size:
+            memory = LBFGSMemory(
+                settings.lbfgs_memory
+            )  # a new source or star level changed the layout
+    total_before = start_state.total_iterations if start_state is not None else 0
+
+    def should_stop() -> bool:
+        return deadline is not None and time.perf_counter() >= deadline
+
+    def run(start: np.ndarray, mem: LBFGSMemory, budget: int, offset: int) -> tuple:
+        return minimize_posterior(
+            problem,
+            start,
+            mem,
+            eps_abs=settings.eps_abs,
+            eps_rel=settings.eps_rel,
+            max_steps=budget,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+            callback=callback,
+            iteration_offset=offset,
+        )
+
+    warmup_steps = 0
+    warmup_items = start_state.warmup_items if start_state is not None else 0
+    if not warm:
+        memory = LBFGSMemory(settings.lbfgs_memory)
+        x0 = problem.cold(memory, should_stop)
+    if not warm or problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1):
+        # cold, or the feedback grew by half since the last warm-up: the previous reward can be
+        # confidently wrong about many new answers, which the lapse mixture would then call random
+        x0, warmup_steps = without_lapses_first(problem, x0, memory, settings, should_stop, limit)
+        warmup_items = problem.n_items
+    x, steps, reason, r_theta, r_noise = run(
+        x0, memory, limit - warmup_steps, total_before + warmup_steps
+    )
+    steps += warmup_steps
+    iteration_seconds = time.perf_counter() - t_start - setup_seconds
+    status = {
+        "converged": SolveStatus.CONVERGED,
+        "iterations": SolveStatus.ITERATION_LIMIT,
+        "callback": SolveStatus.ITERATION_LIMIT,
+        "time": SolveStatus.TIME_LIMIT,
+        "stalled": SolveStatus.ITERATION_LIMIT,
+        "numerical": SolveStatus.NUMERICAL_ERROR,
+    }[reason]
+    message = MESSAGES[reason]
+    if reason == "numerical":
+        x = x0
+    value, _, _, terms = problem.evaluate(x, terms=True)
+    theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
+    ids = feedback.ids
+    conflicts = tuple(
+        Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
+        for kind, i, p, e in problem.surprises(x, terms)
+    )
+    noise = tuple(problem.noise_estimates(x))
+    new_state = SolverState(
+        theta=theta.copy(),
+        eta=eta.copy(),
+        levels=problem.levels.copy(),
+        multipliers={b: np.zeros(0) for b in BLOCKS},
+        rho=0.0,
+        total_iterations=total_before + steps,
+        memory=memory,
+        model="likelihood",
+        noise=problem.noise_arrays(x),
+        warmup_items=warmup_items,
+    )
+    return SolveResult(
+        theta=theta,
+        eta=eta,
+        levels=problem.levels.copy(),
+        multipliers=new_state.multipliers,
+        rho=0.0,
+        status=status,
+        message=message,
+        iterations=steps,
+        primal_residual=r_noise,
+        dual_residual=r_theta,
+        objective=float(value),
+        penalty=0.0,
+        max_violation=problem.violations(theta, eta),
+        conflicts=conflicts,
+        seconds=time.perf_counter() - t_start,
+        warm_start=warm,
+        state=new_state,
+        n_evaluations=problem.n_eval,
+        model="likelihood",
+        noise=noise,
+        setup_seconds=setup_seconds,
+        iteration_seconds=iteration_seconds,
+        appended_rows=appended,
+        rebuilt=rebuilt,
+    )
+
+
+class LikelihoodSolver:
+    """The probabilistic model as a solver object (a ``Solver``), for callers that solve again and again.
+
+    Parameters
+    ----------
+    mdp : MDP
+    settings : SolverSettings, optional
+        Default settings of :meth:`solve`.
+    """
+
+    #: The learning model this solver implements (``SolverSettings.model``).
+    model = "likelihood"
+
+    def __init__(self, mdp: MDP, settings: SolverSettings | None = None) -> None:
+        self.mdp = mdp
+        self.settings = settings or SolverSettings(model="likelihood")
+        self._problem: LikelihoodProblem | None = None
+
+    def solve(
+        self,
+        feedback: FeedbackSet,
+        *,
+        settings: SolverSettings | None = None,
+        state: SolverState | None = None,
+        max_iterations: int | None = None,
+        max_seconds: float | None = None,
+        callback: Callable[[int, float, float], bool] | None = None,
+    ) -> SolveResult:
+        """One bounded call on ``feedback``; see :func:`solve_likelihood`.
+
+        The problem is kept across calls: a call takes in only the items appended
+        since the previous one (:meth:`LikelihoodProblem.sync`), and any state
+        continues (the likelihood model's state is complete: ``theta``, the cut
+        points, the noise and the quasi-Newton memory).
+        """
+        settings = settings or self.settings
+        self.settings = settings
+        with threadpool_limits(limits=1, user_api="blas"):
+            if self._problem is None:
+                t0 = time.perf_counter()
+                self._problem = LikelihoodProblem(self.mdp, feedback, settings.l2_weight)
+                built = time.perf_counter() - t0
+                result = solve_likelihood(
+                    self.mdp,
+                    feedback,
+                    settings,
+                    state=state,
+                    max_iterations=max_iterations,
+                    max_seconds=max_seconds,
+                    callback=callback,
+                    problem=self._problem,
+                )
+                return dataclasses.replace(
+                    result,
+                    setup_seconds=result.setup_seconds + built,
+                    seconds=result.seconds + built,
+                    appended_rows=self._problem.n_items,
+                    rebuilt=True,
+                )
+            return solve_likelihood(
+                self.mdp,
+                feedback,
+                settings,
+                state=state,
+                max_iterations=max_iterations,
+                max_seconds=max_seconds,
+                callback=callback,
+                problem=self._problem,
+            )

@@ -1,0 +1,434 @@
+"""The types both learning models share: settings, the resumable state, the result and its parts.
+
+Both models (:mod:`.constraints`, the paper's ADMM; :mod:`.likelihood`, the
+probabilistic model) take one :class:`SolverSettings`, return one
+:class:`SolveResult` and resume from one :class:`SolverState`, so that a caller
+(the node, ``learn``, the benchmarks) switches models by a setting alone.  The
+multipliers of a state are kept per constraint block (:data:`BLOCKS`), in the
+order of the constraints model's rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from ..lbfgs import LBFGSMemory
+
+__all__ = [
+    "BLOCKS",
+    "DEFAULT_MODEL",
+    "MODELS",
+    "MODEL_L2",
+    "Conflict",
+    "NoiseEstimate",
+    "SolveResult",
+    "SolveStatus",
+    "SolverSettings",
+    "SolverState",
+]
+
+#: Constraint row blocks, in row order; a state's multipliers are kept per block in this order.
+BLOCKS: tuple[str, ...] = ("preference", "oracle", "star_under", "star_over")
+
+
+class SolveStatus(IntEnum):
+    """Why a solve call returned."""
+
+    CONVERGED = 0
+    ITERATION_LIMIT = 1
+    TIME_LIMIT = 2
+    INFEASIBLE = 3
+    NUMERICAL_ERROR = 4
+
+
+#: The learning models: the paper's constraints (ADMM) and the probabilistic feedback model.
+MODELS: tuple[str, ...] = ("constraints", "likelihood")
+#: Default ``l2`` of each model.  The likelihood model's is its prior precision: 0.001 is a
+#: prior standard deviation of about 32 reward units per feature.  Measured on tuning seeds
+#: (8x8, 2 demonstrations, default noise priors), 0.01 shrank theta to a third of the scale
+#: that 0.001 found: clean preferences 0.17 -> 0.10, 500 noisy ratings 0.15 -> 0.11, mixed
+#: with noisy oracle values 0.13 -> 0.06 (0.0001 was no better on the noisy sets).
+MODEL_L2 = {"constraints": 0.01, "likelihood": 0.001}
+#: The model the node, ``learn`` and the demo use unless told otherwise (``SolverSettings`` itself
+#: defaults to the paper's constraints, so that the core API means what it always meant).
+DEFAULT_MODEL = "likelihood"
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Solver options.
+
+    Attributes
+    ----------
+    l2 : float, optional
+        Weight of ``l2/2 |theta|^2``.  Needed: with a few sampled demonstrations
+        the plain dual has no minimiser (unvisited states drive theta to -inf).
+        Default (None): the model's, :data:`MODEL_L2` (0.01 for the constraints,
+        0.001 for the likelihood model, whose prior this is).
+    rho : float
+        Initial penalty.
+    multiplier_cap : float or None
+        ``C``; None means hard constraints.
+    eps_abs, eps_rel : float
+        Absolute and relative tolerances on the KKT residuals.
+    max_iterations : int
+        Default ADMM iteration bound of one call.
+    inner_iterations : int
+        L-BFGS iteration bound of one theta-step.
+    adaptive_rho : bool
+        Residual balancing.
+    rho_min, rho_max : float
+        Bounds for the adaptive penalty.
+    balance_ratio : float
+        Rescale rho when normalized residuals differ by more than this factor.
+    stall_iterations : int
+        Window for infeasibility detection: INFEASIBLE when the primal residual
+        has not fallen for this many iterations at ``rho_max``, each with a
+        theta-step solved to its tolerance.
+    rho_growth : float
+        Factor by which rho grows (or shrinks) when it adapts.  Keep it small:
+        with many nearly active rows a large penalty makes the theta-steps crawl
+        (32x32, 20,000 items: 1,200 evaluations at 10 against 109 at 2).
+    precondition : bool
+        Model the penalty's exact curvature in the theta-step (structured
+        quasi-Newton, see :mod:`.constraints`); False: plain L-BFGS.
+    lbfgs_memory : int
+        Curvature pairs kept by the theta-step's L-BFGS (across calls, too; with
+        ``precondition`` they are pairs of the MaxEnt part alone).
+    screening : bool
+        Evaluate only the rows that can carry a penalty near the iterate
+        (:mod:`.constraints.screening`; exact).  False: every row in every evaluation.
+    model : {"constraints", "likelihood"}
+        The learning model: the paper's hard constraints solved by ADMM
+        (:mod:`.constraints`), or the probabilistic model with learned operator noise
+        (:mod:`.likelihood`; there ``l2`` is the prior precision of ``theta`` and
+        ``max_iterations`` / ``inner_iterations`` count quasi-Newton steps; the
+        ADMM-only fields are ignored).
+    """
+
+    l2: float | None = None
+    rho: float = 30.0
+    multiplier_cap: float | None = None
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
+    max_iterations: int = 2000
+    inner_iterations: int = 20
+    adaptive_rho: bool = True
+    rho_min: float = 1e-6
+    rho_max: float = 1e6
+    balance_ratio: float = 5.0
+    stall_iterations: int = 30
+    rho_growth: float = 2.0
+    precondition: bool = True
+    lbfgs_memory: int = 20
+    screening: bool = True
+    model: str = "constraints"
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {self.model!r}")
+        l2 = MODEL_L2[self.model] if self.l2 is None else self.l2
+        object.__setattr__(self, "l2", l2)
+
+        def positive(name: str, value: float, allow_zero: bool = False) -> None:
+            ok = np.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+            if not ok:
+                raise ValueError(
+                    f"{name}: must be a finite number {'>= 0' if allow_zero else '> 0'}, got {value!r}"
+                )
+
+        positive("l2", l2, allow_zero=True)
+        positive("rho", self.rho)
+        positive("eps_abs", self.eps_abs, allow_zero=True)
+        positive("eps_rel", self.eps_rel, allow_zero=True)
+        positive("rho_min", self.rho_min)
+        positive("rho_max", self.rho_max)
+        if self.multiplier_cap is not None:
+            positive("multiplier_cap", self.multiplier_cap)
+        if self.eps_abs == 0 and self.eps_rel == 0:
+            raise ValueError("eps_abs, eps_rel: at least one tolerance must be > 0")
+        if self.max_iterations < 1 or self.inner_iterations < 1:
+            raise ValueError("max_iterations, inner_iterations: must be >= 1")
+        if self.rho_min > self.rho_max:
+            raise ValueError("rho_min: must not exceed rho_max")
+        for name in ("rho_growth", "balance_ratio"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 1):
+                raise ValueError(f"{name}: must be a finite number > 1, got {value!r}")
+        for name in ("stall_iterations", "lbfgs_memory"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)!r}")
+
+    @property
+    def l2_weight(self) -> float:
+        """``l2`` as a float: the field is None only until ``__post_init__`` puts the model's default there."""
+        return MODEL_L2[self.model] if self.l2 is None else self.l2
+
+    @property
+    def cap(self) -> float:
+        """The cap as a float (``inf`` for hard constraints)."""
+        return np.inf if self.multiplier_cap is None else float(self.multiplier_cap)
+
+
+@dataclass
+class SolverState:
+    """Everything needed to resume: ``theta``, ``eta``, multipliers per block, ``rho``.
+
+    Multipliers are kept per block (see :data:`BLOCKS`) so that rows
+    appended later line up: a longer feedback set pads each block with zeros.  The
+    likelihood model keeps its noise parameters in ``noise`` (per kind: source names
+    and values) and in ``warmup_items`` the number of items at its last trusting
+    warm-up (:mod:`.likelihood`).
+    """
+
+    theta: np.ndarray
+    eta: np.ndarray
+    levels: np.ndarray
+    multipliers: dict[str, np.ndarray]
+    rho: float
+    total_iterations: int = 0
+    memory: LBFGSMemory | None = field(default=None, repr=False, compare=False)
+    model: str = "constraints"
+    noise: dict = field(default_factory=dict)
+    warmup_items: int = 0
+    #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
+    #: passed back to that solver, it continues its run instead of starting one from the state.
+    token: str | None = field(default=None, repr=False, compare=False)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).
+
+        Each block's multipliers are stored sparsely, as its size and the indices and
+        values of its non-zeros (``lam_<block>_size``, ``_index``, ``_value``): at the
+        optimum only the rows near activity carry one (1,000,000 preferences: 8 MB
+        dense, a few kB sparse; a dense save took 0.3-0.5 s).
+        """
+        out = {
+            "theta": self.theta,
+            "eta": self.eta,
+            "levels": self.levels,
+            "rho": np.asarray(self.rho),
+            "total_iterations": np.asarray(self.total_iterations),
+            "model": np.asarray(self.model),
+            "warmup_items": np.asarray(self.warmup_items),
+        }
+        for b in BLOCKS:
+            lam = np.asarray(self.multipliers[b], float)
+            nz = np.flatnonzero(lam)
+            out.update(
+                {
+                    f"lam_{b}_size": np.asarray(lam.size),
+                    f"lam_{b}_index": nz.astype(np.int64),
+                    f"lam_{b}_value": lam[nz],
+                }
+            )
+        for kind, (names, values) in self.noise.items():
+            out[f"noise_{kind}"] = np.asarray(values, float)
+            out[f"noise_sources_{kind}"] = np.asarray(list(names), dtype=str)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SolverState:
+        """Inverse of :meth:`to_arrays`.
+
+        Also reads dense ``lam_<block>`` arrays, as older checkpoints hold; a checkpoint
+        without a model is the constraints model's.
+        """
+        multipliers = {}
+        for b in BLOCKS:
+            if f"lam_{b}" in arrays:
+                multipliers[b] = np.asarray(arrays[f"lam_{b}"], float)
+                continue
+            lam = np.zeros(int(arrays[f"lam_{b}_size"]))
+            index = np.asarray(arrays[f"lam_{b}_index"], np.int64)
+            if index.size and (index.min() < 0 or index.max() >= lam.size):
+                raise ValueError(f"lam_{b}_index: outside the block's {lam.size} rows")
+            lam[index] = np.asarray(arrays[f"lam_{b}_value"], float)
+            multipliers[b] = lam
+        noise = {
+            key[len("noise_") :]: (
+                [str(n) for n in np.asarray(arrays[f"noise_sources_{key[len('noise_') :]}"])],
+                np.asarray(arrays[key], float),
+            )
+            for key in arrays
+            if key.startswith("noise_") and not key.startswith("noise_sources_")
+        }
+        model = str(arrays["model"]) if "model" in arrays else "constraints"
+        if model not in MODELS:
+            raise ValueError(f"model: unknown model {model!r} in the state")
+        return cls(
+            theta=np.asarray(arrays["theta"], float),
+            eta=np.asarray(arrays["eta"], float),
+            levels=np.asarray(arrays["levels"], float),
+            multipliers=multipliers,
+            rho=float(arrays["rho"]),
+            total_iterations=int(arrays["total_iterations"]),
+            model=model,
+            noise=noise,
+            warmup_items=int(arrays.get("warmup_items", 0)),
+        )
+
+
+@dataclass(frozen=True)
+class Conflict:
+    """A feedback item that fights the rest.
+
+    Under the constraints model its multiplier sits at the cap; under the
+    likelihood model its observed answer is surprising (see :mod:`.likelihood`).
+
+    Attributes
+    ----------
+    kind : str
+    index : int
+        Row of the item within its kind.
+    item_id : str or None
+    multiplier : float
+        The multiplier (constraints model; NaN under the likelihood model).
+    probability : float or None
+        Likelihood model: the probability of the observed answer under the model.
+    error_probability : float or None
+        Likelihood model: the posterior probability that the answer is an error.
+    """
+
+    kind: str
+    index: int
+    item_id: str | None
+    multiplier: float
+    probability: float | None = None
+    error_probability: float | None = None
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Outcome of one :func:`solve` call, in the style of ``scipy.optimize.OptimizeResult``.
+
+    Attributes
+    ----------
+    theta : (K,) ndarray
+        Reward weights.
+    eta : (L-1,) ndarray
+        Reward levels between consecutive non-empty star levels ``levels``.
+    levels : (L,) ndarray
+    multipliers : dict of str to ndarray
+        Per constraint block.
+    rho : float
+        Penalty at exit.
+    status : SolveStatus
+    message : str
+    iterations : int
+        ADMM iterations of this call.
+    primal_residual, dual_residual : float
+        KKT residuals at exit (infinity norms, scaled units).
+    objective : float
+        ``G + l2/2 |theta|^2``.
+    penalty : float
+        L1 penalty of remaining violations (0 for hard constraints).
+    max_violation : dict of str to float
+        Largest violation per kind in reward units.
+    conflicts : tuple of Conflict
+        Items at the multiplier cap.
+    seconds : float
+    warm_start : bool
+    state : SolverState
+        Pass back as ``state=`` to resume.
+    n_evaluations : int
+        Evaluations of the augmented Lagrangian (each one MaxEnt dual).
+    n_screened : int
+        Of these, the ones over the working rows alone (:mod:`.constraints.screening`).
+    model : str
+        The model that produced it (:data:`MODELS`).
+    noise : tuple of NoiseEstimate
+        The learned operator noise (likelihood model; empty otherwise).
+    setup_seconds : float
+        Of ``seconds``, the set-up: appending the new feedback to the workspace (or
+        building it), applying settings, preparing the run.
+    iteration_seconds : float
+        Of ``seconds``, the outer iterations (the rest is the report: objective,
+        violations, conflicts).
+    appended_rows : int
+        Constraint rows this call appended to the workspace.
+    rebuilt : bool
+        The workspace was rebuilt (the feedback was not an extension of the one held).
+    continued : bool
+        The call continued an outer iteration that an earlier call's deadline cut short.
+    """
+
+    theta: np.ndarray
+    eta: np.ndarray
+    levels: np.ndarray
+    multipliers: dict
+    rho: float
+    status: SolveStatus
+    message: str
+    iterations: int
+    primal_residual: float
+    dual_residual: float
+    objective: float
+    penalty: float
+    max_violation: dict
+    conflicts: tuple
+    seconds: float
+    warm_start: bool
+    state: SolverState
+    n_evaluations: int = 0
+    n_screened: int = 0
+    model: str = "constraints"
+    noise: tuple = ()
+    setup_seconds: float = 0.0
+    iteration_seconds: float = 0.0
+    appended_rows: int = 0
+    rebuilt: bool = False
+    continued: bool = False
+
+    @property
+    def success(self) -> bool:
+        """True when converged."""
+        return self.status == SolveStatus.CONVERGED
+
+    @property
+    def resumable(self) -> bool:
+        """True when more iterations would continue the progress."""
+        return self.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+
+
+@dataclass(frozen=True)
+class NoiseEstimate:
+    """The learned noise of one source of one feedback kind.
+
+    Attributes
+    ----------
+    kind : str
+    source : str
+        ``""`` for messages without a ``source``.
+    n_items : int
+    rationality : float or None
+        ``beta`` (preferences, star ratings): 1 = as rational as the demonstrator.
+    rationality_interval : (float, float) or None
+        Approximate 95% interval (Laplace, conditional on ``theta``).
+    error_rate : float or None
+        ``eps``: probability of a random answer.
+    error_rate_interval : (float, float) or None
+    noise_scale : float or None
+        ``sigma`` of oracle values, in reward units.
+    noise_scale_interval : (float, float) or None
+    fixed : bool
+        True when ``beta`` is the reference (fixed at 1; see the module docstring).
+    """
+
+    kind: str
+    source: str
+    n_items: int
+    rationality: float | None = None
+    rationality_interval: tuple[float, float] | None = None
+    error_rate: float | None = None
+    error_rate_interval: tuple[float, float] | None = None
+    noise_scale: float | None = None
+    noise_scale_interval: tuple[float, float] | None = None
+    fixed: bool = False
+
+    def as_dict(self) -> dict:
+        """JSON-ready form (for ``learner_status`` and results)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
