@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.admm import SolveResult, SolverSettings, solve
 from .core.feedback import KINDS, FeedbackSet
 from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP, MDPValidationError, load_mdp
+from .core.solvers import SolveResult, SolverSettings, solve
 from .io.messages import (
     MessageError,
     MessageLimits,
@@ -167,7 +167,7 @@ def write_result(path: str | Path, mdp: MDP, result: SolveResult, counts: dict[s
     ``conflict_error_probabilities`` (likelihood model: the observed answer's probability and
     the posterior probability that it is an error; NaN under the constraints model),
     ``noise`` (the learned operator noise as a JSON array of
-    :class:`~feedback_irl_ros.core.likelihood.NoiseEstimate` s), ``counts`` (items per kind in
+    :class:`~feedback_irl_ros.core.solvers.NoiseEstimate` s), ``counts`` (items per kind in
     ``kinds``) and ``lam_<block>``.
     """
     kinds = ["preference", "star_rating", "oracle"]

@@ -22,12 +22,13 @@ from feedback_irl_ros.core import (
     gridworld,
     solve,
 )
-from feedback_irl_ros.core.admm import SolverState
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.lbfgs import LBFGSMemory
-from feedback_irl_ros.core.likelihood import LikelihoodProblem, _SourceGroups, minimize_posterior
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import sample_trajectories, trajectory_steps, uniform_policy
+from feedback_irl_ros.core.solvers import SolverState
+from feedback_irl_ros.core.solvers.likelihood.optimize import minimize_posterior
+from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem, _SourceGroups
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 LIKELIHOOD = SolverSettings(model="likelihood")
@@ -478,7 +479,7 @@ def test_an_append_costs_the_new_items_only(world):
 
 
 def _screened_setup(world, monkeypatch):
-    import feedback_irl_ros.core.likelihood as lik
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
 
     monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
     fb, _ = _feedback(world, flip=0.1, seed=15, n_pref=200, n_star=80, n_oracle=5)
@@ -534,7 +535,7 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
 
 
 def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatch):
-    import feedback_irl_ros.core.likelihood as lik
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
 
     fb, _ = _feedback(world, flip=0.1, seed=16, n_pref=300, n_star=100, n_oracle=5)
     plain = solve(world[0], fb, LIKELIHOOD)
@@ -549,7 +550,7 @@ def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatc
 
 
 def test_the_scale_curve_leaves_every_answer_probability_unchanged(world):
-    from feedback_irl_ros.core.likelihood import _scaled
+    from feedback_irl_ros.core.solvers.likelihood.scale import scaled as _scaled
 
     fb, _ = _feedback(world, n_oracle=0, seed=21)
     problem = LikelihoodProblem(world[0], fb, l2=0.001)
@@ -562,7 +563,8 @@ def test_the_scale_curve_leaves_every_answer_probability_unchanged(world):
 
 
 def test_the_scale_step_walks_back_along_the_curve_to_the_optimum(world):
-    from feedback_irl_ros.core.likelihood import _scale_step, _scaled
+    from feedback_irl_ros.core.solvers.likelihood.scale import scale_step as _scale_step
+    from feedback_irl_ros.core.solvers.likelihood.scale import scaled as _scaled
 
     fb, _ = _feedback(world, n_demos=2, seed=22)
     result = solve(world[0], fb, LIKELIHOOD)

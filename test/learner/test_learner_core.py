@@ -18,7 +18,7 @@ import pytest
 
 from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
-from feedback_irl_ros.core.likelihood import LikelihoodSolver
+from feedback_irl_ros.core.solvers import LikelihoodSolver
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import (
     LearnerConfig,
