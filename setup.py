@@ -27,6 +27,7 @@ setup(
         "referencing",
         "pyyaml",
         "mcap>=1.1",
+        "rosbags>=0.11",
         "threadpoolctl>=3",
     ],
     extras_require={
@@ -34,7 +35,6 @@ setup(
         "test": [
             "pytest>=7",
             "pytest-timeout",
-            "rosbags>=0.10",
             "mcap-ros2-support>=0.5",
             "matplotlib>=3.6",
         ],

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Benchmark of rosbag2/MCAP recording (:mod:`feedback_irl_ros.io.bags`).
+"""Benchmark of rosbag2/MCAP recording (:mod:`feedback_irl_ros.io.bag`).
 
 Records ``--messages`` 20-step preference JSON messages (~400 bytes) as
 ``std_msgs/msg/String`` and reports:
@@ -29,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from feedback_irl_ros.io.bags import BagReader, BagWriter, TopicInfo, serialize_string
+from feedback_irl_ros.io.bag import BagReader, BagWriter, TopicInfo, serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 
 

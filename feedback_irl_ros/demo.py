@@ -499,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             import warnings
 
-            from .io.bags import BagReader
+            from .io.bag import BagReader
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

@@ -1839,7 +1839,7 @@ def _make_node_class() -> type:
     from std_msgs.msg import Float64MultiArray, String
     from std_srvs.srv import Trigger
 
-    from .io.bags import BagWriter, TopicInfo
+    from .io.bag import BagWriter, TopicInfo
     from .ros_conversions import (
         DIAGNOSTICS_QOS,
         EVENT_QOS,

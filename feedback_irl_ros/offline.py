@@ -79,7 +79,7 @@ def _is_bag(path: Path) -> bool:
 def _bag_messages(
     path: Path, mdp: MDP, max_stars: int, limits: MessageLimits
 ) -> Iterator[tuple[str, object]]:
-    from .io.bags import BagReader, deserialize_string  # local: only needed for bags
+    from .io.bag import BagReader, deserialize_string  # local: only needed for bags
 
     reader = BagReader(path)
     topics = {

@@ -2,7 +2,7 @@
 
 Each bag is what ``ros2 bag record`` of an operator station's feedback topics
 would hold: rosbag2 MCAP, ``std_msgs/msg/String`` JSON on ``/feedback/<kind>``,
-written with the project's own :class:`feedback_irl_ros.io.bags.BagWriter`.
+written with the project's own :class:`feedback_irl_ros.io.bag.BagWriter`.
 All bags are for the node's default MDP, ``gridworld:8`` (T = 20), with the true
 reward drawn from ``numpy.random.default_rng(SEED).uniform(0, 100, 64)``; the
 true reward is also stored in each bag's ``custom_data``.
@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from feedback_irl_ros.core.gridworld import gridworld
-from feedback_irl_ros.io.bags import BagWriter, TopicInfo, serialize_string
+from feedback_irl_ros.io.bag import BagWriter, TopicInfo, serialize_string
 from feedback_irl_ros.io.messages import encode_message
 from feedback_irl_ros.synthetic_messages import SyntheticStation
 

@@ -10,7 +10,7 @@ import pytest
 
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.core.metrics import misprediction_error
-from feedback_irl_ros.io.bags import BagReader
+from feedback_irl_ros.io.bag import BagReader
 from feedback_irl_ros.offline import learn, load_feedback
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"

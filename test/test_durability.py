@@ -18,7 +18,7 @@ import pytest
 from conftest import NodeProcess, learner_args, start_sender
 
 from feedback_irl_ros.core import gridworld
-from feedback_irl_ros.io.bags import BagReader, deserialize_string
+from feedback_irl_ros.io.bag import BagReader, deserialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 

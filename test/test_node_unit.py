@@ -19,7 +19,7 @@ from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
 from feedback_irl_ros.core.admm import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.core.likelihood import LikelihoodSolver
-from feedback_irl_ros.io.bags import serialize_string
+from feedback_irl_ros.io.bag import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import (
     LearnerConfig,
@@ -559,7 +559,7 @@ def test_multiarray_layout_round_trip():
     np.testing.assert_array_equal(back, policy)
     from rclpy.serialization import serialize_message
 
-    from feedback_irl_ros.io.bags import deserialize_float64_multiarray
+    from feedback_irl_ros.io.bag import deserialize_float64_multiarray
 
     wire, wire_labels = deserialize_float64_multiarray(serialize_message(msg))
     assert wire_labels == ["t", "s", "a"]
