@@ -95,7 +95,7 @@ class SparseCounts:
 
 
 def segment_feature_counts(
-    mdp: MDP, states: Sequence[int], actions: Sequence[int] | None = None
+    mdp: MDP, states: Sequence[int] | np.ndarray, actions: Sequence[int] | np.ndarray | None = None
 ) -> SparseCounts:
     """Feature count ``sum_t phi(s_t, a_t)`` of a state-action segment.
 

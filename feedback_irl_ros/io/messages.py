@@ -47,7 +47,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from typing import Any
@@ -442,7 +442,7 @@ def _schema_error(error: ValidationError, ambiguous_one_of: bool) -> MessageErro
             )
     if keyword == "type":
         types = value if isinstance(value, list) else [value]
-        want = " or ".join(_ARTICLE.get(t, t) for t in types)
+        want = " or ".join(_ARTICLE.get(str(t), str(t)) for t in types)
         return MessageError(path, f"must be {want}, got {_describe(instance)}")
     if keyword == "minimum":
         return MessageError(path, f"must be >= {value}, got {_short(instance)}")
@@ -512,15 +512,16 @@ def _finite_array(values: list, field: str) -> np.ndarray:
         arr = np.asarray(values, dtype=np.float64)
     except OverflowError:  # an integer too large for a float
         arr = None
-    if arr is None or not np.isfinite(arr).all():
-        for i, v in enumerate(values):
-            try:
-                finite = math.isfinite(float(v))
-            except OverflowError:
-                finite = False
-            if not finite:
-                raise MessageError(f"{field}[{i}]", f"must be a finite number, got {_short(v)}")
-    return arr
+    if arr is not None and np.isfinite(arr).all():
+        return arr
+    for i, v in enumerate(values):
+        try:
+            finite = math.isfinite(float(v))
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise MessageError(f"{field}[{i}]", f"must be a finite number, got {_short(v)}")
+    raise MessageError(field, "must hold finite numbers")  # not reached: some entry is not finite
 
 
 def _check_finite(value: Any, field: str) -> float:
@@ -883,7 +884,7 @@ class FeedbackFileReader(Iterator[ParsedMessage]):
         """Close the file early (it closes by itself when exhausted)."""
         self._lines.close()
 
-    def _generate(self) -> Iterator[ParsedMessage]:
+    def _generate(self) -> Generator[ParsedMessage, None, None]:
         with open(self.path, "rb") as fh:
             for lineno, raw in enumerate(fh, start=1):
                 if lineno == 1 and raw.startswith(b"\xef\xbb\xbf"):

@@ -167,7 +167,9 @@ def load_schema(kind_or_file: str) -> dict[str, Any]:
 
 def _refuse_retrieval(uri: str) -> Resource:
     """Registry fallback: never fetch an unknown ``$ref`` (no network, no filesystem)."""
-    raise NoSuchResource(ref=uri)
+    # referencing's attrs classes are declared with the pre-PEP 681 ``__dataclass_transform__``,
+    # which mypy does not read: it sees no ``ref`` field (nor ``Registry(retrieve=...)`` below).
+    raise NoSuchResource(ref=uri)  # type: ignore[call-arg]
 
 
 @functools.cache
@@ -185,7 +187,8 @@ def schema_registry() -> Registry:
         )
         for name in SCHEMA_FILES
     ]
-    return Registry(retrieve=_refuse_retrieval).with_resources(resources).crawl()
+    registry: Registry = Registry(retrieve=_refuse_retrieval)  # type: ignore[call-arg]
+    return registry.with_resources(resources).crawl()
 
 
 def _is_strict_integer(checker: Any, instance: Any) -> bool:
@@ -277,7 +280,7 @@ def _make_fast_one_of(generic: Any) -> Any:
 
 
 @functools.cache
-def _validator_class(base: type) -> type:
+def _validator_class(base: type[Validator]) -> type[Validator]:
     """``base`` with strict integers and fast ``items``/``oneOf`` keywords (a new class, not registered globally)."""
     type_checker = base.TYPE_CHECKER.redefine("integer", _is_strict_integer)
     return validators.extend(

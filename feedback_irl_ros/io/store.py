@@ -79,6 +79,7 @@ _SQLITE_MAGIC = b"SQLite format 3\x00"
 _SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
 _SIGNATURE_FIELDS = ("n_states", "n_actions", "n_features", "horizon", "digest")
 _REQUIRED_TABLES = ("meta", "items", "checkpoint")
+_SAVEZ_PARAMETERS = ("file", "allow_pickle")  # names np.savez would not store as arrays
 
 _SCHEMA_SQL = """
 CREATE TABLE meta (
@@ -497,9 +498,9 @@ class FeedbackStore:
             "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT(item_id) DO NOTHING",
             row,
         )
-        if cur.rowcount == 0:
+        if cur.rowcount == 0 or cur.lastrowid is None:
             return None
-        return int(cur.lastrowid)
+        return cur.lastrowid
 
     def append(
         self,
@@ -736,8 +737,11 @@ class FeedbackStore:
                 raise TypeError(
                     f"checkpoint array {name!r} has object dtype; only numeric arrays are stored"
                 )
+            if str(name) in _SAVEZ_PARAMETERS:
+                raise ValueError(f"checkpoint array name {name!r} is a parameter of np.savez")
             clean[str(name)] = a
-        np.savez(buf, **clean)
+        # np.savez(file, *args, allow_pickle, **kwds): no name is one of its parameters (checked above)
+        np.savez(buf, **clean)  # type: ignore[arg-type]
         blob = buf.getvalue()
         meta_text = json.dumps(dict(meta), sort_keys=True)
         digest = hashlib.sha256(blob).hexdigest()
