@@ -76,7 +76,21 @@ def _check_text(text: str, what: str) -> None:
 
 
 def _serialize(message: object, msgtype: str) -> bytes:
-    return bytes(TYPESTORE.serialize_cdr(message, msgtype, little_endian=True))
+    """Little-endian CDR of ``message`` with the type store's generated serializer.
+
+    This is what ``TYPESTORE.serialize_cdr`` runs, without its read-only
+    view, which costs a copy.  Measured in one process against the
+    hand-written codec this replaced, on ``benchmarks/bench_bags.py``'s
+    recording loop (serialize_string + BagWriter.write, 100,000 messages,
+    6 interleaved repeats each, noisy 2-core machine): write rate
+    ``serialize_cdr`` x0.87-0.88 of the hand-written codec's (process CPU
+    time and wall-clock medians), this function x0.92 (CPU) / x1.00 (wall).
+    """
+    msgdef = TYPESTORE.get_msgdef(msgtype)
+    raw = bytearray(4 + msgdef.getsize_cdr(0, message, TYPESTORE))
+    raw[1] = 1  # encapsulation CDR_LE: 00 01 00 00
+    msgdef.serialize_cdr_le(memoryview(raw)[4:], 0, message, TYPESTORE)
+    return bytes(raw)
 
 
 def _deserialize(data: bytes | bytearray | memoryview, msgtype: str) -> Any:
