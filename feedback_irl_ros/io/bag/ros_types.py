@@ -75,16 +75,19 @@ def _check_text(text: str, what: str) -> None:
         raise ValueError(f"ROS strings cannot contain NUL characters ({what})")
 
 
+# Library CDR instead of the hand-written codec it replaced (issue 11, measured against 3d87b62 in one
+# process, interleaved repeats of benchmarks/bench_bags.py's recording loop serialize_string +
+# BagWriter.write, on the shared 2-core machine at load 5-9): serialize_string 1.57 -> 2.90 us
+# (best of 150 x 2,000 messages); write rate library / hand-written x0.89 median, x1.03 best-of
+# (150 x 2,000), x0.86 wall / x0.91 CPU-time medians (6 x 100,000), x0.77 / x0.81 (16 x 30,000,
+# load 8.6); going through TYPESTORE.serialize_cdr (a read-only view, then a copy) measured x0.87
+# / x0.88 (6 x 100,000). So about the issue's 10% limit, within this machine's noise. The node's
+# recording never serializes here: it writes the raw CDR its subscriptions receive and rclpy's
+# serialize_message of what it publishes; scripts/make_bags.py, tests and the benchmark do.
 def _serialize(message: object, msgtype: str) -> bytes:
     """Little-endian CDR of ``message`` with the type store's generated serializer.
 
-    This is what ``TYPESTORE.serialize_cdr`` runs, without its read-only
-    view, which costs a copy.  Measured in one process against the
-    hand-written codec this replaced, on ``benchmarks/bench_bags.py``'s
-    recording loop (serialize_string + BagWriter.write, 100,000 messages,
-    6 interleaved repeats each, noisy 2-core machine): write rate
-    ``serialize_cdr`` x0.87-0.88 of the hand-written codec's (process CPU
-    time and wall-clock medians), this function x0.92 (CPU) / x1.00 (wall).
+    What ``TYPESTORE.serialize_cdr`` runs, without its read-only view (which costs a copy).
     """
     msgdef = TYPESTORE.get_msgdef(msgtype)
     raw = bytearray(4 + msgdef.getsize_cdr(0, message, TYPESTORE))
