@@ -75,15 +75,15 @@ def _check_text(text: str, what: str) -> None:
         raise ValueError(f"ROS strings cannot contain NUL characters ({what})")
 
 
-# Library CDR instead of the hand-written codec it replaced (issue 11, measured against 3d87b62 in one
-# process, interleaved repeats of benchmarks/bench_bags.py's recording loop serialize_string +
-# BagWriter.write, on the shared 2-core machine at load 5-9): serialize_string 1.57 -> 2.90 us
-# (best of 150 x 2,000 messages); write rate library / hand-written x0.89 median, x1.03 best-of
-# (150 x 2,000), x0.86 wall / x0.91 CPU-time medians (6 x 100,000), x0.77 / x0.81 (16 x 30,000,
-# load 8.6); going through TYPESTORE.serialize_cdr (a read-only view, then a copy) measured x0.87
-# / x0.88 (6 x 100,000). So about the issue's 10% limit, within this machine's noise. The node's
-# recording never serializes here: it writes the raw CDR its subscriptions receive and rclpy's
-# serialize_message of what it publishes; scripts/make_bags.py, tests and the benchmark do.
+# Library CDR instead of the hand-written codec it replaced (issue 11). Measured against 3d87b62 in one
+# process, the two interleaved, on benchmarks/bench_bags.py's recording loop (serialize_string +
+# BagWriter.write), shared 2-core machine at load 2.4-3.3: best of 150 x 2,000 messages 99,163 ->
+# 90,486 msgs/s (37.8 -> 34.5 MiB/s CDR), x0.91, median of the paired ratios x0.91; serialize_string
+# 1.52 -> 2.33 us; 4 x 100,000 messages: medians x0.97 wall-clock, x0.93 CPU time. So under the
+# issue's 10% limit (at load 5-9 the spread was x0.77-x1.03). TYPESTORE.serialize_cdr itself (a
+# read-only view, then a copy) measured x0.87-x0.88 at load 5. The node's recording never
+# serializes here: it writes the raw CDR its subscriptions receive and rclpy's serialize_message
+# of what it publishes; scripts/make_bags.py, the tests and the benchmark do.
 def _serialize(message: object, msgtype: str) -> bytes:
     """Little-endian CDR of ``message`` with the type store's generated serializer.
 
