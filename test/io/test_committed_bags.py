@@ -11,7 +11,7 @@ import pytest
 
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.core.metrics import misprediction_error
-from feedback_irl_ros.io.bags import BagReader, deserialize_string
+from feedback_irl_ros.io.bag import BagReader, deserialize_string
 from feedback_irl_ros.offline import learn, load_feedback
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"

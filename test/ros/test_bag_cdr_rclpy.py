@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from feedback_irl_ros.io.bags import (
+from feedback_irl_ros.io.bag import (
     BagReader,
     BagWriter,
     TopicInfo,

@@ -18,7 +18,7 @@ import pytest
 from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.core.solvers import DEFAULT_MODEL, MODEL_L2
-from feedback_irl_ros.io.bags import serialize_string
+from feedback_irl_ros.io.bag import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner_node import StartupError
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward

@@ -24,7 +24,7 @@ def test_multiarray_layout_round_trip():
     np.testing.assert_array_equal(back, policy)
     from rclpy.serialization import serialize_message
 
-    from feedback_irl_ros.io.bags import deserialize_float64_multiarray
+    from feedback_irl_ros.io.bag import deserialize_float64_multiarray
 
     wire, wire_labels = deserialize_float64_multiarray(serialize_message(msg))
     assert wire_labels == ["t", "s", "a"]
