@@ -47,7 +47,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "learner = feedback_irl_ros.learner_node:main",
+            "learner = feedback_irl_ros.nodes.learner_node:main",
             "operator_sim = feedback_irl_ros.operator_sim:main",
             "feedback_irl = feedback_irl_ros.__main__:main",
         ],

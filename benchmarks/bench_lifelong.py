@@ -68,9 +68,9 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)
 import numpy as np  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
-from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
-from feedback_irl_ros.learner_node import MAX_BATCH, LearnerConfig, LearnerCore  # noqa: E402
+from feedback_irl_ros.learner import MAX_BATCH, LearnerConfig, LearnerCore  # noqa: E402
+from feedback_irl_ros.nodes.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
 
 GRID = 20
@@ -155,7 +155,7 @@ class Watcher:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64MultiArray, String
 
-        from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
+        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
 
         self.status: list[tuple[float, dict]] = []
         self.weights: list[float] = []
@@ -312,7 +312,7 @@ def run_node(
         "learner",
         [
             "-m",
-            "feedback_irl_ros.learner_node",
+            "feedback_irl_ros.nodes.learner_node",
             "--ros-args",
             "-r",
             f"__ns:={ns}",

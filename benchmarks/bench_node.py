@@ -56,7 +56,7 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)
 import numpy as np  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
-from feedback_irl_ros.demo import _Child, _child_env  # noqa: E402
+from feedback_irl_ros.nodes.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward  # noqa: E402
 
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
@@ -68,7 +68,7 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import String
-from feedback_irl_ros.ros_conversions import FEEDBACK_QOS
+from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS
 path, namespace, name, rate = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
 items = [json.loads(line) for line in open(path, encoding="utf-8")]
 rclpy.init()
@@ -106,7 +106,7 @@ class Watcher:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64MultiArray, String
 
-        from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
+        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
 
         self.status: list[tuple[float, dict]] = []
         self.weights: list[float] = []
@@ -165,7 +165,7 @@ class Watcher:
 
 
 def learner(tmp: Path, namespace: str, params: dict[str, Any]) -> _Child:
-    args = ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
+    args = ["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
     for key, value in params.items():
         args += ["-p", f"{key}:={value}"]
     return _Child(

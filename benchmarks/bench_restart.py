@@ -34,7 +34,7 @@ from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.io.messages import parse_stored_message
 from feedback_irl_ros.io.reduced import encode_item
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import LearnerCore
+from feedback_irl_ros.learner import LearnerCore
 
 
 def preference_text(i: int, rng: random.Random, n_states: int, steps: int = 20) -> str:

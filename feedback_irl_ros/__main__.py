@@ -29,10 +29,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 _ROS_COMMANDS = {
-    "learner": "feedback_irl_ros.learner_node",
+    "learner": "feedback_irl_ros.nodes.learner_node",
     "operator-sim": "feedback_irl_ros.operator_sim",
-    "demo": "feedback_irl_ros.demo",
-    "replay": "feedback_irl_ros.replay",
+    "demo": "feedback_irl_ros.nodes.demo",
+    "replay": "feedback_irl_ros.nodes.replay",
 }
 
 

@@ -46,8 +46,8 @@ from .core.mdp import MDP
 from .core.metrics import misprediction_probability
 from .core.sampling import Trajectory, sample_trajectories, uniform_policy
 from .io.messages import TOPIC_FOR_KIND, encode_message
-from .learner_node import mdp_from_spec
-from .node_main import StartupError, run_node
+from .learner.startup import mdp_from_spec
+from .nodes.run import StartupError, run_node
 
 __all__ = ["NODE_NAME", "FeedbackGenerator", "PolicyEvaluator", "main", "true_reward"]
 
@@ -278,7 +278,7 @@ def _make_node_class() -> type:
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray, String
 
-    from .ros_conversions import (
+    from .nodes.ros_conversions import (
         EVENT_QOS,
         FEEDBACK_QOS,
         LATCHED_QOS,

@@ -10,7 +10,7 @@ destroys it, unsynchronised with that thread.  This script registers many
 executors down meanwhile: it dies with SIGSEGV in ``rcl_trigger_guard_condition``
 on the signal thread in a good fraction of the runs (5 of 16 runs of
 ``3000`` here, rclpy 7.1.6).  With ``--no-rclpy-handlers`` (what
-``feedback_irl_ros.node_main`` does: ``SignalHandlerOptions.NO`` and a Python
+``feedback_irl_ros.nodes.run`` does: ``SignalHandlerOptions.NO`` and a Python
 handler of its own) the signal thread never runs and it survives.
 
 Usage::

@@ -77,7 +77,7 @@ BAD_OUTPUT = (
     "core dumped",
 )
 _MODULE = {
-    "learner": "feedback_irl_ros.learner_node",
+    "learner": "feedback_irl_ros.nodes.learner_node",
     "operator_sim": "feedback_irl_ros.operator_sim",
 }
 _KINDS = ("demonstration", "preference", "star_rating", "oracle")
@@ -177,7 +177,7 @@ class Harness:
         """Feed ``namespace``'s feedback topics and follow its ``learner_status``."""
         from std_msgs.msg import String
 
-        from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
+        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
 
         with self._lock:
             sub = self.node.create_subscription(
@@ -197,7 +197,11 @@ class Harness:
         """Listen on ``namespace``'s feedback topics and offer it a latched policy to evaluate."""
         from std_msgs.msg import Float64MultiArray, String
 
-        from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, LATCHED_QOS, array_to_multiarray
+        from feedback_irl_ros.nodes.ros_conversions import (
+            FEEDBACK_QOS,
+            LATCHED_QOS,
+            array_to_multiarray,
+        )
 
         with self._lock:
             self._received[namespace] = 0

@@ -83,7 +83,7 @@ class NodeProcess:
     Parameters
     ----------
     args : sequence of str
-        Arguments after ``python`` (e.g. ``["-m", "feedback_irl_ros.learner_node", "--ros-args", ...]``).
+        Arguments after ``python`` (e.g. ``["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", ...]``).
     log_path : Path
         stdout and stderr go here (never a pipe that could fill up and block the child).
     env : dict, optional
@@ -158,8 +158,8 @@ class NodeProcess:
 
 
 def learner_args(namespace: str, **params: Any) -> list[str]:
-    """``-m feedback_irl_ros.learner_node --ros-args -r __ns:=<ns> -p k:=v ...``."""
-    args = ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
+    """``-m feedback_irl_ros.nodes.learner_node --ros-args -r __ns:=<ns> -p k:=v ...``."""
+    args = ["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
     params.setdefault("store_path", "none")
     for key, value in params.items():
         args += ["-p", f"{key}:={_param_text(value)}"]
@@ -180,7 +180,7 @@ import rclpy
 from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import String
-from feedback_irl_ros.ros_conversions import FEEDBACK_QOS
+from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS
 path, namespace, name, wait_s = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
 items = [json.loads(line) for line in open(path, encoding="utf-8")]
 rclpy.init()
@@ -360,7 +360,7 @@ class Learner:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64MultiArray, String
 
-        from feedback_irl_ros.ros_conversions import DIAGNOSTICS_QOS, EVENT_QOS, LATCHED_QOS
+        from feedback_irl_ros.nodes.ros_conversions import DIAGNOSTICS_QOS, EVENT_QOS, LATCHED_QOS
 
         self.client = client
         self.ns = namespace

@@ -18,8 +18,8 @@ import pytest
 from conftest import NodeProcess, RosClient, ros_env, start_sender
 
 from feedback_irl_ros.core import gridworld
+from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, multiarray_to_array
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
-from feedback_irl_ros.ros_conversions import FEEDBACK_QOS, multiarray_to_array
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -73,7 +73,7 @@ def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path)
 def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_client: RosClient):
     from std_msgs.msg import Float64MultiArray, String
 
-    from feedback_irl_ros.ros_conversions import LATCHED_QOS
+    from feedback_irl_ros.nodes.ros_conversions import LATCHED_QOS
 
     learner = start_learner(solve_period=0.2)
     start_sender(tmp_path, "station_b", learner.ns, messages("gridworld:8", 3))
@@ -367,7 +367,7 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
 
     ns = f"/t_default_{int(time.time()) % 10000}"
     proc = NodeProcess(
-        ["-m", "feedback_irl_ros.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
+        ["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
         tmp_path / "default.log",
         env=ros_env(XDG_DATA_HOME=str(tmp_path / "xdg")),
     )
@@ -406,7 +406,7 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
 ):
     from std_msgs.msg import String
 
-    from feedback_irl_ros.ros_conversions import EVENT_QOS
+    from feedback_irl_ros.nodes.ros_conversions import EVENT_QOS
 
     learner = start_learner(mdp="gridworld:5", solve_period=0.2)
     evaluation = ros_client.subscribe(String, f"{learner.ns}/operator_sim/evaluation", EVENT_QOS)
@@ -474,7 +474,7 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     proc = NodeProcess(
         [
             "-m",
-            "feedback_irl_ros.demo",
+            "feedback_irl_ros.nodes.demo",
             "--duration",
             "12",
             "--out",

@@ -15,19 +15,21 @@ from typing import Any
 import numpy as np
 import pytest
 
-from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
 from feedback_irl_ros.core.admm import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.core.likelihood import LikelihoodSolver
 from feedback_irl_ros.io.bags import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import (
+from feedback_irl_ros.learner import (
     LearnerConfig,
     LearnerCore,
     StartupError,
     mdp_from_spec,
+    reports,
     resolve_store_path,
+    worker,
 )
+from feedback_irl_ros.learner import core as learner_core
 from feedback_irl_ros.operator_sim import FeedbackGenerator, PolicyEvaluator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
@@ -158,7 +160,7 @@ def test_rejection_keeps_id_and_truncates_copy(grid):
     )
     (rej,) = core.ingest("preference", batch([text])).rejections
     assert rej.item_id == "bad-1"
-    assert len(rej.preview) == learner_node.REJECTED_PREVIEW_CHARS and rej.preview.endswith("...")
+    assert len(rej.preview) == reports.REJECTED_PREVIEW_CHARS and rej.preview.endswith("...")
     assert rej.size == len(text)
 
 
@@ -327,7 +329,7 @@ def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
 
 
 def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator, monkeypatch):
-    monkeypatch.setattr(learner_node, "_MAX_ACCEPT_LOG", 16)
+    monkeypatch.setattr(learner_core, "_MAX_ACCEPT_LOG", 16)
     now = [0.0]
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
     for step in range(
@@ -544,7 +546,7 @@ def test_generator_messages_are_valid_and_evaluator_is_zero_for_truth(grid):
 
 # ----------------------------------------------------------------------------- ROS conversions
 def test_multiarray_layout_round_trip():
-    from feedback_irl_ros.ros_conversions import array_to_multiarray, multiarray_to_array
+    from feedback_irl_ros.nodes.ros_conversions import array_to_multiarray, multiarray_to_array
 
     policy = np.random.default_rng(0).random((3, 4, 5))
     msg = array_to_multiarray(policy, ("t", "s", "a"))
@@ -571,7 +573,7 @@ def test_multiarray_layout_round_trip():
 def test_multiarray_with_padding_strides_and_offset():
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-    from feedback_irl_ros.ros_conversions import MultiArrayLayoutError, multiarray_to_array
+    from feedback_irl_ros.nodes.ros_conversions import MultiArrayLayoutError, multiarray_to_array
 
     msg = Float64MultiArray()
     # 2 x 3 matrix stored row-padded to 4 columns after 1 value of offset
@@ -591,7 +593,11 @@ def test_multiarray_with_padding_strides_and_offset():
 def test_diagnostic_status_levels():
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from feedback_irl_ros.ros_conversions import diagnostic_array, diagnostic_status, level_name
+    from feedback_irl_ros.nodes.ros_conversions import (
+        diagnostic_array,
+        diagnostic_status,
+        level_name,
+    )
 
     st = diagnostic_status("WARN", "n", "m", "hw", {"a": 1, "b": 0.5, "c": True, "d": None})
     assert st.level == DiagnosticStatus.WARN == b"\x01" and level_name(st.level) == "WARN"
@@ -636,8 +642,10 @@ def _node(ctx, tmp_path: Path, **params: Any):
     params.setdefault(
         "solver_process", False
     )  # a worker process per node would only slow these tests down
+    from feedback_irl_ros.nodes.learner_node import LearnerNode
+
     overrides = [Parameter(k, value=v) for k, v in params.items()]
-    node = learner_node.node_class()(context=ctx, parameter_overrides=overrides, namespace="/unit")
+    node = LearnerNode(context=ctx, parameter_overrides=overrides, namespace="/unit")
     node._pub = {k: _Recorder() for k in node._pub}
     return node
 
@@ -817,6 +825,8 @@ def test_params_file_configures_the_node(tmp_path):
     from rclpy.context import Context
     from rclpy.signals import SignalHandlerOptions
 
+    from feedback_irl_ros.nodes.learner_node import LearnerNode
+
     text = (
         (REPO / "config" / "learner.yaml")
         .read_text()
@@ -834,7 +844,7 @@ def test_params_file_configures_the_node(tmp_path):
         signal_handler_options=SignalHandlerOptions.NO,
     )
     try:
-        node = learner_node.node_class()(context=ctx, namespace="/somewhere")
+        node = LearnerNode(context=ctx, namespace="/somewhere")
         try:
             assert node.get_parameter("solve_period").value == 2.5
             assert node.core.mdp.n_states == 9 and node.core.store is None
@@ -884,6 +894,8 @@ def test_operator_params_file_loads(tmp_path):
 
 
 def test_main_help_and_bad_arguments(capsys):
+    from feedback_irl_ros.nodes import learner_node
+
     assert learner_node.main(["--help"]) == 0
     assert "--ros-args" in capsys.readouterr().out
     assert learner_node.main(["--bogus"]) == 2
@@ -894,7 +906,7 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
     import os
     import signal as sig
 
-    from feedback_irl_ros.learner_node import InlineSolver, ProcessSolver, SolverProcessError
+    from feedback_irl_ros.learner import InlineSolver, ProcessSolver, SolverProcessError
 
     config = LearnerConfig(solve_time_budget=20.0)
     process = ProcessSolver(grid)
@@ -937,9 +949,9 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
 def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
     grid, generator, monkeypatch
 ):
-    from feedback_irl_ros.learner_node import ProcessSolver
+    from feedback_irl_ros.learner import ProcessSolver
 
-    monkeypatch.setattr(learner_node, "_SHIP_CHUNK", 3)  # several chunks per kind
+    monkeypatch.setattr(worker, "_SHIP_CHUNK", 3)  # several chunks per kind
     config = LearnerConfig(settings=SolverSettings(multiplier_cap=0.05), solve_time_budget=20.0)
     process = ProcessSolver(grid)
     try:
@@ -984,7 +996,7 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
     import signal as sig
     import threading
 
-    from feedback_irl_ros.learner_node import ProcessSolver
+    from feedback_irl_ros.learner import ProcessSolver
 
     big = gridworld(12)
     gen = FeedbackGenerator(big, true_reward(big, 0), np.random.default_rng(0))

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import FeedbackSet, gridworld
 from feedback_irl_ros.core.feedback import KINDS, FeedbackError, reduced_row
 from feedback_irl_ros.io.messages import parse_message
@@ -28,7 +27,8 @@ from feedback_irl_ros.io.reduced import (
     steps_item,
 )
 from feedback_irl_ros.io.store import SCHEMA_VERSION, FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import LearnerCore
+from feedback_irl_ros.learner import LearnerCore
+from feedback_irl_ros.learner import reload as learner_reload
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 
 
@@ -155,7 +155,7 @@ def test_restart_rebuilds_the_feedback_set_from_stored_rows(grid, texts, tmp_pat
     def no_parsing(*args, **kwargs):
         raise AssertionError("a stored row was not used: the payload was parsed")
 
-    monkeypatch.setattr(learner_node, "parse_stored_message", no_parsing)
+    monkeypatch.setattr(learner_reload, "parse_stored_message", no_parsing)
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     report = again.reload()
     assert report.items == 100 and report.skipped == 0
@@ -227,7 +227,7 @@ def test_a_version_1_store_is_migrated_and_reloads_from_payloads(
     # migrated, and the first restart stored the old items' rows: the next one parses nothing
     assert version == str(SCHEMA_VERSION) and nulls == 0
     monkeypatch.setattr(
-        learner_node, "parse_stored_message", lambda *a, **k: pytest.fail("parsed a payload")
+        learner_reload, "parse_stored_message", lambda *a, **k: pytest.fail("parsed a payload")
     )
     again = LearnerCore(grid, store=FeedbackStore(path, sig))
     assert again.reload().items == 103

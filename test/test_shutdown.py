@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import gridworld
-from feedback_irl_ros.learner_node import LearnerConfig, LearnerCore, ProcessSolver
-from feedback_irl_ros.node_main import StopSignals, spin_until_stopped
+from feedback_irl_ros.learner import LearnerConfig, LearnerCore, ProcessSolver
+from feedback_irl_ros.nodes.run import StopSignals, spin_until_stopped
 from feedback_irl_ros.operator_sim import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(90)

@@ -1,6 +1,6 @@
 """The two-process demo: a learner and a simulated operator on a private ROS domain.
 
-``python -m feedback_irl_ros.demo`` (or ``python -m feedback_irl_ros demo``)
+``python -m feedback_irl_ros.nodes.demo`` (or ``python -m feedback_irl_ros demo``)
 
 1. picks a private ``ROS_DOMAIN_ID`` (random in 100..200 unless ``--domain-id``)
    with localhost-only discovery;
@@ -44,11 +44,11 @@ from typing import Any
 
 import numpy as np
 
-from .core.admm import DEFAULT_MODEL, MODELS
+from ..core.admm import DEFAULT_MODEL, MODELS
 
 __all__ = ["DemoHistory", "main"]
 
-_PACKAGE_ROOT = Path(__file__).resolve().parents[1]
+_PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 
 
 # ----------------------------------------------------------------------------- child processes
@@ -154,7 +154,7 @@ class _Monitor:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Float64MultiArray, String
 
-        from .operator_sim import EVALUATION_TOPIC
+        from ..operator_sim import EVALUATION_TOPIC
         from .ros_conversions import EVENT_QOS, LATCHED_QOS, multiarray_to_array
 
         self._history, self._t0 = history, t0
@@ -245,9 +245,9 @@ def _plot(out: Path, history: DemoHistory, mdp_spec: str, seed: int) -> list[Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .core.gridworld import parse_gridworld_spec
-    from .learner_node import mdp_from_spec
-    from .operator_sim import true_reward
+    from ..core.gridworld import parse_gridworld_spec
+    from ..learner.startup import mdp_from_spec
+    from ..operator_sim import true_reward
 
     written: list[Path] = []
     with history.lock:
@@ -437,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
     monitor = _Monitor(history, t0)
     learner = _Child(
         "learner",
-        ["-m", "feedback_irl_ros.learner_node", *ros_args(learner_params)],
+        ["-m", "feedback_irl_ros.nodes.learner_node", *ros_args(learner_params)],
         env,
         out / "learner.log",
     )
@@ -499,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             import warnings
 
-            from .io.bags import BagReader
+            from ..io.bags import BagReader
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

@@ -19,7 +19,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from .core.feedback import KINDS
+from ..core.feedback import KINDS
 
 __all__ = ["feedback_topics", "main"]
 
@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.utilities import remove_ros_args
     from std_msgs.msg import String
 
-    from .io.bags import BagReader, deserialize_string
+    from ..io.bags import BagReader, deserialize_string
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(remove_ros_args(["replay"] + argv)[1:])

@@ -40,14 +40,12 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from ..learner.startup import StartupError
+
 __all__ = ["SPIN_SLICE", "StartupError", "StopSignals", "run_node", "spin_until_stopped"]
 
 #: Longest wait of one executor slice: the latency of a stop request.
 SPIN_SLICE = 0.1
-
-
-class StartupError(RuntimeError):
-    """The node cannot start (bad parameter, unusable store, ...); exit status 2."""
 
 
 class StopSignals:

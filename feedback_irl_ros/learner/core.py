@@ -1,0 +1,748 @@
+"""The learner without ROS: feedback in, reward weights, policy and status out.
+
+:class:`LearnerCore` owns the world model, the append-only
+:class:`~feedback_irl_ros.core.FeedbackSet`, the durable
+:class:`~feedback_irl_ros.io.store.FeedbackStore` and the warm-started solver
+state.  :meth:`LearnerCore.ingest` validates a burst of JSON messages, drops
+already-seen ids, commits the fresh ones to the store in one transaction and
+only then counts them; :meth:`LearnerCore.solve_step` runs one time-bounded
+slice on a snapshot of the feedback (appends go on meanwhile) on a solver
+backend (:mod:`.backends`) and says whether its result may be published
+(:func:`~.reports.publishable`); :meth:`LearnerCore.reload` replays the store
+after a restart (:mod:`.reload`); :meth:`LearnerCore.status` and
+:meth:`LearnerCore.health` report (:mod:`.status`).
+
+A slice that fails (``INFEASIBLE``, ``NUMERICAL_ERROR`` or an exception) keeps
+the last published outputs and the last good solver state, and is reported in
+the status; it is retried when new feedback arrives, a solver parameter
+changes or a solve is forced.  The ROS node (:mod:`feedback_irl_ros.nodes.learner_node`)
+only moves messages between DDS and this class.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..core.admm import SolveResult, SolverState, SolveStatus
+from ..core.feedback import KINDS, FeedbackError, FeedbackSet
+from ..core.maxent import policy_for_reward
+from ..core.mdp import MDP
+from ..io.messages import TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message
+from ..io.reduced import encode_item
+from ..io.schemas import get_validator
+from ..io.store import FeedbackStore, StoreError
+from . import status as reporting
+from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
+from .config import LearnerConfig
+from .reload import checkpoint_state, load_checkpoint, replay_store
+from .reports import IngestReport, Rejection, ReloadReport, SliceOutcome
+from .status import LAG_WARN_PERIODS, finite
+
+__all__ = ["MAX_BATCH", "LearnerCore"]
+
+#: Most messages one burst should hold (the node drains at most this many into one store transaction).
+MAX_BATCH = 2000
+#: Acceptance times kept for the lag (older ones are merged, which can only overstate the lag).
+_MAX_ACCEPT_LOG = 4096
+
+
+class LearnerCore:
+    """Feedback bookkeeping and the incremental solver, without ROS.
+
+    Parameters
+    ----------
+    mdp : MDP
+        The world model.
+    config : LearnerConfig, optional
+    store : FeedbackStore, optional
+        Durable store; every accepted item is committed to it before it counts.
+        Call :meth:`reload` once after construction to replay it.
+    mdp_spec : str
+        How the MDP was named (reported in the status).
+    solver : InlineSolver or ProcessSolver, optional
+        Where slices run (default: :class:`InlineSolver`, in the calling thread).
+    clock : callable
+        Wall clock in seconds (tests may replace it).
+
+    Notes
+    -----
+    Thread-safe.  One lock orders the store commits and the feedback-set
+    appends (so store ``seq`` order is feedback-row order, which a checkpoint's
+    multipliers rely on); the solver works on a snapshot taken under that lock
+    and never holds it while solving.  One slice runs at a time.
+    """
+
+    def __init__(
+        self,
+        mdp: MDP,
+        config: LearnerConfig | None = None,
+        *,
+        store: FeedbackStore | None = None,
+        mdp_spec: str = "",
+        solver: SolverBackend | None = None,
+        clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.mdp = mdp
+        self.mdp_spec = mdp_spec
+        self.store = store
+        self.solver: SolverBackend = solver if solver is not None else InlineSolver(mdp)
+        self._clock = clock
+        self._config = config or LearnerConfig()
+        self._config_version = 0
+        self._started = clock()
+        self._lock = threading.Lock()
+        self._solve_lock = threading.Lock()
+        self._stop = threading.Event()
+        for kind in KINDS:
+            get_validator(kind)  # compile the schemas now, not on the first message
+        # feedback bookkeeping (under _lock)
+        self._feedback = FeedbackSet(mdp.n_features)
+        self._unsent: list = []  # items appended since the last slice (for a solver replica)
+        self._seen_ids: set[str] = set()
+        self._last_seq = 0
+        self._duplicates = 0
+        self._batches = 0
+        self._largest_batch = 0
+        self._rejected = {k: 0 for k in KINDS}
+        self._reject_buckets: collections.deque = collections.deque()  # [second, count]
+        self._reload: ReloadReport | None = None
+        self._version = 0
+        # solver bookkeeping (under _solve_lock, read under _lock for the status)
+        self._state: SolverState | None = None
+        self._state_source = "cold"
+        self._resumable = False
+        self._done_items = 0
+        self._done_config_version = -1
+        self._running_since: float | None = None
+        self._solves = 0
+        self._converged = 0
+        self._failures = 0
+        self._failed = False
+        self._last_solve: dict[str, Any] | None = None
+        self._last_error: dict[str, Any] | None = None
+        self._published: dict[str, Any] = {"count": 0, "feedback_items": 0, "stamp": None}
+        self._published_theta: np.ndarray | None = None
+        # (items accepted in total, when): the acceptance time of the oldest item no published weights include
+        self._accept_log: collections.deque = collections.deque()
+        self._checkpoint_items = 0
+        self._slice_seconds = 0.0
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def config(self) -> LearnerConfig:
+        """The current configuration."""
+        return self._config
+
+    def configure(self, config: LearnerConfig) -> None:
+        """Replace the configuration; a changed solver setting triggers a new solve.
+
+        A change of ``settings.model`` also drops the solver state: the next solve
+        starts cold (the two models' states do not describe each other's problem).
+        """
+        with self._lock:
+            if config.settings != self._config.settings:
+                self._config_version += 1
+            model_changed = config.settings.model != self._config.settings.model
+            self._config = config
+            self._version += 1
+        if model_changed:
+            with self._solve_lock:
+                self._state, self._state_source, self._resumable = None, "cold", False
+
+    def request_stop(self) -> None:
+        """Make a running slice return at its next ADMM iteration, and refuse new slices."""
+        self._stop.set()
+        self.solver.stop()
+
+    def wait_idle(self, timeout: float) -> bool:
+        """Wait until no slice is running; False on timeout."""
+        if self._solve_lock.acquire(timeout=max(0.0, timeout)):
+            self._solve_lock.release()
+            return True
+        return False
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_items(self) -> int:
+        """Accepted items (reloaded ones included)."""
+        with self._lock:
+            return len(self._feedback)
+
+    def counts(self) -> dict[str, int]:
+        """Accepted items per kind."""
+        with self._lock:
+            return self._feedback.counts_by_kind()
+
+    @property
+    def version(self) -> int:
+        """Increases whenever the reported status changes."""
+        return self._version
+
+    @property
+    def published_theta(self) -> np.ndarray | None:
+        """The last published weights (a copy), or None."""
+        theta = self._published_theta
+        return None if theta is None else theta.copy()
+
+    # ------------------------------------------------------------------ reload
+    def reload(self) -> ReloadReport:
+        """Replay the store into the feedback set and restore the solver checkpoint.
+
+        Items stored with their constraint row (every item this version
+        accepts) are decoded and appended in bulk; older items, and any whose
+        row does not decode or check, are parsed again from their payload (an
+        item that no longer parses is skipped and counted).  The checkpoint is used only if the items up to
+        its ``upto_seq`` rebuild exactly the per-kind counts it was saved with,
+        so its multipliers line up with the feedback rows; otherwise the first
+        solve is cold.
+
+        Returns
+        -------
+        ReloadReport
+            (also part of :meth:`status`).
+        """
+        t0 = time.perf_counter()
+        if self.store is None:
+            self._reload = ReloadReport(0, 0, 0.0, "none", {k: 0 for k in KINDS})
+            return self._reload
+        checkpoint, note = load_checkpoint(self.store)
+        upto = checkpoint[2] if checkpoint is not None else -1
+        with self._lock:
+            replay = replay_store(
+                self.store, self._feedback, self.mdp, self._seen_ids, upto, self._last_seq
+            )
+            for where, message in replay.errors:
+                self._error(where, message)
+            self._last_seq = replay.last_seq
+            self._unsent = []  # the first slice ships the whole snapshot to a solver replica
+            counts = self._feedback.counts_by_kind()
+            self._done_items = 0
+            self._accept_log.clear()
+            self._note_accepted()
+            self._version += 1
+        if checkpoint is not None and note == "pending":
+            arrays, meta, _ = checkpoint
+            note = self._restore_checkpoint(
+                arrays, meta, replay.counts_at_upto, replay.skipped_upto
+            )
+        self._reload = ReloadReport(
+            replay.items, replay.skipped, time.perf_counter() - t0, note, counts
+        )
+        return self._reload
+
+    def _restore_checkpoint(
+        self,
+        arrays: Mapping[str, np.ndarray],
+        meta: Mapping[str, Any],
+        counts_at_upto: dict[str, int] | None,
+        skipped_upto: int,
+    ) -> str:
+        """Adopt the checkpoint's solver state if it lines up with the replayed feedback; the note."""
+        state = checkpoint_state(
+            arrays,
+            meta,
+            counts_at_upto,
+            skipped_upto,
+            self.mdp.n_features,
+            self._config.settings.model,
+        )
+        if isinstance(state, str):
+            return state
+        with self._solve_lock:
+            self._state = state
+            self._state_source = "checkpoint"
+            self._resumable = True
+            self._checkpoint_items = sum((counts_at_upto or {}).values())
+        return "loaded"
+
+    def checkpoint_outputs(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(theta, policy)`` of a restored checkpoint, to publish at start-up, or None."""
+        state = self._state
+        if state is None or self._state_source != "checkpoint":
+            return None
+        policy = policy_for_reward(self.mdp, state.theta)
+        if not (np.all(np.isfinite(state.theta)) and np.all(np.isfinite(policy))):
+            return None
+        self._mark_published(
+            state.theta, self._checkpoint_items
+        )  # the items its multipliers line up with
+        return state.theta.copy(), policy
+
+    # ------------------------------------------------------------------ ingestion
+    def reject(self, kind: str, text: str, field_name: str, reason: str) -> Rejection:
+        """Count and return a rejection decided outside :meth:`ingest` (e.g. undecodable CDR)."""
+        rejection = Rejection.of(kind, text, field_name, reason)
+        with self._lock:
+            self._count_rejections(kind, 1)
+        return rejection
+
+    def _count_rejections(self, kind: str, n: int) -> None:
+        if not n:
+            return
+        self._rejected[kind] += n
+        second = int(self._clock())
+        buckets = self._reject_buckets
+        if buckets and buckets[-1][0] == second:
+            buckets[-1][1] += n
+        else:
+            buckets.append([second, n])
+            while buckets and buckets[0][0] < second - 60:
+                buckets.popleft()
+        self._version += 1
+
+    def ingest(self, kind: str, messages: Sequence[tuple[str, int]]) -> IngestReport:
+        """Validate, de-duplicate, store and add a burst of messages of one kind.
+
+        Parameters
+        ----------
+        kind : str
+            Feedback kind (the topic the messages came from).
+        messages : sequence of (str, int)
+            JSON text and receive time (ns since the epoch) of each message, in
+            arrival order.
+
+        Returns
+        -------
+        IngestReport
+            An item counts as accepted only after the store committed it.  If
+            the store fails, the valid messages of the burst are rejected with
+            field ``"(store)"`` and nothing of the burst is counted.
+        """
+        if kind not in TOPIC_FOR_KIND:
+            raise ValueError(f"unknown feedback kind {kind!r}")
+        config = self._config
+        rejections: list[Rejection] = []
+        valid: list[tuple[ParsedMessage, str, int]] = []
+        for text, received_ns in messages:
+            try:
+                parsed = parse_message(kind, text, self.mdp, max_stars=config.max_stars)
+            except MessageError as exc:
+                rejections.append(Rejection.of(kind, text, exc.field, exc.reason))
+                continue
+            valid.append((parsed, text, int(received_ns)))
+        duplicates = 0
+        accepted = 0
+        with self._lock:
+            fresh: list[tuple[ParsedMessage, str, int]] = []
+            in_burst: set[str] = set()
+            for entry in valid:
+                item_id = entry[0].item_id
+                if item_id is not None:
+                    if item_id in self._seen_ids or item_id in in_burst:
+                        duplicates += 1
+                        continue
+                    in_burst.add(item_id)
+                fresh.append(entry)
+            if fresh and self.store is not None:
+                try:
+                    seqs = self.store.append_many(
+                        [
+                            (
+                                kind,
+                                text,
+                                parsed.item_id,
+                                ns,
+                                encode_item(parsed.item),
+                                parsed.source,
+                            )
+                            for parsed, text, ns in fresh
+                        ]
+                    )
+                except (StoreError, ValueError, TypeError) as exc:
+                    self._error(
+                        "store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}"
+                    )
+                    rejections += [
+                        Rejection.of(
+                            kind,
+                            text,
+                            "(store)",
+                            f"not stored, please re-send: {exc}",
+                            parsed.item_id,
+                        )
+                        for parsed, text, _ in fresh
+                    ]
+                    fresh = []
+                    seqs = []
+                kept = []
+                for entry, seq in zip(fresh, seqs):
+                    if seq is None:  # already in the store (another writer); idempotent
+                        duplicates += 1
+                    else:
+                        kept.append(entry)
+                        self._last_seq = max(self._last_seq, seq)
+                fresh = kept
+            elif fresh:
+                self._last_seq += len(fresh)
+            for parsed, text, _ in fresh:
+                try:
+                    self._feedback.add(parsed.item)
+                except FeedbackError as exc:  # parse_message guarantees this does not happen
+                    rejections.append(
+                        Rejection.of(kind, text, exc.field, exc.reason, parsed.item_id)
+                    )
+                    continue
+                if parsed.item_id is not None:
+                    self._seen_ids.add(parsed.item_id)
+                self._unsent.append(parsed.item)
+                accepted += 1
+            if accepted:
+                self._note_accepted()
+            self._duplicates += duplicates
+            self._batches += 1
+            self._largest_batch = max(self._largest_batch, len(messages))
+            self._count_rejections(kind, len(rejections))
+            if accepted or duplicates:
+                self._version += 1
+        return IngestReport(accepted, duplicates, rejections)
+
+    # ------------------------------------------------------------------ solving
+    def has_work(self) -> bool:
+        """Whether a slice would do something: new feedback, changed settings, or a resumable solve."""
+        with self._lock:
+            n = len(self._feedback)
+            version = self._config_version
+        if n == 0:
+            return False
+        return self._resumable or n != self._done_items or version != self._done_config_version
+
+    def solve_step(self, *, force: bool = False) -> SliceOutcome | None:
+        """Run one solver slice bounded by ``solve_time_budget``.
+
+        Parameters
+        ----------
+        force : bool
+            Solve even if nothing changed since the last converged solve (``~/solve_now``).
+
+        Returns
+        -------
+        SliceOutcome or None
+            None when there is nothing to do (no feedback, nothing changed, or stopping).
+        """
+        if self._stop.is_set():
+            return None
+        with self._solve_lock:
+            if not force and not self.has_work():
+                return None
+            with self._lock:
+                n_items = len(self._feedback)
+                if n_items == 0:
+                    return None
+                snapshot = self._feedback.snapshot()
+                new_items, self._unsent = self._unsent, []
+                upto_seq = self._last_seq
+                counts = snapshot.counts_by_kind()
+                config = self._config
+                config_version = self._config_version
+                self._running_since = self._clock()
+                self._version += 1
+            state, source = self._state, self._state_source
+            if state is not None and state.model != config.settings.model:
+                state, source = None, "cold"  # the model changed since: a clean re-solve
+            try:
+                return self._run_slice(
+                    snapshot,
+                    new_items,
+                    n_items,
+                    upto_seq,
+                    counts,
+                    config,
+                    config_version,
+                    state,
+                    source,
+                )
+            finally:
+                with self._lock:
+                    self._running_since = None
+                    self._version += 1
+
+    def _run_slice(
+        self,
+        snapshot: FeedbackSet,
+        new_items: list,
+        n_items: int,
+        upto_seq: int,
+        counts: dict[str, int],
+        config: LearnerConfig,
+        config_version: int,
+        state: SolverState | None,
+        source: str,
+    ) -> SliceOutcome:
+        warm = "cold" if state is None else source
+        t0 = time.perf_counter()
+        try:
+            result, policy = self.solver.run(
+                snapshot, new_items, n_items, config.settings, state, config.solve_time_budget
+            )
+            self._slice_seconds = time.perf_counter() - t0
+        except (
+            SolverProcessError
+        ) as exc:  # the worker died or hung: it restarts, retry on the next tick
+            return self._failure(
+                None, n_items, config_version, warm, f"solver worker failed: {exc}", retry=True
+            )
+        except Exception as exc:
+            self._state, self._state_source = (
+                None,
+                "cold",
+            )  # e.g. a state that no longer fits: retry cold
+            return self._failure(
+                None, n_items, config_version, warm, f"solver raised {type(exc).__name__}: {exc}"
+            )
+        if result.status in (SolveStatus.INFEASIBLE, SolveStatus.NUMERICAL_ERROR):
+            return self._failure(result, n_items, config_version, warm, result.message)
+        theta = result.theta
+        if not np.all(np.isfinite(theta)):
+            return self._failure(
+                result, n_items, config_version, warm, "non-finite weights; nothing published"
+            )
+        publish = policy is not None
+        if policy is not None and (
+            policy.shape != (self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions)
+            or not np.all(np.isfinite(policy))
+        ):
+            return self._failure(
+                result, n_items, config_version, warm, "non-finite policy; nothing published"
+            )
+        self._state, self._state_source = result.state, "previous"
+        self._resumable = (
+            not result.success and not self._stop.is_set()
+        )  # resume even after 0 iterations
+        if result.success:
+            self._done_items, self._done_config_version = n_items, config_version
+        self._failed = False
+        self._record_slice(result, n_items, upto_seq, warm, publish, None)
+        if result.success:
+            self._save_checkpoint(result, counts, upto_seq, config)
+        if publish:
+            self._mark_published(theta, n_items)
+        return SliceOutcome(
+            result,
+            publish,
+            theta if publish else None,
+            policy,
+            n_items,
+            None,
+            reporting.slice_summary(result, n_items, warm, publish),
+        )
+
+    def _failure(
+        self,
+        result: SolveResult | None,
+        n_items: int,
+        config_version: int,
+        warm: str,
+        reason: str,
+        retry: bool = False,
+    ) -> SliceOutcome:
+        """Record a failed slice; unless ``retry``, it is not retried before something changes."""
+        self._resumable = retry and not self._stop.is_set()
+        if not retry:
+            self._done_items, self._done_config_version = n_items, config_version
+        self._failed = True
+        self._error("solve", reason)
+        self._record_slice(result, n_items, 0, warm, False, reason)
+        kept = (
+            "kept the last published outputs"
+            if self._published_theta is not None
+            else "nothing published yet"
+        )
+        return SliceOutcome(
+            result,
+            False,
+            None,
+            None,
+            n_items,
+            reason,
+            f"solve failed on {n_items} items: {reason}; {kept}",
+        )
+
+    def _record_slice(
+        self,
+        result: SolveResult | None,
+        n_items: int,
+        upto_seq: int,
+        warm: str,
+        published: bool,
+        error: str | None,
+    ) -> None:
+        info = reporting.slice_record(
+            result, n_items, warm, published, error, self._clock(), self._slice_seconds
+        )
+        with self._lock:
+            self._solves += 1
+            if result is not None:
+                self._converged += int(result.success and error is None)
+            self._failures += int(error is not None)
+            self._last_solve = info
+            self._version += 1
+
+    def _save_checkpoint(
+        self, result: SolveResult, counts: dict[str, int], upto_seq: int, config: LearnerConfig
+    ) -> None:
+        if self.store is None:
+            return
+        s = config.settings
+        meta = {
+            "counts": counts,
+            "n_items": sum(counts.values()),
+            "mdp": self.mdp_spec,
+            "saved": self._clock(),
+            "settings": {
+                "model": s.model,
+                "l2": s.l2,
+                "rho": s.rho,
+                "multiplier_cap": s.multiplier_cap,
+                "eps_abs": s.eps_abs,
+                "eps_rel": s.eps_rel,
+            },
+            "objective": finite(result.objective),
+        }
+        try:
+            self.store.save_checkpoint(result.state.to_arrays(), meta, upto_seq)
+        except (StoreError, ValueError, TypeError) as exc:
+            self._error("checkpoint", f"saving the solver checkpoint failed: {exc}")
+
+    def _mark_published(self, theta: np.ndarray, n_items: int) -> None:
+        with self._lock:
+            self._published_theta = np.array(theta, dtype=np.float64)
+            self._published = {
+                "count": self._published["count"] + 1,
+                "feedback_items": n_items,
+                "stamp": self._clock(),
+            }
+            log = self._accept_log
+            while log and log[0][0] <= n_items:
+                log.popleft()
+            self._version += 1
+
+    def _note_accepted(self) -> None:
+        """Log the acceptance time of the items accepted so far (under ``_lock``)."""
+        total = len(self._feedback)
+        log = self._accept_log
+        if not total or (log and log[-1][0] >= total):
+            return
+        log.append((total, self._clock()))
+        if (
+            len(log) > _MAX_ACCEPT_LOG
+        ):  # merge neighbours, keeping the older time: the lag can only be overstated
+            merged = list(log)
+            log.clear()
+            log.extend(
+                (merged[i + 1][0] if i + 1 < len(merged) else merged[i][0], merged[i][1])
+                for i in range(0, len(merged), 2)
+            )
+
+    def _lag(self, accepted: int) -> dict[str, Any]:
+        """How far the published weights trail the accepted feedback (under ``_lock``)."""
+        items = max(accepted - int(self._published["feedback_items"]), 0)
+        since = self._accept_log[0][1] if items and self._accept_log else None
+        seconds = max(self._clock() - since, 0.0) if since is not None else 0.0
+        threshold = LAG_WARN_PERIODS * self._config.solve_period
+        return {
+            "items": items,
+            "seconds": round(seconds, 3),
+            "warn_after_seconds": threshold,
+            "warn": bool(items and seconds > threshold),
+        }
+
+    def _error(self, where: str, message: str) -> None:
+        self._last_error = {"where": where, "message": message, "stamp": self._clock()}
+        self._version += 1
+
+    # ------------------------------------------------------------------ reporting
+    def rejected_recently(self, window: float) -> int:
+        """Messages rejected during the last ``window`` seconds (1 s resolution, at most 60 s)."""
+        since = int(self._clock() - window)
+        with self._lock:
+            return sum(n for second, n in self._reject_buckets if second >= since)
+
+    def status(self) -> dict[str, Any]:
+        """The ``learner_status`` report (JSON-serialisable, no NaN/inf)."""
+        with self._lock:
+            counts = self._feedback.counts_by_kind()
+            config = self._config
+            s = config.settings
+            reload = self._reload
+            out: dict[str, Any] = {
+                "stamp": self._clock(),
+                "uptime": round(self._clock() - self._started, 3),
+                "mdp": {
+                    "spec": self.mdp_spec,
+                    "n_states": self.mdp.n_states,
+                    "n_actions": self.mdp.n_actions,
+                    "n_features": self.mdp.n_features,
+                    "horizon": self.mdp.horizon,
+                },
+                "counts": counts,
+                "accepted": sum(counts.values()),
+                "rejected": sum(self._rejected.values()),
+                "rejected_by_kind": dict(self._rejected),
+                "duplicates": self._duplicates,
+                "ingest": {"batches": self._batches, "largest_batch": self._largest_batch},
+                "store": None
+                if self.store is None
+                else {
+                    "path": str(self.store.path),
+                    "last_seq": self._last_seq,
+                    "reloaded": reload.items if reload else 0,
+                    "reload_skipped": reload.skipped if reload else 0,
+                    "reload_seconds": round(reload.seconds, 3) if reload else 0.0,
+                    "checkpoint": reload.checkpoint if reload else "none",
+                },
+                "solver": {
+                    "backend": "process" if isinstance(self.solver, ProcessSolver) else "thread",
+                    "running": self._running_since is not None,
+                    "running_for": (
+                        None
+                        if self._running_since is None
+                        else round(self._clock() - self._running_since, 3)
+                    ),
+                    "solves": self._solves,
+                    "converged": self._converged,
+                    "failures": self._failures,
+                    "total_iterations": self._state.total_iterations
+                    if self._state is not None
+                    else 0,
+                    "state": self._state_source if self._state is not None else "cold",
+                    "settings": {
+                        "model": s.model,
+                        "l2": s.l2,
+                        "rho": s.rho,
+                        "multiplier_cap": s.multiplier_cap,
+                        "eps_abs": s.eps_abs,
+                        "eps_rel": s.eps_rel,
+                        "solve_time_budget": config.solve_time_budget,
+                        "max_stars": config.max_stars,
+                    },
+                },
+                "last_solve": self._last_solve,
+                "published": dict(self._published),
+                "lag": self._lag(sum(counts.values())),
+                "last_error": self._last_error,
+            }
+        return out
+
+    def health(self) -> tuple[str, str, dict[str, Any]]:
+        """``(level, message, key values)`` for ``/diagnostics``.
+
+        ERROR when the last solve failed or the store failed since the last
+        good solve; WARN when there is no feedback yet, the published weights
+        lag the accepted feedback by more than :data:`LAG_WARN_PERIODS` solve
+        periods, conflicts are reported or messages were rejected in the last
+        10 s; OK otherwise.
+        """
+        return reporting.health(self.status(), self._failed, self.rejected_recently(10.0))
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop solving, shut the solver down and close the store (idempotent)."""
+        self.request_stop()
+        self.solver.close(timeout)
+        if self.store is not None:
+            self.store.close()

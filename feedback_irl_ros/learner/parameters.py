@@ -1,0 +1,348 @@
+"""The one table of the learner node's parameters, and what is derived from it.
+
+:data:`LEARNER_PARAMETERS` gives each parameter its name, type, default, range,
+description and whether it is read-only.  Everything else follows from it: the
+node declares its parameters and their ``ParameterDescriptor`` from it
+(:mod:`feedback_irl_ros.nodes.learner_node`), its on-set callback validates
+with :func:`check_parameter_changes`, :func:`config_from_parameters` turns the
+values into a :class:`~.config.LearnerConfig`, and ``config/learner.yaml`` and
+the parameter table of the README are generated from it
+(:mod:`.parameter_docs`, ``scripts/gen_params.py``).
+
+Node defaults and library defaults
+----------------------------------
+Two node defaults differ on purpose from those of
+:class:`~feedback_irl_ros.core.admm.SolverSettings` (the offline ``learn``
+command and the library use the latter); the descriptions say why:
+
+* ``eps_abs`` / ``eps_rel``: 1e-4 (:data:`NODE_TOLERANCE`) against the
+  library's 1e-5.  The node solves in time-bounded slices and starts a new solve
+  whenever feedback arrives, so a solve only has to be accurate to the
+  feedback it has seen; the looser stop ends each solve sooner, and the weights
+  it publishes are followed by the next solve anyway.
+* ``multiplier_cap``: 10 against the library's ``None`` (hard constraints):
+  live operators contradict themselves, and under hard constraints one
+  contradiction ends every solve in ``INFEASIBLE`` and stops publication.
+
+``rho`` is the library's default (derived); ``l2 = -1`` stands for the model's
+own default (:data:`~feedback_irl_ros.core.admm.MODEL_L2`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from ..core.admm import DEFAULT_MODEL, MODEL_L2, MODELS, SolverSettings
+from .config import LearnerConfig
+
+__all__ = [
+    "CONFIG_PARAMETERS",
+    "LEARNER_PARAMETERS",
+    "NODE_TOLERANCE",
+    "PARAMETERS",
+    "ParameterSpec",
+    "ParameterType",
+    "check_parameter_changes",
+    "config_from_parameters",
+    "short_number",
+]
+
+#: The ROS parameter types the learner uses.
+ParameterType = Literal["string", "double", "integer", "bool"]
+
+#: The node's KKT tolerance (``eps_abs`` and ``eps_rel``); the library's ``SolverSettings`` default is 1e-5
+#: (see the module docstring).
+NODE_TOLERANCE = 1e-4
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One node parameter.
+
+    Attributes
+    ----------
+    name : str
+    type : {"string", "double", "integer", "bool"}
+        The ROS parameter type.  A ``double`` accepts integers too (dynamic typing).
+    default : str, float, int or bool
+    description : str
+        What it means, for ``ros2 param describe``, the YAML file and the README.
+    read_only : bool
+        Fixed once the node runs.
+    low, high : float or int, optional
+        Inclusive range of a ``double`` or ``integer``.
+    choices : tuple of str
+        The accepted values of a ``string`` (empty: any).
+    constraints : str
+        Text of the descriptor's ``additional_constraints``; empty: derived (:attr:`constraint_text`).
+    """
+
+    name: str
+    type: ParameterType
+    default: str | float | int | bool
+    description: str
+    read_only: bool = False
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    constraints: str = ""
+
+    def __post_init__(self) -> None:
+        problem = self.check(self.default)
+        if problem is not None:
+            raise ValueError(f"default of {problem}")
+
+    @property
+    def ranged(self) -> bool:
+        """Whether the parameter has a numeric range."""
+        return self.low is not None and self.high is not None
+
+    @property
+    def constraint_text(self) -> str:
+        """The descriptor's ``additional_constraints``: the explicit text, else derived from the range."""
+        if self.constraints:
+            return self.constraints
+        if self.read_only:
+            return "read-only after start"
+        if self.choices:
+            return "one of: " + ", ".join(self.choices)
+        if self.ranged and self.type == "double":
+            return f"a number in [{short_number(self.low)}, {short_number(self.high)}] (integers are accepted)"
+        if self.ranged and self.type == "integer":
+            return f"an integer in [{short_number(self.low)}, {short_number(self.high)}]"
+        return ""
+
+    def check(self, value: Any) -> str | None:
+        """Why ``value`` is not acceptable (``"name: reason"``), or None.
+
+        Type, range (non-finite numbers are refused) and choices; the checks that
+        involve several parameters are :func:`config_from_parameters`'.
+        """
+        name = self.name
+        if self.type == "double":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                return f"{name}: must be a number, got {value!r}"
+            number = float(value)
+            if not math.isfinite(number) or (
+                self.ranged and not (self.low <= number <= self.high)  # type: ignore[operator]
+            ):
+                if self.ranged:
+                    return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
+                return f"{name}: must be a finite number, got {value!r}"
+        elif self.type == "integer":
+            if isinstance(value, bool) or not isinstance(value, int):
+                return f"{name}: must be an integer, got {value!r}"
+            if self.ranged and not (self.low <= value <= self.high):  # type: ignore[operator]
+                return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
+        elif self.type == "bool":
+            if not isinstance(value, bool):
+                return f"{name}: must be a boolean, got {value!r}"
+        elif not isinstance(value, str):
+            return f"{name}: must be a string, got {value!r}"
+        elif self.choices and value not in self.choices:
+            return f"{name}: must be one of {', '.join(self.choices)}, got {value!r}"
+        return None
+
+
+def short_number(value: float | None) -> str:
+    """A range bound as people write it: ``0.01``, ``3600``, ``1e-6``, ``1e6``."""
+    text = f"{value:g}"
+    return text.replace("e-0", "e-").replace("e+0", "e").replace("e+", "e")
+
+
+_READ_ONLY = "Read-only."
+
+#: The learner node's parameters, in declaration order.
+LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec(
+        "mdp",
+        "string",
+        "gridworld:8",
+        "World model: 'gridworld:N' (the paper's N x N gridworld) or the path of an MDP .npz file. "
+        + _READ_ONLY,
+        read_only=True,
+    ),
+    ParameterSpec(
+        "solve_period",
+        "double",
+        1.0,
+        "Seconds between solver ticks (one time-bounded slice per tick).",
+        low=0.01,
+        high=3600.0,
+    ),
+    ParameterSpec(
+        "solve_time_budget",
+        "double",
+        0.5,
+        "Seconds one solver slice may take; an unfinished solve resumes warm on the next tick. "
+        ">= solve_period = solve continuously.",
+        low=0.001,
+        high=600.0,
+    ),
+    ParameterSpec(
+        "model",
+        "string",
+        DEFAULT_MODEL,
+        "Learning model: 'likelihood' (probabilistic feedback model with learned operator noise) or "
+        "'constraints' (the paper's hard constraints, solved by ADMM). A change re-solves from scratch "
+        "(the two models' states do not describe each other's problem).",
+        choices=MODELS,
+    ),
+    ParameterSpec(
+        "l2",
+        "double",
+        -1.0,
+        "Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); negative = "
+        "the model's default ("
+        + ", ".join(f"{model} {value:g}" for model, value in MODEL_L2.items())
+        + ").",
+        low=-1.0,
+        high=1e6,
+        constraints="a number in [0, 1e6], or negative for the model's default",
+    ),
+    ParameterSpec(
+        "rho",
+        "double",
+        SolverSettings().rho,
+        "Initial ADMM penalty (adapted during the solve; the library's default). Larger is not faster "
+        "(benchmarks/README.md).",
+        low=1e-6,
+        high=1e6,
+    ),
+    ParameterSpec(
+        "multiplier_cap",
+        "double",
+        10.0,
+        "Constraints model only: cap C on the constraint multipliers. A finite C fits contradictory "
+        "feedback with an exact L1 penalty and reports items at the cap as conflicts; 0 or negative = "
+        "no cap = hard constraints (contradictions end in INFEASIBLE and nothing is published until the "
+        "feedback changes). The node defaults to 10, the library (SolverSettings) to hard constraints: "
+        "live operators contradict themselves.",
+        low=-1e12,
+        high=1e12,
+        constraints="any number; <= 0 means hard constraints",
+    ),
+    ParameterSpec(
+        "eps_abs",
+        "double",
+        NODE_TOLERANCE,
+        "Absolute tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both "
+        "tolerances 0. The node's 1e-4 is looser than the library's 1e-5 (SolverSettings): every new "
+        "feedback item starts a new solve, so each solve stops sooner.",
+        low=0.0,
+        high=1.0,
+    ),
+    ParameterSpec(
+        "eps_rel",
+        "double",
+        NODE_TOLERANCE,
+        "Relative tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both "
+        "tolerances 0. 1e-4 like eps_abs (the library's default is 1e-5).",
+        low=0.0,
+        high=1.0,
+    ),
+    ParameterSpec(
+        "max_stars",
+        "integer",
+        10,
+        "Highest accepted star rating (the lowest is 1); already accepted ratings are kept when it is "
+        "lowered.",
+        low=1,
+        high=1000,
+    ),
+    ParameterSpec(
+        "store_path",
+        "string",
+        "default",
+        "SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3 "
+        "(~/.local/share/...), '' or 'none' = no store (nothing survives a restart), else a path. "
+        + _READ_ONLY,
+        read_only=True,
+    ),
+    ParameterSpec(
+        "solver_process",
+        "bool",
+        True,
+        "Run the solver in a worker process (true: ingestion never competes with the solver for the "
+        "Python GIL, and the worker runs at lower CPU priority) or in a thread of the node (false). "
+        + _READ_ONLY,
+        read_only=True,
+    ),
+    ParameterSpec(
+        "record_path",
+        "string",
+        "",
+        "rosbag2 (MCAP) directory to record inputs and outputs into; '' or 'none' = no recording. An "
+        "existing directory is never overwritten: path_1, path_2, ... is used. " + _READ_ONLY,
+        read_only=True,
+    ),
+)
+
+#: The table by name.
+PARAMETERS: Mapping[str, ParameterSpec] = {spec.name: spec for spec in LEARNER_PARAMETERS}
+
+#: The parameters a :class:`~.config.LearnerConfig` is made of (the numbers, and the model).
+CONFIG_PARAMETERS: tuple[str, ...] = tuple(
+    spec.name for spec in LEARNER_PARAMETERS if spec.type in ("double", "integer")
+) + ("model",)
+
+_SOLVER_PARAMETERS = ("l2", "rho", "multiplier_cap", "eps_abs", "eps_rel")
+
+
+def config_from_parameters(values: Mapping[str, Any]) -> LearnerConfig:
+    """The :class:`~.config.LearnerConfig` of parameter values (every name of :data:`CONFIG_PARAMETERS`).
+
+    Raises
+    ------
+    ValueError
+        A value, or a combination (both tolerances 0), that the solver refuses; the message names it.
+    """
+    settings = LearnerConfig.solver_settings(
+        **{k: float(values[k]) for k in _SOLVER_PARAMETERS}, model=str(values["model"])
+    )
+    return LearnerConfig(
+        settings=settings,
+        solve_time_budget=float(values["solve_time_budget"]),
+        max_stars=int(values["max_stars"]),
+        solve_period=float(values["solve_period"]),
+    )
+
+
+def check_parameter_changes(changes: Mapping[str, Any], current: Mapping[str, Any]) -> str | None:
+    """Why a set of parameter changes must be refused, or None.
+
+    Parameters
+    ----------
+    changes : mapping of str to value
+        The new values, in the order they were given (names outside the table are ignored).
+    current : mapping of str to value
+        The values now (a missing name counts as its default).
+
+    Returns
+    -------
+    str or None
+        The first problem (``"name: reason"``): a type or range from the table, or a combination
+        :func:`config_from_parameters` refuses.
+    """
+    pending: dict[str, Any] = {}
+    for name, value in changes.items():
+        spec = PARAMETERS.get(name)
+        if spec is None:
+            continue
+        problem = spec.check(value)
+        if problem is not None:
+            return problem
+        pending[name] = value
+    if any(name in pending for name in CONFIG_PARAMETERS):
+        merged = {
+            name: pending[name] if name in pending else current.get(name, PARAMETERS[name].default)
+            for name in CONFIG_PARAMETERS
+        }
+        try:
+            config_from_parameters(merged)
+        except ValueError as exc:
+            return str(exc)
+    return None

@@ -1,0 +1,205 @@
+"""The solver worker process and the requests it understands.
+
+The worker holds a replica of the learner's feedback set and one solver beside
+it (:func:`solver_worker` is the process's entry point).
+:class:`~feedback_irl_ros.learner.backends.ProcessSolver` starts it with the
+``spawn`` method, ships it the replica in chunks (:func:`replica_messages`) and
+then only the items accepted since the previous slice.  The worker leaves the
+node's process group and ignores the stop signals: the node decides when it
+stops.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+
+from ..core.admm import SolverState
+from ..core.feedback import FeedbackError, FeedbackSet
+from ..core.maxent import policy_for_reward
+from ..core.mdp import MDP
+from ..core.solvers import Solver, fits, make_solver
+from .reports import publishable
+
+__all__ = [
+    "ROWS_ATTRIBUTE",
+    "SAME_STATE",
+    "STOP_SIGNALS",
+    "WORKER_NICENESS",
+    "leave_stop_signals_to_parent",
+    "replica_messages",
+    "solver_worker",
+]
+
+#: ``nice`` increment of the solver worker process: the node's ingestion has CPU priority.
+WORKER_NICENESS = 10
+#: Feedback rows per message when a (re)started solver worker receives its replica.
+_SHIP_CHUNK = 50_000
+#: A slice's ``state`` is the one the worker returned last (it keeps it: the pipe carries only this marker).
+SAME_STATE = "same-state"
+#: The feedback-set attribute that holds the constraint rows of each kind that has rows.
+ROWS_ATTRIBUTE = {"preference": "preferences", "star_rating": "star_ratings", "oracle": "oracle"}
+#: The signals a terminal (Ctrl-C) or a supervisor sends to a node's whole process group.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def leave_stop_signals_to_parent() -> None:
+    """First thing in the worker: leave the node's process group and drop the stop signals.
+
+    The node decides when its worker stops (``ProcessSolver.close``): in a
+    process group of its own the worker is out of reach of a terminal's Ctrl-C
+    and of ``kill -- -PGID``; SIGINT stays ignored, and SIGTERM gets its default
+    action back so that ``terminate()`` still ends a worker that hangs.
+    """
+    with contextlib.suppress(OSError):
+        os.setpgid(0, 0)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)  # also discards one that arrived while blocked
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
+    """Entry point of the solver worker process: a replica of the feedback set and one solver beside it.
+
+    Requests (tuples over the pipe):
+
+    * ``("reset", sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps)``: a new,
+      empty replica with room for ``sizes[kind] = (rows, non-zeros)`` and the
+      demonstrations (their count sums and the steps of those given as trajectories),
+      followed by
+    * ``("rows", kind, indptr, indices, data, values, (names, codes))``: one chunk of its
+      rows and their sources (``names[codes[i]]``; no ids: the parent names conflicts);
+    * ``("solve", items, n_items, settings, state, budget)``: append ``items`` (the
+      FeedbackItems accepted since the previous request), then one slice; ``state``
+      may be :data:`SAME_STATE` (the state this worker returned last);
+    * ``("close",)``.
+
+    Only ``solve`` is answered: ``("ok", result, policy)`` or ``("error", text, resync_needed)``.
+    The solver keeps its workspace across slices and settings changes; it is
+    replaced only when the settings ask for another learning model.
+    """
+    leave_stop_signals_to_parent()  # the parent decides when to stop
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICENESS)  # when CPUs are scarce, ingestion goes first
+    feedback = FeedbackSet(mdp.n_features)
+    solver: Solver | None = None
+    last_state: SolverState | None = None
+    broken: str | None = None  # why the replica cannot be trusted (a chunk failed)
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        what = request[0]
+        if what == "reset":
+            _, sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps = request
+            feedback = FeedbackSet(mdp.n_features)
+            for kind, (n_rows, nnz) in sizes.items():
+                # twice the size: capacity never written is not resident, and the replica then grows for as
+                # long again before a doubling holds an old and a new buffer at once
+                getattr(feedback, ROWS_ATTRIBUTE[kind]).reserve(2 * n_rows + 64, 2 * nnz + 1024)
+            feedback.demo_sum[:] = demo_sum
+            feedback.count_demo_sum[:] = count_demo_sum
+            feedback.demo_steps = list(demo_steps)
+            feedback.n_demonstrations = int(n_demonstrations)
+            feedback.ids["demonstration"] = [None] * int(n_demonstrations)
+            feedback.sources["demonstration"] = [None] * int(n_demonstrations)
+            broken = None
+            continue
+        if what == "rows":
+            _, kind, indptr, indices, data, values, (names, codes) = request
+            try:
+                feedback.add_reduced(
+                    kind,
+                    indptr,
+                    indices,
+                    data,
+                    values,
+                    [None] * int(values.size),
+                    [names[c] for c in codes.tolist()],
+                )
+            except FeedbackError as exc:
+                broken = f"replica chunk of {kind} rows rejected: {exc}"
+            continue
+        if what != "solve":
+            return
+        _, items, n_items, settings, state, budget = request
+        try:
+            if broken is not None:
+                conn.send(("error", broken, True))
+                continue
+            feedback.extend(items)
+            if len(feedback) != n_items:
+                conn.send(
+                    ("error", f"replica has {len(feedback)} items, expected {n_items}", True)
+                )
+                continue
+            if isinstance(state, str) and state == SAME_STATE:
+                state = last_state
+            if solver is None or not fits(solver, settings):
+                solver = make_solver(mdp, settings)
+            result = solver.solve(
+                feedback,
+                settings=settings,
+                state=state,
+                max_seconds=budget,
+                callback=lambda *_: stop.is_set(),
+            )
+            last_state = result.state
+            policy = policy_for_reward(mdp, result.theta) if publishable(result) else None
+            conn.send(("ok", result, policy))
+        except Exception as exc:
+            try:
+                conn.send(("error", f"{type(exc).__name__}: {exc}", False))
+            except (OSError, ValueError):
+                return
+
+
+def replica_messages(snapshot: FeedbackSet, chunk_rows: int | None = None) -> Iterator[tuple]:
+    """The ``reset`` and ``rows`` requests that give a worker a replica of ``snapshot`` (chunks of
+    ``chunk_rows`` rows, default :data:`_SHIP_CHUNK`, so neither side holds a pickle of the whole set)."""
+    chunk_rows = int(chunk_rows or _SHIP_CHUNK)
+    sizes = {
+        kind: (getattr(snapshot, attr).n_rows, getattr(snapshot, attr).nnz)
+        for kind, attr in ROWS_ATTRIBUTE.items()
+    }
+    yield (
+        "reset",
+        sizes,
+        snapshot.demo_sum.copy(),
+        snapshot.n_demonstrations,
+        snapshot.count_demo_sum.copy(),
+        list(snapshot.demo_steps),
+    )
+    for kind, attr in ROWS_ATTRIBUTE.items():
+        rows = getattr(snapshot, attr)
+        if not rows.n_rows:
+            continue
+        mat = rows.matrix()
+        ip = mat.indptr
+        sources = snapshot.sources[kind]
+        for start in range(0, rows.n_rows, chunk_rows):
+            stop = min(start + chunk_rows, rows.n_rows)
+            lo, hi = int(ip[start]), int(ip[stop])
+            names: dict = {}
+            codes = np.fromiter(
+                (names.setdefault(src, len(names)) for src in sources[start:stop]),
+                dtype=np.int32,
+                count=stop - start,
+            )
+            yield (
+                "rows",
+                kind,
+                (ip[start : stop + 1] - lo).astype(np.int64),
+                mat.indices[lo:hi],
+                mat.data[lo:hi],
+                rows.values[start:stop].copy(),
+                (list(names), codes),
+            )
