@@ -20,6 +20,7 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
+from feedback_irl_ros.learner.parameters import PARAMETERS
 from launch import LaunchDescription
 
 
@@ -38,15 +39,16 @@ def generate_launch_description() -> LaunchDescription:
             default_value=default_params,
             description="YAML parameters file of the learner",
         ),
+        # defaults and descriptions from the node's parameter table
         DeclareLaunchArgument(
             "mdp",
-            default_value="gridworld:8",
-            description="'gridworld:N' or the path of an MDP .npz file",
+            default_value=str(PARAMETERS["mdp"].default),
+            description=PARAMETERS["mdp"].description,
         ),
         DeclareLaunchArgument(
             "store_path",
-            default_value="default",
-            description="feedback store: 'default', 'none' or a path",
+            default_value=str(PARAMETERS["store_path"].default),
+            description=PARAMETERS["store_path"].description,
         ),
         DeclareLaunchArgument(
             "record_path",
