@@ -103,7 +103,14 @@ class ParameterSpec:
     @property
     def ranged(self) -> bool:
         """Whether the parameter has a numeric range."""
-        return self.low is not None and self.high is not None
+        return self.bounds is not None
+
+    @property
+    def bounds(self) -> tuple[float, float] | None:
+        """``(low, high)`` of a ranged parameter, else None."""
+        if self.low is None or self.high is None:
+            return None
+        return self.low, self.high
 
     @property
     def constraint_text(self) -> str:
@@ -132,7 +139,7 @@ class ParameterSpec:
                 return f"{name}: must be a number, got {value!r}"
             number = float(value)
             if not math.isfinite(number) or (
-                self.ranged and not (self.low <= number <= self.high)  # type: ignore[operator]
+                self.bounds is not None and not (self.bounds[0] <= number <= self.bounds[1])
             ):
                 if self.ranged:
                     return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
@@ -140,7 +147,7 @@ class ParameterSpec:
         elif self.type == "integer":
             if isinstance(value, bool) or not isinstance(value, int):
                 return f"{name}: must be an integer, got {value!r}"
-            if self.ranged and not (self.low <= value <= self.high):  # type: ignore[operator]
+            if self.bounds is not None and not (self.bounds[0] <= value <= self.bounds[1]):
                 return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
         elif self.type == "bool":
             if not isinstance(value, bool):

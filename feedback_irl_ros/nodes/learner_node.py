@@ -99,15 +99,16 @@ def parameter_descriptor(spec: ParameterSpec) -> ParameterDescriptor:
         additional_constraints=spec.constraint_text,
         read_only=spec.read_only,
     )
+    bounds = spec.bounds
     if spec.type == "double":
         descriptor.dynamic_typing = True
-        if spec.ranged:
+        if bounds is not None:
             descriptor.floating_point_range = [
-                FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high))
+                FloatingPointRange(from_value=float(bounds[0]), to_value=float(bounds[1]))
             ]
-    elif spec.type == "integer" and spec.ranged:
+    elif spec.type == "integer" and bounds is not None:
         descriptor.integer_range = [
-            IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)
+            IntegerRange(from_value=int(bounds[0]), to_value=int(bounds[1]), step=1)
         ]
     return descriptor
 
