@@ -78,7 +78,7 @@ def _is_bag(path: Path) -> bool:
 
 def _bag_messages(
     path: Path, mdp: MDP, max_stars: int, limits: MessageLimits
-) -> Iterator[tuple[str, object]]:
+) -> Iterator[tuple[str, ParsedMessage | MessageError]]:
     from .io.bag import BagReader, deserialize_string  # local: only needed for bags
 
     reader = BagReader(path)
@@ -205,7 +205,8 @@ def write_result(path: str | Path, mdp: MDP, result: SolveResult, counts: dict[s
     arrays.update({f"lam_{b}": v for b, v in result.multipliers.items()})
     if not all(np.all(np.isfinite(arrays[k])) for k in ("theta", "policy")):
         raise ValueError("refusing to write a non-finite result")
-    np.savez_compressed(path, **arrays)
+    # the names are fixed above, none of them a parameter of np.savez_compressed (file, allow_pickle)
+    np.savez_compressed(path, **arrays)  # type: ignore[arg-type]
 
 
 def summary(result: SolveResult, counts: dict[str, int]) -> str:

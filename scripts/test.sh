@@ -17,6 +17,7 @@ export MPLBACKEND=Agg
 # Lint, format and type gates first: they take seconds.
 ruff check .
 ruff format --check .
+mypy feedback_irl_ros
 if [ "${FEEDBACK_IRL_PACKAGE_CHECK:-$([ $# -eq 0 ] && echo 1 || echo 0)}" = 1 ]; then
   python scripts/check_package.py
 fi

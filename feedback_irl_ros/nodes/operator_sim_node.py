@@ -9,7 +9,7 @@ the misprediction error of that policy against the true one
 on ``operator_sim/evaluation``.
 
 Start and stop (signals owned by the process, ordered teardown, exit status) are
-those of every node of the package: :func:`feedback_irl_ros.node_main.run_node`.
+those of every node of the package: :func:`feedback_irl_ros.nodes.run.run_node`.
 """
 
 from __future__ import annotations
@@ -35,17 +35,17 @@ from std_msgs.msg import Float64MultiArray, String
 
 from ..core.feedback import KINDS
 from ..io.messages import TOPIC_FOR_KIND
-from ..learner_node import mdp_from_spec
-from ..node_main import StartupError, run_node
-from ..ros_conversions import (
+from ..learner.startup import mdp_from_spec
+from ..sim.evaluation import PolicyEvaluator
+from ..sim.operator import FeedbackGenerator, true_reward
+from .ros_conversions import (
     EVENT_QOS,
     FEEDBACK_QOS,
     LATCHED_QOS,
     MultiArrayLayoutError,
     multiarray_to_array,
 )
-from ..sim.evaluation import PolicyEvaluator
-from ..sim.operator import FeedbackGenerator, true_reward
+from .run import StartupError, run_node
 
 __all__ = ["EVALUATION_TOPIC", "NODE_NAME", "OperatorSimNode", "main"]
 

@@ -1,4 +1,4 @@
-"""The probabilistic feedback model (``core/likelihood.py``): derivatives, optimum, noise recovery, warm starts.
+"""The probabilistic feedback model (``core/solvers/likelihood/``): derivatives, optimum, noise recovery, warm starts.
 
 The objective is checked against finite differences in every block of variables;
 the solver's optimum against scipy's L-BFGS-B on the whole problem (an

@@ -1,4 +1,4 @@
-"""The solver's persistent workspace (core/constraint_rows.py, ConstraintSolver in core/admm.py).
+"""The solver's persistent workspace (core/solvers/constraints/: rows.py, workspace.py, ConstraintSolver in solve.py).
 
 The claims checked here:
 

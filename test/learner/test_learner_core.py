@@ -16,17 +16,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
 from feedback_irl_ros.core.solvers import LikelihoodSolver
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import (
+from feedback_irl_ros.learner import (
     LearnerConfig,
     LearnerCore,
     StartupError,
     mdp_from_spec,
+    reports,
     resolve_store_path,
+    worker,
 )
+from feedback_irl_ros.learner import core as learner_core
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
@@ -156,7 +158,7 @@ def test_rejection_keeps_id_and_truncates_copy(grid):
     )
     (rej,) = core.ingest("preference", batch([text])).rejections
     assert rej.item_id == "bad-1"
-    assert len(rej.preview) == learner_node.REJECTED_PREVIEW_CHARS and rej.preview.endswith("...")
+    assert len(rej.preview) == reports.REJECTED_PREVIEW_CHARS and rej.preview.endswith("...")
     assert rej.size == len(text)
 
 
@@ -325,7 +327,7 @@ def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
 
 
 def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator, monkeypatch):
-    monkeypatch.setattr(learner_node, "_MAX_ACCEPT_LOG", 16)
+    monkeypatch.setattr(learner_core, "_MAX_ACCEPT_LOG", 16)
     now = [0.0]
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
     for step in range(
@@ -519,7 +521,7 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
     import os
     import signal as sig
 
-    from feedback_irl_ros.learner_node import InlineSolver, ProcessSolver, SolverProcessError
+    from feedback_irl_ros.learner import InlineSolver, ProcessSolver, SolverProcessError
 
     config = LearnerConfig(solve_time_budget=20.0)
     process = ProcessSolver(grid)
@@ -562,9 +564,9 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
 def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
     grid, generator, monkeypatch
 ):
-    from feedback_irl_ros.learner_node import ProcessSolver
+    from feedback_irl_ros.learner import ProcessSolver
 
-    monkeypatch.setattr(learner_node, "_SHIP_CHUNK", 3)  # several chunks per kind
+    monkeypatch.setattr(worker, "_SHIP_CHUNK", 3)  # several chunks per kind
     config = LearnerConfig(settings=SolverSettings(multiplier_cap=0.05), solve_time_budget=20.0)
     process = ProcessSolver(grid)
     try:
@@ -609,7 +611,7 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
     import signal as sig
     import threading
 
-    from feedback_irl_ros.learner_node import ProcessSolver
+    from feedback_irl_ros.learner import ProcessSolver
 
     big = gridworld(12)
     gen = FeedbackGenerator(big, true_reward(big, 0), np.random.default_rng(0))

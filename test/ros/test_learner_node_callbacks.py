@@ -15,12 +15,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from feedback_irl_ros import learner_node
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.core.solvers import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.io.bag import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-from feedback_irl_ros.learner_node import StartupError
+from feedback_irl_ros.learner.startup import StartupError
+from feedback_irl_ros.nodes import learner_node
+from feedback_irl_ros.nodes.learner_node import LearnerNode
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
@@ -68,7 +69,7 @@ def _node(ctx, tmp_path: Path, **params: Any):
         "solver_process", False
     )  # a worker process per node would only slow these tests down
     overrides = [Parameter(k, value=v) for k, v in params.items()]
-    node = learner_node.node_class()(context=ctx, parameter_overrides=overrides, namespace="/unit")
+    node = LearnerNode(context=ctx, parameter_overrides=overrides, namespace="/unit")
     node._pub = {k: _Recorder() for k in node._pub}
     return node
 
@@ -265,7 +266,7 @@ def test_params_file_configures_the_node(tmp_path):
         signal_handler_options=SignalHandlerOptions.NO,
     )
     try:
-        node = learner_node.node_class()(context=ctx, namespace="/somewhere")
+        node = LearnerNode(context=ctx, namespace="/somewhere")
         try:
             assert node.get_parameter("solve_period").value == 2.5
             assert node.core.mdp.n_states == 9 and node.core.store is None

@@ -9,7 +9,7 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def test_multiarray_layout_round_trip():
-    from feedback_irl_ros.ros_conversions import array_to_multiarray, multiarray_to_array
+    from feedback_irl_ros.nodes.ros_conversions import array_to_multiarray, multiarray_to_array
 
     policy = np.random.default_rng(0).random((3, 4, 5))
     msg = array_to_multiarray(policy, ("t", "s", "a"))
@@ -36,7 +36,7 @@ def test_multiarray_layout_round_trip():
 def test_multiarray_with_padding_strides_and_offset():
     from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-    from feedback_irl_ros.ros_conversions import MultiArrayLayoutError, multiarray_to_array
+    from feedback_irl_ros.nodes.ros_conversions import MultiArrayLayoutError, multiarray_to_array
 
     msg = Float64MultiArray()
     # 2 x 3 matrix stored row-padded to 4 columns after 1 value of offset
@@ -56,7 +56,11 @@ def test_multiarray_with_padding_strides_and_offset():
 def test_diagnostic_status_levels():
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    from feedback_irl_ros.ros_conversions import diagnostic_array, diagnostic_status, level_name
+    from feedback_irl_ros.nodes.ros_conversions import (
+        diagnostic_array,
+        diagnostic_status,
+        level_name,
+    )
 
     st = diagnostic_status("WARN", "n", "m", "hw", {"a": 1, "b": 0.5, "c": True, "d": None})
     assert st.level == DiagnosticStatus.WARN == b"\x01" and level_name(st.level) == "WARN"

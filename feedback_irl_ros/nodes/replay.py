@@ -19,7 +19,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from .core.feedback import KINDS
+from ..core.feedback import KINDS
 
 __all__ = ["feedback_topics", "main"]
 
@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.utilities import remove_ros_args
     from std_msgs.msg import String
 
-    from .io.bag import BagReader, deserialize_string
+    from ..io.bag import BagReader, deserialize_string
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(remove_ros_args(["replay"] + argv)[1:])
@@ -118,7 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.wait_for_subscribers > 0:
                 node.get_logger().warning("no subscriber matched on every topic; playing anyway")
         while True:
-            t_bag0 = t_wall0 = None
+            t_bag0: int | None = None
+            t_wall0 = 0.0
             for topic, stamp, cdr in reader.messages(topics):
                 if args.rate > 0:
                     if t_bag0 is None:
