@@ -40,7 +40,7 @@ from ..io.store import FeedbackStore, StoreError
 from . import status as reporting
 from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
 from .config import LearnerConfig
-from .reload import checkpoint_state, load_checkpoint, replay_store
+from .reload import checkpoint_state, load_checkpoint, preview_checkpoint, replay_store
 from .reports import IngestReport, Rejection, ReloadReport, SliceOutcome
 from .status import LAG_WARN_PERIODS, finite
 
@@ -131,6 +131,7 @@ class LearnerCore:
         # (items accepted in total, when): the acceptance time of the oldest item no published weights include
         self._accept_log: collections.deque = collections.deque()
         self._checkpoint_items = 0
+        self._checkpoint_published = False  # handed to reload's on_checkpoint
         self._slice_seconds = 0.0
 
     # ------------------------------------------------------------------ configuration
@@ -191,8 +192,16 @@ class LearnerCore:
         return None if theta is None else theta.copy()
 
     # ------------------------------------------------------------------ reload
-    def reload(self) -> ReloadReport:
+    def reload(
+        self, on_checkpoint: Callable[[np.ndarray, np.ndarray], None] | None = None
+    ) -> ReloadReport:
         """Replay the store into the feedback set and restore the solver checkpoint.
+
+        ``on_checkpoint(theta, policy)``, if given, receives the checkpointed weights
+        and their policy *before* the replay (at 1,000,000 items the replay takes
+        7-14 s, and a restarted learner should show its last weights at once); the node
+        publishes them.  Only checks that need no replay are made for that
+        (:func:`~.reload.preview_checkpoint`); the weights count as published either way.
 
         Items stored with their constraint row (every item this version
         accepts) are decoded and appended in bulk; older items, and any whose
@@ -213,6 +222,17 @@ class LearnerCore:
             return self._reload
         checkpoint, note = load_checkpoint(self.store)
         upto = checkpoint[2] if checkpoint is not None else -1
+        early = None
+        if on_checkpoint is not None and checkpoint is not None and note == "pending":
+            early = preview_checkpoint(
+                checkpoint[0], checkpoint[1], self.mdp.n_features, self._config.settings.model
+            )
+            if early is not None:
+                policy = policy_for_reward(self.mdp, early[0])
+                if np.all(np.isfinite(policy)):
+                    on_checkpoint(early[0].copy(), policy)
+                else:
+                    early = None
         with self._lock:
             replay = replay_store(
                 self.store, self._feedback, self.mdp, self._seen_ids, upto, self._last_seq
@@ -231,6 +251,9 @@ class LearnerCore:
             note = self._restore_checkpoint(
                 arrays, meta, replay.counts_at_upto, replay.skipped_upto
             )
+        if early is not None:
+            self._mark_published(*early)  # after the replay: it resets the acceptance log
+            self._checkpoint_published = True
         self._reload = ReloadReport(
             replay.items, replay.skipped, time.perf_counter() - t0, note, counts
         )
@@ -262,9 +285,10 @@ class LearnerCore:
         return "loaded"
 
     def checkpoint_outputs(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """``(theta, policy)`` of a restored checkpoint, to publish at start-up, or None."""
+        """``(theta, policy)`` of a restored checkpoint, to publish at start-up, or None (also when
+        :meth:`reload` has handed it to its ``on_checkpoint`` already)."""
         state = self._state
-        if state is None or self._state_source != "checkpoint":
+        if state is None or self._state_source != "checkpoint" or self._checkpoint_published:
             return None
         policy = policy_for_reward(self.mdp, state.theta)
         if not (np.all(np.isfinite(state.theta)) and np.all(np.isfinite(policy))):

@@ -26,7 +26,13 @@ from ..io.reduced import STEPS_MARKER, decode_rows, encode_item, steps_item
 from ..io.store import FeedbackStore, StoreError
 from .worker import ROWS_ATTRIBUTE
 
-__all__ = ["StoreReplay", "checkpoint_state", "load_checkpoint", "replay_store"]
+__all__ = [
+    "StoreReplay",
+    "checkpoint_state",
+    "load_checkpoint",
+    "preview_checkpoint",
+    "replay_store",
+]
 
 #: Stored constraint rows decoded and appended per bulk call on reload.
 _RELOAD_BATCH = 50_000
@@ -254,6 +260,28 @@ def replay_store(
     return StoreReplay(
         items, skipped, skipped_upto, counts_at_upto, max(last_seq, store.last_seq), errors
     )
+
+
+def preview_checkpoint(
+    arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], n_features: int, model: str
+) -> tuple[np.ndarray, int] | None:
+    """``(theta, items)`` of a checkpoint that can be published before the store is replayed, or None.
+
+    The checks that need no replay (a readable state of this model, a finite ``theta`` of
+    ``n_features``); whether the solver may warm-start from it is decided after the replay
+    (:func:`checkpoint_state`).  Those weights were the learner's last published ones,
+    for ``items`` items (the checkpoint's counts), whatever the replay finds.
+    """
+    try:
+        state = SolverState.from_arrays(dict(arrays))
+        items = int(sum(int(v) for v in dict(meta.get("counts", {})).values()))
+    except (KeyError, ValueError, TypeError):
+        return None
+    if state.model != model or state.theta.shape != (n_features,):
+        return None
+    if not np.all(np.isfinite(state.theta)):
+        return None
+    return state.theta.copy(), items
 
 
 def checkpoint_state(

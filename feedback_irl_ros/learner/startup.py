@@ -8,9 +8,11 @@ closed again.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..core.mdp import MDP
 from ..io.store import (
@@ -115,7 +117,10 @@ def make_backend(mdp: MDP, process: bool) -> SolverBackend:
         ) from None
 
 
-def build_learner(values: Mapping[str, Any]) -> tuple[LearnerCore, ReloadReport | None]:
+def build_learner(
+    values: Mapping[str, Any],
+    on_checkpoint: Callable[[np.ndarray, np.ndarray], None] | None = None,
+) -> tuple[LearnerCore, ReloadReport | None]:
     """A :class:`~.core.LearnerCore` from the node's parameter values, its store replayed.
 
     Parameters
@@ -123,6 +128,9 @@ def build_learner(values: Mapping[str, Any]) -> tuple[LearnerCore, ReloadReport 
     values : mapping of str to value
         ``mdp``, ``store_path``, ``solver_process`` and every name of
         :data:`~.parameters.CONFIG_PARAMETERS`.
+    on_checkpoint : callable, optional
+        Receives the checkpointed ``(theta, policy)`` before the store is replayed
+        (:meth:`~.core.LearnerCore.reload`).
 
     Returns
     -------
@@ -153,7 +161,7 @@ def build_learner(values: Mapping[str, Any]) -> tuple[LearnerCore, ReloadReport 
     if store is None:
         return core, None
     try:
-        report = core.reload()
+        report = core.reload(on_checkpoint)
     except StoreError as exc:
         core.close()
         raise StartupError(f"cannot read the feedback store: {exc}") from None

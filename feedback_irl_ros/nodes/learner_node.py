@@ -134,6 +134,7 @@ class LearnerNode(Node):
         self._busy_count = 0
         self._busy_cond = threading.Condition()
         self._bag: BagWriter | None = None
+        self._early_outputs: tuple[Any, Any] | None = None  # see _publish_checkpoint
         self._record_dir: Path | None = None
         self._last_status_version = -1
         self._warn_next = 0.0
@@ -144,6 +145,30 @@ class LearnerNode(Node):
                 self.declare_parameter(spec.name, spec.default, parameter_descriptor(spec))
         except Exception as exc:  # InvalidParameterValueException & co carry the reason
             raise StartupError(f"invalid parameter: {exc}") from None
+        self._topics = {
+            name: self.resolve_topic_name(name)
+            for name in [
+                *TOPIC_FOR_KIND.values(),
+                "reward_weights",
+                "policy",
+                "learner_status",
+                "feedback/rejected",
+                "/diagnostics",
+            ]
+        }
+        # the outputs first: a restart publishes its checkpointed weights before the store is
+        # replayed (7-14 s at 1,000,000 items)
+        self._pub = {
+            "reward_weights": self.create_publisher(
+                Float64MultiArray, "reward_weights", LATCHED_QOS
+            ),
+            "policy": self.create_publisher(Float64MultiArray, "policy", LATCHED_QOS),
+            "learner_status": self.create_publisher(String, "learner_status", LATCHED_QOS),
+            "feedback/rejected": self.create_publisher(String, "feedback/rejected", EVENT_QOS),
+            "/diagnostics": self.create_publisher(
+                DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS
+            ),
+        }
         self._core = self._build_core()
         try:
             self._groups = {
@@ -151,29 +176,11 @@ class LearnerNode(Node):
                 "solver": MutuallyExclusiveCallbackGroup(),
                 "housekeeping": MutuallyExclusiveCallbackGroup(),
             }
-            self._topics = {
-                name: self.resolve_topic_name(name)
-                for name in [
-                    *TOPIC_FOR_KIND.values(),
-                    "reward_weights",
-                    "policy",
-                    "learner_status",
-                    "feedback/rejected",
-                    "/diagnostics",
-                ]
-            }
-            self._pub = {
-                "reward_weights": self.create_publisher(
-                    Float64MultiArray, "reward_weights", LATCHED_QOS
-                ),
-                "policy": self.create_publisher(Float64MultiArray, "policy", LATCHED_QOS),
-                "learner_status": self.create_publisher(String, "learner_status", LATCHED_QOS),
-                "feedback/rejected": self.create_publisher(String, "feedback/rejected", EVENT_QOS),
-                "/diagnostics": self.create_publisher(
-                    DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS
-                ),
-            }
             self._start_recording()
+            if self._early_outputs is not None and self._bag is not None:
+                # published before the bag was open: recorded now, so that the bag has them too
+                for key, msg in zip(("reward_weights", "policy"), self._early_outputs):
+                    self._record(self._topics[key], time.time_ns(), serialize_message(msg))
             self._subs: dict[str, Any] = {}
             for kind, topic in TOPIC_FOR_KIND.items():
                 self._subs[kind] = self.create_subscription(
@@ -226,7 +233,8 @@ class LearnerNode(Node):
 
     def _build_core(self) -> LearnerCore:
         core, report = build_learner(
-            {spec.name: self._param(spec.name) for spec in LEARNER_PARAMETERS}
+            {spec.name: self._param(spec.name) for spec in LEARNER_PARAMETERS},
+            on_checkpoint=self._publish_checkpoint,
         )
         if report is not None and core.store is not None:
             self.get_logger().info(
@@ -466,6 +474,14 @@ class LearnerNode(Node):
             return
         if self._bag is not None:
             self._record(self._topics[key], time.time_ns(), serialize_message(msg))
+
+    def _publish_checkpoint(self, theta: np.ndarray, policy: np.ndarray) -> None:
+        """The checkpointed outputs, published while the store is still being replayed."""
+        self._publish_outputs(theta, policy)
+        self._early_outputs = (
+            array_to_multiarray(theta, ("feature",)),
+            array_to_multiarray(policy, ("t", "s", "a")),
+        )
 
     def _publish_outputs(self, theta: np.ndarray, policy: np.ndarray) -> None:
         if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(policy))):

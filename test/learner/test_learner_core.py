@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from feedback_irl_ros.core import ConstraintSolver, SolverSettings, SolveStatus, gridworld
-from feedback_irl_ros.core.solvers import LikelihoodSolver
+from feedback_irl_ros.core.solvers import LikelihoodSolver, SolverState
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner import (
     LearnerConfig,
@@ -471,6 +471,56 @@ def test_checkpoint_is_ignored_when_items_do_not_line_up(grid, generator, tmp_pa
     assert again.reload().checkpoint.startswith("ignored")
     assert again.checkpoint_outputs() is None
     assert not again.solve_step().result.warm_start
+    again.close()
+
+
+def test_reload_hands_the_checkpoint_over_before_replaying_the_store(grid, generator, tmp_path):
+    path = tmp_path / "fb.sqlite3"
+    sig = MDPSignature.from_mdp(grid)
+    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
+    core.ingest("preference", batch(generator.make("preference", 6)))
+    core.ingest("demonstration", batch(generator.make("demonstration", 1)))
+    assert core.solve_step().converged
+    saved = core.status()["published"]
+    theta = SolverState.from_arrays(dict(core.store.load_checkpoint()[0])).theta
+    core.close()
+    again = LearnerCore(
+        grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig)
+    )
+    seen = []
+    report = again.reload(lambda t, policy: seen.append((t, policy, len(again._feedback))))
+    ((early_theta, policy, replayed),) = seen
+    assert replayed == 0  # before the replay
+    np.testing.assert_array_equal(early_theta, theta)
+    assert policy.shape == (grid.horizon, grid.n_states, grid.n_actions)
+    assert report.checkpoint == "loaded" and report.items == 7
+    assert again.status()["published"]["feedback_items"] == saved["feedback_items"] == 7
+    assert again.checkpoint_outputs() is None  # handed over already: not published twice
+    assert again.solve_step().result.warm_start
+    again.close()
+
+
+def test_a_checkpoint_of_another_model_is_not_handed_over(grid, generator, tmp_path):
+    path = tmp_path / "fb.sqlite3"
+    sig = MDPSignature.from_mdp(grid)
+    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
+    core.ingest("preference", batch(generator.make("preference", 4)))
+    assert core.solve_step().converged
+    core.close()
+    config = LearnerConfig(
+        settings=LearnerConfig.solver_settings(
+            l2=-1.0,
+            rho=30.0,
+            multiplier_cap=10.0,
+            eps_abs=1e-4,
+            eps_rel=1e-4,
+            model="constraints" if core.config.settings.model == "likelihood" else "likelihood",
+        )
+    )
+    again = LearnerCore(grid, config, store=FeedbackStore(path, sig))
+    seen = []
+    assert again.reload(lambda t, policy: seen.append(t)).checkpoint.startswith("ignored")
+    assert seen == [] and again.status()["published"]["feedback_items"] == 0
     again.close()
 
 
