@@ -248,9 +248,9 @@ def test_time_budget_slices_resume(grid, generator):
         assert out.publish == (out.result.iterations > 0)
         totals.append(core.status()["solver"]["total_iterations"])
         assert core.has_work() == out.result.resumable
-        if totals[-1] >= 3:
+        if totals[-1] >= 3 and len(totals) >= 2:  # a fast machine does 3 iterations in one slice
             break
-    assert totals == sorted(totals) and totals[-1] >= 3
+    assert totals == sorted(totals) and totals[-1] >= 3 and len(totals) >= 2
     assert core.status()["last_solve"]["warm_source"] == "previous"
 
 
