@@ -118,7 +118,7 @@ def minimize_posterior(
         if pause > 0:
             pause -= 1
         else:
-            x_scaled, moved_by = scale_step(problem, x, value, grad)
+            x_scaled, moved_by = scale_step(problem, x, value, grad, tol)
             if moved_by != 0.0:
                 x = x_scaled
                 problem.rescreen(x, screen_radii(problem, x, None, None))

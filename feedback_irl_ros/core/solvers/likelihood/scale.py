@@ -51,7 +51,11 @@ def scale_tangent(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
 
 
 def scale_step(
-    problem: LikelihoodProblem, x: np.ndarray, value: float, grad: np.ndarray
+    problem: LikelihoodProblem,
+    x: np.ndarray,
+    value: float,
+    grad: np.ndarray,
+    tolerance: float = 0.0,
 ) -> tuple[np.ndarray, float]:
     """Minimise the negative log posterior along the scale curve :func:`scaled` through ``x``.
 
@@ -65,13 +69,19 @@ def scale_step(
 
     Returns ``(x, s)``: the best point found (``x`` itself, ``s = 0``, if none is lower)
     and how far it moved.  Not used when a rationality is the fixed reference (the curve
-    would then change the answers' probabilities).
+    would then change the answers' probabilities), nor when the slope along the curve is
+    within ``tolerance`` (the optimizer's gradient tolerance) times the length of its
+    tangent: new answers do not change that slope (their probabilities are constant on the
+    curve), so a warm call after a few new items starts there, and a search would cost full
+    evaluations off the screen's ball (at 1,000,000 items a +1 slice took 1.96 s with one,
+    0.25 s without).
     """
     curve = scale_tangent(problem, np.ones_like(x)) != 0.0  # the entries the curve moves
     if (problem.fixed & curve).any() or not (problem.pref.shape[0] or problem.n_eta):
         return x, 0.0
-    slope0 = float(grad @ scale_tangent(problem, x))
-    if not np.isfinite(slope0) or slope0 == 0.0:
+    tangent = scale_tangent(problem, x)
+    slope0 = float(grad @ tangent)
+    if not np.isfinite(slope0) or abs(slope0) <= tolerance * float(np.linalg.norm(tangent)):
         return x, 0.0
     best_x, best_v, best_s = x, value, 0.0
     a, slope_a = 0.0, slope0
