@@ -226,28 +226,12 @@ class LikelihoodSolver:
         settings = settings or self.settings
         self.settings = settings
         with threadpool_limits(limits=1, user_api="blas"):
+            built: float | None = None  # seconds to build the problem, when this call built it
             if self._problem is None:
                 t0 = time.perf_counter()
                 self._problem = LikelihoodProblem(self.mdp, feedback, settings.l2_weight)
                 built = time.perf_counter() - t0
-                result = solve_likelihood(
-                    self.mdp,
-                    feedback,
-                    settings,
-                    state=state,
-                    max_iterations=max_iterations,
-                    max_seconds=max_seconds,
-                    callback=callback,
-                    problem=self._problem,
-                )
-                return dataclasses.replace(
-                    result,
-                    setup_seconds=result.setup_seconds + built,
-                    seconds=result.seconds + built,
-                    appended_rows=self._problem.n_items,
-                    rebuilt=True,
-                )
-            return solve_likelihood(
+            result = solve_likelihood(
                 self.mdp,
                 feedback,
                 settings,
@@ -256,4 +240,13 @@ class LikelihoodSolver:
                 max_seconds=max_seconds,
                 callback=callback,
                 problem=self._problem,
+            )
+            if built is None:
+                return result
+            return dataclasses.replace(
+                result,
+                setup_seconds=result.setup_seconds + built,
+                seconds=result.seconds + built,
+                appended_rows=self._problem.n_items,
+                rebuilt=True,
             )
