@@ -659,21 +659,9 @@ class FeedbackStore:
 
         Items that already carry a row are left alone.  Returns the number of items updated.
         """
-        pairs = [(bytes(blob), int(seq)) for seq, blob in rows]
-        if not pairs:
-            return 0
-        with self._lock:
-            conn = self._connection()
-            try:
-                with _transaction(conn):
-                    cur = conn.executemany(
-                        "UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", pairs
-                    )
-            except sqlite3.Error as exc:
-                raise StoreError(
-                    f"{self.path}: fill_reduced failed (nothing changed): {exc}"
-                ) from exc
-        return int(cur.rowcount)
+        return self._update_reduced(
+            "fill_reduced", "UPDATE items SET reduced = ? WHERE seq = ? AND reduced IS NULL", rows
+        )
 
     def replace_reduced(self, rows: Iterable[tuple[int, bytes]]) -> int:
         """Overwrite the stored rows of items (``(seq, reduced)`` pairs), in one transaction.
@@ -682,6 +670,33 @@ class FeedbackStore:
         demonstration's steps instead of its feature count).  Returns the number of
         items updated.
         """
+        return self._update_reduced(
+            "replace_reduced", "UPDATE items SET reduced = ? WHERE seq = ?", rows
+        )
+
+    def _update_reduced(
+        self, operation: str, statement: str, rows: Iterable[tuple[int, bytes]]
+    ) -> int:
+        """Run ``statement`` (parameters: reduced, seq) on ``(seq, reduced)`` pairs in one transaction.
+
+        Parameters
+        ----------
+        operation : str
+            The public method's name, for the error message.
+        statement : str
+            An ``UPDATE`` of the ``reduced`` column taking ``(reduced, seq)``.
+        rows : iterable of (int, bytes)
+
+        Returns
+        -------
+        int
+            The number of items updated.
+
+        Raises
+        ------
+        StoreError
+            The update failed; nothing changed.
+        """
         pairs = [(bytes(blob), int(seq)) for seq, blob in rows]
         if not pairs:
             return 0
@@ -689,10 +704,10 @@ class FeedbackStore:
             conn = self._connection()
             try:
                 with _transaction(conn):
-                    cur = conn.executemany("UPDATE items SET reduced = ? WHERE seq = ?", pairs)
+                    cur = conn.executemany(statement, pairs)
             except sqlite3.Error as exc:
                 raise StoreError(
-                    f"{self.path}: replace_reduced failed (nothing changed): {exc}"
+                    f"{self.path}: {operation} failed (nothing changed): {exc}"
                 ) from exc
         return int(cur.rowcount)
 
