@@ -612,20 +612,12 @@ class LearnerCore:
     ) -> None:
         if self.store is None:
             return
-        s = config.settings
         meta = {
             "counts": counts,
             "n_items": sum(counts.values()),
             "mdp": self.mdp_spec,
             "saved": self._clock(),
-            "settings": {
-                "model": s.model,
-                "l2": s.l2,
-                "rho": s.rho,
-                "multiplier_cap": s.multiplier_cap,
-                "eps_abs": s.eps_abs,
-                "eps_rel": s.eps_rel,
-            },
+            "settings": reporting.settings_json(config.settings),
             "objective": finite(result.objective),
         }
         try:
@@ -692,7 +684,6 @@ class LearnerCore:
         with self._lock:
             counts = self._feedback.counts_by_kind()
             config = self._config
-            s = config.settings
             reload = self._reload
             out: dict[str, Any] = {
                 "stamp": self._clock(),
@@ -736,12 +727,7 @@ class LearnerCore:
                     else 0,
                     "state": self._state_source if self._state is not None else "cold",
                     "settings": {
-                        "model": s.model,
-                        "l2": s.l2,
-                        "rho": s.rho,
-                        "multiplier_cap": s.multiplier_cap,
-                        "eps_abs": s.eps_abs,
-                        "eps_rel": s.eps_rel,
+                        **reporting.settings_json(config.settings),
                         "solve_time_budget": config.solve_time_budget,
                         "max_stars": config.max_stars,
                     },

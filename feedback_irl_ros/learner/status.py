@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from ..core.solvers import SolveResult, SolveStatus
+from ..core.solvers import SolveResult, SolverSettings, SolveStatus
 
 __all__ = [
     "LAG_WARN_PERIODS",
@@ -19,6 +19,7 @@ __all__ = [
     "finite",
     "health",
     "noise_json",
+    "settings_json",
     "slice_record",
     "slice_summary",
 ]
@@ -37,6 +38,18 @@ def finite(value: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return number if math.isfinite(number) else None
+
+
+def settings_json(settings: SolverSettings) -> dict[str, Any]:
+    """The solver settings a checkpoint records and ``learner_status`` reports (model and ADMM ones)."""
+    return {
+        "model": settings.model,
+        "l2": settings.l2,
+        "rho": settings.rho,
+        "multiplier_cap": settings.multiplier_cap,
+        "eps_abs": settings.eps_abs,
+        "eps_rel": settings.eps_rel,
+    }
 
 
 def conflict_json(conflict: Any) -> dict[str, Any]:
