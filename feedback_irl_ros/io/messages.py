@@ -323,14 +323,9 @@ def _check_list_limits(kind: str, obj: Any, mdp: MDP, limits: MessageLimits) -> 
         seg = obj.get(key)
         if not isinstance(seg, dict):
             continue
-        for name in ("states", "actions"):
-            values = seg.get(name)
-            if isinstance(values, list) and len(values) > limits.max_segment_length:
-                raise MessageError(
-                    f"{key}.{name}",
-                    f"{len(values)} entries exceed max_segment_length = "
-                    f"{limits.max_segment_length}",
-                )
+        _check_list_lengths(
+            seg, ("states", "actions"), key, "max_segment_length", limits.max_segment_length
+        )
         counts = seg.get("feature_counts")
         if isinstance(counts, list) and len(counts) > mdp.n_features:
             raise MessageError(
@@ -338,14 +333,42 @@ def _check_list_limits(kind: str, obj: Any, mdp: MDP, limits: MessageLimits) -> 
                 f"expected {mdp.n_features} values (one per feature), got {len(counts)}",
             )
         if isinstance(counts, dict):
-            for name in ("indices", "values"):
-                values = counts.get(name)
-                if isinstance(values, list) and len(values) > limits.max_sparse_entries:
-                    raise MessageError(
-                        f"{key}.feature_counts.{name}",
-                        f"{len(values)} entries exceed max_sparse_entries = "
-                        f"{limits.max_sparse_entries}",
-                    )
+            _check_list_lengths(
+                counts,
+                ("indices", "values"),
+                f"{key}.feature_counts",
+                "max_sparse_entries",
+                limits.max_sparse_entries,
+            )
+
+
+def _check_list_lengths(
+    obj: dict, names: Sequence[str], path: str, limit_name: str, limit: int
+) -> None:
+    """Reject a list field of ``obj`` longer than ``limit`` (the :class:`MessageLimits` ``limit_name``).
+
+    Parameters
+    ----------
+    obj : dict
+        A decoded JSON object (a segment or its sparse feature counts).
+    names : sequence of str
+        The fields to check; a missing or non-list field is left to the schema.
+    path : str
+        Where ``obj`` is in the message (the error's field is ``path.name``).
+    limit_name, limit : str, int
+        The limit, by name (for the message) and value.
+
+    Raises
+    ------
+    MessageError
+        The first field that is too long.
+    """
+    for name in names:
+        values = obj.get(name)
+        if isinstance(values, list) and len(values) > limit:
+            raise MessageError(
+                f"{path}.{name}", f"{len(values)} entries exceed {limit_name} = {limit}"
+            )
 
 
 def _matches_type(instance: Any, schema_type: Any) -> bool:
