@@ -90,23 +90,31 @@ def surprises(
         dense = rows.toarray()
         return np.einsum("ij,jk,ik->i", dense, cov, dense)
 
+    def noise_of(
+        block: slice, group: np.ndarray, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Rationality ``beta`` and error rate ``eps`` of the noise group of each answer ``idx``."""
+        q = x[block].reshape(-1, 2)
+        g = group[idx]
+        return np.exp(q[g, 0]), expit(np.clip(q[g, 1], -LOGIT_BOUND, LOGIT_BOUND))
+
+    def flag_lapses(kind: str, idx: np.ndarray, p: np.ndarray, rational: np.ndarray) -> None:
+        """Add the answers whose posterior lapse probability exceeds :data:`CONFLICT_POSTERIOR`."""
+        for i, pi, li in zip(idx, p, 1.0 - rational / p):
+            if li > CONFLICT_POSTERIOR:
+                found.append((kind, int(i), float(pi), float(li)))
+
     if candidates["preference"].size:
         idx = candidates["preference"]
-        q = x[problem.sl_pref].reshape(-1, 2)
-        g = problem.pref_group[idx]
-        beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -LOGIT_BOUND, LOGIT_BOUND))
+        beta, eps = noise_of(problem.sl_pref, problem.pref_group, idx)
         rows = problem.pref[idx]
         z = beta * (rows @ theta) / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
         rational = (1 - eps) * expit(z)
         p = eps / 2 + rational
-        for i, pi, li in zip(idx, p, 1.0 - rational / p):
-            if li > CONFLICT_POSTERIOR:
-                found.append(("preference", int(i), float(pi), float(li)))
+        flag_lapses("preference", idx, p, rational)
     if candidates["star_rating"].size:
         idx = candidates["star_rating"]
-        q = x[problem.sl_star].reshape(-1, 2)
-        g = problem.star_group[idx]
-        beta, eps = np.exp(q[g, 0]), expit(np.clip(q[g, 1], -LOGIT_BOUND, LOGIT_BOUND))
+        beta, eps = noise_of(problem.sl_star, problem.star_group, idx)
         rows = problem.star[idx]
         shrink = 1.0 / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
         cuts = np.concatenate([[-np.inf], problem.eta_of(x), [np.inf]])
@@ -119,9 +127,7 @@ def surprises(
             b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink, -np.inf)
         rational = (1 - eps) * np.exp(log_diff_sigmoid(a, b))
         p = eps / problem.n_levels + rational
-        for i, pi, li in zip(idx, p, 1.0 - rational / p):
-            if li > CONFLICT_POSTERIOR:
-                found.append(("star_rating", int(i), float(pi), float(li)))
+        flag_lapses("star_rating", idx, p, rational)
     if candidates["oracle"].size:
         idx = candidates["oracle"]
         total = np.sqrt(oracle_sigma[idx] ** 2 + variance(problem.oracle[idx]))
