@@ -154,20 +154,7 @@ def eta_step_rows(
         return np.zeros(0)
     # star reward of the row's item: the under rows hold phi / s (coefficient -1/s), the over rows -phi / s
     x = -a_w[screen.eta_pos] / screen.eta_coef
-    eta = minimize_reward_levels(
-        x,
-        lam[screen.rows[screen.eta_pos]],
-        screen.eta_scale,
-        screen.eta_group,
-        screen.eta_upper,
-        n_levels,
-        rho,
-        ws.cap,
-        start=ws.eta_last,
-        index=screen.eta_index,
-    )
-    ws.eta_last = eta
-    return eta
+    return _warm_reward_levels(ws, screen, x, lam[screen.rows[screen.eta_pos]], n_levels, rho)
 
 
 def eta_step(ws: Workspace, theta: np.ndarray, lam: np.ndarray, rho: float) -> np.ndarray:
@@ -179,18 +166,48 @@ def eta_step(ws: Workspace, theta: np.ndarray, lam: np.ndarray, rho: float) -> n
     if not n_levels:
         return np.zeros(0)
     x = ws.full_products(theta)[1][ws.rows.eta_item]  # star reward x = phi . theta of every term
-    # the previous levels are a good start: consecutive calls differ by one small step of theta
+    return _warm_reward_levels(ws, ws, x, lam[ws.eta_rows], n_levels, rho)
+
+
+def _warm_reward_levels(
+    ws: Workspace,
+    terms: RowScreen | Workspace,
+    x: np.ndarray,
+    lam_terms: np.ndarray,
+    n_levels: int,
+    rho: float,
+) -> np.ndarray:
+    """The exact reward levels of ``terms``' star terms, started from and stored in ``ws.eta_last``.
+
+    The previous levels are a good start: consecutive calls differ by one small step of theta.
+
+    Parameters
+    ----------
+    ws : Workspace
+        Holds the multiplier cap and the previous levels.
+    terms : RowScreen or Workspace
+        The star terms (``eta_scale``, ``eta_group``, ``eta_upper``, ``eta_index``): a
+        screen's working rows or all of the workspace's.
+    x, lam_terms : (e,) ndarray
+        Star reward and multiplier of each term.
+    n_levels : int
+    rho : float
+
+    Returns
+    -------
+    (n_levels,) ndarray
+    """
     eta = minimize_reward_levels(
         x,
-        lam[ws.eta_rows],
-        ws.eta_scale,
-        ws.eta_group,
-        ws.eta_upper,
+        lam_terms,
+        terms.eta_scale,
+        terms.eta_group,
+        terms.eta_upper,
         n_levels,
         rho,
         ws.cap,
         start=ws.eta_last,
-        index=ws.eta_index,
+        index=terms.eta_index,
     )
     ws.eta_last = eta
     return eta
