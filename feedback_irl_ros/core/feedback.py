@@ -512,11 +512,7 @@ class FeedbackSet:
         source: str | None = None,
     ) -> None:
         """Add a segment rated ``stars`` (an integer)."""
-        self._check(counts, "segment")
-        if int(stars) != stars:
-            raise FeedbackError("stars", f"must be an integer, got {stars!r}")
-        self.star_ratings.append(counts.indices, counts.values, float(stars))
-        self._meta("star_rating", item_id, source)
+        self._add_valued_segment("star_rating", counts, stars, item_id, source)
 
     def add_oracle(
         self,
@@ -527,11 +523,34 @@ class FeedbackSet:
         source: str | None = None,
     ) -> None:
         """Add ``theta . phi(segment) == reward``."""
+        self._add_valued_segment("oracle", counts, reward, item_id, source)
+
+    def _add_valued_segment(
+        self,
+        kind: Literal["star_rating", "oracle"],
+        counts: SparseCounts,
+        value: float,
+        item_id: str | None,
+        source: str | None,
+    ) -> None:
+        """Append one segment with its value: a star rating (an integer) or an oracle reward.
+
+        Raises
+        ------
+        FeedbackError
+            Counts out of range or not finite, stars not an integer, a reward not finite.
+        """
         self._check(counts, "segment")
-        if not np.isfinite(reward):
-            raise FeedbackError("reward", "must be finite")
-        self.oracle.append(counts.indices, counts.values, float(reward))
-        self._meta("oracle", item_id, source)
+        if kind == "star_rating":
+            if int(value) != value:
+                raise FeedbackError("stars", f"must be an integer, got {value!r}")
+            rows = self.star_ratings
+        else:
+            if not np.isfinite(value):
+                raise FeedbackError("reward", "must be finite")
+            rows = self.oracle
+        rows.append(counts.indices, counts.values, float(value))
+        self._meta(kind, item_id, source)
 
     def add(self, item: FeedbackItem) -> None:
         """Append a :class:`FeedbackItem` of any kind."""
