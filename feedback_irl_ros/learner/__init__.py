@@ -4,9 +4,10 @@ Modules, one idea each:
 
 :mod:`.core`
     :class:`LearnerCore`, the feedback bookkeeping and the incremental solver.
-:mod:`.backends`, :mod:`.worker`
+:mod:`.backends`, :mod:`.worker`, :mod:`.slice_runner`
     Where a slice runs: :class:`InlineSolver` (the calling thread) or
-    :class:`ProcessSolver` (the solver worker process of :mod:`.worker`).
+    :class:`ProcessSolver` (the solver worker process of :mod:`.worker`); both
+    run it with a :class:`~.slice_runner.SliceRunner`.
 :mod:`.reload`
     Replaying the feedback store after a restart and vetting the solver checkpoint.
 :mod:`.reports`, :mod:`.status`

@@ -26,10 +26,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..core.feedback import FeedbackSet
-from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
-from ..core.solvers import Solver, SolveResult, SolverSettings, SolverState, fits, make_solver
-from .reports import publishable
+from ..core.solvers import SolveResult, SolverSettings, SolverState
+from .slice_runner import SliceRunner
 from .worker import SAME_STATE, STOP_SIGNALS, replica_messages, solver_worker
 
 __all__ = ["InlineSolver", "ProcessSolver", "SolverBackend", "SolverProcessError"]
@@ -89,7 +88,7 @@ class InlineSolver:
     def __init__(self, mdp: MDP) -> None:
         self.mdp = mdp
         self._stop = threading.Event()
-        self._solver: Solver | None = None
+        self._slices = SliceRunner(mdp, self._stop)
 
     def run(
         self,
@@ -101,18 +100,7 @@ class InlineSolver:
         budget: float,
     ) -> tuple[SolveResult, np.ndarray | None]:
         """One slice on ``snapshot``; returns the result and, if it is publishable, its policy."""
-        solver = self._solver
-        if solver is None or not fits(solver, settings):
-            solver = self._solver = make_solver(self.mdp, settings)
-        result = solver.solve(
-            snapshot,
-            settings=settings,
-            state=state,
-            max_seconds=budget,
-            callback=lambda *_: self._stop.is_set(),
-        )
-        policy = policy_for_reward(self.mdp, result.theta) if publishable(result) else None
-        return result, policy
+        return self._slices.run(snapshot, settings, state, budget)
 
     def stop(self) -> None:
         """Make a running slice return at its next ADMM iteration."""

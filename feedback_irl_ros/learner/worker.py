@@ -20,10 +20,9 @@ from typing import Any
 import numpy as np
 
 from ..core.feedback import FeedbackError, FeedbackSet
-from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
-from ..core.solvers import Solver, SolverState, fits, make_solver
-from .reports import publishable
+from ..core.solvers import SolverState
+from .slice_runner import SliceRunner
 
 __all__ = [
     "ROWS_ATTRIBUTE",
@@ -87,7 +86,7 @@ def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
     with contextlib.suppress(OSError):
         os.nice(WORKER_NICENESS)  # when CPUs are scarce, ingestion goes first
     feedback = FeedbackSet(mdp.n_features)
-    solver: Solver | None = None
+    slices = SliceRunner(mdp, stop)
     last_state: SolverState | None = None
     broken: str | None = None  # why the replica cannot be trusted (a chunk failed)
     conn.send(("ready", os.getpid()))
@@ -142,17 +141,8 @@ def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
                 continue
             if isinstance(state, str) and state == SAME_STATE:
                 state = last_state
-            if solver is None or not fits(solver, settings):
-                solver = make_solver(mdp, settings)
-            result = solver.solve(
-                feedback,
-                settings=settings,
-                state=state,
-                max_seconds=budget,
-                callback=lambda *_: stop.is_set(),
-            )
+            result, policy = slices.run(feedback, settings, state, budget)
             last_state = result.state
-            policy = policy_for_reward(mdp, result.theta) if publishable(result) else None
             conn.send(("ok", result, policy))
         except Exception as exc:
             try:
