@@ -68,11 +68,12 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; ROS arguments after ``--ros-args`` go to rclpy."""
     import rclpy
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy
     from rclpy.utilities import remove_ros_args
     from std_msgs.msg import String
 
     from ..io.bag import BagReader, deserialize_string
+    from .ros_conversions import reliable_qos
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(remove_ros_args(["replay"] + argv)[1:])
@@ -97,12 +98,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     rclpy.init(args=["replay"] + argv)
     node = rclpy.create_node("feedback_replay")
-    qos = QoSProfile(
-        depth=args.qos_depth,
-        history=HistoryPolicy.KEEP_LAST,
-        reliability=ReliabilityPolicy.RELIABLE,
-        durability=DurabilityPolicy.VOLATILE,
-    )
+    qos = reliable_qos(args.qos_depth, DurabilityPolicy.VOLATILE)
     prefix = "/" + args.namespace.strip("/") if args.namespace.strip("/") else ""
     publishers = {
         t: node.create_publisher(String, prefix + "/" + t.lstrip("/"), qos) for t in topics

@@ -49,6 +49,7 @@ __all__ = [
     "diagnostic_status",
     "level_name",
     "multiarray_to_array",
+    "reliable_qos",
     "string_from_cdr",
     "string_message",
     "take_pending",
@@ -58,38 +59,29 @@ __all__ = [
 #: History depth of the feedback subscriptions: deep enough for bursts from several stations.
 FEEDBACK_QUEUE_DEPTH = 10_000
 
+
+def reliable_qos(depth: int, durability: DurabilityPolicy) -> QoSProfile:
+    """A reliable QoS profile keeping the last ``depth`` messages (as every topic of the package has)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=durability,
+    )
+
+
 #: Feedback inputs: reliable + volatile (what ``ros2 topic pub`` offers) with a deep queue.
-FEEDBACK_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=FEEDBACK_QUEUE_DEPTH,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+FEEDBACK_QOS = reliable_qos(FEEDBACK_QUEUE_DEPTH, DurabilityPolicy.VOLATILE)
 
 #: Latched outputs (``reward_weights``, ``policy``, ``learner_status``): a late subscriber
 #: that asks for transient-local durability gets the latest message at once.
-LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-)
+LATCHED_QOS = reliable_qos(1, DurabilityPolicy.TRANSIENT_LOCAL)
 
 #: Event streams (``feedback/rejected``, ``operator_sim/evaluation``): reliable, volatile.
-EVENT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1000,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+EVENT_QOS = reliable_qos(1000, DurabilityPolicy.VOLATILE)
 
 #: ``/diagnostics``, as ``diagnostic_updater`` publishes it (reliable, volatile, depth 10).
-DIAGNOSTICS_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+DIAGNOSTICS_QOS = reliable_qos(10, DurabilityPolicy.VOLATILE)
 
 
 # ----------------------------------------------------------------------------- multi-arrays
