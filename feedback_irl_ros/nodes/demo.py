@@ -184,20 +184,19 @@ class _Monitor:
         return time.monotonic() - self._t0
 
     def _on_status(self, msg: Any) -> None:
-        try:
-            report = json.loads(msg.data)
-        except ValueError:
-            return
-        with self._history.lock:
-            self._history.status.append((self._now(), report))
+        self._record_report(msg, self._history.status)
 
     def _on_evaluation(self, msg: Any) -> None:
+        self._record_report(msg, self._history.evaluation)
+
+    def _record_report(self, msg: Any, series: list) -> None:
+        """Append a JSON report (a ``String`` message) with its time to ``series``; skip one that is not JSON."""
         try:
             report = json.loads(msg.data)
         except ValueError:
             return
         with self._history.lock:
-            self._history.evaluation.append((self._now(), report))
+            series.append((self._now(), report))
 
     def _on_weights(self, msg: Any) -> None:
         try:
