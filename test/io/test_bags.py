@@ -42,67 +42,10 @@ from feedback_irl_ros.io.bag import (
 REPO = Path(__file__).resolve().parents[2]
 
 rosbags_typesys = pytest.importorskip("rosbags.typesys")
+from bag_samples import DIAG, PREF, TS, WEIGHTS, preference_json, write_sample_bag  # noqa: E402
 from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
-
-TS = get_typestore(Stores.ROS2_JAZZY)
-
-PREF = TopicInfo("/feedback/preference", "std_msgs/msg/String", "reliable_volatile")
-WEIGHTS = TopicInfo("/reward_weights", "std_msgs/msg/Float64MultiArray", "latched")
-DIAG = TopicInfo("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "best_effort", depth=5)
-
-
-def preference_json(i: int) -> str:
-    return json.dumps(
-        {
-            "id": f"pref-{i}",
-            "preferred": {"states": [(i + k) % 25 for k in range(20)]},
-            "rejected": {"states": [(i * 3 + k) % 25 for k in range(20)]},
-        }
-    )
-
-
-def diag_cdr(i: int) -> bytes:
-    t = TS.types
-    msg = t["diagnostic_msgs/msg/DiagnosticArray"](
-        header=t["std_msgs/msg/Header"](
-            stamp=t["builtin_interfaces/msg/Time"](sec=i, nanosec=7), frame_id="base"
-        ),
-        status=[
-            t["diagnostic_msgs/msg/DiagnosticStatus"](
-                level=i % 3,
-                name="learner",
-                message=f"iteration {i}",
-                hardware_id="",
-                values=[t["diagnostic_msgs/msg/KeyValue"](key="items", value=str(i))],
-            )
-        ],
-    )
-    return bytes(TS.serialize_cdr(msg, "diagnostic_msgs/msg/DiagnosticArray"))
-
-
-def write_sample_bag(path: Path, n: int = 30, **kwargs) -> list[tuple[str, int, bytes]]:
-    """A bag with all three topic kinds; returns what was written, in time order."""
-    written = []
-    with BagWriter(path, **kwargs) as w:
-        for info in (PREF, WEIGHTS, DIAG):
-            w.add_topic(info)
-        for i in range(n):
-            t0 = 1_700_000_000_000_000_000 + i * 1_000_000
-            items = [
-                (PREF.name, t0, serialize_string(preference_json(i))),
-                (
-                    WEIGHTS.name,
-                    t0 + 1,
-                    serialize_float64_multiarray(np.arange(6.0).reshape(2, 3) * i, ["row", "col"]),
-                ),
-            ]
-            if i % 5 == 0:
-                items.append((DIAG.name, t0 + 2, diag_cdr(i)))
-            for topic, t, cdr in items:
-                w.write(topic, t, cdr)
-                written.append((topic, t, cdr))
-    return written
+from testkit import run_benchmark_quick, run_python  # noqa: E402
 
 
 # --------------------------------------------------------------------------- definitions
@@ -744,7 +687,7 @@ def test_kill_9_during_recording_keeps_flushed_messages(tmp_path: Path) -> None:
 
 # --------------------------------------------------------------------------- no ROS needed
 def test_works_without_ros(tmp_path: Path) -> None:
-    script = textwrap.dedent("""
+    script = """
         import sys
         for name in ("rclpy", "std_msgs", "diagnostic_msgs", "rosidl_runtime_py"):
             sys.modules[name] = None  # any import of ROS now fails
@@ -754,28 +697,12 @@ def test_works_without_ros(tmp_path: Path) -> None:
             w.write("/feedback/oracle", 5, serialize_string("ok"))
         assert [deserialize_string(d) for _, _, d in BagReader(sys.argv[1]).messages()] == ["ok"]
         assert not any(m.startswith("rclpy") and sys.modules[m] is not None for m in sys.modules)
-    """)
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-    }
-    res = subprocess.run(
-        [sys.executable, "-c", script, str(tmp_path / "noros")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
-    )
+    """
+    res = run_python(script, str(tmp_path / "noros"))
     assert res.returncode == 0, res.stderr
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick_runs() -> None:
-    res = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_bags.py"), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
+    res = run_benchmark_quick("bench_bags.py")
     assert "msgs/s" in res.stdout and "overhead" in res.stdout

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import run_benchmark_quick, run_python
 
 from feedback_irl_ros.io.store import (
     FeedbackStore,
@@ -525,34 +526,18 @@ def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> 
 
 
 def test_works_without_ros(tmp_path: Path) -> None:
-    script = textwrap.dedent("""
+    script = """
         import sys
         sys.modules["rclpy"] = None  # any import of rclpy now fails
         from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
         with FeedbackStore(sys.argv[1], MDPSignature(1, 1, 1, 1, "d")) as st:
             assert st.append("oracle", "{}") == 1
-    """)
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-    }
-    res = subprocess.run(
-        [sys.executable, "-c", script, str(tmp_path / "s.sqlite3")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
-    )
+    """
+    res = run_python(script, str(tmp_path / "s.sqlite3"))
     assert res.returncode == 0, res.stderr
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick_runs() -> None:
-    res = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_store.py"), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
+    res = run_benchmark_quick("bench_store.py")
     assert "append (FULL" in res.stdout and "reload total" in res.stdout

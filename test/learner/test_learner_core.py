@@ -36,16 +36,6 @@ pytestmark = pytest.mark.timeout(60)
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 
-@pytest.fixture(scope="module")
-def grid():
-    return gridworld(4)
-
-
-@pytest.fixture
-def generator(grid) -> FeedbackGenerator:
-    return FeedbackGenerator(grid, true_reward(grid, 3), np.random.default_rng(7), source="unit")
-
-
 def batch(texts: list[str]) -> list[tuple[str, int]]:
     return [(t, time.time_ns()) for t in texts]
 
@@ -457,12 +447,22 @@ def test_reload_restores_ids(grid, tmp_path):
     again.close()
 
 
-def test_checkpoint_is_ignored_when_items_do_not_line_up(grid, generator, tmp_path):
-    path = tmp_path / "fb.sqlite3"
+def solved_with_store(
+    grid, generator, path, preferences: int, demonstrations: int = 0
+) -> tuple[LearnerCore, MDPSignature]:
+    """A learner on a store at ``path`` that has ingested and solved (converged) some feedback."""
     sig = MDPSignature.from_mdp(grid)
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
-    core.ingest("preference", batch(generator.make("preference", 4)))
+    core.ingest("preference", batch(generator.make("preference", preferences)))
+    if demonstrations:
+        core.ingest("demonstration", batch(generator.make("demonstration", demonstrations)))
     assert core.solve_step().converged
+    return core, sig
+
+
+def test_checkpoint_is_ignored_when_items_do_not_line_up(grid, generator, tmp_path):
+    path = tmp_path / "fb.sqlite3"
+    core, sig = solved_with_store(grid, generator, path, preferences=4)
     st = core.store
     arrays, meta, upto = st.load_checkpoint()
     st.save_checkpoint(arrays, {**meta, "counts": {"preference": 99}}, upto)
@@ -476,11 +476,7 @@ def test_checkpoint_is_ignored_when_items_do_not_line_up(grid, generator, tmp_pa
 
 def test_reload_hands_the_checkpoint_over_before_replaying_the_store(grid, generator, tmp_path):
     path = tmp_path / "fb.sqlite3"
-    sig = MDPSignature.from_mdp(grid)
-    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
-    core.ingest("preference", batch(generator.make("preference", 6)))
-    core.ingest("demonstration", batch(generator.make("demonstration", 1)))
-    assert core.solve_step().converged
+    core, sig = solved_with_store(grid, generator, path, preferences=6, demonstrations=1)
     saved = core.status()["published"]
     theta = SolverState.from_arrays(dict(core.store.load_checkpoint()[0])).theta
     core.close()
@@ -502,10 +498,7 @@ def test_reload_hands_the_checkpoint_over_before_replaying_the_store(grid, gener
 
 def test_a_checkpoint_of_another_model_is_not_handed_over(grid, generator, tmp_path):
     path = tmp_path / "fb.sqlite3"
-    sig = MDPSignature.from_mdp(grid)
-    core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), store=FeedbackStore(path, sig))
-    core.ingest("preference", batch(generator.make("preference", 4)))
-    assert core.solve_step().converged
+    core, sig = solved_with_store(grid, generator, path, preferences=4)
     core.close()
     config = LearnerConfig(
         settings=LearnerConfig.solver_settings(
@@ -567,6 +560,20 @@ def test_solver_settings_from_parameters():
 
 
 # ----------------------------------------------------------------------------- the solver worker process
+def ingest_into(cores, texts: dict[str, list[str]]) -> None:
+    """The same feedback, kind by kind, into each of ``cores``."""
+    for core in cores:
+        for kind, kind_texts in texts.items():
+            core.ingest(kind, batch(kind_texts))
+
+
+def solve_both_alike(inline_core: LearnerCore, process_core: LearnerCore):
+    """One solve step of each; the process solver finds the inline solver's weights."""
+    a, b = inline_core.solve_step(), process_core.solve_step()
+    np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
+    return a, b
+
+
 def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
     import os
     import signal as sig
@@ -579,31 +586,22 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
         inline_core = LearnerCore(grid, config)
         process_core = LearnerCore(grid, config, solver=process)
         assert isinstance(inline_core.solver, InlineSolver)
-        texts = {k: generator.make(k, 4) for k in KINDS}
-        for core in (inline_core, process_core):
-            for kind in KINDS:
-                core.ingest(kind, batch(texts[kind]))
-        a, b = inline_core.solve_step(), process_core.solve_step()
+        cores = (inline_core, process_core)
+        ingest_into(cores, {k: generator.make(k, 4) for k in KINDS})
+        a, b = solve_both_alike(*cores)
         assert a.converged and b.converged
-        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(a.policy, b.policy, rtol=1e-9, atol=1e-12)
         assert process_core.status()["solver"]["backend"] == "process"
         # incremental: only the new items travel; the replica stays in step
-        more = generator.make("preference", 3)
-        for core in (inline_core, process_core):
-            core.ingest("preference", batch(more))
-        a, b = inline_core.solve_step(), process_core.solve_step()
-        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
+        ingest_into(cores, {"preference": generator.make("preference", 3)})
+        a, b = solve_both_alike(*cores)
         assert b.result.warm_start
         # a worker found dead before a slice is restarted with a full resync
         os.kill(process.pid, sig.SIGKILL)
         time.sleep(0.3)
-        extra = generator.make("oracle", 1)
-        for core in (inline_core, process_core):
-            core.ingest("oracle", batch(extra))
-        a, b = inline_core.solve_step(), process_core.solve_step()
+        ingest_into(cores, {"oracle": generator.make("oracle", 1)})
+        a, b = solve_both_alike(*cores)
         assert b.converged and process.restarts == 1
-        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
     finally:
         process.close()
     assert process.pid is None
@@ -622,21 +620,16 @@ def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
     try:
         inline_core = LearnerCore(grid, config)
         process_core = LearnerCore(grid, config, solver=process)
-        texts = {k: generator.make(k, 8) for k in KINDS}
-        for core in (inline_core, process_core):
-            for kind in KINDS:
-                core.ingest(kind, batch(texts[kind]))
-        a, b = inline_core.solve_step(), process_core.solve_step()
+        cores = (inline_core, process_core)
+        ingest_into(cores, {k: generator.make(k, 8) for k in KINDS})
+        a, b = solve_both_alike(*cores)
         assert a.converged and b.converged
-        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
         # a small cap makes conflicts: the parent names them from its own ids
         assert a.result.conflicts and [c.item_id for c in b.result.conflicts] == [
             c.item_id for c in a.result.conflicts
         ]
         assert all(c.item_id for c in b.result.conflicts)
-        more = generator.make("preference", 2)
-        for core in (inline_core, process_core):
-            core.ingest("preference", batch(more))
+        ingest_into(cores, {"preference": generator.make("preference", 2)})
         b = process_core.solve_step()
         last = process_core.status()["last_solve"]
         assert (

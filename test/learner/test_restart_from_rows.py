@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import assert_same_feedback
 
 from feedback_irl_ros.core import FeedbackSet, gridworld
 from feedback_irl_ros.core.feedback import KINDS
@@ -30,31 +31,8 @@ from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 
 @pytest.fixture(scope="module")
-def grid():
+def grid():  # overrides test/conftest.py's; ``texts`` come from there
     return gridworld(5)
-
-
-@pytest.fixture(scope="module")
-def texts(grid) -> dict[str, list[str]]:
-    gen = FeedbackGenerator(grid, true_reward(grid, 3), np.random.default_rng(3), source="t")
-    return {k: gen.make(k, 25) for k in KINDS}
-
-
-def assert_same_feedback(a: FeedbackSet, b: FeedbackSet) -> None:
-    np.testing.assert_array_equal(a.demo_sum, b.demo_sum)
-    np.testing.assert_array_equal(a.count_demo_sum, b.count_demo_sum)
-    assert a.n_demonstrations == b.n_demonstrations
-    assert len(a.demo_steps) == len(b.demo_steps)
-    for sa, sb in zip(a.demo_steps, b.demo_steps):
-        np.testing.assert_array_equal(sa, sb)
-    for name in ("preferences", "star_ratings", "oracle"):
-        ra, rb = getattr(a, name), getattr(b, name)
-        assert ra.n_rows == rb.n_rows, name
-        assert (ra.matrix() != rb.matrix()).nnz == 0, name
-        np.testing.assert_array_equal(ra.values, rb.values)
-        np.testing.assert_array_equal(ra.norms, rb.norms)
-    assert a.ids == b.ids
-    assert a.sources == b.sources
 
 
 def _ingest_all(core: LearnerCore, texts: dict[str, list[str]]) -> None:

@@ -5,18 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.sim.evaluation import PolicyEvaluator
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
 
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return gridworld(4)
 
 
 def test_generator_messages_are_valid_and_evaluator_is_zero_for_truth(grid):

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -22,21 +24,10 @@ from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner.startup import StartupError
 from feedback_irl_ros.nodes import learner_node
 from feedback_irl_ros.nodes.learner_node import LearnerNode
-from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def grid():
-    return gridworld(4)
-
-
-@pytest.fixture
-def generator(grid) -> FeedbackGenerator:
-    return FeedbackGenerator(grid, true_reward(grid, 3), np.random.default_rng(7), source="unit")
 
 
 # ----------------------------------------------------------------------------- the node, callbacks by hand
@@ -74,11 +65,21 @@ def _node(ctx, tmp_path: Path, **params: Any):
     return node
 
 
+@contextmanager
+def _running_node(ctx, tmp_path: Path, **params: Any) -> Iterator[LearnerNode]:
+    """``_node``, closed and destroyed when the block ends (however it ends)."""
+    node = _node(ctx, tmp_path, **params)
+    try:
+        yield node
+    finally:
+        node.close()
+        node.destroy_node()
+
+
 def test_node_callbacks_validate_ingest_solve_and_publish(rcl_context, tmp_path, generator):
     from std_srvs.srv import Trigger
 
-    node = _node(rcl_context, tmp_path, solve_time_budget=20.0, solver_process=True)
-    try:
+    with _running_node(rcl_context, tmp_path, solve_time_budget=20.0, solver_process=True) as node:
         assert node.core.status()["solver"]["backend"] == "process"
         cb = node._feedback_callback("preference")
         for text in generator.make("preference", 5):
@@ -124,31 +125,20 @@ def test_node_callbacks_validate_ingest_solve_and_publish(rcl_context, tmp_path,
             "conflicts",
             "warm",
         } <= keys
-    finally:
-        node.close()
-        node.destroy_node()
 
 
 def test_node_refuses_to_publish_non_finite(rcl_context, tmp_path):
-    node = _node(rcl_context, tmp_path)
-    try:
+    with _running_node(rcl_context, tmp_path) as node:
         node._publish_outputs(np.array([np.nan] * 16), np.zeros((20, 16, 5)))
         assert node._pub["reward_weights"].messages == [] and node._pub["policy"].messages == []
-    finally:
-        node.close()
-        node.destroy_node()
 
 
 def test_solve_now_without_feedback(rcl_context, tmp_path):
     from std_srvs.srv import Trigger
 
-    node = _node(rcl_context, tmp_path)
-    try:
+    with _running_node(rcl_context, tmp_path) as node:
         response = node._on_solve_now(Trigger.Request(), Trigger.Response())
         assert not response.success and "no feedback" in response.message
-    finally:
-        node.close()
-        node.destroy_node()
 
 
 @pytest.mark.parametrize(
@@ -176,8 +166,7 @@ def test_solve_now_without_feedback(rcl_context, tmp_path):
 def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok, reason):
     from rclpy.parameter import Parameter
 
-    node = _node(rcl_context, tmp_path)
-    try:
+    with _running_node(rcl_context, tmp_path) as node:
         (result,) = node.set_parameters([Parameter(name, value=value)])
         assert result.successful is ok, result.reason
         assert reason.lower() in result.reason.lower()
@@ -189,14 +178,10 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
             assert node.core.config.settings.l2 == (2.0 if value > 0 else MODEL_L2[DEFAULT_MODEL])
         if ok and name == "model":
             assert node.core.config.settings.model == value
-    finally:
-        node.close()
-        node.destroy_node()
 
 
 def test_every_parameter_has_a_description(rcl_context, tmp_path):
-    node = _node(rcl_context, tmp_path)
-    try:
+    with _running_node(rcl_context, tmp_path) as node:
         names = [
             "mdp",
             "model",
@@ -219,9 +204,6 @@ def test_every_parameter_has_a_description(rcl_context, tmp_path):
             if d.floating_point_range or d.integer_range
         }
         assert {"solve_period", "l2", "rho", "eps_abs", "max_stars"} <= ranged
-    finally:
-        node.close()
-        node.destroy_node()
 
 
 @pytest.mark.parametrize(
@@ -298,10 +280,6 @@ def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
 
     text = (REPO / "README.md").read_text(encoding="utf-8")
-    node = _node(rcl_context, tmp_path)
-    try:
+    with _running_node(rcl_context, tmp_path) as node:
         (result,) = node.set_parameters([Parameter("l2", value=-5.0)])
         assert f"Setting parameter failed: {result.reason}" in text  # what ros2 param set prints
-    finally:
-        node.close()
-        node.destroy_node()
