@@ -36,6 +36,15 @@ def run_python(script: str, *args: str, timeout: float = 60) -> subprocess.Compl
     )
 
 
+def reap(proc: subprocess.Popen) -> None:
+    """Kill ``proc`` if it still runs, wait for it and close its output pipes."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(timeout=10)
+    proc.stdout.close()
+    proc.stderr.close()
+
+
 def run_benchmark_quick(name: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     """Run ``benchmarks/<name>`` in its ``--quick`` mode and check that it exits 0."""
     res = subprocess.run(

@@ -45,7 +45,7 @@ rosbags_typesys = pytest.importorskip("rosbags.typesys")
 from bag_samples import DIAG, PREF, TS, WEIGHTS, preference_json, write_sample_bag  # noqa: E402
 from rosbags.rosbag2 import Reader as RosbagsReader  # noqa: E402
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
-from testkit import run_benchmark_quick, run_python  # noqa: E402
+from testkit import reap, run_benchmark_quick, run_python  # noqa: E402
 
 
 # --------------------------------------------------------------------------- definitions
@@ -668,11 +668,7 @@ def test_kill_9_during_recording_keeps_flushed_messages(tmp_path: Path) -> None:
         proc.wait(timeout=10)
         sel.close()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-        proc.stdout.close()
-        proc.stderr.close()
+        reap(proc)
     assert len(list(bag.glob("*.mcap"))) >= 2  # it rolled over at least once
     with pytest.warns(BagWarning):
         r = BagReader(bag)

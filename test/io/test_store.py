@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from testkit import run_benchmark_quick, run_python
+from testkit import reap, run_benchmark_quick, run_python
 
 from feedback_irl_ros.io.store import (
     FeedbackStore,
@@ -499,11 +499,7 @@ def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> 
         )  # acks already in the pipe count too
         proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-        proc.stdout.close()
-        proc.stderr.close()
+        reap(proc)
     assert proc.returncode == -signal.SIGKILL
     assert lines[0] == "ready"
     acked = {}
