@@ -10,7 +10,15 @@
   consistent across iterations and the counts per rating are about equal.
 * :func:`band` summarises seeds as mean and 2-sigma band.
 * :class:`ResultFile` writes results as JSON after every finished unit of work
-  (atomic replace), so long runs can be resumed with ``--resume``.
+  (atomic replace), so long runs can be resumed with ``--resume``; :func:`run_seeds`
+  runs, stores and summarises one record a seed with it.
+* :func:`paper_settings` / :func:`solver_config`: the paper's solver settings per
+  model and how a results file records them.
+* :func:`save_figure` and :func:`run_and_report`: the end of a ``plot`` and of a ``main``.
+
+Also shared by the store and bag benchmarks: :func:`preference_payload`; and by the
+node benchmarks (``bench_node``, ``bench_lifelong``):
+:class:`Watcher`, an in-process DDS participant (rclpy is imported only when one is made).
 """
 
 from __future__ import annotations
@@ -18,8 +26,11 @@ from __future__ import annotations
 import json
 import os
 import platform
+import random
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +41,12 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from feedback_irl_ros.core import FeedbackSet, gridworld, policy_for_reward  # noqa: E402
+from feedback_irl_ros.core import (  # noqa: E402
+    FeedbackSet,
+    SolverSettings,
+    gridworld,
+    policy_for_reward,
+)
 from feedback_irl_ros.core.mdp import MDP  # noqa: E402
 from feedback_irl_ros.core.metrics import misprediction_error  # noqa: E402
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator  # noqa: E402
@@ -291,3 +307,209 @@ def print_table(headers: list[str], rows: list[list[Any]]) -> str:
     text = "\n".join(lines)
     print(text)
     return text
+
+
+def mode_with(quick: bool, quick_mode: dict, full_mode: dict, **overrides: Any) -> dict:
+    """A copy of the quick or the full mode, with the ``overrides`` that are not None
+    (lists and tuples copied into lists)."""
+    mode = dict(quick_mode if quick else full_mode)
+    for key, value in overrides.items():
+        if value is not None:
+            mode[key] = list(value) if isinstance(value, list | tuple) else value
+    return mode
+
+
+def preference_payload(i: int, rng: random.Random, steps: int = 20) -> str:
+    """A 20-step preference message as the operator tools send it (~400 bytes);
+    the payload of the store and bag benchmarks."""
+
+    def segment() -> dict:
+        return {
+            "states": [rng.randrange(400) for _ in range(steps)],
+            "actions": [rng.randrange(5) for _ in range(steps)],
+        }
+
+    msg = {
+        "kind": "preference",
+        "id": f"pref-{i:09d}",
+        "preferred": segment(),
+        "rejected": segment(),
+        "operator": "operator-1",
+        "stamp": 1_760_000_000.0 + i * 0.25,
+    }
+    return json.dumps(msg, separators=(",", ":"))
+
+
+def paper_settings(model: str) -> SolverSettings:
+    """The solver settings of the paper experiments: the paper's l2 for the constraints model,
+    the model's defaults otherwise."""
+    return SolverSettings(l2=0.01) if model == "constraints" else SolverSettings(model=model)
+
+
+def solver_config(model: str) -> dict:
+    """How a results file's config records :func:`paper_settings` (no multiplier cap)."""
+    s = paper_settings(model)
+    return {
+        "model": model,
+        "l2": s.l2,
+        "multiplier_cap": None,
+        "eps_abs": s.eps_abs,
+        "eps_rel": s.eps_rel,
+    }
+
+
+def run_seeds(
+    config: dict,
+    seeds: list[int],
+    run_seed: Callable[..., dict],
+    summarize: Callable[[dict], dict],
+    out: Path | None,
+    resume: bool,
+    is_done: Callable[[dict], bool] = lambda rec: True,
+) -> dict:
+    """One record a seed, stored in ``out`` (a :class:`ResultFile`) after each, then summarised.
+
+    ``run_seed(seed, on_partial)`` returns the seed's record; it may hand an unfinished
+    record to ``on_partial(record)`` to have it stored (and summarised) on the way.
+    With ``resume``, a stored record that ``is_done`` is reused instead of run again.
+    Returns ``{"config", "summary", "runs"}``.
+    """
+    store = ResultFile(out, config, resume=resume)
+    runs: dict = {}
+    for seed in seeds:
+        key = str(seed)
+        if store.has(key) and is_done(store.get(key)):
+            runs[key] = store.get(key)
+            continue
+
+        def on_partial(rec: dict, key: str = key) -> None:
+            runs[key] = rec
+            store.put(key, rec, summarize(runs))
+
+        runs[key] = run_seed(seed, on_partial)
+        store.put(key, runs[key], summarize(runs))
+    summary = summarize(runs)
+    store.write(summary)
+    return {"config": config, "summary": summary, "runs": runs}
+
+
+def save_figure(fig: Any, figdir: Path, prefix: str) -> Path:
+    """Lay out ``fig``, write it to ``<figdir>/<prefix>.png`` and close it."""
+    fig.tight_layout()
+    p = figdir / f"{prefix}.png"
+    fig.savefig(p)
+    matplotlib_pyplot().close(fig)
+    return p
+
+
+def run_and_report(
+    run: Callable[..., dict],
+    table: Callable[[dict], Any],
+    plot: Callable[..., Path],
+    out: Path,
+    figdir: Path,
+    name: str,
+    **kwargs: Any,
+) -> int:
+    """A benchmark's ``main`` after its arguments: run (printing progress), table, figure."""
+    t0 = time.perf_counter()
+    result = run(out=out, progress=lambda m: print(m, flush=True), **kwargs)
+    table(result)
+    p = plot(result, figdir, prefix=name)
+    print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")
+    return 0
+
+
+class Watcher:
+    """An in-process DDS participant: learner_status and reward_weights arrivals, and a preference publisher.
+
+    ``status`` holds ``(arrival time, parsed status)`` and ``weights`` the arrival
+    times of reward_weights; read them under ``lock``.
+    """
+
+    def __init__(self, namespace: str, node_name: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Float64MultiArray, String
+
+        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
+
+        self.status: list[tuple[float, dict]] = []
+        self.weights: list[float] = []
+        self.lock = threading.Lock()
+        self.context = Context()
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        self.node.create_subscription(
+            String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS
+        )
+        self.node.create_subscription(
+            Float64MultiArray, f"{namespace}/reward_weights", self._on_weights, LATCHED_QOS
+        )
+        self.pref_pub = self.node.create_publisher(
+            String, f"{namespace}/feedback/preference", FEEDBACK_QOS
+        )
+        self.String = String
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self.context.ok():
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def _on_status(self, msg: Any) -> None:
+        with self.lock:
+            self.status.append((time.monotonic(), json.loads(msg.data)))
+
+    def _on_weights(self, _msg: Any) -> None:
+        with self.lock:
+            self.weights.append(time.monotonic())
+
+    def latest(self) -> dict:
+        with self.lock:
+            return self.status[-1][1] if self.status else {}
+
+    def _timed_out(self, timeout: float, what: str) -> TimeoutError:
+        return TimeoutError(
+            f"timed out after {timeout:.0f} s waiting for {what}; last status: "
+            f"{json.dumps(self.latest())[:600]}"
+        )
+
+    def wait_latest(self, predicate, timeout: float, what: str) -> dict:
+        """The latest status once it satisfies ``predicate`` (it may have arrived before the call)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            st = self.latest()
+            if st and predicate(st):
+                return st
+            time.sleep(0.02)
+        raise self._timed_out(timeout, what)
+
+    def wait_fresh(self, predicate, timeout: float, what: str) -> tuple[float, dict]:
+        """The arrival time and content of the first status (from now on) that satisfies ``predicate``."""
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < deadline:
+            with self.lock:
+                fresh = self.status[seen:]
+                seen = len(self.status)
+            for t, st in fresh:
+                if predicate(st):
+                    return t, st
+            time.sleep(0.01)
+        raise self._timed_out(timeout, what)
+
+    def publish_preference(self, text: str) -> None:
+        self.pref_pub.publish(self.String(data=text))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self.executor.shutdown(timeout_sec=2)
+        self.node.destroy_node()
+        self.context.try_shutdown()

@@ -29,28 +29,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import preference_payload
+
 from feedback_irl_ros.io.bag import BagReader, BagWriter, TopicInfo, serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
-
-
-def preference_payload(i: int, rng: random.Random, steps: int = 20) -> str:
-    def segment() -> dict:
-        return {
-            "states": [rng.randrange(400) for _ in range(steps)],
-            "actions": [rng.randrange(5) for _ in range(steps)],
-        }
-
-    return json.dumps(
-        {
-            "kind": "preference",
-            "id": f"pref-{i:09d}",
-            "preferred": segment(),
-            "rejected": segment(),
-            "operator": "operator-1",
-            "stamp": 1_760_000_000.0 + i * 0.25,
-        },
-        separators=(",", ":"),
-    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -66,6 +66,7 @@ os.environ.update(
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
 import numpy as np  # noqa: E402
+from _common import Watcher  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature  # noqa: E402
@@ -176,84 +177,6 @@ def build_store(
 
 
 # ----------------------------------------------------------------------------- DDS side
-class Watcher:
-    """An in-process DDS participant: learner_status and reward_weights arrivals, and a preference publisher."""
-
-    def __init__(self, namespace: str) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import Float64MultiArray, String
-
-        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
-
-        self.status: list[tuple[float, dict]] = []
-        self.weights: list[float] = []
-        self.lock = threading.Lock()
-        self.context = Context()
-        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("lifelong_watcher", context=self.context)
-        self.node.create_subscription(
-            String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS
-        )
-        self.node.create_subscription(
-            Float64MultiArray, f"{namespace}/reward_weights", self._on_weights, LATCHED_QOS
-        )
-        self.pref_pub = self.node.create_publisher(
-            String, f"{namespace}/feedback/preference", FEEDBACK_QOS
-        )
-        self.String = String
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.02)
-
-    def _on_status(self, msg: Any) -> None:
-        with self.lock:
-            self.status.append((time.monotonic(), json.loads(msg.data)))
-
-    def _on_weights(self, _msg: Any) -> None:
-        with self.lock:
-            self.weights.append(time.monotonic())
-
-    def latest(self) -> dict:
-        with self.lock:
-            return self.status[-1][1] if self.status else {}
-
-    def wait(self, predicate, timeout: float, what: str) -> tuple[float, dict]:
-        """The arrival time and content of the first status (from now on) that satisfies ``predicate``."""
-        deadline = time.monotonic() + timeout
-        seen = 0
-        while time.monotonic() < deadline:
-            with self.lock:
-                fresh = self.status[seen:]
-                seen = len(self.status)
-            for t, st in fresh:
-                if predicate(st):
-                    return t, st
-            time.sleep(0.01)
-        raise TimeoutError(
-            f"timed out after {timeout:.0f} s waiting for {what}; last status: "
-            f"{json.dumps(self.latest())[:600]}"
-        )
-
-    def publish_preference(self, text: str) -> None:
-        self.pref_pub.publish(self.String(data=text))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=2)
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
 class MemorySampler:
     """Resident memory of a process and its descendants, sampled in a thread from /proc."""
 
@@ -343,7 +266,7 @@ def run_node(
         mdp, true_reward(mdp, seed), np.random.default_rng(seed + 1000), source="trial"
     )
     extra = gen.preferences(trials)
-    watcher = Watcher(ns)
+    watcher = Watcher(ns, "lifelong_watcher")
     t_start = time.monotonic()
     node = _Child(
         "learner",
@@ -375,7 +298,7 @@ def run_node(
             raise TimeoutError("no checkpointed weights within 120 s")
         out["restart_first_weights_s"] = round(watcher.weights[0] - t_start, 2)
         try:
-            t_conv, st = watcher.wait(
+            t_conv, st = watcher.wait_fresh(
                 lambda s: (
                     (s.get("last_solve") or {}).get("status") == "CONVERGED"
                     and s["last_solve"]["feedback_items"] == n_items
@@ -415,7 +338,7 @@ def run_node(
             watcher.publish_preference(text)
             n += 1
             try:
-                _, st = watcher.wait(
+                _, st = watcher.wait_fresh(
                     lambda s, n=n: s["published"]["feedback_items"] >= n,
                     timeout,
                     "the new weights",
@@ -513,22 +436,15 @@ def plot(runs: list[dict], path: Path, reference: list[dict] | None = None) -> N
         for items in never:
             ax.annotate(f"{label}:\nnever", (items, 3.0), ha="center", fontsize=8, color="tab:red")
             ax.plot([items], [3.4], "v", color="tab:red")
-    ax.axhline(2.0, color="grey", lw=0.8, ls=":")
-    ax.axhline(4.0, color="grey", lw=0.8, ls=":")
-    ax.text(
-        1.05 * min(r["items"] for r in runs),
-        2.05,
-        "target at 1M: median <= 2 s",
-        fontsize=7,
-        color="grey",
-    )
-    ax.text(
-        1.05 * min(r["items"] for r in runs),
-        4.05,
-        "target at 1M: max <= 4 s",
-        fontsize=7,
-        color="grey",
-    )
+    for seconds, target in ((2.0, "median <= 2 s"), (4.0, "max <= 4 s")):
+        ax.axhline(seconds, color="grey", lw=0.8, ls=":")
+        ax.text(
+            1.05 * min(r["items"] for r in runs),
+            seconds + 0.05,
+            f"target at 1M: {target}",
+            fontsize=7,
+            color="grey",
+        )
     ax.set_ylim(0, 4.5)
     ax.set_xscale("log")
     ax.set_xlabel("stored feedback items (20x20 gridworld)")

@@ -35,7 +35,6 @@ import random
 import statistics
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -54,6 +53,7 @@ os.environ.update(
 os.environ.pop("ROS_LOCALHOST_ONLY", None)
 
 import numpy as np  # noqa: E402
+from _common import Watcher  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
 from feedback_irl_ros.nodes.demo import _Child, _child_env  # noqa: E402
@@ -94,74 +94,6 @@ node.destroy_node()
 rclpy.try_shutdown()
 sys.exit(0 if ok else 4)
 """
-
-
-class Watcher:
-    """In-process participant recording learner_status and reward_weights arrivals."""
-
-    def __init__(self, namespace: str) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import Float64MultiArray, String
-
-        from feedback_irl_ros.nodes.ros_conversions import FEEDBACK_QOS, LATCHED_QOS
-
-        self.status: list[tuple[float, dict]] = []
-        self.weights: list[float] = []
-        self.lock = threading.Lock()
-        self.context = Context()
-        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("bench_watcher", context=self.context)
-        self.node.create_subscription(
-            String, f"{namespace}/learner_status", self._on_status, LATCHED_QOS
-        )
-        self.node.create_subscription(
-            Float64MultiArray, f"{namespace}/reward_weights", self._on_weights, LATCHED_QOS
-        )
-        self.pref_pub = self.node.create_publisher(
-            String, f"{namespace}/feedback/preference", FEEDBACK_QOS
-        )
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        while not self._stop.is_set() and self.context.ok():
-            self.executor.spin_once(timeout_sec=0.02)
-
-    def _on_status(self, msg: Any) -> None:
-        with self.lock:
-            self.status.append((time.monotonic(), json.loads(msg.data)))
-
-    def _on_weights(self, _msg: Any) -> None:
-        with self.lock:
-            self.weights.append(time.monotonic())
-
-    def latest(self) -> dict:
-        with self.lock:
-            return self.status[-1][1] if self.status else {}
-
-    def wait(self, predicate, timeout: float, what: str) -> dict:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            st = self.latest()
-            if st and predicate(st):
-                return st
-            time.sleep(0.02)
-        raise TimeoutError(
-            f"timed out waiting for {what}; last status: {json.dumps(self.latest())[:400]}"
-        )
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.executor.shutdown(timeout_sec=2)
-        self.node.destroy_node()
-        self.context.try_shutdown()
 
 
 def learner(tmp: Path, namespace: str, params: dict[str, Any]) -> _Child:
@@ -214,13 +146,13 @@ def bench_ingestion(
             "solver_process": backend == "process",
         },
     )
-    watcher = Watcher(ns)
+    watcher = Watcher(ns, "bench_watcher")
     senders: list[_Child] = []
     try:
-        watcher.wait(lambda s: True, 60, "the learner")
+        watcher.wait_latest(lambda s: True, 60, "the learner")
         warm = feedback(n_side, 200, 1, "warm")
         senders.append(sender(tmp, "warmup", ns, warm, 2000.0))
-        watcher.wait(
+        watcher.wait_latest(
             lambda s: s["accepted"] == 200 and s["solver"]["running"], 90, "a running solve"
         )
         senders[0].stop()
@@ -231,7 +163,7 @@ def bench_ingestion(
         t_start = time.monotonic()
         senders.append(sender(tmp, "station_a", ns, a, rate / 2))
         senders.append(sender(tmp, "station_b", ns, b, rate / 2))
-        final = watcher.wait(
+        final = watcher.wait_latest(
             lambda s: s["accepted"] >= 200 + total, seconds * 6 + 120, "every item accepted"
         )
         with watcher.lock:
@@ -270,7 +202,6 @@ def bench_ingestion(
 
 
 def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[str, Any]:
-    from std_msgs.msg import String
 
     ns = "/bench_latency"
     node = learner(
@@ -283,12 +214,12 @@ def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[
             "solve_time_budget": budget,
         },
     )
-    watcher = Watcher(ns)
+    watcher = Watcher(ns, "bench_watcher")
     senders: list[_Child] = []
     try:
-        watcher.wait(lambda s: True, 60, "the learner")
+        watcher.wait_latest(lambda s: True, 60, "the learner")
         senders.append(sender(tmp, "preload", ns, feedback(8, 200, 4, "preload"), 2000.0))
-        watcher.wait(
+        watcher.wait_latest(
             lambda s: s["published"]["feedback_items"] == 200, 120, "a solve on the preload"
         )
         deadline = time.monotonic() + 20
@@ -307,9 +238,9 @@ def bench_latency(tmp: Path, trials: int, period: float, budget: float) -> dict[
             with watcher.lock:
                 n_weights = len(watcher.weights)
             t_pub = time.monotonic()
-            watcher.pref_pub.publish(String(data=text))
+            watcher.publish_preference(text)
             n += 1
-            st = watcher.wait(
+            st = watcher.wait_latest(
                 lambda s, n=n: s["published"]["feedback_items"] >= n, 30, "the new weights"
             )
             with watcher.lock:

@@ -21,7 +21,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import random
 import shutil
@@ -32,31 +31,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _common import preference_payload
+
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 
 SIGNATURE = MDPSignature(
     n_states=400, n_actions=5, n_features=400, horizon=20, digest="bench0000000000"
 )
-
-
-def preference_payload(i: int, rng: random.Random, steps: int = 20) -> str:
-    """A 20-step preference message as the operator tools send it (~400 bytes)."""
-
-    def segment() -> dict:
-        return {
-            "states": [rng.randrange(400) for _ in range(steps)],
-            "actions": [rng.randrange(5) for _ in range(steps)],
-        }
-
-    msg = {
-        "kind": "preference",
-        "id": f"pref-{i:09d}",
-        "preferred": segment(),
-        "rejected": segment(),
-        "operator": "operator-1",
-        "stamp": 1_760_000_000.0 + i * 0.25,
-    }
-    return json.dumps(msg, separators=(",", ":"))
 
 
 def payloads(n: int, start: int = 0, seed: int = 0) -> list[tuple[str, str, str, int]]:

@@ -44,7 +44,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -54,11 +53,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
     RESULTS,
-    ResultFile,
     band,
     make_world,
     matplotlib_pyplot,
+    mode_with,
     print_table,
+    run_and_report,
+    run_seeds,
+    save_figure,
     star_edges,
     stream_rng,
 )
@@ -349,14 +351,8 @@ def run(
 
     Precision and recall in the summary pool the true positives of all seeds of a cell.
     """
-    mode = dict(QUICK if quick else FULL)
+    mode = mode_with(quick, QUICK, FULL, seeds=seeds, noise=noise, settings=settings)
     sets = QUICK_SETS if quick else SETS
-    if seeds is not None:
-        mode["seeds"] = list(seeds)
-    if noise is not None:
-        mode["noise"] = list(noise)
-    if settings is not None:
-        mode["settings"] = list(settings)
     config = {
         "experiment": "noisy_operator",
         "grid": GRID,
@@ -366,18 +362,14 @@ def run(
         "max_seconds": MAX_SECONDS,
         **mode,
     }
-    store = ResultFile(out, config, resume=resume)
-    runs: dict = {}
-    for seed in mode["seeds"]:
-        key = str(seed)
-        if store.has(key):
-            runs[key] = store.get(key)
-            continue
-        runs[key] = run_seed(seed, mode["noise"], mode["settings"], sets, progress)
-        store.put(key, runs[key], summarize(runs, mode["noise"], mode["settings"], sets))
-    summary = summarize(runs, mode["noise"], mode["settings"], sets)
-    store.write(summary)
-    return {"config": config, "summary": summary, "runs": runs}
+    return run_seeds(
+        config,
+        mode["seeds"],
+        lambda seed, _: run_seed(seed, mode["noise"], mode["settings"], sets, progress),
+        lambda runs: summarize(runs, mode["noise"], mode["settings"], sets),
+        out,
+        resume,
+    )
 
 
 def _f(x, digits: int = 2) -> str:
@@ -518,11 +510,7 @@ def plot(result: dict, figdir: Path, prefix: str = "noisy_operator") -> Path:
         ax2.set_title("likelihood model: conflicts and learned noise", fontsize=8)
         ax2.legend(fontsize=6)
     fig.suptitle(f"8x8, 2 demonstrations, seeds {result['config']['seeds']}", fontsize=9)
-    fig.tight_layout()
-    p = figdir / f"{prefix}.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return save_figure(fig, figdir, prefix)
 
 
 def _floats(text: str | None) -> list | None:
@@ -552,21 +540,19 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(x) for x in args.seeds.split(",")]
     settings = args.settings.split(",") if args.settings else None
     name = "noisy_operator" + ("_quick" if args.quick else "") + ("_tune" if args.tune else "")
-    out = args.out or RESULTS / f"{name}.json"
-    t0 = time.perf_counter()
-    result = run(
+    return run_and_report(
+        run,
+        table,
+        plot,
+        args.out or RESULTS / f"{name}.json",
+        args.figures,
+        name,
         quick=args.quick,
         seeds=seeds,
         noise=_floats(args.noise),
         settings=settings,
-        out=out,
         resume=args.resume,
-        progress=lambda m: print(m, flush=True),
     )
-    table(result)
-    p = plot(result, args.figures, prefix=name)
-    print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")
-    return 0
 
 
 if __name__ == "__main__":

@@ -48,7 +48,10 @@ from _common import (
     count_nonzero,
     make_world,
     matplotlib_pyplot,
+    paper_settings,
     print_table,
+    save_figure,
+    solver_config,
     star_edges,
 )
 from _common import rescaled_error as _rescaled_error
@@ -84,7 +87,7 @@ LIKELIHOOD_COLD_EVERY = 10
 
 
 def settings() -> SolverSettings:
-    return SolverSettings(l2=0.01) if MODEL == "constraints" else SolverSettings(model=MODEL)
+    return paper_settings(MODEL)
 
 
 def _add(world, kind: str, op, edges, n: int, fb) -> None:
@@ -287,13 +290,7 @@ def run(
         "seeds": n_seeds,
         "iterations": {k: iters[k] for k in kinds},
         "per_iteration": PER_ITERATION,
-        "solver": {
-            "model": MODEL,
-            "l2": settings().l2,
-            "multiplier_cap": None,
-            "eps_abs": settings().eps_abs,
-            "eps_rel": settings().eps_rel,
-        },
+        "solver": solver_config(MODEL),
         "star_edges_samples": EDGE_SAMPLES[quick],
     }
     store = ResultFile(out, config, resume=resume)
@@ -396,11 +393,7 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         ax2.set_ylabel("solve time per iteration [s]")
         ax2.set_title("solve time (mean over seeds)")
         ax2.legend(fontsize=8)
-        fig.tight_layout()
-        p = figdir / f"{prefix}_{kind}.png"
-        fig.savefig(p)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(save_figure(fig, figdir, f"{prefix}_{kind}"))
     fig, axes = plt.subplots(
         1, len(summary), figsize=(3.6 * len(summary), 3.2), dpi=90, sharey=True
     )
@@ -415,11 +408,7 @@ def plot(result: dict, figdir: Path, prefix: str = "fig1") -> list[Path]:
         ax.set_title(LABEL[kind])
     axes[0].set_ylabel("misprediction error (mean ±2σ)")
     fig.suptitle("Fig. 1 reproduction: 8x8 gridworld, 2 demonstrations + feedback", fontsize=10)
-    fig.tight_layout()
-    p = figdir / f"{prefix}_combined.png"
-    fig.savefig(p)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, figdir, f"{prefix}_combined"))
     return paths
 
 
@@ -454,11 +443,7 @@ def plot_models(results: dict, figdir: Path, prefix: str = "fig1") -> Path:
     fig.suptitle(
         "Fig. 1, both models: 8x8 gridworld, 2 demonstrations + clean feedback", fontsize=10
     )
-    fig.tight_layout()
-    p = figdir / f"{prefix}_models.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return save_figure(fig, figdir, f"{prefix}_models")
 
 
 def _parse_iterations(text: str | None) -> dict | None:

@@ -39,14 +39,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
     RESULTS,
-    ResultFile,
     band,
     count_nonzero,
     make_world,
     matplotlib_pyplot,
+    mode_with,
+    paper_settings,
     print_table,
     rescaled_error,
     reward_correlation,
+    run_and_report,
+    run_seeds,
+    save_figure,
+    solver_config,
     star_edges,
 )
 
@@ -62,7 +67,7 @@ MODEL = "constraints"
 
 
 def settings() -> SolverSettings:
-    return SolverSettings(l2=0.01) if MODEL == "constraints" else SolverSettings(model=MODEL)
+    return paper_settings(MODEL)
 
 
 def isolated_seconds(
@@ -241,13 +246,9 @@ def run(
     ``quick``: 12x12 grid, 1,000 + 1,000 items per iteration, 3 iterations.
     ``out``: JSON rewritten after every iteration; ``resume`` reuses finished seeds.
     """
-    mode = dict(QUICK if quick else FULL)
-    if grid is not None:
-        mode["grid"] = grid
-    if per_iteration is not None:
-        mode["per_iteration"] = per_iteration
-    if iterations is not None:
-        mode["iterations"] = iterations
+    mode = mode_with(
+        quick, QUICK, FULL, grid=grid, per_iteration=per_iteration, iterations=iterations
+    )
     n_seeds = 1 if seeds is None else seeds
     config = {
         "experiment": "paper_fig2",
@@ -255,39 +256,25 @@ def run(
         "demonstrations": 2,
         "seeds": n_seeds,
         **mode,
-        "solver": {
-            "model": MODEL,
-            "l2": settings().l2,
-            "multiplier_cap": None,
-            "eps_abs": settings().eps_abs,
-            "eps_rel": settings().eps_rel,
-        },
+        "solver": solver_config(MODEL),
     }
-    store = ResultFile(out, config, resume=resume)
-    runs: dict = {}
-    for seed in range(n_seeds):
-        key = str(seed)
-        if store.has(key) and store.get(key).get("done"):
-            runs[key] = store.get(key)
-            continue
-
-        def partial(rec, key=key):
-            runs[key] = rec
-            store.put(key, rec, summarize(runs))
-
-        runs[key] = run_seed(
+    return run_seeds(
+        config,
+        list(range(n_seeds)),
+        lambda seed, on_partial: run_seed(
             seed,
             mode["grid"],
             mode["per_iteration"],
             mode["iterations"],
             mode["edge_samples"],
-            on_iteration=partial,
+            on_iteration=on_partial,
             progress=progress,
-        )
-        store.put(key, runs[key], summarize(runs))
-    summary = summarize(runs)
-    store.write(summary)
-    return {"config": config, "summary": summary, "runs": runs}
+        ),
+        summarize,
+        out,
+        resume,
+        is_done=lambda rec: bool(rec.get("done")),
+    )
 
 
 def table(result: dict) -> str:
@@ -394,11 +381,7 @@ def plot(result: dict, figdir: Path, prefix: str = "fig2") -> Path:
     ax2.set_title("wall time per iteration")
     ax2.set_xticks(x)
     ax2.legend(fontsize=8)
-    fig.tight_layout()
-    p = figdir / f"{prefix}.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return save_figure(fig, figdir, prefix)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -433,22 +416,20 @@ def main(argv: list[str] | None = None) -> int:
     name = ("fig2_quick" if args.quick else "fig2") + (
         "" if MODEL == "constraints" else f"_{MODEL}"
     )
-    out = args.out or RESULTS / f"{name}.json"
-    t0 = time.perf_counter()
-    result = run(
+    return run_and_report(
+        run,
+        table,
+        plot,
+        args.out or RESULTS / f"{name}.json",
+        args.figures,
+        name,
         quick=args.quick,
         seeds=args.seeds,
         iterations=args.iterations,
         grid=args.grid,
         per_iteration=args.per_iteration,
-        out=out,
         resume=args.resume,
-        progress=lambda m: print(m, flush=True),
     )
-    table(result)
-    p = plot(result, args.figures, prefix=name)
-    print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")
-    return 0
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,12 +29,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
     RESULTS,
-    ResultFile,
     band,
     make_world,
     matplotlib_pyplot,
+    mode_with,
     print_table,
     reward_correlation,
+    run_and_report,
+    run_seeds,
+    save_figure,
 )
 
 from feedback_irl_ros.core import SolverSettings, solve
@@ -108,9 +110,7 @@ def run(
     resume: bool = False,
     progress: Callable[[str], None] | None = None,
 ) -> dict:
-    mode = dict(QUICK if quick else FULL)
-    if seeds is not None:
-        mode["seeds"] = list(seeds)
+    mode = mode_with(quick, QUICK, FULL, seeds=seeds)
     models = list(models or MODELS)
     config = {
         "experiment": "scale_trend",
@@ -119,18 +119,14 @@ def run(
         "models": models,
         **mode,
     }
-    store = ResultFile(out, config, resume=resume)
-    runs: dict = {}
-    for seed in mode["seeds"]:
-        key = str(seed)
-        if store.has(key):
-            runs[key] = store.get(key)
-            continue
-        runs[key] = run_seed(seed, mode["grid"], mode["sizes"], models, progress)
-        store.put(key, runs[key], summarize(runs, mode["sizes"], models))
-    summary = summarize(runs, mode["sizes"], models)
-    store.write(summary)
-    return {"config": config, "summary": summary, "runs": runs}
+    return run_seeds(
+        config,
+        mode["seeds"],
+        lambda seed, _: run_seed(seed, mode["grid"], mode["sizes"], models, progress),
+        lambda runs: summarize(runs, mode["sizes"], models),
+        out,
+        resume,
+    )
 
 
 def table(result: dict) -> str:
@@ -197,11 +193,7 @@ def plot(result: dict, figdir: Path, prefix: str = "scale_trend") -> Path:
     ax2.set_ylabel("standard deviation of θ")
     ax2.set_yscale("log")
     ax2.set_title("scale of the learned reward (its temperature)", fontsize=9)
-    fig.tight_layout()
-    p = figdir / f"{prefix}.png"
-    fig.savefig(p)
-    plt.close(fig)
-    return p
+    return save_figure(fig, figdir, prefix)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,20 +206,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
     name = "scale_trend_quick" if args.quick else "scale_trend"
-    out = args.out or RESULTS / f"{name}.json"
-    t0 = time.perf_counter()
-    result = run(
+    return run_and_report(
+        run,
+        table,
+        plot,
+        args.out or RESULTS / f"{name}.json",
+        args.figures,
+        name,
         quick=args.quick,
         seeds=[int(x) for x in args.seeds.split(",")] if args.seeds else None,
         models=args.models.split(",") if args.models else None,
-        out=out,
         resume=args.resume,
-        progress=lambda m: print(m, flush=True),
     )
-    table(result)
-    p = plot(result, args.figures, prefix=name)
-    print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")
-    return 0
 
 
 if __name__ == "__main__":
