@@ -339,13 +339,21 @@ def _planted(mdp, theta, eps, beta, n, rng, source="op"):
     return items, wrong
 
 
-def test_recovers_a_planted_error_rate_and_noise_scale():
-    mdp = gridworld(6)
-    rng = np.random.default_rng(21)
-    theta = rng.uniform(0, 3, mdp.n_features)
+def _demonstrated(n: int, seed: int, high: float, n_demos: int):
+    """gridworld(n), a hidden reward uniform in [0, high) and a feedback set of ``n_demos``
+    demonstrations of it; returns (mdp, theta, rng, operator, feedback set), the operator
+    and the tests drawing on the same ``rng``."""
+    mdp = gridworld(n)
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0, high, mdp.n_features)
     op = SyntheticOperator(mdp, theta, rng)
     fb = FeedbackSet(mdp.n_features)
-    fb.extend(op.demonstrations(30, policy_for_reward(mdp, theta)))
+    fb.extend(op.demonstrations(n_demos, policy_for_reward(mdp, theta)))
+    return mdp, theta, rng, op, fb
+
+
+def test_recovers_a_planted_error_rate_and_noise_scale():
+    mdp, theta, rng, op, fb = _demonstrated(6, seed=21, high=3, n_demos=30)
     noisy, wrong = _planted(mdp, theta, eps=0.3, beta=1.0, n=1500, rng=rng, source="noisy")
     careful, _ = _planted(mdp, theta, eps=0.02, beta=1.0, n=1500, rng=rng, source="careful")
     fb.extend(noisy)
@@ -396,12 +404,7 @@ def test_more_consistent_feedback_does_not_raise_the_error():
     # the likelihood model's scale comes from the demonstrations and the rationality prior
     from feedback_irl_ros.core.metrics import misprediction_error
 
-    mdp = gridworld(8)
-    rng = np.random.default_rng(31)
-    theta = rng.uniform(0, 100, mdp.n_features)
-    op = SyntheticOperator(mdp, theta, rng)
-    fb = FeedbackSet(mdp.n_features)
-    fb.extend(op.demonstrations(2, policy_for_reward(mdp, theta)))
+    mdp, theta, _, op, fb = _demonstrated(8, seed=31, high=100, n_demos=2)
     errors, state = [], None
     for n in (100, 200, 400, 800):
         fb.extend(op.preferences(n - fb.preferences.n_rows))

@@ -268,12 +268,17 @@ def test_signature_from_mdp() -> None:
 
 
 # --------------------------------------------------------------------------- corruption
+def assert_refused_as_corrupt(path: Path, match: str | None = None) -> None:
+    """Opening ``path`` raises StoreCorruptError (matching ``match``), which names the file."""
+    with pytest.raises(StoreCorruptError, match=match) as info:
+        FeedbackStore(path, SIG)
+    assert str(path) in str(info.value)
+
+
 def test_random_bytes_file_is_corrupt(tmp_path: Path) -> None:
     path = tmp_path / "random.sqlite3"
     path.write_bytes(np.random.default_rng(0).integers(0, 256, 50_000, dtype=np.uint8).tobytes())
-    with pytest.raises(StoreCorruptError, match="not an SQLite database") as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path, match="not an SQLite database")
 
 
 def test_truncated_database_is_corrupt(tmp_path: Path) -> None:
@@ -283,9 +288,7 @@ def test_truncated_database_is_corrupt(tmp_path: Path) -> None:
     size = path.stat().st_size
     with open(path, "r+b") as fh:
         fh.truncate(size // 2)
-    with pytest.raises(StoreCorruptError, match="truncated") as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path, match="truncated")
 
 
 def test_truncated_at_odd_offset_is_corrupt(tmp_path: Path) -> None:
@@ -293,8 +296,7 @@ def test_truncated_at_odd_offset_is_corrupt(tmp_path: Path) -> None:
     fill(path, 500)
     with open(path, "r+b") as fh:
         fh.truncate(path.stat().st_size - 1234)
-    with pytest.raises(StoreCorruptError):
-        FeedbackStore(path, SIG)
+    assert_refused_as_corrupt(path)
 
 
 def test_overwritten_header_is_corrupt(tmp_path: Path) -> None:
@@ -302,9 +304,7 @@ def test_overwritten_header_is_corrupt(tmp_path: Path) -> None:
     fill(path, 200)
     with open(path, "r+b") as fh:
         fh.write(b"\xde\xad\xbe\xef" * 25)
-    with pytest.raises(StoreCorruptError) as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path)
 
 
 def test_garbage_page_fails_quick_check(tmp_path: Path) -> None:
@@ -314,9 +314,7 @@ def test_garbage_page_fails_quick_check(tmp_path: Path) -> None:
         page = int.from_bytes(fh.read(18)[16:18], "big")
         fh.seek(page * 40)
         fh.write(np.random.default_rng(1).integers(0, 256, page * 4, dtype=np.uint8).tobytes())
-    with pytest.raises(StoreCorruptError) as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path)
 
 
 def test_pending_wal_is_recovered_not_called_truncated(tmp_path: Path) -> None:
