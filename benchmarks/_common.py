@@ -406,16 +406,26 @@ def run_and_report(
     run: Callable[..., dict],
     table: Callable[[dict], Any],
     plot: Callable[..., Path],
-    out: Path,
-    figdir: Path,
+    args: Any,
     name: str,
-    **kwargs: Any,
+    options: dict,
 ) -> int:
-    """A benchmark's ``main`` after its arguments: run (printing progress), table, figure."""
+    """A benchmark's ``main`` after its arguments: run (printing progress), table, figure.
+
+    ``args`` are the parsed ``--quick``, ``--out`` (default ``results/<name>.json``),
+    ``--figures`` and ``--resume``; ``options`` the script's own keywords of ``run``.
+    """
+    out = args.out or RESULTS / f"{name}.json"
     t0 = time.perf_counter()
-    result = run(out=out, progress=lambda m: print(m, flush=True), **kwargs)
+    result = run(
+        quick=args.quick,
+        out=out,
+        resume=args.resume,
+        progress=lambda m: print(m, flush=True),
+        **options,
+    )
     table(result)
-    p = plot(result, figdir, prefix=name)
+    p = plot(result, args.figures, prefix=name)
     print(f"wrote {out} and {p} in {time.perf_counter() - t0:.1f}s")
     return 0
 

@@ -52,7 +52,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
-    RESULTS,
     band,
     make_world,
     matplotlib_pyplot,
@@ -540,19 +539,8 @@ def main(argv: list[str] | None = None) -> int:
         seeds = [int(x) for x in args.seeds.split(",")]
     settings = args.settings.split(",") if args.settings else None
     name = "noisy_operator" + ("_quick" if args.quick else "") + ("_tune" if args.tune else "")
-    return run_and_report(
-        run,
-        table,
-        plot,
-        args.out or RESULTS / f"{name}.json",
-        args.figures,
-        name,
-        quick=args.quick,
-        seeds=seeds,
-        noise=_floats(args.noise),
-        settings=settings,
-        resume=args.resume,
-    )
+    options = {"seeds": seeds, "noise": _floats(args.noise), "settings": settings}
+    return run_and_report(run, table, plot, args, name, options)
 
 
 if __name__ == "__main__":

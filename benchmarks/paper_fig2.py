@@ -38,7 +38,6 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
-    RESULTS,
     band,
     count_nonzero,
     make_world,
@@ -416,20 +415,13 @@ def main(argv: list[str] | None = None) -> int:
     name = ("fig2_quick" if args.quick else "fig2") + (
         "" if MODEL == "constraints" else f"_{MODEL}"
     )
-    return run_and_report(
-        run,
-        table,
-        plot,
-        args.out or RESULTS / f"{name}.json",
-        args.figures,
-        name,
-        quick=args.quick,
-        seeds=args.seeds,
-        iterations=args.iterations,
-        grid=args.grid,
-        per_iteration=args.per_iteration,
-        resume=args.resume,
-    )
+    options = {
+        "seeds": args.seeds,
+        "iterations": args.iterations,
+        "grid": args.grid,
+        "per_iteration": args.per_iteration,
+    }
+    return run_and_report(run, table, plot, args, name, options)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import (
     FIGURES,
-    RESULTS,
     band,
     make_world,
     matplotlib_pyplot,
@@ -206,18 +205,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
     name = "scale_trend_quick" if args.quick else "scale_trend"
-    return run_and_report(
-        run,
-        table,
-        plot,
-        args.out or RESULTS / f"{name}.json",
-        args.figures,
-        name,
-        quick=args.quick,
-        seeds=[int(x) for x in args.seeds.split(",")] if args.seeds else None,
-        models=args.models.split(",") if args.models else None,
-        resume=args.resume,
-    )
+    options = {
+        "seeds": [int(x) for x in args.seeds.split(",")] if args.seeds else None,
+        "models": args.models.split(",") if args.models else None,
+    }
+    return run_and_report(run, table, plot, args, name, options)
 
 
 if __name__ == "__main__":
