@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from testkit import reap, run_benchmark_quick, run_python
 
 from feedback_irl_ros.io.store import (
     FeedbackStore,
@@ -267,12 +268,17 @@ def test_signature_from_mdp() -> None:
 
 
 # --------------------------------------------------------------------------- corruption
+def assert_refused_as_corrupt(path: Path, match: str | None = None) -> None:
+    """Opening ``path`` raises StoreCorruptError (matching ``match``), which names the file."""
+    with pytest.raises(StoreCorruptError, match=match) as info:
+        FeedbackStore(path, SIG)
+    assert str(path) in str(info.value)
+
+
 def test_random_bytes_file_is_corrupt(tmp_path: Path) -> None:
     path = tmp_path / "random.sqlite3"
     path.write_bytes(np.random.default_rng(0).integers(0, 256, 50_000, dtype=np.uint8).tobytes())
-    with pytest.raises(StoreCorruptError, match="not an SQLite database") as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path, match="not an SQLite database")
 
 
 def test_truncated_database_is_corrupt(tmp_path: Path) -> None:
@@ -282,9 +288,7 @@ def test_truncated_database_is_corrupt(tmp_path: Path) -> None:
     size = path.stat().st_size
     with open(path, "r+b") as fh:
         fh.truncate(size // 2)
-    with pytest.raises(StoreCorruptError, match="truncated") as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path, match="truncated")
 
 
 def test_truncated_at_odd_offset_is_corrupt(tmp_path: Path) -> None:
@@ -292,8 +296,7 @@ def test_truncated_at_odd_offset_is_corrupt(tmp_path: Path) -> None:
     fill(path, 500)
     with open(path, "r+b") as fh:
         fh.truncate(path.stat().st_size - 1234)
-    with pytest.raises(StoreCorruptError):
-        FeedbackStore(path, SIG)
+    assert_refused_as_corrupt(path)
 
 
 def test_overwritten_header_is_corrupt(tmp_path: Path) -> None:
@@ -301,9 +304,7 @@ def test_overwritten_header_is_corrupt(tmp_path: Path) -> None:
     fill(path, 200)
     with open(path, "r+b") as fh:
         fh.write(b"\xde\xad\xbe\xef" * 25)
-    with pytest.raises(StoreCorruptError) as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path)
 
 
 def test_garbage_page_fails_quick_check(tmp_path: Path) -> None:
@@ -313,9 +314,7 @@ def test_garbage_page_fails_quick_check(tmp_path: Path) -> None:
         page = int.from_bytes(fh.read(18)[16:18], "big")
         fh.seek(page * 40)
         fh.write(np.random.default_rng(1).integers(0, 256, page * 4, dtype=np.uint8).tobytes())
-    with pytest.raises(StoreCorruptError) as info:
-        FeedbackStore(path, SIG)
-    assert str(path) in str(info.value)
+    assert_refused_as_corrupt(path)
 
 
 def test_pending_wal_is_recovered_not_called_truncated(tmp_path: Path) -> None:
@@ -498,11 +497,7 @@ def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> 
         )  # acks already in the pipe count too
         proc.wait(timeout=10)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=10)
-        proc.stdout.close()
-        proc.stderr.close()
+        reap(proc)
     assert proc.returncode == -signal.SIGKILL
     assert lines[0] == "ready"
     acked = {}
@@ -525,34 +520,18 @@ def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> 
 
 
 def test_works_without_ros(tmp_path: Path) -> None:
-    script = textwrap.dedent("""
+    script = """
         import sys
         sys.modules["rclpy"] = None  # any import of rclpy now fails
         from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
         with FeedbackStore(sys.argv[1], MDPSignature(1, 1, 1, 1, "d")) as st:
             assert st.append("oracle", "{}") == 1
-    """)
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-    }
-    res = subprocess.run(
-        [sys.executable, "-c", script, str(tmp_path / "s.sqlite3")],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        env=env,
-    )
+    """
+    res = run_python(script, str(tmp_path / "s.sqlite3"))
     assert res.returncode == 0, res.stderr
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
 def test_benchmark_quick_runs() -> None:
-    res = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "bench_store.py"), "--quick"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stderr
+    res = run_benchmark_quick("bench_store.py")
     assert "append (FULL" in res.stdout and "reload total" in res.stdout
