@@ -272,14 +272,12 @@ def preview_checkpoint(
     (:func:`checkpoint_state`).  Those weights were the learner's last published ones,
     for ``items`` items (the checkpoint's counts), whatever the replay finds.
     """
+    state = _usable_state(arrays, n_features, model)
+    if isinstance(state, str):
+        return None
     try:
-        state = SolverState.from_arrays(dict(arrays))
         items = int(sum(int(v) for v in dict(meta.get("counts", {})).values()))
-    except (KeyError, ValueError, TypeError):
-        return None
-    if state.model != model or state.theta.shape != (n_features,):
-        return None
-    if not np.all(np.isfinite(state.theta)):
+    except (ValueError, TypeError, AttributeError):
         return None
     return state.theta.copy(), items
 
@@ -314,6 +312,14 @@ def checkpoint_state(
             f"ignored: it was saved for counts {meta.get('counts')}, the store rebuilds "
             f"{counts_at_upto}"
         )
+    return _usable_state(arrays, n_features, model)
+
+
+def _usable_state(
+    arrays: Mapping[str, np.ndarray], n_features: int, model: str
+) -> SolverState | str:
+    """The checks of a checkpoint that need no replay: a readable state of ``model`` with a finite
+    ``theta`` of ``n_features``; else why it is ignored."""
     try:
         state = SolverState.from_arrays(dict(arrays))
     except (KeyError, ValueError, TypeError) as exc:

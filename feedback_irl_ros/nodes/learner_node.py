@@ -477,18 +477,20 @@ class LearnerNode(Node):
 
     def _publish_checkpoint(self, theta: np.ndarray, policy: np.ndarray) -> None:
         """The checkpointed outputs, published while the store is still being replayed."""
-        self._publish_outputs(theta, policy)
-        self._early_outputs = (
+        self._early_outputs = self._publish_outputs(theta, policy)
+
+    def _publish_outputs(self, theta: np.ndarray, policy: np.ndarray) -> tuple[Any, Any] | None:
+        """Publish the weights and the policy; the two messages, or None when refused (non-finite)."""
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(policy))):
+            self.get_logger().error("refusing to publish non-finite weights or policy")
+            return None
+        messages = (
             array_to_multiarray(theta, ("feature",)),
             array_to_multiarray(policy, ("t", "s", "a")),
         )
-
-    def _publish_outputs(self, theta: np.ndarray, policy: np.ndarray) -> None:
-        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(policy))):
-            self.get_logger().error("refusing to publish non-finite weights or policy")
-            return
-        self._publish("reward_weights", array_to_multiarray(theta, ("feature",)))
-        self._publish("policy", array_to_multiarray(policy, ("t", "s", "a")))
+        self._publish("reward_weights", messages[0])
+        self._publish("policy", messages[1])
+        return messages
 
     def _publish_status(self, force: bool) -> None:
         version = self._core.version
