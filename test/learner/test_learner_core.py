@@ -219,16 +219,20 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
 
 
 def test_time_budget_slices_resume(grid, generator):
-    # 0.25 s of wall clock per slice: enough for an ADMM iteration even when other work starves this
-    # process of CPU (0.03 s made no iteration in 40 slices at a load average of 9 on 2 cores)
-    core = LearnerCore(
-        grid,
-        LearnerConfig(
-            settings=SolverSettings(eps_abs=1e-12, eps_rel=1e-12), solve_time_budget=0.25
-        ),
-    )
-    for kind in KINDS:
-        core.ingest(kind, batch(generator.make(kind, 10)))
+    settings = SolverSettings(eps_abs=1e-12, eps_rel=1e-12)
+    items = {kind: batch(generator.make(kind, 10)) for kind in KINDS}
+    # the budget is a quarter of the whole solve, measured here (an unloaded machine solves it in
+    # 0.28 s: a fixed 0.25 s slice could finish it), and at most 0.25 s (enough for an ADMM iteration
+    # even when other work starves this process; 0.03 s made none in 40 slices at a load average of 9)
+    whole = LearnerCore(grid, LearnerConfig(settings=settings, solve_time_budget=60.0))
+    for kind, texts in items.items():
+        whole.ingest(kind, texts)
+    t0 = time.perf_counter()
+    assert whole.solve_step().converged
+    budget = min(max((time.perf_counter() - t0) / 4, 0.02), 0.25)
+    core = LearnerCore(grid, LearnerConfig(settings=settings, solve_time_budget=budget))
+    for kind, texts in items.items():
+        core.ingest(kind, texts)
     totals = []
     for _ in range(40):
         out = core.solve_step()
@@ -238,7 +242,7 @@ def test_time_budget_slices_resume(grid, generator):
         assert out.publish == (out.result.iterations > 0)
         totals.append(core.status()["solver"]["total_iterations"])
         assert core.has_work() == out.result.resumable
-        if totals[-1] >= 3 and len(totals) >= 2:  # a fast machine does 3 iterations in one slice
+        if totals[-1] >= 3 and len(totals) >= 2:
             break
     assert totals == sorted(totals) and totals[-1] >= 3 and len(totals) >= 2
     assert core.status()["last_solve"]["warm_source"] == "previous"
