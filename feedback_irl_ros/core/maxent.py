@@ -27,7 +27,7 @@ __all__ = [
     "SoftValues",
     "demonstration_nll",
     "expected_feature_counts",
-    "feature_variance",
+    "feature_step_covariance",
     "maxent_dual",
     "policy_for_reward",
     "soft_value_iteration",
@@ -262,32 +262,40 @@ def demonstration_nll(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> tuple[
     return value, -(ops.feats_t @ weights)
 
 
-def feature_variance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
-    """``sum_t Var_{D_t}[phi_k]``: a diagonal estimate of the MaxEnt curvature per feature.
+def feature_step_covariance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
+    """``sum_t Cov_{D_t}[phi]``: a curvature estimate of MaxEnt IRL for preconditioning.
 
-    The Hessian of the dual (and, in expectation, of one demonstration's negative
-    log-likelihood) is the covariance of the trajectory feature count under the
-    max-ent policy.  This keeps the per-step variances of each feature under the
-    visitation ``D_t`` and drops the covariances between steps: one backward and
-    one forward sweep, to scale a quasi-Newton model (not an exact Hessian).
+    The covariance of each step's features under the visitation ``D_t``, summed over
+    the steps: one backward and one forward sweep.  It is not the Hessian of the
+    dual (that is the sensitivity of the expected count, which leaves out what the
+    dynamics randomise and adds the covariances between steps); it is a positive
+    semi-definite model of it with the Hessian's null space where that matters:
+    for features that sum to a constant in every state (one-hot state features sum
+    to one), ``theta + c`` is the same policy, the Hessian is zero along it, and so
+    is this matrix.  The per-feature variances (its diagonal, the estimate it
+    replaced) put curvature there, and the likelihood model's solver crept along
+    that direction for hundreds of steps (32x32, 50 demonstrations, 10,000
+    preferences and 10,000 ratings, tuning seed 100: a cold solve took 894
+    evaluations with the variances, 494 with this matrix).
 
     Returns
     -------
-    (K,) ndarray
+    (K, K) ndarray
+        Symmetric positive semi-definite.
     """
     ops = _pass_for(mdp)
     policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
     visitation = state_action_visitation(mdp, policy)
-    feats = mdp.feature_matrix  # (S*A, K) or (S, K) for state-only features
-    out = np.zeros(mdp.n_features)
-    for t in range(mdp.horizon):
-        d = visitation[t].sum(axis=1) if ops.state_only else visitation[t].ravel()
-        mean = ops.feats_t @ d
-        second = (
-            ops.feats_t.multiply(ops.feats_t) if sp.issparse(ops.feats_t) else feats.T**2
-        ) @ d
-        out += np.maximum(np.asarray(second).ravel() - mean * mean, 0.0)
-    return out
+    horizon = mdp.horizon
+    weights = visitation.sum(axis=2) if ops.state_only else visitation.reshape(horizon, -1)
+    means = np.asarray(ops.feats_t @ weights.T).T  # (T, K): E_{D_t}[phi]
+    total = weights.sum(axis=0)
+    if sp.issparse(ops.feats):
+        second = np.asarray((ops.feats.T @ sp.diags(total) @ ops.feats).todense())
+    else:
+        second = (ops.feats_t * total) @ ops.feats
+    cov = second - means.T @ means
+    return 0.5 * (cov + cov.T)
 
 
 def policy_for_reward(mdp: MDP, theta: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from feedback_irl_ros.core.lbfgs import LBFGSMemory
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import sample_trajectories, trajectory_steps, uniform_policy
 from feedback_irl_ros.core.solvers import SolverState
+from feedback_irl_ros.core.solvers.likelihood.objective import lapse_posteriors
 from feedback_irl_ros.core.solvers.likelihood.optimize import minimize_posterior
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem, _SourceGroups
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
@@ -150,6 +151,30 @@ def test_demonstration_nll_gradient_and_weight(world):
     g_causal = demonstration_nll(mdp, theta, v2)[1] / len(many)
     g_dual = maxent_dual(mdp, theta, counts / len(many))[1]
     assert np.abs(g_causal - g_dual).max() < 0.25 and np.abs(g_causal).max() < 0.25
+
+
+def test_the_error_rate_curvature_is_exact_for_consistent_answers(world):
+    """At the MAP of consistent answers every error rate's curvature equals the objective's own.
+
+    (The squared scores alone are about ``eps`` times too small there: each rational answer's score
+    in ``logit eps`` is about ``eps / 2``, its curvature also about ``eps / 2``.)
+    """
+    from feedback_irl_ros.core.solvers.likelihood.curvature import gauss_newton
+
+    fb, _ = _feedback(world, seed=2)
+    result = solve(world[0], fb, LIKELIHOOD)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = problem.warm(result.theta, result.eta, result.levels, result.state.noise)
+    model = gauss_newton(problem, x)
+    rates = [*range(problem.sl_pref.start + 1, problem.sl_pref.stop, 2)]
+    rates += [*range(problem.sl_star.start + 1, problem.sl_star.stop, 2)]
+    assert len(rates) == 3  # sources a, b and r
+    h = 1e-4
+    for j in rates:
+        e = np.zeros(x.size)
+        e[j] = h
+        exact = (problem.evaluate(x + e)[1][j] - problem.evaluate(x - e)[1][j]) / (2 * h)
+        assert model[j, j] == pytest.approx(exact, rel=1e-4), j
 
 
 @pytest.mark.parametrize(
@@ -281,6 +306,85 @@ def test_warm_and_cold_reach_the_same_optimum(world, flip):
         assert warm.objective <= cold.objective * (1 + 1e-7)
     assert warm.n_evaluations < cold.n_evaluations
     assert {(n.kind, n.source) for n in warm.noise} >= {("oracle", "new"), ("oracle", "m")}
+
+
+def _confidently_wrong_preferences(world, solved, seed, count=2):
+    """True answers (from the hidden reward) that ``solved``'s reward gets wrong by more than 8 logits."""
+    mdp, theta = world
+    beta = next(n.rationality for n in solved.noise if n.kind == "preference")
+    picked = []
+    for p in SyntheticOperator(mdp, theta, np.random.default_rng(seed)).preferences(3000):
+        a, b = p.counts
+        d = a.to_dense(mdp.n_features) - b.to_dense(mdp.n_features)
+        if beta * float(d @ solved.theta) < -8:
+            picked.append(FeedbackItem("preference", (a, b), source="a"))
+        if len(picked) == count:
+            return picked
+    raise AssertionError("no such answers")
+
+
+def test_a_warm_call_trusts_new_answers_its_start_calls_random_beyond_the_error_rate(
+    world, monkeypatch
+):
+    """Two true answers the previous reward got confidently wrong: trusted first, the warm call finds the
+    cold optimum; left to the lapse mixture (never trusted) it keeps calling them random, 6.5 nats worse."""
+    from feedback_irl_ros.core.solvers.likelihood import optimize
+
+    fb, _ = _feedback(world, seed=3, n_pref=30, n_star=10, n_oracle=0)
+    first = solve(world[0], fb, LIKELIHOOD)
+    assert first.state.held_rows == (30, 10)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    fb.extend(_confidently_wrong_preferences(world, first, seed=103))
+    problem.sync(fb)
+    x = problem.warm(first.theta, first.eta, first.levels, first.state.noise)
+    assert optimize.surprising_new_rows(problem, x, (30, 10))
+    assert not optimize.surprising_new_rows(problem, x, (32, 10))  # no new rows: nothing to trust
+    cold = solve(world[0], fb, LIKELIHOOD)
+    warm = solve(world[0], fb, LIKELIHOOD, state=first.state)
+    assert warm.objective <= cold.objective * (1 + 1e-7)
+    assert warm.state.held_rows == (32, 10)
+    monkeypatch.setattr(optimize, "SURPRISE_TAIL", 0.0)
+    untrusted = solve(world[0], fb, LIKELIHOOD, state=first.state)
+    assert untrusted.objective > cold.objective + 1.0
+
+
+def test_wrong_answers_at_the_learned_error_rate_are_not_surprising(world):
+    """An operator who errs as often as learned: the new reversed answers are expected, nothing is trusted."""
+    from feedback_irl_ros.core.solvers.likelihood.optimize import surprising_new_rows
+
+    fb, _ = _feedback(world, flip=0.2, seed=3, n_pref=200, n_star=10, n_oracle=0)
+    first = solve(world[0], fb, LIKELIHOOD)
+    more, injected = _items(world, flip=0.2, seed=8, n_demos=0, n_pref=40, n_star=0, n_oracle=0)
+    fb.extend(more)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = problem.warm(first.theta, first.eta, first.levels, first.state.noise)
+    posterior, _, _ = lapse_posteriors(problem, x, "preference", np.arange(200, 240))
+    assert len(injected) >= 5 and np.count_nonzero(posterior > 0.5) >= 5
+    assert not surprising_new_rows(problem, x, first.state.held_rows)
+
+
+def test_trusted_rows_are_plain_bradley_terry_and_ordered_logit(world):
+    """With rows trusted the objective drops their lapse terms; its gradient still matches finite differences."""
+    fb, _ = _feedback(world, flip=0.3, seed=4)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    x = _random_point(problem, np.random.default_rng(5))
+    full = problem.evaluate(x)[0]
+    problem.trusted_from = (problem.pref.shape[0] - 10, problem.star.shape[0] - 5)
+    value, grad = problem.evaluate(x)
+    assert value > full  # a reversed answer costs more without its lapse term
+    free = ~problem.fixed
+    for k in range(4):
+        d = np.random.default_rng(k).normal(size=x.size) * free
+        h = 1e-6
+        fd = (problem.evaluate(x + h * d)[0] - problem.evaluate(x - h * d)[0]) / (2 * h)
+        assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
+    problem.trusted_from = (0, 0)  # every row: the error rates see no answer, only their priors
+    _, grad_all = problem.evaluate(x)
+    problem.pref, problem.star = problem.pref[:0], problem.star[:0]
+    problem.pref_group, problem.star_group = problem.pref_group[:0], problem.star_group[:0]
+    problem.star_level = problem.star_level[:0]
+    rates = np.r_[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2]
+    np.testing.assert_allclose(grad_all[rates], problem.evaluate(x)[1][rates], atol=1e-12)
 
 
 def test_bounded_slices_resume_to_the_same_optimum(world):

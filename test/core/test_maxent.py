@@ -9,6 +9,7 @@ from feedback_irl_ros.core.feedback import FeedbackSet, SparseCounts
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import (
     expected_feature_counts,
+    feature_step_covariance,
     maxent_dual,
     policy_for_reward,
     soft_value_iteration,
@@ -241,3 +242,33 @@ def test_isolated_objective_not_worse_than_truth(isolated_problem):
     # shifting the one-hot reward by a constant leaves G unchanged, so l2 picks the minimum-norm shift
     g_shift = maxent_dual(mdp, true_theta + 3.0, phi_hat)[0]
     assert g_shift == pytest.approx(maxent_dual(mdp, true_theta, phi_hat)[0], abs=1e-9)
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_step_covariance_is_the_sum_of_each_steps_feature_covariance(dense):
+    """Against explicit loops over the visitation: ``sum_t sum_{s,a} D_t (phi - m_t)(phi - m_t)^T``."""
+    mdp = random_sa_mdp(3) if dense else gridworld(4, horizon=5)
+    theta = np.random.default_rng(0).normal(size=mdp.n_features)
+    visitation = state_action_visitation(mdp, policy_for_reward(mdp, theta))
+    feats = mdp.feature_matrix.reshape(mdp.n_states, -1, mdp.n_features)
+    expected = np.zeros((mdp.n_features, mdp.n_features))
+    for d_t in visitation:
+        phis = [
+            (d_t[s, a], feats[s, a % feats.shape[1]])
+            for s in range(mdp.n_states)
+            for a in range(mdp.n_actions)
+        ]
+        mean = sum(w * f for w, f in phis)
+        expected += sum(w * np.outer(f - mean, f - mean) for w, f in phis)
+    np.testing.assert_allclose(feature_step_covariance(mdp, theta), expected, atol=1e-12)
+
+
+def test_step_covariance_vanishes_where_no_count_can_change():
+    """One-hot state features sum to one: ``theta + c`` changes no policy, and the matrix is zero along it."""
+    mdp = gridworld(5)
+    theta = np.random.default_rng(1).normal(size=mdp.n_features)
+    cov = feature_step_covariance(mdp, theta)
+    ones = np.ones(mdp.n_features)
+    assert np.abs(cov @ ones).max() < 1e-10 * np.abs(cov).max()
+    assert np.linalg.eigvalsh(cov).min() > -1e-10
+    assert np.diag(cov).min() > 0  # the per-feature variances (what it replaced) are all positive

@@ -180,8 +180,9 @@ class SolverState:
     Multipliers are kept per block (see :data:`BLOCKS`) so that rows
     appended later line up: a longer feedback set pads each block with zeros.  The
     likelihood model keeps its noise parameters in ``noise`` (per kind: source names
-    and values) and in ``warmup_items`` the number of items at its last trusting
-    warm-up (:mod:`.likelihood`).
+    and values), in ``warmup_items`` the number of items at its last trusting
+    warm-up and in ``held_rows`` its numbers of preference and rating rows (the
+    rows beyond them are new to the next call) (:mod:`.likelihood`).
     """
 
     theta: np.ndarray
@@ -194,6 +195,7 @@ class SolverState:
     model: str = "constraints"
     noise: dict = field(default_factory=dict)
     warmup_items: int = 0
+    held_rows: tuple[int, int] | None = None
     #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
     #: passed back to that solver, it continues its run instead of starting one from the state.
     token: str | None = field(default=None, repr=False, compare=False)
@@ -215,6 +217,8 @@ class SolverState:
             "model": np.asarray(self.model),
             "warmup_items": np.asarray(self.warmup_items),
         }
+        if self.held_rows is not None:
+            out["held_rows"] = np.asarray(self.held_rows, dtype=np.int64)
         for b in BLOCKS:
             lam = np.asarray(self.multipliers[b], float)
             nz = np.flatnonzero(lam)
@@ -269,6 +273,11 @@ class SolverState:
             model=model,
             noise=noise,
             warmup_items=int(arrays.get("warmup_items", 0)),
+            held_rows=(
+                (int(arrays["held_rows"][0]), int(arrays["held_rows"][1]))
+                if "held_rows" in arrays
+                else None
+            ),
         )
 
 

@@ -15,7 +15,8 @@ import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit
 
-from ...maxent import feature_variance
+from ...maxent import feature_step_covariance
+from .objective import row_error_rates
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
 from .screening import screen_at
 
@@ -91,6 +92,22 @@ def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     return curvature(problem, x)
 
 
+def _error_rate_curvature(eps: np.ndarray, squares: np.ndarray, firsts: np.ndarray) -> np.ndarray:
+    """The answers' curvature in each source's ``logit eps``, where it is positive.
+
+    Per answer, with ``de`` the derivative of its negative log-likelihood in ``u = logit eps``,
+    the second derivative is exactly ``de^2 + (1 - 2 eps) de`` (``p`` is linear in ``eps``).
+    The Gauss-Newton part ``de^2`` alone misses the larger part for consistent answers: each
+    rational answer has ``de ~ eps / 2`` and so ``de^2 ~ eps^2 / 4``, where its curvature is
+    ``~ eps / 2``.  Measured (16x16, 2,500 + 2,500 items, tuning seed 100, after +1%): 0.015
+    against an exact 1.01, so that warm steps overshot in the error rate and backtracked; a
+    warm re-solve took 177 evaluations with the squares alone, 74 with this.  Where answers
+    called random make the exact sum smaller than the squares (the lapse mixture is not convex
+    there), the squares are kept: the model stays positive definite.
+    """
+    return squares + np.maximum((1.0 - 2.0 * eps) * firsts, 0.0)
+
+
 def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     """A positive semi-definite curvature model of the feedback and prior terms at ``x``.
 
@@ -100,13 +117,14 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     ``C_i`` the curvature of its negative log-likelihood in them: exact for the
     ordered logit and the Gaussian, ``w sigma(z) sigma(-z)`` for a preference
     (``w`` the posterior probability of a rational answer: the EM surrogate, which
-    stays positive where the lapse mixture is not convex).  Error rates and
-    oracle noise scales get their own (Gauss-Newton) curvature.  Because it holds
+    stays positive where the lapse mixture is not convex).  Error rates get their
+    exact curvature where it is positive (:func:`_error_rate_curvature`), oracle noise
+    scales their Gauss-Newton one.  Because it holds
     the ``theta``-``beta`` cross terms, the direction in which ``theta`` grows while
     ``beta`` shrinks (the products unchanged) is left to the priors and the
     demonstrations, which is where it belongs.  The demonstrations' curvature
-    enters as its diagonal estimate :func:`~feedback_irl_ros.core.maxent.feature_variance`; the L-BFGS
-    pairs learn the rest.  Inside a screen's ball only its working rows carry
+    enters as its per-step covariance :func:`~feedback_irl_ros.core.maxent.feature_step_covariance`; the
+    L-BFGS pairs learn the covariances between steps.  Inside a screen's ball only its working rows carry
     curvature in ``theta`` (a frozen row's is below ``exp(-35)``); the frozen rows
     keep theirs in the error rates.
 
@@ -119,8 +137,10 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     mats: list = []
     diag = np.zeros(n)
     diag[:k] = problem.l2
-    if problem.n_demonstrations:  # the demonstrations' curvature, estimated per feature
-        diag[:k] += problem.n_demonstrations * feature_variance(problem.mdp, theta) + 1e-6
+    demo_block = None
+    if problem.n_demonstrations:  # the demonstrations' curvature, without its cross-step terms
+        demo_block = problem.n_demonstrations * feature_step_covariance(problem.mdp, theta)
+        diag[:k] += 1e-6
     a_log, a_eps = EPS_PRIOR
     screen = screen_at(problem, x)
     pref = problem.pref if screen is None else screen.pref
@@ -128,18 +148,20 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     if problem.pref.shape[0]:
         q = x[problem.sl_pref].reshape(-1, 2)
         beta, eps = np.exp(q[:, 0]), expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
-        if screen is not None:  # the frozen rows' curvature in the error rates (de of the limits)
+        # per source: the sum of de^2 and the sum of de (de: an answer's score in logit eps)
+        pref_rates = np.zeros((2, q.shape[0]))
+        if screen is not None:  # the frozen rows, by their counts: de of the saturated limits
             e = eps
-            frozen = (
-                screen.pref_frozen[:, 0] * (0.5 / (1 - e / 2)) ** 2
-                + screen.pref_frozen[:, 1] / e**2
-            ) * (e * (1 - e)) ** 2
-            diag[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += frozen
+            de_r, de_l = 0.5 / (1 - e / 2) * e * (1 - e), -(1 - e)
+            n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
+            pref_rates += [n_r * de_r**2 + n_l * de_l**2, n_r * de_r + n_l * de_l]
     if rows_pref:
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         z = beta[g] * (pref @ theta)
-        log_rational = np.log1p(-eps[g]) + log_expit(z)
-        log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+        eps_r = row_error_rates(problem, "preference", screen, eps, g)
+        log_rational = np.log1p(-eps_r) + log_expit(z)
+        with np.errstate(divide="ignore"):  # a trusted row: no lapse term
+            log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)
         c = w * expit(z) * expit(-z)
         jac = sp.hstack(
@@ -153,21 +175,26 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             format="csr",
         )
         mats.append(jac.T @ sp.diags(c) @ jac)
-        de = -(0.5 - expit(z)) / np.exp(log_p) * eps[g] * (1 - eps[g])
-        diag[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += np.bincount(
-            g, weights=de * de, minlength=q.shape[0]
+        with np.errstate(divide="ignore", invalid="ignore"):  # a trusted row's p may underflow
+            de = np.where(eps_r > 0, -(0.5 - expit(z)) / np.exp(log_p) * eps_r * (1 - eps_r), 0.0)
+        pref_rates += [
+            np.bincount(g, weights=de * de, minlength=q.shape[0]),
+            np.bincount(g, weights=de, minlength=q.shape[0]),
+        ]
+    if problem.pref.shape[0]:
+        diag[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] += _error_rate_curvature(
+            eps, *pref_rates
         )
     star = problem.star if screen is None else screen.star
     rows_star = star.shape[0]
+    star_rates = np.zeros((2, (problem.sl_star.stop - problem.sl_star.start) // 2))
     if problem.star.shape[0] and problem.n_eta and screen is not None:
         q = x[problem.sl_star].reshape(-1, 2)
         e = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
         inside = e / problem.n_levels + 1 - e
-        frozen = (
-            screen.star_frozen[:, 0] * ((1.0 / problem.n_levels - 1.0) / inside) ** 2
-            + screen.star_frozen[:, 1] / e**2
-        ) * (e * (1 - e)) ** 2
-        diag[problem.sl_star.start + 1 : problem.sl_star.stop : 2] += frozen
+        de_i, de_o = -(1.0 / problem.n_levels - 1.0) / inside * e * (1 - e), -(1 - e)
+        n_i, n_o = screen.star_frozen[:, 0], screen.star_frozen[:, 1]
+        star_rates += [n_i * de_i**2 + n_o * de_o**2, n_i * de_i + n_o * de_o]
     if rows_star and problem.n_eta:
         eta = problem.eta_of(x)
         q = x[problem.sl_star].reshape(-1, 2)
@@ -183,10 +210,12 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
         sa, sb = expit(a0), expit(b0)
         log_q = log_diff_sigmoid(a, b)
-        log_p = np.logaddexp(np.log(eps[g] / problem.n_levels), np.log1p(-eps[g]) + log_q)
+        eps_r = row_error_rates(problem, "star_rating", screen, eps, g)
+        with np.errstate(divide="ignore"):  # a trusted row: no lapse term
+            log_p = np.logaddexp(np.log(eps_r / problem.n_levels), np.log1p(-eps_r) + log_q)
         # the Hessian of -log(sigmoid(a) - sigmoid(b)) in (a, b) (convex: a log-concave interval
         # probability) times w = (1 - eps) q / p; every ratio in logs, as q underflows far from the level
-        log_w = np.log1p(-eps[g]) + log_q - log_p
+        log_w = np.log1p(-eps_r) + log_q - log_p
         with np.errstate(over="ignore", invalid="ignore", under="ignore"):
             ra = np.where(
                 fa, np.exp(log_expit(a0) + log_expit(-a0) - log_q), 0.0
@@ -226,9 +255,20 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
         cross = ja.T @ sp.diags(hab) @ jb
         mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
-        de = -(1.0 / problem.n_levels - np.exp(log_q)) / np.exp(log_p) * eps[g] * (1 - eps[g])
-        diag[problem.sl_star.start + 1 : problem.sl_star.stop : 2] += np.bincount(
-            g, weights=de * de, minlength=q.shape[0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            de = np.where(
+                eps_r > 0,
+                -(1.0 / problem.n_levels - np.exp(log_q)) / np.exp(log_p) * eps_r * (1 - eps_r),
+                0.0,
+            )
+        star_rates += [
+            np.bincount(g, weights=de * de, minlength=q.shape[0]),
+            np.bincount(g, weights=de, minlength=q.shape[0]),
+        ]
+    if problem.star.shape[0] and problem.n_eta:
+        e = expit(np.clip(x[problem.sl_star][1::2], -LOGIT_BOUND, LOGIT_BOUND))
+        diag[problem.sl_star.start + 1 : problem.sl_star.stop : 2] += _error_rate_curvature(
+            e, *star_rates
         )
     if problem.oracle.shape[0]:
         inv_var = np.exp(-2.0 * x[problem.sl_oracle])
@@ -248,6 +288,8 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     out = np.zeros((n, n))
     for m in mats:
         out += m.toarray()
+    if demo_block is not None:
+        out[:k, :k] += demo_block
     if problem.n_eta:  # built in eta; the variables are (eta_0, log gaps): J^T M J (Gauss-Newton)
         jac = problem.eta_jacobian(x)
         sl = problem.sl_eta

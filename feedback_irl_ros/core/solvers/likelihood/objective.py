@@ -15,12 +15,12 @@ from scipy.special import expit, log_expit
 
 from ...maxent import demonstration_nll, maxent_dual
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
-from .screening import screen_at
+from .screening import Screen, screen_at
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["Terms", "evaluate"]
+__all__ = ["Terms", "evaluate", "lapse_posteriors", "row_error_rates"]
 
 
 @dataclass
@@ -41,6 +41,22 @@ class Terms:
     star_rows: np.ndarray | None = None
     pref_lapsed: np.ndarray | None = None
     star_lapsed: np.ndarray | None = None
+
+
+def row_error_rates(
+    problem: LikelihoodProblem, kind: str, screen: Screen | None, eps: np.ndarray, g: np.ndarray
+) -> np.ndarray:
+    """Each evaluated row's error rate: its source's, or zero for a trusted row.
+
+    (See :attr:`~.problem.LikelihoodProblem.trusted_from`.)
+    """
+    rows = (
+        None
+        if screen is None
+        else (screen.pref_rows if kind == "preference" else screen.star_rows)
+    )
+    trusted = problem.trusted_rows(kind, rows)
+    return eps[g] if trusted is None else np.where(trusted, 0.0, eps[g])
 
 
 def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
@@ -84,8 +100,10 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         margin = rows_p @ theta
         z = beta[g] * margin
-        log_rational = np.log1p(-eps[g]) + log_expit(z)
-        log_p = np.logaddexp(np.log(eps[g] / 2.0), log_rational)
+        eps_r = row_error_rates(problem, "preference", screen, eps, g)
+        log_rational = np.log1p(-eps_r) + log_expit(z)
+        with np.errstate(divide="ignore"):  # a trusted row: log(0), no lapse term
+            log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
         value -= float(log_p.sum())
         dz = -w * expit(-z)  # d(-log p)/dz
@@ -95,7 +113,8 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         gq = np.zeros_like(q)
         gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
         p = np.exp(log_p)
-        de = -(0.5 - expit(z)) / p  # d(-log p)/d eps
+        with np.errstate(divide="ignore", invalid="ignore"):  # a trusted row's p may underflow
+            de = np.where(eps_r > 0, -(0.5 - expit(z)) / p, 0.0)  # d(-log p)/d eps (trusted: none)
         gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
         if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
             n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
@@ -123,12 +142,14 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         a = bg * (cuts[level + 1] - r)
         b = bg * (cuts[level] - r)
         log_q = log_diff_sigmoid(a, b)
-        log_rational = np.log1p(-eps[g]) + log_q
-        log_p = np.logaddexp(np.log(eps[g] / n_lv), log_rational)
+        eps_r = row_error_rates(problem, "star_rating", screen, eps, g)
+        log_rational = np.log1p(-eps_r) + log_q
+        with np.errstate(divide="ignore"):  # a trusted row: log(0), no lapse term
+            log_p = np.logaddexp(np.log(eps_r / n_lv), log_rational)
         w = np.exp(log_rational - log_p)
         value -= float(log_p.sum())
         # d(-log p)/da = -(1 - eps) sigmoid'(a) / p, in logs (q underflows for answers far from their level)
-        lead = np.log1p(-eps[g]) - log_p
+        lead = np.log1p(-eps_r) - log_p
         with np.errstate(over="ignore", invalid="ignore"):
             ga = np.where(np.isfinite(a), -np.exp(lead + log_expit(a) + log_expit(-a)), 0.0)
             gb = np.where(np.isfinite(b), np.exp(lead + log_expit(b) + log_expit(-b)), 0.0)
@@ -154,7 +175,8 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
             dlb = np.where(np.isfinite(a), ga * a, 0.0) + np.where(np.isfinite(b), gb * b, 0.0)
         gq[:, 0] = np.bincount(g, weights=dlb, minlength=q.shape[0])
         p = np.exp(log_p)
-        de = -(1.0 / n_lv - np.exp(log_q)) / p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            de = np.where(eps_r > 0, -(1.0 / n_lv - np.exp(log_q)) / p, 0.0)
         gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
         if screen is not None:  # frozen: log(eps/L + 1 - eps) inside the band, log(eps/L) outside
             n_i, n_o = screen.star_frozen[:, 0], screen.star_frozen[:, 1]
@@ -206,3 +228,36 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
     if terms:
         return value, grad, scale, out
     return value, grad
+
+
+def lapse_posteriors(
+    problem: LikelihoodProblem, x: np.ndarray, kind: str, rows: np.ndarray
+) -> tuple:
+    """Posterior probability that each of ``rows`` (of ``kind``) is a random answer, and its source's error rate.
+
+    ``P(random | answer) = (eps c) / p`` with ``p = eps c + (1 - eps) q``, ``c`` the
+    chance of the answer at random (1/2; 1/L for a rating) and ``q`` its probability
+    from a rational operator; evaluated on ``rows`` alone (for a few new rows).
+
+    Returns
+    -------
+    (posterior, eps, c) : ndarray, ndarray, float
+    """
+    theta = x[problem.sl_theta]
+    if kind == "preference":
+        q = x[problem.sl_pref].reshape(-1, 2)
+        g = problem.pref_group[rows]
+        log_q = log_expit(np.exp(q[g, 0]) * (problem.pref[rows] @ theta))
+        c = 0.5
+    else:
+        q = x[problem.sl_star].reshape(-1, 2)
+        g = problem.star_group[rows]
+        level = problem.star_level[rows]
+        cuts = np.concatenate([[-np.inf], problem.eta_of(x), [np.inf]])
+        beta = np.exp(q[g, 0])
+        r = problem.star[rows] @ theta
+        log_q = log_diff_sigmoid(beta * (cuts[level + 1] - r), beta * (cuts[level] - r))
+        c = 1.0 / problem.n_levels
+    eps = expit(np.clip(q[g, 1], -LOGIT_BOUND, LOGIT_BOUND))
+    log_random = np.log(eps * c)
+    return np.exp(log_random - np.logaddexp(log_random, np.log1p(-eps) + log_q)), eps, c

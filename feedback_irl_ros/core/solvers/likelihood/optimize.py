@@ -14,9 +14,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.special import logit
+from scipy.stats import poisson
 
 from ...lbfgs import LBFGSMemory, MemoryModel, minimize_quasi_newton
 from ..types import SolverSettings
+from .objective import lapse_posteriors
 from .priors import EPS_PRIOR, ORACLE_FLOOR
 from .scale import SCALE_STEP_PAUSE, scale_step
 from .screening import screen_radii
@@ -24,7 +26,15 @@ from .screening import screen_radii
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["MAX_NOISE_STEP", "minimize_posterior", "preconditioner", "without_lapses_first"]
+__all__ = [
+    "MAX_NOISE_STEP",
+    "SURPRISE_TAIL",
+    "minimize_posterior",
+    "preconditioner",
+    "surprising_new_rows",
+    "trusting_new_rows_first",
+    "without_lapses_first",
+]
 
 #: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
 MAX_NOISE_STEP = 1.0
@@ -238,3 +248,79 @@ def without_lapses_first(
         x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor**2))
     memory.clear()  # pairs of another objective
     return x, steps
+
+
+#: A warm call trusts its new answers first (:func:`trusting_new_rows_first`) when its starting point
+#: calls more of them random than the learned error rates explain: when at least that many random
+#: answers among them has a Poisson probability below this.
+SURPRISE_TAIL = 1e-3
+
+
+def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[int, int]) -> bool:
+    """Whether ``x`` calls more of the rows beyond ``held`` random than their error rates explain.
+
+    A new answer is called random when its posterior probability of being one is
+    above 1/2.  Under the model the number of random answers among the new ones
+    that disagree with ``x`` is about Poisson with mean ``sum eps (1 - c)`` (``c`` the
+    chance that a random answer agrees anyway); more of them than that (tail
+    :data:`SURPRISE_TAIL`) means the reward of the previous call is wrong about
+    them, not the operator.  The lapse mixture cannot tell from ``x``: an answer
+    far on the wrong side of its decision has no gradient, and a warm start leaves
+    it there.  Measured (32x32, 10,000 + 10,000 consistent items then +1%, seed
+    102): two new ratings the previous reward put 1-2 reward units outside their
+    band were called random at a cost of 10 nats each; the warm re-solve ended 20.7
+    nats (5%) above the cold solve of the same data.
+    """
+    observed, expected = 0, 0.0
+    for kind, first in (("preference", held[0]), ("star_rating", held[1])):
+        n = (problem.pref if kind == "preference" else problem.star).shape[0]
+        if kind == "star_rating" and not problem.n_eta:
+            continue
+        if n <= first:
+            continue
+        posterior, eps, c = lapse_posteriors(problem, x, kind, np.arange(first, n))
+        observed += int(np.count_nonzero(posterior > 0.5))
+        expected += float(np.sum(eps)) * (1.0 - c)
+    return observed > 0 and float(poisson.sf(observed - 1, expected)) < SURPRISE_TAIL
+
+
+def trusting_new_rows_first(
+    problem: LikelihoodProblem,
+    x0: np.ndarray,
+    memory: LBFGSMemory,
+    settings: SolverSettings,
+    should_stop: Callable[[], bool],
+    max_steps: int,
+    held: tuple[int, int],
+) -> tuple[np.ndarray, int, bool]:
+    """Solve with the rows beyond ``held`` trusted (no lapse term), then hand over to the full model.
+
+    The warm call's counterpart of :func:`without_lapses_first`, for the new answers
+    only: a trusted answer on the wrong side of its decision pulls the reward with
+    the full Bradley-Terry (ordered-logit) gradient, so that the full model starts
+    where the new answers that can be explained are (:func:`surprising_new_rows`
+    says when).  The old answers keep their mixture and the noise stays free: the
+    trusted rows add nothing to the error rates.  Returns the end point, the steps
+    (counted against the call's bound) and whether the phase converged (a bounded
+    call that ends inside it checks the same rows again on the next call).
+    """
+    problem.trusted_from = held
+    problem._last_curvature = None
+    try:
+        x, steps, reason, _, _ = minimize_posterior(
+            problem,
+            x0,
+            memory,
+            eps_abs=settings.eps_abs,
+            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
+            max_steps=max_steps,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+        )
+    finally:
+        problem.trusted_from = None
+        problem._last_curvature = None
+        problem._screen = None
+    if reason == "numerical":
+        return x0, 0, False
+    return x, steps, reason == "converged"

@@ -137,6 +137,11 @@ def rescreen(
         margin = problem.pref @ theta
         reach = np.exp(qp[:, 0] - r_beta)[g] * (np.abs(margin) - problem.pref_norms * r_theta)
         saturated = reach >= SATURATION
+        trusted = problem.trusted_rows("preference", None)
+        if (
+            trusted is not None
+        ):  # a trusted row has no constant limit (no lapse term): never frozen
+            saturated &= ~trusted
         rational, lapsed = saturated & (margin > 0), saturated & (margin < 0)
         pref_rows = np.flatnonzero(~saturated)
         pref_lapsed = np.flatnonzero(lapsed)
@@ -157,6 +162,10 @@ def rescreen(
             outside = (bmin * (-below - slack) >= SATURATION) | (
                 bmin * (-above - slack) >= SATURATION
             )
+        trusted = problem.trusted_rows("star_rating", None)
+        if trusted is not None:
+            inside &= ~trusted
+            outside &= ~trusted
         saturated = inside | outside
         star_rows = np.flatnonzero(~saturated)
         star_lapsed = np.flatnonzero(outside)

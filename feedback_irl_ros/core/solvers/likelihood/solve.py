@@ -20,7 +20,12 @@ from ...feedback import FeedbackSet
 from ...lbfgs import LBFGSMemory
 from ...mdp import MDP
 from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
-from .optimize import minimize_posterior, without_lapses_first
+from .optimize import (
+    minimize_posterior,
+    surprising_new_rows,
+    trusting_new_rows_first,
+    without_lapses_first,
+)
 from .problem import LikelihoodProblem
 
 __all__ = ["MESSAGES", "REWARMUP_GROWTH", "LikelihoodSolver", "solve_likelihood"]
@@ -124,6 +129,21 @@ def solve_likelihood(
         # confidently wrong about many new answers, which the lapse mixture would then call random
         x0, warmup_steps = without_lapses_first(problem, x0, memory, settings, should_stop, limit)
         warmup_items = problem.n_items
+    rows = (problem.pref.shape[0], problem.star.shape[0])
+    held = start_state.held_rows if start_state is not None else None
+    if (
+        warmup_steps == 0
+        and held is not None
+        and not rebuilt
+        and held[0] <= rows[0]
+        and held[1] <= rows[1]
+        and surprising_new_rows(problem, x0, held)
+    ):
+        x0, warmup_steps, finished = trusting_new_rows_first(
+            problem, x0, memory, settings, should_stop, limit, held
+        )
+        if not finished:  # the next call looks at these rows again
+            rows = held
     x, steps, reason, r_theta, r_noise = run(
         x0, memory, limit - warmup_steps, total_before + warmup_steps
     )
@@ -159,6 +179,7 @@ def solve_likelihood(
         model="likelihood",
         noise=problem.noise_arrays(x),
         warmup_items=warmup_items,
+        held_rows=rows,
     )
     return SolveResult(
         theta=theta,
