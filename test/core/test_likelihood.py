@@ -481,6 +481,32 @@ def test_recovers_a_planted_error_rate_and_noise_scale():
     assert all(c.error_probability > 0.5 for c in result.conflicts)
 
 
+def test_ratings_moved_far_from_their_level_are_conflicts(world):
+    """Ratings moved by 3-4 stars are flagged: their predictive probability integrates over the
+    distance to the cut points, which the cut points' covariance with ``theta`` keeps well known
+    (with the variance of the reward alone, a reward level shifted by a constant, which the cut points
+    follow, blurred every rating: none of 125 moved ratings was flagged on the noisy-operator study's
+    seed 0)."""
+    mdp, theta = world
+    rng = np.random.default_rng(30)
+    op = SyntheticOperator(mdp, theta, rng)
+    items = list(op.demonstrations(3, policy_for_reward(mdp, theta)))
+    stars, _ = op.star_ratings(150, max_stars=5, bin_edges=_edges(world))
+    moved = set()
+    for i, item in enumerate(stars):
+        value = item.value
+        if i % 10 == 0 and (value <= 1 or value >= 5):
+            value, _ = (5 if value <= 1 else 1), moved.add(i)
+        items.append(FeedbackItem("star_rating", item.counts, value, source="r"))
+    fb = FeedbackSet(mdp.n_features)
+    fb.extend(items)
+    result = solve(mdp, fb, LIKELIHOOD)
+    flagged = {c.index for c in result.conflicts if c.kind == "star_rating"}
+    assert len(moved) >= 5
+    assert len(flagged & moved) >= 0.6 * len(moved)
+    assert len(flagged & moved) >= 0.8 * len(flagged)
+
+
 def test_without_demonstrations_the_first_preference_source_is_the_reference(world):
     fb, _ = _feedback(world, n_demos=0, n_oracle=0, flip=0.1, seed=9)
     result = solve(world[0], fb, LIKELIHOOD)

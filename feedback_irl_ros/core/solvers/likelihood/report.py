@@ -42,9 +42,11 @@ def surprises(
     """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
 
     Sorted by the probability, lowest first.  The probabilities are *predictive*:
-    they integrate over the uncertainty of ``theta`` (a Laplace approximation with
-    the covariance ``M^-1`` of :meth:`gauss_newton`), by MacKay's moderated output
-    ``sigmoid(z / sqrt(1 + pi v / 8))`` for a predictor ``z`` of variance ``v``.  With
+    they integrate over the uncertainty of ``theta`` and of the cut points (a Laplace
+    approximation with the covariance ``M^-1`` of :meth:`gauss_newton`), by MacKay's
+    moderated output ``sigmoid(z / sqrt(1 + pi v / 8))`` for a predictor ``z`` of
+    variance ``v``; a rating's predictors are its distances to its two cut points, whose
+    variance holds the covariance of the cut points with ``theta``.  With
     little feedback the reward is uncertain and a surprising answer is not yet
     evidence of an error (measured on a 5x5 grid with 4 items of each kind: the
     plug-in posterior flagged a clean preference with error probability 1.0).  For
@@ -82,13 +84,25 @@ def surprises(
     candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
     if not any(c.size for c in candidates.values()):
         return []
-    cov = theta_covariance(problem, x)
+    cov, cov_cross, cov_eta = theta_covariance(problem, x)
     theta = x[problem.sl_theta]
     found: list[tuple[str, int, float, float]] = []
 
     def variance(rows: sp.csr_matrix) -> np.ndarray:
         dense = rows.toarray()
         return np.einsum("ij,jk,ik->i", dense, cov, dense)
+
+    def cut_distance_variance(rows: sp.csr_matrix, cut: np.ndarray) -> np.ndarray:
+        """Variance of ``eta_cut - r`` per row (0 where the cut is infinite): the cut points move
+        with ``theta`` (a reward shifted by a constant shifts the cut points with it, so their
+        distance to the rewards is far better known than either)."""
+        out = variance(rows)
+        finite = (cut >= 0) & (cut < problem.n_eta)
+        c = np.clip(cut, 0, max(problem.n_eta - 1, 0))
+        if problem.n_eta:
+            cross = np.asarray((rows @ cov_cross)[np.arange(rows.shape[0]), c]).ravel()
+            out = out + cov_eta[c, c] - 2.0 * cross
+        return np.where(finite, np.maximum(out, 0.0), 0.0)
 
     def noise_of(
         block: slice, group: np.ndarray, idx: np.ndarray
@@ -116,15 +130,19 @@ def surprises(
         idx = candidates["star_rating"]
         beta, eps = noise_of(problem.sl_star, problem.star_group, idx)
         rows = problem.star[idx]
-        shrink = 1.0 / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
         cuts = np.concatenate([[-np.inf], problem.eta_of(x), [np.inf]])
         r = rows @ theta
         level = problem.star_level[idx]
+        # the cut above is eta[level], the one below eta[level - 1] (-inf and +inf at the ends)
+        shrink_a = 1.0 / np.sqrt(1.0 + np.pi * beta**2 * cut_distance_variance(rows, level) / 8.0)
+        shrink_b = 1.0 / np.sqrt(
+            1.0 + np.pi * beta**2 * cut_distance_variance(rows, level - 1) / 8.0
+        )
         with np.errstate(invalid="ignore"):
             a = np.where(
-                np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink, np.inf
+                np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink_a, np.inf
             )
-            b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink, -np.inf)
+            b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink_b, -np.inf)
         rational = (1 - eps) * np.exp(log_diff_sigmoid(a, b))
         p = eps / problem.n_levels + rational
         flag_lapses("star_rating", idx, p, rational)
@@ -139,15 +157,27 @@ def surprises(
     return found
 
 
-def theta_covariance(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
-    """The Laplace covariance of ``theta``: the ``theta`` block of ``M^-1`` (:func:`.curvature.gauss_newton`)."""
+def theta_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:
+    """The Laplace covariance of ``theta`` and the cut points, from ``M^-1`` (:func:`.curvature.gauss_newton`).
+
+    Returns ``(cov_theta, cov_theta_eta, cov_eta)``: the covariance of ``theta``, its
+    cross-covariance with the cut points ``eta`` (``(K, L-1)``) and theirs (``(L-1, L-1)``), the
+    cut points' by the Jacobian of ``eta`` in its variables (``eta_0`` and the log gaps).
+    """
     model = recent_curvature(problem, x)
-    k = problem.n_features
+    k, sl = problem.n_features, problem.sl_eta
+    cols = np.r_[0:k, sl.start : sl.stop]
     if model.factor is None:
-        return np.linalg.pinv(model.matrix)[:k, :k]
-    rhs = np.zeros((model.matrix.shape[0], k))
-    rhs[:k, :k] = np.eye(k)
-    return cho_solve(model.factor, rhs, check_finite=False)[:k]
+        inverse = np.linalg.pinv(model.matrix)[:, cols]
+    else:
+        rhs = np.zeros((model.matrix.shape[0], cols.size))
+        rhs[cols, np.arange(cols.size)] = 1.0
+        inverse = cho_solve(model.factor, rhs, check_finite=False)
+    jac = problem.eta_jacobian(x)
+    cov_theta = inverse[:k, :k]
+    cov_theta_eta = inverse[:k, k:] @ jac.T
+    cov_eta = jac @ inverse[sl, k:] @ jac.T
+    return cov_theta, cov_theta_eta, cov_eta
 
 
 def violations(problem: LikelihoodProblem, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
