@@ -363,13 +363,14 @@ def test_wrong_answers_at_the_learned_error_rate_are_not_surprising(world):
     assert not surprising_new_rows(problem, x, first.state.held_rows)
 
 
-def test_trusted_rows_are_plain_bradley_terry_and_ordered_logit(world):
-    """With rows trusted the objective drops their lapse terms; its gradient still matches finite differences."""
+def test_trusted_answers_are_plain_bradley_terry_and_ordered_logit(world):
+    """Trusting drops every lapse term; the gradient still matches finite differences, and the error rates
+    see no answer (only their priors)."""
     fb, _ = _feedback(world, flip=0.3, seed=4)
     problem = LikelihoodProblem(world[0], fb, l2=0.01)
     x = _random_point(problem, np.random.default_rng(5))
     full = problem.evaluate(x)[0]
-    problem.trusted_from = (problem.pref.shape[0] - 10, problem.star.shape[0] - 5)
+    problem.trusting = True
     value, grad = problem.evaluate(x)
     assert value > full  # a reversed answer costs more without its lapse term
     free = ~problem.fixed
@@ -378,13 +379,9 @@ def test_trusted_rows_are_plain_bradley_terry_and_ordered_logit(world):
         h = 1e-6
         fd = (problem.evaluate(x + h * d)[0] - problem.evaluate(x - h * d)[0]) / (2 * h)
         assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
-    problem.trusted_from = (0, 0)  # every row: the error rates see no answer, only their priors
-    _, grad_all = problem.evaluate(x)
-    problem.pref, problem.star = problem.pref[:0], problem.star[:0]
-    problem.pref_group, problem.star_group = problem.pref_group[:0], problem.star_group[:0]
-    problem.star_level = problem.star_level[:0]
     rates = np.r_[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2]
-    np.testing.assert_allclose(grad_all[rates], problem.evaluate(x)[1][rates], atol=1e-12)
+    problem.pref, problem.pref_group = problem.pref[:0], problem.pref_group[:0]
+    np.testing.assert_allclose(grad[rates], problem.evaluate(x)[1][rates], atol=1e-12)
 
 
 def test_bounded_slices_resume_to_the_same_optimum(world):

@@ -158,9 +158,9 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     if rows_pref:
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         z = beta[g] * (pref @ theta)
-        eps_r = row_error_rates(problem, "preference", screen, eps, g)
+        eps_r = row_error_rates(problem, eps, g)
         log_rational = np.log1p(-eps_r) + log_expit(z)
-        with np.errstate(divide="ignore"):  # a trusted row: no lapse term
+        with np.errstate(divide="ignore"):  # trusted: no lapse term
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)
         c = w * expit(z) * expit(-z)
@@ -175,7 +175,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             format="csr",
         )
         mats.append(jac.T @ sp.diags(c) @ jac)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a trusted row's p may underflow
+        with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
             de = np.where(eps_r > 0, -(0.5 - expit(z)) / np.exp(log_p) * eps_r * (1 - eps_r), 0.0)
         pref_rates += [
             np.bincount(g, weights=de * de, minlength=q.shape[0]),
@@ -210,8 +210,8 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
         sa, sb = expit(a0), expit(b0)
         log_q = log_diff_sigmoid(a, b)
-        eps_r = row_error_rates(problem, "star_rating", screen, eps, g)
-        with np.errstate(divide="ignore"):  # a trusted row: no lapse term
+        eps_r = row_error_rates(problem, eps, g)
+        with np.errstate(divide="ignore"):  # trusted: no lapse term
             log_p = np.logaddexp(np.log(eps_r / problem.n_levels), np.log1p(-eps_r) + log_q)
         # the Hessian of -log(sigmoid(a) - sigmoid(b)) in (a, b) (convex: a log-concave interval
         # probability) times w = (1 - eps) q / p; every ratio in logs, as q underflows far from the level

@@ -15,7 +15,7 @@ from scipy.special import expit, log_expit
 
 from ...maxent import demonstration_nll, maxent_dual
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
-from .screening import Screen, screen_at
+from .screening import screen_at
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
@@ -43,20 +43,12 @@ class Terms:
     star_lapsed: np.ndarray | None = None
 
 
-def row_error_rates(
-    problem: LikelihoodProblem, kind: str, screen: Screen | None, eps: np.ndarray, g: np.ndarray
-) -> np.ndarray:
-    """Each evaluated row's error rate: its source's, or zero for a trusted row.
+def row_error_rates(problem: LikelihoodProblem, eps: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Each evaluated row's error rate: its source's, or zero while every answer is trusted.
 
-    (See :attr:`~.problem.LikelihoodProblem.trusted_from`.)
+    (See :attr:`~.problem.LikelihoodProblem.trusting`.)
     """
-    rows = (
-        None
-        if screen is None
-        else (screen.pref_rows if kind == "preference" else screen.star_rows)
-    )
-    trusted = problem.trusted_rows(kind, rows)
-    return eps[g] if trusted is None else np.where(trusted, 0.0, eps[g])
+    return np.zeros(g.size) if problem.trusting else eps[g]
 
 
 def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
@@ -100,9 +92,9 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         margin = rows_p @ theta
         z = beta[g] * margin
-        eps_r = row_error_rates(problem, "preference", screen, eps, g)
+        eps_r = row_error_rates(problem, eps, g)
         log_rational = np.log1p(-eps_r) + log_expit(z)
-        with np.errstate(divide="ignore"):  # a trusted row: log(0), no lapse term
+        with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
         value -= float(log_p.sum())
@@ -113,7 +105,7 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         gq = np.zeros_like(q)
         gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
         p = np.exp(log_p)
-        with np.errstate(divide="ignore", invalid="ignore"):  # a trusted row's p may underflow
+        with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
             de = np.where(eps_r > 0, -(0.5 - expit(z)) / p, 0.0)  # d(-log p)/d eps (trusted: none)
         gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
         if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
@@ -142,9 +134,9 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         a = bg * (cuts[level + 1] - r)
         b = bg * (cuts[level] - r)
         log_q = log_diff_sigmoid(a, b)
-        eps_r = row_error_rates(problem, "star_rating", screen, eps, g)
+        eps_r = row_error_rates(problem, eps, g)
         log_rational = np.log1p(-eps_r) + log_q
-        with np.errstate(divide="ignore"):  # a trusted row: log(0), no lapse term
+        with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
             log_p = np.logaddexp(np.log(eps_r / n_lv), log_rational)
         w = np.exp(log_rational - log_p)
         value -= float(log_p.sum())

@@ -32,7 +32,7 @@ __all__ = [
     "minimize_posterior",
     "preconditioner",
     "surprising_new_rows",
-    "trusting_new_rows_first",
+    "trusting_every_answer_first",
     "without_lapses_first",
 ]
 
@@ -250,9 +250,9 @@ def without_lapses_first(
     return x, steps
 
 
-#: A warm call trusts its new answers first (:func:`trusting_new_rows_first`) when its starting point
-#: calls more of them random than the learned error rates explain: when at least that many random
-#: answers among them has a Poisson probability below this.
+#: A warm call trusts every answer first (:func:`trusting_every_answer_first`) when its starting point
+#: calls more of its new answers random than the learned error rates explain: when at least that many
+#: random answers among them has a Poisson probability below this.
 SURPRISE_TAIL = 1e-3
 
 
@@ -284,28 +284,35 @@ def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[i
     return observed > 0 and float(poisson.sf(observed - 1, expected)) < SURPRISE_TAIL
 
 
-def trusting_new_rows_first(
+def trusting_every_answer_first(
     problem: LikelihoodProblem,
     x0: np.ndarray,
     memory: LBFGSMemory,
     settings: SolverSettings,
     should_stop: Callable[[], bool],
     max_steps: int,
-    held: tuple[int, int],
 ) -> tuple[np.ndarray, int, bool]:
-    """Solve with the rows beyond ``held`` trusted (no lapse term), then hand over to the full model.
+    """Solve with every answer trusted (no lapse term) and the error rates held, then hand over.
 
-    The warm call's counterpart of :func:`without_lapses_first`, for the new answers
-    only: a trusted answer on the wrong side of its decision pulls the reward with
-    the full Bradley-Terry (ordered-logit) gradient, so that the full model starts
-    where the new answers that can be explained are (:func:`surprising_new_rows`
-    says when).  The old answers keep their mixture and the noise stays free: the
-    trusted rows add nothing to the error rates.  Returns the end point, the steps
-    (counted against the call's bound) and whether the phase converged (a bounded
-    call that ends inside it checks the same rows again on the next call).
+    The warm call's counterpart of :func:`without_lapses_first`, for when new answers
+    surprised its start (:func:`surprising_new_rows`): a trusted answer on the wrong
+    side of its decision pulls the reward with the full Bradley-Terry (ordered-logit)
+    gradient, so the full model starts where the answers that can be explained are.
+    Trusting the new answers alone is not enough: the reward that fits them can push
+    an old answer out of its band, where the mixture calls it random and it never
+    pulls back (32x32, 10,000 + 10,000 consistent items then +1%, seed 1: the warm
+    call fitted the three surprising new ratings and lost an old one, 10.9 nats above
+    the cold solve).  The error rates are held because no trusted answer informs them
+    (and a screen's frozen answers then add only constants).  Returns the end point,
+    the steps (counted against the call's bound) and whether the phase converged (a
+    bounded call that ends inside it checks the same rows again on the next call).
     """
-    problem.trusted_from = held
-    problem._last_curvature = None
+    rates = np.zeros(problem.size, dtype=bool)
+    rates[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
+    rates[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
+    saved = problem.fixed.copy()
+    problem.trusting, problem.fixed = True, saved | rates
+    problem._last_curvature, problem._screen = None, None
     try:
         x, steps, reason, _, _ = minimize_posterior(
             problem,
@@ -318,9 +325,9 @@ def trusting_new_rows_first(
             should_stop=should_stop,
         )
     finally:
-        problem.trusted_from = None
-        problem._last_curvature = None
-        problem._screen = None
+        problem.trusting, problem.fixed = False, saved
+        problem._last_curvature, problem._screen = None, None
     if reason == "numerical":
         return x0, 0, False
+    memory.clear()  # pairs of another objective
     return x, steps, reason == "converged"

@@ -96,10 +96,11 @@ class LikelihoodProblem:
             None  # the last model built (:mod:`.curvature`)
         )
         self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
-        #: ``(first preference row, first rating row)`` from which rows are trusted (no lapse term:
-        #: plain Bradley-Terry and ordered logit, never frozen by a screen), or None for no row.  Set
-        #: for one phase of a warm call (:func:`.optimize.trusting_new_rows_first`).
-        self.trusted_from: tuple[int, int] | None = None
+        #: Every preference and rating trusted: no lapse term (plain Bradley-Terry and ordered
+        #: logit), and a screen never freezes an answer on the wrong side of its decision (its
+        #: loss grows there).  Set, with the error rates held, for one phase of a warm call that
+        #: its new answers surprised (:func:`.optimize.trusting_every_answer_first`).
+        self.trusting = False
         self._reset()
         self.sync(feedback)
 
@@ -398,16 +399,6 @@ class LikelihoodProblem:
         }
 
     # ------------------------------------------------------------------ evaluation (other modules)
-    def trusted_rows(self, kind: str, rows: np.ndarray | None) -> np.ndarray | None:
-        """Mask of the trusted ones among ``rows`` (None: every row) of ``kind``, or None if none are."""
-        if self.trusted_from is None:
-            return None
-        first = self.trusted_from[0 if kind == "preference" else 1]
-        n = (self.pref if kind == "preference" else self.star).shape[0]
-        if first >= n:
-            return None
-        return (np.arange(n) if rows is None else rows) >= first
-
     def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
         """Value and gradient of the negative log posterior at ``x``: :func:`.objective.evaluate`."""
         return _objective.evaluate(self, x, terms=terms)

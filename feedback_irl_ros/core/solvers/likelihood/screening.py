@@ -137,11 +137,8 @@ def rescreen(
         margin = problem.pref @ theta
         reach = np.exp(qp[:, 0] - r_beta)[g] * (np.abs(margin) - problem.pref_norms * r_theta)
         saturated = reach >= SATURATION
-        trusted = problem.trusted_rows("preference", None)
-        if (
-            trusted is not None
-        ):  # a trusted row has no constant limit (no lapse term): never frozen
-            saturated &= ~trusted
+        if problem.trusting:  # no lapse term: the wrong side has no constant limit
+            saturated &= margin > 0
         rational, lapsed = saturated & (margin > 0), saturated & (margin < 0)
         pref_rows = np.flatnonzero(~saturated)
         pref_lapsed = np.flatnonzero(lapsed)
@@ -162,10 +159,8 @@ def rescreen(
             outside = (bmin * (-below - slack) >= SATURATION) | (
                 bmin * (-above - slack) >= SATURATION
             )
-        trusted = problem.trusted_rows("star_rating", None)
-        if trusted is not None:
-            inside &= ~trusted
-            outside &= ~trusted
+        if problem.trusting:
+            outside[:] = False
         saturated = inside | outside
         star_rows = np.flatnonzero(~saturated)
         star_lapsed = np.flatnonzero(outside)
