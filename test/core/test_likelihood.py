@@ -364,23 +364,33 @@ def test_wrong_answers_at_the_learned_error_rate_are_not_surprising(world):
 
 
 def test_trusted_answers_are_plain_bradley_terry_and_ordered_logit(world):
-    """Trusting drops every lapse term; the gradient still matches finite differences, and the error rates
-    see no answer (only their priors)."""
+    """Trusted answers lose their lapse terms; the gradient still matches finite differences, and the error
+    rates see none of them (with every answer trusted, only their priors)."""
     fb, _ = _feedback(world, flip=0.3, seed=4)
     problem = LikelihoodProblem(world[0], fb, l2=0.01)
     x = _random_point(problem, np.random.default_rng(5))
     full = problem.evaluate(x)[0]
-    problem.trusting = True
-    value, grad = problem.evaluate(x)
-    assert value > full  # a reversed answer costs more without its lapse term
-    free = ~problem.fixed
-    for k in range(4):
-        d = np.random.default_rng(k).normal(size=x.size) * free
-        h = 1e-6
-        fd = (problem.evaluate(x + h * d)[0] - problem.evaluate(x - h * d)[0]) / (2 * h)
-        assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
+    n_pref, n_star = problem.pref.shape[0], problem.star.shape[0]
+    some = {"preference": np.arange(n_pref) % 3 == 0, "star_rating": np.arange(n_star) % 2 == 0}
+    for trusted in (
+        some,
+        {"preference": np.ones(n_pref, bool), "star_rating": np.ones(n_star, bool)},
+    ):
+        problem.trusted = trusted
+        value, grad = problem.evaluate(x)
+        assert value > full  # a reversed answer costs more without its lapse term
+        free = ~problem.fixed
+        for k in range(4):
+            d = np.random.default_rng(k).normal(size=x.size) * free
+            h = 1e-6
+            fd = (problem.evaluate(x + h * d)[0] - problem.evaluate(x - h * d)[0]) / (2 * h)
+            assert fd == pytest.approx(grad @ d, rel=2e-5, abs=1e-5)
     rates = np.r_[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2]
     problem.pref, problem.pref_group = problem.pref[:0], problem.pref_group[:0]
+    problem.trusted = {
+        "preference": np.ones(0, bool),
+        "star_rating": problem.trusted["star_rating"],
+    }
     np.testing.assert_allclose(grad[rates], problem.evaluate(x)[1][rates], atol=1e-12)
 
 

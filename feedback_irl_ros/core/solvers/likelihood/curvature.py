@@ -23,7 +23,7 @@ from .screening import screen_at
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["Curvature", "curvature", "gauss_newton", "recent_curvature"]
+__all__ = ["MIN_CURVATURE", "Curvature", "curvature", "gauss_newton", "recent_curvature"]
 
 
 @dataclass
@@ -68,6 +68,9 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     problem._last_curvature = Curvature(x.copy(), m, factor, problem.n_items)
     return problem._last_curvature
 
+
+#: Every diagonal entry of the curvature model is at least this fraction of the largest (and of 1).
+MIN_CURVATURE = 1e-9
 
 #: The report (noise intervals, conflict probabilities) reuses a curvature model that lacks at most
 #: this fraction of the items.  Measured (20x20, 10,000 preferences, +1 item per call): building it
@@ -158,7 +161,9 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     if rows_pref:
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         z = beta[g] * (pref @ theta)
-        eps_r = row_error_rates(problem, eps, g)
+        eps_r = row_error_rates(
+            problem, "preference", None if screen is None else screen.pref_rows, eps, g
+        )
         log_rational = np.log1p(-eps_r) + log_expit(z)
         with np.errstate(divide="ignore"):  # trusted: no lapse term
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
@@ -210,7 +215,9 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         a0, b0 = np.where(fa, a, 0.0), np.where(fb, b, 0.0)
         sa, sb = expit(a0), expit(b0)
         log_q = log_diff_sigmoid(a, b)
-        eps_r = row_error_rates(problem, eps, g)
+        eps_r = row_error_rates(
+            problem, "star_rating", None if screen is None else screen.star_rows, eps, g
+        )
         with np.errstate(divide="ignore"):  # trusted: no lapse term
             log_p = np.logaddexp(np.log(eps_r / problem.n_levels), np.log1p(-eps_r) + log_q)
         # the Hessian of -log(sigmoid(a) - sigmoid(b)) in (a, b) (convex: a log-concave interval
@@ -303,4 +310,10 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         out[problem.fixed, :] = 0.0
         out[:, problem.fixed] = 0.0
         out[problem.fixed, problem.fixed] = 1.0
+    # a variable that no term curves (a cut point whose few ratings are all called random) gets a sliver
+    # of curvature, so that the model stays positive definite and its Cholesky factor is used: at an
+    # exact zero the factorization failed or kept a pivot of 1e-16, and the steps crawled (4x4 grid, two
+    # items of each kind: 2,000 steps without converging, against 164 with the floor)
+    diagonal = np.diag(out)
+    out[np.diag_indices(n)] = np.maximum(diagonal, MIN_CURVATURE * max(1.0, float(diagonal.max())))
     return out

@@ -43,12 +43,18 @@ class Terms:
     star_lapsed: np.ndarray | None = None
 
 
-def row_error_rates(problem: LikelihoodProblem, eps: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Each evaluated row's error rate: its source's, or zero while every answer is trusted.
+def row_error_rates(
+    problem: LikelihoodProblem, kind: str, rows: np.ndarray | None, eps: np.ndarray, g: np.ndarray
+) -> np.ndarray:
+    """Each evaluated row's error rate: its source's, or zero for a trusted answer.
 
-    (See :attr:`~.problem.LikelihoodProblem.trusting`.)
+    ``rows``: the evaluated rows of ``kind`` (None: every row).  (See
+    :attr:`~.problem.LikelihoodProblem.trusted`.)
     """
-    return np.zeros(g.size) if problem.trusting else eps[g]
+    if problem.trusted is None:
+        return eps[g]
+    mask = problem.trusted[kind]
+    return np.where(mask if rows is None else mask[rows], 0.0, eps[g])
 
 
 def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
@@ -92,7 +98,9 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
         margin = rows_p @ theta
         z = beta[g] * margin
-        eps_r = row_error_rates(problem, eps, g)
+        eps_r = row_error_rates(
+            problem, "preference", None if screen is None else screen.pref_rows, eps, g
+        )
         log_rational = np.log1p(-eps_r) + log_expit(z)
         with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
@@ -134,7 +142,9 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         a = bg * (cuts[level + 1] - r)
         b = bg * (cuts[level] - r)
         log_q = log_diff_sigmoid(a, b)
-        eps_r = row_error_rates(problem, eps, g)
+        eps_r = row_error_rates(
+            problem, "star_rating", None if screen is None else screen.star_rows, eps, g
+        )
         log_rational = np.log1p(-eps_r) + log_q
         with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
             log_p = np.logaddexp(np.log(eps_r / n_lv), log_rational)

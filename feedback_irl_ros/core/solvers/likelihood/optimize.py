@@ -32,7 +32,7 @@ __all__ = [
     "minimize_posterior",
     "preconditioner",
     "surprising_new_rows",
-    "trusting_every_answer_first",
+    "trusting_answers_first",
     "without_lapses_first",
 ]
 
@@ -250,7 +250,7 @@ def without_lapses_first(
     return x, steps
 
 
-#: A warm call trusts every answer first (:func:`trusting_every_answer_first`) when its starting point
+#: A warm call trusts its answers first (:func:`trusting_answers_first`) when its starting point
 #: calls more of its new answers random than the learned error rates explain: when at least that many
 #: random answers among them has a Poisson probability below this.
 SURPRISE_TAIL = 1e-3
@@ -284,34 +284,48 @@ def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[i
     return observed > 0 and float(poisson.sf(observed - 1, expected)) < SURPRISE_TAIL
 
 
-def trusting_every_answer_first(
+def trusting_answers_first(
     problem: LikelihoodProblem,
     x0: np.ndarray,
     memory: LBFGSMemory,
     settings: SolverSettings,
     should_stop: Callable[[], bool],
     max_steps: int,
+    held: tuple[int, int],
 ) -> tuple[np.ndarray, int, bool]:
-    """Solve with every answer trusted (no lapse term) and the error rates held, then hand over.
+    """Solve with the new answers and those ``x0`` explains trusted, the error rates held; then hand over.
 
     The warm call's counterpart of :func:`without_lapses_first`, for when new answers
-    surprised its start (:func:`surprising_new_rows`): a trusted answer on the wrong
-    side of its decision pulls the reward with the full Bradley-Terry (ordered-logit)
-    gradient, so the full model starts where the answers that can be explained are.
+    surprised its start (:func:`surprising_new_rows`).  A trusted answer has no lapse
+    term: on the wrong side of its decision it pulls the reward with the full
+    Bradley-Terry (ordered-logit) gradient.  Trusted are every new answer (the rows
+    beyond ``held``) and every old one that ``x0`` calls rational (posterior of a
+    random answer at most 1/2); the old answers ``x0`` calls random keep their mixture.
     Trusting the new answers alone is not enough: the reward that fits them can push
     an old answer out of its band, where the mixture calls it random and it never
-    pulls back (32x32, 10,000 + 10,000 consistent items then +1%, seed 1: the warm
-    call fitted the three surprising new ratings and lost an old one, 10.9 nats above
-    the cold solve).  The error rates are held because no trusted answer informs them
-    (and a screen's frozen answers then add only constants).  Returns the end point,
-    the steps (counted against the call's bound) and whether the phase converged (a
-    bounded call that ends inside it checks the same rows again on the next call).
+    pulls back (32x32, 10,000 + 10,000 consistent items then +1%, seed 1: 10.9 nats
+    above the cold solve).  Trusting every answer is too much: with wrong answers
+    among them, plain Bradley-Terry shrinks the reward to explain them, and the full
+    model stays in that basin (the committed ``mixed`` bag fed in 3-30 warm steps:
+    every chain ended 94-99 nats above the cold solve, its rewards 4x smaller).  The
+    error rates are held because no trusted answer informs them (a screen's frozen
+    answers then add only constants).  Returns the end point, the steps (counted
+    against the call's bound) and whether the phase converged (a bounded call that
+    ends inside it checks the same rows again on the next call).
     """
+    trusted = {}
+    for kind, first in (("preference", held[0]), ("star_rating", held[1])):
+        n = (problem.pref if kind == "preference" else problem.star).shape[0]
+        mask = np.ones(n, dtype=bool)
+        if first > 0 and (kind == "preference" or problem.n_eta):
+            posterior, _, _ = lapse_posteriors(problem, x0, kind, np.arange(first))
+            mask[:first] = posterior <= 0.5
+        trusted[kind] = mask
     rates = np.zeros(problem.size, dtype=bool)
     rates[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
     rates[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
     saved = problem.fixed.copy()
-    problem.trusting, problem.fixed = True, saved | rates
+    problem.trusted, problem.fixed = trusted, saved | rates
     problem._last_curvature, problem._screen = None, None
     try:
         x, steps, reason, _, _ = minimize_posterior(
@@ -325,7 +339,7 @@ def trusting_every_answer_first(
             should_stop=should_stop,
         )
     finally:
-        problem.trusting, problem.fixed = False, saved
+        problem.trusted, problem.fixed = None, saved
         problem._last_curvature, problem._screen = None, None
     if reason == "numerical":
         return x0, 0, False

@@ -96,11 +96,12 @@ class LikelihoodProblem:
             None  # the last model built (:mod:`.curvature`)
         )
         self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
-        #: Every preference and rating trusted: no lapse term (plain Bradley-Terry and ordered
-        #: logit), and a screen never freezes an answer on the wrong side of its decision (its
-        #: loss grows there).  Set, with the error rates held, for one phase of a warm call that
-        #: its new answers surprised (:func:`.optimize.trusting_every_answer_first`).
-        self.trusting = False
+        #: The trusted preferences and ratings (a mask over each kind's rows), or None: a trusted
+        #: answer has no lapse term (plain Bradley-Terry and ordered logit), and a screen never
+        #: freezes it on the wrong side of its decision (its loss grows there).  Set, with the
+        #: error rates held, for one phase of a warm call that its new answers surprised
+        #: (:func:`.optimize.trusting_answers_first`).
+        self.trusted: dict[str, np.ndarray] | None = None
         self._reset()
         self.sync(feedback)
 

@@ -137,8 +137,8 @@ def rescreen(
         margin = problem.pref @ theta
         reach = np.exp(qp[:, 0] - r_beta)[g] * (np.abs(margin) - problem.pref_norms * r_theta)
         saturated = reach >= SATURATION
-        if problem.trusting:  # no lapse term: the wrong side has no constant limit
-            saturated &= margin > 0
+        if problem.trusted is not None:  # no lapse term: the wrong side has no constant limit
+            saturated &= (margin > 0) | ~problem.trusted["preference"]
         rational, lapsed = saturated & (margin > 0), saturated & (margin < 0)
         pref_rows = np.flatnonzero(~saturated)
         pref_lapsed = np.flatnonzero(lapsed)
@@ -159,8 +159,8 @@ def rescreen(
             outside = (bmin * (-below - slack) >= SATURATION) | (
                 bmin * (-above - slack) >= SATURATION
             )
-        if problem.trusting:
-            outside[:] = False
+        if problem.trusted is not None:
+            outside &= ~problem.trusted["star_rating"]
         saturated = inside | outside
         star_rows = np.flatnonzero(~saturated)
         star_lapsed = np.flatnonzero(outside)

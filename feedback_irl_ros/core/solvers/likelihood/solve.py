@@ -23,7 +23,7 @@ from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, 
 from .optimize import (
     minimize_posterior,
     surprising_new_rows,
-    trusting_every_answer_first,
+    trusting_answers_first,
     without_lapses_first,
 )
 from .problem import LikelihoodProblem
@@ -139,8 +139,8 @@ def solve_likelihood(
         and held[1] <= rows[1]
         and surprising_new_rows(problem, x0, held)
     ):
-        x0, warmup_steps, finished = trusting_every_answer_first(
-            problem, x0, memory, settings, should_stop, limit
+        x0, warmup_steps, finished = trusting_answers_first(
+            problem, x0, memory, settings, should_stop, limit, held
         )
         if not finished:  # the next call looks at these rows again
             rows = held
