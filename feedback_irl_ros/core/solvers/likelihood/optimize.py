@@ -179,6 +179,9 @@ def minimize_posterior(
             return x, steps, "time", r_theta, r_noise
 
 
+#: The reasons that cut a warm-up short (the call's bound, the callback): the next call goes on with it.
+#: A warm-up that converged or stalled is done.
+_INTERRUPTED = ("iterations", "time", "callback")
 #: Error rates during the lapse-free warm-up of a cold solve (logit: about 6e-6).
 _LAPSE_FREE_LOGIT = -12.0
 #: Oracle noise scale during that warm-up, as a fraction of the oracle values' RMS.
@@ -194,7 +197,7 @@ def without_lapses_first(
     settings: SolverSettings,
     should_stop: Callable[[], bool],
     max_steps: int,
-) -> tuple[np.ndarray, int]:
+) -> tuple[np.ndarray, int, bool]:
     """Solve a cold start first with all feedback trusted, then free the noise.
 
     The error rates are held at about zero and the oracle noise scales at 5% of the
@@ -206,9 +209,13 @@ def without_lapses_first(
     are called random, or the oracle values noisy (8x8 tuning seed 100, 25% flipped
     preferences: error 0.46 against 0.24 on the other seeds; a 5x5 test instance with 8
     exact oracle values: negative log posterior 116 against 88).
-    Returns the warm-up's end point (error rates reset to the prior's mode) and its steps
-    (at most ``max_steps``: they count against the call's bound, and a bounded call that
-    ends inside the warm-up resumes with the full model).
+    Returns the warm-up's end point (error rates reset to the prior's mode), its steps
+    (at most ``max_steps``: they count against the call's bound) and whether it is done (converged or
+    stalled): a bounded call that ends inside the warm-up leaves it to the next call, which warms up
+    again from that point.  (Handing over to the full model instead, as this did before,
+    left the warm-up of a node's short slices unfinished wherever a solve needed more
+    than one slice: the committed ``mixed`` bag fed in 3-30 warm steps of at most 50
+    iterations each ended 4.8-10 nats above the cold solve in 4 of 11 chunkings.)
     """
     eps_entries = np.zeros(problem.size, dtype=bool)
     eps_entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
@@ -216,7 +223,7 @@ def without_lapses_first(
     sigma_entries = np.zeros(problem.size, dtype=bool)
     sigma_entries[problem.sl_oracle] = True
     if not (eps_entries.any() or sigma_entries.any()):
-        return x0, 0
+        return x0, 0, True
     saved = problem.fixed.copy()
     x = x0.copy()
     x[eps_entries] = _LAPSE_FREE_LOGIT
@@ -236,7 +243,7 @@ def without_lapses_first(
     finally:
         problem.fixed = saved
     if reason == "numerical":
-        return x0, 0
+        return x0, 0, False
     a, b = EPS_PRIOR
     x[eps_entries] = logit((a - 1) / (a + b - 2))
     if (
@@ -247,7 +254,7 @@ def without_lapses_first(
         mean_sq = np.bincount(g, weights=res * res) / np.maximum(np.bincount(g), 1)
         x[sigma_entries] = 0.5 * np.log(np.maximum(mean_sq, problem.oracle_floor**2))
     memory.clear()  # pairs of another objective
-    return x, steps
+    return x, steps, reason not in _INTERRUPTED
 
 
 #: A warm call trusts its answers first (:func:`trusting_answers_first`) when its starting point
@@ -310,7 +317,7 @@ def trusting_answers_first(
     every chain ended 94-99 nats above the cold solve, its rewards 4x smaller).  The
     error rates are held because no trusted answer informs them (a screen's frozen
     answers then add only constants).  Returns the end point, the steps (counted
-    against the call's bound) and whether the phase converged (a bounded call that
+    against the call's bound) and whether the phase is done (a bounded call that
     ends inside it checks the same rows again on the next call).
     """
     trusted = {}
@@ -344,4 +351,4 @@ def trusting_answers_first(
     if reason == "numerical":
         return x0, 0, False
     memory.clear()  # pairs of another objective
-    return x, steps, reason == "converged"
+    return x, steps, reason not in _INTERRUPTED

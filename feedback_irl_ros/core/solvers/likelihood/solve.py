@@ -127,8 +127,11 @@ def solve_likelihood(
     if not warm or problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1):
         # cold, or the feedback grew by half since the last warm-up: the previous reward can be
         # confidently wrong about many new answers, which the lapse mixture would then call random
-        x0, warmup_steps = without_lapses_first(problem, x0, memory, settings, should_stop, limit)
-        warmup_items = problem.n_items
+        x0, warmup_steps, finished = without_lapses_first(
+            problem, x0, memory, settings, should_stop, limit
+        )
+        if finished:  # else the next call warms up again, from where this one stopped
+            warmup_items = problem.n_items
     rows = (problem.pref.shape[0], problem.star.shape[0])
     held = start_state.held_rows if start_state is not None else None
     if (
