@@ -54,7 +54,16 @@ def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
 
 @pytest.mark.parametrize(
     "name,model",
-    [("mixed", "constraints"), ("star_ratings", "constraints"), ("mixed", "likelihood")],
+    [
+        ("mixed", "constraints"),
+        ("star_ratings", "constraints"),
+        # the likelihood model on bags whose optimum does not depend on the order the kinds arrive in:
+        # fed kind by kind in each of the 24 orders, the mixed bag's warm chain ends at its offline optimum
+        # in 11 and in one of five worse local optima in the others (the node's executor takes each topic's
+        # burst in turn, so a replay over DDS is such a chain)
+        ("star_ratings", "likelihood"),
+        ("preferences", "likelihood"),
+    ],
 )
 def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothing(
     name: str, model: str, start_learner, tmp_path: Path

@@ -262,7 +262,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
         cross = ja.T @ sp.diags(hab) @ jb
         mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             de = np.where(
                 eps_r > 0,
                 -(1.0 / problem.n_levels - np.exp(log_q)) / np.exp(log_p) * eps_r * (1 - eps_r),
