@@ -190,6 +190,58 @@ _TRUSTED_ORACLE = 0.05
 _WARMUP_TOLERANCE = 1e-3
 
 
+def _error_rate_entries(problem: LikelihoodProblem) -> np.ndarray:
+    """Mask of the ``logit eps`` entries of ``x`` (every preference and rating source)."""
+    entries = np.zeros(problem.size, dtype=bool)
+    entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
+    entries[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
+    return entries
+
+
+def _phase(
+    problem: LikelihoodProblem,
+    x: np.ndarray,
+    memory: LBFGSMemory,
+    settings: SolverSettings,
+    should_stop: Callable[[], bool],
+    max_steps: int,
+    held: np.ndarray,
+    trusted: dict[str, np.ndarray] | None = None,
+) -> tuple[np.ndarray, int, str]:
+    """One warm-up phase: :func:`minimize_posterior` to the warm-up tolerance with the ``held`` entries
+    fixed (and the ``trusted`` answers, if any, without lapse terms), then the problem as it was.
+
+    Returns ``(x, steps, reason)``.  The curvature cache and the screen are dropped before and after:
+    both depend on what is trusted.
+    """
+    saved = problem.fixed.copy()
+    problem.fixed, problem.trusted = saved | held, trusted
+    problem._last_curvature, problem._screen = None, None
+    try:
+        x, steps, reason, _, _ = minimize_posterior(
+            problem,
+            x,
+            memory,
+            eps_abs=settings.eps_abs,
+            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
+            max_steps=max_steps,
+            chunk=settings.inner_iterations,
+            should_stop=should_stop,
+        )
+    finally:
+        problem.fixed, problem.trusted = saved, None
+        problem._last_curvature, problem._screen = None, None
+    return x, steps, reason
+
+
+def _answer_kinds(problem: LikelihoodProblem, held: tuple[int, int]):
+    """``(kind, first new row, rows)`` of each kind whose answers have a lapse posterior (ratings need
+    cut points)."""
+    yield "preference", held[0], problem.pref.shape[0]
+    if problem.n_eta:
+        yield "star_rating", held[1], problem.star.shape[0]
+
+
 def without_lapses_first(
     problem: LikelihoodProblem,
     x0: np.ndarray,
@@ -210,38 +262,24 @@ def without_lapses_first(
     preferences: error 0.46 against 0.24 on the other seeds; a 5x5 test instance with 8
     exact oracle values: negative log posterior 116 against 88).
     Returns the warm-up's end point (error rates reset to the prior's mode), its steps
-    (at most ``max_steps``: they count against the call's bound) and whether it is done (converged or
-    stalled): a bounded call that ends inside the warm-up leaves it to the next call, which warms up
-    again from that point.  (Handing over to the full model instead, as this did before,
+    (at most ``max_steps``: they count against the call's bound) and whether it is done
+    (converged or stalled): a bounded call that ends inside the warm-up leaves it to the
+    next call, which warms up again from that point.  (Handing over to the full model instead, as this did before,
     left the warm-up of a node's short slices unfinished wherever a solve needed more
     than one slice: the committed ``mixed`` bag fed in 3-30 warm steps of at most 50
     iterations each ended 4.8-10 nats above the cold solve in 4 of 11 chunkings.)
     """
-    eps_entries = np.zeros(problem.size, dtype=bool)
-    eps_entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
-    eps_entries[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
+    eps_entries = _error_rate_entries(problem)
     sigma_entries = np.zeros(problem.size, dtype=bool)
     sigma_entries[problem.sl_oracle] = True
     if not (eps_entries.any() or sigma_entries.any()):
         return x0, 0, True
-    saved = problem.fixed.copy()
     x = x0.copy()
     x[eps_entries] = _LAPSE_FREE_LOGIT
     x[sigma_entries] = np.log(_TRUSTED_ORACLE * problem.oracle_floor / ORACLE_FLOOR)
-    problem.fixed = saved | eps_entries | sigma_entries
-    try:
-        x, steps, reason, _, _ = minimize_posterior(
-            problem,
-            x,
-            memory,
-            eps_abs=settings.eps_abs,
-            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
-            max_steps=max_steps,
-            chunk=settings.inner_iterations,
-            should_stop=should_stop,
-        )
-    finally:
-        problem.fixed = saved
+    x, steps, reason = _phase(
+        problem, x, memory, settings, should_stop, max_steps, eps_entries | sigma_entries
+    )
     if reason == "numerical":
         return x0, 0, False
     a, b = EPS_PRIOR
@@ -279,10 +317,7 @@ def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[i
     nats (5%) above the cold solve of the same data.
     """
     observed, expected = 0, 0.0
-    for kind, first in (("preference", held[0]), ("star_rating", held[1])):
-        n = (problem.pref if kind == "preference" else problem.star).shape[0]
-        if kind == "star_rating" and not problem.n_eta:
-            continue
+    for kind, first, n in _answer_kinds(problem, held):
         if n <= first:
             continue
         posterior, eps, c = lapse_posteriors(problem, x, kind, np.arange(first, n))
@@ -320,34 +355,24 @@ def trusting_answers_first(
     against the call's bound) and whether the phase is done (a bounded call that
     ends inside it checks the same rows again on the next call).
     """
-    trusted = {}
-    for kind, first in (("preference", held[0]), ("star_rating", held[1])):
-        n = (problem.pref if kind == "preference" else problem.star).shape[0]
-        mask = np.ones(n, dtype=bool)
-        if first > 0 and (kind == "preference" or problem.n_eta):
+    trusted = {
+        "preference": np.ones(problem.pref.shape[0], dtype=bool),
+        "star_rating": np.ones(problem.star.shape[0], dtype=bool),
+    }
+    for kind, first, _ in _answer_kinds(problem, held):
+        if first > 0:
             posterior, _, _ = lapse_posteriors(problem, x0, kind, np.arange(first))
-            mask[:first] = posterior <= 0.5
-        trusted[kind] = mask
-    rates = np.zeros(problem.size, dtype=bool)
-    rates[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
-    rates[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
-    saved = problem.fixed.copy()
-    problem.trusted, problem.fixed = trusted, saved | rates
-    problem._last_curvature, problem._screen = None, None
-    try:
-        x, steps, reason, _, _ = minimize_posterior(
-            problem,
-            x0,
-            memory,
-            eps_abs=settings.eps_abs,
-            eps_rel=max(settings.eps_rel, _WARMUP_TOLERANCE),
-            max_steps=max_steps,
-            chunk=settings.inner_iterations,
-            should_stop=should_stop,
-        )
-    finally:
-        problem.trusted, problem.fixed = None, saved
-        problem._last_curvature, problem._screen = None, None
+            trusted[kind][:first] = posterior <= 0.5
+    x, steps, reason = _phase(
+        problem,
+        x0,
+        memory,
+        settings,
+        should_stop,
+        max_steps,
+        _error_rate_entries(problem),
+        trusted,
+    )
     if reason == "numerical":
         return x0, 0, False
     memory.clear()  # pairs of another objective

@@ -25,8 +25,8 @@ if TYPE_CHECKING:
 __all__ = [
     "CONFLICT_POSTERIOR",
     "ORACLE_CONFLICT_P",
+    "reward_covariance",
     "surprises",
-    "theta_covariance",
     "violations",
 ]
 
@@ -84,7 +84,7 @@ def surprises(
     candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
     if not any(c.size for c in candidates.values()):
         return []
-    cov, cov_cross, cov_eta = theta_covariance(problem, x)
+    cov, cov_cross, cov_eta = reward_covariance(problem, x)
     theta = x[problem.sl_theta]
     found: list[tuple[str, int, float, float]] = []
 
@@ -157,7 +157,7 @@ def surprises(
     return found
 
 
-def theta_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:
+def reward_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:
     """The Laplace covariance of ``theta`` and the cut points, from ``M^-1`` (:func:`.curvature.gauss_newton`).
 
     Returns ``(cov_theta, cov_theta_eta, cov_eta)``: the covariance of ``theta``, its
