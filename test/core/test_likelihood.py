@@ -30,6 +30,7 @@ from feedback_irl_ros.core.solvers import SolverState
 from feedback_irl_ros.core.solvers.likelihood.objective import lapse_posteriors
 from feedback_irl_ros.core.solvers.likelihood.optimize import minimize_posterior
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem, _SourceGroups
+from feedback_irl_ros.core.solvers.likelihood.solve import solve_likelihood
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
 
 LIKELIHOOD = SolverSettings(model="likelihood")
@@ -175,6 +176,86 @@ def test_the_error_rate_curvature_is_exact_for_consistent_answers(world):
         e[j] = h
         exact = (problem.evaluate(x + e)[1][j] - problem.evaluate(x - e)[1][j]) / (2 * h)
         assert model[j, j] == pytest.approx(exact, rel=1e-4), j
+
+
+def test_the_curvature_model_is_exact_for_trusted_answers_in_theta_and_the_lowest_cut_point(world):
+    """With every answer trusted (plain Bradley-Terry, ordered logit, Gaussian) the feedback's linear
+    predictors are linear in ``theta`` and the lowest cut point, so the Gauss-Newton model is their exact
+    Hessian there: checked against finite differences of the gradient, including the blocks between
+    ``theta`` and the cut point that the ratings' model assembles by parts."""
+    from feedback_irl_ros.core.solvers.likelihood.curvature import gauss_newton
+
+    fb, _ = _feedback(world, flip=0.2, seed=6, n_demos=0)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    problem.trusted = {
+        "preference": np.ones(problem.pref.shape[0], bool),
+        "star_rating": np.ones(problem.star.shape[0], bool),
+    }
+    x = _random_point(problem, np.random.default_rng(7))
+    x[problem.sl_theta] *= 0.2  # answers on both sides of their decisions, none saturated
+    rated = problem.star @ x[problem.sl_theta]
+    problem.with_eta(x, np.quantile(rated, np.linspace(0.1, 0.9, problem.n_eta)))
+    model = gauss_newton(problem, x)
+    idx = [*range(problem.n_features), problem.sl_eta.start]
+    h = 1e-5
+    exact = np.empty((len(idx), len(idx)))
+    for col, j in enumerate(idx):
+        e = np.zeros(x.size)
+        e[j] = h
+        exact[:, col] = (problem.evaluate(x + e)[1][idx] - problem.evaluate(x - e)[1][idx]) / (
+            2 * h
+        )
+    np.testing.assert_allclose(
+        model[np.ix_(idx, idx)], exact, rtol=1e-5, atol=1e-6 * np.abs(exact).max()
+    )
+    assert (
+        np.abs(model[: problem.n_features, problem.sl_eta.start]).max() > 1e-3
+    )  # the cross block
+
+
+def test_the_first_trial_step_moves_no_answer_past_the_predictor_cap(world):
+    """:func:`predictor_motion` is the largest change of any answer's linear predictor (checked against
+    an explicit loop over the rows), and the optimizer's first trial step of every iteration keeps it
+    within :data:`MAX_PREDICTOR_STEP`."""
+    from feedback_irl_ros.core import lbfgs
+    from feedback_irl_ros.core.solvers.likelihood import optimize
+
+    fb, _ = _feedback(world, seed=8)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    rng = np.random.default_rng(9)
+    x = _random_point(problem, rng)
+    d = rng.normal(size=x.size) * ~problem.fixed
+    k = problem.n_features
+    pref_beta = np.exp(x[problem.sl_pref][0::2])[problem.pref_group]
+    star_beta = np.exp(x[problem.sl_star][0::2])[problem.star_group]
+    h = 1e-7
+    cut_motion = (problem.eta_of(x + h * d) - problem.eta_of(x - h * d)) / (2 * h)
+    largest = 0.0
+    for i in range(problem.pref.shape[0]):
+        largest = max(largest, abs(pref_beta[i] * (problem.pref[i] @ d[:k]).item()))
+    for i in range(problem.star.shape[0]):
+        level = problem.star_level[i]
+        moved = (problem.star[i] @ d[:k]).item()
+        for edge in (level - 1, level):  # eta index of the band's lower and upper edge
+            if 0 <= edge < problem.n_eta:
+                largest = max(largest, abs(star_beta[i] * (cut_motion[edge] - moved)))
+    assert optimize.predictor_motion(problem, x, d) == pytest.approx(largest, rel=1e-6)
+
+    trials = []
+    search = lbfgs._line_search
+
+    def recording(fun, x0, fx, gx, direction, slope, step):
+        if x0.size == problem.size:  # not the demonstrations-only start (theta alone)
+            trials.append(step * optimize.predictor_motion(problem, x0, direction))
+        return search(fun, x0, fx, gx, direction, slope, step)
+
+    lbfgs._line_search = recording
+    try:
+        solve_likelihood(world[0], fb, LIKELIHOOD, problem=problem)
+    finally:
+        lbfgs._line_search = search
+    assert len(trials) > 10
+    assert max(trials) <= optimize.MAX_PREDICTOR_STEP * (1 + 1e-9)
 
 
 @pytest.mark.parametrize(

@@ -138,6 +138,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     k, n = problem.n_features, problem.size
     theta = x[problem.sl_theta]
     mats: list = []
+    star_blocks: list = []
     diag = np.zeros(n)
     diag[:k] = problem.l2
     demo_block = None
@@ -257,11 +258,13 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             ),
             shape=(rows_star, n - k),
         )
-        phi = sp.diags(-bg) @ star
-        ja = sp.hstack([sp.diags(fa.astype(float)) @ phi, extra_a], format="csr")
-        jb = sp.hstack([sp.diags(fb.astype(float)) @ phi, extra_b], format="csr")
-        cross = ja.T @ sp.diags(hab) @ jb
-        mats += [ja.T @ sp.diags(haa) @ ja, jb.T @ sp.diags(hbb) @ jb, cross, cross.T]
+        # J^T H J over the rows' (a, b) with H = [[haa, hab], [hab, hbb]] (zero where an edge is
+        # infinite), by blocks: both edges move with theta as -beta phi, so the theta-theta block is a
+        # single product with the rated segments (one where the stacked Jacobians took four: 126 ->
+        # 104 ms per model, 32x32, 10,000 + 10,000 items, tuning seed 100)
+        star_blocks.append(
+            (star, bg * bg * (haa + hbb + 2.0 * hab), bg, extra_a, extra_b, haa, hab, hbb)
+        )
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             de = np.where(
                 eps_r > 0,
@@ -295,6 +298,16 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     out = np.zeros((n, n))
     for m in mats:
         out += m.toarray()
+    for rows, w_tt, bg, ea, eb, haa, hab, hbb in star_blocks:
+        out[:k, :k] += (rows.T @ sp.diags(w_tt) @ rows).toarray()
+        # each row's (H J) in the extra columns, summed over its two edges
+        mixed = sp.diags(haa + hab) @ ea + sp.diags(hab + hbb) @ eb
+        tx = (rows.T @ (sp.diags(-bg) @ mixed)).toarray()
+        out[:k, k:] += tx
+        out[k:, :k] += tx.T
+        xx = ea.T @ sp.diags(haa) @ ea + eb.T @ sp.diags(hbb) @ eb
+        ab = ea.T @ sp.diags(hab) @ eb
+        out[k:, k:] += (xx + ab + ab.T).toarray()
     if demo_block is not None:
         out[:k, :k] += demo_block
     if problem.n_eta:  # built in eta; the variables are (eta_0, log gaps): J^T M J (Gauss-Newton)

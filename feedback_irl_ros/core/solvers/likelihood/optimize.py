@@ -21,16 +21,18 @@ from ..types import SolverSettings
 from .objective import lapse_posteriors
 from .priors import EPS_PRIOR, ORACLE_FLOOR
 from .scale import SCALE_STEP_PAUSE, scale_step
-from .screening import screen_radii
+from .screening import screen_at, screen_radii
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
 __all__ = [
     "MAX_NOISE_STEP",
+    "MAX_PREDICTOR_STEP",
     "SURPRISE_TAIL",
     "minimize_posterior",
     "preconditioner",
+    "predictor_motion",
     "surprising_new_rows",
     "trusting_answers_first",
     "without_lapses_first",
@@ -38,6 +40,54 @@ __all__ = [
 
 #: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
 MAX_NOISE_STEP = 1.0
+
+#: Largest change of any working answer's linear predictor in the first trial step of an iteration:
+#: ``beta (phi_a - phi_b) . d_theta`` of a preference, ``beta (d_cut - phi . d_theta)`` at either edge
+#: of a rating's band.  The likelihood of a confident answer is flat far from its decision and walled
+#: there (its curvature ``sigma(z) sigma(-z)`` is about ``exp(-|z|)``), so the Gauss-Newton model saw
+#: almost no curvature in the directions that move only confident answers and proposed steps that
+#: crossed hundreds of walls: at the start of a warm call (32x32, 10,000 + 10,000 items then +1%,
+#: tuning seed 100) the unit step moved the median rating edge by 16 logits and the largest by 1,560,
+#: raised the objective by 9,092 where the model predicted -770, and the line search backtracked to
+#: 1-3% of it in every one of the first dozen iterations (three evaluations each).  Capping the motion
+#: at this many logits starts the search near the step it ends at.  Measured (same setting, tuning
+#: seeds 100 / 101 / 102): cold solves 577 / 492 / 331 evaluations without the cap, 333 / 357 / 280
+#: with it; warm calls after +1% 122 / 64 / 203 and 92 / 54 / 158.  A cap of 5 did as well cold and
+#: worse warm (seed 102: 307); 2.5 and 1 made the steps too short (seed 100 cold: 442 and 1,672).
+MAX_PREDICTOR_STEP = 10.0
+
+
+def predictor_motion(problem: LikelihoodProblem, x: np.ndarray, d: np.ndarray) -> float:
+    """The largest change of a working answer's linear predictor for the unit step ``d`` from ``x``.
+
+    Over the screen's working rows when ``x`` is inside its ball (the frozen rows cannot reach
+    their decision inside it), else over every row; 0 without preferences or ratings.  See
+    :data:`MAX_PREDICTOR_STEP`.
+    """
+    k = problem.n_features
+    screen = screen_at(problem, x)
+    largest = 0.0
+    if problem.pref.shape[0]:
+        rows = problem.pref if screen is None else screen.pref
+        g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
+        beta = np.exp(x[problem.sl_pref][0::2])
+        if rows.shape[0]:
+            largest = float(np.abs(beta[g] * (rows @ d[:k])).max())
+    if problem.star.shape[0] and problem.n_eta:
+        rows = problem.star if screen is None else screen.star
+        g = problem.star_group if screen is None else problem.star_group[screen.star_rows]
+        level = problem.star_level if screen is None else problem.star_level[screen.star_rows]
+        if rows.shape[0]:
+            beta = np.exp(x[problem.sl_star][0::2])[g]
+            cut_motion = np.zeros(problem.n_levels + 1)
+            cut_motion[1:-1] = problem.eta_jacobian(x) @ d[problem.sl_eta]
+            r_motion = rows @ d[:k]
+            # the lowest band has no lower edge, the highest no upper one
+            for edge in (level, level + 1):
+                inner = (edge > 0) & (edge < problem.n_levels)
+                moved = np.abs(beta * (cut_motion[edge] - r_motion))[inner]
+                largest = max(largest, float(moved.max(initial=0.0)))
+    return largest
 
 
 def preconditioner(
@@ -93,7 +143,8 @@ def minimize_posterior(
         # spread of the rated rewards (a level with few ratings has little curvature: an unbounded
         # Newton step sent the lowest cut point to -1e4 on a 5x5 test instance, where its ratings
         # could only be explained as random answers; the gap alone froze collapsed cut points in
-        # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101)
+        # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101); and no
+        # answer's linear predictor moving by more than MAX_PREDICTOR_STEP
         t = 1.0
         largest = max(
             float(np.abs(d[noise]).max(initial=0.0)),
@@ -105,6 +156,9 @@ def minimize_posterior(
             move = abs(float(d[problem.sl_eta.start]))
             if reach[0] > 0 and move * t > reach[0]:
                 t = reach[0] / move
+        motion = predictor_motion(problem, point, d)
+        if motion * t > MAX_PREDICTOR_STEP:
+            t = MAX_PREDICTOR_STEP / motion
         return t
 
     steps = 0

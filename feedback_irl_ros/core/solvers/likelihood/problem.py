@@ -267,7 +267,7 @@ class LikelihoodProblem:
         return x
 
     def cold(
-        self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-3
+        self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-2
     ) -> np.ndarray:
         """A cold start at the demonstrations' own scale.
 
