@@ -385,8 +385,16 @@ def test_warm_and_cold_reach_the_same_optimum(world, flip):
         np.testing.assert_allclose(warm.theta, cold.theta, atol=1e-3 * np.abs(cold.theta).max())
     else:  # wrong answers give the lapse mixture local optima: warm may find a better one, never a worse
         assert warm.objective <= cold.objective * (1 + 1e-7)
-    assert warm.n_evaluations < cold.n_evaluations
     assert {(n.kind, n.source) for n in warm.noise} >= {("oracle", "new"), ("oracle", "m")}
+    # the new source started a cold restart beside the warm chain (RIVAL_SHARE), which has finished;
+    # a few more items of known sources start none, and the warm call is then the cheaper one
+    assert warm.n_evaluations > cold.n_evaluations and warm.state.rival is None
+    few, _ = _items(world, flip=flip, seed=7, n_demos=0, n_pref=3, n_star=2, n_oracle=0)
+    fb.extend(few)
+    warm2 = solve(world[0], fb, LIKELIHOOD, state=warm.state)
+    cold2 = solve(world[0], fb, LIKELIHOOD)
+    assert warm2.success and warm2.objective <= cold2.objective * (1 + 1e-7)
+    assert warm2.n_evaluations < cold2.n_evaluations
 
 
 def _confidently_wrong_preferences(world, solved, seed, count=2):
@@ -799,3 +807,38 @@ def test_the_scale_step_walks_back_along_the_curve_to_the_optimum(world):
     back, s = _scale_step(problem, far, far_value, far_grad)
     assert s == pytest.approx(-1.2, abs=0.1)
     assert problem.evaluate(back)[0] < value + 0.05 * (far_value - value)
+
+
+def test_a_chain_fed_kind_by_kind_ends_at_the_offline_optimum_in_any_order():
+    """The committed ``mixed`` bag fed one kind at a time, in bounded calls like a node's slices: the cold
+    restarts that run beside the warm chain (``RIVAL_SHARE``) bring it to the offline optimum in an order
+    where the warm chain alone settles in a worse local optimum of the lapse mixture."""
+    from pathlib import Path
+
+    from feedback_irl_ros.offline import load_feedback
+
+    mdp = gridworld(8)
+    bag = Path(__file__).resolve().parents[2] / "bags" / "mixed"
+    items = [m.item for m in load_feedback(bag, mdp).items]
+    everything = FeedbackSet(mdp.n_features)
+    everything.extend(items)
+    offline = solve(mdp, everything, LIKELIHOOD)
+    assert offline.success
+
+    def chain(rivals: bool) -> float:
+        fb, state, result = FeedbackSet(mdp.n_features), None, None
+        for kind in ("demonstration", "oracle", "star_rating", "preference"):
+            fb.extend([it for it in items if it.kind == kind])
+            for _ in range(60):
+                result = solve_likelihood(
+                    mdp, fb, LIKELIHOOD, state=state, max_iterations=20, rivals=rivals
+                )
+                state = result.state
+                assert result.iterations <= 20
+                if result.success:
+                    break
+        assert result is not None and result.success and result.state.rival is None
+        return result.objective
+
+    assert chain(rivals=True) == pytest.approx(offline.objective, rel=1e-6)
+    assert chain(rivals=False) > offline.objective + 50  # 423.3 against 176.0

@@ -57,10 +57,10 @@ def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
     [
         ("mixed", "constraints"),
         ("star_ratings", "constraints"),
-        # the likelihood model on bags whose optimum does not depend on the order the kinds arrive in:
-        # fed kind by kind in each of the 24 orders, the mixed bag's warm chain ends at its offline optimum
-        # in 11 and in one of five worse local optima in the others (the node's executor takes each topic's
-        # burst in turn, so a replay over DDS is such a chain)
+        # the node's executor takes each topic's burst in turn, so a replay over DDS is a warm chain fed
+        # kind by kind: the mixed bag's ends at its offline optimum whatever the order (the cold restarts
+        # beside the chain; test_likelihood has an order where the chain alone does not)
+        ("mixed", "likelihood"),
         ("star_ratings", "likelihood"),
         ("preferences", "likelihood"),
     ],

@@ -181,8 +181,9 @@ class SolverState:
     appended later line up: a longer feedback set pads each block with zeros.  The
     likelihood model keeps its noise parameters in ``noise`` (per kind: source names
     and values), in ``warmup_items`` the number of items at its last trusting
-    warm-up and in ``held_rows`` its numbers of preference and rating rows (the
-    rows beyond them are new to the next call) (:mod:`.likelihood`).
+    warm-up, in ``held_rows`` its numbers of preference and rating rows (the
+    rows beyond them are new to the next call) and in ``rival`` the state of a
+    cold restart it runs beside (:mod:`.likelihood`).
     """
 
     theta: np.ndarray
@@ -199,6 +200,10 @@ class SolverState:
     #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
     #: passed back to that solver, it continues its run instead of starting one from the state.
     token: str | None = field(default=None, repr=False, compare=False)
+    #: Likelihood model: the state of a cold restart that runs beside this warm chain until both have
+    #: converged (:data:`~.likelihood.solve.RIVAL_SHARE`); not saved in checkpoints (a restart goes on
+    #: with the warm chain alone).
+    rival: SolverState | None = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).

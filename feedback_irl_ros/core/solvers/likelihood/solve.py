@@ -28,13 +28,23 @@ from .optimize import (
 )
 from .problem import LikelihoodProblem
 
-__all__ = ["MESSAGES", "REWARMUP_GROWTH", "LikelihoodSolver", "solve_likelihood"]
+__all__ = ["MESSAGES", "REWARMUP_GROWTH", "RIVAL_SHARE", "LikelihoodSolver", "solve_likelihood"]
 
 #: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
 #: one.  Measured (8x8, 100 preferences then +100): the plain warm start called the new answers that
 #: the 100-item reward got wrong random and ended at a negative log posterior of 48 (error rate 0.07),
 #: where the cold solve found 20 (0.009).  A factor keeps the warm-ups to one per 50% growth.
 REWARMUP_GROWTH = 1.5
+
+#: A warm call that warms up again (the feedback grew by :data:`REWARMUP_GROWTH`) or meets a source of
+#: answers its start has not seen starts a *rival*: the same feedback solved from a cold start, beside
+#: the warm chain, with this share of every call's steps and time.  Once both have converged on the same
+#: items the lower negative log posterior is kept and the other dropped.  The lapse mixture has local
+#: optima, and a warm chain fed in bursts of one kind can settle in a worse one than a cold solve of
+#: the same feedback: the committed ``mixed`` bag fed kind by kind ended at the offline optimum (176.05)
+#: in 8 of the 24 orders of its four kinds and up to 423.3 in the others (a node's executor takes each
+#: topic's burst in turn, so its weights depended on the order the topics were delivered in).
+RIVAL_SHARE = 0.5
 
 #: The message of each reason the optimizer stopped.
 MESSAGES = {
@@ -57,6 +67,7 @@ def solve_likelihood(
     max_seconds: float | None = None,
     callback: Callable[[int, float, float], bool] | None = None,
     problem: LikelihoodProblem | None = None,
+    rivals: bool = True,
 ) -> SolveResult:
     """MAP reward weights, cut points and operator noise of the probabilistic model.
 
@@ -68,7 +79,8 @@ def solve_likelihood(
     with their probabilities; ``noise`` the learned :class:`NoiseEstimate` s.  A state
     of the other model (or none) starts cold.  ``problem``: a problem held from an
     earlier call (:class:`LikelihoodSolver`), brought up to date with ``feedback``
-    instead of built anew.
+    instead of built anew.  ``rivals``: a warm call may start or advance a cold restart beside
+    it (:data:`RIVAL_SHARE`; False inside the rival itself).
     """
     t_start = time.perf_counter()
     deadline = None if max_seconds is None else t_start + max(0.0, float(max_seconds))
@@ -121,14 +133,34 @@ def solve_likelihood(
 
     warmup_steps = 0
     warmup_items = start_state.warmup_items if start_state is not None else 0
+    grown = problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1)
+    rival = start_state.rival if start_state is not None and rivals else None
+    if (
+        start_state is not None
+        and rivals
+        and ((warmup_items > 0 and grown) or _new_sources(problem, start_state))
+    ):
+        rival = None  # a cold restart on the feedback as it is now (any older one is out of date)
+        rival_pending = True
+    else:
+        rival_pending = rival is not None
+    main_limit, rival_limit, rival_deadline = limit, 0, deadline
+    if rival_pending:  # the rival's share of the steps and the time
+        # (a bound of one step goes to either in turn)
+        rival_limit = int(RIVAL_SHARE * limit) if limit > 1 else min(limit, total_before % 2)
+        main_limit = limit - rival_limit
+        if deadline is not None:
+            deadline = time.perf_counter() + (1.0 - RIVAL_SHARE) * max(
+                0.0, deadline - time.perf_counter()
+            )
     if not warm:
         memory = LBFGSMemory(settings.lbfgs_memory)
         x0 = problem.cold(memory, should_stop)
-    if not warm or problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1):
+    if not warm or grown:
         # cold, or the feedback grew by half since the last warm-up: the previous reward can be
         # confidently wrong about many new answers, which the lapse mixture would then call random
         x0, warmup_steps, finished = without_lapses_first(
-            problem, x0, memory, settings, should_stop, limit
+            problem, x0, memory, settings, should_stop, main_limit
         )
         if finished:  # else the next call warms up again, from where this one stopped
             warmup_items = problem.n_items
@@ -143,14 +175,34 @@ def solve_likelihood(
         and surprising_new_rows(problem, x0, held)
     ):
         x0, warmup_steps, finished = trusting_answers_first(
-            problem, x0, memory, settings, should_stop, limit, held
+            problem, x0, memory, settings, should_stop, main_limit, held
         )
         if not finished:  # the next call looks at these rows again
             rows = held
-    x, steps, reason, r_theta, r_noise = run(
-        x0, memory, limit - warmup_steps, total_before + warmup_steps
-    )
+    main_limit -= warmup_steps
+    x, steps, reason, r_theta, r_noise = run(x0, memory, main_limit, total_before + warmup_steps)
     steps += warmup_steps
+    rival_result = None
+    if rival_pending:
+        evaluations = problem.n_eval
+        # the report below reuses the last curvature model and screen: keep the main chain's
+        kept = problem._last_curvature, problem._screen
+        rival_result = solve_likelihood(
+            mdp,
+            feedback,
+            settings,
+            state=rival,
+            max_iterations=rival_limit,
+            max_seconds=(
+                None if rival_deadline is None else max(0.0, rival_deadline - time.perf_counter())
+            ),
+            problem=problem,
+            rivals=False,
+        )
+        problem.n_eval += evaluations
+        rival_kept = problem._last_curvature, problem._screen
+        problem._last_curvature, problem._screen = kept
+        steps += rival_result.iterations
     iteration_seconds = time.perf_counter() - t_start - setup_seconds
     status = {
         "converged": SolveStatus.CONVERGED,
@@ -164,6 +216,31 @@ def solve_likelihood(
     if reason == "numerical":
         x = x0
     value, _, _, terms = problem.evaluate(x, terms=True)
+    rival_state = None if rival_result is None else rival_result.state
+    if rival_result is not None and (
+        rival_result.status == SolveStatus.NUMERICAL_ERROR
+        or rival_result.message == MESSAGES["stalled"]
+    ):
+        rival_state = None  # a rival that cannot make progress is dropped
+    if rival_result is not None and reason == "converged" and rival_result.success:
+        rival_state = None  # both have converged on these items: keep the better
+        if rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value))):
+            problem._last_curvature, problem._screen = rival_kept
+            return dataclasses.replace(
+                rival_result,
+                message=(
+                    f"{rival_result.message}; a cold restart beside the warm chain found a lower"
+                    f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
+                    " and replaced it"
+                ),
+                iterations=steps,
+                n_evaluations=problem.n_eval,
+                seconds=time.perf_counter() - t_start,
+                warm_start=warm,
+                state=dataclasses.replace(
+                    rival_result.state, total_iterations=total_before + steps
+                ),
+            )
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
     conflicts = tuple(
@@ -171,6 +248,13 @@ def solve_likelihood(
         for kind, i, p, e in problem.surprises(x, terms)
     )
     noise = tuple(problem.noise_estimates(x))
+    if rival_state is not None and status == SolveStatus.CONVERGED:
+        # not done while the rival runs: a caller that stops at convergence would leave it unfinished
+        status = SolveStatus.ITERATION_LIMIT
+        message = (
+            "converged; a cold restart beside the warm chain is still running: resume with the"
+            " returned state"
+        )
     new_state = SolverState(
         theta=theta.copy(),
         eta=eta.copy(),
@@ -183,6 +267,7 @@ def solve_likelihood(
         noise=problem.noise_arrays(x),
         warmup_items=warmup_items,
         held_rows=rows,
+        rival=rival_state,
     )
     return SolveResult(
         theta=theta,
@@ -210,6 +295,15 @@ def solve_likelihood(
         appended_rows=appended,
         rebuilt=rebuilt,
     )
+
+
+def _new_sources(problem: LikelihoodProblem, state: SolverState) -> bool:
+    """Whether ``problem`` holds answers of a source (or a kind) that ``state`` has no noise for."""
+    for kind, (names, _) in problem.noise_arrays(problem.initial()).items():
+        known = set(state.noise.get(kind, ([], None))[0])
+        if any(name not in known for name in names):
+            return True
+    return False
 
 
 class LikelihoodSolver:
