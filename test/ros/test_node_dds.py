@@ -288,7 +288,9 @@ def test_the_model_changes_at_run_time_with_a_clean_re_solve(
 ):
     from rclpy.parameter import Parameter
 
-    learner = start_learner(solve_period=0.3)
+    # a budget that lets the clean re-solve converge in its first slice even on a loaded machine (the
+    # assertion below looks at the first converged constraints slice, which must be that cold one)
+    learner = start_learner(solve_period=0.3, solve_time_budget=30.0)
     start_sender(tmp_path, "station_m", learner.ns, messages("gridworld:8", 5))
     st = learner.wait_status(
         lambda s: (
