@@ -299,7 +299,11 @@ def solve_likelihood(
 
 def _new_sources(problem: LikelihoodProblem, state: SolverState) -> bool:
     """Whether ``problem`` holds answers of a source (or a kind) that ``state`` has no noise for."""
-    for kind, (names, _) in problem.noise_arrays(problem.initial()).items():
+    for kind, names in (
+        ("preference", problem.pref_sources),
+        ("star_rating", problem.star_sources),
+        ("oracle", problem.oracle_sources),
+    ):
         known = set(state.noise.get(kind, ([], None))[0])
         if any(name not in known for name in names):
             return True
