@@ -183,7 +183,7 @@ def solve_likelihood(
     x, steps, reason, r_theta, r_noise = run(x0, memory, main_limit, total_before + warmup_steps)
     steps += warmup_steps
     rival_result = None
-    if rival_pending:
+    if rival_pending and reason != "callback":  # (stopped by the callback: the node is stopping)
         evaluations = problem.n_eval
         # the report below reuses the last curvature model and screen: keep the main chain's
         kept = problem._last_curvature, problem._screen
@@ -196,6 +196,7 @@ def solve_likelihood(
             max_seconds=(
                 None if rival_deadline is None else max(0.0, rival_deadline - time.perf_counter())
             ),
+            callback=callback,  # (a stop request reaches the rival too)
             problem=problem,
             rivals=False,
         )
@@ -216,7 +217,7 @@ def solve_likelihood(
     if reason == "numerical":
         x = x0
     value, _, _, terms = problem.evaluate(x, terms=True)
-    rival_state = None if rival_result is None else rival_result.state
+    rival_state = rival if rival_result is None else rival_result.state
     if rival_result is not None and (
         rival_result.status == SolveStatus.NUMERICAL_ERROR
         or rival_result.message == MESSAGES["stalled"]
