@@ -842,3 +842,27 @@ def test_a_chain_fed_kind_by_kind_ends_at_the_offline_optimum_in_any_order():
 
     assert chain(rivals=True) == pytest.approx(offline.objective, rel=1e-6)
     assert chain(rivals=False) > offline.objective + 50  # 423.3 against 176.0
+
+
+def test_a_converged_rival_replaces_a_warm_chain_that_has_not_converged(world, monkeypatch):
+    """A rival that has converged lower than where the warm chain stands replaces it, even before the chain
+    converges (a chain stuck above it can only gain by it)."""
+    from feedback_irl_ros.core.solvers.likelihood import solve as likelihood_solve
+
+    fb, _ = _feedback(world, seed=9, n_pref=30, n_star=15, n_oracle=4)
+    first = solve(world[0], fb, LIKELIHOOD)
+    more, _ = _items(world, seed=10, n_demos=0, n_pref=60, n_star=30, n_oracle=8)
+    fb.extend(more)  # tripled: the warm call warms up again and starts a rival
+    cold = solve(world[0], fb, LIKELIHOOD)
+    monkeypatch.setattr(likelihood_solve, "RIVAL_SHARE", 0.97)  # the chain gets 3% of the steps
+    bound = 3 * cold.iterations
+    chain_alone = likelihood_solve.solve_likelihood(
+        world[0], fb, LIKELIHOOD, state=first.state, max_iterations=int(0.03 * bound), rivals=False
+    )
+    assert not chain_alone.success  # too few steps for the chain
+    result = likelihood_solve.solve_likelihood(
+        world[0], fb, LIKELIHOOD, state=first.state, max_iterations=bound
+    )
+    assert result.success and "replaced it" in result.message and result.state.rival is None
+    assert result.objective == pytest.approx(cold.objective, rel=1e-6)
+    assert result.iterations <= bound

@@ -227,8 +227,12 @@ def solve_likelihood(
         or rival_result.message == MESSAGES["stalled"]
     ):
         rival_state = None  # a rival that cannot make progress is dropped
-    if rival_result is not None and reason == "converged" and rival_result.success:
-        rival_state = None  # both have converged on these items: keep the better
+    if rival_result is not None and rival_result.success:
+        # the rival has converged on these items: it replaces the warm chain where it is lower (also
+        # where the chain has not converged yet: a chain stuck above a converged rival can only gain
+        # by it; Fig. 1 oracle seed 0, 57 values: the chain's call ran out of its 1,000 steps at 289.3,
+        # its rival had converged at 158.9), else the chain, lower already, goes on alone
+        rival_state = None
         if rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value))):
             problem._last_curvature, problem._screen = rival_kept
             return dataclasses.replace(
