@@ -200,7 +200,7 @@ class SolverState:
     #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
     #: passed back to that solver, it continues its run instead of starting one from the state.
     token: str | None = field(default=None, repr=False, compare=False)
-    #: Likelihood model: the state of a cold restart that runs beside this warm chain until both have
+    #: Likelihood model: the state of a cold restart that runs beside this warm chain until it has
     #: converged (:data:`~.likelihood.solve.RIVAL_SHARE`); not saved in checkpoints (a restart goes on
     #: with the warm chain alone).
     rival: SolverState | None = field(default=None, repr=False, compare=False)

@@ -38,14 +38,13 @@ REWARMUP_GROWTH = 1.5
 
 #: A warm call that warms up again (the feedback grew by :data:`REWARMUP_GROWTH`) or meets a source of
 #: answers its start has not seen starts a *rival*: the same feedback solved from a cold start, beside
-#: the warm chain, with at least this share of every call's steps and time, and what the warm chain leaves
-#: of them (with half alone, 13 of Fig. 1's 1,900 warm calls ended with their rival unfinished after
-#: 1,000 steps).  Once both have converged on the same items the lower negative log posterior is kept
-#: and the other dropped.  The lapse mixture has local
-#: optima, and a warm chain fed in bursts of one kind can settle in a worse one than a cold solve of
-#: the same feedback: the committed ``mixed`` bag fed kind by kind ended at the offline optimum (176.05)
-#: in 8 of the 24 orders of its four kinds and up to 423.3 in the others (a node's executor takes each
-#: topic's burst in turn, so its weights depended on the order the topics were delivered in).
+#: the warm chain, with at least this share of every call's steps and time (and the steps the warm chain
+#: leaves).  Once the rival has converged, the lower negative log posterior is kept and the other
+#: dropped.  The lapse mixture has local optima, and a warm chain fed in bursts of one kind can settle in
+#: a worse one than a cold solve of the same feedback: the committed ``mixed`` bag fed kind by kind
+#: ended at the offline optimum (176.05) in 8 of the 24 orders of its four kinds and up to 423.3 in the
+#: others (a node's executor takes each topic's burst in turn, so its weights depended on the order the
+#: topics were delivered in).
 RIVAL_SHARE = 0.5
 
 #: The message of each reason the optimizer stopped.
@@ -194,9 +193,8 @@ def solve_likelihood(
             feedback,
             settings,
             state=rival,
-            max_iterations=max(
-                rival_limit, limit - steps
-            ),  # its share, and what the main chain left
+            # its share, and the steps the main chain left
+            max_iterations=max(rival_limit, limit - steps),
             max_seconds=(
                 None if rival_deadline is None else max(0.0, rival_deadline - time.perf_counter())
             ),
