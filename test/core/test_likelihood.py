@@ -386,15 +386,8 @@ def test_warm_and_cold_reach_the_same_optimum(world, flip):
     else:  # wrong answers give the lapse mixture local optima: warm may find a better one, never a worse
         assert warm.objective <= cold.objective * (1 + 1e-7)
     assert {(n.kind, n.source) for n in warm.noise} >= {("oracle", "new"), ("oracle", "m")}
-    # the new source started a cold restart beside the warm chain (RIVAL_SHARE), which has finished;
-    # a few more items of known sources start none, and the warm call is then the cheaper one
-    assert warm.n_evaluations > cold.n_evaluations and warm.state.rival is None
-    few, _ = _items(world, flip=flip, seed=7, n_demos=0, n_pref=3, n_star=2, n_oracle=0)
-    fb.extend(few)
-    warm2 = solve(world[0], fb, LIKELIHOOD, state=warm.state)
-    cold2 = solve(world[0], fb, LIKELIHOOD)
-    assert warm2.success and warm2.objective <= cold2.objective * (1 + 1e-7)
-    assert warm2.n_evaluations < cold2.n_evaluations
+    # a new source of a known kind starts no cold restart beside the chain (RIVAL_SHARE): warm is cheaper
+    assert warm.n_evaluations < cold.n_evaluations
 
 
 def _confidently_wrong_preferences(world, solved, seed, count=2):

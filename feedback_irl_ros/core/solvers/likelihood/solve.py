@@ -36,7 +36,7 @@ __all__ = ["MESSAGES", "REWARMUP_GROWTH", "RIVAL_SHARE", "LikelihoodSolver", "so
 #: where the cold solve found 20 (0.009).  A factor keeps the warm-ups to one per 50% growth.
 REWARMUP_GROWTH = 1.5
 
-#: A warm call that warms up again (the feedback grew by :data:`REWARMUP_GROWTH`) or meets a source of
+#: A warm call that warms up again (the feedback grew by :data:`REWARMUP_GROWTH`) or meets a kind of
 #: answers its start has not seen starts a *rival*: the same feedback solved from a cold start, beside
 #: the warm chain, with at least this share of every call's steps and time (and the steps the warm chain
 #: leaves).  Once the rival has converged, the lower negative log posterior is kept and the other
@@ -139,7 +139,7 @@ def solve_likelihood(
     if (
         start_state is not None
         and rivals
-        and ((warmup_items > 0 and grown) or _new_sources(problem, start_state))
+        and ((warmup_items > 0 and grown) or _new_kinds(problem, start_state))
     ):
         rival = None  # a cold restart on the feedback as it is now (any older one is out of date)
         rival_pending = True
@@ -304,15 +304,20 @@ def solve_likelihood(
     )
 
 
-def _new_sources(problem: LikelihoodProblem, state: SolverState) -> bool:
-    """Whether ``problem`` holds answers of a source (or a kind) that ``state`` has no noise for."""
+def _new_kinds(problem: LikelihoodProblem, state: SolverState) -> bool:
+    """Whether ``problem`` holds answers of a kind that ``state`` has no noise for (none of its sources).
+
+    A new kind adds terms (and cut points) that the warm start knows nothing of; a new source of a
+    known kind only two noise parameters, started at the prior, under a reward the kind already
+    shapes.  (Counting new sources too started a cold restart whenever an operator station appeared:
+    on a store of 1,000,000 items, a cold solve beside the chain at half of every slice.)
+    """
     for kind, names in (
         ("preference", problem.pref_sources),
         ("star_rating", problem.star_sources),
         ("oracle", problem.oracle_sources),
     ):
-        known = set(state.noise.get(kind, ([], None))[0])
-        if any(name not in known for name in names):
+        if names and not state.noise.get(kind, ([], None))[0]:
             return True
     return False
 
