@@ -183,28 +183,18 @@ def solve_likelihood(
     main_limit -= warmup_steps
     x, steps, reason, r_theta, r_noise = run(x0, memory, main_limit, total_before + warmup_steps)
     steps += warmup_steps
-    rival_result = None
+    rival_result, rival_caches = None, (None, None)
     if rival_pending and reason != "callback":  # (stopped by the callback: the node is stopping)
-        evaluations = problem.n_eval
-        # the report below reuses the last curvature model and screen: keep the main chain's
-        kept = problem._last_curvature, problem._screen
-        rival_result = solve_likelihood(
+        rival_result, rival_caches = _advance_rival(
             mdp,
             feedback,
             settings,
-            state=rival,
-            # its share, and the steps the main chain left
-            max_iterations=max(rival_limit, limit - steps),
-            max_seconds=(
-                None if rival_deadline is None else max(0.0, rival_deadline - time.perf_counter())
-            ),
-            callback=callback,  # (a stop request reaches the rival too)
-            problem=problem,
-            rivals=False,
+            problem,
+            rival,
+            max(rival_limit, limit - steps),  # its share, and the steps the main chain left
+            rival_deadline,
+            callback,
         )
-        problem.n_eval += evaluations
-        rival_kept = problem._last_curvature, problem._screen
-        problem._last_curvature, problem._screen = kept
         steps += rival_result.iterations
     iteration_seconds = time.perf_counter() - t_start - setup_seconds
     status = {
@@ -219,35 +209,30 @@ def solve_likelihood(
     if reason == "numerical":
         x = x0
     value, _, _, terms = problem.evaluate(x, terms=True)
-    rival_state = rival if rival_result is None else rival_result.state
-    if rival_result is not None and (
-        rival_result.status == SolveStatus.NUMERICAL_ERROR
-        or rival_result.message == MESSAGES["stalled"]
+    rival_state = rival if rival_result is None else _rival_kept(rival_result)
+    # a rival that has converged on these items replaces the warm chain where it is lower (also where
+    # the chain has not converged yet: a chain stuck above a converged rival can only gain by it; Fig. 1
+    # oracle seed 0, 57 values: the chain's call ran out of its 1,000 steps at 289.3, its rival had
+    # converged at 158.9), else the chain, lower already, goes on alone
+    if (
+        rival_result is not None
+        and rival_result.success
+        and rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value)))
     ):
-        rival_state = None  # a rival that cannot make progress is dropped
-    if rival_result is not None and rival_result.success:
-        # the rival has converged on these items: it replaces the warm chain where it is lower (also
-        # where the chain has not converged yet: a chain stuck above a converged rival can only gain
-        # by it; Fig. 1 oracle seed 0, 57 values: the chain's call ran out of its 1,000 steps at 289.3,
-        # its rival had converged at 158.9), else the chain, lower already, goes on alone
-        rival_state = None
-        if rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value))):
-            problem._last_curvature, problem._screen = rival_kept
-            return dataclasses.replace(
-                rival_result,
-                message=(
-                    f"{rival_result.message}; a cold restart beside the warm chain found a lower"
-                    f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
-                    " and replaced it"
-                ),
-                iterations=steps,
-                n_evaluations=problem.n_eval,
-                seconds=time.perf_counter() - t_start,
-                warm_start=warm,
-                state=dataclasses.replace(
-                    rival_result.state, total_iterations=total_before + steps
-                ),
-            )
+        problem._last_curvature, problem._screen = rival_caches
+        return dataclasses.replace(
+            rival_result,
+            message=(
+                f"{rival_result.message}; a cold restart beside the warm chain found a lower"
+                f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
+                " and replaced it"
+            ),
+            iterations=steps,
+            n_evaluations=problem.n_eval,
+            seconds=time.perf_counter() - t_start,
+            warm_start=warm,
+            state=dataclasses.replace(rival_result.state, total_iterations=total_before + steps),
+        )
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
     conflicts = tuple(
@@ -304,13 +289,60 @@ def solve_likelihood(
     )
 
 
+def _advance_rival(
+    mdp: MDP,
+    feedback: FeedbackSet,
+    settings: SolverSettings,
+    problem: LikelihoodProblem,
+    rival: SolverState | None,
+    max_iterations: int,
+    deadline: float | None,
+    callback: Callable[[int, float, float], bool] | None,
+) -> tuple[SolveResult, tuple]:
+    """One bounded call of the rival (``None``: its cold start) on the shared ``problem``.
+
+    Returns the rival's result and the curvature model and screen it left.  The problem's own are put
+    back, since the main chain's report reuses them, and the rival's evaluations are added to the
+    call's count.  The callback reaches the rival too (a stop request).
+    """
+    evaluations = problem.n_eval
+    kept = problem._last_curvature, problem._screen
+    result = solve_likelihood(
+        mdp,
+        feedback,
+        settings,
+        state=rival,
+        max_iterations=max_iterations,
+        max_seconds=None if deadline is None else max(0.0, deadline - time.perf_counter()),
+        callback=callback,
+        problem=problem,
+        rivals=False,
+    )
+    problem.n_eval += evaluations
+    left = problem._last_curvature, problem._screen
+    problem._last_curvature, problem._screen = kept
+    return result, left
+
+
+def _rival_kept(result: SolveResult) -> SolverState | None:
+    """The rival's state to go on with after a call: none once it has converged (the caller decides
+    between it and the chain), stalled or failed numerically (it cannot make progress)."""
+    if (
+        result.success
+        or result.status == SolveStatus.NUMERICAL_ERROR
+        or result.message == MESSAGES["stalled"]
+    ):
+        return None
+    return result.state
+
+
 def _new_kinds(problem: LikelihoodProblem, state: SolverState) -> bool:
     """Whether ``problem`` holds answers of a kind that ``state`` has no noise for (none of its sources).
 
     A new kind adds terms (and cut points) that the warm start knows nothing of; a new source of a
     known kind only two noise parameters, started at the prior, under a reward the kind already
-    shapes.  (Counting new sources too started a cold restart whenever an operator station appeared:
-    on a store of 1,000,000 items, a cold solve beside the chain at half of every slice.)
+    shapes.  (Counting new sources too started a cold restart whenever an operator station appeared,
+    on a store of any size: ``bench_lifelong.py --quick``'s first +1 item, from a new source, ran one.)
     """
     for kind, names in (
         ("preference", problem.pref_sources),
