@@ -18,7 +18,7 @@ from scipy.special import expit, log_expit
 from ...maxent import feature_step_covariance
 from .objective import row_error_rates
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
-from .screening import screen_at
+from .screening import SATURATION, screen_at
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
@@ -71,6 +71,13 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
 
 #: Every diagonal entry of the curvature model is at least this fraction of the largest (and of 1).
 MIN_CURVATURE = 1e-9
+
+#: An answer whose curvature weights (``c`` of a preference; ``h_aa, h_ab, h_bb`` of a rating) are at most
+#: this, ``exp(-SATURATION)`` as below which a screen freezes a row, is left out of the model's products:
+#: a confident answer's weight is about ``exp(-|z|)``, so at a solution (32x32, 10,000 + 10,000 clean
+#: items, tuning seed 100: the median preference at ``z = 221``) most rows add nothing but their cost to
+#: them.
+_NEGLIGIBLE = float(np.exp(-SATURATION))
 
 #: The report (noise intervals, conflict probabilities) reuses a curvature model that lacks at most
 #: this fraction of the items.  Measured (20x20, 10,000 preferences, +1 item per call): building it
@@ -170,17 +177,21 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)
         c = w * expit(z) * expit(-z)
+        curved = np.flatnonzero(c > _NEGLIGIBLE)  # (see _NEGLIGIBLE)
         jac = sp.hstack(
             [
-                sp.diags(beta[g]) @ pref,
+                sp.diags(beta[g[curved]]) @ pref[curved],
                 sp.csr_matrix(
-                    (z, (np.arange(rows_pref), problem.sl_pref.start - k + 2 * g)),
-                    shape=(rows_pref, n - k),
+                    (
+                        z[curved],
+                        (np.arange(curved.size), problem.sl_pref.start - k + 2 * g[curved]),
+                    ),
+                    shape=(curved.size, n - k),
                 ),
             ],
             format="csr",
         )
-        mats.append(jac.T @ sp.diags(c) @ jac)
+        mats.append(jac.T @ sp.diags(c[curved]) @ jac)
         with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
             de = np.where(eps_r > 0, -(0.5 - expit(z)) / np.exp(log_p) * eps_r * (1 - eps_r), 0.0)
         pref_rates += [
@@ -235,9 +246,21 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             haa = np.nan_to_num(-wa * (1 - 2 * sa) + wa * ra)
             hbb = np.nan_to_num(wb * (1 - 2 * sb) + wb * rb)
             hab = np.nan_to_num(-wa * rb)
-        idx = np.arange(rows_star)
+        curved = np.flatnonzero(
+            np.maximum(np.maximum(np.abs(haa), np.abs(hbb)), np.abs(hab)) > _NEGLIGIBLE
+        )
+        fa, fb, a, b, bg, level = (
+            fa[curved],
+            fb[curved],
+            a[curved],
+            b[curved],
+            bg[curved],
+            level[curved],
+        )
+        haa, hbb, hab = haa[curved], hbb[curved], hab[curved]
+        idx = np.arange(curved.size)
         eta_cols = problem.sl_eta.start - k
-        beta_cols = problem.sl_star.start - k + 2 * g
+        beta_cols = problem.sl_star.start - k + 2 * g[curved]
         extra_a = sp.csr_matrix(
             (
                 np.concatenate([np.where(fa, bg, 0.0), np.where(fa, a, 0.0)]),
@@ -246,7 +269,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
                     np.concatenate([eta_cols + np.minimum(level, problem.n_eta - 1), beta_cols]),
                 ),
             ),
-            shape=(rows_star, n - k),
+            shape=(curved.size, n - k),
         )
         extra_b = sp.csr_matrix(
             (
@@ -256,14 +279,14 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
                     np.concatenate([eta_cols + np.maximum(level - 1, 0), beta_cols]),
                 ),
             ),
-            shape=(rows_star, n - k),
+            shape=(curved.size, n - k),
         )
         # J^T H J over the rows' (a, b) with H = [[haa, hab], [hab, hbb]] (zero where an edge is
         # infinite), by blocks: both edges move with theta as -beta phi, so the theta-theta block is a
         # single product with the rated segments (one where the stacked Jacobians took four: 126 ->
         # 104 ms per model, 32x32, 10,000 + 10,000 items, tuning seed 100)
         star_blocks.append(
-            (star, bg * bg * (haa + hbb + 2.0 * hab), bg, extra_a, extra_b, haa, hab, hbb)
+            (star[curved], bg * bg * (haa + hbb + 2.0 * hab), bg, extra_a, extra_b, haa, hab, hbb)
         )
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             de = np.where(
