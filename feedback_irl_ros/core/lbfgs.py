@@ -114,16 +114,28 @@ class QuasiNewtonModel(Protocol):
 
 
 class MemoryModel:
-    """Plain L-BFGS on ``memory`` with an optional fixed initial inverse Hessian."""
+    """Plain L-BFGS on ``memory`` with an optional fixed initial inverse Hessian.
+
+    ``frozen``: a mask of entries held fixed (their gradient is zero); the directions leave them
+    where they are.  The two-loop recursion alone does not: pairs stored while those entries still
+    moved give the direction components along them, which the line search's slope does not see.
+    """
 
     def __init__(
-        self, memory: LBFGSMemory, initial: Callable[[np.ndarray], np.ndarray] | None
+        self,
+        memory: LBFGSMemory,
+        initial: Callable[[np.ndarray], np.ndarray] | None,
+        frozen: np.ndarray | None = None,
     ) -> None:
         self.memory = memory
         self.initial = initial
+        self.frozen = frozen if frozen is not None and frozen.any() else None
 
     def direction(self, g: np.ndarray) -> np.ndarray:
-        return self.memory.direction(g, self.initial)
+        d = self.memory.direction(g, self.initial)
+        if self.frozen is not None:
+            d[self.frozen] = 0.0
+        return d
 
     def update(self, s: np.ndarray, y: np.ndarray, extra: object) -> None:
         self.memory.push(s, y)
@@ -151,7 +163,11 @@ def _line_search(
         fn, gn = evaluation[0], evaluation[1]
         n_eval += 1
         if np.isfinite(fn):
-            if fn <= fx + 1e-4 * step * slope:
+            # a decrease, strictly: once ``step * slope`` is below the resolution of ``fx`` the
+            # Armijo bound rounds to ``fx`` itself, and a step that changed nothing was accepted
+            # over and over (8x8, 35 oracle values, a warm call whose directions moved a held
+            # noise scale: 1,000 steps of 19 evaluations each, none of which moved the point)
+            if fn < fx and fn <= fx + 1e-4 * step * slope:
                 return True, xn, evaluation, n_eval
             # approximate Wolfe (Hager-Zhang): near the optimum function values stop
             # resolving the decrease, the directional derivative still does

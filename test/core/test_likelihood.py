@@ -859,3 +859,24 @@ def test_a_converged_rival_replaces_a_warm_chain_that_has_not_converged(world, m
     assert result.success and "replaced it" in result.message and result.state.rival is None
     assert result.objective == pytest.approx(cold.objective, rel=1e-6)
     assert result.iterations <= bound
+
+
+def test_a_phase_leaves_its_held_entries_where_they_are(world):
+    """The lapse-free warm-up holds the error rates and the oracle noise; directions from memory pairs
+    of the full model (stored while those moved) must not move them.  They did: a warm call that warmed
+    up again moved a held noise scale that its slope did not see, and its line searches accepted steps
+    that changed nothing (Fig. 1, 8x8, 35 oracle values: 1,000 steps of 19 evaluations)."""
+    from feedback_irl_ros.core.solvers.likelihood.optimize import _error_rate_entries, _phase
+
+    fb, _ = _feedback(world, n_demos=2, n_pref=40, n_star=20, n_oracle=10, seed=3)
+    problem = LikelihoodProblem(world[0], fb, LIKELIHOOD.l2_weight)
+    cold = solve_likelihood(world[0], fb, LIKELIHOOD, problem=problem)
+    memory = cold.state.memory
+    held = _error_rate_entries(problem)
+    held[problem.sl_oracle] = True
+    assert memory.pairs and any(np.abs(s[held]).max() > 0 for s, _, _ in memory.pairs)
+    x0 = problem.warm(cold.theta, cold.eta, cold.levels, cold.state.noise)
+    x0[problem.sl_oracle] += 1.0  # away from their optimum, so that the gradient would move them
+    x, steps, _ = _phase(problem, x0, memory, LIKELIHOOD, lambda: False, 200, held)
+    assert steps > 0
+    np.testing.assert_array_equal(x[held], x0[held])

@@ -272,3 +272,30 @@ def test_step_covariance_vanishes_where_no_count_can_change():
     assert np.abs(cov @ ones).max() < 1e-10 * np.abs(cov).max()
     assert np.linalg.eigvalsh(cov).min() > -1e-10
     assert np.diag(cov).min() > 0  # the per-feature variances (what it replaced) are all positive
+
+
+def test_a_line_search_never_accepts_a_step_that_changes_nothing():
+    """Backtracking to a step below the resolution of ``f`` made the Armijo bound round to ``f`` itself;
+    the step was accepted though nothing moved, and the next direction was the same.  Here the
+    gradient claims a descent that the values do not show (as a direction along a held entry did)."""
+    from feedback_irl_ros.core.lbfgs import LBFGSMemory, minimize_lbfgs
+
+    def lying(x: np.ndarray) -> tuple[float, np.ndarray]:
+        return 1.0 + 1e6 * float(x[1]) ** 2, np.array([0.0, -1.0])
+
+    out = minimize_lbfgs(lying, np.zeros(2), LBFGSMemory(5), gtol=1e-9, max_iterations=5)
+    assert out.iterations == 0 and not out.converged
+    assert out.evaluations <= 31  # one line search
+    np.testing.assert_array_equal(out.x, np.zeros(2))
+
+
+def test_a_memory_model_keeps_frozen_entries_in_place():
+    from feedback_irl_ros.core.lbfgs import LBFGSMemory, MemoryModel
+
+    memory = LBFGSMemory(5)
+    memory.push(np.array([1.0, 2.0, 0.0]), np.array([2.0, 1.0, 0.5]))
+    frozen = np.array([False, True, False])
+    g = np.array([1.0, 0.0, 1.0])  # a held entry has no gradient ...
+    assert MemoryModel(memory, None).direction(g)[1] != 0.0  # ... yet the pair moves it
+    d = MemoryModel(memory, None, frozen=frozen).direction(g)
+    assert d[1] == 0.0 and float(g @ d) < 0.0

@@ -190,7 +190,7 @@ def minimize_posterior(
                 value, grad, scale = ev[0], ev[1], ev[2]
             if abs(moved_by) < 0.01:
                 pause = SCALE_STEP_PAUSE
-        model = MemoryModel(memory, preconditioner(problem, x))
+        model = MemoryModel(memory, preconditioner(problem, x), frozen=problem.fixed)
         if problem.n_eta:
             eta = problem.eta_of(x)
             rated = problem.star @ x[problem.sl_theta]
