@@ -131,6 +131,7 @@ class LearnerCore:
         # (items accepted in total, when): the acceptance time of the oldest item no published weights include
         self._accept_log: collections.deque = collections.deque()
         self._checkpoint_items = 0
+        self._saved_upto: int | None = None  # the store position of the last checkpoint saved
         self._checkpoint_published = False  # handed to reload's on_checkpoint
         self._slice_seconds = 0.0
 
@@ -542,7 +543,9 @@ class LearnerCore:
             self._done_items, self._done_config_version = n_items, config_version
         self._failed = False
         self._record_slice(result, n_items, upto_seq, warm, publish, None)
-        if result.success:
+        if result.success or (result.chain_converged and upto_seq != self._saved_upto):
+            # also while a cold restart runs beside a converged chain (the likelihood model), which
+            # can take many slices on a large store: the chain's state, once per store position
             self._save_checkpoint(result, counts, upto_seq, config)
         if publish:
             self._mark_published(theta, n_items)
@@ -622,6 +625,7 @@ class LearnerCore:
         }
         try:
             self.store.save_checkpoint(result.state.to_arrays(), meta, upto_seq)
+            self._saved_upto = upto_seq
         except (StoreError, ValueError, TypeError) as exc:
             self._error("checkpoint", f"saving the solver checkpoint failed: {exc}")
 

@@ -700,3 +700,36 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
         assert process.pid is None and process.restarts == 1
     finally:
         process.close()
+
+
+def test_a_converged_chain_is_checkpointed_while_its_cold_restart_runs(grid, generator, tmp_path):
+    """A new kind of feedback starts a cold restart beside the warm chain (likelihood model); slices
+    report ITERATION_LIMIT until it has converged, which on a large store takes many of them.  The
+    converged chain's state is saved meanwhile, so a restart does not go back to the old checkpoint."""
+    path = tmp_path / "fb.sqlite3"
+    sig = MDPSignature.from_mdp(grid)
+    settings = SolverSettings(model="likelihood", max_iterations=6)
+    core = LearnerCore(
+        grid,
+        LearnerConfig(settings=settings, solve_time_budget=20.0),
+        store=FeedbackStore(path, sig),
+    )
+    core.ingest("demonstration", batch(generator.make("demonstration", 2)))
+    core.ingest("preference", batch(generator.make("preference", 20)))
+    for _ in range(200):
+        if core.solve_step().converged:
+            break
+    first = core.store.load_checkpoint()[2]
+    core.ingest("star_rating", batch(generator.make("star_rating", 20)))
+    seen = []
+    for _ in range(400):
+        outcome = core.solve_step()
+        result = outcome.result
+        seen.append((result.chain_converged, core.store.load_checkpoint()[2]))
+        if result.success:
+            break
+    assert result.success
+    pending = [upto for chain, upto in seen if chain]
+    assert pending, "the cold restart finished with the chain: nothing to check"
+    assert all(upto > first for upto in pending)
+    core.close()

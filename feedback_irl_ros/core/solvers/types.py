@@ -368,6 +368,10 @@ class SolveResult:
         The workspace was rebuilt (the feedback was not an extension of the one held).
     continued : bool
         The call continued an outer iteration that an earlier call's deadline cut short.
+    chain_converged : bool
+        Likelihood model: the warm chain has converged while the cold restart beside it still runs
+        (``status`` is then ``ITERATION_LIMIT``, so that the caller goes on); its state is a
+        sound checkpoint (one without the restart).
     """
 
     theta: np.ndarray
@@ -396,6 +400,7 @@ class SolveResult:
     appended_rows: int = 0
     rebuilt: bool = False
     continued: bool = False
+    chain_converged: bool = False
 
     @property
     def success(self) -> bool:

@@ -240,7 +240,8 @@ def solve_likelihood(
         for kind, i, p, e in problem.surprises(x, terms)
     )
     noise = tuple(problem.noise_estimates(x))
-    if rival_state is not None and status == SolveStatus.CONVERGED:
+    chain_converged = rival_state is not None and status == SolveStatus.CONVERGED
+    if chain_converged:
         # not done while the rival runs: a caller that stops at convergence would leave it unfinished
         status = SolveStatus.ITERATION_LIMIT
         message = (
@@ -286,6 +287,7 @@ def solve_likelihood(
         iteration_seconds=iteration_seconds,
         appended_rows=appended,
         rebuilt=rebuilt,
+        chain_converged=chain_converged,
     )
 
 
