@@ -211,9 +211,10 @@ def solve_likelihood(
     value, _, _, terms = problem.evaluate(x, terms=True)
     rival_state = rival if rival_result is None else _rival_kept(rival_result)
     # a rival that has converged on these items replaces the warm chain where it is lower (also where
-    # the chain has not converged yet: a chain stuck above a converged rival can only gain by it; Fig. 1
-    # oracle seed 0, 57 values: the chain's call ran out of its 1,000 steps at 289.3, its rival had
-    # converged at 158.9), else the chain, lower already, goes on alone
+    # the chain has not converged yet: a chain stuck above a converged rival can only gain by it; the
+    # stuck chains seen, Fig. 1 calls that ran out of their 1,000 steps far above their rivals, were
+    # line searches that accepted steps that changed nothing, fixed in lbfgs), else the chain, lower
+    # already, goes on alone
     if (
         rival_result is not None
         and rival_result.success
