@@ -571,10 +571,31 @@ def ingest_into(cores, texts: dict[str, list[str]]) -> None:
             core.ingest(kind, batch(kind_texts))
 
 
+def agreement_tolerance(core: LearnerCore, theta: np.ndarray) -> float:
+    """How far two converged solves of the same items may differ in ``theta`` (absolute).
+
+    Each stops within its tolerance of the same optimum: ten times the relative tolerance,
+    relative to ``max(1, max |theta|)``.
+    """
+    return 10.0 * core.config.settings.eps_rel * max(1.0, float(np.abs(theta).max()))
+
+
 def solve_both_alike(inline_core: LearnerCore, process_core: LearnerCore):
-    """One solve step of each; the process solver finds the inline solver's weights."""
+    """One solve step of each; the process solver finds the inline solver's weights.
+
+    Both run the same solver on the same items from the same state, but not the same
+    arithmetic: a worker restarted after a crash rebuilds its problem from the replica in one
+    go where the inline solver appended it slice by slice, and BLAS kernels add in an order
+    that depends on the CPU and on the alignment of the arrays (this test failed bit for bit
+    on an AVX-512 CPU, 2.4e-9 relative).  So they are compared at what the solver promises:
+    the weights within its tolerance, the objective (which a lost or doubled item would move)
+    far tighter.
+    """
     a, b = inline_core.solve_step(), process_core.solve_step()
-    np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-9)
+    assert a is not None and b is not None and a.result is not None and b.result is not None
+    tol = agreement_tolerance(inline_core, a.theta)
+    np.testing.assert_allclose(a.theta, b.theta, rtol=0, atol=tol)
+    assert a.result.objective == pytest.approx(b.result.objective, rel=1e-7, abs=1e-9)
     return a, b
 
 
@@ -594,7 +615,9 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
         ingest_into(cores, {k: generator.make(k, 4) for k in KINDS})
         a, b = solve_both_alike(*cores)
         assert a.converged and b.converged
-        np.testing.assert_allclose(a.policy, b.policy, rtol=1e-9, atol=1e-12)
+        # a policy moves by at most 2 T dtheta for rewards of unit features
+        theta_tol = agreement_tolerance(inline_core, a.theta)
+        np.testing.assert_allclose(a.policy, b.policy, rtol=0, atol=2 * grid.horizon * theta_tol)
         assert process_core.status()["solver"]["backend"] == "process"
         # incremental: only the new items travel; the replica stays in step
         ingest_into(cores, {"preference": generator.make("preference", 3)})
