@@ -194,6 +194,7 @@ def minimize_quasi_newton(
     should_stop: Callable[[], bool] | None = None,
     scaled: bool = True,
     first_step: Callable[..., float] | None = None,
+    accept: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> LBFGSOutcome:
     """Minimise a smooth convex ``fun`` from ``x0`` with the directions of ``model``.
 
@@ -217,6 +218,9 @@ def minimize_quasi_newton(
     first_step : callable, optional
         ``(d, g, smooth_gradient, extra) -> t``: the first trial step for a
         well-scaled direction (default 1), e.g. from a model of the objective along ``d``.
+    accept : callable, optional
+        ``(x, g) -> bool``, asked where the gradient test passes: False goes on (e.g. the
+        step a curvature model predicts is still too long); default: accept.
     """
     x = np.asarray(x0, dtype=np.float64).copy()
     ev = f0 if f0 is not None else fun(x)
@@ -225,8 +229,12 @@ def minimize_quasi_newton(
     sx = ev[2] if len(ev) > 2 else gx
     ex = ev[3] if len(ev) > 3 else None
     it = 0
+
+    def done(x: np.ndarray, gx: np.ndarray) -> bool:
+        return float(np.abs(gx).max(initial=0.0)) <= gtol and (accept is None or accept(x, gx))
+
     while it < max_iterations:
-        if float(np.abs(gx).max(initial=0.0)) <= gtol:
+        if done(x, gx):
             return LBFGSOutcome(x, fx, gx, it, n_eval, True, False, ex, sx)
         d = model.direction(gx)
         slope = float(gx @ d)
@@ -254,12 +262,8 @@ def minimize_quasi_newton(
         x, fx, gx, sx, ex = xn, fn, gn, sn, en
         it += 1
         if should_stop is not None and should_stop():
-            return LBFGSOutcome(
-                x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, True, ex, sx
-            )
-    return LBFGSOutcome(
-        x, fx, gx, it, n_eval, float(np.abs(gx).max(initial=0.0)) <= gtol, False, ex, sx
-    )
+            return LBFGSOutcome(x, fx, gx, it, n_eval, done(x, gx), True, ex, sx)
+    return LBFGSOutcome(x, fx, gx, it, n_eval, done(x, gx), False, ex, sx)
 
 
 def minimize_lbfgs(

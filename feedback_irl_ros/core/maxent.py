@@ -25,6 +25,7 @@ from .mdp import MDP
 
 __all__ = [
     "SoftValues",
+    "demonstration_fisher",
     "demonstration_nll",
     "expected_feature_counts",
     "feature_step_covariance",
@@ -125,7 +126,7 @@ def expected_feature_counts(mdp: MDP, visitation: np.ndarray) -> np.ndarray:
 class _Pass:
     """Precomputed operators reused across many dual evaluations of one MDP."""
 
-    __slots__ = ("feats", "feats_t", "p", "pt", "state_only")
+    __slots__ = ("_mixing", "feats", "feats_t", "p", "pt", "state_only")
 
     def __init__(self, mdp: MDP) -> None:
         self.p = mdp.transitions
@@ -139,6 +140,42 @@ class _Pass:
             self.feats = feats
             self.feats_t = np.ascontiguousarray(feats.T)
         self.state_only = mdp.state_only_features
+        self._mixing: _PolicyMixing | None = None
+
+    def mixing(self, n_actions: int) -> _PolicyMixing:
+        """The sparsity pattern of the policy-averaged transitions (built on first use)."""
+        if self._mixing is None:
+            self._mixing = _PolicyMixing(self.p, n_actions)
+        return self._mixing
+
+
+class _PolicyMixing:
+    """``P_pi[s, s'] = sum_a pi(a | s) P(s' | s, a)`` for many policies, on one fixed sparsity pattern.
+
+    The pattern is the union of each state's successors; a new policy only rescales and
+    sums the transition entries into it (one ``bincount``), so no sparse product is
+    built per step.
+    """
+
+    def __init__(self, p: sp.csr_matrix, n_actions: int) -> None:
+        n_sa, n_s = p.shape
+        self.sa_of_entry = np.repeat(np.arange(n_sa), np.diff(p.indptr))
+        state = self.sa_of_entry // n_actions
+        key = state.astype(np.int64) * n_s + p.indices
+        unique, self.slot = np.unique(key, return_inverse=True)
+        self.indices = (unique % n_s).astype(p.indices.dtype)
+        self.indptr = np.searchsorted(unique // n_s, np.arange(n_s + 1)).astype(p.indptr.dtype)
+        self.data = p.data
+        self.shape = (n_s, n_s)
+
+    def matrix(self, policy: np.ndarray) -> sp.csr_matrix:
+        """``P_pi`` for ``policy[s, a]``, shape ``(S, S)``."""
+        values = np.bincount(
+            self.slot,
+            weights=self.data * policy.ravel()[self.sa_of_entry],
+            minlength=self.indices.size,
+        )
+        return sp.csr_matrix((values, self.indices, self.indptr), shape=self.shape)
 
 
 _PASS_CACHE: dict[int, tuple[MDP, _Pass]] = {}
@@ -302,6 +339,70 @@ def feature_step_covariance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
         second = (ops.feats_t * total) @ ops.feats
         cov += 0.5 * (second + second.T)
     return cov
+
+
+def demonstration_fisher(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> np.ndarray:
+    """Fisher information of the causal demonstration likelihood :func:`demonstration_nll`.
+
+    ``sum_t sum_s e_t(s) Cov_{a ~ pi_t(.|s)}[F_t(s, a)]``, where ``e_t(s)`` counts the
+    demonstrations in state ``s`` at step ``t`` and ``F_t(s, a) = d Q_t(s, a) / d theta`` are the
+    successor features (the expected feature counts from step ``t`` on after taking ``a`` in
+    ``s``).  It is the Gauss-Newton part of the likelihood's Hessian: the Hessian is this plus
+    terms weighted by how far each demonstrated action's successor distribution is from the
+    policy's, which vanish in expectation.  Unlike a covariance of the policy's own visitation
+    from the initial distribution, it has curvature only where the demonstrated choices
+    depend on ``theta``: a state that no demonstration can reach carries none, as in the
+    likelihood itself.
+
+    One backward sweep of the successor features (``F_bar_t = phi_bar_t + P_pi F_bar_{t+1}``,
+    ``(S, K)`` dense) and one product of the demonstrated states' rows.
+
+    Parameters
+    ----------
+    mdp : MDP
+    theta : (K,) ndarray
+    visits : (T, S, A) ndarray
+        Demonstrated (step, state, action) counts (weights may be fractional); only their
+        per-state sums ``e_t(s)`` matter.
+
+    Returns
+    -------
+    (K, K) ndarray
+        Symmetric positive semi-definite.
+    """
+    ops = _pass_for(mdp)
+    n_s, n_a, horizon, k = mdp.n_states, mdp.n_actions, mdp.horizon, mdp.n_features
+    policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
+    at_state = np.asarray(visits, dtype=np.float64).sum(axis=2)
+    feats = ops.feats.toarray() if sp.issparse(ops.feats) else np.asarray(ops.feats)
+    mixing = ops.mixing(n_a)
+    rows: list[np.ndarray] = []
+    later: np.ndarray | None = None  # F_bar_{t+1}, (S, K)
+    for t in range(horizon - 1, -1, -1):
+        pi = policy[t]
+        states = np.flatnonzero(at_state[t])
+        if states.size:
+            sa = (states[:, None] * n_a + np.arange(n_a)).ravel()
+            succ = np.zeros((sa.size, k)) if later is None else np.asarray(ops.p[sa] @ later)
+            if not ops.state_only:  # a state-only feature is the same for every action
+                succ += feats[sa]
+            succ = succ.reshape(states.size, n_a, k)
+            w = pi[states]
+            centred = succ - np.einsum("na,nak->nk", w, succ)[:, None, :]
+            rows.append(
+                (centred * np.sqrt(w * at_state[t, states][:, None])[:, :, None]).reshape(-1, k)
+            )
+        if t > 0 and at_state[:t].any():
+            base = (
+                feats
+                if ops.state_only
+                else np.einsum("sa,sak->sk", pi, feats.reshape(n_s, n_a, k))
+            )
+            later = base.copy() if later is None else base + mixing.matrix(pi) @ later
+    if not rows:
+        return np.zeros((k, k))
+    stacked = np.concatenate(rows)
+    return stacked.T @ stacked  # symmetric: numpy computes a.T @ a as a rank-k update
 
 
 def policy_for_reward(mdp: MDP, theta: np.ndarray) -> np.ndarray:

@@ -8,6 +8,8 @@ import pytest
 from feedback_irl_ros.core.feedback import FeedbackSet, SparseCounts
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.maxent import (
+    demonstration_fisher,
+    demonstration_nll,
     expected_feature_counts,
     feature_step_covariance,
     maxent_dual,
@@ -299,3 +301,49 @@ def test_a_memory_model_keeps_frozen_entries_in_place():
     assert MemoryModel(memory, None).direction(g)[1] != 0.0  # ... yet the pair moves it
     d = MemoryModel(memory, None, frozen=frozen).direction(g)
     assert d[1] == 0.0 and float(g @ d) < 0.0
+
+
+def _nll_hessian(mdp: MDP, theta: np.ndarray, visits: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    """The Hessian of :func:`demonstration_nll` by central differences of its gradient."""
+    k = mdp.n_features
+    out = np.zeros((k, k))
+    for i in range(k):
+        e = np.zeros(k)
+        e[i] = h
+        out[:, i] = (
+            demonstration_nll(mdp, theta + e, visits)[1]
+            - demonstration_nll(mdp, theta - e, visits)[1]
+        ) / (2 * h)
+    return 0.5 * (out + out.T)
+
+
+@pytest.mark.parametrize("dense", [False, True])
+def test_the_demonstration_fisher_is_the_hessian_at_the_policy_own_visitation(dense: bool):
+    """Where the counts are the policy's own expected visitation, the terms of the Hessian beyond the
+    Fisher information (weighted by how far each demonstrated action's successors are from the
+    policy's) cancel exactly: both must agree."""
+    mdp = random_sa_mdp(5) if dense else gridworld(4, horizon=6)
+    theta = np.random.default_rng(2).normal(size=mdp.n_features) * 2.0
+    visits = 3.0 * state_action_visitation(mdp, policy_for_reward(mdp, theta))
+    fisher = demonstration_fisher(mdp, theta, visits)
+    hessian = _nll_hessian(mdp, theta, visits)
+    np.testing.assert_allclose(fisher, hessian, atol=1e-7 * np.abs(hessian).max())
+    assert np.linalg.eigvalsh(fisher).min() > -1e-10 * np.abs(fisher).max()
+
+
+def test_the_demonstration_fisher_sees_only_the_demonstrated_choices():
+    """One demonstrated step carries the curvature of that one choice alone; a reward shift by a constant
+    (one-hot state features sum to one) changes no policy and has none; no demonstration, none."""
+    mdp = gridworld(4, horizon=5)
+    theta = np.random.default_rng(3).normal(size=mdp.n_features)
+    visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
+    assert not demonstration_fisher(mdp, theta, visits).any()
+    visits[1, 5, 2] = 1.0
+    fisher = demonstration_fisher(mdp, theta, visits)
+    # one choice among the actions: rank at most A - 1
+    assert np.linalg.matrix_rank(fisher, tol=1e-10 * np.abs(fisher).max()) <= mdp.n_actions - 1
+    assert np.abs(fisher @ np.ones(mdp.n_features)).max() < 1e-10 * np.abs(fisher).max()
+    # at the last step a state-only reward no longer depends on the action: nothing to learn there
+    last = np.zeros_like(visits)
+    last[-1, 5, 2] = 1.0
+    assert not demonstration_fisher(mdp, theta, last).any()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from feedback_irl_ros.core import SolverSettings, gridworld
+from feedback_irl_ros.core import FeedbackSet, SolverSettings, gridworld, solve
 from feedback_irl_ros.core.metrics import misprediction_error
 from feedback_irl_ros.io.bag import BagReader, deserialize_string
 from feedback_irl_ros.offline import learn, load_feedback
@@ -109,3 +109,27 @@ def test_bags_are_what_the_labeller_makes_today() -> None:
             for topic, _, data in BagReader(BAGS / name).messages()
         ]
         assert recorded == messages, name
+
+
+#: A converged solve's weights are within this of the optimum, relative to max(1, max |theta|).
+PROMISE = 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED) + ["malformed_contradictory"])
+@pytest.mark.parametrize("eps", [1e-4, 1e-5])  # the node's tolerance and learn's default
+def test_a_tight_re_solve_moves_the_default_model_within_its_promise(
+    name: str, eps: float
+) -> None:
+    """'Converged' means at the optimum: continuing a converged solve to 1e-8 moves its weights by at
+    most the promise (the gradient test alone stopped 22% away on ``demonstrations`` at 1e-4)."""
+    loaded = load_feedback(BAGS / name, MDP)
+    result = learn(MDP, loaded.items, SolverSettings(model="likelihood", eps_abs=eps, eps_rel=eps))
+    assert result.success, result.message
+    fb = FeedbackSet(MDP.n_features)
+    fb.extend(m.item for m in loaded.items)
+    tight = solve(
+        MDP, fb, SolverSettings(model="likelihood", eps_abs=1e-8, eps_rel=1e-8), state=result.state
+    )
+    assert tight.success, tight.message
+    scale = max(1.0, float(np.abs(tight.theta).max()))
+    assert float(np.abs(result.theta - tight.theta).max()) <= PROMISE * scale

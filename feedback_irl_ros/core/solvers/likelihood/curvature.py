@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit
 
-from ...maxent import feature_step_covariance
+from ...maxent import demonstration_fisher, feature_step_covariance
 from .objective import row_error_rates
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
 from .screening import SATURATION, screen_at
@@ -149,8 +149,12 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     diag = np.zeros(n)
     diag[:k] = problem.l2
     demo_block = None
-    if problem.n_demonstrations:  # the demonstrations' curvature, without its cross-step terms
-        demo_block = problem.n_demonstrations * feature_step_covariance(problem.mdp, theta)
+    if problem.n_trajectory_demos:  # the demonstrated choices' Fisher information
+        demo_block = demonstration_fisher(problem.mdp, theta, problem.visits)
+    if problem.n_count_demos:  # the dual's curvature, without its cross-step terms
+        count_block = problem.n_count_demos * feature_step_covariance(problem.mdp, theta)
+        demo_block = count_block if demo_block is None else demo_block + count_block
+    if demo_block is not None:
         diag[:k] += 1e-6
     a_log, a_eps = EPS_PRIOR
     screen = screen_at(problem, x)

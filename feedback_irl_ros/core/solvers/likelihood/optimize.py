@@ -31,8 +31,10 @@ __all__ = [
     "MAX_PREDICTOR_STEP",
     "SURPRISE_TAIL",
     "minimize_posterior",
+    "model_step",
     "preconditioner",
     "predictor_motion",
+    "step_length",
     "surprising_new_rows",
     "trusting_answers_first",
     "without_lapses_first",
@@ -97,6 +99,23 @@ def preconditioner(
     return problem.curvature(x).solve
 
 
+def model_step(problem: LikelihoodProblem, x: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """The Newton step ``M^-1 g`` of the curvature model at ``x`` (held entries stay put)."""
+    step = problem.curvature(x).solve(grad)
+    step[problem.fixed] = 0.0
+    return step
+
+
+def step_length(problem: LikelihoodProblem, x: np.ndarray, step: np.ndarray) -> float:
+    """How far ``step`` moves ``x``, relative to its scale: the largest change of a reward weight or
+    cut point over ``max(1, max |theta|)``, or of a noise parameter over ``max(1, |it|)``."""
+    k_end = problem.sl_eta.stop
+    reward_scale = max(1.0, float(np.abs(x[problem.sl_theta]).max(initial=0.0)))
+    reward = float(np.abs(step[:k_end]).max(initial=0.0)) / reward_scale
+    noise = np.abs(step[k_end:]) / np.maximum(1.0, np.abs(x[k_end:]))
+    return max(reward, float(noise.max(initial=0.0)))
+
+
 def minimize_posterior(
     problem: LikelihoodProblem,
     x0: np.ndarray,
@@ -109,14 +128,21 @@ def minimize_posterior(
     should_stop: Callable[[], bool],
     callback: Callable[[int, float, float], bool] | None = None,
     iteration_offset: int = 0,
+    step_tolerance: float | None = None,
 ) -> tuple[np.ndarray, int, str, float, float]:
     """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
 
     Returns ``(x, steps, reason, theta_residual, noise_residual)`` with reason one of
     ``"converged"``, ``"iterations"``, ``"time"``, ``"callback"``, ``"stalled"``,
-    ``"numerical"``.  Converged means every gradient component is within
-    ``eps_abs + eps_rel * scale`` where ``scale`` is the largest gradient of any
-    single part of the objective (the terms that must balance at the optimum).
+    ``"numerical"``.  Converged means two things.  Every gradient component is within
+    ``eps_abs + eps_rel * scale``, where ``scale`` is the largest gradient of any
+    single part of the objective (the terms that must balance at the optimum).  And,
+    with a ``step_tolerance``, the Newton step of the curvature model at the final
+    point moves no variable by more than that, relative to its scale
+    (:func:`step_length`): the gradient alone does not see flat directions, where a
+    small gradient is still far from the optimum (states that only the weak prior
+    curves).  The model is built at the final point for that test; inside a chunk,
+    candidates are screened with the chunk's own model.
     """
     x = np.asarray(x0, dtype=np.float64).copy()
     radii = screen_radii(problem, x, None, None)
@@ -169,11 +195,18 @@ def minimize_posterior(
     def residuals(g: np.ndarray) -> tuple[float, float]:
         return float(np.abs(g[:k_end]).max(initial=0.0)), float(np.abs(g[k_end:]).max(initial=0.0))
 
+    def short_step(z: np.ndarray, g: np.ndarray, model: Callable | None = None) -> bool:
+        if step_tolerance is None:
+            return True
+        step = model_step(problem, z, g) if model is None else model(g)
+        step[problem.fixed] = 0.0
+        return step_length(problem, z, step) <= step_tolerance
+
     while True:
         value, grad, scale = ev[0], ev[1], ev[2]
         tol = eps_abs + eps_rel * max(scale, 1.0)
         r_theta, r_noise = residuals(grad)
-        if max(r_theta, r_noise) <= tol:
+        if max(r_theta, r_noise) <= tol and short_step(x, grad):
             return x, steps, "converged", r_theta, r_noise
         if steps >= max_steps:
             return x, steps, "iterations", r_theta, r_noise
@@ -190,7 +223,12 @@ def minimize_posterior(
                 value, grad, scale = ev[0], ev[1], ev[2]
             if abs(moved_by) < 0.01:
                 pause = SCALE_STEP_PAUSE
-        model = MemoryModel(memory, preconditioner(problem, x), frozen=problem.fixed)
+        solve_model = preconditioner(problem, x)
+        model = MemoryModel(memory, solve_model, frozen=problem.fixed)
+
+        def accept(z: np.ndarray, g: np.ndarray, with_model: Callable = solve_model) -> bool:
+            return short_step(z, g, with_model)
+
         if problem.n_eta:
             eta = problem.eta_of(x)
             rated = problem.star @ x[problem.sl_theta]
@@ -206,6 +244,7 @@ def minimize_posterior(
             f0=(value, grad, grad, x),
             should_stop=should_stop,
             first_step=first_step,
+            accept=accept,
         )
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
             return x, steps, "numerical", r_theta, r_noise

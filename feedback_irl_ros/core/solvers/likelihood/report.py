@@ -11,12 +11,10 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.linalg import cho_solve
 from scipy.special import expit, ndtr
 
-from .curvature import recent_curvature
-from .priors import LOGIT_BOUND, log_diff_sigmoid
+from .predictive import PredictorCovariance, expected_sigmoid
+from .priors import LOGIT_BOUND
 
 if TYPE_CHECKING:
     from .objective import Terms
@@ -84,25 +82,9 @@ def surprises(
     candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
     if not any(c.size for c in candidates.values()):
         return []
-    cov, cov_cross, cov_eta = reward_covariance(problem, x)
+    post = PredictorCovariance(problem, x)
     theta = x[problem.sl_theta]
     found: list[tuple[str, int, float, float]] = []
-
-    def variance(rows: sp.csr_matrix) -> np.ndarray:
-        dense = rows.toarray()
-        return np.einsum("ij,jk,ik->i", dense, cov, dense)
-
-    def cut_distance_variance(rows: sp.csr_matrix, cut: np.ndarray) -> np.ndarray:
-        """Variance of ``eta_cut - r`` per row (0 where the cut is infinite): the cut points move
-        with ``theta`` (a reward shifted by a constant shifts the cut points with it, so their
-        distance to the rewards is far better known than either)."""
-        out = variance(rows)
-        finite = (cut >= 0) & (cut < problem.n_eta)
-        c = np.clip(cut, 0, max(problem.n_eta - 1, 0))
-        if problem.n_eta:
-            cross = np.asarray((rows @ cov_cross)[np.arange(rows.shape[0]), c]).ravel()
-            out = out + cov_eta[c, c] - 2.0 * cross
-        return np.where(finite, np.maximum(out, 0.0), 0.0)
 
     def noise_of(
         block: slice, group: np.ndarray, idx: np.ndarray
@@ -122,8 +104,11 @@ def surprises(
         idx = candidates["preference"]
         beta, eps = noise_of(problem.sl_pref, problem.pref_group, idx)
         rows = problem.pref[idx]
-        z = beta * (rows @ theta) / np.sqrt(1.0 + np.pi * beta**2 * variance(rows) / 8.0)
-        rational = (1 - eps) * expit(z)
+        z = beta * (rows @ theta)
+        v = post.predictor_variance(
+            rows, beta, z, None, problem.sl_pref.start + 2 * problem.pref_group[idx]
+        )
+        rational = (1 - eps) * expected_sigmoid(z, np.sqrt(v))
         p = eps / 2 + rational
         flag_lapses("preference", idx, p, rational)
     if candidates["star_rating"].size:
@@ -133,22 +118,23 @@ def surprises(
         cuts = np.concatenate([[-np.inf], problem.eta_of(x), [np.inf]])
         r = rows @ theta
         level = problem.star_level[idx]
+        beta_cols = problem.sl_star.start + 2 * problem.star_group[idx]
         # the cut above is eta[level], the one below eta[level - 1] (-inf and +inf at the ends)
-        shrink_a = 1.0 / np.sqrt(1.0 + np.pi * beta**2 * cut_distance_variance(rows, level) / 8.0)
-        shrink_b = 1.0 / np.sqrt(
-            1.0 + np.pi * beta**2 * cut_distance_variance(rows, level - 1) / 8.0
-        )
         with np.errstate(invalid="ignore"):
-            a = np.where(
-                np.isfinite(cuts[level + 1]), beta * (cuts[level + 1] - r) * shrink_a, np.inf
-            )
-            b = np.where(np.isfinite(cuts[level]), beta * (cuts[level] - r) * shrink_b, -np.inf)
-        rational = (1 - eps) * np.exp(log_diff_sigmoid(a, b))
+            a = beta * (cuts[level + 1] - r)
+            b = beta * (cuts[level] - r)
+        upper = expected_sigmoid(
+            a, np.sqrt(post.predictor_variance(-rows, beta, a, level, beta_cols))
+        )
+        lower = expected_sigmoid(
+            b, np.sqrt(post.predictor_variance(-rows, beta, b, level - 1, beta_cols))
+        )
+        rational = (1 - eps) * np.maximum(upper - lower, 0.0)
         p = eps / problem.n_levels + rational
         flag_lapses("star_rating", idx, p, rational)
     if candidates["oracle"].size:
         idx = candidates["oracle"]
-        total = np.sqrt(oracle_sigma[idx] ** 2 + variance(problem.oracle[idx]))
+        total = np.sqrt(oracle_sigma[idx] ** 2 + post.reward_variance(problem.oracle[idx]))
         tail = 2.0 * ndtr(-np.abs(terms.res_oracle[idx]) / total)
         for i, t in zip(idx, tail):
             if t < ORACLE_CONFLICT_P:
@@ -161,23 +147,11 @@ def reward_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:
     """The Laplace covariance of ``theta`` and the cut points, from ``M^-1`` (:func:`.curvature.gauss_newton`).
 
     Returns ``(cov_theta, cov_theta_eta, cov_eta)``: the covariance of ``theta``, its
-    cross-covariance with the cut points ``eta`` (``(K, L-1)``) and theirs (``(L-1, L-1)``), the
-    cut points' by the Jacobian of ``eta`` in its variables (``eta_0`` and the log gaps).
+    cross-covariance with the cut points ``eta`` (``(K, L-1)``) and theirs (``(L-1, L-1)``).
     """
-    model = recent_curvature(problem, x)
-    k, sl = problem.n_features, problem.sl_eta
-    cols = np.r_[0:k, sl.start : sl.stop]
-    if model.factor is None:
-        inverse = np.linalg.pinv(model.matrix)[:, cols]
-    else:
-        rhs = np.zeros((model.matrix.shape[0], cols.size))
-        rhs[cols, np.arange(cols.size)] = 1.0
-        inverse = cho_solve(model.factor, rhs, check_finite=False)
-    jac = problem.eta_jacobian(x)
-    cov_theta = inverse[:k, :k]
-    cov_theta_eta = inverse[:k, k:] @ jac.T
-    cov_eta = jac @ inverse[sl, k:] @ jac.T
-    return cov_theta, cov_theta_eta, cov_eta
+    post = PredictorCovariance(problem, x)
+    k, n = post.k, post.n_eta
+    return post.cov[:k, :k], post.cov[:k, k : k + n], post.cov[k : k + n, k : k + n]
 
 
 def violations(problem: LikelihoodProblem, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:

@@ -130,6 +130,7 @@ def solve_likelihood(
             should_stop=should_stop,
             callback=callback,
             iteration_offset=offset,
+            step_tolerance=settings.eps_abs + settings.eps_rel,
         )
 
     warmup_steps = 0
