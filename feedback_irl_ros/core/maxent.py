@@ -24,7 +24,9 @@ import scipy.sparse as sp
 from .mdp import MDP
 
 __all__ = [
+    "DemonstratedChoices",
     "SoftValues",
+    "demonstrated_choices",
     "demonstration_fisher",
     "demonstration_nll",
     "expected_feature_counts",
@@ -341,21 +343,50 @@ def feature_step_covariance(mdp: MDP, theta: np.ndarray) -> np.ndarray:
     return cov
 
 
-def demonstration_fisher(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> np.ndarray:
-    """Fisher information of the causal demonstration likelihood :func:`demonstration_nll`.
+@dataclass(frozen=True)
+class DemonstratedChoices:
+    """The successor features of every demonstrated choice: what their Fisher information is built from.
 
-    ``sum_t sum_s e_t(s) Cov_{a ~ pi_t(.|s)}[F_t(s, a)]``, where ``e_t(s)`` counts the
-    demonstrations in state ``s`` at step ``t`` and ``F_t(s, a) = d Q_t(s, a) / d theta`` are the
-    successor features (the expected feature counts from step ``t`` on after taking ``a`` in
-    ``s``).  It is the Gauss-Newton part of the likelihood's Hessian: the Hessian is this plus
-    terms weighted by how far each demonstrated action's successor distribution is from the
-    policy's, which vanish in expectation.  Unlike a covariance of the policy's own visitation
-    from the initial distribution, it has curvature only where the demonstrated choices
-    depend on ``theta``: a state that no demonstration can reach carries none, as in the
-    likelihood itself.
+    Attributes
+    ----------
+    successors : (n, A, K) ndarray
+        ``F_t(s, a) = d Q_t(s, a) / d theta`` for each of the ``n`` demonstrated (step, state) pairs
+        and every action: the expected feature counts from step ``t`` on after taking ``a`` in ``s``.
+    policy : (n, A) ndarray
+        ``pi_t(. | s)`` at those pairs.
+    counts : (n,) ndarray
+        ``e_t(s)``, how many demonstrations were there.
+    """
 
-    One backward sweep of the successor features (``F_bar_t = phi_bar_t + P_pi F_bar_{t+1}``,
-    ``(S, K)`` dense) and one product of the demonstrated states' rows.
+    successors: np.ndarray
+    policy: np.ndarray
+    counts: np.ndarray
+
+    def fisher(self) -> np.ndarray:
+        """``sum_t sum_s e_t(s) Cov_{a ~ pi_t(.|s)}[F_t(s, a)]``, ``(K, K)``, symmetric positive semi-definite."""
+        k = self.successors.shape[2]
+        if not self.counts.size:
+            return np.zeros((k, k))
+        w = self.policy
+        centred = self.successors - np.einsum("na,nak->nk", w, self.successors)[:, None, :]
+        rows = (centred * np.sqrt(w * self.counts[:, None])[:, :, None]).reshape(-1, k)
+        return rows.T @ rows  # symmetric: numpy computes a.T @ a as a rank-k update
+
+    def value_change(self, d_theta: np.ndarray) -> float:
+        """The largest change of a demonstrated choice's soft value ``Q_t(s, a)`` for a step
+        ``d_theta``, to first order: how far the policy those choices see has moved."""
+        if not self.counts.size:
+            return 0.0
+        return float(np.abs(self.successors @ d_theta).max())
+
+
+def demonstrated_choices(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> DemonstratedChoices:
+    """The successor features of the demonstrated (step, state) pairs under the policy of ``theta``.
+
+    They come from one sweep: backward over every state (``F_bar_t = phi_bar_t + P_pi
+    F_bar_{t+1}``, ``(S, K)`` dense), or, with state-only features and fewer successors of
+    demonstrated states than half the features (a few demonstrations), forward from those
+    successors alone.
 
     Parameters
     ----------
@@ -364,45 +395,123 @@ def demonstration_fisher(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> np.
     visits : (T, S, A) ndarray
         Demonstrated (step, state, action) counts (weights may be fractional); only their
         per-state sums ``e_t(s)`` matter.
+    """
+    ops = _pass_for(mdp)
+    n_a, horizon, k = mdp.n_actions, mdp.horizon, mdp.n_features
+    policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
+    at_state = np.asarray(visits, dtype=np.float64).sum(axis=2)
+    visited = [np.flatnonzero(at_state[t]) for t in range(horizon)]
+    # the successors of each step's demonstrated states: where F_bar_{t+1} is needed
+    successors = [
+        np.unique(ops.p[_state_actions(states, n_a)].indices)
+        if states.size and t + 1 < horizon
+        else np.zeros(0, np.int64)
+        for t, states in enumerate(visited)
+    ]
+    if ops.state_only and sum(map(len, successors)) < k // 2:
+        succ = _successor_features_forward(mdp, ops, policy, visited, successors)
+    else:
+        succ = _successor_features_backward(mdp, ops, policy, visited)
+    steps = [t for t, states in enumerate(visited) if states.size]
+    if not steps:
+        return DemonstratedChoices(np.zeros((0, n_a, k)), np.zeros((0, n_a)), np.zeros(0))
+    return DemonstratedChoices(
+        successors=np.concatenate([succ[t] for t in steps]),
+        policy=np.concatenate([policy[t][visited[t]] for t in steps]),
+        counts=np.concatenate([at_state[t, visited[t]] for t in steps]),
+    )
+
+
+def demonstration_fisher(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> np.ndarray:
+    """Fisher information of the causal demonstration likelihood :func:`demonstration_nll`.
+
+    ``sum_t sum_s e_t(s) Cov_{a ~ pi_t(.|s)}[F_t(s, a)]``, where ``e_t(s)`` counts the
+    demonstrations in state ``s`` at step ``t`` and ``F_t(s, a)`` are the successor features
+    (:func:`demonstrated_choices`).  It is the Gauss-Newton part of the likelihood's Hessian: the
+    Hessian is this plus terms weighted by how far each demonstrated action's successor
+    distribution is from the policy's, which vanish in expectation.  Unlike a covariance of the
+    policy's own visitation from the initial distribution, it has curvature only where the
+    demonstrated choices depend on ``theta``: a state that no demonstration can reach carries
+    none, as in the likelihood itself.
 
     Returns
     -------
     (K, K) ndarray
         Symmetric positive semi-definite.
     """
-    ops = _pass_for(mdp)
+    return demonstrated_choices(mdp, theta, visits).fisher()
+
+
+def _state_actions(states: np.ndarray, n_actions: int) -> np.ndarray:
+    """The transition rows ``s * A + a`` of ``states``, all actions, state by state."""
+    return (states[:, None] * n_actions + np.arange(n_actions)).ravel()
+
+
+def _successor_features_backward(
+    mdp: MDP, ops: _Pass, policy: np.ndarray, visited: list[np.ndarray]
+) -> dict[int, np.ndarray]:
+    """``F_t(s, a)`` of the ``visited[t]`` states, ``(n_t, A, K)`` per step, by one backward sweep of
+    ``F_bar`` over every state."""
     n_s, n_a, horizon, k = mdp.n_states, mdp.n_actions, mdp.horizon, mdp.n_features
-    policy = soft_value_iteration(mdp, mdp.reward(theta)).policy
-    at_state = np.asarray(visits, dtype=np.float64).sum(axis=2)
     feats = ops.feats.toarray() if sp.issparse(ops.feats) else np.asarray(ops.feats)
     mixing = ops.mixing(n_a)
-    rows: list[np.ndarray] = []
+    out: dict[int, np.ndarray] = {}
     later: np.ndarray | None = None  # F_bar_{t+1}, (S, K)
     for t in range(horizon - 1, -1, -1):
-        pi = policy[t]
-        states = np.flatnonzero(at_state[t])
+        pi, states = policy[t], visited[t]
         if states.size:
-            sa = (states[:, None] * n_a + np.arange(n_a)).ravel()
+            sa = _state_actions(states, n_a)
             succ = np.zeros((sa.size, k)) if later is None else np.asarray(ops.p[sa] @ later)
             if not ops.state_only:  # a state-only feature is the same for every action
                 succ += feats[sa]
-            succ = succ.reshape(states.size, n_a, k)
-            w = pi[states]
-            centred = succ - np.einsum("na,nak->nk", w, succ)[:, None, :]
-            rows.append(
-                (centred * np.sqrt(w * at_state[t, states][:, None])[:, :, None]).reshape(-1, k)
-            )
-        if t > 0 and at_state[:t].any():
+            out[t] = succ.reshape(states.size, n_a, k)
+        if t > 0 and any(v.size for v in visited[:t]):
             base = (
                 feats
                 if ops.state_only
                 else np.einsum("sa,sak->sk", pi, feats.reshape(n_s, n_a, k))
             )
             later = base.copy() if later is None else base + mixing.matrix(pi) @ later
-    if not rows:
-        return np.zeros((k, k))
-    stacked = np.concatenate(rows)
-    return stacked.T @ stacked  # symmetric: numpy computes a.T @ a as a rank-k update
+    return out
+
+
+def _successor_features_forward(
+    mdp: MDP,
+    ops: _Pass,
+    policy: np.ndarray,
+    visited: list[np.ndarray],
+    successors: list[np.ndarray],
+) -> dict[int, np.ndarray]:
+    """As :func:`_successor_features_backward` for state-only features, by propagating the state
+    distributions from each successor ``successors[t]`` at step ``t + 1`` forward: their sum over
+    the remaining steps, times the features, is ``F_bar_{t+1}`` there."""
+    n_s, n_a, horizon, k = mdp.n_states, mdp.n_actions, mdp.horizon, mdp.n_features
+    mixing = ops.mixing(n_a)
+    first = np.cumsum([0] + [len(j) for j in successors])  # column of each step's first start
+    spread = np.zeros((n_s, int(first[-1])))  # each start's state distribution at the current step
+    occupancy = np.zeros_like(spread)
+    begun = [t + 1 for t, j in enumerate(successors) if j.size]
+    for tau in range(min(begun, default=horizon), horizon):
+        t = tau - 1
+        if successors[t].size:  # the starts of step tau: one-hot at their states
+            spread[successors[t], np.arange(first[t], first[t + 1])] = 1.0
+        occupancy += spread
+        if tau + 1 < horizon:
+            spread = mixing.matrix(policy[tau]).T @ spread
+    later = np.asarray(ops.feats_t @ occupancy).T  # F_bar at every start, (starts, K)
+    out: dict[int, np.ndarray] = {}
+    for t, states in enumerate(visited):
+        if not states.size:
+            continue
+        sa = _state_actions(states, n_a)
+        if successors[t].size:
+            local = ops.p[sa][:, successors[t]]
+            out[t] = np.asarray(local @ later[first[t] : first[t + 1]]).reshape(
+                states.size, n_a, k
+            )
+        else:  # the last step: nothing follows
+            out[t] = np.zeros((states.size, n_a, k))
+    return out
 
 
 def policy_for_reward(mdp: MDP, theta: np.ndarray) -> np.ndarray:

@@ -106,3 +106,23 @@ def test_the_step_length_is_relative_to_the_reward_scale_and_each_noise_paramete
     error_rate = problem.sl_pref.start + 1  # logit eps, relative to its own size
     x[error_rate], step[3], step[error_rate] = -4.0, 0.0, 0.02
     assert step_length(problem, x, step) == pytest.approx(0.005)
+
+
+def test_the_demonstrations_block_is_reused_near_where_it_was_built(demonstrations_only):
+    from feedback_irl_ros.core.solvers.likelihood.curvature import DEMO_CURVATURE_REUSE
+
+    mdp, fb = demonstrations_only
+    problem = LikelihoodProblem(mdp, fb, 0.001)
+    x = np.full(problem.size, 1.0)
+    first = problem.gauss_newton(x)
+    built = problem._demo_block
+    assert built is not None
+    near = x.copy()
+    near[0] += 0.2 * DEMO_CURVATURE_REUSE / mdp.horizon  # moves no choice's value by 0.2 of it
+    problem.gauss_newton(near)
+    assert problem._demo_block is built
+    far = x + 1.0
+    far[0] += 5.0
+    problem.gauss_newton(far)
+    assert problem._demo_block is not built
+    np.testing.assert_allclose(problem.gauss_newton(x), first, rtol=1e-12, atol=1e-12)

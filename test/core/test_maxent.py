@@ -347,3 +347,18 @@ def test_the_demonstration_fisher_sees_only_the_demonstrated_choices():
     last = np.zeros_like(visits)
     last[-1, 5, 2] = 1.0
     assert not demonstration_fisher(mdp, theta, last).any()
+
+
+def test_a_demonstrated_choice_value_change_is_the_first_order_change_of_its_soft_value():
+    from feedback_irl_ros.core.maxent import demonstrated_choices
+
+    mdp = random_sa_mdp(7)
+    rng = np.random.default_rng(8)
+    theta, step = rng.normal(size=mdp.n_features), 1e-6 * rng.normal(size=mdp.n_features)
+    visits = np.zeros((mdp.horizon, mdp.n_states, mdp.n_actions))
+    visits[0, 2, 1] = visits[3, 4, 0] = 1.0
+    choices = demonstrated_choices(mdp, theta, visits)
+    q0 = soft_value_iteration(mdp, mdp.reward(theta)).q
+    q1 = soft_value_iteration(mdp, mdp.reward(theta + step)).q
+    moved = np.abs(q1[[0, 3], [2, 4]] - q0[[0, 3], [2, 4]]).max()
+    assert choices.value_change(step) == pytest.approx(moved, rel=1e-4)

@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit
 
-from ...maxent import demonstration_fisher, feature_step_covariance
+from ...maxent import DemonstratedChoices, demonstrated_choices, feature_step_covariance
 from .objective import row_error_rates
 from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
 from .screening import SATURATION, screen_at
@@ -23,7 +23,15 @@ from .screening import SATURATION, screen_at
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["MIN_CURVATURE", "Curvature", "curvature", "gauss_newton", "recent_curvature"]
+__all__ = [
+    "DEMO_CURVATURE_REUSE",
+    "MIN_CURVATURE",
+    "Curvature",
+    "DemonstrationBlock",
+    "curvature",
+    "gauss_newton",
+    "recent_curvature",
+]
 
 
 @dataclass
@@ -102,6 +110,38 @@ def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     return curvature(problem, x)
 
 
+#: The demonstrations' Fisher block is reused while no demonstrated choice's soft value moved by more
+#: than this since it was built (their log-probabilities then moved by at most twice it): a build costs
+#: 0.25 s at 32x32 with 50 demonstrations (docs/decisions/001-demonstration-curvature.md).
+DEMO_CURVATURE_REUSE = 0.5
+
+
+def _demonstration_block(problem: LikelihoodProblem, theta: np.ndarray) -> np.ndarray:
+    """The demonstrations' Fisher information at ``theta``, or the one last built near it."""
+    cached = problem._demo_block
+    if (
+        cached is not None
+        and cached.demonstrations == problem.n_trajectory_demos
+        and cached.choices.value_change(theta - cached.theta) <= DEMO_CURVATURE_REUSE
+    ):
+        return cached.block
+    choices = demonstrated_choices(problem.mdp, theta, problem.visits)
+    problem._demo_block = DemonstrationBlock(
+        theta.copy(), problem.n_trajectory_demos, choices, choices.fisher()
+    )
+    return problem._demo_block.block
+
+
+@dataclass
+class DemonstrationBlock:
+    """The demonstrations' curvature block and what it was built for (reused near it)."""
+
+    theta: np.ndarray
+    demonstrations: int
+    choices: DemonstratedChoices
+    block: np.ndarray
+
+
 def _error_rate_curvature(eps: np.ndarray, squares: np.ndarray, firsts: np.ndarray) -> np.ndarray:
     """The answers' curvature in each source's ``logit eps``, where it is positive.
 
@@ -149,11 +189,14 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     diag = np.zeros(n)
     diag[:k] = problem.l2
     demo_block = None
-    if problem.n_trajectory_demos:  # the demonstrated choices' Fisher information
-        demo_block = demonstration_fisher(problem.mdp, theta, problem.visits)
-    if problem.n_count_demos:  # the dual's curvature, without its cross-step terms
-        count_block = problem.n_count_demos * feature_step_covariance(problem.mdp, theta)
-        demo_block = count_block if demo_block is None else demo_block + count_block
+    if problem.n_trajectory_demos and not problem.rough_demonstrations:
+        demo_block = _demonstration_block(problem, theta)  # the demonstrated choices' Fisher
+    rough = problem.n_count_demos + (
+        problem.n_trajectory_demos if problem.rough_demonstrations else 0
+    )
+    if rough:  # the dual's curvature, without its cross-step terms
+        rough_block = rough * feature_step_covariance(problem.mdp, theta)
+        demo_block = rough_block if demo_block is None else demo_block + rough_block
     if demo_block is not None:
         diag[:k] += 1e-6
     a_log, a_eps = EPS_PRIOR

@@ -305,11 +305,13 @@ def _phase(
     fixed (and the ``trusted`` answers, if any, without lapse terms), then the problem as it was.
 
     Returns ``(x, steps, reason)``.  The curvature cache and the screen are dropped before and after:
-    both depend on what is trusted.
+    both depend on what is trusted.  The demonstrations' curvature is the rough one
+    (:attr:`~.problem.LikelihoodProblem.rough_demonstrations`).
     """
     saved = problem.fixed.copy()
     problem.fixed, problem.trusted = saved | held, trusted
     problem._last_curvature, problem._screen = None, None
+    problem.rough_demonstrations = True
     try:
         x, steps, reason, _, _ = minimize_posterior(
             problem,
@@ -322,6 +324,7 @@ def _phase(
             should_stop=should_stop,
         )
     finally:
+        problem.rough_demonstrations = False
         problem.fixed, problem.trusted = saved, None
         problem._last_curvature, problem._screen = None, None
     return x, steps, reason

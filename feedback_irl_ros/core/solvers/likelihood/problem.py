@@ -96,6 +96,11 @@ class LikelihoodProblem:
             None  # the last model built (:mod:`.curvature`)
         )
         self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
+        #: Model the demonstrations' curvature by the policy's per-step feature covariance instead of
+        #: their Fisher information (:func:`.curvature.gauss_newton`): cheap, and too stiff where
+        #: demonstrations are few, which the warm-up phases do not mind (they only find the basin,
+        #: their steps held by the walls of confident answers).
+        self.rough_demonstrations = False
         #: The trusted preferences and ratings (a mask over each kind's rows), or None: a trusted
         #: answer has no lapse term (plain Bradley-Terry and ordered logit), and a screen never
         #: freezes it on the wrong side of its decision (its loss grows there).  Set, with the
@@ -109,6 +114,8 @@ class LikelihoodProblem:
         k = self.n_features
         self.visits = np.zeros((self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions))
         self._demo_lists = 0  # demonstrations with steps counted into ``visits``
+        #: The demonstrations' curvature block (:func:`.curvature.gauss_newton` reuses it near its theta).
+        self._demo_block: _curvature.DemonstrationBlock | None = None
         self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
         self.levels = np.zeros(0)
         self._star_level = np.zeros(0, dtype=np.int64)
