@@ -15,6 +15,8 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
@@ -25,7 +27,7 @@
   <!-- From pip, not rosdep (requirements.txt, see the README's workspace section): mcap, rosbags,
        referencing and threadpoolctl have no rosdep key, and Ubuntu 24.04's python3-jsonschema (4.10.3)
        predates the `referencing` API (jsonschema >= 4.18) that the message validation uses. Every key above is checked
-       against rosdistro Jazzy by test/test_package_xml.py. -->
+       against rosdistro Jazzy by test/ros/test_package_xml.py. -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>

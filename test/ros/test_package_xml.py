@@ -25,6 +25,9 @@ JAZZY_KEYS: dict[str, str] = {
     "std_msgs": _DISTRIBUTION.format("common_interfaces", "5.3.6-1"),
     "std_srvs": _DISTRIBUTION.format("common_interfaces", "5.3.6-1"),
     "diagnostic_msgs": _DISTRIBUTION.format("common_interfaces", "5.3.6-1"),
+    # looked up at ros/rosdistro 0006cdad667d: the repository's packages include both
+    "rcl_interfaces": _DISTRIBUTION.format("rcl_interfaces", "2.0.3-1"),
+    "builtin_interfaces": _DISTRIBUTION.format("rcl_interfaces", "2.0.3-1"),
     "launch": _DISTRIBUTION.format("launch", "3.4.9-1"),
     "launch_ros": _DISTRIBUTION.format("launch_ros", "0.26.10-1"),
     "ament_index_python": _DISTRIBUTION.format("ament_index", "1.8.1-1"),
@@ -131,3 +134,39 @@ def test_requirements_txt_has_no_ros_packages():
     assert all(
         n.startswith("ros-jazzy-") for n in _requirement_names(REPO / "requirements-ros.txt")
     )
+
+
+def _imported_top_level_modules(paths: list[Path]) -> set[str]:
+    names = set()
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names.update(alias.name.split(".")[0] for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+    return names
+
+
+#: Import names of the PyPI distributions of setup.py that differ from the distribution's name.
+IMPORT_NAME = {"pyyaml": "yaml", "mcap-ros2-support": "mcap_ros2"}
+
+
+def test_every_ros_package_the_code_imports_is_declared():
+    import sys
+
+    sources = [*(REPO / "feedback_irl_ros").rglob("*.py"), *(REPO / "launch").glob("*.py")]
+    imported = _imported_top_level_modules(sources)
+    pip = {
+        IMPORT_NAME.get(_name(r), _name(r).replace("-", "_"))
+        for group in _setup_requirements().values()
+        for r in group
+    }
+    ros = imported - set(sys.stdlib_module_names) - pip - {"feedback_irl_ros"}
+    assert {
+        "rclpy",
+        "std_msgs",
+        "rcl_interfaces",
+        "builtin_interfaces",
+    } <= ros  # the scan sees them
+    declared = {key for tag, key in _depends() if tag in ("depend", "exec_depend")}
+    assert not ros - declared, f"imported but not in package.xml: {sorted(ros - declared)}"
