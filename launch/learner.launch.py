@@ -9,27 +9,64 @@ Usage::
 The node is ``feedback_irl`` (executable ``learner``), configured from
 ``config/learner.yaml`` (``params_file:=`` to use another file); the
 arguments below override that file.  ``store_path`` / ``record_path`` take
-``none`` for "off" (``store_path:=default`` is the XDG default location).
+``none`` for "off" (``store_path:=default`` is the node's own default store).
+
+This file imports only ``launch``, ``launch_ros`` and the standard library:
+``ros2`` from apt runs it with ``/usr/bin/python3``, which sees neither the
+package's pip dependencies nor, in a venv workspace, the package.  The
+arguments' defaults and descriptions are read from ``config/learner.yaml``, the
+file ``scripts/gen_params.py`` writes from the node's parameter table, found
+beside this file (``../config``): that is the installed copy when ``ros2
+launch`` runs the installed file (plain or ``--symlink-install``: the path is
+not resolved, so it stays in the install space), and the source tree's when the
+file is run from a checkout, with no ament index needed in either case.
 """
 
+import json
 import os
+import re
 
-from ament_index_python.packages import get_package_share_directory
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 
-from feedback_irl_ros.learner.parameters import PARAMETERS
 from launch import LaunchDescription
+
+#: The parameters of the node that are also arguments of this file.
+OVERRIDES = ("mdp", "store_path", "record_path")
+
+_VALUE_LINE = re.compile(r"    (\w+): (.*)")
+
+
+def read_learner_yaml(path: str) -> dict:
+    """``{name: (default, description)}`` of a generated ``config/learner.yaml``.
+
+    The generator writes each parameter as one line ``    name: value``, whose
+    value is a JSON scalar too, under the comment lines of its description;
+    this reads that layout, and nothing more general, with the standard library.
+    """
+    entries, comments = {}, []
+    with open(path, encoding="utf-8") as lines:
+        for line in lines:
+            line = line.rstrip("\n")
+            if line.startswith("    # "):
+                comments.append(line[len("    # ") :])
+                continue
+            match = _VALUE_LINE.fullmatch(line)
+            if match:
+                entries[match.group(1)] = (json.loads(match.group(2)), " ".join(comments))
+            comments = []
+    return entries
 
 
 def generate_launch_description() -> LaunchDescription:
     """The learner node with its parameters file and the overriding arguments."""
     # a plain path (not a substitution), so that `ros2 launch ... --show-args` prints it
-    default_params = os.path.join(
-        get_package_share_directory("feedback_irl_ros"), "config", "learner.yaml"
+    default_params = os.path.normpath(
+        os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "config", "learner.yaml")
     )
+    table = read_learner_yaml(default_params)
     arguments = [
         DeclareLaunchArgument(
             "namespace", default_value="", description="ROS namespace of the learner"
@@ -39,21 +76,11 @@ def generate_launch_description() -> LaunchDescription:
             default_value=default_params,
             description="YAML parameters file of the learner",
         ),
-        # defaults and descriptions from the node's parameter table
-        DeclareLaunchArgument(
-            "mdp",
-            default_value=str(PARAMETERS["mdp"].default),
-            description=PARAMETERS["mdp"].description,
-        ),
-        DeclareLaunchArgument(
-            "store_path",
-            default_value=str(PARAMETERS["store_path"].default),
-            description=PARAMETERS["store_path"].description,
-        ),
-        DeclareLaunchArgument(
-            "record_path",
-            default_value="none",
-            description="rosbag2 directory to record into, or 'none'",
+        *(
+            DeclareLaunchArgument(
+                name, default_value=str(table[name][0]), description=table[name][1]
+            )
+            for name in OVERRIDES
         ),
     ]
     learner = Node(
@@ -64,9 +91,8 @@ def generate_launch_description() -> LaunchDescription:
         parameters=[
             LaunchConfiguration("params_file"),
             {
-                "mdp": ParameterValue(LaunchConfiguration("mdp"), value_type=str),
-                "store_path": ParameterValue(LaunchConfiguration("store_path"), value_type=str),
-                "record_path": ParameterValue(LaunchConfiguration("record_path"), value_type=str),
+                name: ParameterValue(LaunchConfiguration(name), value_type=str)
+                for name in OVERRIDES
             },
         ],
         output="screen",

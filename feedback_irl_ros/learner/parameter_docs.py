@@ -7,6 +7,7 @@ stale); a test compares them with the table.  The README table sits between
 
 from __future__ import annotations
 
+import json
 import textwrap
 from collections.abc import Sequence
 
@@ -38,15 +39,18 @@ _YAML_HEADER = """\
 
 
 def yaml_value(value: str | float | int | bool) -> str:
-    """A default as a YAML scalar that both yaml-cpp (ROS) and PyYAML read with its type.
+    """A default as a YAML scalar that rcl's parser and PyYAML read with its type, and that is JSON too.
 
     Doubles always carry a decimal point (``1.0``, ``1.0e-4``: without one, PyYAML reads
-    ``1e-4`` as a string and ROS ``1`` as an integer).
+    ``1e-4`` as a string and ROS ``1`` as an integer).  Every scalar written is also a
+    JSON value (strings in JSON's double quotes, which YAML reads alike), so that the
+    launch files read the defaults with the standard library alone
+    (``launch/learner.launch.py``).
     """
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(value)
     if isinstance(value, int):
         return str(value)
     return format_default(value)
