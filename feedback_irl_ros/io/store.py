@@ -36,8 +36,12 @@ its own transaction and is committed when the call returns:
   be rolled back after a power cut.  NORMAL is therefore only acceptable
   when the feedback source can re-send (idempotent ``item_id``).
 
-One process should write a store at a time (the node); other processes may
-read it.  The in-memory per-kind counters assume this single writer.
+One learner uses a store at a time: the in-memory per-kind counters and
+sequence numbers assume a single writer.  :class:`FeedbackStore` holds an
+exclusive lock on ``<store>.lock`` while it is open (:mod:`.store_lock`; the
+kernel releases it when the process dies, ``kill -9`` included) and refuses a
+store that another open :class:`FeedbackStore` holds, in this process or in
+another, with :class:`StoreLockedError`.
 """
 
 from __future__ import annotations
@@ -58,16 +62,22 @@ from typing import Any
 
 import numpy as np
 
+from .store_lock import LockHeld, StoreLock
+
 __all__ = [
     "SCHEMA_VERSION",
+    "STORE_FILE_NAME",
     "FeedbackStore",
     "MDPSignature",
     "StoreCorruptError",
     "StoreError",
+    "StoreLockedError",
     "StoreMismatchError",
     "StoreWarning",
     "StoredItem",
+    "data_directory",
     "default_store_path",
+    "legacy_default_store_path",
 ]
 
 #: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``;
@@ -129,6 +139,10 @@ class StoreMismatchError(StoreError):
 
 class StoreCorruptError(StoreError):
     """The file is not a (complete, consistent) feedback store."""
+
+
+class StoreLockedError(StoreError):
+    """Another open store (another learner) holds this store's lock; the message says who."""
 
 
 class StoreWarning(UserWarning):
@@ -197,14 +211,45 @@ class StoredItem:
     reduced: bytes | None = None
 
 
-def default_store_path() -> Path:
-    """``$XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3`` (default ``~/.local/share``).
+#: The file name of a default store, in its node's directory.
+STORE_FILE_NAME = "feedback.sqlite3"
+
+
+def data_directory() -> Path:
+    """``$XDG_DATA_HOME/feedback_irl_ros`` (default ``~/.local/share/feedback_irl_ros``).
 
     Per the XDG base-directory spec a relative or empty ``XDG_DATA_HOME`` is ignored.
     """
     base = os.environ.get("XDG_DATA_HOME", "")
     root = Path(base) if base and os.path.isabs(base) else Path.home() / ".local" / "share"
-    return root / "feedback_irl_ros" / "feedback.sqlite3"
+    return root / "feedback_irl_ros"
+
+
+def default_store_path(node: str) -> Path:
+    """The default store of the node with fully qualified name ``node``: one directory per name.
+
+    ``/feedback_irl`` -> ``<data>/feedback_irl/feedback.sqlite3``, ``/robot1/feedback_irl`` ->
+    ``<data>/robot1/feedback_irl/feedback.sqlite3`` (``<data>`` is :func:`data_directory`).  ROS
+    name tokens hold only letters, digits and underscores, so two names never share a directory
+    and no name reaches outside ``<data>``; a name that is not such a fully qualified name is refused.
+
+    Raises
+    ------
+    ValueError
+        ``node`` is not an absolute ROS name (``/ns/name``).
+    """
+    tokens = node.split("/")
+    if not node.startswith("/") or not all(
+        t and (t[0].isalpha() or t[0] == "_") and t.replace("_", "").isalnum() and t.isascii()
+        for t in tokens[1:]
+    ):
+        raise ValueError(f"not a fully qualified node name: {node!r}")
+    return data_directory().joinpath(*tokens[1:], STORE_FILE_NAME)
+
+
+def legacy_default_store_path() -> Path:
+    """``<data>/feedback.sqlite3``: the default store of every learner before stores were per node."""
+    return data_directory() / STORE_FILE_NAME
 
 
 def _check_sqlite_header(path: Path) -> None:
@@ -259,9 +304,14 @@ class FeedbackStore:
     verify : bool
         Run ``PRAGMA quick_check`` on open (default).  It reads the whole file,
         which costs about a second per few hundred MB.
+    owner : str
+        Who opens it (a node's fully qualified name), named to whoever is refused the store
+        while this one holds it.
 
     Raises
     ------
+    StoreLockedError
+        Another open store holds it (another learner; see the module docstring).
     StoreMismatchError
         The store was created for another MDP; the message names each
         differing field with the stored and the given value.
@@ -284,6 +334,7 @@ class FeedbackStore:
         *,
         synchronous: str = "FULL",
         verify: bool = True,
+        owner: str = "",
     ) -> None:
         self.path = Path(path).expanduser()
         self.signature = signature
@@ -295,6 +346,7 @@ class FeedbackStore:
         self.synchronous = sync
         self._lock = threading.Lock()
         self._conn: sqlite3.Connection | None = None
+        self._file_lock: StoreLock | None = None
         self._counts: dict[str, int] = {}
         self._max_seq = 0
         #: The schema version this store had before it was migrated on open (None: it was current).
@@ -304,11 +356,12 @@ class FeedbackStore:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise StoreError(f"{self.path}: cannot create the store directory: {exc}") from exc
-        if self.path.exists():
-            if not self.path.is_file():
-                raise StoreError(f"{self.path}: exists and is not a regular file")
-            _check_sqlite_header(self.path)
+        if self.path.exists() and not self.path.is_file():
+            raise StoreError(f"{self.path}: exists and is not a regular file")
+        self._take_lock(owner)
         try:
+            if self.path.exists():
+                _check_sqlite_header(self.path)
             self._conn = sqlite3.connect(
                 str(self.path), check_same_thread=False, isolation_level=None, timeout=10.0
             )
@@ -322,8 +375,27 @@ class FeedbackStore:
         except (sqlite3.Error, OSError) as exc:
             self._close_quietly()
             raise StoreError(f"{self.path}: cannot open the feedback store: {exc}") from exc
+        except BaseException:
+            self._close_quietly()
+            raise
 
     # ------------------------------------------------------------------ opening
+    def _take_lock(self, owner: str) -> None:
+        """Hold the store's lock, or raise :class:`StoreLockedError`; warn where locks do not work."""
+        try:
+            self._file_lock = StoreLock.acquire(self.path, owner)
+        except LockHeld as exc:
+            raise StoreLockedError(
+                f"{self.path}: in use by {exc.holder}; a store serves one learner at a time"
+            ) from None
+        except OSError as exc:
+            warnings.warn(
+                f"{self.path}: cannot lock the store ({exc}): nothing keeps a second learner "
+                "from using it at the same time",
+                StoreWarning,
+                stacklevel=3,
+            )
+
     def _open(self, verify: bool) -> None:
         conn = self._conn
         assert conn is not None
@@ -451,6 +523,12 @@ class FeedbackStore:
             except sqlite3.Error:
                 pass
             self._conn = None
+        self._release_lock()
+
+    def _release_lock(self) -> None:
+        lock, self._file_lock = self._file_lock, None
+        if lock is not None:
+            lock.release()
 
     def _connection(self) -> sqlite3.Connection:
         if self._conn is None:
@@ -815,11 +893,14 @@ class FeedbackStore:
     def close(self) -> None:
         """Close the connection (idempotent).  Committed data is already durable."""
         with self._lock:
-            if self._conn is not None:
-                try:
-                    self._conn.close()
-                finally:
-                    self._conn = None
+            try:
+                if self._conn is not None:
+                    try:
+                        self._conn.close()
+                    finally:
+                        self._conn = None
+            finally:
+                self._release_lock()
 
     @property
     def closed(self) -> bool:

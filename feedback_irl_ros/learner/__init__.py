@@ -27,7 +27,13 @@ from .config import LearnerConfig
 from .core import MAX_BATCH, LearnerCore
 from .parameters import LEARNER_PARAMETERS, ParameterSpec, config_from_parameters
 from .reports import IngestReport, Rejection, ReloadReport, SliceOutcome, publishable
-from .startup import StartupError, build_learner, mdp_from_spec, resolve_store_path
+from .startup import (
+    StartupError,
+    StoreLocation,
+    build_learner,
+    mdp_from_spec,
+    resolve_store_path,
+)
 
 __all__ = [
     "LEARNER_PARAMETERS",
@@ -44,6 +50,7 @@ __all__ = [
     "SolverBackend",
     "SolverProcessError",
     "StartupError",
+    "StoreLocation",
     "build_learner",
     "config_from_parameters",
     "mdp_from_spec",

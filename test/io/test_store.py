@@ -24,10 +24,14 @@ from feedback_irl_ros.io.store import (
     StoreCorruptError,
     StoredItem,
     StoreError,
+    StoreLockedError,
     StoreMismatchError,
     StoreWarning,
+    data_directory,
     default_store_path,
+    legacy_default_store_path,
 )
+from feedback_irl_ros.io.store_lock import lock_path
 
 REPO = Path(__file__).resolve().parents[2]
 SIG = MDPSignature(n_states=25, n_actions=5, n_features=25, horizon=20, digest="0123456789abcdef")
@@ -183,17 +187,59 @@ def test_concurrent_appends_from_threads(store_path: Path) -> None:
 
 def test_default_store_path(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
-    assert default_store_path() == tmp_path / "feedback_irl_ros" / "feedback.sqlite3"
+    data = tmp_path / "feedback_irl_ros"
+    assert data_directory() == data
+    assert legacy_default_store_path() == data / "feedback.sqlite3"
+    # one directory per fully qualified node name
+    assert default_store_path("/feedback_irl") == data / "feedback_irl" / "feedback.sqlite3"
+    assert (
+        default_store_path("/robot1/feedback_irl")
+        == data / "robot1" / "feedback_irl" / "feedback.sqlite3"
+    )
+    assert default_store_path("/a/b/_c2") == data / "a" / "b" / "_c2" / "feedback.sqlite3"
+    for bad in ("feedback_irl", "/", "/a//b", "/../x", "/a/.", "/2a", "/a b", "/a/b.c", "/é"):
+        with pytest.raises(ValueError, match="fully qualified"):
+            default_store_path(bad)
     monkeypatch.setenv("XDG_DATA_HOME", "relative/ignored")
-    assert (
-        default_store_path()
-        == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
-    )
+    assert data_directory() == Path.home() / ".local" / "share" / "feedback_irl_ros"
     monkeypatch.delenv("XDG_DATA_HOME")
-    assert (
-        default_store_path()
-        == Path.home() / ".local" / "share" / "feedback_irl_ros" / "feedback.sqlite3"
-    )
+    assert data_directory() == Path.home() / ".local" / "share" / "feedback_irl_ros"
+
+
+# --------------------------------------------------------------------------- one learner per store
+def test_an_open_store_is_refused_to_a_second_opener(store_path: Path) -> None:
+    with FeedbackStore(store_path, SIG, owner="/r1/feedback_irl") as first:
+        with pytest.raises(StoreLockedError) as refused:
+            FeedbackStore(store_path, SIG, owner="/r2/feedback_irl")
+        assert f"in use by /r1/feedback_irl (pid {os.getpid()})" in str(refused.value)
+        assert str(store_path) in str(refused.value)
+        assert first.append("oracle", "{}") == 1  # the holder is untouched
+    # closed: free again, and the refused attempt left nothing behind
+    with FeedbackStore(store_path, SIG) as again:
+        assert again.count() == 1
+    assert lock_path(store_path).exists()  # kept: removing it would race with a new opener
+
+
+def test_a_store_that_fails_to_open_releases_its_lock(store_path: Path) -> None:
+    FeedbackStore(store_path, SIG).close()
+    with pytest.raises(StoreMismatchError):
+        FeedbackStore(store_path, MDPSignature(9, 5, 25, 20, "x"))
+    FeedbackStore(store_path, SIG).close()  # not held by the failed attempt
+
+
+def test_a_file_system_without_locks_only_warns(
+    store_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+
+    from feedback_irl_ros.io import store_lock
+
+    def no_locks(fd: int, operation: int) -> None:
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(store_lock.fcntl, "flock", no_locks)
+    with pytest.warns(StoreWarning, match="cannot lock"), FeedbackStore(store_path, SIG) as st:
+        assert st.append("oracle", "{}") == 1
 
 
 def test_wal_mode_and_synchronous(store_path: Path) -> None:
@@ -517,6 +563,31 @@ def test_kill_9_loses_no_acknowledged_item(tmp_path: Path, synchronous: str) -> 
         # the store keeps working after the crash
         assert st.append("preference", "{}", f"id-{max(acked.values())}") is None
         assert st.append("oracle", "{}") == max(stored) + 1
+
+
+def test_a_live_process_holds_the_store_and_kill_9_leaves_no_stale_lock(tmp_path: Path) -> None:
+    path = tmp_path / "held.sqlite3"
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+    }
+    args = [str(path), *map(str, (SIG.n_states, SIG.n_actions, SIG.n_features, SIG.horizon))]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, *args, SIG.digest, "NORMAL"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    try:
+        assert _read_lines(proc, time.monotonic() + 45, 2)[0] == "ready"
+        with pytest.raises(StoreLockedError, match=f"pid {proc.pid}"):
+            FeedbackStore(path, SIG)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        reap(proc)
+    with FeedbackStore(path, SIG) as st:  # the kernel dropped the dead process's lock
+        assert st.count() >= 1
 
 
 def test_works_without_ros(tmp_path: Path) -> None:

@@ -545,9 +545,9 @@ def test_mdp_spec_and_store_path(tmp_path):
 
     save_mdp(gridworld(2), tmp_path / "g.npz")
     assert mdp_from_spec(str(tmp_path / "g.npz")).n_states == 4
-    assert resolve_store_path("") is None and resolve_store_path("none") is None
-    assert resolve_store_path("default").name == "feedback.sqlite3"
-    assert resolve_store_path("/x/y.db") == Path("/x/y.db")
+    assert resolve_store_path("").path is None and resolve_store_path("none").path is None
+    assert resolve_store_path("default").path.name == "feedback.sqlite3"
+    assert resolve_store_path("/x/y.db").path == Path("/x/y.db")
 
 
 def test_solver_settings_from_parameters():
