@@ -16,8 +16,8 @@
     # 'constraints' (the paper's hard constraints, solved by ADMM). A change re-solves from scratch
     # (the two models' states do not describe each other's problem).
     model: "likelihood"
-    # Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); negative =
-    # the model's default (constraints 0.01, likelihood 0.001).
+    # Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); -1 = the
+    # model's default (constraints 0.01, likelihood 0.001).
     l2: -1.0
     # Initial ADMM penalty (adapted during the solve; the library's default). Larger is not faster
     # (benchmarks/README.md).
@@ -38,9 +38,10 @@
     # Highest accepted star rating (the lowest is 1); already accepted ratings are kept when it is
     # lowered.
     max_stars: 10
-    # SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3
-    # (~/.local/share/...), '' or 'none' = no store (nothing survives a restart), else a path.
-    # Read-only.
+    # SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/<namespace>/<node
+    # name>/feedback.sqlite3 (~/.local/share/..., one store per node), '' or 'none' = no store
+    # (nothing survives a restart), else a path. A store that another running learner holds is
+    # refused. Read-only.
     store_path: "default"
     # Run the solver in a worker process (true: ingestion never competes with the solver for the
     # Python GIL, and the worker runs at lower CPU priority) or in a thread of the node (false).

@@ -31,11 +31,23 @@ command and the library use the latter); the descriptions say why:
 
 ``rho`` is the library's default (derived); ``l2 = -1`` stands for the model's
 own default (:data:`~feedback_irl_ros.core.solvers.MODEL_L2`).
+
+Types
+-----
+A ``double`` stays a double (:meth:`ParameterSpec.coerce`, which the node applies
+to the values given at start and to every change before rclpy checks the type):
+an integer is taken as the same double (``ros2 param set ... solve_period 2``
+sends an integer), and so is a string that is a decimal number.  The latter is
+what ``ros2 param set ... eps_abs 1e-4`` sends: it reads its value as YAML 1.1,
+where a number without a decimal point and with an exponent is a string, while
+``-p eps_abs:=1e-4`` and parameter files (rcl's YAML parser) give a double; taking
+the string makes the three spellings mean the same.  Any other string is refused.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -50,6 +62,7 @@ __all__ = [
     "PARAMETERS",
     "ParameterSpec",
     "ParameterType",
+    "as_double",
     "check_parameter_changes",
     "config_from_parameters",
     "short_number",
@@ -57,6 +70,9 @@ __all__ = [
 
 #: The ROS parameter types the learner uses.
 ParameterType = Literal["string", "double", "integer", "bool"]
+
+#: A decimal number as text (``1e-4``, ``-2.5``, ``.5``, ``3``): what :meth:`ParameterSpec.coerce` takes for a double.
+_DECIMAL = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 #: The node's KKT tolerance (``eps_abs`` and ``eps_rel``); the library's ``SolverSettings`` default is 1e-5
 #: (see the module docstring).
@@ -71,7 +87,7 @@ class ParameterSpec:
     ----------
     name : str
     type : {"string", "double", "integer", "bool"}
-        The ROS parameter type.  A ``double`` accepts integers too (dynamic typing).
+        The ROS parameter type.  A ``double`` takes integers and decimal strings as doubles (:meth:`coerce`).
     default : str, float, int or bool
     description : str
         What it means, for ``ros2 param describe``, the YAML file and the README.
@@ -79,6 +95,9 @@ class ParameterSpec:
         Fixed once the node runs.
     low, high : float or int, optional
         Inclusive range of a ``double`` or ``integer``.
+    special : float, optional
+        One value outside the range that is accepted too, with a meaning of its own (``l2 = -1``: the
+        model's default).
     choices : tuple of str
         The accepted values of a ``string`` (empty: any).
     constraints : str
@@ -94,6 +113,7 @@ class ParameterSpec:
     high: float | None = None
     choices: tuple[str, ...] = ()
     constraints: str = ""
+    special: float | None = None
 
     def __post_init__(self) -> None:
         problem = self.check(self.default)
@@ -113,6 +133,23 @@ class ParameterSpec:
         return self.low, self.high
 
     @property
+    def descriptor_bounds(self) -> tuple[float, float] | None:
+        """The range of the ROS descriptor: :attr:`bounds` widened to take :attr:`special` in."""
+        if self.bounds is None or self.special is None:
+            return self.bounds
+        return min(self.bounds[0], self.special), max(self.bounds[1], self.special)
+
+    def coerce(self, value: Any) -> Any:
+        """``value`` as this parameter's type where that is unambiguous, else unchanged.
+
+        For a ``double``: an integer becomes the same float, and so does a string
+        that is a decimal number (``"1e-4"``, see the module docstring).  Every
+        other value, and every value of another type, is returned as it is, for
+        :meth:`check` (or rclpy's type check) to refuse.
+        """
+        return as_double(value) if self.type == "double" else value
+
+    @property
     def constraint_text(self) -> str:
         """The descriptor's ``additional_constraints``: the explicit text, else derived from the range."""
         if self.constraints:
@@ -122,7 +159,10 @@ class ParameterSpec:
         if self.choices:
             return "one of: " + ", ".join(self.choices)
         if self.ranged and self.type == "double":
-            return f"a number in [{short_number(self.low)}, {short_number(self.high)}] (integers are accepted)"
+            return (
+                f"a number in [{short_number(self.low)}, {short_number(self.high)}] "
+                "(an integer is taken as a double)"
+            )
         if self.ranged and self.type == "integer":
             return f"an integer in [{short_number(self.low)}, {short_number(self.high)}]"
         return ""
@@ -138,17 +178,26 @@ class ParameterSpec:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 return f"{name}: must be a number, got {value!r}"
             number = float(value)
+            if number == self.special:
+                return None
             if not math.isfinite(number) or (
                 self.bounds is not None and not (self.bounds[0] <= number <= self.bounds[1])
             ):
                 if self.ranged:
-                    return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
+                    also = "" if self.special is None else f"{short_number(self.special)} or "
+                    return (
+                        f"{name}: must be {also}in [{short_number(self.low)}, "
+                        f"{short_number(self.high)}], got {value!r}"
+                    )
                 return f"{name}: must be a finite number, got {value!r}"
         elif self.type == "integer":
             if isinstance(value, bool) or not isinstance(value, int):
                 return f"{name}: must be an integer, got {value!r}"
             if self.bounds is not None and not (self.bounds[0] <= value <= self.bounds[1]):
-                return f"{name}: must be in [{self.low:g}, {self.high:g}], got {value!r}"
+                return (
+                    f"{name}: must be in [{short_number(self.low)}, {short_number(self.high)}], "
+                    f"got {value!r}"
+                )
         elif self.type == "bool":
             if not isinstance(value, bool):
                 return f"{name}: must be a boolean, got {value!r}"
@@ -157,6 +206,20 @@ class ParameterSpec:
         elif self.choices and value not in self.choices:
             return f"{name}: must be one of {', '.join(self.choices)}, got {value!r}"
         return None
+
+
+def as_double(value: Any) -> Any:
+    """``value`` for a double parameter: an integer or a decimal string as that float, anything else unchanged.
+
+    See the module docstring ("Types") for why a decimal string is taken.
+    """
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int):
+        return float(value)
+    if isinstance(value, str) and _DECIMAL.fullmatch(value.strip()):
+        return float(value)
+    return value
 
 
 def short_number(value: float | None) -> str:
@@ -207,13 +270,14 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "l2",
         "double",
         -1.0,
-        "Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); negative = "
-        "the model's default ("
+        "Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); -1 = the "
+        "model's default ("
         + ", ".join(f"{model} {value:g}" for model, value in MODEL_L2.items())
         + ").",
-        low=-1.0,
+        low=0.0,
         high=1e6,
-        constraints="a number in [0, 1e6], or negative for the model's default",
+        special=-1.0,
+        constraints="-1 (the model's default) or a number in [0, 1e6]",
     ),
     ParameterSpec(
         "rho",
@@ -269,9 +333,10 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "store_path",
         "string",
         "default",
-        "SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/feedback.sqlite3 "
-        "(~/.local/share/...), '' or 'none' = no store (nothing survives a restart), else a path. "
-        + _READ_ONLY,
+        "SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/<namespace>/<node "
+        "name>/feedback.sqlite3 (~/.local/share/..., one store per node), '' or 'none' = no store "
+        "(nothing survives a restart), else a path. A store that another running learner holds is "
+        "refused. " + _READ_ONLY,
         read_only=True,
     ),
     ParameterSpec(
@@ -329,7 +394,8 @@ def check_parameter_changes(changes: Mapping[str, Any], current: Mapping[str, An
     Parameters
     ----------
     changes : mapping of str to value
-        The new values, in the order they were given (names outside the table are ignored).
+        The new values, in the order they were given (names outside the table are ignored), each
+        checked as :meth:`ParameterSpec.coerce` makes it.
     current : mapping of str to value
         The values now (a missing name counts as its default).
 
@@ -344,6 +410,7 @@ def check_parameter_changes(changes: Mapping[str, Any], current: Mapping[str, An
         spec = PARAMETERS.get(name)
         if spec is None:
             continue
+        value = spec.coerce(value)
         problem = spec.check(value)
         if problem is not None:
             return problem

@@ -20,6 +20,13 @@ a replica of the feedback set kept in step incrementally), so ingestion never
 competes with the solver for the GIL; ``solver_process:=false`` solves in the
 solver thread instead (:class:`~feedback_irl_ros.learner.backends.InlineSolver`).
 
+Parameters: every double is declared with its type (no dynamic typing), and
+an integer or a decimal string given for it is stored as a double, so ``ros2
+param describe`` keeps saying ``double`` (:mod:`.parameters`).  The values given
+at start (``-p``, ``--params-file``) are checked against the table before they
+are declared, and a name there that the node does not have is reported with the
+names it has.
+
 Publication rule (:func:`~feedback_irl_ros.learner.reports.publishable`):
 weights and policy are published after every solver slice that converged, or
 that was cut by the time budget after at least one iteration, and only when
@@ -67,7 +74,9 @@ from ..learner.parameters import (
     config_from_parameters,
 )
 from ..learner.reports import Rejection, SliceOutcome
-from ..learner.startup import StartupError, build_learner, is_off
+from ..learner.startup import StartupError, build_learner, is_off, resolve_store_path
+from ..learner.status import node_status
+from .parameters import coerce_doubles, parameter_overrides, unknown_parameters_warning
 from .ros_conversions import (
     DIAGNOSTICS_QOS,
     EVENT_QOS,
@@ -80,7 +89,7 @@ from .ros_conversions import (
     string_from_cdr,
     take_pending,
 )
-from .run import run_node
+from .run import StopSignals, run_node
 
 __all__ = ["NODE_NAME", "LearnerNode", "main", "parameter_descriptor"]
 
@@ -91,22 +100,25 @@ NODE_NAME = "feedback_irl"
 def parameter_descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     """The ``ParameterDescriptor`` of a table entry (description, read-only, range, constraints).
 
-    A ``double`` is dynamically typed, so that an integer is accepted for it (the
-    on-set callback checks the type and the range itself).
+    The type is the declared one (static typing: the type is taken from the
+    default); integers and decimal strings reach a ``double`` as doubles
+    (:mod:`.parameters`).  A double's range takes its special value in
+    (``l2 = -1``), which the on-set callback then tells apart from the range.
     """
     descriptor = ParameterDescriptor(
         description=spec.description,
         additional_constraints=spec.constraint_text,
         read_only=spec.read_only,
     )
-    bounds = spec.bounds
     if spec.type == "double":
-        descriptor.dynamic_typing = True
+        bounds = spec.descriptor_bounds
         if bounds is not None:
             descriptor.floating_point_range = [
                 FloatingPointRange(from_value=float(bounds[0]), to_value=float(bounds[1]))
             ]
-    elif spec.type == "integer" and bounds is not None:
+        return descriptor
+    bounds = spec.bounds
+    if spec.type == "integer" and bounds is not None:
         descriptor.integer_range = [
             IntegerRange(from_value=int(bounds[0]), to_value=int(bounds[1]), step=1)
         ]
@@ -139,12 +151,43 @@ class LearnerNode(Node):
         self._last_status_version = -1
         self._warn_next = 0.0
         self._warn_suppressed = 0
-        self.add_on_set_parameters_callback(self._validate_parameters)
         try:
-            for spec in LEARNER_PARAMETERS:
-                self.declare_parameter(spec.name, spec.default, parameter_descriptor(spec))
-        except Exception as exc:  # InvalidParameterValueException & co carry the reason
-            raise StartupError(f"invalid parameter: {exc}") from None
+            self._declare_parameters()
+            self._build()
+        except StartupError as exc:
+            exc.logger_name = self.get_logger().name
+            raise
+
+    def _declare_parameters(self) -> None:
+        """Declare the table: the start values coerced and checked first, unknown names reported.
+
+        Raises
+        ------
+        StartupError
+            A start value the table refuses: ``invalid parameter <name>: <reason>``.
+        """
+        self.add_pre_set_parameters_callback(
+            coerce_doubles({spec.name for spec in LEARNER_PARAMETERS if spec.type == "double"})
+        )
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        given = parameter_overrides(self)
+        values = {
+            spec.name: spec.coerce(given.get(spec.name, spec.default))
+            for spec in LEARNER_PARAMETERS
+        }
+        problem = check_parameter_changes(values, {})
+        if problem is not None:
+            raise StartupError(f"invalid parameter {problem}")
+        for spec in LEARNER_PARAMETERS:
+            self.declare_parameter(
+                spec.name, values[spec.name], parameter_descriptor(spec), ignore_override=True
+            )
+        warning = unknown_parameters_warning(self, [spec.name for spec in LEARNER_PARAMETERS])
+        if warning is not None:
+            self.get_logger().warn(warning)
+
+    def _build(self) -> None:
+        """Everything after the parameters: publishers, the core (store, solver), subscriptions, timers."""
         self._topics = {
             name: self.resolve_topic_name(name)
             for name in [
@@ -232,9 +275,15 @@ class LearnerNode(Node):
         return config_from_parameters({k: self._param(k) for k in CONFIG_PARAMETERS})
 
     def _build_core(self) -> LearnerCore:
+        node = self.get_fully_qualified_name()
+        store = resolve_store_path(self._param("store_path"), node)
+        if store.note is not None:
+            (self.get_logger().warn if store.warn else self.get_logger().info)(store.note)
         core, report = build_learner(
             {spec.name: self._param(spec.name) for spec in LEARNER_PARAMETERS},
             on_checkpoint=self._publish_checkpoint,
+            store=store,
+            owner=node,
         )
         if report is not None and core.store is not None:
             self.get_logger().info(
@@ -497,9 +546,7 @@ class LearnerNode(Node):
         if not force and version == self._last_status_version:
             return
         self._last_status_version = version
-        status = self._core.status()
-        status["node"] = self.get_fully_qualified_name()
-        status["recording"] = (
+        recording = (
             None
             if self._record_dir is None
             else {
@@ -507,6 +554,7 @@ class LearnerNode(Node):
                 "messages": self._bag.message_count if self._bag else None,
             }
         )
+        status = node_status(self.get_fully_qualified_name(), self._core.status(), recording)
         self._publish("learner_status", String(data=json.dumps(status, allow_nan=False)))
 
     # ---------------------------------------------------------------- lifecycle
@@ -558,18 +606,21 @@ Feedback IRL learner node '{name}'.  Configure it with ROS parameters, e.g.
 
   learner --ros-args -p mdp:=gridworld:8 -p store_path:=/tmp/feedback.sqlite3 -p record_path:=/tmp/bag
 
-Exit status: 0 after a clean shutdown (SIGINT/SIGTERM), 2 when it cannot start
-(bad parameter, MDP, or a store that is corrupt or was written for another MDP), 1 on an unexpected error.
+Exit status: 0 after a clean shutdown (SIGINT/SIGTERM, also one that arrives while it starts), 2 when it
+cannot start (bad parameter, MDP, or a store that another learner holds, that is corrupt or that was
+written for another MDP), 1 on an unexpected error.
 """
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
     """Run the learner node until SIGINT/SIGTERM.
 
     Parameters
     ----------
     argv : list of str, optional
         Arguments after the program name (``--ros-args ...`` included); default ``sys.argv[1:]``.
+    stop : StopSignals, optional
+        The signals, when the caller owned them before importing this module (:mod:`.executables`).
 
     Returns
     -------
@@ -583,6 +634,7 @@ def main(argv: list[str] | None = None) -> int:
         lambda: MultiThreadedExecutor(num_threads=4),
         LearnerNode,
         _shutdown,
+        stop,
     )
 
 

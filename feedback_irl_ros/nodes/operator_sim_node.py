@@ -31,13 +31,16 @@ from rcl_interfaces.msg import (
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray, String
 
 from ..core.feedback import KINDS
 from ..io.messages import TOPIC_FOR_KIND
-from ..learner.startup import mdp_from_spec
+from ..learner.parameters import as_double
+from ..learner.startup import StartupError, mdp_from_spec
 from ..sim.evaluation import PolicyEvaluator
 from ..sim.operator import FeedbackGenerator, true_reward
+from .parameters import coerce_doubles, parameter_overrides, unknown_parameters_warning
 from .ros_conversions import (
     EVENT_QOS,
     FEEDBACK_QOS,
@@ -45,7 +48,7 @@ from .ros_conversions import (
     MultiArrayLayoutError,
     multiarray_to_array,
 )
-from .run import StartupError, run_node
+from .run import StopSignals, run_node
 
 __all__ = ["EVALUATION_TOPIC", "NODE_NAME", "OperatorSimNode", "main"]
 
@@ -74,7 +77,6 @@ def _rate(description: str) -> ParameterDescriptor:
         description=description,
         additional_constraints="messages per second >= 0",
         floating_point_range=[FloatingPointRange(from_value=0.0, to_value=10000.0)],
-        dynamic_typing=True,
     )
 
 
@@ -103,7 +105,6 @@ PARAMETERS: dict[str, tuple[Any, ParameterDescriptor, str]] = {
         ParameterDescriptor(
             description="Fraction of deliberately wrong answers",
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)],
-            dynamic_typing=True,
         ),
         "double",
     ),
@@ -157,12 +158,35 @@ class OperatorSimNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        self.add_on_set_parameters_callback(self._validate)
         try:
-            for name, (default, descriptor, _) in PARAMETERS.items():
-                self.declare_parameter(name, default, descriptor)
-        except Exception as exc:
-            raise StartupError(f"invalid parameter: {exc}") from None
+            self._declare_parameters()
+            self._build()
+        except StartupError as exc:
+            exc.logger_name = self.get_logger().name
+            raise
+
+    def _declare_parameters(self) -> None:
+        """Declare :data:`PARAMETERS`, doubles as doubles (:mod:`.parameters`); a bad start value is a StartupError."""
+        doubles = {name for name, (_, _, kind) in PARAMETERS.items() if kind == "double"}
+        self.add_pre_set_parameters_callback(coerce_doubles(doubles))
+        self.add_on_set_parameters_callback(self._validate)
+        given = parameter_overrides(self)
+        values = {name: given.get(name, default) for name, (default, _, _) in PARAMETERS.items()}
+        values = {k: as_double(v) if k in doubles else v for k, v in values.items()}
+        checked = self._validate([Parameter(k, value=v) for k, v in values.items()])
+        if not checked.successful:
+            raise StartupError(f"invalid parameter {checked.reason}")
+        for name, (_, descriptor, _) in PARAMETERS.items():
+            try:
+                self.declare_parameter(name, values[name], descriptor, ignore_override=True)
+            except Exception as exc:  # a type or range rclpy refuses: its message names both
+                raise StartupError(f"invalid parameter {name}: {exc.args[0]}") from None
+        warning = unknown_parameters_warning(self, list(PARAMETERS))
+        if warning is not None:
+            self.get_logger().warn(warning)
+
+    def _build(self) -> None:
+        """The generator, the evaluator, the publishers, the policy subscription and the timer."""
         p = self._param
         self.mdp = mdp_from_spec(str(p("mdp")))
         seed = int(p("seed"))
@@ -307,7 +331,7 @@ def _teardown(node: OperatorSimNode | None, executor: SingleThreadedExecutor | N
         node.destroy_node()
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
     """Run the operator simulator until SIGINT/SIGTERM; returns the exit status (2: cannot start)."""
     usage = (
         "usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
@@ -320,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         SingleThreadedExecutor,
         OperatorSimNode,
         _teardown,
+        stop,
     )
 
 

@@ -106,7 +106,10 @@ def test_node_defaults_and_library_defaults():
 @pytest.mark.parametrize(
     "changes,match",
     [
-        ({"l2": -5.0}, "l2: must be in"),
+        ({"l2": -5.0}, "l2: must be -1 or in [0, 1e6]"),
+        ({"l2": -0.5}, "l2: must be -1 or in [0, 1e6]"),
+        ({"eps_abs": "fast"}, "eps_abs: must be a number"),
+        ({"eps_abs": "nan"}, "eps_abs: must be a number"),
         ({"l2": "abc"}, "number"),
         ({"max_stars": 0}, "max_stars"),
         ({"max_stars": 5.5}, "integer"),
@@ -125,6 +128,9 @@ def test_changes_inside_the_table_pass():
     assert (
         check_parameter_changes({"l2": 2, "multiplier_cap": -1.0, "unknown": object()}, {}) is None
     )
+    assert check_parameter_changes({"l2": -1.0}, {}) is None  # the model's default
+    assert check_parameter_changes({"l2": 0.0}, {}) is None
+    assert check_parameter_changes({"eps_abs": "1e-4", "rho": "1e-3"}, {}) is None
     assert check_parameter_changes({"eps_abs": 0.0}, {"eps_rel": 1e-3}) is None
     assert check_parameter_changes({"eps_abs": 0.0}, {"eps_rel": 0.0}) is not None
 
@@ -132,3 +138,53 @@ def test_changes_inside_the_table_pass():
 def test_a_default_outside_its_range_is_refused():
     with pytest.raises(ValueError, match="default of x"):
         ParameterSpec("x", "double", 2.0, "a number", low=0.0, high=1.0)
+
+
+def test_l2_description_range_and_check_agree():
+    spec = PARAMETERS["l2"]
+    assert spec.default == spec.special == -1.0 and "-1 = the model's default" in spec.description
+    assert (spec.low, spec.high) == (0.0, 1e6) and spec.descriptor_bounds == (-1.0, 1e6)
+    assert "-1" in spec.constraint_text and "[0, 1e6]" in spec.constraint_text
+    accepted = [v for v in (-5.0, -1.0, -0.5, 0.0, 2, 1e6, 2e6) if spec.check(v) is None]
+    assert accepted == [-1.0, 0.0, 2, 1e6]
+
+
+@pytest.mark.parametrize(
+    "value,expected",
+    [
+        (2, 2.0),  # what `ros2 param set ... solve_period 2` sends
+        ("1e-4", 1e-4),  # what `ros2 param set ... eps_abs 1e-4` sends (YAML 1.1 reads it as text)
+        ("1.0e4", 1e4),
+        (" -2.5 ", -2.5),
+        (".5", 0.5),
+        (0.25, 0.25),
+        ("abc", "abc"),
+        ("nan", "nan"),
+        ("inf", "inf"),
+        ("1_000", "1_000"),
+        (True, True),
+    ],
+)
+def test_a_double_takes_integers_and_decimal_strings(value, expected):
+    coerced = PARAMETERS["eps_abs"].coerce(value)
+    assert coerced == expected and type(coerced) is type(expected)
+
+
+def test_only_doubles_are_coerced():
+    assert PARAMETERS["max_stars"].coerce(5.0) == 5.0 and PARAMETERS["max_stars"].check(5.0)
+    assert PARAMETERS["model"].coerce("1") == "1"
+    assert (
+        PARAMETERS["max_stars"].coerce(5) == 5 and type(PARAMETERS["max_stars"].coerce(5)) is int
+    )
+
+
+def test_every_value_of_learner_yaml_is_a_json_scalar_too():
+    """What the launch files rely on: they read the defaults with the standard library."""
+    import json
+
+    values = yaml.safe_load(_yaml_text())["/**"]["ros__parameters"]
+    lines = [line for line in _yaml_text().splitlines() if re.fullmatch(r"    \w+: .*", line)]
+    assert len(lines) == len(LEARNER_PARAMETERS)
+    for line in lines:
+        name, text = line.strip().split(": ", 1)
+        assert json.loads(text) == values[name] and type(json.loads(text)) is type(values[name])

@@ -21,6 +21,7 @@ from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.core.solvers import DEFAULT_MODEL, MODEL_L2
 from feedback_irl_ros.io.bag import serialize_string
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
+from feedback_irl_ros.learner.parameters import PARAMETERS
 from feedback_irl_ros.learner.startup import StartupError
 from feedback_irl_ros.nodes import learner_node
 from feedback_irl_ros.nodes.learner_node import LearnerNode
@@ -145,11 +146,14 @@ def test_solve_now_without_feedback(rcl_context, tmp_path):
     "name,value,ok,reason",
     [
         ("l2", -5.0, False, "l2"),
-        ("l2", -1.0, True, ""),  # negative: the model's default
-        ("l2", 2, True, ""),  # an integer is accepted for a double
+        ("l2", -1.0, True, ""),  # -1: the model's default
+        ("l2", -0.5, False, "l2: must be -1 or in [0, 1e6]"),
+        ("l2", 2, True, ""),  # an integer is taken as the same double
+        ("eps_abs", "1e-4", True, ""),  # `ros2 param set ... eps_abs 1e-4` sends a string
+        ("solve_period", 2, True, ""),
         ("model", "constraints", True, ""),
         ("model", "bayes", False, "model"),
-        ("l2", "abc", False, "number"),
+        ("l2", "abc", False, "type"),  # rclpy refuses a string that is no number before our check
         ("rho", 0.0, False, "rho"),
         ("solve_period", 0.0, False, "solve_period"),
         ("solve_period", 0.5, True, ""),
@@ -170,6 +174,13 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
         (result,) = node.set_parameters([Parameter(name, value=value)])
         assert result.successful is ok, result.reason
         assert reason.lower() in result.reason.lower()
+        if ok and PARAMETERS[name].type == "double":
+            # a double stays a double: the value and what `ros2 param describe` reports
+            assert node.get_parameter(name).type_ == Parameter.Type.DOUBLE
+            assert node.get_parameter(name).value == float(value)
+        if PARAMETERS[name].type == "double":
+            (descriptor,) = node.describe_parameters([name])
+            assert descriptor.type == Parameter.Type.DOUBLE.value  # also after a refusal
         if ok and name == "multiplier_cap":
             assert node.core.config.settings.multiplier_cap == (None if value <= 0 else value)
         if ok and name == "solve_period":
@@ -217,6 +228,74 @@ def test_every_parameter_has_a_description(rcl_context, tmp_path):
 def test_node_startup_errors(rcl_context, tmp_path, params, match):
     with pytest.raises(StartupError, match=match):
         _node(rcl_context, tmp_path, **params)
+
+
+def test_start_values_of_a_double_are_doubles(rcl_context, tmp_path):
+    from rclpy.parameter import Parameter
+
+    # what `-p solve_period:=2`, `solve_period: 2` in a file and a string `1e-4` give the node
+    with _running_node(rcl_context, tmp_path, solve_period=2, eps_abs="1e-4", l2=0) as node:
+        for name, value in (("solve_period", 2.0), ("eps_abs", 1e-4), ("l2", 0.0)):
+            parameter = node.get_parameter(name)
+            assert parameter.type_ == Parameter.Type.DOUBLE and parameter.value == value, name
+            (descriptor,) = node.describe_parameters([name])
+            assert descriptor.type == Parameter.Type.DOUBLE.value
+        assert node._solve_timer.timer_period_ns == 2_000_000_000
+
+
+@pytest.mark.parametrize(
+    "params,message",
+    [
+        ({"l2": -5.0}, "invalid parameter l2: must be -1 or in [0, 1e6], got -5.0"),
+        ({"eps_abs": "fast"}, "invalid parameter eps_abs: must be a number, got 'fast'"),
+        ({"max_stars": 2.5}, "invalid parameter max_stars: must be an integer, got 2.5"),
+        ({"model": "bayes"}, "invalid parameter model: must be one of constraints, likelihood"),
+    ],
+)
+def test_a_bad_start_value_is_one_plain_reason(rcl_context, tmp_path, params, message):
+    with pytest.raises(StartupError) as raised:
+        _node(rcl_context, tmp_path, **params)
+    assert str(raised.value).startswith(message)
+    assert raised.value.logger_name == "unit.feedback_irl"  # reported under the node's name
+
+
+def test_unknown_names_in_a_params_file_are_reported_with_the_known_ones(tmp_path, capfd):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    params = tmp_path / "learner.yaml"
+    params.write_text(
+        "/**:\n  ros__parameters:\n    solve_perod: 2.0\n    store_path: none\n"
+        "    solver_process: false\n    mdp: gridworld:3\n    frobnicate: 1\n"
+    )
+    ctx = Context()
+    rclpy.init(
+        context=ctx,
+        args=["x", "--ros-args", "--params-file", str(params)],
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
+    try:
+        node = LearnerNode(context=ctx, namespace="/typo")
+        try:
+            assert node.get_parameter("solve_period").value == 1.0  # the typo changed nothing
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+    (line,) = [ln for ln in capfd.readouterr().err.splitlines() if "unknown parameter" in ln]
+    assert "[typo.feedback_irl]" in line
+    assert (
+        "ignoring unknown parameters frobnicate, solve_perod (did you mean solve_period?)" in line
+    )
+    assert line.endswith(", ".join(spec for spec in PARAMETERS))
+
+
+def test_the_old_shared_store_belongs_to_the_learner_ros2_run_starts():
+    from feedback_irl_ros.learner.startup import LEGACY_STORE_OWNER
+
+    assert LEGACY_STORE_OWNER == "/" + learner_node.NODE_NAME
 
 
 def test_node_refuses_a_store_of_another_mdp(rcl_context, tmp_path):
@@ -283,3 +362,5 @@ def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     with _running_node(rcl_context, tmp_path) as node:
         (result,) = node.set_parameters([Parameter("l2", value=-5.0)])
         assert f"Setting parameter failed: {result.reason}" in text  # what ros2 param set prints
+        (result,) = node.set_parameters([Parameter("solve_period", value="fast")])
+        assert f"Setting parameter failed: {result.reason}" in " ".join(text.split())

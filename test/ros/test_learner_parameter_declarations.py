@@ -17,6 +17,13 @@ def test_node_declares_the_table():
 
     from feedback_irl_ros.nodes.learner_node import LearnerNode
 
+    ROS_TYPE = {
+        "string": Parameter.Type.STRING,
+        "double": Parameter.Type.DOUBLE,
+        "integer": Parameter.Type.INTEGER,
+        "bool": Parameter.Type.BOOL,
+    }
+
     ctx = Context()
     rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
     try:
@@ -35,7 +42,10 @@ def test_node_declares_the_table():
                 assert d.additional_constraints == spec.constraint_text
                 if spec.type == "double" and spec.ranged:
                     (r,) = d.floating_point_range
-                    assert (r.from_value, r.to_value) == (spec.low, spec.high)
+                    assert (r.from_value, r.to_value) == spec.descriptor_bounds
+                # typed as declared, so that a double never becomes an integer
+                assert not d.dynamic_typing
+                assert d.type == ROS_TYPE[spec.type].value, spec.name
                 if spec.type == "integer" and spec.ranged:
                     (r,) = d.integer_range
                     assert (r.from_value, r.to_value) == (spec.low, spec.high)
