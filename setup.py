@@ -47,8 +47,9 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "learner = feedback_irl_ros.nodes.learner_node:main",
-            "operator_sim = feedback_irl_ros.nodes.operator_sim_node:main",
+            # signals owned before the node's imports (feedback_irl_ros/nodes/executables.py)
+            "learner = feedback_irl_ros.nodes.executables:learner",
+            "operator_sim = feedback_irl_ros.nodes.executables:operator_sim",
             "feedback_irl = feedback_irl_ros.__main__:main",
         ],
     },

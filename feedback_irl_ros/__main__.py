@@ -247,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("learner", "operator-sim"):
+        from .nodes.executables import run_executable  # owns the signals before the node's imports
+
+        return run_executable(argv[0].replace("-", "_"), argv[1:])
     if argv and argv[0] in _ROS_COMMANDS:
         module = importlib.import_module(_ROS_COMMANDS[argv[0]])
         return int(module.main(argv[1:]) or 0)

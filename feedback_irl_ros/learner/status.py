@@ -18,6 +18,7 @@ __all__ = [
     "conflict_json",
     "finite",
     "health",
+    "node_status",
     "noise_json",
     "settings_json",
     "slice_record",
@@ -38,6 +39,23 @@ def finite(value: Any) -> float | None:
     except (TypeError, ValueError):
         return None
     return number if math.isfinite(number) else None
+
+
+def node_status(
+    node: str, core: dict[str, Any], recording: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The ``learner_status`` message: the node's fully qualified name first, the core's report, the recording last.
+
+    Parameters
+    ----------
+    node : str
+        The learner's fully qualified name (``/robot1/feedback_irl``).
+    core : dict
+        :meth:`~feedback_irl_ros.learner.core.LearnerCore.status`.
+    recording : dict or None
+        ``{"path", "messages"}`` of the bag being recorded, or None.
+    """
+    return {"node": node, **core, "recording": recording}
 
 
 def settings_json(settings: SolverSettings) -> dict[str, Any]:

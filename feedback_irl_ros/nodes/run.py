@@ -2,8 +2,14 @@
 
 Shared by the learner and the operator simulator so both behave alike: ``--help``
 prints usage, stray arguments (outside ``--ros-args``) are refused with status 2, a
-:class:`StartupError` (bad parameter, unusable store ...) exits with status 2 and
-its message, SIGINT/SIGTERM stop cleanly with status 0, anything else is status 1.
+:class:`~feedback_irl_ros.learner.startup.StartupError` (bad parameter, unusable
+store ...) exits with status 2 and its message, logged once under the node's name,
+SIGINT/SIGTERM stop cleanly with status 0, anything else is status 1.
+
+This module imports only the standard library, so that the executables
+(:mod:`.executables`) can own the signals before they import the node, numpy and
+rclpy (1.4-6 s): a signal during those imports ends the process at once with
+status 0 (:meth:`StopSignals.exiting_at_once`).
 
 Why the process owns SIGINT and SIGTERM instead of rclpy
 --------------------------------------------------------
@@ -35,14 +41,14 @@ finalises).
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from ..learner.startup import StartupError
-
-__all__ = ["SPIN_SLICE", "StartupError", "StopSignals", "run_node", "spin_until_stopped"]
+__all__ = ["SPIN_SLICE", "StopSignals", "run_node", "spin_until_stopped"]
 
 #: Longest wait of one executor slice: the latency of a stop request.
 SPIN_SLICE = 0.1
@@ -65,6 +71,7 @@ class StopSignals:
         self.signals = tuple(signals)
         self.received: list[int] = []
         self._previous: dict[int, Any] = {}
+        self._exit_line: str | None = None
 
     @property
     def requested(self) -> bool:
@@ -76,7 +83,31 @@ class StopSignals:
         return signal.Signals(self.received[0]).name if self.received else None
 
     def _record(self, signum: int, frame: Any) -> None:
+        if self._exit_line is not None:
+            # nothing to clean up yet: one unbuffered write, then end the process
+            os.write(2, self._exit_line.format(signal.Signals(signum).name).encode())
+            os._exit(0)
         self.received.append(signum)
+
+    @property
+    def installed(self) -> bool:
+        """Whether :meth:`install` was called and :meth:`release` not yet."""
+        return bool(self._previous)
+
+    @contextlib.contextmanager
+    def exiting_at_once(self, program: str) -> Iterator[None]:
+        """Within the block, a signal ends the process at once with status 0 instead of being recorded.
+
+        For the imports before a node starts: nothing is open that needs closing (no
+        DDS, no store, no worker, no output buffered), and Python writes its bytecode
+        caches atomically, so ending the process is the clean stop.  One line to
+        stderr says so.  After the block, signals are stop requests again.
+        """
+        self._exit_line = f"{program}: {{}} received while starting: exiting\n"
+        try:
+            yield
+        finally:
+            self._exit_line = None
 
     def install(self) -> None:
         """Own the signals (main thread only); a signal ignored by the parent shell is owned too.
@@ -120,6 +151,7 @@ def run_node(
     make_executor: Callable[[], Any],
     make_node: Callable[[], Any],
     teardown: Callable[[Any, Any], None],
+    stop: StopSignals | None = None,
 ) -> int:
     """Run one node until SIGINT/SIGTERM and return the process exit status.
 
@@ -140,12 +172,34 @@ def run_node(
     teardown : callable
         ``teardown(node_or_None, executor_or_None)``: destroy in order; called once spinning has stopped,
         before ``rclpy.try_shutdown()``.
+    stop : StopSignals, optional
+        Signals already owned by the caller (installed before the imports, :mod:`.executables`); a
+        stop requested before this call ends it with status 0 before rclpy starts.  Default: owned here.
     """
+    if stop is None:
+        stop = StopSignals()
+    try:
+        return _run_node(program, argv, usage, make_executor, make_node, teardown, stop)
+    finally:
+        stop.release()
+
+
+def _run_node(
+    program: str,
+    argv: Sequence[str],
+    usage: str,
+    make_executor: Callable[[], Any],
+    make_node: Callable[[], Any],
+    teardown: Callable[[Any, Any], None],
+    stop: StopSignals,
+) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.logging import get_logger
     from rclpy.signals import SignalHandlerOptions
     from rclpy.utilities import remove_ros_args
+
+    from ..learner.startup import StartupError
 
     args = list(argv)
     try:
@@ -162,8 +216,11 @@ def run_node(
             file=sys.stderr,
         )
         return 2
-    stop = StopSignals()
-    stop.install()  # before rclpy.init: a signal while DDS starts is a stop request like any other
+    if not stop.installed:
+        stop.install()  # before rclpy.init: a signal while DDS starts is a stop request like any other
+    if stop.requested:
+        print(f"{program}: {stop.first_name()} received while starting: exiting", file=sys.stderr)
+        return 0
     rclpy.init(args=[program, *args], signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     code = 0
@@ -173,10 +230,10 @@ def run_node(
         executor.add_node(node)
         spin_until_stopped(executor, stop)
         if stop.requested:
-            get_logger(program).info(f"{stop.first_name()} received: shutting down")
+            node.get_logger().info(f"{stop.first_name()} received: shutting down")
     except StartupError as exc:
-        get_logger(program).fatal(str(exc))
-        print(f"{program}: {exc}", file=sys.stderr)
+        # once, under the node's name when it has one (rclpy logs to stderr, and to the log file)
+        get_logger(exc.logger_name or program).fatal(str(exc))
         code = 2
     except ExternalShutdownException:
         pass
@@ -188,5 +245,4 @@ def run_node(
             teardown(node, executor)
         finally:
             rclpy.try_shutdown()
-            stop.release()
     return code

@@ -368,27 +368,51 @@ def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClien
 
 
 def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_client, tmp_path):
+    """Default parameters; two namespaces, two default stores; a second learner on a held store is refused."""
     from conftest import Learner
 
     ns = f"/t_default_{int(time.time()) % 10000}"
-    proc = NodeProcess(
-        ["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", "-r", f"__ns:={ns}"],
-        tmp_path / "default.log",
-        env=ros_env(XDG_DATA_HOME=str(tmp_path / "xdg")),
-    )
-    learner = Learner(ros_client, ns, proc)
+    env = ros_env(XDG_DATA_HOME=str(tmp_path / "xdg"))
+    data = tmp_path / "xdg" / "feedback_irl_ros"
+
+    def start(namespace: str, log: str, *params: str) -> NodeProcess:
+        args = [
+            "-m",
+            "feedback_irl_ros.nodes.learner_node",
+            "--ros-args",
+            "-r",
+            f"__ns:={namespace}",
+        ]
+        return NodeProcess([*args, *params], tmp_path / log, env=env)
+
+    proc = start(ns, "default.log")
+    other = start(f"{ns}_b", "other.log", "-p", "solver_process:=false")
+    second = None
+    learner, learner_b = Learner(ros_client, ns, proc), Learner(ros_client, f"{ns}_b", other)
     try:
         st = learner.wait_status(lambda s: True, 40, "the first status")
         assert st["mdp"]["spec"] == "gridworld:8" and st["mdp"]["n_states"] == 64
-        assert st["store"]["path"] == str(
-            tmp_path / "xdg" / "feedback_irl_ros" / "feedback.sqlite3"
+        assert st["node"] == f"{ns}/feedback_irl" and next(iter(st)) == "node"
+        assert st["store"]["path"] == str(data / ns[1:] / "feedback_irl" / "feedback.sqlite3")
+        st_b = learner_b.wait_status(lambda s: True, 40, "the other learner's first status")
+        assert st_b["store"]["path"] == str(
+            data / f"{ns[1:]}_b" / "feedback_irl" / "feedback.sqlite3"
         )
+        # the same name again, so the same default store, which the first learner holds
+        second = start(ns, "second.log", "-p", "solver_process:=false")
+        assert second.wait(40) == 2, second.output()
+        assert f"in use by {ns}/feedback_irl (pid {proc.pid})" in second.output()
+        assert proc.returncode is None  # the first one is untouched
         t0 = time.monotonic()
         proc.proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0, proc.output()
         assert time.monotonic() - t0 < 10
+        # the shutdown line comes from the node, under its name
+        assert f"[{ns[1:]}.feedback_irl]: SIGTERM received: shutting down" in proc.output()
     finally:
-        proc.stop()
+        for p in (proc, other, second):
+            if p is not None:
+                p.stop()
 
 
 def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
