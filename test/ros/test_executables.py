@@ -21,6 +21,9 @@ pytestmark = pytest.mark.timeout(120)
 _SIGNAL_DURING_IMPORT = """
 import os, signal, sys
 module, signum, entry = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+# as in a terminal, whatever the test runner's parent did (a background shell job ignores SIGINT)
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.signal(signal.SIGTERM, signal.SIG_DFL)
 class SignalOnImport:
     def find_spec(self, name, path=None, target=None):
         if name == module:
