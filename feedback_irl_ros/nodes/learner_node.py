@@ -89,7 +89,7 @@ from .ros_conversions import (
     string_from_cdr,
     take_pending,
 )
-from .run import StopSignals, run_node
+from .run import StopSignals, reported_under, run_node
 
 __all__ = ["NODE_NAME", "LearnerNode", "main", "parameter_descriptor"]
 
@@ -151,12 +151,9 @@ class LearnerNode(Node):
         self._last_status_version = -1
         self._warn_next = 0.0
         self._warn_suppressed = 0
-        try:
+        with reported_under(self):
             self._declare_parameters()
             self._build()
-        except StartupError as exc:
-            exc.logger_name = self.get_logger().name
-            raise
 
     def _declare_parameters(self) -> None:
         """Declare the table: the start values coerced and checked first, unknown names reported.

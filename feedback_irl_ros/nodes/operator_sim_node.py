@@ -48,7 +48,7 @@ from .ros_conversions import (
     MultiArrayLayoutError,
     multiarray_to_array,
 )
-from .run import StopSignals, run_node
+from .run import StopSignals, reported_under, run_node
 
 __all__ = ["EVALUATION_TOPIC", "NODE_NAME", "OperatorSimNode", "main"]
 
@@ -158,12 +158,9 @@ class OperatorSimNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        try:
+        with reported_under(self):
             self._declare_parameters()
             self._build()
-        except StartupError as exc:
-            exc.logger_name = self.get_logger().name
-            raise
 
     def _declare_parameters(self) -> None:
         """Declare :data:`PARAMETERS`, doubles as doubles (:mod:`.parameters`); a bad start value is a StartupError."""

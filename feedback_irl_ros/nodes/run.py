@@ -48,7 +48,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-__all__ = ["SPIN_SLICE", "StopSignals", "run_node", "spin_until_stopped"]
+__all__ = ["SPIN_SLICE", "StopSignals", "reported_under", "run_node", "spin_until_stopped"]
 
 #: Longest wait of one executor slice: the latency of a stop request.
 SPIN_SLICE = 0.1
@@ -127,6 +127,21 @@ class StopSignals:
         self._previous.clear()
 
 
+@contextlib.contextmanager
+def reported_under(node: Any) -> Iterator[None]:
+    """Within the block (a node's construction), a ``StartupError`` gets ``node``'s logger name.
+
+    :func:`run_node` logs it once under that name (``robot1.feedback_irl``) rather than the program's.
+    """
+    from ..learner.startup import StartupError
+
+    try:
+        yield
+    except StartupError as exc:
+        exc.logger_name = node.get_logger().name
+        raise
+
+
 def spin_until_stopped(
     executor: Any, stop: StopSignals, slice_seconds: float = SPIN_SLICE
 ) -> None:
@@ -179,70 +194,60 @@ def run_node(
     if stop is None:
         stop = StopSignals()
     try:
-        return _run_node(program, argv, usage, make_executor, make_node, teardown, stop)
+        import rclpy
+        from rclpy.executors import ExternalShutdownException
+        from rclpy.logging import get_logger
+        from rclpy.signals import SignalHandlerOptions
+        from rclpy.utilities import remove_ros_args
+
+        from ..learner.startup import StartupError
+
+        args = list(argv)
+        try:
+            extra = remove_ros_args([program, *args])[1:]
+        except Exception as exc:
+            print(f"{program}: {exc}", file=sys.stderr)
+            return 2
+        if any(a in ("-h", "--help") for a in extra):
+            print(usage)
+            return 0
+        if extra:
+            print(
+                f"{program}: unexpected arguments {extra}; parameters go after --ros-args (see --help)",
+                file=sys.stderr,
+            )
+            return 2
+        if not stop.installed:
+            stop.install()  # before rclpy.init: a signal while DDS starts is a stop request like any other
+        if stop.requested:
+            print(
+                f"{program}: {stop.first_name()} received while starting: exiting", file=sys.stderr
+            )
+            return 0
+        rclpy.init(args=[program, *args], signal_handler_options=SignalHandlerOptions.NO)
+        node = executor = None
+        code = 0
+        try:
+            executor = make_executor()
+            node = make_node()  # a signal meanwhile is served as soon as the node exists
+            executor.add_node(node)
+            spin_until_stopped(executor, stop)
+            if stop.requested:
+                node.get_logger().info(f"{stop.first_name()} received: shutting down")
+        except StartupError as exc:
+            # once, under the node's name when it has one (rclpy logs to stderr, and to the log file)
+            get_logger(exc.logger_name or program).fatal(str(exc))
+            code = 2
+        except ExternalShutdownException:
+            pass
+        except Exception as exc:
+            print(f"{program}: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            code = 1
+        finally:
+            try:
+                teardown(node, executor)
+            finally:
+                rclpy.try_shutdown()
+        return code
     finally:
         stop.release()
-
-
-def _run_node(
-    program: str,
-    argv: Sequence[str],
-    usage: str,
-    make_executor: Callable[[], Any],
-    make_node: Callable[[], Any],
-    teardown: Callable[[Any, Any], None],
-    stop: StopSignals,
-) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.logging import get_logger
-    from rclpy.signals import SignalHandlerOptions
-    from rclpy.utilities import remove_ros_args
-
-    from ..learner.startup import StartupError
-
-    args = list(argv)
-    try:
-        extra = remove_ros_args([program, *args])[1:]
-    except Exception as exc:
-        print(f"{program}: {exc}", file=sys.stderr)
-        return 2
-    if any(a in ("-h", "--help") for a in extra):
-        print(usage)
-        return 0
-    if extra:
-        print(
-            f"{program}: unexpected arguments {extra}; parameters go after --ros-args (see --help)",
-            file=sys.stderr,
-        )
-        return 2
-    if not stop.installed:
-        stop.install()  # before rclpy.init: a signal while DDS starts is a stop request like any other
-    if stop.requested:
-        print(f"{program}: {stop.first_name()} received while starting: exiting", file=sys.stderr)
-        return 0
-    rclpy.init(args=[program, *args], signal_handler_options=SignalHandlerOptions.NO)
-    node = executor = None
-    code = 0
-    try:
-        executor = make_executor()
-        node = make_node()  # a signal meanwhile is served as soon as the node exists
-        executor.add_node(node)
-        spin_until_stopped(executor, stop)
-        if stop.requested:
-            node.get_logger().info(f"{stop.first_name()} received: shutting down")
-    except StartupError as exc:
-        # once, under the node's name when it has one (rclpy logs to stderr, and to the log file)
-        get_logger(exc.logger_name or program).fatal(str(exc))
-        code = 2
-    except ExternalShutdownException:
-        pass
-    except Exception as exc:
-        print(f"{program}: unexpected error: {type(exc).__name__}: {exc}", file=sys.stderr)
-        code = 1
-    finally:
-        try:
-            teardown(node, executor)
-        finally:
-            rclpy.try_shutdown()
-    return code

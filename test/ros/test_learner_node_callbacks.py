@@ -67,6 +67,30 @@ def _node(ctx, tmp_path: Path, **params: Any):
 
 
 @contextmanager
+def _node_with_params_file(params: Path, namespace: str) -> Iterator[LearnerNode]:
+    """A learner in a context of its own, started with ``--ros-args --params-file params``."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = Context()
+    rclpy.init(
+        context=ctx,
+        args=["x", "--ros-args", "--params-file", str(params)],
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
+    try:
+        node = LearnerNode(context=ctx, namespace=namespace)
+        try:
+            yield node
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
+@contextmanager
 def _running_node(ctx, tmp_path: Path, **params: Any) -> Iterator[LearnerNode]:
     """``_node``, closed and destroyed when the block ends (however it ends)."""
     node = _node(ctx, tmp_path, **params)
@@ -260,30 +284,14 @@ def test_a_bad_start_value_is_one_plain_reason(rcl_context, tmp_path, params, me
 
 
 def test_unknown_names_in_a_params_file_are_reported_with_the_known_ones(tmp_path, capfd):
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
 
     params = tmp_path / "learner.yaml"
     params.write_text(
         "/**:\n  ros__parameters:\n    solve_perod: 2.0\n    store_path: none\n"
         "    solver_process: false\n    mdp: gridworld:3\n    frobnicate: 1\n"
     )
-    ctx = Context()
-    rclpy.init(
-        context=ctx,
-        args=["x", "--ros-args", "--params-file", str(params)],
-        signal_handler_options=SignalHandlerOptions.NO,
-    )
-    try:
-        node = LearnerNode(context=ctx, namespace="/typo")
-        try:
-            assert node.get_parameter("solve_period").value == 1.0  # the typo changed nothing
-        finally:
-            node.close()
-            node.destroy_node()
-    finally:
-        ctx.try_shutdown()
+    with _node_with_params_file(params, "/typo") as node:
+        assert node.get_parameter("solve_period").value == 1.0  # the typo changed nothing
     (line,) = [ln for ln in capfd.readouterr().err.splitlines() if "unknown parameter" in ln]
     assert "[typo.feedback_irl]" in line
     assert (
@@ -306,9 +314,6 @@ def test_node_refuses_a_store_of_another_mdp(rcl_context, tmp_path):
 
 
 def test_params_file_configures_the_node(tmp_path):
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
 
     text = (
         (REPO / "config" / "learner.yaml")
@@ -320,23 +325,10 @@ def test_params_file_configures_the_node(tmp_path):
     )
     params = tmp_path / "learner.yaml"
     params.write_text(text)
-    ctx = Context()
-    rclpy.init(
-        context=ctx,
-        args=["x", "--ros-args", "--params-file", str(params)],
-        signal_handler_options=SignalHandlerOptions.NO,
-    )
-    try:
-        node = LearnerNode(context=ctx, namespace="/somewhere")
-        try:
-            assert node.get_parameter("solve_period").value == 2.5
-            assert node.core.mdp.n_states == 9 and node.core.store is None
-            assert node.core.config.settings.multiplier_cap == 10.0
-        finally:
-            node.close()
-            node.destroy_node()
-    finally:
-        ctx.try_shutdown()
+    with _node_with_params_file(params, "/somewhere") as node:
+        assert node.get_parameter("solve_period").value == 2.5
+        assert node.core.mdp.n_states == 9 and node.core.store is None
+        assert node.core.config.settings.multiplier_cap == 10.0
 
 
 def test_main_help_and_bad_arguments(capsys):
