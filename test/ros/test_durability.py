@@ -74,9 +74,8 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     )
     assert st["duplicates"] == stored and st["counts"] == {k: 1000 for k in KINDS}
     assert resend.wait(60) == 0
-    assert (
-        second.proc.stop()[0] == 0
-    )  # the store serves one learner at a time: read it after the stop
+    # the store serves one learner at a time: read it after the stop
+    assert second.proc.stop()[0] == 0
     counts_after, ids_after = store_counts(store, 6)
     assert counts_after == {k: 1000 for k in KINDS} and ids_after == sent_ids
 
