@@ -26,9 +26,11 @@ if TYPE_CHECKING:
 __all__ = [
     "DEMO_CURVATURE_REUSE",
     "MIN_CURVATURE",
+    "MODEL_ROWS",
     "Curvature",
     "DemonstrationBlock",
     "curvature",
+    "curvature_at_hand",
     "gauss_newton",
     "recent_curvature",
 ]
@@ -87,6 +89,21 @@ MIN_CURVATURE = 1e-9
 #: them.
 _NEGLIGIBLE = float(np.exp(-SATURATION))
 
+#: At most this many curved answers of a kind enter the model's products; beyond, an even subsample of
+#: them does, each weighted by how many it stands for.  Far from an optimum most answers curve (a model
+#: over 1,000,000 of them took 7 s); near one few do (29,000 of 1,000,000 at a solution), and there the
+#: model is exact.
+MODEL_ROWS = 40_000
+
+
+def _thinned(curved: np.ndarray) -> tuple[np.ndarray, float]:
+    """The curved rows the model's products take (see :data:`MODEL_ROWS`) and each one's weight."""
+    if curved.size <= MODEL_ROWS:
+        return curved, 1.0
+    kept = curved[:: -(-curved.size // MODEL_ROWS)]
+    return kept, curved.size / kept.size
+
+
 #: The report (noise intervals, conflict probabilities) reuses a curvature model that lacks at most
 #: this fraction of the items.  Measured (20x20, 10,000 preferences, +1 item per call): building it
 #: anew took 75% of a warm call (0.15 of 0.20 s) that converged without a step.
@@ -100,6 +117,12 @@ def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     A warm call after a few new items often converges without a step; its report
     then reuses the model of the previous call, which lacks only those items.
     """
+    return curvature_at_hand(problem, x) or curvature(problem, x)
+
+
+def curvature_at_hand(problem: LikelihoodProblem, x: np.ndarray) -> Curvature | None:
+    """The last curvature model if it fits the layout of ``x`` and misses at most
+    :data:`STALE_CURVATURE` of the items (wherever it was built), else None."""
     last = problem._last_curvature
     if (
         last is not None
@@ -107,7 +130,7 @@ def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
         and problem.n_items - last.items <= STALE_CURVATURE * last.items
     ):
         return last
-    return curvature(problem, x)
+    return None
 
 
 #: The demonstrations' Fisher block is reused while no demonstrated choice's soft value moved by more
@@ -224,7 +247,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
         w = np.exp(log_rational - log_p)
         c = w * expit(z) * expit(-z)
-        curved = np.flatnonzero(c > _NEGLIGIBLE)  # (see _NEGLIGIBLE)
+        curved, weight = _thinned(np.flatnonzero(c > _NEGLIGIBLE))  # (see _NEGLIGIBLE)
         jac = sp.hstack(
             [
                 sp.diags(beta[g[curved]]) @ pref[curved],
@@ -238,7 +261,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             ],
             format="csr",
         )
-        mats.append(jac.T @ sp.diags(c[curved]) @ jac)
+        mats.append(jac.T @ sp.diags(weight * c[curved]) @ jac)
         with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
             de = np.where(eps_r > 0, -(0.5 - expit(z)) / np.exp(log_p) * eps_r * (1 - eps_r), 0.0)
         pref_rates += [
@@ -293,8 +316,10 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             haa = np.nan_to_num(-wa * (1 - 2 * sa) + wa * ra)
             hbb = np.nan_to_num(wb * (1 - 2 * sb) + wb * rb)
             hab = np.nan_to_num(-wa * rb)
-        curved = np.flatnonzero(
-            np.maximum(np.maximum(np.abs(haa), np.abs(hbb)), np.abs(hab)) > _NEGLIGIBLE
+        curved, weight = _thinned(
+            np.flatnonzero(
+                np.maximum(np.maximum(np.abs(haa), np.abs(hbb)), np.abs(hab)) > _NEGLIGIBLE
+            )
         )
         fa, fb, a, b, bg, level = (
             fa[curved],
@@ -304,7 +329,7 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             bg[curved],
             level[curved],
         )
-        haa, hbb, hab = haa[curved], hbb[curved], hab[curved]
+        haa, hbb, hab = weight * haa[curved], weight * hbb[curved], weight * hab[curved]
         idx = np.arange(curved.size)
         eta_cols = problem.sl_eta.start - k
         beta_cols = problem.sl_star.start - k + 2 * g[curved]

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.special import expit
 
 from ..types import NoiseEstimate
-from .curvature import recent_curvature
+from .curvature import Curvature, curvature_at_hand, recent_curvature
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
@@ -21,13 +21,19 @@ if TYPE_CHECKING:
 __all__ = ["curvature_sd", "noise_estimates"]
 
 
-def noise_estimates(problem: LikelihoodProblem, x: np.ndarray) -> list[NoiseEstimate]:
+def noise_estimates(
+    problem: LikelihoodProblem, x: np.ndarray, *, build: bool = True
+) -> list[NoiseEstimate]:
     """Every source's noise at ``x``, with approximate 95% intervals.
 
     The intervals come from the curvature of the negative log posterior in that
     source's own parameters with everything else held fixed (a Laplace
     approximation conditional on ``theta``; it ignores their correlation with it).
+    ``build=False``: from the model at hand (:func:`.curvature.curvature_at_hand`) only,
+    and no intervals without one (for an iterate that is not a solution: a model over
+    1,000,000 unscreened items takes 15 s).
     """
+    model = recent_curvature(problem, x) if build else curvature_at_hand(problem, x)
     out: list[NoiseEstimate] = []
     for kind, sl, names, group in (
         ("preference", problem.sl_pref, problem.pref_sources, problem.pref_group),
@@ -36,7 +42,7 @@ def noise_estimates(problem: LikelihoodProblem, x: np.ndarray) -> list[NoiseEsti
         if not names or (kind == "star_rating" and not problem.n_eta):
             continue
         q = x[sl].reshape(-1, 2)
-        sds = curvature_sd(problem, x, sl, width=2)
+        sds = curvature_sd(model, sl, width=2)
         counts = np.bincount(group, minlength=len(names))
         for gi, name in enumerate(names):
             lb, le = q[gi]
@@ -48,23 +54,15 @@ def noise_estimates(problem: LikelihoodProblem, x: np.ndarray) -> list[NoiseEsti
                     name,
                     int(counts[gi]),
                     rationality=float(math.exp(lb)),
-                    rationality_interval=None
-                    if fixed
-                    else (
-                        float(math.exp(lb - 1.96 * sd_b)),
-                        float(math.exp(lb + 1.96 * sd_b)),
-                    ),
+                    rationality_interval=None if fixed else _interval(lb, sd_b, math.exp),
                     error_rate=float(expit(le)),
-                    error_rate_interval=(
-                        float(expit(le - 1.96 * sd_e)),
-                        float(expit(le + 1.96 * sd_e)),
-                    ),
+                    error_rate_interval=_interval(le, sd_e, expit),
                     fixed=fixed,
                 )
             )
     if problem.oracle_sources:
         ls = x[problem.sl_oracle]
-        sds = curvature_sd(problem, x, problem.sl_oracle, width=1)
+        sds = curvature_sd(model, problem.sl_oracle, width=1)
         counts = np.bincount(problem.oracle_group, minlength=len(problem.oracle_sources))
         for gi, name in enumerate(problem.oracle_sources):
             sd = sds[gi][0]
@@ -74,23 +72,30 @@ def noise_estimates(problem: LikelihoodProblem, x: np.ndarray) -> list[NoiseEsti
                     name,
                     int(counts[gi]),
                     noise_scale=float(math.exp(ls[gi])),
-                    noise_scale_interval=(
-                        float(math.exp(ls[gi] - 1.96 * sd)),
-                        float(math.exp(ls[gi] + 1.96 * sd)),
-                    ),
+                    noise_scale_interval=_interval(ls[gi], sd, math.exp),
                 )
             )
     return out
 
 
-def curvature_sd(problem: LikelihoodProblem, x: np.ndarray, sl: slice, width: int) -> np.ndarray:
-    """Standard deviations of each group's parameters from the diagonal blocks of the curvature model."""
+def _interval(centre: float, sd: float, to_value) -> tuple[float, float] | None:
+    """The 95% interval ``to_value(centre -+ 1.96 sd)``; None without a standard deviation."""
+    if math.isnan(sd):
+        return None
+    return float(to_value(centre - 1.96 * sd)), float(to_value(centre + 1.96 * sd))
+
+
+def curvature_sd(model: Curvature | None, sl: slice, width: int) -> np.ndarray:
+    """Standard deviations of each group's parameters from the diagonal blocks of the curvature model
+    (NaN without one)."""
     n = (sl.stop - sl.start) // width
-    model = recent_curvature(problem, x).matrix
+    if model is None:
+        return np.full((n, width), np.nan)
+    matrix = model.matrix
     out = np.full((n, width), np.inf)
     for gi in range(n):
         lo = sl.start + width * gi
-        m = model[lo : lo + width, lo : lo + width]
+        m = matrix[lo : lo + width, lo : lo + width]
         try:
             cov = np.linalg.inv(m)
             diag = np.diag(cov)

@@ -198,7 +198,7 @@ def minimize_posterior(
     def short_step(z: np.ndarray, g: np.ndarray, model: Callable | None = None) -> bool:
         if step_tolerance is None:
             return True
-        step = model_step(problem, z, g) if model is None else model(g)
+        step = model_step(problem, z, g) if model is None else model(g)  # (at z: a new model)
         step[problem.fixed] = 0.0
         return step_length(problem, z, step) <= step_tolerance
 
@@ -304,13 +304,18 @@ def _phase(
     """One warm-up phase: :func:`minimize_posterior` to the warm-up tolerance with the ``held`` entries
     fixed (and the ``trusted`` answers, if any, without lapse terms), then the problem as it was.
 
-    Returns ``(x, steps, reason)``.  The curvature cache and the screen are dropped before and after:
-    both depend on what is trusted.  The demonstrations' curvature is the rough one
-    (:attr:`~.problem.LikelihoodProblem.rough_demonstrations`).
+    Returns ``(x, steps, reason)``.  The curvature model and the screen depend on what is held and
+    trusted: the problem's own are set aside during the phase and put back after it, and the phase's
+    are kept for the next call that runs the same phase on the same items (a bounded call that ends
+    inside a warm-up goes on with it in the next call).  The demonstrations' curvature is the rough
+    one (:attr:`~.problem.LikelihoodProblem.rough_demonstrations`).
     """
     saved = problem.fixed.copy()
+    outside = problem.caches()
     problem.fixed, problem.trusted = saved | held, trusted
-    problem._last_curvature, problem._screen = None, None
+    context = _phase_context(problem)
+    stashed = problem.phase_caches.get(context)
+    problem.restore_caches(stashed)
     problem.rough_demonstrations = True
     try:
         x, steps, reason, _, _ = minimize_posterior(
@@ -324,10 +329,21 @@ def _phase(
             should_stop=should_stop,
         )
     finally:
+        problem.phase_caches = {context: problem.caches()}  # the latest phase only
         problem.rough_demonstrations = False
         problem.fixed, problem.trusted = saved, None
-        problem._last_curvature, problem._screen = None, None
+        problem.restore_caches(outside)
     return x, steps, reason
+
+
+def _phase_context(problem: LikelihoodProblem) -> tuple:
+    """What a phase's curvature model and screen depend on: the items, the held entries, the trusted answers."""
+    trusted = problem.trusted or {}
+    return (
+        problem.n_items,
+        problem.fixed.tobytes(),
+        tuple((kind, hash(mask.tobytes())) for kind, mask in sorted(trusted.items())),
+    )
 
 
 def _answer_kinds(problem: LikelihoodProblem, held: tuple[int, int]):

@@ -22,7 +22,7 @@ from .curvature import recent_curvature
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["PredictorCovariance", "expected_sigmoid"]
+__all__ = ["PredictorCovariance", "expected_sigmoid", "quadratic_forms"]
 
 _HERMITE = np.polynomial.hermite.hermgauss(24)
 _LEGENDRE = np.polynomial.legendre.leggauss(64)
@@ -104,9 +104,7 @@ class PredictorCovariance:
 
     def reward_variance(self, rows: sp.csr_matrix) -> np.ndarray:
         """Variance of each row's reward ``rows . theta``."""
-        dense = rows.toarray()
-        cov = self.cov[: self.k, : self.k]
-        return np.einsum("ij,jk,ik->i", dense, cov, dense)
+        return quadratic_forms(sp.csr_matrix(rows), self.cov[: self.k, : self.k])
 
     def predictor_variance(
         self,
@@ -120,14 +118,45 @@ class PredictorCovariance:
         outside ``[0, n_eta)``: an infinite edge, variance 0), ``beta`` the rationality at entry
         ``beta_entry`` of ``x``."""
         m, k = rows.shape[0], self.k
-        grad = np.zeros((m, self.cov.shape[0]))
-        grad[:, :k] = rows.toarray() * beta[:, None]
+        rows = sp.csr_matrix(rows)
         finite = np.ones(m, dtype=bool)
+        extra_rows, extra_cols, extra_vals = [], [], []
         if cut is not None:
             finite = (cut >= 0) & (cut < self.n_eta)
-            grad[np.flatnonzero(finite), k + cut[finite]] = beta[finite]
+            at_cut = np.flatnonzero(finite)
+            extra_rows.append(at_cut)
+            extra_cols.append(k + cut[finite])
+            extra_vals.append(beta[finite])
         at = np.array([self.position[int(e)] for e in beta_entry], dtype=np.int64)
+        extra_rows.append(np.arange(m))
+        extra_cols.append(at)
         with np.errstate(invalid="ignore"):
-            grad[np.arange(m), at] = np.where(np.isfinite(z), z, 0.0)
-        out = np.einsum("ij,jk,ik->i", grad, self.cov, grad)
+            extra_vals.append(np.where(np.isfinite(z), z, 0.0))
+        grad = sp.hstack(
+            [sp.diags(beta) @ rows, sp.csr_matrix((m, self.cov.shape[0] - k))], format="csr"
+        ) + sp.csr_matrix(
+            (np.concatenate(extra_vals), (np.concatenate(extra_rows), np.concatenate(extra_cols))),
+            shape=(m, self.cov.shape[0]),
+        )
+        out = quadratic_forms(grad.tocsr(), self.cov)
         return np.where(finite, np.maximum(out, 0.0), 0.0)
+
+
+#: Rows per block of :func:`quadratic_forms` (a block's ``rows @ cov`` is dense).
+_QUADRATIC_BLOCK = 4096
+
+
+def quadratic_forms(rows: sp.csr_matrix, cov: np.ndarray) -> np.ndarray:
+    """``diag(rows @ cov @ rows.T)`` for sparse ``rows``, a block of rows at a time.
+
+    Costs the rows' non-zeros times the size of ``cov`` (a dense product per row would cost its
+    square): 200,000 candidate answers of 41 non-zeros against a 420 x 420 covariance take about
+    3.4e9 multiply-adds instead of 3.5e10.
+    """
+    out = np.empty(rows.shape[0])
+    for start in range(0, rows.shape[0], _QUADRATIC_BLOCK):
+        block = rows[start : start + _QUADRATIC_BLOCK]
+        out[start : start + block.shape[0]] = np.asarray(
+            block.multiply(block @ cov).sum(axis=1)
+        ).ravel()
+    return out

@@ -96,6 +96,10 @@ class LikelihoodProblem:
             None  # the last model built (:mod:`.curvature`)
         )
         self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
+        #: The caches of the latest warm-up phase, by what they depend on (:func:`.optimize._phase`).
+        self.phase_caches: dict[tuple, tuple] = {}
+        #: The last evaluation in each context: key -> (x, (trusted, screen), with terms, result).
+        self._evaluated: dict[tuple, tuple] = {}
         #: Model the demonstrations' curvature by the policy's per-step feature covariance instead of
         #: their Fisher information (:func:`.curvature.gauss_newton`): cheap, and too stiff where
         #: demonstrations are few, which the warm-up phases do not mind (they only find the basin,
@@ -222,6 +226,8 @@ class LikelihoodProblem:
         self._layout()
         if appended or rebuilt:
             self._screen = None  # it has not classified the new rows
+            self._evaluated = {}
+            self.phase_caches = {}
         if rebuilt:
             self._last_curvature = None
         return appended, rebuilt
@@ -406,10 +412,35 @@ class LikelihoodProblem:
             "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy()),
         }
 
+    def caches(self) -> tuple:
+        """The curvature model and the screen (:meth:`restore_caches`)."""
+        return self._last_curvature, self._screen
+
+    def restore_caches(self, caches: tuple | None) -> None:
+        """Put back what :meth:`caches` returned (None: no model, no screen)."""
+        self._last_curvature, self._screen = caches or (None, None)
+
     # ------------------------------------------------------------------ evaluation (other modules)
     def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
-        """Value and gradient of the negative log posterior at ``x``: :func:`.objective.evaluate`."""
-        return _objective.evaluate(self, x, terms=terms)
+        """Value and gradient of the negative log posterior at ``x``: :func:`.objective.evaluate`.
+
+        The last evaluation is kept: asked again at the same point for the same problem (items,
+        prior, held entries, trusted answers and screen), it is returned without a pass over the
+        feedback.  A call ends where the next one starts, and its report evaluates there too
+        (one pass over 1,000,000 items takes 0.35 s, more than a slice's budget).
+        """
+        key = (self.n_items, self.l2, self.fixed.tobytes(), id(self.trusted), id(self._screen))
+        last = self._evaluated.get(key)
+        if last is not None and terms <= last[2] and np.array_equal(last[0], x):
+            out = last[3]
+        else:
+            out = _objective.evaluate(self, x, terms=terms)
+            # one point per context (the phases' and the problem's own); the references keep the
+            # trusted masks and the screen alive, so that their ids in the key stay theirs
+            self._evaluated[key] = (x.copy(), (self.trusted, self._screen), terms, out)
+            while len(self._evaluated) > 3:
+                self._evaluated.pop(next(iter(self._evaluated)))
+        return (out[0], out[1].copy(), *out[2:]) if terms else (out[0], out[1].copy())
 
     def curvature(self, x: np.ndarray) -> _curvature.Curvature:
         """The factored curvature model at ``x``: :func:`.curvature.curvature`."""
@@ -428,15 +459,15 @@ class LikelihoodProblem:
         return _screening.screen_at(self, x)
 
     # ------------------------------------------------------------------ reporting (other modules)
-    def noise_estimates(self, x: np.ndarray) -> list[NoiseEstimate]:
+    def noise_estimates(self, x: np.ndarray, *, build: bool = True) -> list[NoiseEstimate]:
         """Every source's noise at ``x``, with intervals: :func:`.noise.noise_estimates`."""
-        return _noise.noise_estimates(self, x)
+        return _noise.noise_estimates(self, x, build=build)
 
     def surprises(
-        self, x: np.ndarray, terms: _objective.Terms | None = None
+        self, x: np.ndarray, terms: _objective.Terms | None = None, *, predictive: bool = True
     ) -> list[tuple[str, int, float, float]]:
         """Conflicts at ``x``, least probable first: :func:`.report.surprises`."""
-        return _report.surprises(self, x, terms)
+        return _report.surprises(self, x, terms, predictive=predictive)
 
     def violations(self, theta: np.ndarray, eta: np.ndarray) -> dict[str, float]:
         """Largest violation of each kind's hard constraint: :func:`.report.violations`."""

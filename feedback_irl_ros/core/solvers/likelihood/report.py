@@ -35,24 +35,31 @@ ORACLE_CONFLICT_P = 0.01
 
 
 def surprises(
-    problem: LikelihoodProblem, x: np.ndarray, terms: Terms | None = None
+    problem: LikelihoodProblem,
+    x: np.ndarray,
+    terms: Terms | None = None,
+    *,
+    predictive: bool = True,
 ) -> list[tuple[str, int, float, float]]:
     """Conflicts at ``x``: ``(kind, index, probability of the observed answer, error posterior)``.
 
     Sorted by the probability, lowest first.  The probabilities are *predictive*:
-    they integrate over the uncertainty of ``theta`` and of the cut points (a Laplace
-    approximation with the covariance ``M^-1`` of :meth:`gauss_newton`), by MacKay's
-    moderated output ``sigmoid(z / sqrt(1 + pi v / 8))`` for a predictor ``z`` of
-    variance ``v``; a rating's predictors are its distances to its two cut points, whose
-    variance holds the covariance of the cut points with ``theta``.  With
-    little feedback the reward is uncertain and a surprising answer is not yet
-    evidence of an error (measured on a 5x5 grid with 4 items of each kind: the
-    plug-in posterior flagged a clean preference with error probability 1.0).  For
-    oracle values the "probability" is the two-sided tail probability of the
-    residual under the predictive variance ``sigma^2 + v``, and the error posterior is
-    ``1 - tail``.  Only the items the plug-in model already finds surprising are
-    moderated (the moderation only ever lowers the error posterior).  ``terms``: those of
-    ``evaluate(x, terms=True)``, when the caller has them.
+    they integrate over the uncertainty of ``theta``, of the cut points and of the
+    rationalities, under the Laplace approximation ``N(x, M^-1)`` with the curvature
+    model of :meth:`gauss_newton` (:mod:`.predictive`).  With little feedback the
+    reward is uncertain and a surprising answer is not yet evidence of an error
+    (measured on a 5x5 grid with 4 items of each kind: the plug-in posterior flagged a
+    clean preference with error probability 1.0).  For oracle values the
+    "probability" is the two-sided tail probability of the residual under the
+    predictive variance ``sigma^2 + v``, and the error posterior is ``1 - tail``.  Only
+    the items the plug-in model already finds surprising are candidates (integrating
+    over the posterior only ever lowers the error posterior of such an item).
+
+    ``predictive=False`` gives the plug-in probabilities at ``x`` instead, which need no
+    curvature model: for an iterate that is not a solution, where a model may not have
+    been built and the conflicts are provisional (a cold start over 1,000,000 items
+    called half of them surprising, and moderating them took 52 s).  ``terms``: those
+    of ``evaluate(x, terms=True)``, when the caller has them.
     """
     if terms is None:
         terms = problem.evaluate(x, terms=True)[3]
@@ -82,9 +89,9 @@ def surprises(
     candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
     if not any(c.size for c in candidates.values()):
         return []
-    post = PredictorCovariance(problem, x)
+    post = PredictorCovariance(problem, x) if predictive else None
     theta = x[problem.sl_theta]
-    found: list[tuple[str, int, float, float]] = []
+    found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
 
     def noise_of(
         block: slice, group: np.ndarray, idx: np.ndarray
@@ -94,23 +101,30 @@ def surprises(
         g = group[idx]
         return np.exp(q[g, 0]), expit(np.clip(q[g, 1], -LOGIT_BOUND, LOGIT_BOUND))
 
-    def flag_lapses(kind: str, idx: np.ndarray, p: np.ndarray, rational: np.ndarray) -> None:
-        """Add the answers whose posterior lapse probability exceeds :data:`CONFLICT_POSTERIOR`."""
-        for i, pi, li in zip(idx, p, 1.0 - rational / p):
-            if li > CONFLICT_POSTERIOR:
-                found.append((kind, int(i), float(pi), float(li)))
+    def spread(variance: np.ndarray) -> np.ndarray:
+        return np.sqrt(variance)
+
+    def flag(kind_code: int, idx: np.ndarray, p: np.ndarray, error: np.ndarray) -> None:
+        keep = error > CONFLICT_POSTERIOR
+        found.append((np.full(int(keep.sum()), kind_code), idx[keep], p[keep], error[keep]))
 
     if candidates["preference"].size:
         idx = candidates["preference"]
         beta, eps = noise_of(problem.sl_pref, problem.pref_group, idx)
         rows = problem.pref[idx]
         z = beta * (rows @ theta)
-        v = post.predictor_variance(
-            rows, beta, z, None, problem.sl_pref.start + 2 * problem.pref_group[idx]
+        sd = (
+            np.zeros_like(z)
+            if post is None
+            else spread(
+                post.predictor_variance(
+                    rows, beta, z, None, problem.sl_pref.start + 2 * problem.pref_group[idx]
+                )
+            )
         )
-        rational = (1 - eps) * expected_sigmoid(z, np.sqrt(v))
+        rational = (1 - eps) * expected_sigmoid(z, sd)
         p = eps / 2 + rational
-        flag_lapses("preference", idx, p, rational)
+        flag(0, idx, p, 1.0 - rational / p)
     if candidates["star_rating"].size:
         idx = candidates["star_rating"]
         beta, eps = noise_of(problem.sl_star, problem.star_group, idx)
@@ -123,24 +137,32 @@ def surprises(
         with np.errstate(invalid="ignore"):
             a = beta * (cuts[level + 1] - r)
             b = beta * (cuts[level] - r)
-        upper = expected_sigmoid(
-            a, np.sqrt(post.predictor_variance(-rows, beta, a, level, beta_cols))
-        )
-        lower = expected_sigmoid(
-            b, np.sqrt(post.predictor_variance(-rows, beta, b, level - 1, beta_cols))
-        )
+        if post is None:
+            sd_a = sd_b = np.zeros_like(a)
+        else:
+            sd_a = spread(post.predictor_variance(-rows, beta, a, level, beta_cols))
+            sd_b = spread(post.predictor_variance(-rows, beta, b, level - 1, beta_cols))
+        upper, lower = expected_sigmoid(a, sd_a), expected_sigmoid(b, sd_b)
         rational = (1 - eps) * np.maximum(upper - lower, 0.0)
         p = eps / problem.n_levels + rational
-        flag_lapses("star_rating", idx, p, rational)
+        flag(1, idx, p, 1.0 - rational / p)
     if candidates["oracle"].size:
         idx = candidates["oracle"]
-        total = np.sqrt(oracle_sigma[idx] ** 2 + post.reward_variance(problem.oracle[idx]))
+        variance = 0.0 if post is None else post.reward_variance(problem.oracle[idx])
+        total = np.sqrt(oracle_sigma[idx] ** 2 + variance)
         tail = 2.0 * ndtr(-np.abs(terms.res_oracle[idx]) / total)
-        for i, t in zip(idx, tail):
-            if t < ORACLE_CONFLICT_P:
-                found.append(("oracle", int(i), float(t), float(1.0 - t)))
-    found.sort(key=lambda c: c[2])
-    return found
+        keep = tail < ORACLE_CONFLICT_P
+        found.append((np.full(int(keep.sum()), 2), idx[keep], tail[keep], 1.0 - tail[keep]))
+    kinds = np.concatenate([f[0] for f in found])
+    index = np.concatenate([f[1] for f in found])
+    prob = np.concatenate([f[2] for f in found])
+    error = np.concatenate([f[3] for f in found])
+    order = np.argsort(prob, kind="stable")
+    names = ("preference", "star_rating", "oracle")
+    return [
+        (names[int(c)], int(i), float(q), float(e))
+        for c, i, q, e in zip(kinds[order], index[order], prob[order], error[order])
+    ]
 
 
 def reward_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:

@@ -221,7 +221,7 @@ def solve_likelihood(
         and rival_result.success
         and rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value)))
     ):
-        problem._last_curvature, problem._screen = rival_caches
+        problem.restore_caches(rival_caches)
         return dataclasses.replace(
             rival_result,
             message=(
@@ -237,11 +237,15 @@ def solve_likelihood(
         )
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
+    # an iterate that is not a solution gets the plug-in conflicts and the model at hand (if any) for
+    # the noise intervals: moderating every answer a poor iterate finds surprising, over a model built
+    # for it, cost a cold start over 1,000,000 items 67 s per slice
+    solution = reason == "converged"
     conflicts = tuple(
         Conflict(kind, i, ids[kind][i] if i < len(ids[kind]) else None, float("nan"), p, e)
-        for kind, i, p, e in problem.surprises(x, terms)
+        for kind, i, p, e in problem.surprises(x, terms, predictive=solution)
     )
-    noise = tuple(problem.noise_estimates(x))
+    noise = tuple(problem.noise_estimates(x, build=solution))
     chain_converged = rival_state is not None and status == SolveStatus.CONVERGED
     if chain_converged:
         # not done while the rival runs: a caller that stops at convergence would leave it unfinished
@@ -310,7 +314,7 @@ def _advance_rival(
     call's count.  The callback reaches the rival too (a stop request).
     """
     evaluations = problem.n_eval
-    kept = problem._last_curvature, problem._screen
+    kept = problem.caches()
     result = solve_likelihood(
         mdp,
         feedback,
@@ -323,8 +327,8 @@ def _advance_rival(
         rivals=False,
     )
     problem.n_eval += evaluations
-    left = problem._last_curvature, problem._screen
-    problem._last_curvature, problem._screen = kept
+    left = problem.caches()
+    problem.restore_caches(kept)
     return result, left
 
 
