@@ -29,9 +29,15 @@ from ..core.feedback import FeedbackSet
 from ..core.mdp import MDP
 from ..core.solvers import SolveResult, SolverSettings, SolverState
 from .slice_runner import SliceRunner
-from .worker import SAME_STATE, STOP_SIGNALS, replica_messages, solver_worker
+from .worker import (
+    HEARTBEAT_PERIOD,
+    SAME_STATE,
+    STOP_SIGNALS,
+    replica_messages,
+    solver_worker,
+)
 
-__all__ = ["InlineSolver", "ProcessSolver", "SolverBackend", "SolverProcessError"]
+__all__ = ["HUNG_AFTER", "InlineSolver", "ProcessSolver", "SolverBackend", "SolverProcessError"]
 
 
 class SolverBackend(Protocol):
@@ -111,6 +117,11 @@ class InlineSolver:
         self.stop()
 
 
+#: Seconds without a message (a heartbeat every :data:`~.worker.HEARTBEAT_PERIOD`) after which a
+#: worker that runs a slice is taken for hung: a slow slice keeps beating, a frozen process does not.
+HUNG_AFTER = 30.0
+
+
 class SolverProcessError(RuntimeError):
     """The solver worker process died, hung or could not start (it is restarted on the next slice)."""
 
@@ -140,8 +151,15 @@ class ProcessSolver:
     snapshot (in chunks of rows), later slices only the items appended since,
     and the solver state travels only when it is not the one the worker
     returned last.  Conflicts come back without ids; they are named here from
-    the snapshot.  A worker that dies or overruns its budget by far is terminated
-    and restarted with a full resync on the next slice; the slice fails with
+    the snapshot.
+
+    A slice is waited for as long as the worker says it is alive: it sends a
+    heartbeat every ``heartbeat_period`` seconds while it works
+    (:class:`~.worker.Heartbeat`), however long the slice takes (a first slice over a
+    large store builds its workspace).  A worker that dies, or sends nothing for
+    ``hung_after`` seconds (frozen, or stuck in a call that never returns to Python),
+    is terminated and restarted on the next slice, which ships it the snapshot again
+    and continues from the last state the learner holds; the slice fails with
     :class:`SolverProcessError` (reported like any solver failure).
 
     Parameters
@@ -149,9 +167,23 @@ class ProcessSolver:
     mdp : MDP
     start_timeout : float
         Seconds to wait for a new worker (it imports numpy/scipy).
+    hung_after : float
+        Seconds of silence after which a worker that runs a slice is taken for hung.
+    heartbeat_period : float
+        Seconds between the worker's heartbeats.
+    worker : callable
+        The worker process's entry point (tests substitute one).
     """
 
-    def __init__(self, mdp: MDP, start_timeout: float = 60.0) -> None:
+    def __init__(
+        self,
+        mdp: MDP,
+        start_timeout: float = 60.0,
+        *,
+        hung_after: float = HUNG_AFTER,
+        heartbeat_period: float = HEARTBEAT_PERIOD,
+        worker: Any = solver_worker,
+    ) -> None:
         import multiprocessing
 
         self.mdp = mdp
@@ -160,11 +192,17 @@ class ProcessSolver:
         )  # never fork a process that runs DDS threads
         self._stop = self._ctx.Event()
         self._start_timeout = start_timeout
+        self._hung_after = float(hung_after)
+        self._heartbeat_period = float(heartbeat_period)
+        self._worker = worker
         self._proc: Any = None
         self._conn: Any = None
         self._synced = False
         self._lock = threading.Lock()
         self.restarts = -1
+        #: Heartbeats received, and items shipped to workers (whole snapshots and appends).
+        self.heartbeats = 0
+        self.shipped_items = 0
         self._start()
 
     @property
@@ -175,8 +213,8 @@ class ProcessSolver:
     def _start(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(
-            target=solver_worker,
-            args=(child, self.mdp, self._stop),
+            target=self._worker,
+            args=(child, self.mdp, self._stop, self._heartbeat_period),
             name="feedback-irl-solver",
             daemon=True,
         )
@@ -208,19 +246,28 @@ class ProcessSolver:
             ):  # still running (not reaped yet): the atexit handler reaps it
                 proc.close()
 
-    def _receive(self, timeout: float) -> Any:
+    def _receive(self, silence: float) -> Any:
+        """The worker's next message other than a heartbeat; a worker that sends nothing at all for
+        ``silence`` seconds (no heartbeat either) is hung."""
         conn, proc = self._conn, self._proc
-        deadline = time.monotonic() + timeout
+        heard = time.monotonic()
         while True:
-            if conn.poll(min(0.2, max(0.0, deadline - time.monotonic()))):
+            if conn.poll(min(0.2, max(0.0, heard + silence - time.monotonic()))):
                 try:
-                    return conn.recv()
+                    message = conn.recv()
                 except (EOFError, OSError) as exc:
                     raise SolverProcessError(f"solver worker closed the pipe ({exc})") from None
+                heard = time.monotonic()
+                if isinstance(message, tuple) and message and message[0] == "alive":
+                    self.heartbeats += 1
+                    continue
+                return message
             if not proc.is_alive():
                 raise SolverProcessError(f"solver worker exited with code {proc.exitcode}")
-            if time.monotonic() >= deadline:
-                raise SolverProcessError(f"solver worker did not answer within {timeout:.0f} s")
+            if time.monotonic() - heard >= silence:
+                raise SolverProcessError(
+                    f"solver worker sent nothing, not even a heartbeat, for {silence:.0f} s: hung"
+                )
 
     def run(
         self,
@@ -258,13 +305,15 @@ class ProcessSolver:
                 if not self._synced:
                     for message in replica_messages(snapshot):
                         self._conn.send(message)
+                    self.shipped_items += len(snapshot)
                     items = []
+                self.shipped_items += len(items)
                 same = state is not None and state is self._worker_state
                 self._conn.send(
                     ("solve", items, n_items, settings, SAME_STATE if same else state, budget)
                 )
                 self._synced = True
-                answer = self._receive(2.0 * budget + 30.0)
+                answer = self._receive(self._hung_after)
             except SolverProcessError:
                 self._kill()
                 raise

@@ -9,6 +9,7 @@ changes, and replaced only when the settings ask for another learning model.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -19,7 +20,12 @@ from ..core.mdp import MDP
 from ..core.solvers import Solver, SolveResult, SolverSettings, SolverState, fits, make_solver
 from .reports import publishable
 
-__all__ = ["SliceRunner"]
+__all__ = ["LISTED_CONFLICTS", "SliceRunner"]
+
+#: Conflicts a slice's result lists (the most surprising first; ``conflicts_total`` counts them all):
+#: a poor iterate of a large store can call hundreds of thousands of answers surprising, and the
+#: result crosses a pipe after every slice.
+LISTED_CONFLICTS = 1000
 
 
 class SliceRunner:
@@ -64,5 +70,11 @@ class SliceRunner:
             max_seconds=budget,
             callback=lambda *_: self._stop.is_set(),
         )
+        if len(result.conflicts) > LISTED_CONFLICTS:
+            result = dataclasses.replace(
+                result,
+                conflicts=result.conflicts[:LISTED_CONFLICTS],
+                conflicts_total=result.n_conflicts,
+            )
         policy = policy_for_reward(self.mdp, result.theta) if publishable(result) else None
         return result, policy

@@ -143,7 +143,7 @@ def slice_record(
                 "objective": finite(result.objective),
                 "penalty": finite(result.penalty),
                 "max_violation": {k: finite(v) for k, v in result.max_violation.items()},
-                "n_conflicts": len(conflicts),
+                "n_conflicts": result.n_conflicts,
                 "conflicts": [conflict_json(c) for c in conflicts[:MAX_LISTED_CONFLICTS]],
                 "model": result.model,
                 "noise": [noise_json(n) for n in result.noise],
@@ -174,7 +174,7 @@ def slice_summary(result: SolveResult, n_items: int, warm: str, published: bool)
         f"on {n_items} items; primal {result.primal_residual:.3g}, dual {result.dual_residual:.3g}"
     )
     if result.conflicts:
-        text += f"; {len(result.conflicts)} conflicting items"
+        text += f"; {result.n_conflicts} conflicting items"
     text += "; published" if published else "; nothing new to publish"
     if result.resumable:
         text += "; continuing on the next tick"

@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -25,10 +27,12 @@ from ..core.solvers import SolverState
 from .slice_runner import SliceRunner
 
 __all__ = [
+    "HEARTBEAT_PERIOD",
     "ROWS_ATTRIBUTE",
     "SAME_STATE",
     "STOP_SIGNALS",
     "WORKER_NICENESS",
+    "Heartbeat",
     "leave_stop_signals_to_parent",
     "replica_messages",
     "solver_worker",
@@ -36,6 +40,9 @@ __all__ = [
 
 #: ``nice`` increment of the solver worker process: the node's ingestion has CPU priority.
 WORKER_NICENESS = 10
+#: Seconds between the ``("alive", ...)`` messages a worker sends while it runs a slice: the parent
+#: tells a slow slice (messages keep coming) from a hung or frozen worker (they stop).
+HEARTBEAT_PERIOD = 1.0
 #: Feedback rows per message when a (re)started solver worker receives its replica.
 _SHIP_CHUNK = 50_000
 #: A slice's ``state`` is the one the worker returned last (it keeps it: the pipe carries only this marker).
@@ -62,7 +69,57 @@ def leave_stop_signals_to_parent() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
+class Heartbeat:
+    """``("alive", seconds)`` on ``conn`` every ``period`` seconds from a thread, while a slice runs.
+
+    The answer and the heartbeats share the connection, which is not thread-safe: every send
+    goes through :meth:`send`, under one lock, and the thread stops before the answer is sent
+    (so that nothing follows the answer).  A frozen process (SIGSTOP, swapped out, a C call that
+    holds the GIL for good) sends nothing: that is what the parent calls hung.
+    """
+
+    def __init__(self, conn: Any, period: float = HEARTBEAT_PERIOD) -> None:
+        self._conn = conn
+        self._period = float(period)
+        self._lock = threading.Lock()
+        self._beating = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def send(self, message: Any) -> None:
+        """Send ``message`` on the connection (serialised with the heartbeats)."""
+        with self._lock:
+            self._conn.send(message)
+
+    def __enter__(self) -> Heartbeat:
+        self._beating.set()
+        started = time.monotonic()
+
+        def beat() -> None:
+            while not self._stopped.wait(self._period):
+                with self._lock:
+                    if not self._beating.is_set():
+                        return
+                    try:
+                        self._conn.send(("alive", time.monotonic() - started))
+                    except (OSError, ValueError):
+                        return
+
+        self._stopped = threading.Event()
+        self._thread = threading.Thread(target=beat, name="solver-heartbeat", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:  # no heartbeat after this: the answer comes next
+            self._beating.clear()
+        self._stopped.set()
+        if self._thread is not None:
+            self._thread.join()
+
+
+def solver_worker(
+    conn: Any, mdp: MDP, stop: Any, heartbeat_period: float = HEARTBEAT_PERIOD
+) -> None:
     """Entry point of the solver worker process: a replica of the feedback set and one solver beside it.
 
     Requests (tuples over the pipe):
@@ -78,8 +135,9 @@ def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
       may be :data:`SAME_STATE` (the state this worker returned last);
     * ``("close",)``.
 
-    Only ``solve`` is answered: ``("ok", result, policy)`` or ``("error", text, resync_needed)``.
-    The solver keeps its workspace across slices and settings changes; it is
+    Only ``solve`` is answered: ``("ok", result, policy)`` or ``("error", text, resync_needed)``,
+    preceded by ``("alive", seconds)`` every ``heartbeat_period`` seconds while the slice runs
+    (:class:`Heartbeat`).  The solver keeps its workspace across slices and settings changes; it is
     replaced only when the settings ask for another learning model.
     """
     leave_stop_signals_to_parent()  # the parent decides when to stop
@@ -125,28 +183,36 @@ def solver_worker(conn: Any, mdp: MDP, stop: Any) -> None:
                 )
             except FeedbackError as exc:
                 broken = f"replica chunk of {kind} rows rejected: {exc}"
+            with contextlib.suppress(OSError, ValueError):
+                conn.send(("alive", 0.0))  # taking in a large replica is work too
             continue
         if what != "solve":
             return
         _, items, n_items, settings, state, budget = request
+        heartbeat = Heartbeat(conn, heartbeat_period)
         try:
             if broken is not None:
-                conn.send(("error", broken, True))
+                heartbeat.send(("error", broken, True))
                 continue
-            feedback.extend(items)
-            if len(feedback) != n_items:
-                conn.send(
-                    ("error", f"replica has {len(feedback)} items, expected {n_items}", True)
-                )
-                continue
-            if isinstance(state, str) and state == SAME_STATE:
-                state = last_state
-            result, policy = slices.run(feedback, settings, state, budget)
-            last_state = result.state
-            conn.send(("ok", result, policy))
+            with heartbeat:
+                feedback.extend(items)
+                answer: tuple
+                if len(feedback) != n_items:
+                    answer = (
+                        "error",
+                        f"replica has {len(feedback)} items, expected {n_items}",
+                        True,
+                    )
+                else:
+                    if isinstance(state, str) and state == SAME_STATE:
+                        state = last_state
+                    result, policy = slices.run(feedback, settings, state, budget)
+                    last_state = result.state
+                    answer = ("ok", result, policy)
+            heartbeat.send(answer)
         except Exception as exc:
             try:
-                conn.send(("error", f"{type(exc).__name__}: {exc}", False))
+                heartbeat.send(("error", f"{type(exc).__name__}: {exc}", False))
             except (OSError, ValueError):
                 return
 

@@ -165,6 +165,7 @@ def test_the_solve_now_sample_is_what_the_learner_answers():
         primal_residual=2.1e-06,
         dual_residual=7.3e-06,
         conflicts=[object()] * status["last_solve"]["n_conflicts"],
+        n_conflicts=status["last_solve"]["n_conflicts"],
         resumable=False,
     )
     assert reply == slice_summary(result, status["accepted"], "previous", True)

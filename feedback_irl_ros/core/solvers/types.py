@@ -204,6 +204,9 @@ class SolverState:
     #: converged (:data:`~.likelihood.solve.RIVAL_SHARE`); not saved in checkpoints (a restart goes on
     #: with the warm chain alone).
     rival: SolverState | None = field(default=None, repr=False, compare=False)
+    #: Likelihood model: the solution's vector of variables (theta, the cut points' variables, the
+    #: noise), to go on from exactly; not saved in checkpoints (they rebuild it from the fields above).
+    point: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).
@@ -372,6 +375,9 @@ class SolveResult:
         Likelihood model: the warm chain has converged while the cold restart beside it still runs
         (``status`` is then ``ITERATION_LIMIT``, so that the caller goes on); its state is a
         sound checkpoint (one without the restart).
+    conflicts_total : int or None
+        How many conflicts there are when ``conflicts`` lists only the first of them (the node's
+        solver worker sends the most surprising ones); None: ``conflicts`` lists them all.
     """
 
     theta: np.ndarray
@@ -401,6 +407,12 @@ class SolveResult:
     rebuilt: bool = False
     continued: bool = False
     chain_converged: bool = False
+    conflicts_total: int | None = None
+
+    @property
+    def n_conflicts(self) -> int:
+        """How many conflicts there are (``conflicts`` may list only the first of them)."""
+        return len(self.conflicts) if self.conflicts_total is None else self.conflicts_total
 
     @property
     def success(self) -> bool:

@@ -129,6 +129,7 @@ def minimize_posterior(
     callback: Callable[[int, float, float], bool] | None = None,
     iteration_offset: int = 0,
     step_tolerance: float | None = None,
+    min_steps: int = 1,
 ) -> tuple[np.ndarray, int, str, float, float]:
     """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
 
@@ -142,11 +143,16 @@ def minimize_posterior(
     (:func:`step_length`): the gradient alone does not see flat directions, where a
     small gradient is still far from the optimum (states that only the weak prior
     curves).  The model is built at the final point for that test; inside a chunk,
-    candidates are screened with the chunk's own model.
+    candidates are screened with the chunk's own model.  ``should_stop`` ends the run
+    only after ``min_steps`` steps (a bounded call always makes progress, however large
+    the problem: a step over 1,000,000 items can outlast the budget by itself).
     """
     x = np.asarray(x0, dtype=np.float64).copy()
     radii = screen_radii(problem, x, None, None)
-    problem.rescreen(x, radii)
+    if (
+        screen_at(problem, x) is None
+    ):  # (a call that goes on where the last one ended keeps its screen)
+        problem.rescreen(x, radii)
     ev = problem.evaluate(x, terms=True)
     if not np.isfinite(ev[0]):
         return x, 0, "numerical", np.inf, np.inf
@@ -189,7 +195,9 @@ def minimize_posterior(
 
     steps = 0
     stalls = 0
-    pause = 0  # chunks left without a scale step
+    # chunks left without a scale step: kept by the problem, so that a node's short calls, a chunk
+    # each, do not try one every call
+    pause = problem.scale_pause
     k_end = problem.sl_eta.stop
 
     def residuals(g: np.ndarray) -> tuple[float, float]:
@@ -210,19 +218,20 @@ def minimize_posterior(
             return x, steps, "converged", r_theta, r_noise
         if steps >= max_steps:
             return x, steps, "iterations", r_theta, r_noise
-        if should_stop():
+        if steps >= min_steps and should_stop():
             return x, steps, "time", r_theta, r_noise
         if pause > 0:
             pause -= 1
+            problem.scale_pause = pause
         else:
-            x_scaled, moved_by = scale_step(problem, x, value, grad, tol)
+            x_scaled, moved_by = scale_step(problem, x, value, grad, tol, should_stop)
             if moved_by != 0.0:
                 x = x_scaled
                 problem.rescreen(x, screen_radii(problem, x, None, None))
                 ev = problem.evaluate(x, terms=True)
                 value, grad, scale = ev[0], ev[1], ev[2]
             if abs(moved_by) < 0.01:
-                pause = SCALE_STEP_PAUSE
+                pause = problem.scale_pause = SCALE_STEP_PAUSE
         solve_model = preconditioner(problem, x)
         model = MemoryModel(memory, solve_model, frozen=problem.fixed)
 

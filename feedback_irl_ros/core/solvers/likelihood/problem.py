@@ -96,6 +96,8 @@ class LikelihoodProblem:
             None  # the last model built (:mod:`.curvature`)
         )
         self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
+        #: Chunks of steps the optimizer goes on without a scale step (:func:`.optimize.minimize_posterior`).
+        self.scale_pause = 0
         #: The caches of the latest warm-up phase, by what they depend on (:func:`.optimize._phase`).
         self.phase_caches: dict[tuple, tuple] = {}
         #: The last evaluation in each context: key -> (x, (trusted, screen), with terms, result).
@@ -328,13 +330,33 @@ class LikelihoodProblem:
         eta: np.ndarray,
         levels: np.ndarray,
         noise: dict[str, tuple[list[str], np.ndarray]],
+        point: np.ndarray | None = None,
     ) -> np.ndarray:
         """A start from a previous solution, lined up with this snapshot's levels and sources.
 
         Cut points between levels that were both present before keep their value;
         new ones are interpolated (by star value) between their neighbours.  Noise
         parameters are matched by source name; a new source starts at the prior.
+        ``point``: the solution's own vector of variables, taken as it is where the layout has
+        not changed (the cut points' variables rebuilt from the cut points differ in the last
+        bits, and a call that goes on where the last one stopped then misses its evaluation).
         """
+        if (
+            point is not None
+            and point.shape == (self.size,)
+            and np.array_equal(levels, self.levels)
+            and all(
+                list(noise.get(kind, ([], None))[0]) == list(names)
+                for kind, names in (
+                    ("preference", self.pref_sources),
+                    ("star_rating", self.star_sources),
+                    ("oracle", self.oracle_sources),
+                )
+            )
+        ):
+            x = point.copy()
+            x[self.fixed] = 0.0
+            return x
         x = self.initial()
         x[self.sl_theta] = theta
         if self.n_eta:

@@ -10,6 +10,7 @@ quasi-Newton steps of :mod:`.optimize` would otherwise crawl along.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -56,6 +57,7 @@ def scale_step(
     value: float,
     grad: np.ndarray,
     tolerance: float = 0.0,
+    should_stop: Callable[[], bool] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Minimise the negative log posterior along the scale curve :func:`scaled` through ``x``.
 
@@ -87,7 +89,9 @@ def scale_step(
     a, slope_a = 0.0, slope0
     b = -math.copysign(0.1, slope0)
     bracket: tuple[float, float, float, float] | None = None  # (lo, slope_lo, hi, slope_hi)
-    for _ in range(SCALE_STEP_EVALUATIONS):
+    for evaluation in range(SCALE_STEP_EVALUATIONS):
+        if evaluation and should_stop is not None and should_stop():
+            break  # a bounded call: the best point so far
         y = scaled(problem, x, b)
         v, g = problem.evaluate(y)
         slope_b = float(g @ scale_tangent(problem, y))

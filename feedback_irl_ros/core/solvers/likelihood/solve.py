@@ -102,7 +102,11 @@ def solve_likelihood(
                 f"state.theta: expected shape ({mdp.n_features},), got {start_state.theta.shape}"
             )
         x0 = problem.warm(
-            start_state.theta, start_state.eta, start_state.levels, start_state.noise
+            start_state.theta,
+            start_state.eta,
+            start_state.levels,
+            start_state.noise,
+            start_state.point,
         )
         memory = (
             start_state.memory
@@ -118,7 +122,7 @@ def solve_likelihood(
     def should_stop() -> bool:
         return deadline is not None and time.perf_counter() >= deadline
 
-    def run(start: np.ndarray, mem: LBFGSMemory, budget: int, offset: int) -> tuple:
+    def run(start: np.ndarray, mem: LBFGSMemory, budget: int, offset: int, least: int) -> tuple:
         return minimize_posterior(
             problem,
             start,
@@ -131,9 +135,10 @@ def solve_likelihood(
             callback=callback,
             iteration_offset=offset,
             step_tolerance=settings.eps_abs + settings.eps_rel,
+            min_steps=least,
         )
 
-    warmup_steps = 0
+    warmup_steps, warming_up = 0, False
     warmup_items = start_state.warmup_items if start_state is not None else 0
     grown = problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1)
     rival = start_state.rival if start_state is not None and rivals else None
@@ -166,6 +171,7 @@ def solve_likelihood(
         )
         if finished:  # else the next call warms up again, from where this one stopped
             warmup_items = problem.n_items
+        warming_up = not finished
     rows = (problem.pref.shape[0], problem.star.shape[0])
     held = start_state.held_rows if start_state is not None else None
     if (
@@ -181,8 +187,17 @@ def solve_likelihood(
         )
         if not finished:  # the next call looks at these rows again
             rows = held
+        warming_up = not finished
     main_limit -= warmup_steps
-    x, steps, reason, r_theta, r_noise = run(x0, memory, main_limit, total_before + warmup_steps)
+    if warming_up and (main_limit <= 0 or should_stop()):
+        # the warm-up goes on in the next call: starting the full model here would only cost a pass
+        # over the feedback (0.35 s at 1,000,000 items) before stopping again
+        x, steps, r_theta, r_noise = x0, 0, np.nan, np.nan
+        reason = "iterations" if main_limit <= 0 else "time"
+    else:  # every call makes progress: a step of the warm-up, or one here
+        x, steps, reason, r_theta, r_noise = run(
+            x0, memory, main_limit, total_before + warmup_steps, 0 if warmup_steps else 1
+        )
     steps += warmup_steps
     rival_result, rival_caches = None, (None, None)
     if rival_pending and reason != "callback":  # (stopped by the callback: the node is stopping)
@@ -209,7 +224,10 @@ def solve_likelihood(
     message = MESSAGES[reason]
     if reason == "numerical":
         x = x0
-    value, _, _, terms = problem.evaluate(x, terms=True)
+    value, gradient, _, terms = problem.evaluate(x, terms=True)
+    if np.isnan(r_theta):  # (the call ended inside a warm-up)
+        r_theta = float(np.abs(gradient[: problem.sl_eta.stop]).max(initial=0.0))
+        r_noise = float(np.abs(gradient[problem.sl_eta.stop :]).max(initial=0.0))
     rival_state = rival if rival_result is None else _rival_kept(rival_result)
     # a rival that has converged on these items replaces the warm chain where it is lower (also where
     # the chain has not converged yet: a chain stuck above a converged rival can only gain by it; the
@@ -267,6 +285,7 @@ def solve_likelihood(
         warmup_items=warmup_items,
         held_rows=rows,
         rival=rival_state,
+        point=x.copy(),
     )
     return SolveResult(
         theta=theta,
