@@ -558,6 +558,7 @@ def test_flipped_preferences_with_cap_converge_and_flag_conflicts(cap):
         for c in res.conflicts:
             assert c.kind == "preference"
             assert c.item_id == f"pref-{c.index}"
+            # a conflict is a multiplier within 1e-9 of the cap (report.py)
             assert c.multiplier == pytest.approx(cap, rel=1e-9)
         idx = np.array([c.index for c in res.conflicts], int)
         assert len(set(idx.tolist())) == idx.size

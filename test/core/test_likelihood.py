@@ -346,6 +346,7 @@ def test_optimum_matches_an_independent_solver():
         method="BFGS",
         options={"maxiter": 20000, "gtol": 1e-9},
     )
+    # the objective is second order in a point off the optimum: both stop at gradients of 1e-9, far inside
     assert problem.evaluate(ours)[0] == pytest.approx(ref.fun, rel=1e-9)
     np.testing.assert_allclose(
         ours[: problem.n_features], ref.x[: problem.n_features], rtol=1e-4, atol=1e-4
@@ -672,6 +673,8 @@ def test_an_appended_problem_equals_a_fresh_one(world):
         x = _random_point(fresh, rng)
         v1, g1 = held.evaluate(x)
         v2, g2 = fresh.evaluate(x)
+        # the same arithmetic: both work on fb's own rows, visits are integer counts, and the oracle
+        # floor's sum of squares (accumulated per batch) sees its 6 values in one batch in both
         assert v1 == v2 and np.array_equal(g1, g2)
     smaller = FeedbackSet(world[0].n_features)
     smaller.extend(items[:5])
@@ -740,6 +743,7 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
         problem._screen = None
         ref_value, ref_grad = problem.evaluate(y)
         problem._screen = screen
+        # one evaluation over fewer rows: the sums differ by rounding only
         assert value == pytest.approx(ref_value, rel=1e-12, abs=1e-9)
         np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9)
     # outside the ball: a full evaluation

@@ -152,6 +152,7 @@ def test_vectorised_many_thresholds_match_brute_force(seed, cap):
     assert etas.shape == (n_groups,)
     for j, args in enumerate(instances):
         check_minimiser(float(etas[j]), args)
+        # both take the closed-form minimiser of the same piece, from terms summed in another order
         assert etas[j] == pytest.approx(minimize_reward_level(*args), rel=1e-12, abs=1e-12)
 
 
@@ -196,6 +197,7 @@ def test_newton_from_a_start_gives_the_exact_minimisers(seed, cap, start):
     for j, args in enumerate(instances):
         check_minimiser(float(etas[j]), args)
         if curvature_at(float(exact[j]), *args) > 0:  # unique minimiser: the same number
+            # Newton is exact on the minimiser's quadratic piece: the two differ by rounding only
             assert etas[j] == pytest.approx(exact[j], rel=1e-9, abs=1e-9)
 
 

@@ -99,6 +99,7 @@ def test_an_evaluation_inside_the_ball_equals_one_over_every_row(cap):
         val_f, grad_f, mu_f, e_f, smooth_f, h_f, used_f = ws.evaluate(t, lam, RHO)
         ws.screen = screen
         assert used_f is None
+        # one evaluation over the working rows against every row: the sums differ by rounding only
         assert val == pytest.approx(val_f, rel=1e-12, abs=1e-12)
         np.testing.assert_allclose(grad, grad_f, rtol=1e-10, atol=1e-10 * np.abs(grad_f).max())
         np.testing.assert_allclose(mu, mu_f, rtol=1e-10, atol=1e-12)

@@ -69,6 +69,7 @@ def assert_same_workspace(grown: _Workspace, fresh: _Workspace, rng: np.random.G
     """Every per-row array, every product and every evaluation agree, block by block in feedback order."""
     a, b = grown.rows, fresh.rows
     assert a.n_rows == b.n_rows and a.block_sizes() == b.block_sizes()
+    # the same arithmetic: each row's entries come from that row alone (elementwise, one reduceat per row)
     np.testing.assert_array_equal(a.levels, b.levels)
     np.testing.assert_array_equal(a.phi_hat, b.phi_hat)
     for block in BLOCKS:
@@ -99,12 +100,14 @@ def assert_same_workspace(grown: _Workspace, fresh: _Workspace, rng: np.random.G
     lam_a, lam_b = a.flatten(lam_blocks), b.flatten(lam_blocks)
     lam_a[~a.active], lam_b[~b.active] = 0.0, 0.0
     for blk in BLOCKS:
+        # the same arithmetic: both multiply fs's own rows, and scipy's CSR product sums each row alone
         np.testing.assert_array_equal(
             by_block(a, a.products(theta)[0], blk), by_block(b, b.products(theta)[0], blk)
         )
         np.testing.assert_array_equal(
             by_block(a, a.residual(theta, eta), blk), by_block(b, b.residual(theta, eta), blk)
         )
+    # sums over the rows run in another id order from here on: one evaluation each, rounding only
     np.testing.assert_allclose(a.rmatvec(lam_a), b.rmatvec(lam_b), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(
         grown.eta_step(theta, lam_a, RHO),
@@ -161,6 +164,7 @@ def test_an_appended_workspace_equals_a_freshly_built_one():
     ref = build_constraints(fs)
     for block in BLOCKS:
         sl = ref.block_slice(block)
+        # x * (1 / |phi|) against x / |phi|: an ulp apart at most
         np.testing.assert_allclose(
             grown.rows.take(grown.rows.block_rows(block)).toarray(),
             ref.a[sl].toarray(),
@@ -189,6 +193,7 @@ def test_the_cached_product_grows_with_the_rows_and_equals_a_fresh_one():
         cached = ws._products
         assert cached is not None  # extended, not dropped
         a_theta, x_star = ws.rows.products(theta)
+        # the same arithmetic: products_since sums the new rows with the same CSR product as products
         np.testing.assert_array_equal(cached[1], a_theta)
         np.testing.assert_array_equal(cached[2], x_star)
 
@@ -374,6 +379,7 @@ def test_tiny_slices_complete_iterations_while_feedback_keeps_arriving(sliced_pr
 def test_the_functional_solve_is_one_call_of_a_fresh_solver(sliced_problem):
     mdp, fs, _, _, settings, one = sliced_problem
     fresh = ConstraintSolver(mdp, settings).solve(fs)
+    # the same arithmetic: solve() makes this call (a fresh solver on the same feedback, BLAS on one thread)
     assert fresh.status == one.status and fresh.iterations == one.iterations
     assert fresh.n_evaluations == one.n_evaluations and fresh.objective == one.objective
     assert (

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -218,18 +219,34 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
     assert level == "OK" and values["accepted"] == 19
 
 
-def test_time_budget_slices_resume(grid, generator):
-    settings = SolverSettings(eps_abs=1e-12, eps_rel=1e-12)
+def test_time_budget_slices_resume(grid, generator, monkeypatch):
+    # the solver's clock advances one second per evaluation of the objective: a budget is a number of
+    # evaluations, the same on any CPU and under any load
+    from feedback_irl_ros.core.solvers.constraints import lagrangian
+    from feedback_irl_ros.core.solvers.constraints import solve as constraints_solve
+
+    evaluations = [0]
+    maxent_dual = lagrangian.maxent_dual
+
+    def counted_dual(*args):
+        evaluations[0] += 1
+        return maxent_dual(*args)
+
+    monkeypatch.setattr(lagrangian, "maxent_dual", counted_dual)
+    monkeypatch.setattr(
+        constraints_solve, "time", SimpleNamespace(perf_counter=lambda: float(evaluations[0]))
+    )
+    settings = SolverSettings(model="constraints", eps_abs=1e-12, eps_rel=1e-12)
     items = {kind: batch(generator.make(kind, 10)) for kind in KINDS}
-    # the budget is a quarter of the whole solve, measured here (an unloaded machine solves it in
-    # 0.28 s: a fixed 0.25 s slice could finish it), and at most 0.25 s (enough for an ADMM iteration
-    # even when other work starves this process; 0.03 s made none in 40 slices at a load average of 9)
-    whole = LearnerCore(grid, LearnerConfig(settings=settings, solve_time_budget=60.0))
+    whole = LearnerCore(grid, LearnerConfig(settings=settings, solve_time_budget=1e9))
     for kind, texts in items.items():
         whole.ingest(kind, texts)
-    t0 = time.perf_counter()
-    assert whole.solve_step().converged
-    budget = min(max((time.perf_counter() - t0) / 4, 0.02), 0.25)
+    out = whole.solve_step()
+    assert out.converged and out.result.seconds == out.result.n_evaluations
+    budget = out.result.seconds / 4  # a quarter of the whole solve
+    # the deadline is polled after every quasi-Newton step: a slice ends within one step past it (the
+    # theta-step's first evaluation and at most 30 of its line search, lbfgs._line_search)
+    overrun = 1 + 30
     core = LearnerCore(grid, LearnerConfig(settings=settings, solve_time_budget=budget))
     for kind, texts in items.items():
         core.ingest(kind, texts)
@@ -238,7 +255,7 @@ def test_time_budget_slices_resume(grid, generator):
         out = core.solve_step()
         assert out is not None and out.error is None
         assert out.result.status in (SolveStatus.TIME_LIMIT, SolveStatus.CONVERGED)
-        assert out.result.seconds < 1.0
+        assert out.result.seconds <= budget + overrun
         assert out.publish == (out.result.iterations > 0)
         totals.append(core.status()["solver"]["total_iterations"])
         assert core.has_work() == out.result.resumable
@@ -716,10 +733,10 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
             core.has_work()
         )  # a worker failure is retried on the next tick, without new feedback
         thread, outcome = long_slice()  # restarted; now stop it
-        t0 = time.monotonic()
         core.close(timeout=20.0)
         thread.join(timeout=30)
-        assert not thread.is_alive() and time.monotonic() - t0 < 20
+        # ended 50 s after the stop at most, with 58 s of the slice's budget left: the stop interrupted it
+        assert not thread.is_alive()
         assert process.pid is None and process.restarts == 1
     finally:
         process.close()

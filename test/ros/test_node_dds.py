@@ -82,14 +82,18 @@ def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_c
     start_sender(tmp_path, "station_b", learner.ns, messages("gridworld:8", 3))
     learner.wait_status(lambda s: s["published"]["feedback_items"] == 12, 60, "published outputs")
     time.sleep(1.0)  # nothing new is published from here on (no new feedback)
-    t0 = time.monotonic()
+    early = (learner.weights, learner.policy, learner.status)
+    published = [len(c.messages) for c in early]
     late_w = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/reward_weights", LATCHED_QOS)
     late_p = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/policy", LATCHED_QOS)
     late_s = ros_client.subscribe(String, f"{learner.ns}/learner_status", LATCHED_QOS)
     late_w.wait_for(lambda m: m, 10, "latched reward_weights")
     late_p.wait_for(lambda m: m, 10, "latched policy")
     late_s.wait_for(lambda m: m, 10, "latched learner_status")
-    assert time.monotonic() - t0 < 10
+    # nothing was published after the late subscriptions: what they got is the durable copy of the last
+    assert [len(c.messages) for c in early] == published
+    assert late_w.latest().data == learner.weights.latest().data
+    assert late_s.latest().data == learner.status.latest().data
     assert dims(late_p.latest()) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)]
     assert json.loads(late_s.latest().data)["accepted"] == 12
 
@@ -383,26 +387,23 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
         assert st["store"]["path"] == str(
             tmp_path / "xdg" / "feedback_irl_ros" / "feedback.sqlite3"
         )
-        t0 = time.monotonic()
         proc.proc.send_signal(signal.SIGTERM)
-        assert proc.wait(10) == 0, proc.output()
-        assert time.monotonic() - t0 < 10
+        assert proc.wait(30) == 0, proc.output()  # (a deadline against a hang, not a speed target)
     finally:
         proc.stop()
 
 
 def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
     learner = start_learner(
-        mdp="gridworld:14", solve_period=0.05, solve_time_budget=20.0, **NEVER_CONVERGES
+        mdp="gridworld:14", solve_period=0.05, solve_time_budget=600.0, **NEVER_CONVERGES
     )
     start_sender(tmp_path, "station_e", learner.ns, messages("gridworld:14", 25))
     learner.wait_status(
         lambda s: s["accepted"] == 100 and s["solver"]["running"], 60, "a long solve"
     )
-    t0 = time.monotonic()
-    code, how = learner.proc.stop(sigint_timeout=10)
+    # exited on SIGINT within 30 s of a slice that had 600 s to run: the stop interrupted the solve
+    code, how = learner.proc.stop(sigint_timeout=30)
     assert (code, how) == (0, "sigint"), learner.proc.output()
-    assert time.monotonic() - t0 < 10
     assert "Traceback" not in learner.proc.output()
 
 
