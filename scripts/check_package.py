@@ -18,7 +18,8 @@ For each install mode (plain and ``--symlink-install``) this
    itself), lets it run for a few seconds, stops it with SIGINT to its process
    group and requires exit status 0 and no traceback;
 6. (plain install only) runs ``colcon test`` on a few tests that depend on the
-   install: the ament index lookup, ``package.xml`` and the launch files.
+   install: the ament index lookup, ``package.xml`` and the launch files (16 tests
+   in three files; the whole suite under ``colcon test`` is run by hand, see the README).
 
 Usage::
 
@@ -55,8 +56,14 @@ SHARE_FILES = (
     "msg_schemas/star_rating.schema.json",
     "msg_schemas/oracle.schema.json",
 )
-#: The tests ``colcon test`` runs in the check (those that look at the install, not the whole suite).
+#: The tests ``colcon test`` runs in the check (those that look at the install, not the whole suite), and the
+#: files that hold them (collecting only these spares the import of every other test module).
 COLCON_TEST_SELECTION = "ament or schema_lookup or package_xml or rosdep or launch"
+COLCON_TEST_FILES = (
+    "test/io/test_messages.py",
+    "test/ros/test_launch_files.py",
+    "test/ros/test_package_xml.py",
+)
 BAD_OUTPUT = ("Traceback", "leaked semaphore", "Fatal Python error", "Segmentation fault")
 
 
@@ -262,6 +269,7 @@ def check_mode(scratch: Path, mode: str, base_env: dict[str, str], colcon_test: 
                 "-q",
                 "-k",
                 COLCON_TEST_SELECTION,
+                *COLCON_TEST_FILES,
             ],
             ws,
             base_env,

@@ -240,8 +240,11 @@ class MDP:
             ``groups[s, a] == groups[s, b]`` iff actions ``a`` and ``b`` have
             identical (to 1e-12) transition rows in state ``s`` and identical features.
             Used by the misprediction metric: picking "stay" or "bump into the
-            wall" in a corner is the same choice.
+            wall" in a corner is the same choice.  Computed once per MDP (read-only).
         """
+        cached = self.__dict__.get("_duplicate_action_groups")
+        if cached is not None:
+            return cached
         dense_rows = self.transitions
         groups = np.empty((self.n_states, self.n_actions), dtype=np.int64)
         feats = None if self.state_only_features else self.features
@@ -249,15 +252,14 @@ class MDP:
             rows = dense_rows[s * self.n_actions : (s + 1) * self.n_actions].toarray()
             if feats is not None:
                 rows = np.hstack([rows, feats[s]])
+            same = np.abs(rows[:, None, :] - rows[None, :, :]).max(axis=2) <= 1e-12
             labels: list[int] = []
             for a in range(self.n_actions):
-                for b in range(a):
-                    if np.allclose(rows[a], rows[b], rtol=0.0, atol=1e-12):
-                        labels.append(labels[b])
-                        break
-                else:
-                    labels.append(a)
+                first = next((b for b in range(a) if same[a, b]), None)
+                labels.append(a if first is None else labels[first])
             groups[s] = labels
+        groups.setflags(write=False)
+        object.__setattr__(self, "_duplicate_action_groups", groups)  # frozen: set once, here
         return groups
 
 

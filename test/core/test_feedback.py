@@ -428,6 +428,7 @@ class TestFeedbackSet:
 
 
 # ------------------------------------------------------------------ memory
+@pytest.mark.slow
 def test_memory_100k_preferences_32x32():
     """100,000 preferences of 20-step segments on a 32x32 grid fit in < 100 MB (=> < 1 GB at 1M)."""
     n, length, n_pref = 32, 20, 100_000

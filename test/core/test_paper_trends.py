@@ -31,6 +31,8 @@ import noisy_operator  # noqa: E402
 import paper_fig1  # noqa: E402
 import paper_fig2  # noqa: E402
 
+pytestmark = pytest.mark.slow  # three benchmark runs of 10 to 35 s each
+
 
 @pytest.fixture(scope="module")
 def fig1():

@@ -699,6 +699,7 @@ def test_works_without_ros(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
+@pytest.mark.slow
 def test_benchmark_quick_runs() -> None:
     res = run_benchmark_quick("bench_bags.py")
     assert "msgs/s" in res.stdout and "overhead" in res.stdout

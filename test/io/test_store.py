@@ -532,6 +532,7 @@ def test_works_without_ros(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- benchmark smoke test
+@pytest.mark.slow
 def test_benchmark_quick_runs() -> None:
     res = run_benchmark_quick("bench_store.py")
     assert "append (FULL" in res.stdout and "reload total" in res.stdout

@@ -1,4 +1,4 @@
-"""``feedback_irl_ros.learner`` imports without ROS: no rclpy, no ROS message packages."""
+"""``feedback_irl_ros.learner`` imports without ROS (no rclpy, no ROS message packages), and quickly."""
 
 from __future__ import annotations
 
@@ -18,12 +18,23 @@ ROS_PACKAGES = (
     "launch",
     "launch_ros",
 )
+#: Modules whose import alone took every learner, solver worker and replay process 0.7 s each at start.
+SLOW_TO_IMPORT = ("scipy.optimize", "scipy.stats")
 
 
 def test_importing_the_learner_loads_no_ros_module():
     code = (
         "import sys, feedback_irl_ros.learner, feedback_irl_ros.learner.parameter_docs\n"
         f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {ROS_PACKAGES!r})\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+
+
+def test_the_learner_and_its_solver_worker_import_no_slow_scipy_module():
+    code = (
+        "import sys, feedback_irl_ros.learner, feedback_irl_ros.learner.worker\n"
+        f"bad = [m for m in {SLOW_TO_IMPORT!r} if m in sys.modules]\n"
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)

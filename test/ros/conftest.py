@@ -50,6 +50,14 @@ os.environ.pop("ROS_LOCALHOST_ONLY", None)
 os.environ.pop("ROS_STATIC_PEERS", None)
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark every test of this folder ``ros``: they need rclpy and DDS (``-m "not ros"`` leaves them out)."""
+    here = Path(__file__).parent
+    for item in items:
+        if here in item.path.parents:
+            item.add_marker(pytest.mark.ros)
+
+
 def ros_env(**extra: str) -> dict[str, str]:
     """Environment for a child process: this session's domain and the repo on ``PYTHONPATH``."""
     env = dict(os.environ)

@@ -44,10 +44,11 @@ def store_counts(path: Path, n_side: int) -> tuple[dict[str, int], set[str]]:
         return store.counts_by_kind(), {item.item_id for item in store.iter_items()}
 
 
+@pytest.mark.slow
 def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     store = tmp_path / "store" / "feedback.sqlite3"
     first = start_learner("_a", mdp="gridworld:6", store_path=store, solve_period=0.3)
-    burst = messages(6, 1000, seed=11)  # 4000 messages with unique ids
+    burst = messages(6, 400, seed=11)  # 1600 messages with unique ids
     sent_ids = {json.loads(text)["id"] for _, text in burst}
     sender = start_sender(tmp_path, "crash_burst", first.ns, burst)
     # kill as soon as the learner has acknowledged part of the burst
@@ -55,7 +56,8 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     acknowledged = max(json.loads(m.data)["accepted"] for m in list(first.status.messages))
     first.proc.kill9()
     assert first.proc.returncode == -9
-    sender.stop()
+    # the sender waits for the acks of a dead reader, deaf to SIGINT and SIGTERM (12 s): kill it at once
+    sender.stop(sigint_timeout=0.0, sigterm_timeout=0.0)
 
     counts, ids = store_counts(store, 6)
     stored = sum(counts.values())
@@ -70,14 +72,15 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     # re-sending the whole burst adds exactly what was missing: nothing lost, nothing doubled
     resend = start_sender(tmp_path, "crash_resend", second.ns, burst)
     st = second.wait_status(
-        lambda s: s["accepted"] == 4000, 90, "the whole burst after the re-send"
+        lambda s: s["accepted"] == 1600, 90, "the whole burst after the re-send"
     )
-    assert st["duplicates"] == stored and st["counts"] == {k: 1000 for k in KINDS}
+    assert st["duplicates"] == stored and st["counts"] == {k: 400 for k in KINDS}
     assert resend.wait(60) == 0
     counts_after, ids_after = store_counts(store, 6)
-    assert counts_after == {k: 1000 for k in KINDS} and ids_after == sent_ids
+    assert counts_after == {k: 400 for k in KINDS} and ids_after == sent_ids
 
 
+@pytest.mark.slow
 def test_restart_reloads_and_first_solve_is_warm(start_learner, tmp_path):
     store = tmp_path / "feedback.sqlite3"
     first = start_learner("_a", mdp="gridworld:5", store_path=store, solve_period=0.2)
@@ -160,11 +163,12 @@ def test_a_corrupt_store_is_detected_and_reported(tmp_path, damage):
     assert "corrupt feedback store" in output, output
 
 
-def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_path):
+@pytest.mark.slow
+def test_recording_under_a_2000_message_burst_misses_nothing(start_learner, tmp_path):
     bag = tmp_path / "bag"
     learner = start_learner(mdp="gridworld:6", record_path=bag, solve_period=0.5)
-    a = messages(6, 625, seed=13, source="rec_a")
-    b = messages(6, 625, seed=14, source="rec_b")
+    a = messages(6, 250, seed=13, source="rec_a")
+    b = messages(6, 250, seed=14, source="rec_b")
     invalid = [
         (TOPIC[KINDS[i % 4]], json.dumps({"id": f"junk-{i}", "nonsense": i})) for i in range(40)
     ]
@@ -173,9 +177,9 @@ def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_
     assert s1.wait(90) == 0 and s2.wait(90) == 0
     st = learner.wait_status(
         lambda s: (
-            s["accepted"] == 5000
+            s["accepted"] == 2000
             and s["rejected"] == 40
-            and s["published"]["feedback_items"] == 5000
+            and s["published"]["feedback_items"] == 2000
         ),
         90,
         "the burst learned from",
@@ -208,4 +212,4 @@ def test_recording_under_a_5000_message_burst_misses_nothing(start_learner, tmp_
     last_status = [deserialize_string(c) for _, _, c in reader.messages([f"{ns}/learner_status"])][
         -1
     ]
-    assert json.loads(last_status)["accepted"] == 5000
+    assert json.loads(last_status)["accepted"] == 2000

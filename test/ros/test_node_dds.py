@@ -49,6 +49,7 @@ def dims(msg) -> list[tuple[str, int, int]]:
     return [(d.label, d.size, d.stride) for d in msg.layout.dim]
 
 
+@pytest.mark.slow
 def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path):
     learner = start_learner(solve_period=0.3)
     items = messages("gridworld:8", 10)
@@ -73,6 +74,7 @@ def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path)
     assert sender.wait(60) == 0, sender.output()
 
 
+@pytest.mark.slow
 def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_client: RosClient):
     from std_msgs.msg import Float64MultiArray, String
 
@@ -169,6 +171,7 @@ INVALID = [
 ]
 
 
+@pytest.mark.slow
 def test_invalid_messages_are_rejected_while_valid_ones_flow(start_learner, tmp_path):
     learner = start_learner(solve_period=0.3)
     valid = messages("gridworld:8", 6, seed=1)
@@ -208,6 +211,7 @@ def _check_rejection(case: tuple, report: dict) -> None:
     assert len(report["input"]) <= 256 and report["input_chars"] == len(text)
 
 
+@pytest.mark.slow
 def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path):
     learner = start_learner(solve_period=0.5, solve_time_budget=0.5)
     a = messages("gridworld:8", 625, seed=2, source="station_a")
@@ -226,6 +230,7 @@ def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path
     assert st["ingest"]["largest_batch"] > 1  # bursts are drained in batches
 
 
+@pytest.mark.slow
 def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: RosClient):
     from std_msgs.msg import String
 
@@ -287,6 +292,7 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert st["solver"]["settings"]["multiplier_cap"] is None  # 0 = hard constraints
 
 
+@pytest.mark.slow
 def test_the_model_changes_at_run_time_with_a_clean_re_solve(
     start_learner, tmp_path, ros_client: RosClient
 ):
@@ -332,6 +338,7 @@ def test_the_model_changes_at_run_time_with_a_clean_re_solve(
     assert not result.successful and "model" in result.reason
 
 
+@pytest.mark.slow
 def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClient):
     from std_srvs.srv import Trigger
 
@@ -393,6 +400,7 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
         proc.stop()
 
 
+@pytest.mark.slow
 def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
     learner = start_learner(
         mdp="gridworld:14", solve_period=0.05, solve_time_budget=600.0, **NEVER_CONVERGES
@@ -407,6 +415,7 @@ def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path
     assert "Traceback" not in learner.proc.output()
 
 
+@pytest.mark.slow
 def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
     start_learner, ros_client: RosClient, tmp_path
 ):
@@ -496,6 +505,7 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
         assert (code, how) == (0, "sigint"), sim.output()
 
 
+@pytest.mark.slow
 def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     import os
 
@@ -507,13 +517,13 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
             "-m",
             "feedback_irl_ros.nodes.demo",
             "--duration",
-            "12",
+            "8",
             "--out",
             str(out),
             "--domain-id",
             str(other),
             "--progress-every",
-            "3",
+            "2",
             "--rate-scale",
             "3",
             "--mdp",

@@ -52,21 +52,23 @@ def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
     return status, np.asarray(learner.weights.latest().data)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
-    "name,model",
+    "name,model,twice",
     [
-        ("mixed", "constraints"),
-        ("star_ratings", "constraints"),
+        # replaying a bag a second time is the same check whatever the bag and model: made once
+        ("mixed", "constraints", True),
+        ("star_ratings", "constraints", False),
         # the node's executor takes each topic's burst in turn, so a replay over DDS is a warm chain fed
         # kind by kind: the mixed bag's ends at its offline optimum whatever the order (the cold restarts
         # beside the chain; test_likelihood has an order where the chain alone does not)
-        ("mixed", "likelihood"),
-        ("star_ratings", "likelihood"),
-        ("preferences", "likelihood"),
+        ("mixed", "likelihood", False),
+        ("star_ratings", "likelihood", False),
+        ("preferences", "likelihood", False),
     ],
 )
-def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothing(
-    name: str, model: str, start_learner, tmp_path: Path
+def test_replayed_bag_matches_offline_learning(
+    name: str, model: str, twice: bool, start_learner, tmp_path: Path
 ) -> None:
     bag = BAGS / name
     loaded = load_feedback(bag, MDP)
@@ -78,6 +80,8 @@ def test_replayed_bag_matches_offline_learning_and_replaying_twice_changes_nothi
     assert status["rejected"] == 0
     scale = max(1.0, float(np.abs(offline.theta).max()))
     np.testing.assert_allclose(theta, offline.theta, atol=2e-3 * scale)
+    if not twice:
+        return
     # replaying the same bag again: every message has an id already seen -> nothing changes
     _replay(tmp_path, bag, learner.ns, "2")
     again = learner.wait_status(

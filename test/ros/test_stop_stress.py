@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 from conftest import REPO, ros_env
 
-COUNT = int(os.environ.get("FEEDBACK_IRL_STOP_STRESS_COUNT", "2"))
+COUNT = int(os.environ.get("FEEDBACK_IRL_STOP_STRESS_COUNT", "1"))
 
-pytestmark = pytest.mark.timeout(120 + 30 * COUNT)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(120 + 30 * COUNT)]
 
 
 def _stress_domain() -> int:

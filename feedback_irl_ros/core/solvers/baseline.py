@@ -11,7 +11,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from ..feedback import FeedbackSet
@@ -39,6 +38,8 @@ def solve_isolated(
     n_iterations : int
     seconds : float
     """
+    from scipy.optimize import minimize  # here: importing scipy.optimize costs every process 0.7 s
+
     t0 = time.perf_counter()
     x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, float)
 

@@ -13,8 +13,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.special import logit
-from scipy.stats import poisson
+from scipy.special import logit, pdtrc  # pdtrc: poisson.sf, without importing scipy.stats (0.7 s)
 
 from ...lbfgs import LBFGSMemory, MemoryModel, minimize_quasi_newton
 from ..types import SolverSettings
@@ -377,7 +376,7 @@ def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[i
         posterior, eps, c = lapse_posteriors(problem, x, kind, np.arange(first, n))
         observed += int(np.count_nonzero(posterior > 0.5))
         expected += float(np.sum(eps)) * (1.0 - c)
-    return observed > 0 and float(poisson.sf(observed - 1, expected)) < SURPRISE_TAIL
+    return observed > 0 and float(pdtrc(observed - 1, expected)) < SURPRISE_TAIL
 
 
 def trusting_answers_first(
