@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from .mdp import MDP
 
@@ -46,7 +47,7 @@ def sample_trajectories(
     """
     length = mdp.horizon if length is None else int(length)
     n_s, n_a = mdp.n_states, mdp.n_actions
-    p_dense_rows = mdp.transitions
+    p = mdp.transitions
     states = np.empty((n, length), dtype=np.int64)
     actions = np.empty((n, length), dtype=np.int64)
     s = rng.choice(n_s, size=n, p=mdp.initial)
@@ -57,17 +58,32 @@ def sample_trajectories(
         a = np.minimum((rng.random(n)[:, None] > cp).sum(axis=1), n_a - 1)
         actions[:, t] = a
         if t + 1 < length:
-            rows = p_dense_rows[s * n_a + a]
-            nxt = np.empty(n, dtype=np.int64)
+            start, running, lengths = _running_sums(p, s * n_a + a)
             u = rng.random(n)
-            for i in range(n):
-                lo, hi = rows.indptr[i], rows.indptr[i + 1]
-                c = np.cumsum(rows.data[lo:hi])
-                nxt[i] = rows.indices[
-                    lo + min(int(np.searchsorted(c, u[i] * c[-1], side="right")), hi - lo - 1)
-                ]
-            s = nxt
+            # searchsorted(running sums, u * total, side="right") per row: the sums <= u * total
+            total = running[np.arange(n), lengths - 1]
+            k = (running <= (u * total)[:, None]).sum(axis=1)
+            s = p.indices[start + np.minimum(k, lengths - 1)].astype(np.int64)
     return [Trajectory(states[i], actions[i]) for i in range(n)]
+
+
+def _running_sums(p: sp.csr_matrix, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The running sums of the stored entries of ``p[rows]``, one row each, padded with ``inf``.
+
+    Returns ``(start, running, lengths)``: where each row's entries start in ``p.data``,
+    the ``(len(rows), longest)`` sums, and the row lengths.  A row of ``running`` is
+    ``np.cumsum`` of that row's entries alone (a cumulative sum adds along its axis, in
+    the same order); the entries are positive, so counting the sums ``<= x`` is
+    ``searchsorted(sums, x, side="right")`` for every row at once.
+    """
+    start = p.indptr[rows]
+    lengths = p.indptr[rows + 1] - start
+    offsets = np.arange(max(int(lengths.max(initial=0)), 1))
+    inside = offsets[None, :] < lengths[:, None]
+    index = np.where(inside, start[:, None] + offsets[None, :], 0)
+    running = np.cumsum(np.where(inside, p.data[index], 0.0), axis=1)
+    running[~inside] = np.inf
+    return start, running, lengths
 
 
 def trajectory_steps(traj: Trajectory) -> np.ndarray:
