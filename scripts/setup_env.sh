@@ -14,8 +14,9 @@ stamp="$venv/.installed-$(cat "$root/setup.py" "$root/requirements-ros.txt" "$ro
   "$root/requirements-lint.txt" | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
   "$venv/bin/python" -m pip install --quiet --upgrade pip
-  "$venv/bin/python" -m pip install --quiet -e "$root[test,plots]" -r "$root/requirements-ros.txt" \
-    -r "$root/requirements-colcon.txt" -r "$root/requirements-lint.txt"
+  # --no-compile: modules are byte-compiled when first imported, not all of them ahead (a third of the time)
+  "$venv/bin/python" -m pip install --quiet --no-compile -e "$root[test,plots]" \
+    -r "$root/requirements-ros.txt" -r "$root/requirements-colcon.txt" -r "$root/requirements-lint.txt"
   touch "$stamp"
 fi
 export PATH="$venv/bin:$PATH"

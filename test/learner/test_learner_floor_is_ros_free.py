@@ -18,26 +18,28 @@ ROS_PACKAGES = (
     "launch",
     "launch_ros",
 )
-#: Modules whose import alone took every learner, solver worker and replay process 0.7 s each at start.
+#: Modules whose import alone slowed the start of every learner, solver worker and replay process.
 SLOW_TO_IMPORT = ("scipy.optimize", "scipy.stats")
 
 
-def test_importing_the_learner_loads_no_ros_module():
+def assert_not_loaded(imports: str, packages: tuple[str, ...]) -> None:
+    """Import ``imports`` in a fresh interpreter; fail if that loaded a module of ``packages``."""
     code = (
-        "import sys, feedback_irl_ros.learner, feedback_irl_ros.learner.parameter_docs\n"
-        f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {ROS_PACKAGES!r})\n"
+        f"import sys, {imports}\n"
+        f"bad = sorted(m for m in sys.modules if any(m == p or m.startswith(p + '.') for p in {packages!r}))\n"
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+
+
+def test_importing_the_learner_loads_no_ros_module():
+    assert_not_loaded(
+        "feedback_irl_ros.learner, feedback_irl_ros.learner.parameter_docs", ROS_PACKAGES
+    )
 
 
 def test_the_learner_and_its_solver_worker_import_no_slow_scipy_module():
-    code = (
-        "import sys, feedback_irl_ros.learner, feedback_irl_ros.learner.worker\n"
-        f"bad = [m for m in {SLOW_TO_IMPORT!r} if m in sys.modules]\n"
-        "assert not bad, bad\n"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+    assert_not_loaded("feedback_irl_ros.learner, feedback_irl_ros.learner.worker", SLOW_TO_IMPORT)
 
 
 def test_no_learner_module_imports_ros():

@@ -56,7 +56,7 @@ def test_kill_9_mid_burst_loses_no_acknowledged_item(start_learner, tmp_path):
     acknowledged = max(json.loads(m.data)["accepted"] for m in list(first.status.messages))
     first.proc.kill9()
     assert first.proc.returncode == -9
-    # the sender waits for the acks of a dead reader, deaf to SIGINT and SIGTERM (12 s): kill it at once
+    # the sender waits for the acks of a dead reader, deaf to SIGINT and SIGTERM: kill it at once
     sender.stop(sigint_timeout=0.0, sigterm_timeout=0.0)
 
     counts, ids = store_counts(store, 6)

@@ -235,7 +235,7 @@ def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: 
     from std_msgs.msg import String
 
     # a big world and unreachable tolerances: a constraints slice runs for its whole budget, and no
-    # ingestion outlasts 600 s (a likelihood slice ends at its 2,000 iterations, 4-7 s here)
+    # ingestion outlasts 600 s (a likelihood slice ends at its 2,000 iterations, within seconds)
     learner = start_learner(
         mdp="gridworld:14",
         solve_period=0.05,

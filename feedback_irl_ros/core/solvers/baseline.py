@@ -38,7 +38,7 @@ def solve_isolated(
     n_iterations : int
     seconds : float
     """
-    from scipy.optimize import minimize  # here: importing scipy.optimize costs every process 0.7 s
+    from scipy.optimize import minimize  # here: the learner's processes never import it
 
     t0 = time.perf_counter()
     x0 = np.zeros(mdp.n_features) if theta0 is None else np.asarray(theta0, float)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.special import logit, pdtrc  # pdtrc: poisson.sf, without importing scipy.stats (0.7 s)
+from scipy.special import logit, pdtrc  # pdtrc: poisson.sf without importing scipy.stats
 
 from ...lbfgs import LBFGSMemory, MemoryModel, minimize_quasi_newton
 from ..types import SolverSettings
