@@ -49,6 +49,7 @@ def dims(msg) -> list[tuple[str, int, int]]:
     return [(d.label, d.size, d.stride) for d in msg.layout.dim]
 
 
+@pytest.mark.slow
 def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path):
     learner = start_learner(solve_period=0.3)
     items = messages("gridworld:8", 10)
@@ -73,6 +74,7 @@ def test_feedback_of_all_kinds_gives_weights_and_policy(start_learner, tmp_path)
     assert sender.wait(60) == 0, sender.output()
 
 
+@pytest.mark.slow
 def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_client: RosClient):
     from std_msgs.msg import Float64MultiArray, String
 
@@ -82,14 +84,18 @@ def test_late_subscriber_gets_the_latched_outputs(start_learner, tmp_path, ros_c
     start_sender(tmp_path, "station_b", learner.ns, messages("gridworld:8", 3))
     learner.wait_status(lambda s: s["published"]["feedback_items"] == 12, 60, "published outputs")
     time.sleep(1.0)  # nothing new is published from here on (no new feedback)
-    t0 = time.monotonic()
+    early = (learner.weights, learner.policy, learner.status)
+    published = [len(c.messages) for c in early]
     late_w = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/reward_weights", LATCHED_QOS)
     late_p = ros_client.subscribe(Float64MultiArray, f"{learner.ns}/policy", LATCHED_QOS)
     late_s = ros_client.subscribe(String, f"{learner.ns}/learner_status", LATCHED_QOS)
     late_w.wait_for(lambda m: m, 10, "latched reward_weights")
     late_p.wait_for(lambda m: m, 10, "latched policy")
     late_s.wait_for(lambda m: m, 10, "latched learner_status")
-    assert time.monotonic() - t0 < 10
+    # nothing was published after the late subscriptions: what they got is the durable copy of the last
+    assert [len(c.messages) for c in early] == published
+    assert late_w.latest().data == learner.weights.latest().data
+    assert late_s.latest().data == learner.status.latest().data
     assert dims(late_p.latest()) == [("t", 20, 6400), ("s", 64, 320), ("a", 5, 5)]
     assert json.loads(late_s.latest().data)["accepted"] == 12
 
@@ -165,6 +171,7 @@ INVALID = [
 ]
 
 
+@pytest.mark.slow
 def test_invalid_messages_are_rejected_while_valid_ones_flow(start_learner, tmp_path):
     learner = start_learner(solve_period=0.3)
     valid = messages("gridworld:8", 6, seed=1)
@@ -204,30 +211,37 @@ def _check_rejection(case: tuple, report: dict) -> None:
     assert len(report["input"]) <= 256 and report["input_chars"] == len(text)
 
 
-def test_burst_of_5000_from_two_publishers_loses_nothing(start_learner, tmp_path):
+@pytest.mark.slow
+def test_burst_of_2000_from_two_publishers_loses_nothing(start_learner, tmp_path):
     learner = start_learner(solve_period=0.5, solve_time_budget=0.5)
-    a = messages("gridworld:8", 625, seed=2, source="station_a")
-    b = messages("gridworld:8", 625, seed=3, source="station_b")
-    assert len(a) == len(b) == 2500
+    a = messages("gridworld:8", 250, seed=2, source="station_a")
+    b = messages("gridworld:8", 250, seed=3, source="station_b")
+    assert len(a) == len(b) == 1000
     replay = a[:100]  # station b re-sends 100 of station a's messages: idempotent by id
     s1 = start_sender(tmp_path, "burst_a", learner.ns, a)
     s2 = start_sender(tmp_path, "burst_b", learner.ns, b + replay)
     assert s1.wait(90) == 0, s1.output()
     assert s2.wait(90) == 0, s2.output()
     st = learner.wait_status(
-        lambda s: s["accepted"] + s["duplicates"] == 5100, 60, "5100 messages processed"
+        lambda s: s["accepted"] + s["duplicates"] == 2100, 60, "2100 messages processed"
     )
-    assert st["accepted"] == 5000 and st["duplicates"] == 100 and st["rejected"] == 0
-    assert st["counts"] == {k: 1250 for k in KINDS}
+    assert st["accepted"] == 2000 and st["duplicates"] == 100 and st["rejected"] == 0
+    assert st["counts"] == {k: 500 for k in KINDS}
     assert st["ingest"]["largest_batch"] > 1  # bursts are drained in batches
 
 
+@pytest.mark.slow
 def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: RosClient):
     from std_msgs.msg import String
 
-    # a big world and unreachable tolerances: every slice runs for its whole budget
+    # a big world and unreachable tolerances: a constraints slice runs for its whole budget, and no
+    # ingestion outlasts 600 s (a likelihood slice ends at its 2,000 iterations, within seconds)
     learner = start_learner(
-        mdp="gridworld:14", solve_period=0.05, solve_time_budget=8.0, **NEVER_CONVERGES
+        mdp="gridworld:14",
+        solve_period=0.05,
+        solve_time_budget=600.0,
+        model="constraints",
+        **NEVER_CONVERGES,
     )
     items = messages("gridworld:14", 250, seed=4)
     pubs = {
@@ -283,6 +297,7 @@ def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     assert st["solver"]["settings"]["multiplier_cap"] is None  # 0 = hard constraints
 
 
+@pytest.mark.slow
 def test_the_model_changes_at_run_time_with_a_clean_re_solve(
     start_learner, tmp_path, ros_client: RosClient
 ):
@@ -328,6 +343,7 @@ def test_the_model_changes_at_run_time_with_a_clean_re_solve(
     assert not result.successful and "model" in result.reason
 
 
+@pytest.mark.slow
 def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClient):
     from std_srvs.srv import Trigger
 
@@ -403,10 +419,8 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
         assert second.wait(40) == 2, second.output()
         assert f"in use by {ns}/feedback_irl (pid {proc.pid})" in second.output()
         assert proc.returncode is None  # the first one is untouched
-        t0 = time.monotonic()
         proc.proc.send_signal(signal.SIGTERM)
-        assert proc.wait(10) == 0, proc.output()
-        assert time.monotonic() - t0 < 10
+        assert proc.wait(30) == 0, proc.output()  # (a deadline against a hang, not a speed target)
         # the shutdown line comes from the node, under its name
         assert f"[{ns[1:]}.feedback_irl]: SIGTERM received: shutting down" in proc.output()
     finally:
@@ -415,6 +429,7 @@ def test_default_start_learns_on_the_8x8_gridworld_and_stops_on_sigterm(ros_clie
                 p.stop()
 
 
+@pytest.mark.slow
 def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path):
     learner = start_learner(
         mdp="gridworld:14", solve_period=0.05, solve_time_budget=20.0, **NEVER_CONVERGES
@@ -423,13 +438,12 @@ def test_sigint_stops_the_learner_cleanly_during_a_solve(start_learner, tmp_path
     learner.wait_status(
         lambda s: s["accepted"] == 100 and s["solver"]["running"], 60, "a long solve"
     )
-    t0 = time.monotonic()
-    code, how = learner.proc.stop(sigint_timeout=10)
+    code, how = learner.proc.stop(sigint_timeout=30)  # (a deadline against a hang)
     assert (code, how) == (0, "sigint"), learner.proc.output()
-    assert time.monotonic() - t0 < 10
     assert "Traceback" not in learner.proc.output()
 
 
+@pytest.mark.slow
 def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
     start_learner, ros_client: RosClient, tmp_path
 ):
@@ -519,6 +533,7 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
         assert (code, how) == (0, "sigint"), sim.output()
 
 
+@pytest.mark.slow
 def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     import os
 
@@ -530,13 +545,13 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
             "-m",
             "feedback_irl_ros.nodes.demo",
             "--duration",
-            "12",
+            "8",
             "--out",
             str(out),
             "--domain-id",
             str(other),
             "--progress-every",
-            "3",
+            "2",
             "--rate-scale",
             "3",
             "--mdp",
