@@ -1,9 +1,12 @@
 #!/usr/bin/env python3
 """Lifelong learning through DDS: +1 item -> new weights, restart and memory, against the stored items.
 
-For every size (default 10,000 / 100,000 / 1,000,000 stored items on the 20x20
-gridworld: 20 expert demonstrations and consistent preferences from one hidden
-reward), a feedback store is built with the project's own API -- the messages
+For every mix and size (default 10,000 / 100,000 / 1,000,000 stored items on the
+20x20 gridworld, consistent with one hidden reward; mixes in :data:`MIXES`:
+``demos`` 20 expert demonstrations and preferences, ``preferences`` preferences
+only, ``ratings`` preferences and 10% star ratings, ``all`` the four kinds with
+10% ratings, 1% oracle values and 0.01% demonstrations), a feedback store is
+built with the project's own API -- the messages
 come from :class:`~feedback_irl_ros.sim.operator.FeedbackGenerator` and go through
 :meth:`LearnerCore.ingest` into a :class:`FeedbackStore`, as the node ingests them --
 and solved to convergence with the node's default settings, which leaves the
@@ -19,6 +22,9 @@ restart
     seconds from starting the process to the first ``reward_weights`` message
     (the checkpointed weights), and to the first ``learner_status`` whose last
     solve CONVERGED over every stored item;
+restart without a checkpoint (``--no-checkpoint``)
+    the same on a copy of the store whose checkpoint was deleted (a store written
+    by another learner): the first weights then come from a cold solve;
 +1 item -> new weights
     ``--trials`` times: one new consistent preference at a random phase of the
     solver timer; the latency is the time until the ``reward_weights`` that
@@ -34,6 +40,7 @@ Usage::
     python benchmarks/bench_lifelong.py                      # ~1 h the first time (building the 1M store), then ~10 min
     python benchmarks/bench_lifelong.py --sizes 10000 100000 --trials 10
     python benchmarks/bench_lifelong.py --quick               # 2,000 / 20,000 items, 4 trials
+    python benchmarks/bench_lifelong.py --mix all ratings --model likelihood constraints --no-checkpoint
     python benchmarks/bench_lifelong.py --json benchmarks/results/lifelong.json --plot benchmarks/figures/lifelong.png
 """
 
@@ -81,19 +88,43 @@ SEED = 0
 #: ``l2 = -1``: the model's own default, as the node's parameter.
 NODE_SETTINGS = dict(l2=-1.0, rho=30.0, multiplier_cap=10.0, eps_abs=1e-4, eps_rel=1e-4)
 MODELS = ("likelihood", "constraints")
+#: Store mixes: each kind's share of the items (preferences take the rest); ``demos`` is a number of
+#: demonstrations, not a share.  At least one demonstration where a share asks for some.
+MIXES: dict[str, dict[str, float]] = {
+    "demos": {"demonstration": N_DEMONSTRATIONS},
+    "preferences": {},
+    "ratings": {"star_rating": 0.10},
+    "all": {"star_rating": 0.10, "oracle": 0.01, "demonstration": 0.0001},
+}
+#: Items per ingestion round of a mixed store (each round holds every kind in its share).
+ROUND = 20_000
 
 
-def store_name(n_items: int, model: str) -> str:
-    """The cached store's file name (the constraints model's stores keep their original names)."""
+def store_name(n_items: int, model: str, mix: str = "demos") -> str:
+    """The cached store's file name (the first stores, constraints and ``demos``, keep their names)."""
     suffix = "" if model == "constraints" else f"_{model}"
-    return f"lifelong_{GRID}x{GRID}_{n_items}{suffix}.sqlite3"
+    tag = "" if mix == "demos" else f"_{mix}"
+    return f"lifelong_{GRID}x{GRID}_{n_items}{tag}{suffix}.sqlite3"
+
+
+def mix_counts(n_items: int, mix: str) -> dict[str, int]:
+    """How many items of each kind a store of ``n_items`` in ``mix`` holds."""
+    shares = MIXES[mix]
+    counts = {}
+    for kind, share in shares.items():
+        if kind == "demonstration" and mix == "demos":
+            counts[kind] = int(share)
+        else:
+            counts[kind] = max(1, round(share * n_items))
+    counts["preference"] = n_items - sum(counts.values())
+    return counts
 
 
 # ----------------------------------------------------------------------------- stores
 def build_store(
-    path: Path, n_items: int, seed: int = SEED, model: str = "constraints"
+    path: Path, n_items: int, seed: int = SEED, model: str = "constraints", mix: str = "demos"
 ) -> dict[str, Any]:
-    """A store of ``n_items`` items (demonstrations + consistent preferences), solved to convergence.
+    """A store of ``n_items`` items in ``mix`` (:data:`MIXES`), solved to convergence.
 
     Cached: a store whose sidecar ``.json`` matches is reused.  The items do not depend on
     the model: a model's store starts as a copy of another model's cached store of the same
@@ -106,7 +137,12 @@ def build_store(
         if not (p.exists() and info_p.exists()):
             return None
         info = json.loads(info_p.read_text())
-        ok = info.get("items") == n_items and info.get("seed") == seed and info.get("converged")
+        ok = (
+            info.get("items") == n_items
+            and info.get("seed") == seed
+            and info.get("mix", "demos") == mix
+            and info.get("converged")
+        )
         return info if ok else None
 
     info = cached(path)
@@ -119,7 +155,7 @@ def build_store(
     config = LearnerConfig(
         settings=LearnerConfig.solver_settings(**settings), solve_time_budget=120.0
     )
-    others = [path.with_name(store_name(n_items, m)) for m in MODELS if m != model]
+    others = [path.with_name(store_name(n_items, m, mix)) for m in MODELS if m != model]
     source = next((p for p in others if cached(p) is not None), None)
     t0 = time.perf_counter()
     if source is not None:
@@ -135,15 +171,18 @@ def build_store(
         store = FeedbackStore(path, MDPSignature.from_mdp(mdp), synchronous="OFF")
         core = LearnerCore(mdp, config, store=store, mdp_spec=f"gridworld:{GRID}")
         core.reload()
-        core.ingest(
-            "demonstration", [(t, time.time_ns()) for t in gen.demonstrations(N_DEMONSTRATIONS)]
-        )
-        left = n_items - N_DEMONSTRATIONS
-        while left > 0:
-            texts = gen.preferences(min(MAX_BATCH, left))
-            report = core.ingest("preference", [(t, time.time_ns()) for t in texts])
-            assert report.accepted == len(texts), report
-            left -= len(texts)
+        # in rounds that each hold every kind in its share, as a store fills over a working life
+        left = mix_counts(n_items, mix)
+        rounds = max(1, -(-n_items // ROUND))
+        for r in range(rounds, 0, -1):
+            for kind in ("demonstration", "star_rating", "oracle", "preference"):
+                take = -(-left.get(kind, 0) // r)  # an even share of what is left
+                left[kind] = left.get(kind, 0) - take
+                while take > 0:
+                    texts = gen.make(kind, min(MAX_BATCH, take))
+                    report = core.ingest(kind, [(t, time.time_ns()) for t in texts])
+                    assert report.accepted == len(texts), report
+                    take -= len(texts)
     ingest_s = time.perf_counter() - t0
     print(
         f"  built {n_items:,} items in {ingest_s:.0f} s; solving them to convergence", flush=True
@@ -163,7 +202,8 @@ def build_store(
         "items": n_items,
         "seed": seed,
         "grid": GRID,
-        "demonstrations": N_DEMONSTRATIONS,
+        "mix": mix,
+        "counts": mix_counts(n_items, mix),
         "ingest_seconds": round(ingest_s, 1),
         "converge_seconds": round(solve_s, 1),
         "converge_slices": slices,
@@ -257,6 +297,8 @@ def run_node(
     seed: int = SEED,
     timeout: float = 120.0,
     model: str = "likelihood",
+    mix: str = "demos",
+    checkpoint: bool = True,
 ) -> dict[str, Any]:
     """Restart the learner on ``store`` and measure restart, +1 latency and memory (``None``: not within
     ``timeout`` seconds)."""
@@ -287,15 +329,20 @@ def run_node(
         tmp / f"learner_{n_items}.log",
     )
     memory = MemorySampler(node.proc.pid)
-    out: dict[str, Any] = {"items": n_items, "model": model}
+    out: dict[str, Any] = {
+        "items": n_items,
+        "model": model,
+        "mix": mix,
+        "checkpoint": checkpoint,
+    }
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + timeout
         while not watcher.weights and time.monotonic() < deadline:
             if not node.alive():
                 raise RuntimeError(f"learner exited: {node.log_path.read_text()[-2000:]}")
             time.sleep(0.01)
         if not watcher.weights:
-            raise TimeoutError("no checkpointed weights within 120 s")
+            raise TimeoutError(f"no weights within {timeout:.0f} s")
         out["restart_first_weights_s"] = round(watcher.weights[0] - t_start, 2)
         try:
             t_conv, st = watcher.wait_fresh(
@@ -388,16 +435,21 @@ def run_node(
 # ----------------------------------------------------------------------------- report
 def summary_rows(runs: list[dict]) -> list[str]:
     rows = [
-        "| stored items | +1 item -> new weights, median / max | set-up / iterations per slice (median of "
-        "the trials' slices) | restart: checkpointed weights / first converged solve | peak memory, learner + "
-        "worker (sum of per-process peaks) |",
-        "|---|---|---|---|---|",
+        "| mix | model | stored items | +1 item -> new weights, median / max | set-up / iterations "
+        "per slice (median of the trials' slices) | restart: first weights / first converged solve | "
+        "peak memory, learner + worker (sum of per-process peaks) |",
+        "|---|---|---|---|---|---|---|",
     ]
 
     def sec(x: float | None, digits: int = 2) -> str:
         return "never" if x is None else f"{x:.{digits}f}"
 
     for r in runs:
+        latency = (
+            f"{sec(r['latency_median_s'])} / {sec(r['latency_max_s'])} s"
+            if r["latency_s"]
+            else "-"
+        )
         setup = [s["setup_seconds"] for s in r["slices"] if s.get("setup_seconds") is not None]
         iters = [
             s["iteration_seconds"] for s in r["slices"] if s.get("iteration_seconds") is not None
@@ -407,53 +459,72 @@ def summary_rows(runs: list[dict]) -> list[str]:
             if setup and iters
             else "n/a (not reported)"
         )
+        restart = "restart" if r.get("checkpoint", True) else "restart, no checkpoint"
         rows.append(
-            f"| {r['items']:,} | {sec(r['latency_median_s'])} / {sec(r['latency_max_s'])} s | {split} | "
+            f"| {r.get('mix', 'demos')} | {r.get('model', '')} ({restart}) | {r['items']:,} | "
+            f"{latency} | {split} | "
             f"{sec(r['restart_first_weights_s'], 1)} / {sec(r['restart_first_converged_s'], 1)} s | "
             f"{r['memory']['peak_sum_mb'] / 1e3:.2f} GB ({r['memory']['sum_of_process_peaks_mb'] / 1e3:.2f} GB) |"
         )
     return rows
 
 
-def plot(runs: list[dict], path: Path, reference: list[dict] | None = None) -> None:
+def plot(runs: list[dict], path: Path) -> None:
+    """+1 item -> new weights (median, and max dotted) against stored items, one line per mix and model."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for data, label, style in (
-        (runs, "this version", "o-"),
-        (reference or [], "before (d63ed6d)", "s--"),
-    ):
-        if not data:
-            continue
-        never = [r["items"] for r in data if r.get("latency_median_s") is None]
-        data = [r for r in data if r.get("latency_median_s") is not None]
-        x = [r["items"] for r in data]
-        ax.plot(x, [r["latency_median_s"] for r in data], style, label=f"{label}: median")
-        ax.plot(x, [r["latency_max_s"] for r in data], style, alpha=0.5, label=f"{label}: max")
-        for items in never:
-            ax.annotate(f"{label}:\nnever", (items, 3.0), ha="center", fontsize=8, color="tab:red")
-            ax.plot([items], [3.4], "v", color="tab:red")
-    for seconds, target in ((2.0, "median <= 2 s"), (4.0, "max <= 4 s")):
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in runs:
+        if r.get("checkpoint", True) and r["latency_s"]:
+            groups.setdefault((r.get("mix", "demos"), r["model"]), []).append(r)
+    for (mix, model), data in sorted(groups.items()):
+        data = sorted(data, key=lambda r: r["items"])
+        done = [r for r in data if r.get("latency_median_s") is not None]
+        x = [r["items"] for r in done]
+        (line,) = ax.plot(x, [r["latency_median_s"] for r in done], "o-", label=f"{mix}, {model}")
+        ax.plot(x, [r["latency_max_s"] for r in done], ":", color=line.get_color(), alpha=0.7)
+        for r in data:
+            if r.get("latency_median_s") is None:
+                ax.plot([r["items"]], [2.6], "v", color=line.get_color())
+    for seconds, target in ((1.0, "median <= 1 s"), (2.0, "max <= 2 s")):
         ax.axhline(seconds, color="grey", lw=0.8, ls=":")
         ax.text(
             1.05 * min(r["items"] for r in runs),
-            seconds + 0.05,
+            seconds + 0.04,
             f"target at 1M: {target}",
             fontsize=7,
             color="grey",
         )
-    ax.set_ylim(0, 4.5)
+    ax.set_ylim(0, 2.8)
     ax.set_xscale("log")
     ax.set_xlabel("stored feedback items (20x20 gridworld)")
-    ax.set_ylabel("+1 item -> new weights [s]")
+    ax.set_ylabel("+1 item -> new weights [s] (dotted: max)")
     ax.set_title("Learner latency through DDS (solve_period 1 s, budget 0.5 s)")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
+
+
+def write_json(path: Path, runs: list[dict], builds: list[dict]) -> None:
+    """The runs so far, the stores they ran on and the machine, as JSON."""
+    from _common import environment
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"runs": runs, "stores": builds, "environment": environment()}
+    path.write_text(json.dumps(payload, indent=2) + "\n")
+
+
+def drop_checkpoint(store: Path) -> None:
+    """Delete the checkpoint of ``store`` (as if another learner had written it, or a user removed it)."""
+    import sqlite3
+
+    with sqlite3.connect(store) as conn:
+        conn.execute("DELETE FROM checkpoint")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -472,17 +543,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--model",
         choices=MODELS,
-        default=MODELS[0],
-        help="the learner's model (default: the node's default, likelihood)",
+        nargs="+",
+        default=[MODELS[0]],
+        help="the learner's models (default: the node's default, likelihood)",
+    )
+    ap.add_argument(
+        "--mix",
+        choices=sorted(MIXES),
+        nargs="+",
+        default=["demos"],
+        help="store mixes (MIXES; default: demos, 20 demonstrations and preferences)",
+    )
+    ap.add_argument(
+        "--no-checkpoint",
+        action="store_true",
+        help="also restart on each store with its checkpoint deleted (no +1 trials there)",
     )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON")
     ap.add_argument("--plot", type=Path, default=None, help="PNG of latency against stored items")
-    ap.add_argument(
-        "--reference",
-        type=Path,
-        default=None,
-        help="JSON of an earlier run to plot beside this one",
-    )
     ap.add_argument(
         "--timeout", type=float, default=120.0, help="seconds to wait for a result before 'never'"
     )
@@ -492,36 +570,45 @@ def main(argv: list[str] | None = None) -> int:
     args.store_dir.mkdir(parents=True, exist_ok=True)
     print(f"ROS_DOMAIN_ID={DOMAIN}; stores in {args.store_dir}", flush=True)
     runs, builds = [], []
-    for n in sizes:
-        cached = args.store_dir / store_name(n, args.model)
-        print(f"store of {n:,} items: {cached}", flush=True)
-        builds.append(build_store(cached, n, model=args.model))
-        with tempfile.TemporaryDirectory(prefix="lifelong_", dir=args.store_dir) as tmp_name:
-            tmp = Path(tmp_name)
-            store = tmp / "store.sqlite3"
-            shutil.copyfile(cached, store)
-            print(f"  learner node on a copy: restart, {trials} trials of +1 item", flush=True)
-            try:
-                run = run_node(store, n, trials, tmp, timeout=args.timeout, model=args.model)
-            except Exception:
-                logs = sorted(tmp.glob("*.log"))
-                if logs:
-                    print(logs[0].read_text()[-3000:], flush=True)
-                raise
-        runs.append(run)
-        print(json.dumps({k: v for k, v in run.items() if k != "slices"}, indent=1), flush=True)
+    for mix in args.mix:
+        for model in args.model:
+            for n in sizes:
+                cached = args.store_dir / store_name(n, model, mix)
+                print(f"{mix} store of {n:,} items, {model}: {cached}", flush=True)
+                builds.append(build_store(cached, n, model=model, mix=mix))
+                for checkpoint in (True, False) if args.no_checkpoint else (True,):
+                    with tempfile.TemporaryDirectory(prefix="lifelong_", dir=args.store_dir) as t:
+                        tmp = Path(t)
+                        store = tmp / "store.sqlite3"
+                        shutil.copyfile(cached, store)
+                        if not checkpoint:
+                            drop_checkpoint(store)
+                        what = f"{trials} trials of +1 item" if checkpoint else "no checkpoint"
+                        print(f"  learner node on a copy: restart, {what}", flush=True)
+                        try:
+                            run = run_node(
+                                store,
+                                n,
+                                trials if checkpoint else 0,
+                                tmp,
+                                timeout=args.timeout,
+                                model=model,
+                                mix=mix,
+                                checkpoint=checkpoint,
+                            )
+                        except Exception:
+                            logs = sorted(tmp.glob("*.log"))
+                            if logs:
+                                print(logs[0].read_text()[-3000:], flush=True)
+                            raise
+                    runs.append(run)
+                    shown = {k: v for k, v in run.items() if k != "slices"}
+                    print(json.dumps(shown, indent=1), flush=True)
+                    if args.json:  # after every run: a long benchmark keeps what it measured
+                        write_json(args.json, runs, builds)
     print("\n".join(summary_rows(runs)))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        from _common import environment
-
-        args.json.write_text(
-            json.dumps({"runs": runs, "stores": builds, "environment": environment()}, indent=2)
-            + "\n"
-        )
     if args.plot:
-        reference = json.loads(args.reference.read_text())["runs"] if args.reference else None
-        plot(runs, args.plot, reference)
+        plot(runs, args.plot)
     return 0
 
 

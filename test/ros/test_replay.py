@@ -9,21 +9,28 @@ import pytest
 from conftest import NodeProcess
 
 from feedback_irl_ros.core import SolverSettings, gridworld
+from feedback_irl_ros.learner.parameters import PARAMETERS
 from feedback_irl_ros.offline import learn, load_feedback
 
 BAGS = Path(__file__).resolve().parents[2] / "bags"
 MDP = gridworld(8)
-EPS = 1e-6
+#: Every committed bag (``bags/README.md``).
+BAG_NAMES = sorted(p.name for p in BAGS.iterdir() if p.is_dir())
+#: The node at its defaults but for the MDP and a short period (so its tolerance is the node's 1e-4).
+NODE = dict(mdp="gridworld:8", solve_period=0.2, solve_time_budget=2.0)
+#: The malformed bag's test needs the constraints model's hard constraints, as before.
 PARAMS = dict(
-    mdp="gridworld:8",
-    solve_period=0.2,
-    solve_time_budget=2.0,
-    eps_abs=EPS,
-    eps_rel=EPS,
+    **NODE,
+    eps_abs=1e-6,
+    eps_rel=1e-6,
     multiplier_cap=0.0,
     rho=SolverSettings().rho,
     model="constraints",
 )
+#: What "the same" means: within 1e-3 of the offline optimum, relative to max(1, max |theta|).
+AGREEMENT = 1e-3
+#: The node's default multiplier cap (the library's default is hard constraints).
+NODE_CAP = float(PARAMETERS["multiplier_cap"].default)
 
 
 def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str) -> None:
@@ -53,33 +60,32 @@ def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name,model,twice",
-    [
-        # replaying a bag a second time is the same check whatever the bag and model: made once
-        ("mixed", "constraints", True),
-        ("star_ratings", "constraints", False),
-        # the node's executor takes each topic's burst in turn, so a replay over DDS is a warm chain fed
-        # kind by kind: the mixed bag's ends at its offline optimum whatever the order (the cold restarts
-        # beside the chain; test_likelihood has an order where the chain alone does not)
-        ("mixed", "likelihood", False),
-        ("star_ratings", "likelihood", False),
-        ("preferences", "likelihood", False),
-    ],
-)
+@pytest.mark.parametrize("model", ["likelihood", "constraints"])
+@pytest.mark.parametrize("name", BAG_NAMES)
 def test_replayed_bag_matches_offline_learning(
-    name: str, model: str, twice: bool, start_learner, tmp_path: Path
+    name: str, model: str, start_learner, tmp_path: Path
 ) -> None:
+    """The node at its defaults (tolerance 1e-4) ends where offline ``learn`` at its own (1e-5) does.
+
+    The node's executor takes each topic's burst in turn, so a replay over DDS is a warm chain fed
+    kind by kind, where ``learn`` solves the whole bag at once: "converged" must mean "at the
+    optimum" for the two to meet.  The constraints model runs with the node's multiplier cap.
+    """
+    twice = (name, model) == (
+        "mixed",
+        "constraints",
+    )  # a second replay is one check whatever the bag
     bag = BAGS / name
     loaded = load_feedback(bag, MDP)
-    offline = learn(MDP, loaded.items, SolverSettings(eps_abs=EPS, eps_rel=EPS, model=model))
+    cap = dict(multiplier_cap=NODE_CAP) if model == "constraints" else {}
+    offline = learn(MDP, loaded.items, SolverSettings(model=model, **cap))
     assert offline.success
-    learner = start_learner(**{**PARAMS, "model": model})
+    learner = start_learner(**NODE, model=model)
     _replay(tmp_path, bag, learner.ns, "1")
     status, theta = _final(learner, len(loaded.items))
-    assert status["rejected"] == 0
+    assert status["rejected"] == len(loaded.rejected)
     scale = max(1.0, float(np.abs(offline.theta).max()))
-    np.testing.assert_allclose(theta, offline.theta, atol=2e-3 * scale)
+    np.testing.assert_allclose(theta, offline.theta, rtol=0, atol=AGREEMENT * scale)
     if not twice:
         return
     # replaying the same bag again: every message has an id already seen -> nothing changes
