@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write ``config/learner.yaml`` and the README's parameter table from the one parameter table.
+"""Write ``config/learner.yaml`` and the parameter table of docs/node.md from the one parameter table.
 
 The table is :data:`feedback_irl_ros.learner.parameters.LEARNER_PARAMETERS`
 (name, type, default, range, description, read-only); edit it there and run
@@ -17,7 +17,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from feedback_irl_ros.learner.parameter_docs import render_yaml, replace_readme_table  # noqa: E402
+from feedback_irl_ros.learner.parameter_docs import render_yaml, replace_parameter_table  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,10 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="only check, write nothing")
     args = parser.parse_args(argv)
-    readme = REPO / "README.md"
+    readme = REPO / "docs" / "node.md"
     targets = {
         REPO / "config" / "learner.yaml": render_yaml(),
-        readme: replace_readme_table(readme.read_text(encoding="utf-8")),
+        readme: replace_parameter_table(readme.read_text(encoding="utf-8")),
     }
     stale = [path for path, text in targets.items() if path.read_text(encoding="utf-8") != text]
     if args.check:

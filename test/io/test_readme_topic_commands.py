@@ -1,4 +1,4 @@
-"""The README's `ros2 topic pub` examples are valid feedback; its `ros2 topic echo` commands print whole messages."""
+"""The documented `ros2 topic pub` examples are valid feedback; its `ros2 topic echo` commands print whole messages."""
 
 from __future__ import annotations
 
@@ -15,11 +15,16 @@ REPO = Path(__file__).resolve().parents[2]
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 
-# ----------------------------------------------------------------------------- README.md (node interface)
-def _doc_commands(prefix: str) -> list[list[str]]:
+# ----------------------------------------------------------------------------- docs/node.md (node interface)
+def _doc_commands(
+    prefix: str, names: tuple[str, ...] = ("README.md", "docs/node.md")
+) -> list[list[str]]:
+    """The command lines that start with ``prefix`` in the documents ``names``, split as a shell does."""
     import shlex
 
-    text = (REPO / "README.md").read_text(encoding="utf-8").replace("\\\n", " ")
+    text = "\n".join((REPO / name).read_text(encoding="utf-8") for name in names).replace(
+        "\\\n", " "
+    )
     return [
         shlex.split(line.strip()) for line in text.splitlines() if line.strip().startswith(prefix)
     ]
@@ -31,8 +36,8 @@ def test_documented_topic_pub_examples_are_valid_feedback():
     from feedback_irl_ros.io.messages import MessageError, parse_message
 
     mdp = gridworld(8)
-    commands = _doc_commands("ros2 topic pub")
-    assert len(commands) == 5
+    commands = _doc_commands("ros2 topic pub", ("docs/node.md", "README.md"))
+    assert len(commands) == 6  # 5 in docs/node.md, then the README's one
     outcomes = []
     for argv in commands:
         type_index = argv.index("std_msgs/msg/String")
@@ -52,6 +57,7 @@ def test_documented_topic_pub_examples_are_valid_feedback():
         "preference",
         "preferred.states[0]: state index 64 out of range [0, 64)",
     )
+    assert outcomes[5] == ("preference", "ok")
 
 
 def test_documented_topic_echo_commands_print_whole_messages():
@@ -62,12 +68,12 @@ def test_documented_topic_echo_commands_print_whole_messages():
         assert "--full-length" in argv or "-f" in argv, argv
 
 
-# ----------------------------------------------------------------------------- README samples vs the real output
+# ----------------------------------------------------------------------------- documented samples vs the real output
 def _json_sample(heading: str) -> dict:
-    """The first ```json block after ``heading`` in README.md."""
+    """The first ```json block after ``heading`` in docs/node.md."""
     import json
 
-    text = (REPO / "README.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
     start = text.index("```json", text.index(heading)) + len("```json")
     return json.loads(text[start : text.index("```", start)])
 
@@ -97,7 +103,7 @@ def test_the_rejected_message_sample_is_what_the_learner_publishes():
     finally:
         core.close()
     real = rejection.as_dict("/feedback/preference")
-    sample = _json_sample("#### `feedback/rejected` (out)")
+    sample = _json_sample("### `feedback/rejected` (out)")
     assert list(sample) == list(real)
     assert {k: v for k, v in sample.items() if k != "stamp"} == {
         k: v for k, v in real.items() if k != "stamp"
@@ -128,7 +134,7 @@ def test_the_status_sample_has_the_keys_of_a_real_status(tmp_path):
         real = node_status("/feedback_irl", core.status(), None)
     finally:
         core.close()
-    sample = _json_sample("#### `learner_status` (out)")
+    sample = _json_sample("### `learner_status` (out)")
     assert next(iter(sample)) == next(iter(real)) == "node"
     real_keys = dict(_keys(real))
     for path, keys in _keys(sample):
@@ -154,9 +160,9 @@ def test_the_solve_now_sample_is_what_the_learner_answers():
     from feedback_irl_ros.core.solvers import SolveStatus
     from feedback_irl_ros.learner.status import slice_summary
 
-    text = (REPO / "README.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
     reply = text[text.index("Trigger_Response(success=True, message='") :].split("'")[1]
-    status = _json_sample("#### `learner_status` (out)")
+    status = _json_sample("### `learner_status` (out)")
     # the reply of a slice like the one in the status sample: its items and its one conflict
     result = types.SimpleNamespace(
         status=SolveStatus.CONVERGED,

@@ -1,4 +1,4 @@
-"""The one parameter table against config/learner.yaml, the README and the library defaults (no ROS)."""
+"""The one parameter table against config/learner.yaml, docs/node.md and the library defaults (no ROS)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import yaml
 
 from feedback_irl_ros.core.solvers import SolverSettings
 from feedback_irl_ros.learner.parameter_docs import (
-    README_BEGIN,
-    README_END,
+    TABLE_BEGIN,
+    TABLE_END,
     format_default,
     render_yaml,
-    replace_readme_table,
+    replace_parameter_table,
 )
 from feedback_irl_ros.learner.parameters import (
     CONFIG_PARAMETERS,
@@ -57,8 +57,8 @@ def test_learner_yaml_comments_are_the_descriptions():
 
 
 def _readme_rows() -> dict[str, list[str]]:
-    text = (REPO / "README.md").read_text(encoding="utf-8")
-    section = text[text.index(README_BEGIN) : text.index(README_END)]
+    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    section = text[text.index(TABLE_BEGIN) : text.index(TABLE_END)]
     rows = {}
     for line in section.splitlines():
         if not line.startswith("| `"):
@@ -82,8 +82,8 @@ def test_readme_parameter_table_matches_the_table():
 def test_generated_files_are_up_to_date():
     """What ``python scripts/gen_params.py --check`` checks."""
     assert _yaml_text() == render_yaml()
-    readme = (REPO / "README.md").read_text(encoding="utf-8")
-    assert replace_readme_table(readme) == readme
+    readme = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    assert replace_parameter_table(readme) == readme
 
 
 def test_node_defaults_and_library_defaults():

@@ -96,6 +96,7 @@ def test_a_frozen_worker_is_restarted_once_and_resynced_once(slow_core, generato
     again = core.solve_step()
     assert again is not None and again.error is None and again.publish
     assert process.restarts == 1 and process.shipped_items == 24
+    assert core.status()["solver"]["worker_restarts"] == 1
     # later slices ship only what was appended
     _feed(core, generator, "preference", 2)
     assert core.solve_step().publish
