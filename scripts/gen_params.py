@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write ``config/learner.yaml`` and the parameter table of docs/node.md from the one parameter table.
+"""Write ``config/learner.yaml`` and the parameter table of docs/parameters.md from the one parameter table.
 
 The table is :data:`feedback_irl_ros.learner.parameters.LEARNER_PARAMETERS`
 (name, type, default, range, description, read-only); edit it there and run
@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="only check, write nothing")
     args = parser.parse_args(argv)
-    readme = REPO / "docs" / "node.md"
+    readme = REPO / "docs" / "parameters.md"
     targets = {
         REPO / "config" / "learner.yaml": render_yaml(),
         readme: replace_parameter_table(readme.read_text(encoding="utf-8")),

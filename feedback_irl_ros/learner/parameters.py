@@ -6,7 +6,7 @@ node declares its parameters and their ``ParameterDescriptor`` from it
 (:mod:`feedback_irl_ros.nodes.learner_node`), its on-set callback validates
 with :func:`check_parameter_changes`, :func:`config_from_parameters` turns the
 values into a :class:`~.config.LearnerConfig`, and ``config/learner.yaml`` and
-the parameter table of docs/node.md are generated from it
+the parameter table of docs/parameters.md are generated from it
 (:mod:`.parameter_docs`, ``scripts/gen_params.py``).
 
 Node defaults and library defaults
@@ -90,7 +90,7 @@ class ParameterSpec:
         The ROS parameter type.  A ``double`` takes integers and decimal strings as doubles (:meth:`coerce`).
     default : str, float, int or bool
     description : str
-        What it means, for ``ros2 param describe``, the YAML file and docs/node.md.
+        What it means, for ``ros2 param describe``, the YAML file and docs/parameters.md.
     read_only : bool
         Fixed once the node runs.
     low, high : float or int, optional

@@ -332,7 +332,7 @@ def main(argv: list[str] | None = None, stop: StopSignals | None = None) -> int:
     """Run the operator simulator until SIGINT/SIGTERM; returns the exit status (2: cannot start)."""
     usage = (
         "usage: operator_sim [-h] [--ros-args -p seed:=0 -p preference_rate:=5.0 ...]\n\n"
-        "Simulated operator station publishing feedback from a hidden true reward; see docs/node.md."
+        "Simulated operator station publishing feedback from a hidden true reward; see docs/ros_interface.md."
     )
     return run_node(
         "operator_sim",

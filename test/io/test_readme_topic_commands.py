@@ -15,9 +15,9 @@ REPO = Path(__file__).resolve().parents[2]
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
 
 
-# ----------------------------------------------------------------------------- docs/node.md (node interface)
+# ----------------------------------------------------------------------------- docs/ros_interface.md (node interface)
 def _doc_commands(
-    prefix: str, names: tuple[str, ...] = ("README.md", "docs/node.md")
+    prefix: str, names: tuple[str, ...] = ("README.md", "docs/ros_interface.md")
 ) -> list[list[str]]:
     """The command lines that start with ``prefix`` in the documents ``names``, split as a shell does."""
     import shlex
@@ -36,8 +36,8 @@ def test_documented_topic_pub_examples_are_valid_feedback():
     from feedback_irl_ros.io.messages import MessageError, parse_message
 
     mdp = gridworld(8)
-    commands = _doc_commands("ros2 topic pub", ("docs/node.md", "README.md"))
-    assert len(commands) == 6  # 5 in docs/node.md, then the README's one
+    commands = _doc_commands("ros2 topic pub", ("docs/ros_interface.md", "README.md"))
+    assert len(commands) == 6  # 5 in docs/ros_interface.md, then the README's one
     outcomes = []
     for argv in commands:
         type_index = argv.index("std_msgs/msg/String")
@@ -70,10 +70,10 @@ def test_documented_topic_echo_commands_print_whole_messages():
 
 # ----------------------------------------------------------------------------- documented samples vs the real output
 def _json_sample(heading: str) -> dict:
-    """The first ```json block after ``heading`` in docs/node.md."""
+    """The first ```json block after ``heading`` in docs/ros_interface.md."""
     import json
 
-    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "ros_interface.md").read_text(encoding="utf-8")
     start = text.index("```json", text.index(heading)) + len("```json")
     return json.loads(text[start : text.index("```", start)])
 
@@ -160,7 +160,7 @@ def test_the_solve_now_sample_is_what_the_learner_answers():
     from feedback_irl_ros.core.solvers import SolveStatus
     from feedback_irl_ros.learner.status import slice_summary
 
-    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "ros_interface.md").read_text(encoding="utf-8")
     reply = text[text.index("Trigger_Response(success=True, message='") :].split("'")[1]
     status = _json_sample("### `learner_status` (out)")
     # the reply of a slice like the one in the status sample: its items and its one conflict

@@ -1,4 +1,4 @@
-"""The one parameter table against config/learner.yaml, docs/node.md and the library defaults (no ROS)."""
+"""The one parameter table against config/learner.yaml, docs/parameters.md and the library defaults (no ROS)."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def test_learner_yaml_comments_are_the_descriptions():
 
 
 def _readme_rows() -> dict[str, list[str]]:
-    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
     section = text[text.index(TABLE_BEGIN) : text.index(TABLE_END)]
     rows = {}
     for line in section.splitlines():
@@ -82,7 +82,7 @@ def test_readme_parameter_table_matches_the_table():
 def test_generated_files_are_up_to_date():
     """What ``python scripts/gen_params.py --check`` checks."""
     assert _yaml_text() == render_yaml()
-    readme = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    readme = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
     assert replace_parameter_table(readme) == readme
 
 
@@ -188,3 +188,17 @@ def test_every_value_of_learner_yaml_is_a_json_scalar_too():
     for line in lines:
         name, text = line.strip().split(": ", 1)
         assert json.loads(text) == values[name] and type(json.loads(text)) is type(values[name])
+
+
+def test_the_readme_names_real_parameters_with_their_defaults():
+    """The README's short table of main parameters names parameters that exist, at their defaults."""
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    table = text[text.index("Main parameters") :].split("\n\n")[1]
+    rows = [line for line in table.splitlines() if line.startswith("| `")]
+    assert len(rows) >= 4
+    for line in rows:
+        names_cell, default_cell = (c.strip() for c in line.split("|")[1:3])
+        names = re.findall(r"`([a-z_]+)`", names_cell)
+        assert names and all(name in PARAMETERS for name in names), line
+        if len(names) == 1 and default_cell.startswith("`"):
+            assert default_cell.strip("`") == format_default(PARAMETERS[names[0]].default), line

@@ -1,6 +1,6 @@
 """One store per learner: default paths from the node's name, the old shared default, and the lock (no ROS).
 
-The rule (docs/node.md, "Durability"): ``store_path: default`` is
+The rule (docs/ros_interface.md, "Durability"): ``store_path: default`` is
 ``$XDG_DATA_HOME/feedback_irl_ros/<namespace>/<node name>/feedback.sqlite3``; the
 shared default of earlier versions stays the store of ``/feedback_irl`` when it
 exists; a store that another live learner holds is refused (exit status 2 in a

@@ -1,7 +1,7 @@
 """The learner node built in a private rclpy context, its callbacks called by hand.
 
 Publishers are replaced by recorders, so nothing depends on discovery or timing;
-also the node's ``main()`` arguments and docs/node.md's service-call and
+also the node's ``main()`` arguments and the documentation.s service-call and
 parameter-refusal outputs, which need the ROS types and a node.
 """
 
@@ -340,7 +340,7 @@ def test_main_help_and_bad_arguments(capsys):
 def test_documented_service_call_output_is_what_ros2_service_call_prints():
     from std_srvs.srv import Trigger
 
-    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "ros_interface.md").read_text(encoding="utf-8")
     # ros2service's call verb prints the request and the response with %r
     assert f"# requester: making request: {Trigger.Request()!r}\n#\n# response:\n" in text
     response = repr(Trigger.Response(success=True, message="MESSAGE"))
@@ -350,7 +350,7 @@ def test_documented_service_call_output_is_what_ros2_service_call_prints():
 def test_documented_parameter_refusal_matches(rcl_context, tmp_path):
     from rclpy.parameter import Parameter
 
-    text = (REPO / "docs" / "node.md").read_text(encoding="utf-8")
+    text = (REPO / "docs" / "parameters.md").read_text(encoding="utf-8")
     with _running_node(rcl_context, tmp_path) as node:
         (result,) = node.set_parameters([Parameter("l2", value=-5.0)])
         assert f"Setting parameter failed: {result.reason}" in text  # what ros2 param set prints
