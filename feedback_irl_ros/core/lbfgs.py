@@ -164,9 +164,7 @@ def _line_search(
         n_eval += 1
         if np.isfinite(fn):
             # a decrease, strictly: once ``step * slope`` is below the resolution of ``fx`` the
-            # Armijo bound rounds to ``fx`` itself, and a step that changed nothing was accepted
-            # over and over (8x8, 35 oracle values, a warm call whose directions moved a held
-            # noise scale: 1,000 steps of 19 evaluations each, none of which moved the point)
+            # Armijo bound rounds to ``fx``, and steps that changed nothing were accepted (002)
             if fn < fx and fn <= fx + 1e-4 * step * slope:
                 return True, xn, evaluation, n_eval
             # approximate Wolfe (Hager-Zhang): near the optimum function values stop

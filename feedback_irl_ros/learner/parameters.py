@@ -16,15 +16,8 @@ Two node defaults differ on purpose from those of
 command and the library use the latter); the descriptions say why:
 
 * ``eps_abs`` / ``eps_rel``: 1e-4 (:data:`NODE_TOLERANCE`) against the
-  library's 1e-5.  The node solves in time-bounded slices and starts a new solve
-  whenever feedback arrives, so a solve only has to be accurate to the
-  feedback it has seen; the looser stop ends each solve sooner, and the weights
-  it publishes are followed by the next solve anyway.  Measured on the 8x8
-  gridworld, 2 demonstrations and 20 bursts of 10 preferences and 3 ratings, one
-  warm solve per burst: 1,363 against 2,357 iterations in all (likelihood) and
-  85 against 107 (constraints).  The constraints weights agree to 1e-3
-  (relative norm); the likelihood weights differ by 38 % (its optimum is flat
-  along the noise parameters), at a misprediction error of 0.135 against 0.158.
+  library's 1e-5: the node starts a new solve whenever feedback arrives, so each
+  solve may stop sooner (docs/decisions/003-node-defaults.md has the figures).
 * ``multiplier_cap``: 10 against the library's ``None`` (hard constraints):
   live operators contradict themselves, and under hard constraints one
   contradiction ends every solve in ``INFEASIBLE`` and stops publication.

@@ -46,11 +46,8 @@ class SolveStatus(IntEnum):
 
 #: The learning models: the paper's constraints (ADMM) and the probabilistic feedback model.
 MODELS: tuple[str, ...] = ("constraints", "likelihood")
-#: Default ``l2`` of each model.  The likelihood model's is its prior precision: 0.001 is a
-#: prior standard deviation of about 32 reward units per feature.  Measured on tuning seeds
-#: (8x8, 2 demonstrations, default noise priors), 0.01 shrank theta to a third of the scale
-#: that 0.001 found: clean preferences 0.17 -> 0.10, 500 noisy ratings 0.15 -> 0.11, mixed
-#: with noisy oracle values 0.13 -> 0.06 (0.0001 was no better on the noisy sets).
+#: Default ``l2`` of each model; the likelihood model's is its prior precision (0.001: a prior standard
+#: deviation of about 32 reward units per feature; 0.01 shrank theta, docs/decisions/002).
 MODEL_L2 = {"constraints": 0.01, "likelihood": 0.001}
 #: The model the node, ``learn`` and the demo use unless told otherwise (``SolverSettings`` itself
 #: defaults to the paper's constraints, so that the core API means what it always meant).

@@ -75,15 +75,7 @@ def _check_text(text: str, what: str) -> None:
         raise ValueError(f"ROS strings cannot contain NUL characters ({what})")
 
 
-# Library CDR instead of the hand-written codec it replaced (issue 11). Measured against 3d87b62 in one
-# process, the two interleaved, on benchmarks/bench_bags.py's recording loop (serialize_string +
-# BagWriter.write), shared 2-core machine at load 2.4-3.3: best of 150 x 2,000 messages 99,163 ->
-# 90,486 msgs/s (37.8 -> 34.5 MiB/s CDR), x0.91, median of the paired ratios x0.91; serialize_string
-# 1.52 -> 2.33 us; 4 x 100,000 messages: medians x0.97 wall-clock, x0.93 CPU time. So under the
-# issue's 10% limit (at load 5-9 the spread was x0.77-x1.03). TYPESTORE.serialize_cdr itself (a
-# read-only view, then a copy) measured x0.87-x0.88 at load 5. The node's recording never
-# serializes here: it writes the raw CDR its subscriptions receive and rclpy's serialize_message
-# of what it publishes; scripts/make_bags.py, the tests and the benchmark do.
+# Library CDR instead of a hand-written codec: within 10% of its speed (docs/decisions/004-library-cdr.md).
 def _serialize(message: object, msgtype: str) -> bytes:
     """Little-endian CDR of ``message`` with the type store's generated serializer.
 

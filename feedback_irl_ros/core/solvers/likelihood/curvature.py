@@ -82,17 +82,12 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
 #: Every diagonal entry of the curvature model is at least this fraction of the largest (and of 1).
 MIN_CURVATURE = 1e-9
 
-#: An answer whose curvature weights (``c`` of a preference; ``h_aa, h_ab, h_bb`` of a rating) are at most
-#: this, ``exp(-SATURATION)`` as below which a screen freezes a row, is left out of the model's products:
-#: a confident answer's weight is about ``exp(-|z|)``, so at a solution (32x32, 10,000 + 10,000 clean
-#: items, tuning seed 100: the median preference at ``z = 221``) most rows add nothing but their cost to
-#: them.
+#: An answer whose curvature weights are at most this (below which a screen freezes a row) is left out
+#: of the model's products: a confident answer's weight is about ``exp(-|z|)`` (docs/decisions/002).
 _NEGLIGIBLE = float(np.exp(-SATURATION))
 
-#: At most this many curved answers of a kind enter the model's products; beyond, an even subsample of
-#: them does, each weighted by how many it stands for.  Far from an optimum most answers curve (a model
-#: over 1,000,000 of them took 7 s); near one few do (29,000 of 1,000,000 at a solution), and there the
-#: model is exact.
+#: At most this many curved answers of a kind enter the model's products; beyond, an even subsample,
+#: each row weighted by how many it stands for (far from an optimum most answers curve; 002).
 MODEL_ROWS = 40_000
 
 

@@ -42,19 +42,8 @@ __all__ = [
 #: Largest first trial step of a noise parameter (log beta, logit eps, log sigma) in one iteration.
 MAX_NOISE_STEP = 1.0
 
-#: Largest change of any working answer's linear predictor in the first trial step of an iteration:
-#: ``beta (phi_a - phi_b) . d_theta`` of a preference, ``beta (d_cut - phi . d_theta)`` at either edge
-#: of a rating's band.  The likelihood of a confident answer is flat far from its decision and walled
-#: there (its curvature ``sigma(z) sigma(-z)`` is about ``exp(-|z|)``), so the Gauss-Newton model saw
-#: almost no curvature in the directions that move only confident answers and proposed steps that
-#: crossed hundreds of walls: at the start of a warm call (32x32, 10,000 + 10,000 items then +1%,
-#: tuning seed 100) the unit step moved the median rating edge by 16 logits and the largest by 1,560,
-#: raised the objective by 9,092 where the model predicted -770, and the line search backtracked to
-#: 1-3% of it in every one of the first dozen iterations (three evaluations each).  Capping the motion
-#: at this many logits starts the search near the step it ends at.  Measured (same setting, tuning
-#: seeds 100 / 101 / 102): cold solves 577 / 492 / 331 evaluations without the cap, 333 / 357 / 280
-#: with it; warm calls after +1% 122 / 64 / 203 and 92 / 54 / 158.  A cap of 5 did as well cold and
-#: worse warm (seed 102: 307); 2.5 and 1 made the steps too short (seed 100 cold: 442 and 1,672).
+#: Largest change of any working answer's linear predictor in the first trial step of an iteration
+#: (a confident answer's likelihood is walled where the Gauss-Newton model sees no curvature; 002).
 MAX_PREDICTOR_STEP = 10.0
 
 
@@ -168,14 +157,10 @@ def minimize_posterior(
         )  # the long form: the line search asks first_step, which sees the point
 
     def first_step(d: np.ndarray, _g: object, _s: object, point: np.ndarray) -> float:
-        # trust regions where the curvature model is poor far from the current point: at most one
-        # unit of log-rationality, logit error rate, log noise scale or log gap between cut points
-        # per step, and the lowest cut point moving by at most the larger of the mean gap and the
-        # spread of the rated rewards (a level with few ratings has little curvature: an unbounded
-        # Newton step sent the lowest cut point to -1e4 on a 5x5 test instance, where its ratings
-        # could only be explained as random answers; the gap alone froze collapsed cut points in
-        # place while the oracle values grew the rewards 100-fold, 8x8 tuning seed 101); and no
-        # answer's linear predictor moving by more than MAX_PREDICTOR_STEP
+        # trust regions where the curvature model is poor far from the current point: one unit of
+        # log-rationality, logit error rate, log noise scale or log cut-point gap per step, the lowest
+        # cut point by the larger of the mean gap and the rated rewards' spread, and no answer's
+        # predictor by more than MAX_PREDICTOR_STEP (docs/decisions/002)
         t = 1.0
         largest = max(
             float(np.abs(d[noise]).max(initial=0.0)),

@@ -18,11 +18,8 @@ __all__ = [
     "log_diff_sigmoid",
 ]
 
-#: Prior of every rating band's width in logits, ``log(beta * gap) ~ Normal(log 4, 3^2)`` (``beta`` the
-#: star sources' mean log-rationality, ``gap`` between consecutive cut points): dimensionless and weak
-#: (a band 20x narrower or wider than 4 logits costs half a nat).  Without it the likelihood is flat
-#: where a level's ratings are all called random, and its band shrinks to nothing or grows without
-#: bound: on an 8x8 grid with 5 ratings a log-gap ran to 710 (overflow).
+#: Prior of every rating band's width in logits, ``log(beta * gap) ~ Normal(log 4, 3^2)``: weak, and
+#: without it a band whose ratings are all called random shrinks or grows without bound (002).
 BAND_PRIOR = (float(np.log(4.0)), 3.0)
 #: Prior standard deviation of ``log beta`` (rationality relative to the demonstrator).
 LOG_BETA_PRIOR_SD = 0.5

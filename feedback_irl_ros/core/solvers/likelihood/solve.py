@@ -31,20 +31,13 @@ from .problem import LikelihoodProblem
 __all__ = ["MESSAGES", "REWARMUP_GROWTH", "RIVAL_SHARE", "LikelihoodSolver", "solve_likelihood"]
 
 #: A warm start repeats the trusting warm-up once the feedback has grown by this factor since the last
-#: one.  Measured (8x8, 100 preferences then +100): the plain warm start called the new answers that
-#: the 100-item reward got wrong random and ended at a negative log posterior of 48 (error rate 0.07),
-#: where the cold solve found 20 (0.009).  A factor keeps the warm-ups to one per 50% growth.
+#: one: else answers the earlier reward got wrong are called random (docs/decisions/002).
 REWARMUP_GROWTH = 1.5
 
-#: A warm call that warms up again (the feedback grew by :data:`REWARMUP_GROWTH`) or meets a kind of
-#: answers its start has not seen starts a *rival*: the same feedback solved from a cold start, beside
-#: the warm chain, with at least this share of every call's steps and time (and the steps the warm chain
-#: leaves).  Once the rival has converged, the lower negative log posterior is kept and the other
-#: dropped.  The lapse mixture has local optima, and a warm chain fed in bursts of one kind can settle in
-#: a worse one than a cold solve of the same feedback: the committed ``mixed`` bag fed kind by kind
-#: ended at the offline optimum (176.05) in 8 of the 24 orders of its four kinds and up to 423.3 in the
-#: others (a node's executor takes each topic's burst in turn, so its weights depended on the order the
-#: topics were delivered in).
+#: A warm call that warms up again (:data:`REWARMUP_GROWTH`) or meets a new kind of answers starts a
+#: *rival*, a cold solve of the same feedback beside the warm chain, with at least this share of every
+#: call's steps and time; once it has converged the lower negative log posterior is kept (the lapse
+#: mixture has local optima, which a chain fed kind by kind can settle in; docs/decisions/002).
 RIVAL_SHARE = 0.5
 
 #: The message of each reason the optimizer stopped.
@@ -229,11 +222,8 @@ def solve_likelihood(
         r_theta = float(np.abs(gradient[: problem.sl_eta.stop]).max(initial=0.0))
         r_noise = float(np.abs(gradient[problem.sl_eta.stop :]).max(initial=0.0))
     rival_state = rival if rival_result is None else _rival_kept(rival_result)
-    # a rival that has converged on these items replaces the warm chain where it is lower (also where
-    # the chain has not converged yet: a chain stuck above a converged rival can only gain by it; the
-    # stuck chains seen, Fig. 1 calls that ran out of their 1,000 steps far above their rivals, were
-    # line searches that accepted steps that changed nothing, fixed in lbfgs), else the chain, lower
-    # already, goes on alone
+    # a converged rival replaces the warm chain where it is lower, also where the chain has not
+    # converged yet (a chain stuck above a converged rival can only gain by it); else the chain goes on
     if (
         rival_result is not None
         and rival_result.success
