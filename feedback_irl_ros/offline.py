@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .core.feedback import KINDS, FeedbackSet
-from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
-from .core.mdp import MDP, MDPValidationError, load_mdp
+from .core.mdp import MDP
+from .core.mdp_spec import load_mdp_spec
 from .core.solvers import SolveResult, SolverSettings, solve
 from .io.messages import (
     MessageError,
@@ -37,30 +37,6 @@ __all__ = [
     "summary",
     "write_result",
 ]
-
-
-def load_mdp_spec(spec: str | Path) -> MDP:
-    """Load the world model named by a spec: ``gridworld`` / ``gridworld:N`` or an MDP ``.npz`` path.
-
-    Raises
-    ------
-    ValueError
-        Malformed spec, missing file, or an invalid MDP (:class:`~.core.mdp.MDPValidationError`),
-        with a message that names the spec.
-    """
-    spec = str(spec).strip()
-    n = parse_gridworld_spec(spec)
-    if n is not None:
-        return gridworld(n)
-    path = Path(spec).expanduser()
-    if not path.is_file():
-        raise ValueError(
-            f"mdp {spec!r}: expected 'gridworld:N' or the path of an MDP .npz file (no such file)"
-        )
-    try:
-        return load_mdp(path)
-    except MDPValidationError as exc:
-        raise ValueError(f"mdp {spec!r}: {exc}") from None
 
 
 @dataclass

@@ -19,6 +19,7 @@ from .feedback import (
 from .gridworld import gridworld, parse_gridworld_spec
 from .maxent import maxent_dual, policy_for_reward, soft_value_iteration
 from .mdp import MDP, MDPValidationError, load_mdp, save_mdp
+from .mdp_spec import load_mdp_spec
 from .solvers import (
     Conflict,
     ConstraintSolver,
@@ -47,6 +48,7 @@ __all__ = [
     "SparseCounts",
     "gridworld",
     "load_mdp",
+    "load_mdp_spec",
     "make_solver",
     "maxent_dual",
     "parse_gridworld_spec",

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..core.mdp import MDP
+from ..core.mdp_spec import load_mdp_spec
 from ..io.store import (
     FeedbackStore,
     MDPSignature,
@@ -26,7 +27,6 @@ from ..io.store import (
     default_store_path,
     legacy_default_store_path,
 )
-from ..offline import load_mdp_spec
 from .backends import InlineSolver, ProcessSolver, SolverBackend
 from .core import LearnerCore
 from .parameters import CONFIG_PARAMETERS, config_from_parameters

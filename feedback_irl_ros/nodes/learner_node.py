@@ -77,6 +77,7 @@ from ..learner.reports import Rejection, SliceOutcome
 from ..learner.startup import StartupError, build_learner, is_off, resolve_store_path
 from ..learner.status import node_status
 from .parameters import coerce_doubles, parameter_overrides, unknown_parameters_warning
+from .rclpy_private import executor_thread_pool
 from .ros_conversions import (
     DIAGNOSTICS_QOS,
     EVENT_QOS,
@@ -651,9 +652,7 @@ def _shutdown(node: Any, executor: Any) -> None:
     """
     if node is not None and not node.close(timeout=10.0):
         print("learner: callbacks still running at shutdown", file=sys.stderr)
-    pool = getattr(
-        executor, "_executor", None
-    )  # the MultiThreadedExecutor's ThreadPoolExecutor (no public accessor)
+    pool = executor_thread_pool(executor)
     if pool is not None:
         pool.shutdown(wait=True)
     if executor is not None:

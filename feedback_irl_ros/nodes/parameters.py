@@ -24,14 +24,18 @@ from __future__ import annotations
 
 import difflib
 from collections.abc import Callable, Collection, Sequence
-from typing import Any
 
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ..learner.parameters import as_double
+from .rclpy_private import parameter_overrides
 
-__all__ = ["coerce_doubles", "parameter_overrides", "unknown_parameters_warning"]
+__all__ = [
+    "coerce_doubles",
+    "parameter_overrides",
+    "unknown_parameters_warning",
+]  # (the first from .rclpy_private)
 
 
 def coerce_doubles(doubles: Collection[str]) -> Callable[[list[Parameter]], list[Parameter]]:
@@ -51,17 +55,6 @@ def coerce_doubles(doubles: Collection[str]) -> Callable[[list[Parameter]], list
         return out
 
     return coerce
-
-
-def parameter_overrides(node: Node) -> dict[str, Any]:
-    """The values given to ``node`` at start (``-p``, ``--params-file``, ``parameter_overrides``), by name.
-
-    rclpy keeps them in ``Node._parameter_overrides`` (since Dashing) and has no
-    public accessor; the nodes need them to coerce them before they are declared
-    and to find names they do not declare.
-    """
-    overrides = getattr(node, "_parameter_overrides", {})
-    return {name: parameter.value for name, parameter in overrides.items()}
 
 
 def unknown_parameters_warning(node: Node, known: Sequence[str]) -> str | None:

@@ -35,6 +35,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
 from ..io.bag import deserialize_string
+from .rclpy_private import take_queued
 
 __all__ = [
     "DIAGNOSTICS_QOS",
@@ -284,7 +285,8 @@ def take_pending(subscription: Any, limit: int) -> list[tuple[Any, dict]]:
     mutually-exclusive callback group: the executor only takes a message after
     the group admitted the callback, so nothing else takes from this
     subscription meanwhile, and a later wake-up that finds the queue empty is
-    harmless (rclpy skips the callback when the take returns nothing).
+    harmless (rclpy skips the callback when the take returns nothing).  rclpy has
+    no public call for it: :func:`.rclpy_private.take_queued`.
 
     Returns
     -------
@@ -293,17 +295,4 @@ def take_pending(subscription: Any, limit: int) -> list[tuple[Any, dict]]:
         ``info`` the rmw message info dict (``received_timestamp`` ...).  Empty
         when nothing is queued, or when this rclpy lacks the take API.
     """
-    out: list[tuple[Any, dict]] = []
-    handle = getattr(subscription, "handle", None)
-    if handle is None or limit <= 0:
-        return out
-    try:
-        with handle:
-            while len(out) < limit:
-                taken = handle.take_message(subscription.msg_type, subscription.raw)
-                if taken is None:
-                    break
-                out.append((taken[0], taken[1] if len(taken) > 1 else {}))
-    except (AttributeError, TypeError):  # an rclpy without Subscription.handle.take_message
-        pass
-    return out
+    return take_queued(subscription, limit)
