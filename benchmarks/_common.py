@@ -343,7 +343,11 @@ def preference_payload(i: int, rng: random.Random, steps: int = 20) -> str:
 def paper_settings(model: str) -> SolverSettings:
     """The solver settings of the paper experiments: the paper's l2 for the constraints model,
     the model's defaults otherwise."""
-    return SolverSettings(l2=0.01) if model == "constraints" else SolverSettings(model=model)
+    return (
+        SolverSettings(model="constraints", l2=0.01)
+        if model == "constraints"
+        else SolverSettings(model=model)
+    )
 
 
 def solver_config(model: str) -> dict:

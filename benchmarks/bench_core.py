@@ -104,7 +104,7 @@ def run_seed(n: int, n_items: int, seed: int, model: str = "constraints") -> dic
     stars, edges = op.star_ratings(n_items)
     more_prefs = op.preferences(n_items // 100)
     more_stars, _ = op.star_ratings(n_items // 100, bin_edges=edges)
-    baseline = SolverSettings()
+    baseline = SolverSettings(model="constraints")
     settings = SolverSettings(model=model)
     fb = FeedbackSet(mdp.n_features)
     fb.extend(demos)

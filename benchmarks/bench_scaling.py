@@ -49,8 +49,8 @@ def run_size(n: int, n_items: int, seed: int) -> dict:
     grown.extend(op.star_ratings(n_items // 200, bin_edges=edges)[0])
     out: dict = {"items": n_items, "rows": None}
     for label, settings in (
-        ("screened", SolverSettings()),
-        ("unscreened", replace(SolverSettings(), screening=False)),
+        ("screened", SolverSettings(model="constraints")),
+        ("unscreened", replace(SolverSettings(model="constraints"), screening=False)),
     ):
         cold = solve(mdp, fb, settings)
         warm = solve(mdp, grown, settings, state=cold.state)

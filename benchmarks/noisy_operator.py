@@ -84,8 +84,8 @@ QUICK_SETS = {
 #: Model settings by name.
 SETTINGS = {
     "likelihood": SolverSettings(model="likelihood"),
-    "hard": SolverSettings(),
-    "C=0.1": SolverSettings(multiplier_cap=0.1),
+    "hard": SolverSettings(model="constraints"),
+    "C=0.1": SolverSettings(model="constraints", multiplier_cap=0.1),
 }
 FULL = {
     "seeds": [0, 1, 2, 3, 4],
@@ -212,7 +212,7 @@ def run_seed(
     )
     spread = float(np.std(returns))
     base = solve(world.mdp, world.feedback(), SolverSettings(model="likelihood"))
-    base_c = solve(world.mdp, world.feedback(), SolverSettings())
+    base_c = solve(world.mdp, world.feedback(), SolverSettings(model="constraints"))
     rec: dict = {
         "cases": [],
         "spread": spread,

@@ -47,7 +47,7 @@ QUICK = {"grid": 12, "sizes": [300, 1000, 3000, 10000], "seeds": [0, 1]}
 DEMONSTRATIONS = 20
 MODELS = {
     "likelihood": SolverSettings(model="likelihood"),
-    "constraints": SolverSettings(multiplier_cap=10.0),
+    "constraints": SolverSettings(model="constraints", multiplier_cap=10.0),
 }
 
 

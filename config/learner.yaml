@@ -16,11 +16,11 @@
     # 'constraints' (the paper's hard constraints, solved by ADMM). A change re-solves from scratch
     # (the two models' states do not describe each other's problem).
     model: "likelihood"
-    # Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); -1 = the
-    # model's default (constraints 0.01, likelihood 0.001).
+    # Both models: weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision);
+    # -1 = the model's default (constraints 0.01, likelihood 0.001).
     l2: -1.0
-    # Initial ADMM penalty (adapted during the solve; the library's default). Larger is not faster
-    # (benchmarks/README.md).
+    # Constraints model only: initial ADMM penalty (adapted during the solve; the library's default).
+    # Larger is not faster (benchmarks/README.md).
     rho: 30.0
     # Constraints model only: cap C on the constraint multipliers. A finite C fits contradictory
     # feedback with an exact L1 penalty and reports items at the cap as conflicts; 0 or negative = no
@@ -28,12 +28,14 @@
     # feedback changes). The node defaults to 10, the library (SolverSettings) to hard constraints:
     # live operators contradict themselves.
     multiplier_cap: 10.0
-    # Absolute tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both
-    # tolerances 0. The node's 1e-4 is looser than the library's 1e-5 (SolverSettings): every new
-    # feedback item starts a new solve, so each solve stops sooner.
+    # Both models: absolute tolerance on the KKT residuals (constraints) or on the gradient and the
+    # quasi-Newton step (likelihood); not both tolerances 0. The node's 1e-4 is looser than the
+    # library's 1e-5 (SolverSettings): every new feedback item starts a new solve, so each solve
+    # stops sooner.
     eps_abs: 1.0e-4
-    # Relative tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both
-    # tolerances 0. 1e-4 like eps_abs (the library's default is 1e-5).
+    # Both models: relative tolerance on the KKT residuals (constraints) or on the gradient and the
+    # quasi-Newton step (likelihood); not both tolerances 0. 1e-4 like eps_abs (the library's default
+    # is 1e-5).
     eps_rel: 1.0e-4
     # Highest accepted star rating (the lowest is 1); already accepted ratings are kept when it is
     # lowered.

@@ -190,10 +190,20 @@ def summary(result: SolveResult, counts: dict[str, int]) -> str:
     lines = [
         "feedback: " + ", ".join(f"{k}={v}" for k, v in counts.items()),
         f"status: {result.status.name} ({result.message})",
-        f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
-        f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
+    ]
+    if result.model == "likelihood":
+        lines += [
+            f"quasi-Newton steps: {result.iterations}, solve seconds: {result.seconds:.3f}",
+            f"gradient: reward {result.dual_residual:.2e}, noise {result.primal_residual:.2e}",
+        ]
+    else:
+        lines += [
+            f"iterations: {result.iterations}, solve seconds: {result.seconds:.3f}, rho: {result.rho:.3g}",
+            f"residuals: primal {result.primal_residual:.2e}, dual {result.dual_residual:.2e}",
+        ]
+    lines += [
         "max violation: " + ", ".join(f"{k}={v:.2e}" for k, v in result.max_violation.items()),
-        f"conflicts: {len(result.conflicts)}",
+        f"conflicts: {result.n_conflicts}",
     ]
     lines[1:1] = [f"model: {result.model}"]
     for est in result.noise:

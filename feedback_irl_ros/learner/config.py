@@ -8,7 +8,7 @@ construction and on every change (``configure``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from ..core.solvers import DEFAULT_MODEL, SolverSettings
 
@@ -73,11 +73,12 @@ class LearnerConfig:
             Naming the offending field.
         """
         cap = None if multiplier_cap is None or multiplier_cap <= 0 else float(multiplier_cap)
-        return SolverSettings(
+        settings = SolverSettings(
             l2=None if l2 is None or l2 < 0 else float(l2),
-            rho=float(rho),
-            multiplier_cap=cap,
             eps_abs=float(eps_abs),
             eps_rel=float(eps_rel),
             model=str(model),
         )
+        if settings.model != "constraints":
+            return settings  # rho and the cap are the constraints model's: the likelihood model has none
+        return replace(settings, rho=float(rho), multiplier_cap=cap)

@@ -263,7 +263,8 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "l2",
         "double",
         -1.0,
-        "Weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior precision); -1 = the "
+        "Both models: weight of the l2/2 |theta|^2 regulariser (the likelihood model's prior "
+        "precision); -1 = the "
         "model's default ("
         + ", ".join(f"{model} {value:g}" for model, value in MODEL_L2.items())
         + ").",
@@ -276,8 +277,8 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "rho",
         "double",
         SolverSettings().rho,
-        "Initial ADMM penalty (adapted during the solve; the library's default). Larger is not faster "
-        "(benchmarks/README.md).",
+        "Constraints model only: initial ADMM penalty (adapted during the solve; the library's "
+        "default). Larger is not faster (benchmarks/README.md).",
         low=1e-6,
         high=1e6,
     ),
@@ -298,7 +299,8 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "eps_abs",
         "double",
         NODE_TOLERANCE,
-        "Absolute tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both "
+        "Both models: absolute tolerance on the KKT residuals (constraints) or on the gradient and "
+        "the quasi-Newton step (likelihood); not both "
         "tolerances 0. The node's 1e-4 is looser than the library's 1e-5 (SolverSettings): every new "
         "feedback item starts a new solve, so each solve stops sooner.",
         low=0.0,
@@ -308,7 +310,8 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "eps_rel",
         "double",
         NODE_TOLERANCE,
-        "Relative tolerance on the KKT residuals (constraints) or the gradient (likelihood); not both "
+        "Both models: relative tolerance on the KKT residuals (constraints) or on the gradient and "
+        "the quasi-Newton step (likelihood); not both "
         "tolerances 0. 1e-4 like eps_abs (the library's default is 1e-5).",
         low=0.0,
         high=1.0,

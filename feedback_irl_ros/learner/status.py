@@ -20,6 +20,7 @@ __all__ = [
     "health",
     "node_status",
     "noise_json",
+    "residuals_json",
     "settings_json",
     "slice_record",
     "slice_summary",
@@ -59,14 +60,32 @@ def node_status(
 
 
 def settings_json(settings: SolverSettings) -> dict[str, Any]:
-    """The solver settings a checkpoint records and ``learner_status`` reports (model and ADMM ones)."""
+    """The solver settings a checkpoint records and ``learner_status`` reports: those of the model in use.
+
+    ``rho`` and ``multiplier_cap`` are the constraints model's; the likelihood model has neither.
+    """
+    out: dict[str, Any] = {"model": settings.model, "l2": settings.l2}
+    if settings.model == "constraints":
+        out.update(rho=settings.rho, multiplier_cap=settings.multiplier_cap)
+    out.update(eps_abs=settings.eps_abs, eps_rel=settings.eps_rel)
+    return out
+
+
+def residuals_json(result: SolveResult) -> dict[str, Any]:
+    """A result's distance from the optimum in the words of its model.
+
+    Constraints: the ADMM primal and dual residuals and the penalty ``rho``.  Likelihood: the largest
+    gradient component of the reward weights (and cut points) and of the noise parameters.
+    """
+    if result.model == "likelihood":
+        return {
+            "gradient_reward": finite(result.dual_residual),
+            "gradient_noise": finite(result.primal_residual),
+        }
     return {
-        "model": settings.model,
-        "l2": settings.l2,
-        "rho": settings.rho,
-        "multiplier_cap": settings.multiplier_cap,
-        "eps_abs": settings.eps_abs,
-        "eps_rel": settings.eps_rel,
+        "primal_residual": finite(result.primal_residual),
+        "dual_residual": finite(result.dual_residual),
+        "rho": finite(result.rho),
     }
 
 
@@ -138,8 +157,7 @@ def slice_record(
                 "message": result.message,
                 "iterations": result.iterations,
                 "total_iterations": result.state.total_iterations,
-                "primal_residual": finite(result.primal_residual),
-                "dual_residual": finite(result.dual_residual),
+                **residuals_json(result),
                 "objective": finite(result.objective),
                 "penalty": finite(result.penalty),
                 "max_violation": {k: finite(v) for k, v in result.max_violation.items()},
@@ -148,7 +166,6 @@ def slice_record(
                 "model": result.model,
                 "noise": [noise_json(n) for n in result.noise],
                 "seconds": round(result.seconds, 6),
-                "rho": finite(result.rho),
                 # where the slice's time went: workspace set-up (appending the new feedback), iterations, and
                 # the whole slice as the learner saw it (worker transfer and policy included)
                 "setup_seconds": round(result.setup_seconds, 6),
@@ -167,12 +184,21 @@ def slice_summary(result: SolveResult, n_items: int, warm: str, published: bool)
     what = {
         SolveStatus.CONVERGED: "converged",
         SolveStatus.TIME_LIMIT: "time budget used up",
-        SolveStatus.ITERATION_LIMIT: "stopped",
+        SolveStatus.ITERATION_LIMIT: "iteration limit reached",
+        SolveStatus.STOPPED: "stopped",
+        SolveStatus.STALLED: "stalled",
     }.get(result.status, result.status.name.lower())
-    text = (
-        f"{what} after {result.iterations} ADMM iterations ({result.seconds:.3f} s, {warm} start) "
-        f"on {n_items} items; primal {result.primal_residual:.3g}, dual {result.dual_residual:.3g}"
-    )
+    if getattr(result, "model", "constraints") == "likelihood":
+        text = (
+            f"{what} after {result.iterations} quasi-Newton steps ({result.seconds:.3f} s, {warm} "
+            f"start) on {n_items} items; gradient: reward {result.dual_residual:.3g}, noise "
+            f"{result.primal_residual:.3g}"
+        )
+    else:
+        text = (
+            f"{what} after {result.iterations} ADMM iterations ({result.seconds:.3f} s, {warm} start) "
+            f"on {n_items} items; primal {result.primal_residual:.3g}, dual {result.dual_residual:.3g}"
+        )
     if result.conflicts:
         text += f"; {result.n_conflicts} conflicting items"
     text += "; published" if published else "; nothing new to publish"
@@ -210,8 +236,15 @@ def health(
             "last_status": last.get("status", "none"),
             "iterations": last.get("iterations", 0),
             "total_iterations": st["solver"]["total_iterations"],
-            "primal_residual": last.get("primal_residual"),
-            "dual_residual": last.get("dual_residual"),
+            # the distance from the optimum in the model's words (:func:`residuals_json`)
+            **{
+                key: last.get(key)
+                for key in (
+                    ("gradient_reward", "gradient_noise")
+                    if st["solver"]["settings"]["model"] == "likelihood"
+                    else ("primal_residual", "dual_residual")
+                )
+            },
             "conflicts": last.get("n_conflicts", 0),
             "solve_seconds": last.get("seconds", 0.0),
             "warm": last.get("warm", False),

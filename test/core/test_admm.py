@@ -199,7 +199,7 @@ def test_matches_independent_constrained_solver(n, horizon, mix, seed):
     if (n, horizon) == (5, 8):
         n_pref, n_star, n_oracle = 30, 30, 10
     mdp, fs, _, _, _ = make_problem(n, horizon, seed, n_pref, n_star, n_oracle)
-    res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT))
+    res = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, **TIGHT))
     assert_finite_result(res)
     assert res.status == SolveStatus.CONVERGED, res.message
     assert res.success
@@ -221,7 +221,7 @@ def test_constraints_are_binding_in_reference_cases():
     """Guard against a vacuous comparison: the constraints change the optimum."""
     for n, horizon, mix, seed in [(3, 5, "prefs", 0), (3, 4, "stars", 0), (3, 5, "oracle", 0)]:
         mdp, fs, _, _, _ = make_problem(n, horizon, seed, *MIXES[mix])
-        res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT))
+        res = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, **TIGHT))
         free_theta, _, _ = solve_isolated(mdp, fs.phi_hat, l2=L2, gtol=1e-10)
         assert res.objective > objective(mdp, fs, free_theta) + 1e-6
         assert max(np.abs(m).max(initial=0.0) for m in res.multipliers.values()) > 1e-6
@@ -254,7 +254,7 @@ def test_demonstrations_only_tight_tolerance_converges():
     ref_theta = _newton_polish(mdp, fs.phi_hat, ref_theta, L2)
     v, g = maxent_dual(mdp, ref_theta, fs.phi_hat)
     assert np.abs(g + L2 * ref_theta).max() < 1e-8  # the tolerance is attainable in float64
-    res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT), max_iterations=50)
+    res = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, **TIGHT), max_iterations=50)
     assert_finite_result(res)
     assert np.abs(res.theta - ref_theta).max() < 1e-5
     assert res.status == SolveStatus.CONVERGED, (
@@ -267,7 +267,7 @@ def test_demonstrations_only_tight_tolerance_converges():
 
 def test_constrained_optimum_satisfies_kkt():
     mdp, fs, _, _, _ = make_problem(4, 5, 1, *MIXES["all"])
-    res = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT))
+    res = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, **TIGHT))
     assert res.status == SolveStatus.CONVERGED
     sys_ = build_constraints(fs)
     lam = np.concatenate(
@@ -294,7 +294,7 @@ def test_constrained_optimum_satisfies_kkt():
 @pytest.fixture(scope="module")
 def growing_problem():
     mdp, fs, theta, op, edges = make_problem(4, 5, 1, 20, 20, 6)
-    settings = SolverSettings(l2=L2, **TIGHT)
+    settings = SolverSettings(model="constraints", l2=L2, **TIGHT)
     first = solve(mdp, fs, settings)
     assert first.status == SolveStatus.CONVERGED
     before = fs.snapshot()
@@ -343,7 +343,7 @@ def test_warm_start_when_a_new_rating_level_appears():
         fs.add_star_rating(segs[i], 1)
     for i in order[8:]:
         fs.add_star_rating(segs[i], 5)
-    settings = SolverSettings(l2=L2, **TIGHT)
+    settings = SolverSettings(model="constraints", l2=L2, **TIGHT)
     first = solve(mdp, fs, settings)
     assert first.status == SolveStatus.CONVERGED
     np.testing.assert_array_equal(first.levels, [1, 5])
@@ -409,7 +409,7 @@ def test_state_from_a_larger_feedback_set_is_rejected(growing_problem):
 @pytest.fixture(scope="module")
 def slice_problem():
     mdp, fs, _, _, _ = make_problem(3, 5, 1, 15, 15, 6)
-    settings = SolverSettings(l2=L2, **TIGHT)
+    settings = SolverSettings(model="constraints", l2=L2, **TIGHT)
     one = solve(mdp, fs, settings)
     assert one.status == SolveStatus.CONVERGED
     return mdp, fs, settings, one
@@ -457,7 +457,7 @@ def test_time_slices_reach_the_same_optimum(slice_problem):
 
 def test_time_slices_reach_the_same_optimum_moderate_tolerance(medium_problem):
     mdp, fs, _, _, _ = medium_problem
-    settings = SolverSettings(l2=L2, eps_abs=1e-6, eps_rel=1e-6)
+    settings = SolverSettings(model="constraints", l2=L2, eps_abs=1e-6, eps_rel=1e-6)
     one = solve(mdp, fs, settings)
     assert one.status == SolveStatus.CONVERGED
     res, calls = run_in_time_slices(mdp, fs, settings, max(one.seconds / 5, 0.003), 200)
@@ -477,7 +477,7 @@ def test_callback_can_stop_and_resume(slice_problem):
 
     res = solve(mdp, fs, settings, callback=cb)
     if res.status != SolveStatus.CONVERGED:
-        assert res.status == SolveStatus.ITERATION_LIMIT
+        assert res.status == SolveStatus.STOPPED and res.resumable
         assert res.iterations == 1 and len(seen) == 1
         assert seen[0][0] == 1 and seen[0][1] >= 0 and seen[0][2] >= 0
         res = solve(mdp, fs, settings, state=res.state)
@@ -499,7 +499,7 @@ def large_problem():
 
 def test_time_limit_returns_resumable_state(large_problem):
     mdp, fs, _, _, _ = large_problem
-    settings = SolverSettings(l2=L2, eps_abs=1e-7, eps_rel=1e-7)
+    settings = SolverSettings(model="constraints", l2=L2, eps_abs=1e-7, eps_rel=1e-7)
     res = solve(mdp, fs, settings, max_seconds=0.05)
     assert res.status == SolveStatus.TIME_LIMIT
     assert res.resumable and not res.success
@@ -519,7 +519,7 @@ def test_time_limit_returns_resumable_state(large_problem):
 
 def test_zero_time_budget(medium_problem):
     mdp, fs, _, _, _ = medium_problem
-    res = solve(mdp, fs, SolverSettings(), max_seconds=0.0)
+    res = solve(mdp, fs, SolverSettings(model="constraints"), max_seconds=0.0)
     assert res.status == SolveStatus.TIME_LIMIT
     assert res.iterations == 0
     assert_finite_result(res)
@@ -550,7 +550,7 @@ def test_flipped_preferences_with_cap_converge_and_flag_conflicts(cap):
     n_conf = n_conf_flipped = n_flipped = n_total = 0
     for seed in range(4):
         mdp, fs, _, flipped = flipped_preference_problem(seed)
-        res = solve(mdp, fs, SolverSettings(multiplier_cap=cap))
+        res = solve(mdp, fs, SolverSettings(model="constraints", multiplier_cap=cap))
         assert_finite_result(res)
         assert res.status == SolveStatus.CONVERGED, res.message
         assert np.all(res.multipliers["preference"] <= cap + 1e-12)
@@ -603,7 +603,7 @@ def l1_reference(mdp, fs, l2, cap):
 @pytest.mark.parametrize("seed, cap", [(0, 1.0), (1, 0.1)])
 def test_capped_solution_is_the_exact_l1_penalty_optimum(seed, cap):
     mdp, fs, _, _ = flipped_preference_problem(seed)
-    res = solve(mdp, fs, SolverSettings(l2=L2, multiplier_cap=cap, **TIGHT))
+    res = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, multiplier_cap=cap, **TIGHT))
     assert res.status == SolveStatus.CONVERGED
     ref_theta, ref_val = l1_reference(mdp, fs, L2, cap)
     sys_ = build_constraints(fs)
@@ -615,8 +615,10 @@ def test_capped_solution_is_the_exact_l1_penalty_optimum(seed, cap):
 
 def test_capped_consistent_data_has_no_conflicts():
     mdp, fs, _, _, _ = make_problem(3, 5, 0, *MIXES["prefs"])
-    hard = solve(mdp, fs, SolverSettings(l2=L2, **TIGHT))
-    capped = solve(mdp, fs, SolverSettings(l2=L2, multiplier_cap=100.0, **TIGHT))
+    hard = solve(mdp, fs, SolverSettings(model="constraints", l2=L2, **TIGHT))
+    capped = solve(
+        mdp, fs, SolverSettings(model="constraints", l2=L2, multiplier_cap=100.0, **TIGHT)
+    )
     assert capped.status == SolveStatus.CONVERGED
     assert capped.conflicts == ()
     assert rel(capped.objective, hard.objective) < 1e-6
@@ -624,7 +626,7 @@ def test_capped_consistent_data_has_no_conflicts():
 
 def test_hard_constraints_never_report_conflicts():
     mdp, fs, _, _ = flipped_preference_problem(0, n_pref=10)
-    res = solve(mdp, fs, SolverSettings(), max_iterations=300)
+    res = solve(mdp, fs, SolverSettings(model="constraints"), max_iterations=300)
     assert res.conflicts == ()
     assert_finite_result(res)
 
@@ -644,7 +646,7 @@ def test_two_oracle_values_for_one_segment_are_infeasible():
     seg = SparseCounts.from_pairs([0, 1, 4], [1.0, 2.0, 1.0])
     fs.add_oracle(seg, 1.0, item_id="a")
     fs.add_oracle(seg, 2.0, item_id="b")
-    res = solve(mdp, fs, SolverSettings(), max_iterations=400)
+    res = solve(mdp, fs, SolverSettings(model="constraints"), max_iterations=400)
     assert res.status == SolveStatus.INFEASIBLE
     assert res.iterations < 400
     assert "infeasible" in res.message
@@ -664,12 +666,12 @@ def test_a_residual_stalled_by_cut_short_theta_steps_is_not_called_infeasible():
     fs.extend(op.demonstrations(3, policy_for_reward(mdp, theta)))
     fs.extend(op.preferences(200))
     fs.extend(op.star_ratings(100)[0])
-    settings = SolverSettings(rho=1e5, rho_max=1e5, inner_iterations=1)
+    settings = SolverSettings(model="constraints", rho=1e5, rho_max=1e5, inner_iterations=1)
     res = solve(mdp, fs, settings, max_iterations=60)
     assert res.status == SolveStatus.ITERATION_LIMIT and res.resumable
     assert_finite_result(res)
     # given real theta-steps, the same data converges
-    assert solve(mdp, fs, SolverSettings()).success
+    assert solve(mdp, fs, SolverSettings(model="constraints")).success
 
 
 def test_oracle_values_contradicting_a_preference_are_infeasible():
@@ -680,7 +682,7 @@ def test_oracle_values_contradicting_a_preference_are_infeasible():
     fs.add_oracle(a, 1.0)
     fs.add_oracle(b, 2.0)
     fs.add_preference(a, b)  # a >= b contradicts r(a) = 1 < r(b) = 2
-    res = solve(mdp, fs, SolverSettings(), max_iterations=400)
+    res = solve(mdp, fs, SolverSettings(model="constraints"), max_iterations=400)
     assert res.status == SolveStatus.INFEASIBLE
     assert res.iterations < 400
     assert "infeasible" in res.message
@@ -693,7 +695,7 @@ def test_infeasible_data_with_cap_converges():
     seg = SparseCounts.from_pairs([0, 1, 4], [1.0, 2.0, 1.0])
     fs.add_oracle(seg, 1.0, item_id="a")
     fs.add_oracle(seg, 2.0, item_id="b")
-    res = solve(mdp, fs, SolverSettings(multiplier_cap=1.0))
+    res = solve(mdp, fs, SolverSettings(model="constraints", multiplier_cap=1.0))
     assert res.status == SolveStatus.CONVERGED
     assert_finite_result(res)
     # the L1 fit puts the segment's reward between the two values; the disagreeing row(s) sit at the cap
@@ -709,7 +711,7 @@ def test_infeasible_data_with_cap_converges():
 def test_large_reward_scale_stays_finite():
     mdp, fs, theta, _, _ = make_problem(4, 10, 3, 20, 20, 6, scale=100.0, oracle_length=10)
     assert np.abs(fs.oracle.values).max() > 100
-    res = solve(mdp, fs, SolverSettings(), max_iterations=200)
+    res = solve(mdp, fs, SolverSettings(model="constraints"), max_iterations=200)
     assert_finite_result(res)
     assert res.status in (SolveStatus.CONVERGED, SolveStatus.ITERATION_LIMIT)
 
@@ -717,13 +719,15 @@ def test_large_reward_scale_stays_finite():
 def test_demonstrations_only_and_empty_feedback():
     mdp = gridworld(3, horizon=4)
     fs = FeedbackSet(mdp.n_features)
-    res = solve(mdp, fs)  # no feedback at all: phi_hat = 0
+    res = solve(mdp, fs, SolverSettings(model="constraints"))  # no feedback at all: phi_hat = 0
     assert_finite_result(res)
     assert res.status == SolveStatus.CONVERGED
     # G = E[V_1] falls without bound along theta = -c 1; only l2 keeps the optimum finite:
     # by symmetry theta = -c 1 with T + l2 K c ... = 0, i.e. c = T / (l2 K)
     np.testing.assert_allclose(
-        res.theta, -mdp.horizon / (SolverSettings().l2 * mdp.n_features), rtol=1e-4
+        res.theta,
+        -mdp.horizon / (SolverSettings(model="constraints").l2 * mdp.n_features),
+        rtol=1e-4,
     )
 
 
@@ -755,13 +759,13 @@ def test_demonstrations_only_and_empty_feedback():
 )
 def test_settings_reject_bad_values(kwargs, field):
     with pytest.raises(ValueError, match=field):
-        SolverSettings(**kwargs)
+        SolverSettings(model="constraints", **kwargs)
 
 
 def test_settings_defaults_and_cap():
-    s = SolverSettings()
+    s = SolverSettings(model="constraints")
     assert s.cap == np.inf
-    assert SolverSettings(multiplier_cap=2.5).cap == 2.5
+    assert SolverSettings(model="constraints", multiplier_cap=2.5).cap == 2.5
     assert s.l2 > 0
 
 
@@ -813,10 +817,10 @@ def test_misprediction_falls_when_preferences_are_added(seed):
     op = SyntheticOperator(mdp, theta, rng)
     fs = FeedbackSet(mdp.n_features)
     fs.extend(op.demonstrations(2, policy_for_reward(mdp, theta)))
-    demos_only = solve(mdp, fs)
+    demos_only = solve(mdp, fs, SolverSettings(model="constraints"))
     assert demos_only.status == SolveStatus.CONVERGED
     fs.extend(op.preferences(500))
-    with_prefs = solve(mdp, fs, state=demos_only.state)
+    with_prefs = solve(mdp, fs, SolverSettings(model="constraints"), state=demos_only.state)
     assert with_prefs.status == SolveStatus.CONVERGED
     assert_finite_result(with_prefs)
     e0 = misprediction_error(mdp, demos_only.theta, theta)
@@ -825,7 +829,7 @@ def test_misprediction_falls_when_preferences_are_added(seed):
     assert e1 < e0 - 0.1, (e0, e1)
     # every preference holds to the solver's primal tolerance: eps_abs + eps_rel max|A theta| in scaled
     # units, i.e. times the row norm in reward units
-    settings = SolverSettings()
+    settings = SolverSettings(model="constraints")
     sys_ = build_constraints(fs)
     h = sys_.residual(with_prefs.theta, with_prefs.eta)
     tol = settings.eps_abs + settings.eps_rel * max(
@@ -839,7 +843,7 @@ def test_misprediction_falls_when_preferences_are_added(seed):
 
 def test_regularized_objective_matches_reported_objective():
     mdp, fs, _, _, _ = make_problem(3, 4, 0, *MIXES["all"])
-    settings = SolverSettings(l2=L2)
+    settings = SolverSettings(model="constraints", l2=L2)
     res = solve(mdp, fs, settings)
     assert regularized_objective(mdp, fs, res.theta, settings) == pytest.approx(
         res.objective, rel=1e-12
@@ -863,10 +867,13 @@ def test_warm_resolve_after_a_small_append_needs_far_fewer_evaluations():
         fs.extend(op.preferences(400))
         stars, edges = op.star_ratings(400)
         fs.extend(stars)
-        first = solve(mdp, fs)
+        first = solve(mdp, fs, SolverSettings(model="constraints"))
         fs.extend(op.preferences(4))
         fs.extend(op.star_ratings(4, bin_edges=edges)[0])
-        warm, cold = solve(mdp, fs, state=first.state), solve(mdp, fs)
+        warm, cold = (
+            solve(mdp, fs, SolverSettings(model="constraints"), state=first.state),
+            solve(mdp, fs, SolverSettings(model="constraints")),
+        )
         assert warm.success and cold.success
         assert abs(warm.objective - cold.objective) <= 1e-4 * abs(cold.objective)
         warm_total += warm.n_evaluations

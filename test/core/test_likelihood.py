@@ -509,9 +509,11 @@ def test_state_round_trips_through_arrays_and_other_model_states_start_cold(worl
         np.testing.assert_array_equal(back.noise[kind][1], values)
     again = solve(world[0], fb, LIKELIHOOD, state=back)
     assert again.success and again.iterations <= 2
-    constraints = solve(world[0], fb, SolverSettings())
+    constraints = solve(world[0], fb, SolverSettings(model="constraints"))
     assert not solve(world[0], fb, LIKELIHOOD, state=constraints.state).warm_start
-    assert not solve(world[0], fb, SolverSettings(), state=result.state).warm_start
+    assert not solve(
+        world[0], fb, SolverSettings(model="constraints"), state=result.state
+    ).warm_start
 
 
 # ----------------------------------------------------------------------------- noise

@@ -221,7 +221,7 @@ def test_isolated_irl_from_exact_counts_recovers_policy_admm(isolated_problem):
     fs = FeedbackSet(mdp.n_features)
     fs.add_demonstration(SparseCounts.from_dense(phi_hat))
     np.testing.assert_allclose(fs.phi_hat, phi_hat)
-    res = solve(mdp, fs, SolverSettings(l2=1e-6, eps_abs=1e-9, eps_rel=1e-9))
+    res = solve(mdp, fs, SolverSettings(model="constraints", l2=1e-6, eps_abs=1e-9, eps_rel=1e-9))
     assert res.status == SolveStatus.CONVERGED
     assert np.all(np.isfinite(res.theta))
     pi = policy_for_reward(mdp, res.theta)

@@ -38,7 +38,7 @@ def workspace(n_items: int, seed: int) -> tuple[_Workspace, np.random.Generator]
     fb.extend(op.demonstrations(5, policy_for_reward(mdp, true_theta)))
     fb.extend(op.preferences(n_items))
     fb.extend(op.star_ratings(n_items)[0])
-    return _Workspace(mdp, fb, SolverSettings()), rng
+    return _Workspace(mdp, fb, SolverSettings(model="constraints")), rng
 
 
 def dense_curvature(ws: _Workspace, quad: np.ndarray, rho: float) -> np.ndarray:

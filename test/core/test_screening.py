@@ -64,7 +64,9 @@ def inside(rng: np.random.Generator, radius: Radii, k: int) -> np.ndarray:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_screened_rows_stay_inactive_everywhere_in_the_ball(seed):
-    ws, theta, eta, lam, radius, rng = screened_workspace(SolverSettings(), seed)
+    ws, theta, eta, lam, radius, rng = screened_workspace(
+        SolverSettings(model="constraints"), seed
+    )
     out = np.setdiff1d(np.flatnonzero(ws.screenable), ws.screen.rows)
     assert out.size > 0
     for _ in range(20):
@@ -86,7 +88,7 @@ def test_screened_rows_stay_inactive_everywhere_in_the_ball(seed):
 
 @pytest.mark.parametrize("cap", [None, 0.5])
 def test_an_evaluation_inside_the_ball_equals_one_over_every_row(cap):
-    settings = SolverSettings(multiplier_cap=cap)
+    settings = SolverSettings(model="constraints", multiplier_cap=cap)
     ws, theta, eta, lam, radius, rng = screened_workspace(settings, 3)
     screen = ws.screen
     for _ in range(5):
@@ -108,7 +110,7 @@ def test_an_evaluation_inside_the_ball_equals_one_over_every_row(cap):
 
 
 def test_leaving_the_ball_evaluates_every_row_and_screens_a_wider_one():
-    ws, theta, eta, lam, radius, rng = screened_workspace(SolverSettings(), 4)
+    ws, theta, eta, lam, radius, rng = screened_workspace(SolverSettings(model="constraints"), 4)
     d = rng.normal(size=theta.size)
     far = theta + 3.0 * radius.theta_2 * d / np.linalg.norm(d)
     before = ws.n_full
@@ -124,7 +126,7 @@ def test_leaving_the_ball_evaluates_every_row_and_screens_a_wider_one():
 @pytest.mark.parametrize("cap, n_oracle", [(None, 0), (None, 6), (0.1, 0)])
 def test_screened_solves_reach_the_unscreened_optimum_cold_and_warm(cap, n_oracle):
     mdp, fs, op, _, edges = feedback(8, 5, 600, 300, n_oracle=n_oracle)
-    on = SolverSettings(multiplier_cap=cap)
+    on = SolverSettings(model="constraints", multiplier_cap=cap)
     off = replace(on, screening=False)
     cold_on, cold_off = solve(mdp, fs, on), solve(mdp, fs, off)
     assert cold_on.success and cold_off.success

@@ -149,7 +149,7 @@ def test_an_appended_workspace_equals_a_freshly_built_one():
     stars = [
         stars[i] for i in np.r_[order[20:40], order[:20], order[40:]]
     ]  # the lowest and top levels come later
-    settings = SolverSettings(multiplier_cap=3.0)
+    settings = SolverSettings(model="constraints", multiplier_cap=3.0)
     grown = _Workspace(mdp, settings=settings)
     saw_level_change = False
     for step in range(20):
@@ -254,7 +254,9 @@ def test_a_feedback_set_that_is_not_an_extension_is_rebuilt():
     shorter.extend(op.preferences(10))
     res = solver.solve(shorter)
     assert res.rebuilt and res.success
-    assert res.objective == pytest.approx(solve(mdp, shorter).objective, rel=1e-6)
+    assert res.objective == pytest.approx(
+        solve(mdp, shorter, SolverSettings(model="constraints")).objective, rel=1e-6
+    )
     # same counts, different rows (the preferences reversed): detected by the probes
     flipped = FeedbackSet(mdp.n_features)
     flipped.extend(op.demonstrations(3, policy_for_reward(mdp, theta)))
@@ -264,14 +266,16 @@ def test_a_feedback_set_that_is_not_an_extension_is_rebuilt():
         flipped.add_preference(SparseCounts(np.zeros(0, np.int32), np.zeros(0)), r)
     again = solver.solve(flipped)
     assert again.rebuilt
-    assert again.objective == pytest.approx(solve(mdp, flipped).objective, rel=1e-6)
+    assert again.objective == pytest.approx(
+        solve(mdp, flipped, SolverSettings(model="constraints")).objective, rel=1e-6
+    )
 
 
 def test_settings_that_do_not_touch_the_rows_keep_the_workspace():
     mdp, fs, op, _, _ = world(5, 11)
     fs.extend(op.preferences(60))
     fs.extend(op.oracle(5, length=3))
-    solver = ConstraintSolver(mdp, SolverSettings(multiplier_cap=1.0))
+    solver = ConstraintSolver(mdp, SolverSettings(model="constraints", multiplier_cap=1.0))
     first = solver.solve(fs)
     assert first.success
     written = solver.workspace.rows.total_rows_written
@@ -297,7 +301,7 @@ def test_continuing_calls_reach_the_optimum_of_one_solve_as_feedback_grows():
     stars, edges = op.star_ratings(80, max_stars=5)
     fs.extend(op.preferences(80))
     fs.extend(stars[:40])
-    settings = SolverSettings(eps_abs=1e-7, eps_rel=1e-7)
+    settings = SolverSettings(model="constraints", eps_abs=1e-7, eps_rel=1e-7)
     solver = ConstraintSolver(mdp, settings)
     res = solver.solve(fs)
     for step in range(6):
@@ -322,7 +326,7 @@ def sliced_problem():
     fs.extend(op.preferences(300))
     stars, edges = op.star_ratings(200, max_stars=5)
     fs.extend(stars)
-    settings = SolverSettings(eps_abs=1e-6, eps_rel=1e-6)
+    settings = SolverSettings(model="constraints", eps_abs=1e-6, eps_rel=1e-6)
     one = solve(mdp, fs, settings)
     assert one.success
     return mdp, fs, op, edges, settings, one
@@ -395,6 +399,8 @@ def test_the_functional_solve_is_one_call_of_a_fresh_solver(sliced_problem):
 
 def test_make_solver_picks_the_constraint_model():
     mdp = gridworld(3, horizon=4)
-    solver = make_solver(mdp, SolverSettings())
+    solver = make_solver(mdp, SolverSettings(model="constraints"))
     assert isinstance(solver, ConstraintSolver) and solver.model == "constraints"
-    assert fits(solver, SolverSettings(l2=0.5)) and not fits(None, SolverSettings())
+    assert fits(solver, SolverSettings(model="constraints", l2=0.5)) and not fits(
+        None, SolverSettings(model="constraints")
+    )

@@ -47,14 +47,14 @@ def test_clean_bag_learns_as_documented(name: str) -> None:
     counts, error = EXPECTED[name]
     assert _counts(loaded.items) == counts
     assert loaded.rejected == [] and loaded.duplicates == 0
-    result = learn(MDP, loaded.items, SolverSettings())
+    result = learn(MDP, loaded.items, SolverSettings(model="constraints"))
     assert result.success, result.message
     theta = _true_theta(bag)
     assert misprediction_error(MDP, result.theta, theta) == pytest.approx(error, abs=0.02)
     demos = [m for m in loaded.items if m.kind == "demonstration"][:2]
     if name != "demonstrations":
         assert misprediction_error(MDP, result.theta, theta) < misprediction_error(
-            MDP, learn(MDP, demos, SolverSettings()).theta, theta
+            MDP, learn(MDP, demos, SolverSettings(model="constraints")).theta, theta
         )
 
 
@@ -76,8 +76,8 @@ def test_malformed_bag_rejects_with_documented_fields_and_caps_conflicts() -> No
     assert loaded.duplicates == 1
     assert _counts(loaded.items) == {"demonstration": 2, "preference": 200, "star_rating": 50}
     theta = _true_theta(bag)
-    hard = learn(MDP, loaded.items, SolverSettings())
-    capped = learn(MDP, loaded.items, SolverSettings(multiplier_cap=1.0))
+    hard = learn(MDP, loaded.items, SolverSettings(model="constraints"))
+    capped = learn(MDP, loaded.items, SolverSettings(model="constraints", multiplier_cap=1.0))
     assert hard.success and capped.success
     assert len(hard.conflicts) == 0 and len(capped.conflicts) > 20
     assert (

@@ -164,12 +164,15 @@ def test_the_solve_now_sample_is_what_the_learner_answers():
     reply = text[text.index("Trigger_Response(success=True, message='") :].split("'")[1]
     status = _json_sample("### `learner_status` (out)")
     # the reply of a slice like the one in the status sample: its items and its one conflict
+    last = status["last_solve"]
+    assert last["model"] == "likelihood"
     result = types.SimpleNamespace(
+        model="likelihood",
         status=SolveStatus.CONVERGED,
-        iterations=6,
+        iterations=last["iterations"],
         seconds=0.124,
-        primal_residual=2.1e-06,
-        dual_residual=7.3e-06,
+        primal_residual=last["gradient_noise"],
+        dual_residual=last["gradient_reward"],
         conflicts=[object()] * status["last_solve"]["n_conflicts"],
         n_conflicts=status["last_solve"]["n_conflicts"],
         resumable=False,

@@ -269,14 +269,16 @@ def test_changed_settings_trigger_a_new_solve(grid, generator):
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0))
     core.ingest("preference", batch(generator.make("preference", 5)))
     assert core.solve_step().converged and not core.has_work()
-    core.configure(LearnerConfig(settings=SolverSettings(l2=0.1), solve_time_budget=20.0))
+    core.configure(
+        LearnerConfig(settings=SolverSettings(model="constraints", l2=0.1), solve_time_budget=20.0)
+    )
     assert core.has_work()
     assert core.status()["solver"]["settings"]["l2"] == 0.1
 
 
 def test_status_splits_each_slice_into_set_up_and_iterations(grid, generator):
     core = LearnerCore(
-        grid, LearnerConfig(settings=SolverSettings(), solve_time_budget=20.0)
+        grid, LearnerConfig(settings=SolverSettings(model="constraints"), solve_time_budget=20.0)
     )  # constraints
     for kind in KINDS:
         core.ingest(kind, batch(generator.make(kind, 6)))
@@ -357,7 +359,9 @@ def _fake_result(grid, status: SolveStatus, theta: np.ndarray):
     from feedback_irl_ros.core import solve
     from feedback_irl_ros.core.feedback import FeedbackSet
 
-    real = solve(grid, FeedbackSet(grid.n_features), SolverSettings(), max_iterations=1)
+    real = solve(
+        grid, FeedbackSet(grid.n_features), SolverSettings(model="constraints"), max_iterations=1
+    )
     import dataclasses
 
     return dataclasses.replace(real, status=status, theta=theta, iterations=3, message=status.name)
@@ -570,10 +574,15 @@ def test_mdp_spec_and_store_path(tmp_path):
 def test_solver_settings_from_parameters():
     def cap(value: float):
         return LearnerConfig.solver_settings(
-            l2=0.1, rho=1, multiplier_cap=value, eps_abs=1e-4, eps_rel=0
+            l2=0.1, rho=1, multiplier_cap=value, eps_abs=1e-4, eps_rel=0, model="constraints"
         ).multiplier_cap
 
     assert cap(0) is None and cap(-3) is None and cap(2) == 2
+    # the cap and rho are the constraints model's: the likelihood model's settings leave them out
+    likelihood = LearnerConfig.solver_settings(
+        l2=0.1, rho=1, multiplier_cap=2, eps_abs=1e-4, eps_rel=0, model="likelihood"
+    )
+    assert likelihood.multiplier_cap is None and likelihood.rho == SolverSettings().rho
     with pytest.raises(ValueError, match="eps_abs, eps_rel"):
         LearnerConfig.solver_settings(l2=0.1, rho=1, multiplier_cap=2, eps_abs=0, eps_rel=0)
     with pytest.raises(ValueError, match="solve_time_budget"):
@@ -659,7 +668,9 @@ def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
     from feedback_irl_ros.learner import ProcessSolver
 
     monkeypatch.setattr(worker, "_SHIP_CHUNK", 3)  # several chunks per kind
-    config = LearnerConfig(settings=SolverSettings(multiplier_cap=0.05), solve_time_budget=20.0)
+    config = LearnerConfig(
+        settings=SolverSettings(model="constraints", multiplier_cap=0.05), solve_time_budget=20.0
+    )
     process = ProcessSolver(grid)
     try:
         inline_core = LearnerCore(grid, config)
@@ -681,7 +692,8 @@ def test_the_worker_keeps_its_workspace_and_ships_the_replica_in_chunks(
         )  # the worker appended 2 rows only
         process_core.configure(
             LearnerConfig(
-                settings=SolverSettings(multiplier_cap=0.05, l2=0.02), solve_time_budget=20.0
+                settings=SolverSettings(model="constraints", multiplier_cap=0.05, l2=0.02),
+                solve_time_budget=20.0,
             )
         )
         assert process_core.solve_step().converged
@@ -706,7 +718,8 @@ def test_process_solver_crash_mid_slice_then_stop(grid):
     core = LearnerCore(
         big,
         LearnerConfig(
-            settings=SolverSettings(eps_abs=0.0, eps_rel=1e-300), solve_time_budget=60.0
+            settings=SolverSettings(model="constraints", eps_abs=0.0, eps_rel=1e-300),
+            solve_time_budget=60.0,
         ),
         solver=process,
     )

@@ -98,7 +98,11 @@ def test_node_defaults_and_library_defaults():
     assert "SolverSettings" in PARAMETERS["multiplier_cap"].description
     config = config_from_parameters({k: PARAMETERS[k].default for k in CONFIG_PARAMETERS})
     assert config.settings.eps_abs == config.settings.eps_rel == 1e-4
-    assert config.settings.multiplier_cap == 10.0 and config.settings.rho == library.rho
+    assert config.settings.model == "likelihood" and config.settings.multiplier_cap is None
+    constraints = config_from_parameters(
+        {**{k: PARAMETERS[k].default for k in CONFIG_PARAMETERS}, "model": "constraints"}
+    )
+    assert constraints.settings.multiplier_cap == 10.0 and constraints.settings.rho == library.rho
     # l2 = -1: the model's own default
     assert config.settings.l2 == SolverSettings(model=PARAMETERS["model"].default).l2
 

@@ -146,7 +146,7 @@ def test_node_callbacks_validate_ingest_solve_and_publish(rcl_context, tmp_path,
             "accepted",
             "rejected",
             "last_status",
-            "primal_residual",
+            "gradient_reward",  # the default model's words
             "conflicts",
             "warm",
         } <= keys

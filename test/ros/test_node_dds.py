@@ -270,7 +270,7 @@ def test_ingestion_continues_while_a_long_solve_runs(start_learner, ros_client: 
 def test_parameters_refuse_bad_values(start_learner, ros_client: RosClient):
     from rclpy.parameter import Parameter
 
-    learner = start_learner(solve_period=0.5)
+    learner = start_learner(solve_period=0.5, model="constraints")  # (rho and the cap are its own)
     results = ros_client.set_parameters(learner.name, [Parameter("l2", value=-5.0)])
     assert not results[0].successful and "l2" in results[0].reason
     results = ros_client.set_parameters(learner.name, [Parameter("rho", value=0.0)])
@@ -375,8 +375,8 @@ def test_solve_now_and_diagnostics(start_learner, tmp_path, ros_client: RosClien
         "rejected",
         "solves",
         "last_status",
-        "primal_residual",
-        "dual_residual",
+        "gradient_reward",  # the default model's words (constraints: primal and dual residuals)
+        "gradient_noise",
         "conflicts",
         "solve_seconds",
         "warm",

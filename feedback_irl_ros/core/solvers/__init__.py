@@ -24,15 +24,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-from threadpoolctl import threadpool_limits
-
 from ..feedback import FeedbackSet
 from ..mdp import MDP
 from .baseline import regularized_objective, solve_isolated
 from .constraints import ConstraintSolver
-from .likelihood import LikelihoodSolver, solve_likelihood
+from .likelihood import LikelihoodSolver
 from .types import (
     BLOCKS,
+    CONSTRAINTS_OPTIONS,
     DEFAULT_MODEL,
     MODEL_L2,
     MODELS,
@@ -42,10 +41,12 @@ from .types import (
     SolverSettings,
     SolverState,
     SolveStatus,
+    UnusedOptionWarning,
 )
 
 __all__ = [
     "BLOCKS",
+    "CONSTRAINTS_OPTIONS",
     "DEFAULT_MODEL",
     "MODELS",
     "MODEL_L2",
@@ -58,6 +59,7 @@ __all__ = [
     "Solver",
     "SolverSettings",
     "SolverState",
+    "UnusedOptionWarning",
     "fits",
     "make_solver",
     "model_of",
@@ -87,8 +89,8 @@ class Solver(Protocol):
 
 
 def model_of(settings: SolverSettings | None) -> str:
-    """The learning model ``settings`` ask for (``"constraints"`` until settings name another)."""
-    return str(getattr(settings, "model", "constraints") or "constraints")
+    """The learning model ``settings`` ask for (:data:`DEFAULT_MODEL` without settings)."""
+    return DEFAULT_MODEL if settings is None else settings.model
 
 
 def make_solver(mdp: MDP, settings: SolverSettings | None = None) -> Solver:
@@ -124,10 +126,9 @@ def solve(
 ) -> SolveResult:
     """Learn reward weights from all feedback: one call of a fresh solver of the model ``settings`` name.
 
-    ``settings.model`` picks the learning model: ``"constraints"`` (the paper's
-    method, one call of a fresh :class:`~.constraints.ConstraintSolver`) or
-    ``"likelihood"`` (:func:`.likelihood.solve_likelihood`, same arguments and
-    result).  A ``state`` of the other model starts cold.
+    ``settings.model`` picks the learning model (:func:`make_solver`):
+    ``"likelihood"`` (the default, :data:`DEFAULT_MODEL`) or ``"constraints"``
+    (the paper's method).  A ``state`` of the other model starts cold.
 
     Parameters
     ----------
@@ -157,19 +158,7 @@ def solve(
     numpy's and scipy's separate OpenBLAS thread pools otherwise spin against each
     other (measured: a 144x144 Cholesky took 212 ms instead of 0.3 ms on 2 cores).
     """
-    settings = settings or SolverSettings()
-    if settings.model == "likelihood":
-        with threadpool_limits(limits=1, user_api="blas"):
-            return solve_likelihood(
-                mdp,
-                feedback,
-                settings,
-                state=state,
-                max_iterations=max_iterations,
-                max_seconds=max_seconds,
-                callback=callback,
-            )
-    return ConstraintSolver(mdp, settings).solve(
+    return make_solver(mdp, settings).solve(
         feedback,
         state=state,
         max_iterations=max_iterations,

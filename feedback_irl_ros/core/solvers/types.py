@@ -10,7 +10,8 @@ order of the constraints model's rows.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, fields
 from enum import IntEnum
 
 import numpy as np
@@ -19,6 +20,7 @@ from ..lbfgs import LBFGSMemory
 
 __all__ = [
     "BLOCKS",
+    "CONSTRAINTS_OPTIONS",
     "DEFAULT_MODEL",
     "MODELS",
     "MODEL_L2",
@@ -28,20 +30,35 @@ __all__ = [
     "SolveStatus",
     "SolverSettings",
     "SolverState",
+    "UnusedOptionWarning",
 ]
+
+
+class UnusedOptionWarning(UserWarning):
+    """An option was set that the chosen learning model does not use (it is ignored)."""
+
 
 #: Constraint row blocks, in row order; a state's multipliers are kept per block in this order.
 BLOCKS: tuple[str, ...] = ("preference", "oracle", "star_under", "star_over")
 
 
 class SolveStatus(IntEnum):
-    """Why a solve call returned."""
+    """Why a solve call returned (both models; :attr:`SolveResult.resumable` says which go on)."""
 
+    #: Within tolerance: at the optimum (likelihood) or a KKT point (constraints).
     CONVERGED = 0
+    #: ``max_iterations`` used up; resume with the returned state.
     ITERATION_LIMIT = 1
+    #: ``max_seconds`` used up; resume with the returned state.
     TIME_LIMIT = 2
+    #: Constraints model, hard constraints: the primal residual stalled at the largest penalty.
     INFEASIBLE = 3
+    #: Non-finite values; the last good point was kept.
     NUMERICAL_ERROR = 4
+    #: Likelihood model: the line search made no progress before the tolerance was met.
+    STALLED = 5
+    #: The callback asked to stop (a node that is stopping); resume with the returned state.
+    STOPPED = 6
 
 
 #: The learning models: the paper's constraints (ADMM) and the probabilistic feedback model.
@@ -49,9 +66,23 @@ MODELS: tuple[str, ...] = ("constraints", "likelihood")
 #: Default ``l2`` of each model; the likelihood model's is its prior precision (0.001: a prior standard
 #: deviation of about 32 reward units per feature; 0.01 shrank theta, docs/decisions/002).
 MODEL_L2 = {"constraints": 0.01, "likelihood": 0.001}
-#: The model the node, ``learn`` and the demo use unless told otherwise (``SolverSettings`` itself
-#: defaults to the paper's constraints, so that the core API means what it always meant).
+#: The learning model wherever none is named: ``SolverSettings``, the node, ``learn`` and the demo.
 DEFAULT_MODEL = "likelihood"
+#: Options only the constraints model (ADMM) reads; setting one for the likelihood model warns.
+CONSTRAINTS_OPTIONS = frozenset(
+    {
+        "rho",
+        "multiplier_cap",
+        "adaptive_rho",
+        "rho_min",
+        "rho_max",
+        "balance_ratio",
+        "stall_iterations",
+        "rho_growth",
+        "precondition",
+        "screening",
+    }
+)
 
 
 @dataclass(frozen=True)
@@ -122,11 +153,25 @@ class SolverSettings:
     precondition: bool = True
     lbfgs_memory: int = 20
     screening: bool = True
-    model: str = "constraints"
+    model: str = DEFAULT_MODEL
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.model != "constraints":
+            unused = sorted(
+                f.name
+                for f in fields(self)
+                if f.name in CONSTRAINTS_OPTIONS and getattr(self, f.name) != f.default
+            )
+            if unused:
+                warnings.warn(
+                    f"SolverSettings: {', '.join(unused)} set, but only the constraints model uses "
+                    f"{'it' if len(unused) == 1 else 'them'}; the {self.model} model ignores "
+                    f"{'it' if len(unused) == 1 else 'them'}",
+                    UnusedOptionWarning,
+                    stacklevel=3,
+                )
         l2 = MODEL_L2[self.model] if self.l2 is None else self.l2
         object.__setattr__(self, "l2", l2)
 
@@ -419,7 +464,12 @@ class SolveResult:
     @property
     def resumable(self) -> bool:
         """True when more iterations would continue the progress."""
-        return self.status in (SolveStatus.ITERATION_LIMIT, SolveStatus.TIME_LIMIT)
+        return self.status in (
+            SolveStatus.ITERATION_LIMIT,
+            SolveStatus.TIME_LIMIT,
+            SolveStatus.STALLED,
+            SolveStatus.STOPPED,
+        )
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ MESSAGES = {
     SolveStatus.INFEASIBLE: "constraints appear infeasible: primal residual stalled at the maximum penalty "
     "(contradictory hard constraints; set a multiplier cap to get an L1 fit)",
     SolveStatus.NUMERICAL_ERROR: "non-finite values in the solver; the last good state was kept",
+    SolveStatus.STOPPED: "stopped by the callback; resume with the returned state",
 }
 
 

@@ -75,7 +75,7 @@ class ConstraintSolver:
 
     def __init__(self, mdp: MDP, settings: SolverSettings | None = None) -> None:
         self.mdp = mdp
-        self.settings = settings or SolverSettings()
+        self.settings = settings or SolverSettings(model="constraints")
         self._ws = Workspace(mdp, settings=self.settings)
         self._run: Run | None = None
         self._uid = uuid.uuid4().hex[:12]
@@ -311,7 +311,7 @@ class ConstraintSolver:
             if callback is not None and callback(
                 run.total_iterations + iterations, r_prim, r_dual
             ):
-                status = SolveStatus.ITERATION_LIMIT
+                status = SolveStatus.STOPPED
                 break
             if infeasible(run, settings, iterations, out.converged, n_rows):
                 status = SolveStatus.INFEASIBLE

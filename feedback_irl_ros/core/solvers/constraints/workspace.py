@@ -36,7 +36,7 @@ class Workspace:
     def __init__(
         self, mdp: MDP, feedback: FeedbackSet | None = None, settings: SolverSettings | None = None
     ) -> None:
-        settings = settings or SolverSettings()
+        settings = settings or SolverSettings(model="constraints")
         self.mdp = mdp
         self.rows = ConstraintRows(mdp.n_features)
         self.l2 = settings.l2_weight

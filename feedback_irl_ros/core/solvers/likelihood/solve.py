@@ -209,9 +209,9 @@ def solve_likelihood(
     status = {
         "converged": SolveStatus.CONVERGED,
         "iterations": SolveStatus.ITERATION_LIMIT,
-        "callback": SolveStatus.ITERATION_LIMIT,
+        "callback": SolveStatus.STOPPED,
         "time": SolveStatus.TIME_LIMIT,
-        "stalled": SolveStatus.ITERATION_LIMIT,
+        "stalled": SolveStatus.STALLED,
         "numerical": SolveStatus.NUMERICAL_ERROR,
     }[reason]
     message = MESSAGES[reason]
@@ -347,7 +347,7 @@ def _rival_kept(result: SolveResult) -> SolverState | None:
     if (
         result.success
         or result.status == SolveStatus.NUMERICAL_ERROR
-        or result.message == MESSAGES["stalled"]
+        or result.status == SolveStatus.STALLED
     ):
         return None
     return result.state
