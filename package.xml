@@ -24,6 +24,7 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-cryptography</exec_depend>
   <!-- From pip, not rosdep (requirements.txt, see the README's workspace section): mcap, rosbags,
        referencing and threadpoolctl have no rosdep key, and Ubuntu 24.04's python3-jsonschema (4.10.3)
        predates the `referencing` API (jsonschema >= 4.18) that the message validation uses. Every key above is checked

@@ -29,6 +29,8 @@ setup(
         "mcap>=1.1",
         "rosbags>=0.11",
         "threadpoolctl>=3",
+        # Ed25519 station keys (feedback_irl_ros/io/signing.py); 41 is Ubuntu 24.04's python3-cryptography
+        "cryptography>=41",
     ],
     extras_require={
         "plots": ["matplotlib>=3.6"],

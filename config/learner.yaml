@@ -47,6 +47,14 @@
     # Python GIL, and the worker runs at lower CPU priority) or in a thread of the node (false).
     # Read-only.
     solver_process: true
+    # YAML file mapping each feedback source to the Ed25519 public keys that may sign for it ('python
+    # -m feedback_irl_ros keygen' writes one; docs/signing.md); '' = none. With a keyring, a signed
+    # message must verify and a source of the keyring must sign, even when require_signed is false.
+    # Read-only.
+    keyring: ""
+    # Reject every message that is not signed with a key of its source in the keyring (needs
+    # keyring). Rejections go to feedback/rejected and are never stored. Read-only.
+    require_signed: false
     # rosbag2 (MCAP) directory to record inputs and outputs into; '' or 'none' = no recording. An
     # existing directory is never overwritten: path_1, path_2, ... is used. Read-only.
     record_path: ""

@@ -15,8 +15,14 @@ operator-sim [--ros-args ...]
     The simulated operator station node.
 demo [--duration S]
     Learner + operator sim on the default gridworld, with progress and plots.
-replay BAG [--rate R] [--loop] [--topics ...]
-    Play a bag's feedback topics into a running learner.
+replay BAG [--rate R] [--loop] [--topics ...] [--key KEY ...]
+    Play a bag's feedback topics into a running learner (signed with KEY, if given).
+keygen STATION --out DIR
+    Make an Ed25519 key pair for a station: DIR/STATION.key (mode 0600), public key
+    added to DIR/keyring.yaml (the learner's `keyring` parameter).
+sign KEY [--kind KIND] < MESSAGES
+    Sign one JSON message, or JSON Lines (a message or a {kind, message} record a
+    line), and print them signed in the same form (docs/signing.md).
 """
 
 from __future__ import annotations
@@ -208,6 +214,81 @@ def _cmd_gridworld(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from .io.signing import SigningError, keygen
+
+    try:
+        key_path, keyring_path = keygen(args.station, args.out, force=args.force)
+    except (SigningError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {key_path} (private, mode 0600) and added its public key to {keyring_path}")
+    return 0
+
+
+def _sign_one(key, obj: object, kind: str | None) -> object:
+    """The signed form of one decoded JSON value: a bare message or a ``{kind, message}`` record."""
+    from .io.messages import MessageError, validate_against_schema
+    from .io.signing import SigningError, infer_kind
+
+    if not isinstance(obj, dict):
+        raise SigningError("expected a JSON object (a message, or a {kind, message} record)")
+    record = set(obj) == {"kind", "message"}
+    message = obj["message"] if record else obj
+    if not isinstance(message, dict):
+        raise SigningError("message: expected a JSON object")
+    kind = obj["kind"] if record else (kind or infer_kind(message))
+    if kind not in ("demonstration", "preference", "star_rating", "oracle"):
+        raise SigningError(f"unknown feedback kind {kind!r}")
+    signed = key.sign(kind, message)
+    try:
+        validate_against_schema(kind, signed)
+    except MessageError as exc:
+        raise SigningError(f"not a valid {kind} message: {exc}") from None
+    return {"kind": kind, "message": signed} if record else signed
+
+
+def _cmd_sign(args: argparse.Namespace) -> int:
+    from .io.messages import MessageError, decode_json
+    from .io.signing import SigningError, StationKey, key_file_warning
+
+    try:
+        key = StationKey.load(args.key, args.source)
+    except SigningError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    warning = key_file_warning(args.key)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
+    text = sys.stdin.buffer.read().decode("utf-8-sig", "replace")
+
+    def dump(value: object) -> str:
+        return json.dumps(value, separators=(",", ":"), allow_nan=False)
+
+    try:
+        single = decode_json(text) if text.strip() else None
+    except MessageError:
+        single = None  # not one JSON value: JSON Lines
+    out: list[str] = []
+    try:
+        if isinstance(single, dict):
+            out.append(dump(_sign_one(key, single, args.kind)))
+        else:
+            for lineno, line in enumerate(text.splitlines(), start=1):
+                if not line.strip() or line.lstrip().startswith("#"):
+                    out.append(line)
+                    continue
+                try:
+                    out.append(dump(_sign_one(key, decode_json(line), args.kind)))
+                except (MessageError, SigningError) as exc:
+                    raise SigningError(f"line {lineno}: {exc}") from None
+    except (MessageError, SigningError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sys.stdout.write("".join(line + "\n" for line in out))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the offline commands (ROS commands parse their own)."""
     parser = argparse.ArgumentParser(
@@ -239,6 +320,27 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--horizon", type=int, default=20)
     g.add_argument("--out", required=True)
     g.set_defaults(func=_cmd_gridworld)
+    k = sub.add_parser("keygen", help="make an Ed25519 key pair for a station")
+    k.add_argument("station", help="the station's name: the `source` its messages carry")
+    k.add_argument("--out", required=True, help="directory of the key and of keyring.yaml")
+    k.add_argument(
+        "--force",
+        action="store_true",
+        help="replace the station's key (its old public key leaves the keyring)",
+    )
+    k.set_defaults(func=_cmd_keygen)
+    s = sub.add_parser("sign", help="sign feedback messages read from standard input")
+    s.add_argument("key", help="the station's private key file (STATION.key)")
+    s.add_argument(
+        "--source", default=None, help="the station's name (default: the key file's name)"
+    )
+    s.add_argument(
+        "--kind",
+        choices=("demonstration", "preference", "star_rating", "oracle"),
+        default=None,
+        help="the kind of bare messages (default: told by their members)",
+    )
+    s.set_defaults(func=_cmd_sign)
     for name in _ROS_COMMANDS:
         sub.add_parser(name, help=f"ROS 2: {name} (see --help of the command)", add_help=False)
     return parser

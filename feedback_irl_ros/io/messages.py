@@ -74,6 +74,7 @@ __all__ = [
     "MessageError",
     "MessageLimits",
     "ParsedMessage",
+    "decode_json",
     "encode_feedback_line",
     "encode_message",
     "parse_feedback_line",
@@ -312,6 +313,20 @@ def _decode(payload: str | bytes | bytearray, limits: MessageLimits) -> Any:
         ) from None
     except RecursionError:
         raise MessageError(ROOT, "invalid JSON: nested too deeply") from None
+
+
+def decode_json(payload: str | bytes | bytearray, limits: MessageLimits = DEFAULT_LIMITS) -> Any:
+    """Decode JSON text as the learner does: size limit, then strict decoding.
+
+    ``NaN``/``Infinity`` tokens and duplicate keys are refused, so that a station's tools
+    (``python -m feedback_irl_ros sign``) see exactly the object the learner will see.
+
+    Raises
+    ------
+    MessageError
+        Field ``"(root)"``.
+    """
+    return _decode(payload, limits)
 
 
 # ----------------------------------------------------------------------------- schema stage

@@ -36,6 +36,7 @@ from ..core.solvers import SolveResult, SolverState, SolveStatus
 from ..io.messages import TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message
 from ..io.reduced import encode_item
 from ..io.schemas import get_validator
+from ..io.signing import SignaturePolicy
 from ..io.store import FeedbackStore, StoreError
 from . import status as reporting
 from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
@@ -69,6 +70,9 @@ class LearnerCore:
         Where slices run (default: :class:`InlineSolver`, in the calling thread).
     clock : callable
         Wall clock in seconds (tests may replace it).
+    signatures : SignaturePolicy, optional
+        Which signatures a message must carry (:mod:`feedback_irl_ros.io.signing`); default: none
+        required, none checked.
 
     Notes
     -----
@@ -87,8 +91,10 @@ class LearnerCore:
         mdp_spec: str = "",
         solver: SolverBackend | None = None,
         clock: Callable[[], float] = time.time,
+        signatures: SignaturePolicy | None = None,
     ) -> None:
         self.mdp = mdp
+        self.signatures = signatures if signatures is not None else SignaturePolicy(None, False)
         self.mdp_spec = mdp_spec
         self.store = store
         self.solver: SolverBackend = solver if solver is not None else InlineSolver(mdp)
@@ -110,6 +116,7 @@ class LearnerCore:
         self._batches = 0
         self._largest_batch = 0
         self._rejected = {k: 0 for k in KINDS}
+        self._signing = {"verified": 0, "unsigned": 0, "unchecked": 0, "rejected": 0}
         self._reject_buckets: collections.deque = collections.deque()  # [second, count]
         self._reload: ReloadReport | None = None
         self._version = 0
@@ -342,13 +349,21 @@ class LearnerCore:
         if kind not in TOPIC_FOR_KIND:
             raise ValueError(f"unknown feedback kind {kind!r}")
         config = self._config
+        check = self.signatures.check
         rejections: list[Rejection] = []
         valid: list[tuple[ParsedMessage, str, int]] = []
+        verdicts = collections.Counter[str]()
         for text, received_ns in messages:
             try:
                 parsed = parse_message(kind, text, self.mdp, max_stars=config.max_stars)
             except MessageError as exc:
                 rejections.append(Rejection.of(kind, text, exc.field, exc.reason))
+                continue
+            try:
+                verdicts[check(kind, parsed)] += 1
+            except MessageError as exc:
+                verdicts["rejected"] += 1
+                rejections.append(Rejection.of(kind, text, exc.field, exc.reason, parsed.item_id))
                 continue
             valid.append((parsed, text, int(received_ns)))
         duplicates = 0
@@ -420,6 +435,8 @@ class LearnerCore:
             if accepted:
                 self._note_accepted()
             self._duplicates += duplicates
+            for verdict, n in verdicts.items():
+                self._signing[verdict] += n
             self._batches += 1
             self._largest_batch = max(self._largest_batch, len(messages))
             self._count_rejections(kind, len(rejections))
@@ -704,6 +721,7 @@ class LearnerCore:
                 "rejected": sum(self._rejected.values()),
                 "rejected_by_kind": dict(self._rejected),
                 "duplicates": self._duplicates,
+                "signing": {**self.signatures.describe(), **self._signing},
                 "ingest": {"batches": self._batches, "largest_batch": self._largest_batch},
                 "store": None
                 if self.store is None

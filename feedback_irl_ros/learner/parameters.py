@@ -349,6 +349,24 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         read_only=True,
     ),
     ParameterSpec(
+        "keyring",
+        "string",
+        "",
+        "YAML file mapping each feedback source to the Ed25519 public keys that may sign for it "
+        "('python -m feedback_irl_ros keygen' writes one; docs/signing.md); '' = none. With a "
+        "keyring, a signed message must verify and a source of the keyring must sign, even when "
+        "require_signed is false. " + _READ_ONLY,
+        read_only=True,
+    ),
+    ParameterSpec(
+        "require_signed",
+        "bool",
+        False,
+        "Reject every message that is not signed with a key of its source in the keyring (needs "
+        "keyring). Rejections go to feedback/rejected and are never stored. " + _READ_ONLY,
+        read_only=True,
+    ),
+    ParameterSpec(
         "record_path",
         "string",
         "",

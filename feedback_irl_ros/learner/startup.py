@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..core.mdp import MDP
+from ..io.signing import Keyring, SignaturePolicy, SigningError
 from ..io.store import (
     FeedbackStore,
     MDPSignature,
@@ -42,6 +43,7 @@ __all__ = [
     "mdp_from_spec",
     "open_store",
     "resolve_store_path",
+    "signature_policy",
 ]
 
 #: Values of ``store_path`` / ``record_path`` that mean "none".
@@ -185,6 +187,22 @@ def open_store(path: Path, mdp: MDP, owner: str = "") -> FeedbackStore:
         raise StartupError(f"cannot open the feedback store: {exc}") from None
 
 
+def signature_policy(keyring: str, require_signed: bool) -> SignaturePolicy:
+    """The :class:`~feedback_irl_ros.io.signing.SignaturePolicy` of the ``keyring`` and ``require_signed`` parameters.
+
+    Raises
+    ------
+    StartupError
+        An unreadable or malformed keyring, or ``require_signed`` without one.
+    """
+    path = str(keyring).strip()
+    try:
+        ring = None if is_off(path) else Keyring.load(Path(path).expanduser())
+        return SignaturePolicy(ring, require_signed)
+    except SigningError as exc:
+        raise StartupError(f"invalid parameter {exc}") from None
+
+
 def make_backend(mdp: MDP, process: bool) -> SolverBackend:
     """A :class:`~.backends.ProcessSolver` (``process``) or an :class:`~.backends.InlineSolver`.
 
@@ -240,6 +258,7 @@ def build_learner(
         config = config_from_parameters({k: values[k] for k in CONFIG_PARAMETERS})
     except ValueError as exc:
         raise StartupError(f"invalid parameter: {exc}") from None
+    signatures = signature_policy(values.get("keyring", ""), bool(values.get("require_signed")))
     opened = open_store(store.path, mdp, owner) if store.path is not None else None
     try:
         solver = make_backend(mdp, bool(values["solver_process"]))
@@ -247,7 +266,9 @@ def build_learner(
         if opened is not None:
             opened.close()
         raise
-    core = LearnerCore(mdp, config, store=opened, mdp_spec=spec, solver=solver)
+    core = LearnerCore(
+        mdp, config, store=opened, mdp_spec=spec, solver=solver, signatures=signatures
+    )
     if opened is None:
         return core, None
     try:

@@ -19,7 +19,9 @@
        true and learned reward side by side (gridworlds);
    ``summary.json``
        final figures; plus ``learner.log``, ``operator_sim.log``,
-       ``feedback.sqlite3`` (the learner's store) and ``bag/`` (the recording).
+       ``feedback.sqlite3`` (the learner's store), ``bag/`` (the recording) and ``keys/``
+       (the operator's signing key and the learner's keyring; the learner requires
+       signatures unless ``--unsigned``, docs/signing.md).
 
 Exit status 0 when both processes ran and stopped cleanly and the learner
 published weights, 1 otherwise.
@@ -373,6 +375,12 @@ def _parser() -> argparse.ArgumentParser:
         "--progress-every", type=float, default=5.0, help="seconds between progress lines"
     )
     p.add_argument("--no-record", action="store_true", help="do not record a rosbag2 bag")
+    p.add_argument(
+        "--unsigned",
+        action="store_true",
+        help="the operator does not sign and the learner does not require signatures (default: "
+        "a fresh key in OUT/keys, require_signed on; docs/signing.md)",
+    )
     return p
 
 
@@ -407,6 +415,13 @@ def main(argv: list[str] | None = None) -> int:
     }
     if not args.no_record:
         learner_params["record_path"] = str(out / "bag")
+    signing_params: dict[str, Any] = {}
+    if not args.unsigned:
+        from ..io.signing import keygen
+
+        key_path, keyring_path = keygen("operator_sim", out / "keys", force=True)
+        learner_params.update(keyring=str(keyring_path), require_signed=True)
+        signing_params["signing_key"] = str(key_path)
     rates = {
         "demonstration_rate": 0.5,
         "preference_rate": 5.0,
@@ -418,6 +433,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "contradiction_fraction": args.contradiction,
         **{k: v * args.rate_scale for k, v in rates.items()},
+        **signing_params,
     }
 
     def ros_args(params: dict[str, Any]) -> list[str]:
@@ -428,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"demo: ROS_DOMAIN_ID={domain} (localhost only), {args.mdp}, {args.model} model, {args.duration:g} s, "
-        f"{args.contradiction:g} contradictory answers, output in {out}",
+        f"{args.contradiction:g} contradictory answers, "
+        f"{'unsigned' if args.unsigned else 'signed (require_signed on)'}, output in {out}",
         flush=True,
     )
     t0 = time.monotonic()
@@ -486,6 +503,7 @@ def main(argv: list[str] | None = None) -> int:
         "contradiction": args.contradiction,
         "seed": args.seed,
         "duration": args.duration,
+        "signed": not args.unsigned,
         "learner_exit": learner_code,
         "operator_sim_exit": sim_code,
         "final_status": history.latest_status(),

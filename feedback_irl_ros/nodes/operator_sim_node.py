@@ -36,6 +36,7 @@ from std_msgs.msg import Float64MultiArray, String
 
 from ..core.feedback import KINDS
 from ..io.messages import TOPIC_FOR_KIND
+from ..io.signing import SigningError, StationKey, key_file_warning
 from ..learner.parameters import as_double
 from ..learner.startup import StartupError, mdp_from_spec
 from ..sim.evaluation import PolicyEvaluator
@@ -134,6 +135,15 @@ PARAMETERS: dict[str, tuple[Any, ParameterDescriptor, str]] = {
         ),
         "string",
     ),
+    "signing_key": (
+        "",
+        ParameterDescriptor(
+            description="Ed25519 private key file (STATION.key from 'python -m feedback_irl_ros "
+            "keygen') to sign every message with; '' = unsigned. Its station is the source.",
+            read_only=True,
+        ),
+        "string",
+    ),
     "max_messages": (
         0,
         ParameterDescriptor(
@@ -188,7 +198,13 @@ class OperatorSimNode(Node):
         self.mdp = mdp_from_spec(str(p("mdp")))
         seed = int(p("seed"))
         self.theta = true_reward(self.mdp, seed)
-        source = str(p("source")) or self.get_name()
+        key = self._signing_key(str(p("signing_key")).strip())
+        source = str(p("source")) or (key.station if key is not None else self.get_name())
+        if key is not None and key.station != source:
+            raise StartupError(
+                f"invalid parameter source: {source!r}, but signing_key is station "
+                f"{key.station!r}'s key (leave source empty to use the key's station)"
+            )
         self.generator = FeedbackGenerator(
             self.mdp,
             self.theta,
@@ -197,6 +213,7 @@ class OperatorSimNode(Node):
             max_stars=int(p("max_stars")),
             segment_length=int(p("segment_length")) or None,
             contradiction_fraction=float(p("contradiction_fraction")),
+            key=key,
         )
         self.evaluator = PolicyEvaluator(self.mdp, self.theta)
         self._rates = _Rates(**{kind: float(p(key)) for key, kind in _RATE_KEYS.items()})
@@ -224,7 +241,21 @@ class OperatorSimNode(Node):
             f"operator '{source}' on {p('mdp')} (seed {seed}): rates/s "
             + ", ".join(f"{k}={self._rates.get(k):g}" for k in KINDS)
             + f", contradiction_fraction={float(p('contradiction_fraction')):g}"
+            + (f"; signing with {p('signing_key')}" if key is not None else "; unsigned")
         )
+
+    def _signing_key(self, path: str) -> StationKey | None:
+        """The ``signing_key`` parameter's key, or None; a bad file is a :class:`StartupError`."""
+        if not path:
+            return None
+        try:
+            key = StationKey.load(path)
+        except SigningError as exc:
+            raise StartupError(f"invalid parameter signing_key: {exc}") from None
+        warning = key_file_warning(path)
+        if warning is not None:
+            self.get_logger().warn(warning)
+        return key
 
     def _param(self, name: str) -> Any:
         return self.get_parameter(name).value

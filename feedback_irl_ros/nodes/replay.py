@@ -9,6 +9,13 @@ a subscriber is matched so that nothing is sent into the void before discovery.
 Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwise;
 ``--namespace NS`` plays ``/feedback/x`` on ``NS/feedback/x`` (ROS remapping
 arguments after ``--ros-args`` work too).
+
+``--key STATION.key`` (repeatable) signs what is played
+(:mod:`feedback_irl_ros.io.signing`): each message whose ``source`` is a key's
+station is signed with that key (an earlier signature replaced, ``id`` and
+``stamp`` kept), and so is a message without ``source`` when exactly one key is
+given (it gets that station as its source).  Messages of other sources are
+played as recorded, and counted.
 """
 
 from __future__ import annotations
@@ -18,10 +25,59 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from ..core.feedback import KINDS
 
-__all__ = ["feedback_topics", "main"]
+__all__ = ["BagSigner", "feedback_topics", "main"]
+
+
+class BagSigner:
+    """Signs recorded feedback messages with the keys of their stations (see the module docstring).
+
+    Parameters
+    ----------
+    keys : sequence of StationKey
+
+    Attributes
+    ----------
+    signed, unchanged : int
+        Messages signed, and messages played as recorded (no key for their source, or not
+        a JSON object).
+    """
+
+    def __init__(self, keys: Sequence[Any]) -> None:
+        self.keys = {key.station: key for key in keys}
+        self.signed = 0
+        self.unchanged = 0
+
+    def __call__(self, topic: str, text: str) -> str:
+        """The text to play for a message recorded on ``topic``."""
+        from ..io.messages import MessageError, decode_json, encode_message
+
+        kind = topic.rstrip("/").split("/")[-1]
+        try:
+            message = decode_json(text)
+        except MessageError:
+            message = None
+        key = None
+        if isinstance(message, dict) and kind in KINDS:
+            source = message.get("source")
+            if source is None and len(self.keys) == 1:
+                key = next(iter(self.keys.values()))
+            elif isinstance(source, str):
+                key = self.keys.get(source)
+        if key is None:
+            self.unchanged += 1
+            return text
+        assert isinstance(message, dict)
+        try:
+            signed = encode_message(kind, key.sign(kind, message))
+        except ValueError:  # SigningError: no canonical encoding; not a message encode can write
+            self.unchanged += 1
+            return text
+        self.signed += 1
+        return signed
 
 
 def feedback_topics(topic_names: Sequence[str]) -> list[str]:
@@ -59,6 +115,14 @@ def _parse(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument(
         "--namespace", default="", help="prefix for the recorded topic names (e.g. /robot1)"
     )
+    ap.add_argument(
+        "--key",
+        action="append",
+        default=[],
+        type=Path,
+        metavar="STATION.key",
+        help="sign the messages of this key's station (repeatable; see above)",
+    )
     args = ap.parse_args(list(argv))
     if args.rate < 0:
         ap.error("--rate: must be >= 0")
@@ -73,10 +137,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     from std_msgs.msg import String
 
     from ..io.bag import BagReader, deserialize_string
+    from ..io.signing import SigningError, StationKey, key_file_warning
     from .ros_conversions import reliable_qos
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = _parse(remove_ros_args(["replay"] + argv)[1:])
+    try:
+        signer = BagSigner([StationKey.load(path) for path in args.key]) if args.key else None
+    except SigningError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for path in args.key:
+        warning = key_file_warning(path)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
     reader = BagReader(args.bag)
     topics = args.topics if args.topics else feedback_topics(list(reader.topics))
     missing = [t for t in topics if t not in reader.topics]
@@ -123,7 +197,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     wait = (stamp - t_bag0) / 1e9 / args.rate - (time.monotonic() - t_wall0)
                     if wait > 0:
                         time.sleep(wait)
-                publishers[topic].publish(String(data=deserialize_string(cdr)))
+                text = deserialize_string(cdr)
+                if signer is not None:
+                    text = signer(topic, text)
+                publishers[topic].publish(String(data=text))
                 sent += 1
             if not args.loop:
                 break
@@ -141,6 +218,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if rclpy.ok():
             rclpy.shutdown()
     print(f"replayed {sent} messages")
+    if signer is not None:
+        print(
+            f"signed {signer.signed}, played {signer.unchanged} as recorded (no key for their source)"
+        )
     return 0
 
 

@@ -37,6 +37,7 @@ from ..core.gridworld import random_state_reward
 from ..core.mdp import MDP
 from ..core.sampling import Trajectory
 from ..io.messages import encode_message
+from ..io.signing import StationKey
 from .labeller import SCALE_SAMPLE, Contradictions, HiddenRewardLabeller
 
 __all__ = ["FeedbackGenerator", "true_reward"]
@@ -63,6 +64,9 @@ class FeedbackGenerator:
         Length of the rated / compared / valued segments (default: the horizon).
     contradiction_fraction : float
         Probability that an answer is wrong on purpose (may be changed at any time).
+    key : StationKey, optional
+        Sign every message with it (:mod:`feedback_irl_ros.io.signing`); its station must be
+        ``source``.
     """
 
     def __init__(
@@ -75,7 +79,13 @@ class FeedbackGenerator:
         max_stars: int = 10,
         segment_length: int | None = None,
         contradiction_fraction: float = 0.0,
+        key: StationKey | None = None,
     ) -> None:
+        if key is not None and key.station != source:
+            raise ValueError(
+                f"source {source!r}: the signing key is station {key.station!r}'s; they must agree"
+            )
+        self.key = key
         self.mdp = mdp
         self.theta = np.asarray(theta, dtype=np.float64)
         self.rng = rng
@@ -118,6 +128,12 @@ class FeedbackGenerator:
             "stamp": time.time(),
         }
 
+    def _encode(self, kind: str, body: dict[str, Any]) -> str:
+        """The message's JSON text, signed when the generator has a key."""
+        if self.key is not None:
+            body = self.key.sign(kind, body)
+        return encode_message(kind, body)
+
     @staticmethod
     def _segment(traj: Trajectory) -> dict[str, list[int]]:
         return {"states": traj.states.tolist(), "actions": traj.actions.tolist()}
@@ -129,7 +145,7 @@ class FeedbackGenerator:
         for _ in range(n):
             traj = self.labeller.demonstrations(1, self.rng, contradictory=self._contradict())[0]
             body = {"trajectory": self._segment(traj), **self._meta("demonstration")}
-            out.append(encode_message("demonstration", body))
+            out.append(self._encode("demonstration", body))
         return out
 
     def preferences(self, n: int) -> list[str]:
@@ -141,7 +157,7 @@ class FeedbackGenerator:
             if self._contradict():
                 a, b = b, a
             out.append(
-                encode_message(
+                self._encode(
                     "preference",
                     {
                         "preferred": self._segment(a),
@@ -160,7 +176,7 @@ class FeedbackGenerator:
             if self._contradict():
                 stars = self.labeller.wrong_star_rating(stars, self.scale, self.rng)
             out.append(
-                encode_message(
+                self._encode(
                     "star_rating",
                     {"segment": self._segment(traj), "stars": stars, **self._meta("star_rating")},
                 )
@@ -175,7 +191,7 @@ class FeedbackGenerator:
             if self._contradict():
                 value = self.labeller.wrong_oracle(self.scale, self.rng)
             out.append(
-                encode_message(
+                self._encode(
                     "oracle",
                     {"segment": self._segment(traj), "reward": value, **self._meta("oracle")},
                 )

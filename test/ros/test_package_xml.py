@@ -35,6 +35,8 @@ JAZZY_KEYS: dict[str, str] = {
     "python3-scipy": _PYTHON_YAML.format("python3-scipy"),
     "python3-yaml": _PYTHON_YAML.format("python3-yaml"),
     "python3-matplotlib": _PYTHON_YAML.format("python3-matplotlib"),
+    # looked up at ros/rosdistro 000730dc5f91; Ubuntu 24.04 ships 41.0.7, which has Ed25519
+    "python3-cryptography": _PYTHON_YAML.format("python3-cryptography"),
     "python3-pytest": _PYTHON_YAML.format("python3-pytest"),
     "python3-pytest-timeout": _PYTHON_YAML.format("python3-pytest-timeout"),
 }
@@ -50,6 +52,7 @@ ROSDEP_FOR_PYPI = {
     "scipy": "python3-scipy",
     "pyyaml": "python3-yaml",
     "matplotlib": "python3-matplotlib",
+    "cryptography": "python3-cryptography",
     "pytest": "python3-pytest",
     "pytest-timeout": "python3-pytest-timeout",
 }
