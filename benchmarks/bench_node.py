@@ -56,6 +56,7 @@ import numpy as np  # noqa: E402
 from _common import Watcher  # noqa: E402
 
 from feedback_irl_ros.core import gridworld  # noqa: E402
+from feedback_irl_ros.io.signing import StationKey, keygen  # noqa: E402
 from feedback_irl_ros.nodes.demo import _Child, _child_env  # noqa: E402
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward  # noqa: E402
 
@@ -105,10 +106,14 @@ def learner(tmp: Path, namespace: str, params: dict[str, Any]) -> _Child:
     )
 
 
-def feedback(n_side: int, n: int, seed: int, source: str) -> list[tuple[str, str]]:
+def feedback(
+    n_side: int, n: int, seed: int, source: str, keys: Path | None = None
+) -> list[tuple[str, str]]:
+    """``n`` messages of the four kinds; signed with ``keys/<source>.key`` when ``keys`` is given."""
     mdp = gridworld(n_side)
+    key = StationKey.load(keys / f"{source}.key") if keys is not None else None
     gen = FeedbackGenerator(
-        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source
+        mdp, true_reward(mdp, seed), np.random.default_rng(seed), source=source, key=key
     )
     per = {k: gen.make(k, (n + 3) // 4) for k in KINDS}
     return [(f"feedback/{k}", per[k][i]) for i in range((n + 3) // 4) for k in KINDS][:n]
@@ -130,13 +135,20 @@ def sender(
 
 
 def bench_ingestion(
-    tmp: Path, rate: float, seconds: float, n_side: int, backend: str
+    tmp: Path, rate: float, seconds: float, n_side: int, backend: str, signed: bool = False
 ) -> dict[str, Any]:
     ns = "/bench_ingest"
+    keys = tmp / "keys" if signed else None
+    signing: dict[str, Any] = {}
+    if keys is not None:
+        for station in ("warm", "station_a", "station_b"):
+            _, keyring = keygen(station, keys, force=True)
+        signing = {"keyring": keyring, "require_signed": True}
     node = learner(
         tmp,
         ns,
         {
+            **signing,
             "mdp": f"gridworld:{n_side}",
             "store_path": tmp / "ingest.sqlite3",
             "solve_period": 0.05,
@@ -150,7 +162,7 @@ def bench_ingestion(
     senders: list[_Child] = []
     try:
         watcher.wait_latest(lambda s: True, 60, "the learner")
-        warm = feedback(n_side, 200, 1, "warm")
+        warm = feedback(n_side, 200, 1, "warm", keys)
         senders.append(sender(tmp, "warmup", ns, warm, 2000.0))
         watcher.wait_latest(
             lambda s: s["accepted"] == 200 and s["solver"]["running"], 90, "a running solve"
@@ -158,8 +170,8 @@ def bench_ingestion(
         senders[0].stop()
         total = int(rate * seconds)
         half = total // 2
-        a = feedback(n_side, half, 2, "station_a")
-        b = feedback(n_side, total - half, 3, "station_b")
+        a = feedback(n_side, half, 2, "station_a", keys)
+        b = feedback(n_side, total - half, 3, "station_b", keys)
         t_start = time.monotonic()
         senders.append(sender(tmp, "station_a", ns, a, rate / 2))
         senders.append(sender(tmp, "station_b", ns, b, rate / 2))
@@ -192,6 +204,7 @@ def bench_ingestion(
             "sender_exit": sent_codes,
             "mdp": f"gridworld:{n_side}",
             "solver_backend": backend,
+            "signed": signed,
         }
         return result
     finally:
@@ -292,6 +305,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--skip-latency", action="store_true", help="only measure ingestion")
     p.add_argument(
+        "--signed",
+        action="store_true",
+        help="stations sign, the learner verifies (keyring, require_signed:=true)",
+    )
+    p.add_argument(
         "--quick", action="store_true", help="shorter run (6 s of sending, 5 latency trials)"
     )
     p.add_argument("--json", type=Path, help="also write the results here")
@@ -301,7 +319,9 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_node_") as tmp_name:
         tmp = Path(tmp_name)
         print(f"ROS_DOMAIN_ID={DOMAIN}; logs in {tmp} (removed at the end)", flush=True)
-        ingest = bench_ingestion(tmp, args.rate, args.seconds, args.side, args.backend)
+        ingest = bench_ingestion(
+            tmp, args.rate, args.seconds, args.side, args.backend, args.signed
+        )
         print("ingestion while solving:", json.dumps(ingest, indent=2), flush=True)
         if args.skip_latency:
             return 0 if ingest["lost"] == 0 else 1

@@ -9,6 +9,7 @@ node, never on wall-clock speed; every wait has a deadline.
 
 from __future__ import annotations
 
+import base64
 import json
 import signal
 import time
@@ -228,6 +229,92 @@ def test_burst_of_2000_from_two_publishers_loses_nothing(start_learner, tmp_path
     assert st["accepted"] == 2000 and st["duplicates"] == 100 and st["rejected"] == 0
     assert st["counts"] == {k: 500 for k in KINDS}
     assert st["ingest"]["largest_batch"] > 1  # bursts are drained in batches
+
+
+def _signed_messages(keys_dir, per_kind: int) -> tuple[list[tuple[str, str]], list[tuple]]:
+    """Signed station_a feedback and the forgeries, as (topic, JSON) and (kind, JSON, field, reason)."""
+    from feedback_irl_ros.io.signing import StationKey, signing_input
+
+    key_a = StationKey.load(keys_dir / "station_a.key")
+    key_b = StationKey.load(keys_dir / "station_b.key")
+    mdp = gridworld(8)
+    gen = FeedbackGenerator(
+        mdp, true_reward(mdp, 4), np.random.default_rng(4), source="station_a", key=key_a
+    )
+    per = {k: gen.make(k, per_kind) for k in KINDS}
+    valid = [(TOPIC[k], per[k][i]) for i in range(per_kind) for k in KINDS]
+    rating = {"segment": {"states": [1, 2, 3], "actions": [0, 1, 2]}, "stars": 3, "stamp": 1.0}
+    tampered = json.loads(per["star_rating"][0])
+    tampered.update(stars=1 + tampered["stars"] % 10, id="forged-1")
+    # station b's key over a message that says station_a
+    other = {**rating, "id": "forged-2", "source": "station_a"}
+    other["signature"] = base64.b64encode(
+        key_b.private_key.sign(signing_input("star_rating", other))
+    ).decode()
+    forgeries = [
+        (
+            "star_rating",
+            json.dumps({**rating, "id": "forged-0", "source": "station_a"}),
+            "signature",
+            "source 'station_a' is in the keyring, so its messages must be signed",
+        ),
+        ("star_rating", json.dumps(tampered), "signature", "changed after it was signed"),
+        (
+            "star_rating",
+            json.dumps(other),
+            "signature",
+            "signed with the key of source 'station_b'",
+        ),
+        (
+            "star_rating",
+            json.dumps({**rating, "id": "forged-3", "source": "nobody"}),
+            "signature",
+            "missing, and require_signed is on",
+        ),
+    ]
+    return valid, forgeries
+
+
+@pytest.mark.slow
+def test_require_signed_accepts_signed_feedback_and_rejects_forgeries(start_learner, tmp_path):
+    from feedback_irl_ros.io.signing import keygen
+
+    for station in ("station_a", "station_b"):
+        _, keyring = keygen(station, tmp_path / "keys")
+    learner = start_learner(
+        solve_period=0.3,
+        keyring=str(keyring),
+        require_signed=True,
+        store_path=str(tmp_path / "store.sqlite3"),
+    )
+    valid, forgeries = _signed_messages(tmp_path / "keys", 6)
+    items = list(valid)
+    for i, (kind, text, _, _) in enumerate(forgeries):
+        items.insert(3 * i + 1, (TOPIC[kind], text))
+    items.append(valid[0])  # a replay of an accepted signed message: a duplicate
+    sender = start_sender(tmp_path, "station_a", learner.ns, items)
+    assert sender.wait(60) == 0, sender.output()
+    st = learner.wait_status(
+        lambda s: s["accepted"] + s["rejected"] + s["duplicates"] == len(items),
+        60,
+        "every message accepted, rejected or a duplicate",
+    )
+    assert (st["accepted"], st["rejected"], st["duplicates"]) == (len(valid), len(forgeries), 1)
+    assert st["store"]["last_seq"] == len(valid)  # nothing rejected was stored
+    signing = st["signing"]
+    assert signing["require_signed"] is True and signing["sources"] == ["station_a", "station_b"]
+    assert (signing["verified"], signing["rejected"]) == (len(valid) + 1, len(forgeries))
+    learner.rejected.wait_for(lambda m: len(m) >= len(forgeries), 20, "feedback/rejected reports")
+    reports = learner.rejections()
+    assert len(reports) == len(forgeries)
+    for (kind, _, field, reason), report in zip(forgeries, reports):  # one topic: in order
+        assert (report["kind"], report["field"]) == (kind, field), report
+        assert reason in report["reason"], report
+    learner.wait_status(
+        lambda s: s["published"]["feedback_items"] == len(valid),
+        30,
+        "weights from the signed items",
+    )
 
 
 @pytest.mark.slow
@@ -577,5 +664,10 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
     assert (out / "learning_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((out / "summary.json").read_text())
     assert summary["final_status"]["accepted"] > 20
+    # the demo signs by default: every message of the operator verified, none rejected
+    signing = summary["final_status"]["signing"]
+    assert summary["signed"] is True and signing["require_signed"] is True
+    assert signing["verified"] >= summary["final_status"]["accepted"] and signing["rejected"] == 0
+    assert signing["sources"] == ["operator_sim"]
     assert summary["bag"]["messages"] > summary["final_status"]["accepted"]
     assert summary["bag"]["complete"] is True
