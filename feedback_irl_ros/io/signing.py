@@ -47,7 +47,7 @@ import stat
 import tempfile
 import time
 import uuid
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -610,6 +610,27 @@ class SignaturePolicy:
             f"does not verify with the keyring's key(s) of {source!r}: the message was changed "
             "after it was signed, or it was signed with a key the keyring does not hold",
         )
+
+    def check_all(
+        self, kind: str, messages: Sequence[ParsedMessage]
+    ) -> list[Verdict | MessageError]:
+        """:meth:`check` of each message, in order; a rejection is returned, not raised.
+
+        Thread-safe (it only reads the policy): the learner runs it on chunks of a burst
+        in worker threads, where Ed25519 verification runs without the GIL.
+        """
+        out: list[Verdict | MessageError] = []
+        for parsed in messages:
+            try:
+                out.append(self.check(kind, parsed))
+            except MessageError as exc:
+                out.append(exc)
+        return out
+
+    @property
+    def verifies(self) -> bool:
+        """Whether :meth:`check` can cost a signature verification (a keyring is set)."""
+        return self.keyring is not None
 
     def _signer_among_others(self, source: str | None, raw: bytes, data: bytes) -> str | None:
         assert self.keyring is not None

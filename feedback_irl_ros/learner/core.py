@@ -22,9 +22,11 @@ only moves messages between DDS and this class.
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -49,6 +51,15 @@ __all__ = ["MAX_BATCH", "LearnerCore"]
 
 #: Most messages one burst should hold (the node drains at most this many into one store transaction).
 MAX_BATCH = 2000
+#: Messages whose signatures one verification task checks (amortises the hand-over to a worker thread).
+_VERIFY_CHUNK = 64
+
+
+def _verify_workers() -> int:
+    """Signature verification threads: one per core beside the ingesting one, 1 to 4."""
+    return max(1, min(4, (os.cpu_count() or 2) - 1))
+
+
 #: Acceptance times kept for the lag (older ones are merged, which can only overstate the lag).
 _MAX_ACCEPT_LOG = 4096
 
@@ -95,6 +106,13 @@ class LearnerCore:
     ) -> None:
         self.mdp = mdp
         self.signatures = signatures if signatures is not None else SignaturePolicy(None, False)
+        # Ed25519 verification releases the GIL (cryptography's Rust binding): the signatures of
+        # a burst are checked in worker threads while this thread parses the next messages.
+        self._verify_pool = (
+            ThreadPoolExecutor(_verify_workers(), thread_name_prefix="verify")
+            if self.signatures.verifies
+            else None
+        )
         self.mdp_spec = mdp_spec
         self.store = store
         self.solver: SolverBackend = solver if solver is not None else InlineSolver(mdp)
@@ -349,23 +367,34 @@ class LearnerCore:
         if kind not in TOPIC_FOR_KIND:
             raise ValueError(f"unknown feedback kind {kind!r}")
         config = self._config
-        check = self.signatures.check
-        rejections: list[Rejection] = []
-        valid: list[tuple[ParsedMessage, str, int]] = []
-        verdicts = collections.Counter[str]()
-        for text, received_ns in messages:
+        rejected: dict[int, Rejection] = {}  # by arrival index, for the report's order
+        chunks: list[tuple[list[tuple[int, ParsedMessage, str, int]], Future]] = []
+        chunk: list[tuple[int, ParsedMessage, str, int]] = []
+        for index, (text, received_ns) in enumerate(messages):
             try:
                 parsed = parse_message(kind, text, self.mdp, max_stars=config.max_stars)
             except MessageError as exc:
-                rejections.append(Rejection.of(kind, text, exc.field, exc.reason))
+                rejected[index] = Rejection.of(kind, text, exc.field, exc.reason)
                 continue
-            try:
-                verdicts[check(kind, parsed)] += 1
-            except MessageError as exc:
-                verdicts["rejected"] += 1
-                rejections.append(Rejection.of(kind, text, exc.field, exc.reason, parsed.item_id))
-                continue
-            valid.append((parsed, text, int(received_ns)))
+            chunk.append((index, parsed, text, int(received_ns)))
+            if len(chunk) == _VERIFY_CHUNK:
+                chunks.append((chunk, self._check_signatures(kind, chunk)))
+                chunk = []
+        if chunk:
+            chunks.append((chunk, self._check_signatures(kind, chunk)))
+        valid: list[tuple[ParsedMessage, str, int]] = []
+        verdicts = collections.Counter[str]()
+        for entries, future in chunks:
+            for (index, parsed, text, ns), verdict in zip(entries, future.result()):
+                if isinstance(verdict, MessageError):
+                    verdicts["rejected"] += 1
+                    rejected[index] = Rejection.of(
+                        kind, text, verdict.field, verdict.reason, parsed.item_id
+                    )
+                else:
+                    verdicts[verdict] += 1
+                    valid.append((parsed, text, ns))
+        rejections = [rejected[i] for i in sorted(rejected)]
         duplicates = 0
         accepted = 0
         with self._lock:
@@ -443,6 +472,17 @@ class LearnerCore:
             if accepted or duplicates:
                 self._version += 1
         return IngestReport(accepted, duplicates, rejections)
+
+    def _check_signatures(
+        self, kind: str, chunk: list[tuple[int, ParsedMessage, str, int]]
+    ) -> Future:
+        """The signature verdicts of a chunk: in the verification pool (a keyring is set), else now."""
+        parsed = [entry[1] for entry in chunk]
+        if self._verify_pool is not None:
+            return self._verify_pool.submit(self.signatures.check_all, kind, parsed)
+        done: Future = Future()
+        done.set_result(self.signatures.check_all(kind, parsed))
+        return done
 
     # ------------------------------------------------------------------ solving
     def has_work(self) -> bool:
@@ -776,5 +816,7 @@ class LearnerCore:
         """Stop solving, shut the solver down and close the store (idempotent)."""
         self.request_stop()
         self.solver.close(timeout)
+        if self._verify_pool is not None:
+            self._verify_pool.shutdown(wait=True)
         if self.store is not None:
             self.store.close()

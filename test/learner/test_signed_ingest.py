@@ -333,3 +333,29 @@ def test_replay_signs_the_messages_of_its_keys_stations(grid, keys, keyring):
     assert with_source["source"] == "station_a" and with_source["stamp"] == rating(5)["stamp"]
     # an already signed message of the key's station is signed again, to the same signature
     assert json.loads(one(topic, out_a)) == json.loads(out_a)
+
+
+def test_a_long_burst_is_checked_in_chunks_and_reported_in_arrival_order(
+    grid, tmp_path, keys, keyring
+):
+    # more than one verification chunk (64 messages), forgeries spread over them
+    core = make_core(grid, tmp_path, SignaturePolicy(keyring, require_signed=True))
+    texts, forged = [], []
+    for i in range(300):
+        if i % 37 == 5:
+            texts.append(
+                json.dumps({**signed(keys, i), "stars": 1 + (signed(keys, i)["stars"] % 5)})
+            )
+            forged.append(f"r-{i}")
+        elif i % 53 == 7:
+            texts.append("{not json")
+            forged.append(None)
+        else:
+            texts.append(json.dumps(signed(keys, i)))
+    report = core.ingest("star_rating", batch(texts))
+    assert report.accepted == 300 - len(forged)
+    assert [r.item_id for r in report.rejections] == forged
+    assert [r.field for r in report.rejections] == ["signature" if f else "(root)" for f in forged]
+    assert len(stored_ids(core)) == report.accepted
+    assert core.status()["signing"]["verified"] == report.accepted
+    core.close()
