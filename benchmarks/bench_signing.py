@@ -103,24 +103,24 @@ def ingest_rate(messages: list[tuple[str, str]], policy: SignaturePolicy, tmp: P
 
 
 def verification_cost(messages: list[tuple[str, str]], policy: SignaturePolicy) -> dict:
-    """Per-message microseconds of parsing, of the canonical encoding and of the whole check."""
+    """Per-message microseconds of CPU time: parsing, the canonical encoding, the whole check (one thread)."""
     mdp = gridworld(8)
     parsed = [(k, parse_message(k, t, mdp)) for k, t in messages]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k, t in messages:
         parse_message(k, t, mdp)
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     for k, p in parsed:
         signing_input(k, p.message)
-    t2 = time.perf_counter()
+    t2 = time.process_time()
     for k, p in parsed:
         policy.check(k, p)
-    t3 = time.perf_counter()
+    t3 = time.process_time()
     n = len(messages)
     return {
-        "parse_us": round((t1 - t0) / n * 1e6, 1),
-        "canonical_us": round((t2 - t1) / n * 1e6, 1),
-        "check_us": round((t3 - t2) / n * 1e6, 1),
+        "parse_cpu_us": round((t1 - t0) / n * 1e6, 1),
+        "canonical_cpu_us": round((t2 - t1) / n * 1e6, 1),
+        "check_cpu_us": round((t3 - t2) / n * 1e6, 1),
     }
 
 
