@@ -17,8 +17,11 @@
     segment_length: 0
     # Highest star rating used; must not exceed the learner's max_stars.
     max_stars: 10
-    # Station name written into every message ("" = the node name).
+    # Station name written into every message ("" = the node name, or the signing key's station).
     source: ""
+    # Ed25519 private key (STATION.key from `python -m feedback_irl_ros keygen`) to sign every
+    # message with ("" = unsigned); docs/signing.md.
+    signing_key: ""
     # Stop after this many messages in total (0 = never).
     max_messages: 0
     # Start publishing only when the learner subscribes to every feedback topic.

@@ -5,11 +5,14 @@ Usage::
     ros2 launch feedback_irl_ros learner.launch.py
     ros2 launch feedback_irl_ros learner.launch.py namespace:=robot1 mdp:=gridworld:10 \
         store_path:=/var/lib/robot1/feedback.sqlite3 record_path:=/var/log/robot1/bag
+    ros2 launch feedback_irl_ros learner.launch.py keyring:=/etc/feedback_irl/keyring.yaml
 
 The node is ``feedback_irl`` (executable ``learner``), configured from
 ``config/learner.yaml`` (``params_file:=`` to use another file); the
 arguments below override that file.  ``store_path`` / ``record_path`` take
-``none`` for "off" (``store_path:=default`` is the node's own default store).
+``none`` for "off" (``store_path:=default`` is the node's own default store);
+``keyring`` is enforced for its sources, and ``require_signed: true`` in a
+``params_file`` rejects every unsigned message (docs/signing.md).
 
 This file imports only ``launch``, ``launch_ros`` and the standard library:
 ``ros2`` from apt runs it with ``/usr/bin/python3``, which sees neither the
@@ -34,7 +37,7 @@ from launch_ros.parameter_descriptions import ParameterValue
 from launch import LaunchDescription
 
 #: The parameters of the node that are also arguments of this file.
-OVERRIDES = ("mdp", "store_path", "record_path")
+OVERRIDES = ("mdp", "store_path", "record_path", "keyring")
 
 _VALUE_LINE = re.compile(r"    (\w+): (.*)")
 

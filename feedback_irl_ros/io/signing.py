@@ -91,7 +91,7 @@ KEYRING_FILE = "keyring.yaml"
 REQUIRED_WHEN_SIGNED = ("id", "source", "stamp")
 #: Most keyring keys tried to name the station whose key signed a message of another source; the
 #: search only runs for a message that failed already, and this bounds what a flood of them costs.
-MAX_KEYS_SEARCHED = 32
+MAX_KEYS_SEARCHED = 8
 
 _KEYRING_HEADER = (
     "# feedback_irl_ros keyring: source -> Ed25519 public keys (standard base64 of the 32 raw bytes).\n"

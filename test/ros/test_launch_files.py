@@ -36,7 +36,7 @@ REPO = Path(__file__).resolve().parents[2]
 PACKAGE = "feedback_irl_ros"
 LAUNCH_FILES = ("learner", "demo")
 #: The learner's parameters that learner.launch.py also takes as arguments.
-LEARNER_OVERRIDES = ("mdp", "store_path", "record_path")
+LEARNER_OVERRIDES = ("mdp", "store_path", "record_path", "keyring")
 
 
 @pytest.fixture
