@@ -26,13 +26,16 @@ PARAMS = dict(
 )
 
 
-def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str) -> None:
+def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str, *extra: str) -> str:
     proc = NodeProcess(
-        ["-m", "feedback_irl_ros", "replay", str(bag), "--rate", "0", "--namespace", namespace],
+        ["-m", "feedback_irl_ros", "replay", str(bag), "--rate", "0", "--namespace", namespace]
+        + list(extra),
         tmp_path / f"replay_{tag}.log",
     )
     code = proc.wait(90)
-    assert code == 0, proc.output()[-3000:]
+    output = proc.output()
+    assert code == 0, output[-3000:]
+    return output
 
 
 def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
@@ -112,3 +115,27 @@ def test_malformed_bag_is_rejected_live_with_the_offline_reasons(
     )
     live = sorted(f"{r['field']}: {r['reason']}" for r in learner.rejections())
     assert live == offline_reasons
+
+
+@pytest.mark.slow
+def test_replay_with_a_key_signs_for_a_learner_that_requires_signatures(
+    start_learner, tmp_path: Path
+) -> None:
+    from feedback_irl_ros.io.signing import keygen
+
+    bag = BAGS / "star_ratings"  # every message from source station-a, with an id
+    n = len(load_feedback(bag, MDP).items)
+    key, keyring = keygen("station-a", tmp_path / "keys")
+    learner = start_learner(**PARAMS, keyring=str(keyring), require_signed=True)
+    # as recorded (unsigned): a keyring source must sign, so nothing is accepted or stored
+    _replay(tmp_path, bag, learner.ns, "unsigned")
+    learner.wait_status(lambda st: st["rejected"] == n, 60, "every unsigned message rejected")
+    # signed by replay --key: every message verifies
+    output = _replay(tmp_path, bag, learner.ns, "signed", "--key", str(key))
+    assert f"signed {n}, played 0 as recorded" in output
+    status, _ = _final(learner, n)
+    assert status["signing"]["verified"] == n and status["rejected"] == n
+    # and a second signed replay is n duplicates (ids and stamps are kept)
+    _replay(tmp_path, bag, learner.ns, "again", "--key", str(key))
+    again = learner.wait_status(lambda st: st["duplicates"] == n, 60, "the duplicates")
+    assert again["accepted"] == n and again["signing"]["verified"] == 2 * n
