@@ -205,7 +205,10 @@ def test_parameters_are_validated_on_set(rcl_context, tmp_path, name, value, ok,
         if PARAMETERS[name].type == "double":
             (descriptor,) = node.describe_parameters([name])
             assert descriptor.type == Parameter.Type.DOUBLE.value  # also after a refusal
-        if ok and name == "multiplier_cap":
+        if ok and name == "multiplier_cap":  # the constraints model's: the default model has none
+            assert node.core.config.settings.model == DEFAULT_MODEL == "likelihood"
+            assert node.core.config.settings.multiplier_cap is None
+            (result,) = node.set_parameters([Parameter("model", value="constraints")])
             assert node.core.config.settings.multiplier_cap == (None if value <= 0 else value)
         if ok and name == "solve_period":
             assert node._solve_timer.timer_period_ns == int(value * 1e9)
@@ -328,7 +331,8 @@ def test_params_file_configures_the_node(tmp_path):
     with _node_with_params_file(params, "/somewhere") as node:
         assert node.get_parameter("solve_period").value == 2.5
         assert node.core.mdp.n_states == 9 and node.core.store is None
-        assert node.core.config.settings.multiplier_cap == 10.0
+        assert node.get_parameter("multiplier_cap").value == 10.0  # the file's value, kept
+        assert node.core.config.settings.model == "likelihood"  # which has no multiplier cap
 
 
 def test_main_help_and_bad_arguments(capsys):
