@@ -434,6 +434,8 @@ class FeedbackSet:
     n_demonstrations: int = field(init=False, default=0)
     count_demo_sum: np.ndarray = field(init=False)
     demo_steps: list[np.ndarray] = field(init=False)
+    #: The demonstration (its row among the demonstrations) of each entry of :attr:`demo_steps`.
+    demo_step_items: list[int] = field(init=False)
     preferences: GrowableRows = field(init=False)
     star_ratings: GrowableRows = field(init=False)
     oracle: GrowableRows = field(init=False)
@@ -444,6 +446,7 @@ class FeedbackSet:
         self.demo_sum = np.zeros(self.n_features)
         self.count_demo_sum = np.zeros(self.n_features)
         self.demo_steps = []
+        self.demo_step_items = []
         self.preferences = GrowableRows(self.n_features)
         self.star_ratings = GrowableRows(self.n_features)
         self.oracle = GrowableRows(self.n_features)
@@ -485,6 +488,7 @@ class FeedbackSet:
             np.add.at(self.count_demo_sum, counts.indices, counts.values)
         else:
             self.demo_steps.append(steps)
+            self.demo_step_items.append(self.n_demonstrations)
         self.n_demonstrations += 1
         self._meta("demonstration", item_id, source)
 
@@ -677,6 +681,7 @@ class FeedbackSet:
         snap.demo_sum = self.demo_sum.copy()
         snap.count_demo_sum = self.count_demo_sum.copy()
         snap.demo_steps = self.demo_steps[:]
+        snap.demo_step_items = self.demo_step_items[:]
         snap.n_demonstrations = self.n_demonstrations
         snap.preferences = self.preferences.snapshot()
         snap.star_ratings = self.star_ratings.snapshot()

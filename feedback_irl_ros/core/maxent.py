@@ -16,6 +16,7 @@ Time is 0-based in arrays: ``policy[t]`` is the paper's ``pi_{t+1}``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ __all__ = [
     "SoftValues",
     "demonstrated_choices",
     "demonstration_fisher",
+    "demonstration_log_likelihoods",
     "demonstration_nll",
     "expected_feature_counts",
     "feature_step_covariance",
@@ -299,6 +301,105 @@ def demonstration_nll(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> tuple[
             carry = ops.pt @ mt.ravel()
     weights = total.sum(axis=1) if ops.state_only else total.ravel()
     return value, -(ops.feats_t @ weights)
+
+
+def demonstration_log_likelihoods(
+    mdp: MDP,
+    theta: np.ndarray,
+    flat: np.ndarray,
+    owner: np.ndarray,
+    n: int,
+    weigh: Callable[[np.ndarray], np.ndarray],
+    beta: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each demonstration's causal log-likelihood, and the gradient of a weighted sum of them.
+
+    ``l_i(theta) = sum_{steps of i} log pi^beta_t(a_t | s_t)``, where ``pi^beta_t(. | s) ∝ exp(beta_i
+    Q_t(s, .))`` is Boltzmann-rational in the soft values ``Q_t`` of ``theta`` with the demonstration's
+    rationality ``beta_i`` (1: the max-ent policy itself, paper eq. 3); then ``w = weigh(l)`` (e.g.
+    the posterior probabilities that each demonstration is the operator's, in a lapse mixture) and
+    ``-d/dtheta sum_i w_i l_i`` with ``w`` held.  With every ``beta_i = 1`` that is
+    :func:`demonstration_nll` of the visits weighted by ``w``.
+
+    Everything comes from one backward sweep (the soft values; each demonstrated step reads its
+    state's row) and one forward sweep (reverse-mode: the seed ``w_i beta_i (1[a = a_t] -
+    pi^beta_t(a | s_t))`` at each demonstrated step, carried forward through the soft values' own
+    policy), the cost of :func:`demonstration_nll` whatever the rationalities.
+
+    Parameters
+    ----------
+    mdp : MDP
+    theta : (K,) ndarray
+    flat : (m,) int ndarray
+        Every demonstrated step with an action, as a flat index into ``(T, S, A)``.
+    owner : (m,) int ndarray
+        The demonstration of each step, in ``[0, n)``.
+    n : int
+        Demonstrations.
+    weigh : callable
+        ``(n,) log-likelihoods -> (n,) weights``.
+    beta : (n,) ndarray, optional
+        Each demonstration's rationality (default 1).
+
+    Returns
+    -------
+    log_likelihoods : (n,) ndarray
+    weights : (n,) ndarray
+    grad : (K,) ndarray
+        ``-sum_i w_i d l_i / d theta``.
+    beta_slopes : (n,) ndarray
+        ``d l_i / d beta_i`` (unweighted).
+    """
+    ops = _pass_for(mdp)
+    n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
+    theta = np.asarray(theta, dtype=np.float64)
+    r = ops.feats @ theta
+    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
+    log_policy = np.empty((horizon, n_s, n_a))
+    v_next = None
+    for t in range(horizon - 1, -1, -1):
+        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
+        m = qt.max(axis=1)
+        lse = m + np.log(np.exp(qt - m[:, None]).sum(axis=1))
+        log_policy[t] = qt - lse[:, None]
+        v_next = lse
+    pair, action = flat // n_a, flat % n_a
+    chosen = np.arange(flat.size)
+    rows = log_policy.reshape(-1, n_a)[pair]  # Q_t(s_t, .) - V_t(s_t) at every demonstrated step
+    if beta is None:
+        step_beta = np.ones(flat.size)
+        tempered = rows
+    else:
+        step_beta = np.asarray(beta, dtype=np.float64)[owner]
+        tempered = step_beta[:, None] * rows
+        top = tempered.max(axis=1)
+        tempered = tempered - (top + np.log(np.exp(tempered - top[:, None]).sum(axis=1)))[:, None]
+    step_log_p = tempered[chosen, action]
+    step_policy = np.exp(tempered)
+    log_likelihoods = np.bincount(owner, weights=step_log_p, minlength=n)
+    beta_slopes = np.bincount(
+        owner,
+        weights=rows[chosen, action] - np.einsum("ma,ma->m", step_policy, rows),
+        minlength=n,
+    )
+    weights = np.asarray(weigh(log_likelihoods), dtype=np.float64)
+    scale = weights[owner] * step_beta
+    seed = np.bincount(flat, weights=scale, minlength=log_policy.size) - np.bincount(
+        (pair[:, None] * n_a + np.arange(n_a)).ravel(),
+        weights=(scale[:, None] * step_policy).ravel(),
+        minlength=log_policy.size,
+    )
+    seed = seed.reshape(log_policy.shape)
+    policies = np.exp(log_policy, out=log_policy)
+    carry = np.zeros(n_s)
+    total = np.zeros((n_s, n_a))
+    for t in range(horizon):
+        mt = seed[t] + carry[:, None] * policies[t]
+        total += mt
+        if t + 1 < horizon:
+            carry = ops.pt @ mt.ravel()
+    flat_weights = total.sum(axis=1) if ops.state_only else total.ravel()
+    return log_likelihoods, weights, -(ops.feats_t @ flat_weights), beta_slopes
 
 
 def feature_step_covariance(mdp: MDP, theta: np.ndarray) -> np.ndarray:

@@ -124,9 +124,10 @@ def solver_worker(
 
     Requests (tuples over the pipe):
 
-    * ``("reset", sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps)``: a new,
-      empty replica with room for ``sizes[kind] = (rows, non-zeros)`` and the
-      demonstrations (their count sums and the steps of those given as trajectories),
+    * ``("reset", sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps, (demo_step_items,
+      demo_sources))``: a new, empty replica with room for ``sizes[kind] = (rows, non-zeros)`` and the
+      demonstrations (their count sums, the steps of those given as trajectories, which demonstration
+      each steps entry is, and every demonstration's source: its noise group),
       followed by
     * ``("rows", kind, indptr, indices, data, values, (names, codes))``: one chunk of its
       rows and their sources (``names[codes[i]]``; no ids: the parent names conflicts);
@@ -155,7 +156,7 @@ def solver_worker(
             return
         what = request[0]
         if what == "reset":
-            _, sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps = request
+            _, sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps, demo_meta = request
             feedback = FeedbackSet(mdp.n_features)
             for kind, (n_rows, nnz) in sizes.items():
                 # twice the size: capacity never written is not resident, and the replica then grows for as
@@ -166,7 +167,8 @@ def solver_worker(
             feedback.demo_steps = list(demo_steps)
             feedback.n_demonstrations = int(n_demonstrations)
             feedback.ids["demonstration"] = [None] * int(n_demonstrations)
-            feedback.sources["demonstration"] = [None] * int(n_demonstrations)
+            feedback.demo_step_items = list(demo_meta[0])
+            feedback.sources["demonstration"] = list(demo_meta[1])
             broken = None
             continue
         if what == "rows":
@@ -232,6 +234,7 @@ def replica_messages(snapshot: FeedbackSet, chunk_rows: int | None = None) -> It
         snapshot.n_demonstrations,
         snapshot.count_demo_sum.copy(),
         list(snapshot.demo_steps),
+        (list(snapshot.demo_step_items), list(snapshot.sources["demonstration"])),
     )
     for kind, attr in ROWS_ATTRIBUTE.items():
         rows = getattr(snapshot, attr)

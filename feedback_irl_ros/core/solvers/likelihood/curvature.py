@@ -7,6 +7,7 @@ predictive conflict probabilities (:mod:`.report`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -16,8 +17,16 @@ from scipy.linalg import LinAlgError, cho_factor, cho_solve
 from scipy.special import expit, log_expit
 
 from ...maxent import DemonstratedChoices, demonstrated_choices, feature_step_covariance
-from .objective import row_error_rates
-from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
+from .objective import demo_lapse_rates, row_error_rates
+from .priors import (
+    BAND_PRIOR,
+    DEMO_EPS_PRIOR,
+    DEMO_LOG_BETA_PRIOR_SD,
+    EPS_PRIOR,
+    LOG_BETA_PRIOR_SD,
+    LOGIT_BOUND,
+    log_diff_sigmoid,
+)
 from .screening import SATURATION, screen_at
 
 if TYPE_CHECKING:
@@ -25,12 +34,14 @@ if TYPE_CHECKING:
 
 __all__ = [
     "DEMO_CURVATURE_REUSE",
+    "DEMO_WEIGHT_REUSE",
     "MIN_CURVATURE",
     "MODEL_ROWS",
     "Curvature",
     "DemonstrationBlock",
     "curvature",
     "curvature_at_hand",
+    "demonstration_weights",
     "gauss_newton",
     "recent_curvature",
 ]
@@ -139,30 +150,83 @@ def curvature_at_hand(problem: LikelihoodProblem, x: np.ndarray) -> Curvature | 
 DEMO_CURVATURE_REUSE = 0.5
 
 
-def _demonstration_block(problem: LikelihoodProblem, theta: np.ndarray) -> np.ndarray:
-    """The demonstrations' Fisher information at ``theta``, or the one last built near it."""
+#: The Fisher block is reweighted (from the successor features it holds, without a new sweep) when a
+#: demonstration's weight (its posterior probability of being the operator's times its source's
+#: ``beta^2``) moved by more than this fraction of the largest weight since it was weighted: the block is
+#: exact in the weights, and a lapse found or rehabilitated changes it at once.
+DEMO_WEIGHT_REUSE = 0.02
+
+
+def demonstration_weights(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
+    """Each trajectory demonstration's posterior probability of being the operator's at ``x``
+    (:func:`.objective.demonstration_terms`; from the evaluation at ``x`` when it is at hand)."""
+    if not problem.n_trajectory_demos or problem.demo_lapse_cap == 0:
+        return np.ones(problem.n_trajectory_demos)  # (no lapse rate: every one is)
+    lapse = problem.evaluate(x, terms=True)[3].lapse_demo
+    return 1.0 - lapse
+
+
+def _demonstration_block(
+    problem: LikelihoodProblem, theta: np.ndarray, weights: np.ndarray
+) -> np.ndarray:
+    """The demonstrations' Fisher information at ``theta`` with each demonstration's visits weighted by
+    ``weights`` (the posterior probabilities that they are the operator's), or the one last built near
+    it.
+
+    The block is ``sum_t sum_s e_t(s) Cov_{a ~ pi_t}[F_t(s, a)]`` with ``e_t(s)`` the weighted
+    (fractional) counts.  Its successor features are those of every demonstrated pair, whatever its
+    weight, so that a change of the weights alone reweights the block without a sweep; both the
+    theta it was built at and the weights it holds are its cache key.
+    """
     cached = problem._demo_block
     if (
         cached is not None
         and cached.demonstrations == problem.n_trajectory_demos
         and cached.choices.value_change(theta - cached.theta) <= DEMO_CURVATURE_REUSE
     ):
-        return cached.block
-    choices = demonstrated_choices(problem.mdp, theta, problem.visits)
+        if cached.weights.shape == weights.shape and (
+            not weights.size
+            or float(np.abs(weights - cached.weights).max())
+            <= DEMO_WEIGHT_REUSE * max(1.0, float(cached.weights.max()))
+        ):
+            return cached.block
+        choices = cached.choices
+    else:
+        choices = demonstrated_choices(problem.mdp, theta, problem.visits)
+        cached = None
+    counts = _weighted_pair_counts(problem, weights)
+    reweighted = dataclasses.replace(choices, counts=counts)
     problem._demo_block = DemonstrationBlock(
-        theta.copy(), problem.n_trajectory_demos, choices, choices.fisher()
+        theta.copy() if cached is None else cached.theta,
+        problem.n_trajectory_demos,
+        choices,
+        reweighted.fisher(),
+        weights.copy(),
     )
     return problem._demo_block.block
 
 
+def _weighted_pair_counts(problem: LikelihoodProblem, weights: np.ndarray) -> np.ndarray:
+    """``e_t(s)`` of every demonstrated (step, state) pair, in :func:`demonstrated_choices`' order
+    (step by step, states increasing), from the visits weighted per demonstration."""
+    horizon, n_s = problem.mdp.horizon, problem.mdp.n_states
+    n_a = problem.mdp.n_actions
+    pair = problem.demo_flat // n_a  # (t, s) of each step, as t * S + s
+    support = np.flatnonzero(problem.visits.sum(axis=2).ravel())
+    weighted = np.bincount(pair, weights=weights[problem.demo_owner], minlength=horizon * n_s)
+    return weighted[support]
+
+
 @dataclass
 class DemonstrationBlock:
-    """The demonstrations' curvature block and what it was built for (reused near it)."""
+    """The demonstrations' curvature block and what it was built for (reused near it): the theta of
+    its successor features and the demonstrations' weights it holds."""
 
     theta: np.ndarray
     demonstrations: int
     choices: DemonstratedChoices
     block: np.ndarray
+    weights: np.ndarray
 
 
 def _error_rate_curvature(eps: np.ndarray, squares: np.ndarray, firsts: np.ndarray) -> np.ndarray:
@@ -179,6 +243,42 @@ def _error_rate_curvature(eps: np.ndarray, squares: np.ndarray, firsts: np.ndarr
     there), the squares are kept: the model stays positive definite.
     """
     return squares + np.maximum((1.0 - 2.0 * eps) * firsts, 0.0)
+
+
+def _demonstration_noise_curvature(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
+    """The curvature of each demonstrating source's ``(log beta, logit eps)``, interleaved.
+
+    The lapse rates as the answers' (:func:`_error_rate_curvature`, from each demonstration's score
+    in ``logit eps``); the rationalities by the Gauss-Newton sum of the demonstrations' squared
+    scores in ``log beta``, each weighted by its posterior probability of being the operator's; plus
+    the priors.
+    """
+    terms = problem.evaluate(x, terms=True)[3]
+    q = x[problem.sl_demo].reshape(-1, 2)
+    beta = np.exp(q[:, 0])
+    eps, eps_slope = demo_lapse_rates(problem, x)
+    g = problem.demo_group
+    log_l = terms.demo_log_likelihood
+    with np.errstate(divide="ignore"):
+        log_p = np.logaddexp(np.log(eps)[g] + problem.demo_uniform, np.log1p(-eps)[g] + log_l)
+    with np.errstate(over="ignore", invalid="ignore"):  # (no lapse rate: no slope)
+        de = np.where(
+            eps[g] > 0,
+            (np.exp(log_l - log_p) - np.exp(problem.demo_uniform - log_p)) * eps_slope[g],
+            0.0,
+        )
+    squares = np.bincount(g, weights=de * de, minlength=eps.size)
+    firsts = np.bincount(g, weights=de, minlength=eps.size)
+    a_d, b_d = DEMO_EPS_PRIOR
+    out = np.zeros_like(q)
+    db = beta[g] * terms.demo_beta_slope
+    out[:, 0] = (
+        np.bincount(g, weights=(1.0 - terms.lapse_demo) * db * db, minlength=eps.size)
+        + 1.0 / DEMO_LOG_BETA_PRIOR_SD**2
+    )
+    e = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))  # (the prior is on it)
+    out[:, 1] = _error_rate_curvature(eps, squares, firsts) + (a_d + b_d - 2) * e * (1 - e) + 1e-6
+    return out.ravel()
 
 
 def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
@@ -212,11 +312,14 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     diag = np.zeros(n)
     diag[:k] = problem.l2
     demo_block = None
+    weights = demonstration_weights(problem, x)
     if problem.n_trajectory_demos and not problem.rough_demonstrations:
-        demo_block = _demonstration_block(problem, theta)  # the demonstrated choices' Fisher
-    rough = problem.n_count_demos + (
-        problem.n_trajectory_demos if problem.rough_demonstrations else 0
-    )
+        # the demonstrated choices' Fisher, each demonstration's visits weighted by its posterior and
+        # its source's beta^2 (exact for beta = 1; a tempered source's policy covariance is the
+        # max-ent policy's to first order)
+        beta = np.exp(x[problem.sl_demo][0::2])[problem.demo_group]
+        demo_block = _demonstration_block(problem, theta, weights * beta * beta)
+    rough = problem.n_count_demos + (float(weights.sum()) if problem.rough_demonstrations else 0.0)
     if rough:  # the dual's curvature, without its cross-step terms
         rough_block = rough * feature_step_covariance(problem.mdp, theta)
         demo_block = rough_block if demo_block is None else demo_block + rough_block
@@ -390,6 +493,8 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             eps = expit(np.clip(x[sl][1::2], -LOGIT_BOUND, LOGIT_BOUND))
             diag[sl.start : sl.stop : 2] += 1.0 / LOG_BETA_PRIOR_SD**2
             diag[sl.start + 1 : sl.stop : 2] += (a_log + a_eps - 2) * eps * (1 - eps) + 1e-6
+    if problem.sl_demo.stop > problem.sl_demo.start and not problem.fixed[problem.sl_demo].all():
+        diag[problem.sl_demo] += _demonstration_noise_curvature(problem, x)
     out = np.zeros((n, n))
     for m in mats:
         out += m.toarray()

@@ -14,6 +14,7 @@ from scipy.special import expit
 
 from ..types import NoiseEstimate
 from .curvature import Curvature, curvature_at_hand, recent_curvature
+from .priors import LOGIT_BOUND
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
@@ -73,6 +74,26 @@ def noise_estimates(
                     int(counts[gi]),
                     noise_scale=float(math.exp(ls[gi])),
                     noise_scale_interval=_interval(ls[gi], sd, math.exp),
+                )
+            )
+    if problem.demo_sources:  # each demonstrating source's rationality and lapse rate
+        q = x[problem.sl_demo].reshape(-1, 2)
+        sds = curvature_sd(model, problem.sl_demo, width=2)
+        counts = problem.demo_counts()
+        cap = problem.demo_lapse_cap
+        for gi, name in enumerate(problem.demo_sources):
+            lb, le = q[gi, 0], float(np.clip(q[gi, 1], -LOGIT_BOUND, LOGIT_BOUND))
+            fixed = bool(problem.fixed[problem.sl_demo.start + 2 * gi])
+            out.append(
+                NoiseEstimate(
+                    "demonstration",
+                    name,
+                    int(counts[gi]),
+                    rationality=float(math.exp(lb)),
+                    rationality_interval=None if fixed else _interval(lb, sds[gi][0], math.exp),
+                    error_rate=float(cap * expit(le)),
+                    error_rate_interval=_interval(le, sds[gi][1], lambda u: cap * expit(u)),
+                    fixed=fixed,
                 )
             )
     return out

@@ -13,14 +13,29 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import expit, log_expit
 
-from ...maxent import demonstration_nll, maxent_dual
-from .priors import BAND_PRIOR, EPS_PRIOR, LOG_BETA_PRIOR_SD, LOGIT_BOUND, log_diff_sigmoid
+from ...maxent import demonstration_log_likelihoods, demonstration_nll, maxent_dual
+from .priors import (
+    BAND_PRIOR,
+    DEMO_EPS_PRIOR,
+    DEMO_LOG_BETA_PRIOR_SD,
+    EPS_PRIOR,
+    LOG_BETA_PRIOR_SD,
+    LOGIT_BOUND,
+    log_diff_sigmoid,
+)
 from .screening import screen_at
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
-__all__ = ["Terms", "evaluate", "lapse_posteriors", "row_error_rates"]
+__all__ = [
+    "Terms",
+    "demo_lapse_rates",
+    "demonstration_terms",
+    "evaluate",
+    "lapse_posteriors",
+    "row_error_rates",
+]
 
 
 @dataclass
@@ -41,6 +56,12 @@ class Terms:
     star_rows: np.ndarray | None = None
     pref_lapsed: np.ndarray | None = None
     star_lapsed: np.ndarray | None = None
+    #: Per trajectory demonstration: its log-likelihood under the max-ent policy and the posterior
+    #: probability that it is a lapse (a uniform-policy walk), empty without a demonstration mixture.
+    demo_log_likelihood: np.ndarray | None = None
+    lapse_demo: np.ndarray | None = None
+    #: ``d l_i / d beta`` of every trajectory demonstration (its source's rationality).
+    demo_beta_slope: np.ndarray | None = None
 
 
 def row_error_rates(
@@ -73,10 +94,12 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
     grad = np.zeros(problem.size)
     value = 0.0
     scale = 0.0
+    lapse_demo = log_likelihood = slopes = None
     if problem.n_trajectory_demos:
-        v, g = demonstration_nll(problem.mdp, theta, problem.visits)
+        v, g, log_likelihood, lapse_demo, slopes = demonstration_terms(problem, x)
         value += v
-        grad[:k] += g
+        grad[:k] += g[:k]
+        grad[problem.sl_demo] = g[problem.sl_demo]
     if problem.n_count_demos:
         v, g = maxent_dual(problem.mdp, theta, problem.count_phi_hat)
         value += problem.n_count_demos * v
@@ -87,6 +110,8 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         scale = max(problem.demo_scale, problem.l2 * float(np.abs(theta).max(initial=0.0)))
     empty = np.zeros(0)
     out = Terms(empty, empty, empty, empty, empty)
+    out.demo_log_likelihood, out.lapse_demo = log_likelihood, lapse_demo
+    out.demo_beta_slope = slopes
     a_log, a_eps = EPS_PRIOR
     screen = screen_at(problem, x)
     # ---- preferences (a screen's working rows, and its frozen rows by their counts)
@@ -224,12 +249,107 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
             gq[:, 0] += q[:, 0] / LOG_BETA_PRIOR_SD**2
             gq[:, 1] -= (a_log - 1) * (1 - eps) - (a_eps - 1) * eps
             grad[sl] = gq.ravel()
+    if problem.sl_demo.stop > problem.sl_demo.start:
+        q = x[problem.sl_demo].reshape(-1, 2)
+        gq = grad[problem.sl_demo].reshape(-1, 2)
+        value += float(0.5 * np.sum((q[:, 0] / DEMO_LOG_BETA_PRIOR_SD) ** 2))
+        gq[:, 0] += q[:, 0] / DEMO_LOG_BETA_PRIOR_SD**2
+        if problem.demo_lapse_cap > 0:  # (else the lapse rates are held: no prior to add)
+            a_d, b_d = DEMO_EPS_PRIOR
+            eps = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))
+            value -= float(np.sum((a_d - 1) * np.log(eps) + (b_d - 1) * np.log1p(-eps)))
+            gq[:, 1] -= (a_d - 1) * (1 - eps) - (b_d - 1) * eps
+        grad[problem.sl_demo] = gq.ravel()
     grad[problem.fixed] = 0.0
     if not np.isfinite(value):
         value = np.inf
     if terms:
         return value, grad, scale, out
     return value, grad
+
+
+def demo_lapse_rates(problem: LikelihoodProblem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each demonstrating source's lapse rate ``eps_g = cap(N) expit(u_g)`` and ``d eps_g / d u_g``.
+
+    ``u_g`` is the source's ``logit`` entry of ``x`` and ``cap(N) = max(0, 1 - DEMO_TRUSTED / N)``
+    (:data:`~.priors.DEMO_TRUSTED`, ``N`` the trajectory demonstrations): the prior's support grows
+    with the number of demonstrations (:meth:`.LikelihoodProblem.demo_lapse_cap`).
+    """
+    cap = problem.demo_lapse_cap
+    e = expit(np.clip(x[problem.sl_demo][1::2], -LOGIT_BOUND, LOGIT_BOUND))
+    return cap * e, cap * e * (1.0 - e)
+
+
+def demonstration_terms(
+    problem: LikelihoodProblem, x: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray | None, np.ndarray, np.ndarray | None]:
+    """The trajectory demonstrations' negative log-likelihood under the lapse mixture, and its gradient.
+
+    Each demonstration ``i`` of source ``g`` is the operator's (the causal max-ent likelihood
+    ``exp l_i(theta)``) or, with probability ``eps_g``, a lapse: a uniform-policy walk, of likelihood
+    ``exp u_i = A^-n_i`` over its ``n_i`` steps, which says nothing about ``theta``::
+
+        p_i = (1 - eps_g) exp l_i(theta, beta_g) + eps_g exp u_i
+
+    where ``l_i`` is Boltzmann-rational in the soft values of ``theta`` with the source's rationality
+    ``beta_g`` (1: the max-ent policy; the first source's is fixed at 1 and sets the scale of
+    ``theta``): a novice's station is less rational, and explained by a smaller ``beta_g`` rather
+    than by a smaller ``theta`` for every source.
+
+    The lapse rate's prior support grows with the number of demonstrations (:func:`demo_lapse_rates`):
+    with at most :data:`~.priors.DEMO_TRUSTED` of them every demonstration is the operator's.  With
+    few demonstrations the plug-in mixture would weigh a clean demonstration against a reward that
+    the other feedback leaves uncertain: with one demonstration and 20 exact oracle values (8x8,
+    tuning seeds 100-102) it called the demonstration a lapse on every seed, 70-330 nats below a
+    uniform walk under a reward that the oracle values alone made sharp, and the error rose by 0.03.
+
+    The gradient in ``theta`` is the causal likelihood's of the visits weighted by each
+    demonstration's posterior probability of being the operator's
+    (:func:`~feedback_irl_ros.core.maxent.demonstration_log_likelihoods`: the same sweeps as
+    without the mixture).  Returns ``(value, gradient over x, log-likelihoods, lapse posteriors,
+    d l_i / d beta)``; with every noise entry held (at most :data:`~.priors.DEMO_TRUSTED`
+    demonstrations, one source) the plain :func:`~feedback_irl_ros.core.maxent.demonstration_nll`,
+    no log-likelihoods and no slopes.
+    """
+    k = problem.n_features
+    theta = x[problem.sl_theta]
+    grad = np.zeros(problem.size)
+    n = problem.n_trajectory_demos
+    if problem.fixed[problem.sl_demo].all():
+        # every demonstration trusted and the demonstrator's own: the plain causal likelihood
+        value, grad[:k] = demonstration_nll(problem.mdp, theta, problem.visits)
+        return value, grad, None, np.zeros(n), None
+    q = x[problem.sl_demo].reshape(-1, 2)
+    beta = np.exp(q[:, 0])
+    eps, eps_slope = demo_lapse_rates(problem, x)
+    g = problem.demo_group
+    with np.errstate(divide="ignore"):  # a lapse rate of 0 (too few demonstrations): log(0)
+        log_random = np.log(eps)[g] + problem.demo_uniform
+    log_operator = np.log1p(-eps)[g]
+    kept: dict[str, np.ndarray] = {}
+
+    def weigh(log_likelihood: np.ndarray) -> np.ndarray:
+        log_rational = log_operator + log_likelihood
+        kept["log_p"] = log_p = np.logaddexp(log_random, log_rational)
+        return np.exp(log_rational - log_p)
+
+    log_likelihood, w, grad_theta, slopes = demonstration_log_likelihoods(
+        problem.mdp, theta, problem.demo_flat, problem.demo_owner, n, weigh, beta[g]
+    )
+    grad[:k] = grad_theta
+    log_p = kept["log_p"]
+    gq = np.zeros_like(q)
+    gq[:, 0] = -np.bincount(g, weights=w * slopes, minlength=q.shape[0]) * beta
+    # d(-log p_i)/d eps = -(exp u_i - exp l_i) / p_i, in logs; times d eps / d logit
+    with np.errstate(over="ignore", invalid="ignore"):  # (no lapse rate: no slope)
+        de = np.where(
+            eps[g] > 0,
+            np.exp(log_likelihood - log_p) - np.exp(problem.demo_uniform - log_p),
+            0.0,
+        )
+    gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps_slope
+    grad[problem.sl_demo] = gq.ravel()
+    return -float(log_p.sum()), grad, log_likelihood, 1.0 - w, slopes
 
 
 def lapse_posteriors(

@@ -18,7 +18,7 @@ from scipy.special import logit, pdtrc  # pdtrc: poisson.sf without importing sc
 from ...lbfgs import LBFGSMemory, MemoryModel, minimize_quasi_newton
 from ..types import SolverSettings
 from .objective import lapse_posteriors
-from .priors import EPS_PRIOR, ORACLE_FLOOR
+from .priors import EPS_PRIOR, ORACLE_FLOOR, demo_lapse_mode
 from .scale import SCALE_STEP_PAUSE, scale_step
 from .screening import screen_at, screen_radii
 
@@ -292,11 +292,12 @@ _WARMUP_TOLERANCE = 1e-3
 
 
 def _error_rate_entries(problem: LikelihoodProblem) -> np.ndarray:
-    """Mask of the ``logit eps`` entries of ``x`` (every preference and rating source)."""
+    """Mask of the ``logit eps`` entries of ``x`` (every preference, rating and demonstrating source)."""
     entries = np.zeros(problem.size, dtype=bool)
     entries[problem.sl_pref.start + 1 : problem.sl_pref.stop : 2] = True
     entries[problem.sl_star.start + 1 : problem.sl_star.stop : 2] = True
-    return entries
+    entries[problem.sl_demo.start + 1 : problem.sl_demo.stop : 2] = True
+    return entries & ~problem.fixed  # (lapse rates held while demonstrations are few)
 
 
 def _phase(
@@ -392,7 +393,10 @@ def without_lapses_first(
     eps_entries = _error_rate_entries(problem)
     sigma_entries = np.zeros(problem.size, dtype=bool)
     sigma_entries[problem.sl_oracle] = True
-    if not (eps_entries.any() or sigma_entries.any()):
+    answers = eps_entries.copy()
+    answers[problem.sl_demo] = False
+    if not (answers.any() or sigma_entries.any()):
+        # demonstrations alone: the cold start fitted theta to all of them, trusted, already
         return x0, 0, True
     x = x0.copy()
     x[eps_entries] = _LAPSE_FREE_LOGIT
@@ -404,6 +408,9 @@ def without_lapses_first(
         return x0, 0, False
     a, b = EPS_PRIOR
     x[eps_entries] = logit((a - 1) / (a + b - 2))
+    x[problem.sl_demo.start + 1 : problem.sl_demo.stop : 2] = logit(
+        demo_lapse_mode(problem.demo_counts())
+    )
     if (
         sigma_entries.any()
     ):  # from the residuals the warm-up left (the maximum-likelihood noise scale)

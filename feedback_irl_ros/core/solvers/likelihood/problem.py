@@ -25,7 +25,7 @@ from . import noise as _noise
 from . import objective as _objective
 from . import report as _report
 from . import screening as _screening
-from .priors import NOISY_KINDS, ORACLE_FLOOR
+from .priors import DEMO_TRUSTED, NOISY_KINDS, ORACLE_FLOOR, demo_lapse_mode
 
 __all__ = ["LikelihoodProblem"]
 
@@ -77,7 +77,9 @@ class LikelihoodProblem:
 
     Layout of ``x``: ``theta (K) | eta_0, log(eta_k - eta_{k-1}) (L-1) | (log beta, logit eps)
     per preference source | (log beta, logit eps) per star-rating source | log sigma per oracle
-    source``; :meth:`eta_of` gives the cut points.
+    source | (log beta, logit eps) per demonstrating source`` (of trajectory demonstrations: the
+    rationality and the lapse rate of :func:`.objective.demonstration_terms`; the first source's
+    ``beta`` is the reference, fixed at 1); :meth:`eta_of` gives the cut points.
 
     Parameters
     ----------
@@ -120,6 +122,15 @@ class LikelihoodProblem:
         k = self.n_features
         self.visits = np.zeros((self.mdp.horizon, self.mdp.n_states, self.mdp.n_actions))
         self._demo_lists = 0  # demonstrations with steps counted into ``visits``
+        #: Every demonstrated step with an action as a flat index into ``visits``, and the trajectory
+        #: demonstration it belongs to (the per-demonstration lapse mixture, :mod:`.objective`).
+        self._demo_flat = np.zeros(0, dtype=np.int64)
+        self._demo_owner = np.zeros(0, dtype=np.int64)
+        #: Each trajectory demonstration's log-likelihood under a uniform policy, ``-n_i log A``,
+        #: and its row among the demonstrations (conflicts name it by that row).
+        self._demo_uniform = np.zeros(0)
+        self._demo_rows = np.zeros(0, dtype=np.int64)
+        self._demo_groups = _SourceGroups()
         #: The demonstrations' curvature block (:func:`.curvature.gauss_newton` reuses it near its theta).
         self._demo_block: _curvature.DemonstrationBlock | None = None
         self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
@@ -155,18 +166,44 @@ class LikelihoodProblem:
         mdp, k = self.mdp, self.n_features
         # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
         if len(feedback.demo_steps) > self._demo_lists:
-            steps = np.concatenate(feedback.demo_steps[self._demo_lists :])
+            new_lists = feedback.demo_steps[self._demo_lists :]
+            steps = np.concatenate(new_lists)
+            owner = np.repeat(
+                np.arange(self._demo_lists, len(feedback.demo_steps)), [len(s) for s in new_lists]
+            )
             keep = (
                 (steps[:, 0] < mdp.horizon)
                 & (steps[:, 1] < mdp.n_states)
                 & (steps[:, 2] >= 0)
                 & (steps[:, 2] < mdp.n_actions)
             )  # a = -1: an omitted final action, nothing to explain
-            steps = steps[keep]
+            steps, owner = steps[keep], owner[keep]
             flat = np.ravel_multi_index((steps[:, 0], steps[:, 1], steps[:, 2]), self.visits.shape)
             self.visits += np.bincount(flat, minlength=self.visits.size).reshape(self.visits.shape)
+            self._demo_flat = np.concatenate([self._demo_flat, flat.astype(np.int64)])
+            self._demo_owner = np.concatenate([self._demo_owner, owner.astype(np.int64)])
+            n_new = len(new_lists)
+            kept = np.bincount(owner - self._demo_lists, minlength=n_new)
+            self._demo_uniform = np.concatenate(
+                [self._demo_uniform, -kept * np.log(float(mdp.n_actions))]
+            )
+            items = getattr(feedback, "demo_step_items", [])
+            rows = (
+                np.asarray(items[self._demo_lists :], dtype=np.int64)
+                if len(items) == len(feedback.demo_steps)
+                else np.arange(self._demo_lists, len(feedback.demo_steps))
+            )
+            self._demo_rows = np.concatenate([self._demo_rows, rows])
+            sources = feedback.sources["demonstration"]
+            self._demo_groups.sync(
+                [None] * self._demo_lists
+                + [sources[r] if r < len(sources) else None for r in rows.tolist()]
+            )
             self._demo_lists = len(feedback.demo_steps)
         self.n_trajectory_demos = self._demo_lists
+        self.demo_flat, self.demo_owner = self._demo_flat, self._demo_owner
+        self.demo_uniform, self.demo_rows = self._demo_uniform, self._demo_rows
+        self.demo_group, self.demo_sources = self._demo_groups.index, self._demo_groups.names
         self.n_count_demos = feedback.n_count_demonstrations
         self.count_phi_hat = (
             feedback.count_demo_sum / self.n_count_demos if self.n_count_demos else np.zeros(k)
@@ -245,10 +282,18 @@ class LikelihoodProblem:
         self.sl_pref = slice(start, start + 2 * gp)
         self.sl_star = slice(self.sl_pref.stop, self.sl_pref.stop + 2 * gs)
         self.sl_oracle = slice(self.sl_star.stop, self.sl_star.stop + go)
-        self.size = self.sl_oracle.stop
+        self.sl_demo = slice(self.sl_oracle.stop, self.sl_oracle.stop + 2 * len(self.demo_sources))
+        self.size = self.sl_demo.stop
         # the reference rationality: without demonstrations and oracle values the scale of theta is
         # not identified separately from the rationalities, so one is fixed at 1
         self.fixed = np.zeros(self.size, dtype=bool)
+        if self.demo_sources:  # the first demonstrating source is the demonstrator: temperature 1
+            self.fixed[self.sl_demo.start] = True
+        #: The largest lapse rate of a demonstrating source (:func:`.objective.demo_lapse_rates`).
+        n = self.n_trajectory_demos
+        self.demo_lapse_cap = max(0.0, 1.0 - DEMO_TRUSTED / n) if n else 0.0
+        if self.demo_lapse_cap == 0.0:  # every demonstration is trusted: no lapse rate to learn
+            self.fixed[self.sl_demo.start + 1 : self.sl_demo.stop : 2] = True
         if self.n_demonstrations == 0 and self.oracle.shape[0] == 0:
             if gp:
                 self.fixed[self.sl_pref.start] = True
@@ -279,7 +324,12 @@ class LikelihoodProblem:
                 / np.bincount(self.oracle_group)
             )
             x[self.sl_oracle] = np.log(np.maximum(rms, self.oracle_floor))
+        x[self.sl_demo][1::2] = logit(demo_lapse_mode(self.demo_counts()))
         return x
+
+    def demo_counts(self) -> np.ndarray:
+        """Trajectory demonstrations per demonstrating source."""
+        return np.bincount(self.demo_group, minlength=len(self.demo_sources)).astype(float)
 
     def cold(
         self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-2
@@ -351,11 +401,12 @@ class LikelihoodProblem:
                     ("preference", self.pref_sources),
                     ("star_rating", self.star_sources),
                     ("oracle", self.oracle_sources),
+                    ("demonstration", self.demo_sources),
                 )
             )
         ):
             x = point.copy()
-            x[self.fixed] = 0.0
+            self._held_at_start(x)
             return x
         x = self.initial()
         x[self.sl_theta] = theta
@@ -381,6 +432,7 @@ class LikelihoodProblem:
             ("preference", self.sl_pref, self.pref_sources, 2),
             ("star_rating", self.sl_star, self.star_sources, 2),
             ("oracle", self.sl_oracle, self.oracle_sources, 1),
+            ("demonstration", self.sl_demo, self.demo_sources, 2),
         ):
             old_names, values = noise.get(kind, ([], np.zeros((0, width))))
             where = {n: i for i, n in enumerate(old_names)}
@@ -389,8 +441,18 @@ class LikelihoodProblem:
                 if name in where and values.shape[1:] == (width,):
                     block[g] = values[where[name]]
             x[sl] = block.ravel()
-        x[self.fixed] = 0.0
+        self._held_at_start(x)
         return x
+
+    def _held_at_start(self, x: np.ndarray) -> None:
+        """Put the held entries of a start ``x`` where they are held: a reference ``log beta`` at 0, a
+        lapse rate not yet learned (too few demonstrations) at its prior's mode, where it starts
+        once it is."""
+        x[self.fixed] = 0.0
+        held = self.fixed[self.sl_demo][1::2]
+        if held.any():
+            block = x[self.sl_demo]
+            block[1::2][held] = logit(demo_lapse_mode(self.demo_counts()))[held]
 
     def eta_of(self, x: np.ndarray) -> np.ndarray:
         """The cut points of ``x``: ``eta_0`` and the logs of the gaps between consecutive cut points.
@@ -432,6 +494,7 @@ class LikelihoodProblem:
             "preference": (list(self.pref_sources), x[self.sl_pref].reshape(-1, 2).copy()),
             "star_rating": (list(self.star_sources), x[self.sl_star].reshape(-1, 2).copy()),
             "oracle": (list(self.oracle_sources), x[self.sl_oracle].reshape(-1, 1).copy()),
+            "demonstration": (list(self.demo_sources), x[self.sl_demo].reshape(-1, 2).copy()),
         }
 
     def caches(self) -> tuple:

@@ -11,9 +11,12 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.special import expit, ndtr
 
-from .predictive import PredictorCovariance, expected_sigmoid
+from ...maxent import demonstrated_choices
+from .objective import demo_lapse_rates
+from .predictive import PredictorCovariance, expected_sigmoid, quadratic_forms
 from .priors import LOGIT_BOUND
 
 if TYPE_CHECKING:
@@ -87,6 +90,11 @@ def surprises(
         else np.zeros(0)
     )
     candidates["oracle"] = np.flatnonzero(oracle_tail < ORACLE_CONFLICT_P)
+    candidates["demonstration"] = (
+        np.flatnonzero(terms.lapse_demo > CONFLICT_POSTERIOR)
+        if terms.lapse_demo is not None
+        else np.zeros(0, np.int64)
+    )
     if not any(c.size for c in candidates.values()):
         return []
     post = PredictorCovariance(problem, x) if predictive else None
@@ -153,16 +161,79 @@ def surprises(
         tail = 2.0 * ndtr(-np.abs(terms.res_oracle[idx]) / total)
         keep = tail < ORACLE_CONFLICT_P
         found.append((np.full(int(keep.sum()), 2), idx[keep], tail[keep], 1.0 - tail[keep]))
+    if candidates["demonstration"].size:
+        idx = candidates["demonstration"]
+        assert terms.demo_log_likelihood is not None  # (candidates come from its lapse posteriors)
+        log_l = terms.demo_log_likelihood[idx]
+        variance = (
+            np.zeros(idx.size)
+            if post is None
+            else quadratic_forms(
+                sp.csr_matrix(demonstration_gradients(problem, x, idx)),
+                post.cov[: problem.n_features, : problem.n_features],
+            )
+        )
+        g = problem.demo_group[idx]
+        eps = demo_lapse_rates(problem, x)[0][g]
+        log_random = np.log(eps) + problem.demo_uniform[idx]
+        log_p = np.logaddexp(log_random, np.log1p(-eps) + log_l)
+        steps = np.bincount(problem.demo_owner, minlength=problem.n_trajectory_demos)
+        # the probability per step (the geometric mean): comparable across lengths and kinds
+        per_step = np.exp(log_p / np.maximum(steps[idx], 1))
+        # the posterior probability of a lapse, averaged over the Laplace posterior of theta (l_i
+        # linear in it): a demonstration that a reward within the posterior explains is not flagged
+        error = expected_sigmoid(
+            log_random - np.log1p(-eps) - log_l, np.sqrt(np.maximum(variance, 0.0))
+        )
+        keep = error > CONFLICT_POSTERIOR
+        found.append(
+            (
+                np.full(int(keep.sum()), 3),
+                problem.demo_rows[idx[keep]],
+                per_step[keep],
+                error[keep],
+            )
+        )
     kinds = np.concatenate([f[0] for f in found])
     index = np.concatenate([f[1] for f in found])
     prob = np.concatenate([f[2] for f in found])
     error = np.concatenate([f[3] for f in found])
     order = np.argsort(prob, kind="stable")
-    names = ("preference", "star_rating", "oracle")
+    names = ("preference", "star_rating", "oracle", "demonstration")
     return [
         (names[int(c)], int(i), float(q), float(e))
         for c, i, q, e in zip(kinds[order], index[order], prob[order], error[order])
     ]
+
+
+def demonstration_gradients(
+    problem: LikelihoodProblem, x: np.ndarray, demos: np.ndarray
+) -> np.ndarray:
+    """``d l_i / d theta`` of the trajectory demonstrations ``demos``, ``(len(demos), K)``.
+
+    ``l_i = sum_t log pi_t(a_t | s_t)`` has the gradient ``sum_t F_t(s_t, a_t) - E_{pi_t}[F_t(s_t,
+    .)]`` in the successor features ``F`` of the demonstrated pairs: those of the demonstrations'
+    Fisher block when it is at hand (built near ``x``, :mod:`.curvature`), else of one sweep at ``x``;
+    for a source of rationality ``beta`` the max-ent policy's gradient times ``beta``.
+    """
+    block = problem._demo_block
+    theta = x[problem.sl_theta]
+    if block is None or block.demonstrations != problem.n_trajectory_demos:
+        choices = demonstrated_choices(problem.mdp, theta, problem.visits)
+    else:
+        choices = block.choices
+    n_a = problem.mdp.n_actions
+    support = np.flatnonzero(problem.visits.sum(axis=2).ravel())
+    steps = np.flatnonzero(np.isin(problem.demo_owner, demos))
+    flat = problem.demo_flat[steps]
+    pair = np.searchsorted(support, flat // n_a)
+    chosen = choices.successors[pair, flat % n_a]
+    expected = np.einsum("ma,mak->mk", choices.policy[pair], choices.successors[pair])
+    out = np.zeros((demos.size, problem.n_features))
+    np.add.at(out, np.searchsorted(demos, problem.demo_owner[steps]), chosen - expected)
+    # (a source of rationality beta: beta times the max-ent policy's, to first order)
+    beta = np.exp(x[problem.sl_demo][0::2])[problem.demo_group[demos]]
+    return out * beta[:, None]
 
 
 def reward_covariance(problem: LikelihoodProblem, x: np.ndarray) -> tuple:
