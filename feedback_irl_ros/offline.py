@@ -239,7 +239,8 @@ def noise_line(est) -> str:
             + (" (reference)" if est.fixed else interval(est.rationality_interval))
         )
     if est.error_rate is not None:
-        parts.append(f"error rate {est.error_rate:.3g}{interval(est.error_rate_interval)}")
+        name = "lapse rate" if est.kind == "demonstration" else "error rate"
+        parts.append(f"{name} {est.error_rate:.3g}{interval(est.error_rate_interval)}")
     if est.noise_scale is not None:
         parts.append(f"noise scale {est.noise_scale:.3g}{interval(est.noise_scale_interval)}")
     return f"{est.kind} {est.source!r} ({est.n_items} items): " + ", ".join(parts)

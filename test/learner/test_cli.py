@@ -105,6 +105,7 @@ def test_learn_with_the_likelihood_model_reports_the_learned_noise(
     )  # the default model
     text = capsys.readouterr().out
     assert "model: likelihood" in text and "noise: preference" in text and "noise: oracle" in text
+    assert "noise: demonstration" in text
     with np.load(out) as r:
         assert str(r["model"]) == "likelihood" and int(r["status"]) == 0
         noise = json.loads(str(r["noise"]))
@@ -112,6 +113,7 @@ def test_learn_with_the_likelihood_model_reports_the_learned_noise(
             ("preference", ""),
             ("star_rating", ""),
             ("oracle", ""),
+            ("demonstration", ""),  # its rationality (the reference) and lapse rate
         }
         for key in (
             "conflict_ids",
