@@ -181,9 +181,10 @@ class SolverState:
     appended later line up: a longer feedback set pads each block with zeros.  The
     likelihood model keeps its noise parameters in ``noise`` (per kind: source names
     and values), in ``warmup_items`` the number of items at its last trusting
-    warm-up, in ``held_rows`` its numbers of preference and rating rows (the
-    rows beyond them are new to the next call) and in ``rival`` the state of a
-    cold restart it runs beside (:mod:`.likelihood`).
+    warm-up, in ``held_rows`` its numbers of preference and rating rows and in
+    ``held_demonstrations`` its trajectory demonstrations (those beyond are new to the
+    next call) and in ``rival`` the state of a cold restart it runs beside
+    (:mod:`.likelihood`).
     """
 
     theta: np.ndarray
@@ -197,6 +198,7 @@ class SolverState:
     noise: dict = field(default_factory=dict)
     warmup_items: int = 0
     held_rows: tuple[int, int] | None = None
+    held_demonstrations: int | None = None
     #: Which solver call returned this state (None for a state built elsewhere, e.g. a checkpoint):
     #: passed back to that solver, it continues its run instead of starting one from the state.
     token: str | None = field(default=None, repr=False, compare=False)
@@ -227,6 +229,8 @@ class SolverState:
         }
         if self.held_rows is not None:
             out["held_rows"] = np.asarray(self.held_rows, dtype=np.int64)
+        if self.held_demonstrations is not None:
+            out["held_demonstrations"] = np.asarray(self.held_demonstrations, dtype=np.int64)
         for b in BLOCKS:
             lam = np.asarray(self.multipliers[b], float)
             nz = np.flatnonzero(lam)
@@ -285,6 +289,9 @@ class SolverState:
                 (int(arrays["held_rows"][0]), int(arrays["held_rows"][1]))
                 if "held_rows" in arrays
                 else None
+            ),
+            held_demonstrations=(
+                int(arrays["held_demonstrations"]) if "held_demonstrations" in arrays else None
             ),
         )
 

@@ -323,9 +323,12 @@ def demonstration_terms(
     beta = np.exp(q[:, 0])
     eps, eps_slope = demo_lapse_rates(problem, x)
     g = problem.demo_group
+    # a trusted demonstration (a warm call's phase, :func:`.optimize.trusting_answers_first`) has no lapse
+    trusted = None if problem.trusted is None else problem.trusted.get("demonstration")
+    eps_i = eps[g] if trusted is None else np.where(trusted, 0.0, eps[g])
     with np.errstate(divide="ignore"):  # a lapse rate of 0 (too few demonstrations): log(0)
-        log_random = np.log(eps)[g] + problem.demo_uniform
-    log_operator = np.log1p(-eps)[g]
+        log_random = np.log(eps_i) + problem.demo_uniform
+    log_operator = np.log1p(-eps_i)
     kept: dict[str, np.ndarray] = {}
 
     def weigh(log_likelihood: np.ndarray) -> np.ndarray:
@@ -343,7 +346,7 @@ def demonstration_terms(
     # d(-log p_i)/d eps = -(exp u_i - exp l_i) / p_i, in logs; times d eps / d logit
     with np.errstate(over="ignore", invalid="ignore"):  # (no lapse rate: no slope)
         de = np.where(
-            eps[g] > 0,
+            eps_i > 0,
             np.exp(log_likelihood - log_p) - np.exp(problem.demo_uniform - log_p),
             0.0,
         )

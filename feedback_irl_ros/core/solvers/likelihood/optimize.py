@@ -453,6 +453,22 @@ def surprising_new_rows(problem: LikelihoodProblem, x: np.ndarray, held: tuple[i
     return observed > 0 and float(pdtrc(observed - 1, expected)) < SURPRISE_TAIL
 
 
+def surprising_new_demonstrations(problem: LikelihoodProblem, x: np.ndarray, held: int) -> bool:
+    """Whether ``x`` calls any trajectory demonstration beyond the first ``held`` a lapse.
+
+    A cold solve trusts every demonstration first (:meth:`.LikelihoodProblem.cold` fits ``theta`` to
+    them all, :func:`without_lapses_first` holds the lapse rates at about zero); a warm start whose
+    reward already calls a new demonstration a lapse never lets it pull, and can settle in another
+    local optimum of the mixture (8x8, 6 clean demonstrations and 100 preferences, then a uniform
+    walk: the warm call flagged it and ended 3.4 nats above the cold solve, which trusted it).
+    """
+    n = problem.n_trajectory_demos
+    if n <= held or problem.demo_lapse_cap == 0:
+        return False
+    lapse = problem.evaluate(x, terms=True)[3].lapse_demo
+    return bool(np.any(lapse[held:] > 0.5))
+
+
 def trusting_answers_first(
     problem: LikelihoodProblem,
     x0: np.ndarray,
@@ -461,12 +477,15 @@ def trusting_answers_first(
     should_stop: Callable[[], bool],
     max_steps: int,
     held: tuple[int, int],
+    held_demonstrations: int | None = None,
 ) -> tuple[np.ndarray, int, bool]:
     """Solve with the new answers and those ``x0`` explains trusted, the error rates held; then hand over.
 
     The warm call's counterpart of :func:`without_lapses_first`, for when new answers
-    surprised its start (:func:`surprising_new_rows`).  A trusted answer has no lapse
-    term: on the wrong side of its decision it pulls the reward with the full
+    surprised its start (:func:`surprising_new_rows`) or it calls a new demonstration a lapse
+    (:func:`surprising_new_demonstrations`; trajectory demonstrations are trusted alike: the new
+    ones and the old ones ``x0`` calls the operator's, with ``held_demonstrations`` held).  A
+    trusted answer has no lapse term: on the wrong side of its decision it pulls the reward with the full
     Bradley-Terry (ordered-logit) gradient.  Trusted are every new answer (the rows
     beyond ``held``) and every old one that ``x0`` calls rational (posterior of a
     random answer at most 1/2); the old answers ``x0`` calls random keep their mixture.
@@ -490,6 +509,13 @@ def trusting_answers_first(
         if first > 0:
             posterior, _, _ = lapse_posteriors(problem, x0, kind, np.arange(first))
             trusted[kind][:first] = posterior <= 0.5
+    if problem.n_trajectory_demos and problem.demo_lapse_cap > 0:
+        # demonstrations alike: the new ones and those x0 calls the operator's
+        first = min(held_demonstrations or 0, problem.n_trajectory_demos)
+        trusted["demonstration"] = np.ones(problem.n_trajectory_demos, dtype=bool)
+        if first:
+            lapse = problem.evaluate(x0, terms=True)[3].lapse_demo
+            trusted["demonstration"][:first] = lapse[:first] <= 0.5
     x, steps, reason = _phase(
         problem,
         x0,

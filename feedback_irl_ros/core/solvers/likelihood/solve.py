@@ -22,6 +22,7 @@ from ...mdp import MDP
 from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
 from .optimize import (
     minimize_posterior,
+    surprising_new_demonstrations,
     surprising_new_rows,
     trusting_answers_first,
     without_lapses_first,
@@ -173,20 +174,27 @@ def solve_likelihood(
             warmup_items = problem.n_items
         warming_up = not finished
     rows = (problem.pref.shape[0], problem.star.shape[0])
+    demos = problem.n_trajectory_demos
     held = start_state.held_rows if start_state is not None else None
+    held_demos = start_state.held_demonstrations if start_state is not None else None
+    if held_demos is None or held_demos > demos:
+        held_demos = demos  # (a state of an older version, or of other feedback: nothing is new)
     if (
         warmup_steps == 0
         and held is not None
         and not rebuilt
         and held[0] <= rows[0]
         and held[1] <= rows[1]
-        and surprising_new_rows(problem, x0, held)
+        and (
+            surprising_new_rows(problem, x0, held)
+            or surprising_new_demonstrations(problem, x0, held_demos)
+        )
     ):
         x0, warmup_steps, finished = trusting_answers_first(
-            problem, x0, memory, settings, should_stop, main_limit, held
+            problem, x0, memory, settings, should_stop, main_limit, held, held_demos
         )
         if not finished:  # the next call looks at these rows again
-            rows = held
+            rows, demos = held, held_demos
         warming_up = not finished
     main_limit -= warmup_steps
     if warming_up and (main_limit <= 0 or should_stop()):
@@ -284,6 +292,7 @@ def solve_likelihood(
         noise=problem.noise_arrays(x),
         warmup_items=warmup_items,
         held_rows=rows,
+        held_demonstrations=demos,
         rival=rival_state,
         point=x.copy(),
     )
