@@ -15,10 +15,11 @@ Setup per seed: an ``n x n`` gridworld (T = 2n + 4, true reward uniform in [0, 1
 ``few-N``     N = 1, 2, 3 clean demonstrations alone;
 ``few-N+o``   the same with 20 exact oracle values.
 
-Each case is solved with the bad demonstrations (the walks, the novice's, the other operator's) and
-without them.  Reported per case: the misprediction error with and without them, the lapse flags
-(conflicts of kind ``demonstration``) against the bad ones (precision and recall), the clean
-demonstrations flagged, and the learned per-source demonstration lapse rate.
+Each case is solved by the default model (``SolverSettings(model="likelihood")``, as ``learn``) with
+the bad demonstrations (the walks, the novice's, the other operator's) and without them.  Reported per
+case: the misprediction error with and without them, the lapse flags (conflicts of kind
+``demonstration``) against the bad ones (recall, precision), the clean demonstrations flagged, and the
+learned rationality of the bad source (``--json`` keeps every source's rationality and lapse rate).
 
 Seeds 100-102 are the tuning seeds (``--tune``); the figures in benchmarks/README.md come from seeds
 3-7, which nothing was tuned on.
@@ -139,6 +140,8 @@ def run_case(n: int, seed: int, case: str) -> dict:
             "noise": [
                 {
                     "source": e.source,
+                    "rationality": e.rationality,
+                    "rationality_interval": e.rationality_interval,
                     "lapse": e.error_rate,
                     "interval": e.error_rate_interval,
                 }
@@ -163,6 +166,13 @@ def summarise(records: list[dict]) -> list[list]:
         hits = sum(r["all"]["flagged_bad"] for r in rs)
         bad = sum(r["all"]["bad"] for r in rs)
         clean_flagged = sum(r["all"]["flagged_clean"] for r in rs)
+        bad_source = {"novice": "novice", "operator": "other"}.get(case)
+        betas = [
+            n["rationality"]
+            for r in rs
+            for n in r["all"]["noise"]
+            if bad_source is not None and n["source"] == bad_source
+        ]
         rows.append(
             [
                 grid,
@@ -174,6 +184,7 @@ def summarise(records: list[dict]) -> list[list]:
                 f"{hits}/{bad}" if bad else "-",
                 f"{hits / flagged:.2f}" if flagged and bad else "-",
                 clean_flagged,
+                f"{np.exp(np.mean(np.log(betas))):.2f}" if betas else "-",
             ]
         )
     return rows
@@ -224,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             "bad flagged",
             "precision",
             "clean flagged",
+            "bad source's β (geometric mean)",
         ],
         summarise(records),
     )

@@ -355,22 +355,32 @@ def demonstration_log_likelihoods(
     theta = np.asarray(theta, dtype=np.float64)
     r = ops.feats @ theta
     reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
-    log_policy = np.empty((horizon, n_s, n_a))
+    pair, action = flat // n_a, flat % n_a  # (t * S + s) and a of every demonstrated step
+    step_t = pair // n_s
+    order = np.argsort(step_t, kind="stable")
+    bounds = np.searchsorted(step_t[order], np.arange(horizon + 1))
+    rows = np.empty((flat.size, n_a))  # Q_t(s_t, .) - V_t(s_t) at every demonstrated step
+    policies = np.empty((horizon, n_s, n_a))
     v_next = None
     for t in range(horizon - 1, -1, -1):
         qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
         m = qt.max(axis=1)
-        lse = m + np.log(np.exp(qt - m[:, None]).sum(axis=1))
-        log_policy[t] = qt - lse[:, None]
-        v_next = lse
-    pair, action = flat // n_a, flat % n_a
+        e = np.exp(qt - m[:, None])
+        z = e.sum(axis=1)
+        v_next = m + np.log(z)
+        policies[t] = e / z[:, None]
+        at = order[bounds[t] : bounds[t + 1]]
+        if at.size:
+            states = pair[at] - t * n_s
+            rows[at] = qt[states] - v_next[states, None]
     chosen = np.arange(flat.size)
-    rows = log_policy.reshape(-1, n_a)[pair]  # Q_t(s_t, .) - V_t(s_t) at every demonstrated step
+    unit = beta is None
     if beta is None:
         step_beta = np.ones(flat.size)
         tempered = rows
     else:
         step_beta = np.asarray(beta, dtype=np.float64)[owner]
+        unit = bool(np.all(step_beta == 1.0))
         tempered = step_beta[:, None] * rows
         top = tempered.max(axis=1)
         tempered = tempered - (top + np.log(np.exp(tempered - top[:, None]).sum(axis=1)))[:, None]
@@ -383,18 +393,30 @@ def demonstration_log_likelihoods(
         minlength=n,
     )
     weights = np.asarray(weigh(log_likelihoods), dtype=np.float64)
-    scale = weights[owner] * step_beta
-    seed = np.bincount(flat, weights=scale, minlength=log_policy.size) - np.bincount(
-        (pair[:, None] * n_a + np.arange(n_a)).ravel(),
-        weights=(scale[:, None] * step_policy).ravel(),
-        minlength=log_policy.size,
-    )
-    seed = seed.reshape(log_policy.shape)
-    policies = np.exp(log_policy, out=log_policy)
+    step_weight = weights[owner]
+    scale = step_weight * step_beta
+    size = horizon * n_s * n_a
+    visits = np.bincount(flat, weights=scale, minlength=size).reshape(horizon, n_s, n_a)
+    # the seed is visits - sum_steps w beta pi^beta(. | s_t): for beta = 1 steps e_t(s) pi_t(. | s)
+    # (their weighted counts per state times the policy, as in demonstration_nll), else per step
+    plain = np.ones(flat.size, dtype=bool) if unit else step_beta == 1.0
+    per_state = np.bincount(
+        pair[plain], weights=step_weight[plain], minlength=horizon * n_s
+    ).reshape(horizon, n_s)
+    extra = None
+    if not plain.all():
+        other = ~plain
+        extra = np.bincount(
+            (pair[other, None] * n_a + np.arange(n_a)).ravel(),
+            weights=(scale[other, None] * step_policy[other]).ravel(),
+            minlength=size,
+        ).reshape(horizon, n_s, n_a)
     carry = np.zeros(n_s)
     total = np.zeros((n_s, n_a))
     for t in range(horizon):
-        mt = seed[t] + carry[:, None] * policies[t]
+        mt = visits[t] + (carry - per_state[t])[:, None] * policies[t]
+        if extra is not None:
+            mt -= extra[t]
         total += mt
         if t + 1 < horizon:
             carry = ops.pt @ mt.ravel()
