@@ -24,9 +24,15 @@ learned rationality of the bad source (``--json`` keeps every source's rationali
 Seeds 100-102 are the tuning seeds (``--tune``); the figures in benchmarks/README.md come from seeds
 3-7, which nothing was tuned on.
 
+``--bag DIR --bag-seed S`` instead replays a bag that ``scripts/demo.sh --seed S`` recorded: cold solves
+of its first 25, 50, ... items in the order they were recorded, their error against the simulated
+operator's hidden reward, the demonstrations flagged and the oracle noise scale, and the largest rise of
+the error above its running minimum after 200 items.
+
 Usage::
 
     PYTHONPATH=. python benchmarks/robust_demonstrations.py --quick         # 8x8, 3 seeds
+    PYTHONPATH=. python benchmarks/robust_demonstrations.py --bag out/demo/bag --bag-seed 0
     PYTHONPATH=. python benchmarks/robust_demonstrations.py                 # 8x8 and 16x16, 5 seeds
     PYTHONPATH=. python benchmarks/robust_demonstrations.py --tune --grids 8
 """
@@ -190,6 +196,38 @@ def summarise(records: list[dict]) -> list[list]:
     return rows
 
 
+def bag_curve(bag: Path, seed: int, step: int = 25) -> dict:
+    """Cold solves of the growing prefixes of a demo bag (see the module docstring)."""
+    from feedback_irl_ros.core import gridworld
+    from feedback_irl_ros.offline import load_feedback
+    from feedback_irl_ros.sim.operator import true_reward
+
+    mdp = gridworld(8)
+    theta = true_reward(mdp, seed)
+    items = [m.item for m in load_feedback(bag, mdp).items]
+    settings = SolverSettings(model="likelihood")
+    rows = []
+    for n in [*range(step, len(items), step), len(items)]:
+        fb = FeedbackSet(mdp.n_features)
+        fb.extend(items[:n])
+        result = solve(mdp, fb, settings)
+        sigma = [e.noise_scale for e in result.noise if e.kind == "oracle"]
+        rows.append(
+            {
+                "items": n,
+                "error": float(misprediction_error(mdp, result.theta, theta)),
+                "demonstrations": fb.n_demonstrations,
+                "flagged": sum(c.kind == "demonstration" for c in result.conflicts),
+                "oracle_sigma": sigma[0] if sigma else None,
+            }
+        )
+    errors = np.array([r["error"] for r in rows])
+    after = np.array([r["items"] for r in rows]) > 200
+    running = np.minimum.accumulate(errors)
+    rise = float((errors - running)[after].max(initial=0.0))
+    return {"seed": seed, "rows": rows, "largest_rise_after_200": rise}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter
@@ -200,7 +238,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--grids", type=str, default=None, help="comma-separated grid sizes")
     parser.add_argument("--cases", type=str, default=None, help="comma-separated cases")
     parser.add_argument("--json", type=Path, default=None, help="write every record here")
+    parser.add_argument("--bag", type=Path, default=None, help="replay a demo bag instead")
+    parser.add_argument("--bag-seed", type=int, default=0, help="the demo's --seed")
     args = parser.parse_args(argv)
+    if args.bag is not None:
+        curve = bag_curve(args.bag, args.bag_seed)
+        print_table(
+            ["items", "demonstrations", "error", "flagged", "oracle sigma"],
+            [
+                [
+                    r["items"],
+                    r["demonstrations"],
+                    f"{r['error']:.4f}",
+                    r["flagged"],
+                    r["oracle_sigma"],
+                ]
+                for r in curve["rows"]
+            ],
+        )
+        print(
+            f"largest rise above the running minimum after 200 items: {curve['largest_rise_after_200']:.4f}"
+        )
+        if args.json:
+            args.json.write_text(json.dumps(curve, indent=1, default=str))
+        return 0
     if args.seeds:
         seeds = [int(s) for s in args.seeds.split(",")]
     elif args.tune:

@@ -443,11 +443,13 @@ class NoiseEstimate:
         ``""`` for messages without a ``source``.
     n_items : int
     rationality : float or None
-        ``beta`` (preferences, star ratings): 1 = as rational as the demonstrator.
+        ``beta`` (preferences, star ratings): 1 = as rational as the demonstrator; of a
+        demonstrating source: relative to the first one (its own is 1, ``fixed``).
     rationality_interval : (float, float) or None
         Approximate 95% interval (Laplace, conditional on ``theta``).
     error_rate : float or None
-        ``eps``: probability of a random answer.
+        ``eps``: probability of a random answer (of a demonstration: of a lapse, a
+        uniform-policy walk).
     error_rate_interval : (float, float) or None
     noise_scale : float or None
         ``sigma`` of oracle values, in reward units.

@@ -9,8 +9,10 @@ is an observation with a likelihood, and the learner finds the MAP estimate of
 
 Noise model, one term per item (``r = theta . phi`` is a segment's reward)::
 
-    demonstration  -log prod_t pi_t(a_t | s_t)       causal MaxEnt trajectory likelihood
-                                                     (:func:`~feedback_irl_ros.core.maxent.demonstration_nll`);
+    demonstration  (1 - eps) prod_t pi^beta_t(a_t | s_t) + eps A^-n
+                                                     causal MaxEnt trajectory likelihood, Boltzmann-rational
+                                                     with the source's beta in the soft values of theta, or a
+                                                     uniform walk (a lapse; :func:`.objective.demonstration_terms`);
                                                      count-only demonstrations: N G(theta)
     preference     P(a > b) = eps/2 + (1 - eps) sigmoid(beta (r_a - r_b))
     star rating    P(y = k) = eps/L + (1 - eps) [sigmoid(beta (eta_k - r)) - sigmoid(beta (eta_{k-1} - r))]
@@ -26,6 +28,9 @@ its own.  They are estimated jointly with ``theta`` under weak priors::
 
     log beta ~ Normal(0, 0.5^2)    the operator is about as rational as the demonstrator
     eps      ~ Beta(2, 18)         errors are the exception (mode 5.6%)
+    demonstrating sources: log beta ~ Normal(0, 1) relative to the first (beta = 1), and
+    eps = max(0, 1 - 3 / N) e with e ~ Beta(2, 18) over N trajectory demonstrations: up to 3
+    demonstrations are all trusted (docs/decisions/002-robust-demonstrations.md)
     sigma    one pseudo-residual of 1% of the oracle values' RMS
     bands    log(beta * gap between cut points) ~ Normal(log 4, 3^2)
 
