@@ -195,6 +195,44 @@ def _pass_for(mdp: MDP) -> _Pass:
     return hit[1]
 
 
+def _reward_table(ops: _Pass, theta: np.ndarray, n_s: int, n_a: int) -> np.ndarray:
+    """``r(s, a) = theta . phi(s, a)`` as an ``(S, A)`` array (a broadcast view for state-only features)."""
+    r = ops.feats @ theta
+    return np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
+
+
+def _soft_backup(
+    ops: _Pass,
+    reward: np.ndarray,
+    horizon: int,
+    on_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The finite-horizon soft Bellman backup of ``reward``: every step's policy, and ``V_1``.
+
+    Max-shifted log-sum-exp, without storing ``Q``: ``on_step(t, Q_t, V_t)`` sees each step's
+    values as they are computed, for callers that need them at a few states only.
+
+    Returns
+    -------
+    policies : (T, S, A) ndarray
+    v_first : (S,) ndarray
+    """
+    n_s, n_a = reward.shape
+    policies = np.empty((horizon, n_s, n_a))
+    v_next: np.ndarray | None = None
+    for t in range(horizon - 1, -1, -1):
+        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
+        m = qt.max(axis=1)
+        e = np.exp(qt - m[:, None])
+        z = e.sum(axis=1)
+        v_next = m + np.log(z)
+        policies[t] = e / z[:, None]
+        if on_step is not None:
+            on_step(t, qt, v_next)
+    assert v_next is not None  # (a horizon of at least one step)
+    return policies, v_next
+
+
 def maxent_dual(mdp: MDP, theta: np.ndarray, phi_hat: np.ndarray) -> tuple[float, np.ndarray]:
     """MaxEnt dual ``G(theta)`` and its gradient, without storing ``Q``.
 
@@ -215,18 +253,8 @@ def maxent_dual(mdp: MDP, theta: np.ndarray, phi_hat: np.ndarray) -> tuple[float
     ops = _pass_for(mdp)
     n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
     theta = np.asarray(theta, dtype=np.float64)
-    r = ops.feats @ theta
-    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
-    policies = np.empty((horizon, n_s, n_a))
-    v_next = None
-    for t in range(horizon - 1, -1, -1):
-        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
-        m = qt.max(axis=1)
-        e = np.exp(qt - m[:, None])
-        z = e.sum(axis=1)
-        v_next = m + np.log(z)
-        policies[t] = e / z[:, None]
-    value = float(mdp.initial @ v_next - theta @ phi_hat)
+    policies, v_first = _soft_backup(ops, _reward_table(ops, theta, n_s, n_a), horizon)
+    value = float(mdp.initial @ v_first - theta @ phi_hat)
     ds = np.asarray(mdp.initial, dtype=np.float64)
     occupancy = np.zeros((n_s, n_a)) if not ops.state_only else np.zeros(n_s)
     for t in range(horizon):
@@ -277,20 +305,13 @@ def demonstration_nll(mdp: MDP, theta: np.ndarray, visits: np.ndarray) -> tuple[
     ops = _pass_for(mdp)
     n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
     theta = np.asarray(theta, dtype=np.float64)
-    r = ops.feats @ theta
-    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
-    policies = np.empty((horizon, n_s, n_a))
     value = 0.0
-    v_next = None
-    for t in range(horizon - 1, -1, -1):
-        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
-        m = qt.max(axis=1)
-        e = np.exp(qt - m[:, None])
-        z = e.sum(axis=1)
-        v_next = m + np.log(z)
-        policies[t] = e / z[:, None]
-        ct = visits[t]
-        value -= float((ct * (qt - v_next[:, None])).sum())
+
+    def log_likelihood(t: int, qt: np.ndarray, vt: np.ndarray) -> None:
+        nonlocal value
+        value -= float((visits[t] * (qt - vt[:, None])).sum())
+
+    policies, _ = _soft_backup(ops, _reward_table(ops, theta, n_s, n_a), horizon, log_likelihood)
     carry = np.zeros(n_s)
     total = np.zeros((n_s, n_a))
     per_state = visits.sum(axis=2)
@@ -353,26 +374,21 @@ def demonstration_log_likelihoods(
     ops = _pass_for(mdp)
     n_s, n_a, horizon = mdp.n_states, mdp.n_actions, mdp.horizon
     theta = np.asarray(theta, dtype=np.float64)
-    r = ops.feats @ theta
-    reward = np.broadcast_to(r[:, None], (n_s, n_a)) if ops.state_only else r.reshape(n_s, n_a)
     pair, action = flat // n_a, flat % n_a  # (t * S + s) and a of every demonstrated step
     step_t = pair // n_s
     order = np.argsort(step_t, kind="stable")
     bounds = np.searchsorted(step_t[order], np.arange(horizon + 1))
     rows = np.empty((flat.size, n_a))  # Q_t(s_t, .) - V_t(s_t) at every demonstrated step
-    policies = np.empty((horizon, n_s, n_a))
-    v_next = None
-    for t in range(horizon - 1, -1, -1):
-        qt = reward if v_next is None else reward + (ops.p @ v_next).reshape(n_s, n_a)
-        m = qt.max(axis=1)
-        e = np.exp(qt - m[:, None])
-        z = e.sum(axis=1)
-        v_next = m + np.log(z)
-        policies[t] = e / z[:, None]
+
+    def demonstrated_rows(t: int, qt: np.ndarray, vt: np.ndarray) -> None:
         at = order[bounds[t] : bounds[t + 1]]
         if at.size:
             states = pair[at] - t * n_s
-            rows[at] = qt[states] - v_next[states, None]
+            rows[at] = qt[states] - vt[states, None]
+
+    policies, _ = _soft_backup(
+        ops, _reward_table(ops, theta, n_s, n_a), horizon, demonstrated_rows
+    )
     chosen = np.arange(flat.size)
     unit = beta is None
     if beta is None:
