@@ -115,14 +115,14 @@ def test_the_demonstrations_block_is_reused_near_where_it_was_built(demonstratio
     problem = LikelihoodProblem(mdp, fb, 0.001)
     x = np.full(problem.size, 1.0)
     first = problem.gauss_newton(x)
-    built = problem._demo_block
+    built = problem.demonstration_block
     assert built is not None
     near = x.copy()
     near[0] += 0.2 * DEMO_CURVATURE_REUSE / mdp.horizon  # moves no choice's value by 0.2 of it
     problem.gauss_newton(near)
-    assert problem._demo_block is built
+    assert problem.demonstration_block is built
     far = x + 1.0
     far[0] += 5.0
     problem.gauss_newton(far)
-    assert problem._demo_block is not built
+    assert problem.demonstration_block is not built
     np.testing.assert_allclose(problem.gauss_newton(x), first, rtol=1e-12, atol=1e-12)

@@ -37,7 +37,7 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
     full_value, full_grad, _, full_terms = problem.evaluate(x, terms=True)
     radii = (0.05 * np.linalg.norm(x[problem.sl_theta]), 1.0, 0.05)
     problem.rescreen(x, radii)
-    screen = problem._screen
+    screen = problem.screen
     frozen = (
         problem.pref.shape[0]
         - screen.pref_rows.size
@@ -57,9 +57,9 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
         )  # error rates are free
         assert problem._screen_at(y) is screen
         value, grad = problem.evaluate(y)
-        problem._screen = None
+        problem.screen = None
         ref_value, ref_grad = problem.evaluate(y)
-        problem._screen = screen
+        problem.screen = screen
         # one evaluation over fewer rows: the sums differ by rounding only
         assert value == pytest.approx(ref_value, rel=1e-12, abs=1e-9)
         np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9)
@@ -68,12 +68,12 @@ def test_a_screened_evaluation_equals_the_full_one_inside_its_ball(world, monkey
     y[problem.sl_theta] += 2 * radii[0] / np.sqrt(problem.n_features)
     assert problem._screen_at(y) is None
     # the conflicts from the screen's lapsed rows are those of the full evaluation
-    problem._screen = None
+    problem.screen = None
     plain = problem.surprises(x, full_terms)
     problem.rescreen(x, radii)
     assert problem.surprises(x) == plain
     screened_violations = problem.violations(x[problem.sl_theta], problem.eta_of(x))
-    problem._screen = None
+    problem.screen = None
     assert problem.violations(x[problem.sl_theta], problem.eta_of(x)) == screened_violations
 
 

@@ -71,7 +71,7 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     one, which is at most one chunk of steps old, instead of building its own
     (each build is a pass over all feedback).
     """
-    last = problem._last_curvature
+    last = problem.curvature_model
     if (
         last is not None
         and last.items == problem.n_items
@@ -86,8 +86,8 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
         factor: tuple | None = cho_factor(m, lower=True, check_finite=False)
     except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
         factor = None
-    problem._last_curvature = Curvature(x.copy(), m, factor, problem.n_items)
-    return problem._last_curvature
+    problem.curvature_model = Curvature(x.copy(), m, factor, problem.n_items)
+    return problem.curvature_model
 
 
 #: Every diagonal entry of the curvature model is at least this fraction of the largest (and of 1).
@@ -129,7 +129,7 @@ def recent_curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
 def curvature_at_hand(problem: LikelihoodProblem, x: np.ndarray) -> Curvature | None:
     """The last curvature model if it fits the layout of ``x`` and misses at most
     :data:`STALE_CURVATURE` of the items (wherever it was built), else None."""
-    last = problem._last_curvature
+    last = problem.curvature_model
     if (
         last is not None
         and last.x.shape == x.shape
@@ -173,7 +173,7 @@ def _demonstration_block(
     weight, so that a change of the weights alone reweights the block without a sweep; both the
     theta it was built at and the weights it holds are its cache key.
     """
-    cached = problem._demo_block
+    cached = problem.demonstration_block
     if (
         cached is not None
         and cached.demonstrations == problem.n_trajectory_demos
@@ -191,14 +191,14 @@ def _demonstration_block(
         cached = None
     counts = _weighted_pair_counts(problem, weights)
     reweighted = dataclasses.replace(choices, counts=counts)
-    problem._demo_block = DemonstrationBlock(
+    problem.demonstration_block = DemonstrationBlock(
         theta.copy() if cached is None else cached.theta,
         problem.n_trajectory_demos,
         choices,
         reweighted.fisher(),
         weights.copy(),
     )
-    return problem._demo_block.block
+    return problem.demonstration_block.block
 
 
 def _weighted_pair_counts(problem: LikelihoodProblem, weights: np.ndarray) -> np.ndarray:

@@ -94,10 +94,11 @@ class LikelihoodProblem:
         self.l2 = float(l2)
         self.n_features = mdp.n_features
         self.n_eval = 0
-        self._last_curvature: _curvature.Curvature | None = (
-            None  # the last model built (:mod:`.curvature`)
-        )
-        self._screen: _screening.Screen | None = None  # the current screen (:mod:`.screening`)
+        #: The last curvature model built, which :mod:`.curvature` reuses near its point; None after
+        #: the rows changed.
+        self.curvature_model: _curvature.Curvature | None = None
+        #: The current screen (:mod:`.screening` sets and reads it); None: every row is evaluated.
+        self.screen: _screening.Screen | None = None
         #: Chunks of steps the optimizer goes on without a scale step (:func:`.optimize.minimize_posterior`).
         self.scale_pause = 0
         #: The caches of the latest warm-up phase, by what they depend on (:func:`.optimize._phase`).
@@ -132,7 +133,7 @@ class LikelihoodProblem:
         self._demo_rows = np.zeros(0, dtype=np.int64)
         self._demo_groups = _SourceGroups()
         #: The demonstrations' curvature block (:func:`.curvature.gauss_newton` reuses it near its theta).
-        self._demo_block: _curvature.DemonstrationBlock | None = None
+        self.demonstration_block: _curvature.DemonstrationBlock | None = None
         self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
         self.levels = np.zeros(0)
         self._star_level = np.zeros(0, dtype=np.int64)
@@ -264,11 +265,11 @@ class LikelihoodProblem:
         self._held = dict(counts)
         self._layout()
         if appended or rebuilt:
-            self._screen = None  # it has not classified the new rows
+            self.screen = None  # it has not classified the new rows
             self._evaluated = {}
             self.phase_caches = {}
         if rebuilt:
-            self._last_curvature = None
+            self.curvature_model = None
         return appended, rebuilt
 
     def _layout(self) -> None:
@@ -499,11 +500,11 @@ class LikelihoodProblem:
 
     def caches(self) -> tuple:
         """The curvature model and the screen (:meth:`restore_caches`)."""
-        return self._last_curvature, self._screen
+        return self.curvature_model, self.screen
 
     def restore_caches(self, caches: tuple | None) -> None:
         """Put back what :meth:`caches` returned (None: no model, no screen)."""
-        self._last_curvature, self._screen = caches or (None, None)
+        self.curvature_model, self.screen = caches or (None, None)
 
     # ------------------------------------------------------------------ evaluation (other modules)
     def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
@@ -514,7 +515,7 @@ class LikelihoodProblem:
         feedback.  A call ends where the next one starts, and its report evaluates there too
         (one pass over 1,000,000 items takes 0.35 s, more than a slice's budget).
         """
-        key = (self.n_items, self.l2, self.fixed.tobytes(), id(self.trusted), id(self._screen))
+        key = (self.n_items, self.l2, self.fixed.tobytes(), id(self.trusted), id(self.screen))
         last = self._evaluated.get(key)
         if last is not None and terms <= last[2] and np.array_equal(last[0], x):
             out = last[3]
@@ -522,7 +523,7 @@ class LikelihoodProblem:
             out = _objective.evaluate(self, x, terms=terms)
             # one point per context (the phases' and the problem's own); the references keep the
             # trusted masks and the screen alive, so that their ids in the key stay theirs
-            self._evaluated[key] = (x.copy(), (self.trusted, self._screen), terms, out)
+            self._evaluated[key] = (x.copy(), (self.trusted, self.screen), terms, out)
             while len(self._evaluated) > 3:
                 self._evaluated.pop(next(iter(self._evaluated)))
         return (out[0], out[1].copy(), *out[2:]) if terms else (out[0], out[1].copy())

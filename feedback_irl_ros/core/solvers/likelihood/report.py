@@ -216,7 +216,7 @@ def demonstration_gradients(
     Fisher block when it is at hand (built near ``x``, :mod:`.curvature`), else of one sweep at ``x``;
     for a source of rationality ``beta`` the max-ent policy's gradient times ``beta``.
     """
-    block = problem._demo_block
+    block = problem.demonstration_block
     theta = x[problem.sl_theta]
     if block is None or block.demonstrations != problem.n_trajectory_demos:
         choices = demonstrated_choices(problem.mdp, theta, problem.visits)
@@ -254,7 +254,7 @@ def violations(problem: LikelihoodProblem, theta: np.ndarray, eta: np.ndarray) -
     the working and the lapsed rows are looked at.
     """
     out = {"preference": 0.0, "star_rating": 0.0, "oracle": 0.0}
-    screen = problem._screen
+    screen = problem.screen
     if screen is not None and not screen.holds(
         theta, eta, screen.log_beta_pref, screen.log_beta_star
     ):

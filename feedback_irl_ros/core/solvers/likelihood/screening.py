@@ -122,7 +122,7 @@ def rescreen(
     """
     n_rows = problem.pref.shape[0] + problem.star.shape[0]
     if radii is None or n_rows < SCREEN_MIN_ROWS:
-        problem._screen = None
+        problem.screen = None
         return
     r_theta, r_eta, r_beta = (float(r) for r in radii)
     theta = x[problem.sl_theta]
@@ -166,7 +166,7 @@ def rescreen(
         star_lapsed = np.flatnonzero(outside)
         star_frozen[:, 0] = np.bincount(g[inside], minlength=qs.shape[0])
         star_frozen[:, 1] = np.bincount(g[outside], minlength=qs.shape[0])
-    problem._screen = Screen(
+    problem.screen = Screen(
         theta.copy(),
         eta.copy(),
         qp[:, 0].copy(),
@@ -187,7 +187,7 @@ def rescreen(
 
 def screen_at(problem: LikelihoodProblem, x: np.ndarray) -> Screen | None:
     """The screen if ``x`` is in its ball (then evaluations use its working rows), else None."""
-    screen = problem._screen
+    screen = problem.screen
     if screen is None:
         return None
     if screen.holds(
