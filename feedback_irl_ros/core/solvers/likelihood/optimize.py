@@ -10,7 +10,7 @@ after it.  :func:`without_lapses_first` solves a cold start with all feedback tr
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from scipy.special import logit, pdtrc  # pdtrc: poisson.sf without importing scipy.stats
@@ -29,6 +29,7 @@ __all__ = [
     "MAX_NOISE_STEP",
     "MAX_PREDICTOR_STEP",
     "SURPRISE_TAIL",
+    "PosteriorRun",
     "minimize_posterior",
     "model_step",
     "preconditioner",
@@ -104,6 +105,20 @@ def step_length(problem: LikelihoodProblem, x: np.ndarray, step: np.ndarray) -> 
     return max(reward, float(noise.max(initial=0.0)))
 
 
+class PosteriorRun(NamedTuple):
+    """How a run of :func:`minimize_posterior` ended (a tuple, so that it unpacks as one)."""
+
+    #: The final point (all variables).
+    x: np.ndarray
+    #: Quasi-Newton steps made.
+    steps: int
+    #: Why it stopped: ``converged``, ``iterations``, ``time``, ``callback``, ``stalled`` or ``numerical``.
+    reason: str
+    #: The largest gradient component of the reward weights and cut points, and of the noise parameters.
+    gradient_theta: float
+    gradient_noise: float
+
+
 def minimize_posterior(
     problem: LikelihoodProblem,
     x0: np.ndarray,
@@ -118,7 +133,7 @@ def minimize_posterior(
     iteration_offset: int = 0,
     step_tolerance: float | None = None,
     min_steps: int = 1,
-) -> tuple[np.ndarray, int, str, float, float]:
+) -> PosteriorRun:
     """Run L-BFGS on ``problem`` from ``x0`` in chunks of ``chunk`` steps.
 
     Returns ``(x, steps, reason, theta_residual, noise_residual)`` with reason one of
@@ -143,7 +158,7 @@ def minimize_posterior(
         problem.rescreen(x, radii)
     ev = problem.evaluate(x, terms=True)
     if not np.isfinite(ev[0]):
-        return x, 0, "numerical", np.inf, np.inf
+        return PosteriorRun(x, 0, "numerical", np.inf, np.inf)
     noise = slice(problem.sl_eta.stop, problem.size)
     reach = [0.0]  # how far the lowest cut point may move in one step (set per chunk)
 
@@ -199,11 +214,11 @@ def minimize_posterior(
         tol = eps_abs + eps_rel * max(scale, 1.0)
         r_theta, r_noise = residuals(grad)
         if max(r_theta, r_noise) <= tol and short_step(x, grad):
-            return x, steps, "converged", r_theta, r_noise
+            return PosteriorRun(x, steps, "converged", r_theta, r_noise)
         if steps >= max_steps:
-            return x, steps, "iterations", r_theta, r_noise
+            return PosteriorRun(x, steps, "iterations", r_theta, r_noise)
         if steps >= min_steps and should_stop():
-            return x, steps, "time", r_theta, r_noise
+            return PosteriorRun(x, steps, "time", r_theta, r_noise)
         if pause > 0:
             pause -= 1
             problem.scale_pause = pause
@@ -240,7 +255,7 @@ def minimize_posterior(
             accept=accept,
         )
         if not (np.all(np.isfinite(out.x)) and np.isfinite(out.fun)):
-            return x, steps, "numerical", r_theta, r_noise
+            return PosteriorRun(x, steps, "numerical", r_theta, r_noise)
         moved = out.iterations > 0
         if moved:  # a new screen around the new point, twice as wide as the chunk moved
             radii = screen_radii(problem, out.x, x, radii)
@@ -250,19 +265,19 @@ def minimize_posterior(
         ev = problem.evaluate(x, terms=True) if moved else ev
         r_theta, r_noise = residuals(ev[1])
         if callback is not None and moved and callback(iteration_offset + steps, r_noise, r_theta):
-            return x, steps, "callback", r_theta, r_noise
+            return PosteriorRun(x, steps, "callback", r_theta, r_noise)
         if not moved and not out.converged:
             if out.interrupted:
-                return x, steps, "time", r_theta, r_noise
+                return PosteriorRun(x, steps, "time", r_theta, r_noise)
             stalls += 1
             if (
                 stalls > 1
             ):  # a failed line search clears the memory; a second one in a row is final
-                return x, steps, "stalled", r_theta, r_noise
+                return PosteriorRun(x, steps, "stalled", r_theta, r_noise)
         else:
             stalls = 0
         if out.interrupted and not out.converged:
-            return x, steps, "time", r_theta, r_noise
+            return PosteriorRun(x, steps, "time", r_theta, r_noise)
 
 
 #: The reasons that cut a warm-up short (the call's bound, the callback): the next call goes on with it.
