@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -107,6 +108,10 @@ class SolverSettings:
         (:mod:`.likelihood`; there ``l2`` is the prior precision of ``theta`` and
         ``max_iterations`` / ``inner_iterations`` count quasi-Newton steps; the
         ADMM-only fields are ignored).
+    posterior : bool
+        Likelihood model: a converged result carries its Laplace posterior
+        (:class:`~.likelihood.posterior.LaplacePosterior`, for query suggestions); ignored by the
+        constraints model.
     """
 
     l2: float | None = None
@@ -126,6 +131,7 @@ class SolverSettings:
     lbfgs_memory: int = 20
     screening: bool = True
     model: str = "constraints"
+    posterior: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -378,6 +384,9 @@ class SolveResult:
     conflicts_total : int or None
         How many conflicts there are when ``conflicts`` lists only the first of them (the node's
         solver worker sends the most surprising ones); None: ``conflicts`` lists them all.
+    posterior : LaplacePosterior or None
+        Likelihood model, converged, with ``SolverSettings.posterior``: the Laplace posterior of the
+        solution (:mod:`.likelihood.posterior`; what query suggestions are scored under).
     """
 
     theta: np.ndarray
@@ -408,6 +417,7 @@ class SolveResult:
     continued: bool = False
     chain_converged: bool = False
     conflicts_total: int | None = None
+    posterior: Any = field(default=None, compare=False, repr=False)
 
     @property
     def n_conflicts(self) -> int:

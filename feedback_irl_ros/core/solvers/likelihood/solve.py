@@ -26,6 +26,7 @@ from .optimize import (
     trusting_answers_first,
     without_lapses_first,
 )
+from .posterior import laplace_posterior
 from .problem import LikelihoodProblem
 
 __all__ = ["MESSAGES", "REWARMUP_GROWTH", "RIVAL_SHARE", "LikelihoodSolver", "solve_likelihood"]
@@ -313,6 +314,7 @@ def solve_likelihood(
         appended_rows=appended,
         rebuilt=rebuilt,
         chain_converged=chain_converged,
+        posterior=laplace_posterior(problem, x) if settings.posterior and solution else None,
     )
 
 
