@@ -38,6 +38,15 @@
     # Highest accepted star rating (the lowest is 1); already accepted ratings are kept when it is
     # lowered.
     max_stars: 10
+    # Queries published on query_suggestions after every converged solution of the likelihood model,
+    # best first (docs/active-queries.md); 0 = no suggestions.
+    query_count: 10
+    # How suggested queries are scored: 'information_gain' (expected information gain about the
+    # reward, the default: docs/decisions) or 'volume_removal' (APReL's).
+    query_scorer: "information_gain"
+    # Seconds of query scoring per tick of the query timer (10 ticks a second, in a callback group of
+    # its own): scoring never holds up ingestion or the solver.
+    query_budget: 0.05
     # SQLite feedback store: 'default' = $XDG_DATA_HOME/feedback_irl_ros/<namespace>/<node
     # name>/feedback.sqlite3 (~/.local/share/..., one store per node), '' or 'none' = no store
     # (nothing survives a restart), else a path. A store that another running learner holds is

@@ -4,6 +4,8 @@ Commands
 --------
 learn MDP FEEDBACK --out RESULT.npz
     Offline learning (no ROS) from a JSONL feedback file or a rosbag2 bag.
+suggest MDP FEEDBACK [--k 10] [--out QUERIES.json]
+    The queries the operator should answer next (the query_suggestions JSON), no ROS.
 example [--out DIR]
     Offline example on the built-in 8x8 gridworld: writes an MDP, a JSONL file of
     synthetic feedback of all four kinds, learns from it and reports the error.
@@ -118,6 +120,79 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     return 0 if result.success else 1
 
 
+def _cmd_suggest(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .core.queries import SuggestionSettings, suggest_queries
+    from .core.solvers import SolveStatus
+    from .io.messages import FeedbackFileError, MessageError
+    from .io.queries import encode_suggestions, parse_query_candidates
+    from .offline import learn, load_feedback, load_mdp_spec
+
+    if args.model != "likelihood":
+        print("error: --model: suggestions need the likelihood model's posterior", file=sys.stderr)
+        return 2
+    try:
+        mdp = load_mdp_spec(args.mdp)
+        base = _settings(args)
+        query_settings = SuggestionSettings(
+            k=args.k,
+            scorer=args.scorer,
+            kinds=tuple(args.kinds),
+            pool=args.pool,
+            segment_length=args.segment_length,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    station = []
+    if args.candidates:
+        try:
+            station = parse_query_candidates(Path(args.candidates).read_bytes(), mdp)
+        except OSError as exc:
+            print(f"error: {args.candidates}: {exc}", file=sys.stderr)
+            return 2
+        except MessageError as exc:
+            print(f"error: {args.candidates}: {exc}", file=sys.stderr)
+            return 2
+    try:
+        loaded = load_feedback(
+            args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid
+        )
+    except FeedbackFileError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: {args.feedback}: {exc}", file=sys.stderr)
+        return 2
+    for where, reason in loaded.rejected:
+        print(f"rejected: {where}: {reason}", file=sys.stderr)
+    import dataclasses
+
+    result = learn(mdp, loaded.items, dataclasses.replace(base, posterior=True))
+    if result.posterior is None:
+        print(
+            f"error: the solve did not converge ({SolveStatus(result.status).name}: "
+            f"{result.message}); no posterior to score queries under",
+            file=sys.stderr,
+        )
+        return 1
+    rng = np.random.default_rng(args.seed)
+    out = suggest_queries(mdp, result.posterior, query_settings, rng, station_segments=station)
+    text = encode_suggestions(out)
+    if args.out in (None, "-"):
+        print(text)
+    else:
+        Path(args.out).write_text(text + "\n")
+        print(
+            f"{len(out.queries)} queries from {out.candidates} candidates over "
+            f"{out.feedback_items} feedback items ({out.scorer}, {out.seconds:.2f} s of scoring)",
+            file=sys.stderr,
+        )
+        print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
 def _cmd_example(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -225,6 +300,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")
     _solver_arguments(p)
     p.set_defaults(func=_cmd_learn)
+    q = sub.add_parser("suggest", help="the queries to ask next (query_suggestions JSON), no ROS")
+    q.add_argument("mdp", help="MDP .npz file, or gridworld:N")
+    q.add_argument(
+        "feedback", help="JSONL file ({kind, message} per line) or rosbag2 bag directory / .mcap"
+    )
+    q.add_argument("--out", default=None, help="QUERIES.json (default: standard output)")
+    q.add_argument("--k", type=int, default=10, help="queries in the batch (default 10)")
+    q.add_argument(
+        "--scorer",
+        choices=("information_gain", "volume_removal"),
+        default="information_gain",
+        help="expected information gain (default) or APReL's volume removal",
+    )
+    q.add_argument(
+        "--kinds",
+        nargs="+",
+        choices=("preference", "star_rating"),
+        default=["preference", "star_rating"],
+        help="query kinds to suggest (ratings need two star levels in the feedback)",
+    )
+    q.add_argument("--pool", type=int, default=120, help="segments sampled from the policies")
+    q.add_argument("--segment-length", type=int, default=None, help="steps (default the horizon)")
+    q.add_argument("--candidates", default=None, help="a query_candidates JSON file of a station")
+    q.add_argument("--seed", type=int, default=None, help="seed of the candidate sampling")
+    q.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")
+    _solver_arguments(q)
+    q.set_defaults(func=_cmd_suggest)
     e = sub.add_parser("example", help="offline example on the built-in gridworld")
     e.add_argument("--out", default="out/example")
     e.add_argument("--size", type=int, default=8)

@@ -262,6 +262,12 @@ class ParsedMessage:
     stamp: float | None
     message: dict = dc_field(repr=False, compare=False)
 
+    @property
+    def query_id(self) -> str | None:
+        """The suggested query this message answers (``"query_id"``), if any."""
+        value = self.message.get("query_id") if isinstance(self.message, dict) else None
+        return value if isinstance(value, str) else None
+
 
 # ----------------------------------------------------------------------------- decoding
 def _reject_constant(token: str) -> Any:

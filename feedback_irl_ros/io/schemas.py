@@ -50,6 +50,7 @@ from referencing.jsonschema import DRAFT202012
 
 __all__ = [
     "KIND_SCHEMA_FILES",
+    "QUERY_SCHEMA_FILES",
     "SCHEMA_FILES",
     "SEGMENT_SCHEMA_FILE",
     "SchemaNotFoundError",
@@ -70,8 +71,17 @@ KIND_SCHEMA_FILES: dict[str, str] = {
 }
 #: The shared segment definition ``$ref``-ed by every kind's schema.
 SEGMENT_SCHEMA_FILE = "segment.schema.json"
+#: Schema files of the active-query messages: the learner's suggestions and a station's candidates.
+QUERY_SCHEMA_FILES: dict[str, str] = {
+    "query_suggestions": "query_suggestions.schema.json",
+    "query_candidates": "query_candidates.schema.json",
+}
 #: Every schema file the package ships.
-SCHEMA_FILES: tuple[str, ...] = (SEGMENT_SCHEMA_FILE, *KIND_SCHEMA_FILES.values())
+SCHEMA_FILES: tuple[str, ...] = (
+    SEGMENT_SCHEMA_FILE,
+    *KIND_SCHEMA_FILES.values(),
+    *QUERY_SCHEMA_FILES.values(),
+)
 
 _PACKAGE = "feedback_irl_ros"
 
@@ -156,7 +166,7 @@ def load_schema(kind_or_file: str) -> dict[str, Any]:
     KeyError
         Unknown kind or file name.
     """
-    name = KIND_SCHEMA_FILES.get(kind_or_file, kind_or_file)
+    name = {**KIND_SCHEMA_FILES, **QUERY_SCHEMA_FILES}.get(kind_or_file, kind_or_file)
     if name not in SCHEMA_FILES:
         raise KeyError(
             f"unknown schema {kind_or_file!r}; expected one of {sorted(KIND_SCHEMA_FILES)} "
@@ -334,7 +344,8 @@ def _bundle(node: Any, resolver: Any, depth: int = 0) -> Any:
 
 @functools.cache
 def get_validator(kind: str) -> Validator:
-    """The compiled, cached validator of a feedback kind's schema.
+    """The compiled, cached validator of a feedback kind's schema (or of ``query_suggestions`` /
+    ``query_candidates``).
 
     Every shipped schema is checked against its meta-schema once, here.  The
     validator runs on a bundled copy of the schema (see :func:`_bundle`), using
@@ -351,13 +362,12 @@ def get_validator(kind: str) -> Validator:
     referencing.exceptions.Unresolvable
         A ``$ref`` names a schema that is not shipped (never fetched remotely).
     """
-    if kind not in KIND_SCHEMA_FILES:
-        raise KeyError(
-            f"unknown feedback kind {kind!r}; expected one of {sorted(KIND_SCHEMA_FILES)}"
-        )
-    schema = _load_file(KIND_SCHEMA_FILES[kind])
+    files = {**KIND_SCHEMA_FILES, **QUERY_SCHEMA_FILES}
+    if kind not in files:
+        raise KeyError(f"unknown feedback kind {kind!r}; expected one of {sorted(files)}")
+    schema = _load_file(files[kind])
     base = validators.validator_for(schema)
-    for name in (SEGMENT_SCHEMA_FILE, KIND_SCHEMA_FILES[kind]):
+    for name in (SEGMENT_SCHEMA_FILE, files[kind]):
         validators.validator_for(_load_file(name)).check_schema(_load_file(name))
     registry = schema_registry()
     bundled = _bundle(schema, registry.resolver(schema["$id"]))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ..core.queries import DEFAULT_SCORER, SCORERS
 from ..core.solvers import DEFAULT_MODEL, SolverSettings
 
 __all__ = ["LearnerConfig"]
@@ -29,14 +30,35 @@ class LearnerConfig:
         Highest accepted star rating.
     solve_period : float
         Seconds between solver ticks (the lag warning's unit, :data:`LAG_WARN_PERIODS`).
+    query_count : int
+        Queries suggested after every converged solution of the likelihood model (0: none).
+    query_scorer : str
+        ``information_gain`` or ``volume_removal`` (:mod:`~feedback_irl_ros.core.queries`).
+    query_budget : float
+        Seconds of query scoring per tick of the node's query timer.
     """
 
     settings: SolverSettings = field(default_factory=lambda: SolverSettings(model=DEFAULT_MODEL))
     solve_time_budget: float = 0.5
     max_stars: int = 10
     solve_period: float = 1.0
+    query_count: int = 10
+    query_scorer: str = DEFAULT_SCORER
+    query_budget: float = 0.05
 
     def __post_init__(self) -> None:
+        if isinstance(self.query_count, bool) or not isinstance(self.query_count, int):
+            raise ValueError(f"query_count: must be an integer >= 0, got {self.query_count!r}")
+        if self.query_count < 0:
+            raise ValueError(f"query_count: must be an integer >= 0, got {self.query_count!r}")
+        if self.query_scorer not in SCORERS:
+            raise ValueError(
+                f"query_scorer: must be one of {', '.join(SCORERS)}, got {self.query_scorer!r}"
+            )
+        if not (math.isfinite(self.query_budget) and self.query_budget > 0):
+            raise ValueError(
+                f"query_budget: must be a finite number > 0, got {self.query_budget!r}"
+            )
         if not (math.isfinite(self.solve_time_budget) and self.solve_time_budget > 0):
             raise ValueError(
                 f"solve_time_budget: must be a finite number > 0, got {self.solve_time_budget!r}"

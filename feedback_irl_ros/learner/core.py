@@ -22,6 +22,7 @@ only moves messages between DDS and this class.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -32,7 +33,8 @@ import numpy as np
 from ..core.feedback import KINDS, FeedbackError, FeedbackSet
 from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
-from ..core.solvers import SolveResult, SolverState, SolveStatus
+from ..core.queries import SuggestionSettings
+from ..core.solvers import SolveResult, SolverSettings, SolverState, SolveStatus
 from ..io.messages import TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message
 from ..io.reduced import encode_item
 from ..io.schemas import get_validator
@@ -40,6 +42,7 @@ from ..io.store import FeedbackStore, StoreError
 from . import status as reporting
 from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
 from .config import LearnerConfig
+from .queries import QueryBook
 from .reload import checkpoint_state, load_checkpoint, preview_checkpoint, replay_store
 from .reports import IngestReport, Rejection, ReloadReport, SliceOutcome
 from .status import LAG_WARN_PERIODS, finite
@@ -134,6 +137,7 @@ class LearnerCore:
         self._saved_upto: int | None = None  # the store position of the last checkpoint saved
         self._checkpoint_published = False  # handed to reload's on_checkpoint
         self._slice_seconds = 0.0
+        self.queries = QueryBook(mdp)
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -321,6 +325,20 @@ class LearnerCore:
                 buckets.popleft()
         self._version += 1
 
+    def offer_candidates(self, text: str | bytes) -> int:
+        """Take a station's ``query_candidates`` message; returns the segments it offers.
+
+        Raises
+        ------
+        MessageError
+            Not of the schema, or a segment that does not fit the MDP.
+        """
+        from ..io.queries import parse_query_candidates
+
+        segments = parse_query_candidates(text, self.mdp)
+        self.queries.set_candidates(segments[0].source if segments else None, segments)
+        return len(segments)
+
     def ingest(self, kind: str, messages: Sequence[tuple[str, int]]) -> IngestReport:
         """Validate, de-duplicate, store and add a burst of messages of one kind.
 
@@ -405,6 +423,7 @@ class LearnerCore:
                 fresh = kept
             elif fresh:
                 self._last_seq += len(fresh)
+            answers: list[str] = []
             for parsed, text, _ in fresh:
                 try:
                     self._feedback.add(parsed.item)
@@ -417,6 +436,10 @@ class LearnerCore:
                     self._seen_ids.add(parsed.item_id)
                 self._unsent.append(parsed.item)
                 accepted += 1
+                if parsed.query_id is not None:
+                    answers.append(parsed.query_id)
+            if answers:
+                self.queries.note_answers(answers)
             if accepted:
                 self._note_accepted()
             self._duplicates += duplicates
@@ -503,7 +526,12 @@ class LearnerCore:
         t0 = time.perf_counter()
         try:
             result, policy = self.solver.run(
-                snapshot, new_items, n_items, config.settings, state, config.solve_time_budget
+                snapshot,
+                new_items,
+                n_items,
+                self._slice_settings(config),
+                state,
+                config.solve_time_budget,
             )
             self._slice_seconds = time.perf_counter() - t0
         except (
@@ -549,6 +577,11 @@ class LearnerCore:
             self._save_checkpoint(result, counts, upto_seq, config)
         if publish:
             self._mark_published(theta, n_items)
+            if result.posterior is not None and config.query_count > 0:
+                self.queries.start(
+                    result.posterior,
+                    SuggestionSettings(k=config.query_count, scorer=config.query_scorer),
+                )
         return SliceOutcome(
             result,
             publish,
@@ -558,6 +591,15 @@ class LearnerCore:
             None,
             reporting.slice_summary(result, n_items, warm, publish),
         )
+
+    @staticmethod
+    def _slice_settings(config: LearnerConfig) -> SolverSettings:
+        """The settings of a slice: a converged likelihood result brings its posterior when queries
+        are suggested (:mod:`.queries`)."""
+        wanted = config.query_count > 0 and config.settings.model == "likelihood"
+        if wanted == config.settings.posterior:
+            return config.settings
+        return dataclasses.replace(config.settings, posterior=wanted)
 
     def _failure(
         self,
@@ -740,6 +782,7 @@ class LearnerCore:
                 "published": dict(self._published),
                 "lag": self._lag(sum(counts.values())),
                 "last_error": self._last_error,
+                "queries": self.queries.status(),
             }
         return out
 

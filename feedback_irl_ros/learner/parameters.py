@@ -52,6 +52,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from ..core.queries import DEFAULT_SCORER, SCORERS
 from ..core.solvers import DEFAULT_MODEL, MODEL_L2, MODELS, SolverSettings
 from .config import LearnerConfig
 
@@ -330,6 +331,32 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         high=1000,
     ),
     ParameterSpec(
+        "query_count",
+        "integer",
+        10,
+        "Queries published on query_suggestions after every converged solution of the likelihood "
+        "model, best first (docs/active-queries.md); 0 = no suggestions.",
+        low=0,
+        high=1000,
+    ),
+    ParameterSpec(
+        "query_scorer",
+        "string",
+        DEFAULT_SCORER,
+        "How suggested queries are scored: 'information_gain' (expected information gain about the "
+        "reward, the default: docs/decisions) or 'volume_removal' (APReL's).",
+        choices=SCORERS,
+    ),
+    ParameterSpec(
+        "query_budget",
+        "double",
+        0.05,
+        "Seconds of query scoring per tick of the query timer (10 ticks a second, in a callback "
+        "group of its own): scoring never holds up ingestion or the solver.",
+        low=0.001,
+        high=10.0,
+    ),
+    ParameterSpec(
         "store_path",
         "string",
         "default",
@@ -364,7 +391,7 @@ PARAMETERS: Mapping[str, ParameterSpec] = {spec.name: spec for spec in LEARNER_P
 #: The parameters a :class:`~.config.LearnerConfig` is made of (the numbers, and the model).
 CONFIG_PARAMETERS: tuple[str, ...] = tuple(
     spec.name for spec in LEARNER_PARAMETERS if spec.type in ("double", "integer")
-) + ("model",)
+) + ("model", "query_scorer")
 
 _SOLVER_PARAMETERS = ("l2", "rho", "multiplier_cap", "eps_abs", "eps_rel")
 
@@ -385,6 +412,9 @@ def config_from_parameters(values: Mapping[str, Any]) -> LearnerConfig:
         solve_time_budget=float(values["solve_time_budget"]),
         max_stars=int(values["max_stars"]),
         solve_period=float(values["solve_period"]),
+        query_count=int(values["query_count"]),
+        query_scorer=str(values["query_scorer"]),
+        query_budget=float(values["query_budget"]),
     )
 
 

@@ -3,7 +3,9 @@
 :class:`LearnerNode` moves messages between DDS and a
 :class:`~feedback_irl_ros.learner.core.LearnerCore`: four raw ``std_msgs/String``
 subscriptions, the latched ``reward_weights`` / ``policy`` / ``learner_status``
-publishers, ``feedback/rejected``, ``/diagnostics``, the ``~/solve_now``
+publishers, ``feedback/rejected``, ``/diagnostics``, the latched
+``query_suggestions`` and the ``query_candidates`` subscription (active queries, scored
+in bounded ticks of a *queries* group of their own), the ``~/solve_now``
 service, the parameters (declared from the one table,
 :data:`~feedback_irl_ros.learner.parameters.LEARNER_PARAMETERS`), the optional
 rosbag2 recording, and an orderly shutdown.  :func:`main` is the ``learner``
@@ -63,7 +65,8 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from ..io.bag import BagWriter, TopicInfo
-from ..io.messages import TOPIC_FOR_KIND
+from ..io.messages import TOPIC_FOR_KIND, MessageError
+from ..io.queries import encode_suggestions
 from ..learner.config import LearnerConfig
 from ..learner.core import MAX_BATCH, LearnerCore
 from ..learner.parameters import (
@@ -95,6 +98,8 @@ __all__ = ["NODE_NAME", "LearnerNode", "main", "parameter_descriptor"]
 
 #: Default node name.
 NODE_NAME = "feedback_irl"
+#: Seconds between ticks of the query timer (each scores for at most ``query_budget`` seconds).
+QUERY_TICK = 0.1
 
 
 def parameter_descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -194,6 +199,8 @@ class LearnerNode(Node):
                 "learner_status",
                 "feedback/rejected",
                 "/diagnostics",
+                "query_suggestions",
+                "query_candidates",
             ]
         }
         # the outputs first: a restart publishes its checkpointed weights before the store is
@@ -208,6 +215,7 @@ class LearnerNode(Node):
             "/diagnostics": self.create_publisher(
                 DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS
             ),
+            "query_suggestions": self.create_publisher(String, "query_suggestions", LATCHED_QOS),
         }
         self._core = self._build_core()
         try:
@@ -215,6 +223,7 @@ class LearnerNode(Node):
                 "ingest": MutuallyExclusiveCallbackGroup(),
                 "solver": MutuallyExclusiveCallbackGroup(),
                 "housekeeping": MutuallyExclusiveCallbackGroup(),
+                "queries": MutuallyExclusiveCallbackGroup(),
             }
             self._start_recording()
             if self._early_outputs is not None and self._bag is not None:
@@ -232,6 +241,16 @@ class LearnerNode(Node):
                     callback_group=self._groups["ingest"],
                     raw=True,
                 )
+            self._subs["query_candidates"] = self.create_subscription(
+                String,
+                "query_candidates",
+                self._on_query_candidates,
+                FEEDBACK_QOS,
+                callback_group=self._groups["ingest"],
+            )
+            self._query_timer = self.create_timer(
+                QUERY_TICK, self._on_query_tick, callback_group=self._groups["queries"]
+            )
             self._solve_timer = self.create_timer(
                 self._param("solve_period"),
                 self._on_solve_tick,
@@ -468,6 +487,37 @@ class LearnerNode(Node):
             self.get_logger().debug(outcome.summary)
         self._publish_status(force=True)
         return outcome
+
+    def _on_query_candidates(self, msg: String) -> None:
+        with self._busy() as ok:
+            if not ok:
+                return
+            try:
+                n = self._core.offer_candidates(msg.data)
+                self.get_logger().info(f"{n} query candidates offered", throttle_duration_sec=5.0)
+            except MessageError as exc:
+                topic = self._topics["query_candidates"]
+                rejection = Rejection.of("query_candidates", msg.data, exc.field, exc.reason)
+                self._publish(
+                    "feedback/rejected", String(data=json.dumps(rejection.as_dict(topic)))
+                )
+                self._warn_rejection(topic, rejection)
+
+    def _on_query_tick(self) -> None:
+        """Advance the suggestion round by at most ``query_budget`` seconds; publish a finished one."""
+        with self._busy() as ok:
+            if not ok or not self._core.queries.pending:
+                return
+            try:
+                batch = self._core.queries.step(self._core.config.query_budget)
+                if batch is not None:
+                    self._publish("query_suggestions", String(data=encode_suggestions(batch)))
+                    self._publish_status(force=True)
+            except Exception as exc:
+                self.get_logger().error(
+                    f"query suggestions failed: {type(exc).__name__}: {exc}",
+                    throttle_duration_sec=10.0,
+                )
 
     def _on_status_tick(self) -> None:
         with self._busy() as ok:

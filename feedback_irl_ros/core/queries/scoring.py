@@ -25,12 +25,12 @@ sample of :data:`RATING_DRAWS` points.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import expit, ndtri
-from scipy.stats import qmc
 
 from ..solvers.likelihood.posterior import LaplacePosterior, SourceNoise
 from ..solvers.likelihood.predictive import expected_sigmoid
@@ -171,8 +171,13 @@ def score_pairs(
     return QueryScores(gain, 1.0 - (probabilities**2).sum(axis=1), probabilities)
 
 
+@functools.cache
 def _sobol_normals(dim: int, n: int = RATING_DRAWS) -> np.ndarray:
     """``(n, dim)`` standard normal points: a scrambled Sobol sample (fixed seed) through ``ndtri``."""
+    from scipy.stats import (
+        qmc,
+    )  # local: scipy.stats takes 0.5 s to import, the node's start pays it
+
     u = qmc.Sobol(d=dim, scramble=True, seed=0x5C0E).random(n)
     return ndtri(np.clip(u, 1e-12, 1.0 - 1e-12))
 

@@ -10,6 +10,7 @@ topic (``msg_schemas/query_suggestions.schema.json``).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -217,6 +218,8 @@ class SuggestionJob:
             pass
         finally:
             self.seconds += time.perf_counter() - start
+        if self.result is not None and self.result.seconds != self.seconds:
+            self.result = dataclasses.replace(self.result, seconds=self.seconds)
         return self.done
 
     def _run(self) -> Iterator[None]:
