@@ -142,6 +142,15 @@ PARAMETERS: dict[str, tuple[Any, ParameterDescriptor, str]] = {
         ),
         "integer",
     ),
+    "answer_suggestions": (
+        False,
+        ParameterDescriptor(
+            description="Answer the learner's query_suggestions (each query once, with "
+            "contradiction_fraction wrong answers) instead of inventing preferences and ratings; "
+            "preference_rate and star_rating_rate then bound the answers per second"
+        ),
+        "bool",
+    ),
     "wait_for_learner": (
         True,
         ParameterDescriptor(
@@ -217,6 +226,16 @@ class OperatorSimNode(Node):
             LATCHED_QOS,
             callback_group=self._group,
         )
+        self._queries: list[dict] = []  # the latest suggestions not answered yet
+        self._answered_ids: set[str] = set()
+        self.answered = 0
+        self.create_subscription(
+            String,
+            "query_suggestions",
+            self._on_suggestions,
+            LATCHED_QOS,
+            callback_group=self._group,
+        )
         self._last_tick = time.monotonic()
         self.create_timer(_TICK, self._on_tick, callback_group=self._group)
         self.add_post_set_parameters_callback(self._apply)
@@ -284,6 +303,11 @@ class OperatorSimNode(Node):
                     n = min(n, limit - self._total)
                 if n <= 0:
                     continue
+                if self._param("answer_suggestions") and kind in ("preference", "star_rating"):
+                    n = self._answer_queries(kind, n)
+                    self._tokens[kind] -= n
+                    self._total += n
+                    continue
                 self._tokens[kind] -= n
                 for text in self.generator.make(kind, n):
                     self._pubs[kind].publish(String(data=text))
@@ -293,6 +317,33 @@ class OperatorSimNode(Node):
                 f"generating feedback failed: {type(exc).__name__}: {exc}",
                 throttle_duration_sec=5.0,
             )
+
+    def _on_suggestions(self, msg: String) -> None:
+        try:
+            doc = json.loads(msg.data)
+            queries = [q for q in doc["queries"] if q["id"] not in self._answered_ids]
+        except (ValueError, KeyError, TypeError) as exc:
+            self.get_logger().warn(
+                f"cannot read query_suggestions: {exc}", throttle_duration_sec=10.0
+            )
+            return
+        self._queries = queries
+
+    def _answer_queries(self, kind: str, n: int) -> int:
+        """Answer up to ``n`` pending queries of ``kind``, best first; returns how many."""
+        done = 0
+        for query in [q for q in self._queries if q.get("kind") == kind][:n]:
+            self._queries.remove(query)
+            self._answered_ids.add(query["id"])
+            try:
+                answer_kind, text = self.generator.answer(query)
+            except (ValueError, KeyError) as exc:
+                self.get_logger().warn(f"cannot answer a query: {exc}", throttle_duration_sec=10.0)
+                continue
+            self._pubs[answer_kind].publish(String(data=text))
+            self.answered += 1
+            done += 1
+        return done
 
     def _on_policy(self, msg: Any) -> None:
         try:
@@ -312,6 +363,7 @@ class OperatorSimNode(Node):
             "sent": dict(self.generator.sent),
             "sent_total": sum(self.generator.sent.values()),
             "contradictory": self.generator.contradictory,
+            "answered_queries": self.answered,
         }
         self._eval_pub.publish(String(data=json.dumps(report)))
         self.get_logger().info(

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from ..core.feedback import KINDS
+from ..core.feedback import KINDS, SparseCounts, segment_feature_counts
 from ..core.gridworld import random_state_reward
 from ..core.mdp import MDP
 from ..core.sampling import Trajectory
@@ -181,6 +181,51 @@ class FeedbackGenerator:
                 )
             )
         return out
+
+    def answer(self, query: dict[str, Any]) -> tuple[str, str]:
+        """The answer to a suggested query (an entry of ``query_suggestions``), with ``query_id``.
+
+        A preference puts the segment of higher true return first, a rating rates it on the
+        station's scale; a fraction ``contradiction_fraction`` of the answers is wrong on purpose,
+        as for the station's own queries.  Returns ``(kind, message text)``.
+
+        Raises
+        ------
+        ValueError
+            A query of another kind, or whose segments do not fit the MDP.
+        """
+        kind = query.get("kind")
+        segments = query.get("segments") or []
+        values = [self._true_return(seg) for seg in segments]
+        meta = {**self._meta(str(kind)), "query_id": str(query["id"])}
+        if kind == "preference" and len(values) == 2:
+            first = values[0] >= values[1]
+            if self._contradict():
+                first = not first
+            preferred, rejected = (
+                (segments[0], segments[1]) if first else (segments[1], segments[0])
+            )
+            body = {"preferred": preferred, "rejected": rejected, **meta}
+            return "preference", encode_message("preference", body)
+        if kind == "star_rating" and len(values) == 1:
+            stars = int(self.scale.stars(values[0]))
+            if self._contradict():
+                stars = self.labeller.wrong_star_rating(stars, self.scale, self.rng)
+            body = {"segment": segments[0], "stars": stars, **meta}
+            return "star_rating", encode_message("star_rating", body)
+        raise ValueError(f"query {query.get('id')!r}: cannot answer a {kind!r} query")
+
+    def _true_return(self, segment: dict[str, Any]) -> float:
+        """True return of a segment in message form."""
+        if "feature_counts" in segment:
+            counts = segment["feature_counts"]
+            if isinstance(counts, dict):
+                sparse = SparseCounts.from_pairs(counts["indices"], counts["values"])
+                return sparse.dot(self.theta)
+            return float(np.asarray(counts, dtype=float) @ self.theta)
+        return segment_feature_counts(self.mdp, segment["states"], segment["actions"]).dot(
+            self.theta
+        )
 
     def make(self, kind: str, n: int) -> list[str]:
         """``n`` messages of ``kind``."""
