@@ -169,6 +169,91 @@ def run(
     return doc
 
 
+def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3) -> dict:
+    """The learner's suggestion round as the node runs it, without DDS.
+
+    A :class:`~feedback_irl_ros.learner.core.LearnerCore` (solver in the calling thread) learns
+    from 2 demonstrations and ``n_preferences`` preferences; then the round that its converged
+    solution starts is advanced as the node's query timer does (a tick every ``QUERY_TICK``
+    seconds, ``budget`` seconds of scoring each).  Reported: the ticks until the batch and the
+    latency they make, the longest tick, and the ingest rate of preference messages (parse, check,
+    append; no store) while a round is being scored in another thread, against the rate without.
+    """
+    import threading
+
+    from feedback_irl_ros.core import gridworld
+    from feedback_irl_ros.learner import LearnerConfig, LearnerCore
+    from feedback_irl_ros.nodes.learner_node import QUERY_TICK
+    from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
+
+    mdp = gridworld(n)
+    gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed))
+    config = LearnerConfig(solve_time_budget=600.0, query_count=K, query_budget=budget)
+    core = LearnerCore(mdp, config)
+    now = time.time_ns()
+    core.ingest("demonstration", [(t, now) for t in gen.make("demonstration", 2)])
+    core.ingest("preference", [(t, now) for t in gen.make("preference", n_preferences)])
+    t0 = time.perf_counter()
+    outcome = core.solve_step()
+    while outcome is not None and not outcome.converged:
+        outcome = core.solve_step()
+    solve_seconds = time.perf_counter() - t0
+    posterior = core.queries._job.posterior if core.queries._job is not None else None
+    assert posterior is not None, "the solve did not converge"
+
+    def round_by_ticks(stop: threading.Event | None = None) -> tuple[int, float]:
+        ticks, longest = 0, 0.0
+        while True:
+            start = time.perf_counter()
+            done = core.queries.step(budget) is not None
+            took = time.perf_counter() - start
+            ticks, longest = ticks + 1, max(longest, took)
+            if done or (stop is not None and stop.is_set()):
+                return ticks, longest
+            time.sleep(max(0.0, QUERY_TICK - took))
+
+    ticks, longest = round_by_ticks()
+    messages = [(t, now) for t in gen.make("preference", 3000)]
+
+    def ingest_rate(chunk: list) -> float:
+        start = time.perf_counter()
+        for i in range(0, len(chunk), 50):
+            core.ingest("preference", chunk[i : i + 50])
+        return len(chunk) / (time.perf_counter() - start)
+
+    idle_rate = ingest_rate(messages[:1500])
+    settings = SuggestionSettings(k=K, scorer=config.query_scorer)
+    stop = threading.Event()
+    scored: list = []
+
+    def scorer() -> None:
+        while not stop.is_set():  # rounds back to back, as if solutions came without pause
+            core.queries.start(posterior, settings)
+            scored.append(round_by_ticks(stop))
+
+    thread = threading.Thread(target=scorer, daemon=True)
+    thread.start()
+    time.sleep(QUERY_TICK)
+    busy_rate = ingest_rate(messages[1500:])
+    stop.set()
+    thread.join()
+    core.close()
+    return {
+        "grid": f"{n}x{n}",
+        "feedback_items": 2 + n_preferences,
+        "solve_seconds": solve_seconds,
+        "budget": budget,
+        "tick": QUERY_TICK,
+        "ticks_to_batch": ticks,
+        "latency_seconds": ticks * QUERY_TICK,
+        "longest_tick_seconds": longest,
+        "round_cpu_seconds": core.queries.last_seconds,
+        "ingest_per_second_idle": idle_rate,
+        "ingest_per_second_scoring": busy_rate,
+        "rounds_during_ingest": len(scored),
+    }
+
+
 def plot(doc: dict, figdir: Path = FIGURES) -> Path:
     """Error against answered queries, one panel per size and noise level, 2-sigma bands."""
     plt = matplotlib_pyplot()
@@ -199,7 +284,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-plot", action="store_true")
     parser.add_argument("--sizes", type=int, nargs="+", help="grid sizes (default 8 16)")
     parser.add_argument("--plot-only", nargs="+", type=Path, help="plot these results files")
+    parser.add_argument(
+        "--node", action="store_true", help="the node's suggestion rounds at 8x8 and 32x32"
+    )
     args = parser.parse_args(argv)
+    if args.node:
+        sizes = [(8, 100)] if args.quick else [(8, 100), (32, 300)]
+        rows = [node_timing(n, m) for n, m in sizes]
+        for row in rows:
+            print(
+                json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
+            )
+        path = RESULTS / f"active_queries_node{'_quick' if args.quick else ''}.json"
+        path.write_text(json.dumps(rows, indent=1))
+        print(f"wrote {path}")
+        return 0
     if args.plot_only:
         merged: dict = {"mode": "full", "cells": {}}
         for p in args.plot_only:

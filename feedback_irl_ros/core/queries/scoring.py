@@ -38,8 +38,10 @@ from ..solvers.likelihood.predictive import expected_sigmoid
 __all__ = [
     "PRIOR_NOISE",
     "RATING_DRAWS",
+    "PairMoments",
     "QueryScores",
     "entropy_bits",
+    "pair_moments",
     "score_pairs",
     "score_ratings",
 ]
@@ -126,12 +128,52 @@ def _noise(post: LaplacePosterior, kind: str, source: str | None) -> SourceNoise
     return post.source_noise(kind, source) or PRIOR_NOISE
 
 
+@dataclass(frozen=True)
+class PairMoments:
+    """What every pair of a pool shares: each segment's reward and the posterior covariance of the
+    segments' predictor gradients (``z`` of a pair is linear in them: ``g_a - g_b``)."""
+
+    rewards: np.ndarray  # (N,)
+    covariance: np.ndarray  # (N, N)
+    noise: SourceNoise
+
+
+def pair_moments(
+    post: LaplacePosterior,
+    counts: np.ndarray,
+    source: str | None = None,
+    gram: np.ndarray | None = None,
+) -> PairMoments:
+    """The :class:`PairMoments` of a pool of segments for the asking station ``source``.
+
+    ``gram``: ``counts @ cov_theta @ counts.T`` when the caller has it (then this costs ``N K``, not
+    a product with the covariance): a gradient is ``beta (phi, r)`` over ``theta`` and the station's
+    ``log beta``, so its covariance is ``beta^2 (gram + r c' + c r' + var r r')`` with ``c`` the
+    segments' covariance with ``log beta``.
+    """
+    noise = _noise(post, "preference", source)
+    cov = post.covariance()
+    k = post.n_features
+    r = counts @ post.theta
+    if gram is None:
+        gram = counts @ cov[:k, :k] @ counts.T
+    v = noise.beta**2 * gram
+    if noise.index >= 0:
+        c = counts @ cov[:k, noise.index]
+        v = v + noise.beta**2 * (
+            np.outer(r, c) + np.outer(c, r) + cov[noise.index, noise.index] * np.outer(r, r)
+        )
+    return PairMoments(r, v, noise)
+
+
 def score_pairs(
     post: LaplacePosterior,
     counts: np.ndarray,
     first: np.ndarray,
     second: np.ndarray,
     source: str | None = None,
+    *,
+    moments: PairMoments | None = None,
 ) -> QueryScores:
     """Scores of the preference queries ``counts[first[q]]`` against ``counts[second[q]]``.
 
@@ -143,21 +185,15 @@ def score_pairs(
         The segments of each pair.
     source : str, optional
         The asking station (its ``beta`` and ``eps``); default the station with most answers.
+    moments : PairMoments, optional
+        :func:`pair_moments` of ``counts`` and ``source``, when the caller scores the pool in chunks.
     """
     first, second = np.asarray(first, np.int64), np.asarray(second, np.int64)
-    noise = _noise(post, "preference", source)
-    beta, eps = noise.beta, noise.eps
-    cov = post.covariance()
-    k = post.n_features
-    r = counts @ post.theta
-    used = np.union1d(first, second)
-    grad = np.zeros((used.size, cov.shape[0]))  # z is linear in a segment's gradient: a - b
-    grad[:, :k] = beta * counts[used]
-    if noise.index >= 0:
-        grad[:, noise.index] = beta * r[used]
-    v = grad @ cov @ grad.T
-    a, b = np.searchsorted(used, first), np.searchsorted(used, second)
-    var = np.maximum(v[a, a] + v[b, b] - 2.0 * v[a, b], 0.0)
+    if moments is None:
+        moments = pair_moments(post, counts, source)
+    beta, eps = moments.noise.beta, moments.noise.eps
+    v, r = moments.covariance, moments.rewards
+    var = np.maximum(v[first, first] + v[second, second] - 2.0 * v[first, second], 0.0)
     mean, sd = beta * (r[first] - r[second]), np.sqrt(var)
     p_first = eps / 2.0 + (1.0 - eps) * expected_sigmoid(mean, sd)
     tail = float(_binary_entropy(np.array(eps / 2.0)))

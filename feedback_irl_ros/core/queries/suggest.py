@@ -21,7 +21,7 @@ import numpy as np
 from ..mdp import MDP
 from ..solvers.likelihood.posterior import LaplacePosterior
 from .candidates import QuerySegment, count_matrix, sample_segments
-from .scoring import score_pairs, score_ratings
+from .scoring import pair_moments, score_pairs, score_ratings
 from .selection import select_diverse
 
 __all__ = [
@@ -44,7 +44,7 @@ DEFAULT_SCORER = "information_gain"
 #: scorer: its answer is as good as known.
 MIN_GAIN = 1e-3
 #: Pairs scored in one step of a job.
-_PAIR_CHUNK = 4096
+_PAIR_CHUNK = 1024
 
 
 @dataclass(frozen=True)
@@ -240,7 +240,10 @@ class SuggestionJob:
             return
         counts = count_matrix(segments, post.n_features)
         cov_theta = post.covariance()[: post.n_features, : post.n_features]
-        gram = counts @ cov_theta @ counts.T
+        gram = counts @ cov_theta
+        yield
+        gram = gram @ counts.T
+        yield
         firsts: list[np.ndarray] = []
         seconds: list[np.ndarray] = []
         kinds: list[np.ndarray] = []
@@ -255,18 +258,28 @@ class SuggestionJob:
         yield
         if "preference" in cfg.kinds and len(segments) >= 2:
             a, b = np.triu_indices(len(segments), k=1)
-            differs = np.abs(counts[a] - counts[b]).sum(axis=1) > 1e-9  # equal counts: no question
+            same = np.unique(counts, axis=0, return_inverse=True)[1].ravel()
+            differs = same[a] != same[b]  # equal counts: no question
             a, b = a[differs], b[differs]
             if a.size > cfg.max_pairs:
                 keep = np.sort(self.rng.choice(a.size, size=int(cfg.max_pairs), replace=False))
                 a, b = a[keep], b[keep]
-            pair_source = [segments[i].source or segments[j].source for i, j in zip(a, b)]
-            for source in dict.fromkeys(pair_source):
-                mask = np.array([s == source for s in pair_source], dtype=bool)
+            names = [seg.source for seg in segments]
+            codes = {name: n for n, name in enumerate(dict.fromkeys(names))}
+            code = np.array([codes[name] for name in names], dtype=np.int64)
+            # a pair is asked of the station that offered either segment (the first one's if both)
+            first_code = np.where(code[a] != codes.get(None, -1), code[a], code[b])
+            yield
+            for source, c in codes.items():
+                mask = first_code == c
+                if not mask.any():
+                    continue
                 sa, sb = a[mask], b[mask]
+                moments = pair_moments(post, counts, source, gram)
+                yield
                 for start in range(0, sa.size, _PAIR_CHUNK):
                     ca, cb = sa[start : start + _PAIR_CHUNK], sb[start : start + _PAIR_CHUNK]
-                    got = score_pairs(post, counts, ca, cb, source)
+                    got = score_pairs(post, counts, ca, cb, source, moments=moments)
                     firsts.append(ca)
                     seconds.append(cb)
                     sources.extend([source] * ca.size)

@@ -28,8 +28,8 @@ if TYPE_CHECKING:
 __all__ = ["COVARIANCE_BLOCK", "LaplacePosterior", "SourceNoise", "laplace_posterior"]
 
 #: Columns of ``M^-1`` solved per step of :meth:`LaplacePosterior.covariance_steps` (a 32x32 grid has
-#: 1,024 features: its whole inverse is one ``cho_solve`` of 1,024 right-hand sides).
-COVARIANCE_BLOCK = 128
+#: 1,024 features: its whole inverse is ``cho_solve`` of 1,024 right-hand sides, 32 steps of these).
+COVARIANCE_BLOCK = 32
 
 
 @dataclass(frozen=True)
@@ -117,10 +117,14 @@ class LaplacePosterior:
             yield
         inverse[self._held, :] = 0.0
         inverse[:, self._held] = 0.0
+        # from (eta_0, log gaps) to the cut points themselves: the Jacobian touches the eta block only
         k, n_eta = self.n_features, self.n_eta
-        to_eta = np.eye(n)
-        to_eta[k : k + n_eta, k : k + n_eta] = self._eta_jacobian
-        self._cov = to_eta @ inverse @ to_eta.T
+        if n_eta:
+            eta = slice(k, k + n_eta)
+            jac = self._eta_jacobian
+            inverse[eta, :] = jac @ inverse[eta, :]
+            inverse[:, eta] = inverse[:, eta] @ jac.T
+        self._cov = inverse
         self._factor = self._matrix = None  # the covariance is all that is needed from here on
 
     def covariance(self) -> np.ndarray:
