@@ -118,13 +118,18 @@ def run_one(n: int, seed: int, f: float, method: str, n_queries: int) -> dict:
 
 
 def first_reach(answered: list, errors: np.ndarray, target: float) -> float:
-    """The first answered count at which the (mean) error is at or below ``target`` (inf: never)."""
-    hit = np.flatnonzero(np.asarray(errors) <= target)
-    return float(answered[hit[0]]) if hit.size else float("inf")
+    """The first answered count (after the first round) at which the (mean) error is at or below
+    ``target`` (inf: never)."""
+    hit = np.flatnonzero(np.asarray(errors)[1:] <= target)
+    return float(answered[1 + hit[0]]) if hit.size else float("inf")
 
 
 def run(
-    quick: bool = False, tune: bool = False, out: Path | None = None, sizes: list | None = None
+    quick: bool = False,
+    tune: bool = False,
+    out: Path | None = None,
+    sizes: list | None = None,
+    noise: list | None = None,
 ) -> dict:
     """All runs; returns the results document (also written to ``benchmarks/results``)."""
     mode = dict(QUICK if quick else FULL)
@@ -132,6 +137,13 @@ def run(
         mode["seeds"] = TUNE_SEEDS
     if sizes:
         mode["sizes"] = list(sizes)
+    if noise:
+        mode["noise"] = list(noise)
+    tag = ("_quick" if quick else "") + ("_tune" if tune else "")
+    tag += "" if sizes is None else "_" + "_".join(str(n) for n in sizes)
+    tag += "" if noise is None else "_f" + "_".join(f"{f:g}" for f in noise)
+    path = out or RESULTS / f"active_queries{tag}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     doc: dict = {"mode": "quick" if quick else "full", "config": mode, "cells": {}}
     for n in mode["sizes"]:
         for f in mode["noise"]:
@@ -160,24 +172,24 @@ def run(
                     cell["random"]["answered"][-1] / reach if np.isfinite(reach) else 0.0
                 )
             doc["cells"][f"{n}x{n}/f={f}"] = cell
-    tag = ("_quick" if quick else "") + ("_tune" if tune else "")
-    tag += "" if sizes is None else "_" + "_".join(str(n) for n in sizes)
-    path = out or RESULTS / f"active_queries{tag}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc, indent=1))
+            # after every cell, so that a long run keeps what it has measured
+            path.write_text(json.dumps(doc, indent=1))
     doc["path"] = str(path)
     return doc
 
 
-def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3) -> dict:
+def node_timing(
+    n: int, n_preferences: int, budget: float = 0.05, seed: int = 3, process: bool = True
+) -> dict:
     """The learner's suggestion round as the node runs it, without DDS.
 
     A :class:`~feedback_irl_ros.learner.core.LearnerCore` (solver in the calling thread) learns
     from 2 demonstrations and ``n_preferences`` preferences; then the round that its converged
     solution starts is advanced as the node's query timer does (a tick every ``QUERY_TICK``
-    seconds, ``budget`` seconds of scoring each).  Reported: the ticks until the batch and the
+    seconds, ``budget`` seconds of scoring each: in the scoring worker process with ``process``,
+    the node's default, else in the ticking thread).  Reported: the ticks until the batch and the
     latency they make, the longest tick, and the ingest rate of preference messages (parse, check,
-    append; no store) while a round is being scored in another thread, against the rate without.
+    append; no store) while rounds are scored back to back, against the rate without.
     """
     import threading
 
@@ -188,8 +200,10 @@ def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3)
 
     mdp = gridworld(n)
     gen = FeedbackGenerator(mdp, true_reward(mdp, seed), np.random.default_rng(seed))
+    from feedback_irl_ros.learner.backends import ProcessSolver
+
     config = LearnerConfig(solve_time_budget=600.0, query_count=K, query_budget=budget)
-    core = LearnerCore(mdp, config)
+    core = LearnerCore(mdp, config, solver=ProcessSolver(mdp) if process else None)
     now = time.time_ns()
     core.ingest("demonstration", [(t, now) for t in gen.make("demonstration", 2)])
     core.ingest("preference", [(t, now) for t in gen.make("preference", n_preferences)])
@@ -198,8 +212,8 @@ def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3)
     while outcome is not None and not outcome.converged:
         outcome = core.solve_step()
     solve_seconds = time.perf_counter() - t0
-    posterior = core.queries._job.posterior if core.queries._job is not None else None
-    assert posterior is not None, "the solve did not converge"
+    assert core.queries.pending, "the solve did not converge"
+    posterior = outcome.result.posterior if outcome is not None and outcome.result else None
 
     def round_by_ticks(stop: threading.Event | None = None) -> tuple[int, float]:
         ticks, longest = 0, 0.0
@@ -212,6 +226,8 @@ def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3)
                 return ticks, longest
             time.sleep(max(0.0, QUERY_TICK - took))
 
+    round_by_ticks()  # the first round (a scoring worker's imports may still be running)
+    core.queries.start(posterior, SuggestionSettings(k=K, scorer=config.query_scorer), budget)
     ticks, longest = round_by_ticks()
     messages = [(t, now) for t in gen.make("preference", 3000)]
 
@@ -228,7 +244,7 @@ def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3)
 
     def scorer() -> None:
         while not stop.is_set():  # rounds back to back, as if solutions came without pause
-            core.queries.start(posterior, settings)
+            core.queries.start(posterior, settings, budget)
             scored.append(round_by_ticks(stop))
 
     thread = threading.Thread(target=scorer, daemon=True)
@@ -240,6 +256,7 @@ def node_timing(n: int, n_preferences: int, budget: float = 0.05, seed: int = 3)
     core.close()
     return {
         "grid": f"{n}x{n}",
+        "scoring": "process" if process else "thread",
         "feedback_items": 2 + n_preferences,
         "solve_seconds": solve_seconds,
         "budget": budget,
@@ -283,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tune", action="store_true", help="tuning seeds 100-102")
     parser.add_argument("--no-plot", action="store_true")
     parser.add_argument("--sizes", type=int, nargs="+", help="grid sizes (default 8 16)")
+    parser.add_argument(
+        "--noise", type=float, nargs="+", help="wrong-answer rates (default 0 0.2)"
+    )
     parser.add_argument("--plot-only", nargs="+", type=Path, help="plot these results files")
     parser.add_argument(
         "--node", action="store_true", help="the node's suggestion rounds at 8x8 and 32x32"
@@ -290,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.node:
         sizes = [(8, 100)] if args.quick else [(8, 100), (32, 300)]
-        rows = [node_timing(n, m) for n, m in sizes]
+        rows = [node_timing(n, m, process=p) for n, m in sizes for p in (True, False)]
         for row in rows:
             print(
                 json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()})
@@ -305,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
             merged["cells"].update(json.loads(p.read_text())["cells"])
         print(f"wrote {plot(merged)}")
         return 0
-    doc = run(quick=args.quick, tune=args.tune, sizes=args.sizes)
+    doc = run(quick=args.quick, tune=args.tune, sizes=args.sizes, noise=args.noise)
     for name, cell in doc["cells"].items():
         for method in METHODS[:2]:
             c = cell[method]

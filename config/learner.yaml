@@ -41,9 +41,10 @@
     # Queries published on query_suggestions after every converged solution of the likelihood model,
     # best first (docs/active-queries.md); 0 = no suggestions.
     query_count: 10
-    # How suggested queries are scored: 'information_gain' (expected information gain about the
-    # reward, the default: docs/decisions) or 'volume_removal' (APReL's).
-    query_scorer: "information_gain"
+    # How suggested queries are scored: 'volume_removal' (APReL's; the default,
+    # docs/decisions/002-active-queries-scorer.md) or 'information_gain' (expected information gain
+    # about the reward). Either way no query whose answer is already certain is asked.
+    query_scorer: "volume_removal"
     # Seconds of query scoring per tick of the query timer (10 ticks a second, in a callback group of
     # its own): scoring never holds up ingestion or the solver.
     query_budget: 0.05

@@ -310,8 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument(
         "--scorer",
         choices=("information_gain", "volume_removal"),
-        default="information_gain",
-        help="expected information gain (default) or APReL's volume removal",
+        default="volume_removal",
+        help="APReL's volume removal (default: docs/decisions/002-active-queries-scorer.md) or the "
+        "expected information gain",
     )
     q.add_argument(
         "--kinds",

@@ -137,7 +137,7 @@ class LearnerCore:
         self._saved_upto: int | None = None  # the store position of the last checkpoint saved
         self._checkpoint_published = False  # handed to reload's on_checkpoint
         self._slice_seconds = 0.0
-        self.queries = QueryBook(mdp)
+        self.queries = QueryBook(mdp, process=isinstance(self.solver, ProcessSolver))
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -581,6 +581,7 @@ class LearnerCore:
                 self.queries.start(
                     result.posterior,
                     SuggestionSettings(k=config.query_count, scorer=config.query_scorer),
+                    config.query_budget,
                 )
         return SliceOutcome(
             result,
@@ -801,5 +802,6 @@ class LearnerCore:
         """Stop solving, shut the solver down and close the store (idempotent)."""
         self.request_stop()
         self.solver.close(timeout)
+        self.queries.close()
         if self.store is not None:
             self.store.close()

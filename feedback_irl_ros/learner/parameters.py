@@ -343,8 +343,9 @@ LEARNER_PARAMETERS: tuple[ParameterSpec, ...] = (
         "query_scorer",
         "string",
         DEFAULT_SCORER,
-        "How suggested queries are scored: 'information_gain' (expected information gain about the "
-        "reward, the default: docs/decisions) or 'volume_removal' (APReL's).",
+        "How suggested queries are scored: 'volume_removal' (APReL's; the default, "
+        "docs/decisions/002-active-queries-scorer.md) or 'information_gain' (expected information "
+        "gain about the reward). Either way no query whose answer is already certain is asked.",
         choices=SCORERS,
     ),
     ParameterSpec(

@@ -179,7 +179,7 @@ def test_suggestions_are_diverse_and_informative():
     fb.extend(op.preferences(40))
     post = LikelihoodSolver(mdp, SolverSettings(model="likelihood", posterior=True)).solve(fb)
     assert post.posterior is not None
-    settings = SuggestionSettings(k=8, kinds=("preference",), pool=60)
+    settings = SuggestionSettings(k=8, kinds=("preference",), pool=60, scorer="information_gain")
     out = suggest_queries(mdp, post.posterior, settings, np.random.default_rng(0))
     assert len(out.queries) == 8 and out.feedback_items == len(fb)
     ids = {q.query_id for q in out.queries}

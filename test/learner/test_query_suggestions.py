@@ -19,6 +19,7 @@ from feedback_irl_ros.io.queries import (
 )
 from feedback_irl_ros.io.schemas import load_schema
 from feedback_irl_ros.learner import LearnerConfig, LearnerCore
+from feedback_irl_ros.learner.backends import ProcessSolver
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(120)
@@ -90,6 +91,36 @@ def test_a_round_follows_a_solution_and_answers_are_counted():
         assert (status["suggested"], status["expired"], status["rounds"]) == (8, 3, 2)
     finally:
         core.close()
+
+
+@pytest.mark.slow
+def test_a_round_is_scored_in_a_worker_process_beside_the_solver_process():
+    mdp = gridworld(4)
+    gen = FeedbackGenerator(mdp, true_reward(mdp, 7), np.random.default_rng(7))
+    core = LearnerCore(
+        mdp, LearnerConfig(solve_time_budget=30.0, query_count=3), solver=ProcessSolver(mdp)
+    )
+    try:
+        assert core.queries.status()["in_process"]
+        core.ingest("demonstration", _batch(gen.make("demonstration", 2)))
+        core.ingest("preference", _batch(gen.make("preference", 20)))
+        outcome = core.solve_step()
+        while outcome is not None and not outcome.converged:
+            outcome = core.solve_step()
+        assert core.queries.pending
+        deadline = time.monotonic() + 60.0
+        batch = None
+        while batch is None and time.monotonic() < deadline:
+            batch = core.queries.step(0.05)  # collects; the worker scores
+            time.sleep(0.05)
+        assert batch is not None, core.queries.status()
+        validate_suggestions(json.loads(encode_suggestions(batch)))
+        status = core.status()["queries"]
+        assert (status["suggested"], status["rounds"], status["last_error"]) == (3, 1, None)
+        pid = core.queries._proc.pid
+    finally:
+        core.close()
+    assert core.queries._proc is None and pid > 0
 
 
 def test_no_round_when_suggestions_are_off_or_the_model_has_no_posterior():

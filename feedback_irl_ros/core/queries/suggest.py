@@ -37,9 +37,9 @@ __all__ = [
 
 #: The scorers: expected information gain (bits) and APReL's volume removal.
 SCORERS: tuple[str, ...] = ("information_gain", "volume_removal")
-#: The default scorer (docs/decisions/active-queries-scorer.md: it reached random selection's error
-#: with fewer answers than volume removal on every size and noise level measured).
-DEFAULT_SCORER = "information_gain"
+#: The default scorer: volume removal left a lower error than information gain after as many answers
+#: in 3 of the 4 grid sizes and noise levels measured (docs/decisions/002-active-queries-scorer.md).
+DEFAULT_SCORER = "volume_removal"
 #: A query whose answer is expected to teach at most this many bits is not asked, whichever the
 #: scorer: its answer is as good as known.
 MIN_GAIN = 1e-3
