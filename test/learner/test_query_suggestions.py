@@ -112,6 +112,7 @@ def test_a_round_is_scored_in_a_worker_process_beside_the_solver_process():
         batch = None
         while batch is None and time.monotonic() < deadline:
             batch = core.queries.step(0.05)  # collects; the worker scores
+            assert core.queries._job is None  # no scoring step runs in the caller's thread
             time.sleep(0.05)
         assert batch is not None, core.queries.status()
         validate_suggestions(json.loads(encode_suggestions(batch)))
@@ -217,6 +218,16 @@ def test_suggest_writes_the_topics_json(example_feedback: Path, tmp_path: Path, 
     printed = json.loads(capsys.readouterr().out)
     assert printed["scorer"] == "volume_removal"
     assert [q["kind"] for q in printed["queries"]] == ["preference"] * 3
+
+
+@pytest.mark.slow
+def test_suggest_reads_a_bag(tmp_path: Path):
+    bag = Path(__file__).resolve().parents[2] / "bags" / "mixed"
+    out = tmp_path / "q.json"
+    assert main(["suggest", "gridworld:8", str(bag), "--k", "4", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    validate_suggestions(doc)
+    assert len(doc["queries"]) == 4 and doc["feedback_items"] > 0
 
 
 def test_suggest_refuses_the_constraints_model_and_bad_candidates(
