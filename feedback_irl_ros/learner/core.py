@@ -137,7 +137,11 @@ class LearnerCore:
         self._saved_upto: int | None = None  # the store position of the last checkpoint saved
         self._checkpoint_published = False  # handed to reload's on_checkpoint
         self._slice_seconds = 0.0
-        self.queries = QueryBook(mdp, process=isinstance(self.solver, ProcessSolver))
+        self.queries = QueryBook(
+            mdp,
+            process=isinstance(self.solver, ProcessSolver),
+            eager=self._config.query_count > 0 and self._config.settings.model == "likelihood",
+        )
 
     # ------------------------------------------------------------------ configuration
     @property

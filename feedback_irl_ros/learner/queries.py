@@ -41,10 +41,18 @@ class QueryBook:
         finished batch, and the budget applies to the worker's steps.  False: :meth:`step` scores.
     tick : float
         Seconds between the worker's steps (its share of a core is at most ``budget / tick``).
+    eager : bool
+        Start the worker now, in the background (else at the first round).
     """
 
     def __init__(
-        self, mdp: MDP, seed: int | None = None, *, process: bool = False, tick: float = 0.1
+        self,
+        mdp: MDP,
+        seed: int | None = None,
+        *,
+        process: bool = False,
+        tick: float = 0.1,
+        eager: bool = True,
     ) -> None:
         self.mdp = mdp
         self._rng = np.random.default_rng(seed)
@@ -59,7 +67,9 @@ class QueryBook:
         self._waiting: int | None = None  # the token of the round the worker scores
         self.worker_starts = 0
         self.last_error: str | None = None
-        if self._process:  # started now, in the background: the first round need not wait for it
+        if (
+            self._process and eager
+        ):  # started now, in the background: the first round need not wait
             threading.Thread(target=self._send, args=(None,), daemon=True).start()
         self._candidates: dict[str | None, list[QuerySegment]] = {}
         self._outstanding: set[str] = set()
