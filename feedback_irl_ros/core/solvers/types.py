@@ -13,6 +13,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field, fields
 from enum import IntEnum
+from typing import Any
 
 import numpy as np
 
@@ -22,8 +23,10 @@ __all__ = [
     "BLOCKS",
     "CONSTRAINTS_OPTIONS",
     "DEFAULT_MODEL",
+    "LIKELIHOOD_OPTIONS",
     "MODELS",
     "MODEL_L2",
+    "MODEL_OPTIONS",
     "Conflict",
     "NoiseEstimate",
     "SolveResult",
@@ -83,6 +86,10 @@ CONSTRAINTS_OPTIONS = frozenset(
         "screening",
     }
 )
+#: Options only the likelihood model reads (``posterior``: keep the Laplace posterior on a result).
+LIKELIHOOD_OPTIONS = frozenset({"posterior"})
+#: Each model's own options; setting one of the other model's warns (:class:`UnusedOptionWarning`).
+MODEL_OPTIONS = {"constraints": CONSTRAINTS_OPTIONS, "likelihood": LIKELIHOOD_OPTIONS}
 
 
 @dataclass(frozen=True)
@@ -135,6 +142,10 @@ class SolverSettings:
         (:mod:`.likelihood`; there ``l2`` is the prior precision of ``theta`` and
         ``max_iterations`` / ``inner_iterations`` count quasi-Newton steps; the
         ADMM-only fields are ignored).
+    posterior : bool
+        Likelihood model: a converged result carries its Laplace posterior
+        (:class:`~.likelihood.posterior.LaplacePosterior`, for query suggestions); ignored by the
+        constraints model.
     """
 
     l2: float | None = None
@@ -154,24 +165,25 @@ class SolverSettings:
     lbfgs_memory: int = 20
     screening: bool = True
     model: str = DEFAULT_MODEL
+    posterior: bool = False
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise ValueError(f"model: must be one of {', '.join(MODELS)}, got {self.model!r}")
-        if self.model != "constraints":
-            unused = sorted(
-                f.name
-                for f in fields(self)
-                if f.name in CONSTRAINTS_OPTIONS and getattr(self, f.name) != f.default
+        other = "likelihood" if self.model == "constraints" else "constraints"
+        unused = sorted(
+            f.name
+            for f in fields(self)
+            if f.name in MODEL_OPTIONS[other] and getattr(self, f.name) != f.default
+        )
+        if unused:
+            it = "it" if len(unused) == 1 else "them"
+            warnings.warn(
+                f"SolverSettings: {', '.join(unused)} set, but only the {other} model uses {it}; "
+                f"the {self.model} model ignores {it}",
+                UnusedOptionWarning,
+                stacklevel=3,
             )
-            if unused:
-                warnings.warn(
-                    f"SolverSettings: {', '.join(unused)} set, but only the constraints model uses "
-                    f"{'it' if len(unused) == 1 else 'them'}; the {self.model} model ignores "
-                    f"{'it' if len(unused) == 1 else 'them'}",
-                    UnusedOptionWarning,
-                    stacklevel=3,
-                )
         l2 = MODEL_L2[self.model] if self.l2 is None else self.l2
         object.__setattr__(self, "l2", l2)
 
@@ -427,6 +439,9 @@ class SolveResult:
     conflicts_total : int or None
         How many conflicts there are when ``conflicts`` lists only the first of them (the node's
         solver worker sends the most surprising ones); None: ``conflicts`` lists them all.
+    posterior : LaplacePosterior or None
+        Likelihood model, converged, with ``SolverSettings.posterior``: the Laplace posterior of the
+        solution (:mod:`.likelihood.posterior`; what query suggestions are scored under).
     """
 
     theta: np.ndarray
@@ -457,6 +472,7 @@ class SolveResult:
     continued: bool = False
     chain_converged: bool = False
     conflicts_total: int | None = None
+    posterior: Any = field(default=None, compare=False, repr=False)
 
     @property
     def n_conflicts(self) -> int:
