@@ -16,7 +16,9 @@ oracle
 
 A :class:`FeedbackSet` grows by appending.  Rows live in amortised-doubling
 buffers (:class:`GrowableRows`) and are exposed as zero-copy CSR views, so one
-append costs O(nnz of the item), never a rebuild.
+append costs O(nnz of the item), never a rebuild.  Forgetting items makes a new,
+compacted set (:meth:`FeedbackSet.without`) of the next :attr:`~FeedbackSet.generation`:
+a solver that holds rows of another generation rebuilds what it derived from them.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from .mdp import MDP
 
 __all__ = [
     "KINDS",
+    "DemonstrationTotals",
     "FeedbackError",
     "FeedbackItem",
     "FeedbackSet",
@@ -408,6 +411,25 @@ def reduced_row(item: FeedbackItem) -> tuple[np.ndarray, np.ndarray, float]:
     return counts.indices.astype(np.int32), counts.values.astype(np.float64), value
 
 
+@dataclass(frozen=True)
+class DemonstrationTotals:
+    """What a set keeps of its demonstrations besides their ids: what a solver replica is sent.
+
+    Attributes
+    ----------
+    demo_sum, count_demo_sum : (K,) ndarray
+        Count sums of all of them and of those known only by their count.
+    n_demonstrations : int
+    demo_steps : list of ndarray
+        The ``(t, s, a)`` triples of those given as trajectories, in order.
+    """
+
+    demo_sum: np.ndarray
+    n_demonstrations: int
+    count_demo_sum: np.ndarray
+    demo_steps: list[np.ndarray]
+
+
 @dataclass
 class FeedbackSet:
     """All accepted feedback for one MDP, stored as sparse constraint rows.
@@ -427,6 +449,9 @@ class FeedbackSet:
       triples (:attr:`demo_steps`) for the causal trajectory likelihood, and
       :attr:`count_demo_sum` sums the count-only ones.
     * ``ids`` and ``sources`` hold every item's ``id`` and ``source``, per kind.
+    * ``demo_rows`` holds each demonstration's count (value 1 when it has steps), so
+      that :meth:`without` can take one out of the sums.
+    * ``generation`` counts the removals this set descends from (0: only ever appended).
     """
 
     n_features: int
@@ -439,6 +464,8 @@ class FeedbackSet:
     oracle: GrowableRows = field(init=False)
     ids: dict[str, list[str | None]] = field(init=False)
     sources: dict[str, list[str | None]] = field(init=False)
+    demo_rows: GrowableRows = field(init=False, repr=False)
+    generation: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         self.demo_sum = np.zeros(self.n_features)
@@ -447,6 +474,7 @@ class FeedbackSet:
         self.preferences = GrowableRows(self.n_features)
         self.star_ratings = GrowableRows(self.n_features)
         self.oracle = GrowableRows(self.n_features)
+        self.demo_rows = GrowableRows(self.n_features)
         self.ids = {k: [] for k in KINDS}
         self.sources = {k: [] for k in KINDS}
 
@@ -485,6 +513,9 @@ class FeedbackSet:
             np.add.at(self.count_demo_sum, counts.indices, counts.values)
         else:
             self.demo_steps.append(steps)
+        self.demo_rows.append(
+            counts.indices.astype(np.int32), counts.values, 0.0 if steps is None else 1.0
+        )
         self.n_demonstrations += 1
         self._meta("demonstration", item_id, source)
 
@@ -619,6 +650,7 @@ class FeedbackSet:
             np.add.at(self.demo_sum, indices, data)
             np.add.at(self.count_demo_sum, indices, data)
             self.n_demonstrations += n
+            self.demo_rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data, values)
         else:
             rows = {
                 "preference": self.preferences,
@@ -681,9 +713,103 @@ class FeedbackSet:
         snap.preferences = self.preferences.snapshot()
         snap.star_ratings = self.star_ratings.snapshot()
         snap.oracle = self.oracle.snapshot()
+        snap.demo_rows = self.demo_rows.snapshot()
+        snap.generation = self.generation
         snap.ids = {k: v[:] for k, v in self.ids.items()}
         snap.sources = {k: v[:] for k, v in self.sources.items()}
         return snap
+
+    def demonstration_totals(self) -> DemonstrationTotals:
+        """The demonstrations' sums and steps (copies)."""
+        return DemonstrationTotals(
+            self.demo_sum.copy(),
+            self.n_demonstrations,
+            self.count_demo_sum.copy(),
+            list(self.demo_steps),
+        )
+
+    def without(
+        self,
+        removed: dict[str, np.ndarray],
+        demonstrations: DemonstrationTotals | None = None,
+    ) -> FeedbackSet:
+        """A new set without the items at ``removed[kind]`` (positions within each kind), next generation.
+
+        The rows kept keep their order; this set is left as it is (a solver may hold its
+        snapshot).  Cost: one pass over the rows of each kind with removals.
+
+        Parameters
+        ----------
+        removed : dict of str to array of int
+            Positions, within each kind, of the items to leave out.
+        demonstrations : DemonstrationTotals, optional
+            The demonstrations' totals after the removal, for a set that does not keep
+            their counts (a solver worker's replica); default: computed from ``demo_rows``.
+
+        Raises
+        ------
+        FeedbackError
+            A position outside its kind, or demonstrations to remove whose counts are not kept.
+        """
+        counts = self.counts_by_kind()
+        keep: dict[str, np.ndarray] = {}
+        for kind in KINDS:
+            pos = np.asarray(removed.get(kind, ()), dtype=np.int64).ravel()
+            mask = np.ones(counts[kind], dtype=bool)
+            if pos.size:
+                if pos.min() < 0 or pos.max() >= counts[kind]:
+                    raise FeedbackError(kind, f"position outside the {counts[kind]} items held")
+                mask[pos] = False
+            keep[kind] = mask
+        out = FeedbackSet(self.n_features)
+        out.generation = self.generation + 1
+        for kind in KINDS:
+            mask = keep[kind]
+            out.ids[kind] = [x for x, k in zip(self.ids[kind], mask.tolist()) if k]
+            out.sources[kind] = [x for x, k in zip(self.sources[kind], mask.tolist()) if k]
+        for kind, attr in (
+            ("preference", "preferences"),
+            ("star_rating", "star_ratings"),
+            ("oracle", "oracle"),
+        ):
+            src, mask = getattr(self, attr), keep[kind]
+            if mask.all():
+                setattr(out, attr, src.snapshot())
+                continue
+            mat = src.matrix()[mask]
+            getattr(out, attr).append_rows(
+                mat.indptr.astype(np.int64), mat.indices, mat.data, src.values[mask]
+            )
+        mask = keep["demonstration"]
+        if demonstrations is not None:
+            out.demo_sum = demonstrations.demo_sum.copy()
+            out.count_demo_sum = demonstrations.count_demo_sum.copy()
+            out.n_demonstrations = int(demonstrations.n_demonstrations)
+            out.demo_steps = list(demonstrations.demo_steps)
+            if out.n_demonstrations != int(mask.sum()):
+                raise FeedbackError("demonstration", "totals do not match the demonstrations kept")
+            return out
+        if mask.all():
+            out.demo_sum, out.count_demo_sum = self.demo_sum.copy(), self.count_demo_sum.copy()
+            out.n_demonstrations, out.demo_steps = self.n_demonstrations, list(self.demo_steps)
+            out.demo_rows = self.demo_rows.snapshot()
+            return out
+        rows = self.demo_rows
+        if rows.n_rows != self.n_demonstrations:
+            raise FeedbackError(
+                "demonstration", "this set does not keep its demonstrations' counts"
+            )
+        has_steps = rows.values != 0
+        step_of = np.cumsum(has_steps) - 1
+        out.demo_steps = [self.demo_steps[j] for j in step_of[mask & has_steps].tolist()]
+        mat = rows.matrix()[mask]
+        out.demo_rows.append_rows(
+            mat.indptr.astype(np.int64), mat.indices, mat.data, rows.values[mask]
+        )
+        out.n_demonstrations = int(mask.sum())
+        out.demo_sum = np.asarray(mat.sum(axis=0)).ravel()
+        out.count_demo_sum = np.asarray(mat[~has_steps[mask]].sum(axis=0)).ravel()
+        return out
 
     def nbytes(self) -> int:
         """Approximate memory held by the numeric buffers (excludes the id lists)."""

@@ -16,6 +16,13 @@ Layout
     deleted, so a seq is never reused and has no gaps), ``kind``,
     ``item_id`` (unique when not NULL; many NULLs allowed), ``received_ns``
     and ``payload`` (the raw JSON message text exactly as accepted).
+``forgets``
+    One row per applied forget request (:meth:`FeedbackStore.forget`): when, who
+    asked, why, the selection as JSON, how many items of each kind it tombstoned,
+    its ``request_id`` (a repeated request is applied once) and whether the
+    items were purged.  ``items.forgotten`` names the forget that tombstoned an
+    item (NULL while it counts); a tombstoned item keeps its ``item_id``, so a
+    replay of it stays a duplicate.
 ``checkpoint``
     At most one row: the latest solver state as one ``np.savez`` blob plus
     JSON meta, its SHA-256 and ``upto_seq`` (the last item folded into it).
@@ -74,21 +81,26 @@ __all__ = [
     "StoreLockedError",
     "StoreMismatchError",
     "StoreWarning",
+    "ForgetOutcome",
+    "ForgetRecord",
+    "Selection",
     "StoredItem",
     "data_directory",
     "default_store_path",
     "legacy_default_store_path",
 ]
 
-#: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``;
-#: older stores are migrated on open: version-1 items keep ``reduced = NULL``, and the ``source`` of
-#: version-2 items is read from their payloads once).
-SCHEMA_VERSION = 3
+#: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``,
+#: 4 ``items.forgotten`` and the ``forgets`` table; older stores are migrated on open: version-1 items
+#: keep ``reduced = NULL``, the ``source`` of version-2 items is read from their payloads once).
+SCHEMA_VERSION = 4
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 _SYNCHRONOUS_MODES = ("OFF", "NORMAL", "FULL", "EXTRA")
 _SIGNATURE_FIELDS = ("n_states", "n_actions", "n_features", "horizon", "digest")
 _REQUIRED_TABLES = ("meta", "items", "checkpoint")
+#: Ids bound per SQL statement when selecting items by id (SQLite's default limit is 32,766).
+_ID_CHUNK = 500
 _SAVEZ_PARAMETERS = ("file", "allow_pickle")  # names np.savez would not store as arrays
 
 _SCHEMA_SQL = """
@@ -103,9 +115,20 @@ CREATE TABLE items (
     received_ns INTEGER NOT NULL,
     payload     TEXT    NOT NULL,
     reduced     BLOB,
-    source      TEXT
+    source      TEXT,
+    forgotten   INTEGER
 );
 CREATE UNIQUE INDEX items_item_id ON items(item_id);
+CREATE TABLE forgets (
+    id           INTEGER PRIMARY KEY,
+    request_id   TEXT UNIQUE,
+    applied_ns   INTEGER NOT NULL,
+    requested_by TEXT,
+    reason       TEXT,
+    selection    TEXT NOT NULL,
+    counts       TEXT NOT NULL,
+    purged_ns    INTEGER
+);
 CREATE TABLE checkpoint (
     id       INTEGER PRIMARY KEY CHECK (id = 1),
     upto_seq INTEGER NOT NULL,
@@ -209,6 +232,107 @@ class StoredItem:
     received_ns: int
     payload: str
     reduced: bytes | None = None
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which stored items a forget request means: every given criterion must hold (AND).
+
+    Attributes
+    ----------
+    ids : tuple of str or None
+        Item ids (``None``: any id).  An id that is not stored selects nothing.
+    source : str or None
+        The items' ``source`` (``None``: any source).
+    since, until : float or None
+        Received-time range in seconds since the epoch, ``since <= received < until``
+        (``None``: unbounded on that side).
+    """
+
+    ids: tuple[str, ...] | None = None
+    source: str | None = None
+    since: float | None = None
+    until: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.ids is None and self.source is None and self.since is None and self.until is None:
+            raise ValueError(
+                "selection: give ids, source, since or until (an empty one would forget all)"
+            )
+        for name in ("since", "until"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and np.isfinite(value)):
+                raise ValueError(f"{name}: must be a finite number of seconds, got {value!r}")
+        if self.since is not None and self.until is not None and self.until < self.since:
+            raise ValueError(f"until: {self.until} is before since {self.since}")
+
+    def as_json(self) -> dict[str, Any]:
+        """The given criteria as a JSON object (what the ``forgets`` table records)."""
+        out: dict[str, Any] = {}
+        if self.ids is not None:
+            out["ids"] = list(self.ids)
+        for name in ("source", "since", "until"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
+
+    def _where(self) -> tuple[str, list[Any]]:
+        """SQL conditions on ``items`` besides the ids, and their parameters."""
+        terms, params = ["forgotten IS NULL"], []
+        if self.source is not None:
+            terms.append("source = ?")
+            params.append(self.source)
+        if self.since is not None:
+            terms.append("received_ns >= ?")
+            params.append(int(np.ceil(self.since * 1e9)))
+        if self.until is not None:
+            terms.append("received_ns < ?")
+            params.append(int(np.ceil(self.until * 1e9)))
+        return " AND ".join(terms), params
+
+
+@dataclass(frozen=True)
+class ForgetOutcome:
+    """What one :meth:`FeedbackStore.forget` did.
+
+    Attributes
+    ----------
+    forget_id : int
+        The ``forgets`` row (the earlier one when ``repeated``).
+    counts : dict of str to int
+        Items tombstoned per kind.
+    seqs : ndarray of int64
+        Their store positions, ascending (empty when ``repeated``).
+    repeated : bool
+        The ``request_id`` had been applied before: nothing changed now.
+    applied_ns : int
+        When the forget was applied (ns since the epoch).
+    """
+
+    forget_id: int
+    counts: dict[str, int]
+    seqs: np.ndarray
+    repeated: bool = False
+    applied_ns: int = 0
+
+    @property
+    def total(self) -> int:
+        """Items tombstoned."""
+        return sum(self.counts.values())
+
+
+@dataclass(frozen=True)
+class ForgetRecord:
+    """One row of the ``forgets`` table: who forgot what, when and why."""
+
+    forget_id: int
+    request_id: str | None
+    applied_ns: int
+    requested_by: str | None
+    reason: str | None
+    selection: dict[str, Any]
+    counts: dict[str, int]
+    purged_ns: int | None
 
 
 #: The file name of a default store, in its node's directory.
@@ -428,7 +552,10 @@ class FeedbackStore:
                 )
             self._check_meta()
         self._counts = {
-            k: int(n) for k, n in conn.execute("SELECT kind, COUNT(*) FROM items GROUP BY kind")
+            k: int(n)
+            for k, n in conn.execute(
+                "SELECT kind, COUNT(*) FROM items WHERE forgotten IS NULL GROUP BY kind"
+            )
         }
         self._max_seq = int(conn.execute("SELECT COALESCE(MAX(seq), 0) FROM items").fetchone()[0])
 
@@ -472,6 +599,8 @@ class FeedbackStore:
             self._migrate_to_2()
         if version < 3:
             self._migrate_to_3()
+        if version < 4:
+            self._migrate_to_4()
         expected = self.signature.as_meta()
         diffs = [
             f"{name}: stored {meta[name]}, current {expected[name]}"
@@ -515,6 +644,18 @@ class FeedbackStore:
             except sqlite3.OperationalError:
                 pass  # no JSON functions: the old items keep no source
             conn.execute("UPDATE meta SET value = '3' WHERE key = 'schema_version'")
+
+    def _migrate_to_4(self) -> None:
+        """Add ``items.forgotten`` (NULL: every stored item counts) and the ``forgets`` table."""
+        conn = self._conn
+        assert conn is not None
+        columns = {r[1] for r in conn.execute("PRAGMA table_info(items)")}
+        with _transaction(conn):
+            if "forgotten" not in columns:
+                conn.execute("ALTER TABLE items ADD COLUMN forgotten INTEGER")
+            forgets = _SCHEMA_SQL[_SCHEMA_SQL.index("CREATE TABLE forgets") :].split(";")[0]
+            conn.execute(forgets.replace("CREATE TABLE", "CREATE TABLE IF NOT EXISTS"))
+            conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
 
     def _close_quietly(self) -> None:
         if self._conn is not None:
@@ -664,9 +805,168 @@ class FeedbackStore:
                 self._max_seq = max(self._max_seq, max(stored))
         return out
 
+    # ------------------------------------------------------------------ forgetting
+    def forget(
+        self,
+        selection: Selection,
+        *,
+        reason: str | None = None,
+        requested_by: str | None = None,
+        request_id: str | None = None,
+        applied_ns: int | None = None,
+        purge: bool = False,
+    ) -> ForgetOutcome:
+        """Tombstone the items that ``selection`` names and record who forgot them, when and why.
+
+        One transaction: after a crash (``kill -9`` included) either every selected item
+        is tombstoned and the request recorded, or nothing changed.  A ``request_id``
+        that was applied before changes nothing (``repeated``), so a request re-sent
+        after a crash, or replayed from a bag, is applied exactly once.  Items already
+        tombstoned are not selected again.  A checkpoint whose state covers a
+        tombstoned item is dropped in the same transaction: its multipliers and
+        weights include what was forgotten.
+
+        Parameters
+        ----------
+        selection : Selection
+        reason, requested_by : str, optional
+            Kept in the ``forgets`` table.
+        request_id : str, optional
+            The request's own id (idempotence).
+        applied_ns : int, optional
+            When (default: now).
+        purge : bool
+            Also :meth:`purge` the tombstoned items' contents (for privacy).
+
+        Returns
+        -------
+        ForgetOutcome
+        """
+        applied = time.time_ns() if applied_ns is None else int(applied_ns)
+        where, params = selection._where()
+        with self._lock:
+            conn = self._connection()
+            try:
+                with _transaction(conn):
+                    if request_id is not None:
+                        row = conn.execute(
+                            "SELECT id, counts, applied_ns FROM forgets WHERE request_id = ?",
+                            (request_id,),
+                        ).fetchone()
+                        if row is not None:
+                            return ForgetOutcome(
+                                int(row[0]),
+                                json.loads(row[1]),
+                                np.zeros(0, np.int64),
+                                True,
+                                int(row[2]),
+                            )
+                    cur = conn.execute(
+                        "INSERT INTO forgets(request_id, applied_ns, requested_by, reason, "
+                        "selection, counts) VALUES (?, ?, ?, ?, ?, '{}')",
+                        (
+                            request_id,
+                            applied,
+                            requested_by,
+                            reason,
+                            json.dumps(selection.as_json(), sort_keys=True),
+                        ),
+                    )
+                    forget_id = int(cur.lastrowid or 0)
+                    picked: list[tuple[int, str]] = []
+                    statement = f"UPDATE items SET forgotten = ? WHERE {where}"
+                    if selection.ids is None:
+                        picked += conn.execute(
+                            statement + " RETURNING seq, kind", [forget_id, *params]
+                        ).fetchall()
+                    else:
+                        ids = list(dict.fromkeys(selection.ids))
+                        for start in range(0, len(ids), _ID_CHUNK):
+                            part = ids[start : start + _ID_CHUNK]
+                            marks = ",".join("?" * len(part))
+                            picked += conn.execute(
+                                statement + f" AND item_id IN ({marks}) RETURNING seq, kind",
+                                [forget_id, *params, *part],
+                            ).fetchall()
+                    counts: dict[str, int] = {}
+                    for _, kind in picked:
+                        counts[kind] = counts.get(kind, 0) + 1
+                    conn.execute(
+                        "UPDATE forgets SET counts = ? WHERE id = ?",
+                        (json.dumps(counts, sort_keys=True), forget_id),
+                    )
+                    seqs = np.sort(np.fromiter((q for q, _ in picked), np.int64, len(picked)))
+                    if seqs.size:
+                        conn.execute("DELETE FROM checkpoint WHERE upto_seq >= ?", (int(seqs[0]),))
+                    if purge:
+                        self._purge_rows(conn, forget_id)
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: forget failed (nothing changed): {exc}") from exc
+            for kind, n in counts.items():
+                self._counts[kind] = self._counts.get(kind, 0) - n
+        return ForgetOutcome(forget_id, counts, seqs, False, applied)
+
+    @staticmethod
+    def _purge_rows(conn: sqlite3.Connection, forget_id: int | None) -> int:
+        """Blank the payload, row and source of tombstoned items (of one forget, or all); the count."""
+        condition = "forgotten IS NOT NULL" if forget_id is None else "forgotten = ?"
+        args: tuple = () if forget_id is None else (forget_id,)
+        cur = conn.execute(
+            f"UPDATE items SET payload = '', reduced = NULL, source = NULL WHERE {condition} "
+            "AND payload != ''",
+            args,
+        )
+        conn.execute(
+            "UPDATE forgets SET purged_ns = ? WHERE purged_ns IS NULL"
+            + ("" if forget_id is None else " AND id = ?"),
+            (time.time_ns(), *args),
+        )
+        return int(cur.rowcount)
+
+    def purge(self, forget_id: int | None = None) -> int:
+        """Erase for good what tombstoned items said (of one forget, or of all of them).
+
+        Their payload, constraint row and source are overwritten with SQLite's
+        ``secure_delete`` on and the WAL is truncated afterwards, so the content is
+        gone from the file.  Kept: each item's ``seq``, kind, id and receive time (a
+        replay of the id stays a duplicate) and the ``forgets`` record.  Returns the
+        number of items purged now.
+        """
+        with self._lock:
+            conn = self._connection()
+            try:
+                conn.execute("PRAGMA secure_delete = ON")
+                try:
+                    with _transaction(conn):
+                        n = self._purge_rows(conn, forget_id)
+                finally:
+                    conn.execute("PRAGMA secure_delete = OFF")
+                conn.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error as exc:
+                raise StoreError(f"{self.path}: purge failed: {exc}") from exc
+        return n
+
+    def forgets(self) -> list[ForgetRecord]:
+        """Every applied forget request, oldest first."""
+        with self._lock:
+            rows = (
+                self._connection()
+                .execute(
+                    "SELECT id, request_id, applied_ns, requested_by, reason, selection, counts, "
+                    "purged_ns FROM forgets ORDER BY id"
+                )
+                .fetchall()
+            )
+        return [
+            ForgetRecord(
+                int(r[0]), r[1], int(r[2]), r[3], r[4], json.loads(r[5]), json.loads(r[6]), r[7]
+            )
+            for r in rows
+        ]
+
     # ------------------------------------------------------------------ reading
     def contains_id(self, item_id: str) -> bool:
-        """Whether an item with this id is stored."""
+        """Whether an item with this id is stored (a forgotten one too: its id stays taken)."""
         with self._lock:
             conn = self._connection()
             return (
@@ -675,7 +975,7 @@ class FeedbackStore:
             )
 
     def count(self) -> int:
-        """Number of stored items."""
+        """Number of stored items that count (tombstoned ones excluded)."""
         with self._lock:
             self._connection()
             return sum(self._counts.values())
@@ -692,8 +992,12 @@ class FeedbackStore:
         with self._lock:
             return self._max_seq
 
-    def _pages(self, columns: str, after_seq: int, batch: int) -> Iterator[tuple]:
+    def _pages(
+        self, columns: str, after_seq: int, batch: int, forgotten: bool = False
+    ) -> Iterator[tuple]:
         """Raw ``items`` rows with ``seq > after_seq`` in ``seq`` order, fetched ``batch`` at a time.
+
+        Tombstoned items are left out unless ``forgotten``.
 
         Keyset pagination; the lock is only held while fetching a batch, so
         appends may continue (and items appended meanwhile are picked up by
@@ -701,12 +1005,13 @@ class FeedbackStore:
         """
         if batch < 1:
             raise ValueError("batch must be >= 1")
+        where = "" if forgotten else "AND forgotten IS NULL"
         last = int(after_seq)
         while True:
             with self._lock:
                 conn = self._connection()
                 rows = conn.execute(
-                    f"SELECT {columns} FROM items WHERE seq > ? ORDER BY seq LIMIT ?",
+                    f"SELECT {columns} FROM items WHERE seq > ? {where} ORDER BY seq LIMIT ?",
                     (last, batch),
                 ).fetchall()
             if not rows:
@@ -716,12 +1021,34 @@ class FeedbackStore:
             if len(rows) < batch:
                 return
 
-    def iter_items(self, after_seq: int = 0, batch: int = 10_000) -> Iterator[StoredItem]:
-        """Stream stored items with ``seq > after_seq`` in ``seq`` order (paginated, see :meth:`_pages`)."""
+    def iter_items(
+        self, after_seq: int = 0, batch: int = 10_000, *, forgotten: bool = False
+    ) -> Iterator[StoredItem]:
+        """Stream stored items with ``seq > after_seq`` in ``seq`` order (paginated, see :meth:`_pages`).
+
+        Tombstoned items are left out unless ``forgotten``.
+        """
         for row in self._pages(
-            "seq, kind, item_id, received_ns, payload, reduced", after_seq, batch
+            "seq, kind, item_id, received_ns, payload, reduced", after_seq, batch, forgotten
         ):
             yield StoredItem(*row)
+
+    def iter_export(self, batch: int = 10_000) -> Iterator[tuple[str, str, int]]:
+        """Stream ``(kind, payload, received_ns)`` of the items that count, in ``seq`` order."""
+        for _, kind, payload, received_ns in self._pages(
+            "seq, kind, payload, received_ns", 0, batch
+        ):
+            yield kind, payload, received_ns
+
+    def forgotten_ids(self) -> list[str]:
+        """The ids of the tombstoned items (they stay taken: a replay of one is a duplicate)."""
+        with self._lock:
+            return [
+                r[0]
+                for r in self._connection().execute(
+                    "SELECT item_id FROM items WHERE forgotten IS NOT NULL AND item_id IS NOT NULL"
+                )
+            ]
 
     def iter_rows(self, after_seq: int = 0, batch: int = 20_000) -> Iterator[tuple]:
         """Stream ``(seq, kind, item_id, reduced, source)`` tuples in ``seq`` order, without the payloads.

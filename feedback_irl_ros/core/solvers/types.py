@@ -208,6 +208,58 @@ class SolverState:
     #: noise), to go on from exactly; not saved in checkpoints (they rebuild it from the fields above).
     point: np.ndarray | None = field(default=None, repr=False, compare=False)
 
+    def without(self, removed: dict[str, np.ndarray]) -> SolverState:
+        """This state for the feedback set without the items at ``removed[kind]`` (positions per kind).
+
+        What lines up with rows is compacted: each block's multipliers lose the removed
+        rows' entries (star ratings: both of their blocks) and ``held_rows`` and
+        ``warmup_items`` count the rows that are left.  What was derived from the removed
+        rows is dropped: the quasi-Newton memory (curvature of the old objective), the
+        exact point, the cold restart beside a warm chain and the token (the solver that
+        returned this state rebuilds its workspace, screen and caches for the new set
+        anyway, and takes this as a warm start).  ``theta``, ``eta``, ``levels``, the
+        noise and ``rho`` stay: the start, a few items away from the new optimum.
+
+        The likelihood model's posterior has local optima, and a chain warm from a reward
+        fitted to the removed items can stay in the basin they made (measured on a 4x4
+        test world: a negative log posterior of 50.3 warm against 41.5 for the cold solve of
+        the rest).  A removal therefore counts as the change after which a warm call warms up
+        again and restarts cold beside its chain (``warmup_items = 1``, the rule of
+        :data:`~.likelihood.solve.REWARMUP_GROWTH`); the lower of the two is kept.
+        """
+        rows_of = {
+            "preference": ("preference",),
+            "oracle": ("oracle",),
+            "star_rating": ("star_under", "star_over"),
+        }
+        multipliers = dict(self.multipliers)
+        for kind, blocks in rows_of.items():
+            pos = np.asarray(removed.get(kind, ()), dtype=np.int64)
+            for b in blocks:
+                lam = np.asarray(multipliers.get(b, np.zeros(0)), float)
+                gone = pos[pos < lam.size]
+                if gone.size:
+                    multipliers[b] = np.delete(lam, gone)
+        held = self.held_rows
+        if held is not None:
+            held = tuple(
+                int(n - np.count_nonzero(np.asarray(removed.get(kind, ()), np.int64) < n))
+                for kind, n in zip(("preference", "star_rating"), held)
+            )  # type: ignore[assignment]
+        n_removed = sum(int(np.size(p)) for p in removed.values())
+        return SolverState(
+            theta=self.theta.copy(),
+            eta=self.eta.copy(),
+            levels=self.levels.copy(),
+            multipliers=multipliers,
+            rho=self.rho,
+            total_iterations=self.total_iterations,
+            model=self.model,
+            noise=dict(self.noise),
+            warmup_items=1 if n_removed and self.model == "likelihood" else self.warmup_items,
+            held_rows=held,
+        )
+
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).
 

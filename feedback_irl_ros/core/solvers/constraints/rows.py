@@ -112,6 +112,8 @@ class ConstraintRows:
     def __init__(self, n_features: int) -> None:
         self.n_features = int(n_features)
         self._probe = np.random.default_rng(0x5EED).uniform(0.5, 1.5, self.n_features)
+        #: The :attr:`FeedbackSet.generation` of the rows held: another one (items were forgotten) rebuilds.
+        self.generation = 0
         self._clear()
         self.total_rows_written = 0
 
@@ -298,6 +300,8 @@ class ConstraintRows:
         """
         if feedback.n_features != self.n_features:
             return False
+        if feedback.generation != self.generation:
+            return False  # items were removed: the rows held are not a prefix of these
         for kind, rows in self._kinds(feedback):
             n, nnz = self._held[kind]
             if rows.n_rows < n:
@@ -364,6 +368,7 @@ class ConstraintRows:
         if levels_changed:
             written += self._recouple_stars(star)
         self.phi_hat = feedback.phi_hat
+        self.generation = feedback.generation
         self.total_rows_written += written
         return SyncReport(
             appended=appended,

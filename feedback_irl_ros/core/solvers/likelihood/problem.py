@@ -113,6 +113,8 @@ class LikelihoodProblem:
         #: error rates held, for one phase of a warm call that its new answers surprised
         #: (:func:`.optimize.trusting_answers_first`).
         self.trusted: dict[str, np.ndarray] | None = None
+        #: The :attr:`FeedbackSet.generation` of the items held: another one (a removal) rebuilds.
+        self.generation = feedback.generation
         self._reset()
         self.sync(feedback)
 
@@ -148,9 +150,12 @@ class LikelihoodProblem:
         rebuilt = (
             any(counts[kind] < held for kind, held in self._held.items())
             or len(feedback.demo_steps) < self._demo_lists
+            or feedback.generation
+            != self.generation  # items were forgotten: nothing held is a prefix
         )
         if rebuilt:
             self._reset()
+            self.trusted = None  # a mask over rows that are gone
         appended = sum(counts.values()) - sum(self._held.values())
         mdp, k = self.mdp, self.n_features
         # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
@@ -225,6 +230,7 @@ class LikelihoodProblem:
             self._groups["oracle"].names,
         )
         self._held = dict(counts)
+        self.generation = feedback.generation
         self._layout()
         if appended or rebuilt:
             self._screen = None  # it has not classified the new rows
