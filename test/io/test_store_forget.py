@@ -53,7 +53,7 @@ def test_each_selector_and_their_combination(tmp_path: Path) -> None:
             ["p1", "p2", "p3", "p5", "p7", "p8", "p9", "o1"]
         )
         log = st.forgets()
-        assert [r.counts for r in log][0] == {"oracle": 1, "preference": 1}
+        assert next(r.counts for r in log) == {"oracle": 1, "preference": 1}
         assert (log[0].reason, log[0].requested_by, log[0].selection) == (
             "typo",
             "op",
