@@ -49,6 +49,7 @@ from referencing.exceptions import NoSuchResource
 from referencing.jsonschema import DRAFT202012
 
 __all__ = [
+    "FORGET_SCHEMA_FILE",
     "KIND_SCHEMA_FILES",
     "SCHEMA_FILES",
     "SEGMENT_SCHEMA_FILE",
@@ -56,6 +57,7 @@ __all__ = [
     "candidate_schema_dirs",
     "clear_caches",
     "find_schema_dir",
+    "get_forget_validator",
     "get_validator",
     "load_schema",
     "schema_registry",
@@ -70,8 +72,14 @@ KIND_SCHEMA_FILES: dict[str, str] = {
 }
 #: The shared segment definition ``$ref``-ed by every kind's schema.
 SEGMENT_SCHEMA_FILE = "segment.schema.json"
+#: The schema of a forget request (``feedback/forget``; :mod:`.forget`).
+FORGET_SCHEMA_FILE = "forget.schema.json"
 #: Every schema file the package ships.
-SCHEMA_FILES: tuple[str, ...] = (SEGMENT_SCHEMA_FILE, *KIND_SCHEMA_FILES.values())
+SCHEMA_FILES: tuple[str, ...] = (
+    SEGMENT_SCHEMA_FILE,
+    *KIND_SCHEMA_FILES.values(),
+    FORGET_SCHEMA_FILE,
+)
 
 _PACKAGE = "feedback_irl_ros"
 
@@ -364,7 +372,16 @@ def get_validator(kind: str) -> Validator:
     return _validator_class(base)(bundled, registry=registry)
 
 
+@functools.cache
+def get_forget_validator() -> Validator:
+    """The compiled, cached validator of a forget request (``forget.schema.json``), checked once."""
+    schema = _load_file(FORGET_SCHEMA_FILE)
+    base = validators.validator_for(schema)
+    base.check_schema(schema)
+    return _validator_class(base)(schema)
+
+
 def clear_caches() -> None:
     """Forget the located directory, loaded schemas and validators (tests, hot reload)."""
-    for fn in (find_schema_dir, _load_file, schema_registry, get_validator):
+    for fn in (find_schema_dir, _load_file, schema_registry, get_validator, get_forget_validator):
         fn.cache_clear()

@@ -276,9 +276,39 @@ class Selection:
                 out[name] = getattr(self, name)
         return out
 
+    def mask(
+        self,
+        ids: Sequence[str | None],
+        sources: Sequence[str | None],
+        received_ns: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Which of the items described by these lists it selects (for sets held outside a store).
+
+        Raises
+        ------
+        ValueError
+            A time range, and no receive times.
+        """
+        out = np.ones(len(ids), dtype=bool)
+        if self.ids is not None:
+            wanted = set(self.ids)
+            out &= np.fromiter((x in wanted for x in ids), bool, len(ids))
+        if self.source is not None:
+            out &= np.fromiter((x == self.source for x in sources), bool, len(sources))
+        if self.since is not None or self.until is not None:
+            if received_ns is None:
+                raise ValueError("since, until: the receive times of these items are not known")
+            t = np.asarray(received_ns, dtype=np.int64)
+            if self.since is not None:
+                out &= t >= int(np.ceil(self.since * 1e9))
+            if self.until is not None:
+                out &= t < int(np.ceil(self.until * 1e9))
+        return out
+
     def _where(self) -> tuple[str, list[Any]]:
         """SQL conditions on ``items`` besides the ids, and their parameters."""
-        terms, params = ["forgotten IS NULL"], []
+        terms: list[str] = ["forgotten IS NULL"]
+        params: list[Any] = []
         if self.source is not None:
             terms.append("source = ?")
             params.append(self.source)

@@ -29,10 +29,12 @@ from typing import Any
 
 import numpy as np
 
+from ..core.buffers import GrowableArray
 from ..core.feedback import KINDS, FeedbackError, FeedbackSet
 from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
 from ..core.solvers import SolveResult, SolverState, SolveStatus
+from ..io.forget import ForgetRequest
 from ..io.messages import TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message
 from ..io.reduced import encode_item
 from ..io.schemas import get_validator
@@ -41,8 +43,9 @@ from . import status as reporting
 from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
 from .config import LearnerConfig
 from .reload import checkpoint_state, load_checkpoint, preview_checkpoint, replay_store
-from .reports import IngestReport, Rejection, ReloadReport, SliceOutcome
+from .reports import ForgetReport, IngestReport, Rejection, ReloadReport, SliceOutcome
 from .status import LAG_WARN_PERIODS, finite
+from .worker import Removal
 
 __all__ = ["MAX_BATCH", "LearnerCore"]
 
@@ -103,7 +106,14 @@ class LearnerCore:
             get_validator(kind)  # compile the schemas now, not on the first message
         # feedback bookkeeping (under _lock)
         self._feedback = FeedbackSet(mdp.n_features)
-        self._unsent: list = []  # items appended since the last slice (for a solver replica)
+        self._unsent: list = []  # items appended (and Removals) since the last slice, for a replica
+        # per kind, in feedback order: each item's store position (a forget maps the store's to rows)
+        # and receive time (ns; a learner without a store selects by it itself)
+        self._seqs = {k: GrowableArray(np.int64) for k in KINDS}
+        self._received = {k: GrowableArray(np.int64) for k in KINDS}
+        self._forgotten = {k: 0 for k in KINDS}
+        self._forget_requests = 0
+        self._last_forget: dict[str, Any] | None = None
         self._seen_ids: set[str] = set()
         self._last_seq = 0
         self._duplicates = 0
@@ -241,6 +251,9 @@ class LearnerCore:
             for where, message in replay.errors:
                 self._error(where, message)
             self._last_seq = replay.last_seq
+            for kind in KINDS:
+                self._seqs[kind].extend(np.asarray(replay.seqs.get(kind, []), dtype=np.int64))
+                self._received[kind].extend(np.zeros(len(replay.seqs.get(kind, [])), np.int64))
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
             self._done_items = 0
@@ -396,16 +409,20 @@ class LearnerCore:
                     fresh = []
                     seqs = []
                 kept = []
+                kept_seqs: list[int] = []
                 for entry, seq in zip(fresh, seqs):
                     if seq is None:  # already in the store (another writer); idempotent
                         duplicates += 1
                     else:
                         kept.append(entry)
+                        kept_seqs.append(seq)
                         self._last_seq = max(self._last_seq, seq)
                 fresh = kept
-            elif fresh:
+            else:
+                kept_seqs = list(range(self._last_seq + 1, self._last_seq + 1 + len(fresh)))
                 self._last_seq += len(fresh)
-            for parsed, text, _ in fresh:
+            added: list[tuple[int, int]] = []
+            for (parsed, text, received_ns), seq in zip(fresh, kept_seqs):
                 try:
                     self._feedback.add(parsed.item)
                 except FeedbackError as exc:  # parse_message guarantees this does not happen
@@ -415,8 +432,13 @@ class LearnerCore:
                     continue
                 if parsed.item_id is not None:
                     self._seen_ids.add(parsed.item_id)
+                added.append((seq, received_ns))
                 self._unsent.append(parsed.item)
                 accepted += 1
+            if added:
+                pairs = np.array(added, dtype=np.int64).reshape(-1, 2)
+                self._seqs[kind].extend(pairs[:, 0])
+                self._received[kind].extend(pairs[:, 1])
             if accepted:
                 self._note_accepted()
             self._duplicates += duplicates
@@ -426,6 +448,113 @@ class LearnerCore:
             if accepted or duplicates:
                 self._version += 1
         return IngestReport(accepted, duplicates, rejections)
+
+    # ------------------------------------------------------------------ forgetting
+    def forget(self, request: ForgetRequest) -> ForgetReport:
+        """Forget the items ``request`` selects: tombstoned in the store, then out of the learning.
+
+        The store commits the tombstones (and the request's record) in one transaction
+        first (:meth:`~feedback_irl_ros.io.store.FeedbackStore.forget`); only then do the
+        items leave the feedback set, which becomes its compacted next generation
+        (:meth:`~feedback_irl_ros.core.feedback.FeedbackSet.without`).  A slice that runs
+        is waited for (at most one ``solve_time_budget``), so that the solver state then
+        lines up with the rows and is compacted with them
+        (:meth:`~feedback_irl_ros.core.solvers.SolverState.without`): the next slice starts
+        warm from it on a rebuilt workspace, and a solver replica applies the same removal
+        in order with the items appended before it (:class:`~.worker.Removal`).  The ids
+        stay seen: a replay of a forgotten item is a duplicate.  Without a store, the
+        items are selected here (ids, sources, receive times).
+
+        Returns
+        -------
+        ForgetReport
+            With ``error`` set (and nothing forgotten) when the store failed.
+        """
+        t0 = time.perf_counter()
+        forget_id: int | None = None
+        repeated = False
+        with self._solve_lock, self._lock:
+            removed: dict[str, np.ndarray] = {}
+            if self.store is not None:
+                try:
+                    outcome = self.store.forget(
+                        request.selection,
+                        reason=request.reason,
+                        requested_by=request.requested_by,
+                        request_id=request.request_id,
+                        purge=request.purge,
+                    )
+                except StoreError as exc:
+                    self._error("forget", f"forget failed, nothing forgotten: {exc}")
+                    return self._forget_report(request, {}, None, False, str(exc), t0)
+                forget_id, repeated, counts = outcome.forget_id, outcome.repeated, outcome.counts
+                for kind in KINDS:
+                    held = self._seqs[kind].view
+                    at = np.searchsorted(held, outcome.seqs)
+                    at = at[at < held.size]
+                    removed[kind] = np.unique(at[np.isin(held[at], outcome.seqs)])
+            else:
+                try:
+                    for kind in KINDS:
+                        mask = request.selection.mask(
+                            self._feedback.ids[kind],
+                            self._feedback.sources[kind],
+                            self._received[kind].view,
+                        )
+                        removed[kind] = np.flatnonzero(mask)
+                except ValueError as exc:
+                    return self._forget_report(request, {}, None, False, str(exc), t0)
+                counts = {k: int(v.size) for k, v in removed.items() if v.size}
+            removed = {k: v for k, v in removed.items() if v.size}
+            if removed:
+                self._feedback = self._feedback.without(removed)
+                for kind, pos in removed.items():
+                    for column in (self._seqs, self._received):
+                        kept = np.delete(column[kind].view, pos)
+                        column[kind].clear()
+                        column[kind].extend(kept)
+                self._unsent.append(
+                    Removal(
+                        removed, self._feedback.demonstration_totals(), self._feedback.generation
+                    )
+                )
+                # the published weights include what was forgotten: they lag every item now
+                self._published["feedback_items"] = 0
+                self._accept_log.clear()
+                self._note_accepted()
+                self._done_items = -1
+                self._saved_upto = None
+            if not repeated:
+                for kind, n in counts.items():
+                    self._forgotten[kind] = self._forgotten.get(kind, 0) + int(n)
+            self._forget_requests += 1
+            self._version += 1
+            if removed and self._state is not None:
+                self._state = self._state.without(removed)
+            report = self._forget_report(
+                request, counts if not repeated else {}, forget_id, repeated, None, t0
+            )
+            self._last_forget = report.as_json()
+        return report
+
+    def _forget_report(
+        self,
+        request: ForgetRequest,
+        counts: Mapping[str, int],
+        forget_id: int | None,
+        repeated: bool,
+        error: str | None,
+        t0: float,
+    ) -> ForgetReport:
+        return ForgetReport(
+            {k: int(v) for k, v in counts.items() if v},
+            request.as_json(),
+            forget_id,
+            repeated,
+            error,
+            self._clock(),
+            time.perf_counter() - t0,
+        )
 
     # ------------------------------------------------------------------ solving
     def has_work(self) -> bool:
@@ -704,6 +833,11 @@ class LearnerCore:
                 "rejected": sum(self._rejected.values()),
                 "rejected_by_kind": dict(self._rejected),
                 "duplicates": self._duplicates,
+                "forgotten": {
+                    "requests": self._forget_requests,
+                    "counts": dict(self._forgotten),
+                    "last": self._last_forget,
+                },
                 "ingest": {"batches": self._batches, "largest_batch": self._largest_batch},
                 "store": None
                 if self.store is None

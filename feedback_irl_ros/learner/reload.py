@@ -60,6 +60,9 @@ class StoreReplay:
         Per-kind counts right after the item ``upto_seq`` (None when it was not met).
     last_seq : int
         The store's last ``seq``.
+    seqs : dict of str to list of int
+        The store position of every item appended, per kind in feedback order (a forget maps
+        the store's positions to rows with it).
     errors : list of (str, str)
         ``(where, message)`` of write-backs that failed (only the next restart's speed is at stake).
     """
@@ -70,6 +73,7 @@ class StoreReplay:
     counts_at_upto: dict[str, int] | None = None
     last_seq: int = 0
     errors: list[tuple[str, str]] = field(default_factory=list)
+    seqs: dict[str, list[int]] = field(default_factory=dict)
 
 
 def load_checkpoint(store: FeedbackStore) -> tuple[Checkpoint | None, str]:
@@ -91,7 +95,8 @@ def replay_store(
     upto: int,
     last_seq: int = 0,
 ) -> StoreReplay:
-    """Append every stored item to ``feedback`` in store order and add the stored ids to ``seen``.
+    """Append every stored item that counts to ``feedback`` in store order, and every stored id
+    (forgotten ones too: a replay of one is a duplicate) to ``seen``.
 
     Parameters
     ----------
@@ -122,6 +127,8 @@ def replay_store(
     old_demonstrations = store.upgraded_from is not None and store.upgraded_from < 3
     stored = store.counts_by_kind()
     reserved: set[str] = set()
+    seqs: dict[str, list[int]] = {k: [] for k in KINDS}
+    seen.update(store.forgotten_ids())
 
     def reserve(kind: str, n_rows: int, nnz: int) -> None:
         """Room for twice the stored rows of ``kind`` (entries per row from the first chunk): the buffers
@@ -167,6 +174,7 @@ def replay_store(
                                 [r[4] for r in run],
                             )
                         items += len(run)
+                        seqs[kind].extend(row[0] for row in run)
                         continue
                     except FeedbackError:
                         pass
@@ -210,6 +218,7 @@ def replay_store(
                 parsed = parse_stored_message(kind, payload, mdp, max_stars=_RELOAD_MAX_STARS)
                 feedback.add(parsed.item)
                 items += 1
+                seqs[kind].append(seq)
                 if reduced is None:  # from before schema 2: store its row for the next restart
                     backfill.append((seq, encode_item(parsed.item)))
                 elif (
@@ -222,6 +231,11 @@ def replay_store(
 
     for row in store.iter_rows():
         seq, kind, item_id, reduced, _ = row
+        if counts_at_upto is None and 0 < upto < seq:
+            # the checkpoint's last item was forgotten since: its counts are those before this one
+            for k in KINDS:
+                flush(k)
+            counts_at_upto = feedback.counts_by_kind()
         if item_id is not None:
             seen.add(item_id)
         if kind in pending:
@@ -239,6 +253,8 @@ def replay_store(
         last_seq = seq
     for k in KINDS:
         flush(k)
+    if counts_at_upto is None and 0 < upto <= store.last_seq:
+        counts_at_upto = feedback.counts_by_kind()  # items after the checkpoint were all forgotten
     errors: list[tuple[str, str]] = []
     if backfill:
         try:
@@ -258,7 +274,7 @@ def replay_store(
                 ("store", f"could not store the steps of {len(upgrade)} old demonstrations: {exc}")
             )
     return StoreReplay(
-        items, skipped, skipped_upto, counts_at_upto, max(last_seq, store.last_seq), errors
+        items, skipped, skipped_upto, counts_at_upto, max(last_seq, store.last_seq), errors, seqs
     )
 
 

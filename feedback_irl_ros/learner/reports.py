@@ -21,6 +21,7 @@ from ..core.solvers import SolveResult, SolveStatus
 
 __all__ = [
     "REJECTED_PREVIEW_CHARS",
+    "ForgetReport",
     "IngestReport",
     "Rejection",
     "ReloadReport",
@@ -176,6 +177,55 @@ class ReloadReport:
     seconds: float
     checkpoint: str
     counts: dict[str, int]
+
+
+@dataclass(frozen=True)
+class ForgetReport:
+    """What :meth:`LearnerCore.forget` did with one request (published on ``feedback/forget/result``).
+
+    Attributes
+    ----------
+    counts : dict of str to int
+        Items forgotten per kind (none when ``repeated`` or on an error).
+    request : dict
+        The request as JSON (:meth:`~feedback_irl_ros.io.forget.ForgetRequest.as_json`).
+    forget_id : int or None
+        Its row in the store's ``forgets`` table (None without a store, or on an error).
+    repeated : bool
+        Its ``id`` had been applied before: nothing changed.
+    error : str or None
+        Why nothing was forgotten (a bad request, a store failure).
+    stamp : float
+        When it was handled (seconds since the epoch).
+    seconds : float
+        How long the store and the feedback set took.
+    """
+
+    counts: dict[str, int]
+    request: dict[str, Any]
+    forget_id: int | None
+    repeated: bool
+    error: str | None
+    stamp: float
+    seconds: float
+
+    @property
+    def total(self) -> int:
+        """Items forgotten."""
+        return sum(self.counts.values())
+
+    def as_json(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "forgotten": self.total,
+            "counts": dict(self.counts),
+            "request": self.request,
+            "forget_id": self.forget_id,
+            "repeated": self.repeated,
+            "error": self.error,
+            "stamp": self.stamp,
+            "seconds": round(self.seconds, 6),
+        }
 
 
 def publishable(result: SolveResult) -> bool:

@@ -16,12 +16,13 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..core.feedback import FeedbackError, FeedbackSet
+from ..core.feedback import DemonstrationTotals, FeedbackError, FeedbackSet
 from ..core.mdp import MDP
 from ..core.solvers import SolverState
 from .slice_runner import SliceRunner
@@ -33,6 +34,8 @@ __all__ = [
     "STOP_SIGNALS",
     "WORKER_NICENESS",
     "Heartbeat",
+    "Removal",
+    "apply_changes",
     "leave_stop_signals_to_parent",
     "replica_messages",
     "solver_worker",
@@ -51,6 +54,41 @@ SAME_STATE = "same-state"
 ROWS_ATTRIBUTE = {"preference": "preferences", "star_rating": "star_ratings", "oracle": "oracle"}
 #: The signals a terminal (Ctrl-C) or a supervisor sends to a node's whole process group.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+@dataclass(frozen=True)
+class Removal:
+    """Items forgotten since the previous slice, as a replica applies them between appended items.
+
+    Attributes
+    ----------
+    removed : dict of str to ndarray
+        Positions, within each kind, in the set as it was right before the removal.
+    totals : DemonstrationTotals
+        The demonstrations' sums afterwards (a replica does not keep their counts).
+    generation : int
+        The set's :attr:`~feedback_irl_ros.core.feedback.FeedbackSet.generation` afterwards.
+    """
+
+    removed: dict[str, Any]
+    totals: DemonstrationTotals
+    generation: int
+
+
+def apply_changes(feedback: FeedbackSet, changes: Sequence[Any]) -> FeedbackSet:
+    """``feedback`` with ``changes`` applied in order: items appended (in place), :class:`Removal` s
+    made (each a new, compacted set).  Returns the set to go on with."""
+    run: list = []
+    for change in changes:
+        if isinstance(change, Removal):
+            feedback.extend(run)
+            run = []
+            feedback = feedback.without(change.removed, change.totals)
+            feedback.generation = change.generation
+        else:
+            run.append(change)
+    feedback.extend(run)
+    return feedback
 
 
 def leave_stop_signals_to_parent() -> None:
@@ -124,14 +162,15 @@ def solver_worker(
 
     Requests (tuples over the pipe):
 
-    * ``("reset", sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps)``: a new,
-      empty replica with room for ``sizes[kind] = (rows, non-zeros)`` and the
+    * ``("reset", sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps, generation)``: a
+      new, empty replica with room for ``sizes[kind] = (rows, non-zeros)`` and the
       demonstrations (their count sums and the steps of those given as trajectories),
       followed by
     * ``("rows", kind, indptr, indices, data, values, (names, codes))``: one chunk of its
       rows and their sources (``names[codes[i]]``; no ids: the parent names conflicts);
-    * ``("solve", items, n_items, settings, state, budget)``: append ``items`` (the
-      FeedbackItems accepted since the previous request), then one slice; ``state``
+    * ``("solve", items, n_items, settings, state, budget)``: apply ``items`` (the
+      FeedbackItems accepted since the previous request, and :class:`Removal` s between them:
+      :func:`apply_changes`), then one slice; ``state``
       may be :data:`SAME_STATE` (the state this worker returned last);
     * ``("close",)``.
 
@@ -155,8 +194,9 @@ def solver_worker(
             return
         what = request[0]
         if what == "reset":
-            _, sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps = request
+            _, sizes, demo_sum, n_demonstrations, count_demo_sum, demo_steps, generation = request
             feedback = FeedbackSet(mdp.n_features)
+            feedback.generation = int(generation)
             for kind, (n_rows, nnz) in sizes.items():
                 # twice the size: capacity never written is not resident, and the replica then grows for as
                 # long again before a doubling holds an old and a new buffer at once
@@ -195,7 +235,7 @@ def solver_worker(
                 heartbeat.send(("error", broken, True))
                 continue
             with heartbeat:
-                feedback.extend(items)
+                feedback = apply_changes(feedback, items)
                 answer: tuple
                 if len(feedback) != n_items:
                     answer = (
@@ -232,6 +272,7 @@ def replica_messages(snapshot: FeedbackSet, chunk_rows: int | None = None) -> It
         snapshot.n_demonstrations,
         snapshot.count_demo_sum.copy(),
         list(snapshot.demo_steps),
+        snapshot.generation,
     )
     for kind, attr in ROWS_ATTRIBUTE.items():
         rows = getattr(snapshot, attr)
