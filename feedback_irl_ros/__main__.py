@@ -3,7 +3,11 @@
 Commands
 --------
 learn MDP FEEDBACK --out RESULT.npz
-    Offline learning (no ROS) from a JSONL feedback file or a rosbag2 bag.
+    Offline learning (no ROS) from a JSONL feedback file, a rosbag2 bag or a store.
+forget STORE [--ids ID ...] [--source S] [--since T] [--until T] [--reason R] [--purge]
+    Forget stored items (tombstones; the learner must be stopped); ``--list`` shows the record.
+export STORE|BAG --out FEEDBACK.jsonl
+    Write the items that count as the JSONL that ``learn`` reads (ids, sources, stamps, receive times).
 example [--out DIR]
     Offline example on the built-in 8x8 gridworld: writes an MDP, a JSONL file of
     synthetic feedback of all four kinds, learns from it and reports the error.
@@ -208,6 +212,142 @@ def _cmd_gridworld(args: argparse.Namespace) -> int:
     return 0
 
 
+def _time(text: str) -> float:
+    """Seconds since the epoch, from a number or an ISO 8601 date and time (UTC unless it says)."""
+    import datetime
+
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        when = datetime.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is neither seconds since the epoch nor an ISO 8601 time"
+        ) from None
+    if when.tzinfo is None:
+        when = when.replace(tzinfo=datetime.timezone.utc)
+    return when.timestamp()
+
+
+def _cmd_forget(args: argparse.Namespace) -> int:
+    import getpass
+
+    from .io.forget import ForgetRequest
+    from .io.store import FeedbackStore, Selection, StoreError, stored_signature
+
+    try:
+        signature = stored_signature(args.store)
+        with FeedbackStore(args.store, signature, owner="python -m feedback_irl_ros forget") as st:
+            if args.list:
+                for rec in st.forgets():
+                    print(json.dumps(rec.__dict__, sort_keys=True))
+                return 0
+            if not (
+                args.ids
+                or args.source is not None
+                or args.since is not None
+                or args.until is not None
+            ):
+                if args.purge:
+                    print(f"purged {st.purge()} forgotten items")
+                    return 0
+                print(
+                    "error: give --ids, --source, --since or --until (or --purge, --list)",
+                    file=sys.stderr,
+                )
+                return 2
+            try:
+                selection = Selection(
+                    tuple(args.ids) if args.ids else None, args.source, args.since, args.until
+                )
+            except ValueError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+            request = ForgetRequest(
+                selection, args.reason, args.requested_by or getpass.getuser(), args.id, args.purge
+            )
+            outcome = st.forget(
+                selection,
+                reason=request.reason,
+                requested_by=request.requested_by,
+                request_id=request.request_id,
+                purge=False,
+            )
+            purged = st.purge(outcome.forget_id) if args.purge and not outcome.repeated else 0
+            print(
+                json.dumps(
+                    {
+                        "forgotten": outcome.total,
+                        "counts": outcome.counts,
+                        "forget_id": outcome.forget_id,
+                        "repeated": outcome.repeated,
+                        "purged": purged,
+                        "left": st.counts_by_kind(),
+                    }
+                )
+            )
+    except StoreError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .io.messages import FeedbackFileError
+    from .io.store import StoreError, stored_signature
+    from .offline import export_feedback, is_store, load_feedback, load_mdp_spec
+
+    source = Path(args.source)
+    try:
+        if args.mdp is not None:
+            mdp = load_mdp_spec(args.mdp)
+        elif is_store(source):
+            mdp = None
+        else:
+            print("error: --mdp is needed to read a bag or a JSONL file", file=sys.stderr)
+            return 2
+        if mdp is None:
+            n = _export_raw(source, args.out, stored_signature(source))
+        else:
+            loaded = load_feedback(source, mdp, skip_invalid=True)
+            for where, reason in loaded.rejected:
+                print(f"rejected: {where}: {reason}", file=sys.stderr)
+            n = export_feedback(loaded, args.out)
+            if loaded.forget_requests:
+                print(f"applied {loaded.forget_requests} forget requests: {loaded.forgotten}")
+    except (StoreError, FeedbackFileError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {n} items to {args.out}")
+    return 0
+
+
+def _export_raw(store_path: Path, out: str, signature) -> int:
+    """A store's items that count, payloads as accepted (no MDP needed), as JSONL lines."""
+    from .io.store import FeedbackStore
+
+    tmp = Path(out).with_name(Path(out).name + ".tmp")
+    n = 0
+    with (
+        FeedbackStore(store_path, signature, verify=False, owner="export") as st,
+        open(tmp, "w", encoding="utf-8") as fh,
+    ):
+        for kind, payload, received_ns in st.iter_export():
+            body = json.loads(payload)
+            fh.write(
+                json.dumps(
+                    {"kind": kind, "message": body, "received": received_ns / 1e9},
+                    separators=(",", ":"),
+                )
+                + "\n"
+            )
+            n += 1
+    tmp.replace(out)
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the offline commands (ROS commands parse their own)."""
     parser = argparse.ArgumentParser(
@@ -216,15 +356,43 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("learn", help="learn offline from a JSONL file or a bag")
+    p = sub.add_parser("learn", help="learn offline from a JSONL file, a bag or a store")
     p.add_argument("mdp", help="MDP .npz file, or gridworld:N")
     p.add_argument(
-        "feedback", help="JSONL file ({kind, message} per line) or rosbag2 bag directory / .mcap"
+        "feedback",
+        help="JSONL file ({kind, message} per line), rosbag2 bag directory / .mcap, or a "
+        "learner's store (.sqlite3; its forgotten items left out)",
     )
     p.add_argument("--out", required=True, help="result .npz")
     p.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")
     _solver_arguments(p)
     p.set_defaults(func=_cmd_learn)
+    f = sub.add_parser(
+        "forget",
+        help="forget stored items (tombstones) while the learner is stopped",
+        description="Tombstone the stored items that meet every criterion given; the store "
+        "records who, when and why. A restart does not bring them back.",
+    )
+    f.add_argument("store", help="the learner's store (.sqlite3)")
+    f.add_argument("--ids", nargs="+", help="ids of the items to forget")
+    f.add_argument("--source", help="forget the items of this source")
+    f.add_argument("--since", type=_time, help="received at or after (seconds or ISO 8601)")
+    f.add_argument("--until", type=_time, help="received before (seconds or ISO 8601)")
+    f.add_argument("--reason", help="why, for the record")
+    f.add_argument("--requested-by", help="who, for the record (default: the user)")
+    f.add_argument("--id", help="request id: a request is applied once")
+    f.add_argument(
+        "--purge",
+        action="store_true",
+        help="also erase what the items said; alone: purge every forgotten item",
+    )
+    f.add_argument("--list", action="store_true", help="print the forget record and exit")
+    f.set_defaults(func=_cmd_forget)
+    x = sub.add_parser("export", help="write a store's or a bag's items as learn's JSONL")
+    x.add_argument("source", help="a learner's store (.sqlite3), a bag or a JSONL file")
+    x.add_argument("--out", required=True, help="the JSONL file to write")
+    x.add_argument("--mdp", help="MDP .npz or gridworld:N (needed for a bag; checks a store)")
+    x.set_defaults(func=_cmd_export)
     e = sub.add_parser("example", help="offline example on the built-in gridworld")
     e.add_argument("--out", default="out/example")
     e.add_argument("--size", type=int, default=8)

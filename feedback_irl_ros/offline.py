@@ -1,9 +1,13 @@
-"""Offline learning: feedback files (JSONL or rosbag2 bags) in, a result ``.npz`` out, no ROS.
+"""Offline learning: feedback files (JSONL, rosbag2 bags or a learner's store) in, a result ``.npz`` out, no ROS.
 
 The JSONL lines are ``{"kind": ..., "message": {...}}`` where the message is
 exactly what the topic ``feedback/<kind>`` carries; a bag is read for its
-``.../feedback/<kind>`` topics.  Both paths go through the same parser and
-validation as the live node, so offline and live learning see the same items.
+``.../feedback/<kind>`` topics and its ``.../feedback/forget`` requests, applied
+where they were recorded (received times are the bag's log times); a store
+gives the items that its tombstones have not forgotten.  Every path goes
+through the same parser and validation as the live node, so offline and live
+learning see the same items.  :func:`export_feedback` writes what any of them
+holds as the JSONL that ``learn`` reads.
 """
 
 from __future__ import annotations
@@ -20,16 +24,21 @@ from .core.gridworld import gridworld, parse_gridworld_spec
 from .core.maxent import policy_for_reward
 from .core.mdp import MDP, MDPValidationError, load_mdp
 from .core.solvers import SolveResult, SolverSettings, solve
+from .io.forget import parse_forget
 from .io.messages import (
     MessageError,
     MessageLimits,
     ParsedMessage,
     parse_message,
+    parse_stored_message,
     read_feedback_jsonl,
 )
+from .io.store import STORE_FILE_NAME, FeedbackStore, MDPSignature
 
 __all__ = [
     "FeedbackLoad",
+    "export_feedback",
+    "is_store",
     "learn",
     "load_feedback",
     "load_mdp_spec",
@@ -70,6 +79,19 @@ class FeedbackLoad:
     items: list[ParsedMessage] = field(default_factory=list)
     rejected: list[tuple[str, str]] = field(default_factory=list)  # (where, "field: reason")
     duplicates: int = 0
+    #: Receive time (ns since the epoch) of each item, where the source knows it (bags, stores).
+    received: list[int | None] = field(default_factory=list)
+    #: Items forgotten by the bag's forget requests, per kind, and the requests applied.
+    forgotten: dict[str, int] = field(default_factory=dict)
+    forget_requests: int = 0
+
+
+def is_store(path: Path) -> bool:
+    """Whether ``path`` is a learner's SQLite store (by its header), not a bag or a JSONL file."""
+    if not path.is_file():
+        return False
+    with open(path, "rb") as fh:
+        return fh.read(16) == b"SQLite format 3\x00"
 
 
 def _is_bag(path: Path) -> bool:
@@ -78,27 +100,75 @@ def _is_bag(path: Path) -> bool:
 
 def _bag_messages(
     path: Path, mdp: MDP, max_stars: int, limits: MessageLimits
-) -> Iterator[tuple[str, ParsedMessage | MessageError]]:
+) -> Iterator[tuple[str, int, ParsedMessage | MessageError | str]]:
+    """``(where, log time, parsed message or its error)``, and ``(where, log time, text)`` for a
+    forget request, in log-time order."""
     from .io.bag import BagReader, deserialize_string  # local: only needed for bags
 
     reader = BagReader(path)
     topics = {
         name: name.rsplit("/", 1)[-1]
         for name in reader.topics
-        if name.rsplit("/", 2)[-2:-1] == ["feedback"] and name.rsplit("/", 1)[-1] in KINDS
+        if name.rsplit("/", 2)[-2:-1] == ["feedback"]
+        and name.rsplit("/", 1)[-1] in (*KINDS, "forget")
     }
     for topic, stamp, cdr in reader.messages(topics):
         kind = topics[topic]
         where = f"{path}:{topic}@{stamp}"
+        if kind == "forget":
+            yield where, stamp, deserialize_string(cdr)
+            continue
         try:
             yield (
                 where,
+                stamp,
                 parse_message(
                     kind, deserialize_string(cdr), mdp, max_stars=max_stars, limits=limits
                 ),
             )
         except MessageError as exc:
-            yield where, exc
+            yield where, stamp, exc
+
+
+def _forget_loaded(out: FeedbackLoad, text: str, where: str, applied: set[str]) -> None:
+    """Apply one recorded forget request to the items loaded so far (as the learner did then)."""
+    try:
+        request = parse_forget(text)
+    except MessageError as exc:
+        out.rejected.append((where, str(exc)))
+        return
+    if request.request_id is not None:
+        if request.request_id in applied:
+            return  # applied once, however often it was sent
+        applied.add(request.request_id)
+    times = np.array([-1 if t is None else t for t in out.received], dtype=np.int64)
+    hit = request.selection.mask(
+        [m.item_id for m in out.items], [m.source for m in out.items], times
+    )
+    out.forget_requests += 1
+    for i in np.flatnonzero(hit).tolist():
+        kind = out.items[i].kind
+        out.forgotten[kind] = out.forgotten.get(kind, 0) + 1
+    keep = (~hit).tolist()
+    out.items = [m for m, k in zip(out.items, keep) if k]
+    out.received = [t for t, k in zip(out.received, keep) if k]
+
+
+def _store_messages(
+    path: Path, mdp: MDP
+) -> Iterator[tuple[str, int, ParsedMessage | MessageError]]:
+    """The items of a store that count (tombstoned ones left out), parsed as a restart parses them."""
+    with FeedbackStore(path, MDPSignature.from_mdp(mdp), verify=False, owner="learn") as store:
+        for item in store.iter_items():
+            where = f"{path}:seq {item.seq}"
+            try:
+                yield (
+                    where,
+                    item.received_ns,
+                    parse_stored_message(item.kind, item.payload, mdp, max_stars=2**31 - 1),
+                )
+            except MessageError as exc:
+                yield where, item.received_ns, exc
 
 
 def load_feedback(
@@ -109,7 +179,10 @@ def load_feedback(
     limits: MessageLimits = MessageLimits(),  # noqa: B008 (frozen, so a shared default is safe)
     skip_invalid: bool = False,
 ) -> FeedbackLoad:
-    """Read every feedback item of a JSONL file or a bag, dropping repeated ids.
+    """Read every feedback item of a JSONL file, a bag or a store, dropping repeated ids.
+
+    A bag's forget requests are applied to the items recorded before them (their ids stay
+    seen, so a later copy is a repeat); a store's tombstoned items are left out.
 
     Parameters
     ----------
@@ -122,30 +195,66 @@ def load_feedback(
     out = FeedbackLoad()
     seen: set[str] = set()
 
-    def keep(msg: ParsedMessage) -> None:
+    def keep(msg: ParsedMessage, received: int | None = None) -> None:
         if msg.item_id is not None:
             if msg.item_id in seen:
                 out.duplicates += 1
                 return
             seen.add(msg.item_id)
         out.items.append(msg)
+        out.received.append(received)
 
-    if _is_bag(path):
-        for where, got in _bag_messages(path, mdp, max_stars, limits):
+    if is_store(path) or (path.is_dir() and (path / STORE_FILE_NAME).is_file()):
+        store = path if path.is_file() else path / STORE_FILE_NAME
+        for where, received, got in _store_messages(store, mdp):
             if isinstance(got, MessageError):
                 out.rejected.append((where, str(got)))
             else:
-                keep(got)
+                keep(got, received)
+        return out
+    if _is_bag(path):
+        applied: set[str] = set()
+        for where, stamp, recorded in _bag_messages(path, mdp, max_stars, limits):
+            if isinstance(recorded, str):
+                _forget_loaded(out, recorded, where, applied)
+            elif isinstance(recorded, MessageError):
+                out.rejected.append((where, str(recorded)))
+            else:
+                keep(recorded, stamp)
         return out
     reader = read_feedback_jsonl(
         path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid
     )
     for msg in reader:
-        keep(msg)
+        keep(msg, None)
     out.rejected.extend(
         (f"{e.path}:{e.line}", f"{e.field}: {e.reason}") for e in getattr(reader, "errors", [])
     )
     return out
+
+
+def export_feedback(loaded: FeedbackLoad, out: str | Path) -> int:
+    """Write ``loaded`` as the JSONL that ``learn`` reads; returns the number of lines.
+
+    Each line is ``{"kind", "message", "received"}``: the message as accepted (its
+    ``id``, ``source`` and ``stamp`` included) and its receive time in seconds since
+    the epoch (null where the source did not know it).  Written to a temporary file
+    and renamed, so a failed export leaves no half file.
+    """
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    n = 0
+    with open(tmp, "w", encoding="utf-8") as fh:
+        for msg, received in zip(loaded.items, loaded.received):
+            line = {
+                "kind": msg.kind,
+                "message": msg.message,
+                "received": None if received is None else received / 1e9,
+            }
+            fh.write(json.dumps(line, separators=(",", ":"), allow_nan=False) + "\n")
+            n += 1
+    tmp.replace(out)
+    return n
 
 
 def learn(mdp: MDP, messages: list[ParsedMessage], settings: SolverSettings) -> SolveResult:

@@ -775,12 +775,15 @@ def encode_feedback_line(kind: str, body: Mapping[str, Any]) -> str:
 
 
 _LINE_KEYS = ("kind", "message")
+#: Optional keys of a line: ``received``, the receive time (seconds since the epoch, or null) that
+#: ``export`` writes beside each message.
+_OPTIONAL_LINE_KEYS = ("received",)
 
 
 def parse_feedback_line(
     line: str | bytes, mdp: MDP, *, max_stars: int = 10, limits: MessageLimits = DEFAULT_LIMITS
 ) -> ParsedMessage:
-    """Parse one JSON Lines record ``{"kind": "<kind>", "message": {...}}``.
+    """Parse one JSON Lines record ``{"kind": "<kind>", "message": {...}}`` (and an optional ``received``).
 
     Parameters
     ----------
@@ -801,8 +804,13 @@ def parse_feedback_line(
     if not isinstance(record, dict):
         raise MessageError(ROOT, f"must be an object {{kind, message}}, got {_describe(record)}")
     for key in record:
-        if key not in _LINE_KEYS:
-            raise MessageError(str(key), "unexpected property (allowed: kind, message)")
+        if key not in _LINE_KEYS and key not in _OPTIONAL_LINE_KEYS:
+            raise MessageError(str(key), "unexpected property (allowed: kind, message, received)")
+    received = record.get("received")
+    if received is not None and (
+        isinstance(received, bool) or not isinstance(received, (int, float)) or received < 0
+    ):
+        raise MessageError("received", f"must be null or a number >= 0, got {_describe(received)}")
     for key in _LINE_KEYS:
         if key not in record:
             raise MessageError(key, "required property is missing")

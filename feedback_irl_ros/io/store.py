@@ -53,6 +53,7 @@ another, with :class:`StoreLockedError`.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -88,6 +89,7 @@ __all__ = [
     "data_directory",
     "default_store_path",
     "legacy_default_store_path",
+    "stored_signature",
 ]
 
 #: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``,
@@ -404,6 +406,34 @@ def default_store_path(node: str) -> Path:
 def legacy_default_store_path() -> Path:
     """``<data>/feedback.sqlite3``: the default store of every learner before stores were per node."""
     return data_directory() / STORE_FILE_NAME
+
+
+def stored_signature(path: str | Path) -> MDPSignature:
+    """The :class:`MDPSignature` a store was created for, read from its ``meta`` table.
+
+    For tools that open a store without the MDP at hand (``forget``, ``export``).
+
+    Raises
+    ------
+    StoreCorruptError
+        Not a feedback store.
+    """
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise StoreError(f"{path}: no such store")
+    _check_sqlite_header(path)
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as conn:
+            meta = dict(conn.execute("SELECT key, value FROM meta"))
+        return MDPSignature(
+            int(meta["n_states"]),
+            int(meta["n_actions"]),
+            int(meta["n_features"]),
+            int(meta["horizon"]),
+            str(meta["digest"]),
+        )
+    except (sqlite3.Error, KeyError, ValueError) as exc:
+        raise StoreCorruptError(f"{path}: not a feedback store ({exc})") from None
 
 
 def _check_sqlite_header(path: Path) -> None:

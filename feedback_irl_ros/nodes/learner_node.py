@@ -2,8 +2,8 @@
 
 :class:`LearnerNode` moves messages between DDS and a
 :class:`~feedback_irl_ros.learner.core.LearnerCore`: four raw ``std_msgs/String``
-subscriptions, the latched ``reward_weights`` / ``policy`` / ``learner_status``
-publishers, ``feedback/rejected``, ``/diagnostics``, the ``~/solve_now``
+subscriptions and ``feedback/forget`` (outcomes on ``feedback/forget/result``),
+the latched ``reward_weights`` / ``policy`` / ``learner_status`` publishers, ``feedback/rejected``, ``/diagnostics``, the ``~/solve_now``
 service, the parameters (declared from the one table,
 :data:`~feedback_irl_ros.learner.parameters.LEARNER_PARAMETERS`), the optional
 rosbag2 recording, and an orderly shutdown.  :func:`main` is the ``learner``
@@ -63,7 +63,8 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 
 from ..io.bag import BagWriter, TopicInfo
-from ..io.messages import TOPIC_FOR_KIND
+from ..io.forget import FORGET_RESULT_TOPIC, FORGET_TOPIC, parse_forget
+from ..io.messages import TOPIC_FOR_KIND, MessageError
 from ..learner.config import LearnerConfig
 from ..learner.core import MAX_BATCH, LearnerCore
 from ..learner.parameters import (
@@ -189,6 +190,8 @@ class LearnerNode(Node):
             name: self.resolve_topic_name(name)
             for name in [
                 *TOPIC_FOR_KIND.values(),
+                FORGET_TOPIC,
+                FORGET_RESULT_TOPIC,
                 "reward_weights",
                 "policy",
                 "learner_status",
@@ -205,6 +208,7 @@ class LearnerNode(Node):
             "policy": self.create_publisher(Float64MultiArray, "policy", LATCHED_QOS),
             "learner_status": self.create_publisher(String, "learner_status", LATCHED_QOS),
             "feedback/rejected": self.create_publisher(String, "feedback/rejected", EVENT_QOS),
+            FORGET_RESULT_TOPIC: self.create_publisher(String, FORGET_RESULT_TOPIC, EVENT_QOS),
             "/diagnostics": self.create_publisher(
                 DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS
             ),
@@ -232,6 +236,15 @@ class LearnerNode(Node):
                     callback_group=self._groups["ingest"],
                     raw=True,
                 )
+            # in the ingest group: a forget is ordered with the feedback bursts around it
+            self._subs["forget"] = self.create_subscription(
+                String,
+                FORGET_TOPIC,
+                self._on_forget,  # type: ignore[arg-type]
+                FEEDBACK_QOS,
+                callback_group=self._groups["ingest"],
+                raw=True,
+            )
             self._solve_timer = self.create_timer(
                 self._param("solve_period"),
                 self._on_solve_tick,
@@ -315,7 +328,7 @@ class LearnerNode(Node):
             raise StartupError(f"cannot record into {directory}: {exc}") from None
         latched = {"reward_weights", "policy", "learner_status"}
         for key, name in self._topics.items():
-            if key in TOPIC_FOR_KIND.values():
+            if key in TOPIC_FOR_KIND.values() or key == FORGET_TOPIC:
                 info = TopicInfo(
                     name, "std_msgs/msg/String", "reliable_volatile", FEEDBACK_QUEUE_DEPTH
                 )
@@ -409,6 +422,55 @@ class LearnerNode(Node):
         for rejection in rejections + report.rejections:
             self._publish("feedback/rejected", String(data=json.dumps(rejection.as_dict(topic))))
             self._warn_rejection(topic, rejection)
+
+    def _on_forget(self, raw: bytes, info: Any) -> None:
+        """A forget request: recorded, applied (store first), answered on ``feedback/forget/result``;
+        the next slice is started at once instead of at the next solver tick."""
+        with self._busy() as ok:
+            if not ok:
+                return
+            topic = self._topics[FORGET_TOPIC]
+            self._record(topic, _received_ns(info), raw)
+            try:
+                text = string_from_cdr(raw)
+                request = parse_forget(text)
+            except (ValueError, MessageError) as exc:
+                field = getattr(exc, "field", "(root)")
+                reason = getattr(exc, "reason", str(exc))
+                self.get_logger().warn(f"refused a request on {topic}: {field}: {reason}")
+                self._publish(
+                    FORGET_RESULT_TOPIC,
+                    String(data=json.dumps({"forgotten": 0, "error": f"{field}: {reason}"})),
+                )
+                return
+            try:
+                report = self._core.forget(request)
+            except Exception as exc:
+                self.get_logger().error(f"forgetting failed: {type(exc).__name__}: {exc}")
+                return
+            self._publish(FORGET_RESULT_TOPIC, String(data=json.dumps(report.as_json())))
+            if report.error is not None:
+                self.get_logger().error(f"forget request failed: {report.error}")
+            else:
+                self.get_logger().info(
+                    f"forgot {report.total} items {report.counts}"
+                    + (" (a repeated request: nothing new)" if report.repeated else "")
+                    + (f": {request.reason}" if request.reason else "")
+                )
+            self._publish_status(force=True)
+            if report.total:
+                self._solve_soon()
+
+    def _solve_soon(self) -> None:
+        """One slice now, in the solver group (a one-shot timer), not at the next tick."""
+        timer: Any = None
+
+        def once() -> None:
+            timer.cancel()
+            self.destroy_timer(timer)
+            self._on_solve_tick()
+
+        timer = self.create_timer(0.0, once, callback_group=self._groups["solver"])
 
     def _warn_rejection(self, topic: str, rejection: Rejection) -> None:
         now = time.monotonic()

@@ -6,32 +6,105 @@ Messages are published in log-time order with their recorded spacing divided
 by ``--rate`` (``--rate 0`` publishes as fast as possible).  Publishers use the
 learner's input QoS (reliable, volatile, deep queue) and, by default, wait until
 a subscriber is matched so that nothing is sent into the void before discovery.
-Only ``.../feedback/<kind>`` topics are played unless ``--topics`` says otherwise;
-``--namespace NS`` plays ``/feedback/x`` on ``NS/feedback/x`` (ROS remapping
-arguments after ``--ros-args`` work too).
+Only ``.../feedback/<kind>`` and ``.../feedback/forget`` topics are played unless
+``--topics`` says otherwise; ``--namespace NS`` plays ``/feedback/x`` on
+``NS/feedback/x`` (ROS remapping arguments after ``--ros-args`` work too).
+
+A forget request that selects by received time (``since`` / ``until``) meant the
+recording learner's clock, which a bag's log times are (a learner records each
+message at its receive time).  The learner that hears the replay receives
+everything later, so such a request is rewritten into the ids of the messages
+played before it that it selects (:func:`replayed_forget`); if one of them has no
+id, its time range is shifted by the replay's offset instead (exact only at
+``--rate 1``, warned).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from ..core.feedback import KINDS
 
-__all__ = ["feedback_topics", "main"]
+__all__ = ["Played", "feedback_topics", "main", "replayed_forget"]
 
 
 def feedback_topics(topic_names: Sequence[str]) -> list[str]:
-    """The bag topics that carry feedback (``.../feedback/<kind>``)."""
+    """The bag topics that carry feedback (``.../feedback/<kind>``) and forget requests."""
     out = []
     for name in topic_names:
         parts = name.rstrip("/").split("/")
-        if len(parts) >= 2 and parts[-2] == "feedback" and parts[-1] in KINDS:
+        if len(parts) >= 2 and parts[-2] == "feedback" and parts[-1] in (*KINDS, "forget"):
             out.append(name)
     return sorted(out)
+
+
+class Played:
+    """The ids, sources and log times of the feedback messages played so far (for forget requests)."""
+
+    def __init__(self) -> None:
+        self.ids: list[str | None] = []
+        self.sources: list[str | None] = []
+        self.stamps: list[int] = []
+
+    def add(self, text: str, stamp: int) -> None:
+        """Note one played feedback message (its JSON need not be valid)."""
+        try:
+            body = json.loads(text)
+        except ValueError:
+            body = None
+        body = body if isinstance(body, dict) else {}
+        item_id, source = body.get("id"), body.get("source")
+        self.ids.append(item_id if isinstance(item_id, str) else None)
+        self.sources.append(source if isinstance(source, str) else None)
+        self.stamps.append(int(stamp))
+
+
+def replayed_forget(text: str, played: Played, offset_ns: int) -> tuple[str, str | None]:
+    """The forget request ``text`` as the replay sends it, and a warning (or None).
+
+    A request with ``since`` / ``until`` becomes the ids of the played messages it selects by
+    their log times (its ``source`` and ``ids`` still apply); if one of them has no id, its
+    range is shifted by ``offset_ns`` (the replay's clock minus the bag's) instead.  Other
+    requests, and ones that do not parse (the learner reports why), go as they are.
+    """
+    from ..io.forget import encode_forget, parse_forget
+    from ..io.messages import MessageError
+    from ..io.store import Selection
+
+    try:
+        request = parse_forget(text)
+    except MessageError:
+        return text, None
+    sel = request.selection
+    if sel.since is None and sel.until is None:
+        return text, None
+    hit = np.flatnonzero(sel.mask(played.ids, played.sources, np.asarray(played.stamps, np.int64)))
+    ids = [played.ids[i] for i in hit.tolist()]
+    if hit.size and all(i is not None for i in ids):
+        selection = Selection(ids=tuple(dict.fromkeys(i for i in ids if i is not None)))
+        return encode_forget(dataclasses.replace(request, selection=selection)), None
+    shift = offset_ns / 1e9
+    moved = Selection(
+        sel.ids,
+        sel.source,
+        None if sel.since is None else max(sel.since + shift, 0.0),
+        None if sel.until is None else max(sel.until + shift, 0.0),
+    )
+    warning = (
+        "a forget request's time range was shifted onto the replay's clock: "
+        f"{hit.size - sum(i is not None for i in ids)} of the messages it selects have no id"
+        if hit.size
+        else None
+    )
+    return encode_forget(dataclasses.replace(request, selection=moved)), warning
 
 
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
@@ -116,6 +189,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         while True:
             t_bag0: int | None = None
             t_wall0 = 0.0
+            played = Played()
             for topic, stamp, cdr in reader.messages(topics):
                 if args.rate > 0:
                     if t_bag0 is None:
@@ -123,7 +197,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                     wait = (stamp - t_bag0) / 1e9 / args.rate - (time.monotonic() - t_wall0)
                     if wait > 0:
                         time.sleep(wait)
-                publishers[topic].publish(String(data=deserialize_string(cdr)))
+                text = deserialize_string(cdr)
+                if topic.rstrip("/").endswith("/feedback/forget"):
+                    text, warning = replayed_forget(text, played, time.time_ns() - stamp)
+                    if warning:
+                        node.get_logger().warning(warning)
+                else:
+                    played.add(text, stamp)
+                publishers[topic].publish(String(data=text))
                 sent += 1
             if not args.loop:
                 break
