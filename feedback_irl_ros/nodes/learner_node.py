@@ -3,8 +3,8 @@
 :class:`LearnerNode` moves messages between DDS and a
 :class:`~feedback_irl_ros.learner.core.LearnerCore`: four raw ``std_msgs/String``
 subscriptions and ``feedback/forget`` (outcomes on ``feedback/forget/result``),
-the latched ``reward_weights`` / ``policy`` / ``learner_status`` publishers, ``feedback/rejected``, ``/diagnostics``, the ``~/solve_now``
-service, the parameters (declared from the one table,
+the latched ``reward_weights`` / ``policy`` / ``learner_status`` publishers,
+``feedback/rejected``, ``/diagnostics``, the ``~/solve_now`` service, the parameters (declared from the one table,
 :data:`~feedback_irl_ros.learner.parameters.LEARNER_PARAMETERS`), the optional
 rosbag2 recording, and an orderly shutdown.  :func:`main` is the ``learner``
 executable.
