@@ -219,3 +219,44 @@ def test_a_store_failure_forgets_nothing(world, tmp_path: Path) -> None:
     report = core.forget(ForgetRequest(Selection(source="good")))
     assert report.error and "closed" in report.error and report.total == 0
     assert core.n_items == 10 and core.status()["last_error"]["where"] == "forget"
+
+
+def test_the_forget_command_on_a_stopped_learners_store(world, tmp_path: Path, capsys) -> None:
+    from feedback_irl_ros.__main__ import main as cli
+
+    mdp, msgs = world
+    path = tmp_path / "store.sqlite3"
+    config = LearnerConfig(settings=_settings("constraints"), solve_time_budget=30.0)
+    core = LearnerCore(mdp, config, store=FeedbackStore(path, MDPSignature.from_mdp(mdp)))
+    core.reload()
+    _feed(core, msgs)
+    _converge(core)
+    # refused while the learner holds the store
+    assert cli(["forget", str(path), "--source", "bad"]) == 2
+    assert "in use by" in capsys.readouterr().err
+    core.close()
+    since = "2023-11-14T22:13:40+00:00"  # T0 + 20
+    args = ["forget", str(path), "--source", "bad", "--since", since, "--reason", "wrong task"]
+    assert cli([*args, "--id", "cli-1", "--requested-by", "alice"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    rest = _select(msgs, ForgetRequest(Selection(source="bad", since=T0 + 20)))
+    assert out["forgotten"] == len(msgs) - len(rest) and not out["repeated"]
+    assert cli([*args, "--id", "cli-1"]) == 0 and json.loads(capsys.readouterr().out)["repeated"]
+    assert cli(["forget", str(path), "--ids", json.loads(rest[0][1])["id"], "--purge"]) == 0
+    assert json.loads(capsys.readouterr().out)["purged"] == 1
+    rest = rest[1:]
+    assert cli(["forget", str(path), "--list"]) == 0
+    log = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [(r["requested_by"], r["reason"], r["request_id"]) for r in log][0] == (
+        "alice",
+        "wrong task",
+        "cli-1",
+    )
+    assert log[0]["selection"] == {"source": "bad", "since": T0 + 20} and log[1]["purged_ns"]
+    assert cli(["forget", str(path)]) == 2 and "give --ids" in capsys.readouterr().err
+    # the learner restarted on it learns the rest
+    again = LearnerCore(mdp, config, store=FeedbackStore(path, MDPSignature.from_mdp(mdp)))
+    again.reload()
+    assert again.n_items == len(rest)
+    _assert_solves_the_rest(mdp, rest, config.settings, _converge(again))
+    again.close()
