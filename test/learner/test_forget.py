@@ -247,7 +247,7 @@ def test_the_forget_command_on_a_stopped_learners_store(world, tmp_path: Path, c
     rest = rest[1:]
     assert cli(["forget", str(path), "--list"]) == 0
     log = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
-    assert [(r["requested_by"], r["reason"], r["request_id"]) for r in log][0] == (
+    assert (log[0]["requested_by"], log[0]["reason"], log[0]["request_id"]) == (
         "alice",
         "wrong task",
         "cli-1",
