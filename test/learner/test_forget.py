@@ -260,3 +260,11 @@ def test_the_forget_command_on_a_stopped_learners_store(world, tmp_path: Path, c
     assert again.n_items == len(rest)
     _assert_solves_the_rest(mdp, rest, config.settings, _converge(again))
     again.close()
+
+
+@pytest.mark.slow
+def test_benchmark_quick_runs() -> None:
+    from testkit import run_benchmark_quick
+
+    res = run_benchmark_quick("bench_forget.py", timeout=300)
+    assert "to new weights" in res.stdout and "constraints/1000" in res.stdout

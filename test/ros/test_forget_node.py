@@ -215,3 +215,30 @@ def test_forget_on_the_topic_then_restart_bag_learn_and_export(
         assert received == sorted(received) and received[0] >= T0
         parsed = list(read_feedback_jsonl(out, MDP))
         np.testing.assert_allclose(learn(MDP, parsed, SETTINGS).theta, after, rtol=0, atol=tol)
+
+
+def test_replay_rewrites_a_time_range_into_the_ids_it_selected() -> None:
+    from feedback_irl_ros.nodes.replay import Played, feedback_topics, replayed_forget
+
+    assert feedback_topics(["/r/feedback/forget", "/r/feedback/oracle", "/r/reward_weights"]) == [
+        "/r/feedback/forget",
+        "/r/feedback/oracle",
+    ]
+    played = Played()
+    for i, (item_id, source) in enumerate([("a", "s"), ("b", "t"), ("c", "s"), (None, "t")]):
+        body = {"source": source} if item_id is None else {"id": item_id, "source": source}
+        played.add(json.dumps(body), (T0 + i) * S)
+    played.add("not json", (T0 + 4) * S)
+    text, warning = replayed_forget(
+        json.dumps({"since": T0 + 0.5, "until": T0 + 2.5, "id": "q", "reason": "r"}),
+        played,
+        10 * S,
+    )
+    assert json.loads(text) == {"ids": ["b", "c"], "id": "q", "reason": "r"} and warning is None
+    text, _ = replayed_forget(json.dumps({"source": "s", "until": T0 + 3}), played, 10 * S)
+    assert json.loads(text) == {"ids": ["a", "c"]}
+    # an item without an id: the range is shifted onto the replay's clock instead, with a warning
+    text, warning = replayed_forget(json.dumps({"source": "t", "since": T0 + 2}), played, 10 * S)
+    assert json.loads(text) == {"source": "t", "since": T0 + 12} and "no id" in warning
+    for unchanged in ('{"source": "s"}', '{"bad": 1}'):
+        assert replayed_forget(unchanged, played, 10 * S) == (unchanged, None)
