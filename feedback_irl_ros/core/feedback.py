@@ -23,6 +23,7 @@ a solver that holds rows of another generation rebuilds what it derived from the
 
 from __future__ import annotations
 
+import itertools
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -227,6 +228,8 @@ def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
     return out
 
 
+#: Rows removed at once up to which :meth:`GrowableRows.select` copies the runs between them.
+_RUN_COPY_LIMIT = 4096
 #: Largest number of stored entries that int32 row pointers and column indices can address.
 _INT32_MAX = int(np.iinfo(np.int32).max)
 
@@ -338,6 +341,46 @@ class GrowableRows:
         self.nnz += k
         self.n_rows += n
         self._view = None
+
+    def select(self, keep: np.ndarray) -> GrowableRows:
+        """A new set of the rows where ``keep`` is True, in order, with this one's spare capacity.
+
+        The kept entries are compressed straight into buffers as large as this set's, so the
+        rows appended next do not copy them again (at 1,000,000 rows of 37 entries, a copy of
+        450 MB); norms and values are taken over, not recomputed.
+        """
+        keep = np.asarray(keep, dtype=bool)
+        n, nnz = self.n_rows, self.nnz
+        lengths = np.diff(self._indptr[: n + 1])
+        out = GrowableRows.__new__(GrowableRows)
+        out.n_cols, out._view, out._shared = self.n_cols, None, False
+        out._indptr = np.zeros(self._indptr.size, dtype=self._indptr.dtype)
+        out._indices = np.empty(self._indices.size, dtype=self._indices.dtype)
+        out._data = np.empty(self._data.size, dtype=self._data.dtype)
+        out._values = np.empty(self._values.size, dtype=self._values.dtype)
+        out._norms = np.empty(self._norms.size, dtype=self._norms.dtype)
+        kept_lengths = lengths[keep]
+        out.n_rows, out.nnz = int(kept_lengths.size), int(kept_lengths.sum())
+        gone = np.flatnonzero(~keep)
+        if gone.size <= _RUN_COPY_LIMIT:
+            # few rows go: copy the runs between them (memcpy speed; a boolean pass over every
+            # entry into fresh buffers took 1.2 s at 37,000,000 entries, the runs 0.07 s)
+            bounds = np.concatenate([[-1], gone, [n]])
+            at = 0
+            for a, b in zip((bounds[:-1] + 1).tolist(), bounds[1:].tolist()):
+                lo, hi = int(self._indptr[a]), int(self._indptr[b])
+                if hi > lo:
+                    out._indices[at : at + hi - lo] = self._indices[lo:hi]
+                    out._data[at : at + hi - lo] = self._data[lo:hi]
+                    at += hi - lo
+        else:
+            entries = np.repeat(keep, lengths)
+            out._indices[: out.nnz] = self._indices[:nnz][entries]
+            out._data[: out.nnz] = self._data[:nnz][entries]
+        np.cumsum(kept_lengths, out=out._indptr[1 : out.n_rows + 1])
+        out._values[: out.n_rows] = self._values[:n][keep]
+        out._norms[: out.n_rows] = self._norms[:n][keep]
+        return out
 
     def matrix(self) -> sp.csr_matrix:
         """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""
@@ -764,22 +807,16 @@ class FeedbackSet:
         out = FeedbackSet(self.n_features)
         out.generation = self.generation + 1
         for kind in KINDS:
-            mask = keep[kind]
-            out.ids[kind] = [x for x, k in zip(self.ids[kind], mask.tolist()) if k]
-            out.sources[kind] = [x for x, k in zip(self.sources[kind], mask.tolist()) if k]
+            flags = keep[kind].tolist()
+            out.ids[kind] = list(itertools.compress(self.ids[kind], flags))
+            out.sources[kind] = list(itertools.compress(self.sources[kind], flags))
         for kind, attr in (
             ("preference", "preferences"),
             ("star_rating", "star_ratings"),
             ("oracle", "oracle"),
         ):
             src, mask = getattr(self, attr), keep[kind]
-            if mask.all():
-                setattr(out, attr, src.snapshot())
-                continue
-            mat = src.matrix()[mask]
-            getattr(out, attr).append_rows(
-                mat.indptr.astype(np.int64), mat.indices, mat.data, src.values[mask]
-            )
+            setattr(out, attr, src.snapshot() if mask.all() else src.select(mask))
         mask = keep["demonstration"]
         if demonstrations is not None:
             out.demo_sum = demonstrations.demo_sum.copy()
@@ -802,10 +839,8 @@ class FeedbackSet:
         has_steps = rows.values != 0
         step_of = np.cumsum(has_steps) - 1
         out.demo_steps = [self.demo_steps[j] for j in step_of[mask & has_steps].tolist()]
-        mat = rows.matrix()[mask]
-        out.demo_rows.append_rows(
-            mat.indptr.astype(np.int64), mat.indices, mat.data, rows.values[mask]
-        )
+        out.demo_rows = rows.select(mask)
+        mat = out.demo_rows.matrix()
         out.n_demonstrations = int(mask.sum())
         out.demo_sum = np.asarray(mat.sum(axis=0)).ravel()
         out.count_demo_sum = np.asarray(mat[~has_steps[mask]].sum(axis=0)).ravel()

@@ -106,11 +106,12 @@ def test_solution_after_forgetting_equals_the_offline_solve_of_the_rest(world, m
     extra = items[len(items) // 2]
     forgotten.add(dataclasses.replace(extra, item_id="again"))
     after = solver.solve(forgotten, settings=settings, state=state)
+    assert after.rebuilt  # the workspace of the old generation is not reused
     for _ in range(5):
         if after.success:
             break
         after = solver.solve(forgotten, settings=settings, state=after.state)
-    assert after.success and after.rebuilt
+    assert after.success
     rest = [it for it in items if it.item_id not in drop] + [
         dataclasses.replace(extra, item_id="again")
     ]
@@ -123,3 +124,29 @@ def test_solution_after_forgetting_equals_the_offline_solve_of_the_rest(world, m
     assert (
         np.abs(before.theta - offline.theta).max() > 10 * np.abs(after.theta - offline.theta).max()
     )
+
+
+@pytest.mark.parametrize(
+    "limit", [0, 4096]
+)  # every entry masked / the runs between removed rows copied
+def test_select_keeps_the_rows_and_room_to_grow(monkeypatch, limit):
+    from feedback_irl_ros.core import feedback
+    from feedback_irl_ros.core.feedback import GrowableRows
+
+    monkeypatch.setattr(feedback, "_RUN_COPY_LIMIT", limit)
+    rng = np.random.default_rng(100)
+    rows = GrowableRows(50)
+    for i in range(3000):
+        k = int(rng.integers(0, 6))
+        rows.append(
+            np.sort(rng.choice(50, k, replace=False)).astype(np.int32), rng.random(k), float(i)
+        )
+    for fraction in (0.001, 0.5, 1.0):
+        keep = rng.random(3000) >= fraction
+        out = rows.select(keep)
+        assert out.n_rows == keep.sum() and (out.matrix() != rows.matrix()[keep]).nnz == 0
+        np.testing.assert_array_equal(out.values, rows.values[keep])
+        np.testing.assert_array_equal(out.norms, rows.norms[keep])
+        before = out.nbytes()
+        out.append(np.array([1, 2], np.int32), np.array([1.0, 2.0]), 7.0)
+        assert out.nbytes() == before and out.values[-1] == 7.0  # the spare capacity was kept

@@ -207,6 +207,9 @@ class SolverState:
     #: Likelihood model: the solution's vector of variables (theta, the cut points' variables, the
     #: noise), to go on from exactly; not saved in checkpoints (they rebuild it from the fields above).
     point: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: Likelihood model, after items were removed (:meth:`without`): 2 = run the next call's warm chain
+    #: alone and start a cold restart beside it from the call after; 1 = start it in this call.
+    rival_due: int = field(default=0, repr=False, compare=False)
 
     def without(self, removed: dict[str, np.ndarray]) -> SolverState:
         """This state for the feedback set without the items at ``removed[kind]`` (positions per kind).
@@ -221,11 +224,12 @@ class SolverState:
         noise and ``rho`` stay: the start, a few items away from the new optimum.
 
         The likelihood model's posterior has local optima, and a chain warm from a reward
-        fitted to the removed items can stay in the basin they made (measured on a 4x4
-        test world: a negative log posterior of 50.3 warm against 41.5 for the cold solve of
-        the rest).  A removal therefore counts as the change after which a warm call warms up
-        again and restarts cold beside its chain (``warmup_items = 1``, the rule of
-        :data:`~.likelihood.solve.REWARMUP_GROWTH`); the lower of the two is kept.
+        fitted to the removed items can stay in the basin they made (measured on a 4x4 test
+        world: a negative log posterior of 50.3 warm against 41.5 for the cold solve of the
+        rest).  So a removal schedules a cold restart beside the warm chain (``rival_due``,
+        as after the feedback grew by :data:`~.likelihood.solve.REWARMUP_GROWTH`; the lower
+        of the two is kept), from the call after the next one: that call's warm chain alone
+        gives the new weights at once.
         """
         rows_of = {
             "preference": ("preference",),
@@ -256,8 +260,10 @@ class SolverState:
             total_iterations=self.total_iterations,
             model=self.model,
             noise=dict(self.noise),
-            warmup_items=1 if n_removed and self.model == "likelihood" else self.warmup_items,
+            # never 0 (a state that never warmed up) once it has: not a reason to warm up again
+            warmup_items=self.warmup_items and max(self.warmup_items - n_removed, 1),
             held_rows=held,
+            rival_due=2 if n_removed and self.model == "likelihood" else self.rival_due,
         )
 
     def to_arrays(self) -> dict[str, np.ndarray]:

@@ -142,15 +142,17 @@ def solve_likelihood(
     warmup_items = start_state.warmup_items if start_state is not None else 0
     grown = problem.n_items >= REWARMUP_GROWTH * max(warmup_items, 1)
     rival = start_state.rival if start_state is not None and rivals else None
+    # items were removed (SolverState.without): 2 = this call's chain alone, 1 = start the restart now
+    due = start_state.rival_due if start_state is not None and rivals else 0
     if (
         start_state is not None
         and rivals
-        and ((warmup_items > 0 and grown) or _new_kinds(problem, start_state))
+        and ((warmup_items > 0 and grown) or _new_kinds(problem, start_state) or due == 1)
     ):
         rival = None  # a cold restart on the feedback as it is now (any older one is out of date)
         rival_pending = True
     else:
-        rival_pending = rival is not None
+        rival_pending = rival is not None and due != 2
     main_limit, rival_limit, rival_deadline = limit, 0, deadline
     if rival_pending:  # the rival's share of the steps and the time
         # (a bound of one step goes to either in turn)
@@ -264,7 +266,7 @@ def solve_likelihood(
         for kind, i, p, e in problem.surprises(x, terms, predictive=solution)
     )
     noise = tuple(problem.noise_estimates(x, build=solution))
-    chain_converged = rival_state is not None and status == SolveStatus.CONVERGED
+    chain_converged = (rival_state is not None or due == 2) and status == SolveStatus.CONVERGED
     if chain_converged:
         # not done while the rival runs: a caller that stops at convergence would leave it unfinished
         status = SolveStatus.ITERATION_LIMIT
@@ -286,6 +288,7 @@ def solve_likelihood(
         held_rows=rows,
         rival=rival_state,
         point=x.copy(),
+        rival_due=1 if due == 2 else 0,
     )
     return SolveResult(
         theta=theta,
