@@ -229,7 +229,7 @@ def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
 
 
 #: Rows removed at once up to which :meth:`GrowableRows.select` copies the runs between them.
-_RUN_COPY_LIMIT = 4096
+_RUN_COPY_LIMIT = 100_000
 #: Largest number of stored entries that int32 row pointers and column indices can address.
 _INT32_MAX = int(np.iinfo(np.int32).max)
 

@@ -2,7 +2,8 @@
 
 Small frozen dataclasses, so that the ROS node, the tests and the benchmarks read
 the same fields.  :func:`publishable` is the publication rule: weights and policy
-are published after every solver slice that converged, or that was cut by the
+are published after every solver slice that converged (the likelihood model's
+warm chain too, while a cold restart runs beside it), or that was cut by the
 time budget after at least one iteration (the iterate is the solver's current
 best estimate and already includes all feedback of the snapshot), and only when
 every value is finite.
@@ -232,4 +233,7 @@ def publishable(result: SolveResult) -> bool:
     """Whether a slice's weights are new outputs: converged, or progressed, and finite (module docstring)."""
     if result.status in (SolveStatus.INFEASIBLE, SolveStatus.NUMERICAL_ERROR):
         return False
-    return bool((result.success or result.iterations > 0) and np.all(np.isfinite(result.theta)))
+    # a warm chain that has converged while a cold restart runs beside it is a solution too (after a
+    # forget it may take no step at all: the old optimum is the new one within the tolerance)
+    done = result.success or result.chain_converged
+    return bool((done or result.iterations > 0) and np.all(np.isfinite(result.theta)))
