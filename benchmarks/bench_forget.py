@@ -28,6 +28,9 @@ Usage::
     python benchmarks/bench_forget.py                         # 10,000 and 1,000,000 items, both models
     python benchmarks/bench_forget.py --quick                 # 8x8, 1,000 and 3,000 items, ~30 s
     python benchmarks/bench_forget.py --sizes 10000 --models constraints --json out.json
+
+A last trial adds one preference instead (``+1 item``, its ``forget_s`` the ingest): the
+reference of the same store and slices.
 """
 
 from __future__ import annotations
@@ -213,6 +216,26 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
                 "first_slice_setup_seconds": setup,
             }
             print(f"    {name}: {json.dumps(out['trials'][name])}", flush=True)
+        # the reference: one new preference on the same store, as bench_lifelong times it
+        t0 = time.perf_counter()
+        body = {
+            "preferred": {"states": [0] * mdp.horizon, "actions": [0] * mdp.horizon},
+            "rejected": {"states": [1] * mdp.horizon, "actions": [0] * mdp.horizon},
+            "id": "plus-one",
+            "source": "a",
+        }
+        core.ingest("preference", [(json.dumps(body), time.time_ns())])
+        ingest_s = time.perf_counter() - t0
+        first, converged, slices, setup = _converge(core, timeout)
+        out["trials"]["+1 item"] = {
+            "forgotten": 0,
+            "forget_seconds": ingest_s,  # here: the ingest
+            "to_new_weights": None if first is None else ingest_s + first,
+            "to_converged": None if converged is None else ingest_s + converged,
+            "slices": slices,
+            "first_slice_setup_seconds": setup,
+        }
+        print(f"    +1 item: {json.dumps(out['trials']['+1 item'])}", flush=True)
         return out
     finally:
         core.close()
