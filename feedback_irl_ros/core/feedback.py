@@ -16,11 +16,14 @@ oracle
 
 A :class:`FeedbackSet` grows by appending.  Rows live in amortised-doubling
 buffers (:class:`GrowableRows`) and are exposed as zero-copy CSR views, so one
-append costs O(nnz of the item), never a rebuild.
+append costs O(nnz of the item), never a rebuild.  Forgetting items makes a new,
+compacted set (:meth:`FeedbackSet.without`) of the next :attr:`~FeedbackSet.generation`:
+a solver that holds rows of another generation rebuilds what it derived from them.
 """
 
 from __future__ import annotations
 
+import itertools
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -33,6 +36,7 @@ from .mdp import MDP
 
 __all__ = [
     "KINDS",
+    "DemonstrationTotals",
     "FeedbackError",
     "FeedbackItem",
     "FeedbackSet",
@@ -224,6 +228,8 @@ def _grown(array: np.ndarray, used: int, capacity: int) -> np.ndarray:
     return out
 
 
+#: Rows removed at once up to which :meth:`GrowableRows.select` copies the runs between them.
+_RUN_COPY_LIMIT = 100_000
 #: Largest number of stored entries that int32 row pointers and column indices can address.
 _INT32_MAX = int(np.iinfo(np.int32).max)
 
@@ -336,6 +342,46 @@ class GrowableRows:
         self.n_rows += n
         self._view = None
 
+    def select(self, keep: np.ndarray) -> GrowableRows:
+        """A new set of the rows where ``keep`` is True, in order, with this one's spare capacity.
+
+        The kept entries are compressed straight into buffers as large as this set's, so the
+        rows appended next do not copy them again (at 1,000,000 rows of 37 entries, a copy of
+        450 MB); norms and values are taken over, not recomputed.
+        """
+        keep = np.asarray(keep, dtype=bool)
+        n, nnz = self.n_rows, self.nnz
+        lengths = np.diff(self._indptr[: n + 1])
+        out = GrowableRows.__new__(GrowableRows)
+        out.n_cols, out._view, out._shared = self.n_cols, None, False
+        out._indptr = np.zeros(self._indptr.size, dtype=self._indptr.dtype)
+        out._indices = np.empty(self._indices.size, dtype=self._indices.dtype)
+        out._data = np.empty(self._data.size, dtype=self._data.dtype)
+        out._values = np.empty(self._values.size, dtype=self._values.dtype)
+        out._norms = np.empty(self._norms.size, dtype=self._norms.dtype)
+        kept_lengths = lengths[keep]
+        out.n_rows, out.nnz = int(kept_lengths.size), int(kept_lengths.sum())
+        gone = np.flatnonzero(~keep)
+        if gone.size <= _RUN_COPY_LIMIT:
+            # few rows go: copy the runs between them (memcpy speed; a boolean pass over every
+            # entry into fresh buffers took 1.2 s at 37,000,000 entries, the runs 0.07 s)
+            bounds = np.concatenate([[-1], gone, [n]])
+            at = 0
+            for a, b in zip((bounds[:-1] + 1).tolist(), bounds[1:].tolist()):
+                lo, hi = int(self._indptr[a]), int(self._indptr[b])
+                if hi > lo:
+                    out._indices[at : at + hi - lo] = self._indices[lo:hi]
+                    out._data[at : at + hi - lo] = self._data[lo:hi]
+                    at += hi - lo
+        else:
+            entries = np.repeat(keep, lengths)
+            out._indices[: out.nnz] = self._indices[:nnz][entries]
+            out._data[: out.nnz] = self._data[:nnz][entries]
+        np.cumsum(kept_lengths, out=out._indptr[1 : out.n_rows + 1])
+        out._values[: out.n_rows] = self._values[:n][keep]
+        out._norms[: out.n_rows] = self._norms[:n][keep]
+        return out
+
     def matrix(self) -> sp.csr_matrix:
         """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""
         if self._view is None:
@@ -408,6 +454,28 @@ def reduced_row(item: FeedbackItem) -> tuple[np.ndarray, np.ndarray, float]:
     return counts.indices.astype(np.int32), counts.values.astype(np.float64), value
 
 
+@dataclass(frozen=True)
+class DemonstrationTotals:
+    """What a set keeps of its demonstrations besides their ids: what a solver replica is sent.
+
+    Attributes
+    ----------
+    demo_sum, count_demo_sum : (K,) ndarray
+        Count sums of all of them and of those known only by their count.
+    n_demonstrations : int
+    demo_steps : list of ndarray
+        The ``(t, s, a)`` triples of those given as trajectories, in order.
+    demo_step_items : list of int
+        Which demonstration (its position among all of them) each ``demo_steps`` entry is.
+    """
+
+    demo_sum: np.ndarray
+    n_demonstrations: int
+    count_demo_sum: np.ndarray
+    demo_steps: list[np.ndarray]
+    demo_step_items: list[int] = field(default_factory=list)
+
+
 @dataclass
 class FeedbackSet:
     """All accepted feedback for one MDP, stored as sparse constraint rows.
@@ -427,6 +495,9 @@ class FeedbackSet:
       triples (:attr:`demo_steps`) for the causal trajectory likelihood, and
       :attr:`count_demo_sum` sums the count-only ones.
     * ``ids`` and ``sources`` hold every item's ``id`` and ``source``, per kind.
+    * ``demo_rows`` holds each demonstration's count (value 1 when it has steps), so
+      that :meth:`without` can take one out of the sums.
+    * ``generation`` counts the removals this set descends from (0: only ever appended).
     """
 
     n_features: int
@@ -441,6 +512,8 @@ class FeedbackSet:
     oracle: GrowableRows = field(init=False)
     ids: dict[str, list[str | None]] = field(init=False)
     sources: dict[str, list[str | None]] = field(init=False)
+    demo_rows: GrowableRows = field(init=False, repr=False)
+    generation: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         self.demo_sum = np.zeros(self.n_features)
@@ -450,6 +523,7 @@ class FeedbackSet:
         self.preferences = GrowableRows(self.n_features)
         self.star_ratings = GrowableRows(self.n_features)
         self.oracle = GrowableRows(self.n_features)
+        self.demo_rows = GrowableRows(self.n_features)
         self.ids = {k: [] for k in KINDS}
         self.sources = {k: [] for k in KINDS}
 
@@ -489,6 +563,9 @@ class FeedbackSet:
         else:
             self.demo_steps.append(steps)
             self.demo_step_items.append(self.n_demonstrations)
+        self.demo_rows.append(
+            counts.indices.astype(np.int32), counts.values, 0.0 if steps is None else 1.0
+        )
         self.n_demonstrations += 1
         self._meta("demonstration", item_id, source)
 
@@ -623,6 +700,7 @@ class FeedbackSet:
             np.add.at(self.demo_sum, indices, data)
             np.add.at(self.count_demo_sum, indices, data)
             self.n_demonstrations += n
+            self.demo_rows.append_rows(np.asarray(indptr, dtype=np.int64), indices, data, values)
         else:
             rows = {
                 "preference": self.preferences,
@@ -686,9 +764,102 @@ class FeedbackSet:
         snap.preferences = self.preferences.snapshot()
         snap.star_ratings = self.star_ratings.snapshot()
         snap.oracle = self.oracle.snapshot()
+        snap.demo_rows = self.demo_rows.snapshot()
+        snap.generation = self.generation
         snap.ids = {k: v[:] for k, v in self.ids.items()}
         snap.sources = {k: v[:] for k, v in self.sources.items()}
         return snap
+
+    def demonstration_totals(self) -> DemonstrationTotals:
+        """The demonstrations' sums and steps (copies)."""
+        return DemonstrationTotals(
+            self.demo_sum.copy(),
+            self.n_demonstrations,
+            self.count_demo_sum.copy(),
+            list(self.demo_steps),
+            list(self.demo_step_items),
+        )
+
+    def without(
+        self,
+        removed: dict[str, np.ndarray],
+        demonstrations: DemonstrationTotals | None = None,
+    ) -> FeedbackSet:
+        """A new set without the items at ``removed[kind]`` (positions within each kind), next generation.
+
+        The rows kept keep their order; this set is left as it is (a solver may hold its
+        snapshot).  Cost: one pass over the rows of each kind with removals.
+
+        Parameters
+        ----------
+        removed : dict of str to array of int
+            Positions, within each kind, of the items to leave out.
+        demonstrations : DemonstrationTotals, optional
+            The demonstrations' totals after the removal, for a set that does not keep
+            their counts (a solver worker's replica); default: computed from ``demo_rows``.
+
+        Raises
+        ------
+        FeedbackError
+            A position outside its kind, or demonstrations to remove whose counts are not kept.
+        """
+        counts = self.counts_by_kind()
+        keep: dict[str, np.ndarray] = {}
+        for kind in KINDS:
+            pos = np.asarray(removed.get(kind, ()), dtype=np.int64).ravel()
+            mask = np.ones(counts[kind], dtype=bool)
+            if pos.size:
+                if pos.min() < 0 or pos.max() >= counts[kind]:
+                    raise FeedbackError(kind, f"position outside the {counts[kind]} items held")
+                mask[pos] = False
+            keep[kind] = mask
+        out = FeedbackSet(self.n_features)
+        out.generation = self.generation + 1
+        for kind in KINDS:
+            flags = keep[kind].tolist()
+            out.ids[kind] = list(itertools.compress(self.ids[kind], flags))
+            out.sources[kind] = list(itertools.compress(self.sources[kind], flags))
+        for kind, attr in (
+            ("preference", "preferences"),
+            ("star_rating", "star_ratings"),
+            ("oracle", "oracle"),
+        ):
+            src, mask = getattr(self, attr), keep[kind]
+            setattr(out, attr, src.snapshot() if mask.all() else src.select(mask))
+        mask = keep["demonstration"]
+        if demonstrations is not None:
+            out.demo_sum = demonstrations.demo_sum.copy()
+            out.count_demo_sum = demonstrations.count_demo_sum.copy()
+            out.n_demonstrations = int(demonstrations.n_demonstrations)
+            out.demo_steps = list(demonstrations.demo_steps)
+            out.demo_step_items = list(demonstrations.demo_step_items)
+            if out.n_demonstrations != int(mask.sum()):
+                raise FeedbackError("demonstration", "totals do not match the demonstrations kept")
+            return out
+        if mask.all():
+            out.demo_sum, out.count_demo_sum = self.demo_sum.copy(), self.count_demo_sum.copy()
+            out.n_demonstrations, out.demo_steps = self.n_demonstrations, list(self.demo_steps)
+            out.demo_step_items = list(self.demo_step_items)
+            out.demo_rows = self.demo_rows.snapshot()
+            return out
+        rows = self.demo_rows
+        if rows.n_rows != self.n_demonstrations:
+            raise FeedbackError(
+                "demonstration", "this set does not keep its demonstrations' counts"
+            )
+        has_steps = rows.values != 0
+        step_of = np.cumsum(has_steps) - 1
+        kept_steps = step_of[mask & has_steps].tolist()
+        out.demo_steps = [self.demo_steps[j] for j in kept_steps]
+        # each kept steps entry names its demonstration by its new position among those kept
+        position = np.cumsum(mask) - 1
+        out.demo_step_items = [int(position[self.demo_step_items[j]]) for j in kept_steps]
+        out.demo_rows = rows.select(mask)
+        mat = out.demo_rows.matrix()
+        out.n_demonstrations = int(mask.sum())
+        out.demo_sum = np.asarray(mat.sum(axis=0)).ravel()
+        out.count_demo_sum = np.asarray(mat[~has_steps[mask]].sum(axis=0)).ravel()
+        return out
 
     def nbytes(self) -> int:
         """Approximate memory held by the numeric buffers (excludes the id lists)."""

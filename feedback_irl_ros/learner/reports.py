@@ -2,7 +2,8 @@
 
 Small frozen dataclasses, so that the ROS node, the tests and the benchmarks read
 the same fields.  :func:`publishable` is the publication rule: weights and policy
-are published after every solver slice that converged, or that was cut by the
+are published after every solver slice that converged (the likelihood model's
+warm chain too, while a cold restart runs beside it), or that was cut by the
 time budget after at least one iteration (the iterate is the solver's current
 best estimate and already includes all feedback of the snapshot), and only when
 every value is finite.
@@ -21,6 +22,7 @@ from ..core.solvers import SolveResult, SolveStatus
 
 __all__ = [
     "REJECTED_PREVIEW_CHARS",
+    "ForgetReport",
     "IngestReport",
     "Rejection",
     "ReloadReport",
@@ -178,8 +180,60 @@ class ReloadReport:
     counts: dict[str, int]
 
 
+@dataclass(frozen=True)
+class ForgetReport:
+    """What :meth:`LearnerCore.forget` did with one request (published on ``feedback/forget/result``).
+
+    Attributes
+    ----------
+    counts : dict of str to int
+        Items forgotten per kind (none when ``repeated`` or on an error).
+    request : dict
+        The request as JSON (:meth:`~feedback_irl_ros.io.forget.ForgetRequest.as_json`).
+    forget_id : int or None
+        Its row in the store's ``forgets`` table (None without a store, or on an error).
+    repeated : bool
+        Its ``id`` had been applied before: nothing changed.
+    error : str or None
+        Why nothing was forgotten (a bad request, a store failure).
+    stamp : float
+        When it was handled (seconds since the epoch).
+    seconds : float
+        How long the store and the feedback set took.
+    """
+
+    counts: dict[str, int]
+    request: dict[str, Any]
+    forget_id: int | None
+    repeated: bool
+    error: str | None
+    stamp: float
+    seconds: float
+
+    @property
+    def total(self) -> int:
+        """Items forgotten."""
+        return sum(self.counts.values())
+
+    def as_json(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return {
+            "forgotten": self.total,
+            "counts": dict(self.counts),
+            "request": self.request,
+            "forget_id": self.forget_id,
+            "repeated": self.repeated,
+            "error": self.error,
+            "stamp": self.stamp,
+            "seconds": round(self.seconds, 6),
+        }
+
+
 def publishable(result: SolveResult) -> bool:
     """Whether a slice's weights are new outputs: converged, or progressed, and finite (module docstring)."""
     if result.status in (SolveStatus.INFEASIBLE, SolveStatus.NUMERICAL_ERROR):
         return False
-    return bool((result.success or result.iterations > 0) and np.all(np.isfinite(result.theta)))
+    # a warm chain that has converged while a cold restart runs beside it is a solution too (after a
+    # forget it may take no step at all: the old optimum is the new one within the tolerance)
+    done = result.success or result.chain_converged
+    return bool((done or result.iterations > 0) and np.all(np.isfinite(result.theta)))

@@ -263,6 +263,64 @@ class SolverState:
     #: Likelihood model: the solution's vector of variables (theta, the cut points' variables, the
     #: noise), to go on from exactly; not saved in checkpoints (they rebuild it from the fields above).
     point: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: Likelihood model, after items were removed (:meth:`without`): 2 = run the next call's warm chain
+    #: alone and start a cold restart beside it from the call after; 1 = start it in this call.
+    rival_due: int = field(default=0, repr=False, compare=False)
+
+    def without(self, removed: dict[str, np.ndarray]) -> SolverState:
+        """This state for the feedback set without the items at ``removed[kind]`` (positions per kind).
+
+        What lines up with rows is compacted: each block's multipliers lose the removed
+        rows' entries (star ratings: both of their blocks) and ``held_rows`` and
+        ``warmup_items`` count the rows that are left.  What was derived from the removed
+        rows is dropped: the quasi-Newton memory (curvature of the old objective), the
+        exact point, the cold restart beside a warm chain and the token (the solver that
+        returned this state rebuilds its workspace, screen and caches for the new set
+        anyway, and takes this as a warm start).  ``theta``, ``eta``, ``levels``, the
+        noise and ``rho`` stay: the start, a few items away from the new optimum.
+
+        The likelihood model's posterior has local optima, and a chain warm from a reward
+        fitted to the removed items can stay in the basin they made (measured on a 4x4 test
+        world: a negative log posterior of 50.3 warm against 41.5 for the cold solve of the
+        rest).  So a removal schedules a cold restart beside the warm chain (``rival_due``,
+        as after the feedback grew by :data:`~.likelihood.solve.REWARMUP_GROWTH`; the lower
+        of the two is kept), from the call after the next one: that call's warm chain alone
+        gives the new weights at once.
+        """
+        rows_of = {
+            "preference": ("preference",),
+            "oracle": ("oracle",),
+            "star_rating": ("star_under", "star_over"),
+        }
+        multipliers = dict(self.multipliers)
+        for kind, blocks in rows_of.items():
+            pos = np.asarray(removed.get(kind, ()), dtype=np.int64)
+            for b in blocks:
+                lam = np.asarray(multipliers.get(b, np.zeros(0)), float)
+                gone = pos[pos < lam.size]
+                if gone.size:
+                    multipliers[b] = np.delete(lam, gone)
+        held = self.held_rows
+        if held is not None:
+            held = tuple(
+                int(n - np.count_nonzero(np.asarray(removed.get(kind, ()), np.int64) < n))
+                for kind, n in zip(("preference", "star_rating"), held)
+            )  # type: ignore[assignment]
+        n_removed = sum(int(np.size(p)) for p in removed.values())
+        return SolverState(
+            theta=self.theta.copy(),
+            eta=self.eta.copy(),
+            levels=self.levels.copy(),
+            multipliers=multipliers,
+            rho=self.rho,
+            total_iterations=self.total_iterations,
+            model=self.model,
+            noise=dict(self.noise),
+            # never 0 (a state that never warmed up) once it has: not a reason to warm up again
+            warmup_items=self.warmup_items and max(self.warmup_items - n_removed, 1),
+            held_rows=held,
+            rival_due=2 if n_removed and self.model == "likelihood" else self.rival_due,
+        )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Flat dict of arrays (for ``np.savez`` checkpoints; no pickled objects).

@@ -53,10 +53,11 @@ class _SourceGroups:
             grown[: self.n] = self._index[: self.n]
             self._index = grown
         codes = self._codes
+        # the distinct sources first, then one C-level lookup per item (a generator over 1,000,000
+        # sources took 2.0 s, which a rebuild after a forget paid before its first step)
+        lookup = {src: codes.setdefault(src or "", len(codes)) for src in dict.fromkeys(new)}
         self._index[self.n : end] = np.fromiter(
-            (codes.setdefault(src or "", len(codes)) for src in new),
-            dtype=np.int64,
-            count=len(new),
+            map(lookup.__getitem__, new), dtype=np.int64, count=len(new)
         )
         self.n = end
         return len(new)
@@ -116,6 +117,8 @@ class LikelihoodProblem:
         #: error rates held, for one phase of a warm call that its new answers surprised
         #: (:func:`.optimize.trusting_answers_first`).
         self.trusted: dict[str, np.ndarray] | None = None
+        #: The :attr:`FeedbackSet.generation` of the items held: another one (a removal) rebuilds.
+        self.generation = feedback.generation
         self._reset()
         self.sync(feedback)
 
@@ -160,9 +163,12 @@ class LikelihoodProblem:
         rebuilt = (
             any(counts[kind] < held for kind, held in self._held.items())
             or len(feedback.demo_steps) < self._demo_lists
+            or feedback.generation
+            != self.generation  # items were forgotten: nothing held is a prefix
         )
         if rebuilt:
             self._reset()
+            self.trusted = None  # a mask over rows that are gone
         appended = sum(counts.values()) - sum(self._held.values())
         mdp, k = self.mdp, self.n_features
         # demonstrations: (t, s, a) counts of those given as trajectories, the dual for count-only ones
@@ -263,6 +269,7 @@ class LikelihoodProblem:
             self._groups["oracle"].names,
         )
         self._held = dict(counts)
+        self.generation = feedback.generation
         self._layout()
         if appended or rebuilt:
             self.screen = None  # it has not classified the new rows
