@@ -71,6 +71,9 @@ def test_without_equals_a_set_built_from_the_rest(world):
     np.testing.assert_allclose(out.demo_sum, rest.demo_sum, atol=1e-12)
     np.testing.assert_allclose(out.count_demo_sum, rest.count_demo_sum, atol=1e-12)
     assert len(out.demo_steps) == len(rest.demo_steps)
+    # which demonstration each steps entry is (the per-source demonstration noise groups by it)
+    assert out.demo_step_items == rest.demo_step_items
+    assert full.without(_positions(full, {"i1"})).demo_step_items == [0, 1]
     for a, b in zip(out.demo_steps, rest.demo_steps):
         np.testing.assert_array_equal(a, b)
     for attr in ("preferences", "star_ratings", "oracle"):
