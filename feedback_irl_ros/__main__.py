@@ -93,7 +93,7 @@ def _settings(args: argparse.Namespace):
 
 def _cmd_learn(args: argparse.Namespace) -> int:
     from .core.mdp import MDPValidationError
-    from .io.messages import FeedbackFileError
+    from .io.feedback_files import FeedbackFileError
     from .offline import learn, load_feedback, load_mdp_spec, summary, write_result
 
     try:
@@ -135,7 +135,8 @@ def _cmd_suggest(args: argparse.Namespace) -> int:
 
     from .core.queries import SuggestionSettings, suggest_queries
     from .core.solvers import SolveStatus
-    from .io.messages import FeedbackFileError, MessageError
+    from .io.feedback_files import FeedbackFileError
+    from .io.messages import MessageError
     from .io.queries import encode_suggestions, parse_query_candidates
     from .offline import learn, load_feedback, load_mdp_spec
 
@@ -209,7 +210,7 @@ def _cmd_example(args: argparse.Namespace) -> int:
     from .core.gridworld import gridworld
     from .core.mdp import save_mdp
     from .core.metrics import misprediction_error
-    from .io.messages import encode_feedback_line
+    from .io.feedback_files import encode_feedback_line
     from .offline import learn, load_feedback, summary, write_result
     from .sim.synthetic_messages import SyntheticStation
 
@@ -451,7 +452,7 @@ def _cmd_forget(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .io.messages import FeedbackFileError
+    from .io.feedback_files import FeedbackFileError
     from .io.store import StoreError, stored_signature
     from .offline import export_feedback, is_store, load_feedback, load_mdp_spec
 

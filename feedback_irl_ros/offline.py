@@ -24,6 +24,7 @@ from .core.maxent import policy_for_reward
 from .core.mdp import MDP
 from .core.mdp_spec import load_mdp_spec
 from .core.solvers import SolveResult, SolverSettings, solve
+from .io.feedback_files import read_feedback_jsonl
 from .io.forget import parse_forget
 from .io.messages import (
     MessageError,
@@ -31,7 +32,6 @@ from .io.messages import (
     ParsedMessage,
     parse_message,
     parse_stored_message,
-    read_feedback_jsonl,
 )
 from .io.store import STORE_FILE_NAME, FeedbackStore, MDPSignature
 

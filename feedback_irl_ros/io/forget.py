@@ -18,7 +18,8 @@ from typing import Any
 
 from jsonschema.exceptions import best_match
 
-from .messages import DEFAULT_LIMITS, ROOT, MessageError, _decode, _format_path
+from .message_errors import ROOT, MessageError, format_path
+from .messages import DEFAULT_LIMITS, decode_json
 from .schemas import get_forget_validator
 from .store import Selection
 
@@ -69,12 +70,12 @@ def parse_forget(text: str | bytes) -> ForgetRequest:
     MessageError
         Naming the field and the reason (``"(root)"`` for the message as a whole).
     """
-    obj = _decode(text, DEFAULT_LIMITS)
+    obj = decode_json(text, DEFAULT_LIMITS)
     if not isinstance(obj, dict):
         raise MessageError(ROOT, "must be a JSON object")
     error = best_match(get_forget_validator().iter_errors(obj))
     if error is not None:
-        path = _format_path(list(error.absolute_path)) or ROOT
+        path = format_path(list(error.absolute_path)) or ROOT
         if error.validator == "anyOf" and not error.absolute_path:
             raise MessageError(ROOT, "give at least one of ids, source, since, until")
         if error.validator == "additionalProperties":

@@ -39,21 +39,20 @@ message (``"preferred.states[3]"``, ``"segment.feature_counts.indices[2]"``,
 is meant for the operator.
 
 Offline, the ``learn`` command reads JSON Lines files with one
-``{"kind": ..., "message": {...}}`` object per line (:func:`read_feedback_jsonl`).
+``{"kind": ..., "message": {...}}`` object per line (:mod:`.feedback_files`); the
+errors and their wording are :mod:`.message_errors`.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-from collections.abc import Generator, Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from typing import Any
 
 import numpy as np
-from jsonschema.exceptions import ValidationError, best_match
 
 from ..core.feedback import (
     KINDS,
@@ -63,23 +62,30 @@ from ..core.feedback import (
     segment_feature_counts,
 )
 from ..core.mdp import MDP
+from .message_errors import (
+    ROOT,
+    MessageError,
+    best_schema_error,
+    join_field,
+    short_json,
+)
 from .schemas import get_validator
 
 __all__ = [
     "DEFAULT_LIMITS",
     "KIND_FOR_TOPIC",
     "TOPIC_FOR_KIND",
-    "FeedbackFileError",
-    "FeedbackFileReader",
     "MessageError",
     "MessageLimits",
     "ParsedMessage",
+    "check_max_stars",
     "decode_json",
-    "encode_feedback_line",
     "encode_message",
-    "parse_feedback_line",
+    "json_default",
+    "kind_validator",
+    "parse_decoded",
     "parse_message",
-    "read_feedback_jsonl",
+    "segment_counts",
     "validate_against_schema",
 ]
 
@@ -101,107 +107,6 @@ _SEGMENT_FIELDS: dict[str, tuple[str, ...]] = {
     "oracle": ("segment",),
 }
 assert tuple(TOPIC_FOR_KIND) == KINDS
-
-ROOT = "(root)"
-
-
-# ----------------------------------------------------------------------------- errors
-class MessageError(ValueError):
-    """A feedback message was rejected.
-
-    Parameters
-    ----------
-    field : str
-        Where the problem is: a dotted/indexed path such as
-        ``"preferred.states[3]"``, a top-level name such as ``"stars"``, or
-        ``"(root)"`` for the message as a whole (size, JSON syntax).
-    reason : str
-        Human-readable explanation.
-
-    Notes
-    -----
-    ``str(exc) == f"{field}: {reason}"``.
-    """
-
-    def __init__(self, field: str, reason: str) -> None:
-        super().__init__(f"{field}: {reason}")
-        self.field = field
-        self.reason = reason
-
-    def __reduce__(self) -> tuple:  # keep picklable despite the two-argument constructor
-        return (type(self), (self.field, self.reason))
-
-    def prefixed(self, prefix: str) -> MessageError:
-        """The same error with its ``field`` nested under ``prefix`` (e.g. ``"message"``)."""
-        return MessageError(_join(prefix, self.field), self.reason)
-
-
-def _join(prefix: str, name: str) -> str:
-    """``_join("preferred", "states[3]") == "preferred.states[3]"``; ``(root)`` is the identity."""
-    if not prefix or prefix == ROOT:
-        return name or ROOT
-    if not name or name == ROOT:
-        return prefix
-    return prefix + name if name.startswith("[") else f"{prefix}.{name}"
-
-
-def _format_path(parts: Sequence[Any]) -> str:
-    """jsonschema path parts ``["preferred", "states", 3]`` -> ``"preferred.states[3]"``."""
-    out = ""
-    for part in parts:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out = f"{out}.{part}" if out else str(part)
-    return out or ROOT
-
-
-def _short(value: Any, limit: int = 40) -> str:
-    """A compact JSON-ish rendering of ``value`` for error messages, truncated."""
-    try:
-        text = json.dumps(value, separators=(",", ":"), allow_nan=True, default=repr)
-    except (TypeError, ValueError, RecursionError):
-        text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _json_type(value: Any) -> str:
-    if value is None:
-        return "null"
-    if isinstance(value, bool):
-        return "boolean"
-    if isinstance(value, int):
-        return "integer"
-    if isinstance(value, float):
-        return "number"
-    if isinstance(value, str):
-        return "string"
-    if isinstance(value, (list, tuple)):
-        return "array"
-    if isinstance(value, Mapping):
-        return "object"
-    return type(value).__name__
-
-
-def _describe(value: Any) -> str:
-    """``'number 2.5'``, ``'string "abc"'``, ``'an empty object'`` ..."""
-    kind = _json_type(value)
-    if kind == "object" and not value:
-        return "an empty object"
-    if kind == "array" and not value:
-        return "an empty array"
-    return f"{kind} {_short(value)}"
-
-
-_ARTICLE = {
-    "integer": "an integer",
-    "number": "a number",
-    "string": "a string",
-    "array": "an array",
-    "object": "an object",
-    "boolean": "a boolean",
-    "null": "null",
-}
 
 
 # ----------------------------------------------------------------------------- limits / result
@@ -392,122 +297,6 @@ def _check_list_lengths(
             )
 
 
-def _matches_type(instance: Any, schema_type: Any) -> bool:
-    types = schema_type if isinstance(schema_type, list) else [schema_type]
-    return any(
-        _json_type(instance) == t or (t == "number" and _json_type(instance) == "integer")
-        for t in types
-    )
-
-
-def _pick_branch(error: ValidationError) -> int | None:
-    """The ``oneOf`` alternative the sender evidently meant, or None when ambiguous.
-
-    An alternative is a candidate when the instance has its JSON type and, for
-    objects, at least one of its required properties.  ``{"states": ...}``
-    therefore selects ``{states, actions}`` and its precise errors are reported,
-    while ``{}`` or a mix of both forms gets the generic "must be A or B".
-    """
-    instance = error.instance
-    candidates = []
-    for index, branch in enumerate(error.validator_value):
-        if not isinstance(branch, dict):
-            continue
-        if "type" in branch and not _matches_type(instance, branch["type"]):
-            continue
-        required = branch.get("required", [])
-        if (
-            isinstance(instance, dict)
-            and required
-            and not any(name in instance for name in required)
-        ):
-            continue
-        candidates.append(index)
-    return candidates[0] if len(candidates) == 1 else None
-
-
-def _one_of_reason(error: ValidationError) -> str:
-    titles = [b.get("title", "?") for b in error.validator_value if isinstance(b, dict)]
-    instance = error.instance
-    if isinstance(instance, dict) and instance:
-        got = "got keys " + ", ".join(sorted(map(str, instance)))
-    else:
-        got = "got " + _describe(instance)
-    return f"must be {' or '.join(titles)} ({got})"
-
-
-def _select_error(
-    errors: list[ValidationError], parent: ValidationError | None = None
-) -> tuple[ValidationError, bool]:
-    """Most relevant error; ``(error, True)`` when it is an ambiguous ``oneOf`` to report as a whole.
-
-    :func:`jsonschema.exceptions.best_match` ranks the errors; when its pick lies
-    inside a ``oneOf``, we instead descend into the alternative chosen by
-    :func:`_pick_branch` (best_match's depth heuristic can otherwise blame the
-    wrong form of a segment).
-    """
-    best = best_match(errors)
-    chain = []
-    node: ValidationError | None = best
-    while node is not None and node is not parent:
-        chain.append(node)
-        node = node.parent
-    for ancestor in reversed(chain):  # outermost first
-        if ancestor.validator != "oneOf":
-            continue
-        branch = _pick_branch(ancestor)
-        sub = [
-            e
-            for e in ancestor.context
-            if e.relative_schema_path and e.relative_schema_path[0] == branch
-        ]
-        if branch is None or not sub:
-            return ancestor, True
-        return _select_error(sub, ancestor)
-    return best, False
-
-
-def _schema_error(error: ValidationError, ambiguous_one_of: bool) -> MessageError:
-    path = _format_path(error.absolute_path)
-    keyword, value, instance = error.validator, error.validator_value, error.instance
-    if ambiguous_one_of or keyword == "oneOf":
-        return MessageError(path, _one_of_reason(error))
-    if keyword == "required" and isinstance(instance, dict):
-        missing = [name for name in value if name not in instance]
-        if missing:
-            return MessageError(_join(path, missing[0]), "required property is missing")
-    if keyword == "additionalProperties" and isinstance(instance, dict):
-        allowed = list(error.schema.get("properties", {}))
-        extra = [str(k) for k in instance if k not in allowed]
-        if extra:
-            also = f"; also unexpected: {', '.join(extra[1:])}" if len(extra) > 1 else ""
-            return MessageError(
-                _join(path, extra[0]), f"unexpected property (allowed: {', '.join(allowed)}){also}"
-            )
-    if keyword == "type":
-        types = value if isinstance(value, list) else [value]
-        want = " or ".join(_ARTICLE.get(str(t), str(t)) for t in types)
-        return MessageError(path, f"must be {want}, got {_describe(instance)}")
-    if keyword == "minimum":
-        return MessageError(path, f"must be >= {value}, got {_short(instance)}")
-    if keyword == "maximum":
-        return MessageError(path, f"must be <= {value}, got {_short(instance)}")
-    if keyword == "minItems":
-        return MessageError(
-            path, "must not be empty" if value == 1 else f"must have at least {value} items"
-        )
-    if keyword == "maxItems":
-        return MessageError(path, f"must have at most {value} items, got {len(instance)}")
-    if keyword == "minLength":
-        return MessageError(
-            path, "must not be empty" if value == 1 else f"must have at least {value} characters"
-        )
-    if keyword == "maxLength":
-        return MessageError(path, f"must have at most {value} characters, got {len(instance)}")
-    message = error.message
-    return MessageError(path, message if len(message) <= 200 else message[:197] + "...")
-
-
 def validate_against_schema(kind: str, obj: Any) -> None:
     """Validate a decoded message against its kind's JSON Schema.
 
@@ -525,19 +314,20 @@ def validate_against_schema(kind: str, obj: Any) -> None:
         (``"preferred.states[3]"``); a missing or unexpected property is named
         in ``field`` itself (``"rejected"``, ``"trajectory.foo"``).
     """
-    validator = _validator(kind)
+    validator = kind_validator(kind)
     try:
         errors = list(validator.iter_errors(obj))
     except RecursionError:
         raise MessageError(ROOT, "nested too deeply") from None
     if errors:
-        raise _schema_error(*_select_error(errors))
+        raise best_schema_error(errors)
 
 
-def _validator(kind: str) -> Any:
+def kind_validator(kind: str) -> Any:
+    """The compiled schema validator of ``kind``; an unknown kind is a :class:`MessageError` on ``kind``."""
     if kind not in TOPIC_FOR_KIND:
         raise MessageError(
-            "kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}"
+            "kind", f"unknown feedback kind {short_json(kind)}; expected one of {', '.join(KINDS)}"
         )
     return get_validator(kind)
 
@@ -564,7 +354,7 @@ def _finite_array(values: list, field: str) -> np.ndarray:
         except OverflowError:
             finite = False
         if not finite:
-            raise MessageError(f"{field}[{i}]", f"must be a finite number, got {_short(v)}")
+            raise MessageError(f"{field}[{i}]", f"must be a finite number, got {short_json(v)}")
     raise MessageError(field, "must hold finite numbers")  # not reached: some entry is not finite
 
 
@@ -574,11 +364,11 @@ def _check_finite(value: Any, field: str) -> float:
     except OverflowError:
         number = math.inf
     if not math.isfinite(number):
-        raise MessageError(field, f"must be a finite number, got {_short(value)}")
+        raise MessageError(field, f"must be a finite number, got {short_json(value)}")
     return number
 
 
-def _segment_counts(seg: dict, path: str, mdp: MDP, full_horizon: bool) -> SparseCounts:
+def segment_counts(seg: dict, path: str, mdp: MDP, full_horizon: bool) -> SparseCounts:
     """Validate one schema-valid SEG against the MDP and reduce it to its feature count."""
     n_features = mdp.n_features
     if "feature_counts" in seg:
@@ -627,10 +417,10 @@ def _build(kind: str, obj: dict, mdp: MDP, max_stars: int) -> ParsedMessage:
     for key in _SEGMENT_FIELDS[kind]:
         try:
             counts.append(
-                _segment_counts(obj[key], key, mdp, full_horizon=(kind == "demonstration"))
+                segment_counts(obj[key], key, mdp, full_horizon=(kind == "demonstration"))
             )
         except FeedbackError as exc:
-            raise MessageError(_join(key, exc.field), exc.reason) from None
+            raise MessageError(join_field(key, exc.field), exc.reason) from None
     value: float | None = None
     if kind == "star_rating":
         stars = obj["stars"]
@@ -668,7 +458,8 @@ def _demonstration_steps(kind: str, obj: dict) -> np.ndarray | None:
     return np.column_stack([np.arange(len(states)), states, padded]).astype(np.int32)
 
 
-def _check_max_stars(max_stars: int) -> None:
+def check_max_stars(max_stars: int) -> None:
+    """Refuse a ``max_stars`` that is not an integer >= 1 (a caller's error, not the message's)."""
     if (
         not isinstance(max_stars, (int, np.integer))
         or isinstance(max_stars, bool)
@@ -677,10 +468,11 @@ def _check_max_stars(max_stars: int) -> None:
         raise ValueError(f"max_stars must be an integer >= 1, got {max_stars!r}")
 
 
-def _parse_decoded(
+def parse_decoded(
     kind: str, obj: Any, mdp: MDP, max_stars: int, limits: MessageLimits
 ) -> ParsedMessage:
-    _validator(kind)
+    """Stages 3-6 of :func:`parse_message` on an already decoded message (a JSON Lines record's)."""
+    kind_validator(kind)
     _check_list_limits(kind, obj, mdp, limits)
     validate_against_schema(kind, obj)
     return _build(kind, obj, mdp, max_stars)
@@ -724,13 +516,13 @@ def parse_message(
     ValueError
         ``max_stars`` is not an integer >= 1 (a configuration error, not a bad message).
     """
-    _check_max_stars(max_stars)
-    _validator(kind)
+    check_max_stars(max_stars)
+    kind_validator(kind)
     if isinstance(payload, (str, bytes, bytearray)):
         obj = _decode(payload, limits)
     else:
         obj = payload
-    return _parse_decoded(kind, obj, mdp, max_stars, limits)
+    return parse_decoded(kind, obj, mdp, max_stars, limits)
 
 
 def parse_stored_message(
@@ -759,7 +551,8 @@ def parse_stored_message(
         ) from None
 
 
-def _json_default(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """``json.dumps`` ``default``: NumPy arrays and scalars as JSON lists and numbers."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, np.generic):
@@ -780,204 +573,5 @@ def encode_message(kind: str, body: Mapping[str, Any]) -> str:
     ValueError
         ``body`` contains NaN or an infinity, which JSON cannot carry.
     """
-    _validator(kind)
-    return json.dumps(body, separators=(",", ":"), allow_nan=False, default=_json_default)
-
-
-def encode_feedback_line(kind: str, body: Mapping[str, Any]) -> str:
-    """One JSON Lines record ``{"kind": ..., "message": ...}`` (no trailing newline); see :func:`encode_message`."""
-    _validator(kind)
-    return json.dumps(
-        {"kind": kind, "message": body},
-        separators=(",", ":"),
-        allow_nan=False,
-        default=_json_default,
-    )
-
-
-_LINE_KEYS = ("kind", "message")
-#: Optional keys of a line: ``received``, the receive time (seconds since the epoch, or null) that
-#: ``export`` writes beside each message.
-_OPTIONAL_LINE_KEYS = ("received",)
-
-
-def parse_feedback_line(
-    line: str | bytes, mdp: MDP, *, max_stars: int = 10, limits: MessageLimits = DEFAULT_LIMITS
-) -> ParsedMessage:
-    """Parse one JSON Lines record ``{"kind": "<kind>", "message": {...}}`` (and an optional ``received``).
-
-    Parameters
-    ----------
-    line : str or bytes
-        One line (surrounding whitespace is ignored).  ``limits.max_message_bytes``
-        applies to the whole line.
-    mdp, max_stars, limits
-        As for :func:`parse_message`.
-
-    Raises
-    ------
-    MessageError
-        ``field`` is ``"(root)"`` (JSON, size, not an object), ``"kind"``,
-        ``"message"`` or a path inside it, such as ``"message.preferred.states[3]"``.
-    """
-    _check_max_stars(max_stars)
-    record = _decode(line, limits)
-    if not isinstance(record, dict):
-        raise MessageError(ROOT, f"must be an object {{kind, message}}, got {_describe(record)}")
-    for key in record:
-        if key not in _LINE_KEYS and key not in _OPTIONAL_LINE_KEYS:
-            raise MessageError(str(key), "unexpected property (allowed: kind, message, received)")
-    received = record.get("received")
-    if received is not None and (
-        isinstance(received, bool) or not isinstance(received, (int, float)) or received < 0
-    ):
-        raise MessageError("received", f"must be null or a number >= 0, got {_describe(received)}")
-    for key in _LINE_KEYS:
-        if key not in record:
-            raise MessageError(key, "required property is missing")
-    kind, message = record["kind"], record["message"]
-    if not isinstance(kind, str) or kind not in TOPIC_FOR_KIND:
-        raise MessageError(
-            "kind", f"unknown feedback kind {_short(kind)}; expected one of {', '.join(KINDS)}"
-        )
-    if not isinstance(message, dict):
-        raise MessageError("message", f"must be an object, got {_describe(message)}")
-    try:
-        return _parse_decoded(kind, message, mdp, max_stars, limits)
-    except MessageError as exc:
-        raise exc.prefixed("message") from None
-
-
-class FeedbackFileError(ValueError):
-    """An invalid line in a feedback JSON Lines file.
-
-    Attributes
-    ----------
-    path : str
-    line : int
-        1-based physical line number.
-    field, reason : str
-        As in :class:`MessageError` (``field`` relative to the line's record,
-        e.g. ``"message.stars"``).
-
-    Notes
-    -----
-    ``str(exc) == f"{path}:{line}: {field}: {reason}"``.
-    """
-
-    def __init__(self, path: str | os.PathLike, line: int, field: str, reason: str) -> None:
-        self.path = os.fspath(path)
-        self.line = line
-        self.field = field
-        self.reason = reason
-        super().__init__(f"{self.path}:{line}: {field}: {reason}")
-
-    def __reduce__(self) -> tuple:
-        return (type(self), (self.path, self.line, self.field, self.reason))
-
-
-class FeedbackFileReader(Iterator[ParsedMessage]):
-    """Iterate over the valid feedback of a JSON Lines file, one :class:`ParsedMessage` per record.
-
-    Blank lines and lines whose first non-blank character is ``#`` are skipped.
-    The file is read lazily (opened on the first ``next``) as UTF-8 (a BOM on
-    the first line is tolerated), one line at a time.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-    mdp : MDP
-    max_stars : int
-    limits : MessageLimits
-        ``max_message_bytes`` applies to each line.
-    skip_invalid : bool
-        False (default): the first invalid line raises :class:`FeedbackFileError`.
-        True: invalid lines are skipped and recorded in :attr:`errors`.
-
-    Attributes
-    ----------
-    errors : list of FeedbackFileError
-        The skipped lines so far (only with ``skip_invalid``).
-    n_records : int
-        Non-blank, non-comment lines seen so far (valid or not).
-
-    Raises
-    ------
-    OSError
-        The file cannot be opened or read (from the first ``next``).
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike,
-        mdp: MDP,
-        *,
-        max_stars: int = 10,
-        limits: MessageLimits = DEFAULT_LIMITS,
-        skip_invalid: bool = False,
-    ) -> None:
-        _check_max_stars(max_stars)
-        self.path = os.fspath(path)
-        self.mdp = mdp
-        self.max_stars = max_stars
-        self.limits = limits
-        self.skip_invalid = skip_invalid
-        self.errors: list[FeedbackFileError] = []
-        self.n_records = 0
-        self._lines = self._generate()
-
-    def __iter__(self) -> FeedbackFileReader:
-        return self
-
-    def __next__(self) -> ParsedMessage:
-        return next(self._lines)
-
-    def close(self) -> None:
-        """Close the file early (it closes by itself when exhausted)."""
-        self._lines.close()
-
-    def _generate(self) -> Generator[ParsedMessage, None, None]:
-        with open(self.path, "rb") as fh:
-            for lineno, raw in enumerate(fh, start=1):
-                if lineno == 1 and raw.startswith(b"\xef\xbb\xbf"):
-                    raw = raw[3:]
-                text = raw.strip()
-                if not text or text.startswith(b"#"):
-                    continue
-                self.n_records += 1
-                try:
-                    parsed = parse_feedback_line(
-                        text, self.mdp, max_stars=self.max_stars, limits=self.limits
-                    )
-                except MessageError as exc:
-                    err = FeedbackFileError(self.path, lineno, exc.field, exc.reason)
-                    if not self.skip_invalid:
-                        raise err from None
-                    self.errors.append(err)
-                    continue
-                yield parsed
-
-
-def read_feedback_jsonl(
-    path: str | os.PathLike,
-    mdp: MDP,
-    *,
-    max_stars: int = 10,
-    limits: MessageLimits = DEFAULT_LIMITS,
-    skip_invalid: bool = False,
-) -> FeedbackFileReader:
-    """Read a feedback JSON Lines file (the offline ``learn`` command's input).
-
-    Returns a :class:`FeedbackFileReader`: iterate it for the
-    :class:`ParsedMessage` of every valid record; with ``skip_invalid=True``
-    inspect its ``errors`` afterwards.
-
-    Examples
-    --------
-    >>> reader = read_feedback_jsonl("feedback.jsonl", mdp, skip_invalid=True)  # doctest: +SKIP
-    >>> items = [m.item for m in reader]                                         # doctest: +SKIP
-    >>> for err in reader.errors: print(err)                                     # doctest: +SKIP
-    """
-    return FeedbackFileReader(
-        path, mdp, max_stars=max_stars, limits=limits, skip_invalid=skip_invalid
-    )
+    kind_validator(kind)
+    return json.dumps(body, separators=(",", ":"), allow_nan=False, default=json_default)

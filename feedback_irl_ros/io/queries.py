@@ -14,15 +14,8 @@ from typing import Any
 from ..core.feedback import FeedbackError
 from ..core.mdp import MDP
 from ..core.queries import QuerySegment, Suggestions
-from .messages import (
-    MessageError,
-    MessageLimits,
-    _decode,
-    _join,
-    _schema_error,
-    _segment_counts,
-    _select_error,
-)
+from .message_errors import MessageError, best_schema_error, join_field
+from .messages import MessageLimits, decode_json, segment_counts
 from .schemas import get_validator
 
 __all__ = ["encode_suggestions", "parse_query_candidates", "validate_suggestions"]
@@ -34,7 +27,7 @@ def _validate(name: str, obj: Any) -> None:
     except RecursionError:
         raise MessageError("(root)", "nested too deeply") from None
     if errors:
-        raise _schema_error(*_select_error(errors))
+        raise best_schema_error(errors)
 
 
 def parse_query_candidates(
@@ -51,7 +44,7 @@ def parse_query_candidates(
         Not JSON, not of the schema, or a segment that does not fit the MDP (``field`` names it:
         ``segments[2].segment.states``).
     """
-    obj = _decode(payload, limits)
+    obj = decode_json(payload, limits)
     _validate("query_candidates", obj)
     source = obj.get("source")
     out = []
@@ -59,12 +52,12 @@ def parse_query_candidates(
     for i, entry in enumerate(obj["segments"]):
         where = f"segments[{i}]"
         if entry["id"] in seen:
-            raise MessageError(_join(where, "id"), f"repeated segment id {entry['id']!r}")
+            raise MessageError(join_field(where, "id"), f"repeated segment id {entry['id']!r}")
         seen.add(entry["id"])
         try:
-            counts = _segment_counts(entry["segment"], f"{where}.segment", mdp, False)
+            counts = segment_counts(entry["segment"], f"{where}.segment", mdp, False)
         except FeedbackError as exc:
-            raise MessageError(_join(f"{where}.segment", exc.field), exc.reason) from None
+            raise MessageError(join_field(f"{where}.segment", exc.field), exc.reason) from None
         out.append(QuerySegment(entry["id"], counts, entry["segment"], "station", source))
     return out
 

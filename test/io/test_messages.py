@@ -19,17 +19,19 @@ from feedback_irl_ros.core.feedback import FeedbackError, FeedbackSet
 from feedback_irl_ros.core.gridworld import gridworld
 from feedback_irl_ros.core.mdp import MDP
 from feedback_irl_ros.io import messages, schemas
+from feedback_irl_ros.io.feedback_files import (
+    FeedbackFileError,
+    encode_feedback_line,
+    parse_feedback_line,
+    read_feedback_jsonl,
+)
 from feedback_irl_ros.io.messages import (
     TOPIC_FOR_KIND,
-    FeedbackFileError,
     MessageError,
     MessageLimits,
     ParsedMessage,
-    encode_feedback_line,
     encode_message,
-    parse_feedback_line,
     parse_message,
-    read_feedback_jsonl,
     validate_against_schema,
 )
 

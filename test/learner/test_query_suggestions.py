@@ -11,7 +11,8 @@ import pytest
 
 from feedback_irl_ros.__main__ import main
 from feedback_irl_ros.core import gridworld
-from feedback_irl_ros.io.messages import MessageError, encode_feedback_line, parse_message
+from feedback_irl_ros.io.feedback_files import encode_feedback_line
+from feedback_irl_ros.io.messages import MessageError, parse_message
 from feedback_irl_ros.io.queries import (
     encode_suggestions,
     parse_query_candidates,

@@ -14,7 +14,8 @@ from feedback_irl_ros.__main__ import main as cli
 from feedback_irl_ros.core import FeedbackSet, SolverSettings, gridworld
 from feedback_irl_ros.core.solvers import solve
 from feedback_irl_ros.io.bag import serialize_string
-from feedback_irl_ros.io.messages import parse_message, read_feedback_jsonl
+from feedback_irl_ros.io.feedback_files import read_feedback_jsonl
+from feedback_irl_ros.io.messages import parse_message
 from feedback_irl_ros.nodes.learner_node import LearnerNode
 from feedback_irl_ros.offline import learn, load_feedback
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
