@@ -337,7 +337,9 @@ def _advance_rival(
     call's count.  The callback reaches the rival too (a stop request).
     """
     evaluations = problem.n_eval
-    kept = problem.caches()
+    kept, pause = problem.caches(), problem.scale_pause
+    if rival is None:  # a cold start, as a fresh problem makes it (the chain's pause is its own)
+        problem.scale_pause = 0
     result = solve_likelihood(
         mdp,
         feedback,
@@ -352,6 +354,7 @@ def _advance_rival(
     problem.n_eval += evaluations
     left = problem.caches()
     problem.restore_caches(kept)
+    problem.scale_pause = pause
     return result, left
 
 
