@@ -16,12 +16,17 @@ from feedback_irl_ros.offline import learn, load_feedback
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 MDP = gridworld(4)
+#: The three learners and `learn` meet within the tolerance below only if each solves tightly: ADMM's
+#: residual tolerance at the node's 1e-4 left two of them 2.2e-3 of max |theta| apart.
+EPS = 1e-6
 PARAMS = dict(
     mdp="gridworld:4",
     model="constraints",
     multiplier_cap=10.0,
     solve_period=0.2,
     solve_time_budget=2.0,
+    eps_abs=EPS,
+    eps_rel=EPS,
 )
 
 
@@ -104,5 +109,9 @@ def test_forget_live_restart_and_replay_of_the_recording(
     # and learned offline from the bag
     loaded = load_feedback(bag, MDP)
     assert len(loaded.items) == n_rest and sum(loaded.forgotten.values()) == n_bad
-    offline = learn(MDP, loaded.items, SolverSettings(model="constraints", multiplier_cap=10.0))
+    offline = learn(
+        MDP,
+        loaded.items,
+        SolverSettings(model="constraints", multiplier_cap=10.0, eps_abs=EPS, eps_rel=EPS),
+    )
     np.testing.assert_allclose(offline.theta, weights, rtol=0, atol=tol)

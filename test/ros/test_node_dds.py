@@ -407,6 +407,7 @@ def test_the_model_changes_at_run_time_with_a_clean_re_solve(
         and st["last_solve"]["model"] == "likelihood"
     )
     assert {n["kind"] for n in st["last_solve"]["noise"]} == {
+        "demonstration",  # each demonstrating station's rationality and lapse rate
         "preference",
         "star_rating",
         "oracle",
