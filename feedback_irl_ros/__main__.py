@@ -39,6 +39,11 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # (the commands import what they use when they run: a fast --help)
+    from .core.mdp import MDP
+    from .offline import FeedbackLoad
 
 _ROS_COMMANDS = {
     "learner": "feedback_irl_ros.nodes.learner_node",
@@ -91,10 +96,29 @@ def _settings(args: argparse.Namespace):
     return SolverSettings(**kw)
 
 
+def _load_feedback_or_report(args: argparse.Namespace, mdp: MDP) -> FeedbackLoad | None:
+    """``args.feedback`` loaded for ``mdp`` (invalid items reported on stderr), or None after an error."""
+    from .io.feedback_files import FeedbackFileError
+    from .offline import load_feedback
+
+    try:
+        loaded = load_feedback(
+            args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid
+        )
+    except FeedbackFileError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None
+    except OSError as exc:
+        print(f"error: {args.feedback}: {exc}", file=sys.stderr)
+        return None
+    for where, reason in loaded.rejected:
+        print(f"rejected: {where}: {reason}", file=sys.stderr)
+    return loaded
+
+
 def _cmd_learn(args: argparse.Namespace) -> int:
     from .core.mdp import MDPValidationError
-    from .io.feedback_files import FeedbackFileError
-    from .offline import learn, load_feedback, load_mdp_spec, summary, write_result
+    from .offline import learn, load_mdp_spec, summary, write_result
 
     try:
         mdp = load_mdp_spec(args.mdp)
@@ -106,18 +130,9 @@ def _cmd_learn(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        loaded = load_feedback(
-            args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid
-        )
-    except FeedbackFileError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    loaded = _load_feedback_or_report(args, mdp)
+    if loaded is None:
         return 2
-    except OSError as exc:
-        print(f"error: {args.feedback}: {exc}", file=sys.stderr)
-        return 2
-    for where, reason in loaded.rejected:
-        print(f"rejected: {where}: {reason}", file=sys.stderr)
     counts: dict[str, int] = {}
     for msg in loaded.items:
         counts[msg.kind] = counts.get(msg.kind, 0) + 1
@@ -135,10 +150,9 @@ def _cmd_suggest(args: argparse.Namespace) -> int:
 
     from .core.queries import SuggestionSettings, suggest_queries
     from .core.solvers import SolveStatus
-    from .io.feedback_files import FeedbackFileError
     from .io.messages import MessageError
     from .io.queries import encode_suggestions, parse_query_candidates
-    from .offline import learn, load_feedback, load_mdp_spec
+    from .offline import learn, load_mdp_spec
 
     if args.model != "likelihood":
         print("error: --model: suggestions need the likelihood model's posterior", file=sys.stderr)
@@ -166,18 +180,9 @@ def _cmd_suggest(args: argparse.Namespace) -> int:
         except MessageError as exc:
             print(f"error: {args.candidates}: {exc}", file=sys.stderr)
             return 2
-    try:
-        loaded = load_feedback(
-            args.feedback, mdp, max_stars=args.max_stars, skip_invalid=args.skip_invalid
-        )
-    except FeedbackFileError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    loaded = _load_feedback_or_report(args, mdp)
+    if loaded is None:
         return 2
-    except OSError as exc:
-        print(f"error: {args.feedback}: {exc}", file=sys.stderr)
-        return 2
-    for where, reason in loaded.rejected:
-        print(f"rejected: {where}: {reason}", file=sys.stderr)
     import dataclasses
 
     result = learn(mdp, loaded.items, dataclasses.replace(base, posterior=True))
