@@ -438,3 +438,16 @@ def start_learner(
     yield start
     for learner in started:
         learner.proc.stop()
+
+
+@pytest.fixture
+def rcl_context():
+    """A private rclpy context (no signal handlers), for nodes built in the test's own process."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.signals import SignalHandlerOptions
+
+    ctx = Context()
+    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
+    yield ctx
+    ctx.try_shutdown()

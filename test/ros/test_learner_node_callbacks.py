@@ -40,18 +40,6 @@ class _Recorder:
         self.messages.append(msg)
 
 
-@pytest.fixture
-def rcl_context():
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
-
-    ctx = Context()
-    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    yield ctx
-    ctx.try_shutdown()
-
-
 def _node(ctx, tmp_path: Path, **params: Any):
     from rclpy.parameter import Parameter
 

@@ -9,8 +9,6 @@ from __future__ import annotations
 import concurrent.futures
 import time
 
-import pytest
-
 from feedback_irl_ros.nodes.rclpy_private import (
     executor_thread_pool,
     parameter_overrides,
@@ -18,25 +16,13 @@ from feedback_irl_ros.nodes.rclpy_private import (
 )
 
 
-@pytest.fixture
-def context():
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.signals import SignalHandlerOptions
-
-    ctx = Context()
-    rclpy.init(context=ctx, signal_handler_options=SignalHandlerOptions.NO)
-    yield ctx
-    ctx.try_shutdown()
-
-
-def test_node_keeps_the_start_values_in_parameter_overrides(context):
+def test_node_keeps_the_start_values_in_parameter_overrides(rcl_context):
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     node = Node(
         "overrides",
-        context=context,
+        context=rcl_context,
         parameter_overrides=[Parameter("solve_period", value=2.5), Parameter("typo", value=1)],
     )
     try:
@@ -48,11 +34,11 @@ def test_node_keeps_the_start_values_in_parameter_overrides(context):
         node.destroy_node()
 
 
-def test_a_subscription_handle_takes_queued_messages(context):
+def test_a_subscription_handle_takes_queued_messages(rcl_context):
     from rclpy.node import Node
     from std_msgs.msg import String
 
-    node = Node("take", context=context)
+    node = Node("take", context=rcl_context)
     try:
         sub = node.create_subscription(String, "take_test", lambda _m: None, 10, raw=True)
         pub = node.create_publisher(String, "take_test", 10)
@@ -75,10 +61,10 @@ def test_a_subscription_handle_takes_queued_messages(context):
         node.destroy_node()
 
 
-def test_the_multithreaded_executor_has_a_thread_pool(context):
+def test_the_multithreaded_executor_has_a_thread_pool(rcl_context):
     from rclpy.executors import MultiThreadedExecutor
 
-    executor = MultiThreadedExecutor(context=context)
+    executor = MultiThreadedExecutor(context=rcl_context)
     try:
         pool = executor_thread_pool(executor)
         assert isinstance(pool, concurrent.futures.ThreadPoolExecutor), (
