@@ -409,6 +409,29 @@ class Learner:
         msg = self.status.latest()
         return json.loads(msg.data) if msg is not None else {}
 
+    def converged_weights(self, n_items: int, timeout: float = 120.0) -> tuple[dict, Any]:
+        """The status, and the weights, once a converged solve over all ``n_items`` is published."""
+        import numpy as np
+
+        status = self.wait_status(
+            lambda st: (
+                st["accepted"] == n_items
+                and (st.get("last_solve") or {}).get("status") == "CONVERGED"
+                and (st.get("last_solve") or {}).get("feedback_items") == n_items
+                and st["published"].get("feedback_items") == n_items
+            ),
+            timeout,
+            f"a converged solve of {n_items}",
+        )
+        count = status["published"]["count"]
+        try:
+            self.weights.wait_for(lambda msgs: len(msgs) >= count, 5, "every published weights")
+        except pytest.fail.Exception:
+            # the topic is latched with depth 1: a subscription that matched after some publications
+            # receives only the latest of them, which the status says is the converged solve's
+            self.weights.wait_for(lambda msgs: len(msgs) >= 1, 30, "the published weights")
+        return status, np.asarray(self.weights.latest().data)
+
     def rejections(self) -> list[dict]:
         return [json.loads(m.data) for m in list(self.rejected.messages)]
 

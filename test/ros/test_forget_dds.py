@@ -40,22 +40,6 @@ def _batch(seed: int, source: str, sign: float) -> list[tuple[str, str]]:
     return out
 
 
-def _converged(learner, n_items: int) -> tuple[dict, np.ndarray]:
-    status = learner.wait_status(
-        lambda st: (
-            st["accepted"] == n_items
-            and (st.get("last_solve") or {}).get("status") == "CONVERGED"
-            and (st.get("last_solve") or {}).get("feedback_items") == n_items
-            and st["published"].get("feedback_items") == n_items
-        ),
-        timeout=90,
-        what=f"a converged solve of {n_items}",
-    )
-    count = status["published"]["count"]
-    learner.weights.wait_for(lambda msgs: len(msgs) >= count, 30, "the published weights")
-    return status, np.asarray(learner.weights.latest().data)
-
-
 @pytest.mark.slow
 def test_forget_live_restart_and_replay_of_the_recording(
     start_learner, ros_client, tmp_path: Path
@@ -86,14 +70,14 @@ def test_forget_live_restart_and_replay_of_the_recording(
     )
     assert result["forgotten"] == n_bad and result["error"] is None
     n_rest = len(one) + len(two) - n_bad
-    status, weights = _converged(first, n_rest)
+    status, weights = first.converged_weights(n_rest)
     assert sum(status["forgotten"]["counts"].values()) == n_bad
     assert first.proc.stop()[0] == 0
     tol = 2e-3 * max(1.0, float(np.abs(weights).max()))
 
     # a restart on the same store: still forgotten
     again = start_learner(store_path=store, **PARAMS)
-    _, restarted = _converged(again, n_rest)
+    _, restarted = again.converged_weights(n_rest)
     np.testing.assert_allclose(restarted, weights, rtol=0, atol=tol)
     assert again.proc.stop()[0] == 0
 
@@ -103,7 +87,7 @@ def test_forget_live_restart_and_replay_of_the_recording(
         ["-m", "feedback_irl_ros", "replay", str(bag), "--rate", "0"], tmp_path / "replay.log"
     )
     assert replay.wait(90) == 0, replay.output()[-3000:]
-    status, replayed = _converged(fresh, n_rest)
+    status, replayed = fresh.converged_weights(n_rest)
     assert sum(status["forgotten"]["counts"].values()) == n_bad
     np.testing.assert_allclose(replayed, weights, rtol=0, atol=tol)
     # and learned offline from the bag

@@ -45,23 +45,6 @@ def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str, *extra: str) ->
     return output
 
 
-def _final(learner, n_items: int) -> tuple[dict, np.ndarray]:
-    """Status and weights once a converged solve over all ``n_items`` has been published."""
-    status = learner.wait_status(
-        lambda st: (
-            st["accepted"] == n_items
-            and (st.get("last_solve") or {}).get("status") == "CONVERGED"
-            and (st.get("last_solve") or {}).get("feedback_items") == n_items
-            and st["published"].get("feedback_items") == n_items
-        ),
-        timeout=120,
-        what=f"a converged solve of {n_items}",
-    )
-    count = status["published"]["count"]
-    learner.weights.wait_for(lambda msgs: len(msgs) >= count, 30, "the published weights")
-    return status, np.asarray(learner.weights.latest().data)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["likelihood", "constraints"])
 @pytest.mark.parametrize("name", BAG_NAMES)
@@ -85,7 +68,7 @@ def test_replayed_bag_matches_offline_learning(
     assert offline.success
     learner = start_learner(**NODE, model=model)
     _replay(tmp_path, bag, learner.ns, "1")
-    status, theta = _final(learner, len(loaded.items))
+    status, theta = learner.converged_weights(len(loaded.items))
     assert status["rejected"] == len(loaded.rejected)
     scale = max(1.0, float(np.abs(offline.theta).max()))
     np.testing.assert_allclose(theta, offline.theta, rtol=0, atol=AGREEMENT * scale)
@@ -139,7 +122,7 @@ def test_replay_with_a_key_signs_for_a_learner_that_requires_signatures(
     # signed by replay --key: every message verifies
     output = _replay(tmp_path, bag, learner.ns, "signed", "--key", str(key))
     assert f"signed {n}, played 0 as recorded" in output
-    status, _ = _final(learner, n)
+    status, _ = learner.converged_weights(n)
     assert status["signing"]["verified"] == n and status["rejected"] == n
     # and a second signed replay is n duplicates (ids and stamps are kept)
     _replay(tmp_path, bag, learner.ns, "again", "--key", str(key))
