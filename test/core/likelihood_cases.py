@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from feedback_irl_ros.core import (
-    FeedbackItem,
-    FeedbackSet,
-    gridworld,
-)
+from feedback_irl_ros.core import FeedbackItem, FeedbackSet, SolverSettings, gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
+
+#: The likelihood model with every other setting at its default.
+LIKELIHOOD = SolverSettings(model="likelihood")
 
 
 def make_world():

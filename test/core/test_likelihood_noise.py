@@ -9,13 +9,11 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-import pytest
-from likelihood_cases import case_feedback, make_world, star_edges
+from likelihood_cases import LIKELIHOOD, case_feedback, star_edges
 
 from feedback_irl_ros.core import (
     FeedbackItem,
     FeedbackSet,
-    SolverSettings,
     gridworld,
     solve,
 )
@@ -23,13 +21,6 @@ from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.maxent import policy_for_reward
 from feedback_irl_ros.core.sampling import sample_trajectories, uniform_policy
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
-
-LIKELIHOOD = SolverSettings(model="likelihood")
-
-
-@pytest.fixture(scope="module")
-def world():
-    return make_world()
 
 
 # ----------------------------------------------------------------------------- noise

@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from likelihood_cases import case_feedback, make_world, random_point
+from likelihood_cases import LIKELIHOOD, case_feedback, random_point
 
 from feedback_irl_ros.core import (
-    SolverSettings,
     solve,
 )
 from feedback_irl_ros.core.feedback import segment_feature_counts
@@ -19,13 +18,6 @@ from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_
 from feedback_irl_ros.core.sampling import sample_trajectories, trajectory_steps
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
 from feedback_irl_ros.core.solvers.likelihood.solve import solve_likelihood
-
-LIKELIHOOD = SolverSettings(model="likelihood")
-
-
-@pytest.fixture(scope="module")
-def world():
-    return make_world()
 
 
 # ----------------------------------------------------------------------------- derivatives

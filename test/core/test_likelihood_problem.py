@@ -3,18 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
-from likelihood_cases import case_items, make_world, random_point
+from likelihood_cases import case_items, random_point
 
 from feedback_irl_ros.core import (
     FeedbackSet,
 )
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem, _SourceGroups
-
-
-@pytest.fixture(scope="module")
-def world():
-    return make_world()
 
 
 def test_an_appended_problem_equals_a_fresh_one(world):

@@ -4,20 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from likelihood_cases import case_feedback, make_world
+from likelihood_cases import LIKELIHOOD, case_feedback
 
 from feedback_irl_ros.core import (
-    SolverSettings,
     solve,
 )
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
-
-LIKELIHOOD = SolverSettings(model="likelihood")
-
-
-@pytest.fixture(scope="module")
-def world():
-    return make_world()
 
 
 def _screened_setup(world, monkeypatch):

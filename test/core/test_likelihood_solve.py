@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from likelihood_cases import case_feedback, case_items, make_world, random_point
+from likelihood_cases import LIKELIHOOD, case_feedback, case_items, random_point
 from scipy.optimize import minimize
 
 from feedback_irl_ros.core import (
@@ -26,13 +26,6 @@ from feedback_irl_ros.core.solvers.likelihood.optimize import minimize_posterior
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
 from feedback_irl_ros.core.solvers.likelihood.solve import solve_likelihood
 from feedback_irl_ros.sim.feedback_items import SyntheticOperator
-
-LIKELIHOOD = SolverSettings(model="likelihood")
-
-
-@pytest.fixture(scope="module")
-def world():
-    return make_world()
 
 
 # ----------------------------------------------------------------------------- optimum

@@ -170,13 +170,18 @@ class NodeProcess:
         return self.proc.returncode, how
 
 
-def learner_args(namespace: str, **params: Any) -> list[str]:
-    """``-m feedback_irl_ros.nodes.learner_node --ros-args -r __ns:=<ns> -p k:=v ...``."""
-    args = ["-m", "feedback_irl_ros.nodes.learner_node", "--ros-args", "-r", f"__ns:={namespace}"]
-    params.setdefault("store_path", "none")
+def node_args(node: str, namespace: str, **params: Any) -> list[str]:
+    """``-m feedback_irl_ros.nodes.<node> --ros-args -r __ns:=<ns> -p k:=v ...``."""
+    args = ["-m", f"feedback_irl_ros.nodes.{node}", "--ros-args", "-r", f"__ns:={namespace}"]
     for key, value in params.items():
         args += ["-p", f"{key}:={_param_text(value)}"]
     return args
+
+
+def learner_args(namespace: str, **params: Any) -> list[str]:
+    """:func:`node_args` of the learner, without a store unless ``store_path`` says otherwise."""
+    params.setdefault("store_path", "none")
+    return node_args("learner_node", namespace, **params)
 
 
 def _param_text(value: Any) -> str:

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import NodeProcess, RosClient, ros_env, start_sender
+from conftest import NodeProcess, RosClient, node_args, ros_env, start_sender
 
 from feedback_irl_ros.core import SolverSettings, gridworld
 from feedback_irl_ros.core.maxent import policy_for_reward
@@ -542,31 +542,19 @@ def test_operator_sim_feeds_the_learner_and_evaluates_its_policy(
     learner = start_learner(mdp="gridworld:5", solve_period=0.2, record_path=str(tmp_path / "bag"))
     evaluation = ros_client.subscribe(String, f"{learner.ns}/operator_sim/evaluation", EVENT_QOS)
     sim = NodeProcess(
-        [
-            "-m",
-            "feedback_irl_ros.nodes.operator_sim_node",
-            "--ros-args",
-            "-r",
-            f"__ns:={learner.ns}",
-            "-p",
-            "mdp:=gridworld:5",
-            "-p",
-            "seed:=3",
-            "-p",
-            "demonstration_rate:=20.0",
-            "-p",
-            "preference_rate:=100.0",
-            "-p",
-            "star_rating_rate:=40.0",
-            "-p",
-            "oracle_rate:=20",
-            "-p",
-            "contradiction_fraction:=0.05",
-            "-p",
-            "max_messages:=360",
-            "-p",
-            "source:=sim_station",
-        ],
+        node_args(
+            "operator_sim_node",
+            learner.ns,
+            mdp="gridworld:5",
+            seed=3,
+            demonstration_rate=20.0,
+            preference_rate=100.0,
+            star_rating_rate=40.0,
+            oracle_rate=20,
+            contradiction_fraction=0.05,
+            max_messages=360,
+            source="sim_station",
+        ),
         tmp_path / "operator_sim.log",
     )
     try:

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import NodeProcess, RosClient, start_sender
+from conftest import NodeProcess, RosClient, node_args, start_sender
 
 from feedback_irl_ros.core import gridworld
 from feedback_irl_ros.io.queries import validate_suggestions
@@ -68,31 +68,19 @@ def test_the_operator_sim_answers_the_suggestions(start_learner, tmp_path):
     learner = start_learner(mdp="gridworld:5", solve_period=0.2, query_count=5)
     start_sender(tmp_path, "station_seed", learner.ns, _feedback(5, seed=3))
     sim = NodeProcess(
-        [
-            "-m",
-            "feedback_irl_ros.nodes.operator_sim_node",
-            "--ros-args",
-            "-r",
-            f"__ns:={learner.ns}",
-            "-p",
-            "mdp:=gridworld:5",
-            "-p",
-            "seed:=3",
-            "-p",
-            "max_stars:=5",
-            "-p",
-            "demonstration_rate:=0.0",
-            "-p",
-            "oracle_rate:=0.0",
-            "-p",
-            "preference_rate:=20.0",
-            "-p",
-            "star_rating_rate:=20.0",
-            "-p",
-            "contradiction_fraction:=0.2",
-            "-p",
-            "answer_suggestions:=true",
-        ],
+        node_args(
+            "operator_sim_node",
+            learner.ns,
+            mdp="gridworld:5",
+            seed=3,
+            max_stars=5,
+            demonstration_rate=0.0,
+            oracle_rate=0.0,
+            preference_rate=20.0,
+            star_rating_rate=20.0,
+            contradiction_fraction=0.2,
+            answer_suggestions=True,
+        ),
         tmp_path / "operator_sim.log",
     )
     try:
