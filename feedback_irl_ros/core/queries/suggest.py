@@ -252,6 +252,18 @@ class SuggestionJob:
         removals: list[np.ndarray] = []
         sources: list[str | None] = []
         probs: list[tuple[float, ...]] = []
+
+        def scored(first: np.ndarray, second: np.ndarray, source, kind: int, got) -> None:
+            """Record one scored chunk of queries (kind 0: pairs, 1: ratings; second -1 for a rating)."""
+            firsts.append(first)
+            seconds.append(second)
+            sources.extend([source] * first.size)
+            kinds.append(np.full(first.size, kind, np.int8))
+            gains.append(got.information_gain)
+            removals.append(got.volume_removal)
+            scores.append(got.by(cfg.scorer))
+            probs.extend(map(tuple, got.probabilities))
+
         by_source: dict[str | None, list[int]] = {}
         for i, seg in enumerate(segments):
             by_source.setdefault(seg.source, []).append(i)
@@ -279,28 +291,19 @@ class SuggestionJob:
                 yield
                 for start in range(0, sa.size, _PAIR_CHUNK):
                     ca, cb = sa[start : start + _PAIR_CHUNK], sb[start : start + _PAIR_CHUNK]
-                    got = score_pairs(post, counts, ca, cb, source, moments=moments)
-                    firsts.append(ca)
-                    seconds.append(cb)
-                    sources.extend([source] * ca.size)
-                    kinds.append(np.zeros(ca.size, np.int8))
-                    gains.append(got.information_gain)
-                    removals.append(got.volume_removal)
-                    scores.append(got.by(cfg.scorer))
-                    probs.extend(map(tuple, got.probabilities))
+                    scored(
+                        ca,
+                        cb,
+                        source,
+                        0,
+                        score_pairs(post, counts, ca, cb, source, moments=moments),
+                    )
                     yield
         if "star_rating" in cfg.kinds and post.n_eta:
             for source, idx in by_source.items():
                 which = np.asarray(idx, dtype=np.int64)
-                got = score_ratings(post, counts, which, source)
-                firsts.append(which)
-                seconds.append(np.full(which.size, -1, np.int64))
-                sources.extend([source] * which.size)
-                kinds.append(np.ones(which.size, np.int8))
-                gains.append(got.information_gain)
-                removals.append(got.volume_removal)
-                scores.append(got.by(cfg.scorer))
-                probs.extend(map(tuple, got.probabilities))
+                no_second = np.full(which.size, -1, np.int64)
+                scored(which, no_second, source, 1, score_ratings(post, counts, which, source))
                 yield
         if not scores:
             self.result = Suggestions((), post.n_items, cfg.scorer, tuple(post.levels), 0)
