@@ -957,7 +957,7 @@ class LearnerCore:
                 "solver": {
                     "backend": "process" if isinstance(self.solver, ProcessSolver) else "thread",
                     # workers replaced after dying or hanging (a thread backend has none)
-                    "worker_restarts": max(self.solver.restarts, 0)
+                    "worker_restarts": self.solver.restarts
                     if isinstance(self.solver, ProcessSolver)
                     else 0,
                     "running": self._running_since is not None,

@@ -188,7 +188,7 @@ def slice_summary(result: SolveResult, n_items: int, warm: str, published: bool)
         SolveStatus.STOPPED: "stopped",
         SolveStatus.STALLED: "stalled",
     }.get(result.status, result.status.name.lower())
-    if getattr(result, "model", "constraints") == "likelihood":
+    if result.model == "likelihood":
         text = (
             f"{what} after {result.iterations} quasi-Newton steps ({result.seconds:.3f} s, {warm} "
             f"start) on {n_items} items; gradient: reward {result.dual_residual:.3g}, noise "
