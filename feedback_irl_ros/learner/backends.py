@@ -43,6 +43,11 @@ __all__ = ["HUNG_AFTER", "InlineSolver", "ProcessSolver", "SolverBackend", "Solv
 class SolverBackend(Protocol):
     """What :class:`~feedback_irl_ros.learner.core.LearnerCore` needs of a backend."""
 
+    #: Where slices run, for the status: ``"thread"`` or ``"process"``.
+    name: str
+    #: Workers replaced after dying or hanging (a thread backend has none).
+    restarts: int
+
     def run(
         self,
         snapshot: FeedbackSet,
@@ -90,6 +95,9 @@ class InlineSolver:
     ----------
     mdp : MDP
     """
+
+    name = "thread"
+    restarts = 0
 
     def __init__(self, mdp: MDP) -> None:
         self.mdp = mdp
@@ -174,6 +182,8 @@ class ProcessSolver:
     worker : callable
         The worker process's entry point (tests substitute one).
     """
+
+    name = "process"
 
     def __init__(
         self,

@@ -74,6 +74,14 @@ class LearnerConfig:
         ):
             raise ValueError(f"max_stars: must be an integer >= 1, got {self.max_stars!r}")
 
+    def slice_settings(self) -> SolverSettings:
+        """The settings of a slice: a converged likelihood result brings its posterior when queries
+        are suggested (:mod:`.queries`)."""
+        wanted = self.query_count > 0 and self.settings.model == "likelihood"
+        if wanted == self.settings.posterior:
+            return self.settings
+        return replace(self.settings, posterior=wanted)
+
     @staticmethod
     def solver_settings(
         *,

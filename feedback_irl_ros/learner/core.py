@@ -21,53 +21,40 @@ only moves messages between DDS and this class.
 
 from __future__ import annotations
 
-import collections
-import dataclasses
-import os
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
-from ..core.buffers import GrowableArray
 from ..core.feedback import KINDS, FeedbackError, FeedbackSet
 from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
 from ..core.queries import SuggestionSettings
-from ..core.solvers import SolveResult, SolverSettings, SolverState, SolveStatus
+from ..core.solvers import SolveResult, SolverState, SolveStatus
 from ..io.forget import ForgetRequest
-from ..io.messages import TOPIC_FOR_KIND, MessageError, ParsedMessage, parse_message
-from ..io.reduced import encode_item
+from ..io.messages import TOPIC_FOR_KIND
 from ..io.schemas import get_validator
 from ..io.signing import SignaturePolicy
 from ..io.store import FeedbackStore, StoreError
 from . import status as reporting
+from .acceptance_log import AcceptanceLog
 from .backends import InlineSolver, ProcessSolver, SolverBackend, SolverProcessError
 from .config import LearnerConfig
+from .intake import MessageIntake, commit_burst, unseen
+from .item_positions import ItemPositions
 from .queries import QueryBook
 from .reload import checkpoint_state, load_checkpoint, preview_checkpoint, replay_store
 from .reports import ForgetReport, IngestReport, Rejection, ReloadReport, SliceOutcome
 from .status import LAG_WARN_PERIODS, finite
+from .tallies import ForgetTally, IngestTally
 from .worker import Removal
 
 __all__ = ["MAX_BATCH", "LearnerCore"]
 
 #: Most messages one burst should hold (the node drains at most this many into one store transaction).
 MAX_BATCH = 2000
-#: Messages whose signatures one verification task checks (amortises the hand-over to a worker thread).
-_VERIFY_CHUNK = 64
-
-
-def _verify_workers() -> int:
-    """Signature verification threads: one per core beside the ingesting one, 1 to 4."""
-    return max(1, min(4, (os.cpu_count() or 2) - 1))
-
-
-#: Acceptance times kept for the lag (older ones are merged, which can only overstate the lag).
-_MAX_ACCEPT_LOG = 4096
 
 
 class LearnerCore:
@@ -112,13 +99,7 @@ class LearnerCore:
     ) -> None:
         self.mdp = mdp
         self.signatures = signatures if signatures is not None else SignaturePolicy(None, False)
-        # Ed25519 verification releases the GIL (cryptography's Rust binding): the signatures of
-        # a burst are checked in worker threads while this thread parses the next messages.
-        self._verify_pool = (
-            ThreadPoolExecutor(_verify_workers(), thread_name_prefix="verify")
-            if self.signatures.verifies
-            else None
-        )
+        self._intake = MessageIntake(mdp, self.signatures)
         self.mdp_spec = mdp_spec
         self.store = store
         self.solver: SolverBackend = solver if solver is not None else InlineSolver(mdp)
@@ -136,19 +117,11 @@ class LearnerCore:
         self._unsent: list = []  # items appended (and Removals) since the last slice, for a replica
         # per kind, in feedback order: each item's store position (a forget maps the store's to rows)
         # and receive time (ns; a learner without a store selects by it itself)
-        self._seqs = {k: GrowableArray(np.int64) for k in KINDS}
-        self._received = {k: GrowableArray(np.int64) for k in KINDS}
-        self._forgotten = {k: 0 for k in KINDS}
-        self._forget_requests = 0
-        self._last_forget: dict[str, Any] | None = None
+        self._positions = ItemPositions()
+        self._forgets = ForgetTally()
         self._seen_ids: set[str] = set()
         self._last_seq = 0
-        self._duplicates = 0
-        self._batches = 0
-        self._largest_batch = 0
-        self._rejected = {k: 0 for k in KINDS}
-        self._signing = {"verified": 0, "unsigned": 0, "unchecked": 0, "rejected": 0}
-        self._reject_buckets: collections.deque = collections.deque()  # [second, count]
+        self._tally = IngestTally()
         self._reload: ReloadReport | None = None
         self._version = 0
         # solver bookkeeping (under _solve_lock, read under _lock for the status)
@@ -166,8 +139,8 @@ class LearnerCore:
         self._last_error: dict[str, Any] | None = None
         self._published: dict[str, Any] = {"count": 0, "feedback_items": 0, "stamp": None}
         self._published_theta: np.ndarray | None = None
-        # (items accepted in total, when): the acceptance time of the oldest item no published weights include
-        self._accept_log: collections.deque = collections.deque()
+        # the acceptance time of the oldest item no published weights include
+        self._accepted_at = AcceptanceLog()
         self._checkpoint_items = 0
         self._saved_upto: int | None = None  # the store position of the last checkpoint saved
         self._checkpoint_published = False  # handed to reload's on_checkpoint
@@ -269,14 +242,10 @@ class LearnerCore:
         early = None
         if on_checkpoint is not None and checkpoint is not None and note == "pending":
             early = preview_checkpoint(
-                checkpoint[0], checkpoint[1], self.mdp.n_features, self._config.settings.model
+                checkpoint[0], checkpoint[1], self.mdp, self._config.settings.model
             )
             if early is not None:
-                policy = policy_for_reward(self.mdp, early[0])
-                if np.all(np.isfinite(policy)):
-                    on_checkpoint(early[0].copy(), policy)
-                else:
-                    early = None
+                on_checkpoint(early[0].copy(), early[2])
         with self._lock:
             replay = replay_store(
                 self.store, self._feedback, self.mdp, self._seen_ids, upto, self._last_seq
@@ -285,12 +254,11 @@ class LearnerCore:
                 self._error(where, message)
             self._last_seq = replay.last_seq
             for kind in KINDS:
-                self._seqs[kind].extend(np.asarray(replay.seqs.get(kind, []), dtype=np.int64))
-                self._received[kind].extend(np.zeros(len(replay.seqs.get(kind, [])), np.int64))
+                self._positions.extend(kind, np.asarray(replay.seqs.get(kind, []), np.int64))
             self._unsent = []  # the first slice ships the whole snapshot to a solver replica
             counts = self._feedback.counts_by_kind()
             self._done_items = 0
-            self._accept_log.clear()
+            self._accepted_at.clear()
             self._note_accepted()
             self._version += 1
         if checkpoint is not None and note == "pending":
@@ -299,7 +267,7 @@ class LearnerCore:
                 arrays, meta, replay.counts_at_upto, replay.skipped_upto
             )
         if early is not None:
-            self._mark_published(*early)  # after the replay: it resets the acceptance log
+            self._mark_published(*early[:2])  # after the replay: it resets the acceptance log
             self._checkpoint_published = True
         self._reload = ReloadReport(
             replay.items, replay.skipped, time.perf_counter() - t0, note, counts
@@ -342,7 +310,7 @@ class LearnerCore:
             return None
         self._mark_published(
             state.theta, self._checkpoint_items
-        )  # the items its multipliers line up with
+        )  # what its multipliers line up with
         return state.theta.copy(), policy
 
     # ------------------------------------------------------------------ ingestion
@@ -356,15 +324,7 @@ class LearnerCore:
     def _count_rejections(self, kind: str, n: int) -> None:
         if not n:
             return
-        self._rejected[kind] += n
-        second = int(self._clock())
-        buckets = self._reject_buckets
-        if buckets and buckets[-1][0] == second:
-            buckets[-1][1] += n
-        else:
-            buckets.append([second, n])
-            while buckets and buckets[0][0] < second - 60:
-                buckets.popleft()
+        self._tally.reject(kind, n, self._clock())
         self._version += 1
 
     def offer_candidates(self, text: str | bytes) -> int:
@@ -402,88 +362,20 @@ class LearnerCore:
         if kind not in TOPIC_FOR_KIND:
             raise ValueError(f"unknown feedback kind {kind!r}")
         config = self._config
-        rejected: dict[int, Rejection] = {}  # by arrival index, for the report's order
-        chunks: list[tuple[list[tuple[int, ParsedMessage, str, int]], Future]] = []
-        chunk: list[tuple[int, ParsedMessage, str, int]] = []
-        for index, (text, received_ns) in enumerate(messages):
-            try:
-                parsed = parse_message(kind, text, self.mdp, max_stars=config.max_stars)
-            except MessageError as exc:
-                rejected[index] = Rejection.of(kind, text, exc.field, exc.reason)
-                continue
-            chunk.append((index, parsed, text, int(received_ns)))
-            if len(chunk) == _VERIFY_CHUNK:
-                chunks.append((chunk, self._check_signatures(kind, chunk)))
-                chunk = []
-        if chunk:
-            chunks.append((chunk, self._check_signatures(kind, chunk)))
-        valid: list[tuple[ParsedMessage, str, int]] = []
-        verdicts = collections.Counter[str]()
-        for entries, future in chunks:
-            for (index, parsed, text, ns), verdict in zip(entries, future.result()):
-                if isinstance(verdict, MessageError):
-                    verdicts["rejected"] += 1
-                    rejected[index] = Rejection.of(
-                        kind, text, verdict.field, verdict.reason, parsed.item_id
-                    )
-                else:
-                    verdicts[verdict] += 1
-                    valid.append((parsed, text, ns))
+        intake = self._intake.check(kind, messages, config.max_stars)
+        valid, rejected, verdicts = intake.valid, intake.rejected, intake.verdicts
         rejections = [rejected[i] for i in sorted(rejected)]
-        duplicates = 0
         accepted = 0
         with self._lock:
-            fresh: list[tuple[ParsedMessage, str, int]] = []
-            in_burst: set[str] = set()
-            for entry in valid:
-                item_id = entry[0].item_id
-                if item_id is not None:
-                    if item_id in self._seen_ids or item_id in in_burst:
-                        duplicates += 1
-                        continue
-                    in_burst.add(item_id)
-                fresh.append(entry)
+            fresh, duplicates = unseen(valid, self._seen_ids)
             if fresh and self.store is not None:
-                try:
-                    seqs = self.store.append_many(
-                        [
-                            (
-                                kind,
-                                text,
-                                parsed.item_id,
-                                ns,
-                                encode_item(parsed.item),
-                                parsed.source,
-                            )
-                            for parsed, text, ns in fresh
-                        ]
-                    )
-                except (StoreError, ValueError, TypeError) as exc:
-                    self._error(
-                        "store", f"append failed, {len(fresh)} {kind} messages not accepted: {exc}"
-                    )
-                    rejections += [
-                        Rejection.of(
-                            kind,
-                            text,
-                            "(store)",
-                            f"not stored, please re-send: {exc}",
-                            parsed.item_id,
-                        )
-                        for parsed, text, _ in fresh
-                    ]
-                    fresh = []
-                    seqs = []
-                kept = []
-                kept_seqs: list[int] = []
-                for entry, seq in zip(fresh, seqs):
-                    if seq is None:  # already in the store (another writer); idempotent
-                        duplicates += 1
-                    else:
-                        kept.append(entry)
-                        kept_seqs.append(seq)
-                        self._last_seq = max(self._last_seq, seq)
-                fresh = kept
+                stored = commit_burst(self.store, kind, fresh)
+                if stored.error is not None:
+                    self._error("store", stored.error)
+                rejections += stored.rejections
+                duplicates += stored.duplicates
+                fresh, kept_seqs = stored.kept, stored.seqs
+                self._last_seq = max([self._last_seq, *kept_seqs])
             else:
                 kept_seqs = list(range(self._last_seq + 1, self._last_seq + 1 + len(fresh)))
                 self._last_seq += len(fresh)
@@ -508,30 +400,14 @@ class LearnerCore:
                 self.queries.note_answers(answers)
             if added:
                 pairs = np.array(added, dtype=np.int64).reshape(-1, 2)
-                self._seqs[kind].extend(pairs[:, 0])
-                self._received[kind].extend(pairs[:, 1])
+                self._positions.extend(kind, pairs[:, 0], pairs[:, 1])
             if accepted:
                 self._note_accepted()
-            self._duplicates += duplicates
-            for verdict, n in verdicts.items():
-                self._signing[verdict] += n
-            self._batches += 1
-            self._largest_batch = max(self._largest_batch, len(messages))
+            self._tally.burst(len(messages), duplicates, verdicts)
             self._count_rejections(kind, len(rejections))
             if accepted or duplicates:
                 self._version += 1
         return IngestReport(accepted, duplicates, rejections)
-
-    def _check_signatures(
-        self, kind: str, chunk: list[tuple[int, ParsedMessage, str, int]]
-    ) -> Future:
-        """The signature verdicts of a chunk: in the verification pool (a keyring is set), else now."""
-        parsed = [entry[1] for entry in chunk]
-        if self._verify_pool is not None:
-            return self._verify_pool.submit(self.signatures.check_all, kind, parsed)
-        done: Future = Future()
-        done.set_result(self.signatures.check_all(kind, parsed))
-        return done
 
     # ------------------------------------------------------------------ forgetting
     def forget(self, request: ForgetRequest) -> ForgetReport:
@@ -555,6 +431,18 @@ class LearnerCore:
             With ``error`` set (and nothing forgotten) when the store failed.
         """
         t0 = time.perf_counter()
+
+        def report(
+            counts: Mapping[str, int],
+            forget_id: int | None = None,
+            repeated: bool = False,
+            error: str | None = None,
+        ) -> ForgetReport:
+            seconds = time.perf_counter() - t0
+            return ForgetReport.of(
+                request, counts, forget_id, repeated, error, self._clock(), seconds
+            )
+
         forget_id: int | None = None
         repeated = False
         with self._solve_lock, self._lock:
@@ -570,33 +458,19 @@ class LearnerCore:
                     )
                 except StoreError as exc:
                     self._error("forget", f"forget failed, nothing forgotten: {exc}")
-                    return self._forget_report(request, {}, None, False, str(exc), t0)
+                    return report({}, error=str(exc))
                 forget_id, repeated, counts = outcome.forget_id, outcome.repeated, outcome.counts
-                for kind in KINDS:
-                    held = self._seqs[kind].view
-                    at = np.searchsorted(held, outcome.seqs)
-                    at = at[at < held.size]
-                    removed[kind] = np.unique(at[np.isin(held[at], outcome.seqs)])
+                removed = self._positions.rows_of(outcome.seqs)
             else:
                 try:
-                    for kind in KINDS:
-                        mask = request.selection.mask(
-                            self._feedback.ids[kind],
-                            self._feedback.sources[kind],
-                            self._received[kind].view,
-                        )
-                        removed[kind] = np.flatnonzero(mask)
+                    removed = self._positions.select(request.selection, self._feedback)
                 except ValueError as exc:
-                    return self._forget_report(request, {}, None, False, str(exc), t0)
+                    return report({}, error=str(exc))
                 counts = {k: int(v.size) for k, v in removed.items() if v.size}
             removed = {k: v for k, v in removed.items() if v.size}
             if removed:
                 self._feedback = self._feedback.without(removed)
-                for kind, pos in removed.items():
-                    for column in (self._seqs, self._received):
-                        kept = np.delete(column[kind].view, pos)
-                        column[kind].clear()
-                        column[kind].extend(kept)
+                self._positions.delete(removed)
                 self._unsent.append(
                     Removal(
                         removed, self._feedback.demonstration_totals(), self._feedback.generation
@@ -604,41 +478,16 @@ class LearnerCore:
                 )
                 # the published weights include what was forgotten: they lag every item now
                 self._published["feedback_items"] = 0
-                self._accept_log.clear()
+                self._accepted_at.clear()
                 self._note_accepted()
                 self._done_items = -1
                 self._saved_upto = None
-            if not repeated:
-                for kind, n in counts.items():
-                    self._forgotten[kind] = self._forgotten.get(kind, 0) + int(n)
-            self._forget_requests += 1
             self._version += 1
             if removed and self._state is not None:
                 self._state = self._state.without(removed)
-            report = self._forget_report(
-                request, counts if not repeated else {}, forget_id, repeated, None, t0
-            )
-            self._last_forget = report.as_json()
-        return report
-
-    def _forget_report(
-        self,
-        request: ForgetRequest,
-        counts: Mapping[str, int],
-        forget_id: int | None,
-        repeated: bool,
-        error: str | None,
-        t0: float,
-    ) -> ForgetReport:
-        return ForgetReport(
-            {k: int(v) for k, v in counts.items() if v},
-            request.as_json(),
-            forget_id,
-            repeated,
-            error,
-            self._clock(),
-            time.perf_counter() - t0,
-        )
+            done = report({} if repeated else counts, forget_id, repeated)
+            self._forgets.request(done.counts.items(), done.as_json())
+        return done
 
     # ------------------------------------------------------------------ solving
     def has_work(self) -> bool:
@@ -719,22 +568,18 @@ class LearnerCore:
                 snapshot,
                 new_items,
                 n_items,
-                self._slice_settings(config),
+                config.slice_settings(),
                 state,
                 config.solve_time_budget,
             )
             self._slice_seconds = time.perf_counter() - t0
-        except (
-            SolverProcessError
-        ) as exc:  # the worker died or hung: it restarts, retry on the next tick
+        except SolverProcessError as exc:  # the worker died or hung: it restarts; retry next tick
             return self._failure(
                 None, n_items, config_version, warm, f"solver worker failed: {exc}", retry=True
             )
         except Exception as exc:
-            self._state, self._state_source = (
-                None,
-                "cold",
-            )  # e.g. a state that no longer fits: retry cold
+            # e.g. a state that no longer fits: retry cold
+            self._state, self._state_source = None, "cold"
             return self._failure(
                 None, n_items, config_version, warm, f"solver raised {type(exc).__name__}: {exc}"
             )
@@ -754,9 +599,8 @@ class LearnerCore:
                 result, n_items, config_version, warm, "non-finite policy; nothing published"
             )
         self._state, self._state_source = result.state, "previous"
-        self._resumable = (
-            not result.success and not self._stop.is_set()
-        )  # resume even after 0 iterations
+        # resume even after 0 iterations
+        self._resumable = not result.success and not self._stop.is_set()
         if result.success:
             self._done_items, self._done_config_version = n_items, config_version
         self._failed = False
@@ -782,15 +626,6 @@ class LearnerCore:
             None,
             reporting.slice_summary(result, n_items, warm, publish),
         )
-
-    @staticmethod
-    def _slice_settings(config: LearnerConfig) -> SolverSettings:
-        """The settings of a slice: a converged likelihood result brings its posterior when queries
-        are suggested (:mod:`.queries`)."""
-        wanted = config.query_count > 0 and config.settings.model == "likelihood"
-        if wanted == config.settings.posterior:
-            return config.settings
-        return dataclasses.replace(config.settings, posterior=wanted)
 
     def _failure(
         self,
@@ -870,40 +705,21 @@ class LearnerCore:
                 "feedback_items": n_items,
                 "stamp": self._clock(),
             }
-            log = self._accept_log
-            while log and log[0][0] <= n_items:
-                log.popleft()
+            self._accepted_at.published(n_items)
             self._version += 1
 
     def _note_accepted(self) -> None:
         """Log the acceptance time of the items accepted so far (under ``_lock``)."""
-        total = len(self._feedback)
-        log = self._accept_log
-        if not total or (log and log[-1][0] >= total):
-            return
-        log.append((total, self._clock()))
-        if (
-            len(log) > _MAX_ACCEPT_LOG
-        ):  # merge neighbours, keeping the older time: the lag can only be overstated
-            merged = list(log)
-            log.clear()
-            log.extend(
-                (merged[i + 1][0] if i + 1 < len(merged) else merged[i][0], merged[i][1])
-                for i in range(0, len(merged), 2)
-            )
+        self._accepted_at.note(len(self._feedback), self._clock())
 
     def _lag(self, accepted: int) -> dict[str, Any]:
         """How far the published weights trail the accepted feedback (under ``_lock``)."""
-        items = max(accepted - int(self._published["feedback_items"]), 0)
-        since = self._accept_log[0][1] if items and self._accept_log else None
-        seconds = max(self._clock() - since, 0.0) if since is not None else 0.0
-        threshold = LAG_WARN_PERIODS * self._config.solve_period
-        return {
-            "items": items,
-            "seconds": round(seconds, 3),
-            "warn_after_seconds": threshold,
-            "warn": bool(items and seconds > threshold),
-        }
+        return self._accepted_at.lag(
+            accepted,
+            int(self._published["feedback_items"]),
+            self._clock(),
+            LAG_WARN_PERIODS * self._config.solve_period,
+        )
 
     def _error(self, where: str, message: str) -> None:
         self._last_error = {"where": where, "message": message, "stamp": self._clock()}
@@ -912,54 +728,28 @@ class LearnerCore:
     # ------------------------------------------------------------------ reporting
     def rejected_recently(self, window: float) -> int:
         """Messages rejected during the last ``window`` seconds (1 s resolution, at most 60 s)."""
-        since = int(self._clock() - window)
         with self._lock:
-            return sum(n for second, n in self._reject_buckets if second >= since)
+            return self._tally.recent_rejections.since(self._clock() - window)
 
     def status(self) -> dict[str, Any]:
         """The ``learner_status`` report (JSON-serialisable, no NaN/inf)."""
         with self._lock:
             counts = self._feedback.counts_by_kind()
             config = self._config
-            reload = self._reload
             out: dict[str, Any] = {
                 "stamp": self._clock(),
                 "uptime": round(self._clock() - self._started, 3),
-                "mdp": {
-                    "spec": self.mdp_spec,
-                    "n_states": self.mdp.n_states,
-                    "n_actions": self.mdp.n_actions,
-                    "n_features": self.mdp.n_features,
-                    "horizon": self.mdp.horizon,
-                },
+                "mdp": reporting.mdp_json(self.mdp, self.mdp_spec),
                 "counts": counts,
                 "accepted": sum(counts.values()),
-                "rejected": sum(self._rejected.values()),
-                "rejected_by_kind": dict(self._rejected),
-                "duplicates": self._duplicates,
-                "signing": {**self.signatures.describe(), **self._signing},
-                "forgotten": {
-                    "requests": self._forget_requests,
-                    "counts": dict(self._forgotten),
-                    "last": self._last_forget,
-                },
-                "ingest": {"batches": self._batches, "largest_batch": self._largest_batch},
+                **self._tally.as_json(self.signatures.describe()),
+                "forgotten": self._forgets.as_json(),
                 "store": None
                 if self.store is None
-                else {
-                    "path": str(self.store.path),
-                    "last_seq": self._last_seq,
-                    "reloaded": reload.items if reload else 0,
-                    "reload_skipped": reload.skipped if reload else 0,
-                    "reload_seconds": round(reload.seconds, 3) if reload else 0.0,
-                    "checkpoint": reload.checkpoint if reload else "none",
-                },
+                else reporting.store_json(self.store.path, self._last_seq, self._reload),
                 "solver": {
-                    "backend": "process" if isinstance(self.solver, ProcessSolver) else "thread",
-                    # workers replaced after dying or hanging (a thread backend has none)
-                    "worker_restarts": self.solver.restarts
-                    if isinstance(self.solver, ProcessSolver)
-                    else 0,
+                    "backend": self.solver.name,
+                    "worker_restarts": self.solver.restarts,
                     "running": self._running_since is not None,
                     "running_for": (
                         None
@@ -973,11 +763,7 @@ class LearnerCore:
                     if self._state is not None
                     else 0,
                     "state": self._state_source if self._state is not None else "cold",
-                    "settings": {
-                        **reporting.settings_json(config.settings),
-                        "solve_time_budget": config.solve_time_budget,
-                        "max_stars": config.max_stars,
-                    },
+                    "settings": reporting.config_json(config),
                 },
                 "last_solve": self._last_solve,
                 "published": dict(self._published),
@@ -1002,8 +788,7 @@ class LearnerCore:
         """Stop solving, shut the solver down and close the store (idempotent)."""
         self.request_stop()
         self.solver.close(timeout)
-        if self._verify_pool is not None:
-            self._verify_pool.shutdown(wait=True)
+        self._intake.close()
         self.queries.close()
         if self.store is not None:
             self.store.close()

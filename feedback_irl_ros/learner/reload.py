@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..core.feedback import KINDS, FeedbackError, FeedbackItem, FeedbackSet, SparseCounts
+from ..core.maxent import policy_for_reward
 from ..core.mdp import MDP
 from ..core.solvers import SolverState
 from ..io.messages import MessageError, parse_stored_message
@@ -279,23 +280,26 @@ def replay_store(
 
 
 def preview_checkpoint(
-    arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], n_features: int, model: str
-) -> tuple[np.ndarray, int] | None:
-    """``(theta, items)`` of a checkpoint that can be published before the store is replayed, or None.
+    arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], mdp: MDP, model: str
+) -> tuple[np.ndarray, int, np.ndarray] | None:
+    """``(theta, items, policy)`` of a checkpoint to publish before the store is replayed, or None.
 
     The checks that need no replay (a readable state of this model, a finite ``theta`` of
-    ``n_features``); whether the solver may warm-start from it is decided after the replay
-    (:func:`checkpoint_state`).  Those weights were the learner's last published ones,
-    for ``items`` items (the checkpoint's counts), whatever the replay finds.
+    the MDP's K, a finite policy); whether the solver may warm-start from it is decided
+    after the replay (:func:`checkpoint_state`).  Those weights were the learner's last
+    published ones, for ``items`` items (the checkpoint's counts), whatever the replay finds.
     """
-    state = _usable_state(arrays, n_features, model)
+    state = _usable_state(arrays, mdp.n_features, model)
     if isinstance(state, str):
         return None
     try:
         items = int(sum(int(v) for v in dict(meta.get("counts", {})).values()))
     except (ValueError, TypeError, AttributeError):
         return None
-    return state.theta.copy(), items
+    policy = policy_for_reward(mdp, state.theta)
+    if not np.all(np.isfinite(policy)):
+        return None
+    return state.theta.copy(), items, policy
 
 
 def checkpoint_state(

@@ -13,12 +13,16 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..core.solvers import SolveResult, SolveStatus
+
+if TYPE_CHECKING:
+    from ..io.forget import ForgetRequest
 
 __all__ = [
     "REJECTED_PREVIEW_CHARS",
@@ -209,6 +213,28 @@ class ForgetReport:
     error: str | None
     stamp: float
     seconds: float
+
+    @classmethod
+    def of(
+        cls,
+        request: ForgetRequest,
+        counts: Mapping[str, int],
+        forget_id: int | None,
+        repeated: bool,
+        error: str | None,
+        stamp: float,
+        seconds: float,
+    ) -> ForgetReport:
+        """The report of ``request``; kinds of which nothing was forgotten are left out."""
+        return cls(
+            {k: int(v) for k, v in counts.items() if v},
+            request.as_json(),
+            forget_id,
+            repeated,
+            error,
+            stamp,
+            seconds,
+        )
 
     @property
     def total(self) -> int:

@@ -8,22 +8,31 @@ no inf/NaN, so every float goes through :func:`finite`.
 from __future__ import annotations
 
 import math
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from ..core.solvers import SolveResult, SolverSettings, SolveStatus
+
+if TYPE_CHECKING:
+    from ..core.mdp import MDP
+    from .config import LearnerConfig
+    from .reports import ReloadReport
 
 __all__ = [
     "LAG_WARN_PERIODS",
     "MAX_LISTED_CONFLICTS",
+    "config_json",
     "conflict_json",
     "finite",
     "health",
+    "mdp_json",
     "node_status",
     "noise_json",
     "residuals_json",
     "settings_json",
     "slice_record",
     "slice_summary",
+    "store_json",
 ]
 
 #: Most conflicts listed by id in ``learner_status`` (the count is always complete).
@@ -57,6 +66,38 @@ def node_status(
         ``{"path", "messages"}`` of the bag being recorded, or None.
     """
     return {"node": node, **core, "recording": recording}
+
+
+def mdp_json(mdp: MDP, spec: str) -> dict[str, Any]:
+    """The status's ``mdp``: how it was named and its sizes."""
+    return {
+        "spec": spec,
+        "n_states": mdp.n_states,
+        "n_actions": mdp.n_actions,
+        "n_features": mdp.n_features,
+        "horizon": mdp.horizon,
+    }
+
+
+def store_json(path: Path, last_seq: int, reload: ReloadReport | None) -> dict[str, Any]:
+    """The status's ``store``: where, how far, and what the start-up replay found."""
+    return {
+        "path": str(path),
+        "last_seq": last_seq,
+        "reloaded": reload.items if reload else 0,
+        "reload_skipped": reload.skipped if reload else 0,
+        "reload_seconds": round(reload.seconds, 3) if reload else 0.0,
+        "checkpoint": reload.checkpoint if reload else "none",
+    }
+
+
+def config_json(config: LearnerConfig) -> dict[str, Any]:
+    """The status's ``solver.settings``: the model's own settings and the slice's limits."""
+    return {
+        **settings_json(config.settings),
+        "solve_time_budget": config.solve_time_budget,
+        "max_stars": config.max_stars,
+    }
 
 
 def settings_json(settings: SolverSettings) -> dict[str, Any]:

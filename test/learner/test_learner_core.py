@@ -24,12 +24,12 @@ from feedback_irl_ros.learner import (
     LearnerConfig,
     LearnerCore,
     StartupError,
+    acceptance_log,
     mdp_from_spec,
     reports,
     resolve_store_path,
     worker,
 )
-from feedback_irl_ros.learner import core as learner_core
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 pytestmark = pytest.mark.timeout(60)
@@ -340,17 +340,16 @@ def test_a_learner_that_falls_behind_warns_with_the_lag(grid, generator):
 
 
 def test_the_lag_counts_from_the_oldest_item_not_yet_published(grid, generator, monkeypatch):
-    monkeypatch.setattr(learner_core, "_MAX_ACCEPT_LOG", 16)
+    monkeypatch.setattr(acceptance_log, "_MAX_ACCEPT_LOG", 16)
     now = [0.0]
     core = LearnerCore(grid, LearnerConfig(solve_time_budget=20.0), clock=lambda: now[0])
-    for step in range(
-        50
-    ):  # more batches than the log keeps: merged, and never younger than the truth
+    # more batches than the log keeps: merged, and never younger than the truth
+    for step in range(50):
         core.ingest("preference", batch([pref(step)]))
         now[0] += 1.0
     lag = core.status()["lag"]
     assert lag["items"] == 50 and lag["seconds"] == now[0]
-    assert len(core._accept_log) <= 16
+    assert len(core._accepted_at) <= 16
     assert core.solve_step().converged
     assert core.status()["lag"]["items"] == 0
 
