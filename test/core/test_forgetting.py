@@ -129,14 +129,13 @@ def test_solution_after_forgetting_equals_the_offline_solve_of_the_rest(world, m
     )
 
 
-@pytest.mark.parametrize(
-    "limit", [0, 4096]
-)  # every entry masked / the runs between removed rows copied
+# every entry masked / the runs between removed rows copied
+@pytest.mark.parametrize("limit", [0, 4096])
 def test_select_keeps_the_rows_and_room_to_grow(monkeypatch, limit):
-    from feedback_irl_ros.core import feedback
-    from feedback_irl_ros.core.feedback import GrowableRows
+    from feedback_irl_ros.core import sparse_rows
+    from feedback_irl_ros.core.sparse_rows import GrowableRows
 
-    monkeypatch.setattr(feedback, "_RUN_COPY_LIMIT", limit)
+    monkeypatch.setattr(sparse_rows, "_RUN_COPY_LIMIT", limit)
     rng = np.random.default_rng(100)
     rows = GrowableRows(50)
     for i in range(3000):

@@ -12,7 +12,7 @@ new since the previous one, not for the whole lifetime of the store:
   the block's rows, in feedback order, to their ids: that is how multipliers
   travel in and out per block (:class:`~feedback_irl_ros.core.solvers.types.SolverState`).
 * **No copy of the matrix.**  ``A`` is the feedback's own rows (zero-copy CSR
-  views of :class:`~feedback_irl_ros.core.feedback.GrowableRows`) times a per-row factor
+  views of :class:`~feedback_irl_ros.core.sparse_rows.GrowableRows`) times a per-row factor
   ``sign / |phi_i|``: ``A theta`` is one product per kind, scaled and scattered
   to the ids; ``A^T mu`` gathers, scales and multiplies the transposed views.
   Rows are materialised only for small subsets (:meth:`take`: the working rows
