@@ -129,6 +129,11 @@ def rescaled_error(world, theta: np.ndarray) -> float:
     return misprediction_error(world.mdp, scaled, world.true_theta)
 
 
+def multipliers_of(result: Any) -> dict:
+    """A result's multipliers per block (the constraints model's; none under the likelihood model)."""
+    return result.multipliers if result.model == "constraints" else {}
+
+
 def count_nonzero(multipliers: dict, tol: float = 1e-10) -> dict:
     """Non-zero multipliers per block, and the total."""
     out = {b: int((np.abs(np.asarray(v)) > tol).sum()) for b, v in multipliers.items()}

@@ -114,6 +114,7 @@ def run_seed(n: int, n_items: int, seed: int, model: str = "constraints") -> dic
     fb.extend(prefs)
     fb.extend(stars)
     cold = solve(mdp, fb, settings)
+    cold_rows = fb.n_constraint_rows
     fb.extend(more_prefs)
     fb.extend(more_stars)
     warm = solve(mdp, fb, settings, state=cold.state)
@@ -133,9 +134,11 @@ def run_seed(n: int, n_items: int, seed: int, model: str = "constraints") -> dic
         "constrained_evaluations": cold.n_evaluations,
         "constrained_status": cold.status.name,
         "nonzero_multipliers": int(
-            sum((np.abs(v) > 0).sum() for v in (cold.multipliers or {}).values())
+            sum((np.abs(v) > 0).sum() for v in cold.multipliers.values())
+            if cold.model == "constraints"
+            else 0
         ),
-        "constraint_rows": int(sum(v.size for v in (cold.multipliers or {}).values())),
+        "constraint_rows": int(cold_rows),
         "warm_s": warm.seconds,
         "warm_evaluations": warm.n_evaluations,
         "warm_status": warm.status.name,

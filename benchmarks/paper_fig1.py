@@ -48,6 +48,7 @@ from _common import (
     count_nonzero,
     make_world,
     matplotlib_pyplot,
+    multipliers_of,
     paper_settings,
     print_table,
     save_figure,
@@ -165,16 +166,16 @@ def run_one(
             rec[f"evaluations_{tag}"].append(None if r is None else r.n_evaluations)
             rec[f"status_{tag}"].append(None if r is None else r.status.name)
             rec[f"nonzero_{tag}"].append(
-                None if r is None else count_nonzero(r.multipliers)["total"]
+                None if r is None else count_nonzero(multipliers_of(r))["total"]
             )
         rec["theta_diff"].append(None if rc is None else float(np.abs(rc.theta - rw.theta).max()))
         rec["corr_cold"].append(_corr((rc or rw).theta, world.true_theta))
         rec["error_rescaled_cold"].append(_rescaled_error(world, (rc or rw).theta))
         prev = rw
     rec["final_nonzero_cold"] = (
-        count_nonzero(rc.multipliers) if iterations and rc is not None else {}
+        count_nonzero(multipliers_of(rc)) if iterations and rc is not None else {}
     )
-    rec["final_nonzero_warm"] = count_nonzero(rw.multipliers) if iterations else {}
+    rec["final_nonzero_warm"] = count_nonzero(multipliers_of(rw)) if iterations else {}
     rec["final_rows"] = int(fb.n_constraint_rows)
     rec["theta_finite"] = bool(np.all(np.isfinite(prev.theta)))
     if progress:

@@ -43,6 +43,7 @@ from _common import (
     make_world,
     matplotlib_pyplot,
     mode_with,
+    multipliers_of,
     paper_settings,
     print_table,
     rescaled_error,
@@ -56,6 +57,7 @@ from _common import (
 
 from feedback_irl_ros.core import SolverSettings, solve, solve_isolated
 from feedback_irl_ros.core.metrics import misprediction_error
+from feedback_irl_ros.learner.status import residuals_json
 
 FULL = {"grid": 32, "per_iteration": 10000, "iterations": 3, "edge_samples": 20000}
 QUICK = {"grid": 12, "per_iteration": 1000, "iterations": 3, "edge_samples": 5000}
@@ -157,13 +159,11 @@ def run_seed(
                 "iterations": r.iterations,
                 "evaluations": r.n_evaluations,
                 "status": r.status.name,
-                "primal_residual": r.primal_residual,
-                "dual_residual": r.dual_residual,
-                "rho": r.rho,
+                **residuals_json(r),
                 "error": misprediction_error(world.mdp, r.theta, world.true_theta),
                 "corr": reward_correlation(r.theta, world.true_theta),
                 "error_rescaled": rescaled_error(world, r.theta),
-                "nonzero": count_nonzero(r.multipliers),
+                "nonzero": count_nonzero(multipliers_of(r)),
                 "ratio": r.seconds / iso["median"],
             }
         rec["iterations"].append(row)

@@ -253,7 +253,7 @@ def write_result(path: str | Path, mdp: MDP, result: SolveResult, counts: dict[s
     the posterior probability that it is an error; NaN under the constraints model),
     ``noise`` (the learned operator noise as a JSON array of
     :class:`~feedback_irl_ros.core.solvers.NoiseEstimate` s), ``counts`` (items per kind in
-    ``kinds``) and ``lam_<block>``.
+    ``kinds``) and, for the constraints model, ``lam_<block>``.
     """
     kinds = ["preference", "star_rating", "oracle"]
     arrays = {
@@ -287,7 +287,8 @@ def write_result(path: str | Path, mdp: MDP, result: SolveResult, counts: dict[s
         "counts": np.array([counts.get(k, 0) for k in KINDS]),
         "kinds": np.array(KINDS),
     }
-    arrays.update({f"lam_{b}": v for b, v in result.multipliers.items()})
+    if result.model == "constraints":
+        arrays.update({f"lam_{b}": v for b, v in result.multipliers.items()})
     if not all(np.all(np.isfinite(arrays[k])) for k in ("theta", "policy")):
         raise ValueError("refusing to write a non-finite result")
     # the names are fixed above, none of them a parameter of np.savez_compressed (file, allow_pickle)
@@ -303,7 +304,7 @@ def summary(result: SolveResult, counts: dict[str, int]) -> str:
     if result.model == "likelihood":
         lines += [
             f"quasi-Newton steps: {result.iterations}, solve seconds: {result.seconds:.3f}",
-            f"gradient: reward {result.dual_residual:.2e}, noise {result.primal_residual:.2e}",
+            f"gradient: reward {result.gradient_reward:.2e}, noise {result.gradient_noise:.2e}",
         ]
     else:
         lines += [

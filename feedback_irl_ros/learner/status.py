@@ -120,8 +120,8 @@ def residuals_json(result: SolveResult) -> dict[str, Any]:
     """
     if result.model == "likelihood":
         return {
-            "gradient_reward": finite(result.dual_residual),
-            "gradient_noise": finite(result.primal_residual),
+            "gradient_reward": finite(result.gradient_reward),
+            "gradient_noise": finite(result.gradient_noise),
         }
     return {
         "primal_residual": finite(result.primal_residual),
@@ -200,7 +200,7 @@ def slice_record(
                 "total_iterations": result.state.total_iterations,
                 **residuals_json(result),
                 "objective": finite(result.objective),
-                "penalty": finite(result.penalty),
+                **({"penalty": finite(result.penalty)} if result.model == "constraints" else {}),
                 "max_violation": {k: finite(v) for k, v in result.max_violation.items()},
                 "n_conflicts": result.n_conflicts,
                 "conflicts": [conflict_json(c) for c in conflicts[:MAX_LISTED_CONFLICTS]],
@@ -232,8 +232,8 @@ def slice_summary(result: SolveResult, n_items: int, warm: str, published: bool)
     if result.model == "likelihood":
         text = (
             f"{what} after {result.iterations} quasi-Newton steps ({result.seconds:.3f} s, {warm} "
-            f"start) on {n_items} items; gradient: reward {result.dual_residual:.3g}, noise "
-            f"{result.primal_residual:.3g}"
+            f"start) on {n_items} items; gradient: reward {result.gradient_reward:.3g}, noise "
+            f"{result.gradient_noise:.3g}"
         )
     else:
         text = (

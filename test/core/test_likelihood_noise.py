@@ -124,7 +124,7 @@ def test_clean_consistent_feedback_has_no_conflicts_and_no_nan(world):
     for est in result.noise:
         if est.error_rate is not None:
             assert est.error_rate < 0.05
-    for value in (result.objective, result.primal_residual, result.dual_residual):
+    for value in (result.objective, result.gradient_reward, result.gradient_noise):
         assert np.isfinite(value)
 
 

@@ -16,11 +16,27 @@ from feedback_irl_ros.core import (
 from feedback_irl_ros.core.feedback import segment_feature_counts
 from feedback_irl_ros.core.maxent import demonstration_nll, maxent_dual, policy_for_reward
 from feedback_irl_ros.core.sampling import sample_trajectories, trajectory_steps
+from feedback_irl_ros.core.solvers.likelihood.objective import Evaluation, TermsEvaluation
 from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
 from feedback_irl_ros.core.solvers.likelihood.solve import solve_likelihood
 
 
 # ----------------------------------------------------------------------------- derivatives
+def test_an_evaluation_is_a_named_result_and_the_kept_one_is_handed_out_as_a_copy(world):
+    fb, _ = case_feedback(world, seed=3)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    x = random_point(problem, np.random.default_rng(3))
+    full = problem.evaluate(x, terms=True)
+    assert isinstance(full, TermsEvaluation) and full.scale > 0
+    assert full.terms.p_pref.shape == (problem.pref.shape[0],)
+    passes = problem.n_eval
+    plain = problem.evaluate(x)  # the kept evaluation, without a pass over the feedback
+    assert isinstance(plain, Evaluation) and problem.n_eval == passes
+    assert plain.value == full.value and np.array_equal(plain.gradient, full.gradient)
+    plain.gradient[:] = 0.0
+    assert np.array_equal(problem.evaluate(x).gradient, full.gradient)
+
+
 def test_demonstration_nll_gradient_and_weight(world):
     mdp, theta = world
     rng = np.random.default_rng(0)

@@ -18,9 +18,9 @@ def test_the_scale_curve_leaves_every_answer_probability_unchanged(world):
     fb, _ = case_feedback(world, n_oracle=0, seed=21)
     problem = LikelihoodProblem(world[0], fb, l2=0.001)
     x = random_point(problem, np.random.default_rng(3))
-    terms = problem.evaluate(x, terms=True)[3]
+    terms = problem.evaluate(x, terms=True).terms
     for s in (-0.8, 0.5, 1.7):
-        moved = problem.evaluate(_scaled(problem, x, s), terms=True)[3]
+        moved = problem.evaluate(_scaled(problem, x, s), terms=True).terms
         np.testing.assert_allclose(moved.p_pref, terms.p_pref, rtol=1e-9)
         np.testing.assert_allclose(moved.p_star, terms.p_star, rtol=1e-9)
 

@@ -12,7 +12,9 @@ from feedback_irl_ros.core.maxent import policy_for_reward
 from feedback_irl_ros.core.solvers import (
     CONSTRAINTS_OPTIONS,
     DEFAULT_MODEL,
+    ConstraintsInfo,
     ConstraintSolver,
+    LikelihoodInfo,
     LikelihoodSolver,
     SolverSettings,
     SolveStatus,
@@ -47,6 +49,28 @@ def test_one_default_model_everywhere():
     assert isinstance(
         make_solver(gridworld(3), SolverSettings(model="constraints")), ConstraintSolver
     )
+
+
+def test_a_result_keeps_each_models_own_figures_in_info(small):
+    mdp, fb = small
+    admm = solve(mdp, fb, SolverSettings(model="constraints"))
+    posterior = solve(mdp, fb, SolverSettings(model="likelihood"))
+    assert isinstance(admm.info, ConstraintsInfo) and isinstance(posterior.info, LikelihoodInfo)
+    # the shortcuts read info, and a model's own quantity is not made up for the other model
+    assert admm.rho == admm.info.rho > 0 and admm.dual_residual == admm.info.dual_residual
+    assert posterior.gradient_reward == posterior.info.gradient_reward < 1.0
+    for result, absent in (
+        (posterior, "rho"),
+        (posterior, "multipliers"),
+        (admm, "gradient_noise"),
+    ):
+        with pytest.raises(
+            AttributeError, match=f"{absent}: a result of the {result.model} model"
+        ):
+            getattr(result, absent)
+    # what both may be asked: ADMM learns no noise, runs no chain and forms no posterior
+    assert admm.noise == () and not admm.chain_converged and admm.posterior is None
+    assert {n.kind for n in posterior.noise} >= {"preference", "star_rating"}
 
 
 @pytest.mark.parametrize("model", ["likelihood", "constraints"])

@@ -28,6 +28,8 @@ __all__ = [
     "MODEL_L2",
     "MODEL_OPTIONS",
     "Conflict",
+    "ConstraintsInfo",
+    "LikelihoodInfo",
     "NoiseEstimate",
     "SolveResult",
     "SolveStatus",
@@ -438,46 +440,98 @@ class Conflict:
 
 
 @dataclass(frozen=True)
+class ConstraintsInfo:
+    """What only the constraints model (the paper's ADMM) reports: :attr:`SolveResult.info`.
+
+    Attributes
+    ----------
+    multipliers : dict of str to ndarray
+        Per constraint block (:data:`BLOCKS`).
+    rho : float
+        Penalty at exit.
+    primal_residual, dual_residual : float
+        KKT residuals at exit (infinity norms, scaled units).
+    penalty : float
+        L1 penalty of remaining violations (0 for hard constraints).
+    n_screened : int
+        Evaluations over the working rows alone (:mod:`.constraints.screening`).
+    """
+
+    multipliers: dict
+    rho: float
+    primal_residual: float
+    dual_residual: float
+    penalty: float
+    n_screened: int = 0
+
+
+@dataclass(frozen=True)
+class LikelihoodInfo:
+    """What only the likelihood model reports: :attr:`SolveResult.info`.
+
+    Attributes
+    ----------
+    gradient_reward : float
+        Largest gradient component in the reward weights and cut points (stationarity).
+    gradient_noise : float
+        Largest gradient component in the noise parameters.
+    noise : tuple of NoiseEstimate
+        The learned operator noise, per kind and source.
+    chain_converged : bool
+        The warm chain has converged while the cold restart beside it still runs
+        (``status`` is then ``ITERATION_LIMIT``, so that the caller goes on); its state is a
+        sound checkpoint (one without the restart).
+    posterior : LaplacePosterior or None
+        Converged, with ``SolverSettings.posterior``: the Laplace posterior of the solution
+        (:mod:`.likelihood.posterior`; what query suggestions are scored under).
+    """
+
+    gradient_reward: float
+    gradient_noise: float
+    noise: tuple = ()
+    chain_converged: bool = False
+    posterior: Any = field(default=None, compare=False, repr=False)
+
+
+@dataclass(frozen=True)
 class SolveResult:
     """Outcome of one :func:`solve` call, in the style of ``scipy.optimize.OptimizeResult``.
+
+    The fields are those of both models; what only one model reports is in ``info``
+    (:class:`ConstraintsInfo` or :class:`LikelihoodInfo`), as OSQP keeps its solver's
+    figures in ``results.info``.  The properties below read ``info``: a model's own
+    quantity (``rho``, ``gradient_reward`` ...) raises ``AttributeError`` on the other
+    model's result, while ``noise``, ``chain_converged`` and ``posterior`` answer for
+    both (no noise is learned, no chain runs, no posterior is formed by ADMM).
 
     Attributes
     ----------
     theta : (K,) ndarray
         Reward weights.
     eta : (L-1,) ndarray
-        Reward levels between consecutive non-empty star levels ``levels``.
+        Reward levels (constraints) or cut points (likelihood) between consecutive
+        non-empty star levels ``levels``.
     levels : (L,) ndarray
-    multipliers : dict of str to ndarray
-        Per constraint block.
-    rho : float
-        Penalty at exit.
     status : SolveStatus
     message : str
     iterations : int
-        ADMM iterations of this call.
-    primal_residual, dual_residual : float
-        KKT residuals at exit (infinity norms, scaled units).
+        ADMM iterations or quasi-Newton steps of this call.
     objective : float
-        ``G + l2/2 |theta|^2``.
-    penalty : float
-        L1 penalty of remaining violations (0 for hard constraints).
+        Constraints: ``G + l2/2 |theta|^2``; likelihood: the negative log posterior.
     max_violation : dict of str to float
         Largest violation per kind in reward units.
     conflicts : tuple of Conflict
-        Items at the multiplier cap.
+        Items at the multiplier cap (constraints) or likely answer errors (likelihood).
     seconds : float
     warm_start : bool
     state : SolverState
         Pass back as ``state=`` to resume.
+    info : ConstraintsInfo or LikelihoodInfo
+        The model's own figures.
     n_evaluations : int
-        Evaluations of the augmented Lagrangian (each one MaxEnt dual).
-    n_screened : int
-        Of these, the ones over the working rows alone (:mod:`.constraints.screening`).
+        Evaluations of the objective (each one MaxEnt backward and forward pass).
     model : str
         The model that produced it (:data:`MODELS`).
-    noise : tuple of NoiseEstimate
-        The learned operator noise (likelihood model; empty otherwise).
     setup_seconds : float
         Of ``seconds``, the set-up: appending the new feedback to the workspace (or
         building it), applying settings, preparing the run.
@@ -490,47 +544,94 @@ class SolveResult:
         The workspace was rebuilt (the feedback was not an extension of the one held).
     continued : bool
         The call continued an outer iteration that an earlier call's deadline cut short.
-    chain_converged : bool
-        Likelihood model: the warm chain has converged while the cold restart beside it still runs
-        (``status`` is then ``ITERATION_LIMIT``, so that the caller goes on); its state is a
-        sound checkpoint (one without the restart).
     conflicts_total : int or None
         How many conflicts there are when ``conflicts`` lists only the first of them (the node's
         solver worker sends the most surprising ones); None: ``conflicts`` lists them all.
-    posterior : LaplacePosterior or None
-        Likelihood model, converged, with ``SolverSettings.posterior``: the Laplace posterior of the
-        solution (:mod:`.likelihood.posterior`; what query suggestions are scored under).
     """
 
     theta: np.ndarray
     eta: np.ndarray
     levels: np.ndarray
-    multipliers: dict
-    rho: float
     status: SolveStatus
     message: str
     iterations: int
-    primal_residual: float
-    dual_residual: float
     objective: float
-    penalty: float
     max_violation: dict
     conflicts: tuple
     seconds: float
     warm_start: bool
     state: SolverState
+    info: ConstraintsInfo | LikelihoodInfo
     n_evaluations: int = 0
-    n_screened: int = 0
     model: str = "constraints"
-    noise: tuple = ()
     setup_seconds: float = 0.0
     iteration_seconds: float = 0.0
     appended_rows: int = 0
     rebuilt: bool = False
     continued: bool = False
-    chain_converged: bool = False
     conflicts_total: int | None = None
-    posterior: Any = field(default=None, compare=False, repr=False)
+
+    def _info_of(self, kind: type, name: str) -> Any:
+        if not isinstance(self.info, kind):
+            raise AttributeError(
+                f"{name}: a result of the {self.model} model has none (its figures are in .info)"
+            )
+        return self.info
+
+    @property
+    def rho(self) -> float:
+        """Constraints model: the penalty at exit (``info.rho``)."""
+        return float(self._info_of(ConstraintsInfo, "rho").rho)
+
+    @property
+    def multipliers(self) -> dict:
+        """Constraints model: the multipliers per block (``info.multipliers``)."""
+        return dict(self._info_of(ConstraintsInfo, "multipliers").multipliers)
+
+    @property
+    def primal_residual(self) -> float:
+        """Constraints model: the primal KKT residual (``info.primal_residual``)."""
+        return float(self._info_of(ConstraintsInfo, "primal_residual").primal_residual)
+
+    @property
+    def dual_residual(self) -> float:
+        """Constraints model: the dual KKT residual (``info.dual_residual``)."""
+        return float(self._info_of(ConstraintsInfo, "dual_residual").dual_residual)
+
+    @property
+    def penalty(self) -> float:
+        """Constraints model: the L1 penalty of remaining violations (``info.penalty``)."""
+        return float(self._info_of(ConstraintsInfo, "penalty").penalty)
+
+    @property
+    def n_screened(self) -> int:
+        """Constraints model: evaluations over the working rows alone (``info.n_screened``)."""
+        return int(self._info_of(ConstraintsInfo, "n_screened").n_screened)
+
+    @property
+    def gradient_reward(self) -> float:
+        """Likelihood model: the largest reward-weight gradient component (``info``)."""
+        return float(self._info_of(LikelihoodInfo, "gradient_reward").gradient_reward)
+
+    @property
+    def gradient_noise(self) -> float:
+        """Likelihood model: the largest noise-parameter gradient component (``info``)."""
+        return float(self._info_of(LikelihoodInfo, "gradient_noise").gradient_noise)
+
+    @property
+    def noise(self) -> tuple:
+        """The learned operator noise (:class:`NoiseEstimate` per kind and source; none by ADMM)."""
+        return self.info.noise if isinstance(self.info, LikelihoodInfo) else ()
+
+    @property
+    def chain_converged(self) -> bool:
+        """Likelihood model: the warm chain converged while a cold restart runs (False by ADMM)."""
+        return isinstance(self.info, LikelihoodInfo) and self.info.chain_converged
+
+    @property
+    def posterior(self) -> Any:
+        """Likelihood model: the Laplace posterior when asked for and converged (None by ADMM)."""
+        return self.info.posterior if isinstance(self.info, LikelihoodInfo) else None
 
     @property
     def n_conflicts(self) -> int:

@@ -10,7 +10,15 @@ import numpy as np
 
 from ...feedback import FeedbackSet
 from ...maxent import maxent_dual
-from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
+from ..types import (
+    BLOCKS,
+    Conflict,
+    ConstraintsInfo,
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+)
 from .run import Run
 from .workspace import Workspace
 
@@ -93,24 +101,27 @@ def constraint_result(
         memory=run.memory,
         token=token,
     )
+    info = ConstraintsInfo(
+        multipliers=multipliers,
+        rho=rho,
+        primal_residual=float(run.r_prim if iterations else np.inf),
+        dual_residual=float(run.r_dual if iterations else np.inf),
+        penalty=penalty,
+        n_screened=ws.n_eval - ws.n_full,
+    )
     return SolveResult(
         theta=theta.copy(),
         eta=eta.copy(),
         levels=rows.levels.copy(),
-        multipliers=multipliers,
-        rho=rho,
         status=status,
         message=message,
         iterations=iterations,
-        primal_residual=float(run.r_prim if iterations else np.inf),
-        dual_residual=float(run.r_dual if iterations else np.inf),
         objective=float(objective),
-        penalty=penalty,
         max_violation=max_violation,
         conflicts=tuple(unique),
         seconds=0.0,
         warm_start=run.warm,
         state=new_state,
+        info=info,
         n_evaluations=ws.n_eval,
-        n_screened=ws.n_eval - ws.n_full,
     )

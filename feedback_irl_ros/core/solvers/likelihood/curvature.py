@@ -157,8 +157,7 @@ def demonstration_weights(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarr
     (:func:`.objective.demonstration_terms`; from the evaluation at ``x`` when it is at hand)."""
     if not problem.n_trajectory_demos or problem.demo_lapse_cap == 0:
         return np.ones(problem.n_trajectory_demos)  # (no lapse rate: every one is)
-    lapse = problem.evaluate(x, terms=True)[3].lapse_demo
-    return 1.0 - lapse
+    return 1.0 - problem.evaluate(x, terms=True).terms.demo_lapses()
 
 
 def _demonstration_block(
@@ -248,7 +247,7 @@ def _demonstration_noise_curvature(problem: LikelihoodProblem, x: np.ndarray) ->
     scores in ``log beta``, each weighted by its posterior probability of being the operator's; plus
     the priors.
     """
-    terms = problem.evaluate(x, terms=True)[3]
+    terms = problem.evaluate(x, terms=True).terms
     q = x[problem.sl_demo].reshape(-1, 2)
     beta = np.exp(q[:, 0])
     eps, eps_slope = demo_lapse_rates(problem, x)
@@ -268,7 +267,7 @@ def _demonstration_noise_curvature(problem: LikelihoodProblem, x: np.ndarray) ->
     out = np.zeros_like(q)
     db = beta[g] * terms.demo_beta_slope
     out[:, 0] = (
-        np.bincount(g, weights=(1.0 - terms.lapse_demo) * db * db, minlength=eps.size)
+        np.bincount(g, weights=(1.0 - terms.demo_lapses()) * db * db, minlength=eps.size)
         + 1.0 / DEMO_LOG_BETA_PRIOR_SD**2
     )
     e = expit(np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND))  # (the prior is on it)

@@ -8,7 +8,7 @@ rows enter by their counts per source.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal, NamedTuple, overload
 
 import numpy as np
 from scipy.special import expit, log_expit
@@ -29,7 +29,9 @@ if TYPE_CHECKING:
     from .problem import LikelihoodProblem
 
 __all__ = [
+    "Evaluation",
     "Terms",
+    "TermsEvaluation",
     "demo_lapse_rates",
     "demonstration_terms",
     "evaluate",
@@ -63,6 +65,45 @@ class Terms:
     #: ``d l_i / d beta`` of every trajectory demonstration (its source's rationality).
     demo_beta_slope: np.ndarray | None = None
 
+    def demo_lapses(self) -> np.ndarray:
+        """:attr:`lapse_demo`, of a problem whose demonstrations may lapse.
+
+        Raises
+        ------
+        ValueError
+            The problem has no demonstration mixture (no trajectories, or no lapse rate).
+        """
+        if self.lapse_demo is None:
+            raise ValueError("lapse_demo: this evaluation has no demonstration mixture")
+        return self.lapse_demo
+
+
+class Evaluation(NamedTuple):
+    """The negative log posterior at a point and its gradient (what a line search needs)."""
+
+    value: float
+    gradient: np.ndarray
+
+
+class TermsEvaluation(NamedTuple):
+    """An :class:`Evaluation` with what the stopping test and the report also need.
+
+    Attributes
+    ----------
+    value : float
+    gradient : ndarray
+    scale : float
+        The magnitude of the terms whose gradients balance at the optimum (for relative
+        tolerances, as OSQP scales them).
+    terms : Terms
+        The per-item quantities.
+    """
+
+    value: float
+    gradient: np.ndarray
+    scale: float
+    terms: Terms
+
 
 def row_error_rates(
     problem: LikelihoodProblem, kind: str, rows: np.ndarray | None, eps: np.ndarray, g: np.ndarray
@@ -78,13 +119,32 @@ def row_error_rates(
     return np.where(mask if rows is None else mask[rows], 0.0, eps[g])
 
 
-def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
+@overload
+def evaluate(
+    problem: LikelihoodProblem, x: np.ndarray, *, terms: Literal[False] = ...
+) -> Evaluation: ...
+
+
+@overload
+def evaluate(
+    problem: LikelihoodProblem, x: np.ndarray, *, terms: Literal[True]
+) -> TermsEvaluation: ...
+
+
+@overload
+def evaluate(
+    problem: LikelihoodProblem, x: np.ndarray, *, terms: bool
+) -> Evaluation | TermsEvaluation: ...
+
+
+def evaluate(
+    problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False
+) -> Evaluation | TermsEvaluation:
     """Value and gradient of the negative log posterior at ``x``.
 
-    Returns ``(value, gradient)``, or ``(value, gradient, scale, Terms)`` with
-    ``terms=True``, where ``scale`` is the magnitude of the terms whose gradients
-    balance at the optimum (for relative tolerances, as OSQP scales them): the
-    demonstrations' observed feature counts, and per feature the summed absolute
+    Returns an :class:`Evaluation`, or with ``terms=True`` a :class:`TermsEvaluation`,
+    whose ``scale`` is the magnitude of the terms whose gradients balance at the optimum:
+    the demonstrations' observed feature counts, and per feature the summed absolute
     gradient contributions of the items of each kind.  Cut points that are not
     increasing cannot occur (:meth:`.LikelihoodProblem.eta_of`).
     """
@@ -264,8 +324,8 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
     if not np.isfinite(value):
         value = np.inf
     if terms:
-        return value, grad, scale, out
-    return value, grad
+        return TermsEvaluation(value, grad, scale, out)
+    return Evaluation(value, grad)
 
 
 def demo_lapse_rates(problem: LikelihoodProblem, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

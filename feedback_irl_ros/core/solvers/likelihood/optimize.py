@@ -157,7 +157,7 @@ def minimize_posterior(
     ):  # (a call that goes on where the last one ended keeps its screen)
         problem.rescreen(x, radii)
     ev = problem.evaluate(x, terms=True)
-    if not np.isfinite(ev[0]):
+    if not np.isfinite(ev.value):
         return PosteriorRun(x, 0, "numerical", np.inf, np.inf)
     noise = slice(problem.sl_eta.stop, problem.size)
     reach = [0.0]  # how far the lowest cut point may move in one step (set per chunk)
@@ -210,7 +210,7 @@ def minimize_posterior(
         return step_length(problem, z, step) <= step_tolerance
 
     while True:
-        value, grad, scale = ev[0], ev[1], ev[2]
+        value, grad, scale = ev.value, ev.gradient, ev.scale
         tol = eps_abs + eps_rel * max(scale, 1.0)
         r_theta, r_noise = residuals(grad)
         if max(r_theta, r_noise) <= tol and short_step(x, grad):
@@ -228,7 +228,7 @@ def minimize_posterior(
                 x = x_scaled
                 problem.rescreen(x, screen_radii(problem, x, None, None))
                 ev = problem.evaluate(x, terms=True)
-                value, grad, scale = ev[0], ev[1], ev[2]
+                value, grad, scale = ev.value, ev.gradient, ev.scale
             if abs(moved_by) < 0.01:
                 pause = problem.scale_pause = SCALE_STEP_PAUSE
         solve_model = preconditioner(problem, x)
@@ -263,7 +263,7 @@ def minimize_posterior(
         x = out.x
         steps += out.iterations
         ev = problem.evaluate(x, terms=True) if moved else ev
-        r_theta, r_noise = residuals(ev[1])
+        r_theta, r_noise = residuals(ev.gradient)
         if callback is not None and moved and callback(iteration_offset + steps, r_noise, r_theta):
             return PosteriorRun(x, steps, "callback", r_theta, r_noise)
         if not moved and not out.converged:
@@ -465,7 +465,7 @@ def surprising_new_demonstrations(problem: LikelihoodProblem, x: np.ndarray, hel
     n = problem.n_trajectory_demos
     if n <= held or problem.demo_lapse_cap == 0:
         return False
-    lapse = problem.evaluate(x, terms=True)[3].lapse_demo
+    lapse = problem.evaluate(x, terms=True).terms.demo_lapses()
     return bool(np.any(lapse[held:] > 0.5))
 
 
@@ -514,7 +514,7 @@ def trusting_answers_first(
         first = min(held_demonstrations or 0, problem.n_trajectory_demos)
         trusted["demonstration"] = np.ones(problem.n_trajectory_demos, dtype=bool)
         if first:
-            lapse = problem.evaluate(x0, terms=True)[3].lapse_demo
+            lapse = problem.evaluate(x0, terms=True).terms.demo_lapses()
             trusted["demonstration"][:first] = lapse[:first] <= 0.5
     x, steps, reason = _phase(
         problem,

@@ -11,6 +11,7 @@ are functions of it, reached through its methods.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal, overload
 
 import numpy as np
 from scipy.special import logit
@@ -25,6 +26,7 @@ from . import noise as _noise
 from . import objective as _objective
 from . import report as _report
 from . import screening as _screening
+from .objective import Evaluation, TermsEvaluation
 from .priors import DEMO_TRUSTED, NOISY_KINDS, ORACLE_FLOOR, demo_lapse_mode
 
 __all__ = ["LikelihoodProblem"]
@@ -514,7 +516,16 @@ class LikelihoodProblem:
         self.curvature_model, self.screen = caches or (None, None)
 
     # ------------------------------------------------------------------ evaluation (other modules)
-    def evaluate(self, x: np.ndarray, *, terms: bool = False) -> tuple:
+    @overload
+    def evaluate(self, x: np.ndarray, *, terms: Literal[False] = ...) -> Evaluation: ...
+
+    @overload
+    def evaluate(self, x: np.ndarray, *, terms: Literal[True]) -> TermsEvaluation: ...
+
+    @overload
+    def evaluate(self, x: np.ndarray, *, terms: bool) -> Evaluation | TermsEvaluation: ...
+
+    def evaluate(self, x: np.ndarray, *, terms: bool = False) -> Evaluation | TermsEvaluation:
         """Value and gradient of the negative log posterior at ``x``: :func:`.objective.evaluate`.
 
         The last evaluation is kept: asked again at the same point for the same problem (items,
@@ -533,7 +544,10 @@ class LikelihoodProblem:
             self._evaluated[key] = (x.copy(), (self.trusted, self.screen), terms, out)
             while len(self._evaluated) > 3:
                 self._evaluated.pop(next(iter(self._evaluated)))
-        return (out[0], out[1].copy(), *out[2:]) if terms else (out[0], out[1].copy())
+        if terms:
+            assert isinstance(out, TermsEvaluation)
+            return out._replace(gradient=out.gradient.copy())
+        return Evaluation(out.value, out.gradient.copy())
 
     def curvature(self, x: np.ndarray) -> _curvature.Curvature:
         """The factored curvature model at ``x``: :func:`.curvature.curvature`."""

@@ -65,7 +65,7 @@ def surprises(
     of ``evaluate(x, terms=True)``, when the caller has them.
     """
     if terms is None:
-        terms = problem.evaluate(x, terms=True)[3]
+        terms = problem.evaluate(x, terms=True).terms
 
     def rows_of(
         lapse: np.ndarray, rows: np.ndarray | None, lapsed: np.ndarray | None

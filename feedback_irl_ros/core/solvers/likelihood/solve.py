@@ -19,7 +19,15 @@ from threadpoolctl import threadpool_limits
 from ...feedback import FeedbackSet
 from ...lbfgs import LBFGSMemory
 from ...mdp import MDP
-from ..types import BLOCKS, Conflict, SolveResult, SolverSettings, SolverState, SolveStatus
+from ..types import (
+    BLOCKS,
+    Conflict,
+    LikelihoodInfo,
+    SolveResult,
+    SolverSettings,
+    SolverState,
+    SolveStatus,
+)
 from .optimize import (
     minimize_posterior,
     surprising_new_demonstrations,
@@ -69,8 +77,8 @@ def solve_likelihood(
 
     The counterpart of the constraints model for ``settings.model == "likelihood"``
     (:func:`feedback_irl_ros.core.solvers.solve` calls it): same arguments, same result type.  ``iterations`` counts
-    quasi-Newton steps; ``dual_residual`` is the stationarity in ``(theta, eta)``,
-    ``primal_residual`` in the noise parameters; ``objective`` is the negative log
+    quasi-Newton steps; ``info.gradient_reward`` is the stationarity in ``(theta, eta)``,
+    ``info.gradient_noise`` in the noise parameters; ``objective`` is the negative log
     posterior; ``conflicts`` are the surprising items (:func:`.report.surprises`)
     with their probabilities; ``noise`` the learned :class:`NoiseEstimate` s.  A state
     of the other model (or none) starts cold.  ``problem``: a problem held from an
@@ -290,33 +298,33 @@ def solve_likelihood(
         point=x.copy(),
         rival_due=1 if due == 2 else 0,
     )
+    info = LikelihoodInfo(
+        gradient_reward=r_theta,
+        gradient_noise=r_noise,
+        noise=noise,
+        chain_converged=chain_converged,
+        posterior=laplace_posterior(problem, x) if settings.posterior and solution else None,
+    )
     return SolveResult(
         theta=theta,
         eta=eta,
         levels=problem.levels.copy(),
-        multipliers=new_state.multipliers,
-        rho=0.0,
         status=status,
         message=message,
         iterations=steps,
-        primal_residual=r_noise,
-        dual_residual=r_theta,
         objective=float(value),
-        penalty=0.0,
         max_violation=problem.violations(theta, eta),
         conflicts=conflicts,
         seconds=time.perf_counter() - t_start,
         warm_start=warm,
         state=new_state,
+        info=info,
         n_evaluations=problem.n_eval,
         model="likelihood",
-        noise=noise,
         setup_seconds=setup_seconds,
         iteration_seconds=iteration_seconds,
         appended_rows=appended,
         rebuilt=rebuilt,
-        chain_converged=chain_converged,
-        posterior=laplace_posterior(problem, x) if settings.posterior and solution else None,
     )
 
 
