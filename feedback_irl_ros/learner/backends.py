@@ -37,7 +37,14 @@ from .worker import (
     solver_worker,
 )
 
-__all__ = ["HUNG_AFTER", "InlineSolver", "ProcessSolver", "SolverBackend", "SolverProcessError"]
+__all__ = [
+    "HUNG_AFTER",
+    "InlineSolver",
+    "ProcessSolver",
+    "SolverBackend",
+    "SolverHungError",
+    "SolverProcessError",
+]
 
 
 class SolverBackend(Protocol):
@@ -151,6 +158,10 @@ def _stop_signals_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
+class SolverHungError(SolverProcessError):
+    """The worker sent nothing, not even a heartbeat, for ``hung_after`` seconds."""
+
+
 class ProcessSolver:
     """Runs solver slices in a worker process, so that ingestion keeps the parent's GIL.
 
@@ -236,7 +247,12 @@ class ProcessSolver:
         self._worker_state: SolverState | None = None  # the state the worker returned last
         self.restarts += 1
 
-    def _kill(self) -> None:
+    def _kill(self, hung: bool = False) -> None:
+        """Stop the worker: SIGTERM, then SIGKILL after 2 s; a ``hung`` one at once with SIGKILL.
+
+        (A hung worker cannot act on SIGTERM: a stopped process only queues it, one stuck in a call
+        that never returns to Python never runs its handler; its state is not worth waiting for.)
+        """
         proc, conn = self._proc, self._conn
         self._proc = self._conn = None
         self._synced = False
@@ -245,8 +261,9 @@ class ProcessSolver:
             with contextlib.suppress(OSError):
                 conn.close()
         if proc is not None and proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=2.0)
+            if not hung:
+                proc.terminate()
+                proc.join(timeout=2.0)
             if proc.is_alive():
                 proc.kill()
                 proc.join(timeout=2.0)
@@ -275,7 +292,7 @@ class ProcessSolver:
             if not proc.is_alive():
                 raise SolverProcessError(f"solver worker exited with code {proc.exitcode}")
             if time.monotonic() - heard >= silence:
-                raise SolverProcessError(
+                raise SolverHungError(
                     f"solver worker sent nothing, not even a heartbeat, for {silence:.0f} s: hung"
                 )
 
@@ -324,8 +341,8 @@ class ProcessSolver:
                 )
                 self._synced = True
                 answer = self._receive(self._hung_after)
-            except SolverProcessError:
-                self._kill()
+            except SolverProcessError as exc:
+                self._kill(hung=isinstance(exc, SolverHungError))
                 raise
             except (OSError, ValueError, EOFError) as exc:
                 self._kill()

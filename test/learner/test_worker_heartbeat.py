@@ -83,6 +83,9 @@ def test_a_frozen_worker_is_restarted_once_and_resynced_once(slow_core, generato
         time.sleep(0.02)  # the slice has started: the worker beats
     pid = process.pid
     assert pid is not None
+    frozen, asked = process._proc, []
+    # a frozen worker is killed at once: a SIGTERM would only wait in its queue
+    frozen.terminate = lambda: asked.append("SIGTERM")
     os.kill(pid, signal.SIGSTOP)  # frozen: no heartbeat, no answer, but alive
     try:
         thread.join(timeout=60)
@@ -91,6 +94,7 @@ def test_a_frozen_worker_is_restarted_once_and_resynced_once(slow_core, generato
             os.kill(pid, signal.SIGCONT)
     assert outcome and outcome[0].error and "hung" in outcome[0].error
     assert not outcome[0].publish
+    assert asked == []
     assert process.shipped_items == 12  # the first sync
     # the next slice restarts the worker, ships the snapshot once more, and solves
     again = core.solve_step()
