@@ -9,7 +9,8 @@
 3. watches ``learner_status`` and ``operator_sim/evaluation`` from a third
    participant and prints a progress line every few seconds (feedback
    received, solves, misprediction error);
-4. after ``--duration`` seconds stops both (SIGINT, then SIGTERM, then
+4. after ``--duration`` seconds of learning (counted from the first feedback the learner
+   accepts, so that a slow start-up on a loaded machine does not eat them) stops both (SIGINT, then SIGTERM, then
    SIGKILL, each with a deadline) and writes, into ``--out`` (default
    ``out/demo``):
 
@@ -51,6 +52,8 @@ from ..core.solvers import DEFAULT_MODEL, MODELS
 __all__ = ["DemoHistory", "main"]
 
 _PACKAGE_ROOT = Path(__file__).resolve().parents[2]
+#: Seconds within which both processes must start and the first feedback reach the learner.
+START_WITHIN = 90.0
 
 
 # ----------------------------------------------------------------------------- child processes
@@ -466,12 +469,21 @@ def main(argv: list[str] | None = None) -> int:
     interrupted = False
     try:
         next_line = t0 + args.progress_every
-        end = t0 + args.duration
-        while time.monotonic() < end:
+        end: float | None = None  # set when learning starts
+        while end is None or time.monotonic() < end:
+            if end is None and history.latest_status().get("accepted", 0) > 0:
+                end = time.monotonic() + args.duration
+            elif end is None and time.monotonic() > t0 + START_WITHIN:
+                print(
+                    f"demo: no feedback reached the learner within {START_WITHIN:g} s; see the logs",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                break
             if not learner.alive() or not sim.alive():
                 print("demo: a process exited early; see the logs", file=sys.stderr, flush=True)
                 break
-            time.sleep(min(0.2, max(0.0, end - time.monotonic())))
+            time.sleep(0.2 if end is None else min(0.2, max(0.0, end - time.monotonic())))
             if time.monotonic() >= next_line:
                 print(_progress_line(time.monotonic() - t0, history), flush=True)
                 next_line += args.progress_every

@@ -635,7 +635,7 @@ def test_demo_runs_both_processes_and_writes_plots(tmp_path):
         ],
         tmp_path / "demo.log",
     )
-    code = proc.wait(100)
+    code = proc.wait(150)  # the 8 s count from the first accepted feedback (start-up waits)
     output = proc.output()
     proc.stop()
     assert code == 0, output
