@@ -108,8 +108,8 @@ class GrowableRows:
             self._indices = _grown(self._indices, self.nnz, cap)
             self._data = _grown(self._data, self.nnz, cap)
 
-    def reserve(self, rows: int, nnz: int) -> None:
-        """Make room for ``rows`` more rows with ``nnz`` entries (no growth copies when the size is known)."""
+    def _unshare(self) -> None:
+        """Copy-on-write: a snapshot shares its buffers with the set it came from until it grows."""
         if self._shared:
             self._indptr, self._indices, self._data = (
                 self._indptr.copy(),
@@ -118,20 +118,16 @@ class GrowableRows:
             )
             self._values, self._norms = self._values.copy(), self._norms.copy()
             self._shared = False
+
+    def reserve(self, rows: int, nnz: int) -> None:
+        """Make room for ``rows`` more rows with ``nnz`` entries (no growth copies when the size is known)."""
+        self._unshare()
         self._reserve(int(rows), int(nnz))
         self._view = None
 
     def append(self, indices: np.ndarray, data: np.ndarray, value: float = 0.0) -> int:
         """Append one row (``indices`` sorted, unique); returns its row number."""
-        if self._shared:
-            # copy-on-write: a snapshot shares its buffers with the set it came from
-            self._indptr, self._indices, self._data = (
-                self._indptr.copy(),
-                self._indices.copy(),
-                self._data.copy(),
-            )
-            self._values, self._norms = self._values.copy(), self._norms.copy()
-            self._shared = False
+        self._unshare()
         k = int(indices.size)
         self._reserve(1, k)
         self._indices[self.nnz : self.nnz + k] = indices
@@ -152,14 +148,7 @@ class GrowableRows:
         n = int(values.size)
         if n == 0:
             return
-        if self._shared:
-            self._indptr, self._indices, self._data = (
-                self._indptr.copy(),
-                self._indices.copy(),
-                self._data.copy(),
-            )
-            self._values, self._norms = self._values.copy(), self._norms.copy()
-            self._shared = False
+        self._unshare()
         k = int(indptr[-1])
         self._reserve(n, k)
         self._indices[self.nnz : self.nnz + k] = indices
