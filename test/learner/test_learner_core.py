@@ -209,9 +209,14 @@ def test_solve_publishes_finite_outputs_and_warm_starts(grid, generator):
     assert core.solve_step() is None  # converged and nothing new
     core.ingest("preference", batch(generator.make("preference", 3)))
     out2 = core.solve_step()
-    assert out2.converged and out2.result.warm_start
+    # the warm chain converged on feedback no cold solve has seen: published, and checked next
+    assert out2.publish and out2.result.warm_start and out2.result.chain_converged
+    assert not out2.converged and core.has_work()
+    checked = core.solve_step()  # a call without new feedback: the cold restart beside the chain
+    assert checked.converged and checked.publish
+    assert core.solve_step() is None  # converged, checked and nothing new
     st = core.status()
-    assert st["last_solve"]["warm_source"] == "previous" and st["published"]["count"] == 2
+    assert st["last_solve"]["warm_source"] == "previous" and st["published"]["count"] == 3
     assert st["published"]["feedback_items"] == 19
     forced = core.solve_step(force=True)
     assert forced is not None and forced.converged
@@ -653,7 +658,12 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
         time.sleep(0.3)
         ingest_into(cores, {"oracle": generator.make("oracle", 1)})
         a, b = solve_both_alike(*cores)
-        assert b.converged and process.restarts == 1
+        assert b.publish and process.restarts == 1
+        for _ in range(4):  # a cold restart checks the chain fed since the last cold solve
+            if a.converged and b.converged:
+                break
+            a, b = solve_both_alike(*cores)
+        assert a.converged and b.converged and process.restarts == 1
     finally:
         process.close()
     assert process.pid is None

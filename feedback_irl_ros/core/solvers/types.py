@@ -268,6 +268,16 @@ class SolverState:
     #: Likelihood model, after items were removed (:meth:`without`): 2 = run the next call's warm chain
     #: alone and start a cold restart beside it from the call after; 1 = start it in this call.
     rival_due: int = field(default=0, repr=False, compare=False)
+    #: Likelihood model: the items that the last converged cold solve saw (a cold start's, or a cold
+    #: restart's beside the chain); 0 in a checkpoint of an older version (its chain is checked once).
+    verified_items: int = field(default=0, repr=False, compare=False)
+    #: Likelihood model: the cold restart beside the chain (running, or due) checks a converged chain,
+    #: and runs only in calls that bring no new feedback.
+    rival_checks: bool = field(default=False, repr=False, compare=False)
+    #: Likelihood model: the items when the cold restart beside the chain began.
+    rival_items: int = field(default=0, repr=False, compare=False)
+    #: Likelihood model: the items of the call that returned this state (-1: not known).
+    seen_items: int = field(default=-1, repr=False, compare=False)
 
     def without(self, removed: dict[str, np.ndarray]) -> SolverState:
         """This state for the feedback set without the items at ``removed[kind]`` (positions per kind).
@@ -340,6 +350,7 @@ class SolverState:
             "total_iterations": np.asarray(self.total_iterations),
             "model": np.asarray(self.model),
             "warmup_items": np.asarray(self.warmup_items),
+            "verified_items": np.asarray(self.verified_items),
         }
         if self.held_rows is not None:
             out["held_rows"] = np.asarray(self.held_rows, dtype=np.int64)
@@ -399,6 +410,7 @@ class SolverState:
             model=model,
             noise=noise,
             warmup_items=int(arrays.get("warmup_items", 0)),
+            verified_items=int(arrays.get("verified_items", 0)),
             held_rows=(
                 (int(arrays["held_rows"][0]), int(arrays["held_rows"][1]))
                 if "held_rows" in arrays

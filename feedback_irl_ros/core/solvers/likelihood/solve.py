@@ -49,6 +49,11 @@ REWARMUP_GROWTH = 1.5
 #: call's steps and time; once it has converged the lower negative log posterior is kept (the lapse
 #: mixture has local optima, which a chain fed kind by kind can settle in; docs/decisions/002).
 RIVAL_SHARE = 0.5
+#: A warm chain that converges on feedback no cold solve has seen (fed in bursts since) is checked by a
+#: cold restart beside it, in the calls that bring no new feedback; the lower optimum is kept.  Fed the
+#: ``malformed_contradictory`` bag in random bursts, 5 of 6 chains converged 3-16 nats above the cold
+#: solve without it (docs/decisions/010).
+CHECK_RIVALS = True
 
 #: The message of each reason the optimizer stopped.
 MESSAGES = {
@@ -147,6 +152,13 @@ def solve_likelihood(
     rival = start_state.rival if start_state is not None and rivals else None
     # items were removed (SolverState.without): 2 = this call's chain alone, 1 = start the restart now
     due = start_state.rival_due if start_state is not None and rivals else 0
+    # the items the last converged cold solve saw (a cold start's own, or a rival's), and whether the
+    # rival beside the chain (running or due) checks a converged chain (CHECK_RIVALS) or is one of old
+    # (a cold start checks the items it starts on; a rival, those it started on: both take in items
+    # that arrive while they run as a warm chain does)
+    verified = start_state.verified_items if start_state is not None else problem.n_items
+    rival_items = start_state.rival_items if start_state is not None else 0
+    checking = bool(start_state.rival_checks) if start_state is not None and rivals else False
     if (
         start_state is not None
         and rivals
@@ -154,10 +166,15 @@ def solve_likelihood(
     ):
         rival = None  # a cold restart on the feedback as it is now (any older one is out of date)
         rival_pending = True
+        checking = checking and due == 1
+        rival_items = problem.n_items
     else:
         rival_pending = rival is not None and due != 2
+    fed = start_state is None or problem.n_items != start_state.seen_items
+    if rival_pending and checking and fed:
+        rival_pending = False  # a check runs in calls without new feedback (the chain's latency)
     main_limit, rival_limit, rival_deadline = limit, 0, deadline
-    if rival_pending:  # the rival's share of the steps and the time
+    if rival_pending and not checking:  # the rival's share of the steps and the time
         # (a bound of one step goes to either in turn)
         rival_limit = int(RIVAL_SHARE * limit) if limit > 1 else min(limit, total_before % 2)
         main_limit = limit - rival_limit
@@ -241,6 +258,8 @@ def solve_likelihood(
         r_theta = float(np.abs(gradient[: problem.sl_eta.stop]).max(initial=0.0))
         r_noise = float(np.abs(gradient[problem.sl_eta.stop :]).max(initial=0.0))
     rival_state = rival if rival_result is None else _rival_kept(rival_result)
+    if rival_result is not None and rival_result.success:
+        verified = max(verified, rival_items)
     # a converged rival replaces the warm chain where it is lower, also where the chain has not
     # converged yet (a chain stuck above a converged rival can only gain by it); else the chain goes on
     if (
@@ -249,18 +268,31 @@ def solve_likelihood(
         and rival_result.objective < float(value) - settings.eps_abs * max(1.0, abs(float(value)))
     ):
         problem.restore_caches(rival_caches)
+        # it took in items after it began as a warm chain does: those are checked in turn
+        again = CHECK_RIVALS and problem.n_items > verified
+        message = (
+            f"{rival_result.message}; a cold restart beside the warm chain found a lower"
+            f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
+            " and replaced it"
+        )
+        assert isinstance(rival_result.info, LikelihoodInfo)
         return dataclasses.replace(
             rival_result,
-            message=(
-                f"{rival_result.message}; a cold restart beside the warm chain found a lower"
-                f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
-                " and replaced it"
-            ),
+            status=SolveStatus.ITERATION_LIMIT if again else rival_result.status,
+            message=message + ("; another checks what came since" if again else ""),
             iterations=steps,
             n_evaluations=problem.n_eval,
             seconds=time.perf_counter() - t_start,
             warm_start=warm,
-            state=dataclasses.replace(rival_result.state, total_iterations=total_before + steps),
+            info=dataclasses.replace(rival_result.info, chain_converged=again),
+            state=dataclasses.replace(
+                rival_result.state,
+                total_iterations=total_before + steps,
+                verified_items=verified,
+                rival_due=1 if again else 0,
+                rival_checks=again,
+                seen_items=problem.n_items,
+            ),
         )
     theta, eta = x[problem.sl_theta].copy(), problem.eta_of(x)
     ids = feedback.ids
@@ -273,7 +305,20 @@ def solve_likelihood(
         for kind, i, p, e in problem.surprises(x, terms, predictive=solution)
     )
     noise = tuple(problem.noise_estimates(x, build=solution))
-    chain_converged = (rival_state is not None or due == 2) and status == SolveStatus.CONVERGED
+    next_due = 1 if due == 2 or (due == 1 and rival_result is None) else 0
+    if (
+        CHECK_RIVALS
+        and warm
+        and rivals
+        and reason == "converged"
+        and rival_state is None
+        and next_due == 0
+        and problem.n_items > verified
+    ):
+        next_due, checking = 1, True  # a chain fed since the last cold solve: check it beside
+    chain_converged = (
+        rival_state is not None or next_due == 1
+    ) and status == SolveStatus.CONVERGED
     if chain_converged:
         # not done while the rival runs: a caller that stops at convergence would leave it unfinished
         status = SolveStatus.ITERATION_LIMIT
@@ -296,7 +341,11 @@ def solve_likelihood(
         held_demonstrations=demos,
         rival=rival_state,
         point=x.copy(),
-        rival_due=1 if due == 2 else 0,
+        rival_due=next_due,
+        verified_items=verified,
+        rival_checks=checking and (rival_state is not None or next_due == 1),
+        rival_items=rival_items,
+        seen_items=problem.n_items,
     )
     info = LikelihoodInfo(
         gradient_reward=r_theta,
