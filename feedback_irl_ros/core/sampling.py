@@ -36,7 +36,12 @@ def uniform_policy(mdp: MDP) -> np.ndarray:
 
 
 def sample_trajectories(
-    mdp: MDP, policy: np.ndarray, n: int, rng: np.random.Generator, length: int | None = None
+    mdp: MDP,
+    policy: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+    length: int | None = None,
+    starts: np.ndarray | None = None,
 ) -> list[Trajectory]:
     """Sample ``n`` trajectories of ``length`` (default T) steps, vectorised over trajectories.
 
@@ -44,13 +49,20 @@ def sample_trajectories(
     ----------
     policy : (T, S, A) ndarray
         Time-dependent policy; steps beyond T reuse the last step.
+    starts : (n,) int ndarray, optional
+        The start states (default drawn from ``mdp.initial``).
     """
     length = mdp.horizon if length is None else int(length)
     n_s, n_a = mdp.n_states, mdp.n_actions
     p = mdp.transitions
     states = np.empty((n, length), dtype=np.int64)
     actions = np.empty((n, length), dtype=np.int64)
-    s = rng.choice(n_s, size=n, p=mdp.initial)
+    if starts is None:
+        s = rng.choice(n_s, size=n, p=mdp.initial)
+    else:
+        s = np.asarray(starts, dtype=np.int64).copy()
+        if s.shape != (n,) or (n and (s.min() < 0 or s.max() >= n_s)):
+            raise ValueError(f"starts: must be {n} states in [0, {n_s}), got shape {s.shape}")
     cum_policy = np.cumsum(policy, axis=2)
     for t in range(length):
         states[:, t] = s

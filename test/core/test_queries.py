@@ -234,3 +234,36 @@ def test_station_segments_are_scored_with_the_stations_noise(tiny):
     )
     assert out.queries and all(q.source == "desk" for q in out.queries)
     assert all(s.segment_id.startswith("st") for q in out.queries for s in q.segments)
+
+
+def test_segments_grouped_by_start_share_their_first_state_across_policies():
+    mdp = gridworld(6)
+    theta = np.random.default_rng(5).uniform(0, 100, mdp.n_features)
+    pool = sample_segments(mdp, theta, 48, np.random.default_rng(1), length=5, per_start=8)
+    assert len(pool) == 48 and all(len(s.payload["states"]) == 5 for s in pool)
+    starts: dict[int, set[str]] = {}
+    for seg in pool:
+        starts.setdefault(seg.payload["states"][0], set()).add(seg.origin)
+    # 6 groups of 8 (fewer start states only if two groups drew the same one)
+    assert len(starts) <= 6
+    sizes = np.bincount([s.payload["states"][0] for s in pool])
+    assert np.all(sizes[sizes > 0] % 8 == 0)
+    assert any(len(origins) >= 2 for origins in starts.values())  # pairs across policies
+    # ungrouped: one segment per start draw (36 states, 48 draws: some repeat, most do not)
+    loose = sample_segments(mdp, theta, 48, np.random.default_rng(1), length=5)
+    assert len({s.payload["states"][0] for s in loose}) > 20
+
+
+def test_trajectories_start_where_told_and_bad_starts_are_named():
+    from feedback_irl_ros.core.sampling import sample_trajectories, uniform_policy
+
+    mdp = gridworld(4)
+    starts = np.array([3, 3, 15, 0])
+    trajs = sample_trajectories(mdp, uniform_policy(mdp), 4, np.random.default_rng(0), 6, starts)
+    assert [int(t.states[0]) for t in trajs] == starts.tolist()
+    with pytest.raises(ValueError, match="starts"):
+        sample_trajectories(mdp, uniform_policy(mdp), 2, np.random.default_rng(0), 6, starts)
+    with pytest.raises(ValueError, match="starts"):
+        sample_trajectories(
+            mdp, uniform_policy(mdp), 1, np.random.default_rng(0), 6, np.array([16])
+        )

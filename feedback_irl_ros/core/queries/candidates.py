@@ -71,9 +71,15 @@ def sample_segments(
     length: int | None = None,
     temperatures: Sequence[float] = EXPLORATION_TEMPERATURES,
     prefix: str = "seg",
+    per_start: int = 1,
 ) -> list[QuerySegment]:
     """``n`` segments of ``length`` steps (default the horizon) from the current, exploratory and
-    uniform policies in equal shares (only uniform without a reward ``theta``)."""
+    uniform policies in equal shares (only uniform without a reward ``theta``).
+
+    ``per_start`` > 1: the segments come in groups of that many from one start state (drawn from
+    ``mdp.initial``), spread over the policies at random, so that the pool holds pairs that differ
+    only after their common start.
+    """
     policies: list[tuple[str, np.ndarray]] = []
     if theta is not None and np.all(np.isfinite(theta)):
         policies.append(("policy", policy_for_reward(mdp, theta)))
@@ -83,9 +89,16 @@ def sample_segments(
     policies.append(("uniform", uniform_policy(mdp)))
     shares = np.full(len(policies), n // len(policies))
     shares[: n - int(shares.sum())] += 1
+    starts = None
+    if int(per_start) > 1 and n > 0:
+        groups = rng.choice(mdp.n_states, size=-(-n // int(per_start)), p=mdp.initial)
+        starts = rng.permutation(np.repeat(groups, int(per_start))[:n])
     out: list[QuerySegment] = []
+    offset = 0
     for (origin, policy), m in zip(policies, shares):
-        for traj in sample_trajectories(mdp, policy, int(m), rng, length):
+        own = None if starts is None else starts[offset : offset + int(m)]
+        offset += int(m)
+        for traj in sample_trajectories(mdp, policy, int(m), rng, length, own):
             states, actions = traj.states.tolist(), traj.actions.tolist()
             out.append(
                 QuerySegment(

@@ -76,6 +76,7 @@ class SuggestionSettings:
     segment_length: int | None = None
     max_pairs: int = 20_000
     min_gain: float = MIN_GAIN
+    per_start: int = 1
 
     def __post_init__(self) -> None:
         if self.scorer not in SCORERS:
@@ -232,6 +233,7 @@ class SuggestionJob:
             self.rng,
             length=cfg.segment_length,
             prefix=f"s{post.n_items}-",
+            per_start=int(cfg.per_start),
         )
         segments = self.station_segments + pool
         yield
