@@ -6,13 +6,16 @@ Setup per seed (the paper's, section IV): an N x N gridworld, T = 20, true rewar
 ``K`` = 10 preference queries, each answered by a simulated operator who gives the wrong answer
 with probability ``f`` (0 or 0.2), and the likelihood model solved again (warm, one solver per run)
 after every round.  Three ways to choose a round's queries, all from the same kind of candidate
-pool (``POOL`` segments of 20 steps, a third each from the current policy, the policy at
-temperature 4 and the uniform policy, sampled afresh every round):
+pool (``POOL`` segments of ``SEGMENT_LENGTH`` = 5 steps in groups of ``PER_START`` = 8 from one start
+state, a third each from the current policy, the policy at temperature 4 and the uniform policy,
+sampled afresh every round):
 
 ``information_gain``  the batch of :func:`~feedback_irl_ros.core.queries.suggest_queries` by expected
                       information gain;
 ``volume_removal``    the same by APReL's volume removal;
-``random``            ``K`` random pairs of the pool (pairs of equal counts excluded).
+``random``            ``K`` random pairs of the pool (pairs of equal counts excluded);
+``random_long``       the same from a pool of whole-horizon segments with independent starts (the
+                      candidates before issue #23's second session, the first yardstick).
 
 Reported per size, noise level and method: the error (mean and 2-sigma band over seeds) at every
 answered count, the answered queries at which active selection first reaches random selection's
@@ -48,9 +51,12 @@ from feedback_irl_ros.core.queries import (
 )
 from feedback_irl_ros.core.solvers import LikelihoodSolver, SolverSettings
 
-METHODS = ("information_gain", "volume_removal", "random")
+METHODS = ("information_gain", "volume_removal", "random", "random_long")
 K = 10
 POOL = 120
+#: The candidates' segments: steps, and segments per start state (see ``sample_segments``).
+SEGMENT_LENGTH = 5
+PER_START = 8
 FULL = {
     "sizes": [8, 16],
     "noise": [0.0, 0.2],
@@ -82,8 +88,19 @@ def run_one(n: int, seed: int, f: float, method: str, n_queries: int) -> dict:
     errors.append(misprediction_error(world.mdp, result.theta, theta))
     while answered[-1] < n_queries:
         post = result.posterior
-        if method == "random" or post is None:
-            pool = sample_segments(world.mdp, result.theta, POOL, rng)
+        if method.startswith("random") or post is None:
+            pool = (
+                sample_segments(world.mdp, result.theta, POOL, rng)
+                if method == "random_long"
+                else sample_segments(
+                    world.mdp,
+                    result.theta,
+                    POOL,
+                    rng,
+                    length=SEGMENT_LENGTH,
+                    per_start=PER_START,
+                )
+            )
             counts = count_matrix(pool, world.mdp.n_features)
             pairs = []
             while len(pairs) < K:
@@ -95,7 +112,14 @@ def run_one(n: int, seed: int, f: float, method: str, n_queries: int) -> dict:
             out = suggest_queries(
                 world.mdp,
                 post,
-                SuggestionSettings(k=K, scorer=method, kinds=("preference",), pool=POOL),
+                SuggestionSettings(
+                    k=K,
+                    scorer=method,
+                    kinds=("preference",),
+                    pool=POOL,
+                    segment_length=SEGMENT_LENGTH,
+                    per_start=PER_START,
+                ),
                 rng,
             )
             suggest_seconds.append(time.perf_counter() - t0)
@@ -130,6 +154,7 @@ def run(
     out: Path | None = None,
     sizes: list | None = None,
     noise: list | None = None,
+    methods: list | None = None,
 ) -> dict:
     """All runs; returns the results document (also written to ``benchmarks/results``)."""
     mode = dict(QUICK if quick else FULL)
@@ -142,14 +167,19 @@ def run(
     tag = ("_quick" if quick else "") + ("_tune" if tune else "")
     tag += "" if sizes is None else "_" + "_".join(str(n) for n in sizes)
     tag += "" if noise is None else "_f" + "_".join(f"{f:g}" for f in noise)
+    tag += "" if methods is None else "_" + "_".join(methods)
     path = out or RESULTS / f"active_queries{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     doc: dict = {"mode": "quick" if quick else "full", "config": mode, "cells": {}}
     for n in mode["sizes"]:
         for f in mode["noise"]:
             cell: dict = {}
-            for method in METHODS:
-                limit = mode["random_queries"] if method == "random" else mode["active_queries"]
+            for method in methods or METHODS:
+                limit = (
+                    mode["random_queries"]
+                    if method.startswith("random")
+                    else mode["active_queries"]
+                )
                 runs = [run_one(n, s, f, method, limit) for s in mode["seeds"]]
                 err = np.array([r["error"] for r in runs])
                 secs = [x for r in runs for x in r["suggest_seconds"]]
@@ -162,15 +192,18 @@ def run(
                     },
                 }
                 print(f"{n}x{n} f={f} {method}: final error {err[:, -1].mean():.4f}", flush=True)
-            target = cell["random"]["error"]["mean"][-1]
-            for method in METHODS[:2]:
-                reach = first_reach(
-                    cell[method]["answered"], cell[method]["error"]["mean"], target
-                )
-                cell[method]["reaches_random_final_at"] = reach
-                cell[method]["fewer_factor"] = (
-                    cell["random"]["answered"][-1] / reach if np.isfinite(reach) else 0.0
-                )
+            for method in [m for m in METHODS[:2] if m in cell]:
+                for baseline in [m for m in METHODS[2:] if m in cell]:
+                    reach = first_reach(
+                        cell[method]["answered"],
+                        cell[method]["error"]["mean"],
+                        cell[baseline]["error"]["mean"][-1],
+                    )
+                    suffix = "" if baseline == "random" else "_long"
+                    cell[method][f"reaches_random{suffix}_final_at"] = reach
+                    cell[method][f"fewer_factor{suffix}"] = (
+                        cell[baseline]["answered"][-1] / reach if np.isfinite(reach) else 0.0
+                    )
             doc["cells"][f"{n}x{n}/f={f}"] = cell
             # after every cell, so that a long run keeps what it has measured
             path.write_text(json.dumps(doc, indent=1))
@@ -276,16 +309,27 @@ def plot(doc: dict, figdir: Path = FIGURES) -> Path:
     plt = matplotlib_pyplot()
     cells = doc["cells"]
     fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.6), squeeze=False)
-    colours = {"information_gain": "C0", "volume_removal": "C2", "random": "C3"}
+    colours = {
+        "information_gain": "C0",
+        "volume_removal": "C2",
+        "random": "C3",
+        "random_long": "C7",
+    }
     for ax, (name, cell) in zip(axes[0], cells.items()):
         for method in METHODS:
+            if method not in cell:
+                continue
             c = cell[method]
             x = c["answered"]
-            ax.plot(x, c["error"]["mean"], color=colours[method], label=method.replace("_", " "))
+            label = {"random": "random", "random_long": "random, 20-step segments"}.get(
+                method, method.replace("_", " ")
+            )
+            ax.plot(x, c["error"]["mean"], color=colours[method], label=label)
             ax.fill_between(
                 x, c["error"]["lo"], c["error"]["hi"], color=colours[method], alpha=0.15
             )
-        ax.axhline(cell["random"]["error"]["mean"][-1], color="C3", ls=":", lw=0.8)
+        if "random" in cell:
+            ax.axhline(cell["random"]["error"]["mean"][-1], color="C3", ls=":", lw=0.8)
         ax.set_title(name)
         ax.set_xlabel("answered preference queries")
         ax.set_ylabel("misprediction error")
@@ -303,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--noise", type=float, nargs="+", help="wrong-answer rates (default 0 0.2)"
     )
+    parser.add_argument("--methods", nargs="+", choices=METHODS, help="default: all")
     parser.add_argument("--plot-only", nargs="+", type=Path, help="plot these results files")
     parser.add_argument(
         "--node", action="store_true", help="the node's suggestion rounds at 8x8 and 32x32"
@@ -322,12 +367,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.plot_only:
         merged: dict = {"mode": "full", "cells": {}}
         for p in args.plot_only:
-            merged["cells"].update(json.loads(p.read_text())["cells"])
+            for name, cell in json.loads(p.read_text())["cells"].items():
+                merged["cells"].setdefault(name, {}).update(cell)
         print(f"wrote {plot(merged)}")
         return 0
-    doc = run(quick=args.quick, tune=args.tune, sizes=args.sizes, noise=args.noise)
+    doc = run(
+        quick=args.quick, tune=args.tune, sizes=args.sizes, noise=args.noise, methods=args.methods
+    )
     for name, cell in doc["cells"].items():
-        for method in METHODS[:2]:
+        for method in [m for m in METHODS[:2] if m in cell and "fewer_factor" in cell[m]]:
             c = cell[method]
             print(
                 f"{name} {method}: reaches random's error at {doc['config']['random_queries']}"

@@ -165,7 +165,12 @@ def _cmd_suggest(args: argparse.Namespace) -> int:
             scorer=args.scorer,
             kinds=tuple(args.kinds),
             pool=args.pool,
-            segment_length=args.segment_length,
+            segment_length=(
+                SuggestionSettings.segment_length
+                if args.segment_length is None
+                else args.segment_length or None
+            ),
+            per_start=SuggestionSettings.per_start if args.per_start is None else args.per_start,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -551,7 +556,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="query kinds to suggest (ratings need two star levels in the feedback)",
     )
     q.add_argument("--pool", type=int, default=120, help="segments sampled from the policies")
-    q.add_argument("--segment-length", type=int, default=None, help="steps (default the horizon)")
+    q.add_argument(
+        "--segment-length",
+        type=int,
+        default=None,
+        help="steps of a sampled segment (default 5; 0: the horizon)",
+    )
+    q.add_argument(
+        "--per-start",
+        type=int,
+        default=None,
+        help="sampled segments per start state (default 8)",
+    )
     q.add_argument("--candidates", default=None, help="a query_candidates JSON file of a station")
     q.add_argument("--seed", type=int, default=None, help="seed of the candidate sampling")
     q.add_argument("--skip-invalid", action="store_true", help="report invalid lines and go on")

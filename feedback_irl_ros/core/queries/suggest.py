@@ -43,6 +43,10 @@ DEFAULT_SCORER = "volume_removal"
 #: A query whose answer is expected to teach at most this many bits is not asked, whichever the
 #: scorer: its answer is as good as known.
 MIN_GAIN = 1e-3
+#: Steps of a sampled candidate segment, and segments per start state: after 150 answers at 8x8 these
+#: left 0.191 where whole-horizon segments with independent starts left 0.335 (tuning seeds 100-102).
+SEGMENT_LENGTH = 5
+PER_START = 8
 #: Pairs scored in one step of a job.
 _PAIR_CHUNK = 1024
 
@@ -62,21 +66,26 @@ class SuggestionSettings:
     pool : int
         Segments sampled from the policies (besides the candidates a station offers).
     segment_length : int or None
-        Steps of a sampled segment (default the horizon).
+        Steps of a sampled segment (at most the horizon; None: the horizon).  Short segments that
+        share their start state ask which way to go from there, what a policy's error is made of
+        (docs/decisions/008-active-queries-scorer.md).
     max_pairs : int
         Pairs scored at most (an even random subset of all pairs of the pool beyond).
     min_gain : float
         See :data:`MIN_GAIN`.
+    per_start : int
+        Sampled segments per start state (see
+        :func:`~feedback_irl_ros.core.queries.candidates.sample_segments`).
     """
 
     k: int = 10
     scorer: str = DEFAULT_SCORER
     kinds: tuple[str, ...] = ("preference", "star_rating")
     pool: int = 120
-    segment_length: int | None = None
+    segment_length: int | None = SEGMENT_LENGTH
     max_pairs: int = 20_000
     min_gain: float = MIN_GAIN
-    per_start: int = 1
+    per_start: int = PER_START
 
     def __post_init__(self) -> None:
         if self.scorer not in SCORERS:
@@ -90,6 +99,8 @@ class SuggestionSettings:
             raise ValueError("pool, max_pairs: must be >= 0 and >= 1")
         if self.segment_length is not None and int(self.segment_length) < 1:
             raise ValueError(f"segment_length: must be >= 1, got {self.segment_length!r}")
+        if int(self.per_start) < 1:
+            raise ValueError(f"per_start: must be >= 1, got {self.per_start!r}")
 
 
 @dataclass(frozen=True)
@@ -231,7 +242,9 @@ class SuggestionJob:
             post.theta,
             int(cfg.pool),
             self.rng,
-            length=cfg.segment_length,
+            length=None
+            if cfg.segment_length is None
+            else min(int(cfg.segment_length), self.mdp.horizon),
             prefix=f"s{post.n_items}-",
             per_start=int(cfg.per_start),
         )
