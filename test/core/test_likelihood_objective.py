@@ -195,3 +195,31 @@ def test_cut_points_are_increasing_by_construction(world):
     assert np.all(np.diff(eta) > 0) and np.isfinite(problem.evaluate(x)[0])
     back = problem.with_eta(x.copy(), eta)
     np.testing.assert_allclose(back[problem.sl_eta], x[problem.sl_eta], rtol=1e-12, atol=1e-12)
+
+
+def test_trusted_answers_far_past_their_decision_raise_no_overflow(world):
+    """A trusted answer has no lapse term: its probability may underflow to a subnormal far on the
+    wrong side of its decision, and the error rate's derivative must not be computed for it (it was,
+    and thrown away, with an overflow warning: issue #23's 16x16 benchmark)."""
+    import warnings
+
+    from feedback_irl_ros.core.solvers.likelihood.curvature import gauss_newton
+
+    fb, _ = case_feedback(world, flip=0.2, seed=6, n_demos=0)
+    problem = LikelihoodProblem(world[0], fb, l2=0.01)
+    trusted = np.zeros(problem.pref.shape[0], bool)
+    trusted[::2] = True
+    problem.trusted = {
+        "preference": trusted,
+        "star_rating": np.zeros(problem.star.shape[0], bool),
+    }
+    x = random_point(problem, np.random.default_rng(7))
+    beta = np.exp(x[problem.sl_pref].reshape(-1, 2)[:, 0])[problem.pref_group]
+    z = beta * (problem.pref @ x[problem.sl_theta])
+    assert z[trusted].min() < 0
+    x[problem.sl_theta] *= 712.0 / -z[trusted].min()  # its p = exp(-712): subnormal
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        value, grad = problem.evaluate(x)[:2]
+        model = gauss_newton(problem, x)
+    assert np.isfinite(value) and np.all(np.isfinite(grad)) and np.all(np.isfinite(model))

@@ -360,8 +360,14 @@ def gauss_newton(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
             format="csr",
         )
         mats.append(jac.T @ sp.diags(weight * c[curved]) @ jac)
-        with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
-            de = np.where(eps_r > 0, -(0.5 - expit(z)) / np.exp(log_p) * eps_r * (1 - eps_r), 0.0)
+        lapsing = eps_r > 0  # only these rows have a lapse term (a trusted row's p may underflow)
+        de = np.zeros_like(z)
+        de[lapsing] = (
+            (expit(z[lapsing]) - 0.5)
+            / np.exp(log_p[lapsing])
+            * eps_r[lapsing]
+            * (1 - eps_r[lapsing])
+        )
         pref_rates += [
             np.bincount(g, weights=de * de, minlength=q.shape[0]),
             np.bincount(g, weights=de, minlength=q.shape[0]),

@@ -138,8 +138,8 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         gq = np.zeros_like(q)
         gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
         p = np.exp(log_p)
-        with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
-            de = np.where(eps_r > 0, -(0.5 - expit(z)) / p, 0.0)  # d(-log p)/d eps (trusted: none)
+        # d(-log p)/d eps, only where there is a lapse term (a trusted row's p may underflow)
+        de = np.divide(expit(z) - 0.5, p, out=np.zeros_like(p), where=eps_r > 0)
         gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
         if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
             n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
