@@ -12,6 +12,9 @@ Setup per seed: an ``n x n`` gridworld (T = 2n + 4, true reward uniform in [0, 1
               preferences;
 ``operator``  4 clean demonstrations from ``ours`` and 4 from ``other``, an operator whose reward is
               drawn independently (uniform in [0, 100]), plus our clean preferences;
+``stations``  the control of ``operator``: 4 clean demonstrations from ``ours`` and 4 from a
+              ``second`` station of the same operator, plus clean preferences (the "bad" ones are
+              clean here: every flag is a false one);
 ``few-N``     N = 1, 2, 3 clean demonstrations alone;
 ``few-N+o``   the same with 20 exact oracle values.
 
@@ -62,7 +65,18 @@ NOVICE_SCALE = 0.02
 PREFERENCES = 100
 #: Exact oracle values in the ``few-N+o`` cases.
 ORACLE = 20
-CASES = ("walks", "novice", "operator", "few-1", "few-2", "few-3", "few-1+o", "few-2+o", "few-3+o")
+CASES = (
+    "walks",
+    "novice",
+    "operator",
+    "stations",
+    "few-1",
+    "few-2",
+    "few-3",
+    "few-1+o",
+    "few-2+o",
+    "few-3+o",
+)
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -101,6 +115,9 @@ def make_case(n: int, seed: int, case: str) -> tuple[object, list, list, list]:
         clean = _demos(op, 4, expert, "ours", "d")
         other = _rng(seed, 0).uniform(0.0, 100.0, size=mdp.n_states)
         bad = _demos(op, 4, policy_for_reward(mdp, other), "other", "x")
+    elif case == "stations":  # the control of ``operator``: the second station is clean too
+        clean = _demos(op, 4, expert, "ours", "d")
+        bad = _demos(op, 4, expert, "second", "s")
     else:
         k = int(case[4])
         clean = _demos(op, k, expert, "station", "d")
@@ -110,7 +127,7 @@ def make_case(n: int, seed: int, case: str) -> tuple[object, list, list, list]:
                 FeedbackItem("oracle", o.counts, o.value, item_id=f"o{i}", source="meter")
                 for i, o in enumerate(op.oracle(ORACLE))
             ]
-    if case in ("walks", "novice", "operator"):
+    if case in ("walks", "novice", "operator", "stations"):
         answers = [
             FeedbackItem("preference", p.counts, item_id=f"p{i}", source="prefs")
             for i, p in enumerate(op.preferences(PREFERENCES))
@@ -172,7 +189,7 @@ def summarise(records: list[dict]) -> list[list]:
         hits = sum(r["all"]["flagged_bad"] for r in rs)
         bad = sum(r["all"]["bad"] for r in rs)
         clean_flagged = sum(r["all"]["flagged_clean"] for r in rs)
-        bad_source = {"novice": "novice", "operator": "other"}.get(case)
+        bad_source = {"novice": "novice", "operator": "other", "stations": "second"}.get(case)
         betas = [
             n["rationality"]
             for r in rs

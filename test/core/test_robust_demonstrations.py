@@ -170,7 +170,7 @@ def test_a_few_demonstrations_are_trusted():
     assert value == pytest.approx(nll, rel=1e-12) and not lapse.any()
 
 
-def _independent_objective(mdp, fb: FeedbackSet, l2: float, cap: float):
+def _independent_objective(mdp, fb: FeedbackSet, l2: float, cap: float, branches: tuple):
     """The negative log posterior of demonstrations of two sources, written from the model's definition
     alone (dense soft value iteration, no shared code): variables ``theta | log beta_1 | u_0, u_1``."""
     p = mdp.transitions.toarray().reshape(mdp.n_states, mdp.n_actions, mdp.n_states)
@@ -178,6 +178,7 @@ def _independent_objective(mdp, fb: FeedbackSet, l2: float, cap: float):
     group = np.array([0 if s == "a" else 1 for s in fb.sources["demonstration"]])
     a_prior, b_prior = DEMO_EPS_PRIOR
     k = mdp.n_features
+    other, shared = branches
 
     def value(z: np.ndarray) -> float:
         theta, log_beta1, u = z[:k], z[k], z[k + 1 : k + 3]
@@ -192,12 +193,15 @@ def _independent_objective(mdp, fb: FeedbackSet, l2: float, cap: float):
         eps = cap * e
         total = 0.5 * l2 * theta @ theta + 0.5 * (log_beta1 / DEMO_LOG_BETA_PRIOR_SD) ** 2
         total -= np.sum((a_prior - 1) * np.log(e) + (b_prior - 1) * np.log1p(-e))
+        by_source = np.zeros(2)
         for steps, g in zip(demos, group):
             steps = steps[steps[:, 2] >= 0]
             logits = beta[g] * q[steps[:, 0], steps[:, 1]]
             ll = np.sum(logits[np.arange(len(steps)), steps[:, 2]] - logsumexp(logits, axis=1))
             uniform = -len(steps) * np.log(mdp.n_actions)
-            total -= np.logaddexp(np.log1p(-eps[g]) + ll, np.log(eps[g]) + uniform)
+            by_source[g] += np.logaddexp(np.log1p(-eps[g]) + ll, np.log(eps[g]) + uniform)
+        # the second source: the operator's (its branch's constant), or of a reward of its own
+        total -= by_source[0] + np.logaddexp(shared[1] + by_source[1], other[1])
         return float(total)
 
     return value
@@ -216,7 +220,9 @@ def test_a_tiny_instance_matches_an_independent_solve_of_the_same_posterior():
     result = solve(mdp, fb, TIGHT)
     assert result.success
     problem = LikelihoodProblem(mdp, fb, TIGHT.l2)
-    f = _independent_objective(mdp, fb, TIGHT.l2, problem.demo_lapse_cap)
+    f = _independent_objective(
+        mdp, fb, TIGHT.l2, problem.demo_lapse_cap, problem.source_branches()
+    )
     k = mdp.n_features
     start = np.zeros(k + 3)
     start[k + 1 :] = -2.0

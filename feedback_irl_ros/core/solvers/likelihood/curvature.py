@@ -155,7 +155,9 @@ DEMO_WEIGHT_REUSE = 0.02
 def demonstration_weights(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
     """Each trajectory demonstration's posterior probability of being the operator's at ``x``
     (:func:`.objective.demonstration_terms`; from the evaluation at ``x`` when it is at hand)."""
-    if not problem.n_trajectory_demos or problem.demo_lapse_cap == 0:
+    if not problem.n_trajectory_demos or (
+        problem.demo_lapse_cap == 0 and len(problem.demo_sources) < 2
+    ):
         return np.ones(problem.n_trajectory_demos)  # (no lapse rate: every one is)
     lapse = problem.evaluate(x, terms=True)[3].lapse_demo
     return 1.0 - lapse

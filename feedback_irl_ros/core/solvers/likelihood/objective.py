@@ -35,6 +35,8 @@ __all__ = [
     "evaluate",
     "lapse_posteriors",
     "row_error_rates",
+    "shared_posteriors",
+    "source_log_marginals",
 ]
 
 
@@ -329,18 +331,24 @@ def demonstration_terms(
     with np.errstate(divide="ignore"):  # a lapse rate of 0 (too few demonstrations): log(0)
         log_random = np.log(eps_i) + problem.demo_uniform
     log_operator = np.log1p(-eps_i)
+    branches = problem.source_branches()
     kept: dict[str, np.ndarray] = {}
 
     def weigh(log_likelihood: np.ndarray) -> np.ndarray:
         log_rational = log_operator + log_likelihood
         kept["log_p"] = log_p = np.logaddexp(log_random, log_rational)
-        return np.exp(log_rational - log_p)
+        w = np.exp(log_rational - log_p)
+        if branches is not None:  # times the posterior that the source shares the reward
+            kept["shared"] = shared = shared_posteriors(branches, g, log_p, q.shape[0])
+            w = w * shared[g]
+        return w
 
     log_likelihood, w, grad_theta, slopes = demonstration_log_likelihoods(
         problem.mdp, theta, problem.demo_flat, problem.demo_owner, n, weigh, beta[g]
     )
     grad[:k] = grad_theta
     log_p = kept["log_p"]
+    shared_g = kept["shared"][g] if branches is not None else 1.0
     gq = np.zeros_like(q)
     gq[:, 0] = -np.bincount(g, weights=w * slopes, minlength=q.shape[0]) * beta
     # d(-log p_i)/d eps = -(exp u_i - exp l_i) / p_i, in logs; times d eps / d logit
@@ -350,9 +358,42 @@ def demonstration_terms(
             np.exp(log_likelihood - log_p) - np.exp(problem.demo_uniform - log_p),
             0.0,
         )
-    gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0]) * eps_slope
+    gq[:, 1] = np.bincount(g, weights=de * shared_g, minlength=q.shape[0]) * eps_slope
     grad[problem.sl_demo] = gq.ravel()
-    return -float(log_p.sum()), grad, log_likelihood, 1.0 - w, slopes
+    value = -float(log_p.sum())
+    if (
+        branches is not None
+    ):  # a source's demonstrations are the operator's, or of a reward of its own
+        value -= float(np.nansum(source_log_marginals(branches, g, log_p, q.shape[0])))
+        value += float(log_p[~np.isnan(branches[0])[g]].sum())
+    return value, grad, log_likelihood, 1.0 - w, slopes
+
+
+def source_log_marginals(
+    branches: tuple[np.ndarray, np.ndarray], g: np.ndarray, log_p: np.ndarray, n_sources: int
+) -> np.ndarray:
+    """Each demonstrating source's log-likelihood as a whole: ``log(e^(s_g + S_g) + e^(o_g))``.
+
+    ``S_g = sum_i log p_i`` over its demonstrations (their lapse mixtures under the shared ``theta``),
+    ``(o_g, s_g)`` its two branches' constants (:meth:`.LikelihoodProblem.source_branches`; NaN for the
+    reference source, whose entry is NaN too).
+    """
+    other, shared = branches
+    total = np.bincount(g, weights=log_p, minlength=n_sources)
+    with np.errstate(invalid="ignore"):  # (NaN for the reference source)
+        return np.logaddexp(shared + total, other)
+
+
+def shared_posteriors(
+    branches: tuple[np.ndarray, np.ndarray], g: np.ndarray, log_p: np.ndarray, n_sources: int
+) -> np.ndarray:
+    """Each demonstrating source's posterior probability of sharing the operator's reward (1 for the
+    reference source); see :func:`source_log_marginals`."""
+    other, shared = branches
+    total = np.bincount(g, weights=log_p, minlength=n_sources)
+    with np.errstate(invalid="ignore"):
+        post = np.exp(shared + total - np.logaddexp(shared + total, other))
+    return np.where(np.isnan(other), 1.0, post)
 
 
 def lapse_posteriors(

@@ -25,6 +25,7 @@ from . import noise as _noise
 from . import objective as _objective
 from . import report as _report
 from . import screening as _screening
+from . import sources as _sources
 from .priors import DEMO_TRUSTED, NOISY_KINDS, ORACLE_FLOOR, demo_lapse_mode
 
 __all__ = ["LikelihoodProblem"]
@@ -135,6 +136,9 @@ class LikelihoodProblem:
         self._demo_uniform = np.zeros(0)
         self._demo_rows = np.zeros(0, dtype=np.int64)
         self._demo_groups = _SourceGroups()
+        #: Each demonstrating source's evidence for a reward of its own (:mod:`.sources`), by source
+        #: number, recomputed when the source's demonstrations change.
+        self._own_rewards: dict[int, _sources.OwnReward] = {}
         #: The demonstrations' curvature block (:func:`.curvature.gauss_newton` reuses it near its theta).
         self.demonstration_block: _curvature.DemonstrationBlock | None = None
         self._groups = {kind: _SourceGroups() for kind in NOISY_KINDS}
@@ -339,8 +343,47 @@ class LikelihoodProblem:
         """Trajectory demonstrations per demonstrating source."""
         return np.bincount(self.demo_group, minlength=len(self.demo_sources)).astype(float)
 
+    def source_branches(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per demonstrating source, ``(log prior + log Z_g, log prior - d_g)`` of its two branches
+        (:mod:`.sources`): the other reward's, and the shared reward's offset to its plug-in
+        likelihood; NaN for the first source (the reference, always the operator's).  None with one
+        demonstrating source."""
+        n_src = len(self.demo_sources)
+        if n_src < 2 or not self.n_trajectory_demos:
+            return None
+        counts = self.demo_counts()
+        other = np.full(n_src, np.nan)
+        shared = np.full(n_src, np.nan)
+        rho = _sources.OTHER_REWARD_PRIOR
+        for g in range(1, n_src):
+            held = self._own_rewards.get(g)
+            if (
+                held is None
+                or held.n_demonstrations != int(counts[g])
+                or held.l2 != self.l2
+                or held.theta.size != self.n_features
+            ):
+                steps = self.demo_group[self.demo_owner] == g
+                visits = (
+                    np.bincount(self.demo_flat[steps], minlength=self.visits.size)
+                    .reshape(self.visits.shape)
+                    .astype(float)
+                )
+                held = _sources.own_reward(
+                    self.mdp, visits, self.l2, int(counts[g]), None if held is None else held.theta
+                )
+                self._own_rewards[g] = held
+            other[g] = np.log(rho) + held.log_evidence
+            shared[g] = np.log1p(-rho) - held.dof
+        return other, shared
+
     def cold(
-        self, memory: LBFGSMemory, should_stop: Callable[[], bool], tolerance: float = 1e-2
+        self,
+        memory: LBFGSMemory,
+        should_stop: Callable[[], bool],
+        tolerance: float = 1e-2,
+        *,
+        reference_only: bool = False,
     ) -> np.ndarray:
         """A cold start at the demonstrations' own scale.
 
@@ -349,16 +392,26 @@ class LikelihoodProblem:
         of the rated segments' rewards under it that match the level frequencies.
         Starting from ``theta = 0`` instead, every quasi-Newton method tried took most
         of its steps growing ``theta`` to its scale, along which the likelihood is far
-        from quadratic (16x16, 2,500 + 2,500 items: 500+ steps).
+        from quadratic (16x16, 2,500 + 2,500 items: 500+ steps).  ``reference_only``: the
+        trajectory demonstrations of the first source alone (the other basin of the sources'
+        mixture, :mod:`.sources`: the other sources' rewards their own).
         """
         x = self.initial()
         k = self.n_features
+        visits: np.ndarray = self.visits
+        if reference_only and self.n_trajectory_demos:
+            steps = self.demo_group[self.demo_owner] == 0
+            visits = (
+                np.bincount(self.demo_flat[steps], minlength=self.visits.size)
+                .reshape(self.visits.shape)
+                .astype(float)
+            )
         if self.n_demonstrations:
 
             def demos(theta: np.ndarray) -> tuple[float, np.ndarray]:
                 value, grad = 0.5 * self.l2 * float(theta @ theta), self.l2 * theta
                 if self.n_trajectory_demos:
-                    v, g = demonstration_nll(self.mdp, theta, self.visits)
+                    v, g = demonstration_nll(self.mdp, theta, visits)
                     value, grad = value + v, grad + g
                 if self.n_count_demos:
                     v, g = maxent_dual(self.mdp, theta, self.count_phi_hat)

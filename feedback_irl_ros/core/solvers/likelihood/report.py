@@ -15,7 +15,7 @@ import scipy.sparse as sp
 from scipy.special import expit, ndtr
 
 from ...maxent import demonstrated_choices
-from .objective import demo_lapse_rates
+from .objective import demo_lapse_rates, shared_posteriors
 from .predictive import PredictorCovariance, expected_sigmoid, quadratic_forms
 from .priors import LOGIT_BOUND
 
@@ -185,6 +185,19 @@ def surprises(
         error = expected_sigmoid(
             log_random - np.log1p(-eps) - log_l, np.sqrt(np.maximum(variance, 0.0))
         )
+        branches = problem.source_branches()
+        if (
+            branches is not None
+        ):  # not the operator's: a lapse, or a source with a reward of its own
+            eps_all = demo_lapse_rates(problem, x)[0][problem.demo_group]
+            log_p_all = np.logaddexp(
+                np.log(eps_all) + problem.demo_uniform,
+                np.log1p(-eps_all) + terms.demo_log_likelihood,
+            )
+            shared = shared_posteriors(
+                branches, problem.demo_group, log_p_all, len(problem.demo_sources)
+            )[problem.demo_group[idx]]
+            error = 1.0 - shared * (1.0 - error)
         keep = error > CONFLICT_POSTERIOR
         found.append(
             (

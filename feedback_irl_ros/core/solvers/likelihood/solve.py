@@ -203,6 +203,16 @@ def solve_likelihood(
             x0, memory, main_limit, total_before + warmup_steps, 0 if warmup_steps else 1
         )
     steps += warmup_steps
+    if not warm and reason == "converged" and problem.source_branches() is not None:
+        # the sources' mixture has two basins: the other sources sharing the reward (the cold start
+        # above fitted it to every demonstration) and their rewards their own; the lower is kept
+        x_alt, alt_steps, alt_reason, alt_memory = _other_basin(
+            problem, settings, should_stop, run, max(main_limit - steps, 1), total_before + steps
+        )
+        steps += alt_steps
+        if alt_reason == "converged" and problem.evaluate(x_alt)[0] < problem.evaluate(x)[0]:
+            x, reason, memory = x_alt, alt_reason, alt_memory
+            r_theta = r_noise = np.nan
     rival_result, rival_caches = None, (None, None)
     if rival_pending and reason != "callback":  # (stopped by the callback: the node is stopping)
         rival_result, rival_caches = _advance_rival(
@@ -368,6 +378,27 @@ def _rival_kept(result: SolveResult) -> SolverState | None:
     ):
         return None
     return result.state
+
+
+def _other_basin(
+    problem: LikelihoodProblem,
+    settings: SolverSettings,
+    should_stop: Callable[[], bool],
+    run: Callable,
+    budget: int,
+    offset: int,
+) -> tuple[np.ndarray, int, str, LBFGSMemory]:
+    """A cold solve from the first demonstrating source's reward alone (:meth:`.LikelihoodProblem.cold`
+    with ``reference_only``): its end point, steps, stop reason and memory."""
+    memory = LBFGSMemory(settings.lbfgs_memory)
+    x0 = problem.cold(memory, should_stop, reference_only=True)
+    x0, warm_steps, finished = without_lapses_first(
+        problem, x0, memory, settings, should_stop, budget
+    )
+    if not finished or warm_steps >= budget:
+        return x0, warm_steps, "iterations", memory
+    x, steps, reason, _, _ = run(x0, memory, budget - warm_steps, offset + warm_steps, 1)
+    return x, steps + warm_steps, reason, memory
 
 
 def _new_kinds(problem: LikelihoodProblem, state: SolverState) -> bool:
