@@ -262,3 +262,121 @@ def test_warm_and_cold_reach_the_same_optimum():
     np.testing.assert_allclose(warm.theta, cold.theta, atol=1e-2 * scale)
     flags = [{c.item_id for c in r.conflicts if c.kind == "demonstration"} for r in (warm, cold)]
     assert flags[0] == flags[1] == {"w0"}
+
+
+def _sources_case(second: str, n: int = 8, seed: int = 3, prefs: int = 100):
+    """4 clean demonstrations from ``ours``, 4 from a second source (``"other"``: an operator with an
+    independent reward; ``"station"``: a second clean station of ours; ids ``x*``), clean preferences."""
+    mdp = gridworld(n)
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(0.0, 100.0, mdp.n_states)
+    op = SyntheticOperator(mdp, theta, rng)
+    items = _demos(op, 4, policy_for_reward(mdp, theta), "ours", "d")
+    reward = rng.uniform(0.0, 100.0, mdp.n_states) if second == "other" else theta
+    items += _demos(op, 4, policy_for_reward(mdp, reward), second, "x")
+    items += op.preferences(prefs)
+    return mdp, theta, items
+
+
+def test_the_sources_mixture_matches_finite_differences_where_it_is_undecided():
+    """The gradient of the objective with a second source whose two branches weigh the same at ``x``."""
+    from feedback_irl_ros.core.solvers.likelihood.objective import shared_posteriors
+    from feedback_irl_ros.core.solvers.likelihood.sources import OwnReward
+
+    mdp, _, items = _sources_case("other", n=4, prefs=10)
+    problem = LikelihoodProblem(mdp, _set(mdp, items), 0.001)
+    x = problem.initial() + 0.3 * np.random.default_rng(2).normal(size=problem.size)
+    x[problem.fixed] = 0.0
+    other, shared = problem.source_branches()
+    assert np.isnan(other[0]) and np.isfinite(other[1]) and np.isfinite(shared[1])
+    # move the other branch's evidence to where the posterior of sharing the reward is 1/2 at x
+    terms = problem.evaluate(x, terms=True)[3]
+    eps = problem.demo_lapse_cap * expit(x[problem.sl_demo][1::2])[problem.demo_group]
+    log_p = np.logaddexp(
+        np.log(eps) + problem.demo_uniform, np.log1p(-eps) + terms.demo_log_likelihood
+    )
+    total = np.bincount(problem.demo_group, weights=log_p)[1]
+    held = problem._own_rewards[1]
+    target = shared[1] + total - np.log(0.1)  # other[1] = log(0.1) + log_evidence
+    problem._own_rewards[1] = OwnReward(
+        target, held.dof, held.theta, held.n_demonstrations, held.l2
+    )
+    problem._evaluated.clear()
+    post = shared_posteriors(problem.source_branches(), problem.demo_group, log_p, 2)
+    assert post[1] == pytest.approx(0.5, abs=1e-9)
+    _, grad = problem.evaluate(x)
+    numeric = _central_differences(lambda z: problem.evaluate(z)[0], x)
+    numeric[problem.fixed] = 0.0
+    np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-6)
+
+
+def test_a_sources_own_reward_evidence_is_its_demonstrations_map_and_occam_factor():
+    """:func:`.sources.own_reward` against an independent maximisation of the same log posterior."""
+    from feedback_irl_ros.core.maxent import demonstration_fisher
+    from feedback_irl_ros.core.solvers.likelihood.sources import own_reward
+
+    mdp, _, items = _sources_case("other", n=4, prefs=0)
+    problem = LikelihoodProblem(mdp, _set(mdp, items[4:8]), 0.001)
+    out = own_reward(mdp, problem.visits, 0.001, 4)
+
+    def f(t: np.ndarray) -> tuple[float, np.ndarray]:
+        v, g = demonstration_nll(mdp, t, problem.visits)
+        return v + 0.0005 * t @ t, g + 0.001 * t
+
+    ref = minimize(f, np.zeros(mdp.n_features), jac=True, method="BFGS", options={"gtol": 1e-9})
+    eig = np.linalg.eigvalsh(demonstration_fisher(mdp, ref.x, problem.visits))
+    eig = np.clip(eig, 0.0, None)
+    expected = -ref.fun - 0.5 * np.sum(np.log1p(eig / 0.001))
+    assert out.log_evidence == pytest.approx(expected, rel=1e-3)  # (at the fit's tolerance)
+    assert 0.0 < out.dof < mdp.n_features and out.dof == pytest.approx(
+        np.sum(eig / (eig + 0.001)), rel=1e-3
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [3, 4])
+def test_another_operator_is_found_and_a_second_station_is_not(seed: int):
+    """The demonstrations of an operator with an independent reward are flagged (and cost little);
+    those of a second clean station are not."""
+    mdp, theta, items = _sources_case("other", seed=seed)
+    result = solve(mdp, _set(mdp, items), LIKELIHOOD)
+    assert result.success
+    flagged = {c.item_id for c in result.conflicts if c.kind == "demonstration"}
+    assert flagged == {f"x{i}" for i in range(4)}
+    assert all(c.error_probability > 0.9 for c in result.conflicts if c.kind == "demonstration")
+    without = solve(
+        mdp, _set(mdp, [it for it in items if not str(it.item_id).startswith("x")]), LIKELIHOOD
+    )
+    assert misprediction_error(mdp, result.theta, theta) <= (
+        misprediction_error(mdp, without.theta, theta) + 0.05
+    )
+    mdp, theta, items = _sources_case("station", seed=seed)
+    result = solve(mdp, _set(mdp, items), LIKELIHOOD)
+    assert result.success and not [c for c in result.conflicts if c.kind == "demonstration"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("second", ["other", "station"])
+def test_warm_and_cold_agree_on_a_second_source(second: str):
+    """A warm call that meets a second source's demonstrations ends where a cold solve does, with the
+    same flags (the warm chain's basin and both of the cold solve's are compared)."""
+    mdp, _, items = _sources_case(second)
+    answers = [it for it in items if it.kind != "demonstration"]
+    ours = [it for it in items if it.kind == "demonstration" and it.source == "ours"]
+    theirs = [it for it in items if it.kind == "demonstration" and it.source != "ours"]
+    fb = _set(mdp, ours + answers)
+    first = solve(mdp, fb, LIKELIHOOD)
+    assert first.success
+    fb.extend(theirs)
+    state, warm = first.state, None
+    for _ in range(20):
+        warm = solve(mdp, fb, LIKELIHOOD, state=state)
+        state = warm.state
+        if warm.success:
+            break
+    cold = solve(mdp, fb, LIKELIHOOD)
+    assert warm is not None and warm.success and cold.success
+    # (the lapse mixture has shallow local optima inside a basin: 8x8 seed 3, station, 0.036 nats)
+    assert warm.objective == pytest.approx(cold.objective, rel=1e-3)
+    flags = [{c.item_id for c in r.conflicts if c.kind == "demonstration"} for r in (warm, cold)]
+    assert flags[0] == flags[1] == ({f"x{i}" for i in range(4)} if second == "other" else set())

@@ -203,16 +203,30 @@ def solve_likelihood(
             x0, memory, main_limit, total_before + warmup_steps, 0 if warmup_steps else 1
         )
     steps += warmup_steps
-    if not warm and reason == "converged" and problem.source_branches() is not None:
-        # the sources' mixture has two basins: the other sources sharing the reward (the cold start
-        # above fitted it to every demonstration) and their rewards their own; the lower is kept
-        x_alt, alt_steps, alt_reason, alt_memory = _other_basin(
-            problem, settings, should_stop, run, max(main_limit - steps, 1), total_before + steps
-        )
-        steps += alt_steps
-        if alt_reason == "converged" and problem.evaluate(x_alt)[0] < problem.evaluate(x)[0]:
-            x, reason, memory = x_alt, alt_reason, alt_memory
-            r_theta = r_noise = np.nan
+    new_demonstrations = warm and held_demos < problem.n_trajectory_demos
+    if (
+        reason == "converged"
+        and (not warm or new_demonstrations)
+        and problem.source_branches() is not None
+    ):
+        # the sources' mixture has two basins: the other sources sharing the reward (a cold start
+        # fits it to every demonstration) and their rewards their own (a start from the first
+        # source's alone); the lowest of them and of a warm chain is kept, so that a warm call that
+        # met new demonstrations ends where a cold solve would
+        for reference_only in (True,) if not warm else (False, True):
+            x_alt, alt_steps, alt_reason, alt_memory = _other_basin(
+                problem,
+                settings,
+                should_stop,
+                run,
+                max(main_limit - steps, 1),
+                total_before + steps,
+                reference_only,
+            )
+            steps += alt_steps
+            if alt_reason == "converged" and problem.evaluate(x_alt)[0] < problem.evaluate(x)[0]:
+                x, reason, memory = x_alt, alt_reason, alt_memory
+                r_theta = r_noise = np.nan
     rival_result, rival_caches = None, (None, None)
     if rival_pending and reason != "callback":  # (stopped by the callback: the node is stopping)
         rival_result, rival_caches = _advance_rival(
@@ -387,11 +401,12 @@ def _other_basin(
     run: Callable,
     budget: int,
     offset: int,
+    reference_only: bool,
 ) -> tuple[np.ndarray, int, str, LBFGSMemory]:
-    """A cold solve from the first demonstrating source's reward alone (:meth:`.LikelihoodProblem.cold`
-    with ``reference_only``): its end point, steps, stop reason and memory."""
+    """A cold solve (:meth:`.LikelihoodProblem.cold`, from the first demonstrating source's reward
+    alone with ``reference_only``): its end point, steps, stop reason and memory."""
     memory = LBFGSMemory(settings.lbfgs_memory)
-    x0 = problem.cold(memory, should_stop, reference_only=True)
+    x0 = problem.cold(memory, should_stop, reference_only=reference_only)
     x0, warm_steps, finished = without_lapses_first(
         problem, x0, memory, settings, should_stop, budget
     )
