@@ -65,17 +65,18 @@ NOVICE_SCALE = 0.02
 PREFERENCES = 100
 #: Exact oracle values in the ``few-N+o`` cases.
 ORACLE = 20
+#: The cases; each one's random stream is its position here (``stations`` last, added after the others).
 CASES = (
     "walks",
     "novice",
     "operator",
-    "stations",
     "few-1",
     "few-2",
     "few-3",
     "few-1+o",
     "few-2+o",
     "few-3+o",
+    "stations",
 )
 
 

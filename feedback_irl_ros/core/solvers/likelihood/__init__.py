@@ -14,6 +14,9 @@ Noise model, one term per item (``r = theta . phi`` is a segment's reward)::
                                                      with the source's beta in the soft values of theta, or a
                                                      uniform walk (a lapse; :func:`.objective.demonstration_terms`);
                                                      count-only demonstrations: N G(theta)
+    a source's     (1 - rho) e^-d_g prod_i p_i + rho Z_g   every demonstrating source after the first shares
+    demonstrations                                   the reward, or has one of its own (Laplace evidence Z_g
+                                                     of its demonstrations alone, rho = 0.1; :mod:`.sources`)
     preference     P(a > b) = eps/2 + (1 - eps) sigmoid(beta (r_a - r_b))
     star rating    P(y = k) = eps/L + (1 - eps) [sigmoid(beta (eta_k - r)) - sigmoid(beta (eta_{k-1} - r))]
                    (ordered logit over the L non-empty levels, cut points eta increasing)
