@@ -336,6 +336,8 @@ def noise_line(est) -> str:
     if est.error_rate is not None:
         name = "lapse rate" if est.kind == "demonstration" else "error rate"
         parts.append(f"{name} {est.error_rate:.3g}{interval(est.error_rate_interval)}")
+    if getattr(est, "other_reward", None) is not None:
+        parts.append(f"another operator's reward {est.other_reward:.3g}")
     if est.noise_scale is not None:
         parts.append(f"noise scale {est.noise_scale:.3g}{interval(est.noise_scale_interval)}")
     return f"{est.kind} {est.source!r} ({est.n_items} items): " + ", ".join(parts)

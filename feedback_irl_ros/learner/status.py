@@ -262,7 +262,7 @@ def health(
     values["model"] = st["solver"]["settings"]["model"]
     for est in last.get("noise") or []:
         where = f"noise.{est['kind']}[{est['source']}]"
-        for key in ("rationality", "error_rate", "noise_scale"):
+        for key in ("rationality", "error_rate", "noise_scale", "other_reward"):
             if est.get(key) is not None:
                 values[f"{where}.{key}"] = est[key]
     if st["store"] is not None:

@@ -344,6 +344,8 @@ def test_another_operator_is_found_and_a_second_station_is_not(seed: int):
     flagged = {c.item_id for c in result.conflicts if c.kind == "demonstration"}
     assert flagged == {f"x{i}" for i in range(4)}
     assert all(c.error_probability > 0.9 for c in result.conflicts if c.kind == "demonstration")
+    noise = {n.source: n for n in result.noise if n.kind == "demonstration"}
+    assert noise["ours"].other_reward is None and noise["other"].other_reward > 0.9
     without = solve(
         mdp, _set(mdp, [it for it in items if not str(it.item_id).startswith("x")]), LIKELIHOOD
     )
@@ -353,6 +355,8 @@ def test_another_operator_is_found_and_a_second_station_is_not(seed: int):
     mdp, theta, items = _sources_case("station", seed=seed)
     result = solve(mdp, _set(mdp, items), LIKELIHOOD)
     assert result.success and not [c for c in result.conflicts if c.kind == "demonstration"]
+    noise = {n.source: n for n in result.noise if n.kind == "demonstration"}
+    assert noise["station"].other_reward < 0.1
 
 
 @pytest.mark.slow
@@ -380,3 +384,18 @@ def test_warm_and_cold_agree_on_a_second_source(second: str):
     assert warm.objective == pytest.approx(cold.objective, rel=1e-3)
     flags = [{c.item_id for c in r.conflicts if c.kind == "demonstration"} for r in (warm, cold)]
     assert flags[0] == flags[1] == ({f"x{i}" for i in range(4)} if second == "other" else set())
+
+
+def test_the_learn_summary_and_the_status_name_another_operators_reward():
+    """``other_reward`` in the ``learn`` summary line and in ``as_dict`` (result file, learner_status)."""
+    from feedback_irl_ros.core.solvers.types import NoiseEstimate
+    from feedback_irl_ros.offline import noise_line
+
+    est = NoiseEstimate(
+        "demonstration", "other", 4, rationality=1.0, error_rate=0.05, other_reward=0.99
+    )
+    assert "another operator's reward 0.99" in noise_line(est)
+    assert est.as_dict()["other_reward"] == 0.99
+    assert "another operator" not in noise_line(
+        NoiseEstimate("demonstration", "ours", 4, error_rate=0.1)
+    )

@@ -577,6 +577,10 @@ class NoiseEstimate:
     noise_scale_interval : (float, float) or None
     fixed : bool
         True when ``beta`` is the reference (fixed at 1; see the module docstring).
+    other_reward : float or None
+        Of a demonstrating source after the first: the posterior probability that its
+        demonstrations come from a reward of their own (another operator's), not the
+        operator's (``likelihood/sources.py``); None for the reference or a single source.
     """
 
     kind: str
@@ -589,6 +593,7 @@ class NoiseEstimate:
     noise_scale: float | None = None
     noise_scale_interval: tuple[float, float] | None = None
     fixed: bool = False
+    other_reward: float | None = None
 
     def as_dict(self) -> dict:
         """JSON-ready form (for ``learner_status`` and results)."""

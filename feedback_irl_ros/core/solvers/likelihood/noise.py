@@ -14,6 +14,7 @@ from scipy.special import expit
 
 from ..types import NoiseEstimate
 from .curvature import Curvature, curvature_at_hand, recent_curvature
+from .objective import source_shared_at
 from .priors import LOGIT_BOUND
 
 if TYPE_CHECKING:
@@ -77,6 +78,11 @@ def noise_estimates(
                 )
             )
     if problem.demo_sources:  # each demonstrating source's rationality and lapse rate
+        shared = (
+            source_shared_at(problem, x, problem.evaluate(x, terms=True)[3])
+            if len(problem.demo_sources) > 1
+            else None
+        )
         q = x[problem.sl_demo].reshape(-1, 2)
         sds = curvature_sd(model, problem.sl_demo, width=2)
         counts = problem.demo_counts()
@@ -94,6 +100,7 @@ def noise_estimates(
                     error_rate=float(cap * expit(le)),
                     error_rate_interval=_interval(le, sds[gi][1], lambda u: cap * expit(u)),
                     fixed=fixed,
+                    other_reward=None if shared is None or gi == 0 else float(1.0 - shared[gi]),
                 )
             )
     return out

@@ -37,6 +37,7 @@ __all__ = [
     "row_error_rates",
     "shared_posteriors",
     "source_log_marginals",
+    "source_shared_at",
 ]
 
 
@@ -367,6 +368,20 @@ def demonstration_terms(
         value -= float(np.nansum(source_log_marginals(branches, g, log_p, q.shape[0])))
         value += float(log_p[~np.isnan(branches[0])[g]].sum())
     return value, grad, log_likelihood, 1.0 - w, slopes
+
+
+def source_shared_at(problem: LikelihoodProblem, x: np.ndarray, terms: Terms) -> np.ndarray | None:
+    """Each demonstrating source's posterior probability of sharing the operator's reward at ``x``
+    (:func:`shared_posteriors`; ``terms`` of the evaluation at ``x``), None with one source."""
+    branches = problem.source_branches()
+    if branches is None or terms.demo_log_likelihood is None:
+        return None
+    eps = demo_lapse_rates(problem, x)[0][problem.demo_group]
+    with np.errstate(divide="ignore"):  # (a lapse rate of 0: log 0)
+        log_p = np.logaddexp(
+            np.log(eps) + problem.demo_uniform, np.log1p(-eps) + terms.demo_log_likelihood
+        )
+    return shared_posteriors(branches, problem.demo_group, log_p, len(problem.demo_sources))
 
 
 def source_log_marginals(
