@@ -3,7 +3,8 @@
 The model (:func:`feedback_irl_ros.core.solvers.likelihood.objective.demonstration_terms`): a
 demonstration is its source's (Boltzmann-rational in the soft values of ``theta`` with the source's
 ``beta``) or, with the source's lapse rate, a uniform-policy walk; with at most ``DEMO_TRUSTED``
-demonstrations every one is trusted.
+demonstrations every one is trusted.  A source after the first shares the operator's reward or has one
+of its own (:mod:`feedback_irl_ros.core.solvers.likelihood.sources`).
 """
 
 from __future__ import annotations
@@ -172,7 +173,8 @@ def test_a_few_demonstrations_are_trusted():
 
 def _independent_objective(mdp, fb: FeedbackSet, l2: float, cap: float, branches: tuple):
     """The negative log posterior of demonstrations of two sources, written from the model's definition
-    alone (dense soft value iteration, no shared code): variables ``theta | log beta_1 | u_0, u_1``."""
+    alone (dense soft value iteration, no shared code): variables ``theta | log beta_1 | u_0, u_1``; the
+    second source's two constants (``branches``: a reward of its own, or ours) are the problem's."""
     p = mdp.transitions.toarray().reshape(mdp.n_states, mdp.n_actions, mdp.n_states)
     demos = [np.asarray(s) for s in fb.demo_steps]
     group = np.array([0 if s == "a" else 1 for s in fb.sources["demonstration"]])
