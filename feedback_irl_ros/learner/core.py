@@ -744,6 +744,7 @@ class LearnerCore:
                 "accepted": sum(counts.values()),
                 **self._tally.as_json(self.signatures.describe()),
                 "forgotten": self._forgets.as_json(),
+                "ingest": self._tally.bursts_json(),
                 "store": None
                 if self.store is None
                 else reporting.store_json(self.store.path, self._last_seq, self._reload),

@@ -65,14 +65,17 @@ class IngestTally:
         self.recent_rejections.add(n, now)
 
     def as_json(self, signing: Mapping[str, Any]) -> dict[str, Any]:
-        """The status's ingestion fields; ``signing`` describes the signature policy."""
+        """The status's counts of messages; ``signing`` describes the signature policy."""
         return {
             "rejected": sum(self.rejected.values()),
             "rejected_by_kind": dict(self.rejected),
             "duplicates": self.duplicates,
             "signing": {**signing, **self.signing},
-            "ingest": {"batches": self.batches, "largest_batch": self.largest_batch},
         }
+
+    def bursts_json(self) -> dict[str, int]:
+        """The status's ``ingest``: bursts taken, and the largest."""
+        return {"batches": self.batches, "largest_batch": self.largest_batch}
 
 
 @dataclass
