@@ -37,6 +37,7 @@ setup(
         "test": [
             "pytest>=7",
             "pytest-timeout",
+            "pytest-xdist>=3.5",
             "mcap-ros2-support>=0.5",
             "matplotlib>=3.6",
         ],

@@ -14,9 +14,17 @@ if [ "${1:-}" = "--quick" ]; then
   quick=1
   shift
 fi
-# DDS isolation: one domain per test run, discovery on this host only (test/ros/conftest.py refines per process).
+# DDS isolation: one domain per test run and worker (test/ros/conftest.py adds the worker's number),
+# discovery on this host only.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 100 + $$ % 100 ))}"
+export FEEDBACK_IRL_TEST_DOMAIN_ID="${FEEDBACK_IRL_TEST_DOMAIN_ID:-$(( 100 + $$ % 100 ))}"
+export ROS_DOMAIN_ID="$FEEDBACK_IRL_TEST_DOMAIN_ID"
+# Two pytest-xdist workers: most tests are single-threaded numerics or wait on node processes, so the
+# two cores each take one (FEEDBACK_IRL_TEST_JOBS=0 runs everything in this process).
+jobs=(-n "${FEEDBACK_IRL_TEST_JOBS:-2}" --dist worksteal)
+if [ "${FEEDBACK_IRL_TEST_JOBS:-2}" = 0 ]; then
+  jobs=()
+fi
 export ROS_PYTHON_CHECK_FIELDS=1
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export MPLBACKEND=Agg
@@ -29,9 +37,9 @@ ruff check .
 ruff format --check .
 mypy feedback_irl_ros
 if [ "$quick" = 1 ]; then
-  exec python -m pytest test/core test/io test/learner -m "not slow" "$@"
+  exec python -m pytest test/core test/io test/learner -m "not slow" "${jobs[@]}" "$@"
 fi
 if [ "${FEEDBACK_IRL_PACKAGE_CHECK:-$([ $# -eq 0 ] && echo 1 || echo 0)}" = 1 ]; then
   python scripts/check_package.py
 fi
-exec python -m pytest test "$@"
+exec python -m pytest test "${jobs[@]}" "$@"

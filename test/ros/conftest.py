@@ -5,7 +5,8 @@ outside ``test/ros`` never see it, and need none of it):
 
 * ``ROS_DOMAIN_ID``: ``FEEDBACK_IRL_TEST_DOMAIN_ID`` if set, else drawn at random
   in 100..200 per session, so parallel sessions of other engineers on the same
-  machine do not see our nodes;
+  machine do not see our nodes; plus the worker's number under pytest-xdist
+  (``-n 2``: ``gw0`` and ``gw1`` in two adjacent domains);
 * ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``: discovery never leaves the host;
 * ``ROS_PYTHON_CHECK_FIELDS=1``: rclpy type-checks every assigned message field;
 * ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp``.
@@ -39,8 +40,11 @@ import pytest
 #: The repository root (the node processes run there, with it on PYTHONPATH).
 REPO = Path(__file__).resolve().parents[2]
 
-_DOMAIN_ID = os.environ.get("FEEDBACK_IRL_TEST_DOMAIN_ID") or str(
-    random.SystemRandom().randint(100, 200)
+# one domain per pytest-xdist worker (gw0, gw1, ...) beside the session's own
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+_DOMAIN_ID = str(
+    int(os.environ.get("FEEDBACK_IRL_TEST_DOMAIN_ID") or random.SystemRandom().randint(100, 200))
+    + _WORKER
 )
 os.environ["ROS_DOMAIN_ID"] = _DOMAIN_ID
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
