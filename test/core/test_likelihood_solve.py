@@ -288,6 +288,53 @@ def test_a_chain_fed_kind_by_kind_ends_at_the_offline_optimum_in_any_order():
     assert chain(rivals=False) > offline.objective + 50  # 423.3 against 176.0
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("check", [True, False])
+def test_a_chain_fed_in_bursts_is_checked_by_a_cold_restart(check, monkeypatch):
+    """``malformed_contradictory`` (200 preferences, 50 ratings, some of them contradictory) fed in
+    bursts of one kind, in bounded calls, then calls without new feedback: the cold restart that checks
+    a chain fed since the last cold solve (``CHECK_RIVALS``) ends at least as low as a cold solve; the
+    chain alone converged 18 nats above it with these bursts (docs/decisions/010)."""
+    from pathlib import Path
+
+    from feedback_irl_ros.core.solvers.likelihood import solve as likelihood_solve
+    from feedback_irl_ros.offline import load_feedback
+
+    monkeypatch.setattr(likelihood_solve, "CHECK_RIVALS", check)
+    mdp = gridworld(8)
+    bag = Path(__file__).resolve().parents[2] / "bags" / "malformed_contradictory"
+    items = [m.item for m in load_feedback(bag, mdp).items]
+    everything = FeedbackSet(mdp.n_features)
+    everything.extend(items)
+    offline = solve(mdp, everything, LIKELIHOOD)
+    rng = np.random.default_rng(1)
+    queues = {
+        k: [it for it in items if it.kind == k]
+        for k in ("demonstration", "preference", "star_rating")
+    }
+    fb, state, result, calls = FeedbackSet(mdp.n_features), None, None, 0
+    while any(queues.values()):
+        for kind, queue in queues.items():
+            n = int(rng.integers(1, 60))
+            if queue[:n]:
+                fb.extend(queue[:n])
+                bound = int(rng.choice([5, 30, 1000]))
+                result = solve_likelihood(mdp, fb, LIKELIHOOD, state=state, max_iterations=bound)
+                state, calls = result.state, calls + 1
+            queues[kind] = queue[n:]
+    assert result is not None
+    for _ in range(10):  # calls without new feedback, each long enough for a whole check
+        if result.success:
+            break
+        result = solve_likelihood(mdp, fb, LIKELIHOOD, state=result.state)
+    assert result.success and result.state.rival is None
+    if check:
+        assert result.objective <= offline.objective * (1 + 1e-7)
+        assert result.state.verified_items == len(items)
+    else:
+        assert result.objective > offline.objective + 10
+
+
 def test_a_converged_rival_replaces_a_warm_chain_that_has_not_converged(world, monkeypatch):
     """A rival that has converged lower than where the warm chain stands replaces it, even before the chain
     converges (a chain stuck above it can only gain by it)."""

@@ -54,6 +54,11 @@ RIVAL_SHARE = 0.5
 #: ``malformed_contradictory`` bag in random bursts, 5 of 6 chains converged 3-16 nats above the cold
 #: solve without it (docs/decisions/010).
 CHECK_RIVALS = True
+#: A check is due once the items no converged cold solve has seen exceed this share of those it has
+#: (at least one item): at 1,000,000 items a check per 10,000 new ones, not a cold solve per item.
+CHECK_GROWTH = 0.01
+#: Of a call's time, the share a check may take (a new item waits at most that long behind it).
+CHECK_SHARE = 0.25
 
 #: The message of each reason the optimizer stopped.
 MESSAGES = {
@@ -261,7 +266,9 @@ def solve_likelihood(
             problem,
             rival,
             max(rival_limit, limit - steps),  # its share, and the steps the main chain left
-            rival_deadline,
+            rival_deadline
+            if not checking or deadline is None
+            else time.perf_counter() + CHECK_SHARE * max(0.0, deadline - t_start),
             callback,
         )
         steps += rival_result.iterations
@@ -293,7 +300,7 @@ def solve_likelihood(
     ):
         problem.restore_caches(rival_caches)
         # it took in items after it began as a warm chain does: those are checked in turn
-        again = CHECK_RIVALS and problem.n_items > verified
+        again = CHECK_RIVALS and problem.n_items > verified + max(0, CHECK_GROWTH * verified - 1)
         message = (
             f"{rival_result.message}; a cold restart beside the warm chain found a lower"
             f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
@@ -337,7 +344,7 @@ def solve_likelihood(
         and reason == "converged"
         and rival_state is None
         and next_due == 0
-        and problem.n_items > verified
+        and problem.n_items > verified + max(0, CHECK_GROWTH * verified - 1)
     ):
         next_due, checking = 1, True  # a chain fed since the last cold solve: check it beside
     chain_converged = (
