@@ -52,9 +52,10 @@ __all__ = [
 ]
 
 #: Version of the on-disk layout written by this module (2 added ``items.reduced``, 3 ``items.source``,
-#: 4 ``items.forgotten`` and the ``forgets`` table; older stores are migrated on open: version-1 items
-#: keep ``reduced = NULL``, the ``source`` of version-2 items is read from their payloads once).
-SCHEMA_VERSION = 4
+#: 4 ``items.forgotten`` and the ``forgets`` table; 5 an index of ``items.source``; older stores are
+#: migrated on open: version-1 items keep ``reduced = NULL``, the ``source`` of version-2 items is read
+#: from their payloads once).
+SCHEMA_VERSION = 5
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 SIGNATURE_FIELDS = ("n_states", "n_actions", "n_features", "horizon", "digest")
@@ -77,6 +78,7 @@ CREATE TABLE items (
 );
 CREATE UNIQUE INDEX items_item_id ON items(item_id);
 CREATE INDEX items_received ON items(received_ns);
+CREATE INDEX items_source ON items(source);
 CREATE TABLE forgets (
     id           INTEGER PRIMARY KEY,
     request_id   TEXT UNIQUE,
@@ -238,7 +240,7 @@ def check_sqlite_header(path: Path) -> None:
 
 def migrate(conn: sqlite3.Connection, version: int) -> None:
     """Bring a store of schema ``version`` up to :data:`SCHEMA_VERSION`, one transaction per step."""
-    steps = {2: _migrate_to_2, 3: _migrate_to_3, 4: _migrate_to_4}
+    steps = {2: _migrate_to_2, 3: _migrate_to_3, 4: _migrate_to_4, 5: _migrate_to_5}
     for target in range(version + 1, SCHEMA_VERSION + 1):
         steps[target](conn)
 
@@ -285,3 +287,11 @@ def _migrate_to_4(conn: sqlite3.Connection) -> None:
         # a received-time range selects by it (a full scan took 0.56 s at 1,000,000 items)
         conn.execute("CREATE INDEX IF NOT EXISTS items_received ON items(received_ns)")
         conn.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
+
+
+def _migrate_to_5(conn: sqlite3.Connection) -> None:
+    """Add an index of ``items.source``: a forget by source reads that source's rows, not every row
+    (built once, on the first open after the upgrade; docs/decisions/009)."""
+    with transaction(conn):
+        conn.execute("CREATE INDEX IF NOT EXISTS items_source ON items(source)")
+        conn.execute("UPDATE meta SET value = '5' WHERE key = 'schema_version'")

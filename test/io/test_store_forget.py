@@ -129,6 +129,25 @@ def test_an_old_store_is_migrated(tmp_path: Path) -> None:
         assert st.forget(Selection(ids=("p0",))).total == 1 and st.count() == 4
 
 
+def test_a_version_4_store_gets_the_source_index(tmp_path: Path) -> None:
+    path = tmp_path / "s.sqlite3"
+    _fill(path, 3)
+    with sqlite3.connect(path) as db:  # back to the version-4 layout
+        db.execute("DROP INDEX items_source")
+        db.execute("UPDATE meta SET value = '4' WHERE key = 'schema_version'")
+    with FeedbackStore(path, SIG) as st:
+        assert st.upgraded_from == 4
+        assert st.forget(Selection(source="A")).total == 2  # p1, o1
+    with sqlite3.connect(path) as db:
+        plan = db.execute(
+            "EXPLAIN QUERY PLAN UPDATE items SET forgotten = 1 WHERE forgotten IS NULL AND source = ?",
+            ("A",),
+        ).fetchall()
+        version = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0]
+    assert version == "5"
+    assert any("items_source" in str(row[-1]) for row in plan), plan
+
+
 CHILD = """
 import sys
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature, Selection
