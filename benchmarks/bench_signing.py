@@ -18,8 +18,11 @@ Reported: messages per second of each mode (the median over the rounds, and each
 round), by the wall clock and per second of this process's CPU time (on a machine
 shared with other work, the second is what one free core would do; it leaves out
 the waits for the store's fsync), the load average, and the per-message cost of
-the verification alone (canonical encoding, Ed25519 verify) on the same messages.  Exit status 1 if any message of a
-burst was not accepted.
+the verification alone (canonical encoding, Ed25519 verify) on the same messages.
+Also the CPU time of the ingesting thread (``time.thread_time``) and of the
+verification threads (the rest of the process's): with a free core for each, the
+longer of the two sets the rate (``free_core_rate``), which a loaded machine cannot
+show by the wall clock.  Exit status 1 if any message of a burst was not accepted.
 
 Usage::
 
@@ -31,6 +34,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import statistics
@@ -55,6 +59,7 @@ from feedback_irl_ros.io.signing import (
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature
 from feedback_irl_ros.learner import LearnerCore
 from feedback_irl_ros.learner.core import MAX_BATCH
+from feedback_irl_ros.learner.intake import _verify_workers
 from feedback_irl_ros.sim.operator import FeedbackGenerator, true_reward
 
 KINDS = ("demonstration", "preference", "star_rating", "oracle")
@@ -87,16 +92,24 @@ def ingest_rate(messages: list[tuple[str, str]], policy: SignaturePolicy, tmp: P
             if texts[i : i + MAX_BATCH]
         ]
         now = time.time_ns()
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         accepted = 0
         for kind, texts in batches:
             accepted += core.ingest(kind, [(t, now) for t in texts]).accepted
         seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        main = time.thread_time() - m0
     finally:
         core.close()
+    # the ingesting thread and the verification threads (the rest of the process's CPU time); with a
+    # core free for each of them, the longer of the two paths is what sets the rate
+    pool = max(cpu - main, 0.0)
+    workers = _verify_workers() if policy.verifies else 1
     return {
         "rate": len(messages) / seconds,
         "cpu_rate": len(messages) / cpu,
+        "main_cpu_us": main / len(messages) * 1e6,
+        "pool_cpu_us": pool / len(messages) * 1e6,
+        "free_core_rate": len(messages) / max(main, pool / workers),
         "seconds": seconds,
         "accepted": accepted,
     }
@@ -116,11 +129,25 @@ def verification_cost(messages: list[tuple[str, str]], policy: SignaturePolicy) 
     for k, p in parsed:
         policy.check(k, p)
     t3 = time.process_time()
+    assert policy.keyring is not None
+    signed = [
+        (
+            policy.keyring.keys[p.source][0],
+            base64.b64decode(p.message["signature"]),
+            signing_input(k, p.message),
+        )
+        for k, p in parsed
+    ]
+    t4 = time.process_time()
+    for key, raw, data in signed:
+        key.verify(raw, data)  # the part that runs without the GIL
+    t5 = time.process_time()
     n = len(messages)
     return {
         "parse_cpu_us": round((t1 - t0) / n * 1e6, 1),
         "canonical_cpu_us": round((t2 - t1) / n * 1e6, 1),
         "check_cpu_us": round((t3 - t2) / n * 1e6, 1),
+        "ed25519_cpu_us": round((t5 - t4) / n * 1e6, 1),
     }
 
 
@@ -153,7 +180,9 @@ def main(argv: list[str] | None = None) -> int:
                 rounds[mode].append(result)
                 print(
                     f"round {r + 1} (seed {seed}) {mode:>20}: {result['rate']:7.0f} msg/s "
-                    f"({result['cpu_rate']:.0f} per CPU second), "
+                    f"({result['cpu_rate']:.0f} per CPU second, {result['free_core_rate']:.0f} with "
+                    f"a free core per thread: main {result['main_cpu_us']:.0f} us, "
+                    f"pool {result['pool_cpu_us']:.0f} us a message), "
                     f"{result['accepted']} of {args.messages} accepted",
                     flush=True,
                 )
@@ -163,6 +192,9 @@ def main(argv: list[str] | None = None) -> int:
             "median_rate": round(statistics.median(r["rate"] for r in rs), 1),
             "rates": [round(r["rate"], 1) for r in rs],
             "median_cpu_rate": round(statistics.median(r["cpu_rate"] for r in rs), 1),
+            "median_free_core_rate": round(statistics.median(r["free_core_rate"] for r in rs), 1),
+            "median_main_cpu_us": round(statistics.median(r["main_cpu_us"] for r in rs), 1),
+            "median_pool_cpu_us": round(statistics.median(r["pool_cpu_us"] for r in rs), 1),
         }
         for mode, rs in rounds.items()
     }
@@ -177,6 +209,25 @@ def main(argv: list[str] | None = None) -> int:
         "verified_over_unsigned_cpu": round(
             summary["verified"]["median_cpu_rate"] / summary["unsigned"]["median_cpu_rate"], 3
         ),
+        "verified_over_unsigned_free_core": round(
+            summary["verified"]["median_free_core_rate"]
+            / summary["unsigned"]["median_free_core_rate"],
+            3,
+        ),
+        # with a free core for the pool, only the work under the GIL serialises: the ingesting
+        # thread's and the verification threads' other than Ed25519 itself
+        "verified_over_unsigned_gil_bound": round(
+            summary["unsigned"]["median_main_cpu_us"]
+            / (
+                summary["verified"]["median_main_cpu_us"]
+                + max(
+                    summary["verified"]["median_pool_cpu_us"] - cost["ed25519_cpu_us"],
+                    0.0,
+                )
+            ),
+            3,
+        ),
+        "verify_workers": _verify_workers(),
         "per_message": cost,
         "all_accepted": ok,
     }

@@ -531,11 +531,13 @@ class FeedbackSet:
         self,
         removed: dict[str, np.ndarray],
         demonstrations: DemonstrationTotals | None = None,
+        *,
+        in_place: bool = False,
     ) -> FeedbackSet:
         """A new set without the items at ``removed[kind]`` (positions within each kind), next generation.
 
         The rows kept keep their order; this set is left as it is (a solver may hold its
-        snapshot).  Cost: one pass over the rows of each kind with removals.
+        snapshot), unless ``in_place``.  Cost: one pass over the rows of each kind with removals.
 
         Parameters
         ----------
@@ -544,6 +546,11 @@ class FeedbackSet:
         demonstrations : DemonstrationTotals, optional
             The demonstrations' totals after the removal, for a set that does not keep
             their counts (a solver worker's replica); default: computed from ``demo_rows``.
+        in_place : bool
+            Compress the rows within this set's buffers (:meth:`GrowableRows.select`),
+            which the new set then owns: this set and its snapshots must not be used
+            again.  For a set whose buffers nothing else reads (a solver worker's replica,
+            the learner's set while its solver runs in another process).
 
         Raises
         ------
@@ -572,7 +579,10 @@ class FeedbackSet:
             ("oracle", "oracle"),
         ):
             src, mask = getattr(self, attr), keep[kind]
-            setattr(out, attr, src.snapshot() if mask.all() else src.select(mask))
+            if mask.all():
+                setattr(out, attr, src if in_place else src.snapshot())
+            else:
+                setattr(out, attr, src.select(mask, in_place=in_place))
         mask = keep["demonstration"]
         if demonstrations is not None:
             out.demo_sum = demonstrations.demo_sum.copy()
@@ -587,7 +597,7 @@ class FeedbackSet:
             out.demo_sum, out.count_demo_sum = self.demo_sum.copy(), self.count_demo_sum.copy()
             out.n_demonstrations, out.demo_steps = self.n_demonstrations, list(self.demo_steps)
             out.demo_step_items = list(self.demo_step_items)
-            out.demo_rows = self.demo_rows.snapshot()
+            out.demo_rows = self.demo_rows if in_place else self.demo_rows.snapshot()
             return out
         rows = self.demo_rows
         if rows.n_rows != self.n_demonstrations:
@@ -601,7 +611,7 @@ class FeedbackSet:
         # each kept steps entry names its demonstration by its new position among those kept
         position = np.cumsum(mask) - 1
         out.demo_step_items = [int(position[self.demo_step_items[j]]) for j in kept_steps]
-        out.demo_rows = rows.select(mask)
+        out.demo_rows = rows.select(mask, in_place=in_place)
         mat = out.demo_rows.matrix()
         out.n_demonstrations = int(mask.sum())
         out.demo_sum = np.asarray(mat.sum(axis=0)).ravel()

@@ -178,14 +178,21 @@ class GrowableRows:
         self.n_rows += n
         self._view = None
 
-    def select(self, keep: np.ndarray) -> GrowableRows:
+    def select(self, keep: np.ndarray, *, in_place: bool = False) -> GrowableRows:
         """A new set of the rows where ``keep`` is True, in order, with this one's spare capacity.
 
         The kept entries are compressed straight into buffers as large as this set's, so the
         rows appended next do not copy them again (at 1,000,000 rows of 37 entries, a copy of
         450 MB); norms and values are taken over, not recomputed.
+
+        With ``in_place`` the rows are compressed within this set's own buffers, which are
+        then the result's: no new memory to fault in (at 1,000,000 rows that was most of the
+        cost, docs/decisions/009).  This set, and every snapshot that shares its buffers, must
+        not be used afterwards (a solver worker's replica, which nothing else reads).
         """
         keep = np.asarray(keep, dtype=bool)
+        if in_place and not self._shared:
+            return self._compress(keep)
         n, nnz = self.n_rows, self.nnz
         lengths = np.diff(self._indptr[: n + 1])
         out = GrowableRows.__new__(GrowableRows)
@@ -217,6 +224,34 @@ class GrowableRows:
         out._values[: out.n_rows] = self._values[:n][keep]
         out._norms[: out.n_rows] = self._norms[:n][keep]
         return out
+
+    def _compress(self, keep: np.ndarray) -> GrowableRows:
+        """:meth:`select` within this set's buffers: the runs between removed rows move down."""
+        n = self.n_rows
+        indptr = self._indptr
+        lengths = np.diff(indptr[: n + 1])
+        kept_lengths = lengths[keep]
+        gone = np.flatnonzero(~keep)
+        if gone.size <= _RUN_COPY_LIMIT:
+            bounds = np.concatenate([[-1], gone, [n]])
+            at = int(indptr[int(gone[0])]) if gone.size else int(indptr[n])
+            for a, b in zip((bounds[1:-1] + 1).tolist(), bounds[2:].tolist()):
+                lo, hi = int(indptr[a]), int(indptr[b])
+                if hi > lo:  # moves down (at <= lo): numpy copies overlapping runs safely
+                    self._indices[at : at + hi - lo] = self._indices[lo:hi]
+                    self._data[at : at + hi - lo] = self._data[lo:hi]
+                    at += hi - lo
+        else:
+            entries = np.repeat(keep, lengths)
+            m = int(kept_lengths.sum())
+            self._indices[:m] = self._indices[: self.nnz][entries]
+            self._data[:m] = self._data[: self.nnz][entries]
+        self.n_rows, self.nnz = int(kept_lengths.size), int(kept_lengths.sum())
+        np.cumsum(kept_lengths, out=indptr[1 : self.n_rows + 1])
+        self._values[: self.n_rows] = self._values[:n][keep]
+        self._norms[: self.n_rows] = self._norms[:n][keep]
+        self._view = None
+        return self
 
     def matrix(self) -> sp.csr_matrix:
         """The rows as a CSR matrix sharing this object's buffers (do not mutate)."""

@@ -469,7 +469,10 @@ class LearnerCore:
                 counts = {k: int(v.size) for k, v in removed.items() if v.size}
             removed = {k: v for k, v in removed.items() if v.size}
             if removed:
-                self._feedback = self._feedback.without(removed)
+                # in place when no solver here holds views of the rows (the worker has its replica)
+                self._feedback = self._feedback.without(
+                    removed, in_place=isinstance(self.solver, ProcessSolver)
+                )
                 self._positions.delete(removed)
                 self._unsent.append(
                     Removal(

@@ -83,7 +83,8 @@ def apply_changes(feedback: FeedbackSet, changes: Sequence[Any]) -> FeedbackSet:
         if isinstance(change, Removal):
             feedback.extend(run)
             run = []
-            feedback = feedback.without(change.removed, change.totals)
+            # the replica is the worker's alone: compress it in its own buffers
+            feedback = feedback.without(change.removed, change.totals, in_place=True)
             feedback.generation = change.generation
         else:
             run.append(change)

@@ -152,3 +152,70 @@ def test_select_keeps_the_rows_and_room_to_grow(monkeypatch, limit):
         before = out.nbytes()
         out.append(np.array([1, 2], np.int32), np.array([1.0, 2.0]), 7.0)
         assert out.nbytes() == before and out.values[-1] == 7.0  # the spare capacity was kept
+
+
+@pytest.mark.parametrize("limit", [0, 4096])
+def test_select_in_place_equals_the_copy(monkeypatch, limit):
+    """Compressing within the buffers gives the rows the copy gives, removed first and last rows
+    and empty rows included, and the result grows as any set does."""
+    from feedback_irl_ros.core import sparse_rows
+    from feedback_irl_ros.core.sparse_rows import GrowableRows
+
+    monkeypatch.setattr(sparse_rows, "_RUN_COPY_LIMIT", limit)
+    rng = np.random.default_rng(101)
+
+    def filled() -> GrowableRows:
+        out = GrowableRows(50)
+        local = np.random.default_rng(102)
+        for i in range(2000):
+            k = int(local.integers(0, 6))
+            out.append(
+                np.sort(local.choice(50, k, replace=False)).astype(np.int32),
+                local.random(k),
+                float(i),
+            )
+        return out
+
+    for fraction in (0.001, 0.3, 1.0):
+        reference = filled()
+        keep = rng.random(2000) >= fraction
+        keep[0] = keep[-1] = False
+        expected = reference.select(keep)
+        rows = filled()
+        out = rows.select(keep, in_place=True)
+        assert out is rows and out.n_rows == expected.n_rows and out.nnz == expected.nnz
+        assert (out.matrix() != expected.matrix()).nnz == 0
+        np.testing.assert_array_equal(out.values, expected.values)
+        np.testing.assert_array_equal(out.norms, expected.norms)
+        out.append(np.array([1, 2], np.int32), np.array([1.0, 2.0]), 7.0)
+        expected.append(np.array([1, 2], np.int32), np.array([1.0, 2.0]), 7.0)
+        assert (out.matrix() != expected.matrix()).nnz == 0 and out.values[-1] == 7.0
+    # a snapshot shares its buffers with another set: it is copied, not compressed in place
+    rows = filled()
+    snap = rows.snapshot()
+    out = snap.select(np.arange(2000) % 2 == 0, in_place=True)
+    assert out is not snap and rows.n_rows == 2000
+    assert (rows.matrix() != filled().matrix()).nnz == 0
+
+
+def test_without_in_place_equals_without(world):
+    mdp, items = world
+    drop = {it.item_id for it in items if it.source == "bad"} | {"i0", "i3"}
+    full = _set(mdp, items)
+    expected = full.without(_positions(full, drop))
+    other = _set(mdp, items)
+    out = other.without(_positions(other, drop), in_place=True)
+    assert (
+        out.generation == expected.generation and out.counts_by_kind() == expected.counts_by_kind()
+    )
+    np.testing.assert_allclose(out.demo_sum, expected.demo_sum, atol=1e-12)
+    assert out.demo_step_items == expected.demo_step_items and out.ids == expected.ids
+    for attr in ("preferences", "star_ratings", "oracle"):
+        x, y = getattr(out, attr), getattr(expected, attr)
+        assert (x.matrix() != y.matrix()).nnz == 0
+        np.testing.assert_array_equal(x.values, y.values)
+    # a kind without removals is handed over as it is, not as a snapshot to copy on the next append
+    only_oracle = _set(mdp, items)
+    prefs = only_oracle.preferences
+    kept = only_oracle.without({"oracle": np.array([0])}, in_place=True)
+    assert kept.preferences is prefs
