@@ -21,7 +21,10 @@ Measured per trial: the ``forget`` call (the store's transaction, the compacted
 feedback set and state), the time to the first publishable slice after it (the new
 weights: the node starts that slice at once) and to a converged solve.  The node
 adds only the DDS hop to this: its ``feedback/forget`` callback calls the same
-``forget`` and starts the slice without waiting for its timer.
+``forget`` and starts the slice without waiting for its timer.  Beside the wall
+clock, the CPU time of that path: the ``forget`` call's (this thread) and the
+worker's up to the new weights (this thread waits for it), which is what one free
+core would take on a machine shared with other work; and the load average.
 
 Usage::
 
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import sys
@@ -143,13 +147,25 @@ def build_store(path: Path, grid: int, n_items: int, n_demos: int = 20) -> dict[
     return {"items": n_items, "counts": counts, "build_seconds": time.perf_counter() - t0}
 
 
-def _converge(core: LearnerCore, timeout: float) -> tuple[float | None, float | None, int, float]:
+def worker_cpu(solver: ProcessSolver) -> float:
+    """CPU seconds the solver worker process has used (Linux ``/proc``; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{solver.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, TypeError):
+        return 0.0
+
+
+def _converge(
+    core: LearnerCore, timeout: float, solver: ProcessSolver | None = None
+) -> tuple[float | None, float | None, int, float, float]:
     """Slices until one publishes and until one converges: (first weights, converged, slices, the
-    first slice's set-up seconds)."""
+    first slice's set-up seconds, the worker's CPU seconds up to the first weights)."""
     t0 = time.perf_counter()
+    w0 = worker_cpu(solver) if solver is not None else 0.0
     first = converged = None
     slices = 0
-    setup = float("nan")
+    setup = first_cpu = float("nan")
     while time.perf_counter() - t0 < timeout:
         out = core.solve_step(force=slices == 0)
         slices += 1
@@ -159,10 +175,12 @@ def _converge(core: LearnerCore, timeout: float) -> tuple[float | None, float | 
             setup = out.result.setup_seconds
         if out.publish and first is None:
             first = time.perf_counter() - t0
+            if solver is not None:
+                first_cpu = worker_cpu(solver) - w0
         if out.converged:
             converged = time.perf_counter() - t0
             break
-    return first, converged, slices, setup
+    return first, converged, slices, setup, first_cpu
 
 
 def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: float) -> dict:
@@ -187,7 +205,7 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
         t0 = time.perf_counter()
         core.reload()
         reload_s = time.perf_counter() - t0
-        _, cold_s, cold_slices, _ = _converge(core, 10 * timeout)
+        _, cold_s, cold_slices, _, _ = _converge(core, 10 * timeout)
         print(
             f"  {model}: reload {reload_s:.1f} s, cold solve {cold_s} s in {cold_slices} slices",
             flush=True,
@@ -203,13 +221,18 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
         }
         out = {"reload_seconds": reload_s, "cold_seconds": cold_s, "trials": {}}
         for name, selection in trials.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             report = core.forget(ForgetRequest(selection, reason=f"bench {name}"))
-            forget_s = time.perf_counter() - t0
-            first, converged, slices, setup = _converge(core, timeout)
+            forget_s, forget_cpu = time.perf_counter() - t0, time.thread_time() - c0
+            first, converged, slices, setup, first_cpu = _converge(core, timeout, solver)
             out["trials"][name] = {
                 "forgotten": report.total,
                 "forget_seconds": forget_s,
+                # the CPU time of the path to the new weights: this thread's forget, then the
+                # worker's slice (this thread waits for it); what a free core would take
+                "forget_cpu_seconds": forget_cpu,
+                "worker_cpu_to_new_weights": first_cpu,
+                "load_average": list(os.getloadavg()),
                 "to_new_weights": None if first is None else forget_s + first,
                 "to_converged": None if converged is None else forget_s + converged,
                 "slices": slices,
@@ -226,10 +249,13 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
         }
         core.ingest("preference", [(json.dumps(body), time.time_ns())])
         ingest_s = time.perf_counter() - t0
-        first, converged, slices, setup = _converge(core, timeout)
+        first, converged, slices, setup, first_cpu = _converge(core, timeout, solver)
         out["trials"]["+1 item"] = {
             "forgotten": 0,
             "forget_seconds": ingest_s,  # here: the ingest
+            "forget_cpu_seconds": float("nan"),
+            "worker_cpu_to_new_weights": first_cpu,
+            "load_average": list(os.getloadavg()),
             "to_new_weights": None if first is None else ingest_s + first,
             "to_converged": None if converged is None else ingest_s + converged,
             "slices": slices,
@@ -278,8 +304,12 @@ def main(argv: list[str] | None = None) -> int:
                 f"{key:<24} {name:<7} {t['forgotten']:>7} {t['forget_seconds']:8.3f} "
                 f"{t['to_new_weights'] if t['to_new_weights'] is None else round(t['to_new_weights'], 3)!s:>8} "
                 f"{t['to_converged'] if t['to_converged'] is None else round(t['to_converged'], 3)!s:>8}"
+                f"  {t['forget_cpu_seconds']:.3f} + {t['worker_cpu_to_new_weights']:.3f}"
             )
-    print("model/items              trial   forgot  forget_s  weights_s converged_s")
+    print(
+        "model/items              trial   forgot  forget_s  weights_s converged_s  "
+        "cpu: forget + worker to weights"
+    )
     print("\n".join(rows))
     worst = [
         t["to_new_weights"]
