@@ -101,11 +101,18 @@ class Selection:
         return out
 
     def sql_where(self) -> tuple[str, list[Any]]:
-        """SQL conditions on ``items`` besides the ids, and their parameters."""
+        """SQL conditions on ``items`` besides the ids, and their parameters.
+
+        The index of ``source`` serves a selection by source alone: with ids or a time
+        range beside it, ``+source`` keeps SQLite (which has no statistics to tell a source
+        of a million items from one of ten) on the index of those, as before the source
+        had one.
+        """
         terms: list[str] = ["forgotten IS NULL"]
         params: list[Any] = []
         if self.source is not None:
-            terms.append("source = ?")
+            narrower = self.ids is not None or self.since is not None or self.until is not None
+            terms.append("+source = ?" if narrower else "source = ?")
             params.append(self.source)
         if self.since is not None:
             terms.append("received_ns >= ?")

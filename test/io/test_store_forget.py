@@ -148,6 +148,32 @@ def test_a_version_4_store_gets_the_source_index(tmp_path: Path) -> None:
     assert any("items_source" in str(row[-1]) for row in plan), plan
 
 
+@pytest.mark.parametrize(
+    "selection, index",
+    [
+        (Selection(source="A"), "items_source"),
+        (Selection(ids=tuple(f"p{i}" for i in range(20)), source="A"), "items_item_id"),
+        (Selection(source="A", since=1.0, until=2.0), "items_received"),
+    ],
+)
+def test_each_selection_uses_the_index_of_its_narrowest_criterion(
+    tmp_path: Path, selection: Selection, index: str
+) -> None:
+    """With ids or a time range beside a source, the source's index is not used: SQLite has no
+    statistics, and took it for 10 ids of a source of a million items (0.6 s instead of 0)."""
+    path = tmp_path / "s.sqlite3"
+    _fill(path, 3)
+    where, params = selection.sql_where()
+    if selection.ids is not None:
+        where += f" AND item_id IN ({','.join('?' * len(selection.ids))})"
+        params = [*params, *selection.ids]
+    with sqlite3.connect(path) as db:
+        plan = db.execute(
+            f"EXPLAIN QUERY PLAN UPDATE items SET forgotten = 1 WHERE {where}", params
+        ).fetchall()
+    assert any(index in str(row[-1]) for row in plan), plan
+
+
 CHILD = """
 import sys
 from feedback_irl_ros.io.store import FeedbackStore, MDPSignature, Selection
