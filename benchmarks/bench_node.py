@@ -42,7 +42,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DOMAIN = random.SystemRandom().randint(100, 200)
+# the session's own test domain when it has one, else a random one
+DOMAIN = int(
+    os.environ.get("FEEDBACK_IRL_TEST_DOMAIN_ID") or random.SystemRandom().randint(100, 200)
+)
 os.environ.update(
     {
         "ROS_DOMAIN_ID": str(DOMAIN),
