@@ -5,6 +5,12 @@ and ``beta (eta_k - r)``, so moving along this curve leaves their probabilities
 unchanged; only the demonstrations, the oracle values and the priors see it.
 :func:`scale_step` minimises the negative log posterior along it, which the
 quasi-Newton steps of :mod:`.optimize` would otherwise crawl along.
+
+Without demonstrations and oracle values one rationality is the fixed reference
+(:meth:`.problem.LikelihoodProblem._layout`); the curve then leaves it at 1, so the
+reference source's answers do change along it, and with consistent answers only the
+weak ``l2`` prior stops their likelihood from growing with the scale.  That optimum
+is the model's answer; the curve is where the quasi-Newton steps crawl to it.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ def scaled(problem: LikelihoodProblem, x: np.ndarray, s: float) -> np.ndarray:
         y[problem.sl_eta.start + 1 : problem.sl_eta.stop] += s  # the log gaps
     y[problem.sl_pref.start : problem.sl_pref.stop : 2] -= s
     y[problem.sl_star.start : problem.sl_star.stop : 2] -= s
+    y[problem.fixed] = x[problem.fixed]  # a fixed reference rationality stays where it is
     return y
 
 
@@ -48,6 +55,7 @@ def scale_tangent(problem: LikelihoodProblem, x: np.ndarray) -> np.ndarray:
         t[problem.sl_eta.start + 1 : problem.sl_eta.stop] = 1.0
     t[problem.sl_pref.start : problem.sl_pref.stop : 2] = -1.0
     t[problem.sl_star.start : problem.sl_star.stop : 2] = -1.0
+    t[problem.fixed] = 0.0
     return t
 
 
@@ -68,18 +76,18 @@ def scale_step(
     and 2,500 clean preferences and ratings, ``|theta|`` grew from 33 to 130 over 500
     evaluations, 90% of the solve.  A one-dimensional safeguarded secant search on the
     curve's slope takes that walk in a few evaluations.
+    Without demonstrations and oracle values (a fixed reference rationality, kept fixed on
+    the curve) the walk is longer still, to the scale the ``l2`` prior sets (issue #19).
 
     Returns ``(x, s)``: the best point found (``x`` itself, ``s = 0``, if none is lower)
-    and how far it moved.  Not used when a rationality is the fixed reference (the curve
-    would then change the answers' probabilities), nor when the slope along the curve is
+    and how far it moved.  Not used when the slope along the curve is
     within ``tolerance`` (the optimizer's gradient tolerance) times the length of its
     tangent: new answers do not change that slope (their probabilities are constant on the
-    curve), so a warm call after a few new items starts there, and a search would cost full
+    curve, but for a fixed reference's), so a warm call after a few new items starts there, and a search would cost full
     evaluations off the screen's ball (at 1,000,000 items a +1 slice took 1.96 s with one,
     0.25 s without).
     """
-    curve = scale_tangent(problem, np.ones_like(x)) != 0.0  # the entries the curve moves
-    if (problem.fixed & curve).any() or not (problem.pref.shape[0] or problem.n_eta):
+    if not (problem.pref.shape[0] or problem.n_eta):
         return x, 0.0
     tangent = scale_tangent(problem, x)
     slope0 = float(grad @ tangent)
