@@ -82,3 +82,82 @@ def test_screened_and_unscreened_solves_reach_the_same_optimum(world, monkeypatc
     assert {(c.kind, c.index) for c in screened.conflicts} == {
         (c.kind, c.index) for c in plain.conflicts
     }
+
+
+def test_an_append_keeps_the_screen_with_the_new_rows_working_and_exact(world, monkeypatch):
+    """Issue #19: +1 item no longer screens every row again; the new rows are working rows."""
+    from likelihood_cases import case_items
+
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
+    from feedback_irl_ros.core.feedback import FeedbackSet
+
+    monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    items, _ = case_items(world, flip=0.1, seed=15, n_pref=200, n_star=80, n_oracle=5)
+    more, _ = case_items(world, n_demos=0, seed=16, n_pref=3, n_star=2, n_oracle=0)
+    fb = FeedbackSet(world[0].n_features)
+    fb.extend(items)
+    result = solve(world[0], fb, LIKELIHOOD)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = problem.warm(result.theta, result.eta, result.levels, result.state.noise)
+    x[problem.sl_theta] *= 20.0
+    problem.rescreen(x, (0.05 * np.linalg.norm(x[problem.sl_theta]), 1.0, 0.05))
+    before = problem.screen
+    n_pref, n_star = problem.pref.shape[0], problem.star.shape[0]
+    fb.extend(more)
+    problem.sync(fb)
+    screen = problem._screen_at(x)
+    assert screen is not None and screen is not before
+    np.testing.assert_array_equal(screen.pref_rows[-3:], np.arange(n_pref, n_pref + 3))
+    np.testing.assert_array_equal(screen.star_rows[-2:], np.arange(n_star, n_star + 2))
+    assert screen.pref.shape[0] == before.pref.shape[0] + 3
+    value, grad = problem.evaluate(x)
+    problem.screen = None
+    ref_value, ref_grad = problem.evaluate(x)
+    assert value == pytest.approx(ref_value, rel=1e-12, abs=1e-9)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9)
+
+
+def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
+    """Counts, not seconds: a +1 call that converges in one chunk of steps makes no new screen and one
+    curvature model (before issue #19: two of each, each a pass over every row)."""
+    from likelihood_cases import case_items
+
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
+    from feedback_irl_ros.core.feedback import FeedbackSet
+    from feedback_irl_ros.core.solvers.likelihood import curvature as curv
+    from feedback_irl_ros.core.solvers.likelihood.solve import LikelihoodSolver
+
+    monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    items, _ = case_items(world, seed=17, n_pref=400, n_star=100, n_oracle=5)
+    more, _ = case_items(world, n_demos=0, seed=18, n_pref=4, n_star=0, n_oracle=0)
+    fb = FeedbackSet(world[0].n_features)
+    fb.extend(items)
+    solver = LikelihoodSolver(world[0])
+    state = None
+    for _ in range(20):
+        result = solver.solve(fb, settings=LIKELIHOOD, state=state)
+        state = result.state
+        if result.status.name == "CONVERGED":
+            break
+    assert result.status.name == "CONVERGED"
+    calls = {"rescreen": 0, "gauss_newton": 0}
+    real_rescreen, real_gn = lik.rescreen, curv.gauss_newton
+
+    def rescreen(*a, **k):
+        calls["rescreen"] += 1
+        return real_rescreen(*a, **k)
+
+    def gauss_newton(*a, **k):
+        calls["gauss_newton"] += 1
+        return real_gn(*a, **k)
+
+    monkeypatch.setattr(lik, "rescreen", rescreen)
+    monkeypatch.setattr(curv, "gauss_newton", gauss_newton)
+    for item in more:
+        fb.extend([item])
+        calls.update(rescreen=0, gauss_newton=0)
+        result = solver.solve(fb, settings=LIKELIHOOD, state=state)
+        state = result.state
+        assert result.status.name == "CONVERGED"
+        assert result.iterations <= LIKELIHOOD.inner_iterations  # one chunk of steps
+        assert calls == {"rescreen": 0, "gauss_newton": 1}, calls

@@ -55,6 +55,7 @@ class Curvature:
     matrix: np.ndarray
     factor: tuple | None
     items: int  # the feedback items it was built over
+    l2: float = float("nan")  # the prior precision it holds
 
     def solve(self, v: np.ndarray) -> np.ndarray:
         """``M^-1 v`` (by its diagonal where ``M`` was numerically indefinite)."""
@@ -69,14 +70,20 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
     The optimizer builds it at the start of every chunk of quasi-Newton steps; the
     report (noise intervals, the predictive conflict probabilities) reuses the last
     one, which is at most one chunk of steps old, instead of building its own
-    (each build is a pass over all feedback).
+    (each build is a pass over all feedback).  A model at the same point that lacks
+    at most :data:`STALE_CURVATURE` of the items is the model there: a warm call after
+    a few new items starts where the last one ended, whose stopping test built it.
     """
     last = problem.curvature_model
     if (
         last is not None
-        and last.items == problem.n_items
         and last.x.shape == x.shape
         and np.array_equal(last.x, x)
+        and last.l2 == problem.l2
+        and (
+            last.items == problem.n_items
+            or 0 < problem.n_items - last.items <= STALE_CURVATURE * last.items
+        )
     ):
         return last
     m = gauss_newton(problem, x)
@@ -86,7 +93,7 @@ def curvature(problem: LikelihoodProblem, x: np.ndarray) -> Curvature:
         factor: tuple | None = cho_factor(m, lower=True, check_finite=False)
     except (LinAlgError, ValueError):  # numerically indefinite: fall back to its diagonal
         factor = None
-    problem.curvature_model = Curvature(x.copy(), m, factor, problem.n_items)
+    problem.curvature_model = Curvature(x.copy(), m, factor, problem.n_items, problem.l2)
     return problem.curvature_model
 
 

@@ -146,7 +146,9 @@ def minimize_posterior(
     (:func:`step_length`): the gradient alone does not see flat directions, where a
     small gradient is still far from the optimum (states that only the weak prior
     curves).  The model is built at the final point for that test; inside a chunk,
-    candidates are screened with the chunk's own model.  ``should_stop`` ends the run
+    candidates are screened with the chunk's own model.  After a chunk the screen is made
+    anew around its end only if another chunk follows, while the old one still holds
+    there (a warm call after one item then makes none).  ``should_stop`` ends the run
     only after ``min_steps`` steps (a bounded call always makes progress, however large
     the problem: a step over 1,000,000 items can outlast the budget by itself).
     """
@@ -194,6 +196,7 @@ def minimize_posterior(
 
     steps = 0
     stalls = 0
+    pending_screen = False
     # chunks left without a scale step: kept by the problem, so that a node's short calls, a chunk
     # each, do not try one every call
     pause = problem.scale_pause
@@ -219,6 +222,11 @@ def minimize_posterior(
             return PosteriorRun(x, steps, "iterations", r_theta, r_noise)
         if steps >= min_steps and should_stop():
             return PosteriorRun(x, steps, "time", r_theta, r_noise)
+        if pending_screen:
+            problem.rescreen(x, radii)
+            ev = problem.evaluate(x, terms=True)
+            value, grad, scale = ev[0], ev[1], ev[2]
+            pending_screen = False
         if pause > 0:
             pause -= 1
             problem.scale_pause = pause
@@ -259,7 +267,12 @@ def minimize_posterior(
         moved = out.iterations > 0
         if moved:  # a new screen around the new point, twice as wide as the chunk moved
             radii = screen_radii(problem, out.x, x, radii)
-            problem.rescreen(out.x, radii)
+            if screen_at(problem, out.x) is not None:
+                pending_screen = (
+                    True  # the old screen still holds: a new one only if a chunk follows
+                )
+            else:
+                problem.rescreen(out.x, radii)
         x = out.x
         steps += out.iterations
         ev = problem.evaluate(x, terms=True) if moved else ev

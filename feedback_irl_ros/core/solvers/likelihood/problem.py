@@ -160,6 +160,7 @@ class LikelihoodProblem:
             Whether everything was rebuilt.
         """
         counts = feedback.counts_by_kind()
+        held_rows = (self._held["preference"], self._held["star_rating"])
         rebuilt = (
             any(counts[kind] < held for kind, held in self._held.items())
             or len(feedback.demo_steps) < self._demo_lists
@@ -271,8 +272,11 @@ class LikelihoodProblem:
         self._held = dict(counts)
         self.generation = feedback.generation
         self._layout()
+        if rebuilt:
+            self.screen = None
+        elif appended:  # the new rows join the screen's working rows
+            _screening.extend_screen(self, *held_rows)
         if appended or rebuilt:
-            self.screen = None  # it has not classified the new rows
             self._evaluated = {}
             self.phase_caches = {}
         if rebuilt:

@@ -10,10 +10,12 @@ steps (:func:`screen_radii`).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import scipy.sparse as sp
 
 if TYPE_CHECKING:
     from .problem import LikelihoodProblem
@@ -23,6 +25,7 @@ __all__ = [
     "SCREEN_FIRST_RADIUS",
     "SCREEN_MIN_ROWS",
     "Screen",
+    "extend_screen",
     "rescreen",
     "screen_at",
     "screen_radii",
@@ -182,6 +185,33 @@ def rescreen(
         star_lapsed,
         problem.pref[pref_rows],
         problem.star[star_rows],
+    )
+
+
+def extend_screen(problem: LikelihoodProblem, held_pref: int, held_star: int) -> None:
+    """Keep the screen over rows appended since it was made: they join its working rows.
+
+    A working row is evaluated exactly wherever it is, so the screen stays valid in its
+    ball with any rows added to them; only frozen rows need the ball.  A few new items per
+    call would otherwise screen every row again at the next evaluation (at 1,000,000 items
+    a pass of its own in every +1 slice).  A new source or star level changes the layout,
+    and the screen then no longer holds anywhere (:meth:`Screen.holds`).
+    """
+    screen = problem.screen
+    if screen is None:
+        return
+    pref_rows, pref = screen.pref_rows, screen.pref
+    if problem.pref.shape[0] > held_pref:
+        new = np.arange(held_pref, problem.pref.shape[0], dtype=pref_rows.dtype)
+        pref_rows = np.concatenate([pref_rows, new])
+        pref = sp.vstack([pref, problem.pref[held_pref:]], format="csr")
+    star_rows, star = screen.star_rows, screen.star
+    if problem.star.shape[0] > held_star and problem.n_eta:
+        new = np.arange(held_star, problem.star.shape[0], dtype=star_rows.dtype)
+        star_rows = np.concatenate([star_rows, new])
+        star = sp.vstack([star, problem.star[held_star:]], format="csr")
+    problem.screen = dataclasses.replace(
+        screen, pref_rows=pref_rows, star_rows=star_rows, pref=pref, star=star
     )
 
 
