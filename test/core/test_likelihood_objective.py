@@ -195,3 +195,17 @@ def test_cut_points_are_increasing_by_construction(world):
     assert np.all(np.diff(eta) > 0) and np.isfinite(problem.evaluate(x)[0])
     back = problem.with_eta(x.copy(), eta)
     np.testing.assert_allclose(back[problem.sl_eta], x[problem.sl_eta], rtol=1e-12, atol=1e-12)
+
+
+def test_abs_rmatvec_in_blocks_equals_the_whole(monkeypatch):
+    import scipy.sparse as sp
+
+    from feedback_irl_ros.core.solvers.likelihood import objective
+
+    rng = np.random.default_rng(4)
+    rows = sp.random(1000, 30, density=0.1, format="csr", random_state=5)
+    rows.data -= 0.5  # both signs, as preference rows
+    w = rng.uniform(0, 1, 1000)
+    whole = abs(rows).T @ w
+    monkeypatch.setattr(objective, "ABS_BLOCK_ROWS", 64)
+    np.testing.assert_allclose(objective.abs_rmatvec(rows, w), whole, rtol=1e-12)

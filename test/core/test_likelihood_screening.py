@@ -128,6 +128,7 @@ def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
     from feedback_irl_ros.core.solvers.likelihood.solve import LikelihoodSolver
 
     monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    monkeypatch.setattr(lik, "SCREEN_MAX_SHARE", 1.0)  # (a small case: most rows work)
     items, _ = case_items(world, seed=17, n_pref=400, n_star=100, n_oracle=5)
     more, _ = case_items(world, n_demos=0, seed=18, n_pref=4, n_star=0, n_oracle=0)
     fb = FeedbackSet(world[0].n_features)
@@ -161,3 +162,20 @@ def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
         assert result.status.name == "CONVERGED"
         assert result.iterations <= LIKELIHOOD.inner_iterations  # one chunk of steps
         assert calls == {"rescreen": 0, "gauss_newton": 1}, calls
+
+
+def test_no_screen_holds_a_copy_of_rows_that_mostly_work(world, monkeypatch):
+    """Issue #19: at a cold start every row works, and a screen was a copy of all of them (at
+    1,000,000 items the largest part of the worker's memory); beyond SCREEN_MAX_SHARE there is none."""
+    import feedback_irl_ros.core.solvers.likelihood.screening as lik
+
+    monkeypatch.setattr(lik, "SCREEN_MIN_ROWS", 0)
+    fb, _ = case_feedback(world, seed=15, n_pref=200, n_star=80, n_oracle=5)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = problem.initial()  # theta = 0: no row is saturated
+    problem.rescreen(x, (1e-3, 1e-3, 1e-2))
+    assert problem.screen is None
+    monkeypatch.setattr(lik, "SCREEN_MAX_SHARE", 1.0)
+    problem.rescreen(x, (1e-3, 1e-3, 1e-2))
+    assert problem.screen is not None
+    assert problem.screen.pref_rows.size == problem.pref.shape[0]  # the copy it saves

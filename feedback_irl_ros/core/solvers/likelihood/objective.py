@@ -78,6 +78,26 @@ def row_error_rates(
     return np.where(mask if rows is None else mask[rows], 0.0, eps[g])
 
 
+#: Rows per block of :func:`abs_rmatvec`.
+ABS_BLOCK_ROWS = 65_536
+
+
+def abs_rmatvec(rows, weights: np.ndarray) -> np.ndarray:
+    """``|rows|^T weights``, a block of rows at a time.
+
+    ``abs(rows)`` of all rows at once copies the matrix (at 1,000,000 preferences of 20
+    steps, 0.3 GB beside the rows, in every evaluation that reports its terms).
+    """
+    n = rows.shape[0]
+    if n <= ABS_BLOCK_ROWS:
+        return abs(rows).T @ weights
+    out = np.zeros(rows.shape[1])
+    for lo in range(0, n, ABS_BLOCK_ROWS):
+        hi = min(n, lo + ABS_BLOCK_ROWS)
+        out += abs(rows[lo:hi]).T @ weights[lo:hi]
+    return out
+
+
 def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) -> tuple:
     """Value and gradient of the negative log posterior at ``x``.
 
@@ -134,7 +154,7 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         dz = -w * expit(-z)  # d(-log p)/dz
         grad[:k] += rows_p.T @ (dz * beta[g])
         if terms:
-            scale = max(scale, float((abs(rows_p).T @ np.abs(dz * beta[g])).max(initial=0.0)))
+            scale = max(scale, float(abs_rmatvec(rows_p, np.abs(dz * beta[g])).max(initial=0.0)))
         gq = np.zeros_like(q)
         gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
         p = np.exp(log_p)
@@ -183,7 +203,7 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         weight = -(ga + gb) * bg
         grad[:k] += rows_s.T @ weight
         if terms:
-            scale = max(scale, float((abs(rows_s).T @ np.abs(weight)).max(initial=0.0)))
+            scale = max(scale, float(abs_rmatvec(rows_s, np.abs(weight)).max(initial=0.0)))
         ge = np.bincount(level + 1, weights=ga * bg, minlength=problem.n_levels + 1) + np.bincount(
             level, weights=gb * bg, minlength=problem.n_levels + 1
         )

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
 __all__ = [
     "SATURATION",
     "SCREEN_FIRST_RADIUS",
+    "SCREEN_MAX_SHARE",
     "SCREEN_MIN_ROWS",
     "Screen",
     "extend_screen",
@@ -36,6 +37,8 @@ __all__ = [
 SATURATION = 35.0
 #: Screening pays only past this many preferences and ratings (a full evaluation is cheap below).
 SCREEN_MIN_ROWS = 20_000
+#: No screen where more than this share of the rows would be working rows (:func:`rescreen`).
+SCREEN_MAX_SHARE = 0.5
 #: The first screen of a call covers this fraction of the current scale of each block.
 SCREEN_FIRST_RADIUS = 1e-3
 
@@ -169,6 +172,11 @@ def rescreen(
         star_lapsed = np.flatnonzero(outside)
         star_frozen[:, 0] = np.bincount(g[inside], minlength=qs.shape[0])
         star_frozen[:, 1] = np.bincount(g[outside], minlength=qs.shape[0])
+    if pref_rows.size + star_rows.size > SCREEN_MAX_SHARE * n_rows:
+        # most rows work: an evaluation over all of them costs at most twice one over the working
+        # rows, and a screen would hold a copy of them (at a cold start over 1,000,000 items, all)
+        problem.screen = None
+        return
     problem.screen = Screen(
         theta.copy(),
         eta.copy(),
