@@ -209,3 +209,29 @@ def test_abs_rmatvec_in_blocks_equals_the_whole(monkeypatch):
     whole = abs(rows).T @ w
     monkeypatch.setattr(objective, "ABS_BLOCK_ROWS", 64)
     np.testing.assert_allclose(objective.abs_rmatvec(rows, w), whole, rtol=1e-12)
+
+
+def test_an_evaluation_in_blocks_of_rows_equals_the_whole(world, monkeypatch):
+    """Issue #19: the preferences are evaluated in blocks of rows (memory); same value, gradient, terms."""
+    from feedback_irl_ros.core.solvers.likelihood import objective
+    from feedback_irl_ros.core.solvers.likelihood.problem import LikelihoodProblem
+
+    fb, _ = case_feedback(world, flip=0.1, seed=19, n_pref=150, n_star=40, n_oracle=5)
+    problem = LikelihoodProblem(world[0], fb, l2=LIKELIHOOD.l2)
+    x = random_point(problem, np.random.default_rng(6))
+    for trusted in (
+        None,
+        {"preference": np.arange(150) % 3 == 0, "star_rating": np.ones(40, bool)},
+    ):
+        problem.trusted = trusted
+        whole = objective.evaluate(problem, x, terms=True)
+        monkeypatch.setattr(objective, "ABS_BLOCK_ROWS", 16)
+        blocks = objective.evaluate(problem, x, terms=True)
+        monkeypatch.undo()
+        assert blocks[0] == pytest.approx(whole[0], rel=1e-12)
+        np.testing.assert_allclose(blocks[1], whole[1], rtol=1e-10, atol=1e-12)
+        assert blocks[2] == pytest.approx(whole[2], rel=1e-12)
+        np.testing.assert_allclose(blocks[3].p_pref, whole[3].p_pref, rtol=1e-12)
+        np.testing.assert_allclose(
+            blocks[3].lapse_pref, whole[3].lapse_pref, rtol=1e-10, atol=1e-15
+        )

@@ -140,27 +140,47 @@ def evaluate(problem: LikelihoodProblem, x: np.ndarray, *, terms: bool = False) 
         log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND)
         beta, eps = np.exp(log_beta), expit(eps_logit)
         rows_p = problem.pref if screen is None else screen.pref
-        g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
-        margin = rows_p @ theta
-        z = beta[g] * margin
-        eps_r = row_error_rates(
-            problem, "preference", None if screen is None else screen.pref_rows, eps, g
-        )
-        log_rational = np.log1p(-eps_r) + log_expit(z)
-        with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
-            log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
-        w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
-        value -= float(log_p.sum())
-        dz = -w * expit(-z)  # d(-log p)/dz
-        grad[:k] += rows_p.T @ (dz * beta[g])
-        if terms:
-            scale = max(scale, float(abs_rmatvec(rows_p, np.abs(dz * beta[g])).max(initial=0.0)))
+        g_all = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
+        n_p = rows_p.shape[0]
         gq = np.zeros_like(q)
-        gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
-        p = np.exp(log_p)
-        with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
-            de = np.where(eps_r > 0, -(0.5 - expit(z)) / p, 0.0)  # d(-log p)/d eps (trusted: none)
-        gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+        scale_p = np.zeros(k)
+        p = np.empty(n_p) if terms else empty
+        w_all = np.empty(n_p) if terms else empty
+        # in blocks of rows: a pass over 1,000,000 rows at once held a score of temporaries of
+        # their size at the same time (0.2 GB)
+        for lo in range(0, max(n_p, 1), ABS_BLOCK_ROWS):
+            hi = min(n_p, lo + ABS_BLOCK_ROWS)
+            if hi <= lo:
+                break
+            block = rows_p if (lo, hi) == (0, n_p) else rows_p[lo:hi]
+            g = g_all[lo:hi]
+            margin = block @ theta
+            z = beta[g] * margin
+            index = None if screen is None else screen.pref_rows[lo:hi]
+            if screen is None and problem.trusted is not None:
+                index = np.arange(lo, hi)
+            eps_r = row_error_rates(problem, "preference", index, eps, g)
+            log_rational = np.log1p(-eps_r) + log_expit(z)
+            with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
+                log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
+            w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
+            value -= float(log_p.sum())
+            dz = -w * expit(-z)  # d(-log p)/dz
+            grad[:k] += block.T @ (dz * beta[g])
+            if terms:
+                scale_p += abs(block).T @ np.abs(dz * beta[g])
+            gq[:, 0] += np.bincount(g, weights=dz * z, minlength=q.shape[0])
+            p_blk = np.exp(log_p)
+            with np.errstate(divide="ignore", invalid="ignore"):  # trusted: p may underflow
+                de = np.where(
+                    eps_r > 0, -(0.5 - expit(z)) / p_blk, 0.0
+                )  # d(-log p)/d eps (trusted: none)
+            gq[:, 1] += np.bincount(g, weights=de, minlength=q.shape[0])
+            if terms:
+                p[lo:hi], w_all[lo:hi] = p_blk, w
+        if terms:
+            scale = max(scale, float(scale_p.max(initial=0.0)))
+        w = w_all
         if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
             n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
             value -= float(np.sum(n_r * np.log1p(-eps / 2.0) + n_l * np.log(eps / 2.0)))
