@@ -118,8 +118,9 @@ def test_an_append_keeps_the_screen_with_the_new_rows_working_and_exact(world, m
 
 
 def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
-    """Counts, not seconds: a +1 call that converges in one chunk of steps makes no new screen and one
-    curvature model (before issue #19: two of each, each a pass over every row)."""
+    """Counts, not seconds: a +1 call that converges in one chunk of steps makes no new screen, one
+    curvature model and one evaluation per step besides the first (before issue #19: two screens, each
+    a pass over every row, two models and one more evaluation)."""
     from likelihood_cases import case_items
 
     import feedback_irl_ros.core.solvers.likelihood.screening as lik
@@ -154,6 +155,7 @@ def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
 
     monkeypatch.setattr(lik, "rescreen", rescreen)
     monkeypatch.setattr(curv, "gauss_newton", gauss_newton)
+    extra = []
     for item in more:
         fb.extend([item])
         calls.update(rescreen=0, gauss_newton=0)
@@ -162,6 +164,10 @@ def test_a_warm_call_after_one_item_screens_nothing_anew(world, monkeypatch):
         assert result.status.name == "CONVERGED"
         assert result.iterations <= LIKELIHOOD.inner_iterations  # one chunk of steps
         assert calls == {"rescreen": 0, "gauss_newton": 1}, calls
+        # one evaluation at the start and one per step (and per backtrack): the one after the chunk is
+        # the line search's
+        extra.append(result.n_evaluations - result.iterations)
+    assert min(extra) == 1 and max(extra) <= 2, extra
 
 
 def test_no_screen_holds_a_copy_of_rows_that_mostly_work(world, monkeypatch):

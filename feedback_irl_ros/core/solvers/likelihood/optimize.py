@@ -165,7 +165,9 @@ def minimize_posterior(
     reach = [0.0]  # how far the lowest cut point may move in one step (set per chunk)
 
     def objective(z: np.ndarray) -> tuple:
-        value, grad = problem.evaluate(z)
+        # with its terms inside a screen (cheap there): the evaluation after the chunk, at its last
+        # point, is then the line search's own
+        value, grad = problem.evaluate(z, terms=screen_at(problem, z) is not None)[:2]
         return (
             value,
             grad,
