@@ -259,19 +259,31 @@ def violations(problem: LikelihoodProblem, theta: np.ndarray, eta: np.ndarray) -
         theta, eta, screen.log_beta_pref, screen.log_beta_star
     ):
         screen = None
+    # inside a screen: its working rows (already a matrix of their own) and the few lapsed ones
     if problem.pref.shape[0]:
-        rows = None if screen is None else np.union1d(screen.pref_rows, screen.pref_lapsed)
-        pref = problem.pref if rows is None else problem.pref[rows]
-        out["preference"] = float(np.maximum(-(pref @ theta), 0.0).max(initial=0.0))
+        parts = (
+            [problem.pref] if screen is None else [screen.pref, problem.pref[screen.pref_lapsed]]
+        )
+        out["preference"] = max(
+            float(np.maximum(-(m @ theta), 0.0).max(initial=0.0)) for m in parts
+        )
     if problem.star.shape[0] and problem.n_eta:
-        rows = None if screen is None else np.union1d(screen.star_rows, screen.star_lapsed)
-        star = problem.star if rows is None else problem.star[rows]
-        level = problem.star_level if rows is None else problem.star_level[rows]
-        r = star @ theta
         cuts = np.concatenate([[-np.inf], eta, [np.inf]])
-        over = np.maximum(r - cuts[level + 1], 0.0)
-        under = np.maximum(cuts[level] - r, 0.0)
-        out["star_rating"] = float(np.maximum(over, under).max(initial=0.0))
+        levels = (
+            [(problem.star, problem.star_level)]
+            if screen is None
+            else [
+                (screen.star, problem.star_level[screen.star_rows]),
+                (problem.star[screen.star_lapsed], problem.star_level[screen.star_lapsed]),
+            ]
+        )
+        worst = 0.0
+        for star, level in levels:
+            r = star @ theta
+            over = np.maximum(r - cuts[level + 1], 0.0)
+            under = np.maximum(cuts[level] - r, 0.0)
+            worst = max(worst, float(np.maximum(over, under).max(initial=0.0)))
+        out["star_rating"] = worst
     if problem.oracle.shape[0]:
         out["oracle"] = float(np.abs(problem.oracle @ theta - problem.oracle_values).max())
     return out
