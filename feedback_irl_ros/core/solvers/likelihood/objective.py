@@ -122,6 +122,26 @@ def row_error_rates(
     return np.where(mask if rows is None else mask[rows], 0.0, eps[g])
 
 
+#: Rows per block of :func:`abs_rmatvec`.
+ABS_BLOCK_ROWS = 65_536
+
+
+def abs_rmatvec(rows, weights: np.ndarray) -> np.ndarray:
+    """``|rows|^T weights``, a block of rows at a time.
+
+    ``abs(rows)`` of all rows at once copies the matrix (at 1,000,000 preferences of 20
+    steps, 0.3 GB beside the rows, in every evaluation that reports its terms).
+    """
+    n = rows.shape[0]
+    if n <= ABS_BLOCK_ROWS:
+        return abs(rows).T @ weights
+    out = np.zeros(rows.shape[1])
+    for lo in range(0, n, ABS_BLOCK_ROWS):
+        hi = min(n, lo + ABS_BLOCK_ROWS)
+        out += abs(rows[lo:hi]).T @ weights[lo:hi]
+    return out
+
+
 @overload
 def evaluate(
     problem: LikelihoodProblem, x: np.ndarray, *, terms: Literal[False] = ...
@@ -183,27 +203,45 @@ def evaluate(
         log_beta, eps_logit = q[:, 0], np.clip(q[:, 1], -LOGIT_BOUND, LOGIT_BOUND)
         beta, eps = np.exp(log_beta), expit(eps_logit)
         rows_p = problem.pref if screen is None else screen.pref
-        g = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
-        margin = rows_p @ theta
-        z = beta[g] * margin
-        eps_r = row_error_rates(
-            problem, "preference", None if screen is None else screen.pref_rows, eps, g
-        )
-        log_rational = np.log1p(-eps_r) + log_expit(z)
-        with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
-            log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
-        w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
-        value -= float(log_p.sum())
-        dz = -w * expit(-z)  # d(-log p)/dz
-        grad[:k] += rows_p.T @ (dz * beta[g])
-        if terms:
-            scale = max(scale, float((abs(rows_p).T @ np.abs(dz * beta[g])).max(initial=0.0)))
+        g_all = problem.pref_group if screen is None else problem.pref_group[screen.pref_rows]
+        n_p = rows_p.shape[0]
         gq = np.zeros_like(q)
-        gq[:, 0] = np.bincount(g, weights=dz * z, minlength=q.shape[0])
-        p = np.exp(log_p)
-        # d(-log p)/d eps, only where there is a lapse term (a trusted row's p may underflow)
-        de = np.divide(expit(z) - 0.5, p, out=np.zeros_like(p), where=eps_r > 0)
-        gq[:, 1] = np.bincount(g, weights=de, minlength=q.shape[0])
+        scale_p = np.zeros(k)
+        p = np.empty(n_p) if terms else empty
+        w_all = np.empty(n_p) if terms else empty
+        # in blocks of rows: a pass over 1,000,000 rows at once held a score of temporaries of
+        # their size at the same time (0.2 GB)
+        for lo in range(0, max(n_p, 1), ABS_BLOCK_ROWS):
+            hi = min(n_p, lo + ABS_BLOCK_ROWS)
+            if hi <= lo:
+                break
+            block = rows_p if (lo, hi) == (0, n_p) else rows_p[lo:hi]
+            g = g_all[lo:hi]
+            margin = block @ theta
+            z = beta[g] * margin
+            index = None if screen is None else screen.pref_rows[lo:hi]
+            if screen is None and problem.trusted is not None:
+                index = np.arange(lo, hi)
+            eps_r = row_error_rates(problem, "preference", index, eps, g)
+            log_rational = np.log1p(-eps_r) + log_expit(z)
+            with np.errstate(divide="ignore"):  # trusted: log(0), no lapse term
+                log_p = np.logaddexp(np.log(eps_r / 2.0), log_rational)
+            w = np.exp(log_rational - log_p)  # posterior probability of a rational answer
+            value -= float(log_p.sum())
+            dz = -w * expit(-z)  # d(-log p)/dz
+            grad[:k] += block.T @ (dz * beta[g])
+            if terms:
+                scale_p += abs(block).T @ np.abs(dz * beta[g])
+            gq[:, 0] += np.bincount(g, weights=dz * z, minlength=q.shape[0])
+            p_blk = np.exp(log_p)
+            # d(-log p)/d eps, only where there is a lapse term (a trusted row's p may underflow)
+            de = np.divide(expit(z) - 0.5, p_blk, out=np.zeros_like(p_blk), where=eps_r > 0)
+            gq[:, 1] += np.bincount(g, weights=de, minlength=q.shape[0])
+            if terms:
+                p[lo:hi], w_all[lo:hi] = p_blk, w
+        if terms:
+            scale = max(scale, float(scale_p.max(initial=0.0)))
+        w = w_all
         if screen is not None:  # frozen: log(1 - eps/2) rational, log(eps/2) lapsed
             n_r, n_l = screen.pref_frozen[:, 0], screen.pref_frozen[:, 1]
             value -= float(np.sum(n_r * np.log1p(-eps / 2.0) + n_l * np.log(eps / 2.0)))
@@ -246,7 +284,7 @@ def evaluate(
         weight = -(ga + gb) * bg
         grad[:k] += rows_s.T @ weight
         if terms:
-            scale = max(scale, float((abs(rows_s).T @ np.abs(weight)).max(initial=0.0)))
+            scale = max(scale, float(abs_rmatvec(rows_s, np.abs(weight)).max(initial=0.0)))
         ge = np.bincount(level + 1, weights=ga * bg, minlength=problem.n_levels + 1) + np.bincount(
             level, weights=gb * bg, minlength=problem.n_levels + 1
         )
