@@ -210,15 +210,28 @@ class QueryBook:
         return out
 
     def close(self, timeout: float = 2.0) -> None:
-        """Stop the scoring worker, if any (idempotent)."""
-        with self._send_lock:
+        """Stop the scoring worker, if any (idempotent), within about ``timeout`` seconds.
+
+        A sender thread can hold the send lock for good: its request fills the pipe while the
+        worker waits to send a result nobody collects (no :meth:`step` since).  Then the worker
+        is terminated, which ends the sender's write with a broken pipe.
+        """
+        locked = self._send_lock.acquire(timeout=timeout)
+        try:
             conn, proc = self._conn, self._proc
-            if conn is not None:
+            if locked and conn is not None:
                 with contextlib.suppress(OSError, ValueError):
                     conn.send(("close",))
             if proc is not None:
-                proc.join(timeout=timeout)
+                if locked:
+                    proc.join(timeout=timeout)
+                if proc.is_alive():
+                    proc.terminate()  # (first: the other end of a blocked write goes away)
+                    proc.join(timeout=2.0)
             self._kill()
+        finally:
+            if locked:
+                self._send_lock.release()
 
     def _remember(self, qid: str) -> None:
         self._past[qid] = None

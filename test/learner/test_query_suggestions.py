@@ -125,6 +125,36 @@ def test_a_round_is_scored_in_a_worker_process_beside_the_solver_process():
     assert core.queries._proc is None and pid > 0
 
 
+def test_close_ends_a_scoring_worker_whose_sender_is_stuck():
+    """A sender thread blocked on a full pipe holds the send lock for good (its worker waits to send a
+    result nobody collects): close() does not wait for the lock past its timeout, it ends the worker."""
+    import threading
+
+    from feedback_irl_ros.learner.queries import QueryBook
+
+    book = QueryBook(gridworld(4), process=True, eager=False)
+    book._send(None)  # start the worker
+    proc = book._proc
+    assert proc is not None and proc.is_alive()
+    held, release = threading.Event(), threading.Event()
+
+    def stuck_sender() -> None:
+        with book._send_lock:
+            held.set()
+            release.wait(10.0)
+
+    sender = threading.Thread(target=stuck_sender, daemon=True)
+    sender.start()
+    assert held.wait(10.0)
+    try:
+        book.close(timeout=0.5)
+        # closed while the sender still holds the lock (it used to wait for the sender)
+        assert book._send_lock.locked() and not proc.is_alive() and book._proc is None
+    finally:
+        release.set()
+        sender.join(10.0)
+
+
 def test_no_round_when_suggestions_are_off_or_the_model_has_no_posterior():
     mdp = gridworld(3, horizon=5)
     gen = FeedbackGenerator(mdp, true_reward(mdp, 1), np.random.default_rng(1))
