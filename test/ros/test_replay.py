@@ -45,6 +45,28 @@ def _replay(tmp_path: Path, bag: Path, namespace: str, tag: str, *extra: str) ->
     return output
 
 
+def _at_an_optimum_as_low_as(offline, items, theta: np.ndarray, scale: float) -> np.ndarray:
+    """``theta`` if it is where ``offline`` is; else check that it is a lower optimum of the same
+    posterior, and return ``offline.theta`` (what the caller then compares with).
+
+    A warm solve from the node's weights (and the offline cut points and noise) must stay where it
+    starts, within the agreement, and end no higher than ``offline``."""
+    import dataclasses
+
+    from feedback_irl_ros.core import FeedbackSet, solve
+
+    if np.abs(theta - offline.theta).max() <= AGREEMENT * scale:
+        return theta
+    fb = FeedbackSet(MDP.n_features)
+    fb.extend([m.item for m in items])
+    start = dataclasses.replace(offline.state, theta=theta.copy(), point=None, memory=None)
+    polished = solve(MDP, fb, SolverSettings(), state=start)
+    assert polished.success
+    np.testing.assert_allclose(polished.theta, theta, rtol=0, atol=AGREEMENT * scale)
+    assert polished.objective < offline.objective - 1e-6 * abs(offline.objective)
+    return offline.theta
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("model", ["likelihood", "constraints"])
 @pytest.mark.parametrize("name", BAG_NAMES)
@@ -77,6 +99,10 @@ def test_replayed_bag_matches_offline_learning(
     status, theta = learner.converged_weights(len(loaded.items))
     assert status["rejected"] == len(loaded.rejected)
     scale = max(1.0, float(np.abs(offline.theta).max()))
+    if model == "likelihood":
+        # the lapse mixture has local optima: the node's chain, checked by a cold restart, ends at
+        # least as low as learn's cold solve, and may end lower (docs/decisions/010)
+        theta = _at_an_optimum_as_low_as(offline, loaded.items, theta, scale)
     np.testing.assert_allclose(theta, offline.theta, rtol=0, atol=AGREEMENT * scale)
     if not twice:
         return
