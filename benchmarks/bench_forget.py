@@ -29,7 +29,7 @@ core would take on a machine shared with other work; and the load average.
 Usage::
 
     python benchmarks/bench_forget.py                         # 10,000 and 1,000,000 items, both models
-    python benchmarks/bench_forget.py --quick                 # 8x8, 1,000 and 3,000 items, ~30 s
+    python benchmarks/bench_forget.py --quick                 # 8x8, 1,000 items, ~10 s
     python benchmarks/bench_forget.py --sizes 10000 --models constraints --json out.json
 
 A last trial adds one preference instead (``+1 item``, its ``forget_s`` the ingest): the
@@ -272,7 +272,7 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="8x8, 1,000 and 3,000 items")
+    ap.add_argument("--quick", action="store_true", help="8x8, 1,000 items")
     ap.add_argument("--sizes", type=int, nargs="+")
     ap.add_argument("--models", nargs="+", default=["likelihood", "constraints"])
     ap.add_argument("--store-dir", type=Path, help="where the built stores are cached")
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args(argv)
     grid = 8 if args.quick else 20
-    sizes = args.sizes or ([1000, 3000] if args.quick else [10_000, 1_000_000])
+    sizes = args.sizes or ([1000] if args.quick else [10_000, 1_000_000])
     tmp = None
     if args.store_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="bench_forget_")

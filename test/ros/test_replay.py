@@ -147,7 +147,7 @@ def test_replay_with_a_key_signs_for_a_learner_that_requires_signatures(
     bag = BAGS / "star_ratings"  # every message from source station-a, with an id
     n = len(load_feedback(bag, MDP).items)
     key, keyring = keygen("station-a", tmp_path / "keys")
-    learner = start_learner(**PARAMS, keyring=str(keyring), require_signed=True)
+    learner = start_learner(**NODE, keyring=str(keyring), require_signed=True)
     # as recorded (unsigned): a keyring source must sign, so nothing is accepted or stored
     _replay(tmp_path, bag, learner.ns, "unsigned")
     learner.wait_status(lambda st: st["rejected"] == n, 60, "every unsigned message rejected")
