@@ -13,6 +13,7 @@ fi
 stamp="$venv/.installed-$(cat "$root/setup.py" "$root/requirements-ros.txt" "$root/requirements-colcon.txt" \
   "$root/requirements-lint.txt" | sha256sum | cut -c1-16)"
 if [ ! -f "$stamp" ]; then
+  "$venv/bin/python" -m pip install --quiet --upgrade pip
   # --no-compile: modules are byte-compiled when first imported, not all of them ahead (a third of the time)
   "$venv/bin/python" -m pip install --quiet --no-compile -e "$root[test,plots]" \
     -r "$root/requirements-ros.txt" -r "$root/requirements-colcon.txt" -r "$root/requirements-lint.txt"
