@@ -69,6 +69,18 @@ def _central_differences(f, x: np.ndarray, h: float = 1e-6) -> np.ndarray:
     return out
 
 
+def _resumed_until_converged(mdp, fb, state, calls: int = 20):
+    """Warm calls from ``state`` until one converges (a chain fed new items is checked in the next)."""
+    warm = None
+    for _ in range(calls):
+        warm = solve(mdp, fb, LIKELIHOOD, state=state)
+        state = warm.state
+        if warm.success:
+            break
+    assert warm is not None
+    return warm
+
+
 def test_per_demonstration_terms_come_from_one_sweep_and_match_finite_differences():
     mdp = gridworld(4)
     rng = np.random.default_rng(1)
@@ -251,14 +263,9 @@ def test_warm_and_cold_reach_the_same_optimum():
     rng = np.random.default_rng(13)  # a walk that the model calls a lapse
     op = SyntheticOperator(mdp, np.zeros(mdp.n_features), rng)
     fb.extend(_demos(op, 1, uniform_policy(mdp), "station", "w"))
-    state, warm = first.state, None
-    for _ in range(20):
-        warm = solve(mdp, fb, LIKELIHOOD, state=state)
-        state = warm.state
-        if warm.success:
-            break
+    warm = _resumed_until_converged(mdp, fb, first.state)
     cold = solve(mdp, fb, LIKELIHOOD)
-    assert warm is not None and warm.success and cold.success
+    assert warm.success and cold.success
     assert warm.objective == pytest.approx(cold.objective, rel=1e-6)
     scale = max(1.0, float(np.abs(cold.theta).max()))
     np.testing.assert_allclose(warm.theta, cold.theta, atol=1e-2 * scale)
@@ -374,14 +381,9 @@ def test_warm_and_cold_agree_on_a_second_source(second: str):
     first = solve(mdp, fb, LIKELIHOOD)
     assert first.success
     fb.extend(theirs)
-    state, warm = first.state, None
-    for _ in range(20):
-        warm = solve(mdp, fb, LIKELIHOOD, state=state)
-        state = warm.state
-        if warm.success:
-            break
+    warm = _resumed_until_converged(mdp, fb, first.state)
     cold = solve(mdp, fb, LIKELIHOOD)
-    assert warm is not None and warm.success and cold.success
+    assert warm.success and cold.success
     # (the lapse mixture has shallow local optima inside a basin: 8x8 seed 3, station, 0.036 nats)
     assert warm.objective == pytest.approx(cold.objective, rel=1e-3)
     flags = [{c.item_id for c in r.conflicts if c.kind == "demonstration"} for r in (warm, cold)]
