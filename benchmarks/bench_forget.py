@@ -224,20 +224,9 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
             t0, c0 = time.perf_counter(), time.thread_time()
             report = core.forget(ForgetRequest(selection, reason=f"bench {name}"))
             forget_s, forget_cpu = time.perf_counter() - t0, time.thread_time() - c0
-            first, converged, slices, setup, first_cpu = _converge(core, timeout, solver)
-            out["trials"][name] = {
-                "forgotten": report.total,
-                "forget_seconds": forget_s,
-                # the CPU time of the path to the new weights: this thread's forget, then the
-                # worker's slice (this thread waits for it); what a free core would take
-                "forget_cpu_seconds": forget_cpu,
-                "worker_cpu_to_new_weights": first_cpu,
-                "load_average": list(os.getloadavg()),
-                "to_new_weights": None if first is None else forget_s + first,
-                "to_converged": None if converged is None else forget_s + converged,
-                "slices": slices,
-                "first_slice_setup_seconds": setup,
-            }
+            out["trials"][name] = _trial(
+                report.total, forget_s, forget_cpu, *_converge(core, timeout, solver)
+            )
             print(f"    {name}: {json.dumps(out['trials'][name])}", flush=True)
         # the reference: one new preference on the same store, as bench_lifelong times it
         t0 = time.perf_counter()
@@ -249,18 +238,10 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
         }
         core.ingest("preference", [(json.dumps(body), time.time_ns())])
         ingest_s = time.perf_counter() - t0
-        first, converged, slices, setup, first_cpu = _converge(core, timeout, solver)
-        out["trials"]["+1 item"] = {
-            "forgotten": 0,
-            "forget_seconds": ingest_s,  # here: the ingest
-            "forget_cpu_seconds": float("nan"),
-            "worker_cpu_to_new_weights": first_cpu,
-            "load_average": list(os.getloadavg()),
-            "to_new_weights": None if first is None else ingest_s + first,
-            "to_converged": None if converged is None else ingest_s + converged,
-            "slices": slices,
-            "first_slice_setup_seconds": setup,
-        }
+        # (forget_seconds: here the ingest)
+        out["trials"]["+1 item"] = _trial(
+            0, ingest_s, float("nan"), *_converge(core, timeout, solver)
+        )
         print(f"    +1 item: {json.dumps(out['trials']['+1 item'])}", flush=True)
         return out
     finally:
@@ -268,6 +249,34 @@ def run_size(grid: int, n_items: int, model: str, store_dir: Path, timeout: floa
         work.unlink(missing_ok=True)
         for suffix in ("-wal", "-shm", ".lock"):
             Path(f"{work}{suffix}").unlink(missing_ok=True)
+
+
+def _trial(
+    forgotten: int,
+    forget_s: float,
+    forget_cpu: float,
+    first: float | None,
+    converged: float | None,
+    slices: int,
+    setup: float,
+    first_cpu: float,
+) -> dict[str, Any]:
+    """One trial's record: the forget (or ingest), then :func:`_converge`'s figures after it.
+
+    The CPU times are those of the path to the new weights: this thread's forget, then the worker's
+    slice (this thread waits for it); what a free core would take.
+    """
+    return {
+        "forgotten": forgotten,
+        "forget_seconds": forget_s,
+        "forget_cpu_seconds": forget_cpu,
+        "worker_cpu_to_new_weights": first_cpu,
+        "load_average": list(os.getloadavg()),
+        "to_new_weights": None if first is None else forget_s + first,
+        "to_converged": None if converged is None else forget_s + converged,
+        "slices": slices,
+        "first_slice_setup_seconds": setup,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
