@@ -300,7 +300,7 @@ def solve_likelihood(
     ):
         problem.restore_caches(rival_caches)
         # it took in items after it began as a warm chain does: those are checked in turn
-        again = CHECK_RIVALS and problem.n_items > verified + max(0, CHECK_GROWTH * verified - 1)
+        again = _check_due(problem.n_items, verified)
         message = (
             f"{rival_result.message}; a cold restart beside the warm chain found a lower"
             f" negative log posterior ({rival_result.objective:.6g} against {float(value):.6g})"
@@ -338,13 +338,12 @@ def solve_likelihood(
     noise = tuple(problem.noise_estimates(x, build=solution))
     next_due = 1 if due == 2 or (due == 1 and rival_result is None) else 0
     if (
-        CHECK_RIVALS
-        and warm
+        warm
         and rivals
         and reason == "converged"
         and rival_state is None
         and next_due == 0
-        and problem.n_items > verified + max(0, CHECK_GROWTH * verified - 1)
+        and _check_due(problem.n_items, verified)
     ):
         next_due, checking = 1, True  # a chain fed since the last cold solve: check it beside
     chain_converged = (
@@ -478,6 +477,12 @@ def _other_basin(
         return x0, warm_steps, "iterations", memory
     x, steps, reason, _, _ = run(x0, memory, budget - warm_steps, offset + warm_steps, 1)
     return x, steps + warm_steps, reason, memory
+
+
+def _check_due(n_items: int, verified: int) -> bool:
+    """Whether a chain on ``n_items`` needs a check: more items than the last converged cold solve saw,
+    by over :data:`CHECK_GROWTH` of them (at least one item)."""
+    return CHECK_RIVALS and n_items > verified + max(0.0, CHECK_GROWTH * verified - 1)
 
 
 def _new_kinds(problem: LikelihoodProblem, state: SolverState) -> bool:
