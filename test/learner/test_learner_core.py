@@ -610,6 +610,16 @@ def agreement_tolerance(core: LearnerCore, theta: np.ndarray) -> float:
     return 10.0 * core.config.settings.eps_rel * max(1.0, float(np.abs(theta).max()))
 
 
+def until_converged(core: LearnerCore, outcome, slices: int = 8):
+    """``outcome``, or the slices after it until one converges (at most ``slices``)."""
+    for _ in range(slices):
+        if outcome.converged:
+            break
+        outcome = core.solve_step()
+        assert outcome is not None
+    return outcome
+
+
 def solve_both_alike(inline_core: LearnerCore, process_core: LearnerCore):
     """One solve step of each; the process solver finds the inline solver's weights.
 
@@ -659,11 +669,12 @@ def test_process_solver_matches_inline_and_survives_a_crash(grid, generator):
         ingest_into(cores, {"oracle": generator.make("oracle", 1)})
         a, b = solve_both_alike(*cores)
         assert b.publish and process.restarts == 1
-        for _ in range(4):  # a cold restart checks the chain fed since the last cold solve
-            if a.converged and b.converged:
-                break
-            a, b = solve_both_alike(*cores)
+        # a cold restart checks the chain fed since the last cold solve, in time-bounded slices: each
+        # core goes on until its own check is done (under load one may need more slices)
+        a, b = (until_converged(core, out) for core, out in zip(cores, (a, b)))
         assert a.converged and b.converged and process.restarts == 1
+        tol = agreement_tolerance(inline_core, a.theta)
+        np.testing.assert_allclose(a.theta, b.theta, rtol=0, atol=tol)
     finally:
         process.close()
     assert process.pid is None
